@@ -1,0 +1,152 @@
+//! The `esvo` command: argument parsing, progress and output over the library.
+//! Exit codes: 0 success, 1 a check failed, 2 error (bad input, bad usage, I/O).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand, ValueEnum};
+use esvo::octree::{self, file, shapes, stats, AttributeKind};
+
+#[derive(Parser)]
+#[command(name = "esvo", version, about = "Efficient sparse voxel octrees: make, store and inspect")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Show what an .esvo file holds: levels, voxels, bytes, slices, checksums.
+    Inspect {
+        file: PathBuf,
+        /// Print one JSON object on stdout.
+        #[arg(long)]
+        json: bool,
+        /// List every slice of the directory.
+        #[arg(long)]
+        slices: bool,
+    },
+    /// Make an octree from an implicit shape (no mesh needed) and write it as .esvo.
+    Shape {
+        #[arg(value_enum)]
+        kind: ShapeKind,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Deepest voxel level (1..=23).
+        #[arg(long, default_value_t = 8)]
+        levels: u32,
+        #[arg(long, value_enum, default_value_t = Attributes::Dxt)]
+        attributes: Attributes,
+        /// Attach contours (sphere and plane).
+        #[arg(long)]
+        contours: bool,
+        /// With contours, stop refining where the slab is thinner than a voxel of this level.
+        #[arg(long)]
+        contour_error: Option<u32>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ShapeKind {
+    Sphere,
+    Box,
+    Plane,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Attributes {
+    Dxt,
+    Raw,
+    None,
+}
+
+impl From<Attributes> for AttributeKind {
+    fn from(a: Attributes) -> Self {
+        match a {
+            Attributes::Dxt => AttributeKind::Dxt,
+            Attributes::Raw => AttributeKind::Raw,
+            Attributes::None => AttributeKind::None,
+        }
+    }
+}
+
+/// An error for the user: what went wrong, already naming the file.
+struct Failure(String);
+
+fn inspect(path: &PathBuf, json: bool, list: bool) -> Result<(), Failure> {
+    let at = |e: &dyn std::fmt::Display| Failure(format!("{}: {e}", path.display()));
+    let f = file::read(path).map_err(|e| at(&e))?;
+    let o = octree::layout(&f.tree, f.header.transform).map_err(|e| at(&e))?;
+    octree::validate::validate(&o).map_err(|e| at(&e))?;
+    let r = stats::report(&f, &o);
+    if json {
+        let mut v = serde_json::to_value(&r).expect("report serialises");
+        if list {
+            v["slice_list"] = serde_json::to_value(&f.slices).expect("slices serialise");
+        }
+        println!("{v}");
+        return Ok(());
+    }
+    println!("{}: esvo version {}, {} levels, attributes {}, contours {}", path.display(), r.version, r.levels, r.attributes, if r.contours { "yes" } else { "no" });
+    println!("world: min ({}, {}, {}), size {}", r.world_min[0], r.world_min[1], r.world_min[2], r.world_size);
+    println!("{:>5} {:>12} {:>12} {:>12} {:>12} {:>12} {:>9}", "level", "voxels", "non-leaf", "leaves", "contours", "bytes", "local dim");
+    for l in &r.per_level {
+        println!("{:>5} {:>12} {:>12} {:>12} {:>12} {:>12} {:>9.3}", l.level, l.voxels, l.nonleaf, l.leaves, l.contours, l.bytes, l.local_dimension);
+    }
+    println!("total: {} voxels, file {} bytes, in memory {} bytes in {} blocks, {:.3} bytes/voxel", r.voxels, r.file_bytes, r.bytes, r.blocks, r.bytes_per_voxel);
+    println!("slices: {} (bytes min {}, median {}, max {}), checksums {}", r.slices.count, r.slices.min_bytes, r.slices.median_bytes, r.slices.max_bytes, r.checksums);
+    if list {
+        println!("{:>6} {:>5} {:>5} {:>26} {:>6} {:>9} {:>9} {:>10}", "slice", "level", "cube", "cube xyz", "parent", "children", "voxels", "bytes");
+        for (i, s) in f.slices.iter().enumerate() {
+            let parent = if s.parent == u32::MAX { "-".to_string() } else { s.parent.to_string() };
+            println!("{i:>6} {:>5} {:>5} {:>26} {parent:>6} {:>9} {:>9} {:>10}", s.node_level, s.cube_level, format!("{},{},{}", s.cube[0], s.cube[1], s.cube[2]), s.child_count, s.node_count, s.len);
+        }
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn shape(kind: ShapeKind, out: &PathBuf, levels: u32, attributes: Attributes, contours: bool, contour_error: Option<u32>, json: bool) -> Result<(), Failure> {
+    if !(1..=octree::MAX_LEVELS).contains(&levels) {
+        return Err(Failure(format!("--levels {levels}: expected 1..=23")));
+    }
+    let start = std::time::Instant::now();
+    let opts = shapes::ShapeOptions { levels, attributes: attributes.into(), contours, stop_level: contour_error };
+    let tree = match kind {
+        ShapeKind::Sphere => shapes::generate(&shapes::Sphere { center: glam::DVec3::splat(0.5), radius: 0.4 }, opts),
+        ShapeKind::Box => shapes::generate(&shapes::SolidBox { min: glam::DVec3::splat(0.3), max: glam::DVec3::splat(0.7) }, opts),
+        ShapeKind::Plane => shapes::generate(&shapes::Plane { normal: glam::DVec3::new(0.3, 1.0, 0.2).normalize(), offset: 0.5 }, opts),
+    };
+    let bytes = file::write(out, &tree, octree::block::Transform::default()).map_err(|e| Failure(format!("{}: {e}", out.display())))?;
+    let voxels = tree.voxel_count();
+    if json {
+        println!("{}", serde_json::json!({"output": out, "levels": levels, "voxels": voxels, "bytes": bytes, "seconds": start.elapsed().as_secs_f64()}));
+    } else {
+        eprintln!("wrote {} ({voxels} voxels, {bytes} bytes) in {:.2} s", out.display(), start.elapsed().as_secs_f64());
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { 2 } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    let result = match &cli.command {
+        Command::Inspect { file, json, slices } => inspect(file, *json, *slices),
+        Command::Shape { kind, output, levels, attributes, contours, contour_error, json } => shape(*kind, output, *levels, *attributes, *contours, *contour_error, *json),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(Failure(msg)) => {
+            eprintln!("esvo: error: {msg}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,519 @@
+use super::*;
+use proptest::prelude::*;
+
+/// Small deterministic RNG (splitmix64) for the sampled tests.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    fn f(&mut self) -> f32 {
+        (self.next() >> 40) as f32 / (1u64 << 24) as f32
+    }
+    fn unit(&mut self) -> Vec3 {
+        loop {
+            let v = Vec3::new(self.f(), self.f(), self.f()) * 2.0 - Vec3::ONE;
+            let l = v.length_squared();
+            if l > 1e-4 && l <= 1.0 {
+                return v / l.sqrt();
+            }
+        }
+    }
+    /// Uniform direction within `half_angle` of `axis`.
+    fn in_cone(&mut self, axis: Vec3, half_angle: f32) -> Vec3 {
+        let (t1, t2) = axis.any_orthonormal_pair();
+        let cos_t = 1.0 - self.f() * (1.0 - half_angle.cos());
+        let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+        let phi = self.f() * std::f32::consts::TAU;
+        (axis * cos_t + (t1 * phi.cos() + t2 * phi.sin()) * sin_t).normalize()
+    }
+    fn color(&mut self) -> [u8; 3] {
+        let x = self.next();
+        [x as u8, (x >> 8) as u8, (x >> 16) as u8]
+    }
+}
+
+fn angle(a: Vec3, b: Vec3) -> f32 {
+    angle_between(a, unit_target(b)) as f32
+}
+
+fn block_of(f: impl FnMut(usize) -> Option<Texel>) -> [Option<Texel>; 16] {
+    std::array::from_fn(f)
+}
+
+// ---------------------------------------------------------------- colour --
+
+#[test]
+fn color_word_layout() {
+    assert_eq!(encode_color([0x11, 0x22, 0x33, 0x44]), 0x4433_2211);
+    assert_eq!(decode_color(0x4433_2211), [0x11, 0x22, 0x33, 0x44]);
+    assert_eq!(encode_color([255, 0, 0, 0]), 0x0000_00FF);
+    let mut rng = Rng(1);
+    for _ in 0..1000 {
+        let w = rng.next() as u32;
+        assert_eq!(encode_color(decode_color(w)), w);
+    }
+}
+
+// ---------------------------------------------------------------- normal --
+
+#[test]
+fn normal_known_words() {
+    assert_eq!(encode_normal(Vec3::Z), 0x4000_0000);
+    assert_eq!(encode_normal(Vec3::X), 0x0000_0000);
+    assert_eq!(encode_normal(Vec3::NEG_X), 0x8000_0000);
+    assert_eq!(encode_normal(Vec3::NEG_Y), 0xA000_0000);
+    // a = 0, u = 0.5 * 2^14 = 8192, v = -0.25 * 2^13 = -2048 (0x3800).
+    let w = encode_normal(Vec3::new(2.0, 1.0, -0.5));
+    assert_eq!(w, (8192 << 14) | 0x3800);
+    let d = decode_normal(w);
+    let e = Vec3::new(1.0, 0.5, -0.25).normalize();
+    assert!((d - e).length() < 1e-6, "{d} vs {e}");
+    // Main axis z, negative: u is x, v is y.
+    let w = encode_normal(Vec3::new(0.25, -0.5, -1.0));
+    assert_eq!(w >> 29, 0b110);
+    assert_eq!(((w << 3) as i32) >> 17, 4096);
+    assert_eq!(((w << 18) as i32) >> 18, -4096);
+    // Clamping: |u| == |n[a]| rounds to 16384, clamped to 16383.
+    let w = encode_normal(Vec3::new(1.0, 1.0, 1.0));
+    assert_eq!(w, (16383 << 14) | 8191);
+    let w = encode_normal(Vec3::new(1.0, -1.0, -1.0));
+    assert_eq!(w, (16384 << 14) | 0x2000);
+    // Degenerate input.
+    for n in [
+        Vec3::ZERO,
+        Vec3::new(-0.0, 0.0, -0.0),
+        Vec3::new(f32::NAN, 1.0, 0.0),
+        Vec3::new(f32::INFINITY, 0.0, 0.0),
+    ] {
+        assert_eq!(encode_normal(n), NORMAL_PLUS_Z);
+    }
+    // Axis field 3 (never produced) decodes like axis 2.
+    assert_eq!(decode_normal(0x6000_0000), Vec3::Z);
+}
+
+#[test]
+fn normal_round_trip_error() {
+    let mut rng = Rng(2);
+    let mut max_err = 0f32;
+    let mut check = |n: Vec3| {
+        let d = decode_normal(encode_normal(n));
+        assert!((d.length() - 1.0).abs() < 1e-6);
+        let e = angle(d, n);
+        max_err = max_err.max(e);
+    };
+    for _ in 0..20000 {
+        let n = rng.unit();
+        check(n);
+        check(n * 1e-20);
+        check(n * 3e30);
+    }
+    for a in [0.0f32, -0.0, 1.0, -1.0] {
+        for b in [0.0f32, -0.0, 1.0, -1.0] {
+            for c in [0.0f32, -0.0, 1.0, -1.0, 0.5] {
+                if a != 0.0 || b != 0.0 || c != 0.0 {
+                    check(Vec3::new(a, b, c));
+                }
+            }
+        }
+    }
+    // Measured: about 8.7e-5 rad.
+    assert!(max_err < 1.5e-4, "max normal error {max_err}");
+    // Axis-aligned normals are exact.
+    for n in [Vec3::X, Vec3::Y, Vec3::Z, Vec3::NEG_X, Vec3::NEG_Y, Vec3::NEG_Z] {
+        assert_eq!(decode_normal(encode_normal(n)), n);
+        assert_eq!(decode_normal(encode_normal(n * 7.0)), n);
+    }
+    assert_eq!(
+        decode_normal(encode_normal(Vec3::new(-0.0, 0.0, -1.0))),
+        Vec3::NEG_Z
+    );
+}
+
+#[test]
+fn decode_normal_is_unit_for_all_fields() {
+    let mut rng = Rng(3);
+    for _ in 0..10000 {
+        let d = decode_normal(rng.next() as u32);
+        assert!(d.is_finite() && (d.length() - 1.0).abs() < 1e-6);
+    }
+}
+
+// ------------------------------------------------------------ block layout --
+
+#[test]
+fn block_color_layout() {
+    // c0 = red, c1 = blue; texel i uses index i % 4.
+    let b = DxtBlock([0x001F_F800, 0xE4E4_E4E4, 0, 0, 0, 0]);
+    let expect = [
+        [255, 0, 0, 255],
+        [0, 0, 255, 255],
+        [170, 0, 85, 255],
+        [85, 0, 170, 255],
+    ];
+    for t in 0..16 {
+        assert_eq!(decode_block_color(&b, t), expect[t % 4], "texel {t}");
+    }
+    // Green; bit replication of 5/6-bit values.
+    let b = DxtBlock([0x07E0 | (0x0841 << 16), 0x5555_5554, 0, 0, 0, 0]);
+    assert_eq!(decode_block_color(&b, 0), [0, 255, 0, 255]);
+    assert_eq!(decode_block_color(&b, 1), [8, 8, 8, 255]);
+}
+
+#[test]
+fn block_normal_layout() {
+    // Base +Z; U = (1, 0, 0) (q_x = 1, exp 13); V = (0, 1, 0).
+    let axes = (13 | (1 << 12)) | ((13 | (1 << 8)) << 16);
+    // texel 0: iu 3, iv 0; texel 1: iu 2, iv 1; texel 2: iu 0, iv 3.
+    let b = DxtBlock([0, 0, NORMAL_PLUS_Z, 0b00_10_11, axes, 0b11_01_00]);
+    let close = |a: Vec3, e: Vec3| (a - e.normalize()).length() < 1e-6;
+    assert!(close(decode_block_normal(&b, 0), Vec3::new(1.0, -1.0, 1.0)));
+    assert!(close(
+        decode_block_normal(&b, 1),
+        Vec3::new(1.0 / 3.0, -1.0 / 3.0, 1.0)
+    ));
+    assert!(close(decode_block_normal(&b, 2), Vec3::new(-1.0, 1.0, 1.0)));
+    // Texel 3 has indices 0, 0.
+    assert!(close(decode_block_normal(&b, 3), Vec3::new(-1.0, -1.0, 1.0)));
+    // z field, negative q, small exponent: U = (0, 0, -8 * 2^-13).
+    let axes = 0x80;
+    let b = DxtBlock([0, 0, encode_normal(Vec3::NEG_X), 0xFFFF_FFFF, axes, 0]);
+    let e = Vec3::new(-1.0, 0.0, -8.0 / 8192.0);
+    assert!(close(decode_block_normal(&b, 5), e));
+    // An exactly cancelling sum falls back to the base normal.
+    let axes = 13 | (1 << 12); // U = (1, 0, 0)
+    let b = DxtBlock([0, 0, encode_normal(Vec3::NEG_X), 0xFFFF_FFFF, axes, 0xAAAA]);
+    // iu = 3, V = 0: 3*(-1) + 3*1 = 0 in x.
+    assert_eq!(decode_block_normal(&b, 0), Vec3::NEG_X);
+}
+
+#[test]
+fn two_colours_exact() {
+    // Colours exactly representable in RGB565 decode exactly.
+    let a = [255, 0, 0];
+    let c = [0, 130, 255]; // g6 = 32 -> 130
+    let texels = block_of(|i| {
+        Some(Texel {
+            color: if i % 3 == 0 { a } else { c },
+            normal: Vec3::Z,
+        })
+    });
+    let b = encode_block(&texels);
+    for i in 0..16 {
+        let d = decode_block_color(&b, i);
+        assert_eq!(&d[..3], &texels[i].unwrap().color[..]);
+        assert_eq!(d[3], 255);
+    }
+    assert_eq!(block_error(&texels, &b).0, 0);
+}
+
+#[test]
+fn single_colour_error() {
+    // Measured over all 256 grey levels, every single channel level with
+    // random other channels, and random colours: maximum error 1 (0 for
+    // most values).
+    let mut worst = [0u8; 3];
+    let mut rng = Rng(4);
+    let mut colors: Vec<[u8; 3]> = (0..=255u8).map(|x| [x, x, x]).collect();
+    for _ in 0..2000 {
+        colors.push(rng.color());
+    }
+    for c in colors {
+        let texels = block_of(|i| {
+            (i % 5 != 4).then_some(Texel {
+                color: c,
+                normal: Vec3::Y,
+            })
+        });
+        let b = encode_block(&texels);
+        for i in 0..16 {
+            if texels[i].is_some() {
+                let d = decode_block_color(&b, i);
+                for k in 0..3 {
+                    worst[k] = worst[k].max(d[k].abs_diff(c[k]));
+                }
+            }
+        }
+    }
+    // Plain RGB565 rounding would give 4 / 2 / 4.
+    assert!(worst[0] <= 1 && worst[1] <= 1 && worst[2] <= 1, "{worst:?}");
+}
+
+#[test]
+fn random_colour_blocks_reasonable() {
+    // Two-colour blocks of arbitrary colours: within RGB565 rounding.
+    let mut rng = Rng(5);
+    for _ in 0..500 {
+        let a = rng.color();
+        let c = rng.color();
+        let texels = block_of(|i| {
+            Some(Texel {
+                color: if i < 7 { a } else { c },
+                normal: Vec3::X,
+            })
+        });
+        let b = encode_block(&texels);
+        let (ce, _) = block_error(&texels, &b);
+        assert!(ce <= 4, "{a:?} {c:?}: {ce}");
+    }
+    // Linear gradients are close to the palette.
+    for _ in 0..200 {
+        let a = rng.color().map(f32::from);
+        let c = rng.color().map(f32::from);
+        let texels = block_of(|i| {
+            let t = i as f32 / 15.0;
+            Some(Texel {
+                color: std::array::from_fn(|k| (a[k] + (c[k] - a[k]) * t).round() as u8),
+                normal: Vec3::X,
+            })
+        });
+        let b = encode_block(&texels);
+        let (ce, _) = block_error(&texels, &b);
+        assert!(ce <= 48, "gradient error {ce}");
+    }
+}
+
+// ------------------------------------------------------------ block normal --
+
+#[test]
+fn identical_normals() {
+    let mut rng = Rng(6);
+    let mut worst = 0f32;
+    for k in 0..3000 {
+        let n = if k < 6 {
+            [Vec3::X, Vec3::Y, Vec3::Z, Vec3::NEG_X, Vec3::NEG_Y, Vec3::NEG_Z][k]
+        } else {
+            rng.unit() * (0.01 + 10.0 * rng.f())
+        };
+        let texels = block_of(|i| {
+            (i != 3).then_some(Texel {
+                color: [1, 2, 3],
+                normal: n,
+            })
+        });
+        let b = encode_block(&texels);
+        worst = worst.max(block_error(&texels, &b).1);
+    }
+    // Measured: ~9e-5 rad (the base normal's own quantisation).
+    assert!(worst < 5e-4, "identical normals error {worst}");
+}
+
+fn cone_worst(seed: u64, half_angle: f32, blocks: usize, used: usize) -> (f32, f32) {
+    let mut rng = Rng(seed);
+    let mut worst = 0f32;
+    let mut sum = 0f32;
+    for _ in 0..blocks {
+        let axis = rng.unit();
+        let texels = block_of(|i| {
+            (i < used).then(|| Texel {
+                color: [0, 0, 0],
+                normal: rng.in_cone(axis, half_angle) * (0.5 + rng.f()),
+            })
+        });
+        let b = encode_block(&texels);
+        let e = block_error(&texels, &b).1;
+        worst = worst.max(e);
+        sum += e;
+    }
+    (worst, sum / blocks as f32)
+}
+
+#[test]
+fn cone_normals_error() {
+    let (w30, m30) = cone_worst(7, 30f32.to_radians(), 1500, 16);
+    let (w10, m10) = cone_worst(8, 10f32.to_radians(), 1500, 16);
+    let (w30_8, _) = cone_worst(9, 30f32.to_radians(), 1500, 8);
+    eprintln!("30deg: worst {w30} mean {m30}; 10deg: worst {w10} mean {m10}; 30deg/8: {w30_8}");
+    assert!(w30 < 0.2, "30 degree cone worst {w30}");
+    assert!(m30 < 0.1, "30 degree cone mean {m30}");
+    assert!(w10 < 0.07, "10 degree cone worst {w10}");
+    assert!(w30_8 < 0.1, "30 degree cone, 8 texels, worst {w30_8}");
+}
+
+#[test]
+fn two_normals_are_close() {
+    // Two distinct normals (e.g. two faces) are represented well even when
+    // far apart.
+    let mut rng = Rng(10);
+    let mut worst = 0f32;
+    for _ in 0..1000 {
+        let a = rng.unit();
+        let c = rng.unit();
+        let texels = block_of(|i| {
+            Some(Texel {
+                color: [9, 9, 9],
+                normal: if i % 2 == 0 { a } else { c },
+            })
+        });
+        let b = encode_block(&texels);
+        worst = worst.max(block_error(&texels, &b).1);
+    }
+    eprintln!("two normals worst {worst}");
+    assert!(worst < 0.05, "two normals worst {worst}");
+}
+
+#[test]
+fn deterministic() {
+    let mut rng = Rng(11);
+    for _ in 0..200 {
+        let texels = block_of(|i| {
+            (rng.next() % 4 != 0 || i == 0).then(|| Texel {
+                color: rng.color(),
+                normal: rng.unit(),
+            })
+        });
+        assert_eq!(encode_block(&texels), encode_block(&texels));
+    }
+}
+
+#[test]
+fn empty_block() {
+    let texels = [None; 16];
+    let b = encode_block(&texels);
+    assert_eq!(block_error(&texels, &b), (0, 0.0));
+    for i in 0..16 {
+        assert!((decode_block_normal(&b, i).length() - 1.0).abs() < 1e-6);
+    }
+}
+
+/// Not run by default: `cargo test --release -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn encode_speed() {
+    let mut rng = Rng(12);
+    let blocks: Vec<[Option<Texel>; 16]> = (0..20000)
+        .map(|_| {
+            let axis = rng.unit();
+            block_of(|_| {
+                Some(Texel {
+                    color: rng.color(),
+                    normal: rng.in_cone(axis, 0.5),
+                })
+            })
+        })
+        .collect();
+    let t = std::time::Instant::now();
+    let mut acc = 0u32;
+    for b in &blocks {
+        acc ^= encode_block(b).0[4];
+    }
+    let dt = t.elapsed().as_secs_f64();
+    eprintln!(
+        "encode: {:.2} us/block ({acc})",
+        dt * 1e6 / blocks.len() as f64
+    );
+}
+
+// ---------------------------------------------------------------- proptest --
+
+fn component() -> impl Strategy<Value = f32> {
+    prop_oneof![
+        4 => -1.0f32..1.0,
+        1 => Just(0.0f32),
+        1 => Just(-0.0f32),
+        1 => any::<f32>(),
+    ]
+}
+
+fn texel() -> impl Strategy<Value = Texel> {
+    (any::<[u8; 3]>(), component(), component(), component()).prop_map(|(color, x, y, z)| {
+        Texel {
+            color,
+            normal: Vec3::new(x, y, z),
+        }
+    })
+}
+
+/// Direct recomputation of `block_error` from the decoders.
+fn reference_error(texels: &[Option<Texel>; 16], b: &DxtBlock) -> (u8, f32) {
+    let mut c = 0u8;
+    let mut a = 0f32;
+    for (i, t) in texels.iter().enumerate() {
+        if let Some(t) = t {
+            let d = decode_block_color(b, i);
+            for k in 0..3 {
+                c = c.max((i16::from(d[k]) - i16::from(t.color[k])).unsigned_abs() as u8);
+            }
+            let n = decode_block_normal(b, i);
+            let tn = if t.normal.is_finite() && t.normal != Vec3::ZERO {
+                let v = t.normal.as_dvec3();
+                v / v.length()
+            } else {
+                glam::DVec3::Z
+            };
+            let nd = n.as_dvec3();
+            a = a.max(nd.cross(tn).length().atan2(nd.dot(tn)) as f32);
+        }
+    }
+    (c, a)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(300))]
+
+    #[test]
+    fn prop_encode_decode_sane(texels in proptest::array::uniform16(proptest::option::of(texel()))) {
+        let b = encode_block(&texels);
+        for i in 0..16 {
+            let n = decode_block_normal(&b, i);
+            prop_assert!(n.is_finite());
+            prop_assert!((n.length() - 1.0).abs() < 1e-6);
+            let c = decode_block_color(&b, i);
+            prop_assert_eq!(c[3], 255);
+        }
+        let e = block_error(&texels, &b);
+        prop_assert!(e.1.is_finite() && e.1 >= 0.0 && e.1 <= std::f32::consts::PI);
+        prop_assert_eq!(e, reference_error(&texels, &b));
+        prop_assert_eq!(b, encode_block(&texels));
+    }
+
+    #[test]
+    fn prop_block_error_any_bits(words in any::<[u32; 6]>(),
+            texels in proptest::array::uniform16(proptest::option::of(texel()))) {
+        let b = DxtBlock(words);
+        prop_assert_eq!(block_error(&texels, &b), reference_error(&texels, &b));
+        for i in 0..16 {
+            let n = decode_block_normal(&b, i);
+            prop_assert!(n.is_finite() && (n.length() - 1.0).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn prop_normal_round_trip(x in -1e6f32..1e6, y in -1e6f32..1e6, z in -1e6f32..1e6) {
+        let n = Vec3::new(x, y, z);
+        prop_assume!(n != Vec3::ZERO);
+        let d = decode_normal(encode_normal(n));
+        prop_assert!(angle(d, n) < 1e-3);
+    }
+}
+
+#[test]
+#[ignore]
+fn debug_two() {
+    let mut rng = Rng(10);
+    let mut v = vec![];
+    for _ in 0..1000 {
+        let a = rng.unit();
+        let c = rng.unit();
+        let texels = block_of(|i| {
+            Some(Texel {
+                color: [9, 9, 9],
+                normal: if i % 2 == 0 { a } else { c },
+            })
+        });
+        let b = encode_block(&texels);
+        v.push((block_error(&texels, &b).1, angle(a, c), a, c, b));
+    }
+    v.sort_by(|x, y| y.0.partial_cmp(&x.0).unwrap());
+    for x in &v[..10] {
+        eprintln!("{:?}", x);
+    }
+    let mut h = [0; 10];
+    for x in &v { h[((x.0 / 0.01) as usize).min(9)] += 1; }
+    eprintln!("{h:?}");
+}

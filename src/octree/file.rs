@@ -1,0 +1,564 @@
+//! The `.esvo` file: a header, a slice directory and checksummed slice payloads (paper §7).
+//!
+//! A slice holds one level of one cubic region: for each voxel of its node level inside its
+//! cube (in Morton order, known from the ancestor slices), whether it is split, and for split
+//! voxels their children's valid and contour masks, contours and colours/normals. It stores no
+//! positions and no pointers. The directory lists slices breadth first, each slice's children
+//! contiguous and in Morton order; a slice may have many children (its cube split at any finer
+//! level), so any subset of slices can later be streamed. See docs/FORMAT.md.
+
+use std::io::Write;
+use std::path::Path;
+
+use crate::dxt::DxtBlock;
+
+use super::block::Transform;
+use super::tree::{AttributeKind, TreeNode, VoxelTree};
+use super::MAX_LEVELS;
+
+pub const MAGIC: [u8; 8] = *b"ESVO\0\r\n\x1a";
+pub const VERSION: u32 = 1;
+pub const HEADER_BYTES: usize = 128;
+pub const DIR_ENTRY_BYTES: usize = 48;
+/// Target payload size of one slice.
+pub const SLICE_BYTES: usize = 1 << 20;
+/// Header flag: the octree carries contours.
+pub const FLAG_CONTOURS: u32 = 1;
+const NONE: u32 = u32::MAX;
+
+/// One slice directory entry.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct SliceInfo {
+    pub node_level: u32,
+    pub cube_level: u32,
+    pub cube: [u32; 3],
+    pub parent: u32,
+    pub first_child: u32,
+    pub child_count: u32,
+    pub node_count: u32,
+    pub offset: u64,
+    pub len: u32,
+    pub crc: u32,
+}
+
+/// The decoded header.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Header {
+    pub version: u32,
+    pub flags: u32,
+    pub attributes: AttributeKind,
+    pub levels: u32,
+    pub slice_count: u32,
+    pub directory_offset: u64,
+    pub transform: Transform,
+}
+
+/// A whole file, decoded.
+#[derive(Clone, Debug)]
+pub struct EsvoFile {
+    pub header: Header,
+    pub slices: Vec<SliceInfo>,
+    pub tree: VoxelTree,
+    pub file_bytes: u64,
+}
+
+/// What is wrong with a file, and where.
+#[derive(Debug, thiserror::Error)]
+pub enum FormatError {
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    #[error("header: {0}")]
+    Header(String),
+    #[error("unsupported version {found} (this build reads version {VERSION})")]
+    Version { found: u32 },
+    #[error("slice directory at byte {offset}: {what}")]
+    Directory { offset: u64, what: String },
+    #[error("slice {id} (level {level}, payload at byte {offset}): {what}")]
+    Slice { id: u32, level: u32, offset: u64, what: String },
+    #[error("cannot write: {0}")]
+    Encode(String),
+}
+
+/// A voxel of a slice's node level, as its parents define it.
+#[derive(Clone, Copy, Debug)]
+struct Voxel {
+    /// Tree node of the parent (`NONE` for the root voxel).
+    parent: u32,
+    slot: u32,
+    xyz: [u32; 3],
+}
+
+fn morton(level: u32, xyz: [u32; 3]) -> u128 {
+    let mut m = 0u128;
+    for b in (0..level).rev() {
+        for (a, c) in xyz.iter().enumerate() {
+            m |= ((*c as u128 >> b) & 1) << (3 * b + a as u32);
+        }
+    }
+    m << (3 * (MAX_LEVELS - level))
+}
+
+fn child_voxel(v: &Voxel, node: u32, c: u32) -> Voxel {
+    Voxel { parent: node, slot: c, xyz: [2 * v.xyz[0] + (c & 1), 2 * v.xyz[1] + (c >> 1 & 1), 2 * v.xyz[2] + (c >> 2 & 1)] }
+}
+
+fn node_of(tree: &VoxelTree, v: &Voxel) -> Option<u32> {
+    if v.parent == NONE {
+        (!tree.nodes.is_empty()).then_some(0)
+    } else {
+        tree.child_node(v.parent, v.slot)
+    }
+}
+
+/// Payload bytes of the slice over `voxels`.
+fn payload_bytes(tree: &VoxelTree, voxels: &[Voxel]) -> usize {
+    let mut split = 0usize;
+    let mut words = 0usize;
+    let mut group_parent = NONE - 1;
+    let mut rank = 0;
+    for v in voxels {
+        if v.parent != group_parent {
+            group_parent = v.parent;
+            rank = 0;
+        }
+        if let Some(n) = node_of(tree, v) {
+            let node = tree.nodes[n as usize];
+            split += 1;
+            words += node.contour_mask.count_ones() as usize;
+            words += match tree.attributes {
+                AttributeKind::None => 0,
+                AttributeKind::Raw => 2 * node.valid.count_ones() as usize,
+                AttributeKind::Dxt => 6 * (rank % 2 == 0) as usize,
+            };
+            rank += 1;
+        }
+    }
+    4 * (voxels.len().div_ceil(32) + split.div_ceil(2) + words)
+}
+
+fn encode_slice(tree: &VoxelTree, voxels: &[Voxel], next: &mut Vec<Voxel>) -> Vec<u32> {
+    let mut split_bits = vec![0u32; voxels.len().div_ceil(32)];
+    let mut masks = Vec::new();
+    let mut contours = Vec::new();
+    let mut attrs = Vec::new();
+    let mut group_parent = NONE - 1;
+    let mut rank = 0;
+    for (j, v) in voxels.iter().enumerate() {
+        if v.parent != group_parent {
+            group_parent = v.parent;
+            rank = 0;
+        }
+        let Some(n) = node_of(tree, v) else { continue };
+        let node = tree.nodes[n as usize];
+        split_bits[j / 32] |= 1 << (j % 32);
+        masks.push(node.valid as u16 | (node.contour_mask as u16) << 8);
+        let c0 = node.first_contour as usize;
+        contours.extend_from_slice(&tree.contours[c0..c0 + node.contour_mask.count_ones() as usize]);
+        match tree.attributes {
+            AttributeKind::None => {}
+            AttributeKind::Raw => {
+                for i in 0..node.valid.count_ones() as usize {
+                    attrs.push(tree.colors[node.attr as usize + i]);
+                    attrs.push(tree.normals[node.attr as usize + i]);
+                }
+            }
+            AttributeKind::Dxt => {
+                if rank % 2 == 0 {
+                    attrs.extend_from_slice(&tree.dxt[node.attr as usize].0);
+                }
+            }
+        }
+        rank += 1;
+        for c in 0..8 {
+            if node.valid >> c & 1 != 0 {
+                next.push(child_voxel(v, n, c));
+            }
+        }
+    }
+    let mut out = split_bits;
+    out.extend(masks.chunks(2).map(|p| p[0] as u32 | (*p.get(1).unwrap_or(&0) as u32) << 16));
+    out.extend(contours);
+    out.extend(attrs);
+    out
+}
+
+fn has_split(tree: &VoxelTree, voxels: &[Voxel]) -> bool {
+    voxels.iter().any(|v| node_of(tree, v).is_some())
+}
+
+struct Pending {
+    node_level: u32,
+    cube_level: u32,
+    voxels: Vec<Voxel>,
+}
+
+/// Partition level-`level` voxels (Morton order) among cubes of `cube_level`.
+fn partition(voxels: Vec<Voxel>, level: u32, cube_level: u32) -> Vec<([u32; 3], Vec<Voxel>)> {
+    let shift = level - cube_level;
+    let mut parts: Vec<([u32; 3], Vec<Voxel>)> = Vec::new();
+    for v in voxels {
+        let c = v.xyz.map(|x| x >> shift);
+        match parts.last_mut() {
+            Some((k, list)) if *k == c => list.push(v),
+            _ => parts.push((c, vec![v])),
+        }
+    }
+    parts
+}
+
+/// Serialise a tree: header, directory, payloads. Deterministic.
+pub fn encode(tree: &VoxelTree, transform: Transform) -> Result<Vec<u8>, FormatError> {
+    tree.check().map_err(FormatError::Encode)?;
+    let mut infos: Vec<SliceInfo> = Vec::new();
+    let mut payloads: Vec<Vec<u32>> = Vec::new();
+    let mut queue = std::collections::VecDeque::new();
+    queue.push_back(Pending { node_level: 0, cube_level: 0, voxels: vec![Voxel { parent: NONE, slot: 0, xyz: [0; 3] }] });
+    infos.push(SliceInfo { node_level: 0, cube_level: 0, cube: [0; 3], parent: NONE, first_child: 0, child_count: 0, node_count: 1, offset: 0, len: 0, crc: 0 });
+    let mut id = 0usize;
+    while let Some(p) = queue.pop_front() {
+        let mut next = Vec::new();
+        let words = encode_slice(tree, &p.voxels, &mut next);
+        payloads.push(words);
+        let n1 = p.node_level + 1;
+        if n1 < tree.levels && has_split(tree, &next) {
+            // Smallest cube level whose parts all fit the slice target.
+            let mut cl = p.cube_level;
+            while cl < p.node_level {
+                let fits = partition(next.clone(), n1, cl).iter().all(|(_, v)| payload_bytes(tree, v) <= SLICE_BYTES);
+                if fits {
+                    break;
+                }
+                cl += 1;
+            }
+            let first = infos.len() as u32;
+            for (cube, voxels) in partition(next, n1, cl) {
+                if !has_split(tree, &voxels) {
+                    continue;
+                }
+                infos.push(SliceInfo { node_level: n1, cube_level: cl, cube, parent: id as u32, first_child: 0, child_count: 0, node_count: voxels.len() as u32, offset: 0, len: 0, crc: 0 });
+                queue.push_back(Pending { node_level: n1, cube_level: cl, voxels });
+            }
+            infos[id].first_child = first;
+            infos[id].child_count = infos.len() as u32 - first;
+        }
+        id += 1;
+    }
+    let dir_offset = HEADER_BYTES as u64;
+    let mut offset = dir_offset + (infos.len() * DIR_ENTRY_BYTES) as u64 + 4;
+    for (info, words) in infos.iter_mut().zip(&payloads) {
+        let bytes: &[u8] = bytemuck::cast_slice(words);
+        info.offset = offset;
+        info.len = bytes.len() as u32;
+        info.crc = crc32fast::hash(bytes);
+        offset += bytes.len() as u64;
+    }
+    let mut out = Vec::with_capacity(offset as usize);
+    out.extend_from_slice(&MAGIC);
+    for w in [VERSION, if tree.has_contours() { FLAG_CONTOURS } else { 0 }, tree.attributes as u32, tree.levels, infos.len() as u32, 0] {
+        out.extend_from_slice(&w.to_le_bytes());
+    }
+    out.extend_from_slice(&dir_offset.to_le_bytes());
+    for v in transform.min.iter().chain(std::iter::once(&transform.size)) {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out.resize(HEADER_BYTES - 4, 0);
+    let crc = crc32fast::hash(&out);
+    out.extend_from_slice(&crc.to_le_bytes());
+    let dir_start = out.len();
+    for s in &infos {
+        out.push(s.node_level as u8);
+        out.push(s.cube_level as u8);
+        out.extend_from_slice(&[0, 0]);
+        for w in [s.cube[0], s.cube[1], s.cube[2], s.parent, s.first_child, s.child_count, s.node_count] {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+        out.extend_from_slice(&s.offset.to_le_bytes());
+        out.extend_from_slice(&s.len.to_le_bytes());
+        out.extend_from_slice(&s.crc.to_le_bytes());
+    }
+    let crc = crc32fast::hash(&out[dir_start..]);
+    out.extend_from_slice(&crc.to_le_bytes());
+    for words in &payloads {
+        out.extend_from_slice(bytemuck::cast_slice(words));
+    }
+    Ok(out)
+}
+
+/// Write a tree to `path` atomically (a temporary file in the same folder, then a rename).
+pub fn write(path: &Path, tree: &VoxelTree, transform: Transform) -> Result<u64, FormatError> {
+    let bytes = encode(tree, transform)?;
+    write_atomic(path, &bytes)?;
+    Ok(bytes.len() as u64)
+}
+
+/// Write bytes to `path` through a temporary file and a rename: never half-written.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let mut tmp = tempfile::NamedTempFile::new_in(dir)?;
+    tmp.write_all(bytes)?;
+    tmp.as_file().sync_all()?;
+    tmp.persist(path).map_err(|e| e.error)?;
+    Ok(())
+}
+
+fn u32_at(b: &[u8], o: usize) -> u32 {
+    u32::from_le_bytes(b[o..o + 4].try_into().expect("4 bytes"))
+}
+fn u64_at(b: &[u8], o: usize) -> u64 {
+    u64::from_le_bytes(b[o..o + 8].try_into().expect("8 bytes"))
+}
+fn f64_at(b: &[u8], o: usize) -> f64 {
+    f64::from_le_bytes(b[o..o + 8].try_into().expect("8 bytes"))
+}
+
+/// Decode and check the header.
+pub fn parse_header(b: &[u8]) -> Result<Header, FormatError> {
+    let h = |s: &str| FormatError::Header(s.to_string());
+    if b.len() < HEADER_BYTES {
+        return Err(h(&format!("file is {} bytes, shorter than the {HEADER_BYTES}-byte header", b.len())));
+    }
+    if b[..8] != MAGIC {
+        return Err(h("wrong magic: not an .esvo file"));
+    }
+    let version = u32_at(b, 8);
+    if version != VERSION {
+        return Err(FormatError::Version { found: version });
+    }
+    if crc32fast::hash(&b[..HEADER_BYTES - 4]) != u32_at(b, HEADER_BYTES - 4) {
+        return Err(h("header checksum mismatch"));
+    }
+    let flags = u32_at(b, 12);
+    if flags & !FLAG_CONTOURS != 0 {
+        return Err(h(&format!("unknown flags {flags:#x}")));
+    }
+    let attributes = AttributeKind::from_u32(u32_at(b, 16)).ok_or_else(|| h(&format!("unknown attribute kind {}", u32_at(b, 16))))?;
+    let levels = u32_at(b, 20);
+    if levels == 0 || levels > MAX_LEVELS {
+        return Err(h(&format!("{levels} levels (at most {MAX_LEVELS})")));
+    }
+    let transform = Transform { min: [f64_at(b, 40), f64_at(b, 48), f64_at(b, 56)], size: f64_at(b, 64) };
+    if !(transform.size.is_finite() && transform.size > 0.0 && transform.min.iter().all(|v| v.is_finite())) {
+        return Err(h("octree-to-world transform is not finite and positive"));
+    }
+    Ok(Header { version, flags, attributes, levels, slice_count: u32_at(b, 24), directory_offset: u64_at(b, 32), transform })
+}
+
+/// Decode and check the slice directory (structure only; payloads are checked when decoded).
+pub fn parse_directory(b: &[u8], header: &Header) -> Result<Vec<SliceInfo>, FormatError> {
+    let start = header.directory_offset;
+    let count = header.slice_count as u64;
+    let dir_err = |offset: u64, what: String| FormatError::Directory { offset, what };
+    let end = start.checked_add(count * DIR_ENTRY_BYTES as u64 + 4).filter(|&e| e <= b.len() as u64 && start >= HEADER_BYTES as u64);
+    let Some(end) = end else {
+        return Err(dir_err(start, format!("{count} entries do not fit in the {}-byte file", b.len())));
+    };
+    if count == 0 {
+        return Err(dir_err(start, "no slices (a file has at least the root slice)".into()));
+    }
+    let (s, e) = (start as usize, end as usize);
+    if crc32fast::hash(&b[s..e - 4]) != u32_at(b, e - 4) {
+        return Err(dir_err(start, "directory checksum mismatch".into()));
+    }
+    let mut out = Vec::with_capacity(count as usize);
+    for i in 0..count as usize {
+        let o = s + i * DIR_ENTRY_BYTES;
+        out.push(SliceInfo {
+            node_level: b[o] as u32,
+            cube_level: b[o + 1] as u32,
+            cube: [u32_at(b, o + 4), u32_at(b, o + 8), u32_at(b, o + 12)],
+            parent: u32_at(b, o + 16),
+            first_child: u32_at(b, o + 20),
+            child_count: u32_at(b, o + 24),
+            node_count: u32_at(b, o + 28),
+            offset: u64_at(b, o + 32),
+            len: u32_at(b, o + 40),
+            crc: u32_at(b, o + 44),
+        });
+        if b[o + 2] != 0 || b[o + 3] != 0 {
+            return Err(dir_err(o as u64, format!("slice {i}: reserved bytes not zero")));
+        }
+    }
+    let root = &out[0];
+    if root.parent != NONE || root.node_level != 0 || root.cube_level != 0 || root.cube != [0; 3] || root.node_count != 1 {
+        return Err(dir_err(start, "slice 0 is not the root slice".into()));
+    }
+    let mut claimed = 1u64;
+    for (i, si) in out.iter().enumerate() {
+        let at = start + (i * DIR_ENTRY_BYTES) as u64;
+        let bad = |what: &str| Err(dir_err(at, format!("slice {i}: {what}")));
+        if si.node_level + 1 > header.levels.min(MAX_LEVELS) || si.node_level >= MAX_LEVELS {
+            return bad(&format!("node level {} too deep for {} levels", si.node_level, header.levels));
+        }
+        if si.cube_level > si.node_level || (i > 0 && si.cube_level >= si.node_level) {
+            return bad("cube level not above the node level");
+        }
+        if si.cube.iter().any(|&c| (c as u64) >> si.cube_level != 0) {
+            return bad("cube outside the octree");
+        }
+        if si.offset < e as u64 || si.offset % 4 != 0 || si.len % 4 != 0 || si.offset + si.len as u64 > b.len() as u64 {
+            return bad(&format!("payload {}+{} outside the file or misaligned", si.offset, si.len));
+        }
+        if si.node_count as u64 > 8 * b.len() as u64 {
+            return bad("node count exceeds what the file can define");
+        }
+        let (f, n) = (si.first_child as u64, si.child_count as u64);
+        if n == 0 {
+            continue;
+        }
+        if f <= i as u64 || f + n > count {
+            return bad("children out of order or out of range");
+        }
+        let mut prev: Option<u128> = None;
+        for c in f..f + n {
+            let ch = &out[c as usize];
+            if ch.parent != i as u32 || ch.node_level != si.node_level + 1 || ch.cube_level < si.cube_level || ch.cube_level != out[f as usize].cube_level {
+                return bad(&format!("child slice {c} does not belong to it"));
+            }
+            let shift = ch.cube_level - si.cube_level;
+            if ch.cube.map(|x| x >> shift) != si.cube {
+                return bad(&format!("child slice {c} lies outside its cube"));
+            }
+            let m = morton(ch.cube_level, ch.cube);
+            if prev.is_some_and(|p| p >= m) {
+                return bad("child slices not in strictly increasing Morton order");
+            }
+            prev = Some(m);
+        }
+        claimed += n;
+    }
+    if claimed != count {
+        return Err(dir_err(start, format!("{} slices belong to no parent", count - claimed)));
+    }
+    Ok(out)
+}
+
+/// Decode one slice over its voxels into `tree`, appending the next level's voxels.
+fn decode_slice(b: &[u8], id: u32, si: &SliceInfo, voxels: &[Voxel], tree: &mut VoxelTree, next: &mut Vec<Voxel>) -> Result<(), FormatError> {
+    let fail = |what: String| FormatError::Slice { id, level: si.node_level, offset: si.offset, what };
+    let bytes = &b[si.offset as usize..si.offset as usize + si.len as usize];
+    if crc32fast::hash(bytes) != si.crc {
+        return Err(fail("checksum mismatch".into()));
+    }
+    if voxels.len() != si.node_count as usize {
+        return Err(fail(format!("directory says {} voxels, its parents define {}", si.node_count, voxels.len())));
+    }
+    let words: Vec<u32> = bytes.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes"))).collect();
+    let nbits = voxels.len().div_ceil(32);
+    if words.len() < nbits {
+        return Err(fail("payload shorter than its split bits".into()));
+    }
+    let split: Vec<usize> = (0..voxels.len()).filter(|&j| words[j / 32] >> (j % 32) & 1 != 0).collect();
+    if voxels.len() % 32 != 0 && words[nbits - 1] >> (voxels.len() % 32) != 0 {
+        return Err(fail("split bits set past the last voxel".into()));
+    }
+    let mut pos = nbits + split.len().div_ceil(2);
+    if words.len() < pos {
+        return Err(fail("payload shorter than its masks".into()));
+    }
+    let mask_of = |k: usize| (words[nbits + k / 2] >> (16 * (k % 2))) as u16;
+    if split.len() % 2 == 1 && words[pos - 1] >> 16 != 0 {
+        return Err(fail("padding of the mask words not zero".into()));
+    }
+    let take = |pos: &mut usize, n: usize| -> Result<std::ops::Range<usize>, FormatError> {
+        let r = *pos..*pos + n;
+        if r.end > words.len() {
+            return Err(fail(format!("payload ends inside its data (needs word {})", r.end)));
+        }
+        *pos = r.end;
+        Ok(r)
+    };
+    let mut group_parent = NONE - 1;
+    let mut rank = 0;
+    for (k, &j) in split.iter().enumerate() {
+        let v = voxels[j];
+        let m = mask_of(k);
+        let (valid, cmask) = (m as u8, (m >> 8) as u8);
+        if valid == 0 || cmask & !valid != 0 {
+            return Err(fail(format!("voxel {j}: valid mask {valid:#04x}, contour mask {cmask:#04x} inconsistent")));
+        }
+        if v.parent != group_parent {
+            group_parent = v.parent;
+            rank = 0;
+        }
+        let n = tree.nodes.len() as u32;
+        if v.parent != NONE {
+            let p = &mut tree.nodes[v.parent as usize];
+            if p.nonleaf == 0 {
+                p.first_child = n;
+            }
+            p.nonleaf |= 1 << v.slot;
+        }
+        let mut node = TreeNode { valid, nonleaf: 0, contour_mask: cmask, first_child: 0, first_contour: tree.contours.len() as u32, attr: 0 };
+        let r = take(&mut pos, cmask.count_ones() as usize)?;
+        tree.contours.extend_from_slice(&words[r]);
+        match tree.attributes {
+            AttributeKind::None => {}
+            AttributeKind::Raw => {
+                node.attr = tree.colors.len() as u32;
+                let r = take(&mut pos, 2 * valid.count_ones() as usize)?;
+                for pair in words[r].chunks_exact(2) {
+                    tree.colors.push(pair[0]);
+                    tree.normals.push(pair[1]);
+                }
+            }
+            AttributeKind::Dxt => {
+                if rank % 2 == 0 {
+                    let r = take(&mut pos, 6)?;
+                    tree.dxt.push(DxtBlock(words[r].try_into().expect("6 words")));
+                }
+                node.attr = tree.dxt.len() as u32 - 1;
+            }
+        }
+        rank += 1;
+        tree.nodes.push(node);
+        for c in 0..8 {
+            if valid >> c & 1 != 0 {
+                next.push(child_voxel(&v, n, c));
+            }
+        }
+    }
+    if pos != words.len() {
+        return Err(fail(format!("{} bytes of payload left over", 4 * (words.len() - pos))));
+    }
+    Ok(())
+}
+
+/// Decode a whole file from bytes: every slice into one [`VoxelTree`].
+pub fn parse(b: &[u8]) -> Result<EsvoFile, FormatError> {
+    let header = parse_header(b)?;
+    let slices = parse_directory(b, &header)?;
+    let mut tree = VoxelTree::empty(header.levels, header.attributes);
+    let mut lists: Vec<Option<Vec<Voxel>>> = vec![None; slices.len()];
+    lists[0] = Some(vec![Voxel { parent: NONE, slot: 0, xyz: [0; 3] }]);
+    for (i, si) in slices.iter().enumerate() {
+        let voxels = lists[i].take().unwrap_or_default();
+        let mut next = Vec::new();
+        decode_slice(b, i as u32, si, &voxels, &mut tree, &mut next)?;
+        if si.child_count == 0 {
+            continue;
+        }
+        let n1 = si.node_level + 1;
+        let f = si.first_child as usize;
+        let cl = slices[f].cube_level;
+        let mut parts = partition(next, n1, cl).into_iter().peekable();
+        for c in f..f + si.child_count as usize {
+            let want = slices[c].cube;
+            while parts.peek().is_some_and(|(k, _)| morton(cl, *k) < morton(cl, want)) {
+                parts.next();
+            }
+            let list = match parts.peek() {
+                Some((k, _)) if *k == want => parts.next().map(|p| p.1),
+                _ => None,
+            };
+            lists[c] = Some(list.unwrap_or_default());
+        }
+    }
+    tree.check().map_err(|e| FormatError::Header(format!("decoded tree inconsistent: {e}")))?;
+    Ok(EsvoFile { header, slices, tree, file_bytes: b.len() as u64 })
+}
+
+/// Read and decode a file.
+pub fn read(path: &Path) -> Result<EsvoFile, FormatError> {
+    let bytes = std::fs::read(path)?;
+    parse(&bytes)
+}

@@ -1,0 +1,46 @@
+//! The octree format: the one definition that the builder writes and every ray caster reads.
+//!
+//! Three representations, each in its own module:
+//! - [`tree::VoxelTree`]: layout-free nodes with explicit child links, what builders and shape
+//!   generators produce and what the file reader decodes slices into;
+//! - [`block::Octree`]: the bit-exact in-memory words (child descriptors, far pointers, page
+//!   headers, block info and attachments), laid out by [`block::layout`] and checked by
+//!   [`validate::validate`] before any ray caster (CPU or GPU) may read it;
+//! - [`file`]: the `.esvo` file, a header, a slice directory and checksummed slice payloads.
+//!
+//! `docs/FORMAT.md` documents every bit.
+
+pub mod block;
+pub mod descriptor;
+pub mod file;
+pub mod shapes;
+pub mod stats;
+pub mod tree;
+pub mod validate;
+
+pub use block::{layout, Octree};
+pub use descriptor::ChildDescriptor;
+pub use tree::{AttributeKind, TreeNode, VoxelTree};
+
+/// Scale of the root voxel: the octree spans [1, 2)^3 and a voxel at level L has size 2^-L.
+pub const ROOT_SCALE: u32 = 23;
+/// Deepest voxel level (voxel size 2^-23, one float ulp in [1, 2)).
+pub const MAX_LEVELS: u32 = 23;
+/// A page header sits at every page boundary of a block.
+pub const PAGE_DWORDS: usize = 2048;
+/// Bytes per page (8 KiB).
+pub const PAGE_BYTES: usize = PAGE_DWORDS * 4;
+/// Largest near child pointer (15 bits, in qwords).
+pub const MAX_NEAR_PTR: u32 = (1 << 15) - 1;
+/// Largest contour pointer (24 bits, in dwords).
+pub const MAX_CONTOUR_PTR: u32 = (1 << 24) - 1;
+
+/// Attachment type ids, as stored in a block's attachment table.
+pub mod attach {
+    /// DXT-like colour + normal blocks, one per 4-dword node-area unit.
+    pub const COLOR_NORMAL_DXT: u32 = 1;
+    /// Uncompressed colour + normal, one offset per node qword slot plus value pairs.
+    pub const COLOR_NORMAL_RAW: u32 = 3;
+    /// Contours, 32 bits each, reached through the descriptor's contour pointer.
+    pub const CONTOUR: u32 = 6;
+}

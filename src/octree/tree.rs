@@ -1,0 +1,206 @@
+//! `VoxelTree`: the layout-free octree that builders produce and the file reader decodes into.
+//!
+//! Every non-leaf voxel has a [`TreeNode`]; the root is `nodes[0]`. The non-leaf children of a
+//! node are contiguous in `nodes`, in increasing child index, and always stored after their
+//! parent, so the node list is acyclic by construction. Attributes of a voxel live in its
+//! parent's node (as in the child descriptor): `Raw` stores one (colour, normal) pair per valid
+//! child; `Dxt` stores one [`DxtBlock`] per pair of consecutive non-leaf siblings, where the node
+//! of even rank uses texels 0..8 and the next one texels 8..16.
+
+use crate::dxt::DxtBlock;
+
+use super::descriptor::ChildDescriptor;
+use super::MAX_LEVELS;
+
+/// Which colour/normal attachment an octree carries.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AttributeKind {
+    /// Geometry only.
+    None = 0,
+    /// DXT-like compressed colour + normal blocks.
+    Dxt = 1,
+    /// Uncompressed 32-bit colour and 32-bit normal per voxel.
+    Raw = 2,
+}
+
+impl AttributeKind {
+    pub fn from_u32(v: u32) -> Option<Self> {
+        match v {
+            0 => Some(Self::None),
+            1 => Some(Self::Dxt),
+            2 => Some(Self::Raw),
+            _ => None,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Dxt => "dxt",
+            Self::Raw => "raw",
+        }
+    }
+}
+
+/// One non-leaf voxel: the masks of its children and where their data lies.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub struct TreeNode {
+    pub valid: u8,
+    pub nonleaf: u8,
+    pub contour_mask: u8,
+    /// Index in `nodes` of the first non-leaf child (meaningless when `nonleaf == 0`).
+    pub first_child: u32,
+    /// Index in `contours` of the first child contour.
+    pub first_contour: u32,
+    /// `Raw`: index in `colors`/`normals` of the first valid child. `Dxt`: index in `dxt`.
+    pub attr: u32,
+}
+
+/// A whole octree without memory layout.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VoxelTree {
+    /// Deepest voxel level the tree may hold (1..=23).
+    pub levels: u32,
+    pub attributes: AttributeKind,
+    pub nodes: Vec<TreeNode>,
+    pub contours: Vec<u32>,
+    pub colors: Vec<u32>,
+    pub normals: Vec<u32>,
+    pub dxt: Vec<DxtBlock>,
+}
+
+/// Counts of one voxel level (level 1 = the root's children).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct LevelCounts {
+    pub level: u32,
+    pub voxels: u64,
+    pub nonleaf: u64,
+    pub leaves: u64,
+    pub contours: u64,
+}
+
+impl VoxelTree {
+    /// An empty tree (no voxel at all).
+    pub fn empty(levels: u32, attributes: AttributeKind) -> Self {
+        VoxelTree {
+            levels,
+            attributes,
+            nodes: Vec::new(),
+            contours: Vec::new(),
+            colors: Vec::new(),
+            normals: Vec::new(),
+            dxt: Vec::new(),
+        }
+    }
+
+    pub fn has_contours(&self) -> bool {
+        !self.contours.is_empty()
+    }
+
+    /// Node index of non-leaf child `c` of node `n`, if that child is non-leaf.
+    pub fn child_node(&self, n: u32, c: u32) -> Option<u32> {
+        let node = &self.nodes[n as usize];
+        (node.nonleaf >> c & 1 != 0)
+            .then(|| node.first_child + ChildDescriptor::rank(node.nonleaf, c))
+    }
+
+    /// Contour word of child `c` of node `n`, if it has one.
+    pub fn child_contour(&self, n: u32, c: u32) -> Option<u32> {
+        let node = &self.nodes[n as usize];
+        (node.contour_mask >> c & 1 != 0).then(|| {
+            self.contours[(node.first_contour + ChildDescriptor::rank(node.contour_mask, c)) as usize]
+        })
+    }
+
+    /// Structural check: every index in range, masks consistent, children after parents,
+    /// each node referenced exactly once, depth within `levels` and 23.
+    pub fn check(&self) -> Result<(), String> {
+        if self.levels == 0 || self.levels > MAX_LEVELS {
+            return Err(format!("levels {} outside 1..=23", self.levels));
+        }
+        if self.nodes.is_empty() {
+            return Ok(());
+        }
+        let mut referenced = vec![false; self.nodes.len()];
+        let mut stack = vec![(0u32, 0u32)];
+        while let Some((n, level)) = stack.pop() {
+            let node = self.nodes[n as usize];
+            if node.valid == 0 {
+                return Err(format!("node {n}: empty valid mask"));
+            }
+            if node.nonleaf & !node.valid != 0 || node.contour_mask & !node.valid != 0 {
+                return Err(format!("node {n}: non-leaf or contour mask outside valid mask"));
+            }
+            if node.nonleaf != 0 && level + 1 >= self.levels {
+                return Err(format!("node {n}: children below level {}", self.levels));
+            }
+            let nc = node.contour_mask.count_ones() as usize;
+            if node.first_contour as usize + nc > self.contours.len() {
+                return Err(format!("node {n}: contour index out of range"));
+            }
+            match self.attributes {
+                AttributeKind::None => {}
+                AttributeKind::Raw => {
+                    let na = node.valid.count_ones() as usize;
+                    if node.attr as usize + na > self.colors.len().min(self.normals.len()) {
+                        return Err(format!("node {n}: attribute index out of range"));
+                    }
+                }
+                AttributeKind::Dxt => {
+                    if node.attr as usize >= self.dxt.len() {
+                        return Err(format!("node {n}: DXT block index out of range"));
+                    }
+                }
+            }
+            let k = node.nonleaf.count_ones();
+            if k > 0 {
+                let first = node.first_child as u64;
+                if first <= n as u64 || first + k as u64 > self.nodes.len() as u64 {
+                    return Err(format!("node {n}: children {first}..+{k} out of order or range"));
+                }
+                for i in 0..k {
+                    let ch = node.first_child + i;
+                    if std::mem::replace(&mut referenced[ch as usize], true) {
+                        return Err(format!("node {ch}: referenced twice"));
+                    }
+                    if self.attributes == AttributeKind::Dxt && i % 2 == 1 {
+                        let prev = self.nodes[(ch - 1) as usize].attr;
+                        if self.nodes[ch as usize].attr != prev {
+                            return Err(format!("node {ch}: DXT pair does not share a block"));
+                        }
+                    }
+                    stack.push((ch, level + 1));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Voxel counts per level 1..=levels.
+    pub fn level_counts(&self) -> Vec<LevelCounts> {
+        let mut out: Vec<LevelCounts> = (1..=self.levels)
+            .map(|level| LevelCounts { level, ..Default::default() })
+            .collect();
+        if self.nodes.is_empty() {
+            return out;
+        }
+        let mut stack = vec![(0u32, 0usize)];
+        while let Some((n, depth)) = stack.pop() {
+            let node = self.nodes[n as usize];
+            let c = &mut out[depth];
+            c.voxels += node.valid.count_ones() as u64;
+            c.nonleaf += node.nonleaf.count_ones() as u64;
+            c.leaves += (node.valid & !node.nonleaf).count_ones() as u64;
+            c.contours += node.contour_mask.count_ones() as u64;
+            for i in 0..node.nonleaf.count_ones() {
+                stack.push((node.first_child + i, depth + 1));
+            }
+        }
+        out
+    }
+
+    /// Total voxel count (all levels, the root excluded).
+    pub fn voxel_count(&self) -> u64 {
+        self.level_counts().iter().map(|c| c.voxels).sum()
+    }
+}
