@@ -5,5 +5,5 @@
 
 pub mod contour;
 pub mod dxt;
-pub mod mesh;
+
 pub mod octree;

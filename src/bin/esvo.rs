@@ -72,6 +72,14 @@ impl From<Attributes> for AttributeKind {
     }
 }
 
+/// `println!` that ignores a closed stdout (a pipe into `head`) instead of panicking.
+macro_rules! outln {
+    ($($t:tt)*) => {{
+        use std::io::Write;
+        let _ = writeln!(std::io::stdout(), $($t)*);
+    }};
+}
+
 /// An error for the user: what went wrong, already naming the file.
 struct Failure(String);
 
@@ -86,22 +94,22 @@ fn inspect(path: &PathBuf, json: bool, list: bool) -> Result<(), Failure> {
         if list {
             v["slice_list"] = serde_json::to_value(&f.slices).expect("slices serialise");
         }
-        println!("{v}");
+        outln!("{v}");
         return Ok(());
     }
-    println!("{}: esvo version {}, {} levels, attributes {}, contours {}", path.display(), r.version, r.levels, r.attributes, if r.contours { "yes" } else { "no" });
-    println!("world: min ({}, {}, {}), size {}", r.world_min[0], r.world_min[1], r.world_min[2], r.world_size);
-    println!("{:>5} {:>12} {:>12} {:>12} {:>12} {:>12} {:>9}", "level", "voxels", "non-leaf", "leaves", "contours", "bytes", "local dim");
+    outln!("{}: esvo version {}, {} levels, attributes {}, contours {}", path.display(), r.version, r.levels, r.attributes, if r.contours { "yes" } else { "no" });
+    outln!("world: min ({}, {}, {}), size {}", r.world_min[0], r.world_min[1], r.world_min[2], r.world_size);
+    outln!("{:>5} {:>12} {:>12} {:>12} {:>12} {:>12} {:>9}", "level", "voxels", "non-leaf", "leaves", "contours", "bytes", "local dim");
     for l in &r.per_level {
-        println!("{:>5} {:>12} {:>12} {:>12} {:>12} {:>12} {:>9.3}", l.level, l.voxels, l.nonleaf, l.leaves, l.contours, l.bytes, l.local_dimension);
+        outln!("{:>5} {:>12} {:>12} {:>12} {:>12} {:>12} {:>9.3}", l.level, l.voxels, l.nonleaf, l.leaves, l.contours, l.bytes, l.local_dimension);
     }
-    println!("total: {} voxels, file {} bytes, in memory {} bytes in {} blocks, {:.3} bytes/voxel", r.voxels, r.file_bytes, r.bytes, r.blocks, r.bytes_per_voxel);
-    println!("slices: {} (bytes min {}, median {}, max {}), checksums {}", r.slices.count, r.slices.min_bytes, r.slices.median_bytes, r.slices.max_bytes, r.checksums);
+    outln!("total: {} voxels, file {} bytes, in memory {} bytes in {} blocks, {:.3} bytes/voxel", r.voxels, r.file_bytes, r.bytes, r.blocks, r.bytes_per_voxel);
+    outln!("slices: {} (bytes min {}, median {}, max {}), checksums {}", r.slices.count, r.slices.min_bytes, r.slices.median_bytes, r.slices.max_bytes, r.checksums);
     if list {
-        println!("{:>6} {:>5} {:>5} {:>26} {:>6} {:>9} {:>9} {:>10}", "slice", "level", "cube", "cube xyz", "parent", "children", "voxels", "bytes");
+        outln!("{:>6} {:>5} {:>5} {:>26} {:>6} {:>9} {:>9} {:>10}", "slice", "level", "cube", "cube xyz", "parent", "children", "voxels", "bytes");
         for (i, s) in f.slices.iter().enumerate() {
             let parent = if s.parent == u32::MAX { "-".to_string() } else { s.parent.to_string() };
-            println!("{i:>6} {:>5} {:>5} {:>26} {parent:>6} {:>9} {:>9} {:>10}", s.node_level, s.cube_level, format!("{},{},{}", s.cube[0], s.cube[1], s.cube[2]), s.child_count, s.node_count, s.len);
+            outln!("{i:>6} {:>5} {:>5} {:>26} {parent:>6} {:>9} {:>9} {:>10}", s.node_level, s.cube_level, format!("{},{},{}", s.cube[0], s.cube[1], s.cube[2]), s.child_count, s.node_count, s.len);
         }
     }
     Ok(())
@@ -122,7 +130,7 @@ fn shape(kind: ShapeKind, out: &PathBuf, levels: u32, attributes: Attributes, co
     let bytes = file::write(out, &tree, octree::block::Transform::default()).map_err(|e| Failure(format!("{}: {e}", out.display())))?;
     let voxels = tree.voxel_count();
     if json {
-        println!("{}", serde_json::json!({"output": out, "levels": levels, "voxels": voxels, "bytes": bytes, "seconds": start.elapsed().as_secs_f64()}));
+        outln!("{}", serde_json::json!({"output": out, "levels": levels, "voxels": voxels, "bytes": bytes, "seconds": start.elapsed().as_secs_f64()}));
     } else {
         eprintln!("wrote {} ({voxels} voxels, {bytes} bytes) in {:.2} s", out.display(), start.elapsed().as_secs_f64());
     }

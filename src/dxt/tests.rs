@@ -517,3 +517,31 @@ fn debug_two() {
     for x in &v { h[((x.0 / 0.01) as usize).min(9)] += 1; }
     eprintln!("{h:?}");
 }
+
+#[test]
+#[ignore]
+fn bench_parts() {
+    let mut rng = Rng(12);
+    let blocks: Vec<[Option<Texel>; 16]> = (0..20000)
+        .map(|_| {
+            let axis = rng.unit();
+            block_of(|_| {
+                Some(Texel {
+                    color: rng.color(),
+                    normal: rng.in_cone(axis, 0.5),
+                })
+            })
+        })
+        .collect();
+    let t = std::time::Instant::now();
+    let mut acc = 0u32;
+    for b in &blocks {
+        acc ^= color_enc::encode_colors(&b.map(|t| t.map(|t| t.color))).0;
+    }
+    eprintln!("colour {:.2} us", t.elapsed().as_secs_f64() * 1e6 / blocks.len() as f64);
+    let t = std::time::Instant::now();
+    for b in &blocks {
+        acc ^= normal_enc::encode_normals(&b.map(|t| t.map(|t| t.normal))).axes;
+    }
+    eprintln!("normal {:.2} us {acc}", t.elapsed().as_secs_f64() * 1e6 / blocks.len() as f64);
+}

@@ -1,0 +1,481 @@
+//! Mesh input layer: loads triangle meshes into one flat, world-space, validated representation
+//! that the voxeliser consumes.
+//!
+//! Supported inputs (dispatch on the file extension, case-insensitive, see [`load`]):
+//!
+//! * **glTF 2.0** (`.gltf`, `.glb`): external, embedded (`data:` URI) and GLB-chunk buffers and
+//!   images; every mesh instance of the default scene (or scene 0, or all root nodes when the file
+//!   has no scene) with the full node hierarchy applied; primitive modes triangles, strips and fans
+//!   (points and lines are skipped with a warning); `POSITION`, `NORMAL` and the `TEXCOORD_n` set
+//!   named by the material's base colour texture; `baseColorFactor`, `baseColorTexture` with its
+//!   sampler's wrap modes, `alphaMode`/`alphaCutoff`. Other textures (normal, ORM, emissive) are
+//!   not decoded. `KHR_texture_transform` is ignored (warning).
+//! * **Wavefront OBJ + MTL** (`.obj`) through `tobj`: `Kd`, `map_Kd`, `d` (or `Tr` as `1 - Tr`
+//!   when `d` is absent) and `map_d`; quads and n-gons are fan-triangulated (exact for convex
+//!   polygons only). The MTL parser is our own (tobj's panics on short `Kd` lines and keeps texture
+//!   options in the file name); it understands `-clamp on` and skips the other `-option`s.
+//! * **PLY** (`.ply`): ASCII, binary little- and big-endian, hand-written parser; see [`ply`].
+//!
+//! Conventions:
+//!
+//! * Positions are in world space (glTF node transforms applied; a transform with a negative
+//!   determinant flips the winding so faces keep their orientation).
+//! * Normals are unit length. Missing normals are replaced by *geometric* ones: area-weighted
+//!   averages of the normals of the triangles sharing a vertex. Vertices that are shared by index
+//!   therefore get smooth normals (OBJ/PLY without normals); input whose vertices are not shared
+//!   gets per-face normals. glTF primitives without `NORMAL` are de-indexed first, so they get
+//!   flat per-face normals as the glTF specification asks. A vertex whose adjacent triangles'
+//!   normals cancel out gets `+Z`.
+//! * UVs: `(0, 0)` is the top-left corner of the image (glTF's convention). OBJ and PLY store `v`
+//!   from the bottom, so they are converted with `v' = 1 - v`. Missing UVs are zero.
+//! * Colours are linear RGBA. glTF `baseColorFactor` is linear by specification; OBJ `Kd` and `d`
+//!   are taken as linear too. Colour texture texels are sRGB-encoded bytes and are decoded to
+//!   linear before any filtering; alpha is linear. With a texture, the colour of a point is
+//!   `base_color * texel` (for OBJ this follows the MTL specification: `map_Kd` is multiplied by
+//!   `Kd`). `map_d` becomes [`Material::alpha_texture`] (its alpha channel when it has a
+//!   non-opaque one, else its luminance) with [`AlphaMode::Mask`]`(0.5)`; `d < 1` without
+//!   `map_d` gives [`AlphaMode::Blend`].
+//! * Degenerate triangles (repeated indices, or zero area computed in double precision) are
+//!   dropped and counted in [`LoadReport::degenerate_skipped`] (PLY faces with fewer than three
+//!   vertices are counted there as well).
+//! * Referenced files (MTL, textures, glTF buffers and images) are looked up relative to the file
+//!   that names them; backslashes are treated as separators, and when the exact path does not
+//!   exist a case-insensitive match and finally the bare file name next to the referring file are
+//!   tried. A missing MTL or texture is a warning (the material colour is used) unless
+//!   [`LoadOptions::strict`] is set; a missing glTF buffer is always an error.
+//!
+//! No input makes the loaders panic: every count read from a file is checked against the file
+//! size before anything is allocated from it, and all errors are [`MeshError`]s that name the
+//! file and the offending element.
+
+use glam::{DVec3, Vec2, Vec3, Vec4};
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+mod gltf;
+mod obj;
+mod ply;
+mod texture;
+mod util;
+
+#[cfg(test)]
+mod tests;
+
+pub use texture::{Texture, Wrap};
+
+/// A triangle: three vertex indices (counter-clockwise seen from the front) and a material index.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Triangle {
+    pub v: [u32; 3],
+    pub material: u32,
+}
+
+/// How a material's alpha is interpreted.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum AlphaMode {
+    /// Alpha is ignored.
+    Opaque,
+    /// Points with alpha below the cutoff are not part of the surface.
+    Mask(f32),
+    /// Alpha is a coverage / transparency value.
+    Blend,
+}
+
+/// A surface material.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Material {
+    pub name: String,
+    /// Linear RGBA factor, multiplied with the texture when there is one.
+    pub base_color: Vec4,
+    /// Colour (and alpha) texture, an index into [`Mesh::textures`].
+    pub texture: Option<u32>,
+    /// Separate alpha texture (OBJ `map_d`); its alpha channel multiplies the alpha.
+    pub alpha_texture: Option<u32>,
+    pub alpha_mode: AlphaMode,
+}
+
+impl Default for Material {
+    /// Opaque white, named `default`.
+    fn default() -> Self {
+        Material {
+            name: "default".to_string(),
+            base_color: Vec4::ONE,
+            texture: None,
+            alpha_texture: None,
+            alpha_mode: AlphaMode::Opaque,
+        }
+    }
+}
+
+/// What happened during a load that did not stop it.
+#[derive(Clone, Debug, Default)]
+pub struct LoadReport {
+    /// Triangles dropped because they have repeated indices or zero area.
+    pub degenerate_skipped: usize,
+    /// Human-readable notes: missing textures, skipped primitives, ignored features.
+    pub warnings: Vec<String>,
+}
+
+/// Options for [`load`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LoadOptions {
+    /// A missing or undecodable MTL file or texture is an error instead of a warning with a
+    /// fallback to the material colour.
+    pub strict: bool,
+}
+
+/// A loaded, validated triangle mesh.
+#[derive(Clone)]
+pub struct Mesh {
+    /// World-space positions, all finite.
+    pub positions: Vec<Vec3>,
+    /// Unit normals, one per vertex.
+    pub normals: Vec<Vec3>,
+    /// UVs, one per vertex; `(0, 0)` is the top-left of the image. All zero when absent.
+    pub uvs: Vec<Vec2>,
+    /// Non-degenerate triangles; every index is in range.
+    pub triangles: Vec<Triangle>,
+    /// At least one material; every triangle's material index is in range.
+    pub materials: Vec<Material>,
+    pub textures: Vec<Texture>,
+    /// Axis-aligned bounds `(min, max)` of the vertices used by the triangles.
+    pub bounds: (Vec3, Vec3),
+    pub report: LoadReport,
+}
+
+impl fmt::Debug for Mesh {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Mesh")
+            .field("vertices", &self.positions.len())
+            .field("triangles", &self.triangles.len())
+            .field("materials", &self.materials)
+            .field("textures", &self.textures)
+            .field("bounds", &self.bounds)
+            .field("report", &self.report)
+            .finish()
+    }
+}
+
+/// Errors of [`load`]. Every variant names the file and the element it is about.
+#[derive(Debug, thiserror::Error)]
+pub enum MeshError {
+    /// The file could not be read (missing, unreadable).
+    #[error("{}: cannot read file: {source}", .file.display())]
+    Io {
+        file: PathBuf,
+        source: std::io::Error,
+    },
+    /// The extension is not one of `.gltf`, `.glb`, `.obj`, `.ply`.
+    #[error("{}: unsupported file type (expected .gltf, .glb, .obj or .ply)", .file.display())]
+    UnsupportedFormat { file: PathBuf },
+    /// Malformed content.
+    #[error("{}: {element}: {message}", .file.display())]
+    Parse {
+        file: PathBuf,
+        element: String,
+        message: String,
+    },
+    /// An index that points past the end of the array it refers to (or is negative).
+    #[error("{}: {element}: {what} index {index} out of range ({count} {})", .file.display(), plural(.what))]
+    IndexOutOfRange {
+        file: PathBuf,
+        element: String,
+        /// `"vertex"`, `"texture coordinate"` or `"normal"`.
+        what: &'static str,
+        index: i64,
+        count: usize,
+    },
+    /// A NaN or infinite coordinate.
+    #[error("{}: {element}: non-finite coordinate {value}", .file.display())]
+    NonFinite {
+        file: PathBuf,
+        element: String,
+        value: String,
+    },
+    /// Nothing to voxelise.
+    #[error("{}: {element}: no triangles{detail}", .file.display())]
+    Empty {
+        file: PathBuf,
+        element: String,
+        detail: String,
+    },
+    /// A referenced file (MTL, texture, buffer, image) is missing or cannot be read.
+    #[error("{}: {element}: cannot read '{}': {message}", .file.display(), .path.display())]
+    MissingReference {
+        file: PathBuf,
+        element: String,
+        path: PathBuf,
+        message: String,
+    },
+    /// A texture that exists but cannot be decoded.
+    #[error("{}: {element}: cannot decode texture '{name}': {message}", .file.display())]
+    Texture {
+        file: PathBuf,
+        element: String,
+        name: String,
+        message: String,
+    },
+}
+
+fn plural(what: &str) -> String {
+    match what {
+        "vertex" => "vertices".to_string(),
+        other => format!("{other}s"),
+    }
+}
+
+/// Loads a mesh, dispatching on the extension: `.gltf`/`.glb`, `.obj`, `.ply`.
+pub fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase());
+    match ext.as_deref() {
+        Some("gltf") | Some("glb") => gltf::load(path, opts),
+        Some("obj") => obj::load(path, opts),
+        Some("ply") => ply::load(path, opts),
+        _ => Err(MeshError::UnsupportedFormat {
+            file: path.to_path_buf(),
+        }),
+    }
+}
+
+impl Mesh {
+    /// `false` when all materials used by triangles share one RGBA colour and none of them has
+    /// a texture (the builder can then skip per-voxel colours).
+    pub fn has_color_variation(&self) -> bool {
+        let mut used = vec![false; self.materials.len()];
+        for t in &self.triangles {
+            if let Some(u) = used.get_mut(t.material as usize) {
+                *u = true;
+            }
+        }
+        let mut first: Option<Vec4> = None;
+        for (m, _) in self.materials.iter().zip(&used).filter(|(_, &u)| u) {
+            if m.texture.is_some() || m.alpha_texture.is_some() {
+                return true;
+            }
+            match first {
+                None => first = Some(m.base_color),
+                Some(c) if !c.abs_diff_eq(m.base_color, 1e-6) => return true,
+                Some(_) => {}
+            }
+        }
+        false
+    }
+
+    /// Colour of a surface point: base colour factor × texture sample (trilinear, mip level
+    /// chosen from `uv_footprint`, the UV-space extent of the sampled area), alpha included
+    /// (multiplied by the alpha texture's alpha when there is one), in linear RGBA 0..1.
+    /// An out-of-range material index gives opaque white.
+    pub fn sample_color(&self, material: u32, uv: Vec2, uv_footprint: f32) -> Vec4 {
+        let Some(m) = self.materials.get(material as usize) else {
+            return Vec4::ONE;
+        };
+        let mut c = m.base_color;
+        if let Some(t) = m.texture.and_then(|i| self.textures.get(i as usize)) {
+            c *= t.sample(uv, uv_footprint);
+        }
+        if let Some(t) = m.alpha_texture.and_then(|i| self.textures.get(i as usize)) {
+            c.w *= t.sample(uv, uv_footprint).w;
+        }
+        c
+    }
+}
+
+/// Accumulates loader output; [`MeshBuilder::finish`] validates it and computes what is missing.
+pub(crate) struct MeshBuilder {
+    pub file: PathBuf,
+    pub positions: Vec<Vec3>,
+    /// `Vec3::ZERO` (or anything non-finite) means "no normal given".
+    pub normals: Vec<Vec3>,
+    pub uvs: Vec<Vec2>,
+    pub triangles: Vec<Triangle>,
+    pub materials: Vec<Material>,
+    pub textures: Vec<Texture>,
+    pub report: LoadReport,
+    default_material: Option<u32>,
+}
+
+impl MeshBuilder {
+    pub fn new(file: &Path) -> Self {
+        MeshBuilder {
+            file: file.to_path_buf(),
+            positions: Vec::new(),
+            normals: Vec::new(),
+            uvs: Vec::new(),
+            triangles: Vec::new(),
+            materials: Vec::new(),
+            textures: Vec::new(),
+            report: LoadReport::default(),
+            default_material: None,
+        }
+    }
+
+    pub fn warn(&mut self, msg: impl Into<String>) {
+        self.report.warnings.push(msg.into());
+    }
+
+    /// Index of a white default material, appended on first use.
+    pub fn default_material(&mut self) -> u32 {
+        if let Some(i) = self.default_material {
+            return i;
+        }
+        let i = self.materials.len() as u32;
+        self.materials.push(Material::default());
+        self.default_material = Some(i);
+        i
+    }
+
+    pub fn push_vertex(&mut self, p: Vec3, n: Vec3, uv: Vec2) -> u32 {
+        let i = self.positions.len() as u32;
+        self.positions.push(p);
+        self.normals.push(n);
+        self.uvs.push(uv);
+        i
+    }
+
+    /// Validates everything, drops degenerate triangles, fills in missing normals and computes
+    /// the bounds.
+    pub fn finish(mut self) -> Result<Mesh, MeshError> {
+        let n = self.positions.len();
+        if n > u32::MAX as usize {
+            return Err(MeshError::Parse {
+                file: self.file,
+                element: "mesh".into(),
+                message: format!("{n} vertices exceed the supported maximum of 2^32 - 1"),
+            });
+        }
+        self.normals.resize(n, Vec3::ZERO);
+        self.uvs.resize(n, Vec2::ZERO);
+        if self.materials.is_empty() {
+            self.default_material();
+        }
+        if let Some(i) = self.positions.iter().position(|p| !p.is_finite()) {
+            let p = self.positions[i];
+            return Err(MeshError::NonFinite {
+                file: self.file,
+                element: format!("vertex {i}"),
+                value: format!("({}, {}, {})", p.x, p.y, p.z),
+            });
+        }
+        let material_count = self.materials.len() as u32;
+        let mut bad_material = false;
+        let mut kept = Vec::with_capacity(self.triangles.len());
+        let mut degenerate = 0usize;
+        for (i, t) in self.triangles.iter().enumerate() {
+            for &k in &t.v {
+                if k as usize >= n {
+                    return Err(MeshError::IndexOutOfRange {
+                        file: self.file,
+                        element: format!("triangle {i}"),
+                        what: "vertex",
+                        index: k as i64,
+                        count: n,
+                    });
+                }
+            }
+            let [a, b, c] = t.v;
+            let degenerate_here = a == b || b == c || a == c || {
+                let pa = self.positions[a as usize].as_dvec3();
+                let pb = self.positions[b as usize].as_dvec3();
+                let pc = self.positions[c as usize].as_dvec3();
+                (pb - pa).cross(pc - pa) == DVec3::ZERO
+            };
+            if degenerate_here {
+                degenerate += 1;
+                continue;
+            }
+            let mut t = *t;
+            if t.material >= material_count {
+                bad_material = true;
+                t.material = u32::MAX;
+            }
+            kept.push(t);
+        }
+        if bad_material {
+            let d = self.default_material();
+            for t in kept.iter_mut().filter(|t| t.material == u32::MAX) {
+                t.material = d;
+            }
+            self.warn("some triangles referenced a missing material; the default one is used");
+        }
+        self.report.degenerate_skipped += degenerate;
+        if kept.is_empty() {
+            let detail = if self.report.degenerate_skipped > 0 {
+                format!(
+                    " (all {} triangles are degenerate)",
+                    self.report.degenerate_skipped
+                )
+            } else {
+                String::new()
+            };
+            return Err(MeshError::Empty {
+                file: self.file,
+                element: "mesh".into(),
+                detail,
+            });
+        }
+
+        // Normals: keep the given ones (normalised), compute the missing ones.
+        let missing: Vec<bool> = self
+            .normals
+            .iter()
+            .map(|v| !(v.is_finite() && v.length_squared() > 1e-30))
+            .collect();
+        if missing.iter().any(|&m| m) {
+            let mut acc = vec![Vec3::ZERO; n];
+            for t in &kept {
+                let [a, b, c] = t.v.map(|k| k as usize);
+                let (pa, pb, pc) = (self.positions[a], self.positions[b], self.positions[c]);
+                let face = (pb - pa).cross(pc - pa);
+                if face.is_finite() {
+                    for k in [a, b, c] {
+                        if missing[k] {
+                            acc[k] += face;
+                        }
+                    }
+                }
+            }
+            for k in 0..n {
+                if missing[k] {
+                    self.normals[k] = acc[k].normalize_or(Vec3::Z);
+                }
+            }
+        }
+        for (v, m) in self.normals.iter_mut().zip(&missing) {
+            if !m {
+                *v = v.normalize_or(Vec3::Z);
+            }
+        }
+        let bad_uvs = self.uvs.iter().filter(|uv| !uv.is_finite()).count();
+        if bad_uvs > 0 {
+            for uv in self.uvs.iter_mut().filter(|uv| !uv.is_finite()) {
+                *uv = Vec2::ZERO;
+            }
+            self.warn(format!(
+                "{bad_uvs} vertices had non-finite texture coordinates; set to (0, 0)"
+            ));
+        }
+
+        let mut lo = Vec3::splat(f32::INFINITY);
+        let mut hi = Vec3::splat(f32::NEG_INFINITY);
+        for t in &kept {
+            for &k in &t.v {
+                let p = self.positions[k as usize];
+                lo = lo.min(p);
+                hi = hi.max(p);
+            }
+        }
+        Ok(Mesh {
+            positions: self.positions,
+            normals: self.normals,
+            uvs: self.uvs,
+            triangles: kept,
+            materials: self.materials,
+            textures: self.textures,
+            bounds: (lo, hi),
+            report: self.report,
+        })
+    }
+}

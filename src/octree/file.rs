@@ -382,7 +382,6 @@ pub fn parse_directory(b: &[u8], header: &Header) -> Result<Vec<SliceInfo>, Form
     if root.parent != NONE || root.node_level != 0 || root.cube_level != 0 || root.cube != [0; 3] || root.node_count != 1 {
         return Err(dir_err(start, "slice 0 is not the root slice".into()));
     }
-    let mut claimed = 1u64;
     for (i, si) in out.iter().enumerate() {
         let at = start + (i * DIR_ENTRY_BYTES) as u64;
         let bad = |what: &str| Err(dir_err(at, format!("slice {i}: {what}")));
@@ -401,6 +400,11 @@ pub fn parse_directory(b: &[u8], header: &Header) -> Result<Vec<SliceInfo>, Form
         if si.node_count as u64 > 8 * b.len() as u64 {
             return bad("node count exceeds what the file can define");
         }
+    }
+    let mut claimed = 1u64;
+    for (i, si) in out.iter().enumerate() {
+        let at = start + (i * DIR_ENTRY_BYTES) as u64;
+        let bad = |what: &str| Err(dir_err(at, format!("slice {i}: {what}")));
         let (f, n) = (si.first_child as u64, si.child_count as u64);
         if n == 0 {
             continue;
@@ -467,6 +471,13 @@ fn decode_slice(b: &[u8], id: u32, si: &SliceInfo, voxels: &[Voxel], tree: &mut 
         *pos = r.end;
         Ok(r)
     };
+    // Contours of all split voxels come first, then their attributes.
+    let contour_words: usize = (0..split.len()).map(|k| (mask_of(k) >> 8).count_ones() as usize).sum();
+    let mut cpos = pos;
+    pos += contour_words;
+    if pos > words.len() {
+        return Err(fail("payload ends inside its contours".into()));
+    }
     let mut group_parent = NONE - 1;
     let mut rank = 0;
     for (k, &j) in split.iter().enumerate() {
@@ -489,7 +500,7 @@ fn decode_slice(b: &[u8], id: u32, si: &SliceInfo, voxels: &[Voxel], tree: &mut 
             p.nonleaf |= 1 << v.slot;
         }
         let mut node = TreeNode { valid, nonleaf: 0, contour_mask: cmask, first_child: 0, first_contour: tree.contours.len() as u32, attr: 0 };
-        let r = take(&mut pos, cmask.count_ones() as usize)?;
+        let r = take(&mut cpos, cmask.count_ones() as usize)?;
         tree.contours.extend_from_slice(&words[r]);
         match tree.attributes {
             AttributeKind::None => {}
