@@ -574,12 +574,17 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
     }
 
     let mut best: Option<(NormalFit, Score)> = None;
-    for init in inits.into_iter().flatten() {
+    let mask = knob(&MASK, "MASK", 63);
+    let iters = knob(&IT, "IT", 8);
+    let pol = knob(&PQ, "PQ", 2);
+    for (ii, init) in inits.into_iter().enumerate() {
+        if mask & (1 << ii) == 0 { continue; }
+        let Some(init) = init else { continue };
         let Some(mut lat) = init.normalized() else {
             continue;
         };
         let (mut idx, mut score) = lat.assign(&ts);
-        for _ in 0..ITERATIONS {
+        for _ in 0..iters {
             let Some(l) = lat.refine(idx, &ts, Free::All) else {
                 break;
             };
@@ -596,7 +601,7 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
         );
         let (f, s) = assign_exact(base, axes, &ts);
         consider(&mut best, f, s);
-        for _ in 0..2 {
+        for _ in 0..pol {
             let mut round = None;
             for (base, axes) in lat.quantize_compensated(idx, &ts) {
                 let (f, s) = assign_exact(base, axes, &ts);
@@ -615,4 +620,11 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
         // Only reachable for degenerate input.
         None => assign_exact(encode_normal_f64(dir), 0, &ts).0,
     }
+}
+
+static MASK: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+static IT: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+static PQ: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+fn knob(c: &'static std::sync::OnceLock<usize>, name: &str, d: usize) -> usize {
+    *c.get_or_init(|| std::env::var(name).ok().and_then(|x| x.parse().ok()).unwrap_or(d))
 }
