@@ -386,3 +386,13 @@ fn writes_are_atomic_and_deterministic() {
     assert!(file::write(&dir.path().join("missing/x.esvo"), &t, Transform::default()).is_err());
 }
 
+
+#[test]
+fn bundled_fixture_is_what_the_generator_writes() {
+    let opts = ShapeOptions { levels: 10, attributes: AttributeKind::Dxt, contours: true, stop_level: Some(10) };
+    let t = shapes::generate(&Sphere { center: DVec3::splat(0.5), radius: 0.4 }, opts);
+    let made = file::encode(&t, Transform::default()).unwrap();
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/sphere-10.esvo");
+    let committed = std::fs::read(&path).unwrap();
+    assert!(made == committed, "fixtures/sphere-10.esvo is stale: regenerate it (see fixtures/format/README.md)");
+}

@@ -16,7 +16,6 @@ use super::{encode_normal_f64, lattice_normal, unit_target, NORMAL_PLUS_Z};
 use glam::Vec3;
 
 type V3 = [f64; 3];
-type M3 = [[f64; 3]; 3];
 
 fn add(a: V3, b: V3) -> V3 {
     [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
@@ -99,6 +98,9 @@ struct Score(f64, f64);
 struct Targets {
     slot: [usize; 16],
     t: [V3; 16],
+    tx: [f32; 16],
+    ty: [f32; 16],
+    tz: [f32; 16],
     n: usize,
 }
 
@@ -136,35 +138,65 @@ fn dequantize_axis(half: u32) -> V3 {
     [q(12) * s, q(8) * s, q(4) * s]
 }
 
-/// Best of the 16 lattice directions (unit, indexed `iu + 4*iv`) for each
-/// target; lowest index on ties.
-fn assign_points(pts: &[V3; 16], ts: &Targets) -> (Indices, Score) {
+/// Lattice directions in structure-of-arrays form (`f32` for a fast,
+/// vectorisable search), indexed `iu + 4*iv`.
+struct Points {
+    x: [f32; 16],
+    y: [f32; 16],
+    z: [f32; 16],
+}
+
+impl Points {
+    fn from_fn(mut f: impl FnMut(usize) -> [f32; 3]) -> Points {
+        let mut p = Points {
+            x: [0.0; 16],
+            y: [0.0; 16],
+            z: [0.0; 16],
+        };
+        for k in 0..16 {
+            [p.x[k], p.y[k], p.z[k]] = f(k);
+        }
+        p
+    }
+}
+
+/// Best of the 16 lattice directions for each target (lowest index on
+/// ties); the score uses `f64` dot products of the chosen directions.
+fn assign_points(pts: &Points, ts: &Targets) -> (Indices, Score) {
+    CNT[1].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    // Search all 16 target lanes at once (unused lanes are ignored).
+    let mut best_d = [f32::NEG_INFINITY; 16];
+    let mut best = [0u32; 16];
+    for j in 0..16 {
+        let (px, py, pz) = (pts.x[j], pts.y[j], pts.z[j]);
+        for k in 0..16 {
+            let d = px * ts.tx[k] + py * ts.ty[k] + pz * ts.tz[k];
+            if d > best_d[k] {
+                best_d[k] = d;
+                best[k] = j as u32;
+            }
+        }
+    }
     let mut idx = Indices { u: 0, v: 0 };
     let mut worst = f64::INFINITY;
     let mut sum = 0.0;
-    for (slot, t) in ts.iter() {
-        let mut best = 0;
-        let mut best_d = f64::NEG_INFINITY;
-        for (k, p) in pts.iter().enumerate() {
-            let d = dot(*p, t);
-            if d > best_d {
-                best_d = d;
-                best = k;
-            }
-        }
-        idx.u |= ((best & 3) as u32) << (2 * slot);
-        idx.v |= ((best >> 2) as u32) << (2 * slot);
-        worst = worst.min(best_d);
-        sum += best_d;
+    for k in 0..ts.n {
+        let (slot, t) = (ts.slot[k], ts.t[k]);
+        let b = best[k] as usize;
+        let bd = f64::from(pts.x[b]) * t[0] + f64::from(pts.y[b]) * t[1] + f64::from(pts.z[b]) * t[2];
+        idx.u |= (best[k] & 3) << (2 * slot);
+        idx.v |= (best[k] >> 2) << (2 * slot);
+        worst = worst.min(bd);
+        sum += bd;
     }
     (idx, Score(worst, sum))
 }
 
 /// Index assignment and score under the exact decoder.
 fn assign_exact(base: u32, axes: u32, ts: &Targets) -> (NormalFit, Score) {
-    let pts: [V3; 16] = std::array::from_fn(|k| {
+    let pts = Points::from_fn(|k| {
         let n: Vec3 = lattice_normal(base, axes, (k & 3) as u32, (k >> 2) as u32);
-        [f64::from(n.x), f64::from(n.y), f64::from(n.z)]
+        n.to_array()
     });
     let (idx, score) = assign_points(&pts, ts);
     (
@@ -225,8 +257,10 @@ impl Lattice {
 
     /// Index assignment on the unquantised lattice.
     fn assign(&self, ts: &Targets) -> (Indices, Score) {
-        let pts: [V3; 16] = std::array::from_fn(|k| {
-            normalize(self.point(W[k & 3], W[k >> 2])).unwrap_or([0.0; 3])
+        let pts = Points::from_fn(|k| {
+            normalize(self.point(W[k & 3], W[k >> 2]))
+                .unwrap_or([0.0; 3])
+                .map(|x| x as f32)
         });
         assign_points(&pts, ts)
     }
@@ -276,20 +310,20 @@ impl Lattice {
         [first, second]
     }
 
-    /// One weighted least-squares step for a fixed index assignment,
-    /// minimising the distance of each lattice point from its target ray
-    /// (perpendicular distance, or the full distance if the point is behind
-    /// the ray's origin), weighted by `(1 + EMPHASIS * e/e_max) / |point|^2`
-    /// (e = current squared sine error) so that it approximates the squared
-    /// angle and leans towards the worst texels. The centre's main component
-    /// stays ±1; a small ridge keeps the system regular.
+    /// One weighted least-squares step for a fixed index assignment. Each
+    /// target ray is sampled at the projection of its current lattice point
+    /// (alternating minimisation of the distance of the points from their
+    /// rays); the samples are then fitted with weights
+    /// `(1 + EMPHASIS * e/e_max) / |point|^2` (e = current squared sine
+    /// error), which approximates the squared angle and leans towards the
+    /// worst texels. The system decouples per coordinate with one shared
+    /// 3x3 matrix. The centre's main component stays fixed at ±1 (which
+    /// anchors the scale); parameters not in `free` stay fixed; a small
+    /// ridge towards the current values keeps the system regular.
     fn refine(&self, idx: Indices, ts: &Targets, free: Free) -> Option<Lattice> {
+        CNT[0].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let a = main_axis(self.c);
-        let fa = [(a + 1) % 3, (a + 2) % 3];
-
-        // Per texel: projector, projected point, weight, blend weights.
-        let mut proj = [[[0.0; 3]; 3]; 16];
-        let mut res = [[0.0; 3]; 16];
+        let mut q = [[0.0; 3]; 16];
         let mut wgt = [0.0; 16];
         let mut err = [0.0; 16];
         let mut coef = [[0.0; 3]; 16];
@@ -303,93 +337,66 @@ impl Lattice {
                 continue;
             }
             let d = dot(l, t);
-            let p: M3 = if d <= 0.0 {
-                [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
-            } else {
-                std::array::from_fn(|r| {
-                    std::array::from_fn(|s| f64::from(u8::from(r == s)) - t[r] * t[s])
-                })
-            };
-            let r = if d <= 0.0 { l } else { sub(l, mul(t, d)) };
-            proj[k] = p;
-            res[k] = r;
+            q[k] = mul(t, d.max(1e-3 * ll.sqrt()));
             wgt[k] = 1.0 / ll;
-            err[k] = dot(r, r) / ll;
+            err[k] = if d > 0.0 { (1.0 - d * d / ll).max(0.0) } else { 1.0 };
             emax = emax.max(err[k]);
             coef[k] = [1.0, cu, cv];
         }
-
-        // Weighted sums S[pq] = sum w c_p c_q P and R[p] = sum w c_p P l.
-        const PAIRS: [(usize, usize); 6] = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)];
-        let mut sm = [[[0.0; 3]; 3]; 6];
-        let mut rv = [[0.0; 3]; 3];
+        let mut m = [[0.0; 3]; 3];
+        let mut rhs = [[0.0; 3]; 3];
         for k in 0..ts.n {
             let w = wgt[k] * (1.0 + EMPHASIS * err[k] / emax);
-            if w == 0.0 {
+            let c = coef[k];
+            for r in 0..3 {
+                for s in 0..3 {
+                    m[r][s] += w * c[r] * c[s];
+                }
+                rhs[r] = add(rhs[r], mul(q[k], w * c[r]));
+            }
+        }
+        let free_coef = match free {
+            Free::All => [true, true, true],
+            Free::CentreAndV => [true, false, true],
+            Free::Centre => [true, false, false],
+        };
+        let ridge = 1e-6 * ts.n as f64;
+        let mut out = *self;
+        for axis in 0..3 {
+            let cur = [self.c[axis], self.u[axis], self.v[axis]];
+            let mut unknown = [0usize; 3];
+            let mut n = 0;
+            for p in 0..3 {
+                if free_coef[p] && !(p == 0 && axis == a) {
+                    unknown[n] = p;
+                    n += 1;
+                }
+            }
+            if n == 0 {
                 continue;
             }
-            let c = coef[k];
-            for (m, &(p, q)) in PAIRS.iter().enumerate() {
-                let f = w * c[p] * c[q];
-                for r in 0..3 {
-                    for s in 0..3 {
-                        sm[m][r][s] += f * proj[k][r][s];
+            let mut sm = [[0f64; 8]; 8];
+            let mut sr = [0f64; 8];
+            for (r, &p) in unknown[..n].iter().enumerate() {
+                sr[r] = rhs[p][axis];
+                for fixed in 0..3 {
+                    if !unknown[..n].contains(&fixed) {
+                        sr[r] -= m[p][fixed] * cur[fixed];
                     }
                 }
-            }
-            for p in 0..3 {
-                rv[p] = add(rv[p], mul(res[k], w * c[p]));
-            }
-        }
-        let pair = |p: usize, q: usize| {
-            let (p, q) = (p.min(q), p.max(q));
-            PAIRS.iter().position(|&x| x == (p, q)).unwrap_or(0)
-        };
-
-        // Unknown blocks: (coefficient index, component rows).
-        let all = [0usize, 1, 2];
-        let blocks: &[(usize, &[usize])] = match free {
-            Free::All => &[(0, &fa), (1, &all), (2, &all)],
-            Free::CentreAndV => &[(0, &fa), (2, &all)],
-            Free::Centre => &[(0, &fa)],
-        };
-        let mut m = [[0f64; 8]; 8];
-        let mut rhs = [0f64; 8];
-        let mut oi = 0;
-        for &(p, rows_p) in blocks {
-            let mut oj = 0;
-            for &(q, rows_q) in blocks {
-                let s = &sm[pair(p, q)];
-                for (r, &rp) in rows_p.iter().enumerate() {
-                    for (c, &rq) in rows_q.iter().enumerate() {
-                        m[oi + r][oj + c] = s[rp][rq];
-                    }
+                for (s, &q) in unknown[..n].iter().enumerate() {
+                    sm[r][s] = m[p][q];
                 }
-                oj += rows_q.len();
+                sm[r][r] += ridge;
+                sr[r] += ridge * cur[p];
             }
-            for (r, &rp) in rows_p.iter().enumerate() {
-                rhs[oi + r] = -rv[p][rp];
-            }
-            oi += rows_p.len();
-        }
-        let n = oi;
-        let ridge = 1e-6 * ts.n as f64;
-        for (r, row) in m.iter_mut().enumerate().take(n) {
-            row[r] += ridge;
-        }
-        let z = solve(&mut m, &mut rhs, n)?;
-
-        let mut out = *self;
-        let mut o = 0;
-        for &(p, rows) in blocks {
-            let target = match p {
-                0 => &mut out.c,
-                1 => &mut out.u,
-                _ => &mut out.v,
-            };
-            for &r in rows {
-                target[r] += z[o];
-                o += 1;
+            let z = solve(&mut sm, &mut sr, n)?;
+            for (r, &p) in unknown[..n].iter().enumerate() {
+                match p {
+                    0 => out.c[axis] = z[r],
+                    1 => out.u[axis] = z[r],
+                    _ => out.v[axis] = z[r],
+                }
             }
         }
         out.normalized()
@@ -462,15 +469,20 @@ fn consider<T: Copy>(best: &mut Option<(T, Score)>, x: T, score: Score) {
 
 /// Encodes the normal half of a block.
 pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
+    CNT[2].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let mut ts = Targets {
         slot: [0; 16],
         t: [[0.0; 3]; 16],
+        tx: [0.0; 16],
+        ty: [0.0; 16],
+        tz: [0.0; 16],
         n: 0,
     };
     for (i, n) in ns.iter().enumerate() {
         if let Some(n) = n {
             ts.slot[ts.n] = i;
             ts.t[ts.n] = unit_target(*n);
+            [ts.tx[ts.n], ts.ty[ts.n], ts.tz[ts.n]] = ts.t[ts.n].map(|x| x as f32);
             ts.n += 1;
         }
     }
@@ -573,14 +585,19 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
         }
     }
 
-    let mut best: Option<(NormalFit, Score)> = None;
-    let mask = knob(&MASK, "MASK", 63);
-    let iters = knob(&IT, "IT", 8);
-    let pol = knob(&PQ, "PQ", 2);
+    // Safety net: the base alone (exact for identical normals).
+    let (f, s) = assign_exact(encode_normal_f64(dir), 0, &ts);
+    let mut best = Some((f, s));
+    let mask = knob(&KN[0], "MASK", 63);
+    let iters = knob(&KN[1], "IT", 8);
+    let pol = knob(&KN[2], "PQ", 2);
+    let top = knob(&KN[3], "TOP", 6);
+    let mut runs: [Option<(Lattice, Indices, Score)>; 6] = [None; 6];
     for (ii, init) in inits.into_iter().enumerate() {
-        if mask & (1 << ii) == 0 { continue; }
-        let Some(init) = init else { continue };
-        let Some(mut lat) = init.normalized() else {
+        if mask & (1 << ii) == 0 {
+            continue;
+        }
+        let Some(mut lat) = init.and_then(Lattice::normalized) else {
             continue;
         };
         let (mut idx, mut score) = lat.assign(&ts);
@@ -594,7 +611,20 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
             }
             (lat, idx, score) = (l, i, s);
         }
-        // Plain and compensated quantisation, with one re-assignment pass.
+        runs[ii] = Some((lat, idx, score));
+    }
+    // Best continuous fits first (stable order on ties).
+    let mut order: [usize; 6] = [0, 1, 2, 3, 4, 5];
+    order.sort_by(|&x, &y| {
+        let sx = runs[x].map(|r| r.2);
+        let sy = runs[y].map(|r| r.2);
+        sy.partial_cmp(&sx).unwrap_or(std::cmp::Ordering::Equal)
+    });
+    for &ri in order.iter().take(top) {
+        let Some((lat, mut idx, _)) = runs[ri] else {
+            continue;
+        };
+        // Plain and compensated quantisation, with re-assignment passes.
         let (base, axes) = (
             encode_normal_f64(lat.c),
             quantize_axis(lat.u) | (quantize_axis(lat.v) << 16),
@@ -615,16 +645,12 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
             };
         }
     }
-    match best {
-        Some((fit, _)) => fit,
-        // Only reachable for degenerate input.
-        None => assign_exact(encode_normal_f64(dir), 0, &ts).0,
-    }
+    best.map_or(f, |(fit, _)| fit)
 }
 
-static MASK: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-static IT: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-static PQ: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+pub(super) static CNT: [std::sync::atomic::AtomicUsize; 3] = [std::sync::atomic::AtomicUsize::new(0), std::sync::atomic::AtomicUsize::new(0), std::sync::atomic::AtomicUsize::new(0)];
+
+static KN: [std::sync::OnceLock<usize>; 4] = [const { std::sync::OnceLock::new() }; 4];
 fn knob(c: &'static std::sync::OnceLock<usize>, name: &str, d: usize) -> usize {
     *c.get_or_init(|| std::env::var(name).ok().and_then(|x| x.parse().ok()).unwrap_or(d))
 }

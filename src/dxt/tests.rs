@@ -518,6 +518,12 @@ fn debug_two() {
     eprintln!("{h:?}");
 }
 
+/// CPU time of this thread in seconds (robust against a loaded machine).
+fn cpu_time() -> f64 {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap_or_default();
+    s.split_whitespace().next().and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0) * 1e-9
+}
+
 #[test]
 #[ignore]
 fn bench_parts() {
@@ -533,15 +539,54 @@ fn bench_parts() {
             })
         })
         .collect();
-    let t = std::time::Instant::now();
+    let t = cpu_time();
     let mut acc = 0u32;
     for b in &blocks {
         acc ^= color_enc::encode_colors(&b.map(|t| t.map(|t| t.color))).0;
     }
-    eprintln!("colour {:.2} us", t.elapsed().as_secs_f64() * 1e6 / blocks.len() as f64);
-    let t = std::time::Instant::now();
+    eprintln!("colour {:.2} us", (cpu_time() - t) * 1e6 / blocks.len() as f64);
+    let t = cpu_time();
     for b in &blocks {
         acc ^= normal_enc::encode_normals(&b.map(|t| t.map(|t| t.normal))).axes;
     }
-    eprintln!("normal {:.2} us {acc}", t.elapsed().as_secs_f64() * 1e6 / blocks.len() as f64);
+    eprintln!("cnt {:?}", normal_enc::CNT);
+    eprintln!("normal {:.2} us {acc}", (cpu_time() - t) * 1e6 / blocks.len() as f64);
+}
+
+#[test]
+#[ignore]
+fn debug_ident() {
+    let mut rng = Rng(6);
+    for k in 0..3000 {
+        let n = if k < 6 {
+            [Vec3::X, Vec3::Y, Vec3::Z, Vec3::NEG_X, Vec3::NEG_Y, Vec3::NEG_Z][k]
+        } else {
+            rng.unit() * (0.01 + 10.0 * rng.f())
+        };
+        let texels = block_of(|i| {
+            (i != 3).then_some(Texel {
+                color: [1, 2, 3],
+                normal: n,
+            })
+        });
+        let b = encode_block(&texels);
+        let e = block_error(&texels, &b).1;
+        if e > 1e-3 { eprintln!("{k} {n:?} {e} {:x?}", b.0); }
+    }
+}
+
+#[test]
+#[ignore]
+fn debug_ident2() {
+    let n = Vec3::new(-2.4481423, 0.01572055, -2.7630484);
+    let texels = block_of(|i| (i != 3).then_some(Texel { color: [1, 2, 3], normal: n }));
+    let b = encode_block(&texels);
+    let t = unit_target(n);
+    for i in 0..16 {
+        let d = decode_block_normal(&b, i);
+        let dd = [d.x as f64, d.y as f64, d.z as f64];
+        eprintln!("{i} {d:?} cos {} ang {}", dd[0]*t[0]+dd[1]*t[1]+dd[2]*t[2], angle_between(d, t));
+    }
+    let p = decode_normal(encode_normal(n));
+    eprintln!("plain {}", angle_between(p, t));
 }

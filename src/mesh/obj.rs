@@ -51,6 +51,8 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
     let text = String::from_utf8_lossy(&bytes);
     let dir = parent_dir(path);
     let state = RefCell::new(MtlState::default());
+    // The struct update keeps this compiling when tobj's optional features add fields.
+    #[allow(clippy::needless_update)]
     let tobj_opts = tobj::LoadOptions {
         triangulate: true,
         single_index: false,

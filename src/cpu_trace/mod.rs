@@ -1,0 +1,109 @@
+//! CPU ray casters over the laid-out [`Octree`](crate::octree::Octree) words.
+//!
+//! [`trace`] is the scalar reference: the traversal kernel of Laine & Karras (2010) as the public
+//! ESVO source implements it (`cuda/Raycast.inl`), one ray at a time, reading the same dwords a
+//! GPU ray caster reads. Faster CPU variants and the GPU kernel are checked against it.
+//!
+//! # Conventions
+//!
+//! - Everything is in octree space: the root voxel is `[1, 2]^3`, a voxel at level `L` has size
+//!   `2^-L` and the deepest level is 23 (one f32 ulp in `[1, 2)`).
+//! - A [`Ray`] is the segment `origin + t·dir`, `t ∈ [0, t_max]`. The reference kernel fixes
+//!   `t_max = 1` (near plane to far plane); [`Ray::new`] uses `t_max = ∞`.
+//! - Direction components smaller than [`DIR_EPSILON`] in magnitude are replaced by
+//!   `±DIR_EPSILON`, keeping the sign (so `+0.0` and `-0.0` pick opposite sides of a plane the
+//!   origin lies on); [`clamp_direction`] gives the direction the kernel actually follows.
+//! - Level of detail: the ray's footprint at `t` is `origin_size + t·dir_size`; the traversal
+//!   stops at the first voxel no larger than the footprint at its exit (both 0: never).
+//! - A ray that runs past [`TraceOptions::max_iterations`] is a miss; [`trace_counted`] says so.
+//! - The octree must have passed [`validate`](crate::octree::validate::validate). On other
+//!   words the kernel neither panics nor loops forever (reads out of range give zero words and
+//!   the iteration cap bounds the loop), but its answers mean nothing.
+
+mod scalar;
+
+pub use scalar::{trace, trace_counted};
+
+use glam::Vec3;
+
+/// Direction components below this magnitude are clamped to it (2^-23, as in the reference).
+pub const DIR_EPSILON: f32 = 1.0 / (1u32 << 23) as f32;
+
+/// Iteration cap of the reference kernel (`MAX_RAYCAST_ITERATIONS`).
+pub const MAX_ITERATIONS: u32 = 10_000;
+
+/// A ray segment in octree space.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Ray {
+    pub origin: Vec3,
+    /// Need not be normalised; `t` is measured in units of `dir`.
+    pub dir: Vec3,
+    /// Footprint (voxel size the ray may stop at) at `t = 0`.
+    pub origin_size: f32,
+    /// Growth of the footprint per unit of `t`.
+    pub dir_size: f32,
+    /// End of the segment; the ray covers `t ∈ [0, t_max]`.
+    pub t_max: f32,
+}
+
+impl Ray {
+    /// An unbounded ray (`t_max = ∞`) without level of detail.
+    pub fn new(origin: Vec3, dir: Vec3) -> Self {
+        Ray { origin, dir, origin_size: 0.0, dir_size: 0.0, t_max: f32::INFINITY }
+    }
+}
+
+/// The direction the kernel follows: `dir` with every component of magnitude below
+/// [`DIR_EPSILON`] replaced by `±DIR_EPSILON`, sign kept (`-0.0` becomes `-DIR_EPSILON`).
+pub fn clamp_direction(dir: Vec3) -> Vec3 {
+    let clamp = |d: f32| if d.abs() < DIR_EPSILON { DIR_EPSILON.copysign(d) } else { d };
+    Vec3::new(clamp(dir.x), clamp(dir.y), clamp(dir.z))
+}
+
+/// The voxel a ray stopped at.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Hit {
+    /// Ray parameter of the hit: where the ray enters the voxel (narrowed by contours).
+    pub t: f32,
+    /// `origin + t·dir`, clamped into the voxel cube shrunk by 2^-23 on each side.
+    pub pos: Vec3,
+    /// Dword address of the parent's child descriptor; `(node, child)` identifies the voxel.
+    pub node: u32,
+    /// Child slot 0..8 in the parent (bit 0 = +x, bit 1 = +y, bit 2 = +z).
+    pub child: u32,
+    /// Voxel level 1..=23 (size 2^-level).
+    pub level: u32,
+    /// Traversal loop iterations this ray took.
+    pub iterations: u32,
+}
+
+/// Per-kernel-step counts, as in the paper's Table 6. [`trace_counted`] adds to them, so one
+/// value can sum a whole image.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Counters {
+    /// Loop iterations (each ends in a hit, a PUSH or an ADVANCE).
+    pub iterations: u32,
+    /// INTERSECT steps: a valid child whose span was evaluated.
+    pub intersect: u32,
+    pub push: u32,
+    /// Stack writes (PUSH writes only when leaving the child does not leave the parent).
+    pub stores: u32,
+    pub advance: u32,
+    pub pop: u32,
+}
+
+/// What the traversal uses.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TraceOptions {
+    /// Clip voxels by their contours (and their ancestors'); without, voxels are cubes.
+    pub contours: bool,
+    /// Iterations after which the ray counts as a miss.
+    pub max_iterations: u32,
+}
+
+impl Default for TraceOptions {
+    /// Contours on, [`MAX_ITERATIONS`].
+    fn default() -> Self {
+        TraceOptions { contours: true, max_iterations: MAX_ITERATIONS }
+    }
+}
