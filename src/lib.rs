@@ -3,8 +3,10 @@
 //! Data flows one way: [`mesh`] → `build` → [`octree`] (the format) → ray casters → images.
 //! The octree bytes defined in [`octree`] are the contract every ray caster reads.
 
+pub mod build;
 pub mod contour;
 pub mod cpu_trace;
 pub mod dxt;
 
+pub mod mesh;
 pub mod octree;

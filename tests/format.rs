@@ -11,7 +11,9 @@ use esvo::octree::{file, layout, AttributeKind, Octree, TreeNode, VoxelTree, PAG
 use glam::DVec3;
 
 fn fixture(name: &str) -> (Option<usize>, Vec<(usize, u32)>) {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/format").join(name);
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("fixtures/format")
+        .join(name);
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let mut len = None;
     let mut words = Vec::new();
@@ -25,7 +27,10 @@ fn fixture(name: &str) -> (Option<usize>, Vec<(usize, u32)>) {
         if a == "len" {
             len = Some(b.parse().unwrap());
         } else {
-            words.push((usize::from_str_radix(a, 16).unwrap(), u32::from_str_radix(b, 16).unwrap()));
+            words.push((
+                usize::from_str_radix(a, 16).unwrap(),
+                u32::from_str_radix(b, 16).unwrap(),
+            ));
         }
     }
     (len, words)
@@ -43,20 +48,30 @@ fn check_fixture(o: &Octree, name: &str) {
         assert_eq!(o.words, full, "{name}: every word");
     }
     for (a, v) in words {
-        assert_eq!(o.words[a], v, "{name}: word {a:#x} is {:#x}, expected {v:#x}", o.words[a]);
+        assert_eq!(
+            o.words[a], v,
+            "{name}: word {a:#x} is {:#x}, expected {v:#x}",
+            o.words[a]
+        );
     }
 }
 
 fn leaf_root(valid: u8, attributes: AttributeKind) -> VoxelTree {
     let mut t = VoxelTree::empty(1, attributes);
-    t.nodes.push(TreeNode { valid, ..Default::default() });
+    t.nodes.push(TreeNode {
+        valid,
+        ..Default::default()
+    });
     t
 }
 
 /// A full tree: every voxel has 8 children down to `levels`.
 fn full_tree(levels: u32) -> VoxelTree {
     let mut t = VoxelTree::empty(levels, AttributeKind::None);
-    t.nodes.push(TreeNode { valid: 0xff, ..Default::default() });
+    t.nodes.push(TreeNode {
+        valid: 0xff,
+        ..Default::default()
+    });
     let mut level_start = 0;
     for depth in 0..levels as usize {
         let level_end = t.nodes.len();
@@ -66,7 +81,10 @@ fn full_tree(levels: u32) -> VoxelTree {
                 t.nodes[n].nonleaf = 0xff;
                 t.nodes[n].first_child = f;
                 for _ in 0..8 {
-                    t.nodes.push(TreeNode { valid: 0xff, ..Default::default() });
+                    t.nodes.push(TreeNode {
+                        valid: 0xff,
+                        ..Default::default()
+                    });
                 }
             }
         }
@@ -91,7 +109,14 @@ fn contour_dxt_and_raw_vectors() {
     check_fixture(&layout(&t, Transform::default()).unwrap(), "contours.txt");
 
     let mut t = leaf_root(0x01, AttributeKind::Dxt);
-    t.dxt.push(DxtBlock([0x1111_1111, 0x2222_2222, 0x3333_3333, 0x4444_4444, 0x5555_5555, 0x6666_6666]));
+    t.dxt.push(DxtBlock([
+        0x1111_1111,
+        0x2222_2222,
+        0x3333_3333,
+        0x4444_4444,
+        0x5555_5555,
+        0x6666_6666,
+    ]));
     check_fixture(&layout(&t, Transform::default()).unwrap(), "dxt.txt");
 
     let mut t = leaf_root(0x05, AttributeKind::Raw);
@@ -151,26 +176,51 @@ fn far_pointers_reach_distant_groups() {
         }
     }
     let g_c1 = place(&mut cur, 18, 2);
-    assert_eq!(o.words[20] as i32 as i64, (g_c1 as i64 - 6) / 2, "far slot of c1");
-    assert_eq!(o.words[50] as i32 as i64, (g_c07 as i64 - 48) / 2, "far slot of c07");
+    assert_eq!(
+        o.words[20] as i32 as i64,
+        (g_c1 as i64 - 6) / 2,
+        "far slot of c1"
+    );
+    assert_eq!(
+        o.words[50] as i32 as i64,
+        (g_c07 as i64 - 48) / 2,
+        "far slot of c07"
+    );
     assert_eq!(o.child_group(6) as usize, g_c1);
     assert!(o.child_group(6) - 6 > 2 * 32767);
 }
 
 fn sphere(levels: u32, attributes: AttributeKind, contours: bool, radius: f64) -> VoxelTree {
-    let opts = ShapeOptions { levels, attributes, contours, stop_level: None };
-    shapes::generate(&Sphere { center: DVec3::new(0.5, 0.45, 0.55), radius }, opts)
+    let opts = ShapeOptions {
+        levels,
+        attributes,
+        contours,
+        stop_level: None,
+    };
+    shapes::generate(
+        &Sphere {
+            center: DVec3::new(0.5, 0.45, 0.55),
+            radius,
+        },
+        opts,
+    )
 }
 
 fn round_trip(tree: &VoxelTree) -> (Octree, Vec<u8>) {
-    let t = Transform { min: [-3.0, 2.0, 5.5], size: 12.25 };
+    let t = Transform {
+        min: [-3.0, 2.0, 5.5],
+        size: 12.25,
+    };
     let o1 = layout(tree, t).unwrap();
     validate(&o1).unwrap();
     let bytes = file::encode(tree, t).unwrap();
     let f = file::parse(&bytes).unwrap();
     assert_eq!(f.header.transform, t);
     let o2 = layout(&f.tree, f.header.transform).unwrap();
-    assert!(o1.words == o2.words, "blocks differ after file write and read");
+    assert!(
+        o1.words == o2.words,
+        "blocks differ after file write and read"
+    );
     assert_eq!(o1, o2);
     // Reading the blocks back gives the same blocks again.
     let o3 = layout(&o1.to_tree(), t).unwrap();
@@ -188,14 +238,19 @@ fn spheres_at_depth_8_and_12_survive_write_and_read() {
     assert!(deep.voxel_count() > 100_000);
     let (_, bytes) = round_trip(&deep);
     let f = file::parse(&bytes).unwrap();
-    assert!(f.slices.len() > 1, "a deep tree spreads over several slices");
+    assert!(
+        f.slices.len() > 1,
+        "a deep tree spreads over several slices"
+    );
     assert!(f.slices.iter().all(|s| s.len as usize <= file::SLICE_BYTES));
 }
 
 #[test]
 fn twenty_three_level_trees_round_trip() {
     // 23 levels: a thin diagonal line of voxels down to one-ulp voxels.
-    let line: Vec<[u32; 3]> = (0..64u32).map(|i| [i << 17, i << 17, (i * 3 % 128) << 16]).collect();
+    let line: Vec<[u32; 3]> = (0..64u32)
+        .map(|i| [i << 17, i << 17, (i * 3 % 128) << 16])
+        .collect();
     let t = shapes::generate(&VoxelSet::new(23, line), ShapeOptions::new(23));
     assert_eq!(t.level_counts()[22].voxels, 64);
     round_trip(&t);
@@ -257,7 +312,11 @@ fn decode_untrusted(b: &[u8]) -> bool {
 }
 
 fn small_file() -> Vec<u8> {
-    file::encode(&sphere(3, AttributeKind::Dxt, true, 0.3), Transform::default()).unwrap()
+    file::encode(
+        &sphere(3, AttributeKind::Dxt, true, 0.3),
+        Transform::default(),
+    )
+    .unwrap()
 }
 
 #[test]
@@ -269,7 +328,10 @@ fn every_bit_flip_and_truncation_fails_cleanly() {
         for bit in 0..good.len() * 8 {
             let mut b = good.clone();
             b[bit / 8] ^= 1 << (bit % 8);
-            assert!(!decode_untrusted(&b), "bit {bit}: a checksum must catch a single flip");
+            assert!(
+                !decode_untrusted(&b),
+                "bit {bit}: a checksum must catch a single flip"
+            );
             fix_checksums(&mut b);
             accepted_after_fix += decode_untrusted(&b) as usize;
         }
@@ -290,11 +352,17 @@ fn header_errors_name_the_problem() {
     let mut b = good.clone();
     b[8] = 9;
     fix_checksums(&mut b);
-    assert!(file::parse(&b).unwrap_err().to_string().contains("unsupported version 9"));
+    assert!(file::parse(&b)
+        .unwrap_err()
+        .to_string()
+        .contains("unsupported version 9"));
     let mut b = good.clone();
     b[20] = 24;
     fix_checksums(&mut b);
-    assert!(file::parse(&b).unwrap_err().to_string().contains("24 levels"));
+    assert!(file::parse(&b)
+        .unwrap_err()
+        .to_string()
+        .contains("24 levels"));
     let mut b = good.clone();
     let last = b.len() - 1;
     b[last] ^= 0x40;
@@ -347,8 +415,16 @@ fn inspect_counts_match_an_independent_count() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("set.esvo");
     file::write(&path, &tree, Transform::default()).unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_esvo")).args(["inspect", "--json"]).arg(&path).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_esvo"))
+        .args(["inspect", "--json"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let mut total = 0;
     for level in 1..=6u32 {
@@ -363,13 +439,25 @@ fn inspect_counts_match_an_independent_count() {
     assert_eq!(v["version"], 1);
     let o = layout(&tree, Transform::default()).unwrap();
     assert_eq!(v["bytes"], o.bytes());
-    assert!((v["bytes_per_voxel"].as_f64().unwrap() - o.bytes() as f64 / total as f64).abs() < 1e-9);
-    assert_eq!(v["slices"]["count"].as_u64().unwrap(), file::parse(&std::fs::read(&path).unwrap()).unwrap().slices.len() as u64);
+    assert!(
+        (v["bytes_per_voxel"].as_f64().unwrap() - o.bytes() as f64 / total as f64).abs() < 1e-9
+    );
+    assert_eq!(
+        v["slices"]["count"].as_u64().unwrap(),
+        file::parse(&std::fs::read(&path).unwrap())
+            .unwrap()
+            .slices
+            .len() as u64
+    );
     // A damaged file: exit 2 with the file named.
     let mut b = std::fs::read(&path).unwrap();
     b.truncate(b.len() - 3);
     std::fs::write(&path, b).unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_esvo")).arg("inspect").arg(&path).output().unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_esvo"))
+        .arg("inspect")
+        .arg(&path)
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("set.esvo"));
 }
@@ -381,18 +469,38 @@ fn writes_are_atomic_and_deterministic() {
     let p = dir.path().join("a.esvo");
     file::write(&p, &t, Transform::default()).unwrap();
     file::write(&p, &t, Transform::default()).unwrap();
-    assert_eq!(std::fs::read(&p).unwrap(), file::encode(&t, Transform::default()).unwrap());
-    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1, "no temporary file left");
+    assert_eq!(
+        std::fs::read(&p).unwrap(),
+        file::encode(&t, Transform::default()).unwrap()
+    );
+    assert_eq!(
+        std::fs::read_dir(dir.path()).unwrap().count(),
+        1,
+        "no temporary file left"
+    );
     assert!(file::write(&dir.path().join("missing/x.esvo"), &t, Transform::default()).is_err());
 }
 
-
 #[test]
 fn bundled_fixture_is_what_the_generator_writes() {
-    let opts = ShapeOptions { levels: 10, attributes: AttributeKind::Dxt, contours: true, stop_level: Some(10) };
-    let t = shapes::generate(&Sphere { center: DVec3::splat(0.5), radius: 0.4 }, opts);
+    let opts = ShapeOptions {
+        levels: 10,
+        attributes: AttributeKind::Dxt,
+        contours: true,
+        stop_level: Some(10),
+    };
+    let t = shapes::generate(
+        &Sphere {
+            center: DVec3::splat(0.5),
+            radius: 0.4,
+        },
+        opts,
+    );
     let made = file::encode(&t, Transform::default()).unwrap();
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/sphere-10.esvo");
     let committed = std::fs::read(&path).unwrap();
-    assert!(made == committed, "fixtures/sphere-10.esvo is stale: regenerate it (see fixtures/format/README.md)");
+    assert!(
+        made == committed,
+        "fixtures/sphere-10.esvo is stale: regenerate it (see fixtures/format/README.md)"
+    );
 }

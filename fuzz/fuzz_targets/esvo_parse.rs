@@ -3,12 +3,53 @@
 //! Any byte string may be rejected with a `FormatError`, but must never panic, and a file that
 //! decodes must always lay out and validate: a failure of either is a reader bug, so it panics
 //! here and libFuzzer reports it.
+//!
+//! Every header, directory and slice is CRC-32 checked, which random mutation almost never gets
+//! past. So each input is parsed twice: as it is (the checksum paths), and with all checksums
+//! recomputed (`fix_checksums`), which lets mutations reach the directory and slice decoders.
 #![no_main]
 
 use esvo::octree::{file, layout, validate};
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| {
+fn u32_at(b: &[u8], o: usize) -> Option<u32> {
+    Some(u32::from_le_bytes(b.get(o..o.checked_add(4)?)?.try_into().ok()?))
+}
+fn u64_at(b: &[u8], o: usize) -> Option<u64> {
+    Some(u64::from_le_bytes(b.get(o..o.checked_add(8)?)?.try_into().ok()?))
+}
+fn put_u32(b: &mut [u8], o: usize, v: u32) {
+    b[o..o + 4].copy_from_slice(&v.to_le_bytes());
+}
+
+/// Rewrite every checksum the reader checks (slice CRCs in the directory, then the directory
+/// CRC, then the header CRC), as far as the header and directory fields point inside `b`.
+fn fix_checksums(b: &mut [u8]) {
+    let hb = file::HEADER_BYTES;
+    if b.len() < hb {
+        return;
+    }
+    let (Some(count), Some(dir)) = (u32_at(b, 24), u64_at(b, 32)) else { return };
+    let dir = usize::try_from(dir).unwrap_or(usize::MAX);
+    let entries = (count as usize).checked_mul(file::DIR_ENTRY_BYTES);
+    if let Some(end) = entries.and_then(|n| dir.checked_add(n)).filter(|&e| e.checked_add(4).is_some_and(|e4| e4 <= b.len())) {
+        for i in 0..count as usize {
+            let o = dir + i * file::DIR_ENTRY_BYTES;
+            let (Some(off), Some(len)) = (u64_at(b, o + 32), u32_at(b, o + 40)) else { break };
+            let Ok(off) = usize::try_from(off) else { continue };
+            if let Some(payload) = off.checked_add(len as usize).and_then(|e| b.get(off..e)) {
+                let crc = crc32fast::hash(payload);
+                put_u32(b, o + 44, crc);
+            }
+        }
+        let crc = crc32fast::hash(&b[dir..end]);
+        put_u32(b, end, crc);
+    }
+    let crc = crc32fast::hash(&b[..hb - 4]);
+    put_u32(b, hb - 4, crc);
+}
+
+fn check(data: &[u8]) {
     let Ok(f) = file::parse(data) else { return };
     let octree = match layout(&f.tree, f.header.transform) {
         Ok(o) => o,
@@ -16,5 +57,14 @@ fuzz_target!(|data: &[u8]| {
     };
     if let Err(e) = validate::validate(&octree) {
         panic!("laid-out decoded file does not validate: {e}");
+    }
+}
+
+fuzz_target!(|data: &[u8]| {
+    check(data);
+    let mut fixed = data.to_vec();
+    fix_checksums(&mut fixed);
+    if fixed != data {
+        check(&fixed);
     }
 });

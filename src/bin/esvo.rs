@@ -8,7 +8,11 @@ use clap::{Parser, Subcommand, ValueEnum};
 use esvo::octree::{self, file, shapes, stats, AttributeKind};
 
 #[derive(Parser)]
-#[command(name = "esvo", version, about = "Efficient sparse voxel octrees: make, store and inspect")]
+#[command(
+    name = "esvo",
+    version,
+    about = "Efficient sparse voxel octrees: make, store and inspect"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -16,6 +20,40 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Build an octree from a triangle mesh (.gltf, .glb, .obj, .ply).
+    Build {
+        input: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Deepest voxel level (1..=23).
+        #[arg(long)]
+        levels: u32,
+        /// Attach contours (the default).
+        #[arg(long, overrides_with = "no_contours")]
+        contours: bool,
+        /// Cubes only: no contours, geometry refines to --levels everywhere.
+        #[arg(long)]
+        no_contours: bool,
+        /// Geometry tolerance with contours: the voxel diagonal at this level.
+        #[arg(long, default_value_t = 15)]
+        contour_error: u32,
+        /// Largest colour error per channel, in 8-bit steps.
+        #[arg(long, default_value_t = 16.0)]
+        color_error: f32,
+        /// Largest normal error (length of the difference of unit normals).
+        #[arg(long, default_value_t = 0.01)]
+        normal_error: f32,
+        #[arg(long, value_enum, default_value_t = Attributes::Dxt)]
+        attributes: Attributes,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// A missing texture or material file is an error instead of a warning.
+        #[arg(long)]
+        strict: bool,
+        #[arg(long)]
+        json: bool,
+    },
     /// Show what an .esvo file holds: levels, voxels, bytes, slices, checksums.
     Inspect {
         file: PathBuf,
@@ -97,42 +135,218 @@ fn inspect(path: &PathBuf, json: bool, list: bool) -> Result<(), Failure> {
         outln!("{v}");
         return Ok(());
     }
-    outln!("{}: esvo version {}, {} levels, attributes {}, contours {}", path.display(), r.version, r.levels, r.attributes, if r.contours { "yes" } else { "no" });
-    outln!("world: min ({}, {}, {}), size {}", r.world_min[0], r.world_min[1], r.world_min[2], r.world_size);
-    outln!("{:>5} {:>12} {:>12} {:>12} {:>12} {:>12} {:>9}", "level", "voxels", "non-leaf", "leaves", "contours", "bytes", "local dim");
+    outln!(
+        "{}: esvo version {}, {} levels, attributes {}, contours {}",
+        path.display(),
+        r.version,
+        r.levels,
+        r.attributes,
+        if r.contours { "yes" } else { "no" }
+    );
+    outln!(
+        "world: min ({}, {}, {}), size {}",
+        r.world_min[0],
+        r.world_min[1],
+        r.world_min[2],
+        r.world_size
+    );
+    outln!(
+        "{:>5} {:>12} {:>12} {:>12} {:>12} {:>12} {:>9}",
+        "level",
+        "voxels",
+        "non-leaf",
+        "leaves",
+        "contours",
+        "bytes",
+        "local dim"
+    );
     for l in &r.per_level {
-        outln!("{:>5} {:>12} {:>12} {:>12} {:>12} {:>12} {:>9.3}", l.level, l.voxels, l.nonleaf, l.leaves, l.contours, l.bytes, l.local_dimension);
+        outln!(
+            "{:>5} {:>12} {:>12} {:>12} {:>12} {:>12} {:>9.3}",
+            l.level,
+            l.voxels,
+            l.nonleaf,
+            l.leaves,
+            l.contours,
+            l.bytes,
+            l.local_dimension
+        );
     }
-    outln!("total: {} voxels, file {} bytes, in memory {} bytes in {} blocks, {:.3} bytes/voxel", r.voxels, r.file_bytes, r.bytes, r.blocks, r.bytes_per_voxel);
-    outln!("slices: {} (bytes min {}, median {}, max {}), checksums {}", r.slices.count, r.slices.min_bytes, r.slices.median_bytes, r.slices.max_bytes, r.checksums);
+    outln!(
+        "total: {} voxels, file {} bytes, in memory {} bytes in {} blocks, {:.3} bytes/voxel",
+        r.voxels,
+        r.file_bytes,
+        r.bytes,
+        r.blocks,
+        r.bytes_per_voxel
+    );
+    outln!(
+        "slices: {} (bytes min {}, median {}, max {}), checksums {}",
+        r.slices.count,
+        r.slices.min_bytes,
+        r.slices.median_bytes,
+        r.slices.max_bytes,
+        r.checksums
+    );
     if list {
-        outln!("{:>6} {:>5} {:>5} {:>26} {:>6} {:>9} {:>9} {:>10}", "slice", "level", "cube", "cube xyz", "parent", "children", "voxels", "bytes");
+        outln!(
+            "{:>6} {:>5} {:>5} {:>26} {:>6} {:>9} {:>9} {:>10}",
+            "slice",
+            "level",
+            "cube",
+            "cube xyz",
+            "parent",
+            "children",
+            "voxels",
+            "bytes"
+        );
         for (i, s) in f.slices.iter().enumerate() {
-            let parent = if s.parent == u32::MAX { "-".to_string() } else { s.parent.to_string() };
-            outln!("{i:>6} {:>5} {:>5} {:>26} {parent:>6} {:>9} {:>9} {:>10}", s.node_level, s.cube_level, format!("{},{},{}", s.cube[0], s.cube[1], s.cube[2]), s.child_count, s.node_count, s.len);
+            let parent = if s.parent == u32::MAX {
+                "-".to_string()
+            } else {
+                s.parent.to_string()
+            };
+            outln!(
+                "{i:>6} {:>5} {:>5} {:>26} {parent:>6} {:>9} {:>9} {:>10}",
+                s.node_level,
+                s.cube_level,
+                format!("{},{},{}", s.cube[0], s.cube[1], s.cube[2]),
+                s.child_count,
+                s.node_count,
+                s.len
+            );
         }
     }
     Ok(())
 }
 
 #[allow(clippy::too_many_arguments)]
-fn shape(kind: ShapeKind, out: &PathBuf, levels: u32, attributes: Attributes, contours: bool, contour_error: Option<u32>, json: bool) -> Result<(), Failure> {
+fn shape(
+    kind: ShapeKind,
+    out: &PathBuf,
+    levels: u32,
+    attributes: Attributes,
+    contours: bool,
+    contour_error: Option<u32>,
+    json: bool,
+) -> Result<(), Failure> {
     if !(1..=octree::MAX_LEVELS).contains(&levels) {
         return Err(Failure(format!("--levels {levels}: expected 1..=23")));
     }
     let start = std::time::Instant::now();
-    let opts = shapes::ShapeOptions { levels, attributes: attributes.into(), contours, stop_level: contour_error };
-    let tree = match kind {
-        ShapeKind::Sphere => shapes::generate(&shapes::Sphere { center: glam::DVec3::splat(0.5), radius: 0.4 }, opts),
-        ShapeKind::Box => shapes::generate(&shapes::SolidBox { min: glam::DVec3::splat(0.3), max: glam::DVec3::splat(0.7) }, opts),
-        ShapeKind::Plane => shapes::generate(&shapes::Plane { normal: glam::DVec3::new(0.3, 1.0, 0.2).normalize(), offset: 0.5 }, opts),
+    let opts = shapes::ShapeOptions {
+        levels,
+        attributes: attributes.into(),
+        contours,
+        stop_level: contour_error,
     };
-    let bytes = file::write(out, &tree, octree::block::Transform::default()).map_err(|e| Failure(format!("{}: {e}", out.display())))?;
+    let tree = match kind {
+        ShapeKind::Sphere => shapes::generate(
+            &shapes::Sphere {
+                center: glam::DVec3::splat(0.5),
+                radius: 0.4,
+            },
+            opts,
+        ),
+        ShapeKind::Box => shapes::generate(
+            &shapes::SolidBox {
+                min: glam::DVec3::splat(0.3),
+                max: glam::DVec3::splat(0.7),
+            },
+            opts,
+        ),
+        ShapeKind::Plane => shapes::generate(
+            &shapes::Plane {
+                normal: glam::DVec3::new(0.3, 1.0, 0.2).normalize(),
+                offset: 0.5,
+            },
+            opts,
+        ),
+    };
+    let bytes = file::write(out, &tree, octree::block::Transform::default())
+        .map_err(|e| Failure(format!("{}: {e}", out.display())))?;
     let voxels = tree.voxel_count();
     if json {
-        outln!("{}", serde_json::json!({"output": out, "levels": levels, "voxels": voxels, "bytes": bytes, "seconds": start.elapsed().as_secs_f64()}));
+        outln!(
+            "{}",
+            serde_json::json!({"output": out, "levels": levels, "voxels": voxels, "bytes": bytes, "seconds": start.elapsed().as_secs_f64()})
+        );
     } else {
-        eprintln!("wrote {} ({voxels} voxels, {bytes} bytes) in {:.2} s", out.display(), start.elapsed().as_secs_f64());
+        eprintln!(
+            "wrote {} ({voxels} voxels, {bytes} bytes) in {:.2} s",
+            out.display(),
+            start.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+/// Peak resident set size of this process, from /proc (0 where unavailable).
+fn peak_rss_bytes() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok()))
+        .map_or(0, |kb| kb * 1024)
+}
+
+struct BuildArgs<'a> {
+    input: &'a PathBuf,
+    output: &'a PathBuf,
+    opts: esvo::build::BuildOptions,
+    threads: Option<usize>,
+    strict: bool,
+    json: bool,
+}
+
+fn build(a: BuildArgs) -> Result<(), Failure> {
+    let start = std::time::Instant::now();
+    let mesh = esvo::mesh::load(a.input, &esvo::mesh::LoadOptions { strict: a.strict }).map_err(|e| Failure(e.to_string()))?;
+    let mut warnings = mesh.report.warnings.clone();
+    if mesh.report.degenerate_skipped > 0 {
+        warnings.push(format!("{} degenerate triangles skipped", mesh.report.degenerate_skipped));
+    }
+    for w in &warnings {
+        eprintln!("esvo: warning: {w}");
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(a.threads.unwrap_or(0)).build().map_err(|e| Failure(format!("--threads: {e}")))?;
+    let counter = std::sync::atomic::AtomicU64::new(0);
+    let bar = indicatif::ProgressBar::new_spinner();
+    bar.set_style(indicatif::ProgressStyle::with_template("{spinner} building {msg} [{elapsed}]").expect("valid template"));
+    let done = std::sync::atomic::AtomicBool::new(false);
+    let built = std::thread::scope(|s| {
+        s.spawn(|| {
+            while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                let v = counter.load(std::sync::atomic::Ordering::Relaxed);
+                let rate = v as f64 / start.elapsed().as_secs_f64().max(1e-3);
+                bar.set_message(format!("{v} voxels, {:.2} M voxels/s", rate / 1e6));
+                bar.tick();
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
+        });
+        let r = pool.install(|| esvo::build::build(&mesh, &a.opts, &counter));
+        done.store(true, std::sync::atomic::Ordering::Relaxed);
+        r
+    });
+    bar.finish_and_clear();
+    let built = built.map_err(|e| Failure(format!("{}: {e}", a.input.display())))?;
+    let bytes = file::write(a.output, &built.tree, built.transform).map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
+    let octree = octree::layout(&built.tree, built.transform).map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
+    let voxels = built.tree.voxel_count();
+    let seconds = start.elapsed().as_secs_f64();
+    let memory = octree.bytes();
+    let bpv = if voxels > 0 { memory as f64 / voxels as f64 } else { 0.0 };
+    if a.json {
+        outln!(
+            "{}",
+            serde_json::json!({
+                "input": a.input, "output": a.output, "triangles": mesh.triangles.len(), "levels": a.opts.levels,
+                "contours": a.opts.contours, "attributes": a.opts.attributes.name(), "voxels": voxels,
+                "bytes": memory, "file_bytes": bytes, "bytes_per_voxel": bpv, "seconds": seconds,
+                "peak_rss_bytes": peak_rss_bytes(), "threads": pool.current_num_threads(), "warnings": warnings,
+            })
+        );
+    } else {
+        eprintln!("wrote {}: {} triangles, {voxels} voxels, {memory} bytes in memory ({bpv:.2} B/voxel), file {bytes} bytes, {seconds:.2} s", a.output.display(), mesh.triangles.len());
     }
     Ok(())
 }
@@ -147,8 +361,39 @@ fn main() -> ExitCode {
         }
     };
     let result = match &cli.command {
+        Command::Build { input, output, levels, contours: _, no_contours, contour_error, color_error, normal_error, attributes, threads, strict, json } => build(BuildArgs {
+            input,
+            output,
+            opts: esvo::build::BuildOptions {
+                levels: *levels,
+                contours: !*no_contours,
+                contour_error: *contour_error,
+                color_error: *color_error / 255.0,
+                normal_error: *normal_error,
+                attributes: (*attributes).into(),
+            },
+            threads: *threads,
+            strict: *strict,
+            json: *json,
+        }),
         Command::Inspect { file, json, slices } => inspect(file, *json, *slices),
-        Command::Shape { kind, output, levels, attributes, contours, contour_error, json } => shape(*kind, output, *levels, *attributes, *contours, *contour_error, *json),
+        Command::Shape {
+            kind,
+            output,
+            levels,
+            attributes,
+            contours,
+            contour_error,
+            json,
+        } => shape(
+            *kind,
+            output,
+            *levels,
+            *attributes,
+            *contours,
+            *contour_error,
+            *json,
+        ),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -49,14 +49,26 @@ pub struct Ray {
 impl Ray {
     /// An unbounded ray (`t_max = ∞`) without level of detail.
     pub fn new(origin: Vec3, dir: Vec3) -> Self {
-        Ray { origin, dir, origin_size: 0.0, dir_size: 0.0, t_max: f32::INFINITY }
+        Ray {
+            origin,
+            dir,
+            origin_size: 0.0,
+            dir_size: 0.0,
+            t_max: f32::INFINITY,
+        }
     }
 }
 
 /// The direction the kernel follows: `dir` with every component of magnitude below
 /// [`DIR_EPSILON`] replaced by `±DIR_EPSILON`, sign kept (`-0.0` becomes `-DIR_EPSILON`).
 pub fn clamp_direction(dir: Vec3) -> Vec3 {
-    let clamp = |d: f32| if d.abs() < DIR_EPSILON { DIR_EPSILON.copysign(d) } else { d };
+    let clamp = |d: f32| {
+        if d.abs() < DIR_EPSILON {
+            DIR_EPSILON.copysign(d)
+        } else {
+            d
+        }
+    };
     Vec3::new(clamp(dir.x), clamp(dir.y), clamp(dir.z))
 }
 
@@ -104,6 +116,9 @@ pub struct TraceOptions {
 impl Default for TraceOptions {
     /// Contours on, [`MAX_ITERATIONS`].
     fn default() -> Self {
-        TraceOptions { contours: true, max_iterations: MAX_ITERATIONS }
+        TraceOptions {
+            contours: true,
+            max_iterations: MAX_ITERATIONS,
+        }
     }
 }

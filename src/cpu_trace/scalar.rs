@@ -9,9 +9,9 @@
 //!
 //! Deviations from the reference, none of which changes which voxel is hit:
 //! - contour fields are decoded by masking ([`Contour`]) rather than shift-and-convert;
-//! - rays with a non-finite origin or direction, an overflowing `coef·origin`, or an empty
-//!   `[t_min, t_max]` at the root return a miss before the loop (the reference loop would
-//!   reach the same miss, the non-finite cases through NaN and the iteration cap);
+//! - rays with a non-finite origin or direction, a NaN `t_max`, an overflowing `coef·origin`,
+//!   or an empty `[t_min, t_max]` at the root return a miss before the loop (the reference
+//!   loop would reach the same miss, the non-finite cases through NaN and the iteration cap);
 //! - the hit position uses the unclamped direction;
 //! - un-mirroring computes `(3 − pos) − size`, exact at level 23 where `3 − size − pos` is not.
 
@@ -55,8 +55,11 @@ fn traverse<const COUNT: bool>(
     opts: &TraceOptions,
     counters: &mut Counters,
 ) -> (Option<Hit>, bool) {
-    let Some(root) = octree.root else { return (None, false) };
-    if !(ray.origin.is_finite() && ray.dir.is_finite()) {
+    let Some(root) = octree.root else {
+        return (None, false);
+    };
+    // NaN t_max would vanish in f32::min below: reject it here with the non-finite rays.
+    if !(ray.origin.is_finite() && ray.dir.is_finite()) || ray.t_max.is_nan() {
         return (None, false);
     }
     let o = ray.origin;
@@ -89,7 +92,7 @@ fn traverse<const COUNT: bool>(
     let mut h = t_root_max;
     let mut t_min = t_root_min.max(0.0);
     let mut t_max = t_root_max.min(ray.t_max);
-    if !(t_min <= t_max) {
+    if t_min > t_max {
         return (None, false);
     }
 
@@ -163,7 +166,8 @@ fn traverse<const COUNT: bool>(
                 let rank = (contour_mask & 0x7f).count_ones();
                 let value = word(octree, parent.wrapping_add(desc1 >> 8).wrapping_add(rank));
                 let w = voxel_center_from_origin(pos, scale_exp2, half, octant_mask, o);
-                let (t_enter, t_exit) = Contour(value).ray_interval_world(w, scale_exp2, Vec3::ZERO, d);
+                let (t_enter, t_exit) =
+                    Contour(value).ray_interval_world(w, scale_exp2, Vec3::ZERO, d);
                 t_min = t_min.max(t_enter);
                 tv_max = tv_max.min(t_exit);
             }
@@ -320,7 +324,13 @@ fn traverse<const COUNT: bool>(
 /// level 23 (it lies half an ulp off the grid).
 #[inline(always)]
 fn voxel_center_from_origin(pos: Vec3, size: f32, half: f32, octant_mask: u32, o: Vec3) -> Vec3 {
-    let lower = |p: f32, axis: u32| if octant_mask >> axis & 1 == 0 { unmirror_lower(p, size) } else { p };
+    let lower = |p: f32, axis: u32| {
+        if octant_mask >> axis & 1 == 0 {
+            unmirror_lower(p, size)
+        } else {
+            p
+        }
+    };
     Vec3::new(
         (lower(pos.x, 0) - o.x) + half,
         (lower(pos.y, 1) - o.y) + half,

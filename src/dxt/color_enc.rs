@@ -150,8 +150,12 @@ fn least_squares(fit: &Fit, cols: &[Option<[u8; 3]>; 16]) -> Option<(u32, u32)> 
     let mut e0 = [0i32; 3];
     let mut e1 = [0i32; 3];
     for ch in 0..3 {
-        e0[ch] = ((bb * ax[ch] - ab * bx[ch]) / det).round().clamp(0.0, 255.0) as i32;
-        e1[ch] = ((aa * bx[ch] - ab * ax[ch]) / det).round().clamp(0.0, 255.0) as i32;
+        e0[ch] = ((bb * ax[ch] - ab * bx[ch]) / det)
+            .round()
+            .clamp(0.0, 255.0) as i32;
+        e1[ch] = ((aa * bx[ch] - ab * ax[ch]) / det)
+            .round()
+            .clamp(0.0, 255.0) as i32;
     }
     Some((quantize_color(e0), quantize_color(e1)))
 }

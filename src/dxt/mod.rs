@@ -189,13 +189,16 @@ pub struct Texel {
 /// errors). Blocks of one colour use an exhaustive per-channel search for
 /// the endpoint pair whose 2/3-1/3 blend is closest (error ≤ 1 per channel).
 ///
-/// Normal: base = mean direction (or the input nearest the mean when
-/// |sum| < 0.1·count); two initial axis pairs (reference-style "farthest
-/// input + worst residual", and "farthest pair"); each refined by a few
-/// alternating least-squares iterations; the exponent of each axis is the
-/// finest that holds its components; every texel takes the best of the 16
-/// (cu, cv) combinations under the exact decoder. The candidate with the
-/// smallest worst-case angle is kept.
+/// Normal: candidates are the base alone (mean direction, or the input
+/// nearest the mean when |sum| < 0.1·count), the reference encoder's
+/// lattice (U = farthest input, V = worst residual), and two refined
+/// lattices (starting from the most divergent pair of inputs and from a
+/// square lattice around the mean; a few alternating least-squares
+/// iterations, then quantisation with compensation: after rounding U the
+/// base and V are refitted, after rounding V the base). Each axis uses the
+/// finest exponent that holds its components; every texel takes the best of
+/// the 16 (cu, cv) combinations under the exact decoder, and the candidate
+/// with the smallest worst-case angle is kept. Roughly 5-10 µs per block.
 pub fn encode_block(texels: &[Option<Texel>; 16]) -> DxtBlock {
     let colors = texels.map(|t| t.map(|t| t.color));
     let normals = texels.map(|t| t.map(|t| t.normal));
@@ -211,7 +214,11 @@ fn expand_565(c: u32) -> [u32; 3] {
     let r = (c >> 11) & 31;
     let g = (c >> 5) & 63;
     let b = c & 31;
-    [(r << 3) | (r >> 2), (g << 2) | (g >> 4), (b << 3) | (b >> 2)]
+    [
+        (r << 3) | (r >> 2),
+        (g << 2) | (g >> 4),
+        (b << 3) | (b >> 2),
+    ]
 }
 
 /// Palette entry `idx` (0..3) per channel from expanded endpoints e0, e1:
@@ -279,6 +286,45 @@ fn lattice_units(base: u32, axes: u32, iu: u32, iv: u32) -> [i32; 3] {
 /// the base normal when the sum is exactly zero).
 fn lattice_normal(base: u32, axes: u32, iu: u32, iv: u32) -> Vec3 {
     normalize_units(lattice_units(base, axes, iu, iv)).unwrap_or_else(|| decode_normal(base))
+}
+
+/// All 16 lattice normals of a block (index `iu + 4*iv`) as x, y, z arrays,
+/// computed exactly like [`decode_block_normal`] (same operations, laid out
+/// for vectorisation; used by the encoder).
+fn lattice_normals_soa(base: u32, axes: u32) -> [[f32; 16]; 3] {
+    let b = normal_units(base);
+    let u = axis_units(axes & 0xFFFF);
+    let v = axis_units(axes >> 16);
+    let mut out = [[0f32; 16]; 3];
+    let mut len2 = [0f32; 16];
+    for k in 0..16 {
+        let ku = 2 * (k & 3) as i32 - 3;
+        let kv = 2 * (k >> 2) as i32 - 3;
+        for c in 0..3 {
+            out[c][k] = (3 * b[c] + ku * u[c] + kv * v[c]) as f32;
+        }
+    }
+    for k in 0..16 {
+        len2[k] = (out[0][k] * out[0][k] + out[1][k] * out[1][k]) + out[2][k] * out[2][k];
+    }
+    let mut inv = [0f32; 16];
+    for k in 0..16 {
+        inv[k] = 1.0 / len2[k].sqrt();
+    }
+    for c in out.iter_mut() {
+        for k in 0..16 {
+            c[k] *= inv[k];
+        }
+    }
+    if len2.contains(&0.0) {
+        let fb = decode_normal(base);
+        for k in 0..16 {
+            if len2[k] == 0.0 {
+                [out[0][k], out[1][k], out[2][k]] = fb.to_array();
+            }
+        }
+    }
+    out
 }
 
 /// Decodes the normal of `texel` (0..16; panics otherwise) to unit length.

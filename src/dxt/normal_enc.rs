@@ -5,14 +5,16 @@
 //! (`c` = base with main component ±1, `cu`, `cv` in {-1, -1/3, 1/3, 1}),
 //! a 4x4 parallelogram lattice of directions. The encoder fits that lattice
 //! to the target directions by alternating index assignment and weighted
-//! least squares (perpendicular distance of each lattice point from its
-//! target ray, weighted to approximate the squared angle), from a few
-//! deterministic starting lattices, then quantises with compensation (after
-//! rounding U the centre and V are refitted, after rounding V the centre).
-//! Every candidate is scored with the exact decoder; the one with the
-//! largest worst-case cosine wins.
+//! least squares (distance of each lattice point from its target ray,
+//! weighted to approximate the squared angle), from two deterministic
+//! starting lattices (the most divergent pair of targets; a square lattice
+//! around the mean), then quantises with compensation (after rounding U the
+//! centre and V are refitted, after rounding V the centre). Candidates (also
+//! the base alone and the reference encoder's lattice) are scored with the
+//! exact decoder; the one with the largest worst-case cosine wins (ties:
+//! larger sum of cosines, then the earlier candidate).
 
-use super::{encode_normal_f64, lattice_normal, unit_target, NORMAL_PLUS_Z};
+use super::{encode_normal_f64, lattice_normals_soa, unit_target, NORMAL_PLUS_Z};
 use glam::Vec3;
 
 type V3 = [f64; 3];
@@ -146,24 +148,9 @@ struct Points {
     z: [f32; 16],
 }
 
-impl Points {
-    fn from_fn(mut f: impl FnMut(usize) -> [f32; 3]) -> Points {
-        let mut p = Points {
-            x: [0.0; 16],
-            y: [0.0; 16],
-            z: [0.0; 16],
-        };
-        for k in 0..16 {
-            [p.x[k], p.y[k], p.z[k]] = f(k);
-        }
-        p
-    }
-}
-
 /// Best of the 16 lattice directions for each target (lowest index on
 /// ties); the score uses `f64` dot products of the chosen directions.
 fn assign_points(pts: &Points, ts: &Targets) -> (Indices, Score) {
-    CNT[1].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     // Search all 16 target lanes at once (unused lanes are ignored).
     let mut best_d = [f32::NEG_INFINITY; 16];
     let mut best = [0u32; 16];
@@ -183,7 +170,8 @@ fn assign_points(pts: &Points, ts: &Targets) -> (Indices, Score) {
     for k in 0..ts.n {
         let (slot, t) = (ts.slot[k], ts.t[k]);
         let b = best[k] as usize;
-        let bd = f64::from(pts.x[b]) * t[0] + f64::from(pts.y[b]) * t[1] + f64::from(pts.z[b]) * t[2];
+        let bd =
+            f64::from(pts.x[b]) * t[0] + f64::from(pts.y[b]) * t[1] + f64::from(pts.z[b]) * t[2];
         idx.u |= (best[k] & 3) << (2 * slot);
         idx.v |= (best[k] >> 2) << (2 * slot);
         worst = worst.min(bd);
@@ -194,10 +182,8 @@ fn assign_points(pts: &Points, ts: &Targets) -> (Indices, Score) {
 
 /// Index assignment and score under the exact decoder.
 fn assign_exact(base: u32, axes: u32, ts: &Targets) -> (NormalFit, Score) {
-    let pts = Points::from_fn(|k| {
-        let n: Vec3 = lattice_normal(base, axes, (k & 3) as u32, (k >> 2) as u32);
-        n.to_array()
-    });
+    let [x, y, z] = lattice_normals_soa(base, axes);
+    let pts = Points { x, y, z };
     let (idx, score) = assign_points(&pts, ts);
     (
         NormalFit {
@@ -257,11 +243,22 @@ impl Lattice {
 
     /// Index assignment on the unquantised lattice.
     fn assign(&self, ts: &Targets) -> (Indices, Score) {
-        let pts = Points::from_fn(|k| {
-            normalize(self.point(W[k & 3], W[k >> 2]))
-                .unwrap_or([0.0; 3])
-                .map(|x| x as f32)
-        });
+        let mut pts = Points {
+            x: [0.0; 16],
+            y: [0.0; 16],
+            z: [0.0; 16],
+        };
+        for k in 0..16 {
+            let p = self.point(W[k & 3], W[k >> 2]);
+            [pts.x[k], pts.y[k], pts.z[k]] = p.map(|x| x as f32);
+        }
+        for k in 0..16 {
+            let l2 = pts.x[k] * pts.x[k] + pts.y[k] * pts.y[k] + pts.z[k] * pts.z[k];
+            let inv = if l2 > 0.0 { 1.0 / l2.sqrt() } else { 0.0 };
+            pts.x[k] *= inv;
+            pts.y[k] *= inv;
+            pts.z[k] *= inv;
+        }
         assign_points(&pts, ts)
     }
 
@@ -321,7 +318,6 @@ impl Lattice {
     /// anchors the scale); parameters not in `free` stay fixed; a small
     /// ridge towards the current values keeps the system regular.
     fn refine(&self, idx: Indices, ts: &Targets, free: Free) -> Option<Lattice> {
-        CNT[0].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let a = main_axis(self.c);
         let mut q = [[0.0; 3]; 16];
         let mut wgt = [0.0; 16];
@@ -337,24 +333,40 @@ impl Lattice {
                 continue;
             }
             let d = dot(l, t);
-            q[k] = mul(t, d.max(1e-3 * ll.sqrt()));
-            wgt[k] = 1.0 / ll;
-            err[k] = if d > 0.0 { (1.0 - d * d / ll).max(0.0) } else { 1.0 };
+            let inv_ll = 1.0 / ll;
+            // Sample no closer to the origin than 1e-3 |l|.
+            let s = if d > 0.0 && d * d >= 1e-6 * ll {
+                d
+            } else {
+                1e-3 * ll.sqrt()
+            };
+            q[k] = mul(t, s);
+            wgt[k] = inv_ll;
+            err[k] = if d > 0.0 {
+                (1.0 - d * d * inv_ll).max(0.0)
+            } else {
+                1.0
+            };
             emax = emax.max(err[k]);
             coef[k] = [1.0, cu, cv];
         }
         let mut m = [[0.0; 3]; 3];
         let mut rhs = [[0.0; 3]; 3];
+        let inv_emax = EMPHASIS / emax;
         for k in 0..ts.n {
-            let w = wgt[k] * (1.0 + EMPHASIS * err[k] / emax);
+            let w = wgt[k] * (1.0 + err[k] * inv_emax);
             let c = coef[k];
             for r in 0..3 {
-                for s in 0..3 {
-                    m[r][s] += w * c[r] * c[s];
+                let wc = w * c[r];
+                for s in r..3 {
+                    m[r][s] += wc * c[s];
                 }
-                rhs[r] = add(rhs[r], mul(q[k], w * c[r]));
+                rhs[r] = add(rhs[r], mul(q[k], wc));
             }
         }
+        m[1][0] = m[0][1];
+        m[2][0] = m[0][2];
+        m[2][1] = m[1][2];
         let free_coef = match free {
             Free::All => [true, true, true],
             Free::CentreAndV => [true, false, true],
@@ -364,10 +376,11 @@ impl Lattice {
         let mut out = *self;
         for axis in 0..3 {
             let cur = [self.c[axis], self.u[axis], self.v[axis]];
+            let is_free = |p: usize| free_coef[p] && !(p == 0 && axis == a);
             let mut unknown = [0usize; 3];
             let mut n = 0;
             for p in 0..3 {
-                if free_coef[p] && !(p == 0 && axis == a) {
+                if is_free(p) {
                     unknown[n] = p;
                     n += 1;
                 }
@@ -375,24 +388,24 @@ impl Lattice {
             if n == 0 {
                 continue;
             }
-            let mut sm = [[0f64; 8]; 8];
-            let mut sr = [0f64; 8];
-            for (r, &p) in unknown[..n].iter().enumerate() {
-                sr[r] = rhs[p][axis];
-                for fixed in 0..3 {
-                    if !unknown[..n].contains(&fixed) {
-                        sr[r] -= m[p][fixed] * cur[fixed];
+            let mut sm = [[0.0; 3]; 3];
+            let mut sr = [0.0; 3];
+            for r in 0..n {
+                let p = unknown[r];
+                sr[r] = rhs[p][axis] + ridge * cur[p];
+                for (f, &cf) in cur.iter().enumerate() {
+                    if !is_free(f) {
+                        sr[r] -= m[p][f] * cf;
                     }
                 }
-                for (s, &q) in unknown[..n].iter().enumerate() {
-                    sm[r][s] = m[p][q];
+                for s in 0..n {
+                    sm[r][s] = m[p][unknown[s]];
                 }
                 sm[r][r] += ridge;
-                sr[r] += ridge * cur[p];
             }
-            let z = solve(&mut sm, &mut sr, n)?;
-            for (r, &p) in unknown[..n].iter().enumerate() {
-                match p {
+            let z = solve_small(sm, sr, n)?;
+            for r in 0..n {
+                match unknown[r] {
                     0 => out.c[axis] = z[r],
                     1 => out.u[axis] = z[r],
                     _ => out.v[axis] = z[r],
@@ -403,37 +416,30 @@ impl Lattice {
     }
 }
 
-/// Gaussian elimination with partial pivoting on the leading `n` x `n`
-/// block; `None` if singular.
-fn solve(m: &mut [[f64; 8]; 8], rhs: &mut [f64; 8], n: usize) -> Option<[f64; 8]> {
-    for col in 0..n {
-        let mut piv = col;
-        for r in col + 1..n {
-            if m[r][col].abs() > m[piv][col].abs() {
-                piv = r;
-            }
+/// Solves the leading `n` x `n` (n = 1..3) system by Cramer's rule; `None`
+/// if singular or not finite.
+fn solve_small(m: [[f64; 3]; 3], b: [f64; 3], n: usize) -> Option<[f64; 3]> {
+    let z = match n {
+        1 => [b[0] / m[0][0], 0.0, 0.0],
+        2 => {
+            let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
+            [
+                (b[0] * m[1][1] - m[0][1] * b[1]) / det,
+                (m[0][0] * b[1] - b[0] * m[1][0]) / det,
+                0.0,
+            ]
         }
-        if !(m[piv][col].abs() > 1e-18) {
-            return None;
+        _ => {
+            let det3 = |c0: V3, c1: V3, c2: V3| dot(c0, cross(c1, c2));
+            let col = |k: usize| [m[0][k], m[1][k], m[2][k]];
+            let det = det3(col(0), col(1), col(2));
+            [
+                det3(b, col(1), col(2)) / det,
+                det3(col(0), b, col(2)) / det,
+                det3(col(0), col(1), b) / det,
+            ]
         }
-        m.swap(col, piv);
-        rhs.swap(col, piv);
-        for r in col + 1..n {
-            let f = m[r][col] / m[col][col];
-            for s in col..n {
-                m[r][s] -= f * m[col][s];
-            }
-            rhs[r] -= f * rhs[col];
-        }
-    }
-    let mut z = [0f64; 8];
-    for r in (0..n).rev() {
-        let mut acc = rhs[r];
-        for s in r + 1..n {
-            acc -= m[r][s] * z[s];
-        }
-        z[r] = acc / m[r][r];
-    }
+    };
     z.iter().all(|x| x.is_finite()).then_some(z)
 }
 
@@ -458,18 +464,41 @@ fn worst_residual(c: V3, u: V3, qs: &[V3]) -> V3 {
     v
 }
 
-/// Maximum number of continuous refinement steps per starting lattice.
-const ITERATIONS: usize = 8;
-
-fn consider<T: Copy>(best: &mut Option<(T, Score)>, x: T, score: Score) {
-    if best.as_ref().is_none_or(|(_, s)| score > *s) {
-        *best = Some((x, score));
+/// Like [`worst_residual`] but against the target rays: for each target
+/// the best point `c + w*U` is taken, and the residual (perpendicular to the
+/// ray) that is largest relative to the point's length is returned.
+fn worst_ray_residual(c: V3, u: V3, ts: &Targets) -> V3 {
+    let mut v = [0.0; 3];
+    let mut far = 0.0;
+    for (_, t) in ts.iter() {
+        let mut best: Option<(f64, V3)> = None;
+        for w in W {
+            let p = add(c, mul(u, w));
+            let Some(pn) = normalize(p) else { continue };
+            let cos = dot(pn, t);
+            if best.is_none_or(|(b, _)| cos > b) {
+                best = Some((cos, p));
+            }
+        }
+        let Some((_, p)) = best else { continue };
+        let r = sub(mul(t, dot(p, t).max(0.0)), p);
+        let e = dot(r, r) / dot(p, p);
+        if e > far {
+            far = e;
+            v = r;
+        }
     }
+    v
 }
+
+/// Maximum number of continuous refinement steps per starting lattice.
+const ITERATIONS: usize = 4;
+
+/// Worst-case cosine above which the base alone is accepted (2e-4 rad).
+const GOOD_ENOUGH_COS: f64 = 1.0 - 2e-8;
 
 /// Encodes the normal half of a block.
 pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
-    CNT[2].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let mut ts = Targets {
         slot: [0; 16],
         t: [[0.0; 3]; 16],
@@ -521,87 +550,89 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
     }
     let qs = &qs[..ts.n];
 
-    let mut inits = [None; 6];
-    // Reference style: U = farthest sample from the base, V = worst residual.
-    {
-        let mut u = [0.0; 3];
-        let mut far = 0.0;
-        for &q in qs {
-            let d = sub(q, b);
-            if dot(d, d) > far {
-                far = dot(d, d);
-                u = d;
-            }
-        }
-        inits[0] = Some(Lattice {
-            c: b,
-            u,
-            v: worst_residual(b, u, qs),
-        });
+    // Safety net and early exit: the base alone (enough for identical
+    // normals).
+    let (f, s) = assign_exact(encode_normal_f64(dir), 0, &ts);
+    if s.0 >= GOOD_ENOUGH_COS {
+        return f;
     }
-    // Centre and U from the farthest pair of samples.
-    {
-        let mut pair = (0, 0);
-        let mut far = -1.0;
-        for i in 0..qs.len() {
-            for j in i + 1..qs.len() {
-                let d = sub(qs[i], qs[j]);
-                if dot(d, d) > far {
-                    far = dot(d, d);
-                    pair = (i, j);
-                }
-            }
+    let mut best = (f, s);
+
+    // The reference encoder's lattice (base = mean, U = farthest sample
+    // from the base, V = the worst residual), quantised as is: the result
+    // is never worse than that.
+    let mut u = [0.0; 3];
+    let mut far = 0.0;
+    for &q in qs {
+        let d = sub(q, b);
+        if dot(d, d) > far {
+            far = dot(d, d);
+            u = d;
         }
-        let c = mul(add(qs[pair.0], qs[pair.1]), 0.5);
-        let u = mul(sub(qs[pair.1], qs[pair.0]), 0.5);
-        inits[1] = Some(Lattice {
-            c,
-            u,
-            v: worst_residual(c, u, qs),
-        });
     }
-    // Square lattices around the mean sample in four orientations, sized by
-    // the spread of the samples.
-    {
-        let centre = mul(qs.iter().fold([0.0; 3], |s, &q| add(s, q)), 1.0 / qs.len() as f64);
-        let mut e1 = [0.0; 3];
-        let mut far = 0.0;
-        for &q in qs {
-            let d = sub(q, centre);
-            if dot(d, d) > far {
-                far = dot(d, d);
-                e1 = d;
-            }
-        }
-        if let Some(e1) = normalize(e1) {
-            let e2 = normalize(cross(dir, e1)).unwrap_or([0.0; 3]);
-            let r = far.sqrt() * 0.75;
-            for (k, ang) in [0.0f64, 22.5, 45.0, 67.5].into_iter().enumerate() {
-                let (s, c) = ang.to_radians().sin_cos();
-                let u = add(mul(e1, c * r), mul(e2, s * r));
-                let v = add(mul(e1, -s * r), mul(e2, c * r));
-                inits[2 + k] = Some(Lattice { c: centre, u, v });
-            }
-        }
+    let v = worst_residual(b, u, qs);
+    let axes = quantize_axis(u) | (quantize_axis(v) << 16);
+    let (f, s) = assign_exact(encode_normal_f64(b), axes, &ts);
+    if s > best.1 {
+        best = (f, s);
     }
 
-    // Safety net: the base alone (exact for identical normals).
-    let (f, s) = assign_exact(encode_normal_f64(dir), 0, &ts);
-    let mut best = Some((f, s));
-    let mask = knob(&KN[0], "MASK", 63);
-    let iters = knob(&KN[1], "IT", 8);
-    let pol = knob(&KN[2], "PQ", 2);
-    let top = knob(&KN[3], "TOP", 6);
-    let mut runs: [Option<(Lattice, Indices, Score)>; 6] = [None; 6];
-    for (ii, init) in inits.into_iter().enumerate() {
-        if mask & (1 << ii) == 0 {
-            continue;
+    // Starting lattices for the refinement.
+    // A square lattice around the mean sample, its diagonal along the
+    // farthest sample, sized by the spread.
+    let centre = mul(qs.iter().fold([0.0; 3], |s, &q| add(s, q)), 1.0 / ts.n as f64);
+    let mut e1 = [0.0; 3];
+    let mut far = 0.0;
+    for &q in qs {
+        let d = sub(q, centre);
+        if dot(d, d) > far {
+            far = dot(d, d);
+            e1 = d;
         }
-        let Some(mut lat) = init.and_then(Lattice::normalized) else {
+    }
+    let square = normalize(e1).map(|e1| {
+        let e2 = normalize(cross(dir, e1)).unwrap_or([0.0; 3]);
+        let r = far.sqrt() * 0.75 * std::f64::consts::FRAC_1_SQRT_2;
+        Lattice {
+            c: centre,
+            u: mul(add(e1, e2), r),
+            v: mul(sub(e2, e1), r),
+        }
+    });
+
+    // Centre and U from the most divergent pair of targets (ideal for two
+    // clusters, e.g. at an edge), V = the worst residual. For pairs more
+    // than 90 degrees apart the second ray is sampled farther out (up to
+    // 3x for opposite normals) so that the centre does not collapse
+    // towards the origin, which would leave U huge and coarsely quantised.
+    let mut pair = (0, 0);
+    let mut cos_min = 2.0;
+    for i in 0..ts.n {
+        for j in i + 1..ts.n {
+            let d = dot(targets[i], targets[j]);
+            if d < cos_min {
+                cos_min = d;
+                pair = (i, j);
+            }
+        }
+    }
+    let pj = targets[pair.0];
+    let pk = mul(targets[pair.1], 1.0 + 2.0 * (-cos_min).max(0.0));
+    let c = mul(add(pj, pk), 0.5);
+    let u = mul(sub(pk, pj), 0.5);
+    let farthest_pair = Lattice {
+        c,
+        u,
+        v: worst_ray_residual(c, u, &ts),
+    };
+
+    for init in [Some(farthest_pair), square].into_iter().flatten() {
+        let Some(mut lat) = init.normalized() else {
             continue;
         };
+        // Continuous refinement.
         let (mut idx, mut score) = lat.assign(&ts);
-        for _ in 0..iters {
+        for _ in 0..ITERATIONS {
             let Some(l) = lat.refine(idx, &ts, Free::All) else {
                 break;
             };
@@ -611,46 +642,16 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
             }
             (lat, idx, score) = (l, i, s);
         }
-        runs[ii] = Some((lat, idx, score));
-    }
-    // Best continuous fits first (stable order on ties).
-    let mut order: [usize; 6] = [0, 1, 2, 3, 4, 5];
-    order.sort_by(|&x, &y| {
-        let sx = runs[x].map(|r| r.2);
-        let sy = runs[y].map(|r| r.2);
-        sy.partial_cmp(&sx).unwrap_or(std::cmp::Ordering::Equal)
-    });
-    for &ri in order.iter().take(top) {
-        let Some((lat, mut idx, _)) = runs[ri] else {
-            continue;
-        };
-        // Plain and compensated quantisation, with re-assignment passes.
-        let (base, axes) = (
-            encode_normal_f64(lat.c),
-            quantize_axis(lat.u) | (quantize_axis(lat.v) << 16),
-        );
-        let (f, s) = assign_exact(base, axes, &ts);
-        consider(&mut best, f, s);
-        for _ in 0..pol {
-            let mut round = None;
-            for (base, axes) in lat.quantize_compensated(idx, &ts) {
-                let (f, s) = assign_exact(base, axes, &ts);
-                consider(&mut best, f, s);
-                consider(&mut round, f, s);
+        // Plain and compensated quantisation, scored with the exact decoder.
+        let axes = quantize_axis(lat.u) | (quantize_axis(lat.v) << 16);
+        let mut cands = [(encode_normal_f64(lat.c), axes); 3];
+        cands[1..].copy_from_slice(&lat.quantize_compensated(idx, &ts));
+        for (base, axes) in cands {
+            let (f, s) = assign_exact(base, axes, &ts);
+            if s > best.1 {
+                best = (f, s);
             }
-            let Some((f, _)) = round else { break };
-            idx = Indices {
-                u: f.uidx,
-                v: f.vidx,
-            };
         }
     }
-    best.map_or(f, |(fit, _)| fit)
-}
-
-pub(super) static CNT: [std::sync::atomic::AtomicUsize; 3] = [std::sync::atomic::AtomicUsize::new(0), std::sync::atomic::AtomicUsize::new(0), std::sync::atomic::AtomicUsize::new(0)];
-
-static KN: [std::sync::OnceLock<usize>; 4] = [const { std::sync::OnceLock::new() }; 4];
-fn knob(c: &'static std::sync::OnceLock<usize>, name: &str, d: usize) -> usize {
-    *c.get_or_init(|| std::env::var(name).ok().and_then(|x| x.parse().ok()).unwrap_or(d))
+    best.0
 }

@@ -125,7 +125,14 @@ fn normal_round_trip_error() {
     // Measured: about 8.7e-5 rad.
     assert!(max_err < 1.5e-4, "max normal error {max_err}");
     // Axis-aligned normals are exact.
-    for n in [Vec3::X, Vec3::Y, Vec3::Z, Vec3::NEG_X, Vec3::NEG_Y, Vec3::NEG_Z] {
+    for n in [
+        Vec3::X,
+        Vec3::Y,
+        Vec3::Z,
+        Vec3::NEG_X,
+        Vec3::NEG_Y,
+        Vec3::NEG_Z,
+    ] {
         assert_eq!(decode_normal(encode_normal(n)), n);
         assert_eq!(decode_normal(encode_normal(n * 7.0)), n);
     }
@@ -179,7 +186,10 @@ fn block_normal_layout() {
     ));
     assert!(close(decode_block_normal(&b, 2), Vec3::new(-1.0, 1.0, 1.0)));
     // Texel 3 has indices 0, 0.
-    assert!(close(decode_block_normal(&b, 3), Vec3::new(-1.0, -1.0, 1.0)));
+    assert!(close(
+        decode_block_normal(&b, 3),
+        Vec3::new(-1.0, -1.0, 1.0)
+    ));
     // z field, negative q, small exponent: U = (0, 0, -8 * 2^-13).
     let axes = 0x80;
     let b = DxtBlock([0, 0, encode_normal(Vec3::NEG_X), 0xFFFF_FFFF, axes, 0]);
@@ -286,7 +296,14 @@ fn identical_normals() {
     let mut worst = 0f32;
     for k in 0..3000 {
         let n = if k < 6 {
-            [Vec3::X, Vec3::Y, Vec3::Z, Vec3::NEG_X, Vec3::NEG_Y, Vec3::NEG_Z][k]
+            [
+                Vec3::X,
+                Vec3::Y,
+                Vec3::Z,
+                Vec3::NEG_X,
+                Vec3::NEG_Y,
+                Vec3::NEG_Z,
+            ][k]
         } else {
             rng.unit() * (0.01 + 10.0 * rng.f())
         };
@@ -397,12 +414,12 @@ fn encode_speed() {
             })
         })
         .collect();
-    let t = std::time::Instant::now();
+    let t = cpu_time();
     let mut acc = 0u32;
     for b in &blocks {
         acc ^= encode_block(b).0[4];
     }
-    let dt = t.elapsed().as_secs_f64();
+    let dt = cpu_time() - t;
     eprintln!(
         "encode: {:.2} us/block ({acc})",
         dt * 1e6 / blocks.len() as f64
@@ -421,11 +438,9 @@ fn component() -> impl Strategy<Value = f32> {
 }
 
 fn texel() -> impl Strategy<Value = Texel> {
-    (any::<[u8; 3]>(), component(), component(), component()).prop_map(|(color, x, y, z)| {
-        Texel {
-            color,
-            normal: Vec3::new(x, y, z),
-        }
+    (any::<[u8; 3]>(), component(), component(), component()).prop_map(|(color, x, y, z)| Texel {
+        color,
+        normal: Vec3::new(x, y, z),
     })
 }
 
@@ -492,101 +507,34 @@ proptest! {
     }
 }
 
-#[test]
-#[ignore]
-fn debug_two() {
-    let mut rng = Rng(10);
-    let mut v = vec![];
-    for _ in 0..1000 {
-        let a = rng.unit();
-        let c = rng.unit();
-        let texels = block_of(|i| {
-            Some(Texel {
-                color: [9, 9, 9],
-                normal: if i % 2 == 0 { a } else { c },
-            })
-        });
-        let b = encode_block(&texels);
-        v.push((block_error(&texels, &b).1, angle(a, c), a, c, b));
-    }
-    v.sort_by(|x, y| y.0.partial_cmp(&x.0).unwrap());
-    for x in &v[..10] {
-        eprintln!("{:?}", x);
-    }
-    let mut h = [0; 10];
-    for x in &v { h[((x.0 / 0.01) as usize).min(9)] += 1; }
-    eprintln!("{h:?}");
-}
-
 /// CPU time of this thread in seconds (robust against a loaded machine).
 fn cpu_time() -> f64 {
     let s = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap_or_default();
-    s.split_whitespace().next().and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0) * 1e-9
+    s.split_whitespace()
+        .next()
+        .and_then(|x| x.parse::<f64>().ok())
+        .unwrap_or(0.0)
+        * 1e-9
 }
 
-#[test]
-#[ignore]
-fn bench_parts() {
-    let mut rng = Rng(12);
-    let blocks: Vec<[Option<Texel>; 16]> = (0..20000)
-        .map(|_| {
-            let axis = rng.unit();
-            block_of(|_| {
-                Some(Texel {
-                    color: rng.color(),
-                    normal: rng.in_cone(axis, 0.5),
-                })
-            })
-        })
-        .collect();
-    let t = cpu_time();
-    let mut acc = 0u32;
-    for b in &blocks {
-        acc ^= color_enc::encode_colors(&b.map(|t| t.map(|t| t.color))).0;
-    }
-    eprintln!("colour {:.2} us", (cpu_time() - t) * 1e6 / blocks.len() as f64);
-    let t = cpu_time();
-    for b in &blocks {
-        acc ^= normal_enc::encode_normals(&b.map(|t| t.map(|t| t.normal))).axes;
-    }
-    eprintln!("cnt {:?}", normal_enc::CNT);
-    eprintln!("normal {:.2} us {acc}", (cpu_time() - t) * 1e6 / blocks.len() as f64);
-}
 
 #[test]
-#[ignore]
-fn debug_ident() {
-    let mut rng = Rng(6);
-    for k in 0..3000 {
-        let n = if k < 6 {
-            [Vec3::X, Vec3::Y, Vec3::Z, Vec3::NEG_X, Vec3::NEG_Y, Vec3::NEG_Z][k]
-        } else {
-            rng.unit() * (0.01 + 10.0 * rng.f())
-        };
-        let texels = block_of(|i| {
-            (i != 3).then_some(Texel {
-                color: [1, 2, 3],
-                normal: n,
-            })
-        });
-        let b = encode_block(&texels);
-        let e = block_error(&texels, &b).1;
-        if e > 1e-3 { eprintln!("{k} {n:?} {e} {:x?}", b.0); }
+fn encoder_lattice_matches_decoder() {
+    // The encoder's vectorised lattice must equal the decoder bit for bit.
+    let mut rng = Rng(13);
+    for _ in 0..2000 {
+        let w: [u32; 6] = std::array::from_fn(|_| rng.next() as u32);
+        let b = DxtBlock(w);
+        let soa = lattice_normals_soa(w[2], w[4]);
+        for t in 0..16 {
+            let iu = (w[3] >> (2 * t)) & 3;
+            let iv = (w[5] >> (2 * t)) & 3;
+            let k = (iu + 4 * iv) as usize;
+            let d = decode_block_normal(&b, t);
+            assert_eq!(
+                [d.x.to_bits(), d.y.to_bits(), d.z.to_bits()],
+                [soa[0][k].to_bits(), soa[1][k].to_bits(), soa[2][k].to_bits()]
+            );
+        }
     }
-}
-
-#[test]
-#[ignore]
-fn debug_ident2() {
-    let n = Vec3::new(-2.4481423, 0.01572055, -2.7630484);
-    let texels = block_of(|i| (i != 3).then_some(Texel { color: [1, 2, 3], normal: n }));
-    let b = encode_block(&texels);
-    let t = unit_target(n);
-    for i in 0..16 {
-        let d = decode_block_normal(&b, i);
-        let dd = [d.x as f64, d.y as f64, d.z as f64];
-        eprintln!("{i} {d:?} cos {} ang {}", dd[0]*t[0]+dd[1]*t[1]+dd[2]*t[2], angle_between(d, t));
-    }
-    let p = decode_normal(encode_normal(n));
-    eprintln!("plain {}", angle_between(p, t));
 }

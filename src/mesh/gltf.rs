@@ -173,7 +173,9 @@ fn read_accessor<T: Copy + Default>(
         }
         None => {
             let total: usize = buffers.iter().map(Vec::len).sum();
-            let limit = total.saturating_mul(VIEWLESS_BYTES_FACTOR).saturating_add(4096);
+            let limit = total
+                .saturating_mul(VIEWLESS_BYTES_FACTOR)
+                .saturating_add(4096);
             if count.saturating_mul(elem) > limit {
                 return Err(format!(
                     "accessor {}: {count} elements without a buffer view is implausibly large",
@@ -260,12 +262,55 @@ struct ImageJob {
     wrap_t: Wrap,
 }
 
+/// Parses and validates the document. The `gltf` crate's validation indexes the accessor array
+/// with the unchecked `POSITION` index, and its GLB reader subtracts the header size from the
+/// declared length unchecked, so both are checked here first.
+fn parse_document(path: &Path, bytes: &[u8]) -> Result<(gl::Document, Option<Vec<u8>>), MeshError> {
+    if bytes.starts_with(b"glTF") {
+        let declared = bytes
+            .get(8..12)
+            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+        match declared {
+            Some(len) if len >= 12 => {}
+            _ => return Err(perr(path, "GLB header", "truncated or invalid length")),
+        }
+    }
+    let g = gl::Gltf::from_slice_without_validation(bytes)
+        .map_err(|e| perr(path, "document", e.to_string()))?;
+    let blob = g.blob;
+    let json = g.document.into_json();
+    let accessors = json.accessors.len();
+    for (mi, mesh) in json.meshes.iter().enumerate() {
+        for (pi, prim) in mesh.primitives.iter().enumerate() {
+            let targets = prim.targets.iter().flatten().flat_map(|t| {
+                [&t.positions, &t.normals, &t.tangents]
+                    .into_iter()
+                    .flatten()
+                    .map(|i| i.value())
+            });
+            let bad = prim
+                .attributes
+                .values()
+                .map(|i| i.value())
+                .chain(prim.indices.iter().map(|i| i.value()))
+                .chain(targets)
+                .find(|&i| i >= accessors);
+            if let Some(i) = bad {
+                return Err(perr(
+                    path,
+                    format!("mesh {mi} primitive {pi}"),
+                    format!("accessor {i} does not exist ({accessors} accessors)"),
+                ));
+            }
+        }
+    }
+    let doc = gl::Document::from_json(json).map_err(|e| perr(path, "document", e.to_string()))?;
+    Ok((doc, blob))
+}
+
 pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
     let bytes = read_file(path)?;
-    let gl::Gltf {
-        document: doc,
-        mut blob,
-    } = gl::Gltf::from_slice(&bytes).map_err(|e| perr(path, "document", e.to_string()))?;
+    let (doc, mut blob) = parse_document(path, &bytes)?;
     drop(bytes);
     let base = parent_dir(path);
     let mut b = MeshBuilder::new(path);
@@ -275,9 +320,13 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
     for buf in doc.buffers() {
         let element = format!("buffer {}", buf.index());
         let data = match buf.source() {
-            gl::buffer::Source::Bin => blob
-                .take()
-                .ok_or_else(|| perr(path, &element, "refers to the GLB binary chunk, which is missing"))?,
+            gl::buffer::Source::Bin => blob.take().ok_or_else(|| {
+                perr(
+                    path,
+                    &element,
+                    "refers to the GLB binary chunk, which is missing",
+                )
+            })?,
             gl::buffer::Source::Uri(uri) => match read_uri(&base, uri) {
                 Ok((d, _)) => d,
                 Err(UriError::Missing(p, message)) => {
@@ -295,16 +344,17 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
             return Err(perr(
                 path,
                 element,
-                format!("has {} bytes, the file declares {}", data.len(), buf.length()),
+                format!(
+                    "has {} bytes, the file declares {}",
+                    data.len(),
+                    buf.length()
+                ),
             ));
         }
         buffers.push(data);
     }
 
-    if doc
-        .extensions_used()
-        .any(|e| e == "KHR_texture_transform")
-    {
+    if doc.extensions_used().any(|e| e == "KHR_texture_transform") {
         b.warn(format!(
             "{}: KHR_texture_transform is not supported; texture transforms are ignored",
             path.display()
@@ -363,18 +413,27 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
         .par_iter()
         .map(|job| {
             let Some(img) = images.get(job.image) else {
-                return Err((format!("image {}", job.image), None, "does not exist".to_string()));
+                return Err((
+                    format!("image {}", job.image),
+                    None,
+                    "does not exist".to_string(),
+                ));
             };
-            let label = img
-                .name()
-                .map_or_else(|| format!("image {}", job.image), |n| format!("image {} '{n}'", job.image));
-            let (data, name): (std::borrow::Cow<[u8]>, String) = match img.source() {
-                gl::image::Source::View { view, .. } => {
+            let label = img.name().map_or_else(
+                || format!("image {}", job.image),
+                |n| format!("image {} '{n}'", job.image),
+            );
+            // Read the image's JSON directly: `Image::source()` panics when a buffer view image
+            // has no MIME type or an image has neither a URI nor a buffer view.
+            let json = &doc.as_json().images[img.index()];
+            let view = json.buffer_view.and_then(|v| doc.views().nth(v.value()));
+            let (data, name): (std::borrow::Cow<[u8]>, String) = match (view, &json.uri) {
+                (Some(view), _) => {
                     let (s, _) = view_slice(&view, 0, view.length(), 1, &buffers)
                         .map_err(|e| (label.clone(), None, e))?;
                     (s.into(), label.clone())
                 }
-                gl::image::Source::Uri { uri, .. } => match read_uri(&base, uri) {
+                (None, Some(uri)) => match read_uri(&base, uri) {
                     Ok((d, p)) => {
                         let name = p.map_or_else(|| label.clone(), |p| p.display().to_string());
                         (d.into(), name)
@@ -382,6 +441,9 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
                     Err(UriError::Missing(p, m)) => return Err((label, Some(p), m)),
                     Err(UriError::Bad(m)) => return Err((label, None, m)),
                 },
+                (None, None) => {
+                    return Err((label, None, "has neither a URI nor a buffer view".into()))
+                }
             };
             decode_texture(&data, &name, TexKind::Color, job.wrap_s, job.wrap_t)
                 .map_err(|e| (label, None, e))
@@ -437,8 +499,11 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
             doc.nodes().filter(|n| !is_child[n.index()]).collect()
         }
     };
-    let mut stack: Vec<(gl::Node, Mat4, usize)> =
-        roots.into_iter().rev().map(|n| (n, Mat4::IDENTITY, 0)).collect();
+    let mut stack: Vec<(gl::Node, Mat4, usize)> = roots
+        .into_iter()
+        .rev()
+        .map(|n| (n, Mat4::IDENTITY, 0))
+        .collect();
     let mut visits = 0usize;
     let mut instanced = false;
     while let Some((node, parent, depth)) = stack.pop() {
@@ -466,7 +531,15 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
         ));
         if let Some(node) = doc.nodes().next() {
             for mesh in doc.meshes() {
-                emit_mesh(path, &mesh, &node, Mat4::IDENTITY, &buffers, &uv_set, &mut b)?;
+                emit_mesh(
+                    path,
+                    &mesh,
+                    &node,
+                    Mat4::IDENTITY,
+                    &buffers,
+                    &uv_set,
+                    &mut b,
+                )?;
             }
         } else {
             return Err(perr(path, "document", "meshes but no nodes"));
@@ -510,7 +583,10 @@ fn emit_mesh(
             ),
         };
         let mode = prim.mode();
-        if !matches!(mode, Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan) {
+        if !matches!(
+            mode,
+            Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
+        ) {
             b.warn(format!(
                 "{}: {element}: mode {mode:?} is not triangles; skipped",
                 path.display()
@@ -524,8 +600,8 @@ fn emit_mesh(
             ));
             continue;
         };
-        let positions =
-            read_vec3(&pos_acc, buffers).map_err(|e| perr(path, format!("{element}: POSITION"), e))?;
+        let positions = read_vec3(&pos_acc, buffers)
+            .map_err(|e| perr(path, format!("{element}: POSITION"), e))?;
         let n = positions.len();
         if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
             let p = positions[i];
@@ -568,9 +644,8 @@ fn emit_mesh(
             uvs = None;
         }
         let indices: Vec<u32> = match prim.indices() {
-            Some(a) => {
-                read_indices(&a, buffers).map_err(|e| perr(path, format!("{element}: indices"), e))?
-            }
+            Some(a) => read_indices(&a, buffers)
+                .map_err(|e| perr(path, format!("{element}: indices"), e))?,
             None => (0..n as u32).collect(),
         };
         if let Some((k, &i)) = indices.iter().enumerate().find(|(_, &i)| i as usize >= n) {
@@ -611,7 +686,10 @@ fn emit_mesh(
                 t.swap(1, 2);
             }
         }
-        let world_pos: Vec<Vec3> = positions.iter().map(|&p| world.transform_point3(p)).collect();
+        let world_pos: Vec<Vec3> = positions
+            .iter()
+            .map(|&p| world.transform_point3(p))
+            .collect();
         if let Some(i) = world_pos.iter().position(|p| !p.is_finite()) {
             return Err(MeshError::NonFinite {
                 file: path.to_path_buf(),

@@ -225,7 +225,26 @@ fn plural(what: &str) -> String {
 }
 
 /// Loads a mesh, dispatching on the extension: `.gltf`/`.glb`, `.obj`, `.ply`.
+///
+/// The loaders are written not to panic on any input; as a last line of defence against panics
+/// inside the third-party parsers, a panic during loading is caught and returned as a
+/// [`MeshError::Parse`] (the panic message is still printed by the panic hook).
 pub fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
+    std::panic::catch_unwind(|| load_unguarded(path, opts)).unwrap_or_else(|panic| {
+        let what = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        Err(MeshError::Parse {
+            file: path.to_path_buf(),
+            element: "file".into(),
+            message: format!("malformed input made the parser panic: {what}"),
+        })
+    })
+}
+
+fn load_unguarded(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())

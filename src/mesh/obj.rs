@@ -50,6 +50,9 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
     let bytes = read_file(path)?;
     let text = String::from_utf8_lossy(&bytes);
     let dir = parent_dir(path);
+    if let Some(e) = scan(path, &text, false) {
+        return Err(e);
+    }
     let state = RefCell::new(MtlState::default());
     // The struct update keeps this compiling when tobj's optional features add fields.
     #[allow(clippy::needless_update)]
@@ -109,7 +112,11 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
         let mut map: HashMap<(u32, u32, u32), u32> = HashMap::with_capacity(m.indices.len());
         let mut tri = [0u32; 3];
         for (c, &vi) in m.indices.iter().enumerate() {
-            let ti = if has_uv { m.texcoord_indices[c] } else { u32::MAX };
+            let ti = if has_uv {
+                m.texcoord_indices[c]
+            } else {
+                u32::MAX
+            };
             let ni = if has_n { m.normal_indices[c] } else { u32::MAX };
             let idx = *map.entry((vi, ti, ni)).or_insert_with(|| {
                 let uv = m
@@ -153,7 +160,9 @@ fn load_mtllib(
     let mut loaded_any = false;
     for name in names {
         let read = match resolve_reference(dir, &name) {
-            Ok(p) => std::fs::read(&p).map(|b| (p.clone(), b)).map_err(|e| (p, e.to_string())),
+            Ok(p) => std::fs::read(&p)
+                .map(|b| (p.clone(), b))
+                .map_err(|e| (p, e.to_string())),
             Err(p) => Err((p, "file not found".to_string())),
         };
         match read {
@@ -290,8 +299,9 @@ fn parse_map(rest: &str, line: usize) -> Option<MapRef> {
                 clamp = toks.get(i).is_some_and(|t| t.eq_ignore_ascii_case("on"));
                 i += 1;
             }
-            "-blendu" | "-blendv" | "-bm" | "-boost" | "-cc" | "-imfchan" | "-texres"
-            | "-type" => i += 1,
+            "-blendu" | "-blendv" | "-bm" | "-boost" | "-cc" | "-imfchan" | "-texres" | "-type" => {
+                i += 1
+            }
             "-mm" => i += 2,
             "-o" | "-s" | "-t" => {
                 let mut k = 0;
@@ -349,10 +359,7 @@ fn add_materials(
                     w[slot] = Some(idx);
                 }
                 Err(path) => {
-                    let element = format!(
-                        "material '{}' (line {}): {stmt}",
-                        m.name, map.line
-                    );
+                    let element = format!("material '{}' (line {}): {stmt}", m.name, map.line);
                     if opts.strict {
                         return Err(MeshError::MissingReference {
                             file: m.mtl_file.clone(),
@@ -420,11 +427,7 @@ fn add_materials(
             }
         }
         let kd = m.kd.unwrap_or([1.0; 3]);
-        let alpha = m
-            .d
-            .or(m.tr.map(|t| 1.0 - t))
-            .unwrap_or(1.0)
-            .clamp(0.0, 1.0);
+        let alpha = m.d.or(m.tr.map(|t| 1.0 - t)).unwrap_or(1.0).clamp(0.0, 1.0);
         let alpha_mode = if slots[1].is_some() {
             AlphaMode::Mask(0.5)
         } else if alpha < 1.0 {
@@ -451,113 +454,160 @@ fn parse_err(path: &Path, element: String, message: impl Into<String>) -> MeshEr
     }
 }
 
-/// Finds the line that made tobj fail and describes it.
-fn diagnose(path: &Path, text: &str, err: tobj::LoadError) -> MeshError {
+/// Checks the face lines of the file: every index must parse and be in range. With `full`, the
+/// `v`/`vt`/`vn` lines are parsed too (only done to explain a tobj error). Returns the first
+/// problem found.
+///
+/// The cheap variant runs before tobj, which does unchecked arithmetic on face indices (and so
+/// panics on overflow in debug builds) and gives no position in its errors.
+fn scan(path: &Path, text: &str, full: bool) -> Option<MeshError> {
     let (mut nv, mut nvt, mut nvn, mut nf) = (0usize, 0usize, 0usize, 0usize);
+    let floats = |words: std::str::SplitWhitespace, n: usize| {
+        let mut k = 0;
+        for w in words.take(n) {
+            if w.parse::<f32>().is_err() {
+                return false;
+            }
+            k += 1;
+        }
+        k == n
+    };
     for (i, line) in text.lines().enumerate() {
         let ln = i + 1;
         let mut words = line.split_whitespace();
         let Some(key) = words.next() else { continue };
-        let floats = |words: std::str::SplitWhitespace, n: usize| {
-            let v: Vec<Option<f32>> = words.map(|w| w.parse::<f32>().ok()).collect();
-            v.len() >= n && v[..n].iter().all(Option::is_some)
-        };
         match key {
             "v" => {
                 nv += 1;
+                if !full {
+                    continue;
+                }
                 let rest: Vec<&str> = words.clone().collect();
                 if !floats(words, 3) {
-                    return parse_err(
+                    return Some(parse_err(
                         path,
                         format!("line {ln}: vertex {nv}"),
                         "cannot parse position (expected 3 numbers)",
-                    );
+                    ));
                 }
                 if rest.len() == 4 && rest[3].parse::<f32>() == Ok(0.0) {
-                    return parse_err(path, format!("line {ln}: vertex {nv}"), "w is zero");
+                    return Some(parse_err(
+                        path,
+                        format!("line {ln}: vertex {nv}"),
+                        "w is zero",
+                    ));
                 }
                 if rest.len() == 5 || rest.len() > 6 {
-                    return parse_err(
+                    return Some(parse_err(
                         path,
                         format!("line {ln}: vertex {nv}"),
                         "expected x y z [w] or x y z r g b",
-                    );
+                    ));
                 }
             }
             "vt" => {
                 nvt += 1;
-                if !floats(words, 2) {
-                    return parse_err(
+                if full && !floats(words, 2) {
+                    return Some(parse_err(
                         path,
                         format!("line {ln}: texture coordinate {nvt}"),
                         "cannot parse (expected u v)",
-                    );
+                    ));
                 }
             }
             "vn" => {
                 nvn += 1;
-                if !floats(words, 3) {
-                    return parse_err(
+                if full && !floats(words, 3) {
+                    return Some(parse_err(
                         path,
                         format!("line {ln}: normal {nvn}"),
                         "cannot parse (expected 3 numbers)",
-                    );
+                    ));
                 }
             }
             "f" | "l" => {
                 if key == "f" {
                     nf += 1;
                 }
-                let element = if key == "f" {
-                    format!("line {ln}: face {nf}")
-                } else {
-                    format!("line {ln}: line element")
-                };
-                let corners: Vec<&str> = words.collect();
-                if corners.is_empty() {
-                    return parse_err(path, element, "face without vertices");
-                }
-                for corner in corners {
-                    let parts: Vec<&str> = corner.split('/').collect();
-                    if parts.len() > 3 || parts[0].is_empty() {
-                        return parse_err(path, element, format!("malformed corner '{corner}'"));
+                let element = || {
+                    if key == "f" {
+                        format!("line {ln}: face {nf}")
+                    } else {
+                        format!("line {ln}: line element")
                     }
-                    for (k, part) in parts.iter().enumerate() {
+                };
+                let mut corners = 0;
+                for corner in words {
+                    corners += 1;
+                    let mut parts = 0;
+                    for (k, part) in corner.split('/').enumerate() {
+                        parts += 1;
                         if part.is_empty() {
+                            if k == 0 || k > 2 {
+                                return Some(parse_err(
+                                    path,
+                                    element(),
+                                    format!("malformed corner '{corner}'"),
+                                ));
+                            }
                             continue;
                         }
                         let Ok(x) = part.parse::<i64>() else {
-                            return parse_err(
+                            return Some(parse_err(
                                 path,
-                                element,
+                                element(),
                                 format!("malformed corner '{corner}'"),
-                            );
+                            ));
                         };
                         let (count, what) = match k {
                             0 => (nv, "vertex"),
                             1 => (nvt, "texture coordinate"),
                             _ => (nvn, "normal"),
                         };
-                        let resolved = if x < 0 { count as i64 + x } else { x - 1 };
-                        if resolved < 0 || resolved >= count as i64 {
-                            return MeshError::IndexOutOfRange {
+                        let resolved = if x < 0 {
+                            (count as i64).checked_add(x)
+                        } else {
+                            Some(x - 1)
+                        };
+                        if !resolved.is_some_and(|r| r >= 0 && r < count as i64) {
+                            return Some(MeshError::IndexOutOfRange {
                                 file: path.to_path_buf(),
-                                element,
+                                element: element(),
                                 what,
                                 index: x,
                                 count,
-                            };
+                            });
                         }
                     }
+                    if parts > 3 {
+                        return Some(parse_err(
+                            path,
+                            element(),
+                            format!("malformed corner '{corner}'"),
+                        ));
+                    }
+                }
+                if corners == 0 {
+                    return Some(parse_err(path, element(), "face without vertices"));
                 }
             }
             "usemtl" if words.next().is_none() => {
-                return parse_err(path, format!("line {ln}"), "usemtl without a name");
+                return Some(parse_err(
+                    path,
+                    format!("line {ln}"),
+                    "usemtl without a name",
+                ));
             }
             _ => {}
         }
     }
-    parse_err(path, "file".into(), format!("OBJ parse error: {err}"))
+    None
+}
+
+/// Describes why tobj rejected the file, naming the line when the scan finds it.
+fn diagnose(path: &Path, text: &str, err: tobj::LoadError) -> MeshError {
+    scan(path, text, true)
+        .unwrap_or_else(|| parse_err(path, "file".into(), format!("OBJ parse error: {err}")))
 }
 
 /// Finds the first `v` line with a non-finite coordinate.
@@ -576,7 +626,13 @@ fn diagnose_nonfinite(path: &Path, text: &str) -> MeshError {
             _ => xyz.to_vec(),
         };
         if scaled.iter().any(|v| !v.is_finite()) {
-            let value = format!("({})", line.split_whitespace().skip(1).collect::<Vec<_>>().join(", "));
+            let value = format!(
+                "({})",
+                line.split_whitespace()
+                    .skip(1)
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
             return MeshError::NonFinite {
                 file: path.to_path_buf(),
                 element: format!("line {}: vertex {nv}", i + 1),

@@ -300,7 +300,9 @@ fn parse_header(data: &[u8]) -> Result<Header, (String, String)> {
                 });
             }
             Some("comment")
-                if words.get(1).is_some_and(|w| w.eq_ignore_ascii_case("texturefile")) =>
+                if words
+                    .get(1)
+                    .is_some_and(|w| w.eq_ignore_ascii_case("texturefile")) =>
             {
                 let name = words[2..].join(" ");
                 if !name.is_empty() {
@@ -335,7 +337,12 @@ fn parse_header(data: &[u8]) -> Result<Header, (String, String)> {
                             name: name.to_string(),
                             ty: PropType::List(c, i),
                         },
-                        _ => return Err(herr(line_no, "expected 'property list <type> <type> <name>'")),
+                        _ => {
+                            return Err(herr(
+                                line_no,
+                                "expected 'property list <type> <type> <name>'",
+                            ))
+                        }
                     }
                 } else {
                     match (words.get(1).and_then(|w| Scalar::parse(w)), words.get(2)) {
@@ -444,9 +451,7 @@ fn parse_body<S: Source>(
                 for p in &el.props {
                     let r = match p.ty {
                         PropType::Scalar(s) => src.read(s).map(|_| ()),
-                        PropType::List(c, it) => {
-                            read_count(src, c).and_then(|n| src.skip(it, n))
-                        }
+                        PropType::List(c, it) => read_count(src, c).and_then(|n| src.skip(it, n)),
                     };
                     r.map_err(|m| perr(format!("{} {i}", el.name), m))?;
                 }

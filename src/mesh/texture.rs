@@ -141,11 +141,21 @@ fn encode_srgb(v: f32) -> u8 {
 }
 
 fn min4(a: [u8; 4], b: [u8; 4]) -> [u8; 4] {
-    [a[0].min(b[0]), a[1].min(b[1]), a[2].min(b[2]), a[3].min(b[3])]
+    [
+        a[0].min(b[0]),
+        a[1].min(b[1]),
+        a[2].min(b[2]),
+        a[3].min(b[3]),
+    ]
 }
 
 fn max4(a: [u8; 4], b: [u8; 4]) -> [u8; 4] {
-    [a[0].max(b[0]), a[1].max(b[1]), a[2].max(b[2]), a[3].max(b[3])]
+    [
+        a[0].max(b[0]),
+        a[1].max(b[1]),
+        a[2].max(b[2]),
+        a[3].max(b[3]),
+    ]
 }
 
 /// What a decoded image is used for.
@@ -346,7 +356,8 @@ impl Texture {
     fn block_range(&self, xa: u32, xb: u32, ya: u32, yb: u32) -> ([u8; 4], [u8; 4]) {
         let last = self.levels.len() - 1;
         let mut level = 0;
-        while level < last && ((xb >> level) - (xa >> level) > 3 || (yb >> level) - (ya >> level) > 3)
+        while level < last
+            && ((xb >> level) - (xa >> level) > 3 || (yb >> level) - (ya >> level) > 3)
         {
             level += 1;
         }

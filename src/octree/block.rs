@@ -40,7 +40,10 @@ pub struct Transform {
 
 impl Default for Transform {
     fn default() -> Self {
-        Transform { min: [0.0; 3], size: 1.0 }
+        Transform {
+            min: [0.0; 3],
+            size: 1.0,
+        }
     }
 }
 
@@ -199,7 +202,7 @@ impl BlockWriter {
 
     /// Reserve `unit` dwords for a sibling group that must not cross a page boundary.
     fn alloc(&mut self, unit: usize) -> usize {
-        if self.cursor % PAGE_DWORDS == 0 {
+        if self.cursor.is_multiple_of(PAGE_DWORDS) {
             self.cursor += self.align;
         }
         let page_end = (self.cursor / PAGE_DWORDS + 1) * PAGE_DWORDS;
@@ -241,18 +244,21 @@ impl Layouter<'_> {
             if node.contour_mask != 0 {
                 bw.contour_refs.push((a, bw.contours.len()));
                 let c0 = node.first_contour as usize;
-                bw.contours
-                    .extend_from_slice(&tree.contours[c0..c0 + node.contour_mask.count_ones() as usize]);
+                bw.contours.extend_from_slice(
+                    &tree.contours[c0..c0 + node.contour_mask.count_ones() as usize],
+                );
             }
             match tree.attributes {
                 AttributeKind::None => {}
                 AttributeKind::Dxt => {
                     if i % 2 == 0 {
-                        bw.dxt.push(((a - bw.start) / 4, tree.dxt[node.attr as usize]));
+                        bw.dxt
+                            .push(((a - bw.start) / 4, tree.dxt[node.attr as usize]));
                     }
                 }
                 AttributeKind::Raw => {
-                    bw.raw_slots.push(((a - bw.start) / 2, (bw.raw_values.len() / 2) as u32));
+                    bw.raw_slots
+                        .push(((a - bw.start) / 2, (bw.raw_values.len() / 2) as u32));
                     let v0 = node.attr as usize;
                     for j in 0..node.valid.count_ones() as usize {
                         bw.raw_values.push(tree.colors[v0 + j]);
@@ -286,7 +292,8 @@ impl Layouter<'_> {
                     }
                 }
             }
-            let d = ChildDescriptor::new(ptr, far[i], node.valid, node.nonleaf, 0, node.contour_mask);
+            let d =
+                ChildDescriptor::new(ptr, far[i], node.valid, node.nonleaf, 0, node.contour_mask);
             self.words[a] = d.0[0];
             self.words[a + 1] = d.0[1];
         }
@@ -354,7 +361,11 @@ impl Layouter<'_> {
             body.push((pos, data));
             pos += len;
         }
-        let end = if pad_to_page { align_up(pos, PAGE_DWORDS) } else { pos };
+        let end = if pad_to_page {
+            align_up(pos, PAGE_DWORDS)
+        } else {
+            pos
+        };
         if end - bw.start > MAX_BLOCK_DWORDS {
             return Err(LayoutError::BlockTooLarge { block: index });
         }
@@ -381,7 +392,11 @@ impl Layouter<'_> {
             self.words[page + 1] = index as u32;
             page += PAGE_DWORDS;
         }
-        let range = BlockRange { start: bw.start as u32, len: (end - bw.start) as u32, node_end: node_end as u32 };
+        let range = BlockRange {
+            start: bw.start as u32,
+            len: (end - bw.start) as u32,
+            node_end: node_end as u32,
+        };
         self.blocks.push(range);
         Ok(range)
     }
@@ -415,7 +430,16 @@ pub fn layout(tree: &VoxelTree, transform: Transform) -> Result<Octree, LayoutEr
     } else {
         vec![false; tree.nodes.len()]
     };
-    let mut lay = Layouter { tree, sizes, words: Vec::new(), blocks: Vec::new(), align, trunk, deferred: Vec::new(), overflow: false };
+    let mut lay = Layouter {
+        tree,
+        sizes,
+        words: Vec::new(),
+        blocks: Vec::new(),
+        align,
+        trunk,
+        deferred: Vec::new(),
+        overflow: false,
+    };
     let mut bw = BlockWriter::new(0, align);
     let root = lay.place_group(&mut bw, &[0], split);
     let last = !split || lay.deferred.is_empty();
@@ -441,7 +465,9 @@ pub fn layout(tree: &VoxelTree, transform: Transform) -> Result<Octree, LayoutEr
         lay.finish(bw, i < deferred.len())?;
     }
     if lay.overflow {
-        return Err(LayoutError::Tree("internal: a near child pointer does not reach".into()));
+        return Err(LayoutError::Tree(
+            "internal: a near child pointer does not reach".into(),
+        ));
     }
     octree.words = lay.words;
     octree.blocks = lay.blocks;
@@ -494,7 +520,7 @@ impl Octree {
                 let rel = addr - start;
                 let b = (pool + rel / 4 * 6) as usize;
                 let block = DxtBlock(self.words[b..b + 6].try_into().ok()?);
-                let texel = (c + 8 * (rel / 2 & 1)) as usize;
+                let texel = (c + 8 * ((rel / 2) & 1)) as usize;
                 Some((
                     crate::dxt::decode_block_color(&block, texel),
                     crate::dxt::decode_block_normal(&block, texel),
@@ -505,8 +531,12 @@ impl Octree {
                 let slots = (self.words[info as usize + 2]) / 2;
                 let off = self.words[(pool + (addr - start) / 2) as usize];
                 let d = self.descriptor(addr);
-                let v = (pool + slots + 2 * (off + ChildDescriptor::rank(d.valid_mask(), c))) as usize;
-                Some((crate::dxt::decode_color(self.words[v]), crate::dxt::decode_normal(self.words[v + 1])))
+                let v =
+                    (pool + slots + 2 * (off + ChildDescriptor::rank(d.valid_mask(), c))) as usize;
+                Some((
+                    crate::dxt::decode_color(self.words[v]),
+                    crate::dxt::decode_normal(self.words[v + 1]),
+                ))
             }
         }
     }
@@ -515,7 +545,8 @@ impl Octree {
     pub fn contour(&self, addr: u32, c: u32) -> Option<u32> {
         let d = self.descriptor(addr);
         (d.contour_mask() >> c & 1 != 0).then(|| {
-            self.words[(addr + d.contour_ptr() + ChildDescriptor::rank(d.contour_mask(), c)) as usize]
+            self.words
+                [(addr + d.contour_ptr() + ChildDescriptor::rank(d.contour_mask(), c)) as usize]
         })
     }
 
@@ -565,10 +596,12 @@ impl Octree {
                     let info = self.block_info(addr);
                     let start = info - self.words[info as usize + 2];
                     let rel = addr - start;
-                    if rel / 2 & 1 == 0 {
+                    if (rel / 2) & 1 == 0 {
                         let pool = self.attachment(info, attach::COLOR_NORMAL_DXT).unwrap_or(0);
                         let b = (pool + rel / 4 * 6) as usize;
-                        tree.dxt.push(DxtBlock(self.words[b..b + 6].try_into().unwrap_or_default()));
+                        tree.dxt.push(DxtBlock(
+                            self.words[b..b + 6].try_into().unwrap_or_default(),
+                        ));
                     }
                     node.attr = tree.dxt.len() as u32 - 1;
                 }

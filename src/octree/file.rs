@@ -74,7 +74,12 @@ pub enum FormatError {
     #[error("slice directory at byte {offset}: {what}")]
     Directory { offset: u64, what: String },
     #[error("slice {id} (level {level}, payload at byte {offset}): {what}")]
-    Slice { id: u32, level: u32, offset: u64, what: String },
+    Slice {
+        id: u32,
+        level: u32,
+        offset: u64,
+        what: String,
+    },
     #[error("cannot write: {0}")]
     Encode(String),
 }
@@ -99,7 +104,15 @@ fn morton(level: u32, xyz: [u32; 3]) -> u128 {
 }
 
 fn child_voxel(v: &Voxel, node: u32, c: u32) -> Voxel {
-    Voxel { parent: node, slot: c, xyz: [2 * v.xyz[0] + (c & 1), 2 * v.xyz[1] + (c >> 1 & 1), 2 * v.xyz[2] + (c >> 2 & 1)] }
+    Voxel {
+        parent: node,
+        slot: c,
+        xyz: [
+            2 * v.xyz[0] + (c & 1),
+            2 * v.xyz[1] + (c >> 1 & 1),
+            2 * v.xyz[2] + (c >> 2 & 1),
+        ],
+    }
 }
 
 fn node_of(tree: &VoxelTree, v: &Voxel) -> Option<u32> {
@@ -153,7 +166,8 @@ fn encode_slice(tree: &VoxelTree, voxels: &[Voxel], next: &mut Vec<Voxel>) -> Ve
         split_bits[j / 32] |= 1 << (j % 32);
         masks.push(node.valid as u16 | (node.contour_mask as u16) << 8);
         let c0 = node.first_contour as usize;
-        contours.extend_from_slice(&tree.contours[c0..c0 + node.contour_mask.count_ones() as usize]);
+        contours
+            .extend_from_slice(&tree.contours[c0..c0 + node.contour_mask.count_ones() as usize]);
         match tree.attributes {
             AttributeKind::None => {}
             AttributeKind::Raw => {
@@ -176,7 +190,11 @@ fn encode_slice(tree: &VoxelTree, voxels: &[Voxel], next: &mut Vec<Voxel>) -> Ve
         }
     }
     let mut out = split_bits;
-    out.extend(masks.chunks(2).map(|p| p[0] as u32 | (*p.get(1).unwrap_or(&0) as u32) << 16));
+    out.extend(
+        masks
+            .chunks(2)
+            .map(|p| p[0] as u32 | (*p.get(1).unwrap_or(&0) as u32) << 16),
+    );
     out.extend(contours);
     out.extend(attrs);
     out
@@ -212,8 +230,27 @@ pub fn encode(tree: &VoxelTree, transform: Transform) -> Result<Vec<u8>, FormatE
     let mut infos: Vec<SliceInfo> = Vec::new();
     let mut payloads: Vec<Vec<u32>> = Vec::new();
     let mut queue = std::collections::VecDeque::new();
-    queue.push_back(Pending { node_level: 0, cube_level: 0, voxels: vec![Voxel { parent: NONE, slot: 0, xyz: [0; 3] }] });
-    infos.push(SliceInfo { node_level: 0, cube_level: 0, cube: [0; 3], parent: NONE, first_child: 0, child_count: 0, node_count: 1, offset: 0, len: 0, crc: 0 });
+    queue.push_back(Pending {
+        node_level: 0,
+        cube_level: 0,
+        voxels: vec![Voxel {
+            parent: NONE,
+            slot: 0,
+            xyz: [0; 3],
+        }],
+    });
+    infos.push(SliceInfo {
+        node_level: 0,
+        cube_level: 0,
+        cube: [0; 3],
+        parent: NONE,
+        first_child: 0,
+        child_count: 0,
+        node_count: 1,
+        offset: 0,
+        len: 0,
+        crc: 0,
+    });
     let mut id = 0usize;
     while let Some(p) = queue.pop_front() {
         let mut next = Vec::new();
@@ -224,7 +261,9 @@ pub fn encode(tree: &VoxelTree, transform: Transform) -> Result<Vec<u8>, FormatE
             // Smallest cube level whose parts all fit the slice target.
             let mut cl = p.cube_level;
             while cl < p.node_level {
-                let fits = partition(next.clone(), n1, cl).iter().all(|(_, v)| payload_bytes(tree, v) <= SLICE_BYTES);
+                let fits = partition(next.clone(), n1, cl)
+                    .iter()
+                    .all(|(_, v)| payload_bytes(tree, v) <= SLICE_BYTES);
                 if fits {
                     break;
                 }
@@ -235,8 +274,23 @@ pub fn encode(tree: &VoxelTree, transform: Transform) -> Result<Vec<u8>, FormatE
                 if !has_split(tree, &voxels) {
                     continue;
                 }
-                infos.push(SliceInfo { node_level: n1, cube_level: cl, cube, parent: id as u32, first_child: 0, child_count: 0, node_count: voxels.len() as u32, offset: 0, len: 0, crc: 0 });
-                queue.push_back(Pending { node_level: n1, cube_level: cl, voxels });
+                infos.push(SliceInfo {
+                    node_level: n1,
+                    cube_level: cl,
+                    cube,
+                    parent: id as u32,
+                    first_child: 0,
+                    child_count: 0,
+                    node_count: voxels.len() as u32,
+                    offset: 0,
+                    len: 0,
+                    crc: 0,
+                });
+                queue.push_back(Pending {
+                    node_level: n1,
+                    cube_level: cl,
+                    voxels,
+                });
             }
             infos[id].first_child = first;
             infos[id].child_count = infos.len() as u32 - first;
@@ -254,7 +308,18 @@ pub fn encode(tree: &VoxelTree, transform: Transform) -> Result<Vec<u8>, FormatE
     }
     let mut out = Vec::with_capacity(offset as usize);
     out.extend_from_slice(&MAGIC);
-    for w in [VERSION, if tree.has_contours() { FLAG_CONTOURS } else { 0 }, tree.attributes as u32, tree.levels, infos.len() as u32, 0] {
+    for w in [
+        VERSION,
+        if tree.has_contours() {
+            FLAG_CONTOURS
+        } else {
+            0
+        },
+        tree.attributes as u32,
+        tree.levels,
+        infos.len() as u32,
+        0,
+    ] {
         out.extend_from_slice(&w.to_le_bytes());
     }
     out.extend_from_slice(&dir_offset.to_le_bytes());
@@ -269,7 +334,15 @@ pub fn encode(tree: &VoxelTree, transform: Transform) -> Result<Vec<u8>, FormatE
         out.push(s.node_level as u8);
         out.push(s.cube_level as u8);
         out.extend_from_slice(&[0, 0]);
-        for w in [s.cube[0], s.cube[1], s.cube[2], s.parent, s.first_child, s.child_count, s.node_count] {
+        for w in [
+            s.cube[0],
+            s.cube[1],
+            s.cube[2],
+            s.parent,
+            s.first_child,
+            s.child_count,
+            s.node_count,
+        ] {
             out.extend_from_slice(&w.to_le_bytes());
         }
         out.extend_from_slice(&s.offset.to_le_bytes());
@@ -293,7 +366,10 @@ pub fn write(path: &Path, tree: &VoxelTree, transform: Transform) -> Result<u64,
 
 /// Write bytes to `path` through a temporary file and a rename: never half-written.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     let mut tmp = tempfile::NamedTempFile::new_in(dir)?;
     tmp.write_all(bytes)?;
     tmp.as_file().sync_all()?;
@@ -321,7 +397,10 @@ fn f64_at(b: &[u8], o: usize) -> f64 {
 pub fn parse_header(b: &[u8]) -> Result<Header, FormatError> {
     let h = |s: &str| FormatError::Header(s.to_string());
     if b.len() < HEADER_BYTES {
-        return Err(h(&format!("file is {} bytes, shorter than the {HEADER_BYTES}-byte header", b.len())));
+        return Err(h(&format!(
+            "file is {} bytes, shorter than the {HEADER_BYTES}-byte header",
+            b.len()
+        )));
     }
     if b[..8] != MAGIC {
         return Err(h("wrong magic: not an .esvo file"));
@@ -337,16 +416,31 @@ pub fn parse_header(b: &[u8]) -> Result<Header, FormatError> {
     if flags & !FLAG_CONTOURS != 0 {
         return Err(h(&format!("unknown flags {flags:#x}")));
     }
-    let attributes = AttributeKind::from_u32(u32_at(b, 16)).ok_or_else(|| h(&format!("unknown attribute kind {}", u32_at(b, 16))))?;
+    let attributes = AttributeKind::from_u32(u32_at(b, 16))
+        .ok_or_else(|| h(&format!("unknown attribute kind {}", u32_at(b, 16))))?;
     let levels = u32_at(b, 20);
     if levels == 0 || levels > MAX_LEVELS {
         return Err(h(&format!("{levels} levels (at most {MAX_LEVELS})")));
     }
-    let transform = Transform { min: [f64_at(b, 40), f64_at(b, 48), f64_at(b, 56)], size: f64_at(b, 64) };
-    if !(transform.size.is_finite() && transform.size > 0.0 && transform.min.iter().all(|v| v.is_finite())) {
+    let transform = Transform {
+        min: [f64_at(b, 40), f64_at(b, 48), f64_at(b, 56)],
+        size: f64_at(b, 64),
+    };
+    if !(transform.size.is_finite()
+        && transform.size > 0.0
+        && transform.min.iter().all(|v| v.is_finite()))
+    {
         return Err(h("octree-to-world transform is not finite and positive"));
     }
-    Ok(Header { version, flags, attributes, levels, slice_count: u32_at(b, 24), directory_offset: u64_at(b, 32), transform })
+    Ok(Header {
+        version,
+        flags,
+        attributes,
+        levels,
+        slice_count: u32_at(b, 24),
+        directory_offset: u64_at(b, 32),
+        transform,
+    })
 }
 
 /// Decode and check the slice directory (structure only; payloads are checked when decoded).
@@ -354,12 +448,20 @@ pub fn parse_directory(b: &[u8], header: &Header) -> Result<Vec<SliceInfo>, Form
     let start = header.directory_offset;
     let count = header.slice_count as u64;
     let dir_err = |offset: u64, what: String| FormatError::Directory { offset, what };
-    let end = start.checked_add(count * DIR_ENTRY_BYTES as u64 + 4).filter(|&e| e <= b.len() as u64 && start >= HEADER_BYTES as u64);
+    let end = start
+        .checked_add(count * DIR_ENTRY_BYTES as u64 + 4)
+        .filter(|&e| e <= b.len() as u64 && start >= HEADER_BYTES as u64);
     let Some(end) = end else {
-        return Err(dir_err(start, format!("{count} entries do not fit in the {}-byte file", b.len())));
+        return Err(dir_err(
+            start,
+            format!("{count} entries do not fit in the {}-byte file", b.len()),
+        ));
     };
     if count == 0 {
-        return Err(dir_err(start, "no slices (a file has at least the root slice)".into()));
+        return Err(dir_err(
+            start,
+            "no slices (a file has at least the root slice)".into(),
+        ));
     }
     let (s, e) = (start as usize, end as usize);
     if crc32fast::hash(&b[s..e - 4]) != u32_at(b, e - 4) {
@@ -381,18 +483,29 @@ pub fn parse_directory(b: &[u8], header: &Header) -> Result<Vec<SliceInfo>, Form
             crc: u32_at(b, o + 44),
         });
         if b[o + 2] != 0 || b[o + 3] != 0 {
-            return Err(dir_err(o as u64, format!("slice {i}: reserved bytes not zero")));
+            return Err(dir_err(
+                o as u64,
+                format!("slice {i}: reserved bytes not zero"),
+            ));
         }
     }
     let root = &out[0];
-    if root.parent != NONE || root.node_level != 0 || root.cube_level != 0 || root.cube != [0; 3] || root.node_count != 1 {
+    if root.parent != NONE
+        || root.node_level != 0
+        || root.cube_level != 0
+        || root.cube != [0; 3]
+        || root.node_count != 1
+    {
         return Err(dir_err(start, "slice 0 is not the root slice".into()));
     }
     for (i, si) in out.iter().enumerate() {
         let at = start + (i * DIR_ENTRY_BYTES) as u64;
         let bad = |what: &str| Err(dir_err(at, format!("slice {i}: {what}")));
         if si.node_level + 1 > header.levels.min(MAX_LEVELS) || si.node_level >= MAX_LEVELS {
-            return bad(&format!("node level {} too deep for {} levels", si.node_level, header.levels));
+            return bad(&format!(
+                "node level {} too deep for {} levels",
+                si.node_level, header.levels
+            ));
         }
         if si.cube_level > si.node_level || (i > 0 && si.cube_level >= si.node_level) {
             return bad("cube level not above the node level");
@@ -400,8 +513,15 @@ pub fn parse_directory(b: &[u8], header: &Header) -> Result<Vec<SliceInfo>, Form
         if si.cube.iter().any(|&c| (c as u64) >> si.cube_level != 0) {
             return bad("cube outside the octree");
         }
-        if si.offset < e as u64 || si.offset % 4 != 0 || si.len % 4 != 0 || si.offset + si.len as u64 > b.len() as u64 {
-            return bad(&format!("payload {}+{} outside the file or misaligned", si.offset, si.len));
+        if si.offset < e as u64
+            || si.offset % 4 != 0
+            || si.len % 4 != 0
+            || si.offset + si.len as u64 > b.len() as u64
+        {
+            return bad(&format!(
+                "payload {}+{} outside the file or misaligned",
+                si.offset, si.len
+            ));
         }
         if si.node_count as u64 > 8 * b.len() as u64 {
             return bad("node count exceeds what the file can define");
@@ -421,7 +541,11 @@ pub fn parse_directory(b: &[u8], header: &Header) -> Result<Vec<SliceInfo>, Form
         let mut prev: Option<u128> = None;
         for c in f..f + n {
             let ch = &out[c as usize];
-            if ch.parent != i as u32 || ch.node_level != si.node_level + 1 || ch.cube_level < si.cube_level || ch.cube_level != out[f as usize].cube_level {
+            if ch.parent != i as u32
+                || ch.node_level != si.node_level + 1
+                || ch.cube_level < si.cube_level
+                || ch.cube_level != out[f as usize].cube_level
+            {
                 return bad(&format!("child slice {c} does not belong to it"));
             }
             let shift = ch.cube_level - si.cube_level;
@@ -437,28 +561,52 @@ pub fn parse_directory(b: &[u8], header: &Header) -> Result<Vec<SliceInfo>, Form
         claimed += n;
     }
     if claimed != count {
-        return Err(dir_err(start, format!("{} slices belong to no parent", count - claimed)));
+        return Err(dir_err(
+            start,
+            format!("{} slices belong to no parent", count - claimed),
+        ));
     }
     Ok(out)
 }
 
 /// Decode one slice over its voxels into `tree`, appending the next level's voxels.
-fn decode_slice(b: &[u8], id: u32, si: &SliceInfo, voxels: &[Voxel], tree: &mut VoxelTree, next: &mut Vec<Voxel>) -> Result<(), FormatError> {
-    let fail = |what: String| FormatError::Slice { id, level: si.node_level, offset: si.offset, what };
+fn decode_slice(
+    b: &[u8],
+    id: u32,
+    si: &SliceInfo,
+    voxels: &[Voxel],
+    tree: &mut VoxelTree,
+    next: &mut Vec<Voxel>,
+) -> Result<(), FormatError> {
+    let fail = |what: String| FormatError::Slice {
+        id,
+        level: si.node_level,
+        offset: si.offset,
+        what,
+    };
     let bytes = &b[si.offset as usize..si.offset as usize + si.len as usize];
     if crc32fast::hash(bytes) != si.crc {
         return Err(fail("checksum mismatch".into()));
     }
     if voxels.len() != si.node_count as usize {
-        return Err(fail(format!("directory says {} voxels, its parents define {}", si.node_count, voxels.len())));
+        return Err(fail(format!(
+            "directory says {} voxels, its parents define {}",
+            si.node_count,
+            voxels.len()
+        )));
     }
-    let words: Vec<u32> = bytes.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes"))).collect();
+    let words: Vec<u32> = bytes
+        .chunks_exact(4)
+        .map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes")))
+        .collect();
     let nbits = voxels.len().div_ceil(32);
     if words.len() < nbits {
         return Err(fail("payload shorter than its split bits".into()));
     }
-    let split: Vec<usize> = (0..voxels.len()).filter(|&j| words[j / 32] >> (j % 32) & 1 != 0).collect();
-    if voxels.len() % 32 != 0 && words[nbits - 1] >> (voxels.len() % 32) != 0 {
+    let split: Vec<usize> = (0..voxels.len())
+        .filter(|&j| words[j / 32] >> (j % 32) & 1 != 0)
+        .collect();
+    if !voxels.len().is_multiple_of(32) && words[nbits - 1] >> (voxels.len() % 32) != 0 {
         return Err(fail("split bits set past the last voxel".into()));
     }
     let mut pos = nbits + split.len().div_ceil(2);
@@ -472,13 +620,18 @@ fn decode_slice(b: &[u8], id: u32, si: &SliceInfo, voxels: &[Voxel], tree: &mut 
     let take = |pos: &mut usize, n: usize| -> Result<std::ops::Range<usize>, FormatError> {
         let r = *pos..*pos + n;
         if r.end > words.len() {
-            return Err(fail(format!("payload ends inside its data (needs word {})", r.end)));
+            return Err(fail(format!(
+                "payload ends inside its data (needs word {})",
+                r.end
+            )));
         }
         *pos = r.end;
         Ok(r)
     };
     // Contours of all split voxels come first, then their attributes.
-    let contour_words: usize = (0..split.len()).map(|k| (mask_of(k) >> 8).count_ones() as usize).sum();
+    let contour_words: usize = (0..split.len())
+        .map(|k| (mask_of(k) >> 8).count_ones() as usize)
+        .sum();
     let mut cpos = pos;
     pos += contour_words;
     if pos > words.len() {
@@ -491,7 +644,9 @@ fn decode_slice(b: &[u8], id: u32, si: &SliceInfo, voxels: &[Voxel], tree: &mut 
         let m = mask_of(k);
         let (valid, cmask) = (m as u8, (m >> 8) as u8);
         if valid == 0 || cmask & !valid != 0 {
-            return Err(fail(format!("voxel {j}: valid mask {valid:#04x}, contour mask {cmask:#04x} inconsistent")));
+            return Err(fail(format!(
+                "voxel {j}: valid mask {valid:#04x}, contour mask {cmask:#04x} inconsistent"
+            )));
         }
         if v.parent != group_parent {
             group_parent = v.parent;
@@ -505,7 +660,14 @@ fn decode_slice(b: &[u8], id: u32, si: &SliceInfo, voxels: &[Voxel], tree: &mut 
             }
             p.nonleaf |= 1 << v.slot;
         }
-        let mut node = TreeNode { valid, nonleaf: 0, contour_mask: cmask, first_child: 0, first_contour: tree.contours.len() as u32, attr: 0 };
+        let mut node = TreeNode {
+            valid,
+            nonleaf: 0,
+            contour_mask: cmask,
+            first_child: 0,
+            first_contour: tree.contours.len() as u32,
+            attr: 0,
+        };
         let r = take(&mut cpos, cmask.count_ones() as usize)?;
         tree.contours.extend_from_slice(&words[r]);
         match tree.attributes {
@@ -521,7 +683,8 @@ fn decode_slice(b: &[u8], id: u32, si: &SliceInfo, voxels: &[Voxel], tree: &mut 
             AttributeKind::Dxt => {
                 if rank % 2 == 0 {
                     let r = take(&mut pos, 6)?;
-                    tree.dxt.push(DxtBlock(words[r].try_into().expect("6 words")));
+                    tree.dxt
+                        .push(DxtBlock(words[r].try_into().expect("6 words")));
                 }
                 node.attr = tree.dxt.len() as u32 - 1;
             }
@@ -535,7 +698,10 @@ fn decode_slice(b: &[u8], id: u32, si: &SliceInfo, voxels: &[Voxel], tree: &mut 
         }
     }
     if pos != words.len() {
-        return Err(fail(format!("{} bytes of payload left over", 4 * (words.len() - pos))));
+        return Err(fail(format!(
+            "{} bytes of payload left over",
+            4 * (words.len() - pos)
+        )));
     }
     Ok(())
 }
@@ -546,7 +712,11 @@ pub fn parse(b: &[u8]) -> Result<EsvoFile, FormatError> {
     let slices = parse_directory(b, &header)?;
     let mut tree = VoxelTree::empty(header.levels, header.attributes);
     let mut lists: Vec<Option<Vec<Voxel>>> = vec![None; slices.len()];
-    lists[0] = Some(vec![Voxel { parent: NONE, slot: 0, xyz: [0; 3] }]);
+    lists[0] = Some(vec![Voxel {
+        parent: NONE,
+        slot: 0,
+        xyz: [0; 3],
+    }]);
     for (i, si) in slices.iter().enumerate() {
         let voxels = lists[i].take().unwrap_or_default();
         let mut next = Vec::new();
@@ -560,7 +730,10 @@ pub fn parse(b: &[u8]) -> Result<EsvoFile, FormatError> {
         let mut parts = partition(next, n1, cl).into_iter().peekable();
         for c in f..f + si.child_count as usize {
             let want = slices[c].cube;
-            while parts.peek().is_some_and(|(k, _)| morton(cl, *k) < morton(cl, want)) {
+            while parts
+                .peek()
+                .is_some_and(|(k, _)| morton(cl, *k) < morton(cl, want))
+            {
                 parts.next();
             }
             let list = match parts.peek() {
@@ -570,8 +743,14 @@ pub fn parse(b: &[u8]) -> Result<EsvoFile, FormatError> {
             lists[c] = Some(list.unwrap_or_default());
         }
     }
-    tree.check().map_err(|e| FormatError::Header(format!("decoded tree inconsistent: {e}")))?;
-    Ok(EsvoFile { header, slices, tree, file_bytes: b.len() as u64 })
+    tree.check()
+        .map_err(|e| FormatError::Header(format!("decoded tree inconsistent: {e}")))?;
+    Ok(EsvoFile {
+        header,
+        slices,
+        tree,
+        file_bytes: b.len() as u64,
+    })
 }
 
 /// Read and decode a file.

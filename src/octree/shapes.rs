@@ -44,7 +44,12 @@ pub struct ShapeOptions {
 
 impl ShapeOptions {
     pub fn new(levels: u32) -> Self {
-        ShapeOptions { levels, attributes: AttributeKind::Raw, contours: false, stop_level: None }
+        ShapeOptions {
+            levels,
+            attributes: AttributeKind::Raw,
+            contours: false,
+            stop_level: None,
+        }
     }
 }
 
@@ -72,12 +77,20 @@ impl Gen<'_> {
     fn children(&self, level: u32, xyz: [u32; 3]) -> Vec<(u32, Child)> {
         let mut out = Vec::new();
         for c in 0..8u32 {
-            let cx = [2 * xyz[0] + (c & 1), 2 * xyz[1] + (c >> 1 & 1), 2 * xyz[2] + (c >> 2 & 1)];
+            let cx = [
+                2 * xyz[0] + (c & 1),
+                2 * xyz[1] + (c >> 1 & 1),
+                2 * xyz[2] + (c >> 2 & 1),
+            ];
             let l = level + 1;
             if !self.shape.overlaps(l, cx) {
                 continue;
             }
-            let contour = if self.opts.contours { self.shape.contour(l, cx) } else { None };
+            let contour = if self.opts.contours {
+                self.shape.contour(l, cx)
+            } else {
+                None
+            };
             let thin = match (contour, self.opts.stop_level) {
                 (Some(k), Some(stop)) => {
                     let n = k.normal();
@@ -103,7 +116,8 @@ impl Gen<'_> {
 
     /// Fill the nodes `first..first + members.len()` (one sibling group) and recurse.
     fn group(&mut self, first: u32, level: u32, members: &[[u32; 3]]) {
-        let kids: Vec<Vec<(u32, Child)>> = members.iter().map(|&m| self.children(level, m)).collect();
+        let kids: Vec<Vec<(u32, Child)>> =
+            members.iter().map(|&m| self.children(level, m)).collect();
         let mut grandkids = Vec::new();
         for (i, ch) in kids.iter().enumerate() {
             let n = first as usize + i;
@@ -120,7 +134,10 @@ impl Gen<'_> {
                 let mut texels = [None; 16];
                 for j in 0..2 {
                     for (c, k) in kids.get(i + j).into_iter().flatten() {
-                        texels[8 * j + *c as usize] = Some(Texel { color: k.color, normal: k.normal });
+                        texels[8 * j + *c as usize] = Some(Texel {
+                            color: k.color,
+                            normal: k.normal,
+                        });
                     }
                 }
                 self.tree.dxt.push(dxt::encode_block(&texels));
@@ -152,7 +169,9 @@ impl Gen<'_> {
             }
             let f = self.tree.nodes.len() as u32;
             self.tree.nodes[first as usize + i].first_child = f;
-            self.tree.nodes.resize(f as usize + refine.len(), TreeNode::default());
+            self.tree
+                .nodes
+                .resize(f as usize + refine.len(), TreeNode::default());
             self.group(f, level + 1, &refine);
         }
     }
@@ -162,7 +181,11 @@ impl Gen<'_> {
 pub fn generate(shape: &dyn Shape, opts: ShapeOptions) -> VoxelTree {
     let levels = opts.levels.clamp(1, MAX_LEVELS);
     let opts = ShapeOptions { levels, ..opts };
-    let mut g = Gen { shape, opts, tree: VoxelTree::empty(levels, opts.attributes) };
+    let mut g = Gen {
+        shape,
+        opts,
+        tree: VoxelTree::empty(levels, opts.attributes),
+    };
     if !shape.overlaps(0, [0; 3]) || g.children(0, [0; 3]).is_empty() {
         return g.tree;
     }
@@ -182,13 +205,20 @@ impl Shape for Sphere {
     fn overlaps(&self, level: u32, xyz: [u32; 3]) -> bool {
         let (lo, hi) = cube(level, xyz);
         let near = self.center.clamp(lo, hi).distance(self.center);
-        let far = (self.center - lo).abs().max((self.center - hi).abs()).length();
+        let far = (self.center - lo)
+            .abs()
+            .max((self.center - hi).abs())
+            .length();
         near <= self.radius && self.radius <= far
     }
     fn color(&self, level: u32, xyz: [u32; 3]) -> [u8; 3] {
         let n = self.normal(level, xyz);
         let band = ((n.y * 4.0 + 4.0) as i32) % 2;
-        [(127.5 + 127.0 * n.x) as u8, if band == 0 { 200 } else { 60 }, (127.5 + 127.0 * n.z) as u8]
+        [
+            (127.5 + 127.0 * n.x) as u8,
+            if band == 0 { 200 } else { 60 },
+            (127.5 + 127.0 * n.z) as u8,
+        ]
     }
     fn normal(&self, level: u32, xyz: [u32; 3]) -> Vec3 {
         let (lo, hi) = cube(level, xyz);
@@ -215,7 +245,11 @@ impl Shape for Sphere {
         let len = nv.length();
         let u = nv / len;
         let half_diag = 3f64.sqrt() * 0.5;
-        let theta = if dist > half_diag { (half_diag / dist).asin() } else { std::f64::consts::PI };
+        let theta = if dist > half_diag {
+            (half_diag / dist).asin()
+        } else {
+            std::f64::consts::PI
+        };
         let alpha = u.dot(w).clamp(-1.0, 1.0).acos();
         let phi = (theta + alpha).min(std::f64::consts::PI);
         let cube_ext = 0.5 * (u.x.abs() + u.y.abs() + u.z.abs());
@@ -248,7 +282,8 @@ impl Shape for SolidBox {
     }
     fn normal(&self, level: u32, xyz: [u32; 3]) -> Vec3 {
         let (lo, hi) = cube(level, xyz);
-        let d = ((lo + hi) * 0.5 - (self.min + self.max) * 0.5) / (self.max - self.min).max(DVec3::splat(1e-12));
+        let d = ((lo + hi) * 0.5 - (self.min + self.max) * 0.5)
+            / (self.max - self.min).max(DVec3::splat(1e-12));
         let a = d.abs();
         if a.x >= a.y && a.x >= a.z {
             Vec3::X * d.x.signum() as f32
@@ -343,6 +378,10 @@ impl Shape for VoxelSet {
         [Vec3::X, Vec3::Y, Vec3::Z][(xyz[0] + xyz[1] + xyz[2]) as usize % 3]
     }
     fn color(&self, _: u32, xyz: [u32; 3]) -> [u8; 3] {
-        [(xyz[0] * 37) as u8, (xyz[1] * 59) as u8, (xyz[2] * 83) as u8]
+        [
+            (xyz[0] * 37) as u8,
+            (xyz[1] * 59) as u8,
+            (xyz[2] * 83) as u8,
+        ]
     }
 }

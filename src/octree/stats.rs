@@ -54,9 +54,26 @@ pub fn report(file: &EsvoFile, octree: &Octree) -> Report {
     let mut per_level = Vec::new();
     let mut prev = 1u64;
     for c in &counts {
-        let bytes = file.slices.iter().filter(|s| s.node_level + 1 == c.level).map(|s| s.len as u64).sum();
-        let local_dimension = if c.voxels > 0 && prev > 0 { (c.voxels as f64 / prev as f64).log2() } else { 0.0 };
-        per_level.push(LevelStats { level: c.level, voxels: c.voxels, nonleaf: c.nonleaf, leaves: c.leaves, contours: c.contours, bytes, local_dimension });
+        let bytes = file
+            .slices
+            .iter()
+            .filter(|s| s.node_level + 1 == c.level)
+            .map(|s| s.len as u64)
+            .sum();
+        let local_dimension = if c.voxels > 0 && prev > 0 {
+            (c.voxels as f64 / prev as f64).log2()
+        } else {
+            0.0
+        };
+        per_level.push(LevelStats {
+            level: c.level,
+            voxels: c.voxels,
+            nonleaf: c.nonleaf,
+            leaves: c.leaves,
+            contours: c.contours,
+            bytes,
+            local_dimension,
+        });
         prev = c.nonleaf;
     }
     let voxels: u64 = counts.iter().map(|c| c.voxels).sum();
@@ -78,7 +95,11 @@ pub fn report(file: &EsvoFile, octree: &Octree) -> Report {
         voxels,
         file_bytes: file.file_bytes,
         bytes: octree.bytes(),
-        bytes_per_voxel: if voxels > 0 { octree.bytes() as f64 / voxels as f64 } else { 0.0 },
+        bytes_per_voxel: if voxels > 0 {
+            octree.bytes() as f64 / voxels as f64
+        } else {
+            0.0
+        },
         blocks: octree.blocks.len(),
         slices,
         checksums: "ok",

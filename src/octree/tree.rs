@@ -108,7 +108,8 @@ impl VoxelTree {
     pub fn child_contour(&self, n: u32, c: u32) -> Option<u32> {
         let node = &self.nodes[n as usize];
         (node.contour_mask >> c & 1 != 0).then(|| {
-            self.contours[(node.first_contour + ChildDescriptor::rank(node.contour_mask, c)) as usize]
+            self.contours
+                [(node.first_contour + ChildDescriptor::rank(node.contour_mask, c)) as usize]
         })
     }
 
@@ -129,7 +130,9 @@ impl VoxelTree {
                 return Err(format!("node {n}: empty valid mask"));
             }
             if node.nonleaf & !node.valid != 0 || node.contour_mask & !node.valid != 0 {
-                return Err(format!("node {n}: non-leaf or contour mask outside valid mask"));
+                return Err(format!(
+                    "node {n}: non-leaf or contour mask outside valid mask"
+                ));
             }
             if node.nonleaf != 0 && level + 1 >= self.levels {
                 return Err(format!("node {n}: children below level {}", self.levels));
@@ -156,7 +159,9 @@ impl VoxelTree {
             if k > 0 {
                 let first = node.first_child as u64;
                 if first <= n as u64 || first + k as u64 > self.nodes.len() as u64 {
-                    return Err(format!("node {n}: children {first}..+{k} out of order or range"));
+                    return Err(format!(
+                        "node {n}: children {first}..+{k} out of order or range"
+                    ));
                 }
                 for i in 0..k {
                     let ch = node.first_child + i;
@@ -179,7 +184,10 @@ impl VoxelTree {
     /// Voxel counts per level 1..=levels.
     pub fn level_counts(&self) -> Vec<LevelCounts> {
         let mut out: Vec<LevelCounts> = (1..=self.levels)
-            .map(|level| LevelCounts { level, ..Default::default() })
+            .map(|level| LevelCounts {
+                level,
+                ..Default::default()
+            })
             .collect();
         if self.nodes.is_empty() {
             return out;

@@ -18,7 +18,10 @@ pub struct ValidationError {
 }
 
 fn err<T>(addr: impl Into<u64>, what: impl Into<String>) -> Result<T, ValidationError> {
-    Err(ValidationError { addr: addr.into(), what: what.into() })
+    Err(ValidationError {
+        addr: addr.into(),
+        what: what.into(),
+    })
 }
 
 struct BlockView {
@@ -41,9 +44,24 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
     let mut views = Vec::with_capacity(o.blocks.len());
     let mut prev_end = 0u64;
     for (bi, b) in o.blocks.iter().enumerate() {
-        let (start, end, node_end) = (b.start as u64, b.start as u64 + b.len as u64, b.node_end as u64);
-        if start % PAGE_DWORDS as u64 != 0 || start < prev_end || end > len || node_end > end || node_end < start + align as u64 {
-            return err(start, format!("block {bi}: bad range {start}+{} (node area to {node_end})", b.len));
+        let (start, end, node_end) = (
+            b.start as u64,
+            b.start as u64 + b.len as u64,
+            b.node_end as u64,
+        );
+        if start % PAGE_DWORDS as u64 != 0
+            || start < prev_end
+            || end > len
+            || node_end > end
+            || node_end < start + align as u64
+        {
+            return err(
+                start,
+                format!(
+                    "block {bi}: bad range {start}+{} (node area to {node_end})",
+                    b.len
+                ),
+            );
         }
         prev_end = end;
         let info = node_end;
@@ -52,38 +70,66 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
         }
         let w = |i: u64| o.words[i as usize];
         if w(info + 2) as u64 != info - start {
-            return err(info + 2, format!("block {bi}: BlockInfo offset {} does not lead to the block start", w(info + 2)));
+            return err(
+                info + 2,
+                format!(
+                    "block {bi}: BlockInfo offset {} does not lead to the block start",
+                    w(info + 2)
+                ),
+            );
         }
         let nat = w(info + 3) as u64;
         if nat > 8 || info + 4 + 2 * nat > end {
-            return err(info + 3, format!("block {bi}: {nat} attachments do not fit"));
+            return err(
+                info + 3,
+                format!("block {bi}: {nat} attachments do not fit"),
+            );
         }
         let mut page = start;
         while page < node_end {
             if page + w(page) as u64 != info {
-                return err(page, format!("block {bi}: page header does not lead to its BlockInfo"));
+                return err(
+                    page,
+                    format!("block {bi}: page header does not lead to its BlockInfo"),
+                );
             }
             page += PAGE_DWORDS as u64;
         }
-        let mut view = BlockView { start: b.start, node_end: b.node_end, contours: None, attrs: None };
+        let mut view = BlockView {
+            start: b.start,
+            node_end: b.node_end,
+            contours: None,
+            attrs: None,
+        };
         let mut ptrs: Vec<(u32, u64)> = Vec::new();
         for j in 0..nat {
             let kind = w(info + 4 + 2 * j);
             let p = info + w(info + 5 + 2 * j) as u64;
             if p < info + 4 + 2 * nat || p > end {
-                return err(info + 5 + 2 * j, format!("block {bi}: attachment {j} pointer out of the block"));
+                return err(
+                    info + 5 + 2 * j,
+                    format!("block {bi}: attachment {j} pointer out of the block"),
+                );
             }
             ptrs.push((kind, p));
         }
         for (j, &(kind, p)) in ptrs.iter().enumerate() {
-            let next = ptrs.iter().map(|q| q.1).filter(|&q| q > p).min().unwrap_or(end);
+            let next = ptrs
+                .iter()
+                .map(|q| q.1)
+                .filter(|&q| q > p)
+                .min()
+                .unwrap_or(end);
             let range = Some((p as u32, next as u32));
             match kind {
                 attach::CONTOUR => view.contours = range,
                 attach::COLOR_NORMAL_DXT if o.attributes == AttributeKind::Dxt => {
                     let units = (node_end - start).div_ceil(4);
                     if next - p < units * 6 {
-                        return err(p, format!("block {bi}: DXT pool holds fewer than {units} blocks"));
+                        return err(
+                            p,
+                            format!("block {bi}: DXT pool holds fewer than {units} blocks"),
+                        );
                     }
                     view.attrs = range;
                 }
@@ -93,11 +139,19 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
                     }
                     view.attrs = range;
                 }
-                _ => return err(info + 4 + 2 * j as u64, format!("block {bi}: unexpected attachment type {kind}")),
+                _ => {
+                    return err(
+                        info + 4 + 2 * j as u64,
+                        format!("block {bi}: unexpected attachment type {kind}"),
+                    )
+                }
             }
         }
         if o.attributes != AttributeKind::None && view.attrs.is_none() {
-            return err(info, format!("block {bi}: colour/normal attachment missing"));
+            return err(
+                info,
+                format!("block {bi}: colour/normal attachment missing"),
+            );
         }
         views.push(view);
     }
@@ -109,12 +163,22 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
     // A group of `k` descriptors at `addr` must sit in one page of one node area, aligned, clear
     // of the page header.
     let check_group = |addr: u32, k: u32| -> Result<&BlockView, ValidationError> {
-        let v = find(addr).ok_or_else(|| ValidationError { addr: addr as u64, what: "descriptor outside every node area".into() })?;
+        let v = find(addr).ok_or_else(|| ValidationError {
+            addr: addr as u64,
+            what: "descriptor outside every node area".into(),
+        })?;
         let rel = addr - v.start;
         let in_page = addr as usize % PAGE_DWORDS;
         let end = addr as u64 + 2 * k as u64;
-        if rel % align != 0 || in_page < align as usize || end > v.node_end as u64 || (in_page + 2 * k as usize) > PAGE_DWORDS {
-            return err(addr, format!("child group of {k} descriptors misplaced (alignment, page or node area)"));
+        if !rel.is_multiple_of(align)
+            || in_page < align as usize
+            || end > v.node_end as u64
+            || (in_page + 2 * k as usize) > PAGE_DWORDS
+        {
+            return err(
+                addr,
+                format!("child group of {k} descriptors misplaced (alignment, page or node area)"),
+            );
         }
         Ok(v)
     };
@@ -137,7 +201,10 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
             return err(addr, format!("non-leaf mask {nonleaf:#04x} or contour mask {cmask:#04x} outside valid mask {valid:#04x}"));
         }
         if cmask != 0 {
-            let (lo, hi) = v.contours.ok_or_else(|| ValidationError { addr: addr as u64, what: "contour mask set but the block has no contours".into() })?;
+            let (lo, hi) = v.contours.ok_or_else(|| ValidationError {
+                addr: addr as u64,
+                what: "contour mask set but the block has no contours".into(),
+            })?;
             let p = addr as u64 + d.contour_ptr() as u64;
             if p < lo as u64 || p + cmask.count_ones() as u64 > hi as u64 {
                 return err(addr + 1, "contour pointer out of the contour pool");
@@ -165,7 +232,10 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
         let k = nonleaf.count_ones();
         if k == 0 {
             if d.child_ptr() != 0 || d.far() {
-                return err(addr, "child pointer on a descriptor without non-leaf children");
+                return err(
+                    addr,
+                    "child pointer on a descriptor without non-leaf children",
+                );
             }
             continue;
         }
@@ -181,7 +251,10 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
             target = (addr as i64 + 2 * off).max(0) as u64;
         }
         if target <= addr as u64 || target + 2 * k as u64 > len {
-            return err(addr, format!("child pointer to {target} is not forward and in range"));
+            return err(
+                addr,
+                format!("child pointer to {target} is not forward and in range"),
+            );
         }
         check_group(target as u32, k)?;
         for i in (0..k).rev() {
