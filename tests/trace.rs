@@ -7,15 +7,19 @@
 //! nearest entry. It follows the direction the kernel follows (`clamp_direction`).
 //!
 //! f32 traversal and f64 reference may disagree where the ray passes within rounding distance of
-//! a voxel boundary. A traced voxel that differs from the reference's nearest is tolerated when
-//! both hold, for a distance δ a few ulps of the coordinates involved:
-//! - (A) the ray meets the traced voxel's region grown by δ at the traced t;
-//! - (B) no voxel's region shrunk by δ is met before the traced t.
+//! a voxel boundary. Spans the ray only touches (zero length) do not count for the reference. A
+//! traced voxel that differs from the reference's nearest is accepted when both hold, for ε the
+//! kernel's rounding bound on t for this ray ([`t_rounding`]):
+//! - (A) the traced t lies in the traced voxel's span with every bound widened by ε;
+//! - (B) no voxel's span with every bound narrowed by ε starts before the traced t.
 //!
-//! Anything else fails the test; tolerated cases are counted and bounded.
+//! Anything else fails the test. Accepted mismatches are counted as touches (the traced voxel
+//! is only touched) or rounding cases, and bounded per scene.
 
 use esvo::contour::Contour;
-use esvo::cpu_trace::{clamp_direction, trace, trace_counted, Counters, Hit, Ray, TraceOptions, MAX_ITERATIONS};
+use esvo::cpu_trace::{
+    clamp_direction, trace, trace_counted, Counters, Hit, Ray, TraceOptions, MAX_ITERATIONS,
+};
 use esvo::octree::block::Transform;
 use esvo::octree::shapes::{generate, Plane, Shape, ShapeOptions, SolidBox, Sphere, VoxelSet};
 use esvo::octree::validate::validate;
@@ -47,7 +51,11 @@ impl Rng {
     }
     fn direction(&mut self) -> Vec3 {
         loop {
-            let v = Vec3::new(self.range(-1.0, 1.0), self.range(-1.0, 1.0), self.range(-1.0, 1.0));
+            let v = Vec3::new(
+                self.range(-1.0, 1.0),
+                self.range(-1.0, 1.0),
+                self.range(-1.0, 1.0),
+            );
             let l = v.length();
             if l > 0.05 && l <= 1.0 {
                 return v / l;
@@ -60,7 +68,15 @@ impl Rng {
 }
 
 fn build(shape: &dyn Shape, levels: u32, contours: bool, stop_level: Option<u32>) -> Octree {
-    let tree = generate(shape, ShapeOptions { levels, attributes: AttributeKind::None, contours, stop_level });
+    let tree = generate(
+        shape,
+        ShapeOptions {
+            levels,
+            attributes: AttributeKind::None,
+            contours,
+            stop_level,
+        },
+    );
     let octree = layout(&tree, Transform::default()).expect("layout");
     validate(&octree).expect("validate");
     octree
@@ -80,7 +96,12 @@ struct RefRay {
 impl RefRay {
     fn new(ray: &Ray) -> Self {
         let d32 = clamp_direction(ray.dir);
-        RefRay { o: ray.origin.as_dvec3(), d: d32.as_dvec3(), d32, t_max: ray.t_max as f64 }
+        RefRay {
+            o: ray.origin.as_dvec3(),
+            d: d32.as_dvec3(),
+            d32,
+            t_max: ray.t_max as f64,
+        }
     }
 }
 
@@ -101,17 +122,26 @@ impl Span {
         self.a < self.b
     }
     fn and(self, o: Span) -> Span {
-        Span { a: self.a.max(o.a), b: self.b.min(o.b) }
+        Span {
+            a: self.a.max(o.a),
+            b: self.b.min(o.b),
+        }
     }
 }
 
 /// The span of the cube `[lo, lo + size]^3`, each axis' span grown by `grow` in t (shrunk when
 /// negative).
 fn cube_span(r: &RefRay, lo: DVec3, size: f64, grow: f64) -> Span {
-    let mut s = Span { a: f64::NEG_INFINITY, b: f64::INFINITY };
+    let mut s = Span {
+        a: f64::NEG_INFINITY,
+        b: f64::INFINITY,
+    };
     for i in 0..3 {
         let (t1, t2) = ((lo[i] - r.o[i]) / r.d[i], (lo[i] + size - r.o[i]) / r.d[i]);
-        s = s.and(Span { a: t1.min(t2) - grow, b: t1.max(t2) + grow });
+        s = s.and(Span {
+            a: t1.min(t2) - grow,
+            b: t1.max(t2) + grow,
+        });
     }
     s
 }
@@ -136,9 +166,14 @@ fn slab_span(r: &RefRay, contour: Contour, level: u32, xyz: [u32; 3], grow: f64)
         return Span { a: te, b: tx };
     }
     let (centre, half) = contour.slab();
-    let err = ROUNDING * (n.abs().dot(w.abs() + r.d.abs() * t) + (centre.abs() + half) as f64 * size) / nd.abs();
+    let err = ROUNDING
+        * (n.abs().dot(w.abs() + r.d.abs() * t) + (centre.abs() + half) as f64 * size)
+        / nd.abs();
     let g = grow.signum() * (grow.abs() + err);
-    Span { a: te - g, b: tx + g }
+    Span {
+        a: te - g,
+        b: tx + g,
+    }
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -157,7 +192,11 @@ fn better(x: &Cand, y: &Cand) -> bool {
 }
 
 fn child_xyz(xyz: [u32; 3], c: u32) -> [u32; 3] {
-    [2 * xyz[0] + (c & 1), 2 * xyz[1] + (c >> 1 & 1), 2 * xyz[2] + (c >> 2 & 1)]
+    [
+        2 * xyz[0] + (c & 1),
+        2 * xyz[1] + (c >> 1 & 1),
+        2 * xyz[2] + (c >> 2 & 1),
+    ]
 }
 
 fn voxel_lo(level: u32, xyz: [u32; 3]) -> DVec3 {
@@ -180,9 +219,23 @@ impl Reference<'_> {
     /// The span of child `c` (at `level`, `xyz`) of the descriptor at `addr`, inside the parent
     /// span `parent`; and whether the child ends the descent.
     #[allow(clippy::too_many_arguments)]
-    fn child_span(&self, r: &RefRay, addr: u32, c: u32, level: u32, xyz: [u32; 3], parent: Span, grow: f64) -> (Span, bool) {
+    fn child_span(
+        &self,
+        r: &RefRay,
+        addr: u32,
+        c: u32,
+        level: u32,
+        xyz: [u32; 3],
+        parent: Span,
+        grow: f64,
+    ) -> (Span, bool) {
         let d = self.octree.descriptor(addr);
-        let mut s = parent.and(cube_span(r, voxel_lo(level, xyz), (-(level as f64)).exp2(), grow));
+        let mut s = parent.and(cube_span(
+            r,
+            voxel_lo(level, xyz),
+            (-(level as f64)).exp2(),
+            grow,
+        ));
         let at_lod = level >= self.lod;
         if self.contours && !at_lod {
             if let Some(w) = self.octree.contour(addr, c) {
@@ -210,7 +263,16 @@ impl Reference<'_> {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn search(&self, r: &RefRay, addr: u32, level: u32, xyz: [u32; 3], span: Span, grow: f64, best: &mut Option<Cand>) {
+    fn search(
+        &self,
+        r: &RefRay,
+        addr: u32,
+        level: u32,
+        xyz: [u32; 3],
+        span: Span,
+        grow: f64,
+        best: &mut Option<Cand>,
+    ) {
         let valid = self.octree.descriptor(addr).valid_mask();
         let mut kids = Vec::with_capacity(8);
         for c in (0..8).filter(|c| valid >> c & 1 != 0) {
@@ -226,7 +288,12 @@ impl Reference<'_> {
                 break;
             }
             if leaf {
-                let cand = Cand { span: s, node: addr, child: c, level: level + 1 };
+                let cand = Cand {
+                    span: s,
+                    node: addr,
+                    child: c,
+                    level: level + 1,
+                };
                 if best.is_none_or(|b| better(&cand, &b)) {
                     *best = Some(cand);
                 }
@@ -238,7 +305,13 @@ impl Reference<'_> {
 
     /// The span of the voxel at (`level`, `xyz`) grown by `grow`, walking down from the root
     /// (its cube, its slab and every ancestor's), and its (node, child); `None` if no such voxel.
-    fn voxel_span(&self, r: &RefRay, level: u32, xyz: [u32; 3], grow: f64) -> Option<(Span, u32, u32)> {
+    fn voxel_span(
+        &self,
+        r: &RefRay,
+        level: u32,
+        xyz: [u32; 3],
+        grow: f64,
+    ) -> Option<(Span, u32, u32)> {
         let mut addr = self.octree.root?;
         let mut span = self.root_span(r, grow);
         for l in 1..=level {
@@ -342,7 +415,11 @@ fn t_rounding(r: &RefRay, t_far: f64) -> f64 {
 /// panics when it is wrong beyond rounding.
 fn check_ray(reference: &Reference, ray: &Ray, opts: &TraceOptions, tally: &mut Tally) -> Verdict {
     let (hit, capped) = trace_counted(reference.octree, ray, opts, &mut tally.counters);
-    assert_eq!(hit, trace(reference.octree, ray, opts), "trace and trace_counted differ for {ray:?}");
+    assert_eq!(
+        hit,
+        trace(reference.octree, ray, opts),
+        "trace and trace_counted differ for {ray:?}"
+    );
     assert!(!capped, "iteration cap reached for {ray:?}");
     tally.rays += 1;
     tally.hits += hit.is_some() as u64;
@@ -354,7 +431,11 @@ fn check_ray(reference: &Reference, ray: &Ray, opts: &TraceOptions, tally: &mut 
 fn judge(reference: &Reference, ray: &Ray, hit: Option<Hit>, opts: &TraceOptions) -> Verdict {
     let r = RefRay::new(ray);
     let root = reference.root_span(&r, 0.0);
-    let t_far = if root.is_empty() { 0.0 } else { root.b.min(r.t_max).max(0.0) };
+    let t_far = if root.is_empty() {
+        0.0
+    } else {
+        root.b.min(r.t_max).max(0.0)
+    };
     let eps = t_rounding(&r, t_far);
     let exact = reference.nearest(&r, 0.0);
     let robust = reference.nearest(&r, -eps);
@@ -371,9 +452,21 @@ fn judge(reference: &Reference, ray: &Ray, hit: Option<Hit>, opts: &TraceOptions
     let xyz = ((h.pos - Vec3::ONE) / size).floor().as_uvec3().to_array();
     let (grown, node, child) = reference
         .voxel_span(&r, h.level, xyz, eps)
-        .unwrap_or_else(|| panic!("hit {h:?} of {ray:?}: no leaf voxel at level {} {xyz:?}", h.level));
-    assert_eq!((node, child), (h.node, h.child), "hit {h:?}: position and (node, child) disagree");
-    let own = reference.voxel_span(&r, h.level, xyz, 0.0).expect("same voxel").0;
+        .unwrap_or_else(|| {
+            panic!(
+                "hit {h:?} of {ray:?}: no leaf voxel at level {} {xyz:?}",
+                h.level
+            )
+        });
+    assert_eq!(
+        (node, child),
+        (h.node, h.child),
+        "hit {h:?}: position and (node, child) disagree"
+    );
+    let own = reference
+        .voxel_span(&r, h.level, xyz, 0.0)
+        .expect("same voxel")
+        .0;
     let t = h.t as f64;
     let tau = ROUNDING * t.abs();
     let near_traced = !grown.is_empty() && grown.a - tau <= t && t <= grown.b + tau;
@@ -396,13 +489,22 @@ fn judge(reference: &Reference, ray: &Ray, hit: Option<Hit>, opts: &TraceOptions
 }
 
 fn check_hit_fields(octree: &Octree, ray: &Ray, h: &Hit, opts: &TraceOptions) {
-    assert!(h.t.is_finite() && h.t >= 0.0 && h.t <= ray.t_max, "{ray:?}: t of {h:?}");
+    assert!(
+        h.t.is_finite() && h.t >= 0.0 && h.t <= ray.t_max,
+        "{ray:?}: t of {h:?}"
+    );
     assert!(h.pos.is_finite(), "{ray:?}: pos of {h:?}");
-    assert!((1..=octree.levels).contains(&h.level), "{ray:?}: level of {h:?}");
+    assert!(
+        (1..=octree.levels).contains(&h.level),
+        "{ray:?}: level of {h:?}"
+    );
     assert!(h.child < 8 && h.iterations >= 1 && h.iterations <= opts.max_iterations);
     let size = (-(h.level as f32)).exp2();
     let lo = (h.pos - Vec3::ONE) / size;
-    assert!(lo.cmpge(Vec3::ZERO).all() && lo.cmplt(Vec3::splat((1u32 << h.level) as f32)).all(), "{ray:?}: {h:?}");
+    assert!(
+        lo.cmpge(Vec3::ZERO).all() && lo.cmplt(Vec3::splat((1u32 << h.level) as f32)).all(),
+        "{ray:?}: {h:?}"
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -419,7 +521,11 @@ fn snap(rng: &mut Rng, v: f32, levels: u32) -> f32 {
 fn pow2_direction(rng: &mut Rng) -> Vec3 {
     let mut c = || {
         let m = [0.0, 1.0, 0.5, 0.25, 0.125][rng.below(5) as usize];
-        if rng.chance(0.5) { m } else { -m }
+        if rng.chance(0.5) {
+            m
+        } else {
+            -m
+        }
     };
     Vec3::new(c(), c(), c())
 }
@@ -429,7 +535,8 @@ fn pow2_direction(rng: &mut Rng) -> Vec3 {
 fn random_ray(rng: &mut Rng, levels: u32, targets: &[Vec3]) -> Ray {
     let target = |rng: &mut Rng| {
         if !targets.is_empty() && rng.chance(0.7) {
-            targets[rng.below(targets.len() as u64) as usize] + rng.direction() * rng.range(0.0, 0.02)
+            targets[rng.below(targets.len() as u64) as usize]
+                + rng.direction() * rng.range(0.0, 0.02)
         } else {
             rng.point_in(0.95, 2.05)
         }
@@ -452,7 +559,11 @@ fn random_ray(rng: &mut Rng, levels: u32, targets: &[Vec3]) -> Ray {
                     o[i] = snap(rng, o[i], levels);
                 }
             }
-            let mut d = if rng.chance(0.3) { pow2_direction(rng) } else { rng.direction() };
+            let mut d = if rng.chance(0.3) {
+                pow2_direction(rng)
+            } else {
+                rng.direction()
+            };
             if rng.chance(0.4) {
                 d[rng.below(3) as usize] = if rng.chance(0.5) { 0.0 } else { -0.0 };
             }
@@ -507,9 +618,23 @@ fn random_ray(rng: &mut Rng, levels: u32, targets: &[Vec3]) -> Ray {
 
 /// Trace `rays` random rays through `octree`; every ray must pass [`judge`], and at most
 /// `rounding_max` of them may be rounding cases.
-fn run_scene(name: &str, octree: &Octree, contours: bool, rays: usize, seed: u64, rounding_max: f64) -> Tally {
-    let reference = Reference { octree, contours, lod: u32::MAX };
-    let opts = TraceOptions { contours, ..Default::default() };
+fn run_scene(
+    name: &str,
+    octree: &Octree,
+    contours: bool,
+    rays: usize,
+    seed: u64,
+    rounding_max: f64,
+) -> Tally {
+    let reference = Reference {
+        octree,
+        contours,
+        lod: u32::MAX,
+    };
+    let opts = TraceOptions {
+        contours,
+        ..Default::default()
+    };
     let leaves = leaves(octree, u32::MAX);
     assert!(!leaves.is_empty(), "{name}: empty");
     let mut rng = Rng(seed);
@@ -547,9 +672,18 @@ fn run_scene(name: &str, octree: &Octree, contours: bool, rays: usize, seed: u64
         "{name}: every iteration ends in a hit, a PUSH or an ADVANCE"
     );
     assert!(c.stores <= c.push && c.pop <= c.advance && c.push <= c.intersect);
-    assert!(tally.hits > tally.rays / 10, "{name}: too few hits to mean anything");
-    assert!(tally.rounding as f64 <= rounding_max * n, "{name}: too many rounding cases: {tally:?}");
-    assert!(tally.touch as f64 <= 0.02 * n, "{name}: too many touching hits: {tally:?}");
+    assert!(
+        tally.hits > tally.rays / 10,
+        "{name}: too few hits to mean anything"
+    );
+    assert!(
+        tally.rounding as f64 <= rounding_max * n,
+        "{name}: too many rounding cases: {tally:?}"
+    );
+    assert!(
+        tally.touch as f64 <= 0.02 * n,
+        "{name}: too many touching hits: {tally:?}"
+    );
     tally
 }
 
@@ -568,14 +702,20 @@ fn far_pointers(octree: &Octree) -> usize {
     far
 }
 
-const SPHERE: Sphere = Sphere { center: DVec3::new(0.5, 0.5, 0.5), radius: 0.4 };
+const SPHERE: Sphere = Sphere {
+    center: DVec3::new(0.5, 0.5, 0.5),
+    radius: 0.4,
+};
 
 #[test]
 fn spheres_match_reference() {
     let o = build(&SPHERE, 8, false, None);
     assert!(far_pointers(&o) > 0, "the far-pointer path goes untested");
     run_scene("sphere L8", &o, false, 20_000, 1, 0.002);
-    let off = Sphere { center: DVec3::new(0.43, 0.55, 0.51), radius: 0.33 };
+    let off = Sphere {
+        center: DVec3::new(0.43, 0.55, 0.51),
+        radius: 0.33,
+    };
     let o = build(&off, 7, true, None);
     run_scene("sphere L7 contours", &o, true, 20_000, 2, 0.002);
     // The same octree traced as cubes.
@@ -586,13 +726,50 @@ fn spheres_match_reference() {
 
 #[test]
 fn boxes_and_planes_match_reference() {
-    let b = SolidBox { min: DVec3::new(0.21, 0.3, 0.1), max: DVec3::new(0.7, 0.93, 0.6) };
-    run_scene("solid box L6", &build(&b, 6, false, None), false, 15_000, 5, 0.002);
-    let p = Plane { normal: DVec3::new(0.3, 0.8, -0.45), offset: 0.23 };
-    run_scene("plane L8", &build(&p, 8, false, None), false, 15_000, 6, 0.002);
-    let p = Plane { normal: DVec3::new(-0.6, 0.25, 0.7), offset: 0.31 };
-    run_scene("plane L7 contours", &build(&p, 7, true, None), true, 15_000, 7, 0.002);
-    run_scene("plane L12 contours, stop 8", &build(&p, 12, true, Some(8)), true, 15_000, 8, 0.002);
+    let b = SolidBox {
+        min: DVec3::new(0.21, 0.3, 0.1),
+        max: DVec3::new(0.7, 0.93, 0.6),
+    };
+    run_scene(
+        "solid box L6",
+        &build(&b, 6, false, None),
+        false,
+        15_000,
+        5,
+        0.002,
+    );
+    let p = Plane {
+        normal: DVec3::new(0.3, 0.8, -0.45),
+        offset: 0.23,
+    };
+    run_scene(
+        "plane L8",
+        &build(&p, 8, false, None),
+        false,
+        15_000,
+        6,
+        0.002,
+    );
+    let p = Plane {
+        normal: DVec3::new(-0.6, 0.25, 0.7),
+        offset: 0.31,
+    };
+    run_scene(
+        "plane L7 contours",
+        &build(&p, 7, true, None),
+        true,
+        15_000,
+        7,
+        0.002,
+    );
+    run_scene(
+        "plane L12 contours, stop 8",
+        &build(&p, 12, true, Some(8)),
+        true,
+        15_000,
+        8,
+        0.002,
+    );
 }
 
 fn random_voxels(rng: &mut Rng, level: u32, count: usize) -> Vec<[u32; 3]> {
@@ -600,12 +777,20 @@ fn random_voxels(rng: &mut Rng, level: u32, count: usize) -> Vec<[u32; 3]> {
     let mut v = Vec::new();
     // Scattered voxels and a random walk (connected blobs with shared faces).
     for _ in 0..count / 2 {
-        v.push([rng.below(n) as u32, rng.below(n) as u32, rng.below(n) as u32]);
+        v.push([
+            rng.below(n) as u32,
+            rng.below(n) as u32,
+            rng.below(n) as u32,
+        ]);
     }
     let mut p = [n as u32 / 2; 3];
     for _ in 0..count - count / 2 {
         let a = rng.below(3) as usize;
-        p[a] = if rng.chance(0.5) { p[a].saturating_add(1).min(n as u32 - 1) } else { p[a].saturating_sub(1) };
+        p[a] = if rng.chance(0.5) {
+            p[a].saturating_add(1).min(n as u32 - 1)
+        } else {
+            p[a].saturating_sub(1)
+        };
         v.push(p);
     }
     v
@@ -614,10 +799,23 @@ fn random_voxels(rng: &mut Rng, level: u32, count: usize) -> Vec<[u32; 3]> {
 #[test]
 fn voxel_sets_match_reference() {
     let mut rng = Rng(0x5eed);
-    for (level, count, rays) in [(3, 40, 8_000), (4, 300, 8_000), (5, 1_500, 8_000), (6, 4_000, 10_000), (8, 6_000, 16_000)] {
+    for (level, count, rays) in [
+        (3, 40, 8_000),
+        (4, 300, 8_000),
+        (5, 1_500, 8_000),
+        (6, 4_000, 10_000),
+        (8, 6_000, 16_000),
+    ] {
         let set = VoxelSet::new(level, random_voxels(&mut rng, level, count));
         let o = build(&set, level, false, None);
-        run_scene(&format!("voxel set L{level}"), &o, false, rays, 10 + level as u64, 0.002);
+        run_scene(
+            &format!("voxel set L{level}"),
+            &o,
+            false,
+            rays,
+            10 + level as u64,
+            0.002,
+        );
     }
 }
 
@@ -640,7 +838,11 @@ fn deepest_level_set() {
         v.push([c - 32 + i, c - 40 + i, c - 20 + i]);
     }
     let o = build(&VoxelSet::new(23, v.iter().copied()), 23, false, None);
-    let reference = Reference { octree: &o, contours: false, lod: u32::MAX };
+    let reference = Reference {
+        octree: &o,
+        contours: false,
+        lod: u32::MAX,
+    };
     let opts = TraceOptions::default();
     let mut rng = Rng(23);
     let (mut generic, mut exact_arith) = (Tally::default(), Tally::default());
@@ -648,11 +850,21 @@ fn deepest_level_set() {
     for i in 0..20_000 {
         let vox = v[rng.below(v.len() as u64) as usize];
         let target = Vec3::new(vox[0] as f32, vox[1] as f32, vox[2] as f32) * ulp + Vec3::ONE;
-        let target = target + Vec3::new(rng.range(-2.0, 3.0), rng.range(-2.0, 3.0), rng.range(-2.0, 3.0)) * ulp;
+        let target = target
+            + Vec3::new(
+                rng.range(-2.0, 3.0),
+                rng.range(-2.0, 3.0),
+                rng.range(-2.0, 3.0),
+            ) * ulp;
         let dist = 10f32.powf(rng.range(-6.0, 0.0));
         if i % 2 == 0 {
             let dir = rng.direction();
-            check_ray(&reference, &Ray::new(target - dir * dist, dir), &opts, &mut generic);
+            check_ray(
+                &reference,
+                &Ray::new(target - dir * dist, dir),
+                &opts,
+                &mut generic,
+            );
         } else {
             // Axis-parallel with signed zeros, or power-of-two components; the origin on the
             // grid (every f32 near 1.5 is a level-23 corner), at a power-of-two distance.
@@ -665,15 +877,32 @@ fn deepest_level_set() {
                 pow2_direction(&mut rng)
             };
             let dist = dist.log2().floor().exp2();
-            check_ray(&reference, &Ray::new(target - dir * dist, dir), &opts, &mut exact_arith);
+            check_ray(
+                &reference,
+                &Ray::new(target - dir * dist, dir),
+                &opts,
+                &mut exact_arith,
+            );
         }
     }
-    for (name, t) in [("generic directions", &generic), ("power-of-two directions", &exact_arith)] {
-        println!("level-23 set, {name}: {} rays, {} hits; {} exact, {} touch, {} rounding", t.rays, t.hits, t.exact, t.touch, t.rounding);
+    for (name, t) in [
+        ("generic directions", &generic),
+        ("power-of-two directions", &exact_arith),
+    ] {
+        println!(
+            "level-23 set, {name}: {} rays, {} hits; {} exact, {} touch, {} rounding",
+            t.rays, t.hits, t.exact, t.touch, t.rounding
+        );
     }
     assert!(generic.hits > 5_000 && exact_arith.hits > 2_000);
-    assert!(generic.exact as f64 > 0.25 * generic.rays as f64, "{generic:?}");
-    assert!(exact_arith.rounding == 0 && exact_arith.touch * 50 <= exact_arith.rays, "{exact_arith:?}");
+    assert!(
+        generic.exact as f64 > 0.25 * generic.rays as f64,
+        "{generic:?}"
+    );
+    assert!(
+        exact_arith.rounding == 0 && exact_arith.touch * 50 <= exact_arith.rays,
+        "{exact_arith:?}"
+    );
 }
 
 /// The pruned reference search agrees with enumerating every leaf.
@@ -681,9 +910,19 @@ fn deepest_level_set() {
 fn reference_search_equals_full_enumeration() {
     let mut rng = Rng(77);
     let set = VoxelSet::new(4, random_voxels(&mut rng, 4, 200));
-    let off = Sphere { center: DVec3::new(0.43, 0.55, 0.51), radius: 0.33 };
-    for (octree, contours) in [(build(&set, 4, false, None), false), (build(&off, 5, true, None), true)] {
-        let reference = Reference { octree: &octree, contours, lod: u32::MAX };
+    let off = Sphere {
+        center: DVec3::new(0.43, 0.55, 0.51),
+        radius: 0.33,
+    };
+    for (octree, contours) in [
+        (build(&set, 4, false, None), false),
+        (build(&off, 5, true, None), true),
+    ] {
+        let reference = Reference {
+            octree: &octree,
+            contours,
+            lod: u32::MAX,
+        };
         let all = leaves(&octree, u32::MAX);
         for _ in 0..300 {
             let ray = random_ray(&mut rng, octree.levels, &[]);
@@ -691,8 +930,14 @@ fn reference_search_equals_full_enumeration() {
             for grow in [0.0, -1e-6, 1e-6] {
                 let mut best: Option<Cand> = None;
                 for &(level, xyz, _, _) in &all {
-                    let (span, node, child) = reference.voxel_span(&r, level, xyz, grow).expect("leaf");
-                    let cand = Cand { span, node, child, level };
+                    let (span, node, child) =
+                        reference.voxel_span(&r, level, xyz, grow).expect("leaf");
+                    let cand = Cand {
+                        span,
+                        node,
+                        child,
+                        level,
+                    };
                     if span.is_met() && best.is_none_or(|b| better(&cand, &b)) {
                         best = Some(cand);
                     }
@@ -715,11 +960,24 @@ fn reference_search_equals_full_enumeration() {
 /// (clipped by its ancestors' slabs, not its own).
 #[test]
 fn lod_stops_at_footprint_level() {
-    let off = Sphere { center: DVec3::new(0.43, 0.55, 0.51), radius: 0.33 };
-    for (octree, contours) in [(build(&SPHERE, 7, false, None), false), (build(&off, 7, true, None), true)] {
+    let off = Sphere {
+        center: DVec3::new(0.43, 0.55, 0.51),
+        radius: 0.33,
+    };
+    for (octree, contours) in [
+        (build(&SPHERE, 7, false, None), false),
+        (build(&off, 7, true, None), true),
+    ] {
         for k in [2u32, 4, 6] {
-            let reference = Reference { octree: &octree, contours, lod: k };
-            let opts = TraceOptions { contours, ..Default::default() };
+            let reference = Reference {
+                octree: &octree,
+                contours,
+                lod: k,
+            };
+            let opts = TraceOptions {
+                contours,
+                ..Default::default()
+            };
             let mut rng = Rng(100 + k as u64);
             let mut tally = Tally::default();
             for _ in 0..3_000 {
@@ -728,12 +986,18 @@ fn lod_stops_at_footprint_level() {
                 check_ray(&reference, &ray, &opts, &mut tally);
             }
             // Origins snapped to the level-k grid often lie on the root's faces: many touches.
-            assert!(tally.rounding * 500 <= tally.rays && tally.touch * 10 <= tally.rays, "{tally:?}");
+            assert!(
+                tally.rounding * 500 <= tally.rays && tally.touch * 10 <= tally.rays,
+                "{tally:?}"
+            );
             assert!(tally.hits > 0);
         }
         // A growing footprint: every hit voxel is no larger than the footprint at its exit,
         // and its parent was larger than the footprint where it was entered.
-        let opts = TraceOptions { contours, ..Default::default() };
+        let opts = TraceOptions {
+            contours,
+            ..Default::default()
+        };
         let mut rng = Rng(7);
         for _ in 0..3_000 {
             let o = Vec3::splat(1.5) + rng.direction() * rng.range(1.0, 3.0);
@@ -758,13 +1022,19 @@ fn iteration_cap_counts_as_miss() {
     let h = hit.expect("the ray hits the sphere");
     assert!(!capped && h.iterations > 3 && h.iterations == c.iterations);
     for cap in [1, h.iterations - 1] {
-        let opts = TraceOptions { max_iterations: cap, ..opts };
+        let opts = TraceOptions {
+            max_iterations: cap,
+            ..opts
+        };
         let mut c = Counters::default();
         assert_eq!(trace_counted(&o, &ray, &opts, &mut c), (None, true));
         assert_eq!(c.iterations, cap);
         assert_eq!(trace(&o, &ray, &opts), None);
     }
-    let opts = TraceOptions { max_iterations: h.iterations, ..opts };
+    let opts = TraceOptions {
+        max_iterations: h.iterations,
+        ..opts
+    };
     assert_eq!(trace(&o, &ray, &opts), Some(h));
     assert_eq!(TraceOptions::default().max_iterations, MAX_ITERATIONS);
 }
@@ -779,7 +1049,10 @@ fn empty_octree_always_misses() {
     let mut c = Counters::default();
     for _ in 0..1000 {
         let ray = random_ray(&mut rng, 3, &[]);
-        assert_eq!(trace_counted(&o, &ray, &TraceOptions::default(), &mut c), (None, false));
+        assert_eq!(
+            trace_counted(&o, &ray, &TraceOptions::default(), &mut c),
+            (None, false)
+        );
     }
     assert_eq!(c, Counters::default());
 }
@@ -788,7 +1061,22 @@ fn empty_octree_always_misses() {
 fn degenerate_rays_never_nan_or_panic() {
     let o = build(&SPHERE, 6, false, None);
     let opts = TraceOptions::default();
-    let specials = [0.0, -0.0, 1.0, -1.0, 1.5, 2.0, 1e-30, -1e-30, 1e30, -1e30, 3e38, -3e38, f32::MIN_POSITIVE, 1e-7];
+    let specials = [
+        0.0,
+        -0.0,
+        1.0,
+        -1.0,
+        1.5,
+        2.0,
+        1e-30,
+        -1e-30,
+        1e30,
+        -1e30,
+        3e38,
+        -3e38,
+        f32::MIN_POSITIVE,
+        1e-7,
+    ];
     let odd = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY];
     let mut rng = Rng(31);
     let pick = |rng: &mut Rng| specials[rng.below(specials.len() as u64) as usize];
@@ -817,7 +1105,10 @@ fn degenerate_rays_never_nan_or_panic() {
         let (hit, capped) = trace_counted(&o, &ray, &opts, &mut c);
         assert!(!capped, "{ray:?}");
         if let Some(h) = hit {
-            assert!(h.t.is_finite() && h.t >= 0.0 && h.pos.is_finite(), "{ray:?} {h:?}");
+            assert!(
+                h.t.is_finite() && h.t >= 0.0 && h.pos.is_finite(),
+                "{ray:?} {h:?}"
+            );
         }
     }
     // The zero direction: clamped to (±2^-23)^3, a legal ray.
@@ -844,6 +1135,12 @@ fn signed_zero_picks_the_side() {
 
 // ---------------------------------------------------------------------------------------------
 
+/// Nanoseconds this thread has run on a CPU (Linux schedstat), to time on a busy machine.
+fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
+}
+
 /// `cargo test --release --test trace -- --ignored --nocapture speed`
 #[test]
 #[ignore]
@@ -857,18 +1154,25 @@ fn speed_sphere_depth10() {
                 Ray::new(origin, rng.point_in(1.0, 2.0) - origin)
             })
             .collect();
-        let opts = TraceOptions { contours: false, ..Default::default() };
+        let opts = TraceOptions {
+            contours: false,
+            ..Default::default()
+        };
         for round in 0..3 {
-            let start = std::time::Instant::now();
+            let (start, cpu0) = (std::time::Instant::now(), thread_cpu_ns());
             let mut hits = 0u64;
             for ray in &rays {
                 hits += trace(&o, ray, &opts).is_some() as u64;
             }
-            let s = start.elapsed().as_secs_f64();
+            let wall = start.elapsed().as_secs_f64();
+            let cpu = thread_cpu_ns()
+                .zip(cpu0)
+                .map(|(b, a)| (b - a) as f64 * 1e-9);
             println!(
-                "sphere L{levels} ({} MB), round {round}: {:.2} Mrays/s single core, {hits} hits of {}",
+                "sphere L{levels} ({} MB), round {round}: {:.2} Mrays/s single core (wall), {} (on-CPU time), {hits} hits of {}",
                 o.bytes() >> 20,
-                rays.len() as f64 / s / 1e6,
+                rays.len() as f64 / wall / 1e6,
+                cpu.map_or("-".into(), |c| format!("{:.2}", rays.len() as f64 / c / 1e6)),
                 rays.len()
             );
         }

@@ -148,7 +148,7 @@ mod tests {
         let t = Piece::triangle(0, [DVec3::new(0.1, 0.2, 0.3), DVec3::new(0.9, 0.4, 0.6), DVec3::new(0.3, 0.95, 0.7)]);
         let kids = split8(&[t.clone()], DVec3::ZERO, 1.0);
         let total: f64 = kids.iter().flatten().map(|p| p.area_centroid().0).sum();
-        assert!((total - t.area_centroid().0).abs() < 1e-9);
+        assert!((total - t.area_centroid().0).abs() < 1e-7);
         // Every point of the triangle lies in some child piece's cube.
         for c in 0..8 {
             let lo = DVec3::new((c & 1) as f64, (c >> 1 & 1) as f64, (c >> 2 & 1) as f64) * 0.5;

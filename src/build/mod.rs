@@ -178,8 +178,13 @@ impl Ctx<'_> {
         let lo = DVec3::new(xyz[0] as f64, xyz[1] as f64, xyz[2] as f64) * size;
         let split = clip::split8(pieces, lo, size);
         let mut kids = Vec::new();
+        // Alpha masks can cut away every child of a voxel that its parent kept (the parent saw
+        // a larger UV rectangle); the voxel then keeps its unmasked pieces.
+        let keep_all = split.iter().all(|ps| ps.iter().all(|p| self.masked_out(p)));
         for (c, mut ps) in split.into_iter().enumerate() {
-            ps.retain(|p| !self.masked_out(p));
+            if !keep_all {
+                ps.retain(|p| !self.masked_out(p));
+            }
             if ps.is_empty() {
                 continue;
             }

@@ -43,33 +43,67 @@ impl Slab {
     }
 }
 
-/// Vertices of the cube [-0.5, 0.5]^3 cut by `slabs` (empty if nothing is left).
+/// Vertices of the cube [-0.5, 0.5]^3 cut by `slabs` (empty if nothing is left): the cube's
+/// faces are clipped plane by plane (Sutherland-Hodgman), each cut closing with a cap face.
 pub fn polyhedron(slabs: &[Slab]) -> Vec<DVec3> {
-    // Planes as (normal, offset, sign): sign·(n·x − d) ≤ 0.
-    let mut planes: Vec<(DVec3, f64)> = Vec::with_capacity(6 + 2 * slabs.len());
-    for a in [DVec3::X, DVec3::Y, DVec3::Z] {
-        planes.push((a, 0.5));
-        planes.push((-a, 0.5));
-    }
+    const C: [[f64; 3]; 8] = [
+        [-0.5, -0.5, -0.5], [0.5, -0.5, -0.5], [-0.5, 0.5, -0.5], [0.5, 0.5, -0.5],
+        [-0.5, -0.5, 0.5], [0.5, -0.5, 0.5], [-0.5, 0.5, 0.5], [0.5, 0.5, 0.5],
+    ];
+    const F: [[usize; 4]; 6] = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
+    let mut faces: Vec<Vec<DVec3>> = F.iter().map(|f| f.iter().map(|&i| DVec3::from_array(C[i])).collect()).collect();
     for s in slabs {
-        planes.push((s.n, s.hi));
-        planes.push((-s.n, -s.lo));
-    }
-    let inside = |p: DVec3| planes.iter().all(|(n, d)| n.dot(p) <= d + 1e-9 * (1.0 + n.length()));
-    let mut out: Vec<DVec3> = Vec::new();
-    for i in 0..planes.len() {
-        for j in i + 1..planes.len() {
-            for k in j + 1..planes.len() {
-                let (a, b, c) = (planes[i], planes[j], planes[k]);
-                let det = a.0.dot(b.0.cross(c.0));
-                if det.abs() < 1e-12 {
+        for (n, d) in [(s.n, s.hi), (-s.n, -s.lo)] {
+            let tol = 1e-12 * n.length();
+            let mut cap: Vec<DVec3> = Vec::new();
+            let mut next = Vec::with_capacity(faces.len() + 1);
+            for f in &faces {
+                let dist: Vec<f64> = f.iter().map(|p| n.dot(*p) - d).collect();
+                if dist.iter().all(|&x| x <= tol) {
+                    cap.extend(f.iter().zip(&dist).filter(|(_, &x)| x.abs() <= tol).map(|(p, _)| *p));
+                    next.push(f.clone());
                     continue;
                 }
-                let p = (b.0.cross(c.0) * a.1 + c.0.cross(a.0) * b.1 + a.0.cross(b.0) * c.1) / det;
-                if inside(p) && !out.iter().any(|q| q.distance_squared(p) < 1e-18) {
-                    out.push(p);
+                let mut out = Vec::with_capacity(f.len() + 2);
+                for i in 0..f.len() {
+                    let j = (i + 1) % f.len();
+                    if dist[i] <= tol {
+                        out.push(f[i]);
+                        if dist[i].abs() <= tol {
+                            cap.push(f[i]);
+                        }
+                    }
+                    if (dist[i] < -tol && dist[j] > tol) || (dist[i] > tol && dist[j] < -tol) {
+                        let p = f[i] + (f[j] - f[i]) * (dist[i] / (dist[i] - dist[j]));
+                        out.push(p);
+                        cap.push(p);
+                    }
+                }
+                if out.len() >= 3 {
+                    next.push(out);
                 }
             }
+            if cap.len() >= 3 {
+                let c = cap.iter().copied().sum::<DVec3>() / cap.len() as f64;
+                let u = (cap[0] - c).normalize_or(n.any_orthonormal_vector());
+                let v = n.normalize().cross(u);
+                cap.sort_by(|a, b| {
+                    let (pa, pb) = (*a - c, *b - c);
+                    pa.dot(v).atan2(pa.dot(u)).total_cmp(&pb.dot(v).atan2(pb.dot(u)))
+                });
+                cap.dedup_by(|a, b| a.distance_squared(*b) < 1e-24);
+                next.push(cap);
+            }
+            faces = next;
+            if faces.is_empty() {
+                return Vec::new();
+            }
+        }
+    }
+    let mut out: Vec<DVec3> = Vec::new();
+    for p in faces.into_iter().flatten() {
+        if !out.iter().any(|q| q.distance_squared(p) < 1e-20) {
+            out.push(p);
         }
     }
     out
@@ -169,6 +203,17 @@ mod tests {
         let p = polyhedron(&[s]);
         assert_eq!(p.len(), 8);
         assert!(p.iter().all(|v| v.z.abs() <= 1.0 / 31.0 + 1e-12));
+    }
+
+    #[test]
+    fn a_diagonal_slab_cuts_corners() {
+        let n = DVec3::new(31.0, 31.0, 31.0);
+        let p = polyhedron(&[Slab { n, lo: -10.0, hi: 10.0 }]);
+        assert!(p.iter().all(|v| n.dot(*v) >= -10.0 - 1e-9 && n.dot(*v) <= 10.0 + 1e-9));
+        assert!(p.iter().all(|v| v.abs().max_element() <= 0.5 + 1e-12));
+        // Every cube corner is cut away: two hexagons, one on each plane.
+        assert_eq!(p.len(), 12);
+        assert!(polyhedron(&[Slab { n: DVec3::X * 31.0, lo: 20.0, hi: 30.0 }]).is_empty());
     }
 
     #[test]

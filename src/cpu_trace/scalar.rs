@@ -7,8 +7,16 @@
 //! is the highest bit in which the position before and after a step differ, and truncating the
 //! position to a voxel is a shift of its bits.
 //!
-//! Deviations from the reference, none of which changes which voxel is hit:
-//! - contour fields are decoded by masking ([`Contour`]) rather than shift-and-convert;
+//! Contours (INTERSECT): the child's slab is intersected with the ray in un-mirrored octree
+//! space by [`Contour::ray_interval_world`], the formula the GPU shader shares, with the centre
+//! given relative to the origin (`c − o`, see [`voxel_center_from_origin`]) and a zero origin.
+//! The span `[t_min, tv_max]` is narrowed to it; the narrowed span carries into the children on
+//! PUSH and into siblings on ADVANCE, so ancestors' slabs keep clipping, as in the reference.
+//!
+//! Deviations from the reference, none of which changes the algorithm:
+//! - contour fields are decoded by masking ([`Contour`]) rather than shift-and-convert, and the
+//!   slab equation is evaluated un-mirrored as above rather than from the mirrored per-axis
+//!   centre t values (algebraically the same; the rounding differs);
 //! - rays with a non-finite origin or direction, a NaN `t_max`, an overflowing `coef·origin`,
 //!   or an empty `[t_min, t_max]` at the root return a miss before the loop (the reference
 //!   loop would reach the same miss, the non-finite cases through NaN and the iteration cap);

@@ -27,6 +27,10 @@
 //! are sign-extended as integers and converted with an exact `i32 -> f32`
 //! cast, so CPU and GPU agree.
 
+// Index loops over small fixed-size arrays (components, texels) read more
+// clearly than iterator chains in this numeric code.
+#![allow(clippy::needless_range_loop)]
+
 use glam::Vec3;
 
 mod color_enc;

@@ -329,7 +329,7 @@ impl Lattice {
             let (cu, cv) = idx.weights(slot);
             let l = self.point(cu, cv);
             let ll = dot(l, l);
-            if !(ll > 1e-24) {
+            if !ll.is_finite() || ll <= 1e-24 {
                 continue;
             }
             let d = dot(l, t);
@@ -559,8 +559,8 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
     let mut best = (f, s);
 
     // The reference encoder's lattice (base = mean, U = farthest sample
-    // from the base, V = the worst residual), quantised as is: the result
-    // is never worse than that.
+    // from the base, V = the worst residual), quantised as is, so the
+    // result is never worse than this reference-style encoding.
     let mut u = [0.0; 3];
     let mut far = 0.0;
     for &q in qs {
@@ -577,28 +577,11 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
         best = (f, s);
     }
 
-    // Starting lattices for the refinement.
-    // A square lattice around the mean sample, its diagonal along the
-    // farthest sample, sized by the spread.
-    let centre = mul(qs.iter().fold([0.0; 3], |s, &q| add(s, q)), 1.0 / ts.n as f64);
-    let mut e1 = [0.0; 3];
-    let mut far = 0.0;
-    for &q in qs {
-        let d = sub(q, centre);
-        if dot(d, d) > far {
-            far = dot(d, d);
-            e1 = d;
-        }
-    }
-    let square = normalize(e1).map(|e1| {
-        let e2 = normalize(cross(dir, e1)).unwrap_or([0.0; 3]);
-        let r = far.sqrt() * 0.75 * std::f64::consts::FRAC_1_SQRT_2;
-        Lattice {
-            c: centre,
-            u: mul(add(e1, e2), r),
-            v: mul(sub(e2, e1), r),
-        }
-    });
+    // Starting lattices for the refinement. Mean of the samples:
+    let centre = mul(
+        qs.iter().fold([0.0; 3], |s, &q| add(s, q)),
+        1.0 / ts.n as f64,
+    );
 
     // Centre and U from the most divergent pair of targets (ideal for two
     // clusters, e.g. at an edge), V = the worst residual. For pairs more
@@ -626,21 +609,76 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
         v: worst_ray_residual(c, u, &ts),
     };
 
-    for init in [Some(farthest_pair), square].into_iter().flatten() {
+    // A box lattice along the principal axes of the samples (in the plane
+    // perpendicular to the mean direction), each axis spanning the extreme
+    // sample.
+    let (t1, t2) = {
+        let h = if dir[0].abs() < 0.9 {
+            [1.0, 0.0, 0.0]
+        } else {
+            [0.0, 1.0, 0.0]
+        };
+        let t1 = normalize(cross(dir, h)).unwrap_or([0.0; 3]);
+        (t1, cross(dir, t1))
+    };
+    let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
+    for &q in qs {
+        let d = sub(q, centre);
+        let (x, y) = (dot(d, t1), dot(d, t2));
+        sxx += x * x;
+        sxy += x * y;
+        syy += y * y;
+    }
+    // Principal direction of the 2x2 covariance, computed algebraically
+    // (no libm transcendentals, so the result is the same on every
+    // platform): eigenvector of the larger eigenvalue.
+    let half = 0.5 * (sxx - syy);
+    let lambda = 0.5 * (sxx + syy) + (half * half + sxy * sxy).sqrt();
+    let (ex, ey) = if sxx >= syy {
+        (lambda - syy, sxy)
+    } else {
+        (sxy, lambda - sxx)
+    };
+    let el = (ex * ex + ey * ey).sqrt();
+    let (ca, sa) = if el > 0.0 {
+        (ex / el, ey / el)
+    } else {
+        (1.0, 0.0)
+    };
+    let e1 = add(mul(t1, ca), mul(t2, sa));
+    let e2 = add(mul(t1, -sa), mul(t2, ca));
+    let (mut m1, mut m2) = (0.0f64, 0.0f64);
+    for &q in qs {
+        let d = sub(q, centre);
+        m1 = m1.max(dot(d, e1).abs());
+        m2 = m2.max(dot(d, e2).abs());
+    }
+    let pca_box = Lattice {
+        c: centre,
+        u: mul(e1, m1),
+        v: mul(e2, m2),
+    };
+
+    for init in [farthest_pair, pca_box] {
         let Some(mut lat) = init.normalized() else {
             continue;
         };
         // Continuous refinement.
         let (mut idx, mut score) = lat.assign(&ts);
+        let (mut cur, mut cur_idx) = (lat, idx);
         for _ in 0..ITERATIONS {
-            let Some(l) = lat.refine(idx, &ts, Free::All) else {
+            let Some(l) = cur.refine(cur_idx, &ts, Free::All) else {
                 break;
             };
             let (i, s) = l.assign(&ts);
-            if s <= score {
+            let same = i.u == cur_idx.u && i.v == cur_idx.v;
+            (cur, cur_idx) = (l, i);
+            if s > score {
+                (lat, idx, score) = (l, i, s);
+            }
+            if same {
                 break;
             }
-            (lat, idx, score) = (l, i, s);
         }
         // Plain and compensated quantisation, scored with the exact decoder.
         let axes = quantize_axis(lat.u) | (quantize_axis(lat.v) << 16);

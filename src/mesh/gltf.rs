@@ -278,7 +278,11 @@ fn parse_document(path: &Path, bytes: &[u8]) -> Result<(gl::Document, Option<Vec
     let g = gl::Gltf::from_slice_without_validation(bytes)
         .map_err(|e| perr(path, "document", e.to_string()))?;
     let blob = g.blob;
-    let json = g.document.into_json();
+    let mut json = g.document.into_json();
+    // Quantised attributes (normalised or plain integers) are handled by our accessor reader;
+    // the gltf crate would reject the file as requiring an unsupported extension.
+    json.extensions_required
+        .retain(|e| e != "KHR_mesh_quantization");
     let accessors = json.accessors.len();
     for (mi, mesh) in json.meshes.iter().enumerate() {
         for (pi, prim) in mesh.primitives.iter().enumerate() {

@@ -14,7 +14,9 @@
 //!   when `d` is absent) and `map_d`; quads and n-gons are fan-triangulated (exact for convex
 //!   polygons only). The MTL parser is our own (tobj's panics on short `Kd` lines and keeps texture
 //!   options in the file name); it understands `-clamp on` and skips the other `-option`s.
-//! * **PLY** (`.ply`): ASCII, binary little- and big-endian, hand-written parser; see [`ply`].
+//! * **PLY** (`.ply`): ASCII, binary little- and big-endian, hand-written parser: `x y z`,
+//!   optional `nx ny nz` and `u v`/`s t`, `vertex_indices` lists fan-triangulated, optional
+//!   `comment TextureFile` texture.
 //!
 //! Conventions:
 //!

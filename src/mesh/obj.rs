@@ -50,7 +50,8 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
     let bytes = read_file(path)?;
     let text = String::from_utf8_lossy(&bytes);
     let dir = parent_dir(path);
-    if let Some(e) = scan(path, &text, false) {
+    let mut usemtl = Vec::new();
+    if let Some(e) = scan(path, &text, false, Some(&mut usemtl)) {
         return Err(e);
     }
     let state = RefCell::new(MtlState::default());
@@ -76,6 +77,14 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
     b.report.warnings.extend(state.warnings);
     add_materials(&mut b, &state.materials, opts)?;
     let material_count = state.materials.len();
+    for name in usemtl {
+        if !state.materials.iter().any(|m| m.name == name) {
+            b.warn(format!(
+                "{}: usemtl '{name}' names no loaded material; its faces use white",
+                path.display()
+            ));
+        }
+    }
 
     for model in &models {
         let m = &model.mesh;
@@ -460,7 +469,12 @@ fn parse_err(path: &Path, element: String, message: impl Into<String>) -> MeshEr
 ///
 /// The cheap variant runs before tobj, which does unchecked arithmetic on face indices (and so
 /// panics on overflow in debug builds) and gives no position in its errors.
-fn scan(path: &Path, text: &str, full: bool) -> Option<MeshError> {
+fn scan(
+    path: &Path,
+    text: &str,
+    full: bool,
+    mut usemtl: Option<&mut Vec<String>>,
+) -> Option<MeshError> {
     let (mut nv, mut nvt, mut nvn, mut nf) = (0usize, 0usize, 0usize, 0usize);
     let floats = |words: std::str::SplitWhitespace, n: usize| {
         let mut k = 0;
@@ -591,12 +605,20 @@ fn scan(path: &Path, text: &str, full: bool) -> Option<MeshError> {
                     return Some(parse_err(path, element(), "face without vertices"));
                 }
             }
-            "usemtl" if words.next().is_none() => {
-                return Some(parse_err(
-                    path,
-                    format!("line {ln}"),
-                    "usemtl without a name",
-                ));
+            "usemtl" => {
+                let name = line.trim_start()["usemtl".len()..].trim();
+                if name.is_empty() {
+                    return Some(parse_err(
+                        path,
+                        format!("line {ln}"),
+                        "usemtl without a name",
+                    ));
+                }
+                if let Some(names) = usemtl.as_deref_mut() {
+                    if !names.iter().any(|n| n == name) {
+                        names.push(name.to_string());
+                    }
+                }
             }
             _ => {}
         }
@@ -606,7 +628,7 @@ fn scan(path: &Path, text: &str, full: bool) -> Option<MeshError> {
 
 /// Describes why tobj rejected the file, naming the line when the scan finds it.
 fn diagnose(path: &Path, text: &str, err: tobj::LoadError) -> MeshError {
-    scan(path, text, true)
+    scan(path, text, true, None)
         .unwrap_or_else(|| parse_err(path, "file".into(), format!("OBJ parse error: {err}")))
 }
 

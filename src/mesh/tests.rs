@@ -244,6 +244,7 @@ fn obj_missing_mtl_warns_or_errors_when_strict() {
     assert_eq!(m.triangles.len(), 1);
     assert_eq!(m.materials.len(), 1);
     assert!(m.report.warnings.iter().any(|w| w.contains("nothere.mtl")));
+    assert!(m.report.warnings.iter().any(|w| w.contains("usemtl 'red'")));
     let e = load_err(&p, &strict());
     assert_contains(&e, "nothere.mtl");
     assert_contains(&e, "scene.obj");
@@ -717,6 +718,36 @@ fn gltf_embedded_buffer_strip_and_node_transforms() {
 }
 
 #[test]
+fn gltf_triangle_fan() {
+    let dir = tempfile::tempdir().unwrap();
+    let uri = format!(
+        "data:application/octet-stream;base64,{}",
+        base64(&quad_positions())
+    );
+    let p = write(
+        dir.path(),
+        "fan.gltf",
+        strip_gltf(&uri).replace(r#""mode": 5"#, r#""mode": 6"#),
+    );
+    let m = load(&p, &lenient()).unwrap();
+    // Fan (v1 v2 v0), (v2 v3 v0).
+    assert_eq!(m.triangles.len(), 2);
+    let first: Vec<Vec3> = m.triangles[0]
+        .v
+        .iter()
+        .map(|&k| m.positions[k as usize])
+        .collect();
+    assert_eq!(
+        first,
+        vec![
+            Vec3::new(12.0, 0.0, 0.0),
+            Vec3::new(10.0, 2.0, 0.0),
+            Vec3::new(10.0, 0.0, 0.0)
+        ]
+    );
+}
+
+#[test]
 fn gltf_external_buffer_and_mirroring_node() {
     let dir = tempfile::tempdir().unwrap();
     write(dir.path(), "my quad.bin", quad_positions());
@@ -853,6 +884,18 @@ fn glb_with_embedded_texture_and_sampler() {
 }
 
 #[test]
+fn gltf_data_uri_image() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = png_bytes(1, 1, &[[0, 0, 255, 255]]);
+    let uri = format!("data:image/png;base64,{}", base64(&png));
+    let p = write(dir.path(), "datauri.glb", textured_glb(Some(&uri)));
+    let m = load(&p, &strict()).unwrap();
+    assert_eq!(m.textures.len(), 1);
+    let c = m.sample_color(0, Vec2::new(0.3, 0.9), 0.0);
+    assert!((c - Vec4::new(0.0, 0.0, 1.0, 0.5)).length() < 1e-6, "{c}");
+}
+
+#[test]
 fn gltf_missing_image_warns_or_errors_when_strict() {
     let dir = tempfile::tempdir().unwrap();
     let p = write(
@@ -896,6 +939,18 @@ fn gltf_bad_index_and_nan() {
 // robustness: mutated and truncated inputs must never panic
 
 fn mutate_and_load(dir: &Path, name: &str, original: &[u8], rounds: usize, seed: u64) {
+    mutate_and_load_via(dir, name, original, None, rounds, seed);
+}
+
+/// Mutates `name`, then loads `entry` (or `name` itself).
+fn mutate_and_load_via(
+    dir: &Path,
+    name: &str,
+    original: &[u8],
+    entry: Option<&str>,
+    rounds: usize,
+    seed: u64,
+) {
     let mut rng = Rng(seed);
     for round in 0..rounds {
         let mut data = original.to_vec();
@@ -917,7 +972,8 @@ fn mutate_and_load(dir: &Path, name: &str, original: &[u8], rounds: usize, seed:
                 }
             }
         }
-        let p = write(dir, name, &data);
+        let written = write(dir, name, &data);
+        let p = entry.map_or(written, |e| dir.join(e));
         if let Err(e) = load(&p, &lenient()) {
             let e = e.to_string();
             assert!(!e.contains("parser panic"), "{name} round {round}: {e}");
@@ -942,6 +998,15 @@ fn mutated_inputs_never_panic() {
     );
     write_png(&dir.path().join("t.png"), 1, 1, &[[9, 9, 9, 9]]);
     mutate_and_load(dir.path(), "f.obj", obj.as_bytes(), rounds, 1);
+    let mtl = "newmtl a\nKd 1 0.5 0.25\nd 0.5\nmap_Kd -s 1 1 1 t.png\nmap_d -clamp on t.png\n";
+    mutate_and_load_via(
+        dir.path(),
+        "m.mtl",
+        mtl.as_bytes(),
+        Some("f.obj"),
+        rounds / 2,
+        6,
+    );
     mutate_and_load(dir.path(), "f.ply", PLY_ASCII.as_bytes(), rounds, 2);
     mutate_and_load(dir.path(), "g.ply", &ply_binary(true), rounds, 3);
     mutate_and_load(dir.path(), "f.glb", &textured_glb(None), rounds, 4);

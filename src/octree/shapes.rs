@@ -107,7 +107,11 @@ impl Gen<'_> {
                     contour,
                     color: self.shape.color(l, cx),
                     normal: self.shape.normal(l, cx),
-                    refine: l < self.opts.levels && !thin,
+                    // Refine only where a grandchild exists: overlap tests are conservative
+                    // per cube, so a touching voxel may have no touching child.
+                    refine: l < self.opts.levels
+                        && !thin
+                        && (0..8u32).any(|g| self.shape.overlaps(l + 1, [2 * cx[0] + (g & 1), 2 * cx[1] + (g >> 1 & 1), 2 * cx[2] + (g >> 2 & 1)])),
                 },
             ));
         }

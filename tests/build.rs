@@ -1,0 +1,225 @@
+//! The mesh builder: determinism, no holes, conservative contours, bad input.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicU64;
+
+use esvo::build::{self, clip, BuildOptions};
+use esvo::contour::Contour;
+use esvo::mesh::{self, LoadOptions, Mesh};
+use esvo::octree::block::Transform;
+use esvo::octree::{file, AttributeKind, VoxelTree};
+use glam::{DVec3, Vec3};
+
+/// An icosphere (closed, 20·4^k triangles) written as OBJ.
+fn icosphere_obj(dir: &Path, subdivisions: u32) -> PathBuf {
+    let t = (1.0 + 5f32.sqrt()) / 2.0;
+    let mut v: Vec<Vec3> = [[-1., t, 0.], [1., t, 0.], [-1., -t, 0.], [1., -t, 0.], [0., -1., t], [0., 1., t], [0., -1., -t], [0., 1., -t], [t, 0., -1.], [t, 0., 1.], [-t, 0., -1.], [-t, 0., 1.]]
+        .iter()
+        .map(|p| Vec3::from_array(*p).normalize())
+        .collect();
+    let mut f: Vec<[usize; 3]> = vec![
+        [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
+        [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+    ];
+    for _ in 0..subdivisions {
+        let mut cache = std::collections::HashMap::new();
+        let mut mid = |a: usize, b: usize, v: &mut Vec<Vec3>| {
+            *cache.entry((a.min(b), a.max(b))).or_insert_with(|| {
+                v.push(((v[a] + v[b]) * 0.5).normalize());
+                v.len() - 1
+            })
+        };
+        f = f
+            .iter()
+            .flat_map(|&[a, b, c]| {
+                let (ab, bc, ca) = (mid(a, b, &mut v), mid(b, c, &mut v), mid(c, a, &mut v));
+                [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+            })
+            .collect();
+    }
+    let mut s = String::new();
+    for p in &v {
+        s += &format!("v {} {} {}\n", p.x * 3.0 + 1.0, p.y * 3.0 - 2.0, p.z * 3.0);
+    }
+    for t in &f {
+        s += &format!("f {} {} {}\n", t[0] + 1, t[1] + 1, t[2] + 1);
+    }
+    let path = dir.join(format!("ico{subdivisions}.obj"));
+    std::fs::write(&path, s).unwrap();
+    path
+}
+
+fn build_mesh(m: &Mesh, opts: BuildOptions) -> build::Built {
+    build::build(m, &opts, &AtomicU64::new(0)).unwrap()
+}
+
+fn opts(levels: u32, contours: bool) -> BuildOptions {
+    BuildOptions { levels, contours, attributes: AttributeKind::Dxt, ..Default::default() }
+}
+
+/// Every voxel of the tree: (level, xyz) → whether it is a leaf, and its contour.
+fn voxels(tree: &VoxelTree) -> std::collections::HashMap<(u32, [u32; 3]), (bool, Option<u32>)> {
+    let mut out = std::collections::HashMap::new();
+    if tree.nodes.is_empty() {
+        return out;
+    }
+    let mut stack = vec![(0u32, 0u32, [0u32; 3])];
+    while let Some((n, level, xyz)) = stack.pop() {
+        let node = tree.nodes[n as usize];
+        for c in 0..8 {
+            if node.valid >> c & 1 == 0 {
+                continue;
+            }
+            let cx = [2 * xyz[0] + (c & 1), 2 * xyz[1] + (c >> 1 & 1), 2 * xyz[2] + (c >> 2 & 1)];
+            let child = tree.child_node(n, c);
+            out.insert((level + 1, cx), (child.is_none(), tree.child_contour(n, c)));
+            if let Some(ch) = child {
+                stack.push((ch, level + 1, cx));
+            }
+        }
+    }
+    out
+}
+
+fn unit_triangles(m: &Mesh, t: &Transform) -> Vec<[DVec3; 3]> {
+    let min = DVec3::from_array(t.min);
+    m.triangles.iter().map(|tri| tri.v.map(|i| (m.positions[i as usize].as_dvec3() - min) / t.size)).collect()
+}
+
+/// Brute force: every voxel of `level` whose closed cube a triangle touches.
+fn brute_voxels(tris: &[[DVec3; 3]], level: u32) -> HashSet<[u32; 3]> {
+    let n = 1u32 << level;
+    let s = 1.0 / n as f64;
+    let mut set = HashSet::new();
+    for t in tris {
+        let lo = t[0].min(t[1]).min(t[2]);
+        let hi = t[0].max(t[1]).max(t[2]);
+        let a = (lo / s).floor().as_uvec3().min(glam::UVec3::splat(n - 1));
+        let b = (hi / s).floor().as_uvec3().min(glam::UVec3::splat(n - 1));
+        for x in a.x..=b.x {
+            for y in a.y..=b.y {
+                for z in a.z..=b.z {
+                    let vlo = DVec3::new(x as f64, y as f64, z as f64) * s;
+                    // Shrunk by a hair: touching exactly at a face is rounding-dependent.
+                    if clip::triangle_overlaps_box(*t, vlo + 1e-9, vlo + s - 1e-9) {
+                        set.insert([x, y, z]);
+                    }
+                }
+            }
+        }
+    }
+    set
+}
+
+#[test]
+fn closed_mesh_has_every_voxel_its_triangles_touch() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mesh::load(&icosphere_obj(dir.path(), 3), &LoadOptions::default()).unwrap();
+    for contours in [false, true] {
+        let b = build_mesh(&m, opts(6, contours));
+        let got = voxels(&b.tree);
+        let want = brute_voxels(&unit_triangles(&m, &b.transform), 6);
+        assert!(want.len() > 1000);
+        for v in &want {
+            // The voxel itself, or (with contours, variable resolution) a leaf ancestor.
+            let covered = (0..=6u32).rev().any(|l| {
+                let a = v.map(|c| c >> (6 - l));
+                l == 0 || got.get(&(l, a)).is_some_and(|(leaf, _)| *leaf || l == 6)
+            });
+            assert!(covered, "voxel {v:?} lost (contours {contours})");
+        }
+    }
+}
+
+#[test]
+fn contours_enclose_the_surface_everywhere() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mesh::load(&icosphere_obj(dir.path(), 2), &LoadOptions::default()).unwrap();
+    let b = build_mesh(&m, BuildOptions { contour_error: 9, ..opts(7, true) });
+    let all = voxels(&b.tree);
+    let with_contour = all.values().filter(|v| v.1.is_some()).count();
+    assert!(with_contour > 500, "{with_contour} contours");
+    let tris = unit_triangles(&m, &b.transform);
+    let mut s = 0x9e37_79b9_7f4a_7c15u64;
+    let mut rnd = || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let mut checked = 0;
+    for t in &tris {
+        for _ in 0..40 {
+            let (mut u, mut v) = (rnd(), rnd());
+            if u + v > 1.0 {
+                (u, v) = (1.0 - u, 1.0 - v);
+            }
+            let p = t[0] + (t[1] - t[0]) * u + (t[2] - t[0]) * v;
+            // Walk down every voxel that contains p; each one's slab must contain it.
+            for level in 1..=7u32 {
+                let n = (1u32 << level) as f64;
+                let xyz = (p * n).floor().as_uvec3().to_array();
+                let Some((_, contour)) = all.get(&(level, xyz)) else { continue };
+                if let Some(w) = contour {
+                    let local = p * n - DVec3::new(xyz[0] as f64, xyz[1] as f64, xyz[2] as f64) - 0.5;
+                    assert!(Contour(*w).contains(local.as_vec3(), 1e-4), "point {p} outside the slab of voxel {level} {xyz:?}");
+                    checked += 1;
+                }
+            }
+        }
+    }
+    assert!(checked > 10_000);
+}
+
+#[test]
+fn one_and_two_threads_give_the_same_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mesh::load(&icosphere_obj(dir.path(), 3), &LoadOptions::default()).unwrap();
+    let bytes = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let b = pool.install(|| build_mesh(&m, opts(8, true)));
+        file::encode(&b.tree, b.transform).unwrap()
+    };
+    assert_eq!(bytes(1), bytes(2));
+}
+
+#[test]
+fn contours_make_smooth_surfaces_smaller() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mesh::load(&icosphere_obj(dir.path(), 4), &LoadOptions::default()).unwrap();
+    let cubes = build_mesh(&m, opts(9, false)).tree.voxel_count();
+    let contours = build_mesh(&m, BuildOptions { contour_error: 9, ..opts(9, true) }).tree.voxel_count();
+    assert!(contours * 2 < cubes, "contours {contours}, cubes {cubes}");
+}
+
+fn esvo(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_esvo")).args(args).output().unwrap()
+}
+
+#[test]
+fn bad_input_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("o.esvo");
+    let o = out.to_str().unwrap();
+    let r = esvo(&["build", "/nonexistent/x.obj", "-o", o, "--levels", "5"]);
+    assert_eq!(r.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("x.obj"));
+    let nan = dir.path().join("nan.obj");
+    std::fs::write(&nan, "v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n").unwrap();
+    let r = esvo(&["build", nan.to_str().unwrap(), "-o", o, "--levels", "5"]);
+    assert_eq!(r.status.code(), Some(2), "{}", String::from_utf8_lossy(&r.stderr));
+    let empty = dir.path().join("empty.obj");
+    std::fs::write(&empty, "v 0 0 0\n").unwrap();
+    assert_eq!(esvo(&["build", empty.to_str().unwrap(), "-o", o, "--levels", "5"]).status.code(), Some(2));
+    let ico = icosphere_obj(dir.path(), 1);
+    assert_eq!(esvo(&["build", ico.to_str().unwrap(), "-o", o, "--levels", "30"]).status.code(), Some(2));
+    assert!(!out.exists(), "nothing written on error");
+    let r = esvo(&["build", ico.to_str().unwrap(), "-o", o, "--levels", "6", "--json"]);
+    assert!(r.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    for k in ["triangles", "levels", "voxels", "bytes", "bytes_per_voxel", "seconds", "peak_rss_bytes", "warnings"] {
+        assert!(v.get(k).is_some(), "--json lacks {k}");
+    }
+    assert_eq!(v["triangles"], 80);
+}
