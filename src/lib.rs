@@ -10,3 +10,4 @@ pub mod dxt;
 
 pub mod mesh;
 pub mod octree;
+pub mod render;

@@ -14,13 +14,44 @@ use glam::{DVec3, Vec3};
 /// An icosphere (closed, 20·4^k triangles) written as OBJ.
 fn icosphere_obj(dir: &Path, subdivisions: u32) -> PathBuf {
     let t = (1.0 + 5f32.sqrt()) / 2.0;
-    let mut v: Vec<Vec3> = [[-1., t, 0.], [1., t, 0.], [-1., -t, 0.], [1., -t, 0.], [0., -1., t], [0., 1., t], [0., -1., -t], [0., 1., -t], [t, 0., -1.], [t, 0., 1.], [-t, 0., -1.], [-t, 0., 1.]]
-        .iter()
-        .map(|p| Vec3::from_array(*p).normalize())
-        .collect();
+    let mut v: Vec<Vec3> = [
+        [-1., t, 0.],
+        [1., t, 0.],
+        [-1., -t, 0.],
+        [1., -t, 0.],
+        [0., -1., t],
+        [0., 1., t],
+        [0., -1., -t],
+        [0., 1., -t],
+        [t, 0., -1.],
+        [t, 0., 1.],
+        [-t, 0., -1.],
+        [-t, 0., 1.],
+    ]
+    .iter()
+    .map(|p| Vec3::from_array(*p).normalize())
+    .collect();
     let mut f: Vec<[usize; 3]> = vec![
-        [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
-        [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
     ];
     for _ in 0..subdivisions {
         let mut cache = std::collections::HashMap::new();
@@ -55,7 +86,12 @@ fn build_mesh(m: &Mesh, opts: BuildOptions) -> build::Built {
 }
 
 fn opts(levels: u32, contours: bool) -> BuildOptions {
-    BuildOptions { levels, contours, attributes: AttributeKind::Dxt, ..Default::default() }
+    BuildOptions {
+        levels,
+        contours,
+        attributes: AttributeKind::Dxt,
+        ..Default::default()
+    }
 }
 
 /// Every voxel of the tree: (level, xyz) → whether it is a leaf, and its contour.
@@ -71,7 +107,11 @@ fn voxels(tree: &VoxelTree) -> std::collections::HashMap<(u32, [u32; 3]), (bool,
             if node.valid >> c & 1 == 0 {
                 continue;
             }
-            let cx = [2 * xyz[0] + (c & 1), 2 * xyz[1] + (c >> 1 & 1), 2 * xyz[2] + (c >> 2 & 1)];
+            let cx = [
+                2 * xyz[0] + (c & 1),
+                2 * xyz[1] + (c >> 1 & 1),
+                2 * xyz[2] + (c >> 2 & 1),
+            ];
             let child = tree.child_node(n, c);
             out.insert((level + 1, cx), (child.is_none(), tree.child_contour(n, c)));
             if let Some(ch) = child {
@@ -84,7 +124,13 @@ fn voxels(tree: &VoxelTree) -> std::collections::HashMap<(u32, [u32; 3]), (bool,
 
 fn unit_triangles(m: &Mesh, t: &Transform) -> Vec<[DVec3; 3]> {
     let min = DVec3::from_array(t.min);
-    m.triangles.iter().map(|tri| tri.v.map(|i| (m.positions[i as usize].as_dvec3() - min) / t.size)).collect()
+    m.triangles
+        .iter()
+        .map(|tri| {
+            tri.v
+                .map(|i| (m.positions[i as usize].as_dvec3() - min) / t.size)
+        })
+        .collect()
 }
 
 /// Brute force: every voxel of `level` whose closed cube a triangle touches.
@@ -136,7 +182,13 @@ fn closed_mesh_has_every_voxel_its_triangles_touch() {
 fn contours_enclose_the_surface_everywhere() {
     let dir = tempfile::tempdir().unwrap();
     let m = mesh::load(&icosphere_obj(dir.path(), 2), &LoadOptions::default()).unwrap();
-    let b = build_mesh(&m, BuildOptions { contour_error: 9, ..opts(7, true) });
+    let b = build_mesh(
+        &m,
+        BuildOptions {
+            contour_error: 9,
+            ..opts(7, true)
+        },
+    );
     let all = voxels(&b.tree);
     let with_contour = all.values().filter(|v| v.1.is_some()).count();
     assert!(with_contour > 500, "{with_contour} contours");
@@ -160,10 +212,16 @@ fn contours_enclose_the_surface_everywhere() {
             for level in 1..=7u32 {
                 let n = (1u32 << level) as f64;
                 let xyz = (p * n).floor().as_uvec3().to_array();
-                let Some((_, contour)) = all.get(&(level, xyz)) else { continue };
+                let Some((_, contour)) = all.get(&(level, xyz)) else {
+                    continue;
+                };
                 if let Some(w) = contour {
-                    let local = p * n - DVec3::new(xyz[0] as f64, xyz[1] as f64, xyz[2] as f64) - 0.5;
-                    assert!(Contour(*w).contains(local.as_vec3(), 1e-4), "point {p} outside the slab of voxel {level} {xyz:?}");
+                    let local =
+                        p * n - DVec3::new(xyz[0] as f64, xyz[1] as f64, xyz[2] as f64) - 0.5;
+                    assert!(
+                        Contour(*w).contains(local.as_vec3(), 1e-4),
+                        "point {p} outside the slab of voxel {level} {xyz:?}"
+                    );
                     checked += 1;
                 }
             }
@@ -177,7 +235,10 @@ fn one_and_two_threads_give_the_same_bytes() {
     let dir = tempfile::tempdir().unwrap();
     let m = mesh::load(&icosphere_obj(dir.path(), 3), &LoadOptions::default()).unwrap();
     let bytes = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
         let b = pool.install(|| build_mesh(&m, opts(8, true)));
         file::encode(&b.tree, b.transform).unwrap()
     };
@@ -189,12 +250,23 @@ fn contours_make_smooth_surfaces_smaller() {
     let dir = tempfile::tempdir().unwrap();
     let m = mesh::load(&icosphere_obj(dir.path(), 4), &LoadOptions::default()).unwrap();
     let cubes = build_mesh(&m, opts(9, false)).tree.voxel_count();
-    let contours = build_mesh(&m, BuildOptions { contour_error: 9, ..opts(9, true) }).tree.voxel_count();
+    let contours = build_mesh(
+        &m,
+        BuildOptions {
+            contour_error: 9,
+            ..opts(9, true)
+        },
+    )
+    .tree
+    .voxel_count();
     assert!(contours * 2 < cubes, "contours {contours}, cubes {cubes}");
 }
 
 fn esvo(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_esvo")).args(args).output().unwrap()
+    std::process::Command::new(env!("CARGO_BIN_EXE_esvo"))
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 #[test]
@@ -208,17 +280,49 @@ fn bad_input_is_a_clear_error() {
     let nan = dir.path().join("nan.obj");
     std::fs::write(&nan, "v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n").unwrap();
     let r = esvo(&["build", nan.to_str().unwrap(), "-o", o, "--levels", "5"]);
-    assert_eq!(r.status.code(), Some(2), "{}", String::from_utf8_lossy(&r.stderr));
+    assert_eq!(
+        r.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
     let empty = dir.path().join("empty.obj");
     std::fs::write(&empty, "v 0 0 0\n").unwrap();
-    assert_eq!(esvo(&["build", empty.to_str().unwrap(), "-o", o, "--levels", "5"]).status.code(), Some(2));
+    assert_eq!(
+        esvo(&["build", empty.to_str().unwrap(), "-o", o, "--levels", "5"])
+            .status
+            .code(),
+        Some(2)
+    );
     let ico = icosphere_obj(dir.path(), 1);
-    assert_eq!(esvo(&["build", ico.to_str().unwrap(), "-o", o, "--levels", "30"]).status.code(), Some(2));
+    assert_eq!(
+        esvo(&["build", ico.to_str().unwrap(), "-o", o, "--levels", "30"])
+            .status
+            .code(),
+        Some(2)
+    );
     assert!(!out.exists(), "nothing written on error");
-    let r = esvo(&["build", ico.to_str().unwrap(), "-o", o, "--levels", "6", "--json"]);
+    let r = esvo(&[
+        "build",
+        ico.to_str().unwrap(),
+        "-o",
+        o,
+        "--levels",
+        "6",
+        "--json",
+    ]);
     assert!(r.status.success());
     let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
-    for k in ["triangles", "levels", "voxels", "bytes", "bytes_per_voxel", "seconds", "peak_rss_bytes", "warnings"] {
+    for k in [
+        "triangles",
+        "levels",
+        "voxels",
+        "bytes",
+        "bytes_per_voxel",
+        "seconds",
+        "peak_rss_bytes",
+        "warnings",
+    ] {
         assert!(v.get(k).is_some(), "--json lacks {k}");
     }
     assert_eq!(v["triangles"], 80);

@@ -507,10 +507,24 @@ fn bundled_fixture_is_what_the_generator_writes() {
 
 #[test]
 fn tilted_planes_generate_valid_trees() {
-    for (n, d) in [(DVec3::new(0.3, 0.8, -0.5), 0.2), (DVec3::new(-0.6, 0.25, 0.7), 0.3)] {
+    for (n, d) in [
+        (DVec3::new(0.3, 0.8, -0.5), 0.2),
+        (DVec3::new(-0.6, 0.25, 0.7), 0.3),
+    ] {
         for (levels, contours) in [(8, false), (7, true)] {
-            let opts = ShapeOptions { levels, attributes: AttributeKind::Raw, contours, stop_level: None };
-            let t = shapes::generate(&shapes::Plane { normal: n.normalize(), offset: d }, opts);
+            let opts = ShapeOptions {
+                levels,
+                attributes: AttributeKind::Raw,
+                contours,
+                stop_level: None,
+            };
+            let t = shapes::generate(
+                &shapes::Plane {
+                    normal: n.normalize(),
+                    offset: d,
+                },
+                opts,
+            );
             t.check().unwrap();
             validate(&layout(&t, Transform::default()).unwrap()).unwrap();
         }

@@ -41,7 +41,7 @@ enum Command {
         #[arg(long, default_value_t = 16.0)]
         color_error: f32,
         /// Largest normal error (length of the difference of unit normals).
-        #[arg(long, default_value_t = 0.01)]
+        #[arg(long, default_value_t = 0.15)]
         normal_error: f32,
         #[arg(long, value_enum, default_value_t = Attributes::Dxt)]
         attributes: Attributes,
@@ -51,6 +51,50 @@ enum Command {
         /// A missing texture or material file is an error instead of a warning.
         #[arg(long)]
         strict: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Ray cast an .esvo octree into a PNG (and optionally an EXR of hit data).
+    Render {
+        file: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Image size, WIDTHxHEIGHT.
+        #[arg(long, default_value = "1024x768")]
+        res: String,
+        /// Eye position in world coordinates, x,y,z.
+        #[arg(long, requires = "look_at", allow_hyphen_values = true)]
+        eye: Option<String>,
+        #[arg(long, requires = "eye", allow_hyphen_values = true)]
+        look_at: Option<String>,
+        #[arg(long, default_value = "0,1,0", allow_hyphen_values = true)]
+        up: String,
+        /// Vertical field of view in degrees.
+        #[arg(long, default_value_t = 60.0)]
+        fov: f64,
+        /// A camera JSON file: {"eye": [x,y,z], "look_at": [x,y,z], "up": [x,y,z], "fov": deg}.
+        #[arg(long, conflicts_with_all = ["eye", "look_at"])]
+        camera: Option<PathBuf>,
+        #[arg(long, value_enum, default_value_t = BackendArg::CpuScalar)]
+        backend: BackendArg,
+        /// Start each ray from the beam pass (default).
+        #[arg(long, overrides_with = "no_beam")]
+        beam: bool,
+        #[arg(long)]
+        no_beam: bool,
+        /// Post-process blur by projected voxel size.
+        #[arg(long)]
+        blur: bool,
+        #[arg(long, value_enum, default_value_t = ShadeArg::Color)]
+        shade: ShadeArg,
+        /// Stop at voxels smaller than this many pixels (0: trace to the leaves).
+        #[arg(long, default_value_t = 1.0)]
+        lod: f32,
+        /// Also write hit data as EXR (channels in docs/CLI.md).
+        #[arg(long)]
+        aux: Option<PathBuf>,
+        #[arg(long)]
+        threads: Option<usize>,
         #[arg(long)]
         json: bool,
     },
@@ -84,6 +128,21 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum BackendArg {
+    /// The scalar reference traversal.
+    CpuScalar,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ShadeArg {
+    Color,
+    Normal,
+    Depth,
+    Iterations,
+    Level,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -285,7 +344,11 @@ fn shape(
 fn peak_rss_bytes() -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
+        })
         .map_or(0, |kb| kb * 1024)
 }
 
@@ -300,18 +363,28 @@ struct BuildArgs<'a> {
 
 fn build(a: BuildArgs) -> Result<(), Failure> {
     let start = std::time::Instant::now();
-    let mesh = esvo::mesh::load(a.input, &esvo::mesh::LoadOptions { strict: a.strict }).map_err(|e| Failure(e.to_string()))?;
+    let mesh = esvo::mesh::load(a.input, &esvo::mesh::LoadOptions { strict: a.strict })
+        .map_err(|e| Failure(e.to_string()))?;
     let mut warnings = mesh.report.warnings.clone();
     if mesh.report.degenerate_skipped > 0 {
-        warnings.push(format!("{} degenerate triangles skipped", mesh.report.degenerate_skipped));
+        warnings.push(format!(
+            "{} degenerate triangles skipped",
+            mesh.report.degenerate_skipped
+        ));
     }
     for w in &warnings {
         eprintln!("esvo: warning: {w}");
     }
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(a.threads.unwrap_or(0)).build().map_err(|e| Failure(format!("--threads: {e}")))?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads.unwrap_or(0))
+        .build()
+        .map_err(|e| Failure(format!("--threads: {e}")))?;
     let counter = std::sync::atomic::AtomicU64::new(0);
     let bar = indicatif::ProgressBar::new_spinner();
-    bar.set_style(indicatif::ProgressStyle::with_template("{spinner} building {msg} [{elapsed}]").expect("valid template"));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} building {msg} [{elapsed}]")
+            .expect("valid template"),
+    );
     let done = std::sync::atomic::AtomicBool::new(false);
     let built = std::thread::scope(|s| {
         s.spawn(|| {
@@ -329,12 +402,18 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
     });
     bar.finish_and_clear();
     let built = built.map_err(|e| Failure(format!("{}: {e}", a.input.display())))?;
-    let bytes = file::write(a.output, &built.tree, built.transform).map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
-    let octree = octree::layout(&built.tree, built.transform).map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
+    let bytes = file::write(a.output, &built.tree, built.transform)
+        .map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
+    let octree = octree::layout(&built.tree, built.transform)
+        .map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
     let voxels = built.tree.voxel_count();
     let seconds = start.elapsed().as_secs_f64();
     let memory = octree.bytes();
-    let bpv = if voxels > 0 { memory as f64 / voxels as f64 } else { 0.0 };
+    let bpv = if voxels > 0 {
+        memory as f64 / voxels as f64
+    } else {
+        0.0
+    };
     if a.json {
         outln!(
             "{}",
@@ -351,6 +430,135 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
     Ok(())
 }
 
+fn parse_vec3(flag: &str, s: &str) -> Result<[f64; 3], Failure> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| Failure(format!("{flag} {s}: expected x,y,z")))?;
+    <[f64; 3]>::try_from(v)
+        .map_err(|_| Failure(format!("{flag} {s}: expected three numbers x,y,z")))
+}
+
+fn parse_res(s: &str) -> Result<(u32, u32), Failure> {
+    let bad = || Failure(format!("--res {s}: expected WIDTHxHEIGHT, each 1..=16384"));
+    let (w, h) = s.split_once('x').ok_or_else(bad)?;
+    let (w, h) = (
+        w.parse::<u32>().map_err(|_| bad())?,
+        h.parse::<u32>().map_err(|_| bad())?,
+    );
+    if !(1..=16384).contains(&w) || !(1..=16384).contains(&h) {
+        return Err(bad());
+    }
+    Ok((w, h))
+}
+
+struct RenderArgs<'a> {
+    file: &'a PathBuf,
+    output: &'a PathBuf,
+    res: &'a str,
+    eye: &'a Option<String>,
+    look_at: &'a Option<String>,
+    up: &'a str,
+    fov: f64,
+    camera: &'a Option<PathBuf>,
+    backend: BackendArg,
+    beam: bool,
+    blur: bool,
+    shade: ShadeArg,
+    lod: f32,
+    aux: &'a Option<PathBuf>,
+    threads: Option<usize>,
+    json: bool,
+}
+
+fn render(a: RenderArgs) -> Result<(), Failure> {
+    use esvo::render::{self as r, Camera};
+    let (width, height) = parse_res(a.res)?;
+    if !(a.lod >= 0.0 && a.lod.is_finite()) {
+        return Err(Failure(format!(
+            "--lod {}: expected a number of pixels >= 0",
+            a.lod
+        )));
+    }
+    let at = |e: &dyn std::fmt::Display| Failure(format!("{}: {e}", a.file.display()));
+    let f = file::read(a.file).map_err(|e| at(&e))?;
+    let o = octree::layout(&f.tree, f.header.transform).map_err(|e| at(&e))?;
+    octree::validate::validate(&o).map_err(|e| at(&e))?;
+    let camera = match (a.camera, a.eye, a.look_at) {
+        (Some(p), _, _) => Camera::from_json(p).map_err(Failure)?,
+        (None, Some(e), Some(l)) => {
+            let c = Camera {
+                eye: parse_vec3("--eye", e)?,
+                look_at: parse_vec3("--look-at", l)?,
+                up: parse_vec3("--up", a.up)?,
+                fov: a.fov,
+            };
+            c.check().map_err(|e| Failure(format!("camera: {e}")))?;
+            c
+        }
+        _ => Camera::framing(&o.transform),
+    };
+    let opts = r::RenderOptions {
+        width,
+        height,
+        camera,
+        backend: match a.backend {
+            BackendArg::CpuScalar => r::Backend::CpuScalar,
+        },
+        beam: a.beam,
+        contours: true,
+        lod: a.lod,
+    };
+    let shade = match a.shade {
+        ShadeArg::Color => r::Shade::Color,
+        ShadeArg::Normal => r::Shade::Normal,
+        ShadeArg::Depth => r::Shade::Depth,
+        ShadeArg::Iterations => r::Shade::Iterations,
+        ShadeArg::Level => r::Shade::Level,
+    };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads.unwrap_or(0))
+        .build()
+        .map_err(|e| Failure(format!("--threads: {e}")))?;
+    let threads = pool.current_num_threads();
+    let (frame, rgb) = pool.install(|| {
+        let frame = r::render(&o, &opts);
+        let mut rgb = r::shade(&o, &frame, &opts, shade);
+        if a.blur {
+            rgb = r::blur(&frame, &rgb);
+        }
+        (frame, rgb)
+    });
+    r::output::write_png(a.output, width, height, &r::to_srgb8(&rgb))
+        .map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
+    if let Some(aux) = a.aux {
+        let gen = r::RayGen::new(&opts.camera, &o.transform, width, height);
+        r::output::write_aux(aux, &o, &frame, &gen)
+            .map_err(|e| Failure(format!("{}: {e}", aux.display())))?;
+    }
+    let rays = frame.counters.rays;
+    let mrays = rays as f64 / frame.seconds / 1e6;
+    let hits = frame.hits.iter().filter(|h| h.is_some()).count();
+    let c = frame.counters;
+    let mean = |v: u64| v as f64 / rays.max(1) as f64;
+    if a.json {
+        outln!(
+            "{}",
+            serde_json::json!({
+                "backend": opts.backend.name(), "width": width, "height": height, "rays": rays, "seconds": frame.seconds,
+                "mrays_per_s": mrays, "mrays_per_s_per_core": mrays / threads as f64, "threads": threads, "hits": hits,
+                "beam": opts.beam, "beam_rays": c.beam_rays, "capped": frame.capped,
+                "iterations": mean(c.iterations), "intersect": mean(c.intersect), "push": mean(c.push), "stores": mean(c.stores),
+                "advance": mean(c.advance), "pop": mean(c.pop), "simd_efficiency": serde_json::Value::Null,
+            })
+        );
+    } else {
+        eprintln!("wrote {}: {width}x{height}, {hits} hits, {:.3} s, {mrays:.2} Mrays/s on {threads} threads, {:.1} iterations/ray", a.output.display(), frame.seconds, mean(c.iterations));
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(c) => c,
@@ -361,7 +569,56 @@ fn main() -> ExitCode {
         }
     };
     let result = match &cli.command {
-        Command::Build { input, output, levels, contours: _, no_contours, contour_error, color_error, normal_error, attributes, threads, strict, json } => build(BuildArgs {
+        Command::Render {
+            file,
+            output,
+            res,
+            eye,
+            look_at,
+            up,
+            fov,
+            camera,
+            backend,
+            beam: _,
+            no_beam,
+            blur,
+            shade,
+            lod,
+            aux,
+            threads,
+            json,
+        } => render(RenderArgs {
+            file,
+            output,
+            res,
+            eye,
+            look_at,
+            up,
+            fov: *fov,
+            camera,
+            backend: *backend,
+            beam: !*no_beam,
+            blur: *blur,
+            shade: *shade,
+            lod: *lod,
+            aux,
+            threads: *threads,
+            json: *json,
+        }),
+        Command::Build {
+            input,
+            output,
+            levels,
+            contours: _,
+            no_contours,
+            contour_error,
+            color_error,
+            normal_error,
+            attributes,
+            threads,
+            strict,
+            json,
+        } => build(BuildArgs {
             input,
             output,
             opts: esvo::build::BuildOptions {

@@ -56,7 +56,11 @@ impl Piece {
         if d.iter().all(|&x| x > 0.0) {
             return None;
         }
-        let mut out = Piece { tri: self.tri, n: 0, v: [DVec3::ZERO; MAX_VERTS] };
+        let mut out = Piece {
+            tri: self.tri,
+            n: 0,
+            v: [DVec3::ZERO; MAX_VERTS],
+        };
         let mut push = |p: DVec3| {
             if (out.n as usize) < MAX_VERTS {
                 out.v[out.n as usize] = p;
@@ -81,7 +85,10 @@ impl Piece {
 
     /// Split at `p[axis] = at` into the low and high sides, each widened by `eps`.
     pub fn split(&self, axis: usize, at: f64, eps: f64) -> (Option<Piece>, Option<Piece>) {
-        (self.clip(axis, at, 1.0, eps), self.clip(axis, at, -1.0, eps))
+        (
+            self.clip(axis, at, 1.0, eps),
+            self.clip(axis, at, -1.0, eps),
+        )
     }
 }
 
@@ -145,7 +152,14 @@ mod tests {
 
     #[test]
     fn split_is_conservative_and_complete() {
-        let t = Piece::triangle(0, [DVec3::new(0.1, 0.2, 0.3), DVec3::new(0.9, 0.4, 0.6), DVec3::new(0.3, 0.95, 0.7)]);
+        let t = Piece::triangle(
+            0,
+            [
+                DVec3::new(0.1, 0.2, 0.3),
+                DVec3::new(0.9, 0.4, 0.6),
+                DVec3::new(0.3, 0.95, 0.7),
+            ],
+        );
         let kids = split8(&[t.clone()], DVec3::ZERO, 1.0);
         let total: f64 = kids.iter().flatten().map(|p| p.area_centroid().0).sum();
         assert!((total - t.area_centroid().0).abs() < 1e-7);
@@ -162,15 +176,34 @@ mod tests {
 
     #[test]
     fn a_triangle_on_a_mid_plane_goes_to_both_sides() {
-        let t = Piece::triangle(0, [DVec3::new(0.5, 0.1, 0.1), DVec3::new(0.5, 0.2, 0.1), DVec3::new(0.5, 0.1, 0.2)]);
+        let t = Piece::triangle(
+            0,
+            [
+                DVec3::new(0.5, 0.1, 0.1),
+                DVec3::new(0.5, 0.2, 0.1),
+                DVec3::new(0.5, 0.1, 0.2),
+            ],
+        );
         let kids = split8(&[t], DVec3::ZERO, 1.0);
         assert!(!kids[0].is_empty() && !kids[1].is_empty());
     }
 
     #[test]
     fn box_overlap() {
-        let t = [DVec3::new(0.0, 0.0, 0.0), DVec3::new(1.0, 0.0, 0.0), DVec3::new(0.0, 1.0, 0.0)];
-        assert!(triangle_overlaps_box(t, DVec3::splat(-0.1), DVec3::splat(0.1)));
-        assert!(!triangle_overlaps_box(t, DVec3::new(0.8, 0.8, -0.1), DVec3::new(0.9, 0.9, 0.1)));
+        let t = [
+            DVec3::new(0.0, 0.0, 0.0),
+            DVec3::new(1.0, 0.0, 0.0),
+            DVec3::new(0.0, 1.0, 0.0),
+        ];
+        assert!(triangle_overlaps_box(
+            t,
+            DVec3::splat(-0.1),
+            DVec3::splat(0.1)
+        ));
+        assert!(!triangle_overlaps_box(
+            t,
+            DVec3::new(0.8, 0.8, -0.1),
+            DVec3::new(0.9, 0.9, 0.1)
+        ));
     }
 }

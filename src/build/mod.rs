@@ -41,7 +41,14 @@ pub struct BuildOptions {
 
 impl Default for BuildOptions {
     fn default() -> Self {
-        BuildOptions { levels: 10, contours: true, contour_error: 15, color_error: 16.0 / 255.0, normal_error: 0.01, attributes: AttributeKind::Dxt }
+        BuildOptions {
+            levels: 10,
+            contours: true,
+            contour_error: 15,
+            color_error: 16.0 / 255.0,
+            normal_error: 0.15,
+            attributes: AttributeKind::Dxt,
+        }
     }
 }
 
@@ -96,7 +103,11 @@ struct Child {
 
 fn to_srgb(c: f32) -> u8 {
     let c = c.clamp(0.0, 1.0);
-    let s = if c <= 0.003_130_8 { c * 12.92 } else { 1.055 * c.powf(1.0 / 2.4) - 0.055 };
+    let s = if c <= 0.003_130_8 {
+        c * 12.92
+    } else {
+        1.055 * c.powf(1.0 / 2.4) - 0.055
+    };
     (s * 255.0 + 0.5) as u8
 }
 
@@ -109,7 +120,8 @@ impl Ctx<'_> {
     fn bary(&self, t: u32, p: DVec3) -> DVec3 {
         let [a, b, c] = self.tris[t as usize];
         let (v0, v1, v2) = (b - a, c - a, p - a);
-        let (d00, d01, d11, d20, d21) = (v0.dot(v0), v0.dot(v1), v1.dot(v1), v2.dot(v0), v2.dot(v1));
+        let (d00, d01, d11, d20, d21) =
+            (v0.dot(v0), v0.dot(v1), v1.dot(v1), v2.dot(v0), v2.dot(v1));
         let den = d00 * d11 - d01 * d01;
         if den <= 0.0 {
             return DVec3::splat(1.0 / 3.0);
@@ -127,7 +139,11 @@ impl Ctx<'_> {
         let [i0, i1, i2] = tri.v.map(|i| i as usize);
         let m = &self.mesh;
         let n = m.normals[i0] * b.x + m.normals[i1] * b.y + m.normals[i2] * b.z;
-        let n = if n.length_squared() > 1e-20 { n.normalize() } else { self.normals[p.tri as usize].as_vec3() };
+        let n = if n.length_squared() > 1e-20 {
+            n.normalize()
+        } else {
+            self.normals[p.tri as usize].as_vec3()
+        };
         let material = &m.materials[tri.material as usize];
         let textured = material.texture.is_some() || material.alpha_texture.is_some();
         let color = if textured {
@@ -136,7 +152,11 @@ impl Ctx<'_> {
             let tri_area = (t1 - t0).cross(t2 - t0).length() * 0.5;
             let (u0, u1, u2) = (m.uvs[i0], m.uvs[i1], m.uvs[i2]);
             let uv_area = ((u1 - u0).perp_dot(u2 - u0) * 0.5).abs() as f64;
-            let footprint = if tri_area > 0.0 { (area / tri_area * uv_area).sqrt() as f32 } else { 0.0 };
+            let footprint = if tri_area > 0.0 {
+                (area / tri_area * uv_area).sqrt() as f32
+            } else {
+                0.0
+            };
             m.sample_color(tri.material, uv, footprint)
         } else {
             material.base_color
@@ -153,13 +173,17 @@ impl Ctx<'_> {
     fn masked_out(&self, p: &Piece) -> bool {
         let tri = self.mesh.triangles[p.tri as usize];
         let material = &self.mesh.materials[tri.material as usize];
-        let AlphaMode::Mask(cut) = material.alpha_mode else { return false };
+        let AlphaMode::Mask(cut) = material.alpha_mode else {
+            return false;
+        };
         let m = self.mesh;
         let mut lo = Vec2::splat(f32::INFINITY);
         let mut hi = Vec2::splat(f32::NEG_INFINITY);
         for v in p.verts() {
             let b = self.bary(p.tri, *v).as_vec3();
-            let uv = m.uvs[tri.v[0] as usize] * b.x + m.uvs[tri.v[1] as usize] * b.y + m.uvs[tri.v[2] as usize] * b.z;
+            let uv = m.uvs[tri.v[0] as usize] * b.x
+                + m.uvs[tri.v[1] as usize] * b.y
+                + m.uvs[tri.v[2] as usize] * b.z;
             lo = lo.min(uv);
             hi = hi.max(uv);
         }
@@ -167,7 +191,10 @@ impl Ctx<'_> {
         if let Some(t) = material.texture.and_then(|i| m.textures.get(i as usize)) {
             max_alpha *= t.sample_range(lo, hi).1.w;
         }
-        if let Some(t) = material.alpha_texture.and_then(|i| m.textures.get(i as usize)) {
+        if let Some(t) = material
+            .alpha_texture
+            .and_then(|i| m.textures.get(i as usize))
+        {
             max_alpha *= t.sample_range(lo, hi).1.w;
         }
         max_alpha < cut
@@ -191,7 +218,14 @@ impl Ctx<'_> {
             let c = c as u32;
             let mut inherited: Vec<Slab> = slabs.iter().map(|s| s.to_child(c)).collect();
             let (contour, refine_geometry) = if self.opts.contours {
-                let s = shaper::shape(&ps, child_lo(lo, size, c), size * 0.5, &inherited, self.threshold, &|t| (self.tris[t as usize], self.normals[t as usize]));
+                let s = shaper::shape(
+                    &ps,
+                    child_lo(lo, size, c),
+                    size * 0.5,
+                    &inherited,
+                    self.threshold,
+                    &|t| (self.tris[t as usize], self.normals[t as usize]),
+                );
                 if let Some(k) = s.contour {
                     inherited.push(Slab::from_contour(k));
                 }
@@ -206,13 +240,29 @@ impl Ctx<'_> {
             let wsum: f64 = samples.iter().map(|s| s.2).sum();
             let (mut col, mut nrm) = (Vec4::ZERO, Vec3::ZERO);
             for (sc, sn, w) in &samples {
-                let w = if wsum > 0.0 { (*w / wsum) as f32 } else { 1.0 / samples.len() as f32 };
+                let w = if wsum > 0.0 {
+                    (*w / wsum) as f32
+                } else {
+                    1.0 / samples.len() as f32
+                };
                 col += *sc * w;
                 nrm += *sn * w;
             }
-            let normal = if nrm.length_squared() > 1e-20 { nrm.normalize() } else { self.normals[ps[0].tri as usize].as_vec3() };
+            let normal = if nrm.length_squared() > 1e-20 {
+                nrm.normalize()
+            } else {
+                self.normals[ps[0].tri as usize].as_vec3()
+            };
             let color = [to_srgb(col.x), to_srgb(col.y), to_srgb(col.z), 255];
-            kids.push(Child { c, pieces: ps, slabs: inherited, contour, color, normal, refine: refine_geometry });
+            kids.push(Child {
+                c,
+                pieces: ps,
+                slabs: inherited,
+                contour,
+                color,
+                normal,
+                refine: refine_geometry,
+            });
         }
         // Attribute refinement against the decoded, encoded values.
         if self.opts.attributes != AttributeKind::None {
@@ -220,12 +270,30 @@ impl Ctx<'_> {
                 AttributeKind::Dxt => {
                     let mut texels = [None; 16];
                     for k in &kids {
-                        texels[k.c as usize] = Some(Texel { color: [k.color[0], k.color[1], k.color[2]], normal: k.normal });
+                        texels[k.c as usize] = Some(Texel {
+                            color: [k.color[0], k.color[1], k.color[2]],
+                            normal: k.normal,
+                        });
                     }
                     let b = dxt::encode_block(&texels);
-                    kids.iter().map(|k| (dxt::decode_block_color(&b, k.c as usize), dxt::decode_block_normal(&b, k.c as usize))).collect()
+                    kids.iter()
+                        .map(|k| {
+                            (
+                                dxt::decode_block_color(&b, k.c as usize),
+                                dxt::decode_block_normal(&b, k.c as usize),
+                            )
+                        })
+                        .collect()
                 }
-                _ => kids.iter().map(|k| (dxt::decode_color(dxt::encode_color(k.color)), dxt::decode_normal(dxt::encode_normal(k.normal)))).collect(),
+                _ => kids
+                    .iter()
+                    .map(|k| {
+                        (
+                            dxt::decode_color(dxt::encode_color(k.color)),
+                            dxt::decode_normal(dxt::encode_normal(k.normal)),
+                        )
+                    })
+                    .collect(),
             };
             for (k, (dc, dn)) in kids.iter_mut().zip(decoded) {
                 if k.refine {
@@ -233,7 +301,10 @@ impl Ctx<'_> {
                 }
                 let bad = k.pieces.iter().any(|p| {
                     let (sc, sn, _) = self.sample(p);
-                    let color_bad = self.color_varies && [sc.x, sc.y, sc.z].iter().zip(&dc).any(|(a, b)| (to_srgb(*a) as f32 - *b as f32).abs() / 255.0 > self.opts.color_error);
+                    let color_bad = self.color_varies
+                        && [sc.x, sc.y, sc.z].iter().zip(&dc).any(|(a, b)| {
+                            (to_srgb(*a) as f32 - *b as f32).abs() / 255.0 > self.opts.color_error
+                        });
                     color_bad || (sn - dn).length() > self.opts.normal_error
                 });
                 k.refine = bad;
@@ -246,10 +317,22 @@ impl Ctx<'_> {
     }
 
     /// Fill `out.nodes[n]` (the voxel at `level`, `xyz`, non-leaf) and everything below it.
-    fn build_into(&self, out: &mut Frag, n: usize, level: u32, xyz: [u32; 3], pieces: &[Piece], slabs: &[Slab]) {
+    fn build_into(
+        &self,
+        out: &mut Frag,
+        n: usize,
+        level: u32,
+        xyz: [u32; 3],
+        pieces: &[Piece],
+        slabs: &[Slab],
+    ) {
         let kids = self.children(level, xyz, pieces, slabs);
         self.voxels.fetch_add(kids.len() as u64, Ordering::Relaxed);
-        let mut node = TreeNode { first_contour: out.contours.len() as u32, attr: out.colors.len() as u32, ..Default::default() };
+        let mut node = TreeNode {
+            first_contour: out.contours.len() as u32,
+            attr: out.colors.len() as u32,
+            ..Default::default()
+        };
         for k in &kids {
             node.valid |= 1 << k.c;
             if let Some(w) = k.contour {
@@ -269,12 +352,21 @@ impl Ctx<'_> {
         out.nodes[n] = node;
         let first = out.nodes.len();
         out.nodes.resize(first + refine.len(), TreeNode::default());
-        let cxyz = |k: &Child| [2 * xyz[0] + (k.c & 1), 2 * xyz[1] + (k.c >> 1 & 1), 2 * xyz[2] + (k.c >> 2 & 1)];
+        let cxyz = |k: &Child| {
+            [
+                2 * xyz[0] + (k.c & 1),
+                2 * xyz[1] + (k.c >> 1 & 1),
+                2 * xyz[2] + (k.c >> 2 & 1),
+            ]
+        };
         if level + 1 < PARALLEL_LEVELS {
             let frags: Vec<Frag> = refine
                 .par_iter()
                 .map(|k| {
-                    let mut f = Frag { nodes: vec![TreeNode::default()], ..Default::default() };
+                    let mut f = Frag {
+                        nodes: vec![TreeNode::default()],
+                        ..Default::default()
+                    };
                     self.build_into(&mut f, 0, level + 1, cxyz(k), &k.pieces, &k.slabs);
                     f
                 })
@@ -319,7 +411,10 @@ pub fn fit_transform(min: Vec3, max: Vec3) -> Result<Transform, BuildError> {
     }
     let size = extent * (1.0 + 1.0 / 1024.0);
     let centre = (min + max) * 0.5;
-    Ok(Transform { min: (centre - DVec3::splat(size * 0.5)).to_array(), size })
+    Ok(Transform {
+        min: (centre - DVec3::splat(size * 0.5)).to_array(),
+        size,
+    })
 }
 
 /// Build an octree from a mesh. `voxels` counts voxels made so far (for progress display).
@@ -330,8 +425,15 @@ pub fn build(mesh: &Mesh, opts: &BuildOptions, voxels: &AtomicU64) -> Result<Bui
     let transform = fit_transform(mesh.bounds.0, mesh.bounds.1)?;
     let min = DVec3::from_array(transform.min);
     let to_unit = |p: Vec3| (p.as_dvec3() - min) / transform.size;
-    let tris: Vec<[DVec3; 3]> = mesh.triangles.iter().map(|t| t.v.map(|i| to_unit(mesh.positions[i as usize]))).collect();
-    let normals = tris.iter().map(|[a, b, c]| (*b - *a).cross(*c - *a).normalize_or_zero()).collect();
+    let tris: Vec<[DVec3; 3]> = mesh
+        .triangles
+        .iter()
+        .map(|t| t.v.map(|i| to_unit(mesh.positions[i as usize])))
+        .collect();
+    let normals = tris
+        .iter()
+        .map(|[a, b, c]| (*b - *a).cross(*c - *a).normalize_or_zero())
+        .collect();
     let ctx = Ctx {
         mesh,
         opts: *opts,
@@ -341,8 +443,16 @@ pub fn build(mesh: &Mesh, opts: &BuildOptions, voxels: &AtomicU64) -> Result<Bui
         color_varies: mesh.has_color_variation(),
         voxels,
     };
-    let pieces: Vec<Piece> = ctx.tris.iter().enumerate().map(|(i, t)| Piece::triangle(i as u32, *t)).collect();
-    let mut frag = Frag { nodes: vec![TreeNode::default()], ..Default::default() };
+    let pieces: Vec<Piece> = ctx
+        .tris
+        .iter()
+        .enumerate()
+        .map(|(i, t)| Piece::triangle(i as u32, *t))
+        .collect();
+    let mut frag = Frag {
+        nodes: vec![TreeNode::default()],
+        ..Default::default()
+    };
     let mut tree = VoxelTree::empty(opts.levels, opts.attributes);
     if !pieces.is_empty() {
         ctx.build_into(&mut frag, 0, 0, [0; 3], &pieces, &[]);
@@ -359,7 +469,11 @@ pub fn build(mesh: &Mesh, opts: &BuildOptions, voxels: &AtomicU64) -> Result<Bui
             }
         }
     }
-    Ok(Built { tree, transform, color_varies: ctx.color_varies })
+    Ok(Built {
+        tree,
+        transform,
+        color_varies: ctx.color_varies,
+    })
 }
 
 /// Replace raw per-child attributes by DXT blocks, one per pair of sibling descriptors.
@@ -369,7 +483,10 @@ fn encode_dxt(tree: &mut VoxelTree, colors: &[u32], normals: &[u32]) {
         for c in 0..8 {
             if node.valid >> c & 1 != 0 {
                 let [r, g, b, _] = dxt::decode_color(colors[j]);
-                texels[base + c] = Some(Texel { color: [r, g, b], normal: dxt::decode_normal(normals[j]) });
+                texels[base + c] = Some(Texel {
+                    color: [r, g, b],
+                    normal: dxt::decode_normal(normals[j]),
+                });
                 j += 1;
             }
         }
@@ -381,7 +498,10 @@ fn encode_dxt(tree: &mut VoxelTree, colors: &[u32], normals: &[u32]) {
             groups.push((n.first_child as usize, n.nonleaf.count_ones() as usize));
         }
     }
-    let jobs: Vec<(usize, usize)> = groups.iter().flat_map(|&(f, k)| (0..k).step_by(2).map(move |i| (f + i, (k - i).min(2)))).collect();
+    let jobs: Vec<(usize, usize)> = groups
+        .iter()
+        .flat_map(|&(f, k)| (0..k).step_by(2).map(move |i| (f + i, (k - i).min(2))))
+        .collect();
     let blocks: Vec<dxt::DxtBlock> = jobs
         .par_iter()
         .map(|&(first, count)| {

@@ -32,14 +32,22 @@ impl Slab {
     pub fn from_contour(c: Contour) -> Slab {
         let n = c.normal();
         let (centre, half) = c.slab();
-        Slab { n: DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64), lo: (centre - half) as f64, hi: (centre + half) as f64 }
+        Slab {
+            n: DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64),
+            lo: (centre - half) as f64,
+            hi: (centre + half) as f64,
+        }
     }
 
     /// The same slab in the local coordinates of child `c` (x_parent = x_child / 2 + offset).
     pub fn to_child(self, c: u32) -> Slab {
         let s = DVec3::new((c & 1) as f64, (c >> 1 & 1) as f64, (c >> 2 & 1) as f64) * 2.0 - 1.0;
         let off = 0.25 * self.n.dot(s);
-        Slab { n: self.n, lo: 2.0 * (self.lo - off), hi: 2.0 * (self.hi - off) }
+        Slab {
+            n: self.n,
+            lo: 2.0 * (self.lo - off),
+            hi: 2.0 * (self.hi - off),
+        }
     }
 }
 
@@ -47,11 +55,27 @@ impl Slab {
 /// faces are clipped plane by plane (Sutherland-Hodgman), each cut closing with a cap face.
 pub fn polyhedron(slabs: &[Slab]) -> Vec<DVec3> {
     const C: [[f64; 3]; 8] = [
-        [-0.5, -0.5, -0.5], [0.5, -0.5, -0.5], [-0.5, 0.5, -0.5], [0.5, 0.5, -0.5],
-        [-0.5, -0.5, 0.5], [0.5, -0.5, 0.5], [-0.5, 0.5, 0.5], [0.5, 0.5, 0.5],
+        [-0.5, -0.5, -0.5],
+        [0.5, -0.5, -0.5],
+        [-0.5, 0.5, -0.5],
+        [0.5, 0.5, -0.5],
+        [-0.5, -0.5, 0.5],
+        [0.5, -0.5, 0.5],
+        [-0.5, 0.5, 0.5],
+        [0.5, 0.5, 0.5],
     ];
-    const F: [[usize; 4]; 6] = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
-    let mut faces: Vec<Vec<DVec3>> = F.iter().map(|f| f.iter().map(|&i| DVec3::from_array(C[i])).collect()).collect();
+    const F: [[usize; 4]; 6] = [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ];
+    let mut faces: Vec<Vec<DVec3>> = F
+        .iter()
+        .map(|f| f.iter().map(|&i| DVec3::from_array(C[i])).collect())
+        .collect();
     for s in slabs {
         for (n, d) in [(s.n, s.hi), (-s.n, -s.lo)] {
             let tol = 1e-12 * n.length();
@@ -60,7 +84,12 @@ pub fn polyhedron(slabs: &[Slab]) -> Vec<DVec3> {
             for f in &faces {
                 let dist: Vec<f64> = f.iter().map(|p| n.dot(*p) - d).collect();
                 if dist.iter().all(|&x| x <= tol) {
-                    cap.extend(f.iter().zip(&dist).filter(|(_, &x)| x.abs() <= tol).map(|(p, _)| *p));
+                    cap.extend(
+                        f.iter()
+                            .zip(&dist)
+                            .filter(|(_, &x)| x.abs() <= tol)
+                            .map(|(p, _)| *p),
+                    );
                     next.push(f.clone());
                     continue;
                 }
@@ -89,7 +118,9 @@ pub fn polyhedron(slabs: &[Slab]) -> Vec<DVec3> {
                 let v = n.normalize().cross(u);
                 cap.sort_by(|a, b| {
                     let (pa, pb) = (*a - c, *b - c);
-                    pa.dot(v).atan2(pa.dot(u)).total_cmp(&pb.dot(v).atan2(pb.dot(u)))
+                    pa.dot(v)
+                        .atan2(pa.dot(u))
+                        .total_cmp(&pb.dot(v).atan2(pb.dot(u)))
                 });
                 cap.dedup_by(|a, b| a.distance_squared(*b) < 1e-24);
                 next.push(cap);
@@ -153,43 +184,80 @@ pub struct Shaped {
 /// Shape one voxel: `pieces` in unit coordinates, the voxel cube at `lo` with edge `size`,
 /// `inherited` slabs in voxel-local coordinates, `threshold` in unit coordinates, `tri` gives a
 /// triangle's unit-space corners and geometric normal.
-pub fn shape(pieces: &[Piece], lo: DVec3, size: f64, inherited: &[Slab], threshold: f64, tri: &dyn Fn(u32) -> ([DVec3; 3], DVec3)) -> Shaped {
+pub fn shape(
+    pieces: &[Piece],
+    lo: DVec3,
+    size: f64,
+    inherited: &[Slab],
+    threshold: f64,
+    tri: &dyn Fn(u32) -> ([DVec3; 3], DVec3),
+) -> Shaped {
     let centre = lo + DVec3::splat(size * 0.5);
-    let local: Vec<DVec3> = pieces.iter().flat_map(|p| p.verts().iter().map(|v| (*v - centre) / size)).collect();
+    let local: Vec<DVec3> = pieces
+        .iter()
+        .flat_map(|p| p.verts().iter().map(|v| (*v - centre) / size))
+        .collect();
     let mut tris: Vec<u32> = pieces.iter().map(|p| p.tri).collect();
     tris.dedup();
     let near = |x: DVec3| {
         let p = centre + x * size;
-        tris.iter().any(|&t| point_triangle_distance(p, tri(t).0) <= threshold)
+        tris.iter()
+            .any(|&t| point_triangle_distance(p, tri(t).0) <= threshold)
     };
     let poly = polyhedron(inherited);
     if poly.iter().all(|&v| near(v)) {
-        return Shaped { contour: None, refine: false };
+        return Shaped {
+            contour: None,
+            refine: false,
+        };
     }
     let step = tris.len().div_ceil(16).max(1);
     let mut best: Option<([i32; 3], f64, f64, f64)> = None;
     let mut seen: Vec<[i32; 3]> = Vec::new();
     for &t in tris.iter().step_by(step) {
-        let Some(nq) = Contour::quantize_normal(tri(t).1.as_vec3()) else { continue };
+        let Some(nq) = Contour::quantize_normal(tri(t).1.as_vec3()) else {
+            continue;
+        };
         if seen.contains(&nq) {
             continue;
         }
         seen.push(nq);
         let n = DVec3::new(nq[0] as f64, nq[1] as f64, nq[2] as f64);
-        let (gl, gh) = local.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(n.dot(*v)), h.max(n.dot(*v))));
-        let (pl, ph) = poly.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(n.dot(*v)), h.max(n.dot(*v))));
+        let (gl, gh) = local
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
+                (l.min(n.dot(*v)), h.max(n.dot(*v)))
+            });
+        let (pl, ph) = poly
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
+                (l.min(n.dot(*v)), h.max(n.dot(*v)))
+            });
         let score = (ph - gh).max(gl - pl) / n.length();
         if best.is_none_or(|b| score > b.1) {
             best = Some((nq, score, gl, gh));
         }
     }
-    let Some((nq, _, gl, gh)) = best else { return Shaped { contour: None, refine: true } };
+    let Some((nq, _, gl, gh)) = best else {
+        return Shaped {
+            contour: None,
+            refine: true,
+        };
+    };
     let contour = Contour::from_extent(nq, (gl - MARGIN) as f32, (gh + MARGIN) as f32);
-    let Some(contour) = contour else { return Shaped { contour: None, refine: true } };
+    let Some(contour) = contour else {
+        return Shaped {
+            contour: None,
+            refine: true,
+        };
+    };
     let mut slabs = inherited.to_vec();
     slabs.push(Slab::from_contour(contour));
     let refine = !polyhedron(&slabs).iter().all(|&v| near(v));
-    Shaped { contour: Some(contour), refine }
+    Shaped {
+        contour: Some(contour),
+        refine,
+    }
 }
 
 #[cfg(test)]
@@ -199,7 +267,11 @@ mod tests {
     #[test]
     fn cube_has_eight_vertices_and_a_slab_cuts_it() {
         assert_eq!(polyhedron(&[]).len(), 8);
-        let s = Slab { n: DVec3::Z * 31.0, lo: -1.0, hi: 1.0 };
+        let s = Slab {
+            n: DVec3::Z * 31.0,
+            lo: -1.0,
+            hi: 1.0,
+        };
         let p = polyhedron(&[s]);
         assert_eq!(p.len(), 8);
         assert!(p.iter().all(|v| v.z.abs() <= 1.0 / 31.0 + 1e-12));
@@ -208,25 +280,44 @@ mod tests {
     #[test]
     fn a_diagonal_slab_cuts_corners() {
         let n = DVec3::new(31.0, 31.0, 31.0);
-        let p = polyhedron(&[Slab { n, lo: -10.0, hi: 10.0 }]);
-        assert!(p.iter().all(|v| n.dot(*v) >= -10.0 - 1e-9 && n.dot(*v) <= 10.0 + 1e-9));
+        let p = polyhedron(&[Slab {
+            n,
+            lo: -10.0,
+            hi: 10.0,
+        }]);
+        assert!(p
+            .iter()
+            .all(|v| n.dot(*v) >= -10.0 - 1e-9 && n.dot(*v) <= 10.0 + 1e-9));
         assert!(p.iter().all(|v| v.abs().max_element() <= 0.5 + 1e-12));
         // Every cube corner is cut away: two hexagons, one on each plane.
         assert_eq!(p.len(), 12);
-        assert!(polyhedron(&[Slab { n: DVec3::X * 31.0, lo: 20.0, hi: 30.0 }]).is_empty());
+        assert!(polyhedron(&[Slab {
+            n: DVec3::X * 31.0,
+            lo: 20.0,
+            hi: 30.0
+        }])
+        .is_empty());
     }
 
     #[test]
     fn to_child_keeps_points_inside() {
-        let s = Slab { n: DVec3::new(31.0, 7.0, -3.0), lo: -4.0, hi: 6.0 };
+        let s = Slab {
+            n: DVec3::new(31.0, 7.0, -3.0),
+            lo: -4.0,
+            hi: 6.0,
+        };
         for c in 0..8u32 {
             let k = s.to_child(c);
-            let off = DVec3::new((c & 1) as f64, (c >> 1 & 1) as f64, (c >> 2 & 1) as f64) * 0.5 - 0.25;
+            let off =
+                DVec3::new((c & 1) as f64, (c >> 1 & 1) as f64, (c >> 2 & 1) as f64) * 0.5 - 0.25;
             for x in [DVec3::new(0.1, -0.3, 0.2), DVec3::new(-0.5, 0.5, 0.0)] {
                 let parent = x * 0.5 + off;
                 let v = s.n.dot(parent);
                 let vc = k.n.dot(x);
-                assert_eq!(v >= s.lo && v <= s.hi, vc >= k.lo - 1e-12 && vc <= k.hi + 1e-12);
+                assert_eq!(
+                    v >= s.lo && v <= s.hi,
+                    vc >= k.lo - 1e-12 && vc <= k.hi + 1e-12
+                );
             }
         }
     }

@@ -4,6 +4,9 @@
 //! ESVO source implements it (`cuda/Raycast.inl`), one ray at a time, reading the same dwords a
 //! GPU ray caster reads. Faster CPU variants and the GPU kernel are checked against it.
 //!
+//! [`trace_packet`] ([`packet`]) traces 8 rays at once as a SIMT packet (AVX2 where the CPU has
+//! it), with results identical to [`trace`] ray for ray.
+//!
 //! # Conventions
 //!
 //! - Everything is in octree space: the root voxel is `[1, 2]^3`, a voxel at level `L` has size
@@ -20,8 +23,12 @@
 //!   words the kernel neither panics nor loops forever (reads out of range give zero words and
 //!   the iteration cap bounds the loop), but its answers mean nothing.
 
+pub mod packet;
 mod scalar;
 
+pub use packet::{
+    trace_packet, trace_packet_counted, trace_packet_with, trace_rays, PacketBackend, PacketStats,
+};
 pub use scalar::{trace, trace_counted};
 
 use glam::Vec3;

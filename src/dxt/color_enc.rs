@@ -162,7 +162,13 @@ fn least_squares(fit: &Fit, cols: &[Option<[u8; 3]>; 16]) -> Option<(u32, u32)> 
 
 /// Encodes the colour half of a block: returns (endpoint word, index word).
 pub(super) fn encode_colors(cols: &[Option<[u8; 3]>; 16]) -> (u32, u32) {
-    let used: Vec<[u8; 3]> = cols.iter().flatten().copied().collect();
+    let mut buf = [[0u8; 3]; 16];
+    let mut n = 0;
+    for c in cols.iter().flatten() {
+        buf[n] = *c;
+        n += 1;
+    }
+    let used = &buf[..n];
     let Some(&first) = used.first() else {
         return (0, 0);
     };

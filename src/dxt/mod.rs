@@ -17,15 +17,16 @@
 //!   `len2 = (x*x + y*y) + z*z; inv = 1.0 / sqrt(len2); (x*inv, y*inv, z*inv)`
 //!   with separate multiplies and adds (no fused multiply-add).
 //!   On the CPU every step is a correctly rounded IEEE operation. WGSL does
-//!   not promise a correctly rounded `sqrt` or division, so a shader's result
-//!   may differ from the CPU one by a few ULP in that last step only;
-//!   everything before it is bit-exact.
+//!   not promise a correctly rounded `sqrt` or division (and a shader
+//!   compiler may contract `x*x + y*y` into an fma), so a shader's result may
+//!   differ from the CPU one by a few ULP in that last step only; everything
+//!   before it is bit-exact.
 //!
-//! **Deliberate deviation from the reference:** the reference decoders turn
-//! the packed fields into floats with a shift-and-reinterpret trick (it ORs
-//! the low field bits into a float mantissa). We do not do that; the fields
-//! are sign-extended as integers and converted with an exact `i32 -> f32`
-//! cast, so CPU and GPU agree.
+//! **Deliberate deviation from the reference:** the reference decoders
+//! convert the packed fields with a shift-and-convert trick that folds the
+//! low field bits into a float's fraction. We do not do that; the fields are
+//! sign-extended as integers and converted with an exact `i32 -> f32` cast,
+//! so that CPU and GPU results are exact and agree.
 
 // Index loops over small fixed-size arrays (components, texels) read more
 // clearly than iterator chains in this numeric code.
@@ -196,8 +197,8 @@ pub struct Texel {
 /// Normal: candidates are the base alone (mean direction, or the input
 /// nearest the mean when |sum| < 0.1·count), the reference encoder's
 /// lattice (U = farthest input, V = worst residual), and two refined
-/// lattices (starting from the most divergent pair of inputs and from a
-/// square lattice around the mean; a few alternating least-squares
+/// lattices (starting from the most divergent pair of inputs and from a box
+/// along the principal axes of the inputs; a few alternating least-squares
 /// iterations, then quantisation with compensation: after rounding U the
 /// base and V are refitted, after rounding V the base). Each axis uses the
 /// finest exponent that holds its components; every texel takes the best of

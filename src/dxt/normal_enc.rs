@@ -149,7 +149,8 @@ struct Points {
 }
 
 /// Best of the 16 lattice directions for each target (lowest index on
-/// ties); the score uses `f64` dot products of the chosen directions.
+/// ties, searched in `f32`); the score uses `f64` cosines of the chosen
+/// directions.
 fn assign_points(pts: &Points, ts: &Targets) -> (Indices, Score) {
     // Search all 16 target lanes at once (unused lanes are ignored).
     let mut best_d = [f32::NEG_INFINITY; 16];
@@ -170,8 +171,19 @@ fn assign_points(pts: &Points, ts: &Targets) -> (Indices, Score) {
     for k in 0..ts.n {
         let (slot, t) = (ts.slot[k], ts.t[k]);
         let b = best[k] as usize;
-        let bd =
-            f64::from(pts.x[b]) * t[0] + f64::from(pts.y[b]) * t[1] + f64::from(pts.z[b]) * t[2];
+        // Cosine in f64 with the f32 point re-normalised (its length error,
+        // ~1e-7, would otherwise swamp the differences between tiny angles).
+        let p = [
+            f64::from(pts.x[b]),
+            f64::from(pts.y[b]),
+            f64::from(pts.z[b]),
+        ];
+        let pp = dot(p, p);
+        let bd = if pp > 0.0 {
+            dot(p, t) / pp.sqrt()
+        } else {
+            -1.0
+        };
         idx.u |= (best[k] & 3) << (2 * slot);
         idx.v |= (best[k] >> 2) << (2 * slot);
         worst = worst.min(bd);

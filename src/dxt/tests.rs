@@ -122,7 +122,8 @@ fn normal_round_trip_error() {
             }
         }
     }
-    // Measured: about 8.7e-5 rad.
+    eprintln!("32-bit normal max error {max_err}");
+    // Measured: 6.6e-5 rad.
     assert!(max_err < 1.5e-4, "max normal error {max_err}");
     // Axis-aligned normals are exact.
     for n in [
@@ -317,8 +318,9 @@ fn identical_normals() {
         let b = encode_block(&texels);
         worst = worst.max(block_error(&texels, &b).1);
     }
-    // Measured: ~9e-5 rad (the base normal's own quantisation).
-    assert!(worst < 5e-4, "identical normals error {worst}");
+    eprintln!("identical normals max error {worst}");
+    // Measured: 6.5e-5 rad (the base normal's own quantisation).
+    assert!(worst < 1.5e-4, "identical normals error {worst}");
 }
 
 fn cone_worst(seed: u64, half_angle: f32, blocks: usize, used: usize) -> (f32, f32) {
@@ -472,7 +474,26 @@ fn encode_speed() {
     }
     let dt = cpu_time() - t;
     eprintln!(
-        "encode: {:.2} us/block ({acc})",
+        "encode, random colours + 16 normals in 0.5 rad cones: {:.2} us/block ({acc})",
+        dt * 1e6 / blocks.len() as f64
+    );
+    let blocks: Vec<[Option<Texel>; 16]> = (0..20000)
+        .map(|_| {
+            let mut b = smooth_block(&mut rng, 0.5, 0.1);
+            let c = rng.color();
+            for t in b.iter_mut().flatten() {
+                t.color = c;
+            }
+            b
+        })
+        .collect();
+    let t = cpu_time();
+    for b in &blocks {
+        acc ^= encode_block(b).0[4];
+    }
+    let dt = cpu_time() - t;
+    eprintln!(
+        "encode, one colour + smooth 0.5 rad patch: {:.2} us/block ({acc})",
         dt * 1e6 / blocks.len() as f64
     );
 }
@@ -493,6 +514,14 @@ fn texel() -> impl Strategy<Value = Texel> {
         color,
         normal: Vec3::new(x, y, z),
     })
+}
+
+/// 16 optional texels. Built from a `Vec` strategy (heap-allocated value
+/// trees): an array strategy of 16 nested strategies overflows the default
+/// test-thread stack in debug builds.
+fn texel_block() -> impl Strategy<Value = [Option<Texel>; 16]> {
+    proptest::collection::vec(proptest::option::of(texel()), 16)
+        .prop_map(|v| std::array::from_fn(|i| v[i]))
 }
 
 /// Direct recomputation of `block_error` from the decoders.
@@ -523,7 +552,7 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(300))]
 
     #[test]
-    fn prop_encode_decode_sane(texels in proptest::array::uniform16(proptest::option::of(texel()))) {
+    fn prop_encode_decode_sane(texels in texel_block()) {
         let b = encode_block(&texels);
         for i in 0..16 {
             let n = decode_block_normal(&b, i);
@@ -540,7 +569,7 @@ proptest! {
 
     #[test]
     fn prop_block_error_any_bits(words in any::<[u32; 6]>(),
-            texels in proptest::array::uniform16(proptest::option::of(texel()))) {
+            texels in texel_block()) {
         let b = DxtBlock(words);
         prop_assert_eq!(block_error(&texels, &b), reference_error(&texels, &b));
         for i in 0..16 {

@@ -9,11 +9,14 @@
 //!   (points and lines are skipped with a warning); `POSITION`, `NORMAL` and the `TEXCOORD_n` set
 //!   named by the material's base colour texture; `baseColorFactor`, `baseColorTexture` with its
 //!   sampler's wrap modes, `alphaMode`/`alphaCutoff`. Other textures (normal, ORM, emissive) are
-//!   not decoded. `KHR_texture_transform` is ignored (warning).
+//!   not decoded. `KHR_texture_transform` is ignored (warning); `KHR_mesh_quantization` works
+//!   (integer attributes are read); compressed geometry (Draco, meshopt) is rejected.
 //! * **Wavefront OBJ + MTL** (`.obj`) through `tobj`: `Kd`, `map_Kd`, `d` (or `Tr` as `1 - Tr`
 //!   when `d` is absent) and `map_d`; quads and n-gons are fan-triangulated (exact for convex
 //!   polygons only). The MTL parser is our own (tobj's panics on short `Kd` lines and keeps texture
-//!   options in the file name); it understands `-clamp on` and skips the other `-option`s.
+//!   options in the file name); it understands `-clamp on` and skips the other `-option`s. A
+//!   pre-pass checks every face index first, so errors name the line and face
+//!   (`scene.obj: line 9: face 4: vertex index 2001 out of range (2000 vertices)`).
 //! * **PLY** (`.ply`): ASCII, binary little- and big-endian, hand-written parser: `x y z`,
 //!   optional `nx ny nz` and `u v`/`s t`, `vertex_indices` lists fan-triangulated, optional
 //!   `comment TextureFile` texture.
@@ -47,8 +50,9 @@
 //!   [`LoadOptions::strict`] is set; a missing glTF buffer is always an error.
 //!
 //! No input makes the loaders panic: every count read from a file is checked against the file
-//! size before anything is allocated from it, and all errors are [`MeshError`]s that name the
-//! file and the offending element.
+//! size before anything is allocated from it, the known panics of the `gltf` and `tobj` crates
+//! are avoided by checking their input first, and all errors are [`MeshError`]s that name the
+//! file and the offending element. As a last line of defence [`load`] also catches panics.
 
 use glam::{DVec3, Vec2, Vec3, Vec4};
 use std::fmt;

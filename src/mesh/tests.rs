@@ -748,6 +748,41 @@ fn gltf_triangle_fan() {
 }
 
 #[test]
+fn gltf_quantized_positions_and_unsupported_extensions() {
+    let dir = tempfile::tempdir().unwrap();
+    // i16 positions (KHR_mesh_quantization), 4 vertices x 3 components, tightly packed.
+    let data: Vec<u8> = [0i16, 0, 0, 1, 0, 0, 0, 1, 0, 1, 1, 0]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    let uri = format!("data:application/octet-stream;base64,{}", base64(&data));
+    let json = strip_gltf(&uri)
+        .replace(r#""byteLength": 48, "uri""#, r#""byteLength": 24, "uri""#)
+        .replace(r#""byteLength": 48}"#, r#""byteLength": 24}"#)
+        .replace(r#""componentType": 5126"#, r#""componentType": 5122"#)
+        .replace(
+            r#""asset": {"version": "2.0"},"#,
+            r#""asset": {"version": "2.0"},
+  "extensionsUsed": ["KHR_mesh_quantization"],
+  "extensionsRequired": ["KHR_mesh_quantization"],"#,
+        );
+    let p = write(dir.path(), "quant.gltf", &json);
+    let m = load(&p, &lenient()).unwrap();
+    assert_eq!(
+        m.bounds,
+        (Vec3::new(10.0, 0.0, 0.0), Vec3::new(12.0, 2.0, 0.0))
+    );
+    let p = write(
+        dir.path(),
+        "draco.gltf",
+        json.replace("KHR_mesh_quantization", "KHR_draco_mesh_compression"),
+    );
+    let e = load_err(&p, &lenient());
+    assert_contains(&e, "draco.gltf: document:");
+    assert_contains(&e, "KHR_draco_mesh_compression");
+}
+
+#[test]
 fn gltf_external_buffer_and_mirroring_node() {
     let dir = tempfile::tempdir().unwrap();
     write(dir.path(), "my quad.bin", quad_positions());
@@ -999,6 +1034,7 @@ fn mutated_inputs_never_panic() {
     write_png(&dir.path().join("t.png"), 1, 1, &[[9, 9, 9, 9]]);
     mutate_and_load(dir.path(), "f.obj", obj.as_bytes(), rounds, 1);
     let mtl = "newmtl a\nKd 1 0.5 0.25\nd 0.5\nmap_Kd -s 1 1 1 t.png\nmap_d -clamp on t.png\n";
+    write(dir.path(), "f.obj", obj);
     mutate_and_load_via(
         dir.path(),
         "m.mtl",

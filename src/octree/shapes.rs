@@ -111,7 +111,16 @@ impl Gen<'_> {
                     // per cube, so a touching voxel may have no touching child.
                     refine: l < self.opts.levels
                         && !thin
-                        && (0..8u32).any(|g| self.shape.overlaps(l + 1, [2 * cx[0] + (g & 1), 2 * cx[1] + (g >> 1 & 1), 2 * cx[2] + (g >> 2 & 1)])),
+                        && (0..8u32).any(|g| {
+                            self.shape.overlaps(
+                                l + 1,
+                                [
+                                    2 * cx[0] + (g & 1),
+                                    2 * cx[1] + (g >> 1 & 1),
+                                    2 * cx[2] + (g >> 2 & 1),
+                                ],
+                            )
+                        }),
                 },
             ));
         }

@@ -1,0 +1,119 @@
+//! Pinhole cameras in the mesh's world coordinates, and their rays in octree space.
+
+use std::path::Path;
+
+use glam::{DVec3, Vec3};
+
+use crate::cpu_trace::Ray;
+use crate::octree::block::Transform;
+
+/// A camera in world coordinates (the same numbers frame a mesh and its octree).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Camera {
+    pub eye: [f64; 3],
+    pub look_at: [f64; 3],
+    #[serde(default = "default_up")]
+    pub up: [f64; 3],
+    /// Vertical field of view in degrees.
+    #[serde(default = "default_fov")]
+    pub fov: f64,
+}
+
+fn default_up() -> [f64; 3] {
+    [0.0, 1.0, 0.0]
+}
+fn default_fov() -> f64 {
+    60.0
+}
+
+impl Camera {
+    /// A view of the whole cube that `t` maps to world space, from the front, a little above.
+    pub fn framing(t: &Transform) -> Camera {
+        let c = DVec3::from_array(t.min) + DVec3::splat(t.size * 0.5);
+        let dir = DVec3::new(0.45, 0.35, 1.0).normalize();
+        let fov: f64 = 50.0;
+        let dist = t.size * 0.5 * 3f64.sqrt() / (fov.to_radians() * 0.5).sin();
+        Camera {
+            eye: (c + dir * dist).to_array(),
+            look_at: c.to_array(),
+            up: default_up(),
+            fov,
+        }
+    }
+
+    /// Read `{"eye": [x,y,z], "look_at": [x,y,z], "up": [x,y,z], "fov": deg}`.
+    pub fn from_json(path: &Path) -> Result<Camera, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let c: Camera =
+            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        c.check().map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok(c)
+    }
+
+    /// Reject cameras that cannot give rays.
+    pub fn check(&self) -> Result<(), String> {
+        let (e, l, u) = (
+            DVec3::from_array(self.eye),
+            DVec3::from_array(self.look_at),
+            DVec3::from_array(self.up),
+        );
+        if !(e.is_finite() && l.is_finite() && u.is_finite()) {
+            return Err("camera vectors must be finite".into());
+        }
+        if (l - e).length_squared() == 0.0 || (l - e).cross(u).length_squared() == 0.0 {
+            return Err("eye, look-at and up must not be collinear".into());
+        }
+        if !(self.fov > 0.0 && self.fov < 180.0) {
+            return Err(format!("fov {} outside (0, 180) degrees", self.fov));
+        }
+        Ok(())
+    }
+}
+
+/// Rays of one image in octree space: unit directions, t in octree units.
+#[derive(Clone, Copy, Debug)]
+pub struct RayGen {
+    origin: Vec3,
+    forward: DVec3,
+    right: DVec3,
+    up: DVec3,
+    width: u32,
+    height: u32,
+    /// Size of a pixel at unit distance (octree units per octree unit of t).
+    pub pixel_angle: f32,
+    /// World units per octree unit.
+    pub scale: f64,
+}
+
+impl RayGen {
+    pub fn new(cam: &Camera, t: &Transform, width: u32, height: u32) -> RayGen {
+        let o = t.to_octree(cam.eye);
+        let f = (DVec3::from_array(cam.look_at) - DVec3::from_array(cam.eye)).normalize();
+        let r = f.cross(DVec3::from_array(cam.up)).normalize();
+        let u = r.cross(f);
+        let tan = (cam.fov.to_radians() * 0.5).tan();
+        RayGen {
+            origin: DVec3::from_array(o).as_vec3(),
+            forward: f,
+            right: r * tan * width as f64 / height as f64,
+            up: u * tan,
+            width,
+            height,
+            pixel_angle: (2.0 * tan / height as f64) as f32,
+            scale: t.size,
+        }
+    }
+
+    /// The ray through image point (x, y) in pixels (pixel centres at +0.5); `lod` is the
+    /// footprint in pixels at which voxels stop refining (0: none).
+    pub fn ray(&self, x: f64, y: f64, lod: f32) -> Ray {
+        let sx = 2.0 * x / self.width as f64 - 1.0;
+        let sy = 1.0 - 2.0 * y / self.height as f64;
+        let d = (self.forward + self.right * sx + self.up * sy)
+            .normalize()
+            .as_vec3();
+        let mut ray = Ray::new(self.origin, d);
+        ray.dir_size = self.pixel_angle * lod;
+        ray
+    }
+}

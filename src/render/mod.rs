@@ -1,0 +1,402 @@
+//! Rendering an octree on the CPU: rays from a camera, traced in 8×8 tiles in Morton order on
+//! all cores, optionally started by the beam pass (paper §5), then shaded and optionally blurred
+//! (paper §6). The output buffers (hits, depths, normals) feed the PNG, the auxiliary EXR and
+//! `esvo diff`.
+
+pub mod camera;
+pub mod output;
+
+use glam::Vec3;
+use rayon::prelude::*;
+
+use crate::cpu_trace::{self, Counters, Hit, Ray, TraceOptions};
+use crate::octree::Octree;
+
+pub use camera::{Camera, RayGen};
+
+/// Which ray caster runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Backend {
+    /// The scalar reference traversal.
+    CpuScalar,
+}
+
+impl Backend {
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::CpuScalar => "cpu-scalar",
+        }
+    }
+}
+
+/// What to show.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Shade {
+    /// Voxel colour with headlight Lambert shading.
+    Color,
+    Normal,
+    Depth,
+    Iterations,
+    Level,
+}
+
+/// How to render.
+#[derive(Clone, Copy, Debug)]
+pub struct RenderOptions {
+    pub width: u32,
+    pub height: u32,
+    pub camera: Camera,
+    pub backend: Backend,
+    pub beam: bool,
+    pub contours: bool,
+    /// Stop at voxels smaller than this many pixels (0: always go to the leaves).
+    pub lod: f32,
+}
+
+/// Side of a beam block in pixels.
+pub const BEAM_BLOCK: u32 = 4;
+/// LOD footprint of beam rays in pixels: 2·√2 block sizes, so geometry cannot slip between
+/// the corner rays.
+const BEAM_LOD: f32 = BEAM_BLOCK as f32 * 2.83;
+const TILE: u32 = 8;
+
+/// One traced frame.
+pub struct Frame {
+    pub width: u32,
+    pub height: u32,
+    pub hits: Vec<Option<Hit>>,
+    pub counters: CounterSums,
+    pub seconds: f64,
+    /// World units per octree unit (t of hits × scale = world distance).
+    pub scale: f64,
+    pub pixel_angle: f32,
+    pub capped: u64,
+}
+
+/// Per-frame sums of the per-ray counters (the paper's table 6).
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct CounterSums {
+    pub rays: u64,
+    pub iterations: u64,
+    pub intersect: u64,
+    pub push: u64,
+    pub stores: u64,
+    pub advance: u64,
+    pub pop: u64,
+    pub beam_rays: u64,
+}
+
+impl CounterSums {
+    fn add(&mut self, c: &Counters) {
+        self.iterations += c.iterations as u64;
+        self.intersect += c.intersect as u64;
+        self.push += c.push as u64;
+        self.stores += c.stores as u64;
+        self.advance += c.advance as u64;
+        self.pop += c.pop as u64;
+    }
+    fn merge(&mut self, o: &CounterSums) {
+        self.rays += o.rays;
+        self.iterations += o.iterations;
+        self.intersect += o.intersect;
+        self.push += o.push;
+        self.stores += o.stores;
+        self.advance += o.advance;
+        self.pop += o.pop;
+        self.beam_rays += o.beam_rays;
+    }
+}
+
+fn morton2(x: u32, y: u32) -> u64 {
+    let spread = |v: u32| {
+        let mut v = v as u64;
+        v = (v | v << 16) & 0x0000_ffff_0000_ffff;
+        v = (v | v << 8) & 0x00ff_00ff_00ff_00ff;
+        v = (v | v << 4) & 0x0f0f_0f0f_0f0f_0f0f;
+        v = (v | v << 2) & 0x3333_3333_3333_3333;
+        (v | v << 1) & 0x5555_5555_5555_5555
+    };
+    spread(x) | spread(y) << 1
+}
+
+/// Trace `ray` starting at `t0` (its origin moved there, footprint kept consistent).
+fn trace_from(
+    o: &Octree,
+    ray: &Ray,
+    t0: f32,
+    opts: &TraceOptions,
+    c: &mut Counters,
+) -> (Option<Hit>, bool) {
+    if t0 <= 0.0 {
+        return cpu_trace::trace_counted(o, ray, opts, c);
+    }
+    let moved = Ray {
+        origin: ray.origin + ray.dir * t0,
+        origin_size: ray.origin_size + t0 * ray.dir_size,
+        t_max: ray.t_max - t0,
+        ..*ray
+    };
+    let (hit, capped) = cpu_trace::trace_counted(o, &moved, opts, c);
+    (hit.map(|h| Hit { t: h.t + t0, ..h }), capped)
+}
+
+/// The beam pass: for each 4×4 block corner, a conservative distance that no geometry of the
+/// block's rays lies before (`+∞` where the corner ray misses).
+fn beam_pass(o: &Octree, gen: &RayGen, w: u32, h: u32, sums: &mut CounterSums) -> (Vec<f32>, u32) {
+    let cw = w.div_ceil(BEAM_BLOCK) + 1;
+    let ch = h.div_ceil(BEAM_BLOCK) + 1;
+    let opts = TraceOptions {
+        contours: false,
+        ..Default::default()
+    };
+    let rows: Vec<(Vec<f32>, CounterSums)> = (0..ch)
+        .into_par_iter()
+        .map(|j| {
+            let mut s = CounterSums::default();
+            let mut c = Counters::default();
+            let row = (0..cw)
+                .map(|i| {
+                    let ray = gen.ray((i * BEAM_BLOCK) as f64, (j * BEAM_BLOCK) as f64, BEAM_LOD);
+                    s.beam_rays += 1;
+                    match cpu_trace::trace_counted(o, &ray, &opts, &mut c).0 {
+                        Some(hit) => (hit.t - 0.5 * (-(hit.level as f32)).exp2()).max(0.0),
+                        None => f32::INFINITY,
+                    }
+                })
+                .collect();
+            s.add(&c);
+            (row, s)
+        })
+        .collect();
+    let mut out = Vec::with_capacity((cw * ch) as usize);
+    for (row, s) in rows {
+        out.extend(row);
+        sums.merge(&s);
+    }
+    (out, cw)
+}
+
+/// Trace every pixel.
+pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
+    let start = std::time::Instant::now();
+    let (w, h) = (opts.width, opts.height);
+    let gen = RayGen::new(&opts.camera, &o.transform, w, h);
+    let mut sums = CounterSums::default();
+    let beam = opts.beam.then(|| beam_pass(o, &gen, w, h, &mut sums));
+    let topts = TraceOptions {
+        contours: opts.contours,
+        ..Default::default()
+    };
+    let mut tiles: Vec<(u32, u32)> = (0..h.div_ceil(TILE))
+        .flat_map(|ty| (0..w.div_ceil(TILE)).map(move |tx| (tx, ty)))
+        .collect();
+    tiles.sort_by_key(|&(x, y)| morton2(x, y));
+    let traced: Vec<(Vec<(u32, Option<Hit>)>, CounterSums, u64)> = tiles
+        .par_iter()
+        .map(|&(tx, ty)| {
+            let mut s = CounterSums::default();
+            let mut c = Counters::default();
+            let mut capped = 0;
+            let mut px = Vec::with_capacity((TILE * TILE) as usize);
+            for y in ty * TILE..((ty + 1) * TILE).min(h) {
+                for x in tx * TILE..((tx + 1) * TILE).min(w) {
+                    let ray = gen.ray(x as f64 + 0.5, y as f64 + 0.5, opts.lod);
+                    let t0 = match &beam {
+                        Some((t, cw)) => {
+                            let (bx, by) = (x / BEAM_BLOCK, y / BEAM_BLOCK);
+                            let at = |i: u32, j: u32| t[(j * cw + i) as usize];
+                            at(bx, by)
+                                .min(at(bx + 1, by))
+                                .min(at(bx, by + 1))
+                                .min(at(bx + 1, by + 1))
+                        }
+                        None => 0.0,
+                    };
+                    s.rays += 1;
+                    let hit = if t0.is_finite() {
+                        let (hit, cap) = trace_from(o, &ray, t0, &topts, &mut c);
+                        capped += cap as u64;
+                        hit
+                    } else {
+                        None
+                    };
+                    px.push((y * w + x, hit));
+                }
+            }
+            s.add(&c);
+            (px, s, capped)
+        })
+        .collect();
+    let mut hits = vec![None; (w * h) as usize];
+    let mut capped = 0;
+    for (px, s, cap) in traced {
+        for (i, hit) in px {
+            hits[i as usize] = hit;
+        }
+        sums.merge(&s);
+        capped += cap;
+    }
+    Frame {
+        width: w,
+        height: h,
+        hits,
+        counters: sums,
+        seconds: start.elapsed().as_secs_f64(),
+        scale: gen.scale,
+        pixel_angle: gen.pixel_angle,
+        capped,
+    }
+}
+
+fn srgb_u8(c: f32) -> u8 {
+    let c = c.clamp(0.0, 1.0);
+    let s = if c <= 0.003_130_8 {
+        c * 12.92
+    } else {
+        1.055 * c.powf(1.0 / 2.4) - 0.055
+    };
+    (s * 255.0 + 0.5) as u8
+}
+
+fn to_linear(c: u8) -> f32 {
+    let c = c as f32 / 255.0;
+    if c <= 0.04045 {
+        c / 12.92
+    } else {
+        ((c + 0.055) / 1.055).powf(2.4)
+    }
+}
+
+/// Colour and normal of a hit voxel (white and the view-facing normal without attributes).
+pub fn hit_attributes(o: &Octree, hit: &Hit, view: Vec3) -> ([u8; 4], Vec3) {
+    o.voxel_attributes(hit.node, hit.child)
+        .unwrap_or(([255, 255, 255, 255], -view))
+}
+
+fn heat(v: f32) -> [f32; 3] {
+    let v = v.clamp(0.0, 1.0);
+    [
+        (1.5 - (4.0 * v - 3.0).abs()).clamp(0.0, 1.0),
+        (1.5 - (4.0 * v - 2.0).abs()).clamp(0.0, 1.0),
+        (1.5 - (4.0 * v - 1.0).abs()).clamp(0.0, 1.0),
+    ]
+}
+
+/// Shade a frame into linear RGB (background: dark grey-blue).
+pub fn shade(o: &Octree, f: &Frame, opts: &RenderOptions, mode: Shade) -> Vec<[f32; 3]> {
+    let gen = RayGen::new(&opts.camera, &o.transform, f.width, f.height);
+    let (mut tmin, mut tmax) = (f32::INFINITY, 0.0f32);
+    for h in f.hits.iter().flatten() {
+        tmin = tmin.min(h.t);
+        tmax = tmax.max(h.t);
+    }
+    f.hits
+        .par_iter()
+        .enumerate()
+        .map(|(i, hit)| {
+            let Some(hit) = hit else {
+                return [0.05, 0.06, 0.09];
+            };
+            let (x, y) = (i as u32 % f.width, i as u32 / f.width);
+            let d = gen.ray(x as f64 + 0.5, y as f64 + 0.5, 0.0).dir;
+            match mode {
+                Shade::Color => {
+                    let (c, n) = hit_attributes(o, hit, d);
+                    let lambert = 0.15 + 0.85 * n.dot(-d).abs();
+                    [
+                        to_linear(c[0]) * lambert,
+                        to_linear(c[1]) * lambert,
+                        to_linear(c[2]) * lambert,
+                    ]
+                }
+                Shade::Normal => {
+                    let (_, n) = hit_attributes(o, hit, d);
+                    let n = n * 0.5 + 0.5;
+                    [
+                        to_linear((n.x * 255.0) as u8),
+                        to_linear((n.y * 255.0) as u8),
+                        to_linear((n.z * 255.0) as u8),
+                    ]
+                }
+                Shade::Depth => {
+                    let v = if tmax > tmin {
+                        1.0 - (hit.t - tmin) / (tmax - tmin)
+                    } else {
+                        1.0
+                    };
+                    [v * v; 3]
+                }
+                Shade::Iterations => heat(hit.iterations as f32 / 100.0),
+                Shade::Level => heat(hit.level as f32 / 16.0),
+            }
+        })
+        .collect()
+}
+
+/// The post-process blur of paper §6: each pixel averages a disc whose radius is its voxel's
+/// projected size in pixels, shrunk to any smaller radius it meets (no bleeding from finer
+/// voxels). Pixels whose voxel is at most one pixel wide are copied.
+pub fn blur(f: &Frame, rgb: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    const MAX_R: i32 = 24;
+    let radius: Vec<f32> = f
+        .hits
+        .iter()
+        .map(|h| match h {
+            Some(h) => ((-(h.level as f32)).exp2() / (h.t.max(1e-30) * f.pixel_angle))
+                .clamp(1.0, MAX_R as f32),
+            None => 1.0,
+        })
+        .collect();
+    let mut offsets: Vec<(i32, i32, f32)> = Vec::new();
+    for dy in -MAX_R..=MAX_R {
+        for dx in -MAX_R..=MAX_R {
+            let d = ((dx * dx + dy * dy) as f32).sqrt();
+            if d <= MAX_R as f32 {
+                offsets.push((dx, dy, d));
+            }
+        }
+    }
+    offsets.sort_by(|a, b| a.2.total_cmp(&b.2));
+    let (w, h) = (f.width as i32, f.height as i32);
+    (0..(w * h) as usize)
+        .into_par_iter()
+        .map(|i| {
+            let mut r = radius[i];
+            if r <= 1.0 || f.hits[i].is_none() {
+                return rgb[i];
+            }
+            let (x, y) = (i as i32 % w, i as i32 / w);
+            let (mut acc, mut wsum) = ([0.0f32; 3], 0.0f32);
+            for &(dx, dy, d) in &offsets {
+                if d >= r {
+                    break;
+                }
+                let (sx, sy) = (x + dx, y + dy);
+                if sx < 0 || sy < 0 || sx >= w || sy >= h {
+                    continue;
+                }
+                let j = (sy * w + sx) as usize;
+                if f.hits[j].is_none() {
+                    continue;
+                }
+                r = r.min(radius[j].max(d + 0.5));
+                let wt = (r - d).clamp(0.0, 1.0);
+                for k in 0..3 {
+                    acc[k] += rgb[j][k] * wt;
+                }
+                wsum += wt;
+            }
+            if wsum > 0.0 {
+                acc.map(|a| a / wsum)
+            } else {
+                rgb[i]
+            }
+        })
+        .collect()
+}
+
+/// Linear RGB to sRGB bytes.
+pub fn to_srgb8(rgb: &[[f32; 3]]) -> Vec<u8> {
+    rgb.iter().flat_map(|c| c.map(srgb_u8)).collect()
+}

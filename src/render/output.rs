@@ -1,0 +1,87 @@
+//! Image files: the sRGB PNG and the auxiliary EXR, both written atomically.
+//!
+//! Auxiliary EXR channels (one layer, 32-bit, lossless; a pixel whose ray missed has `Z = +inf`,
+//! `voxel.node = 0xFFFFFFFF` and zeros elsewhere):
+//! - `Z` (f32): distance from the eye along the ray, in world units;
+//! - `N.X`, `N.Y`, `N.Z` (f32): the hit voxel's decoded unit normal (world axes);
+//! - `voxel.node` (u32): dword address of the hit voxel's parent descriptor;
+//! - `voxel.child` (u32): its child slot 0..7;
+//! - `level` (u32): the hit voxel's level;
+//! - `iterations` (u32): traversal iterations of the ray.
+
+use std::io::Cursor;
+use std::path::Path;
+
+use exr::prelude::*;
+
+use super::{hit_attributes, Frame, RayGen};
+use crate::octree::file::write_atomic;
+use crate::octree::Octree;
+
+/// Write sRGB bytes (RGB, row-major) as PNG through a temporary file.
+pub fn write_png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    rgb: &[u8],
+) -> std::result::Result<(), String> {
+    let img = image::RgbImage::from_raw(width, height, rgb.to_vec())
+        .ok_or("image buffer size mismatch")?;
+    let mut bytes = Vec::new();
+    img.write_to(&mut Cursor::new(&mut bytes), image::ImageFormat::Png)
+        .map_err(|e| e.to_string())?;
+    write_atomic(path, &bytes).map_err(|e| e.to_string())
+}
+
+/// Write the auxiliary channels of a frame (see the module docs) through a temporary file.
+pub fn write_aux(
+    path: &Path,
+    o: &Octree,
+    f: &Frame,
+    gen: &RayGen,
+) -> std::result::Result<(), String> {
+    let n = f.hits.len();
+    let (mut z, mut nx, mut ny, mut nz) = (
+        vec![f32::INFINITY; n],
+        vec![0f32; n],
+        vec![0f32; n],
+        vec![0f32; n],
+    );
+    let (mut node, mut child, mut level, mut iters) = (
+        vec![u32::MAX; n],
+        vec![0u32; n],
+        vec![0u32; n],
+        vec![0u32; n],
+    );
+    for (i, hit) in f.hits.iter().enumerate() {
+        let Some(h) = hit else { continue };
+        let (x, y) = (i as u32 % f.width, i as u32 / f.width);
+        let d = gen.ray(x as f64 + 0.5, y as f64 + 0.5, 0.0).dir;
+        let (_, nrm) = hit_attributes(o, h, d);
+        z[i] = (h.t as f64 * f.scale) as f32;
+        (nx[i], ny[i], nz[i]) = (nrm.x, nrm.y, nrm.z);
+        (node[i], child[i], level[i], iters[i]) = (h.node, h.child, h.level, h.iterations);
+    }
+    let channels = AnyChannels::sort(SmallVec::from_vec(vec![
+        AnyChannel::new("Z", FlatSamples::F32(z)),
+        AnyChannel::new("N.X", FlatSamples::F32(nx)),
+        AnyChannel::new("N.Y", FlatSamples::F32(ny)),
+        AnyChannel::new("N.Z", FlatSamples::F32(nz)),
+        AnyChannel::new("voxel.node", FlatSamples::U32(node)),
+        AnyChannel::new("voxel.child", FlatSamples::U32(child)),
+        AnyChannel::new("level", FlatSamples::U32(level)),
+        AnyChannel::new("iterations", FlatSamples::U32(iters)),
+    ]));
+    let layer = Layer::new(
+        (f.width as usize, f.height as usize),
+        LayerAttributes::named("aux"),
+        Encoding::FAST_LOSSLESS,
+        channels,
+    );
+    let mut bytes = Vec::new();
+    Image::from_layer(layer)
+        .write()
+        .to_buffered(Cursor::new(&mut bytes))
+        .map_err(|e| e.to_string())?;
+    write_atomic(path, &bytes).map_err(|e| e.to_string())
+}
