@@ -140,7 +140,7 @@ fn sibling_group_moves_past_a_page_boundary() {
 /// Independent model of sibling-group placement: header of `align` dwords per page, a group
 /// that does not fit the rest of its page moves past the next header.
 fn place(cursor: &mut usize, unit: usize, align: usize) -> usize {
-    if *cursor % PAGE_DWORDS == 0 {
+    if (*cursor).is_multiple_of(PAGE_DWORDS) {
         *cursor += align;
     }
     let page_end = (*cursor / PAGE_DWORDS + 1) * PAGE_DWORDS;

@@ -154,8 +154,14 @@ fn check_packet(
                 rays[l]
             );
         }
-        assert_eq!(capped, want_capped, "{name}, {backend:?}: cap flags, packet {rays:?}");
-        assert_eq!(counters, want_counters, "{name}, {backend:?}: counters, packet {rays:?}");
+        assert_eq!(
+            capped, want_capped,
+            "{name}, {backend:?}: cap flags, packet {rays:?}"
+        );
+        assert_eq!(
+            counters, want_counters,
+            "{name}, {backend:?}: counters, packet {rays:?}"
+        );
         assert_eq!(
             (stats.steps, stats.active_lane_steps),
             (want_steps, want_lane_steps),
@@ -166,7 +172,10 @@ fn check_packet(
     let mut got = [None; LANES];
     let mut stats = PacketStats::default();
     trace_packet(octree, rays, opts, &mut got, &mut stats);
-    assert!((0..LANES).all(|l| same(&got[l], &want[l])), "{name}: trace_packet");
+    assert!(
+        (0..LANES).all(|l| same(&got[l], &want[l])),
+        "{name}: trace_packet"
+    );
 
     tally.rays += LANES as u64;
     tally.hits += want.iter().filter(|h| h.is_some()).count() as u64;
@@ -378,7 +387,11 @@ fn random_packets(
 /// grouped in packets of 4 × 2 pixel blocks. With `lod`, each ray's footprint is its pixel.
 fn camera_packets(eye: Vec3, at: Vec3, fov_y: f32, w: u32, h: u32, lod: bool) -> Vec<[Ray; 8]> {
     let forward = (at - eye).normalize();
-    let up0 = if forward.y.abs() > 0.9 { Vec3::X } else { Vec3::Y };
+    let up0 = if forward.y.abs() > 0.9 {
+        Vec3::X
+    } else {
+        Vec3::Y
+    };
     let right = forward.cross(up0).normalize();
     let up = right.cross(forward);
     let tan = (fov_y * 0.5).tan();
@@ -487,7 +500,7 @@ fn both_backends_are_tested_here() {
 fn random_rays_match_scalar() {
     let mut total = 0u64;
     let sphere = build(&SPHERE, 9, false, None);
-    total += random_packets("sphere L9", &sphere, &contours(false), 20_000, 1).rays;
+    total += random_packets("sphere L9", &sphere, &contours(false), 30_000, 1).rays;
     let off = Sphere {
         center: DVec3::new(0.43, 0.55, 0.51),
         radius: 0.33,
@@ -496,7 +509,14 @@ fn random_rays_match_scalar() {
     total += random_packets("sphere L7 contours", &c7, &contours(true), 14_000, 2).rays;
     total += random_packets("sphere L7 contours off", &c7, &contours(false), 4_000, 3).rays;
     let c12 = build(&off, 12, true, Some(9));
-    total += random_packets("sphere L12 contours stop 9", &c12, &contours(true), 14_000, 4).rays;
+    total += random_packets(
+        "sphere L12 contours stop 9",
+        &c12,
+        &contours(true),
+        14_000,
+        4,
+    )
+    .rays;
     let b = SolidBox {
         min: DVec3::new(0.21, 0.3, 0.1),
         max: DVec3::new(0.7, 0.93, 0.6),
@@ -582,15 +602,31 @@ fn deepest_level_rays(packets: usize) -> Tally {
 fn camera_rays_match_scalar() {
     let mut total = 0u64;
     let sphere = build(&SPHERE, 10, false, None);
-    total += camera_scene("camera sphere L10", &sphere, &contours(false), 6, 128, 21).rays;
+    total += camera_scene("camera sphere L10", &sphere, &contours(false), 8, 128, 21).rays;
     let off = Sphere {
         center: DVec3::new(0.43, 0.55, 0.51),
         radius: 0.33,
     };
     let c8 = build(&off, 8, true, None);
-    total += camera_scene("camera sphere L8 contours", &c8, &contours(true), 10, 128, 22).rays;
+    total += camera_scene(
+        "camera sphere L8 contours",
+        &c8,
+        &contours(true),
+        10,
+        128,
+        22,
+    )
+    .rays;
     let c12 = build(&off, 12, true, Some(8));
-    total += camera_scene("camera sphere L12 stop 8", &c12, &contours(true), 8, 128, 23).rays;
+    total += camera_scene(
+        "camera sphere L12 stop 8",
+        &c12,
+        &contours(true),
+        8,
+        128,
+        23,
+    )
+    .rays;
     let b = SolidBox {
         min: DVec3::new(0.21, 0.3, 0.1),
         max: DVec3::new(0.7, 0.93, 0.6),
@@ -621,7 +657,13 @@ fn camera_rays_match_scalar() {
     for _ in 0..6 {
         let eye = centre + rng.direction() * 64.0 * ulp;
         for rays in camera_packets(eye, centre, 1.4, 128, 128, false) {
-            check_packet("camera level-23 set", &deep, &rays, &TraceOptions::default(), &mut tally);
+            check_packet(
+                "camera level-23 set",
+                &deep,
+                &rays,
+                &TraceOptions::default(),
+                &mut tally,
+            );
         }
     }
     report("camera level-23 set", &tally);
@@ -668,7 +710,13 @@ fn mixed_packets() {
                 Ray::new(o, rng.point_in(1.0, 2.0) - o)
             }
         });
-        check_packet("mixed", &sphere, &rays, &TraceOptions::default(), &mut tally);
+        check_packet(
+            "mixed",
+            &sphere,
+            &rays,
+            &TraceOptions::default(),
+            &mut tally,
+        );
     }
     report("mixed", &tally);
     assert!(tally.mixed_packets > 1_000 && tally.hits > 1_000);
@@ -719,7 +767,13 @@ fn trace_rays_any_length() {
             .collect();
         let mut out = vec![None; n];
         let mut stats = PacketStats::default();
-        trace_rays(&sphere, &rays, &TraceOptions::default(), &mut out, &mut stats);
+        trace_rays(
+            &sphere,
+            &rays,
+            &TraceOptions::default(),
+            &mut out,
+            &mut stats,
+        );
         for (ray, got) in rays.iter().zip(&out) {
             assert!(same(got, &trace(&sphere, ray, &TraceOptions::default())));
         }

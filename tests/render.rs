@@ -16,13 +16,28 @@ fn scenes() -> Option<PathBuf> {
     if p.is_dir() {
         return Some(p);
     }
-    assert!(std::env::var("CI").as_deref() != Ok("true"), "{} is missing under CI=true", p.display());
-    eprintln!("note: {} not found; skipping the shared-scene part", p.display());
+    assert!(
+        std::env::var("CI").as_deref() != Ok("true"),
+        "{} is missing under CI=true",
+        p.display()
+    );
+    eprintln!(
+        "note: {} not found; skipping the shared-scene part",
+        p.display()
+    );
     None
 }
 
 fn opts(camera: Camera, beam: bool) -> RenderOptions {
-    RenderOptions { width: 160, height: 120, camera, backend: Backend::CpuScalar, beam, contours: true, lod: 1.0 }
+    RenderOptions {
+        width: 160,
+        height: 120,
+        camera,
+        backend: Backend::CpuScalar,
+        beam,
+        contours: true,
+        lod: 1.0,
+    }
 }
 
 fn assert_beam_agrees(o: &Octree, camera: Camera) -> usize {
@@ -33,11 +48,19 @@ fn assert_beam_agrees(o: &Octree, camera: Camera) -> usize {
     for (i, (x, y)) in a.hits.iter().zip(&b.hits).enumerate() {
         match (x, y) {
             (Some(x), Some(y)) => {
-                assert_eq!((x.node, x.child), (y.node, y.child), "pixel {i}: beam changed the hit voxel");
+                assert_eq!(
+                    (x.node, x.child),
+                    (y.node, y.child),
+                    "pixel {i}: beam changed the hit voxel"
+                );
                 hits += 1;
             }
             (None, None) => {}
-            _ => panic!("pixel {i}: beam on {:?}, off {:?}", y.is_some(), x.is_some()),
+            _ => panic!(
+                "pixel {i}: beam on {:?}, off {:?}",
+                y.is_some(),
+                x.is_some()
+            ),
         }
     }
     assert!(b.counters.iterations < a.counters.iterations + b.counters.beam_rays * 50);
@@ -50,46 +73,150 @@ fn octree(tree: &esvo::octree::VoxelTree, t: Transform) -> Octree {
 
 #[test]
 fn beam_never_changes_the_hit_voxel() {
-    let t = Transform { min: [-2.0, -2.0, -2.0], size: 4.0 };
-    let sphere = shapes::generate(&Sphere { center: DVec3::splat(0.5), radius: 0.35 }, ShapeOptions { levels: 9, attributes: AttributeKind::Dxt, contours: true, stop_level: Some(9) });
-    let solid = shapes::generate(&SolidBox { min: DVec3::splat(0.2), max: DVec3::new(0.7, 0.5, 0.8) }, ShapeOptions::new(7));
+    let t = Transform {
+        min: [-2.0, -2.0, -2.0],
+        size: 4.0,
+    };
+    let sphere = shapes::generate(
+        &Sphere {
+            center: DVec3::splat(0.5),
+            radius: 0.35,
+        },
+        ShapeOptions {
+            levels: 9,
+            attributes: AttributeKind::Dxt,
+            contours: true,
+            stop_level: Some(9),
+        },
+    );
+    let solid = shapes::generate(
+        &SolidBox {
+            min: DVec3::splat(0.2),
+            max: DVec3::new(0.7, 0.5, 0.8),
+        },
+        ShapeOptions::new(7),
+    );
     for tree in [&sphere, &solid] {
         let o = octree(tree, t);
         for cam in [
             Camera::framing(&t),
-            Camera { eye: [0.1, 0.2, 0.3], look_at: [1.0, 0.0, 0.0], up: [0.0, 1.0, 0.0], fov: 90.0 },
-            Camera { eye: [0.0, 0.0, 9.0], look_at: [0.0, 0.0, 0.0], up: [0.0, 1.0, 0.0], fov: 30.0 },
+            Camera {
+                eye: [0.1, 0.2, 0.3],
+                look_at: [1.0, 0.0, 0.0],
+                up: [0.0, 1.0, 0.0],
+                fov: 90.0,
+            },
+            Camera {
+                eye: [0.0, 0.0, 9.0],
+                look_at: [0.0, 0.0, 0.0],
+                up: [0.0, 1.0, 0.0],
+                fov: 30.0,
+            },
         ] {
             assert_beam_agrees(&o, cam);
         }
     }
     let Some(dir) = scenes() else { return };
     let m = esvo::mesh::load(&dir.join("sibenik/sibenik.obj"), &Default::default()).unwrap();
-    let b = build::build(&m, &BuildOptions { levels: 8, ..Default::default() }, &AtomicU64::new(0)).unwrap();
+    let b = build::build(
+        &m,
+        &BuildOptions {
+            levels: 8,
+            ..Default::default()
+        },
+        &AtomicU64::new(0),
+    )
+    .unwrap();
     let o = octree(&b.tree, b.transform);
-    let cam = Camera { eye: [-15.0, -11.0, 0.0], look_at: [5.0, -9.0, 0.0], up: [0.0, 1.0, 0.0], fov: 75.0 };
+    let cam = Camera {
+        eye: [-15.0, -11.0, 0.0],
+        look_at: [5.0, -9.0, 0.0],
+        up: [0.0, 1.0, 0.0],
+        fov: 75.0,
+    };
     let hits = assert_beam_agrees(&o, cam);
-    assert!(hits > 160 * 120 * 9 / 10, "inside the nave almost every pixel hits: {hits}");
+    assert!(
+        hits > 160 * 120 * 9 / 10,
+        "inside the nave almost every pixel hits: {hits}"
+    );
 }
 
 fn esvo(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_esvo")).args(args).output().unwrap()
+    std::process::Command::new(env!("CARGO_BIN_EXE_esvo"))
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 #[test]
 fn render_command_writes_png_exr_and_json() {
     let dir = tempfile::tempdir().unwrap();
     let f = dir.path().join("s.esvo");
-    let tree = shapes::generate(&Sphere { center: DVec3::splat(0.5), radius: 0.4 }, ShapeOptions { levels: 7, attributes: AttributeKind::Raw, contours: true, stop_level: None });
-    file::write(&f, &tree, Transform { min: [10.0, 0.0, 0.0], size: 2.0 }).unwrap();
+    let tree = shapes::generate(
+        &Sphere {
+            center: DVec3::splat(0.5),
+            radius: 0.4,
+        },
+        ShapeOptions {
+            levels: 7,
+            attributes: AttributeKind::Raw,
+            contours: true,
+            stop_level: None,
+        },
+    );
+    file::write(
+        &f,
+        &tree,
+        Transform {
+            min: [10.0, 0.0, 0.0],
+            size: 2.0,
+        },
+    )
+    .unwrap();
     let (png, exr) = (dir.path().join("s.png"), dir.path().join("s.exr"));
     let cam = dir.path().join("cam.json");
-    std::fs::write(&cam, r#"{"eye": [11, 1, 5], "look_at": [11, 1, 1], "fov": 40}"#).unwrap();
+    std::fs::write(
+        &cam,
+        r#"{"eye": [11, 1, 5], "look_at": [11, 1, 1], "fov": 40}"#,
+    )
+    .unwrap();
     for shade in ["color", "normal", "depth", "iterations", "level"] {
-        let r = esvo(&["render", f.to_str().unwrap(), "-o", png.to_str().unwrap(), "--res", "64x48", "--camera", cam.to_str().unwrap(), "--shade", shade, "--blur", "--aux", exr.to_str().unwrap(), "--json"]);
+        let r = esvo(&[
+            "render",
+            f.to_str().unwrap(),
+            "-o",
+            png.to_str().unwrap(),
+            "--res",
+            "64x48",
+            "--camera",
+            cam.to_str().unwrap(),
+            "--shade",
+            shade,
+            "--blur",
+            "--aux",
+            exr.to_str().unwrap(),
+            "--json",
+        ]);
         assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
         let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
-        for k in ["backend", "width", "height", "rays", "seconds", "mrays_per_s", "mrays_per_s_per_core", "threads", "hits", "iterations", "intersect", "push", "stores", "advance", "pop", "simd_efficiency"] {
+        for k in [
+            "backend",
+            "width",
+            "height",
+            "rays",
+            "seconds",
+            "mrays_per_s",
+            "mrays_per_s_per_core",
+            "threads",
+            "hits",
+            "iterations",
+            "intersect",
+            "push",
+            "stores",
+            "advance",
+            "pop",
+            "simd_efficiency",
+        ] {
             assert!(v.get(k).is_some(), "--json lacks {k}");
         }
         assert_eq!(v["rays"], 64 * 48);
@@ -98,12 +225,31 @@ fn render_command_writes_png_exr_and_json() {
     let img = image::open(&png).unwrap();
     assert_eq!((img.width(), img.height()), (64, 48));
     let aux = exr::prelude::read_all_flat_layers_from_file(&exr).unwrap();
-    let names: Vec<String> = aux.layer_data[0].channel_data.list.iter().map(|c| c.name.to_string()).collect();
-    for n in ["Z", "N.X", "N.Y", "N.Z", "voxel.node", "voxel.child", "level", "iterations"] {
+    let names: Vec<String> = aux.layer_data[0]
+        .channel_data
+        .list
+        .iter()
+        .map(|c| c.name.to_string())
+        .collect();
+    for n in [
+        "Z",
+        "N.X",
+        "N.Y",
+        "N.Z",
+        "voxel.node",
+        "voxel.child",
+        "level",
+        "iterations",
+    ] {
         assert!(names.iter().any(|x| x == n), "EXR lacks {n}: {names:?}");
     }
     // The centre pixel looks at the sphere's front from 4 world units: it is 3.2 away.
-    let z = aux.layer_data[0].channel_data.list.iter().find(|c| c.name.to_string() == "Z").unwrap();
+    let z = aux.layer_data[0]
+        .channel_data
+        .list
+        .iter()
+        .find(|c| c.name.to_string() == "Z")
+        .unwrap();
     let centre = z.sample_data.value_by_flat_index(24 * 64 + 32).to_f32();
     assert!((centre - 3.2).abs() < 0.05, "depth {centre}");
 }
@@ -116,13 +262,36 @@ fn render_rejects_bad_input() {
     let r = esvo(&["render", "/nonexistent.esvo", "-o", p]);
     assert_eq!(r.status.code(), Some(2));
     let f = dir.path().join("s.esvo");
-    file::write(&f, &shapes::generate(&Sphere { center: DVec3::splat(0.5), radius: 0.3 }, ShapeOptions::new(4)), Transform::default()).unwrap();
+    file::write(
+        &f,
+        &shapes::generate(
+            &Sphere {
+                center: DVec3::splat(0.5),
+                radius: 0.3,
+            },
+            ShapeOptions::new(4),
+        ),
+        Transform::default(),
+    )
+    .unwrap();
     let fs = f.to_str().unwrap();
-    for bad in [vec!["--res", "0x10"], vec!["--res", "abc"], vec!["--eye", "1,2", "--look-at", "0,0,0"], vec!["--eye", "1,1,1", "--look-at", "1,1,1"], vec!["--lod", "-1"], vec!["--camera", "/nonexistent.json"]] {
+    for bad in [
+        vec!["--res", "0x10"],
+        vec!["--res", "abc"],
+        vec!["--eye", "1,2", "--look-at", "0,0,0"],
+        vec!["--eye", "1,1,1", "--look-at", "1,1,1"],
+        vec!["--lod", "-1"],
+        vec!["--camera", "/nonexistent.json"],
+    ] {
         let mut args = vec!["render", fs, "-o", p];
         args.extend(bad.iter());
         let r = esvo(&args);
-        assert_eq!(r.status.code(), Some(2), "{bad:?}: {}", String::from_utf8_lossy(&r.stderr));
+        assert_eq!(
+            r.status.code(),
+            Some(2),
+            "{bad:?}: {}",
+            String::from_utf8_lossy(&r.stderr)
+        );
     }
     assert!(!png.exists());
 }

@@ -180,7 +180,7 @@ macro_rules! outln {
 /// An error for the user: what went wrong, already naming the file.
 struct Failure(String);
 
-fn inspect(path: &PathBuf, json: bool, list: bool) -> Result<(), Failure> {
+fn inspect(path: &std::path::Path, json: bool, list: bool) -> Result<(), Failure> {
     let at = |e: &dyn std::fmt::Display| Failure(format!("{}: {e}", path.display()));
     let f = file::read(path).map_err(|e| at(&e))?;
     let o = octree::layout(&f.tree, f.header.transform).map_err(|e| at(&e))?;

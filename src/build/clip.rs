@@ -160,13 +160,13 @@ mod tests {
                 DVec3::new(0.3, 0.95, 0.7),
             ],
         );
-        let kids = split8(&[t.clone()], DVec3::ZERO, 1.0);
+        let kids = split8(std::slice::from_ref(&t), DVec3::ZERO, 1.0);
         let total: f64 = kids.iter().flatten().map(|p| p.area_centroid().0).sum();
         assert!((total - t.area_centroid().0).abs() < 1e-7);
         // Every point of the triangle lies in some child piece's cube.
-        for c in 0..8 {
+        for (c, kid) in kids.iter().enumerate() {
             let lo = DVec3::new((c & 1) as f64, (c >> 1 & 1) as f64, (c >> 2 & 1) as f64) * 0.5;
-            for p in &kids[c] {
+            for p in kid {
                 for v in p.verts() {
                     assert!(v.cmpge(lo - 1e-8).all() && v.cmple(lo + 0.5 + 1e-8).all());
                 }

@@ -61,6 +61,9 @@ pub const BEAM_BLOCK: u32 = 4;
 const BEAM_LOD: f32 = BEAM_BLOCK as f32 * 2.83;
 const TILE: u32 = 8;
 
+/// One tile's pixels (index, hit), counters and capped-ray count.
+type TileResult = (Vec<(u32, Option<Hit>)>, CounterSums, u64);
+
 /// One traced frame.
 pub struct Frame {
     pub width: u32,
@@ -192,7 +195,7 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
         .flat_map(|ty| (0..w.div_ceil(TILE)).map(move |tx| (tx, ty)))
         .collect();
     tiles.sort_by_key(|&(x, y)| morton2(x, y));
-    let traced: Vec<(Vec<(u32, Option<Hit>)>, CounterSums, u64)> = tiles
+    let traced: Vec<TileResult> = tiles
         .par_iter()
         .map(|&(tx, ty)| {
             let mut s = CounterSums::default();
