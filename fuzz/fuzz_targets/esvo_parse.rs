@@ -49,6 +49,25 @@ fn fix_checksums(b: &mut [u8]) {
     put_u32(b, hb - 4, crc);
 }
 
+/// Whether a directory entry's `offset + len` overflows u64: the known reader panic found on
+/// 2026-12-13 (`parse_directory`, "attempt to add with overflow"; `regressions/`). Such inputs
+/// are skipped only when `ESVO_FUZZ_SKIP_KNOWN=1` is set, so that a run can go on looking for
+/// other bugs; by default they are fuzzed like any other input.
+fn known_offset_overflow(b: &[u8]) -> bool {
+    let (Some(count), Some(dir)) = (u32_at(b, 24), u64_at(b, 32)) else { return false };
+    let Ok(dir) = usize::try_from(dir) else { return false };
+    (0..count as usize).map_while(|i| {
+        let o = dir.checked_add(i.checked_mul(file::DIR_ENTRY_BYTES)?)?;
+        Some((u64_at(b, o.checked_add(32)?)?, u32_at(b, o.checked_add(40)?)?))
+    })
+    .any(|(off, len)| off.checked_add(len as u64).is_none())
+}
+
+fn skip_known() -> bool {
+    static SKIP: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *SKIP.get_or_init(|| std::env::var_os("ESVO_FUZZ_SKIP_KNOWN").is_some_and(|v| v == "1"))
+}
+
 fn check(data: &[u8]) {
     let Ok(f) = file::parse(data) else { return };
     let octree = match layout(&f.tree, f.header.transform) {
@@ -61,6 +80,9 @@ fn check(data: &[u8]) {
 }
 
 fuzz_target!(|data: &[u8]| {
+    if skip_known() && known_offset_overflow(data) {
+        return;
+    }
     check(data);
     let mut fixed = data.to_vec();
     fix_checksums(&mut fixed);

@@ -235,6 +235,27 @@ macro_rules! lanes {
     }};
 }
 
+/// `[e(0), e(1), e(2)]` for an expression in the axis `k`, without closures (`array::map` is
+/// not reliably inlined).
+macro_rules! axes {
+    (|$k:ident| $e:expr) => {
+        [
+            {
+                let $k = 0;
+                $e
+            },
+            {
+                let $k = 1;
+                $e
+            },
+            {
+                let $k = 2;
+                $e
+            },
+        ]
+    };
+}
+
 impl F8 {
     #[inline(always)]
     fn splat(v: f32) -> Self {
@@ -416,20 +437,29 @@ impl Isa for Portable {
     }
     #[inline(always)]
     fn gather(self, words: &[u32], idx: U8, mask: U8) -> U8 {
-        let mut r = [0u32; LANES];
-        for_lanes(self.bitmask(mask), |l| {
-            r[l] = words.get(idx.0[l] as usize).copied().unwrap_or(0);
-        });
-        U8(r)
+        load_lanes(words, idx, mask)
     }
     #[inline(always)]
     fn gather_stack(self, stack: &[u32; STACK], idx: U8, mask: U8) -> U8 {
-        let mut r = [0u32; LANES];
-        for_lanes(self.bitmask(mask), |l| {
-            r[l] = stack.get(idx.0[l] as usize).copied().unwrap_or(0);
-        });
-        U8(r)
+        load_lanes(stack, idx, mask)
     }
+}
+
+/// `words[idx]` in lanes of `mask` with `idx < words.len()`, 0 elsewhere: eight independent
+/// loads without branches (each index is clamped into range, the value masked afterwards).
+#[inline(always)]
+fn load_lanes(words: &[u32], idx: U8, mask: U8) -> U8 {
+    let Some(last) = words.len().checked_sub(1) else {
+        return U8::ZERO;
+    };
+    let last = last.min(u32::MAX as usize) as u32;
+    let mut r = [0u32; LANES];
+    for l in 0..LANES {
+        let i = idx.0[l];
+        let v = words.get(i.min(last) as usize).copied().unwrap_or(0);
+        r[l] = if i <= last { v & mask.0[l] } else { 0 };
+    }
+    U8(r)
 }
 
 #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
@@ -710,15 +740,13 @@ fn kernel<I: Isa, const COUNT: bool>(
 
         // Fetch the descriptors of lanes that entered a new parent.
         let need = act.and(desc0.eq(U8::ZERO));
-        if isa.bitmask(need) != 0 {
-            let w0 = isa.gather(words, parent, need);
-            let w1 = isa.gather(words, parent.add(U8::splat(1)), need);
-            desc0 = U8::select(need, w0, desc0);
-            desc1 = U8::select(need, w1, desc1);
-        }
+        let w0 = isa.gather(words, parent, need);
+        let w1 = isa.gather(words, parent.add(U8::splat(1)), need);
+        desc0 = U8::select(need, w0, desc0);
+        desc1 = U8::select(need, w1, desc1);
 
         // The child's exit corner.
-        let tc = [0, 1, 2].map(|k| pos[k].mul(coef[k]).sub(bias[k]));
+        let tc = axes!(|k| pos[k].mul(coef[k]).sub(bias[k]));
         let tc_max = tc[0].min(tc[1].min(tc[2]));
 
         let child_shift = idx.xor(octant);
@@ -730,7 +758,7 @@ fn kernel<I: Isa, const COUNT: bool>(
         // INTERSECT
         let mut tv_max = t_max.min(tc_max);
         let half = scale_exp2.mul(F8::splat(0.5));
-        let t_center = [0, 1, 2].map(|k| half.mul(coef[k]).add(tc[k]));
+        let t_center = axes!(|k| half.mul(coef[k]).add(tc[k]));
         if opts.contours {
             let with_contour = isect.and(desc1.shl_var(child_shift).any_bit(0x80));
             let bits = isa.bitmask(with_contour);
@@ -774,15 +802,18 @@ fn kernel<I: Isa, const COUNT: bool>(
             counters.stores += store_bits.count_ones();
             counters.advance += isa.bitmask(advance).count_ones();
         }
-        if store_bits != 0 {
-            let slot = scale.shl::<3>().add(lane_index);
-            for_lanes(store_bits, |l| {
-                let s = slot.0[l] as usize;
-                if s < STACK {
-                    stack_parent[s] = parent.0[l];
-                    stack_t_max[s] = t_max.0[l].to_bits();
-                }
-            });
+        {
+            // Branch-free scatter: lanes that do not store write the spare row (scale 23),
+            // which POP never reads.
+            let slot = U8::select(store, scale, U8::splat(S_MAX))
+                .shl::<3>()
+                .add(lane_index);
+            let t_max_bits = t_max.bits();
+            for l in 0..LANES {
+                let s = (slot.0[l] as usize).min(STACK - 1);
+                stack_parent[s] = parent.0[l];
+                stack_t_max[s] = t_max_bits.0[l];
+            }
         }
         let mut ofs = desc0.shr::<17>();
         let far = isa.bitmask(push.and(desc0.any_bit(0x1_0000)));
@@ -795,20 +826,20 @@ fn kernel<I: Isa, const COUNT: bool>(
         }
         ofs = ofs.add(child_masks.and(U8::splat(0x7f)).popcount8());
         let child_parent = parent.add(ofs.shl::<1>());
-        let to_center = [0, 1, 2].map(|k| t_center[k].gt(t_min));
+        let to_center = axes!(|k| t_center[k].gt(t_min));
         let push_idx = to_center[0]
             .and(U8::splat(1))
             .or(to_center[1].and(U8::splat(2)))
             .or(to_center[2].and(U8::splat(4)));
-        let push_pos = [0, 1, 2].map(|k| F8::select(to_center[k], pos[k].add(half), pos[k]));
+        let push_pos = axes!(|k| F8::select(to_center[k], pos[k].add(half), pos[k]));
 
         // ADVANCE
-        let stepped = [0, 1, 2].map(|k| tc[k].le(tc_max));
+        let stepped = axes!(|k| tc[k].le(tc_max));
         let step_mask = stepped[0]
             .and(U8::splat(1))
             .or(stepped[1].and(U8::splat(2)))
             .or(stepped[2].and(U8::splat(4)));
-        let adv_pos = [0, 1, 2].map(|k| F8::select(stepped[k], pos[k].sub(scale_exp2), pos[k]));
+        let adv_pos = axes!(|k| F8::select(stepped[k], pos[k].sub(scale_exp2), pos[k]));
         let adv_idx = idx.xor(step_mask);
         let pop = advance.and_not(adv_idx.and(step_mask).eq(U8::ZERO));
 
@@ -823,29 +854,21 @@ fn kernel<I: Isa, const COUNT: bool>(
         let pop_scale = exponent.sub(U8::splat(127));
         let leave = pop.and(pop_scale.ge_u(U8::splat(S_MAX)));
         let pop_in = pop.and_not(leave);
-        let pop_bits = isa.bitmask(pop);
         if COUNT {
-            counters.pop += pop_bits.count_ones();
+            counters.pop += isa.bitmask(pop).count_ones();
         }
-        let (pop_parent, pop_t_max, pop_pos, pop_idx, pop_exp2);
-        if pop_bits != 0 {
-            let slot = pop_scale.shl::<3>().add(lane_index);
-            pop_parent = isa.gather_stack(&stack_parent, slot, pop_in);
-            pop_t_max = isa.gather_stack(&stack_t_max, slot, pop_in).as_f32();
-            let shifted = [0, 1, 2].map(|k| adv_pos[k].bits().shr_var(pop_scale));
-            pop_pos = [0, 1, 2].map(|k| shifted[k].shl_var(pop_scale).as_f32());
-            pop_idx = shifted[0]
-                .and(U8::splat(1))
-                .or(shifted[1].and(U8::splat(1)).shl::<1>())
-                .or(shifted[2].and(U8::splat(1)).shl::<2>());
-            pop_exp2 = pop_scale.add(U8::splat(127 - S_MAX)).shl::<23>().as_f32();
-        } else {
-            pop_parent = parent;
-            pop_t_max = t_max;
-            pop_pos = adv_pos;
-            pop_idx = adv_idx;
-            pop_exp2 = scale_exp2;
-        }
+        let slot = U8::select(pop_in, pop_scale, U8::splat(S_MAX))
+            .shl::<3>()
+            .add(lane_index);
+        let pop_parent = isa.gather_stack(&stack_parent, slot, pop_in);
+        let pop_t_max = isa.gather_stack(&stack_t_max, slot, pop_in).as_f32();
+        let shifted = axes!(|k| adv_pos[k].bits().shr_var(pop_scale));
+        let pop_pos = axes!(|k| shifted[k].shl_var(pop_scale).as_f32());
+        let pop_idx = shifted[0]
+            .and(U8::splat(1))
+            .or(shifted[1].and(U8::splat(1)).shl::<1>())
+            .or(shifted[2].and(U8::splat(1)).shl::<2>());
+        let pop_exp2 = pop_scale.add(U8::splat(127 - S_MAX)).shl::<23>().as_f32();
 
         // Merge: PUSH lanes, POP lanes, other ADVANCE lanes; finished lanes keep their state.
         for k in 0..3 {
@@ -873,10 +896,8 @@ fn kernel<I: Isa, const COUNT: bool>(
         desc0 = U8::select(push.or(pop_in), U8::ZERO, desc0);
 
         let hit_bits = isa.bitmask(hit_now);
-        if hit_bits != 0 {
-            iterations = U8::select(hit_now, U8::splat(step), iterations);
-            hit_lanes |= hit_bits;
-        }
+        iterations = U8::select(hit_now, U8::splat(step), iterations);
+        hit_lanes |= hit_bits;
         active &= !(hit_bits | isa.bitmask(leave));
     }
 
