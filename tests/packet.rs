@@ -806,7 +806,12 @@ fn mrays(rays: usize, rounds: usize, mut f: impl FnMut() -> u64) -> (f64, u64) {
     (best, hits)
 }
 
-/// `cargo test --release --test packet -- --ignored --nocapture speed`
+fn only_backend_set() -> bool {
+    std::env::var("ESVO_BACKEND").is_ok_and(|b| !b.is_empty())
+}
+
+/// `cargo test --release --test packet -- --ignored --nocapture speed` (`ESVO_SPEED=coherent`
+/// or `random` and `ESVO_BACKEND=Avx2` or `Portable` restrict it, for profiling).
 #[test]
 #[ignore]
 fn speed_sphere_depth10() {
@@ -829,9 +834,14 @@ fn speed_sphere_depth10() {
             })
         })
         .collect();
+    let only = std::env::var("ESVO_SPEED").unwrap_or_default();
     for (name, packets) in [("coherent camera", &coherent), ("random", &random)] {
+        if !only.is_empty() && !name.starts_with(only.as_str()) {
+            continue;
+        }
         let n = packets.len() * 8;
-        let (scalar, hits) = mrays(n, 3, || {
+        let rounds = if only_backend_set() { 1 } else { 3 };
+        let (scalar, hits) = mrays(n, rounds, || {
             let mut hits = 0;
             for p in packets {
                 for r in p {
@@ -843,7 +853,11 @@ fn speed_sphere_depth10() {
         println!(
             "sphere L10, {name}: {n} rays, {hits} hits; scalar {scalar:.2} Mrays/s single thread"
         );
+        let only_backend = std::env::var("ESVO_BACKEND").unwrap_or_default();
         for backend in PacketBackend::available() {
+            if !only_backend.is_empty() && format!("{backend:?}") != only_backend {
+                continue;
+            }
             let mut stats = PacketStats::default();
             let (packet, phits) = mrays(n, 3, || {
                 stats = PacketStats::default();

@@ -49,7 +49,11 @@ impl Piece {
     /// The part with `sign·(p[axis] − at) ≤ eps`, or `None` when nothing is left.
     fn clip(&self, axis: usize, at: f64, sign: f64, eps: f64) -> Option<Piece> {
         let v = self.verts();
-        let d: Vec<f64> = v.iter().map(|p| sign * (p[axis] - at) - eps).collect();
+        let mut d = [0.0f64; MAX_VERTS];
+        for (x, p) in d.iter_mut().zip(v) {
+            *x = sign * (p[axis] - at) - eps;
+        }
+        let d = &d[..v.len()];
         if d.iter().all(|&x| x <= 0.0) {
             return Some(self.clone());
         }

@@ -15,7 +15,7 @@ use crate::contour::Contour;
 use super::clip::Piece;
 
 /// How many inherited slabs take part in a voxel's polyhedron.
-pub const INHERITED: usize = 2;
+pub const INHERITED: usize = 1;
 /// Margin added around the surface extent, in `n·x` units (about 1e-4 voxel): keeps the slab
 /// conservative against the ray caster's f32 round-off.
 const MARGIN: f64 = 4e-3;
@@ -51,90 +51,79 @@ impl Slab {
     }
 }
 
-/// Vertices of the cube [-0.5, 0.5]^3 cut by `slabs` (empty if nothing is left): the cube's
-/// faces are clipped plane by plane (Sutherland-Hodgman), each cut closing with a cap face.
+/// Vertices of the cube [-0.5, 0.5]^3 cut by `slabs` (empty if nothing is left).
+///
+/// Every vertex of the convex polytope lies on three of its planes: three cube faces (a
+/// corner), two cube faces and a slab plane (on a cube edge), one cube face and two slab planes,
+/// or three slab planes. Each case is enumerated directly and kept if it satisfies every plane.
 pub fn polyhedron(slabs: &[Slab]) -> Vec<DVec3> {
-    const C: [[f64; 3]; 8] = [
-        [-0.5, -0.5, -0.5],
-        [0.5, -0.5, -0.5],
-        [-0.5, 0.5, -0.5],
-        [0.5, 0.5, -0.5],
-        [-0.5, -0.5, 0.5],
-        [0.5, -0.5, 0.5],
-        [-0.5, 0.5, 0.5],
-        [0.5, 0.5, 0.5],
-    ];
-    const F: [[usize; 4]; 6] = [
-        [0, 2, 3, 1],
-        [4, 5, 7, 6],
-        [0, 1, 5, 4],
-        [2, 6, 7, 3],
-        [0, 4, 6, 2],
-        [1, 3, 7, 5],
-    ];
-    let mut faces: Vec<Vec<DVec3>> = F
-        .iter()
-        .map(|f| f.iter().map(|&i| DVec3::from_array(C[i])).collect())
-        .collect();
-    for s in slabs {
-        for (n, d) in [(s.n, s.hi), (-s.n, -s.lo)] {
-            let tol = 1e-12 * n.length();
-            let mut cap: Vec<DVec3> = Vec::new();
-            let mut next = Vec::with_capacity(faces.len() + 1);
-            for f in &faces {
-                let dist: Vec<f64> = f.iter().map(|p| n.dot(*p) - d).collect();
-                if dist.iter().all(|&x| x <= tol) {
-                    cap.extend(
-                        f.iter()
-                            .zip(&dist)
-                            .filter(|(_, &x)| x.abs() <= tol)
-                            .map(|(p, _)| *p),
-                    );
-                    next.push(f.clone());
-                    continue;
-                }
-                let mut out = Vec::with_capacity(f.len() + 2);
-                for i in 0..f.len() {
-                    let j = (i + 1) % f.len();
-                    if dist[i] <= tol {
-                        out.push(f[i]);
-                        if dist[i].abs() <= tol {
-                            cap.push(f[i]);
-                        }
-                    }
-                    if (dist[i] < -tol && dist[j] > tol) || (dist[i] > tol && dist[j] < -tol) {
-                        let p = f[i] + (f[j] - f[i]) * (dist[i] / (dist[i] - dist[j]));
-                        out.push(p);
-                        cap.push(p);
-                    }
-                }
-                if out.len() >= 3 {
-                    next.push(out);
-                }
+    // Slab planes as n·x = d.
+    let planes: Vec<(DVec3, f64)> = slabs.iter().flat_map(|s| [(s.n, s.lo), (s.n, s.hi)]).collect();
+    let tol = |n: DVec3| 1e-9 * (1.0 + n.length());
+    let inside = |p: DVec3| {
+        p.abs().max_element() <= 0.5 + 1e-9
+            && slabs.iter().all(|s| {
+                let v = s.n.dot(p);
+                let t = tol(s.n);
+                v >= s.lo - t && v <= s.hi + t
+            })
+    };
+    let mut out: Vec<DVec3> = Vec::with_capacity(16);
+    let mut push = |p: DVec3, out: &mut Vec<DVec3>| {
+        if p.is_finite() && inside(p) && !out.iter().any(|q| q.distance_squared(p) < 1e-20) {
+            out.push(p);
+        }
+    };
+    // Corners.
+    for c in 0..8 {
+        let p = DVec3::new((c & 1) as f64, (c >> 1 & 1) as f64, (c >> 2 & 1) as f64) - 0.5;
+        push(p, &mut out);
+    }
+    for (i, &(n, d)) in planes.iter().enumerate() {
+        // On a cube edge: axis a free, the other two at ±0.5.
+        for a in 0..3 {
+            if n[a].abs() < 1e-12 {
+                continue;
             }
-            if cap.len() >= 3 {
-                let c = cap.iter().copied().sum::<DVec3>() / cap.len() as f64;
-                let u = (cap[0] - c).normalize_or(n.any_orthonormal_vector());
-                let v = n.normalize().cross(u);
-                cap.sort_by(|a, b| {
-                    let (pa, pb) = (*a - c, *b - c);
-                    pa.dot(v)
-                        .atan2(pa.dot(u))
-                        .total_cmp(&pb.dot(v).atan2(pb.dot(u)))
-                });
-                cap.dedup_by(|a, b| a.distance_squared(*b) < 1e-24);
-                next.push(cap);
-            }
-            faces = next;
-            if faces.is_empty() {
-                return Vec::new();
+            let (b, c) = ((a + 1) % 3, (a + 2) % 3);
+            for e in 0..4 {
+                let mut p = DVec3::ZERO;
+                p[b] = if e & 1 == 0 { -0.5 } else { 0.5 };
+                p[c] = if e & 2 == 0 { -0.5 } else { 0.5 };
+                p[a] = (d - n[b] * p[b] - n[c] * p[c]) / n[a];
+                push(p, &mut out);
             }
         }
-    }
-    let mut out: Vec<DVec3> = Vec::new();
-    for p in faces.into_iter().flatten() {
-        if !out.iter().any(|q| q.distance_squared(p) < 1e-20) {
-            out.push(p);
+        for (j, &(m, e)) in planes.iter().enumerate().skip(i + 1) {
+            // On a cube face: axis a fixed at ±0.5, two slab planes.
+            let line = n.cross(m);
+            if line.length_squared() < 1e-18 {
+                continue;
+            }
+            for a in 0..3 {
+                let (b, c) = ((a + 1) % 3, (a + 2) % 3);
+                let det = n[b] * m[c] - n[c] * m[b];
+                if det.abs() < 1e-12 {
+                    continue;
+                }
+                for side in [-0.5, 0.5] {
+                    let (r1, r2) = (d - n[a] * side, e - m[a] * side);
+                    let mut p = DVec3::ZERO;
+                    p[a] = side;
+                    p[b] = (r1 * m[c] - r2 * n[c]) / det;
+                    p[c] = (n[b] * r2 - m[b] * r1) / det;
+                    push(p, &mut out);
+                }
+            }
+            // Three slab planes.
+            for &(k, f) in planes.iter().skip(j + 1) {
+                let det = n.dot(m.cross(k));
+                if det.abs() < 1e-12 {
+                    continue;
+                }
+                let p = (m.cross(k) * d + k.cross(n) * e + n.cross(m) * f) / det;
+                push(p, &mut out);
+            }
         }
     }
     out

@@ -481,6 +481,8 @@ mod avx2 {
 
     use super::*;
 
+    const HW_GATHER: bool = true;
+
     /// Proof that the CPU runs AVX2: only [`Avx2::new`] makes one, after run-time detection.
     #[derive(Clone, Copy)]
     pub(super) struct Avx2(());
@@ -506,7 +508,7 @@ mod avx2 {
 
         #[inline(always)]
         fn gather(self, words: &[u32], idx: U8, mask: U8) -> U8 {
-            if words.len() > i32::MAX as usize {
+            if !HW_GATHER || words.len() > i32::MAX as usize {
                 // Offsets would not fit the gather's signed 32-bit indices.
                 return Portable.gather(words, idx, mask);
             }
@@ -529,6 +531,9 @@ mod avx2 {
 
         #[inline(always)]
         fn gather_stack(self, stack: &[u32; STACK], idx: U8, mask: U8) -> U8 {
+            if !HW_GATHER {
+                return load_lanes(stack, idx, mask);
+            }
             // Clamped, so every lane is in range whatever the mask says.
             let idx = lanes!(U8, 0, |i| idx.0[i].min(STACK as u32 - 1));
             // SAFETY: AVX2 was detected at run time (`self`); every index is below STACK, the
