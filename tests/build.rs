@@ -327,3 +327,45 @@ fn bad_input_is_a_clear_error() {
     }
     assert_eq!(v["triangles"], 80);
 }
+
+/// `../shared/scenes`, or `None` (with a note) outside CI when it is absent.
+fn scenes() -> Option<PathBuf> {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/scenes");
+    if p.is_dir() {
+        return Some(p);
+    }
+    assert!(std::env::var("CI").as_deref() != Ok("true"), "{} is missing under CI=true", p.display());
+    eprintln!("note: {} not found; skipping", p.display());
+    None
+}
+
+#[test]
+fn the_paper_scenes_and_textured_scenes_build() {
+    let Some(dir) = scenes() else { return };
+    for scene in ["sibenik/sibenik.obj", "conference/conference.obj", "sponza-dabrovic/sponza.obj", "damaged-helmet/DamagedHelmet.gltf"] {
+        let m = mesh::load(&dir.join(scene), &LoadOptions::default()).unwrap();
+        let b = build_mesh(&m, opts(6, true));
+        let o = esvo::octree::layout(&b.tree, b.transform).unwrap();
+        esvo::octree::validate::validate(&o).unwrap();
+        let n = b.tree.voxel_count();
+        assert!(n > 5_000, "{scene}: {n} voxels");
+        if scene.contains("sponza") || scene.contains("Helmet") {
+            assert!(b.color_varies, "{scene} is textured");
+            // Textures give the voxels more than a handful of distinct colours.
+            let colors: HashSet<[u8; 4]> = b.tree.dxt.iter().flat_map(|blk| (0..16).map(|t| esvo::dxt::decode_block_color(blk, t))).collect();
+            assert!(colors.len() > 50, "{scene}: {} colours", colors.len());
+        }
+    }
+}
+
+#[test]
+fn the_bunny_has_no_holes() {
+    let Some(dir) = scenes() else { return };
+    let m = mesh::load(&dir.join("stanford-bunny/stanford-bunny.obj"), &LoadOptions::default()).unwrap();
+    let b = build_mesh(&m, opts(6, false));
+    let got = voxels(&b.tree);
+    let want = brute_voxels(&unit_triangles(&m, &b.transform), 6);
+    assert!(want.len() > 1000);
+    let missing = want.iter().filter(|v| !got.contains_key(&(6, **v))).count();
+    assert_eq!(missing, 0, "{missing} of {} voxels lost", want.len());
+}

@@ -1,4 +1,5 @@
 //! Shared by the `esvo_parse` target and the `replay` example.
+#![allow(dead_code)] // each user needs only some of these
 
 use esvo::octree::file;
 

@@ -482,6 +482,7 @@ mod avx2 {
     use super::*;
 
     const HW_GATHER: bool = true;
+    const HW_GATHER_STACK: bool = false;
 
     /// Proof that the CPU runs AVX2: only [`Avx2::new`] makes one, after run-time detection.
     #[derive(Clone, Copy)]
@@ -531,7 +532,7 @@ mod avx2 {
 
         #[inline(always)]
         fn gather_stack(self, stack: &[u32; STACK], idx: U8, mask: U8) -> U8 {
-            if !HW_GATHER {
+            if !HW_GATHER_STACK {
                 return load_lanes(stack, idx, mask);
             }
             // Clamped, so every lane is in range whatever the mask says.
