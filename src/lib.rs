@@ -4,6 +4,7 @@
 //! The octree bytes defined in [`octree`] are the contract every ray caster reads.
 
 pub mod build;
+pub mod compare;
 pub mod contour;
 pub mod cpu_trace;
 pub mod dxt;

@@ -530,3 +530,15 @@ fn tilted_planes_generate_valid_trees() {
         }
     }
 }
+
+#[test]
+fn fuzzer_regressions_fail_cleanly() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let b = std::fs::read(e.unwrap().path()).unwrap();
+        decode_untrusted(&b);
+        n += 1;
+    }
+    assert!(n > 0);
+}

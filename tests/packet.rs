@@ -7,8 +7,8 @@
 
 use esvo::cpu_trace::packet::LANES;
 use esvo::cpu_trace::{
-    trace, trace_counted, trace_packet, trace_packet_with, trace_rays, Counters, Hit,
-    PacketBackend, PacketStats, Ray, TraceOptions,
+    trace, trace_counted, trace_packet, trace_packet_with, trace_rays, trace_rays_with, Counters,
+    Hit, PacketBackend, PacketStats, Ray, TraceOptions,
 };
 use esvo::octree::block::Transform;
 use esvo::octree::shapes::{generate, Plane, Shape, ShapeOptions, SolidBox, Sphere, VoxelSet};
@@ -758,26 +758,65 @@ fn empty_octree_misses() {
 fn trace_rays_any_length() {
     let sphere = build(&SPHERE, 6, false, None);
     let mut rng = Rng(11);
-    for n in [0, 1, 7, 8, 9, 31] {
+    for n in [0, 1, 7, 8, 9, 17, 31, 100] {
         let rays: Vec<Ray> = (0..n)
             .map(|_| {
                 let o = Vec3::new(1.5, 1.5, -1.0);
                 Ray::new(o, rng.point_in(1.0, 2.0) - o)
             })
             .collect();
-        let mut out = vec![None; n];
-        let mut stats = PacketStats::default();
-        trace_rays(
-            &sphere,
-            &rays,
-            &TraceOptions::default(),
-            &mut out,
-            &mut stats,
-        );
-        for (ray, got) in rays.iter().zip(&out) {
-            assert!(same(got, &trace(&sphere, ray, &TraceOptions::default())));
+        for backend in PacketBackend::available() {
+            let mut out = vec![Some(dummy_hit()); n];
+            let mut stats = PacketStats::default();
+            trace_rays_with(backend, &sphere, &rays, &TraceOptions::default(), &mut out, &mut stats);
+            for (ray, got) in rays.iter().zip(&out) {
+                assert!(same(got, &trace(&sphere, ray, &TraceOptions::default())), "{backend:?} n={n}");
+            }
+            assert!(stats.steps as usize >= n.div_ceil(8));
         }
-        assert!(stats.steps as usize >= n.div_ceil(8));
+        let mut out = vec![None; n];
+        trace_rays(&sphere, &rays, &TraceOptions::default(), &mut out, &mut PacketStats::default());
+    }
+}
+
+/// The streaming entry point (packets interleaved, slots refilled) on long ray lists, random
+/// and camera rays, with contours and a small iteration cap.
+#[test]
+fn trace_rays_matches_scalar() {
+    let off = Sphere {
+        center: DVec3::new(0.43, 0.55, 0.51),
+        radius: 0.33,
+    };
+    let o = build(&off, 9, true, None);
+    let mut rng = Rng(42);
+    let targets = targets(&o, &mut rng, 256);
+    let mut rays: Vec<Ray> = (0..60_003).map(|_| random_ray(&mut rng, 9, &targets)).collect();
+    for p in camera_packets(Vec3::new(1.5, 1.6, -0.8), Vec3::splat(1.5), 0.6, 128, 128, true) {
+        rays.extend_from_slice(&p);
+    }
+    for opts in [
+        contours(true),
+        contours(false),
+        TraceOptions {
+            contours: true,
+            max_iterations: 12,
+        },
+    ] {
+        let want: Vec<Option<Hit>> = rays.iter().map(|r| trace(&o, r, &opts)).collect();
+        for backend in PacketBackend::available() {
+            let mut out = vec![Some(dummy_hit()); rays.len()];
+            let mut stats = PacketStats::default();
+            trace_rays_with(backend, &o, &rays, &opts, &mut out, &mut stats);
+            for i in 0..rays.len() {
+                assert!(
+                    same(&out[i], &want[i]),
+                    "{backend:?} {opts:?} ray {i}: {:?} vs {:?}, {:?}",
+                    out[i],
+                    want[i],
+                    rays[i]
+                );
+            }
+        }
     }
 }
 
@@ -871,10 +910,23 @@ fn speed_sphere_depth10() {
             });
             assert_eq!(phits, hits);
             println!(
-                "sphere L10, {name}: packet {backend:?} {packet:.2} Mrays/s ({:.2}x scalar), SIMD efficiency {:.3}, {:.1} steps per packet",
+                "sphere L10, {name}: trace_packet {backend:?} {packet:.2} Mrays/s ({:.2}x scalar), SIMD efficiency {:.3}, {:.1} steps per packet",
                 packet / scalar,
                 stats.simd_efficiency(),
                 stats.steps as f64 / packets.len() as f64
+            );
+            let flat: Vec<Ray> = packets.iter().flatten().copied().collect();
+            let mut out = vec![None; flat.len()];
+            let (streamed, shits) = mrays(n, 3, || {
+                stats = PacketStats::default();
+                trace_rays_with(backend, &o, &flat, &opts, &mut out, &mut stats);
+                out.iter().filter(|h| h.is_some()).count() as u64
+            });
+            assert_eq!(shits, hits);
+            println!(
+                "sphere L10, {name}: trace_rays {backend:?} {streamed:.2} Mrays/s ({:.2}x scalar), SIMD efficiency {:.3}",
+                streamed / scalar,
+                stats.simd_efficiency(),
             );
         }
     }

@@ -224,6 +224,7 @@ impl Ctx<'_> {
                     size * 0.5,
                     &inherited,
                     self.threshold,
+                    level + 1 < self.opts.levels,
                     &|t| (self.tris[t as usize], self.normals[t as usize]),
                 );
                 if let Some(k) = s.contour {
@@ -264,8 +265,10 @@ impl Ctx<'_> {
                 refine: refine_geometry,
             });
         }
-        // Attribute refinement against the decoded, encoded values.
-        if self.opts.attributes != AttributeKind::None {
+        // Attribute refinement against the decoded, encoded values (children of the deepest
+        // level cannot refine: no test there).
+        let last = level + 1 >= self.opts.levels;
+        if self.opts.attributes != AttributeKind::None && !last {
             let decoded: Vec<([u8; 4], Vec3)> = match self.opts.attributes {
                 AttributeKind::Dxt => {
                     let mut texels = [None; 16];

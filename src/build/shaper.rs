@@ -172,13 +172,16 @@ pub struct Shaped {
 
 /// Shape one voxel: `pieces` in unit coordinates, the voxel cube at `lo` with edge `size`,
 /// `inherited` slabs in voxel-local coordinates, `threshold` in unit coordinates, `tri` gives a
-/// triangle's unit-space corners and geometric normal.
+/// triangle's unit-space corners and geometric normal. `probe_after` asks whether the shape with
+/// the new slab still needs refinement (pointless for voxels of the deepest level, which then
+/// report `refine` without probing).
 pub fn shape(
     pieces: &[Piece],
     lo: DVec3,
     size: f64,
     inherited: &[Slab],
     threshold: f64,
+    probe_after: bool,
     tri: &dyn Fn(u32) -> ([DVec3; 3], DVec3),
 ) -> Shaped {
     let centre = lo + DVec3::splat(size * 0.5);
@@ -240,6 +243,9 @@ pub fn shape(
             refine: true,
         };
     };
+    if !probe_after {
+        return Shaped { contour: Some(contour), refine: true };
+    }
     let mut slabs = inherited.to_vec();
     slabs.push(Slab::from_contour(contour));
     let refine = !polyhedron(&slabs).iter().all(|&v| near(v));

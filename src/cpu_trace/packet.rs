@@ -39,8 +39,6 @@ use super::{clamp_direction, Counters, Hit, Ray, TraceOptions, DIR_EPSILON};
 pub const LANES: usize = 8;
 
 const S_MAX: u32 = ROOT_SCALE;
-/// Stack slots: scales 0..23, eight lanes each (the last 8 slots pad the clamp of gathers).
-const STACK: usize = (S_MAX as usize + 1) * LANES;
 
 /// SIMT execution counts of packets; add up over many packets.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -163,8 +161,8 @@ pub fn trace_packet_with(
     if backend == PacketBackend::Avx2 {
         if let Some(token) = avx2_token() {
             return match counters {
-                // SAFETY: `token` exists only after `is_x86_feature_detected!("avx2")` returned
-                // true, so this CPU runs the AVX2 instructions the function is compiled with.
+                // SAFETY: `token` exists only after `is_x86_feature_detected!` found AVX2,
+                // POPCNT and BMI1, the features the function is compiled with.
                 Some(c) => unsafe {
                     avx2::kernel::<true>(token, octree, rays, opts, out, stats, c)
                 },
@@ -186,8 +184,9 @@ pub fn trace_packet_with(
     }
 }
 
-/// Trace any number of rays in packets of 8 (the last one padded with idle lanes);
-/// `out.len()` must equal `rays.len()`.
+/// Trace any number of rays in packets of 8 (the last one padded with idle lanes) with the
+/// best backend, keeping two packets in flight so that the CPU overlaps their steps;
+/// `out[i]` is what [`super::trace`] returns for `rays[i]`. `out.len()` must equal `rays.len()`.
 pub fn trace_rays(
     octree: &Octree,
     rays: &[Ray],
@@ -195,21 +194,31 @@ pub fn trace_rays(
     out: &mut [Option<Hit>],
     stats: &mut PacketStats,
 ) {
-    assert_eq!(
-        rays.len(),
-        out.len(),
-        "trace_rays: rays and out differ in length"
-    );
-    let backend = PacketBackend::detect();
-    // A non-finite origin makes a lane idle from the start.
-    let idle = Ray::new(Vec3::NAN, Vec3::ONE);
-    for (rays, out) in rays.chunks(LANES).zip(out.chunks_mut(LANES)) {
-        let mut packet = [idle; LANES];
-        packet[..rays.len()].copy_from_slice(rays);
-        let mut hits = [None; LANES];
-        trace_packet_with(backend, octree, &packet, opts, &mut hits, stats, None);
-        out.copy_from_slice(&hits[..rays.len()]);
+    trace_rays_with(PacketBackend::detect(), octree, rays, opts, out, stats);
+}
+
+/// [`trace_rays`] on a chosen backend (falling back to [`PacketBackend::Portable`] where this
+/// CPU cannot run it).
+pub fn trace_rays_with(
+    backend: PacketBackend,
+    octree: &Octree,
+    rays: &[Ray],
+    opts: &TraceOptions,
+    out: &mut [Option<Hit>],
+    stats: &mut PacketStats,
+) {
+    assert_eq!(rays.len(), out.len(), "trace_rays: rays and out differ in length");
+    #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+    if backend == PacketBackend::Avx2 {
+        if let Some(token) = avx2_token() {
+            // SAFETY: `token` exists only after `is_x86_feature_detected!` found AVX2, POPCNT
+            // and BMI1, the features the function is compiled with.
+            unsafe { avx2::stream(token, octree, rays, opts, out, stats) };
+            return;
+        }
     }
+    let _ = backend;
+    stream(Portable, octree, rays, opts, out, stats);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -302,10 +311,10 @@ impl F8 {
     fn bits(self) -> U8 {
         lanes!(U8, 0, |i| self.0[i].to_bits())
     }
-    /// `m ? a : b` per lane.
+    /// `m ? a : b` per lane, by the top bit of `m`: `blendv`.
     #[inline(always)]
     fn select(m: U8, a: Self, b: Self) -> Self {
-        U8::select(m, a.bits(), b.bits()).as_f32()
+        lanes!(F8, 0.0, |i| if (m.0[i] as i32) < 0 { a.0[i] } else { b.0[i] })
     }
 }
 
@@ -315,11 +324,6 @@ impl U8 {
     #[inline(always)]
     fn splat(v: u32) -> Self {
         U8([v; LANES])
-    }
-    /// Lane `i` is all ones when bit `i` of `bits` is set.
-    #[inline(always)]
-    fn from_bitmask(bits: u32) -> Self {
-        lanes!(U8, 0, |i| if bits & (1 << i) != 0 { !0 } else { 0 })
     }
     #[inline(always)]
     fn as_f32(self) -> F8 {
@@ -387,10 +391,10 @@ impl U8 {
     fn ge_u(self, b: Self) -> Self {
         lanes!(U8, 0, |i| if self.0[i] >= b.0[i] { !0 } else { 0 })
     }
-    /// `m ? a : b` per lane (m all ones or zero).
+    /// `m ? a : b` per lane, by the top bit of `m` (masks are all ones or zero): `blendv`.
     #[inline(always)]
     fn select(m: Self, a: Self, b: Self) -> Self {
-        lanes!(U8, 0, |i| (a.0[i] & m.0[i]) | (b.0[i] & !m.0[i]))
+        lanes!(U8, 0, |i| if (m.0[i] as i32) < 0 { a.0[i] } else { b.0[i] })
     }
     /// Population count of lanes below 2^8.
     #[inline(always)]
@@ -419,8 +423,6 @@ trait Isa: Copy {
     fn bitmask(self, m: U8) -> u32;
     /// `words[idx]` in lanes of `mask` with `idx < words.len()`, 0 elsewhere.
     fn gather(self, words: &[u32], idx: U8, mask: U8) -> U8;
-    /// `stack[idx]` in lanes of `mask` (every such idx < STACK), 0 elsewhere.
-    fn gather_stack(self, stack: &[u32; STACK], idx: U8, mask: U8) -> U8;
 }
 
 #[derive(Clone, Copy)]
@@ -438,10 +440,6 @@ impl Isa for Portable {
     #[inline(always)]
     fn gather(self, words: &[u32], idx: U8, mask: U8) -> U8 {
         load_lanes(words, idx, mask)
-    }
-    #[inline(always)]
-    fn gather_stack(self, stack: &[u32; STACK], idx: U8, mask: U8) -> U8 {
-        load_lanes(stack, idx, mask)
     }
 }
 
@@ -482,15 +480,18 @@ mod avx2 {
     use super::*;
 
     const HW_GATHER: bool = true;
-    const HW_GATHER_STACK: bool = false;
 
-    /// Proof that the CPU runs AVX2: only [`Avx2::new`] makes one, after run-time detection.
+    /// Proof that the CPU runs AVX2 (and POPCNT, BMI1): only [`Avx2::new`] makes one, after
+    /// run-time detection.
     #[derive(Clone, Copy)]
     pub(super) struct Avx2(());
 
     impl Avx2 {
         pub(super) fn new() -> Option<Self> {
-            is_x86_feature_detected!("avx2").then_some(Avx2(()))
+            (is_x86_feature_detected!("avx2")
+                && is_x86_feature_detected!("popcnt")
+                && is_x86_feature_detected!("bmi1"))
+            .then_some(Avx2(()))
         }
     }
 
@@ -529,30 +530,10 @@ mod avx2 {
             };
             U8(bytemuck::cast(r))
         }
-
-        #[inline(always)]
-        fn gather_stack(self, stack: &[u32; STACK], idx: U8, mask: U8) -> U8 {
-            if !HW_GATHER_STACK {
-                return load_lanes(stack, idx, mask);
-            }
-            // Clamped, so every lane is in range whatever the mask says.
-            let idx = lanes!(U8, 0, |i| idx.0[i].min(STACK as u32 - 1));
-            // SAFETY: AVX2 was detected at run time (`self`); every index is below STACK, the
-            // length of `stack`, so each lane read lies inside it.
-            let r = unsafe {
-                _mm256_mask_i32gather_epi32::<4>(
-                    _mm256_setzero_si256(),
-                    stack.as_ptr() as *const i32,
-                    m256i(idx),
-                    m256i(mask),
-                )
-            };
-            U8(bytemuck::cast(r))
-        }
     }
 
     /// The kernel compiled for AVX2.
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,popcnt,bmi1")]
     pub(super) fn kernel<const COUNT: bool>(
         isa: Avx2,
         octree: &Octree,
@@ -563,6 +544,19 @@ mod avx2 {
         counters: &mut Counters,
     ) -> [bool; LANES] {
         super::kernel::<Avx2, COUNT>(isa, octree, rays, opts, out, stats, counters)
+    }
+
+    /// [`super::stream`] compiled for AVX2.
+    #[target_feature(enable = "avx2,popcnt,bmi1")]
+    pub(super) fn stream(
+        isa: Avx2,
+        octree: &Octree,
+        rays: &[Ray],
+        opts: &TraceOptions,
+        out: &mut [Option<Hit>],
+        stats: &mut PacketStats,
+    ) {
+        super::stream::<Avx2>(isa, octree, rays, opts, out, stats)
     }
 }
 
@@ -672,84 +666,152 @@ fn voxel_center_from_origin(pos: Vec3, size: f32, half: f32, octant_mask: u32, o
     )
 }
 
-/// The packet kernel; `COUNT = false` compiles every counter update away.
-#[inline(always)]
-fn kernel<I: Isa, const COUNT: bool>(
-    isa: I,
-    octree: &Octree,
-    rays: &[Ray; LANES],
-    opts: &TraceOptions,
-    out: &mut [Option<Hit>; LANES],
-    stats: &mut PacketStats,
-    counters: &mut Counters,
-) -> [bool; LANES] {
-    *out = [None; LANES];
-    let mut capped_lanes = [false; LANES];
-    let Some(root) = octree.root else {
-        return capped_lanes;
-    };
-    let words = &octree.words[..];
+/// Where the stack rows live: row `s` holds every lane's entry for scale `s` (rows 0..23).
+const STACK_ROWS: usize = S_MAX as usize;
 
-    // Per-lane setup (scalar, identical to the reference).
-    let mut coef = [F8::splat(-1.0); 3];
-    let mut bias = [F8::splat(0.0); 3];
-    let mut pos = [F8::splat(1.0); 3];
-    let (mut t_min, mut t_max, mut h) = (F8::splat(0.0), F8::splat(0.0), F8::splat(0.0));
-    let mut octant = U8::ZERO;
-    let mut idx = U8::ZERO;
-    let mut dir_size = F8::splat(0.0);
-    let mut origin_size = F8::splat(0.0);
-    let mut d_clamped = [Vec3::ZERO; LANES];
-    let mut active = 0u32;
-    for (l, ray) in rays.iter().enumerate() {
-        let Some(s) = setup(ray) else { continue };
-        active |= 1 << l;
-        for k in 0..3 {
-            coef[k].0[l] = s.coef[k];
-            bias[k].0[l] = s.bias[k];
-            pos[k].0[l] = s.pos[k];
+/// One packet in flight: per-ray constants, the traversal state of the 8 lanes, their stacks.
+struct Packet {
+    coef: [F8; 3],
+    bias: [F8; 3],
+    octant: U8,
+    dir_size: F8,
+    origin_size: F8,
+    pos: [F8; 3],
+    t_min: F8,
+    t_max: F8,
+    h: F8,
+    scale_exp2: F8,
+    parent: U8,
+    desc0: U8,
+    desc1: U8,
+    idx: U8,
+    scale: U8,
+    /// Lanes still running (mask) and the same as bits.
+    act: U8,
+    active: u32,
+    hit: u32,
+    capped: u32,
+    iterations: U8,
+    step: u32,
+    stack_parent: [U8; STACK_ROWS],
+    stack_t_max: [F8; STACK_ROWS],
+    origin: [Vec3; LANES],
+    dir: [Vec3; LANES],
+    d_clamped: [Vec3; LANES],
+}
+
+impl Packet {
+    /// The packet after each lane's scalar setup; lanes rejected there are idle from the start.
+    #[inline(always)]
+    fn new(root: u32, rays: &[Ray; LANES]) -> Packet {
+        let mut coef = [[-1.0f32; LANES]; 3];
+        let mut bias = [[0.0f32; LANES]; 3];
+        let mut pos = [[1.0f32; LANES]; 3];
+        let mut t_min = [0.0f32; LANES];
+        let mut t_max = [0.0f32; LANES];
+        let mut h = [0.0f32; LANES];
+        let mut octant = [0u32; LANES];
+        let mut idx = [0u32; LANES];
+        let mut dir_size = [0.0f32; LANES];
+        let mut origin_size = [0.0f32; LANES];
+        let mut act = [0u32; LANES];
+        let mut origin = [Vec3::ZERO; LANES];
+        let mut dir = [Vec3::ZERO; LANES];
+        let mut d_clamped = [Vec3::ZERO; LANES];
+        let mut active = 0u32;
+        for l in 0..LANES {
+            let ray = &rays[l];
+            origin[l] = ray.origin;
+            dir[l] = ray.dir;
+            let Some(s) = setup(ray) else { continue };
+            active |= 1 << l;
+            act[l] = !0;
+            for k in 0..3 {
+                coef[k][l] = s.coef[k];
+                bias[k][l] = s.bias[k];
+                pos[k][l] = s.pos[k];
+            }
+            t_min[l] = s.t_min;
+            t_max[l] = s.t_max;
+            h[l] = s.h;
+            octant[l] = s.octant_mask;
+            idx[l] = s.idx;
+            dir_size[l] = ray.dir_size;
+            origin_size[l] = ray.origin_size;
+            d_clamped[l] = s.d;
         }
-        t_min.0[l] = s.t_min;
-        t_max.0[l] = s.t_max;
-        h.0[l] = s.h;
-        octant.0[l] = s.octant_mask;
-        idx.0[l] = s.idx;
-        dir_size.0[l] = ray.dir_size;
-        origin_size.0[l] = ray.origin_size;
-        d_clamped[l] = s.d;
+        Packet {
+            coef: axes!(|k| F8(coef[k])),
+            bias: axes!(|k| F8(bias[k])),
+            octant: U8(octant),
+            dir_size: F8(dir_size),
+            origin_size: F8(origin_size),
+            pos: axes!(|k| F8(pos[k])),
+            t_min: F8(t_min),
+            t_max: F8(t_max),
+            h: F8(h),
+            scale_exp2: F8::splat(0.5),
+            parent: U8::splat(root),
+            desc0: U8::ZERO,
+            desc1: U8::ZERO,
+            idx: U8(idx),
+            scale: U8::splat(S_MAX - 1),
+            act: U8(act),
+            active,
+            hit: 0,
+            capped: 0,
+            iterations: U8::ZERO,
+            step: 0,
+            stack_parent: [U8::ZERO; STACK_ROWS],
+            stack_t_max: [F8::splat(0.0); STACK_ROWS],
+            origin,
+            dir,
+            d_clamped,
+        }
     }
-    let mut parent = U8::splat(root);
-    let mut desc0 = U8::ZERO;
-    let mut desc1 = U8::ZERO;
-    let mut scale = U8::splat(S_MAX - 1);
-    let mut scale_exp2 = F8::splat(0.5);
-    let mut stack_parent = [0u32; STACK];
-    let mut stack_t_max = [0u32; STACK];
-    let mut iterations = U8::ZERO;
-    let mut hit_lanes = 0u32;
-    let lane_index = lanes!(U8, 0, |i| i as u32);
 
-    let mut step = 0u32;
-    while active != 0 {
-        if step >= opts.max_iterations {
-            for_lanes(active, |l| capped_lanes[l] = true);
-            break;
+    /// One loop iteration of the scalar kernel in every active lane. Returns false (and does
+    /// nothing) once no lane is active; lanes reaching the iteration cap are retired here.
+    #[inline(always)]
+    fn step<I: Isa, const COUNT: bool>(
+        &mut self,
+        isa: I,
+        words: &[u32],
+        opts: &TraceOptions,
+        stats: &mut PacketStats,
+        counters: &mut Counters,
+    ) -> bool {
+        if self.active == 0 {
+            return false;
         }
-        step += 1;
-        let n_active = active.count_ones();
+        if self.step >= opts.max_iterations {
+            self.capped = self.active;
+            self.active = 0;
+            self.act = U8::ZERO;
+            return false;
+        }
+        self.step += 1;
+        let n_active = self.active.count_ones();
         stats.steps += 1;
         stats.active_lane_steps += n_active as u64;
         if COUNT {
             counters.iterations += n_active;
         }
-        let act = U8::from_bitmask(active);
+        let act = self.act;
+        let (coef, bias, octant) = (self.coef, self.bias, self.octant);
+        let (pos, t_max, h, scale_exp2) = (self.pos, self.t_max, self.h, self.scale_exp2);
+        let (parent, idx, scale) = (self.parent, self.idx, self.scale);
+        let mut t_min = self.t_min;
 
-        // Fetch the descriptors of lanes that entered a new parent.
-        let need = act.and(desc0.eq(U8::ZERO));
-        let w0 = isa.gather(words, parent, need);
-        let w1 = isa.gather(words, parent.add(U8::splat(1)), need);
-        desc0 = U8::select(need, w0, desc0);
-        desc1 = U8::select(need, w1, desc1);
+        // Fetch the descriptors of lanes that entered a new parent (word 1 only for contours).
+        let need = act.and(self.desc0.eq(U8::ZERO));
+        let desc0 = U8::select(need, isa.gather(words, parent, need), self.desc0);
+        let desc1 = if opts.contours {
+            let w1 = isa.gather(words, parent.add(U8::splat(1)), need);
+            U8::select(need, w1, self.desc1)
+        } else {
+            self.desc1
+        };
 
         // The child's exit corner.
         let tc = axes!(|k| pos[k].mul(coef[k]).sub(bias[k]));
@@ -758,7 +820,12 @@ fn kernel<I: Isa, const COUNT: bool>(
         let child_shift = idx.xor(octant);
         let child_masks = desc0.shl_var(child_shift);
         let valid = act.and(child_masks.any_bit(0x8000)).and(t_min.le(t_max));
-        let lod = valid.and(tc_max.mul(dir_size).add(origin_size).ge(scale_exp2));
+        let lod = valid.and(
+            tc_max
+                .mul(self.dir_size)
+                .add(self.origin_size)
+                .ge(scale_exp2),
+        );
         let isect = valid.and_not(lod);
 
         // INTERSECT
@@ -770,22 +837,23 @@ fn kernel<I: Isa, const COUNT: bool>(
             let bits = isa.bitmask(with_contour);
             if bits != 0 {
                 let (mut tmin, mut tvmax) = (t_min.0, tv_max.0);
+                let (d1, shift, par, size, hf, oct) = (
+                    desc1.0,
+                    child_shift.0,
+                    parent.0,
+                    scale_exp2.0,
+                    half.0,
+                    octant.0,
+                );
+                let p = axes!(|k| pos[k].0);
                 for_lanes(bits, |l| {
-                    let contour_mask = desc1.0[l] << child_shift.0[l];
+                    let contour_mask = d1[l] << shift[l];
                     let rank = (contour_mask & 0x7f).count_ones();
-                    let p = parent.0[l];
-                    let value = word(words, p.wrapping_add(desc1.0[l] >> 8).wrapping_add(rank));
-                    let size = scale_exp2.0[l];
-                    let lane_pos = Vec3::new(pos[0].0[l], pos[1].0[l], pos[2].0[l]);
-                    let w = voxel_center_from_origin(
-                        lane_pos,
-                        size,
-                        half.0[l],
-                        octant.0[l],
-                        rays[l].origin,
-                    );
+                    let value = word(words, par[l].wrapping_add(d1[l] >> 8).wrapping_add(rank));
+                    let lane_pos = Vec3::new(p[0][l], p[1][l], p[2][l]);
+                    let w = voxel_center_from_origin(lane_pos, size[l], hf[l], oct[l], self.origin[l]);
                     let (t_enter, t_exit) =
-                        Contour(value).ray_interval_world(w, size, Vec3::ZERO, d_clamped[l]);
+                        Contour(value).ray_interval_world(w, size[l], Vec3::ZERO, self.d_clamped[l]);
                     tmin[l] = tmin[l].max(t_enter);
                     tvmax[l] = tvmax[l].min(t_exit);
                 });
@@ -808,25 +876,27 @@ fn kernel<I: Isa, const COUNT: bool>(
             counters.stores += store_bits.count_ones();
             counters.advance += isa.bitmask(advance).count_ones();
         }
-        {
-            // Branch-free scatter: lanes that do not store write the spare row (scale 23),
-            // which POP never reads.
-            let slot = U8::select(store, scale, U8::splat(S_MAX))
-                .shl::<3>()
-                .add(lane_index);
-            let t_max_bits = t_max.bits();
-            for l in 0..LANES {
-                let s = (slot.0[l] as usize).min(STACK - 1);
-                stack_parent[s] = parent.0[l];
-                stack_t_max[s] = t_max_bits.0[l];
+        // Scatter by rows: one read-modify-write per distinct scale among the storing lanes.
+        let mut pending = store_bits;
+        let scales = scale.0;
+        while pending != 0 {
+            let s = scales[pending.trailing_zeros() as usize];
+            let m = store.and(scale.eq(U8::splat(s)));
+            if let (Some(rp), Some(rt)) = (
+                self.stack_parent.get_mut(s as usize),
+                self.stack_t_max.get_mut(s as usize),
+            ) {
+                *rp = U8::select(m, parent, *rp);
+                *rt = F8::select(m, t_max, *rt);
             }
+            pending &= !isa.bitmask(m);
         }
         let mut ofs = desc0.shr::<17>();
         let far = isa.bitmask(push.and(desc0.any_bit(0x1_0000)));
         if far != 0 {
-            let mut o = ofs.0;
+            let (mut o, par) = (ofs.0, parent.0);
             for_lanes(far, |l| {
-                o[l] = word(words, parent.0[l].wrapping_add(o[l].wrapping_mul(2)));
+                o[l] = word(words, par[l].wrapping_add(o[l].wrapping_mul(2)));
             });
             ofs = U8(o);
         }
@@ -863,11 +933,22 @@ fn kernel<I: Isa, const COUNT: bool>(
         if COUNT {
             counters.pop += isa.bitmask(pop).count_ones();
         }
-        let slot = U8::select(pop_in, pop_scale, U8::splat(S_MAX))
-            .shl::<3>()
-            .add(lane_index);
-        let pop_parent = isa.gather_stack(&stack_parent, slot, pop_in);
-        let pop_t_max = isa.gather_stack(&stack_t_max, slot, pop_in).as_f32();
+        // Gather by rows, as the scatter above.
+        let (mut pop_parent, mut pop_t_max) = (parent, t_max);
+        let mut pending = isa.bitmask(pop_in);
+        let pop_scales = pop_scale.0;
+        while pending != 0 {
+            let s = pop_scales[pending.trailing_zeros() as usize];
+            let m = pop_in.and(pop_scale.eq(U8::splat(s)));
+            if let (Some(rp), Some(rt)) = (
+                self.stack_parent.get(s as usize),
+                self.stack_t_max.get(s as usize),
+            ) {
+                pop_parent = U8::select(m, *rp, pop_parent);
+                pop_t_max = F8::select(m, *rt, pop_t_max);
+            }
+            pending &= !isa.bitmask(m);
+        }
         let shifted = axes!(|k| adv_pos[k].bits().shr_var(pop_scale));
         let pop_pos = axes!(|k| shifted[k].shl_var(pop_scale).as_f32());
         let pop_idx = shifted[0]
@@ -877,66 +958,172 @@ fn kernel<I: Isa, const COUNT: bool>(
         let pop_exp2 = pop_scale.add(U8::splat(127 - S_MAX)).shl::<23>().as_f32();
 
         // Merge: PUSH lanes, POP lanes, other ADVANCE lanes; finished lanes keep their state.
-        for k in 0..3 {
-            pos[k] = F8::select(
-                push,
-                push_pos[k],
-                F8::select(pop_in, pop_pos[k], F8::select(advance, adv_pos[k], pos[k])),
-            );
-        }
-        idx = U8::select(
+        self.pos = axes!(|k| F8::select(
+            push,
+            push_pos[k],
+            F8::select(pop_in, pop_pos[k], F8::select(advance, adv_pos[k], pos[k])),
+        ));
+        self.idx = U8::select(
             push,
             push_idx,
             U8::select(pop_in, pop_idx, U8::select(advance, adv_idx, idx)),
         );
-        t_min = F8::select(advance, tc_max, t_min);
-        t_max = F8::select(push, tv_max, F8::select(pop_in, pop_t_max, t_max));
-        h = F8::select(push, tc_max, F8::select(pop_in, F8::splat(0.0), h));
-        scale = U8::select(
+        self.t_min = F8::select(advance, tc_max, t_min);
+        self.t_max = F8::select(push, tv_max, F8::select(pop_in, pop_t_max, t_max));
+        self.h = F8::select(push, tc_max, F8::select(pop_in, F8::splat(0.0), h));
+        self.scale = U8::select(
             push,
             scale.sub(U8::splat(1)),
             U8::select(pop_in, pop_scale, scale),
         );
-        scale_exp2 = F8::select(push, half, F8::select(pop_in, pop_exp2, scale_exp2));
-        parent = U8::select(push, child_parent, U8::select(pop_in, pop_parent, parent));
-        desc0 = U8::select(push.or(pop_in), U8::ZERO, desc0);
+        self.scale_exp2 = F8::select(push, half, F8::select(pop_in, pop_exp2, scale_exp2));
+        self.parent = U8::select(push, child_parent, U8::select(pop_in, pop_parent, parent));
+        self.desc0 = U8::select(push.or(pop_in), U8::ZERO, desc0);
+        self.desc1 = desc1;
 
-        let hit_bits = isa.bitmask(hit_now);
-        iterations = U8::select(hit_now, U8::splat(step), iterations);
-        hit_lanes |= hit_bits;
-        active &= !(hit_bits | isa.bitmask(leave));
+        let done = hit_now.or(leave);
+        self.iterations = U8::select(hit_now, U8::splat(self.step), self.iterations);
+        self.hit |= isa.bitmask(hit_now);
+        self.act = act.and_not(done);
+        self.active = isa.bitmask(self.act);
+        true
     }
 
-    for_lanes(hit_lanes, |l| {
-        let scale_exp2 = scale_exp2.0[l];
-        let octant_mask = octant.0[l];
-        let mut p_lo = Vec3::new(pos[0].0[l], pos[1].0[l], pos[2].0[l]);
-        if octant_mask & 1 == 0 {
-            p_lo.x = unmirror_lower(p_lo.x, scale_exp2);
-        }
-        if octant_mask & 2 == 0 {
-            p_lo.y = unmirror_lower(p_lo.y, scale_exp2);
-        }
-        if octant_mask & 4 == 0 {
-            p_lo.z = unmirror_lower(p_lo.z, scale_exp2);
-        }
-        let t = t_min.0[l];
-        let p = rays[l].origin + t * rays[l].dir;
-        let lo = p_lo + Vec3::splat(DIR_EPSILON);
-        let hi = p_lo + Vec3::splat(scale_exp2 - DIR_EPSILON);
-        let hit_pos = Vec3::new(
-            p.x.max(lo.x).min(hi.x),
-            p.y.max(lo.y).min(hi.y),
-            p.z.max(lo.z).min(hi.z),
+    /// The results of a finished packet (what the scalar kernel returns per lane).
+    #[inline(always)]
+    fn finish(&self, out: &mut [Option<Hit>]) {
+        let (size, oct, t_min, parent, idx, scale, iterations) = (
+            self.scale_exp2.0,
+            self.octant.0,
+            self.t_min.0,
+            self.parent.0,
+            self.idx.0,
+            self.scale.0,
+            self.iterations.0,
         );
-        out[l] = Some(Hit {
-            t,
-            pos: hit_pos,
-            node: parent.0[l],
-            child: idx.0[l] ^ octant_mask ^ 7,
-            level: S_MAX - scale.0[l],
-            iterations: iterations.0[l],
-        });
+        let p = axes!(|k| self.pos[k].0);
+        for (l, out) in out.iter_mut().enumerate().take(LANES) {
+            if self.hit >> l & 1 == 0 {
+                *out = None;
+                continue;
+            }
+            let scale_exp2 = size[l];
+            let octant_mask = oct[l];
+            let mut p_lo = Vec3::new(p[0][l], p[1][l], p[2][l]);
+            if octant_mask & 1 == 0 {
+                p_lo.x = unmirror_lower(p_lo.x, scale_exp2);
+            }
+            if octant_mask & 2 == 0 {
+                p_lo.y = unmirror_lower(p_lo.y, scale_exp2);
+            }
+            if octant_mask & 4 == 0 {
+                p_lo.z = unmirror_lower(p_lo.z, scale_exp2);
+            }
+            let t = t_min[l];
+            let hp = self.origin[l] + t * self.dir[l];
+            let lo = p_lo + Vec3::splat(DIR_EPSILON);
+            let hi = p_lo + Vec3::splat(scale_exp2 - DIR_EPSILON);
+            let hit_pos = Vec3::new(
+                hp.x.max(lo.x).min(hi.x),
+                hp.y.max(lo.y).min(hi.y),
+                hp.z.max(lo.z).min(hi.z),
+            );
+            *out = Some(Hit {
+                t,
+                pos: hit_pos,
+                node: parent[l],
+                child: idx[l] ^ octant_mask ^ 7,
+                level: S_MAX - scale[l],
+                iterations: iterations[l],
+            });
+        }
+    }
+
+    fn capped_lanes(&self) -> [bool; LANES] {
+        std::array::from_fn(|l| self.capped >> l & 1 != 0)
+    }
+}
+
+/// The packet kernel; `COUNT = false` compiles every counter update away.
+#[inline(always)]
+fn kernel<I: Isa, const COUNT: bool>(
+    isa: I,
+    octree: &Octree,
+    rays: &[Ray; LANES],
+    opts: &TraceOptions,
+    out: &mut [Option<Hit>; LANES],
+    stats: &mut PacketStats,
+    counters: &mut Counters,
+) -> [bool; LANES] {
+    let Some(root) = octree.root else {
+        *out = [None; LANES];
+        return [false; LANES];
+    };
+    let mut packet = Packet::new(root, rays);
+    while packet.step::<I, COUNT>(isa, &octree.words, opts, stats, counters) {}
+    packet.finish(out);
+    packet.capped_lanes()
+}
+
+/// Packets kept in flight by [`stream`]: independent traversals whose steps the CPU overlaps.
+const IN_FLIGHT: usize = 2;
+
+/// Trace `rays` in packets of 8 with [`IN_FLIGHT`] packets interleaved step by step; a packet
+/// slot that finishes takes the next 8 rays (persistent threads, in miniature).
+#[inline(always)]
+fn stream<I: Isa>(
+    isa: I,
+    octree: &Octree,
+    rays: &[Ray],
+    opts: &TraceOptions,
+    out: &mut [Option<Hit>],
+    stats: &mut PacketStats,
+) {
+    let Some(root) = octree.root else {
+        out.fill(None);
+        return;
+    };
+    let words = &octree.words[..];
+    let mut unused = Counters::default();
+    // A non-finite origin makes a lane idle from the start.
+    let idle = Ray::new(Vec3::NAN, Vec3::ONE);
+    let chunk = |first: usize| -> [Ray; LANES] {
+        std::array::from_fn(|i| rays.get(first + i).copied().unwrap_or(idle))
+    };
+    let mut next = 0usize;
+    let mut first = [usize::MAX; IN_FLIGHT];
+    let mut slots: [Packet; IN_FLIGHT] = std::array::from_fn(|s| {
+        if next < rays.len() {
+            first[s] = next;
+            next += LANES;
+        }
+        Packet::new(root, &chunk(first[s]))
     });
-    capped_lanes
+    loop {
+        let mut running = false;
+        for s in 0..IN_FLIGHT {
+            if slots[s].step::<I, false>(isa, words, opts, stats, &mut unused) {
+                running = true;
+                continue;
+            }
+            if first[s] == usize::MAX {
+                continue;
+            }
+            let f = first[s];
+            let mut hits = [None; LANES];
+            slots[s].finish(&mut hits);
+            let n = LANES.min(rays.len() - f);
+            out[f..f + n].copy_from_slice(&hits[..n]);
+            first[s] = usize::MAX;
+            if next < rays.len() {
+                first[s] = next;
+                next += LANES;
+                slots[s] = Packet::new(root, &chunk(first[s]));
+                running = true;
+            }
+        }
+        if !running {
+            break;
+        }
+    }
 }

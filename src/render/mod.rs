@@ -5,6 +5,7 @@
 
 pub mod camera;
 pub mod output;
+pub mod triangles;
 
 use glam::Vec3;
 use rayon::prelude::*;
