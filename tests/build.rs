@@ -334,7 +334,11 @@ fn scenes() -> Option<PathBuf> {
     if p.is_dir() {
         return Some(p);
     }
-    assert!(std::env::var("CI").as_deref() != Ok("true"), "{} is missing under CI=true", p.display());
+    assert!(
+        std::env::var("CI").as_deref() != Ok("true"),
+        "{} is missing under CI=true",
+        p.display()
+    );
     eprintln!("note: {} not found; skipping", p.display());
     None
 }
@@ -342,7 +346,12 @@ fn scenes() -> Option<PathBuf> {
 #[test]
 fn the_paper_scenes_and_textured_scenes_build() {
     let Some(dir) = scenes() else { return };
-    for scene in ["sibenik/sibenik.obj", "conference/conference.obj", "sponza-dabrovic/sponza.obj", "damaged-helmet/DamagedHelmet.gltf"] {
+    for scene in [
+        "sibenik/sibenik.obj",
+        "conference/conference.obj",
+        "sponza-dabrovic/sponza.obj",
+        "damaged-helmet/DamagedHelmet.gltf",
+    ] {
         let m = mesh::load(&dir.join(scene), &LoadOptions::default()).unwrap();
         let b = build_mesh(&m, opts(6, true));
         let o = esvo::octree::layout(&b.tree, b.transform).unwrap();
@@ -352,7 +361,12 @@ fn the_paper_scenes_and_textured_scenes_build() {
         if scene.contains("sponza") || scene.contains("Helmet") {
             assert!(b.color_varies, "{scene} is textured");
             // Textures give the voxels more than a handful of distinct colours.
-            let colors: HashSet<[u8; 4]> = b.tree.dxt.iter().flat_map(|blk| (0..16).map(|t| esvo::dxt::decode_block_color(blk, t))).collect();
+            let colors: HashSet<[u8; 4]> = b
+                .tree
+                .dxt
+                .iter()
+                .flat_map(|blk| (0..16).map(|t| esvo::dxt::decode_block_color(blk, t)))
+                .collect();
             assert!(colors.len() > 50, "{scene}: {} colours", colors.len());
         }
     }
@@ -361,7 +375,11 @@ fn the_paper_scenes_and_textured_scenes_build() {
 #[test]
 fn the_bunny_has_no_holes() {
     let Some(dir) = scenes() else { return };
-    let m = mesh::load(&dir.join("stanford-bunny/stanford-bunny.obj"), &LoadOptions::default()).unwrap();
+    let m = mesh::load(
+        &dir.join("stanford-bunny/stanford-bunny.obj"),
+        &LoadOptions::default(),
+    )
+    .unwrap();
     let b = build_mesh(&m, opts(6, false));
     let got = voxels(&b.tree);
     let want = brute_voxels(&unit_triangles(&m, &b.transform), 6);

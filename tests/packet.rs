@@ -768,14 +768,30 @@ fn trace_rays_any_length() {
         for backend in PacketBackend::available() {
             let mut out = vec![Some(dummy_hit()); n];
             let mut stats = PacketStats::default();
-            trace_rays_with(backend, &sphere, &rays, &TraceOptions::default(), &mut out, &mut stats);
+            trace_rays_with(
+                backend,
+                &sphere,
+                &rays,
+                &TraceOptions::default(),
+                &mut out,
+                &mut stats,
+            );
             for (ray, got) in rays.iter().zip(&out) {
-                assert!(same(got, &trace(&sphere, ray, &TraceOptions::default())), "{backend:?} n={n}");
+                assert!(
+                    same(got, &trace(&sphere, ray, &TraceOptions::default())),
+                    "{backend:?} n={n}"
+                );
             }
             assert!(stats.steps as usize >= n.div_ceil(8));
         }
         let mut out = vec![None; n];
-        trace_rays(&sphere, &rays, &TraceOptions::default(), &mut out, &mut PacketStats::default());
+        trace_rays(
+            &sphere,
+            &rays,
+            &TraceOptions::default(),
+            &mut out,
+            &mut PacketStats::default(),
+        );
     }
 }
 
@@ -790,8 +806,17 @@ fn trace_rays_matches_scalar() {
     let o = build(&off, 9, true, None);
     let mut rng = Rng(42);
     let targets = targets(&o, &mut rng, 256);
-    let mut rays: Vec<Ray> = (0..60_003).map(|_| random_ray(&mut rng, 9, &targets)).collect();
-    for p in camera_packets(Vec3::new(1.5, 1.6, -0.8), Vec3::splat(1.5), 0.6, 128, 128, true) {
+    let mut rays: Vec<Ray> = (0..60_003)
+        .map(|_| random_ray(&mut rng, 9, &targets))
+        .collect();
+    for p in camera_packets(
+        Vec3::new(1.5, 1.6, -0.8),
+        Vec3::splat(1.5),
+        0.6,
+        128,
+        128,
+        true,
+    ) {
         rays.extend_from_slice(&p);
     }
     for opts in [

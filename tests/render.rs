@@ -40,6 +40,22 @@ fn opts(camera: Camera, beam: bool) -> RenderOptions {
     }
 }
 
+/// The packet backend gives the scalar backend's hits, pixel for pixel and bit for bit.
+fn assert_backends_agree(o: &Octree, camera: Camera, beam: bool) {
+    let a = render::render(o, &opts(camera, beam));
+    let b = render::render(
+        o,
+        &RenderOptions {
+            backend: Backend::Cpu,
+            ..opts(camera, beam)
+        },
+    );
+    assert!(a.hits == b.hits, "cpu and cpu-scalar differ");
+    assert_eq!(a.counters.iterations, b.counters.iterations);
+    let eff = b.simd_efficiency.unwrap();
+    assert!(eff > 0.0 && eff <= 1.0);
+}
+
 fn assert_beam_agrees(o: &Octree, camera: Camera) -> usize {
     validate(o).unwrap();
     let a = render::render(o, &opts(camera, false));
@@ -114,6 +130,8 @@ fn beam_never_changes_the_hit_voxel() {
             },
         ] {
             assert_beam_agrees(&o, cam);
+            assert_backends_agree(&o, cam, true);
+            assert_backends_agree(&o, cam, false);
         }
     }
     let Some(dir) = scenes() else { return };
@@ -135,6 +153,7 @@ fn beam_never_changes_the_hit_voxel() {
         fov: 75.0,
     };
     let hits = assert_beam_agrees(&o, cam);
+    assert_backends_agree(&o, cam, true);
     assert!(
         hits > 160 * 120 * 9 / 10,
         "inside the nave almost every pixel hits: {hits}"

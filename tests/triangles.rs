@@ -171,32 +171,64 @@ fn holes(f: &TriangleFrame) -> Vec<(u32, u32)> {
 #[test]
 fn closed_meshes_have_no_holes_outside_or_inside() {
     let dir = tempfile::tempdir().unwrap();
-    let c = DVec3::new(0.3, -0.2, 0.1);
-    let (sv, sf) = icosphere(3, c, 1.0);
-    let (cv, cf) = cuboid(DVec3::new(-1.0, -0.5, -2.0), DVec3::new(1.5, 0.5, 0.25));
-    for (name, v, f) in [("sphere.obj", sv, sf), ("box.obj", cv, cf)] {
+    for (name, v, f) in closed_meshes() {
         let mesh = load(&write_obj(dir.path(), name, &v, &f));
         let scene = TriangleScene::new(&mesh).unwrap();
         assert_eq!(scene.triangle_count(), f.len());
         let centre = (mesh.bounds.0 + mesh.bounds.1).as_dvec3() * 0.5;
         let mut hits = 0;
-        for camera in cameras_around(centre, 5.0) {
-            // Odd sizes: the centre pixel's ray goes straight through the look-at point.
-            let fr = render(&mesh, &scene, &camera, 121, 91);
-            assert_eq!(holes(&fr), vec![], "{name}: holes seen from {:?}", camera.eye);
+        let (w, h) = (241, 181);
+        for camera in &hole_cameras(&v, centre) {
+            let fr = render(&mesh, &scene, camera, w, h);
+            let found = holes(&fr);
+            assert!(
+                found.is_empty(),
+                "{name}: holes {found:?} from {:?}",
+                camera.eye
+            );
             hits += fr.hits.iter().flatten().count();
         }
-        assert!(hits > 18 * 121 * 91 / 20, "{name}: only {hits} hits");
-        // From inside, every ray hits; look at corners, edges and vertices.
-        for eye in [centre, centre + DVec3::new(0.2, 0.1, -0.15)] {
-            for target in v.iter().take(8).chain([&(centre + DVec3::X)]) {
-                let camera = cam(eye, *target, 100.0);
-                let fr = render(&mesh, &scene, &camera, 81, 61);
-                let misses = fr.hits.iter().filter(|h| h.is_none()).count();
-                assert_eq!(misses, 0, "{name}: {misses} misses from inside at {eye}");
-            }
+        assert!(hits > (w * h) as usize, "{name}: only {hits} hits");
+        for camera in &inside_cameras(&v, centre) {
+            let fr = render(&mesh, &scene, camera, 201, 151);
+            let misses = fr.hits.iter().filter(|h| h.is_none()).count();
+            assert_eq!(
+                misses, 0,
+                "{name}: {misses} misses from inside at {:?}",
+                camera.eye
+            );
         }
     }
+}
+
+/// Cameras around a closed mesh with vertices `v`, some straight at vertices where many edges
+/// meet (obvhs' own triangle test leaks there). Odd image sizes put the centre pixel's ray
+/// straight through the look-at point.
+fn hole_cameras(v: &[DVec3], centre: DVec3) -> Vec<Camera> {
+    let mut cameras = cameras_around(centre, 5.0);
+    for p in v.iter().take(8) {
+        cameras.push(cam(centre + (*p - centre) * 3.0, *p, 30.0));
+    }
+    cameras
+}
+
+/// Cameras inside a closed mesh looking at vertices, edges and faces.
+fn inside_cameras(v: &[DVec3], centre: DVec3) -> Vec<Camera> {
+    let mut cameras = Vec::new();
+    for eye in [centre, centre + DVec3::new(0.2, 0.1, -0.15)] {
+        for target in v.iter().take(12).chain([&(centre + DVec3::X)]) {
+            cameras.push(cam(eye, *target, 100.0));
+        }
+    }
+    cameras
+}
+
+/// The two closed test meshes: a sphere and a box.
+fn closed_meshes() -> Vec<(&'static str, Vec<DVec3>, Vec<[usize; 3]>)> {
+    let c = DVec3::new(0.3, -0.2, 0.1);
+    let (sv, sf) = icosphere(3, c, 1.0);
+    let (cv, cf) = cuboid(DVec3::new(-1.0, -0.5, -2.0), DVec3::new(1.5, 0.5, 0.25));
+    vec![("sphere.obj", sv, sf), ("box.obj", cv, cf)]
 }
 
 #[test]
@@ -284,7 +316,11 @@ fn agrees_with_the_voxel_renderer() {
     let voxel = 2f32.powi(-8);
     for camera in [
         cam(DVec3::new(0.5, 0.8, 3.0), DVec3::ZERO, 50.0),
-        cam(DVec3::new(-2.5, -0.4, -1.0), DVec3::new(0.1, 0.0, 0.0), 40.0),
+        cam(
+            DVec3::new(-2.5, -0.4, -1.0),
+            DVec3::new(0.1, 0.0, 0.0),
+            40.0,
+        ),
     ] {
         let opts = RenderOptions {
             width: 160,
@@ -327,7 +363,12 @@ fn deterministic_shaded_and_aux_round_trip() {
     let scene = TriangleScene::new(&mesh).unwrap();
     let camera = cam(DVec3::new(0.0, 0.0, 3.0), DVec3::ZERO, 50.0);
     let (w, h) = (97, 75);
-    let pool = |n| rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap();
+    let pool = |n| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .unwrap()
+    };
     let f1 = pool(1).install(|| render(&mesh, &scene, &camera, w, h));
     let f2 = pool(2).install(|| render(&mesh, &scene, &camera, w, h));
     assert_eq!(f1.hits, f2.hits);
@@ -339,7 +380,11 @@ fn deterministic_shaded_and_aux_round_trip() {
     let hit = f1.hits[c].unwrap();
     assert!((hit.t as f64 * f1.scale - 2.0).abs() < 2e-3);
     let color = shade_triangles(&mesh, &f1, Shade::Color);
-    assert!(color[c].iter().all(|&v| (v - 1.0).abs() < 1e-2), "{:?}", color[c]);
+    assert!(
+        color[c].iter().all(|&v| (v - 1.0).abs() < 1e-2),
+        "{:?}",
+        color[c]
+    );
     assert_eq!(color[0], [0.05, 0.06, 0.09]);
     let normal = shade_triangles(&mesh, &f1, Shade::Normal);
     assert!(normal[c][2] > 0.95 && normal[c][0] < 0.3);
@@ -416,7 +461,9 @@ fn bench_sibenik() {
         scene.build_seconds
     );
     let cams: Vec<Camera> = (0..5)
-        .map(|i| Camera::from_json(&root.join(format!("fixtures/cameras/sibenik-{i}.json"))).unwrap())
+        .map(|i| {
+            Camera::from_json(&root.join(format!("fixtures/cameras/sibenik-{i}.json"))).unwrap()
+        })
         .collect();
     for threads in [1, 2] {
         let pool = rayon::ThreadPoolBuilder::new()
@@ -439,5 +486,71 @@ fn bench_sibenik() {
             "sibenik 1024x768, {threads} thread(s): {:.2} Mrays/s",
             rays as f64 / secs / 1e6
         );
+    }
+}
+
+#[test]
+fn tmp_obvhs_leaks() {
+    use obvhs::ray::{Ray, RayHit};
+    let dir = tempfile::tempdir().unwrap();
+    for (name, v, f) in closed_meshes() {
+        let mesh = load(&write_obj(dir.path(), name, &v, &f));
+        let scene = TriangleScene::new(&mesh).unwrap();
+        let t = scene.transform;
+        let tris: Vec<obvhs::triangle::Triangle> = mesh
+            .triangles
+            .iter()
+            .map(|tr| {
+                let p = tr.v.map(|i| {
+                    glam::Vec3A::from(
+                        DVec3::from_array(
+                            t.to_octree(mesh.positions[i as usize].as_dvec3().to_array()),
+                        )
+                        .as_vec3(),
+                    )
+                });
+                obvhs::triangle::Triangle {
+                    v0: p[0],
+                    v1: p[1],
+                    v2: p[2],
+                }
+            })
+            .collect();
+        let bvh = obvhs::cwbvh::builder::build_cwbvh_from_tris(
+            &tris,
+            obvhs::BvhBuildParams::medium_build(),
+            &mut Default::default(),
+        );
+        let centre = (mesh.bounds.0 + mesh.bounds.1).as_dvec3() * 0.5;
+        let (mut total, mut inside) = (0, 0);
+        let trace = |camera: &Camera, w: u32, h: u32| -> TriangleFrame {
+            let mut fr = render(&mesh, &scene, camera, w, h);
+            let gen = RayGen::new(camera, &t, w, h);
+            for i in 0..fr.hits.len() {
+                let (x, y) = (i as u32 % w, i as u32 / w);
+                let r = gen.ray(x as f64 + 0.5, y as f64 + 0.5, 0.0);
+                let mut hit = RayHit::none();
+                let ok = bvh.ray_traverse(
+                    Ray::new_inf(r.origin.into(), r.dir.into()),
+                    &mut hit,
+                    |ray, id| tris[bvh.primitive_indices[id] as usize].intersect(ray),
+                );
+                if !ok {
+                    fr.hits[i] = None;
+                }
+            }
+            fr
+        };
+        for camera in hole_cameras(&v, centre) {
+            total += holes(&trace(&camera, 241, 181)).len();
+        }
+        for camera in inside_cameras(&v, centre) {
+            inside += trace(&camera, 201, 151)
+                .hits
+                .iter()
+                .filter(|h| h.is_none())
+                .count();
+        }
+        eprintln!("{name}: obvhs holes {total} inside misses {inside}");
     }
 }

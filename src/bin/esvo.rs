@@ -75,7 +75,7 @@ enum Command {
         /// A camera JSON file: {"eye": [x,y,z], "look_at": [x,y,z], "up": [x,y,z], "fov": deg}.
         #[arg(long, conflicts_with_all = ["eye", "look_at"])]
         camera: Option<PathBuf>,
-        #[arg(long, value_enum, default_value_t = BackendArg::CpuScalar)]
+        #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
         backend: BackendArg,
         /// Start each ray from the beam pass (default).
         #[arg(long, overrides_with = "no_beam")]
@@ -132,6 +132,8 @@ enum Command {
 
 #[derive(Clone, Copy, ValueEnum)]
 enum BackendArg {
+    /// 8-ray SIMD packets (AVX2 when present, else a portable path).
+    Cpu,
     /// The scalar reference traversal.
     CpuScalar,
 }
@@ -504,6 +506,7 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
         height,
         camera,
         backend: match a.backend {
+            BackendArg::Cpu => r::Backend::Cpu,
             BackendArg::CpuScalar => r::Backend::CpuScalar,
         },
         beam: a.beam,
@@ -550,7 +553,7 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
                 "mrays_per_s": mrays, "mrays_per_s_per_core": mrays / threads as f64, "threads": threads, "hits": hits,
                 "beam": opts.beam, "beam_rays": c.beam_rays, "capped": frame.capped,
                 "iterations": mean(c.iterations), "intersect": mean(c.intersect), "push": mean(c.push), "stores": mean(c.stores),
-                "advance": mean(c.advance), "pop": mean(c.pop), "simd_efficiency": serde_json::Value::Null,
+                "advance": mean(c.advance), "pop": mean(c.pop), "simd_efficiency": frame.simd_efficiency,
             })
         );
     } else {

@@ -58,7 +58,10 @@ impl Slab {
 /// or three slab planes. Each case is enumerated directly and kept if it satisfies every plane.
 pub fn polyhedron(slabs: &[Slab]) -> Vec<DVec3> {
     // Slab planes as n·x = d.
-    let planes: Vec<(DVec3, f64)> = slabs.iter().flat_map(|s| [(s.n, s.lo), (s.n, s.hi)]).collect();
+    let planes: Vec<(DVec3, f64)> = slabs
+        .iter()
+        .flat_map(|s| [(s.n, s.lo), (s.n, s.hi)])
+        .collect();
     let tol = |n: DVec3| 1e-9 * (1.0 + n.length());
     let inside = |p: DVec3| {
         p.abs().max_element() <= 0.5 + 1e-9
@@ -69,7 +72,7 @@ pub fn polyhedron(slabs: &[Slab]) -> Vec<DVec3> {
             })
     };
     let mut out: Vec<DVec3> = Vec::with_capacity(16);
-    let mut push = |p: DVec3, out: &mut Vec<DVec3>| {
+    let push = |p: DVec3, out: &mut Vec<DVec3>| {
         if p.is_finite() && inside(p) && !out.iter().any(|q| q.distance_squared(p) < 1e-20) {
             out.push(p);
         }
@@ -244,7 +247,10 @@ pub fn shape(
         };
     };
     if !probe_after {
-        return Shaped { contour: Some(contour), refine: true };
+        return Shaped {
+            contour: Some(contour),
+            refine: true,
+        };
     }
     let mut slabs = inherited.to_vec();
     slabs.push(Slab::from_contour(contour));

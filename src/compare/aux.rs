@@ -142,11 +142,7 @@ fn angle_degrees(a: [f32; 3], b: [f32; 3]) -> Option<f64> {
 
 /// Compare two aux EXRs (`b` the reference). `leaf_voxel_size` (world units) adds the depth
 /// error in leaf voxels.
-pub fn diff_aux(
-    a: &Path,
-    b: &Path,
-    leaf_voxel_size: Option<f32>,
-) -> Result<AuxDiff, CompareError> {
+pub fn diff_aux(a: &Path, b: &Path, leaf_voxel_size: Option<f32>) -> Result<AuxDiff, CompareError> {
     let xa = read_aux(a)?;
     let xb = read_aux(b)?;
     check_size(a, xa.size, b, xb.size)?;

@@ -94,11 +94,7 @@ impl Thresholds {
                 Some(_) => {}
             }
         };
-        test(
-            "flip_mean",
-            self.max_flip_mean,
-            png.map(|p| p.flip_mean),
-        );
+        test("flip_mean", self.max_flip_mean, png.map(|p| p.flip_mean));
         test("flip_p99", self.max_flip_p99, png.map(|p| p.flip_p99));
         test(
             "hit_mismatch",

@@ -27,8 +27,8 @@ pub mod packet;
 mod scalar;
 
 pub use packet::{
-    trace_packet, trace_packet_counted, trace_packet_with, trace_rays, trace_rays_with, PacketBackend,
-    PacketStats,
+    trace_packet, trace_packet_counted, trace_packet_with, trace_rays, trace_rays_with,
+    PacketBackend, PacketStats,
 };
 pub use scalar::{trace, trace_counted};
 

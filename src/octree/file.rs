@@ -516,7 +516,10 @@ pub fn parse_directory(b: &[u8], header: &Header) -> Result<Vec<SliceInfo>, Form
         if si.offset < e as u64
             || si.offset % 4 != 0
             || si.len % 4 != 0
-            || si.offset.checked_add(si.len as u64).is_none_or(|end| end > b.len() as u64)
+            || si
+                .offset
+                .checked_add(si.len as u64)
+                .is_none_or(|end| end > b.len() as u64)
         {
             return bad(&format!(
                 "payload {}+{} outside the file or misaligned",
@@ -585,7 +588,9 @@ fn decode_slice(
         what,
     };
     // The directory check guarantees offset + len ≤ file length (no overflow).
-    let bytes = b.get(si.offset as usize..si.offset as usize + si.len as usize).ok_or_else(|| fail("payload outside the file".into()))?;
+    let bytes = b
+        .get(si.offset as usize..si.offset as usize + si.len as usize)
+        .ok_or_else(|| fail("payload outside the file".into()))?;
     if crc32fast::hash(bytes) != si.crc {
         return Err(fail("checksum mismatch".into()));
     }

@@ -10,7 +10,7 @@ pub mod triangles;
 use glam::Vec3;
 use rayon::prelude::*;
 
-use crate::cpu_trace::{self, Counters, Hit, Ray, TraceOptions};
+use crate::cpu_trace::{self, Counters, Hit, PacketStats, Ray, TraceOptions};
 use crate::octree::Octree;
 
 pub use camera::{Camera, RayGen};
@@ -19,6 +19,8 @@ pub use camera::{Camera, RayGen};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Backend {
+    /// The 8-ray SIMD packet traversal (AVX2 when the CPU has it).
+    Cpu,
     /// The scalar reference traversal.
     CpuScalar,
 }
@@ -26,6 +28,7 @@ pub enum Backend {
 impl Backend {
     pub fn name(self) -> &'static str {
         match self {
+            Backend::Cpu => "cpu",
             Backend::CpuScalar => "cpu-scalar",
         }
     }
@@ -62,8 +65,8 @@ pub const BEAM_BLOCK: u32 = 4;
 const BEAM_LOD: f32 = BEAM_BLOCK as f32 * 2.83;
 const TILE: u32 = 8;
 
-/// One tile's pixels (index, hit), counters and capped-ray count.
-type TileResult = (Vec<(u32, Option<Hit>)>, CounterSums, u64);
+/// One tile's pixels (index, hit), counters, capped-ray count and packet statistics.
+type TileResult = (Vec<(u32, Option<Hit>)>, CounterSums, u64, PacketStats);
 
 /// One traced frame.
 pub struct Frame {
@@ -76,6 +79,8 @@ pub struct Frame {
     pub scale: f64,
     pub pixel_angle: f32,
     pub capped: u64,
+    /// SIMT model of the packet backend: active lanes per step / 8 (`None` for scalar).
+    pub simd_efficiency: Option<f64>,
 }
 
 /// Per-frame sums of the per-ray counters (the paper's table 6).
@@ -124,6 +129,19 @@ fn morton2(x: u32, y: u32) -> u64 {
     spread(x) | spread(y) << 1
 }
 
+/// `ray` re-parameterised to start at `t0`: origin moved there, footprint kept consistent.
+fn moved(ray: &Ray, t0: f32) -> Ray {
+    if t0 <= 0.0 {
+        return *ray;
+    }
+    Ray {
+        origin: ray.origin + ray.dir * t0,
+        origin_size: ray.origin_size + t0 * ray.dir_size,
+        t_max: ray.t_max - t0,
+        ..*ray
+    }
+}
+
 /// Trace `ray` starting at `t0` (its origin moved there, footprint kept consistent).
 fn trace_from(
     o: &Octree,
@@ -132,16 +150,8 @@ fn trace_from(
     opts: &TraceOptions,
     c: &mut Counters,
 ) -> (Option<Hit>, bool) {
-    if t0 <= 0.0 {
-        return cpu_trace::trace_counted(o, ray, opts, c);
-    }
-    let moved = Ray {
-        origin: ray.origin + ray.dir * t0,
-        origin_size: ray.origin_size + t0 * ray.dir_size,
-        t_max: ray.t_max - t0,
-        ..*ray
-    };
-    let (hit, capped) = cpu_trace::trace_counted(o, &moved, opts, c);
+    let t0 = t0.max(0.0);
+    let (hit, capped) = cpu_trace::trace_counted(o, &moved(ray, t0), opts, c);
     (hit.map(|h| Hit { t: h.t + t0, ..h }), capped)
 }
 
@@ -196,50 +206,104 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
         .flat_map(|ty| (0..w.div_ceil(TILE)).map(move |tx| (tx, ty)))
         .collect();
     tiles.sort_by_key(|&(x, y)| morton2(x, y));
+    let corner_t = |x: u32, y: u32| match &beam {
+        Some((t, cw)) => {
+            let (bx, by) = (x / BEAM_BLOCK, y / BEAM_BLOCK);
+            let at = |i: u32, j: u32| t[(j * cw + i) as usize];
+            at(bx, by)
+                .min(at(bx + 1, by))
+                .min(at(bx, by + 1))
+                .min(at(bx + 1, by + 1))
+        }
+        None => 0.0,
+    };
     let traced: Vec<TileResult> = tiles
         .par_iter()
         .map(|&(tx, ty)| {
             let mut s = CounterSums::default();
             let mut c = Counters::default();
+            let mut stats = PacketStats::default();
             let mut capped = 0;
             let mut px = Vec::with_capacity((TILE * TILE) as usize);
-            for y in ty * TILE..((ty + 1) * TILE).min(h) {
-                for x in tx * TILE..((tx + 1) * TILE).min(w) {
-                    let ray = gen.ray(x as f64 + 0.5, y as f64 + 0.5, opts.lod);
-                    let t0 = match &beam {
-                        Some((t, cw)) => {
-                            let (bx, by) = (x / BEAM_BLOCK, y / BEAM_BLOCK);
-                            let at = |i: u32, j: u32| t[(j * cw + i) as usize];
-                            at(bx, by)
-                                .min(at(bx + 1, by))
-                                .min(at(bx, by + 1))
-                                .min(at(bx + 1, by + 1))
+            match opts.backend {
+                Backend::CpuScalar => {
+                    for y in ty * TILE..((ty + 1) * TILE).min(h) {
+                        for x in tx * TILE..((tx + 1) * TILE).min(w) {
+                            let ray = gen.ray(x as f64 + 0.5, y as f64 + 0.5, opts.lod);
+                            let t0 = corner_t(x, y);
+                            s.rays += 1;
+                            let hit = if t0.is_finite() {
+                                let (hit, cap) = trace_from(o, &ray, t0, &topts, &mut c);
+                                capped += cap as u64;
+                                hit
+                            } else {
+                                None
+                            };
+                            px.push((y * w + x, hit));
                         }
-                        None => 0.0,
+                    }
+                }
+                Backend::Cpu => {
+                    // Packets of 4x2 pixels; lanes outside the image or skipped by the beam idle.
+                    let idle = Ray {
+                        t_max: -1.0,
+                        ..Ray::new(Vec3::ZERO, Vec3::ONE)
                     };
-                    s.rays += 1;
-                    let hit = if t0.is_finite() {
-                        let (hit, cap) = trace_from(o, &ray, t0, &topts, &mut c);
-                        capped += cap as u64;
-                        hit
-                    } else {
-                        None
-                    };
-                    px.push((y * w + x, hit));
+                    for py in (ty * TILE..(ty + 1) * TILE).step_by(2) {
+                        for qx in (tx * TILE..(tx + 1) * TILE).step_by(4) {
+                            let mut rays = [idle; 8];
+                            let mut t0s = [0.0f32; 8];
+                            let mut lanes = [None; 8];
+                            for l in 0..8u32 {
+                                let (x, y) = (qx + l % 4, py + l / 4);
+                                if x >= w || y >= h {
+                                    continue;
+                                }
+                                s.rays += 1;
+                                let t0 = corner_t(x, y);
+                                lanes[l as usize] = Some((y * w + x, t0.is_finite()));
+                                if t0.is_finite() {
+                                    let ray = gen.ray(x as f64 + 0.5, y as f64 + 0.5, opts.lod);
+                                    rays[l as usize] = moved(&ray, t0);
+                                    t0s[l as usize] = t0.max(0.0);
+                                }
+                            }
+                            let mut out = [None; 8];
+                            let caps = cpu_trace::trace_packet_counted(
+                                o, &rays, &topts, &mut out, &mut stats, &mut c,
+                            );
+                            for l in 0..8 {
+                                if let Some((i, traced)) = lanes[l] {
+                                    capped += (traced && caps[l]) as u64;
+                                    let hit = if traced {
+                                        out[l].map(|hit| Hit {
+                                            t: hit.t + t0s[l],
+                                            ..hit
+                                        })
+                                    } else {
+                                        None
+                                    };
+                                    px.push((i, hit));
+                                }
+                            }
+                        }
+                    }
                 }
             }
             s.add(&c);
-            (px, s, capped)
+            (px, s, capped, stats)
         })
         .collect();
     let mut hits = vec![None; (w * h) as usize];
     let mut capped = 0;
-    for (px, s, cap) in traced {
+    let mut stats = PacketStats::default();
+    for (px, s, cap, st) in traced {
         for (i, hit) in px {
             hits[i as usize] = hit;
         }
         sums.merge(&s);
         capped += cap;
+        stats += st;
     }
     Frame {
         width: w,
@@ -250,6 +314,7 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
         scale: gen.scale,
         pixel_angle: gen.pixel_angle,
         capped,
+        simd_efficiency: (opts.backend == Backend::Cpu).then(|| stats.simd_efficiency()),
     }
 }
 

@@ -22,7 +22,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 // `UVec2` is named unqualified inside obvhs' `traverse!` macro.
-use glam::{DVec3, UVec2, Vec2, Vec3, Vec3A};
+use glam::{DVec3, UVec2, Vec2, Vec3, Vec3A, Vec4};
 use obvhs::cwbvh::node::{extract_byte64, CwBvhNode};
 use obvhs::cwbvh::CwBvh;
 use rayon::prelude::*;
@@ -162,33 +162,47 @@ impl WatertightRay {
     }
 }
 
-/// Child mask of the boxes of `n` that the ray `(o, inv)` meets in `[0, t_max]` (padded).
+/// Child mask of the boxes of `n` that the ray `(o, inv)` meets in `[0, t_max]` (padded):
+/// obvhs' slab test, 4 children at a time in `Vec4` lanes.
 #[inline]
-fn node_hits(n: &CwBvhNode, o: Vec3A, inv: Vec3A, neg: [bool; 3], oct_inv4: u32, t_max: f32) -> u32 {
+fn node_hits(
+    n: &CwBvhNode,
+    o: Vec3A,
+    inv: Vec3A,
+    neg: [bool; 3],
+    oct_inv4: u32,
+    t_max: f32,
+) -> u32 {
     let adj_inv = n.compute_extent() * inv;
     let adj_o = (Vec3A::from(n.p) - o) * inv;
     let (child_bits8, bit_index8) = n.get_child_and_index_bits(oct_inv4);
+    let q = |v: &[u8; 8], i: usize| {
+        Vec4::new(
+            v[4 * i] as f32,
+            v[4 * i + 1] as f32,
+            v[4 * i + 2] as f32,
+            v[4 * i + 3] as f32,
+        )
+    };
+    let slab = |lo: &[u8; 8], hi: &[u8; 8], i: usize, axis: usize| {
+        let (lo, hi) = (q(lo, i), q(hi, i));
+        let (near, far) = if neg[axis] { (hi, lo) } else { (lo, hi) };
+        let (a, b) = (Vec4::splat(adj_inv[axis]), Vec4::splat(adj_o[axis]));
+        (near * a + b, far * a + b)
+    };
     let mut mask = 0;
-    for c in 0..8 {
-        if n.child_meta[c] == 0 {
-            continue;
-        }
-        let pick = |neg: bool, lo: u8, hi: u8| {
-            if neg {
-                (hi as f32, lo as f32)
-            } else {
-                (lo as f32, hi as f32)
+    for i in 0..2 {
+        let (nx, fx) = slab(&n.child_min_x, &n.child_max_x, i, 0);
+        let (ny, fy) = slab(&n.child_min_y, &n.child_max_y, i, 1);
+        let (nz, fz) = slab(&n.child_min_z, &n.child_max_z, i, 2);
+        let t0 = nx.max(ny).max(nz).max(Vec4::ZERO);
+        let t1 = fx.min(fy).min(fz).min(Vec4::splat(t_max)) * BOX_PAD;
+        let hit = t0.cmple(t1).bitmask();
+        for j in 0..4 {
+            if hit & (1 << j) != 0 {
+                let c = 4 * i + j;
+                mask |= extract_byte64(child_bits8, c) << extract_byte64(bit_index8, c);
             }
-        };
-        let (x0, x1) = pick(neg[0], n.child_min_x[c], n.child_max_x[c]);
-        let (y0, y1) = pick(neg[1], n.child_min_y[c], n.child_max_y[c]);
-        let (z0, z1) = pick(neg[2], n.child_min_z[c], n.child_max_z[c]);
-        let near = Vec3A::new(x0, y0, z0) * adj_inv + adj_o;
-        let far = Vec3A::new(x1, y1, z1) * adj_inv + adj_o;
-        let t0 = near.max_element().max(0.0);
-        let t1 = far.min_element().min(t_max);
-        if t0 <= t1 * BOX_PAD {
-            mask |= extract_byte64(child_bits8, c) << extract_byte64(bit_index8, c);
         }
     }
     mask
