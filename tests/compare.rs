@@ -12,7 +12,11 @@ fn pattern(w: u32, h: u32, shift: u32, noise: u32) -> image::RgbImage {
         seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
         let n = ((seed >> 16) % (2 * noise + 1)) as i32 - noise as i32;
         let c = |v: u32| (v as i32 + n).clamp(0, 255) as u8;
-        let check = if (x / 6 + y / 6) % 2 == 0 { 200 } else { 40 };
+        let check = if (x / 6 + y / 6).is_multiple_of(2) {
+            200
+        } else {
+            40
+        };
         image::Rgb([c(check), c(x * 255 / (w + 8)), c(y * 255 / h)])
     })
 }
@@ -133,10 +137,13 @@ fn png_errors_name_the_file() {
     assert!(e.to_string().contains("garbage.png"), "{e}");
 }
 
+/// An id channel's name and values, with `voxel.child` values for voxel aux files.
+type Ids = (&'static str, Vec<u32>, Option<Vec<u32>>);
+
 struct AuxData {
     z: Vec<f32>,
     n: [Vec<f32>; 3],
-    ids: Option<(&'static str, Vec<u32>, Option<Vec<u32>>)>,
+    ids: Option<Ids>,
 }
 
 fn write_exr(path: &Path, w: usize, h: usize, d: AuxData) {
@@ -168,19 +175,20 @@ fn write_exr(path: &Path, w: usize, h: usize, d: AuxData) {
 fn aux_pair(dir: &Path, voxel: bool) -> (PathBuf, PathBuf) {
     let n = 1000;
     let mut zb = vec![2.0f32; n];
-    let mut za = vec![0f32; n];
     zb[..50].fill(f32::INFINITY);
-    for i in 0..n {
-        za[i] = if i < 20 {
-            3.0
-        } else if i < 80 {
-            f32::INFINITY
-        } else if i % 2 == 0 {
-            2.02
-        } else {
-            2.04
-        };
-    }
+    let za: Vec<f32> = (0..n)
+        .map(|i| {
+            if i < 20 {
+                3.0
+            } else if i < 80 {
+                f32::INFINITY
+            } else if i % 2 == 0 {
+                2.02
+            } else {
+                2.04
+            }
+        })
+        .collect();
     let a10 = 10f32.to_radians();
     let nb = [vec![0.0; n], vec![0.0; n], vec![1.0; n]];
     let na = [vec![a10.sin(); n], vec![0.0; n], vec![a10.cos(); n]];

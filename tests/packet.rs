@@ -882,15 +882,20 @@ fn speed_sphere_depth10() {
     let o = build(&SPHERE, 10, false, None);
     let opts = contours(false);
     let mut rng = Rng(1234);
+    // ESVO_SPEED_PIXELS: image side (and √ of the random ray count), for runs under valgrind.
+    let side: u32 = std::env::var("ESVO_SPEED_PIXELS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1024);
     let coherent: Vec<[Ray; 8]> = camera_packets(
         Vec3::new(1.5, 1.5, -1.0),
         Vec3::splat(1.5),
         0.45,
-        1024,
-        1024,
+        side,
+        side,
         false,
     );
-    let random: Vec<[Ray; 8]> = (0..1_000_000 / 8)
+    let random: Vec<[Ray; 8]> = (0..(side * side) as usize / 8)
         .map(|_| {
             std::array::from_fn(|_| {
                 let origin = Vec3::splat(1.5) + rng.direction() * rng.range(1.0, 3.0);
@@ -904,7 +909,7 @@ fn speed_sphere_depth10() {
             continue;
         }
         let n = packets.len() * 8;
-        let rounds = if only_backend_set() { 1 } else { 3 };
+        let rounds = if only_backend_set() { 2 } else { 3 };
         let (scalar, hits) = mrays(n, rounds, || {
             let mut hits = 0;
             for p in packets {
@@ -923,7 +928,7 @@ fn speed_sphere_depth10() {
                 continue;
             }
             let mut stats = PacketStats::default();
-            let (packet, phits) = mrays(n, 3, || {
+            let (packet, phits) = mrays(n, rounds, || {
                 stats = PacketStats::default();
                 let mut hits = 0;
                 let mut out = [None; 8];
@@ -942,7 +947,7 @@ fn speed_sphere_depth10() {
             );
             let flat: Vec<Ray> = packets.iter().flatten().copied().collect();
             let mut out = vec![None; flat.len()];
-            let (streamed, shits) = mrays(n, 3, || {
+            let (streamed, shits) = mrays(n, rounds, || {
                 stats = PacketStats::default();
                 trace_rays_with(backend, &o, &flat, &opts, &mut out, &mut stats);
                 out.iter().filter(|h| h.is_some()).count() as u64

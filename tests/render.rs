@@ -314,3 +314,120 @@ fn render_rejects_bad_input() {
     }
     assert!(!png.exists());
 }
+
+#[test]
+fn diff_command_exit_codes_and_triangle_baseline() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    // A closed mesh: voxels and triangles of the same view.
+    let obj = dir.path().join("box.obj");
+    std::fs::write(&obj, "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0 0 1\nv 1 0 1\nv 1 1 1\nv 0 1 1\nf 1 3 2\nf 1 4 3\nf 5 6 7\nf 5 7 8\nf 1 2 6\nf 1 6 5\nf 4 7 3\nf 4 8 7\nf 1 5 8\nf 1 8 4\nf 2 3 7\nf 2 7 6\n").unwrap();
+    let vox = p("box.esvo");
+    assert!(
+        esvo(&["build", obj.to_str().unwrap(), "-o", &vox, "--levels", "7"])
+            .status
+            .success()
+    );
+    let cam = [
+        "--eye",
+        "2.5,1.8,3",
+        "--look-at",
+        "0.5,0.5,0.5",
+        "--res",
+        "96x72",
+    ];
+    let r = esvo(
+        &[
+            &["render", &vox, "-o", &p("v.png"), "--aux", &p("v.exr")][..],
+            &cam[..],
+        ]
+        .concat(),
+    );
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let r = esvo(
+        &[
+            &[
+                "render",
+                obj.to_str().unwrap(),
+                "-o",
+                &p("t.png"),
+                "--aux",
+                &p("t.exr"),
+                "--json",
+            ][..],
+            &cam[..],
+        ]
+        .concat(),
+    );
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    assert_eq!(v["backend"], "triangles");
+    // Same PNG: pass; voxels against triangles within loose thresholds: pass; strict: fail (1).
+    assert_eq!(
+        esvo(&["diff", &p("v.png"), &p("v.png"), "--max-flip-mean", "0"])
+            .status
+            .code(),
+        Some(0)
+    );
+    let r = esvo(&[
+        "diff",
+        &p("v.exr"),
+        &p("t.exr"),
+        "--max-hit-mismatch",
+        "0.02",
+        "--max-depth-error",
+        "0.02",
+        "--json",
+    ]);
+    assert_eq!(
+        r.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&r.stdout)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    for k in [
+        "flip_mean",
+        "flip_p99",
+        "psnr",
+        "hit_mismatch",
+        "depth_error_p50",
+        "depth_error_p99",
+        "same_voxel",
+        "pass",
+    ] {
+        assert!(v.get(k).is_some(), "diff --json lacks {k}");
+    }
+    assert_eq!(
+        esvo(&[
+            "diff",
+            &p("v.png"),
+            &p("t.png"),
+            "--max-flip-mean",
+            "0.000001"
+        ])
+        .status
+        .code(),
+        Some(1)
+    );
+    // Different sizes and unreadable files: 2.
+    let r = esvo(
+        &[
+            &["render", &vox, "-o", &p("small.png")][..],
+            &cam[..4],
+            &["--res", "32x24"][..],
+        ]
+        .concat(),
+    );
+    assert!(r.status.success());
+    assert_eq!(
+        esvo(&["diff", &p("v.png"), &p("small.png")]).status.code(),
+        Some(2)
+    );
+    assert_eq!(
+        esvo(&["diff", &p("v.png"), &p("missing.png")])
+            .status
+            .code(),
+        Some(2)
+    );
+}

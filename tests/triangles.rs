@@ -32,8 +32,11 @@ fn load(p: &Path) -> Mesh {
     esvo::mesh::load(p, &Default::default()).unwrap()
 }
 
+/// Vertices and triangles.
+type Shape = (Vec<DVec3>, Vec<[usize; 3]>);
+
 /// A closed icosphere (shared vertices) of `subdiv` subdivisions.
-fn icosphere(subdiv: u32, centre: DVec3, radius: f64) -> (Vec<DVec3>, Vec<[usize; 3]>) {
+fn icosphere(subdiv: u32, centre: DVec3, radius: f64) -> Shape {
     let t = (1.0 + 5f64.sqrt()) / 2.0;
     let mut v: Vec<DVec3> = [
         (-1.0, t, 0.0),
@@ -93,7 +96,7 @@ fn icosphere(subdiv: u32, centre: DVec3, radius: f64) -> (Vec<DVec3>, Vec<[usize
 }
 
 /// A closed box, two triangles per face.
-fn cuboid(lo: DVec3, hi: DVec3) -> (Vec<DVec3>, Vec<[usize; 3]>) {
+fn cuboid(lo: DVec3, hi: DVec3) -> Shape {
     let v = (0..8)
         .map(|i| {
             DVec3::new(
@@ -171,7 +174,7 @@ fn holes(f: &TriangleFrame) -> Vec<(u32, u32)> {
 #[test]
 fn closed_meshes_have_no_holes_outside_or_inside() {
     let dir = tempfile::tempdir().unwrap();
-    for (name, v, f) in closed_meshes() {
+    for (name, (v, f)) in closed_meshes() {
         let mesh = load(&write_obj(dir.path(), name, &v, &f));
         let scene = TriangleScene::new(&mesh).unwrap();
         assert_eq!(scene.triangle_count(), f.len());
@@ -224,11 +227,11 @@ fn inside_cameras(v: &[DVec3], centre: DVec3) -> Vec<Camera> {
 }
 
 /// The two closed test meshes: a sphere and a box.
-fn closed_meshes() -> Vec<(&'static str, Vec<DVec3>, Vec<[usize; 3]>)> {
+fn closed_meshes() -> Vec<(&'static str, Shape)> {
     let c = DVec3::new(0.3, -0.2, 0.1);
     let (sv, sf) = icosphere(3, c, 1.0);
     let (cv, cf) = cuboid(DVec3::new(-1.0, -0.5, -2.0), DVec3::new(1.5, 0.5, 0.25));
-    vec![("sphere.obj", sv, sf), ("box.obj", cv, cf)]
+    vec![("sphere.obj", (sv, sf)), ("box.obj", (cv, cf))]
 }
 
 #[test]
@@ -486,71 +489,5 @@ fn bench_sibenik() {
             "sibenik 1024x768, {threads} thread(s): {:.2} Mrays/s",
             rays as f64 / secs / 1e6
         );
-    }
-}
-
-#[test]
-fn tmp_obvhs_leaks() {
-    use obvhs::ray::{Ray, RayHit};
-    let dir = tempfile::tempdir().unwrap();
-    for (name, v, f) in closed_meshes() {
-        let mesh = load(&write_obj(dir.path(), name, &v, &f));
-        let scene = TriangleScene::new(&mesh).unwrap();
-        let t = scene.transform;
-        let tris: Vec<obvhs::triangle::Triangle> = mesh
-            .triangles
-            .iter()
-            .map(|tr| {
-                let p = tr.v.map(|i| {
-                    glam::Vec3A::from(
-                        DVec3::from_array(
-                            t.to_octree(mesh.positions[i as usize].as_dvec3().to_array()),
-                        )
-                        .as_vec3(),
-                    )
-                });
-                obvhs::triangle::Triangle {
-                    v0: p[0],
-                    v1: p[1],
-                    v2: p[2],
-                }
-            })
-            .collect();
-        let bvh = obvhs::cwbvh::builder::build_cwbvh_from_tris(
-            &tris,
-            obvhs::BvhBuildParams::medium_build(),
-            &mut Default::default(),
-        );
-        let centre = (mesh.bounds.0 + mesh.bounds.1).as_dvec3() * 0.5;
-        let (mut total, mut inside) = (0, 0);
-        let trace = |camera: &Camera, w: u32, h: u32| -> TriangleFrame {
-            let mut fr = render(&mesh, &scene, camera, w, h);
-            let gen = RayGen::new(camera, &t, w, h);
-            for i in 0..fr.hits.len() {
-                let (x, y) = (i as u32 % w, i as u32 / w);
-                let r = gen.ray(x as f64 + 0.5, y as f64 + 0.5, 0.0);
-                let mut hit = RayHit::none();
-                let ok = bvh.ray_traverse(
-                    Ray::new_inf(r.origin.into(), r.dir.into()),
-                    &mut hit,
-                    |ray, id| tris[bvh.primitive_indices[id] as usize].intersect(ray),
-                );
-                if !ok {
-                    fr.hits[i] = None;
-                }
-            }
-            fr
-        };
-        for camera in hole_cameras(&v, centre) {
-            total += holes(&trace(&camera, 241, 181)).len();
-        }
-        for camera in inside_cameras(&v, centre) {
-            inside += trace(&camera, 201, 151)
-                .hits
-                .iter()
-                .filter(|h| h.is_none())
-                .count();
-        }
-        eprintln!("{name}: obvhs holes {total} inside misses {inside}");
     }
 }

@@ -98,6 +98,31 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Compare two renders: PNG pairs (FLIP, PSNR, heat map) or aux EXR pairs (hits, depth,
+    /// normals, voxel ids). Exit 0 within every threshold, 1 outside one, 2 on error.
+    Diff {
+        a: PathBuf,
+        /// The reference.
+        b: PathBuf,
+        /// Write the FLIP heat map (magma) of a PNG pair here.
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+        #[arg(long)]
+        max_flip_mean: Option<f64>,
+        #[arg(long)]
+        max_flip_p99: Option<f64>,
+        /// Largest fraction of pixels where exactly one side hits.
+        #[arg(long)]
+        max_hit_mismatch: Option<f64>,
+        /// Largest relative depth error (p99 over pixels both hit).
+        #[arg(long)]
+        max_depth_error: Option<f64>,
+        /// World size of a leaf voxel, to report depth errors in voxels.
+        #[arg(long)]
+        leaf_voxel: Option<f32>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Show what an .esvo file holds: levels, voxels, bytes, slices, checksums.
     Inspect {
         file: PathBuf,
@@ -342,6 +367,123 @@ fn shape(
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
+fn diff(
+    a: &std::path::Path,
+    b: &std::path::Path,
+    output: &Option<PathBuf>,
+    t: esvo::compare::Thresholds,
+    leaf: Option<f32>,
+    json: bool,
+) -> Result<bool, Failure> {
+    let ext = |p: &std::path::Path| {
+        p.extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+    };
+    let (ea, eb) = (ext(a), ext(b));
+    if ea != eb {
+        return Err(Failure(format!(
+            "{} and {}: both must be PNG or both EXR",
+            a.display(),
+            b.display()
+        )));
+    }
+    let fail = |e: esvo::compare::CompareError| Failure(e.to_string());
+    let (png, aux) = match ea.as_deref() {
+        Some("png") => (Some(esvo::compare::diff_png(a, b).map_err(fail)?), None),
+        Some("exr") => (
+            None,
+            Some(esvo::compare::diff_aux(a, b, leaf).map_err(fail)?),
+        ),
+        _ => {
+            return Err(Failure(format!(
+                "{}: expected a .png or .exr file",
+                a.display()
+            )))
+        }
+    };
+    if let (Some(p), Some(out)) = (&png, output) {
+        p.write_heatmap(out).map_err(fail)?;
+    }
+    let failures = t.failures(png.as_ref(), aux.as_ref());
+    let pass = failures.is_empty();
+    if json {
+        let mut v = serde_json::json!({"pass": pass, "failures": failures});
+        let null = serde_json::Value::Null;
+        let num = |x: f64| {
+            serde_json::Number::from_f64(x)
+                .map_or(serde_json::Value::Null, serde_json::Value::Number)
+        };
+        for k in [
+            "flip_mean",
+            "flip_p99",
+            "psnr",
+            "hit_mismatch",
+            "depth_error_p50",
+            "depth_error_p99",
+            "same_voxel",
+        ] {
+            v[k] = null.clone();
+        }
+        if let Some(p) = &png {
+            let pv = serde_json::to_value(p).expect("serialises");
+            for (k, x) in pv.as_object().expect("object") {
+                v[k] = x.clone();
+            }
+            v["psnr"] = num(p.psnr);
+        }
+        if let Some(x) = &aux {
+            for (k, val) in serde_json::to_value(x)
+                .expect("serialises")
+                .as_object()
+                .expect("object")
+            {
+                v[k] = val.clone();
+            }
+        }
+        outln!("{v}");
+    } else {
+        if let Some(p) = &png {
+            outln!(
+                "FLIP mean {:.4}, p50 {:.4}, p90 {:.4}, p99 {:.4}, max {:.4}; PSNR {:.2} dB",
+                p.flip_mean,
+                p.flip_p50,
+                p.flip_p90,
+                p.flip_p99,
+                p.flip_max,
+                p.psnr
+            );
+        }
+        if let Some(x) = &aux {
+            outln!("hit mismatch {:.5} ({} of {} pixels hit in A, {} in B); relative depth error p50 {:.2e}, p99 {:.2e}, max {:.2e}", x.hit_mismatch, x.hits_a, x.pixels, x.hits_b, x.depth_error_p50, x.depth_error_p99, x.depth_error_max);
+            if let (Some(p50), Some(p99)) = (x.depth_voxels_p50, x.depth_voxels_p99) {
+                outln!("depth error in leaf voxels: p50 {p50:.3}, p99 {p99:.3}");
+            }
+            if let Some(n) = x.normal_error_p99 {
+                outln!("normal angle error p99 {n:.2} degrees");
+            }
+            if let Some(sv) = x.same_voxel {
+                outln!("same voxel on {:.4}% of pixels both hit", sv * 100.0);
+            }
+        }
+        for f in &failures {
+            eprintln!("esvo: check failed: {f}");
+        }
+    }
+    Ok(pass)
+}
+
+fn is_mesh(p: &std::path::Path) -> bool {
+    matches!(
+        p.extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+            .as_deref(),
+        Some("gltf" | "glb" | "obj" | "ply")
+    )
+}
+
 /// Peak resident set size of this process, from /proc (0 where unavailable).
 fn peak_rss_bytes() -> u64 {
     std::fs::read_to_string("/proc/self/status")
@@ -474,20 +616,12 @@ struct RenderArgs<'a> {
     json: bool,
 }
 
-fn render(a: RenderArgs) -> Result<(), Failure> {
-    use esvo::render::{self as r, Camera};
-    let (width, height) = parse_res(a.res)?;
-    if !(a.lod >= 0.0 && a.lod.is_finite()) {
-        return Err(Failure(format!(
-            "--lod {}: expected a number of pixels >= 0",
-            a.lod
-        )));
-    }
-    let at = |e: &dyn std::fmt::Display| Failure(format!("{}: {e}", a.file.display()));
-    let f = file::read(a.file).map_err(|e| at(&e))?;
-    let o = octree::layout(&f.tree, f.header.transform).map_err(|e| at(&e))?;
-    octree::validate::validate(&o).map_err(|e| at(&e))?;
-    let camera = match (a.camera, a.eye, a.look_at) {
+fn camera_of(
+    a: &RenderArgs,
+    t: &octree::block::Transform,
+) -> Result<esvo::render::Camera, Failure> {
+    use esvo::render::Camera;
+    Ok(match (a.camera, a.eye, a.look_at) {
         (Some(p), _, _) => Camera::from_json(p).map_err(Failure)?,
         (None, Some(e), Some(l)) => {
             let c = Camera {
@@ -499,8 +633,80 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
             c.check().map_err(|e| Failure(format!("camera: {e}")))?;
             c
         }
-        _ => Camera::framing(&o.transform),
-    };
+        _ => Camera::framing(t),
+    })
+}
+
+/// The triangle baseline: the same camera, resolution, shading and outputs as a voxel render.
+fn render_triangles(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failure> {
+    use esvo::render::{self as r, triangles as tr};
+    let mesh = esvo::mesh::load(a.file, &Default::default()).map_err(|e| Failure(e.to_string()))?;
+    let scene =
+        tr::TriangleScene::new(&mesh).map_err(|e| Failure(format!("{}: {e}", a.file.display())))?;
+    let camera = camera_of(a, &scene.transform)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads.unwrap_or(0))
+        .build()
+        .map_err(|e| Failure(format!("--threads: {e}")))?;
+    let threads = pool.current_num_threads();
+    let shade = shade_mode(a.shade);
+    let (frame, rgb) = pool.install(|| {
+        let f = tr::render_triangles(&scene, &mesh, &camera, &scene.transform, width, height);
+        let rgb = tr::shade_triangles(&mesh, &f, shade);
+        (f, rgb)
+    });
+    r::output::write_png(a.output, width, height, &r::to_srgb8(&rgb))
+        .map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
+    if let Some(aux) = a.aux {
+        tr::write_triangle_aux(aux, &mesh, &frame)
+            .map_err(|e| Failure(format!("{}: {e}", aux.display())))?;
+    }
+    let mrays = frame.mrays_per_second();
+    let hits = frame.hits.iter().filter(|h| h.is_some()).count();
+    if a.json {
+        outln!(
+            "{}",
+            serde_json::json!({
+                "backend": "triangles", "width": width, "height": height, "rays": frame.rays, "seconds": frame.seconds,
+                "mrays_per_s": mrays, "mrays_per_s_per_core": mrays / threads as f64, "threads": threads, "hits": hits,
+                "triangles": scene.triangle_count(), "bvh_build_seconds": scene.build_seconds,
+                "iterations": null, "intersect": null, "push": null, "stores": null, "advance": null, "pop": null, "simd_efficiency": null,
+            })
+        );
+    } else {
+        eprintln!("wrote {}: {width}x{height}, {hits} hits, {:.3} s, {mrays:.2} Mrays/s on {threads} threads (triangles)", a.output.display(), frame.seconds);
+    }
+    Ok(())
+}
+
+fn shade_mode(s: ShadeArg) -> esvo::render::Shade {
+    use esvo::render::Shade;
+    match s {
+        ShadeArg::Color => Shade::Color,
+        ShadeArg::Normal => Shade::Normal,
+        ShadeArg::Depth => Shade::Depth,
+        ShadeArg::Iterations => Shade::Iterations,
+        ShadeArg::Level => Shade::Level,
+    }
+}
+
+fn render(a: RenderArgs) -> Result<(), Failure> {
+    use esvo::render as r;
+    let (width, height) = parse_res(a.res)?;
+    if !(a.lod >= 0.0 && a.lod.is_finite()) {
+        return Err(Failure(format!(
+            "--lod {}: expected a number of pixels >= 0",
+            a.lod
+        )));
+    }
+    let at = |e: &dyn std::fmt::Display| Failure(format!("{}: {e}", a.file.display()));
+    if is_mesh(a.file) {
+        return render_triangles(&a, width, height);
+    }
+    let f = file::read(a.file).map_err(|e| at(&e))?;
+    let o = octree::layout(&f.tree, f.header.transform).map_err(|e| at(&e))?;
+    octree::validate::validate(&o).map_err(|e| at(&e))?;
+    let camera = camera_of(&a, &o.transform)?;
     let opts = r::RenderOptions {
         width,
         height,
@@ -513,13 +719,7 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
         contours: true,
         lod: a.lod,
     };
-    let shade = match a.shade {
-        ShadeArg::Color => r::Shade::Color,
-        ShadeArg::Normal => r::Shade::Normal,
-        ShadeArg::Depth => r::Shade::Depth,
-        ShadeArg::Iterations => r::Shade::Iterations,
-        ShadeArg::Level => r::Shade::Level,
-    };
+    let shade = shade_mode(a.shade);
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(a.threads.unwrap_or(0))
         .build()
@@ -637,6 +837,7 @@ fn main() -> ExitCode {
             json: *json,
         }),
         Command::Inspect { file, json, slices } => inspect(file, *json, *slices),
+        Command::Diff { .. } => Ok(()),
         Command::Shape {
             kind,
             output,
@@ -654,6 +855,32 @@ fn main() -> ExitCode {
             *contour_error,
             *json,
         ),
+    };
+    let result = match &cli.command {
+        Command::Diff {
+            a,
+            b,
+            output,
+            max_flip_mean,
+            max_flip_p99,
+            max_hit_mismatch,
+            max_depth_error,
+            leaf_voxel,
+            json,
+        } => {
+            let t = esvo::compare::Thresholds {
+                max_flip_mean: *max_flip_mean,
+                max_flip_p99: *max_flip_p99,
+                max_hit_mismatch: *max_hit_mismatch,
+                max_depth_error: *max_depth_error,
+            };
+            match diff(a, b, output, t, *leaf_voxel, *json) {
+                Ok(true) => return ExitCode::SUCCESS,
+                Ok(false) => return ExitCode::from(1),
+                Err(e) => Err(e),
+            }
+        }
+        _ => result,
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

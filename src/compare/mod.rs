@@ -89,8 +89,7 @@ impl Thresholds {
             let Some(limit) = limit else { return };
             match value {
                 None => out.push(format!("{name}: no data to check against {limit}")),
-                // `!(v <= limit)` also fails NaN.
-                Some(v) if !(v <= limit) => out.push(format!("{name}: {v} > {limit}")),
+                Some(v) if v.is_nan() || v > limit => out.push(format!("{name}: {v} > {limit}")),
                 Some(_) => {}
             }
         };

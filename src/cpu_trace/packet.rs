@@ -563,7 +563,7 @@ const STACK_ROWS: usize = S_MAX as usize;
 const MIN_SCALE_EXP2: f32 = 1.0 / (1u32 << S_MAX) as f32;
 
 /// Packets kept in flight by `stream`: independent traversals whose steps the CPU overlaps.
-const IN_FLIGHT: usize = 2;
+const IN_FLIGHT: usize = 4;
 
 // ---------------------------------------------------------------------------------------------
 // The kernel, written once over lane vector types `F` (8 × f32) and `U` (8 × u32; masks live
