@@ -33,7 +33,7 @@ use glam::Vec3;
 use crate::contour::Contour;
 use crate::octree::{Octree, ROOT_SCALE};
 
-use super::{clamp_direction, Counters, Hit, Ray, TraceOptions, DIR_EPSILON};
+use super::{Counters, Hit, Ray, TraceOptions, DIR_EPSILON};
 
 /// Rays per packet.
 pub const LANES: usize = 8;
@@ -71,7 +71,10 @@ impl std::ops::AddAssign for PacketStats {
 /// Which compilation of the packet kernel runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum PacketBackend {
-    /// 256-bit AVX2 lanes and gathers (x86/x86-64 with AVX2 only).
+    /// The kernel compiled for AVX-512 (F, VL, BW, DQ): still 8 lanes of 256 bits, but 32
+    /// vector registers and mask registers (x86 only).
+    Avx512,
+    /// 256-bit AVX2 lanes and gathers (x86 with AVX2, POPCNT and BMI1 only).
     Avx2,
     /// The same kernel for the baseline target: SSE2 on x86-64, scalar lanes elsewhere.
     Portable,
@@ -80,11 +83,7 @@ pub enum PacketBackend {
 impl PacketBackend {
     /// The fastest backend this CPU supports.
     pub fn detect() -> Self {
-        if Self::Avx2.is_available() {
-            Self::Avx2
-        } else {
-            Self::Portable
-        }
+        Self::available()[0]
     }
 
     /// Whether this CPU can run the backend.
@@ -92,12 +91,13 @@ impl PacketBackend {
         match self {
             Self::Portable => true,
             Self::Avx2 => avx2_available(),
+            Self::Avx512 => avx512_available(),
         }
     }
 
     /// Every backend this CPU can run, fastest first.
     pub fn available() -> Vec<Self> {
-        [Self::Avx2, Self::Portable]
+        [Self::Avx512, Self::Avx2, Self::Portable]
             .into_iter()
             .filter(|b| b.is_available())
             .collect()
@@ -157,21 +157,26 @@ pub fn trace_packet_with(
     stats: &mut PacketStats,
     counters: Option<&mut Counters>,
 ) -> [bool; LANES] {
-    #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
-    if backend == PacketBackend::Avx2 && avx2_available() {
-        let mut unused = Counters::default();
-        return match counters {
-            // SAFETY: `avx2_available` found every feature `avx2::kernel` is compiled with.
-            Some(c) => unsafe { avx2::kernel::<true>(octree, rays, opts, out, stats, c) },
-            // SAFETY: as above.
-            None => unsafe { avx2::kernel::<false>(octree, rays, opts, out, stats, &mut unused) },
+    let mut unused = Counters::default();
+    let (o, r, s) = (octree, rays, opts);
+    macro_rules! run {
+        ($m:ident) => {
+            match (counters, opts.contours) {
+                (Some(c), true) => $m::kernel::<true, true>(o, r, s, out, stats, c),
+                (Some(c), false) => $m::kernel::<true, false>(o, r, s, out, stats, c),
+                (None, true) => $m::kernel::<false, true>(o, r, s, out, stats, &mut unused),
+                (None, false) => $m::kernel::<false, false>(o, r, s, out, stats, &mut unused),
+            }
         };
     }
-    let _ = backend;
-    let mut unused = Counters::default();
-    match counters {
-        Some(c) => portable::kernel::<true>(octree, rays, opts, out, stats, c),
-        None => portable::kernel::<false>(octree, rays, opts, out, stats, &mut unused),
+    match backend {
+        // SAFETY: `avx512_available` found every feature `avx512::kernel` is compiled with.
+        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+        PacketBackend::Avx512 if avx512_available() => unsafe { run!(avx512) },
+        // SAFETY: `avx2_available` found every feature `avx2::kernel` is compiled with.
+        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+        PacketBackend::Avx2 if avx2_available() => unsafe { run!(avx2) },
+        _ => run!(portable),
     }
 }
 
@@ -203,14 +208,23 @@ pub fn trace_rays_with(
         out.len(),
         "trace_rays: rays and out differ in length"
     );
-    #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
-    if backend == PacketBackend::Avx2 && avx2_available() {
-        // SAFETY: `avx2_available` found every feature `avx2::stream` is compiled with.
-        unsafe { avx2::stream(octree, rays, opts, out, stats) };
-        return;
+    macro_rules! run {
+        ($m:ident) => {
+            match opts.contours {
+                true => $m::stream::<true>(octree, rays, opts, out, stats),
+                false => $m::stream::<false>(octree, rays, opts, out, stats),
+            }
+        };
     }
-    let _ = backend;
-    portable::stream(octree, rays, opts, out, stats);
+    match backend {
+        // SAFETY: `avx512_available` found every feature `avx512::stream` is compiled with.
+        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+        PacketBackend::Avx512 if avx512_available() => unsafe { run!(avx512) },
+        // SAFETY: `avx2_available` found every feature `avx2::stream` is compiled with.
+        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+        PacketBackend::Avx2 if avx2_available() => unsafe { run!(avx2) },
+        _ => run!(portable),
+    }
 }
 
 /// Whether this CPU runs the AVX2 backend (AVX2, POPCNT and BMI1, detected at run time).
@@ -221,154 +235,46 @@ fn avx2_available() -> bool {
         && is_x86_feature_detected!("bmi1")
 }
 
+/// Whether this CPU runs the AVX-512 backend (the AVX2 features and AVX-512 F, VL, BW, DQ).
+#[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+fn avx512_available() -> bool {
+    avx2_available()
+        && is_x86_feature_detected!("avx512f")
+        && is_x86_feature_detected!("avx512vl")
+        && is_x86_feature_detected!("avx512bw")
+        && is_x86_feature_detected!("avx512dq")
+}
+
 #[cfg(not(any(target_arch = "x86", target_arch = "x86_64")))]
 fn avx2_available() -> bool {
     false
 }
 
+#[cfg(not(any(target_arch = "x86", target_arch = "x86_64")))]
+fn avx512_available() -> bool {
+    false
+}
+
 // ---------------------------------------------------------------------------------------------
-// The scalar parts: per-lane setup, contours, far pointers and the hit record, the reference
-// code verbatim.
+// The scalar parts: contours and far pointers (per lane, the reference code verbatim), the hit
+// record.
 
-/// One lane's ray after the scalar setup.
-struct Setup {
-    coef: Vec3,
-    bias: Vec3,
-    octant_mask: u32,
-    t_min: f32,
-    t_max: f32,
-    h: f32,
-    idx: u32,
-    pos: Vec3,
-    d: Vec3,
-}
-
-/// The scalar kernel's setup, verbatim; `None` where it returns a miss before the loop.
-#[inline(always)]
-fn setup(ray: &Ray) -> Option<Setup> {
-    if !(ray.origin.is_finite() && ray.dir.is_finite()) || ray.t_max.is_nan() {
-        return None;
-    }
-    let o = ray.origin;
-    let d = clamp_direction(ray.dir);
-    let coef = Vec3::new(1.0 / -d.x.abs(), 1.0 / -d.y.abs(), 1.0 / -d.z.abs());
-    let mut bias = coef * o;
-    let mut octant_mask = 7u32;
-    if d.x > 0.0 {
-        octant_mask ^= 1;
-        bias.x = 3.0 * coef.x - bias.x;
-    }
-    if d.y > 0.0 {
-        octant_mask ^= 2;
-        bias.y = 3.0 * coef.y - bias.y;
-    }
-    if d.z > 0.0 {
-        octant_mask ^= 4;
-        bias.z = 3.0 * coef.z - bias.z;
-    }
-    if !bias.is_finite() {
-        return None;
-    }
-    let t_root_min = (2.0 * coef - bias).max_element();
-    let t_root_max = (coef - bias).min_element();
-    let h = t_root_max;
-    let t_min = t_root_min.max(0.0);
-    let t_max = t_root_max.min(ray.t_max);
-    if t_min > t_max {
-        return None;
-    }
-    let mut idx = 0u32;
-    let mut pos = Vec3::ONE;
-    let t_mid = 1.5 * coef - bias;
-    if t_mid.x > t_min {
-        idx ^= 1;
-        pos.x = 1.5;
-    }
-    if t_mid.y > t_min {
-        idx ^= 2;
-        pos.y = 1.5;
-    }
-    if t_mid.z > t_min {
-        idx ^= 4;
-        pos.z = 1.5;
-    }
-    Some(Setup {
-        coef,
-        bias,
-        octant_mask,
-        t_min,
-        t_max,
-        h,
-        idx,
-        pos,
-        d,
-    })
-}
-
-/// The 8 lanes' setup as arrays (idle lanes: `act` 0, harmless values elsewhere).
-struct LaneSetup {
-    coef: [[f32; LANES]; 3],
-    bias: [[f32; LANES]; 3],
-    pos: [[f32; LANES]; 3],
-    t_min: [f32; LANES],
-    t_max: [f32; LANES],
-    h: [f32; LANES],
-    octant: [u32; LANES],
-    idx: [u32; LANES],
-    dir_size: [f32; LANES],
-    origin_size: [f32; LANES],
-    act: [u32; LANES],
-    rays: LaneRays,
-}
-
-/// What the per-lane scalar code needs of the rays.
+/// What the per-lane scalar code (contours) and the hit record need of the rays, per axis.
 #[derive(Clone, Copy)]
 struct LaneRays {
-    origin: [Vec3; LANES],
-    dir: [Vec3; LANES],
-    /// The direction the kernel follows ([`clamp_direction`]).
-    d_clamped: [Vec3; LANES],
+    origin: [[f32; LANES]; 3],
+    dir: [[f32; LANES]; 3],
+    /// The direction the kernel follows ([`super::clamp_direction`]).
+    d_clamped: [[f32; LANES]; 3],
 }
 
-fn lane_setup(rays: &[Ray; LANES]) -> LaneSetup {
-    let mut s = LaneSetup {
-        coef: [[-1.0; LANES]; 3],
-        bias: [[0.0; LANES]; 3],
-        pos: [[1.0; LANES]; 3],
-        t_min: [0.0; LANES],
-        t_max: [0.0; LANES],
-        h: [0.0; LANES],
-        octant: [0; LANES],
-        idx: [0; LANES],
-        dir_size: [0.0; LANES],
-        origin_size: [0.0; LANES],
-        act: [0; LANES],
-        rays: LaneRays {
-            origin: [Vec3::ZERO; LANES],
-            dir: [Vec3::ZERO; LANES],
-            d_clamped: [Vec3::ZERO; LANES],
-        },
-    };
-    for (l, ray) in rays.iter().enumerate() {
-        s.rays.origin[l] = ray.origin;
-        s.rays.dir[l] = ray.dir;
-        let Some(r) = setup(ray) else { continue };
-        s.act[l] = !0;
-        for k in 0..3 {
-            s.coef[k][l] = r.coef[k];
-            s.bias[k][l] = r.bias[k];
-            s.pos[k][l] = r.pos[k];
-        }
-        s.t_min[l] = r.t_min;
-        s.t_max[l] = r.t_max;
-        s.h[l] = r.h;
-        s.octant[l] = r.octant_mask;
-        s.idx[l] = r.idx;
-        s.dir_size[l] = ray.dir_size;
-        s.origin_size[l] = ray.origin_size;
-        s.rays.d_clamped[l] = r.d;
+impl LaneRays {
+    fn origin(&self, l: usize) -> Vec3 {
+        Vec3::new(self.origin[0][l], self.origin[1][l], self.origin[2][l])
     }
-    s
+    fn d_clamped(&self, l: usize) -> Vec3 {
+        Vec3::new(self.d_clamped[0][l], self.d_clamped[1][l], self.d_clamped[2][l])
+    }
 }
 
 #[inline(always)]
@@ -389,11 +295,7 @@ fn load_lanes(words: &[u32], idx: [u32; LANES], mask: [u32; LANES]) -> [u32; LAN
     for l in 0..LANES {
         let i = idx[l];
         let v = words.get(i.min(last) as usize).copied().unwrap_or(0);
-        r[l] = if i <= last && (mask[l] as i32) < 0 {
-            v
-        } else {
-            0
-        };
+        r[l] = if i <= last && (mask[l] as i32) < 0 { v } else { 0 };
     }
     r
 }
@@ -450,9 +352,9 @@ impl ContourLanes<'_> {
             let size = self.scale_exp2[l];
             let half = size * 0.5;
             let pos = Vec3::new(self.pos[0][l], self.pos[1][l], self.pos[2][l]);
-            let w = voxel_center_from_origin(pos, size, half, self.octant[l], self.rays.origin[l]);
+            let w = voxel_center_from_origin(pos, size, half, self.octant[l], self.rays.origin(l));
             let (t_enter, t_exit) =
-                Contour(value).ray_interval_world(w, size, Vec3::ZERO, self.rays.d_clamped[l]);
+                Contour(value).ray_interval_world(w, size, Vec3::ZERO, self.rays.d_clamped(l));
             t_min[l] = t_min[l].max(t_enter);
             tv_max[l] = tv_max[l].min(t_exit);
         });
@@ -473,56 +375,28 @@ fn far_lanes(
     ofs
 }
 
-/// The 8 lanes' state at the end of a packet.
-struct LaneEnd {
+/// The hit records of a finished packet: lanes with `iterations[l] != 0` hit.
+struct LaneHits {
+    t: [f32; LANES],
     pos: [[f32; LANES]; 3],
-    scale_exp2: [f32; LANES],
-    t_min: [f32; LANES],
-    octant: [u32; LANES],
-    parent: [u32; LANES],
-    idx: [u32; LANES],
-    /// 0 for lanes that did not hit.
+    node: [u32; LANES],
+    child: [u32; LANES],
+    level: [u32; LANES],
     iterations: [u32; LANES],
 }
 
-/// The scalar kernel's hit record for each lane that hit, `None` for the others.
-fn finish_lanes(end: &LaneEnd, rays: &LaneRays, out: &mut [Option<Hit>]) {
-    for (l, out) in out.iter_mut().enumerate().take(LANES) {
-        if end.iterations[l] == 0 {
-            *out = None;
-            continue;
+impl LaneHits {
+    fn write(&self, out: &mut [Option<Hit>]) {
+        for (l, out) in out.iter_mut().enumerate().take(LANES) {
+            *out = (self.iterations[l] != 0).then(|| Hit {
+                t: self.t[l],
+                pos: Vec3::new(self.pos[0][l], self.pos[1][l], self.pos[2][l]),
+                node: self.node[l],
+                child: self.child[l],
+                level: self.level[l],
+                iterations: self.iterations[l],
+            });
         }
-        let scale_exp2 = end.scale_exp2[l];
-        let octant_mask = end.octant[l];
-        let mut pos = Vec3::new(end.pos[0][l], end.pos[1][l], end.pos[2][l]);
-        if octant_mask & 1 == 0 {
-            pos.x = unmirror_lower(pos.x, scale_exp2);
-        }
-        if octant_mask & 2 == 0 {
-            pos.y = unmirror_lower(pos.y, scale_exp2);
-        }
-        if octant_mask & 4 == 0 {
-            pos.z = unmirror_lower(pos.z, scale_exp2);
-        }
-        let t = end.t_min[l];
-        let p = rays.origin[l] + t * rays.dir[l];
-        let lo = pos + Vec3::splat(DIR_EPSILON);
-        let hi = pos + Vec3::splat(scale_exp2 - DIR_EPSILON);
-        let hit_pos = Vec3::new(
-            p.x.max(lo.x).min(hi.x),
-            p.y.max(lo.y).min(hi.y),
-            p.z.max(lo.z).min(hi.z),
-        );
-        // scale_exp2 = 2^(scale − 23): its exponent field is scale + 104.
-        let scale = (scale_exp2.to_bits() >> 23).wrapping_sub(127 - S_MAX);
-        *out = Some(Hit {
-            t,
-            pos: hit_pos,
-            node: end.parent[l],
-            child: end.idx[l] ^ octant_mask ^ 7,
-            level: S_MAX.wrapping_sub(scale),
-            iterations: end.iterations[l],
-        });
     }
 }
 
@@ -563,7 +437,7 @@ const STACK_ROWS: usize = S_MAX as usize;
 const MIN_SCALE_EXP2: f32 = 1.0 / (1u32 << S_MAX) as f32;
 
 /// Packets kept in flight by `stream`: independent traversals whose steps the CPU overlaps.
-const IN_FLIGHT: usize = 4;
+const IN_FLIGHT: usize = 2;
 
 // ---------------------------------------------------------------------------------------------
 // The kernel, written once over lane vector types `F` (8 × f32) and `U` (8 × u32; masks live
@@ -598,268 +472,69 @@ macro_rules! packet_kernel {
             step: u32,
             stack_parent: [U; STACK_ROWS],
             stack_t_max: [F; STACK_ROWS],
-            rays: LaneRays,
+        }
+
+        /// What the hit records need of a finished packet.
+        #[derive(Clone, Copy)]
+        struct PacketEnd {
+            pos: [F; 3],
+            scale_exp2: F,
+            t_min: F,
+            octant: U,
+            parent: U,
+            idx: U,
+            iterations: U,
         }
 
         impl Packet {
-            /// The packet after each lane's scalar setup; lanes rejected there are idle.
+            /// The results of a finished packet (what the scalar kernel returns per lane):
+            /// the lower corner un-mirrored, `origin + t·dir` clamped into the voxel.
             $(#[$attr])*
             #[inline]
-            fn new(root: u32, rays: &[Ray; LANES]) -> Packet {
-                let s = lane_setup(rays);
-                Packet {
-                    coef: axes!(|k| F::from_array(s.coef[k])),
-                    bias: axes!(|k| F::from_array(s.bias[k])),
-                    octant: U::from_array(s.octant),
-                    dir_size: F::from_array(s.dir_size),
-                    origin_size: F::from_array(s.origin_size),
-                    pos: axes!(|k| F::from_array(s.pos[k])),
-                    t_min: F::from_array(s.t_min),
-                    t_max: F::from_array(s.t_max),
-                    h: F::from_array(s.h),
-                    scale_exp2: F::splat(0.5),
-                    parent: U::splat(root),
-                    idx: U::from_array(s.idx),
-                    act: U::from_array(s.act),
-                    iterations: U::splat(0),
-                    capped: 0,
-                    step: 0,
-                    stack_parent: [U::splat(0); STACK_ROWS],
-                    stack_t_max: [F::splat(0.0); STACK_ROWS],
-                    rays: s.rays,
+            fn finish(end: PacketEnd, rays: &LaneRays, out: &mut [Option<Hit>]) {
+                let size = end.scale_exp2;
+                let t = end.t_min;
+                let lo_corner = axes!(|k| {
+                    let mirrored = end.octant.and(U::splat(1 << k)).eq(U::splat(0));
+                    let p = end.pos[k];
+                    F::select(mirrored, F::splat(3.0).sub(p).sub(size), p)
+                });
+                let pos = axes!(|k| {
+                    let p = F::from_array(rays.origin[k])
+                        .add(t.mul(F::from_array(rays.dir[k])));
+                    let lo = lo_corner[k].add(F::splat(DIR_EPSILON));
+                    let hi = lo_corner[k].add(size.sub(F::splat(DIR_EPSILON)));
+                    p.max(lo).min(hi).to_array()
+                });
+                let scale = size.bits().shr::<23>().sub(U::splat(127 - S_MAX));
+                LaneHits {
+                    t: t.to_array(),
+                    pos,
+                    node: end.parent.to_array(),
+                    child: end.idx.xor(end.octant).xor(U::splat(7)).to_array(),
+                    level: U::splat(S_MAX).sub(scale).to_array(),
+                    iterations: end.iterations.to_array(),
                 }
+                .write(out);
             }
 
-            /// One loop iteration of the scalar kernel in every active lane. Returns false
-            /// (doing nothing) once no lane is active; lanes reaching the cap retire here.
-            $(#[$attr])*
-            #[inline]
-            fn step<const COUNT: bool>(
-                &mut self,
-                words: &[u32],
-                opts: &TraceOptions,
-                stats: &mut PacketStats,
-                counters: &mut Counters,
-            ) -> bool {
-                let act = self.act;
-                let active = act.bitmask();
-                if active == 0 {
-                    return false;
+            fn end(&self) -> PacketEnd {
+                PacketEnd {
+                    pos: self.pos,
+                    scale_exp2: self.scale_exp2,
+                    t_min: self.t_min,
+                    octant: self.octant,
+                    parent: self.parent,
+                    idx: self.idx,
+                    iterations: self.iterations,
                 }
-                if self.step >= opts.max_iterations {
-                    self.capped = active;
-                    self.act = U::splat(0);
-                    return false;
-                }
-                self.step += 1;
-                let n_active = active.count_ones();
-                stats.steps += 1;
-                stats.active_lane_steps += n_active as u64;
-                if COUNT {
-                    counters.iterations += n_active;
-                }
-                let (coef, bias, octant) = (self.coef, self.bias, self.octant);
-                let (pos, t_max, h, scale_exp2) = (self.pos, self.t_max, self.h, self.scale_exp2);
-                let (parent, idx) = (self.parent, self.idx);
-                let mut t_min = self.t_min;
-
-                // The parent's descriptor.
-                let desc0 = U::gather(words, parent, act);
-
-                // The child's exit corner.
-                let tc = axes!(|k| pos[k].mul(coef[k]).sub(bias[k]));
-                let tc_max = tc[0].min(tc[1].min(tc[2]));
-
-                // Shifting the child masks left by 16 (24) puts the child's valid (non-leaf)
-                // bit into the sign bit, where masks live.
-                let child_shift = idx.xor(octant);
-                let child_masks = desc0.shl_var(child_shift);
-                let valid = act.and(child_masks.shl::<16>()).and(t_min.le(t_max));
-                let lod = valid.and(
-                    tc_max
-                        .mul(self.dir_size)
-                        .add(self.origin_size)
-                        .ge(scale_exp2),
-                );
-                let isect = valid.and_not(lod);
-
-                // INTERSECT
-                let mut tv_max = t_max.min(tc_max);
-                let half = scale_exp2.mul(F::splat(0.5));
-                if opts.contours {
-                    let desc1 = U::gather(words, parent.add(U::splat(1)), isect);
-                    let with_contour = isect.and(desc1.shl_var(child_shift).shl::<24>());
-                    let lanes = with_contour.bitmask();
-                    if lanes != 0 {
-                        let c = ContourLanes {
-                            words,
-                            rays: &self.rays,
-                            desc1: desc1.to_array(),
-                            child_shift: child_shift.to_array(),
-                            parent: parent.to_array(),
-                            scale_exp2: scale_exp2.to_array(),
-                            octant: octant.to_array(),
-                            pos: axes!(|k| pos[k].to_array()),
-                        };
-                        let (mut tmin, mut tvmax) = (t_min.to_array(), tv_max.to_array());
-                        c.narrow(lanes, &mut tmin, &mut tvmax);
-                        t_min = F::from_array(tmin);
-                        tv_max = F::from_array(tvmax);
-                    }
-                }
-                let ok = isect.and(t_min.le(tv_max));
-                let nonleaf = child_masks.shl::<24>();
-                let hit_now = lod.or(ok.and_not(nonleaf));
-                let push = ok.and(nonleaf);
-                let advance = act.and_not(hit_now.or(push));
-
-                // PUSH
-                let store = push.and(tc_max.lt(h));
-                if COUNT {
-                    counters.intersect += isect.bitmask().count_ones();
-                    counters.push += push.bitmask().count_ones();
-                    counters.stores += store.bitmask().count_ones();
-                    counters.advance += advance.bitmask().count_ones();
-                }
-                // Scatter into the stack by rows: one read-modify-write per distinct scale
-                // among the storing lanes, the first without a branch (a no-op when no lane
-                // stores).
-                {
-                    let scale = scale_exp2.bits().shr::<23>().sub(U::splat(127 - S_MAX));
-                    let scales = scale.to_array();
-                    let mut pending = store.bitmask();
-                    loop {
-                        let first = (pending | 1 << LANES).trailing_zeros() as usize;
-                        let s = scales[first & (LANES - 1)];
-                        let m = store.and(scale.eq(U::splat(s)));
-                        if let (Some(rp), Some(rt)) = (
-                            self.stack_parent.get_mut(s as usize),
-                            self.stack_t_max.get_mut(s as usize),
-                        ) {
-                            *rp = U::select(m, parent, *rp);
-                            *rt = F::select(m, t_max, *rt);
-                        }
-                        pending &= !m.bitmask();
-                        if pending == 0 {
-                            break;
-                        }
-                    }
-                }
-                let mut ofs = desc0.shr::<17>();
-                let far = push.and(desc0.shl::<15>()).bitmask();
-                if far != 0 {
-                    ofs = U::from_array(far_lanes(words, far, ofs.to_array(), parent.to_array()));
-                }
-                let child_parent = parent.add(ofs.add(child_masks.popcount7()).shl::<1>());
-                let to_center = axes!(|k| half.mul(coef[k]).add(tc[k]).gt(t_min));
-                let push_idx = to_center[0]
-                    .and(U::splat(1))
-                    .or(to_center[1].and(U::splat(2)))
-                    .or(to_center[2].and(U::splat(4)));
-                let push_pos = axes!(|k| pos[k].add(half.and_mask(to_center[k])));
-
-                // ADVANCE
-                let stepped = axes!(|k| tc[k].le(tc_max));
-                let step_mask = stepped[0]
-                    .and(U::splat(1))
-                    .or(stepped[1].and(U::splat(2)))
-                    .or(stepped[2].and(U::splat(4)));
-                let adv_pos = axes!(|k| pos[k].sub(scale_exp2.and_mask(stepped[k])));
-                let adv_idx = idx.xor(step_mask);
-                let pop = advance.and_not(adv_idx.and(step_mask).eq(U::splat(0)));
-
-                // POP: the highest bit in which a stepped coordinate changed. pos is a
-                // multiple of scale_exp2, so `(pos − s) + s` (the scalar's "after + s") is
-                // `pos` exactly, and unstepped axes contribute nothing. The bit is the exponent
-                // of the conversion to f32 (exact below 2^24; at or above, the ray left the
-                // root either way, as it does for no differing bit).
-                let differing = axes!(|k| adv_pos[k].bits().xor(pos[k].bits()));
-                let differing = differing[0].or(differing[1]).or(differing[2]);
-                let pop_scale = differing.i32_to_f32().bits().shr::<23>().sub(U::splat(127));
-                let leave = pop.and_not(pop_scale.min_u(U::splat(S_MAX - 1)).eq(pop_scale));
-                let pop_in = pop.and_not(leave);
-                if COUNT {
-                    counters.pop += pop.bitmask().count_ones();
-                }
-                // Gather from the stack by rows, as the scatter above.
-                let (mut pop_parent, mut pop_t_max) = (parent, t_max);
-                {
-                    let pop_scales = pop_scale.to_array();
-                    let mut pending = pop_in.bitmask();
-                    loop {
-                        let first = (pending | 1 << LANES).trailing_zeros() as usize;
-                        let s = pop_scales[first & (LANES - 1)];
-                        let m = pop_in.and(pop_scale.eq(U::splat(s)));
-                        if let (Some(rp), Some(rt)) = (
-                            self.stack_parent.get(s as usize),
-                            self.stack_t_max.get(s as usize),
-                        ) {
-                            pop_parent = U::select(m, *rp, pop_parent);
-                            pop_t_max = F::select(m, *rt, pop_t_max);
-                        }
-                        pending &= !m.bitmask();
-                        if pending == 0 {
-                            break;
-                        }
-                    }
-                }
-                let shifted = axes!(|k| adv_pos[k].bits().shr_var(pop_scale));
-                let pop_pos = axes!(|k| shifted[k].shl_var(pop_scale).as_f32());
-                let pop_idx = shifted[0]
-                    .and(U::splat(1))
-                    .or(shifted[1].shl::<1>().and(U::splat(2)))
-                    .or(shifted[2].shl::<2>().and(U::splat(4)));
-                let pop_exp2 = pop_scale.add(U::splat(127 - S_MAX)).shl::<23>().as_f32();
-
-                // Merge: PUSH, POP and other ADVANCE lanes; finished lanes keep their state.
-                self.pos = axes!(|k| F::select(
-                    advance,
-                    F::select(pop_in, pop_pos[k], adv_pos[k]),
-                    F::select(push, push_pos[k], pos[k]),
-                ));
-                self.idx = U::select(
-                    advance,
-                    U::select(pop_in, pop_idx, adv_idx),
-                    U::select(push, push_idx, idx),
-                );
-                self.t_min = F::select(advance, tc_max, t_min);
-                self.t_max = F::select(push, tv_max, F::select(pop_in, pop_t_max, t_max));
-                self.h = F::select(push, tc_max, F::select(pop_in, F::splat(0.0), h));
-                self.scale_exp2 =
-                    F::select(push, half, F::select(pop_in, pop_exp2, scale_exp2));
-                self.parent =
-                    U::select(push, child_parent, U::select(pop_in, pop_parent, parent));
-                // A PUSH below the deepest level ends the scalar loop (the scale wraps): a miss.
-                let underflow = push.and(scale_exp2.eq(F::splat(MIN_SCALE_EXP2)));
-                self.iterations = U::select(hit_now, U::splat(self.step), self.iterations);
-                self.act = act.and_not(hit_now.or(leave).or(underflow));
-                true
-            }
-
-            /// The results of a finished packet (what the scalar kernel returns per lane).
-            $(#[$attr])*
-            #[inline]
-            fn finish(&self, out: &mut [Option<Hit>]) {
-                let end = LaneEnd {
-                    pos: axes!(|k| self.pos[k].to_array()),
-                    scale_exp2: self.scale_exp2.to_array(),
-                    t_min: self.t_min.to_array(),
-                    octant: self.octant.to_array(),
-                    parent: self.parent.to_array(),
-                    idx: self.idx.to_array(),
-                    iterations: self.iterations.to_array(),
-                };
-                finish_lanes(&end, &self.rays, out);
-            }
-
-            fn capped_lanes(&self) -> [bool; LANES] {
-                std::array::from_fn(|l| self.capped >> l & 1 != 0)
             }
         }
 
-        /// One packet; `COUNT = false` compiles every counter update away.
+        /// One packet; `COUNT = false` compiles every counter update away, `CONTOURS` is
+        /// `opts.contours`.
         $(#[$attr])*
-        pub(super) fn kernel<const COUNT: bool>(
+        pub(super) fn kernel<const COUNT: bool, const CONTOURS: bool>(
             octree: &Octree,
             rays: &[Ray; LANES],
             opts: &TraceOptions,
@@ -871,16 +546,20 @@ macro_rules! packet_kernel {
                 *out = [None; LANES];
                 return [false; LANES];
             };
-            let mut packet = Packet::new(root, rays);
-            while packet.step::<COUNT>(&octree.words, opts, stats, counters) {}
-            packet.finish(out);
-            packet.capped_lanes()
+            let words = &octree.words[..];
+            let (mut steps, mut lane_steps) = (0u64, 0u64);
+            let (mut p, lane_rays) = packet_new!(root, rays);
+            while packet_step!(p, &lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps) {}
+            stats.steps += steps;
+            stats.active_lane_steps += lane_steps;
+            Packet::finish(p.end(), &lane_rays, out);
+            std::array::from_fn(|l| p.capped >> l & 1 != 0)
         }
 
         /// `rays` in packets of 8 with [`IN_FLIGHT`] packets interleaved step by step; a
         /// slot that finishes takes the next 8 rays (persistent threads, in miniature).
         $(#[$attr])*
-        pub(super) fn stream(
+        pub(super) fn stream<const CONTOURS: bool>(
             octree: &Octree,
             rays: &[Ray],
             opts: &TraceOptions,
@@ -893,6 +572,7 @@ macro_rules! packet_kernel {
             };
             let words = &octree.words[..];
             let mut unused = Counters::default();
+            let (mut steps, mut lane_steps) = (0u64, 0u64);
             // A non-finite origin makes a lane idle from the start.
             let idle = Ray::new(Vec3::NAN, Vec3::ONE);
             let chunk = |first: usize| -> [Ray; LANES] {
@@ -900,17 +580,18 @@ macro_rules! packet_kernel {
             };
             let mut next = 0usize;
             let mut first = [usize::MAX; IN_FLIGHT];
-            let mut slots: [Packet; IN_FLIGHT] = std::array::from_fn(|s| {
+            let mut slots: [(Packet, LaneRays); IN_FLIGHT] = std::array::from_fn(|s| {
                 if next < rays.len() {
                     first[s] = next;
                     next += LANES;
                 }
-                Packet::new(root, &chunk(first[s]))
+                packet_new!(root, &chunk(first[s]))
             });
             loop {
                 let mut running = false;
                 for s in 0..IN_FLIGHT {
-                    if slots[s].step::<false>(words, opts, stats, &mut unused) {
+                    let (p, lane_rays) = &mut slots[s];
+                    if packet_step!(*p, lane_rays, words, opts, &mut unused, false, CONTOURS, steps, lane_steps) {
                         running = true;
                         continue;
                     }
@@ -919,14 +600,14 @@ macro_rules! packet_kernel {
                     }
                     let f = first[s];
                     let mut hits = [None; LANES];
-                    slots[s].finish(&mut hits);
+                    Packet::finish(p.end(), lane_rays, &mut hits);
                     let n = LANES.min(rays.len() - f);
                     out[f..f + n].copy_from_slice(&hits[..n]);
                     first[s] = usize::MAX;
                     if next < rays.len() {
                         first[s] = next;
                         next += LANES;
-                        slots[s] = Packet::new(root, &chunk(first[s]));
+                        slots[s] = packet_new!(root, &chunk(next - LANES));
                         running = true;
                     }
                 }
@@ -934,8 +615,309 @@ macro_rules! packet_kernel {
                     break;
                 }
             }
+            stats.steps += steps;
+            stats.active_lane_steps += lane_steps;
         }
     };
+}
+
+/// The scalar kernel's setup in every lane of a packet for the rays `$rays`: the same
+/// operations on the same values (minima and maxima here see neither NaN nor −0.0 where the
+/// result matters). Lanes the setup rejects (non-finite input, empty span) are idle. Gives
+/// `(Packet, LaneRays)`; a macro so that the state is built in place, in registers.
+macro_rules! packet_new {
+    ($root:expr, $rays:expr) => {{
+        let root: u32 = $root;
+        let rays: &[Ray; LANES] = $rays;
+        let mut o = [[0.0f32; LANES]; 3];
+        let mut d = [[0.0f32; LANES]; 3];
+        let mut size = [[0.0f32; LANES]; 3];
+        for (l, r) in rays.iter().enumerate() {
+            for k in 0..3 {
+                o[k][l] = r.origin[k];
+                d[k][l] = r.dir[k];
+            }
+            size[0][l] = r.origin_size;
+            size[1][l] = r.dir_size;
+            size[2][l] = r.t_max;
+        }
+        let ov = axes!(|k| F::from_array(o[k]));
+        let dv = axes!(|k| F::from_array(d[k]));
+        let ray_t_max = F::from_array(size[2]);
+        let exponent = U::splat(0x7f80_0000);
+        let sign = U::splat(0x8000_0000);
+        let non_finite = |x: F| x.bits().and(exponent).eq(exponent);
+        // Finite origin and direction, t_max not NaN.
+        let mut ok = ray_t_max.eq(ray_t_max);
+        for k in 0..3 {
+            ok = ok.and_not(non_finite(ov[k])).and_not(non_finite(dv[k]));
+        }
+        // clamp_direction: |d| < 2^-23 becomes ±2^-23, sign kept.
+        let dc = axes!(|k| {
+            let abs = dv[k].bits().and_not(sign).as_f32();
+            let eps = dv[k].bits().and(sign).or(F::splat(DIR_EPSILON).bits()).as_f32();
+            F::select(abs.lt(F::splat(DIR_EPSILON)), eps, dv[k])
+        });
+        // coef = 1/−|d|, bias = coef·o; an axis with d > 0 is mirrored.
+        let coef = axes!(|k| F::splat(1.0).div(dc[k].bits().or(sign).as_f32()));
+        let positive = axes!(|k| dc[k].gt(F::splat(0.0)));
+        let bias = axes!(|k| {
+            let b = coef[k].mul(ov[k]);
+            F::select(positive[k], F::splat(3.0).mul(coef[k]).sub(b), b)
+        });
+        let octant = U::splat(7).xor(
+            positive[0]
+                .and(U::splat(1))
+                .or(positive[1].and(U::splat(2)))
+                .or(positive[2].and(U::splat(4))),
+        );
+        for k in 0..3 {
+            ok = ok.and_not(non_finite(bias[k]));
+        }
+        // The root span. Its t values are never −0.0 (`2·coef`, `coef` are nonzero).
+        let t2 = axes!(|k| F::splat(2.0).mul(coef[k]).sub(bias[k]));
+        let t1 = axes!(|k| coef[k].sub(bias[k]));
+        let t_root_min = t2[0].max(t2[1].max(t2[2]));
+        let t_root_max = t1[0].min(t1[1].min(t1[2]));
+        let t_min = t_root_min.max(F::splat(0.0));
+        // Only the sign of a zero may differ from `f32::min` here, and t_max is only
+        // ever compared.
+        let t_max = t_root_max.min(ray_t_max);
+        ok = ok.and(t_min.le(t_max));
+        let mid = axes!(|k| F::splat(1.5).mul(coef[k]).sub(bias[k]).gt(t_min));
+        let idx = mid[0]
+            .and(U::splat(1))
+            .or(mid[1].and(U::splat(2)))
+            .or(mid[2].and(U::splat(4)));
+        let packet = Packet {
+            coef,
+            bias,
+            octant,
+            dir_size: F::from_array(size[1]),
+            origin_size: F::from_array(size[0]),
+            pos: axes!(|k| F::select(mid[k], F::splat(1.5), F::splat(1.0))),
+            t_min,
+            t_max,
+            h: t_root_max,
+            scale_exp2: F::splat(0.5),
+            parent: U::splat(root),
+            idx,
+            act: ok,
+            iterations: U::splat(0),
+            capped: 0,
+            step: 0,
+            stack_parent: [U::splat(0); STACK_ROWS],
+            stack_t_max: [F::splat(0.0); STACK_ROWS],
+        };
+        let lane_rays = LaneRays {
+            origin: o,
+            dir: d,
+            d_clamped: axes!(|k| dc[k].to_array()),
+        };
+        (packet, lane_rays)
+    }};
+}
+
+/// One loop iteration of the scalar kernel in every active lane of the packet `$p`; false
+/// (doing nothing) once no lane is active. Lanes reaching the iteration cap retire here.
+/// A macro rather than a method so that it is inlined into each loop with the backend's
+/// target features.
+macro_rules! packet_step {
+    ($p:expr, $rays:expr, $words:expr, $opts:expr, $counters:expr, $count:expr, $contours:expr,
+     $steps:ident, $lane_steps:ident) => {{
+        let p = &mut $p;
+        let lane_rays: &LaneRays = $rays;
+        let words: &[u32] = $words;
+        let counters: &mut Counters = $counters;
+        let act = p.act;
+        let active = act.bitmask();
+        if active == 0 {
+            false
+        } else if p.step >= $opts.max_iterations {
+            p.capped = active;
+            p.act = U::splat(0);
+            false
+        } else {
+            p.step += 1;
+            let n_active = active.count_ones();
+            $steps += 1;
+            $lane_steps += n_active as u64;
+            if $count {
+                counters.iterations += n_active;
+            }
+            let (coef, bias, octant) = (p.coef, p.bias, p.octant);
+            let (pos, t_max, h, scale_exp2) = (p.pos, p.t_max, p.h, p.scale_exp2);
+            let (parent, idx) = (p.parent, p.idx);
+            let mut t_min = p.t_min;
+
+            // The parent's descriptor.
+            let desc0 = U::gather(words, parent, act);
+
+            // The child's exit corner.
+            let tc = axes!(|k| pos[k].mul(coef[k]).sub(bias[k]));
+            let tc_max = tc[0].min(tc[1].min(tc[2]));
+
+            // Shifting the child masks left by 16 (24) puts the child's valid (non-leaf) bit
+            // into the sign bit, where masks live.
+            let child_shift = idx.xor(octant);
+            let child_masks = desc0.shl_var(child_shift);
+            let valid = act.and(child_masks.shl::<16>()).and(t_min.le(t_max));
+            let lod = valid.and(tc_max.mul(p.dir_size).add(p.origin_size).ge(scale_exp2));
+            let isect = valid.and_not(lod);
+
+            // INTERSECT
+            let mut tv_max = t_max.min(tc_max);
+            let half = scale_exp2.mul(F::splat(0.5));
+            if $contours {
+                let desc1 = U::gather(words, parent.add(U::splat(1)), isect);
+                let with_contour = isect.and(desc1.shl_var(child_shift).shl::<24>());
+                let lanes = with_contour.bitmask();
+                if lanes != 0 {
+                    let c = ContourLanes {
+                        words,
+                        rays: lane_rays,
+                        desc1: desc1.to_array(),
+                        child_shift: child_shift.to_array(),
+                        parent: parent.to_array(),
+                        scale_exp2: scale_exp2.to_array(),
+                        octant: octant.to_array(),
+                        pos: axes!(|k| pos[k].to_array()),
+                    };
+                    let (mut tmin, mut tvmax) = (t_min.to_array(), tv_max.to_array());
+                    c.narrow(lanes, &mut tmin, &mut tvmax);
+                    t_min = F::from_array(tmin);
+                    tv_max = F::from_array(tvmax);
+                }
+            }
+            let ok = isect.and(t_min.le(tv_max));
+            let nonleaf = child_masks.shl::<24>();
+            let hit_now = lod.or(ok.and_not(nonleaf));
+            let push = ok.and(nonleaf);
+            let advance = act.and_not(hit_now.or(push));
+
+            // PUSH
+            let store = push.and(tc_max.lt(h));
+            if $count {
+                counters.intersect += isect.bitmask().count_ones();
+                counters.push += push.bitmask().count_ones();
+                counters.stores += store.bitmask().count_ones();
+                counters.advance += advance.bitmask().count_ones();
+            }
+            // Scatter into the stack by rows: one read-modify-write per distinct scale among
+            // the storing lanes, the first without a branch (a no-op when no lane stores).
+            {
+                let scale = scale_exp2.bits().shr::<23>().sub(U::splat(127 - S_MAX));
+                let scales = scale.to_array();
+                let mut pending = store.bitmask();
+                loop {
+                    let first = (pending | 1 << LANES).trailing_zeros() as usize;
+                    let s = scales[first & (LANES - 1)];
+                    let m = store.and(scale.eq(U::splat(s)));
+                    if let (Some(rp), Some(rt)) = (
+                        p.stack_parent.get_mut(s as usize),
+                        p.stack_t_max.get_mut(s as usize),
+                    ) {
+                        // Opaque old rows: a blend of a row into itself would become a
+                        // masked store, which later row loads cannot forward from.
+                        let (old_p, old_t) = std::hint::black_box((*rp, *rt));
+                        *rp = U::select(m, parent, old_p);
+                        *rt = F::select(m, t_max, old_t);
+                    }
+                    pending &= !m.bitmask();
+                    if pending == 0 {
+                        break;
+                    }
+                }
+            }
+            let mut ofs = desc0.shr::<17>();
+            let far = push.and(desc0.shl::<15>()).bitmask();
+            if far != 0 {
+                ofs = U::from_array(far_lanes(words, far, ofs.to_array(), parent.to_array()));
+            }
+            let child_parent = parent.add(ofs.add(child_masks.popcount7()).shl::<1>());
+            let to_center = axes!(|k| half.mul(coef[k]).add(tc[k]).gt(t_min));
+            let push_idx = to_center[0]
+                .and(U::splat(1))
+                .or(to_center[1].and(U::splat(2)))
+                .or(to_center[2].and(U::splat(4)));
+            let push_pos = axes!(|k| pos[k].add(half.and_mask(to_center[k])));
+
+            // ADVANCE
+            let stepped = axes!(|k| tc[k].le(tc_max));
+            let step_mask = stepped[0]
+                .and(U::splat(1))
+                .or(stepped[1].and(U::splat(2)))
+                .or(stepped[2].and(U::splat(4)));
+            let adv_pos = axes!(|k| pos[k].sub(scale_exp2.and_mask(stepped[k])));
+            let adv_idx = idx.xor(step_mask);
+            let pop = advance.and_not(adv_idx.and(step_mask).eq(U::splat(0)));
+
+            // POP: the highest bit in which a stepped coordinate changed. pos is a multiple of
+            // scale_exp2, so `(pos − s) + s` (the scalar's "after + s") is `pos` exactly, and
+            // unstepped axes contribute nothing. The bit is the exponent of the conversion to
+            // f32 (exact below 2^24; at or above, the ray left the root either way, as it does
+            // for no differing bit).
+            let differing = axes!(|k| adv_pos[k].bits().xor(pos[k].bits()));
+            let differing = differing[0].or(differing[1]).or(differing[2]);
+            let pop_scale = differing.i32_to_f32().bits().shr::<23>().sub(U::splat(127));
+            let leave = pop.and_not(pop_scale.min_u(U::splat(S_MAX - 1)).eq(pop_scale));
+            let pop_in = pop.and_not(leave);
+            if $count {
+                counters.pop += pop.bitmask().count_ones();
+            }
+            // Gather from the stack by rows, as the scatter above.
+            let (mut pop_parent, mut pop_t_max) = (parent, t_max);
+            {
+                let pop_scales = pop_scale.to_array();
+                let mut pending = pop_in.bitmask();
+                loop {
+                    let first = (pending | 1 << LANES).trailing_zeros() as usize;
+                    let s = pop_scales[first & (LANES - 1)];
+                    let m = pop_in.and(pop_scale.eq(U::splat(s)));
+                    if let (Some(rp), Some(rt)) = (
+                        p.stack_parent.get(s as usize),
+                        p.stack_t_max.get(s as usize),
+                    ) {
+                        pop_parent = U::select(m, *rp, pop_parent);
+                        pop_t_max = F::select(m, *rt, pop_t_max);
+                    }
+                    pending &= !m.bitmask();
+                    if pending == 0 {
+                        break;
+                    }
+                }
+            }
+            let shifted = axes!(|k| adv_pos[k].bits().shr_var(pop_scale));
+            let pop_pos = axes!(|k| shifted[k].shl_var(pop_scale).as_f32());
+            let pop_idx = shifted[0]
+                .and(U::splat(1))
+                .or(shifted[1].shl::<1>().and(U::splat(2)))
+                .or(shifted[2].shl::<2>().and(U::splat(4)));
+            let pop_exp2 = pop_scale.add(U::splat(127 - S_MAX)).shl::<23>().as_f32();
+
+            // Merge: PUSH, POP and other ADVANCE lanes; finished lanes keep their state.
+            p.pos = axes!(|k| F::select(
+                advance,
+                F::select(pop_in, pop_pos[k], adv_pos[k]),
+                F::select(push, push_pos[k], pos[k]),
+            ));
+            p.idx = U::select(
+                advance,
+                U::select(pop_in, pop_idx, adv_idx),
+                U::select(push, push_idx, idx),
+            );
+            p.t_min = F::select(advance, tc_max, t_min);
+            p.t_max = F::select(push, tv_max, F::select(pop_in, pop_t_max, t_max));
+            p.h = F::select(push, tc_max, F::select(pop_in, F::splat(0.0), h));
+            p.scale_exp2 = F::select(push, half, F::select(pop_in, pop_exp2, scale_exp2));
+            p.parent = U::select(push, child_parent, U::select(pop_in, pop_parent, parent));
+            // A PUSH below the deepest level ends the scalar loop (the scale wraps): a miss.
+            let underflow = push.and(scale_exp2.eq(F::splat(MIN_SCALE_EXP2)));
+            p.iterations = U::select(hit_now, U::splat(p.step), p.iterations);
+            p.act = act.and_not(hit_now.or(leave).or(underflow));
+            true
+        }
+    }};
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -988,14 +970,19 @@ mod portable {
         fn mul(self, b: F) -> F {
             lanes!(F, 0.0, |i| self.0[i] * b.0[i])
         }
-        /// `a < b ? a : b` (`minps`); `f32::min` but for the sign of a zero result.
+        #[inline(always)]
+        fn div(self, b: F) -> F {
+            lanes!(F, 0.0, |i| self.0[i] / b.0[i])
+        }
+        /// `a < b ? a : b` (`minps`); `f32::min` but for NaN and the sign of a zero result.
         #[inline(always)]
         fn min(self, b: F) -> F {
-            lanes!(F, 0.0, |i| if self.0[i] < b.0[i] {
-                self.0[i]
-            } else {
-                b.0[i]
-            })
+            lanes!(F, 0.0, |i| if self.0[i] < b.0[i] { self.0[i] } else { b.0[i] })
+        }
+        /// `a > b ? a : b` (`maxps`); `f32::max` but for NaN and the sign of a zero result.
+        #[inline(always)]
+        fn max(self, b: F) -> F {
+            lanes!(F, 0.0, |i| if self.0[i] > b.0[i] { self.0[i] } else { b.0[i] })
         }
         #[inline(always)]
         fn lt(self, b: F) -> U {
@@ -1029,11 +1016,7 @@ mod portable {
         /// `a` where the sign bit of `m` is set, else `b`.
         #[inline(always)]
         fn select(m: U, a: F, b: F) -> F {
-            lanes!(F, 0.0, |i| if (m.0[i] as i32) < 0 {
-                a.0[i]
-            } else {
-                b.0[i]
-            })
+            lanes!(F, 0.0, |i| if (m.0[i] as i32) < 0 { a.0[i] } else { b.0[i] })
         }
     }
 
@@ -1145,13 +1128,29 @@ mod portable {
 }
 
 // ---------------------------------------------------------------------------------------------
-// AVX2 backend: one 256-bit register per lane vector. Every function here is compiled with
-// the features `avx2_available` detects and is only reachable through `avx2::kernel` and
-// `avx2::stream`, which the dispatch calls after that detection; value intrinsics are safe in
-// such functions, so `unsafe` is only needed for the gathers (raw pointers).
+// x86 backends: one 256-bit register per lane vector, the same code compiled for AVX2 and for
+// AVX-512 (VL: 32 vector registers, mask registers). Every function of a backend is compiled
+// with the features its `*_available` detects and is only reachable through its `kernel` and
+// `stream`, which the dispatch calls after that detection; value intrinsics are safe in such
+// functions, so `unsafe` is only needed for the gathers (raw pointers). No FMA: products and
+// sums must round separately, as in the scalar kernel.
+
+/// Functions with the backend's target features.
+#[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+macro_rules! x86_fns {
+    ($feat:literal; $($(#[$m:meta])* fn $name:ident $(<const $c:ident: $ct:ty>)? ($($args:tt)*) -> $ret:ty $body:block)*) => {
+        $(
+            $(#[$m])*
+            #[target_feature(enable = $feat)]
+            #[inline]
+            fn $name $(<const $c: $ct>)? ($($args)*) -> $ret $body
+        )*
+    };
+}
 
 #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
-mod avx2 {
+macro_rules! x86_backend {
+    ($feat:literal) => {
     #[cfg(target_arch = "x86")]
     use std::arch::x86::*;
     #[cfg(target_arch = "x86_64")]
@@ -1165,21 +1164,11 @@ mod avx2 {
     #[derive(Clone, Copy)]
     struct U(__m256i);
 
-    /// The functions, with the backend's features (no FMA: products and sums must round
-    /// separately, as in the scalar kernel).
-    macro_rules! avx2_fns {
-        ($($(#[$m:meta])* fn $name:ident $(<const $c:ident: $ct:ty>)? ($($args:tt)*) -> $ret:ty $body:block)*) => {
-            $(
-                $(#[$m])*
-                #[target_feature(enable = "avx2,popcnt,bmi1")]
-                #[inline]
-                fn $name $(<const $c: $ct>)? ($($args)*) -> $ret $body
-            )*
-        };
-    }
+    const HW_GATHER: bool = true;
 
     impl F {
-        avx2_fns! {
+        x86_fns! {
+            $feat;
             fn splat(v: f32) -> F {
                 F(_mm256_set1_ps(v))
             }
@@ -1198,9 +1187,16 @@ mod avx2 {
             fn mul(self, b: F) -> F {
                 F(_mm256_mul_ps(self.0, b.0))
             }
+            fn div(self, b: F) -> F {
+                F(_mm256_div_ps(self.0, b.0))
+            }
             /// `a < b ? a : b`, as the portable backend.
             fn min(self, b: F) -> F {
                 F(_mm256_min_ps(self.0, b.0))
+            }
+            /// `a > b ? a : b`, as the portable backend.
+            fn max(self, b: F) -> F {
+                F(_mm256_max_ps(self.0, b.0))
             }
             fn lt(self, b: F) -> U {
                 U(_mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(self.0, b.0)))
@@ -1230,7 +1226,8 @@ mod avx2 {
     }
 
     impl U {
-        avx2_fns! {
+        x86_fns! {
+            $feat;
             fn splat(v: u32) -> U {
                 U(_mm256_set1_epi32(v as i32))
             }
@@ -1312,7 +1309,7 @@ mod avx2 {
                 let Some(last) = words.len().checked_sub(1) else {
                     return U::splat(0);
                 };
-                if last > i32::MAX as usize {
+                if last > i32::MAX as usize || !HW_GATHER {
                     // Offsets would not fit the gather's signed 32-bit indices.
                     return U(bytemuck::cast(load_lanes(words, idx.to_array(), mask.to_array())));
                 }
@@ -1334,5 +1331,18 @@ mod avx2 {
         }
     }
 
-    packet_kernel!(#[target_feature(enable = "avx2,popcnt,bmi1")]);
+    packet_kernel!(#[target_feature(enable = $feat)]);
+    };
+}
+
+/// AVX2 (and POPCNT, BMI1).
+#[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+mod avx2 {
+    x86_backend!("avx2,popcnt,bmi1");
+}
+
+/// The same code with AVX-512 F/VL/BW/DQ enabled.
+#[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+mod avx512 {
+    x86_backend!("avx2,avx512f,avx512vl,avx512bw,avx512dq,popcnt,bmi1");
 }
