@@ -652,11 +652,13 @@ fn camera_rays_match_scalar() {
     // Cameras close to the sheet, so that the thin set fills the view.
     let mut tally = Tally::default();
     let mut rng = Rng(99);
-    let centre = Vec3::splat(1.5);
     let ulp = (-23f32).exp2();
+    // The sheet's centre (its voxels span 24 ulps in x and y, one at z = 1.5 + 3 ulps).
+    let centre = Vec3::new(1.5, 1.5, 1.5 + 3.5 * ulp);
     for _ in 0..6 {
-        let eye = centre + rng.direction() * 64.0 * ulp;
-        for rays in camera_packets(eye, centre, 1.4, 128, 128, false) {
+        let dir = (rng.direction() * Vec3::new(0.4, 0.4, 1.0)).normalize();
+        let eye = centre + dir * rng.range(16.0, 40.0) * ulp;
+        for rays in camera_packets(eye, centre, 1.2, 128, 128, false) {
             check_packet(
                 "camera level-23 set",
                 &deep,
@@ -909,7 +911,7 @@ fn speed_sphere_depth10() {
             continue;
         }
         let n = packets.len() * 8;
-        let rounds = if only_backend_set() { 2 } else { 3 };
+        let rounds = if only_backend_set() { 3 } else { 5 };
         let (scalar, hits) = mrays(n, rounds, || {
             let mut hits = 0;
             for p in packets {
@@ -920,7 +922,8 @@ fn speed_sphere_depth10() {
             hits
         });
         println!(
-            "sphere L10, {name}: {n} rays, {hits} hits; scalar {scalar:.2} Mrays/s single thread"
+            "sphere L10 ({} MB), {name}: {n} rays, {hits} hits; scalar {scalar:.2} Mrays/s single thread",
+            o.bytes() >> 20
         );
         let only_backend = std::env::var("ESVO_BACKEND").unwrap_or_default();
         for backend in PacketBackend::available() {

@@ -4,8 +4,9 @@
 //! ESVO source implements it (`cuda/Raycast.inl`), one ray at a time, reading the same dwords a
 //! GPU ray caster reads. Faster CPU variants and the GPU kernel are checked against it.
 //!
-//! [`trace_packet`] ([`packet`]) traces 8 rays at once as a SIMT packet (AVX2 where the CPU has
-//! it), with results identical to [`trace`] ray for ray.
+//! [`trace_packet`] ([`packet`]) traces 8 rays at once as a SIMT packet (AVX2 or AVX-512 where
+//! the CPU has them), [`trace_rays`] any number of rays with several packets in flight; their
+//! results are identical to [`trace`] ray for ray.
 //!
 //! # Conventions
 //!

@@ -2,31 +2,51 @@
 //!
 //! The eight rays of a packet are the eight lanes of one warp. All lanes run one shared loop;
 //! each loop *step* performs exactly one iteration of the scalar kernel ([`super::trace`]) for
-//! every lane still running (PUSH, ADVANCE with or without POP, or a hit), and lanes that have
-//! finished are masked off. Every lane makes the scalar algorithm's state transitions on the
-//! scalar algorithm's values, so the result of each ray is the scalar one: the same
-//! `Option<Hit>`, bit for bit (`t` included), and the same iteration count.
+//! every lane still running (a hit, a PUSH, or an ADVANCE with or without POP), and lanes that
+//! have finished are masked off. Every lane makes the scalar algorithm's state transitions on
+//! the scalar algorithm's values, so the result of each ray is the scalar one: the same
+//! `Option<Hit>`, bit for bit (`t` and `pos` included), and the same iteration count.
+//! [`PacketStats`] counts steps and active lanes, the paper's SIMD efficiency.
 //!
-//! State is kept as structure of arrays (`[f32; 8]` / `[u32; 8]` per variable). The parts that
-//! are uniform across lanes are vector code: the per-axis corner and centre t values, the
-//! corner/step/child masks, the LOD test, the child pointer arithmetic (7-bit popcount) and the
-//! POP bit tricks (highest differing bit through an integer-to-float conversion, truncation by
-//! variable shifts). PUSH and ADVANCE/POP are both evaluated for all lanes and merged by lane
-//! masks. Only the divergent memory operations are per lane: stack writes, far pointers and
-//! contours; descriptor fetches and stack reads are gathers (AVX2) or per-lane loads.
+//! # Structure
 //!
-//! Why the results are bit-identical: each lane evaluates the same IEEE operations as the scalar
-//! kernel in the same order (a product and a sum are two roundings here as there; no fused
-//! multiply-add is ever emitted because Rust does not contract float expressions, and this module
-//! enables no FMA feature). Minima and maxima only differ from `f32::min`/`max` in the sign of
-//! a zero result; the corner t values are never `-0.0` (`pos·coef` is nonzero), and the only
-//! min/max whose zero sign can reach the output (`t_min` narrowed by a contour) and the ray setup
-//! are evaluated per lane with the scalar code.
+//! State is structure of arrays: one 8-lane vector per variable (`F`: 8 × f32, `U`: 8 × u32;
+//! lane masks live in the sign bit, as `blendv` and `movmsk` read them). Everything uniform is
+//! vector code: the ray setup, the corner and centre t values, the LOD and span tests, the
+//! child masks (shifted so that the valid / non-leaf bit lands in the sign bit), the child
+//! pointer (7-bit popcount by nibble lookup), the ADVANCE step masks, the POP bit tricks (the
+//! highest differing bit from the exponent of an integer-to-float conversion, truncation by
+//! variable shifts) and the hit record. PUSH, ADVANCE and POP are all evaluated for every lane
+//! and merged by lane masks. Descriptor words are gathered (bounds-checked lane by lane);
+//! the stack is kept by rows (row `s`: every lane's entry for scale `s`), written and read with
+//! one blend per distinct scale among the lanes that PUSH or POP. Only contours and far
+//! pointers run per lane, with the scalar code.
 //!
-//! Dispatch ([`PacketBackend`]): on x86/x86-64 with AVX2 (detected at run time) the kernel is
-//! compiled with `target_feature(enable = "avx2")`, lanes in one 256-bit register per variable,
-//! with gathers for descriptor and stack reads. Elsewhere the same kernel is compiled for the
-//! baseline target (SSE2 on x86-64, two 128-bit halves; plain scalar lanes on other CPUs).
+//! [`trace_rays`] keeps several packets in flight and interleaves their steps, each step
+//! gathering the next step's descriptors at its end, so that one packet's gather latency
+//! overlaps the others' work; a finished packet's slot takes the next 8 rays.
+//!
+//! # Why the results are bit-identical
+//!
+//! Each lane evaluates the scalar kernel's IEEE operations in the same order on the same
+//! values: products and sums round separately here as there (Rust never contracts float
+//! expressions into fused multiply-adds, and no FMA intrinsic is used), divisions are IEEE
+//! divisions. Vector minima and maxima (`a < b ? a : b`) differ from `f32::min`/`max` only for
+//! NaN and in the sign of a zero result; the operands here are never NaN, and the t values
+//! they pick from are never `−0.0` (`pos·coef` and `2·coef`, `coef` are nonzero) except for
+//! `t_max`, which is only ever compared. The one place where a `−0.0` may reach `t_min` (a
+//! contour's entry) runs per lane with the scalar code. The shortcuts that replace scalar
+//! steps are exact: the POP's "position after the step + scale" is the position before it
+//! (positions are multiples of the voxel size in `[0.5, 2)`), and fetching the descriptor
+//! every step rather than after each PUSH or POP reads the same word.
+//!
+//! # Dispatch
+//!
+//! [`PacketBackend`], detected at run time: [`PacketBackend::Avx512`] and
+//! [`PacketBackend::Avx2`] compile the kernel with `#[target_feature]` for those extensions
+//! (8 lanes in one 256-bit register; AVX-512 adds 32 registers and mask registers);
+//! [`PacketBackend::Portable`] compiles it for the baseline target (SSE2 on x86-64, scalar
+//! lanes elsewhere). All of them are tested against the scalar kernel.
 
 use glam::Vec3;
 
@@ -181,7 +201,7 @@ pub fn trace_packet_with(
 }
 
 /// Trace any number of rays in packets of 8 (the last one padded with idle lanes) with the
-/// best backend, keeping two packets in flight so that the CPU overlaps their steps;
+/// best backend, keeping several packets in flight so that the CPU overlaps their steps;
 /// `out[i]` is what [`super::trace`] returns for `rays[i]`. `out.len()` must equal `rays.len()`.
 pub fn trace_rays(
     octree: &Octree,
@@ -273,7 +293,11 @@ impl LaneRays {
         Vec3::new(self.origin[0][l], self.origin[1][l], self.origin[2][l])
     }
     fn d_clamped(&self, l: usize) -> Vec3 {
-        Vec3::new(self.d_clamped[0][l], self.d_clamped[1][l], self.d_clamped[2][l])
+        Vec3::new(
+            self.d_clamped[0][l],
+            self.d_clamped[1][l],
+            self.d_clamped[2][l],
+        )
     }
 }
 
@@ -295,7 +319,11 @@ fn load_lanes(words: &[u32], idx: [u32; LANES], mask: [u32; LANES]) -> [u32; LAN
     for l in 0..LANES {
         let i = idx[l];
         let v = words.get(i.min(last) as usize).copied().unwrap_or(0);
-        r[l] = if i <= last && (mask[l] as i32) < 0 { v } else { 0 };
+        r[l] = if i <= last && (mask[l] as i32) < 0 {
+            v
+        } else {
+            0
+        };
     }
     r
 }
@@ -436,15 +464,20 @@ const STACK_ROWS: usize = S_MAX as usize;
 /// `scale_exp2` of the deepest voxels (scale 0): a PUSH below them leaves the scalar loop.
 const MIN_SCALE_EXP2: f32 = 1.0 / (1u32 << S_MAX) as f32;
 
-/// Packets kept in flight by `stream`: independent traversals whose steps the CPU overlaps.
-const IN_FLIGHT: usize = 2;
+/// Packets the x86 backends keep in flight in `stream`: independent traversals whose steps
+/// (and descriptor gathers) the CPU overlaps; 4 measured best on the depth-10 sphere.
+#[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+const X86_IN_FLIGHT: usize = 4;
 
 // ---------------------------------------------------------------------------------------------
 // The kernel, written once over lane vector types `F` (8 × f32) and `U` (8 × u32; masks live
 // in the sign bit) and expanded per backend with that backend's function attributes.
 
 macro_rules! packet_kernel {
-    ($(#[$attr:meta])*) => {
+    ($in_flight:expr $(, #[$attr:meta])*) => {
+        /// Packets kept in flight by `stream`.
+        const IN_FLIGHT: usize = $in_flight;
+
         /// One packet in flight: per-ray constants, the traversal state of the 8 lanes, their
         /// stacks.
         ///
@@ -466,10 +499,16 @@ macro_rules! packet_kernel {
             idx: U,
             /// Lanes still running (sign bit).
             act: U,
+            /// Word 0 of each running lane's parent descriptor, fetched at the end of the
+            /// previous step (so that with packets interleaved the gather's latency overlaps
+            /// the other packets' work).
+            desc0: U,
             /// Iterations of lanes that hit (0 for the others; a hit takes at least one).
             iterations: U,
             capped: u32,
             step: u32,
+            /// Whether any lane has a footprint (else the LOD test never stops a lane).
+            lod: bool,
             stack_parent: [U; STACK_ROWS],
             stack_t_max: [F; STACK_ROWS],
         }
@@ -548,15 +587,17 @@ macro_rules! packet_kernel {
             };
             let words = &octree.words[..];
             let (mut steps, mut lane_steps) = (0u64, 0u64);
-            let (mut p, lane_rays) = packet_new!(root, rays);
-            while packet_step!(p, &lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps) {}
+            let (mut p, lane_rays) = packet_new!(root, rays, words);
+            while packet_step!(
+                p, &lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps
+            ) {}
             stats.steps += steps;
             stats.active_lane_steps += lane_steps;
             Packet::finish(p.end(), &lane_rays, out);
             std::array::from_fn(|l| p.capped >> l & 1 != 0)
         }
 
-        /// `rays` in packets of 8 with [`IN_FLIGHT`] packets interleaved step by step; a
+        /// `rays` in packets of 8 with `IN_FLIGHT` packets interleaved step by step; a
         /// slot that finishes takes the next 8 rays (persistent threads, in miniature).
         $(#[$attr])*
         pub(super) fn stream<const CONTOURS: bool>(
@@ -576,7 +617,7 @@ macro_rules! packet_kernel {
             // A non-finite origin makes a lane idle from the start.
             let idle = Ray::new(Vec3::NAN, Vec3::ONE);
             let chunk = |first: usize| -> [Ray; LANES] {
-                std::array::from_fn(|i| rays.get(first + i).copied().unwrap_or(idle))
+                std::array::from_fn(|i| rays.get(first.saturating_add(i)).copied().unwrap_or(idle))
             };
             let mut next = 0usize;
             let mut first = [usize::MAX; IN_FLIGHT];
@@ -585,13 +626,16 @@ macro_rules! packet_kernel {
                     first[s] = next;
                     next += LANES;
                 }
-                packet_new!(root, &chunk(first[s]))
+                packet_new!(root, &chunk(first[s]), words)
             });
             loop {
                 let mut running = false;
                 for s in 0..IN_FLIGHT {
                     let (p, lane_rays) = &mut slots[s];
-                    if packet_step!(*p, lane_rays, words, opts, &mut unused, false, CONTOURS, steps, lane_steps) {
+                    let unused = &mut unused;
+                    if packet_step!(
+                        *p, lane_rays, words, opts, unused, false, CONTOURS, steps, lane_steps
+                    ) {
                         running = true;
                         continue;
                     }
@@ -607,7 +651,7 @@ macro_rules! packet_kernel {
                     if next < rays.len() {
                         first[s] = next;
                         next += LANES;
-                        slots[s] = packet_new!(root, &chunk(next - LANES));
+                        slots[s] = packet_new!(root, &chunk(next - LANES), words);
                         running = true;
                     }
                 }
@@ -626,9 +670,10 @@ macro_rules! packet_kernel {
 /// result matters). Lanes the setup rejects (non-finite input, empty span) are idle. Gives
 /// `(Packet, LaneRays)`; a macro so that the state is built in place, in registers.
 macro_rules! packet_new {
-    ($root:expr, $rays:expr) => {{
+    ($root:expr, $rays:expr, $words:expr) => {{
         let root: u32 = $root;
         let rays: &[Ray; LANES] = $rays;
+        let words: &[u32] = $words;
         let mut o = [[0.0f32; LANES]; 3];
         let mut d = [[0.0f32; LANES]; 3];
         let mut size = [[0.0f32; LANES]; 3];
@@ -655,7 +700,11 @@ macro_rules! packet_new {
         // clamp_direction: |d| < 2^-23 becomes ±2^-23, sign kept.
         let dc = axes!(|k| {
             let abs = dv[k].bits().and_not(sign).as_f32();
-            let eps = dv[k].bits().and(sign).or(F::splat(DIR_EPSILON).bits()).as_f32();
+            let eps = dv[k]
+                .bits()
+                .and(sign)
+                .or(F::splat(DIR_EPSILON).bits())
+                .as_f32();
             F::select(abs.lt(F::splat(DIR_EPSILON)), eps, dv[k])
         });
         // coef = 1/−|d|, bias = coef·o; an axis with d > 0 is mirrored.
@@ -704,8 +753,10 @@ macro_rules! packet_new {
             idx,
             act: ok,
             iterations: U::splat(0),
+            desc0: U::gather(words, U::splat(root), ok),
             capped: 0,
             step: 0,
+            lod: size[0].iter().chain(&size[1]).any(|&x| x != 0.0),
             stack_parent: [U::splat(0); STACK_ROWS],
             stack_t_max: [F::splat(0.0); STACK_ROWS],
         };
@@ -751,7 +802,7 @@ macro_rules! packet_step {
             let mut t_min = p.t_min;
 
             // The parent's descriptor.
-            let desc0 = U::gather(words, parent, act);
+            let desc0 = p.desc0;
 
             // The child's exit corner.
             let tc = axes!(|k| pos[k].mul(coef[k]).sub(bias[k]));
@@ -761,8 +812,14 @@ macro_rules! packet_step {
             // into the sign bit, where masks live.
             let child_shift = idx.xor(octant);
             let child_masks = desc0.shl_var(child_shift);
-            let valid = act.and(child_masks.shl::<16>()).and(t_min.le(t_max));
-            let lod = valid.and(tc_max.mul(p.dir_size).add(p.origin_size).ge(scale_exp2));
+            // (Idle lanes have desc0 = 0, hence no valid child.)
+            let valid = child_masks.shl::<16>().and(t_min.le(t_max));
+            // LOD: with both sizes zero, the footprint `tc_max·0 + 0` is never ≥ scale_exp2.
+            let lod = if p.lod {
+                valid.and(tc_max.mul(p.dir_size).add(p.origin_size).ge(scale_exp2))
+            } else {
+                U::splat(0)
+            };
             let isect = valid.and_not(lod);
 
             // INTERSECT
@@ -915,6 +972,7 @@ macro_rules! packet_step {
             let underflow = push.and(scale_exp2.eq(F::splat(MIN_SCALE_EXP2)));
             p.iterations = U::select(hit_now, U::splat(p.step), p.iterations);
             p.act = act.and_not(hit_now.or(leave).or(underflow));
+            p.desc0 = U::gather(words, p.parent, p.act);
             true
         }
     }};
@@ -977,12 +1035,20 @@ mod portable {
         /// `a < b ? a : b` (`minps`); `f32::min` but for NaN and the sign of a zero result.
         #[inline(always)]
         fn min(self, b: F) -> F {
-            lanes!(F, 0.0, |i| if self.0[i] < b.0[i] { self.0[i] } else { b.0[i] })
+            lanes!(F, 0.0, |i| if self.0[i] < b.0[i] {
+                self.0[i]
+            } else {
+                b.0[i]
+            })
         }
         /// `a > b ? a : b` (`maxps`); `f32::max` but for NaN and the sign of a zero result.
         #[inline(always)]
         fn max(self, b: F) -> F {
-            lanes!(F, 0.0, |i| if self.0[i] > b.0[i] { self.0[i] } else { b.0[i] })
+            lanes!(F, 0.0, |i| if self.0[i] > b.0[i] {
+                self.0[i]
+            } else {
+                b.0[i]
+            })
         }
         #[inline(always)]
         fn lt(self, b: F) -> U {
@@ -1016,7 +1082,11 @@ mod portable {
         /// `a` where the sign bit of `m` is set, else `b`.
         #[inline(always)]
         fn select(m: U, a: F, b: F) -> F {
-            lanes!(F, 0.0, |i| if (m.0[i] as i32) < 0 { a.0[i] } else { b.0[i] })
+            lanes!(F, 0.0, |i| if (m.0[i] as i32) < 0 {
+                a.0[i]
+            } else {
+                b.0[i]
+            })
         }
     }
 
@@ -1124,7 +1194,8 @@ mod portable {
         }
     }
 
-    packet_kernel!();
+    // Without vector registers to spare, interleaving packets only adds spills.
+    packet_kernel!(1);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1138,7 +1209,10 @@ mod portable {
 /// Functions with the backend's target features.
 #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
 macro_rules! x86_fns {
-    ($feat:literal; $($(#[$m:meta])* fn $name:ident $(<const $c:ident: $ct:ty>)? ($($args:tt)*) -> $ret:ty $body:block)*) => {
+    ($feat:literal; $(
+        $(#[$m:meta])*
+        fn $name:ident $(<const $c:ident: $ct:ty>)? ($($args:tt)*) -> $ret:ty $body:block
+    )*) => {
         $(
             $(#[$m])*
             #[target_feature(enable = $feat)]
@@ -1163,8 +1237,6 @@ macro_rules! x86_backend {
 
     #[derive(Clone, Copy)]
     struct U(__m256i);
-
-    const HW_GATHER: bool = true;
 
     impl F {
         x86_fns! {
@@ -1309,7 +1381,7 @@ macro_rules! x86_backend {
                 let Some(last) = words.len().checked_sub(1) else {
                     return U::splat(0);
                 };
-                if last > i32::MAX as usize || !HW_GATHER {
+                if last > i32::MAX as usize {
                     // Offsets would not fit the gather's signed 32-bit indices.
                     return U(bytemuck::cast(load_lanes(words, idx.to_array(), mask.to_array())));
                 }
@@ -1331,7 +1403,7 @@ macro_rules! x86_backend {
         }
     }
 
-    packet_kernel!(#[target_feature(enable = $feat)]);
+    packet_kernel!(X86_IN_FLIGHT, #[target_feature(enable = $feat)]);
     };
 }
 
