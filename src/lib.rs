@@ -7,6 +7,7 @@ pub mod build;
 pub mod compare;
 pub mod contour;
 pub mod cpu_trace;
+pub mod demo;
 pub mod dxt;
 
 pub mod mesh;

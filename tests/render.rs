@@ -431,3 +431,30 @@ fn diff_command_exit_codes_and_triangle_baseline() {
         Some(2)
     );
 }
+
+#[test]
+fn demo_builds_renders_and_diffs_the_default_scene() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let r = esvo(&["demo", "-o", out.to_str().unwrap(), "--json"]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    assert!(v["voxels"].as_u64().unwrap() > 100_000);
+    assert!(v["hit_mismatch"].as_f64().unwrap() < 0.005, "{v}");
+    assert!(v["flip_mean"].as_f64().unwrap() < 0.05, "{v}");
+    assert!(v["depth_error_p99_voxels"].as_f64().unwrap() < 1.0, "{v}");
+    assert_eq!(v["cpu_vs_scalar_same_voxel"], 1.0);
+    for f in [
+        "demo.obj",
+        "demo.mtl",
+        "checker.png",
+        "demo.esvo",
+        "voxels-cpu.png",
+        "voxels-cpu.exr",
+        "triangles.png",
+        "triangles.exr",
+        "flip.png",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+}

@@ -123,6 +123,15 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Build the bundled default scene (generated: textured floor, sphere, box), render it as
+    /// voxels on the CPU and as triangles, diff them and print speeds and errors.
+    Demo {
+        /// Folder for the scene, the octree, the images and the diffs.
+        #[arg(short, long, default_value = "esvo-demo")]
+        output: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Show what an .esvo file holds: levels, voxels, bytes, slices, checksums.
     Inspect {
         file: PathBuf,
@@ -472,6 +481,107 @@ fn diff(
         }
     }
     Ok(pass)
+}
+
+fn demo(dir: &std::path::Path, json: bool) -> Result<(), Failure> {
+    use esvo::render::{self as r, triangles as tr, Camera};
+    fn io(p: &std::path::Path) -> impl Fn(String) -> Failure + '_ {
+        move |e| Failure(format!("{}: {e}", p.display()))
+    }
+    let obj =
+        esvo::demo::write_scene(dir).map_err(|e| Failure(format!("{}: {e}", dir.display())))?;
+    let mesh = esvo::mesh::load(&obj, &Default::default()).map_err(|e| Failure(e.to_string()))?;
+    let levels = 9;
+    let start = std::time::Instant::now();
+    let opts = esvo::build::BuildOptions {
+        levels,
+        ..Default::default()
+    };
+    let built = esvo::build::build(&mesh, &opts, &std::sync::atomic::AtomicU64::new(0))
+        .map_err(|e| Failure(e.to_string()))?;
+    let build_seconds = start.elapsed().as_secs_f64();
+    let esvo_path = dir.join("demo.esvo");
+    file::write(&esvo_path, &built.tree, built.transform)
+        .map_err(|e| Failure(format!("{}: {e}", esvo_path.display())))?;
+    let o = octree::layout(&built.tree, built.transform).map_err(|e| Failure(e.to_string()))?;
+    octree::validate::validate(&o).map_err(|e| Failure(e.to_string()))?;
+    let camera = Camera {
+        eye: [3.0, 2.4, 3.4],
+        look_at: [0.1, 0.35, 0.1],
+        up: [0.0, 1.0, 0.0],
+        fov: 45.0,
+    };
+    let (w, h) = (640, 480);
+    let mut rows = Vec::new();
+    for backend in [r::Backend::Cpu, r::Backend::CpuScalar] {
+        let ro = r::RenderOptions {
+            width: w,
+            height: h,
+            camera,
+            backend,
+            beam: true,
+            contours: true,
+            lod: 1.0,
+        };
+        let f = r::render(&o, &ro);
+        let rgb = r::shade(&o, &f, &ro, r::Shade::Color);
+        let name = backend.name();
+        let png = dir.join(format!("voxels-{name}.png"));
+        r::output::write_png(&png, w, h, &r::to_srgb8(&rgb)).map_err(io(&png))?;
+        let exr = dir.join(format!("voxels-{name}.exr"));
+        r::output::write_aux(&exr, &o, &f, &r::RayGen::new(&camera, &o.transform, w, h))
+            .map_err(io(&exr))?;
+        rows.push((
+            name.to_string(),
+            f.counters.rays as f64 / f.seconds / 1e6,
+            png,
+            Some(exr),
+        ));
+    }
+    let scene = tr::TriangleScene::new(&mesh).map_err(|e| Failure(e.to_string()))?;
+    let tf = tr::render_triangles(&scene, &mesh, &camera, &scene.transform, w, h);
+    let rgb = tr::shade_triangles(&mesh, &tf, r::Shade::Color);
+    let (tpng, texr) = (dir.join("triangles.png"), dir.join("triangles.exr"));
+    r::output::write_png(&tpng, w, h, &r::to_srgb8(&rgb)).map_err(io(&tpng))?;
+    tr::write_triangle_aux(&texr, &mesh, &tf).map_err(io(&texr))?;
+    let leaf = (built.transform.size * (-(levels as f64)).exp2()) as f32;
+    let fail = |e: esvo::compare::CompareError| Failure(e.to_string());
+    let png = esvo::compare::diff_png(&rows[0].2, &tpng).map_err(fail)?;
+    png.write_heatmap(&dir.join("flip.png")).map_err(fail)?;
+    let aux = esvo::compare::diff_aux(rows[0].3.as_ref().expect("voxel aux"), &texr, Some(leaf))
+        .map_err(fail)?;
+    let same = esvo::compare::diff_aux(
+        rows[0].3.as_ref().expect("voxel aux"),
+        rows[1].3.as_ref().expect("voxel aux"),
+        None,
+    )
+    .map_err(fail)?;
+    let tri_mrays = tf.mrays_per_second();
+    if json {
+        outln!(
+            "{}",
+            serde_json::json!({
+                "output": dir, "triangles": mesh.triangles.len(), "levels": levels, "voxels": built.tree.voxel_count(),
+                "bytes": o.bytes(), "build_seconds": build_seconds,
+                "mrays_per_s": {"cpu": rows[0].1, "cpu-scalar": rows[1].1, "triangles": tri_mrays},
+                "flip_mean": png.flip_mean, "hit_mismatch": aux.hit_mismatch, "depth_error_p99_voxels": aux.depth_voxels_p99,
+                "cpu_vs_scalar_same_voxel": same.same_voxel,
+            })
+        );
+    } else {
+        outln!("esvo demo: {} triangles -> {} voxels at level {levels} in {build_seconds:.2} s ({} bytes), images in {}", mesh.triangles.len(), built.tree.voxel_count(), o.bytes(), dir.display());
+        outln!("{:<12} {:>10}", "renderer", "Mrays/s");
+        for (name, m, _, _) in &rows {
+            outln!("{name:<12} {m:>10.2}");
+        }
+        outln!("{:<12} {tri_mrays:>10.2}", "triangles");
+        outln!("voxels (cpu) against triangles: FLIP mean {:.4}, hit mismatch {:.4}, depth error p99 {:.3} leaf voxels", png.flip_mean, aux.hit_mismatch, aux.depth_voxels_p99.unwrap_or(f64::NAN));
+        outln!(
+            "cpu against cpu-scalar: same voxel on {:.2}% of pixels both hit",
+            same.same_voxel.unwrap_or(0.0) * 100.0
+        );
+    }
+    Ok(())
 }
 
 fn is_mesh(p: &std::path::Path) -> bool {
@@ -838,6 +948,7 @@ fn main() -> ExitCode {
         }),
         Command::Inspect { file, json, slices } => inspect(file, *json, *slices),
         Command::Diff { .. } => Ok(()),
+        Command::Demo { output, json } => demo(output, *json),
         Command::Shape {
             kind,
             output,
