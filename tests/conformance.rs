@@ -1,0 +1,340 @@
+//! Conformance: build → render voxels → render triangles → diff, per scene and level, plus
+//! golden images in `fixtures/golden/` that guard the voxel renders against regressions.
+//!
+//! A failing scene writes its actual image and FLIP heat map to `target/conformance/`. After a
+//! deliberate change, `ESVO_BLESS=1 cargo test --release --test conformance` rewrites the golden
+//! images (check them by eye before committing).
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicU64;
+
+use esvo::build::{self, BuildOptions};
+use esvo::compare::{diff_aux, diff_png};
+use esvo::mesh::{self, LoadOptions};
+use esvo::render::{self, output, triangles as tr, Backend, Camera, RayGen, RenderOptions, Shade};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// `../shared/scenes`, or `None` (with a note) outside CI when it is absent.
+fn scenes() -> Option<PathBuf> {
+    let p = root().join("../shared/scenes");
+    if p.is_dir() {
+        return Some(p);
+    }
+    assert!(
+        std::env::var("CI").as_deref() != Ok("true"),
+        "{} is missing under CI=true",
+        p.display()
+    );
+    eprintln!(
+        "note: {} not found; skipping the shared scenes",
+        p.display()
+    );
+    None
+}
+
+struct Limits {
+    hit_mismatch: f64,
+    depth_voxels_p99: f64,
+    flip_mean: f64,
+}
+
+/// Build `obj` to `levels`, render voxels and triangles from `camera` (or the framing view),
+/// diff them against the limits and the voxel image against its golden image.
+fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Limits) {
+    let (w, h) = (256, 192);
+    let out = root().join("target/conformance");
+    std::fs::create_dir_all(&out).unwrap();
+    let m = mesh::load(obj, &LoadOptions::default()).unwrap();
+    let b = build::build(
+        &m,
+        &BuildOptions {
+            levels,
+            ..Default::default()
+        },
+        &AtomicU64::new(0),
+    )
+    .unwrap();
+    let o = esvo::octree::layout(&b.tree, b.transform).unwrap();
+    esvo::octree::validate::validate(&o).unwrap();
+    let camera = camera.unwrap_or_else(|| Camera::framing(&b.transform));
+    let ro = RenderOptions {
+        width: w,
+        height: h,
+        camera,
+        backend: Backend::Cpu,
+        beam: true,
+        contours: true,
+        lod: 0.0,
+    };
+    let f = render::render(&o, &ro);
+    let vpng = out.join(format!("{name}-actual.png"));
+    let vexr = out.join(format!("{name}-voxels.exr"));
+    output::write_png(
+        &vpng,
+        w,
+        h,
+        &render::to_srgb8(&render::shade(&o, &f, &ro, Shade::Color)),
+    )
+    .unwrap();
+    output::write_aux(&vexr, &o, &f, &RayGen::new(&camera, &o.transform, w, h)).unwrap();
+    let scene = tr::TriangleScene::new(&m).unwrap();
+    let tf = tr::render_triangles(&scene, &m, &camera, &scene.transform, w, h);
+    let (tpng, texr) = (
+        out.join(format!("{name}-triangles.png")),
+        out.join(format!("{name}-triangles.exr")),
+    );
+    output::write_png(
+        &tpng,
+        w,
+        h,
+        &render::to_srgb8(&tr::shade_triangles(&m, &tf, Shade::Color)),
+    )
+    .unwrap();
+    tr::write_triangle_aux(&texr, &m, &tf).unwrap();
+    let leaf = (b.transform.size * (-(levels as f64)).exp2()) as f32;
+    let aux = diff_aux(&vexr, &texr, Some(leaf)).unwrap();
+    let png = diff_png(&vpng, &tpng).unwrap();
+    let report = format!(
+        "{name} L{levels}: hit mismatch {:.4}, depth p99 {:.2} leaf voxels, FLIP mean {:.4} against triangles",
+        aux.hit_mismatch,
+        aux.depth_voxels_p99.unwrap_or(f64::NAN),
+        png.flip_mean
+    );
+    eprintln!("{report}");
+    assert!(aux.hit_mismatch <= lim.hit_mismatch, "{report}");
+    assert!(
+        aux.depth_voxels_p99.unwrap_or(f64::INFINITY) <= lim.depth_voxels_p99,
+        "{report}"
+    );
+    assert!(png.flip_mean <= lim.flip_mean, "{report}");
+    let golden = root().join("fixtures/golden").join(format!("{name}.png"));
+    if std::env::var("ESVO_BLESS").as_deref() == Ok("1") {
+        std::fs::copy(&vpng, &golden).unwrap();
+        return;
+    }
+    assert!(
+        golden.exists(),
+        "{} missing: run with ESVO_BLESS=1 once",
+        golden.display()
+    );
+    let g = diff_png(&vpng, &golden).unwrap();
+    if g.flip_mean > 0.005 {
+        g.write_heatmap(&out.join(format!("{name}-golden-diff.png")))
+            .unwrap();
+        panic!(
+            "{name}: FLIP mean {:.4} against {} (actual and diff in {})",
+            g.flip_mean,
+            golden.display(),
+            out.display()
+        );
+    }
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// An axis-aligned box as 12 triangles with its own vertices per face (flat normals).
+fn cuboid(lo: [f32; 3], hi: [f32; 3], base: usize, uv: bool) -> (String, usize) {
+    let mut s = String::new();
+    let c = |k: usize| {
+        [
+            if k & 1 == 0 { lo[0] } else { hi[0] },
+            if k & 2 == 0 { lo[1] } else { hi[1] },
+            if k & 4 == 0 { lo[2] } else { hi[2] },
+        ]
+    };
+    let mut n = base;
+    for f in [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ] {
+        for k in f {
+            let p = c(k);
+            s += &format!("v {} {} {}\n", p[0], p[1], p[2]);
+        }
+        if uv {
+            s += &format!(
+                "f {a}/1 {b}/2 {c}/3\nf {a}/1 {c}/3 {d}/4\n",
+                a = n,
+                b = n + 1,
+                c = n + 2,
+                d = n + 3
+            );
+        } else {
+            s += &format!("f {} {} {}\nf {} {} {}\n", n, n + 1, n + 2, n, n + 2, n + 3);
+        }
+        n += 4;
+    }
+    (s, n)
+}
+
+#[test]
+fn generated_scenes_conform() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // A sphere: the demo scene's sphere alone, through the demo writer's floor-free variant.
+    let obj = esvo::demo::write_scene(&d.join("demo")).unwrap();
+    conform(
+        "demo",
+        &obj,
+        9,
+        None,
+        Limits {
+            hit_mismatch: 0.005,
+            depth_voxels_p99: 1.0,
+            flip_mean: 0.05,
+        },
+    );
+    // A textured cube.
+    let mut tex = image::RgbImage::new(16, 16);
+    for (x, y, p) in tex.enumerate_pixels_mut() {
+        *p = image::Rgb([(x * 16) as u8, (y * 16) as u8, 128]);
+    }
+    tex.save(d.join("grad.png")).unwrap();
+    write(d, "cube.mtl", "newmtl t\nKd 1 1 1\nmap_Kd grad.png\n");
+    let (body, _) = cuboid([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], 1, true);
+    let cube = write(
+        d,
+        "cube.obj",
+        &format!("mtllib cube.mtl\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nusemtl t\n{body}"),
+    );
+    conform(
+        "textured-cube",
+        &cube,
+        8,
+        None,
+        Limits {
+            hit_mismatch: 0.005,
+            depth_voxels_p99: 1.0,
+            flip_mean: 0.08,
+        },
+    );
+    // A thin sheet: one quad, seen at an angle.
+    let sheet = write(
+        d,
+        "sheet.obj",
+        "v -1 0 -1\nv 1 0 -1\nv 1 0.3 1\nv -1 0.3 1\nf 1 2 3\nf 1 3 4\n",
+    );
+    conform(
+        "thin-sheet",
+        &sheet,
+        9,
+        None,
+        Limits {
+            hit_mismatch: 0.01,
+            depth_voxels_p99: 1.0,
+            flip_mean: 0.05,
+        },
+    );
+    // A room like a Cornell box: five walls (open front), coloured side walls, an inner box.
+    write(
+        d,
+        "room.mtl",
+        "newmtl white\nKd 0.8 0.8 0.8\nnewmtl red\nKd 0.8 0.1 0.1\nnewmtl green\nKd 0.1 0.7 0.1\n",
+    );
+    let walls = "v -1 0 -1\nv 1 0 -1\nv 1 2 -1\nv -1 2 -1\nv -1 0 1\nv 1 0 1\nv 1 2 1\nv -1 2 1\n\
+                 usemtl white\nf 1 2 6\nf 1 6 5\nf 4 8 7\nf 4 7 3\nf 1 4 3\nf 1 3 2\n\
+                 usemtl red\nf 1 5 8\nf 1 8 4\nusemtl green\nf 2 3 7\nf 2 7 6\n";
+    let (inner, _) = cuboid([-0.5, 0.0, -0.4], [0.1, 1.1, 0.2], 9, false);
+    let room = write(
+        d,
+        "room.obj",
+        &format!("mtllib room.mtl\n{walls}usemtl white\n{inner}"),
+    );
+    let inside = Camera {
+        eye: [0.0, 1.0, 3.2],
+        look_at: [0.0, 1.0, 0.0],
+        up: [0.0, 1.0, 0.0],
+        fov: 45.0,
+    };
+    conform(
+        "room",
+        &room,
+        8,
+        Some(inside),
+        Limits {
+            hit_mismatch: 0.01,
+            depth_voxels_p99: 1.0,
+            flip_mean: 0.05,
+        },
+    );
+}
+
+#[test]
+fn shared_scenes_conform() {
+    let Some(s) = scenes() else { return };
+    conform(
+        "bunny",
+        &s.join("stanford-bunny/stanford-bunny.obj"),
+        8,
+        None,
+        Limits {
+            hit_mismatch: 0.01,
+            depth_voxels_p99: 1.5,
+            flip_mean: 0.05,
+        },
+    );
+    let nave = Camera {
+        eye: [-15.0, -11.0, 0.0],
+        look_at: [5.0, -9.0, 0.0],
+        up: [0.0, 1.0, 0.0],
+        fov: 75.0,
+    };
+    conform(
+        "sibenik",
+        &s.join("sibenik/sibenik.obj"),
+        9,
+        Some(nave),
+        Limits {
+            hit_mismatch: 0.01,
+            depth_voxels_p99: 1.5,
+            flip_mean: 0.15,
+        },
+    );
+    conform(
+        "damaged-helmet",
+        &s.join("damaged-helmet/DamagedHelmet.gltf"),
+        8,
+        None,
+        Limits {
+            hit_mismatch: 0.01,
+            depth_voxels_p99: 1.5,
+            flip_mean: 0.15,
+        },
+    );
+    // Spot ships its texture without an MTL: a temporary OBJ/MTL pair applies it.
+    let dir = tempfile::tempdir().unwrap();
+    let tex = s.join("spot/spot_texture.png");
+    write(
+        dir.path(),
+        "spot.mtl",
+        &format!("newmtl spot\nKd 1 1 1\nmap_Kd {}\n", tex.display()),
+    );
+    let body = std::fs::read_to_string(s.join("spot/spot_triangulated.obj")).unwrap();
+    let spot = write(
+        dir.path(),
+        "spot.obj",
+        &format!("mtllib spot.mtl\nusemtl spot\n{body}"),
+    );
+    conform(
+        "spot",
+        &spot,
+        8,
+        None,
+        Limits {
+            hit_mismatch: 0.01,
+            depth_voxels_p99: 1.5,
+            flip_mean: 0.1,
+        },
+    );
+}
