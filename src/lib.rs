@@ -3,6 +3,7 @@
 //! Data flows one way: [`mesh`] → `build` → [`octree`] (the format) → ray casters → images.
 //! The octree bytes defined in [`octree`] are the contract every ray caster reads.
 
+pub mod bench;
 pub mod build;
 pub mod compare;
 pub mod contour;

@@ -458,3 +458,56 @@ fn demo_builds_renders_and_diffs_the_default_scene() {
         assert!(out.join(f).exists(), "{f} missing");
     }
 }
+
+#[test]
+fn bench_writes_csv_json_and_plot() {
+    let dir = tempfile::tempdir().unwrap();
+    let obj = esvo::demo::write_scene(&dir.path().join("scene")).unwrap();
+    let out = dir.path().join("bench");
+    let cams = dir.path().join("cams.json");
+    std::fs::write(&cams, r#"[{"eye": [3, 2.4, 3.4], "look_at": [0, 0.3, 0], "fov": 45}, {"eye": [-3, 1, 2], "look_at": [0, 0.3, 0]}]"#).unwrap();
+    let r = esvo(&[
+        "bench",
+        obj.to_str().unwrap(),
+        "--levels",
+        "5..6",
+        "--res",
+        "64x48",
+        "--cameras",
+        cams.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(
+        rows.len(),
+        2 * 2 * 2 * 2,
+        "levels x variants x backends x beam"
+    );
+    for k in [
+        "build_seconds",
+        "bytes",
+        "bytes_per_voxel",
+        "mrays_per_s",
+        "triangle_mrays_per_s",
+        "speed_ratio",
+        "hit_mismatch",
+        "depth_error_p50_voxels",
+        "depth_error_p99_voxels",
+        "flip_mean",
+    ] {
+        assert!(rows[0].get(k).is_some(), "bench row lacks {k}");
+    }
+    let csv = std::fs::read_to_string(out.join("bench.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 17);
+    assert!(image::open(out.join("bench.png")).is_ok());
+    assert_eq!(
+        esvo(&["bench", obj.to_str().unwrap(), "--levels", "9..3"])
+            .status
+            .code(),
+        Some(2)
+    );
+}

@@ -132,6 +132,26 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Run time against error: build each scene at each level as cubes and with contours,
+    /// render with every CPU backend, beam off and on, and against the triangle baseline.
+    Bench {
+        /// Meshes (.gltf, .glb, .obj, .ply).
+        #[arg(required = true)]
+        scenes: Vec<PathBuf>,
+        /// Levels, A..B or one level.
+        #[arg(long, default_value = "8..10")]
+        levels: String,
+        #[arg(long, default_value = "1024x768")]
+        res: String,
+        /// A JSON list of cameras (as in fixtures/cameras/SCENE.json); default: one framing view.
+        #[arg(long)]
+        cameras: Option<PathBuf>,
+        /// Output folder for bench.csv, bench.json, bench.png and the frames.
+        #[arg(short, long, default_value = "esvo-bench")]
+        output: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Show what an .esvo file holds: levels, voxels, bytes, slices, checksums.
     Inspect {
         file: PathBuf,
@@ -584,6 +604,104 @@ fn demo(dir: &std::path::Path, json: bool) -> Result<(), Failure> {
     Ok(())
 }
 
+fn parse_levels(s: &str) -> Result<Vec<u32>, Failure> {
+    let bad = || {
+        Failure(format!(
+            "--levels {s}: expected A..B or one level, within 1..=23"
+        ))
+    };
+    let (a, b) = match s.split_once("..") {
+        Some((a, b)) => (
+            a.parse::<u32>().map_err(|_| bad())?,
+            b.parse::<u32>().map_err(|_| bad())?,
+        ),
+        None => {
+            let a = s.parse::<u32>().map_err(|_| bad())?;
+            (a, a)
+        }
+    };
+    if a == 0 || b > 23 || a > b {
+        return Err(bad());
+    }
+    Ok((a..=b).collect())
+}
+
+fn bench(
+    scenes: &[PathBuf],
+    levels: &str,
+    res: &str,
+    cameras: &Option<PathBuf>,
+    out: &std::path::Path,
+    json: bool,
+) -> Result<(), Failure> {
+    let levels = parse_levels(levels)?;
+    let (width, height) = parse_res(res)?;
+    let cameras = match cameras {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).map_err(|e| Failure(format!("{}: {e}", p.display())))?;
+            let list: Vec<esvo::render::Camera> = serde_json::from_str(&text).map_err(|e| {
+                Failure(format!(
+                    "{}: expected a JSON list of cameras: {e}",
+                    p.display()
+                ))
+            })?;
+            for c in &list {
+                c.check()
+                    .map_err(|e| Failure(format!("{}: {e}", p.display())))?;
+            }
+            if list.is_empty() {
+                return Err(Failure(format!("{}: no cameras", p.display())));
+            }
+            Some(list)
+        }
+        None => None,
+    };
+    let total = scenes.len() as u64 * (1 + levels.len() as u64 * 8);
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} {msg} [{elapsed}, eta {eta}]",
+        )
+        .expect("valid template"),
+    );
+    let opts = esvo::bench::BenchOptions {
+        levels,
+        width,
+        height,
+        cameras,
+        out: out.to_path_buf(),
+    };
+    let rows = esvo::bench::run(scenes, &opts, &|msg| {
+        bar.set_message(msg.to_string());
+        bar.inc(1);
+    })
+    .map_err(Failure)?;
+    bar.finish_and_clear();
+    esvo::bench::write_outputs(out, &rows).map_err(Failure)?;
+    if json {
+        outln!(
+            "{}",
+            serde_json::json!({"output": out, "csv": out.join("bench.csv"), "json": out.join("bench.json"), "plot": out.join("bench.png"), "rows": rows})
+        );
+    } else {
+        outln!("{:<14} {:>5} {:<9} {:<11} {:<4} {:>8} {:>10} {:>6} {:>8} {:>8} {:>6} {:>8} {:>7} {:>7}", "scene", "level", "variant", "backend", "beam", "build s", "MB", "B/vox", "Mrays/s", "tri Mr/s", "ratio", "hit mis", "d p99", "FLIP");
+        for r in &rows {
+            outln!(
+                "{:<14} {:>5} {:<9} {:<11} {:<4} {:>8.2} {:>10.1} {:>6.2} {:>8.2} {:>8.2} {:>6.2} {:>8.5} {:>7.2} {:>7.4}",
+                r.scene, r.level, r.variant, r.backend, if r.beam { "on" } else { "off" }, r.build_seconds, r.bytes as f64 / 1e6, r.bytes_per_voxel, r.mrays_per_s, r.triangle_mrays_per_s, r.speed_ratio, r.hit_mismatch, r.depth_error_p99_voxels, r.flip_mean
+            );
+        }
+        eprintln!(
+            "wrote {}, {}, {}",
+            out.join("bench.csv").display(),
+            out.join("bench.json").display(),
+            out.join("bench.png").display()
+        );
+    }
+    Ok(())
+}
+
 fn is_mesh(p: &std::path::Path) -> bool {
     matches!(
         p.extension()
@@ -949,6 +1067,14 @@ fn main() -> ExitCode {
         Command::Inspect { file, json, slices } => inspect(file, *json, *slices),
         Command::Diff { .. } => Ok(()),
         Command::Demo { output, json } => demo(output, *json),
+        Command::Bench {
+            scenes,
+            levels,
+            res,
+            cameras,
+            output,
+            json,
+        } => bench(scenes, levels, res, cameras, output, *json),
         Command::Shape {
             kind,
             output,
