@@ -1191,3 +1191,34 @@ fn speed_sphere_depth10() {
         );
     }
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig { cases: 256, failure_persistence: None, ..Default::default() })]
+
+    /// Random small octrees (voxel sets, optionally a sphere with contours) and random rays:
+    /// the traversal's first hit is the brute-force reference's voxel (or a tie within rounding).
+    #[test]
+    fn random_octrees_first_hit_matches_brute_force(
+        level in 2u32..=6,
+        coords in proptest::collection::vec((0u32..64, 0u32..64, 0u32..64), 1..48),
+        with_sphere in proptest::bool::ANY,
+        rays in proptest::collection::vec(((-1.0f32..4.0, -1.0f32..4.0, -1.0f32..4.0), (-1.0f32..1.0, -1.0f32..1.0, -1.0f32..1.0)), 1..32),
+    ) {
+        let octree = if with_sphere {
+            build(&Sphere { center: DVec3::splat(0.5), radius: 0.1 + coords.len() as f64 / 120.0 }, level, true, None)
+        } else {
+            let n = 1u32 << level;
+            build(&VoxelSet::new(level, coords.iter().map(|&(x, y, z)| [x % n, y % n, z % n])), level, false, None)
+        };
+        let reference = Reference { octree: &octree, contours: with_sphere, lod: u32::MAX };
+        let opts = TraceOptions::default();
+        let mut tally = Tally::default();
+        for ((ox, oy, oz), (dx, dy, dz)) in rays {
+            let d = Vec3::new(dx, dy, dz);
+            if d.length_squared() < 1e-6 {
+                continue;
+            }
+            check_ray(&reference, &Ray::new(Vec3::new(ox, oy, oz), d), &opts, &mut tally);
+        }
+    }
+}
