@@ -101,16 +101,6 @@ struct Child {
     refine: bool,
 }
 
-fn to_srgb(c: f32) -> u8 {
-    let c = c.clamp(0.0, 1.0);
-    let s = if c <= 0.003_130_8 {
-        c * 12.92
-    } else {
-        1.055 * c.powf(1.0 / 2.4) - 0.055
-    };
-    (s * 255.0 + 0.5) as u8
-}
-
 fn child_lo(lo: DVec3, size: f64, c: u32) -> DVec3 {
     lo + DVec3::new((c & 1) as f64, (c >> 1 & 1) as f64, (c >> 2 & 1) as f64) * (size * 0.5)
 }
@@ -254,7 +244,12 @@ impl Ctx<'_> {
             } else {
                 self.normals[ps[0].tri as usize].as_vec3()
             };
-            let color = [to_srgb(col.x), to_srgb(col.y), to_srgb(col.z), 255];
+            let color = [
+                crate::mesh::srgb::encode(col.x),
+                crate::mesh::srgb::encode(col.y),
+                crate::mesh::srgb::encode(col.z),
+                255,
+            ];
             kids.push(Child {
                 c,
                 pieces: ps,
@@ -306,7 +301,8 @@ impl Ctx<'_> {
                     let (sc, sn, _) = self.sample(p);
                     let color_bad = self.color_varies
                         && [sc.x, sc.y, sc.z].iter().zip(&dc).any(|(a, b)| {
-                            (to_srgb(*a) as f32 - *b as f32).abs() / 255.0 > self.opts.color_error
+                            (crate::mesh::srgb::encode(*a) as f32 - *b as f32).abs() / 255.0
+                                > self.opts.color_error
                         });
                     color_bad || (sn - dn).length() > self.opts.normal_error
                 });

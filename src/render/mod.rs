@@ -318,25 +318,6 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
     }
 }
 
-fn srgb_u8(c: f32) -> u8 {
-    let c = c.clamp(0.0, 1.0);
-    let s = if c <= 0.003_130_8 {
-        c * 12.92
-    } else {
-        1.055 * c.powf(1.0 / 2.4) - 0.055
-    };
-    (s * 255.0 + 0.5) as u8
-}
-
-fn to_linear(c: u8) -> f32 {
-    let c = c as f32 / 255.0;
-    if c <= 0.04045 {
-        c / 12.92
-    } else {
-        ((c + 0.055) / 1.055).powf(2.4)
-    }
-}
-
 /// Colour and normal of a hit voxel (white and the view-facing normal without attributes).
 pub fn hit_attributes(o: &Octree, hit: &Hit, view: Vec3) -> ([u8; 4], Vec3) {
     o.voxel_attributes(hit.node, hit.child)
@@ -374,18 +355,18 @@ pub fn shade(o: &Octree, f: &Frame, opts: &RenderOptions, mode: Shade) -> Vec<[f
                     let (c, n) = hit_attributes(o, hit, d);
                     let lambert = 0.15 + 0.85 * n.dot(-d).abs();
                     [
-                        to_linear(c[0]) * lambert,
-                        to_linear(c[1]) * lambert,
-                        to_linear(c[2]) * lambert,
+                        crate::mesh::srgb::decode(c[0]) * lambert,
+                        crate::mesh::srgb::decode(c[1]) * lambert,
+                        crate::mesh::srgb::decode(c[2]) * lambert,
                     ]
                 }
                 Shade::Normal => {
                     let (_, n) = hit_attributes(o, hit, d);
                     let n = n * 0.5 + 0.5;
                     [
-                        to_linear((n.x * 255.0) as u8),
-                        to_linear((n.y * 255.0) as u8),
-                        to_linear((n.z * 255.0) as u8),
+                        crate::mesh::srgb::decode((n.x * 255.0) as u8),
+                        crate::mesh::srgb::decode((n.y * 255.0) as u8),
+                        crate::mesh::srgb::decode((n.z * 255.0) as u8),
                     ]
                 }
                 Shade::Depth => {
@@ -467,5 +448,7 @@ pub fn blur(f: &Frame, rgb: &[[f32; 3]]) -> Vec<[f32; 3]> {
 
 /// Linear RGB to sRGB bytes.
 pub fn to_srgb8(rgb: &[[f32; 3]]) -> Vec<u8> {
-    rgb.iter().flat_map(|c| c.map(srgb_u8)).collect()
+    rgb.iter()
+        .flat_map(|c| c.map(crate::mesh::srgb::encode))
+        .collect()
 }

@@ -435,15 +435,6 @@ pub fn hit_color(mesh: &Mesh, f: &TriangleFrame, hit: &TriHit, dir: Vec3) -> Vec
     mesh.sample_color(tri.material, uv, footprint).truncate()
 }
 
-fn to_linear(c: u8) -> f32 {
-    let c = c as f32 / 255.0;
-    if c <= 0.04045 {
-        c / 12.92
-    } else {
-        ((c + 0.055) / 1.055).powf(2.4)
-    }
-}
-
 /// Shade a triangle frame into linear RGB, mode for mode like [`super::shade`]:
 /// - `Color`: surface colour ([`hit_color`]) × headlight Lambert `0.15 + 0.85·|n·(-d)|` with
 ///   the interpolated normal ([`hit_normal`]);
@@ -477,9 +468,9 @@ pub fn shade_triangles(mesh: &Mesh, f: &TriangleFrame, mode: Shade) -> Vec<[f32;
                 Shade::Normal => {
                     let n = hit_normal(mesh, hit) * 0.5 + 0.5;
                     [
-                        to_linear((n.x * 255.0) as u8),
-                        to_linear((n.y * 255.0) as u8),
-                        to_linear((n.z * 255.0) as u8),
+                        crate::mesh::srgb::decode((n.x * 255.0) as u8),
+                        crate::mesh::srgb::decode((n.y * 255.0) as u8),
+                        crate::mesh::srgb::decode((n.z * 255.0) as u8),
                     ]
                 }
                 Shade::Depth => {
