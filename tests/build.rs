@@ -1,5 +1,7 @@
 //! The mesh builder: determinism, no holes, conservative contours, bad input.
 
+mod common;
+use common::{esvo, scenes};
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicU64;
@@ -262,13 +264,6 @@ fn contours_make_smooth_surfaces_smaller() {
     assert!(contours * 2 < cubes, "contours {contours}, cubes {cubes}");
 }
 
-fn esvo(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_esvo"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
 #[test]
 fn bad_input_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
@@ -326,21 +321,6 @@ fn bad_input_is_a_clear_error() {
         assert!(v.get(k).is_some(), "--json lacks {k}");
     }
     assert_eq!(v["triangles"], 80);
-}
-
-/// `../shared/scenes`, or `None` (with a note) outside CI when it is absent.
-fn scenes() -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/scenes");
-    if p.is_dir() {
-        return Some(p);
-    }
-    assert!(
-        std::env::var("CI").as_deref() != Ok("true"),
-        "{} is missing under CI=true",
-        p.display()
-    );
-    eprintln!("note: {} not found; skipping", p.display());
-    None
 }
 
 #[test]

@@ -5,6 +5,8 @@
 //! deliberate change, `ESVO_BLESS=1 cargo test --release --test conformance` rewrites the golden
 //! images (check them by eye before committing).
 
+mod common;
+use common::scenes;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicU64;
 
@@ -15,24 +17,6 @@ use esvo::render::{self, output, triangles as tr, Backend, Camera, RayGen, Rende
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-/// `../shared/scenes`, or `None` (with a note) outside CI when it is absent.
-fn scenes() -> Option<PathBuf> {
-    let p = root().join("../shared/scenes");
-    if p.is_dir() {
-        return Some(p);
-    }
-    assert!(
-        std::env::var("CI").as_deref() != Ok("true"),
-        "{} is missing under CI=true",
-        p.display()
-    );
-    eprintln!(
-        "note: {} not found; skipping the shared scenes",
-        p.display()
-    );
-    None
 }
 
 struct Limits {

@@ -1,6 +1,7 @@
 //! `esvo render`: beam on and off agree, outputs are written, bad input fails cleanly.
 
-use std::path::PathBuf;
+mod common;
+use common::{esvo, scenes};
 use std::sync::atomic::AtomicU64;
 
 use esvo::build::{self, BuildOptions};
@@ -9,24 +10,6 @@ use esvo::octree::shapes::{self, ShapeOptions, SolidBox, Sphere};
 use esvo::octree::{file, layout, validate::validate, AttributeKind, Octree};
 use esvo::render::{self, Backend, Camera, RenderOptions};
 use glam::DVec3;
-
-/// `../shared/scenes`, or `None` (with a note) outside CI when it is absent.
-fn scenes() -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/scenes");
-    if p.is_dir() {
-        return Some(p);
-    }
-    assert!(
-        std::env::var("CI").as_deref() != Ok("true"),
-        "{} is missing under CI=true",
-        p.display()
-    );
-    eprintln!(
-        "note: {} not found; skipping the shared-scene part",
-        p.display()
-    );
-    None
-}
 
 fn opts(camera: Camera, beam: bool) -> RenderOptions {
     RenderOptions {
@@ -158,13 +141,6 @@ fn beam_never_changes_the_hit_voxel() {
         hits > 160 * 120 * 9 / 10,
         "inside the nave almost every pixel hits: {hits}"
     );
-}
-
-fn esvo(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_esvo"))
-        .args(args)
-        .output()
-        .unwrap()
 }
 
 #[test]
