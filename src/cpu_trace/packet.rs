@@ -53,6 +53,7 @@ use glam::Vec3;
 use crate::contour::Contour;
 use crate::octree::{Octree, ROOT_SCALE};
 
+use super::scalar::voxel_center_from_origin;
 use super::{Counters, Hit, Ray, TraceOptions, DIR_EPSILON};
 
 /// Rays per packet.
@@ -326,29 +327,6 @@ fn load_lanes(words: &[u32], idx: [u32; LANES], mask: [u32; LANES]) -> [u32; LAN
         };
     }
     r
-}
-
-/// Lower corner of a mirrored axis' voxel `[p, p + size]`: `(3 − p) − size` (as the scalar).
-#[inline(always)]
-fn unmirror_lower(p: f32, size: f32) -> f32 {
-    (3.0 - p) - size
-}
-
-/// `c − o` of the current child, un-mirrored (as the scalar kernel computes it).
-#[inline(always)]
-fn voxel_center_from_origin(pos: Vec3, size: f32, half: f32, octant_mask: u32, o: Vec3) -> Vec3 {
-    let lower = |p: f32, axis: u32| {
-        if octant_mask >> axis & 1 == 0 {
-            unmirror_lower(p, size)
-        } else {
-            p
-        }
-    };
-    Vec3::new(
-        (lower(pos.x, 0) - o.x) + half,
-        (lower(pos.y, 1) - o.y) + half,
-        (lower(pos.z, 2) - o.z) + half,
-    )
 }
 
 /// The lanes of one step that INTERSECT a child with a contour (bits of `lanes`).

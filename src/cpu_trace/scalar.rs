@@ -331,7 +331,13 @@ fn traverse<const COUNT: bool>(
 /// `(lower corner − o) + half` avoids forming the centre itself, which f32 cannot hold at
 /// level 23 (it lies half an ulp off the grid).
 #[inline(always)]
-fn voxel_center_from_origin(pos: Vec3, size: f32, half: f32, octant_mask: u32, o: Vec3) -> Vec3 {
+pub(super) fn voxel_center_from_origin(
+    pos: Vec3,
+    size: f32,
+    half: f32,
+    octant_mask: u32,
+    o: Vec3,
+) -> Vec3 {
     let lower = |p: f32, axis: u32| {
         if octant_mask >> axis & 1 == 0 {
             unmirror_lower(p, size)
