@@ -333,6 +333,27 @@ fn heat(v: f32) -> [f32; 3] {
     ]
 }
 
+/// Headlight Lambert factor of the colour shading: `0.15 + 0.85·|n·(−d)|`.
+pub(crate) fn lambert(n: Vec3, d: Vec3) -> f32 {
+    0.15 + 0.85 * n.dot(-d).abs()
+}
+
+/// False colour of a unit normal: `(n + 1) / 2` as sRGB bytes, back in linear RGB.
+pub(crate) fn normal_color(n: Vec3) -> [f32; 3] {
+    let n = n * 0.5 + 0.5;
+    [n.x, n.y, n.z].map(|c| crate::mesh::srgb::decode((c * 255.0) as u8))
+}
+
+/// Grey of the depth shading: near white, far dark, over the frame's hit range.
+pub(crate) fn depth_gray(t: f32, tmin: f32, tmax: f32) -> [f32; 3] {
+    let v = if tmax > tmin {
+        1.0 - (t - tmin) / (tmax - tmin)
+    } else {
+        1.0
+    };
+    [v * v; 3]
+}
+
 /// Shade a frame into linear RGB (background: dark grey-blue).
 pub fn shade(o: &Octree, f: &Frame, opts: &RenderOptions, mode: Shade) -> Vec<[f32; 3]> {
     let gen = RayGen::new(&opts.camera, &o.transform, f.width, f.height);
@@ -353,30 +374,15 @@ pub fn shade(o: &Octree, f: &Frame, opts: &RenderOptions, mode: Shade) -> Vec<[f
             match mode {
                 Shade::Color => {
                     let (c, n) = hit_attributes(o, hit, d);
-                    let lambert = 0.15 + 0.85 * n.dot(-d).abs();
+                    let lambert = lambert(n, d);
                     [
                         crate::mesh::srgb::decode(c[0]) * lambert,
                         crate::mesh::srgb::decode(c[1]) * lambert,
                         crate::mesh::srgb::decode(c[2]) * lambert,
                     ]
                 }
-                Shade::Normal => {
-                    let (_, n) = hit_attributes(o, hit, d);
-                    let n = n * 0.5 + 0.5;
-                    [
-                        crate::mesh::srgb::decode((n.x * 255.0) as u8),
-                        crate::mesh::srgb::decode((n.y * 255.0) as u8),
-                        crate::mesh::srgb::decode((n.z * 255.0) as u8),
-                    ]
-                }
-                Shade::Depth => {
-                    let v = if tmax > tmin {
-                        1.0 - (hit.t - tmin) / (tmax - tmin)
-                    } else {
-                        1.0
-                    };
-                    [v * v; 3]
-                }
+                Shade::Normal => normal_color(hit_attributes(o, hit, d).1),
+                Shade::Depth => depth_gray(hit.t, tmin, tmax),
                 Shade::Iterations => heat(hit.iterations as f32 / 100.0),
                 Shade::Level => heat(hit.level as f32 / 16.0),
             }

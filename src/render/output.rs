@@ -62,7 +62,7 @@ pub fn write_aux(
         (nx[i], ny[i], nz[i]) = (nrm.x, nrm.y, nrm.z);
         (node[i], child[i], level[i], iters[i]) = (h.node, h.child, h.level, h.iterations);
     }
-    let channels = AnyChannels::sort(SmallVec::from_vec(vec![
+    let channels = vec![
         AnyChannel::new("Z", FlatSamples::F32(z)),
         AnyChannel::new("N.X", FlatSamples::F32(nx)),
         AnyChannel::new("N.Y", FlatSamples::F32(ny)),
@@ -71,12 +71,22 @@ pub fn write_aux(
         AnyChannel::new("voxel.child", FlatSamples::U32(child)),
         AnyChannel::new("level", FlatSamples::U32(level)),
         AnyChannel::new("iterations", FlatSamples::U32(iters)),
-    ]));
+    ];
+    write_exr(path, f.width, f.height, channels)
+}
+
+/// Write one lossless layer `aux` of the given channels through a temporary file.
+pub fn write_exr(
+    path: &Path,
+    width: u32,
+    height: u32,
+    channels: Vec<AnyChannel<FlatSamples>>,
+) -> std::result::Result<(), String> {
     let layer = Layer::new(
-        (f.width as usize, f.height as usize),
+        (width as usize, height as usize),
         LayerAttributes::named("aux"),
         Encoding::FAST_LOSSLESS,
-        channels,
+        AnyChannels::sort(SmallVec::from_vec(channels)),
     );
     let mut bytes = Vec::new();
     Image::from_layer(layer)

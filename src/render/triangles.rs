@@ -31,7 +31,6 @@ use super::{Camera, RayGen, Shade};
 use crate::build::{fit_transform, BuildError};
 use crate::mesh::{AlphaMode, Mesh};
 use crate::octree::block::Transform;
-use crate::octree::file::write_atomic;
 
 const TILE: u32 = 8;
 /// Background of shaded images (as in [`super::shade`]).
@@ -462,25 +461,10 @@ pub fn shade_triangles(mesh: &Mesh, f: &TriangleFrame, mode: Shade) -> Vec<[f32;
                 Shade::Color => {
                     let n = hit_normal(mesh, hit);
                     let c = hit_color(mesh, f, hit, d);
-                    let lambert = 0.15 + 0.85 * n.dot(-d).abs();
-                    (c * lambert).to_array()
+                    (c * super::lambert(n, d)).to_array()
                 }
-                Shade::Normal => {
-                    let n = hit_normal(mesh, hit) * 0.5 + 0.5;
-                    [
-                        crate::mesh::srgb::decode((n.x * 255.0) as u8),
-                        crate::mesh::srgb::decode((n.y * 255.0) as u8),
-                        crate::mesh::srgb::decode((n.z * 255.0) as u8),
-                    ]
-                }
-                Shade::Depth => {
-                    let v = if tmax > tmin {
-                        1.0 - (hit.t - tmin) / (tmax - tmin)
-                    } else {
-                        1.0
-                    };
-                    [v * v; 3]
-                }
+                Shade::Normal => super::normal_color(hit_normal(mesh, hit)),
+                Shade::Depth => super::depth_gray(hit.t, tmin, tmax),
                 Shade::Iterations | Shade::Level => NO_MEANING,
             }
         })
@@ -514,23 +498,12 @@ pub fn write_triangle_aux(
         (nx[i], ny[i], nz[i]) = (nrm.x, nrm.y, nrm.z);
         tri[i] = h.triangle;
     }
-    let channels = AnyChannels::sort(SmallVec::from_vec(vec![
+    let channels = vec![
         AnyChannel::new("Z", FlatSamples::F32(z)),
         AnyChannel::new("N.X", FlatSamples::F32(nx)),
         AnyChannel::new("N.Y", FlatSamples::F32(ny)),
         AnyChannel::new("N.Z", FlatSamples::F32(nz)),
         AnyChannel::new("triangle", FlatSamples::U32(tri)),
-    ]));
-    let layer = Layer::new(
-        (f.width as usize, f.height as usize),
-        LayerAttributes::named("aux"),
-        Encoding::FAST_LOSSLESS,
-        channels,
-    );
-    let mut bytes = Vec::new();
-    Image::from_layer(layer)
-        .write()
-        .to_buffered(std::io::Cursor::new(&mut bytes))
-        .map_err(|e| e.to_string())?;
-    write_atomic(path, &bytes).map_err(|e| e.to_string())
+    ];
+    super::output::write_exr(path, f.width, f.height, channels)
 }
