@@ -51,8 +51,18 @@ pub fn write_scene(dir: &Path) -> std::io::Result<PathBuf> {
     }
     next += (rings + 1) * segs;
     // Box: 0.8 x 0.8 x 0.8, axis-aligned faces.
-    let (lo, hi) = ([0.5f32, 0.0, -0.1], [1.3f32, 0.8, 0.7]);
-    // Four vertices per face, so that missing normals become the faces' own (flat shading).
+    obj += "usemtl blue\n";
+    obj += &cuboid_obj([0.5, 0.0, -0.1], [1.3, 0.8, 0.7], next, false).0;
+    let path = dir.join("demo.obj");
+    write_atomic(&path, obj.as_bytes())?;
+    Ok(path)
+}
+
+/// OBJ lines of an axis-aligned box: four vertices per face (so that missing normals become the
+/// faces' own: flat shading) and two triangles per face, the first vertex numbered `first`.
+/// With `uv`, face corners refer to texture coordinates 1..=4 (which the caller declares).
+/// Returns the lines and the next free vertex number.
+pub fn cuboid_obj(lo: [f32; 3], hi: [f32; 3], first: usize, uv: bool) -> (String, usize) {
     let corner = |k: usize| {
         [
             if k & 1 == 0 { lo[0] } else { hi[0] },
@@ -60,7 +70,8 @@ pub fn write_scene(dir: &Path) -> std::io::Result<PathBuf> {
             if k & 4 == 0 { lo[2] } else { hi[2] },
         ]
     };
-    obj += "usemtl blue\n";
+    let mut s = String::new();
+    let mut n = first;
     for f in [
         [0, 2, 3, 1],
         [4, 5, 7, 6],
@@ -71,21 +82,15 @@ pub fn write_scene(dir: &Path) -> std::io::Result<PathBuf> {
     ] {
         for k in f {
             let p = corner(k);
-            let _ = writeln!(obj, "v {} {} {}", p[0], p[1], p[2]);
+            let _ = writeln!(s, "v {} {} {}", p[0], p[1], p[2]);
         }
-        let _ = writeln!(
-            obj,
-            "f {} {} {}\nf {} {} {}",
-            next,
-            next + 1,
-            next + 2,
-            next,
-            next + 2,
-            next + 3
-        );
-        next += 4;
+        let (a, b, c, d) = (n, n + 1, n + 2, n + 3);
+        let _ = if uv {
+            writeln!(s, "f {a}/1 {b}/2 {c}/3\nf {a}/1 {c}/3 {d}/4")
+        } else {
+            writeln!(s, "f {a} {b} {c}\nf {a} {c} {d}")
+        };
+        n += 4;
     }
-    let path = dir.join("demo.obj");
-    write_atomic(&path, obj.as_bytes())?;
-    Ok(path)
+    (s, n)
 }

@@ -123,45 +123,6 @@ fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     p
 }
 
-/// An axis-aligned box as 12 triangles with its own vertices per face (flat normals).
-fn cuboid(lo: [f32; 3], hi: [f32; 3], base: usize, uv: bool) -> (String, usize) {
-    let mut s = String::new();
-    let c = |k: usize| {
-        [
-            if k & 1 == 0 { lo[0] } else { hi[0] },
-            if k & 2 == 0 { lo[1] } else { hi[1] },
-            if k & 4 == 0 { lo[2] } else { hi[2] },
-        ]
-    };
-    let mut n = base;
-    for f in [
-        [0, 2, 3, 1],
-        [4, 5, 7, 6],
-        [0, 1, 5, 4],
-        [2, 6, 7, 3],
-        [0, 4, 6, 2],
-        [1, 3, 7, 5],
-    ] {
-        for k in f {
-            let p = c(k);
-            s += &format!("v {} {} {}\n", p[0], p[1], p[2]);
-        }
-        if uv {
-            s += &format!(
-                "f {a}/1 {b}/2 {c}/3\nf {a}/1 {c}/3 {d}/4\n",
-                a = n,
-                b = n + 1,
-                c = n + 2,
-                d = n + 3
-            );
-        } else {
-            s += &format!("f {} {} {}\nf {} {} {}\n", n, n + 1, n + 2, n, n + 2, n + 3);
-        }
-        n += 4;
-    }
-    (s, n)
-}
-
 #[test]
 fn generated_scenes_conform() {
     let dir = tempfile::tempdir().unwrap();
@@ -186,7 +147,7 @@ fn generated_scenes_conform() {
     }
     tex.save(d.join("grad.png")).unwrap();
     write(d, "cube.mtl", "newmtl t\nKd 1 1 1\nmap_Kd grad.png\n");
-    let (body, _) = cuboid([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], 1, true);
+    let (body, _) = esvo::demo::cuboid_obj([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], 1, true);
     let cube = write(
         d,
         "cube.obj",
@@ -229,7 +190,7 @@ fn generated_scenes_conform() {
     let walls = "v -1 0 -1\nv 1 0 -1\nv 1 2 -1\nv -1 2 -1\nv -1 0 1\nv 1 0 1\nv 1 2 1\nv -1 2 1\n\
                  usemtl white\nf 1 2 6\nf 1 6 5\nf 4 8 7\nf 4 7 3\nf 1 4 3\nf 1 3 2\n\
                  usemtl red\nf 1 5 8\nf 1 8 4\nusemtl green\nf 2 3 7\nf 2 7 6\n";
-    let (inner, _) = cuboid([-0.5, 0.0, -0.4], [0.1, 1.1, 0.2], 9, false);
+    let (inner, _) = esvo::demo::cuboid_obj([-0.5, 0.0, -0.4], [0.1, 1.1, 0.2], 9, false);
     let room = write(
         d,
         "room.obj",
