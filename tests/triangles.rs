@@ -1,7 +1,6 @@
 //! The triangle ground truth: watertight, exact depths, agrees with the voxel renderer,
 //! deterministic, and its aux file reads back through `esvo::compare`.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicU64;
 
@@ -14,6 +13,9 @@ use esvo::render::triangles::{
 };
 use esvo::render::{self, output, Backend, Camera, RayGen, RenderOptions, Shade};
 use glam::DVec3;
+
+mod common;
+use common::{icosphere, Shape};
 
 fn write_obj(dir: &Path, name: &str, verts: &[DVec3], faces: &[[usize; 3]]) -> PathBuf {
     let mut s = String::new();
@@ -30,69 +32,6 @@ fn write_obj(dir: &Path, name: &str, verts: &[DVec3], faces: &[[usize; 3]]) -> P
 
 fn load(p: &Path) -> Mesh {
     esvo::mesh::load(p, &Default::default()).unwrap()
-}
-
-/// Vertices and triangles.
-type Shape = (Vec<DVec3>, Vec<[usize; 3]>);
-
-/// A closed icosphere (shared vertices) of `subdiv` subdivisions.
-fn icosphere(subdiv: u32, centre: DVec3, radius: f64) -> Shape {
-    let t = (1.0 + 5f64.sqrt()) / 2.0;
-    let mut v: Vec<DVec3> = [
-        (-1.0, t, 0.0),
-        (1.0, t, 0.0),
-        (-1.0, -t, 0.0),
-        (1.0, -t, 0.0),
-        (0.0, -1.0, t),
-        (0.0, 1.0, t),
-        (0.0, -1.0, -t),
-        (0.0, 1.0, -t),
-        (t, 0.0, -1.0),
-        (t, 0.0, 1.0),
-        (-t, 0.0, -1.0),
-        (-t, 0.0, 1.0),
-    ]
-    .iter()
-    .map(|&(x, y, z)| DVec3::new(x, y, z).normalize())
-    .collect();
-    let mut f: Vec<[usize; 3]> = vec![
-        [0, 11, 5],
-        [0, 5, 1],
-        [0, 1, 7],
-        [0, 7, 10],
-        [0, 10, 11],
-        [1, 5, 9],
-        [5, 11, 4],
-        [11, 10, 2],
-        [10, 7, 6],
-        [7, 1, 8],
-        [3, 9, 4],
-        [3, 4, 2],
-        [3, 2, 6],
-        [3, 6, 8],
-        [3, 8, 9],
-        [4, 9, 5],
-        [2, 4, 11],
-        [6, 2, 10],
-        [8, 6, 7],
-        [9, 8, 1],
-    ];
-    for _ in 0..subdiv {
-        let mut mid: HashMap<(usize, usize), usize> = HashMap::new();
-        let mut m = |a: usize, b: usize, v: &mut Vec<DVec3>| {
-            *mid.entry((a.min(b), a.max(b))).or_insert_with(|| {
-                v.push(((v[a] + v[b]) * 0.5).normalize());
-                v.len() - 1
-            })
-        };
-        let mut g = Vec::new();
-        for [a, b, c] in f {
-            let (ab, bc, ca) = (m(a, b, &mut v), m(b, c, &mut v), m(c, a, &mut v));
-            g.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
-        }
-        f = g;
-    }
-    (v.iter().map(|p| centre + *p * radius).collect(), f)
 }
 
 /// A closed box, two triangles per face.
