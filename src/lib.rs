@@ -24,6 +24,7 @@ pub mod contour;
 pub mod cpu_trace;
 pub mod demo;
 pub mod dxt;
+pub mod gpu_trace;
 
 pub mod mesh;
 pub mod octree;

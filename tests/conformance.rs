@@ -54,6 +54,15 @@ fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Lim
         lod: 0.0,
     };
     let f = render::render(&o, &ro);
+    if let Some(mut gpu) = common::vulkan(&o) {
+        common::assert_gpu_matches(name, &mut gpu, &o, &ro, &f);
+        let cubes = RenderOptions {
+            beam: false,
+            contours: false,
+            ..ro
+        };
+        common::assert_gpu_matches(name, &mut gpu, &o, &cubes, &render::render(&o, &cubes));
+    }
     let vpng = out.join(format!("{name}-actual.png"));
     let vexr = out.join(format!("{name}-voxels.exr"));
     output::write_png(

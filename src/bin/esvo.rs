@@ -77,6 +77,10 @@ enum Command {
         camera: Option<PathBuf>,
         #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
         backend: BackendArg,
+        /// Vulkan device for --backend vulkan: an index or part of a name from `esvo devices`
+        /// (default: a discrete GPU, then integrated, then the CPU device lavapipe).
+        #[arg(long)]
+        device: Option<String>,
         /// Start each ray from the beam pass (default).
         #[arg(long, overrides_with = "no_beam")]
         beam: bool,
@@ -152,6 +156,11 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// List the Vulkan devices (--backend vulkan): name, kind, the limits that matter.
+    Devices {
+        #[arg(long)]
+        json: bool,
+    },
     /// Show what an .esvo file holds: levels, voxels, bytes, slices, checksums.
     Inspect {
         file: PathBuf,
@@ -190,6 +199,8 @@ enum BackendArg {
     Cpu,
     /// The scalar reference traversal.
     CpuScalar,
+    /// The Vulkan compute ray caster (see `esvo devices`).
+    Vulkan,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -835,6 +846,7 @@ struct RenderArgs<'a> {
     fov: f64,
     camera: &'a Option<PathBuf>,
     backend: BackendArg,
+    device: &'a Option<String>,
     beam: bool,
     blur: bool,
     shade: ShadeArg,
@@ -940,7 +952,7 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
         height,
         camera,
         backend: match a.backend {
-            BackendArg::Cpu => r::Backend::Cpu,
+            BackendArg::Cpu | BackendArg::Vulkan => r::Backend::Cpu,
             BackendArg::CpuScalar => r::Backend::CpuScalar,
         },
         beam: a.beam,
@@ -953,14 +965,31 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
         .build()
         .map_err(|e| Failure(format!("--threads: {e}")))?;
     let threads = pool.current_num_threads();
-    let (frame, rgb) = pool.install(|| {
-        let frame = r::render(&o, &opts);
-        let mut rgb = r::shade(&o, &frame, &opts, shade);
-        if a.blur {
-            rgb = r::blur(&frame, &rgb);
-        }
-        (frame, rgb)
-    });
+    let vulkan = matches!(a.backend, BackendArg::Vulkan);
+    let (frame, rgb, gpu) = pool.install(|| -> Result<_, Failure> {
+        let (frame, rgb, gpu) = if vulkan {
+            let mut tracer = esvo::gpu_trace::VulkanTracer::new(&o, a.device.as_deref())
+                .map_err(|e| Failure(e.to_string()))?;
+            let g = tracer
+                .render(&opts, shade)
+                .map_err(|e| Failure(e.to_string()))?;
+            let rgb = match g.rgb {
+                Some(rgb) => rgb,
+                None => r::shade(&o, &g.frame, &opts, shade),
+            };
+            (
+                g.frame,
+                rgb,
+                Some((tracer.device().clone(), g.kernel_seconds)),
+            )
+        } else {
+            let frame = r::render(&o, &opts);
+            let rgb = r::shade(&o, &frame, &opts, shade);
+            (frame, rgb, None)
+        };
+        let rgb = if a.blur { r::blur(&frame, &rgb) } else { rgb };
+        Ok((frame, rgb, gpu))
+    })?;
     r::output::write_png(a.output, width, height, &r::to_srgb8(&rgb))
         .map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
     if let Some(aux) = a.aux {
@@ -969,23 +998,80 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
             .map_err(|e| Failure(format!("{}: {e}", aux.display())))?;
     }
     let rays = frame.counters.rays;
-    let mrays = rays as f64 / frame.seconds / 1e6;
     let hits = frame.hits.iter().filter(|h| h.is_some()).count();
     let c = frame.counters;
     let mean = |v: u64| v as f64 / rays.max(1) as f64;
+    let wall_mrays = rays as f64 / frame.seconds / 1e6;
+    let backend = if vulkan {
+        "vulkan"
+    } else {
+        opts.backend.name()
+    };
+    if let Some((device, kernel)) = &gpu {
+        let mrays = kernel.map(|k| rays as f64 / k / 1e6);
+        if a.json {
+            outln!(
+                "{}",
+                serde_json::json!({
+                    "backend": backend, "device": device.name, "device_kind": device.kind, "width": width, "height": height,
+                    "rays": rays, "seconds": frame.seconds, "kernel_seconds": kernel, "mrays_per_s": mrays,
+                    "wall_mrays_per_s": wall_mrays, "hits": hits, "beam": opts.beam, "beam_rays": c.beam_rays,
+                    "capped": frame.capped, "iterations": mean(c.iterations), "intersect": null, "push": null,
+                    "stores": null, "advance": null, "pop": null, "simd_efficiency": null,
+                })
+            );
+        } else {
+            let k = match (kernel, mrays) {
+                (Some(k), Some(m)) => format!("kernel {:.2} ms, {m:.1} Mrays/s", k * 1e3),
+                _ => "no timestamps".into(),
+            };
+            eprintln!("wrote {}: {width}x{height}, {hits} hits, {:.3} s wall, {k} on {} ({}), {:.1} iterations/ray", a.output.display(), frame.seconds, device.name, device.kind, mean(c.iterations));
+        }
+        return Ok(());
+    }
     if a.json {
         outln!(
             "{}",
             serde_json::json!({
-                "backend": opts.backend.name(), "width": width, "height": height, "rays": rays, "seconds": frame.seconds,
-                "mrays_per_s": mrays, "mrays_per_s_per_core": mrays / threads as f64, "threads": threads, "hits": hits,
+                "backend": backend, "width": width, "height": height, "rays": rays, "seconds": frame.seconds,
+                "mrays_per_s": wall_mrays, "mrays_per_s_per_core": wall_mrays / threads as f64, "threads": threads, "hits": hits,
                 "beam": opts.beam, "beam_rays": c.beam_rays, "capped": frame.capped,
                 "iterations": mean(c.iterations), "intersect": mean(c.intersect), "push": mean(c.push), "stores": mean(c.stores),
                 "advance": mean(c.advance), "pop": mean(c.pop), "simd_efficiency": frame.simd_efficiency,
             })
         );
     } else {
-        eprintln!("wrote {}: {width}x{height}, {hits} hits, {:.3} s, {mrays:.2} Mrays/s on {threads} threads, {:.1} iterations/ray", a.output.display(), frame.seconds, mean(c.iterations));
+        eprintln!("wrote {}: {width}x{height}, {hits} hits, {:.3} s, {wall_mrays:.2} Mrays/s on {threads} threads, {:.1} iterations/ray", a.output.display(), frame.seconds, mean(c.iterations));
+    }
+    Ok(())
+}
+
+/// `esvo devices`: every Vulkan device the loader sees.
+fn devices(json: bool) -> Result<(), Failure> {
+    let list = esvo::gpu_trace::list_devices().map_err(|e| Failure(e.to_string()))?;
+    if json {
+        outln!("{}", serde_json::json!({ "devices": list }));
+        return Ok(());
+    }
+    if list.is_empty() {
+        outln!("no Vulkan devices");
+    }
+    for d in &list {
+        outln!(
+            "{}: {} ({}, Vulkan {}), storage binding {} MiB, {} storage buffers/stage, {} MiB device-local, timestamps {}{}",
+            d.index,
+            d.name,
+            d.kind,
+            d.api_version,
+            d.max_storage_buffer_range >> 20,
+            d.max_storage_buffers_per_stage,
+            d.device_local_bytes >> 20,
+            match d.timestamp_period_ns {
+                Some(p) => format!("{p} ns/tick"),
+                None => "no".into(),
+            },
+            if d.compute { "" } else { ", no compute queue" }
+        );
     }
     Ok(())
 }
@@ -1010,6 +1096,7 @@ fn main() -> ExitCode {
             fov,
             camera,
             backend,
+            device,
             beam: _,
             no_beam,
             blur,
@@ -1028,6 +1115,7 @@ fn main() -> ExitCode {
             fov: *fov,
             camera,
             backend: *backend,
+            device,
             beam: !*no_beam,
             blur: *blur,
             shade: *shade,
@@ -1065,6 +1153,7 @@ fn main() -> ExitCode {
             json: *json,
         }),
         Command::Inspect { file, json, slices } => inspect(file, *json, *slices),
+        Command::Devices { json } => devices(*json),
         Command::Diff { .. } => Ok(()),
         Command::Demo { output, json } => demo(output, *json),
         Command::Bench {

@@ -8,13 +8,15 @@
 //! `ceil(0.5·n)`-th smallest). Statistics over an empty set (no pixel both hit) are 0.
 
 mod aux;
+mod frames;
 mod png;
 mod stats;
 
 use std::path::{Path, PathBuf};
 
 pub use aux::{diff_aux, AuxDiff, AuxKind};
-pub use png::{diff_png, PngDiff};
+pub use frames::{diff_frames, FrameDiff};
+pub use png::{diff_png, diff_rgb8, PngDiff};
 pub use stats::{percentile, Summary};
 
 /// Why two images cannot be compared. Every variant names the file(s).

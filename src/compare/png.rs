@@ -74,14 +74,25 @@ pub fn diff_png(a: &Path, b: &Path) -> Result<PngDiff, CompareError> {
     let ib = load_rgb8(b)?;
     check_size(a, ia.dimensions(), b, ib.dimensions())?;
     let (w, h) = ia.dimensions();
-    let test = nv_flip::FlipImageRgb8::with_data(w, h, ia.as_raw());
-    let reference = nv_flip::FlipImageRgb8::with_data(w, h, ib.as_raw());
+    Ok(diff_rgb8(w, h, ia.as_raw(), ib.as_raw()))
+}
+
+/// [`diff_png`] of two RGB8 images in memory (`b` the reference), both `w × h` (panics
+/// otherwise).
+pub fn diff_rgb8(w: u32, h: u32, a: &[u8], b: &[u8]) -> PngDiff {
+    let n = w as usize * h as usize * 3;
+    assert!(
+        a.len() == n && b.len() == n,
+        "diff_rgb8: buffers are not {w}x{h} RGB8"
+    );
+    let test = nv_flip::FlipImageRgb8::with_data(w, h, a);
+    let reference = nv_flip::FlipImageRgb8::with_data(w, h, b);
     let map = nv_flip::flip(reference, test, nv_flip::DEFAULT_PIXELS_PER_DEGREE);
     let heatmap = map.apply_color_lut(&nv_flip::magma_lut()).to_vec();
     let flip_map = map.to_vec();
     let mut values: Vec<f64> = flip_map.iter().map(|&v| v as f64).collect();
     let s = Summary::of(&mut values);
-    Ok(PngDiff {
+    PngDiff {
         width: w,
         height: h,
         flip_mean: s.mean,
@@ -89,8 +100,8 @@ pub fn diff_png(a: &Path, b: &Path) -> Result<PngDiff, CompareError> {
         flip_p90: s.p90,
         flip_p99: s.p99,
         flip_max: s.max,
-        psnr: psnr(ia.as_raw(), ib.as_raw()),
+        psnr: psnr(a, b),
         flip_map,
         heatmap,
-    })
+    }
 }

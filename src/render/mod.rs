@@ -62,7 +62,7 @@ pub struct RenderOptions {
 pub const BEAM_BLOCK: u32 = 4;
 /// LOD footprint of beam rays in pixels: 2·√2 block sizes, so geometry cannot slip between
 /// the corner rays.
-const BEAM_LOD: f32 = BEAM_BLOCK as f32 * 2.83;
+pub const BEAM_LOD: f32 = BEAM_BLOCK as f32 * 2.83;
 const TILE: u32 = 8;
 
 /// One tile's pixels (index, hit), counters, capped-ray count and packet statistics.

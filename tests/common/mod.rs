@@ -143,3 +143,45 @@ pub fn icosphere(subdiv: u32, centre: DVec3, radius: f64) -> Shape {
     }
     (v.iter().map(|p| centre + *p * radius).collect(), f)
 }
+
+/// The Vulkan ray caster with `o` uploaded, or `None` (with a note) when this machine has no
+/// Vulkan device; under CI=true that fails the test (CI installs lavapipe).
+pub fn vulkan(o: &esvo::octree::Octree) -> Option<esvo::gpu_trace::VulkanTracer> {
+    match esvo::gpu_trace::VulkanTracer::new(o, None) {
+        Ok(t) => Some(t),
+        Err(e) => {
+            assert!(
+                std::env::var("CI").as_deref() != Ok("true"),
+                "no usable Vulkan device under CI=true: {e}"
+            );
+            eprintln!("note: skipping the Vulkan cross-check: {e}");
+            None
+        }
+    }
+}
+
+/// Render `ro` with the Vulkan ray caster and compare it with the CPU frame `cpu` of the same
+/// options: the same voxel on at least 99.99% of pixels, t within 1e-5 relative, and the
+/// device-shaded colour image within FLIP mean 0.002 of the CPU's.
+pub fn assert_gpu_matches(
+    name: &str,
+    gpu: &mut esvo::gpu_trace::VulkanTracer,
+    o: &esvo::octree::Octree,
+    ro: &esvo::render::RenderOptions,
+    cpu: &esvo::render::Frame,
+) {
+    use esvo::render::{self, Shade};
+    let g = gpu.render(ro, Shade::Color).unwrap();
+    let d = esvo::compare::diff_frames(&g.frame, cpu);
+    let cpu_rgb = render::to_srgb8(&render::shade(o, cpu, ro, Shade::Color));
+    let gpu_rgb = render::to_srgb8(g.rgb.as_ref().expect("device colours"));
+    let flip = esvo::compare::diff_rgb8(ro.width, ro.height, &gpu_rgb, &cpu_rgb);
+    let report = format!(
+        "{name} (beam {}, contours {}): Vulkan vs CPU: same voxel {:.6}, hit mismatch {:.6}, t rel max {:.2e}, FLIP mean {:.5}, differing pixels {:?}",
+        ro.beam, ro.contours, d.same_voxel, d.hit_mismatch, d.t_rel_max, flip.flip_mean, d.differing
+    );
+    eprintln!("{report}");
+    assert!(d.same_voxel >= 0.9999, "{report}");
+    assert!(d.t_rel_max <= 1e-5, "{report}");
+    assert!(flip.flip_mean <= 0.002, "{report}");
+}

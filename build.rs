@@ -1,0 +1,75 @@
+//! Compiles the Vulkan ray caster (`shaders/trace.wgsl`) to SPIR-V with naga, so that building
+//! esvo needs no shader compiler installed, and marks every float add, subtract, multiply and
+//! divide `NoContraction`: drivers may otherwise fuse `a * b + c` into one FMA, which the CPU
+//! ray caster does not do, and the two would round differently.
+
+use std::path::PathBuf;
+
+const SHADER: &str = "shaders/trace.wgsl";
+
+fn main() {
+    println!("cargo:rerun-if-changed={SHADER}");
+    println!("cargo:rerun-if-changed=build.rs");
+    let source = std::fs::read_to_string(SHADER).unwrap_or_else(|e| panic!("{SHADER}: {e}"));
+    let module = naga::front::wgsl::parse_str(&source)
+        .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(&source, SHADER)));
+    let info = naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::empty(),
+    )
+    .validate(&module)
+    .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(&source, SHADER)));
+    let policy = naga::proc::BoundsCheckPolicy::Restrict;
+    let options = naga::back::spv::Options {
+        lang_version: (1, 0),
+        bounds_check_policies: naga::proc::BoundsCheckPolicies {
+            index: policy,
+            buffer: policy,
+            image_load: policy,
+            binding_array: policy,
+        },
+        flags: naga::back::spv::WriterFlags::empty(),
+        ..Default::default()
+    };
+    let words = naga::back::spv::write_vec(&module, &info, &options, None)
+        .unwrap_or_else(|e| panic!("{SHADER}: SPIR-V: {e}"));
+    let words = no_contraction(&words);
+    let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
+    let out = PathBuf::from(std::env::var("OUT_DIR").unwrap()).join("trace.spv");
+    std::fs::write(&out, bytes).unwrap_or_else(|e| panic!("{}: {e}", out.display()));
+}
+
+/// Adds `OpDecorate %r NoContraction` for the result of every float arithmetic instruction.
+fn no_contraction(words: &[u32]) -> Vec<u32> {
+    const OP_DECORATE: u32 = 71;
+    const OP_MEMBER_DECORATE: u32 = 72;
+    const NO_CONTRACTION: u32 = 42;
+    // OpFNegate, OpFAdd, OpFSub, OpFMul, OpFDiv, OpVectorTimesScalar, OpDot.
+    const FLOAT_OPS: [u32; 7] = [127, 129, 131, 133, 136, 142, 148];
+    let mut results = Vec::new();
+    let mut first_annotation = None;
+    let mut i = 5;
+    while i < words.len() {
+        let count = (words[i] >> 16) as usize;
+        let op = words[i] & 0xffff;
+        assert!(
+            count > 0 && i + count <= words.len(),
+            "malformed SPIR-V at word {i}"
+        );
+        if (op == OP_DECORATE || op == OP_MEMBER_DECORATE) && first_annotation.is_none() {
+            first_annotation = Some(i);
+        }
+        if FLOAT_OPS.contains(&op) {
+            results.push(words[i + 2]);
+        }
+        i += count;
+    }
+    let at = first_annotation.expect("naga emitted no decorations (bindings are decorated)");
+    let mut out = Vec::with_capacity(words.len() + 3 * results.len());
+    out.extend_from_slice(&words[..at]);
+    for r in results {
+        out.extend_from_slice(&[3 << 16 | OP_DECORATE, r, NO_CONTRACTION]);
+    }
+    out.extend_from_slice(&words[at..]);
+    out
+}

@@ -1,0 +1,601 @@
+// The esvo Vulkan ray caster: the traversal of src/cpu_trace/scalar.rs, statement for statement,
+// over the same octree words, plus the beam pass and the colour / normal shading of
+// src/render/mod.rs. build.rs compiles this file to SPIR-V with naga and marks every float add,
+// subtract, multiply and divide NoContraction, so that no driver fuses `a * b + c` into an FMA
+// the CPU does not do (docs/GPU.md lists what makes the two ray casters agree).
+//
+// One invocation per pixel (or per beam corner), 8x8 invocations per workgroup.
+
+struct Params {
+    origin: vec3<f32>,
+    origin_size: f32,
+    width: u32,
+    height: u32,
+    // bit 0: contours, bit 1: beam (the trace pass reads beam_t), bit 2: write colours,
+    // bit 3: colours are the normal false colour instead of shaded voxel colours.
+    flags: u32,
+    max_iterations: u32,
+    dir_size: f32,
+    beam_dir_size: f32,
+    t_max: f32,
+    // 0: no attributes, 1: DXT blocks, 2: raw colour + normal.
+    attributes: u32,
+    // Dword address of the root descriptor; 0xffffffff for an empty octree.
+    root: u32,
+    beam_cw: u32,
+    beam_ch: u32,
+    // The octree words are split over the bindings w0..w5 in chunks of 2^chunk_shift dwords.
+    chunk_shift: u32,
+    // +infinity (WGSL cannot spell it as a constant).
+    inf: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+    // sRGB byte -> linear, the table of src/mesh/srgb.rs (entry b in srgb[b / 4][b % 4]).
+    srgb: array<vec4<f32>, 64>,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> dirs: array<f32>;
+@group(0) @binding(2) var<storage, read> beam_dirs: array<f32>;
+@group(0) @binding(3) var<storage, read_write> beam_t: array<f32>;
+@group(0) @binding(4) var<storage, read_write> hits: array<u32>;
+@group(0) @binding(5) var<storage, read_write> colors: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> w0: array<u32>;
+@group(0) @binding(7) var<storage, read> w1: array<u32>;
+@group(0) @binding(8) var<storage, read> w2: array<u32>;
+@group(0) @binding(9) var<storage, read> w3: array<u32>;
+@group(0) @binding(10) var<storage, read> w4: array<u32>;
+@group(0) @binding(11) var<storage, read> w5: array<u32>;
+
+const S_MAX: u32 = 23u;
+const DIR_EPSILON: f32 = 0x1p-23f;
+const PAGE_DWORDS: u32 = 2048u;
+const ATTACH_DXT: u32 = 1u;
+const ATTACH_RAW: u32 = 3u;
+const HIT_WORDS: u32 = 8u;
+const BEAM_BLOCK: u32 = 4u;
+
+// One octree dword; 0 outside the words (as the CPU kernel's `word`).
+fn word(a: u32) -> u32 {
+    let c = a >> params.chunk_shift;
+    let i = a & ((1u << params.chunk_shift) - 1u);
+    switch c {
+        case 0u: { if i < arrayLength(&w0) { return w0[i]; } }
+        case 1u: { if i < arrayLength(&w1) { return w1[i]; } }
+        case 2u: { if i < arrayLength(&w2) { return w2[i]; } }
+        case 3u: { if i < arrayLength(&w3) { return w3[i]; } }
+        case 4u: { if i < arrayLength(&w4) { return w4[i]; } }
+        case 5u: { if i < arrayLength(&w5) { return w5[i]; } }
+        default: {}
+    }
+    return 0u;
+}
+
+fn finite(x: f32) -> bool {
+    return (bitcast<u32>(x) & 0x7f800000u) != 0x7f800000u;
+}
+
+fn finite3(v: vec3<f32>) -> bool {
+    return finite(v.x) && finite(v.y) && finite(v.z);
+}
+
+fn clamp_dir(d: f32) -> f32 {
+    if abs(d) < DIR_EPSILON {
+        return select(DIR_EPSILON, -DIR_EPSILON, (bitcast<u32>(d) >> 31u) != 0u);
+    }
+    return d;
+}
+
+fn exp2i(e: i32) -> f32 {
+    return bitcast<f32>(u32(e + 127) << 23u);
+}
+
+// Field of `bits` bits at `shift`, sign-extended.
+fn sext(v: u32, shift: u32, bits: u32) -> i32 {
+    return bitcast<i32>(v << (32u - shift - bits)) >> (32u - bits);
+}
+
+// Contour::ray_interval_world with the centre relative to the origin (`w = c - o`).
+fn contour_interval(value: u32, w: vec3<f32>, size: f32, d: vec3<f32>) -> vec2<f32> {
+    let nx = f32(sext(value, 12u, 6u));
+    let ny = f32(sext(value, 6u, 6u));
+    let nz = f32(sext(value, 0u, 6u));
+    let centre = 0.75 * f32(sext(value, 18u, 7u));
+    let half_w = 0.375 * f32(value >> 25u);
+    let num = ((nx * w.x + ny * w.y) + nz * w.z) + centre * size;
+    let hw = half_w * size;
+    let den = (nx * d.x + ny * d.y) + nz * d.z;
+    if !(finite(num) && finite(hw) && finite(den)) {
+        // Only for coordinates beyond ~1e36 (the CPU then evaluates in f64): no narrowing.
+        return vec2<f32>(-params.inf, params.inf);
+    }
+    if den == 0.0 {
+        if abs(num) <= hw {
+            return vec2<f32>(-params.inf, params.inf);
+        }
+        return vec2<f32>(params.inf, -params.inf);
+    }
+    let a = (num - hw) / den;
+    let b = (num + hw) / den;
+    if den > 0.0 {
+        return vec2<f32>(a, b);
+    }
+    return vec2<f32>(b, a);
+}
+
+fn unmirror_lower(p: f32, size: f32) -> f32 {
+    return (3.0 - p) - size;
+}
+
+struct Hit {
+    t: f32,
+    pos: vec3<f32>,
+    node: u32,
+    child: u32,
+    level: u32,
+    iterations: u32,
+    // bit 0: hit, bit 1: reached the iteration cap.
+    flags: u32,
+}
+
+fn miss(iterations: u32, capped: bool) -> Hit {
+    return Hit(0.0, vec3<f32>(0.0), 0xffffffffu, 0u, 0u, iterations, select(0u, 2u, capped));
+}
+
+fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t_max: f32,
+            contours: bool) -> Hit {
+    let root = params.root;
+    if root == 0xffffffffu {
+        return miss(0u, false);
+    }
+    if !(finite3(o) && finite3(dir)) || ray_t_max != ray_t_max {
+        return miss(0u, false);
+    }
+    let d = vec3<f32>(clamp_dir(dir.x), clamp_dir(dir.y), clamp_dir(dir.z));
+
+    let coef = vec3<f32>(1.0 / -abs(d.x), 1.0 / -abs(d.y), 1.0 / -abs(d.z));
+    var bias = coef * o;
+    var octant_mask = 7u;
+    if d.x > 0.0 {
+        octant_mask ^= 1u;
+        bias.x = 3.0 * coef.x - bias.x;
+    }
+    if d.y > 0.0 {
+        octant_mask ^= 2u;
+        bias.y = 3.0 * coef.y - bias.y;
+    }
+    if d.z > 0.0 {
+        octant_mask ^= 4u;
+        bias.z = 3.0 * coef.z - bias.z;
+    }
+    if !finite3(bias) {
+        return miss(0u, false);
+    }
+
+    let t_lo = 2.0 * coef - bias;
+    let t_hi = coef - bias;
+    let t_root_min = max(max(t_lo.x, t_lo.y), t_lo.z);
+    let t_root_max = min(min(t_hi.x, t_hi.y), t_hi.z);
+    var h = t_root_max;
+    var t_min = max(t_root_min, 0.0);
+    var t_max = min(t_root_max, ray_t_max);
+    if t_min > t_max {
+        return miss(0u, false);
+    }
+
+    var stack_node: array<u32, 23>;
+    var stack_t: array<f32, 23>;
+    var parent = root;
+    var desc0 = 0u;
+    var desc1 = 0u;
+    var idx = 0u;
+    var pos = vec3<f32>(1.0);
+    var scale = S_MAX - 1u;
+    var scale_exp2 = 0.5;
+
+    let t_mid = 1.5 * coef - bias;
+    if t_mid.x > t_min {
+        idx ^= 1u;
+        pos.x = 1.5;
+    }
+    if t_mid.y > t_min {
+        idx ^= 2u;
+        pos.y = 1.5;
+    }
+    if t_mid.z > t_min {
+        idx ^= 4u;
+        pos.z = 1.5;
+    }
+
+    var iterations = 0u;
+    var capped = false;
+    var hit = false;
+    loop {
+        if scale >= S_MAX {
+            break;
+        }
+        if iterations >= params.max_iterations {
+            capped = true;
+            break;
+        }
+        iterations += 1u;
+        if desc0 == 0u {
+            desc0 = word(parent);
+            desc1 = word(parent + 1u);
+        }
+
+        let t_corner = pos * coef - bias;
+        let tc_max = min(min(t_corner.x, t_corner.y), t_corner.z);
+
+        let child_shift = idx ^ octant_mask;
+        let child_masks = desc0 << child_shift;
+        var pushed = false;
+        if (child_masks & 0x8000u) != 0u && t_min <= t_max {
+            if tc_max * dir_size + origin_size >= scale_exp2 {
+                hit = true;
+                break;
+            }
+
+            var tv_max = min(t_max, tc_max);
+            let half_s = scale_exp2 * 0.5;
+            let t_center = half_s * coef + t_corner;
+
+            let contour_mask = desc1 << child_shift;
+            if contours && (contour_mask & 0x80u) != 0u {
+                let rank = countOneBits(contour_mask & 0x7fu);
+                let value = word(parent + (desc1 >> 8u) + rank);
+                var lower = pos;
+                if (octant_mask & 1u) == 0u { lower.x = unmirror_lower(pos.x, scale_exp2); }
+                if (octant_mask & 2u) == 0u { lower.y = unmirror_lower(pos.y, scale_exp2); }
+                if (octant_mask & 4u) == 0u { lower.z = unmirror_lower(pos.z, scale_exp2); }
+                let w = vec3<f32>((lower.x - o.x) + half_s, (lower.y - o.y) + half_s,
+                                  (lower.z - o.z) + half_s);
+                let span = contour_interval(value, w, scale_exp2, d);
+                t_min = max(t_min, span.x);
+                tv_max = min(tv_max, span.y);
+            }
+
+            if t_min <= tv_max {
+                if (child_masks & 0x80u) == 0u {
+                    hit = true;
+                    break;
+                }
+
+                // PUSH
+                if tc_max < h {
+                    stack_node[scale] = parent;
+                    stack_t[scale] = t_max;
+                }
+                h = tc_max;
+
+                var ofs = desc0 >> 17u;
+                if (desc0 & 0x10000u) != 0u {
+                    ofs = word(parent + ofs * 2u);
+                }
+                ofs = ofs + countOneBits(child_masks & 0x7fu);
+                parent = parent + ofs * 2u;
+
+                idx = 0u;
+                scale -= 1u;
+                scale_exp2 = half_s;
+                if t_center.x > t_min {
+                    idx ^= 1u;
+                    pos.x += scale_exp2;
+                }
+                if t_center.y > t_min {
+                    idx ^= 2u;
+                    pos.y += scale_exp2;
+                }
+                if t_center.z > t_min {
+                    idx ^= 4u;
+                    pos.z += scale_exp2;
+                }
+                t_max = tv_max;
+                desc0 = 0u;
+                pushed = true;
+            }
+        }
+        if pushed {
+            continue;
+        }
+
+        // ADVANCE
+        var step_mask = 0u;
+        if t_corner.x <= tc_max {
+            step_mask ^= 1u;
+            pos.x -= scale_exp2;
+        }
+        if t_corner.y <= tc_max {
+            step_mask ^= 2u;
+            pos.y -= scale_exp2;
+        }
+        if t_corner.z <= tc_max {
+            step_mask ^= 4u;
+            pos.z -= scale_exp2;
+        }
+        t_min = tc_max;
+        idx ^= step_mask;
+
+        if (idx & step_mask) != 0u {
+            // POP
+            var differing = 0u;
+            if (step_mask & 1u) != 0u {
+                differing |= bitcast<u32>(pos.x) ^ bitcast<u32>(pos.x + scale_exp2);
+            }
+            if (step_mask & 2u) != 0u {
+                differing |= bitcast<u32>(pos.y) ^ bitcast<u32>(pos.y + scale_exp2);
+            }
+            if (step_mask & 4u) != 0u {
+                differing |= bitcast<u32>(pos.z) ^ bitcast<u32>(pos.z + scale_exp2);
+            }
+            scale = 31u - countLeadingZeros(differing);
+            if scale >= S_MAX {
+                break;
+            }
+            scale_exp2 = bitcast<f32>((scale + 127u - S_MAX) << 23u);
+
+            parent = stack_node[scale];
+            t_max = stack_t[scale];
+
+            let shx = bitcast<u32>(pos.x) >> scale;
+            let shy = bitcast<u32>(pos.y) >> scale;
+            let shz = bitcast<u32>(pos.z) >> scale;
+            pos = vec3<f32>(bitcast<f32>(shx << scale), bitcast<f32>(shy << scale),
+                            bitcast<f32>(shz << scale));
+            idx = (shx & 1u) | ((shy & 1u) << 1u) | ((shz & 1u) << 2u);
+
+            h = 0.0;
+            desc0 = 0u;
+        }
+    }
+
+    if !hit {
+        return miss(iterations, capped);
+    }
+
+    if (octant_mask & 1u) == 0u { pos.x = unmirror_lower(pos.x, scale_exp2); }
+    if (octant_mask & 2u) == 0u { pos.y = unmirror_lower(pos.y, scale_exp2); }
+    if (octant_mask & 4u) == 0u { pos.z = unmirror_lower(pos.z, scale_exp2); }
+    let p = o + t_min * dir;
+    let lo = pos + vec3<f32>(DIR_EPSILON);
+    let hi = pos + vec3<f32>(scale_exp2 - DIR_EPSILON);
+    let hit_pos = vec3<f32>(min(max(p.x, lo.x), hi.x), min(max(p.y, lo.y), hi.y),
+                            min(max(p.z, lo.z), hi.z));
+    return Hit(t_min, hit_pos, parent, idx ^ octant_mask ^ 7u, S_MAX - scale, iterations, 1u);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Attributes (Octree::voxel_attributes) and shading (render::shade)
+// ---------------------------------------------------------------------------------------------
+
+fn srgb_decode(b: u32) -> f32 {
+    let e = params.srgb[(b >> 2u) & 63u];
+    switch b & 3u {
+        case 0u: { return e.x; }
+        case 1u: { return e.y; }
+        case 2u: { return e.z; }
+        default: { return e.w; }
+    }
+}
+
+// Normal word -> integer vector in units of 2^-14 (dxt::normal_units).
+fn normal_units(v: u32) -> vec3<i32> {
+    let a = min((v >> 29u) & 3u, 2u);
+    let u = bitcast<i32>(v << 3u) >> 17u;
+    let w = bitcast<i32>(v << 18u) >> 18u;
+    let m = select(16384, -16384, (v >> 31u) != 0u);
+    if a == 0u {
+        return vec3<i32>(m, u, 2 * w);
+    }
+    if a == 1u {
+        return vec3<i32>(2 * w, m, u);
+    }
+    return vec3<i32>(u, 2 * w, m);
+}
+
+// Exact integer vector -> unit f32 vector: len2 = (x*x + y*y) + z*z, n * (1 / sqrt(len2)).
+// Returns a zero vector for the zero vector.
+fn normalize_units(r: vec3<i32>) -> vec3<f32> {
+    let x = f32(r.x);
+    let y = f32(r.y);
+    let z = f32(r.z);
+    let len2 = (x * x + y * y) + z * z;
+    if len2 == 0.0 {
+        return vec3<f32>(0.0);
+    }
+    let inv = 1.0 / sqrt(len2);
+    return vec3<f32>(x * inv, y * inv, z * inv);
+}
+
+fn decode_normal(v: u32) -> vec3<f32> {
+    let n = normalize_units(normal_units(v));
+    if n.x == 0.0 && n.y == 0.0 && n.z == 0.0 {
+        return vec3<f32>(0.0, 0.0, 1.0);
+    }
+    return n;
+}
+
+fn sext4(x: u32) -> i32 {
+    return bitcast<i32>(x << 28u) >> 28u;
+}
+
+fn axis_units(hf: u32) -> vec3<i32> {
+    let s = 2 << (hf & 15u);
+    return vec3<i32>(sext4((hf >> 12u) & 15u) * s, sext4((hf >> 8u) & 15u) * s,
+                     sext4((hf >> 4u) & 15u) * s);
+}
+
+fn expand_565(c: u32) -> vec3<u32> {
+    let r = (c >> 11u) & 31u;
+    let g = (c >> 5u) & 63u;
+    let b = c & 31u;
+    return vec3<u32>((r << 3u) | (r >> 2u), (g << 2u) | (g >> 4u), (b << 3u) | (b >> 2u));
+}
+
+fn palette(e0: vec3<u32>, e1: vec3<u32>, i: u32) -> vec3<u32> {
+    switch i & 3u {
+        case 0u: { return e0; }
+        case 1u: { return e1; }
+        case 2u: { return (2u * e0 + e1 + vec3<u32>(1u)) / 3u; }
+        default: { return (e0 + 2u * e1 + vec3<u32>(1u)) / 3u; }
+    }
+}
+
+struct Attr {
+    ok: bool,
+    rgb: vec3<u32>,
+    n: vec3<f32>,
+}
+
+fn attachment(info: u32, kind: u32) -> u32 {
+    // The validator bounds the table; 16 entries bound the loop on any words.
+    let n = min(word(info + 3u), 16u);
+    for (var j = 0u; j < n; j += 1u) {
+        let e = info + 4u + 2u * j;
+        if word(e) == kind {
+            return info + word(e + 1u);
+        }
+    }
+    return 0xffffffffu;
+}
+
+fn voxel_attributes(addr: u32, c: u32) -> Attr {
+    var out = Attr(false, vec3<u32>(255u), vec3<f32>(0.0));
+    if params.attributes == 0u {
+        return out;
+    }
+    let page = addr & ~(PAGE_DWORDS - 1u);
+    let info = page + word(page);
+    let start = info - word(info + 2u);
+    if params.attributes == 1u {
+        let pool = attachment(info, ATTACH_DXT);
+        if pool == 0xffffffffu {
+            return out;
+        }
+        let rel = addr - start;
+        let b = pool + rel / 4u * 6u;
+        let texel = c + 8u * ((rel / 2u) & 1u);
+        let cw = word(b);
+        let e0 = expand_565(cw & 0xffffu);
+        let e1 = expand_565(cw >> 16u);
+        out.rgb = palette(e0, e1, word(b + 1u) >> (2u * texel));
+        let iu = (word(b + 3u) >> (2u * texel)) & 3u;
+        let iv = (word(b + 5u) >> (2u * texel)) & 3u;
+        let base = word(b + 2u);
+        let axes = word(b + 4u);
+        let bu = normal_units(base);
+        let u = axis_units(axes & 0xffffu);
+        let v = axis_units(axes >> 16u);
+        let ku = 2 * i32(iu) - 3;
+        let kv = 2 * i32(iv) - 3;
+        let r = 3 * bu + ku * u + kv * v;
+        var n = normalize_units(r);
+        if n.x == 0.0 && n.y == 0.0 && n.z == 0.0 {
+            n = decode_normal(base);
+        }
+        out.n = n;
+        out.ok = true;
+        return out;
+    }
+    let pool = attachment(info, ATTACH_RAW);
+    if pool == 0xffffffffu {
+        return out;
+    }
+    let slots = word(info + 2u) / 2u;
+    let off = word(pool + (addr - start) / 2u);
+    let valid = (word(addr) >> 8u) & 0xffu;
+    let rank = countOneBits(valid & ((1u << c) - 1u));
+    let at = pool + slots + 2u * (off + rank);
+    let cv = word(at);
+    out.rgb = vec3<u32>(cv & 0xffu, (cv >> 8u) & 0xffu, (cv >> 16u) & 0xffu);
+    out.n = decode_normal(word(at + 1u));
+    out.ok = true;
+    return out;
+}
+
+fn shade(r: Hit, d: vec3<f32>) -> vec4<f32> {
+    if (r.flags & 1u) == 0u {
+        return vec4<f32>(0.05, 0.06, 0.09, 1.0);
+    }
+    var a = voxel_attributes(r.node, r.child);
+    if !a.ok {
+        a.rgb = vec3<u32>(255u);
+        a.n = -d;
+    }
+    if (params.flags & 8u) != 0u {
+        let c = a.n * 0.5 + vec3<f32>(0.5);
+        let b = vec3<u32>(clamp(c * 255.0, vec3<f32>(0.0), vec3<f32>(255.0)));
+        return vec4<f32>(srgb_decode(b.x), srgb_decode(b.y), srgb_decode(b.z), 1.0);
+    }
+    let nd = -d;
+    let l = 0.15 + 0.85 * abs((a.n.x * nd.x + a.n.y * nd.y) + a.n.z * nd.z);
+    return vec4<f32>(srgb_decode(a.rgb.x) * l, srgb_decode(a.rgb.y) * l,
+                     srgb_decode(a.rgb.z) * l, 1.0);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Entry points
+// ---------------------------------------------------------------------------------------------
+
+// Beam pass: a conservative start distance per 4x4 block corner (+inf where the corner misses).
+@compute @workgroup_size(8, 8)
+fn beam(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if gid.x >= params.beam_cw || gid.y >= params.beam_ch {
+        return;
+    }
+    let j = gid.y * params.beam_cw + gid.x;
+    let d = vec3<f32>(beam_dirs[3u * j], beam_dirs[3u * j + 1u], beam_dirs[3u * j + 2u]);
+    let r = traverse(params.origin, d, 0.0, params.beam_dir_size, params.inf, false);
+    var t = params.inf;
+    if (r.flags & 1u) != 0u {
+        t = max(r.t - 0.5 * exp2i(-i32(r.level)), 0.0);
+    }
+    beam_t[j] = t;
+}
+
+// The frame: one ray per pixel centre, started at its beam block's distance when the beam ran.
+@compute @workgroup_size(8, 8)
+fn trace(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if gid.x >= params.width || gid.y >= params.height {
+        return;
+    }
+    let i = gid.y * params.width + gid.x;
+    let d = vec3<f32>(dirs[3u * i], dirs[3u * i + 1u], dirs[3u * i + 2u]);
+    var t0 = 0.0;
+    if (params.flags & 2u) != 0u {
+        let cw = params.beam_cw;
+        let bx = gid.x / BEAM_BLOCK;
+        let by = gid.y / BEAM_BLOCK;
+        t0 = min(min(min(beam_t[by * cw + bx], beam_t[by * cw + bx + 1u]),
+                     beam_t[(by + 1u) * cw + bx]), beam_t[(by + 1u) * cw + bx + 1u]);
+    }
+    var r = miss(0u, false);
+    if finite(t0) {
+        t0 = max(t0, 0.0);
+        var o = params.origin;
+        var osize = params.origin_size;
+        var tmax = params.t_max;
+        if t0 > 0.0 {
+            o = o + d * t0;
+            osize = osize + t0 * params.dir_size;
+            tmax = tmax - t0;
+        }
+        r = traverse(o, d, osize, params.dir_size, tmax, (params.flags & 1u) != 0u);
+        if (r.flags & 1u) != 0u {
+            r.t = r.t + t0;
+        }
+    }
+    let base = HIT_WORDS * i;
+    hits[base] = bitcast<u32>(r.t);
+    hits[base + 1u] = bitcast<u32>(r.pos.x);
+    hits[base + 2u] = bitcast<u32>(r.pos.y);
+    hits[base + 3u] = bitcast<u32>(r.pos.z);
+    hits[base + 4u] = r.node;
+    hits[base + 5u] = r.child | (r.level << 8u);
+    hits[base + 6u] = r.iterations;
+    hits[base + 7u] = r.flags;
+    if (params.flags & 4u) != 0u {
+        colors[i] = shade(r, d);
+    }
+}

@@ -1,0 +1,664 @@
+//! The Vulkan compute ray caster (through `ash`): the traversal of [`crate::cpu_trace`] over the
+//! same octree words, uploaded as they are.
+//!
+//! - The shader is `shaders/trace.wgsl`, compiled to SPIR-V by naga in build.rs (nothing to
+//!   install), with every float operation marked `NoContraction`.
+//! - Rays are generated on the host by the same [`RayGen`] as the CPU backends, so both ray
+//!   casters trace bit-identical rays; the beam pass runs on the device as a first dispatch.
+//! - The octree words are spread over up to [`WORD_BINDINGS`] storage-buffer bindings of at most
+//!   the device's `maxStorageBufferRange` each (lavapipe: 128 MiB).
+//! - Only octrees that pass [`validate`](crate::octree::validate::validate) are uploaded
+//!   ([`VulkanTracer::new`] runs it); the shader bounds every read and its loop, robust buffer
+//!   access is enabled where the device has it, and every wait has a timeout.
+//!
+//! docs/GPU.md says what makes the two ray casters agree and what may still differ.
+
+mod context;
+
+use std::time::Instant;
+
+use ash::vk;
+use glam::Vec3;
+use rayon::prelude::*;
+
+pub use context::DeviceInfo;
+use context::{Buffer, Gpu, Instance};
+
+use crate::cpu_trace::{Hit, MAX_ITERATIONS};
+use crate::octree::{AttributeKind, Octree};
+use crate::render::{CounterSums, Frame, RayGen, RenderOptions, Shade, BEAM_BLOCK, BEAM_LOD};
+
+/// A Vulkan failure, with what was being done.
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("vulkan: {0}")]
+pub struct GpuError(pub String);
+
+/// Storage-buffer bindings for the octree words.
+pub const WORD_BINDINGS: usize = 6;
+/// Bindings of the frame: params, dirs, beam dirs, beam t, hits, colours.
+const FRAME_BINDINGS: u32 = 6;
+/// Dwords per hit record: t, pos.xyz, node, child | level << 8, iterations, flags.
+const HIT_WORDS: usize = 8;
+/// Longest wait for one submission.
+const TIMEOUT_S: u64 = 120;
+
+/// Every Vulkan device the loader sees.
+pub fn list_devices() -> Result<Vec<DeviceInfo>, GpuError> {
+    let inst = Instance::new()?;
+    Ok(inst.devices()?.into_iter().map(|(_, d)| d).collect())
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    origin: [f32; 3],
+    origin_size: f32,
+    width: u32,
+    height: u32,
+    flags: u32,
+    max_iterations: u32,
+    dir_size: f32,
+    beam_dir_size: f32,
+    t_max: f32,
+    attributes: u32,
+    root: u32,
+    beam_cw: u32,
+    beam_ch: u32,
+    chunk_shift: u32,
+    inf: f32,
+    pad: [u32; 3],
+    srgb: [[f32; 4]; 64],
+}
+
+/// Per-resolution buffers.
+struct FrameBuffers {
+    width: u32,
+    height: u32,
+    dirs: Buffer,
+    beam_dirs: Buffer,
+    beam_t: Buffer,
+    hits: Buffer,
+    colors: Buffer,
+    up: Buffer,
+    down: Buffer,
+}
+
+/// One frame from the device.
+pub struct GpuFrame {
+    /// The hit buffer, as the CPU backends return it (`counters` has rays, iterations and
+    /// beam rays; the per-step counts are not collected on the device).
+    pub frame: Frame,
+    /// Shaded linear RGB for [`Shade::Color`] and [`Shade::Normal`], computed on the device.
+    pub rgb: Option<Vec<[f32; 3]>>,
+    /// Device time of the beam and trace dispatches (timestamp queries); `None` where the
+    /// queue has no timestamps.
+    pub kernel_seconds: Option<f64>,
+}
+
+/// An octree uploaded to one Vulkan device, ready to render frames.
+pub struct VulkanTracer {
+    words: Vec<Buffer>,
+    dummy: Buffer,
+    params: Buffer,
+    frame: Option<FrameBuffers>,
+    set_layout: vk::DescriptorSetLayout,
+    layout: vk::PipelineLayout,
+    beam_pipeline: vk::Pipeline,
+    trace_pipeline: vk::Pipeline,
+    descriptor_pool: vk::DescriptorPool,
+    set: vk::DescriptorSet,
+    queries: Option<vk::QueryPool>,
+    chunk_shift: u32,
+    root: u32,
+    attributes: u32,
+    transform: crate::octree::block::Transform,
+    // Drop order: the device before the instance.
+    gpu: Gpu,
+    _instance: Instance,
+}
+
+fn storage(b: &Buffer) -> vk::DescriptorBufferInfo {
+    vk::DescriptorBufferInfo::default()
+        .buffer(b.buffer)
+        .offset(0)
+        .range(vk::WHOLE_SIZE)
+}
+
+impl VulkanTracer {
+    /// Validate `octree`, pick a device (`device`: index or part of a name, see
+    /// `esvo devices`; `None`: the best kind there is) and upload the words.
+    pub fn new(octree: &Octree, device: Option<&str>) -> Result<VulkanTracer, GpuError> {
+        crate::octree::validate::validate(octree)
+            .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
+        let instance = Instance::new()?;
+        let devices = instance.devices()?;
+        let (pd, info) = context::choose(&devices, device)?;
+        if info.max_storage_buffers_per_stage < WORD_BINDINGS as u32 + FRAME_BINDINGS - 1 {
+            return Err(GpuError(format!(
+                "{}: {} storage buffers per shader stage, esvo needs {}",
+                info.name,
+                info.max_storage_buffers_per_stage,
+                WORD_BINDINGS as u32 + FRAME_BINDINGS - 1
+            )));
+        }
+        let gpu = Gpu::new(&instance, *pd, info.clone())?;
+        let range = gpu.info.max_storage_buffer_range.min(1 << 31);
+        let chunk_shift = (63 - (range / 4).leading_zeros()).min(29);
+        let chunk = 1usize << chunk_shift;
+        let chunks = octree.words.len().div_ceil(chunk);
+        if chunks > WORD_BINDINGS {
+            return Err(GpuError(format!(
+                "the octree ({} MiB) exceeds {WORD_BINDINGS} storage-buffer bindings of {} MiB on {}",
+                octree.words.len() >> 18,
+                (chunk * 4) >> 20,
+                gpu.info.name
+            )));
+        }
+        let mut t = VulkanTracer {
+            words: Vec::new(),
+            dummy: Buffer::null(),
+            params: Buffer::null(),
+            frame: None,
+            set_layout: vk::DescriptorSetLayout::null(),
+            layout: vk::PipelineLayout::null(),
+            beam_pipeline: vk::Pipeline::null(),
+            trace_pipeline: vk::Pipeline::null(),
+            descriptor_pool: vk::DescriptorPool::null(),
+            set: vk::DescriptorSet::null(),
+            queries: None,
+            chunk_shift,
+            root: octree.root.unwrap_or(u32::MAX),
+            attributes: match octree.attributes {
+                AttributeKind::None => 0,
+                AttributeKind::Dxt => 1,
+                AttributeKind::Raw => 2,
+            },
+            transform: octree.transform,
+            gpu,
+            _instance: instance,
+        };
+        t.create_pipelines()?;
+        t.upload_words(&octree.words, chunk)?;
+        Ok(t)
+    }
+
+    /// The device this tracer runs on.
+    pub fn device(&self) -> &DeviceInfo {
+        &self.gpu.info
+    }
+
+    /// Whether robust buffer access is on.
+    pub fn robust_buffer_access(&self) -> bool {
+        self.gpu.robust
+    }
+
+    fn create_pipelines(&mut self) -> Result<(), GpuError> {
+        let dev = &self.gpu.device;
+        let e = |what: &'static str| move |r: vk::Result| GpuError(format!("{what}: {r}"));
+        let bindings: Vec<_> = (0..FRAME_BINDINGS + WORD_BINDINGS as u32)
+            .map(|b| {
+                vk::DescriptorSetLayoutBinding::default()
+                    .binding(b)
+                    .descriptor_type(if b == 0 {
+                        vk::DescriptorType::UNIFORM_BUFFER
+                    } else {
+                        vk::DescriptorType::STORAGE_BUFFER
+                    })
+                    .descriptor_count(1)
+                    .stage_flags(vk::ShaderStageFlags::COMPUTE)
+            })
+            .collect();
+        let code = context::shader_words();
+        // SAFETY: the create infos live until each call returns; every handle is stored in self
+        // at once, so Drop destroys whatever was created if a later step fails. The SPIR-V is
+        // what naga produced and validated at build time.
+        unsafe {
+            self.set_layout = dev
+                .create_descriptor_set_layout(
+                    &vk::DescriptorSetLayoutCreateInfo::default().bindings(&bindings),
+                    None,
+                )
+                .map_err(e("vkCreateDescriptorSetLayout"))?;
+            let layouts = [self.set_layout];
+            self.layout = dev
+                .create_pipeline_layout(
+                    &vk::PipelineLayoutCreateInfo::default().set_layouts(&layouts),
+                    None,
+                )
+                .map_err(e("vkCreatePipelineLayout"))?;
+            let module = dev
+                .create_shader_module(&vk::ShaderModuleCreateInfo::default().code(&code), None)
+                .map_err(e("vkCreateShaderModule"))?;
+            let infos = [context::BEAM_ENTRY, context::TRACE_ENTRY].map(|name| {
+                vk::ComputePipelineCreateInfo::default()
+                    .stage(
+                        vk::PipelineShaderStageCreateInfo::default()
+                            .stage(vk::ShaderStageFlags::COMPUTE)
+                            .module(module)
+                            .name(name),
+                    )
+                    .layout(self.layout)
+            });
+            let pipes = dev.create_compute_pipelines(vk::PipelineCache::null(), &infos, None);
+            dev.destroy_shader_module(module, None);
+            let pipes = pipes.map_err(|(p, r)| {
+                for p in p {
+                    dev.destroy_pipeline(p, None);
+                }
+                GpuError(format!("vkCreateComputePipelines: {r}"))
+            })?;
+            self.beam_pipeline = pipes[0];
+            self.trace_pipeline = pipes[1];
+            let sizes = [
+                vk::DescriptorPoolSize::default()
+                    .ty(vk::DescriptorType::UNIFORM_BUFFER)
+                    .descriptor_count(1),
+                vk::DescriptorPoolSize::default()
+                    .ty(vk::DescriptorType::STORAGE_BUFFER)
+                    .descriptor_count(FRAME_BINDINGS - 1 + WORD_BINDINGS as u32),
+            ];
+            self.descriptor_pool = dev
+                .create_descriptor_pool(
+                    &vk::DescriptorPoolCreateInfo::default()
+                        .max_sets(1)
+                        .pool_sizes(&sizes),
+                    None,
+                )
+                .map_err(e("vkCreateDescriptorPool"))?;
+            self.set = dev
+                .allocate_descriptor_sets(
+                    &vk::DescriptorSetAllocateInfo::default()
+                        .descriptor_pool(self.descriptor_pool)
+                        .set_layouts(&layouts),
+                )
+                .map_err(e("vkAllocateDescriptorSets"))?[0];
+            if self.gpu.info.timestamp_period_ns.is_some() {
+                self.queries = Some(
+                    dev.create_query_pool(
+                        &vk::QueryPoolCreateInfo::default()
+                            .query_type(vk::QueryType::TIMESTAMP)
+                            .query_count(2),
+                        None,
+                    )
+                    .map_err(e("vkCreateQueryPool"))?,
+                );
+            }
+        }
+        self.params = self.gpu.buffer(
+            std::mem::size_of::<Params>() as u64,
+            vk::BufferUsageFlags::UNIFORM_BUFFER,
+            true,
+        )?;
+        Ok(())
+    }
+
+    fn upload_words(&mut self, words: &[u32], chunk: usize) -> Result<(), GpuError> {
+        let usage = vk::BufferUsageFlags::STORAGE_BUFFER | vk::BufferUsageFlags::TRANSFER_DST;
+        self.dummy = self.gpu.buffer(16, usage, false)?;
+        for part in words.chunks(chunk) {
+            let bytes: &[u8] = bytemuck::cast_slice(part);
+            let b = self.gpu.buffer(bytes.len() as u64, usage, false)?;
+            self.words.push(b);
+            let mut staging =
+                self.gpu
+                    .buffer(bytes.len() as u64, vk::BufferUsageFlags::TRANSFER_SRC, true)?;
+            self.gpu.write(&staging, 0, bytes);
+            let (src, dst, n) = (
+                staging.buffer,
+                self.words.last().unwrap().buffer,
+                bytes.len(),
+            );
+            let r = self.gpu.submit(TIMEOUT_S, |dev, cb| {
+                let region = [vk::BufferCopy::default().size(n as u64)];
+                // SAFETY: both buffers are live and at least n bytes long.
+                unsafe { dev.cmd_copy_buffer(cb, src, dst, &region) };
+            });
+            self.gpu.free(&mut staging);
+            r?;
+        }
+        let dummy = self.dummy.buffer;
+        self.gpu.submit(TIMEOUT_S, |dev, cb| {
+            // SAFETY: the dummy buffer is live and 16 bytes long.
+            unsafe { dev.cmd_fill_buffer(cb, dummy, 0, vk::WHOLE_SIZE, 0) };
+        })
+    }
+
+    fn frame_buffers(&mut self, w: u32, h: u32, cw: u32, ch: u32) -> Result<(), GpuError> {
+        if let Some(f) = &self.frame {
+            if f.width == w && f.height == h {
+                return Ok(());
+            }
+        }
+        self.free_frame();
+        let px = w as u64 * h as u64;
+        let corners = cw as u64 * ch as u64;
+        let hit_bytes = px * HIT_WORDS as u64 * 4;
+        let max = self.gpu.info.max_storage_buffer_range;
+        if hit_bytes > max || px * 16 > max {
+            return Err(GpuError(format!(
+                "{w}x{h}: the hit buffer ({} MiB) exceeds the largest storage-buffer binding of {} \
+                 ({} MiB); render at a lower --res",
+                hit_bytes >> 20,
+                self.gpu.info.name,
+                max >> 20
+            )));
+        }
+        use vk::BufferUsageFlags as U;
+        let g = &self.gpu;
+        let f = FrameBuffers {
+            width: w,
+            height: h,
+            dirs: g.buffer(px * 12, U::STORAGE_BUFFER | U::TRANSFER_DST, false)?,
+            beam_dirs: g.buffer(corners * 12, U::STORAGE_BUFFER | U::TRANSFER_DST, false)?,
+            beam_t: g.buffer(corners * 4, U::STORAGE_BUFFER, false)?,
+            hits: g.buffer(hit_bytes, U::STORAGE_BUFFER | U::TRANSFER_SRC, false)?,
+            colors: g.buffer(px * 16, U::STORAGE_BUFFER | U::TRANSFER_SRC, false)?,
+            up: g.buffer((px + corners) * 12, U::TRANSFER_SRC, true)?,
+            down: g.buffer(px * (HIT_WORDS as u64 * 4 + 16), U::TRANSFER_DST, true)?,
+        };
+        let mut infos = vec![
+            vk::DescriptorBufferInfo::default()
+                .buffer(self.params.buffer)
+                .range(vk::WHOLE_SIZE),
+            storage(&f.dirs),
+            storage(&f.beam_dirs),
+            storage(&f.beam_t),
+            storage(&f.hits),
+            storage(&f.colors),
+        ];
+        for i in 0..WORD_BINDINGS {
+            infos.push(storage(self.words.get(i).unwrap_or(&self.dummy)));
+        }
+        let writes: Vec<_> = infos
+            .iter()
+            .enumerate()
+            .map(|(b, info)| {
+                vk::WriteDescriptorSet::default()
+                    .dst_set(self.set)
+                    .dst_binding(b as u32)
+                    .descriptor_type(if b == 0 {
+                        vk::DescriptorType::UNIFORM_BUFFER
+                    } else {
+                        vk::DescriptorType::STORAGE_BUFFER
+                    })
+                    .buffer_info(std::slice::from_ref(info))
+            })
+            .collect();
+        // SAFETY: the set is not in use (every submission was waited for) and all buffers are
+        // live; they stay live until the next update or Drop.
+        unsafe { self.gpu.device.update_descriptor_sets(&writes, &[]) };
+        self.frame = Some(f);
+        Ok(())
+    }
+
+    fn free_frame(&mut self) {
+        if let Some(mut f) = self.frame.take() {
+            for b in [
+                &mut f.dirs,
+                &mut f.beam_dirs,
+                &mut f.beam_t,
+                &mut f.hits,
+                &mut f.colors,
+                &mut f.up,
+                &mut f.down,
+            ] {
+                self.gpu.free(b);
+            }
+        }
+    }
+
+    /// Render one frame: the same rays, beam pass and hit records as
+    /// [`render`](crate::render::render); with `shade` [`Shade::Color`] or [`Shade::Normal`]
+    /// the device also shades the pixels.
+    pub fn render(&mut self, opts: &RenderOptions, shade: Shade) -> Result<GpuFrame, GpuError> {
+        let start = Instant::now();
+        let (w, h) = (opts.width, opts.height);
+        let gen = RayGen::new(&opts.camera, &self.transform, w, h);
+        let cw = w.div_ceil(BEAM_BLOCK) + 1;
+        let ch = h.div_ceil(BEAM_BLOCK) + 1;
+        self.frame_buffers(w, h, cw, ch)?;
+        let mut up = vec![0f32; 3 * (w as usize * h as usize + cw as usize * ch as usize)];
+        let (pix, corners) = up.split_at_mut(3 * w as usize * h as usize);
+        pix.par_chunks_mut(3 * w as usize)
+            .enumerate()
+            .for_each(|(y, row)| {
+                for (x, d) in row.chunks_exact_mut(3).enumerate() {
+                    let r = gen.ray(x as f64 + 0.5, y as f64 + 0.5, opts.lod);
+                    d.copy_from_slice(&r.dir.to_array());
+                }
+            });
+        for (k, d) in corners.chunks_exact_mut(3).enumerate() {
+            let (i, j) = (k as u32 % cw, k as u32 / cw);
+            let r = gen.ray((i * BEAM_BLOCK) as f64, (j * BEAM_BLOCK) as f64, BEAM_LOD);
+            d.copy_from_slice(&r.dir.to_array());
+        }
+        let center = gen.ray(0.5, 0.5, opts.lod);
+        let beam = gen.ray(0.0, 0.0, BEAM_LOD);
+        let shaded = matches!(shade, Shade::Color | Shade::Normal);
+        let mut srgb = [[0f32; 4]; 64];
+        for b in 0..256 {
+            srgb[b / 4][b % 4] = crate::mesh::srgb::decode(b as u8);
+        }
+        let params = Params {
+            origin: center.origin.to_array(),
+            origin_size: center.origin_size,
+            width: w,
+            height: h,
+            flags: opts.contours as u32
+                | (opts.beam as u32) << 1
+                | (shaded as u32) << 2
+                | ((shade == Shade::Normal) as u32) << 3,
+            max_iterations: MAX_ITERATIONS,
+            dir_size: center.dir_size,
+            beam_dir_size: beam.dir_size,
+            t_max: center.t_max,
+            attributes: self.attributes,
+            root: self.root,
+            beam_cw: cw,
+            beam_ch: ch,
+            chunk_shift: self.chunk_shift,
+            inf: f32::INFINITY,
+            pad: [0; 3],
+            srgb,
+        };
+        let f = self.frame.as_ref().expect("frame buffers");
+        self.gpu.write(&self.params, 0, bytemuck::bytes_of(&params));
+        self.gpu.write(&f.up, 0, bytemuck::cast_slice(&up));
+        let pix_bytes = w as u64 * h as u64 * 12;
+        let corner_bytes = cw as u64 * ch as u64 * 12;
+        let hit_bytes = w as u64 * h as u64 * HIT_WORDS as u64 * 4;
+        let color_bytes = w as u64 * h as u64 * 16;
+        let (set, layout, beam_p, trace_p, queries) = (
+            self.set,
+            self.layout,
+            self.beam_pipeline,
+            self.trace_pipeline,
+            self.queries,
+        );
+        let do_beam = opts.beam;
+        self.gpu.submit(TIMEOUT_S, |dev, cb| {
+            // SAFETY: every buffer, pipeline, set and query pool named here is live until the
+            // submission finished (submit waits); the copy regions lie inside the buffers,
+            // sized for this resolution by frame_buffers.
+            unsafe {
+                dev.cmd_copy_buffer(
+                    cb,
+                    f.up.buffer,
+                    f.dirs.buffer,
+                    &[vk::BufferCopy::default().size(pix_bytes)],
+                );
+                dev.cmd_copy_buffer(
+                    cb,
+                    f.up.buffer,
+                    f.beam_dirs.buffer,
+                    &[vk::BufferCopy::default()
+                        .src_offset(pix_bytes)
+                        .size(corner_bytes)],
+                );
+                let barrier = |dev: &ash::Device,
+                               src: vk::PipelineStageFlags,
+                               src_a: vk::AccessFlags,
+                               dst: vk::PipelineStageFlags,
+                               dst_a: vk::AccessFlags| {
+                    let m = [vk::MemoryBarrier::default()
+                        .src_access_mask(src_a)
+                        .dst_access_mask(dst_a)];
+                    dev.cmd_pipeline_barrier(cb, src, dst, Default::default(), &m, &[], &[]);
+                };
+                use vk::AccessFlags as A;
+                use vk::PipelineStageFlags as S;
+                barrier(
+                    dev,
+                    S::TRANSFER,
+                    A::TRANSFER_WRITE,
+                    S::COMPUTE_SHADER,
+                    A::SHADER_READ,
+                );
+                if let Some(q) = queries {
+                    dev.cmd_reset_query_pool(cb, q, 0, 2);
+                    dev.cmd_write_timestamp(cb, S::ALL_COMMANDS, q, 0);
+                }
+                dev.cmd_bind_descriptor_sets(
+                    cb,
+                    vk::PipelineBindPoint::COMPUTE,
+                    layout,
+                    0,
+                    &[set],
+                    &[],
+                );
+                if do_beam {
+                    dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, beam_p);
+                    dev.cmd_dispatch(cb, cw.div_ceil(8), ch.div_ceil(8), 1);
+                    barrier(
+                        dev,
+                        S::COMPUTE_SHADER,
+                        A::SHADER_WRITE,
+                        S::COMPUTE_SHADER,
+                        A::SHADER_READ,
+                    );
+                }
+                dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, trace_p);
+                dev.cmd_dispatch(cb, w.div_ceil(8), h.div_ceil(8), 1);
+                if let Some(q) = queries {
+                    dev.cmd_write_timestamp(cb, S::ALL_COMMANDS, q, 1);
+                }
+                barrier(
+                    dev,
+                    S::COMPUTE_SHADER,
+                    A::SHADER_WRITE,
+                    S::TRANSFER,
+                    A::TRANSFER_READ,
+                );
+                dev.cmd_copy_buffer(
+                    cb,
+                    f.hits.buffer,
+                    f.down.buffer,
+                    &[vk::BufferCopy::default().size(hit_bytes)],
+                );
+                if shaded {
+                    dev.cmd_copy_buffer(
+                        cb,
+                        f.colors.buffer,
+                        f.down.buffer,
+                        &[vk::BufferCopy::default()
+                            .dst_offset(hit_bytes)
+                            .size(color_bytes)],
+                    );
+                }
+                barrier(dev, S::TRANSFER, A::TRANSFER_WRITE, S::HOST, A::HOST_READ);
+            }
+        })?;
+        let kernel_seconds = match (queries, self.gpu.info.timestamp_period_ns) {
+            (Some(q), Some(period)) => {
+                let mut ts = [0u64; 2];
+                // SAFETY: both queries were written by the finished submission.
+                unsafe {
+                    self.gpu.device.get_query_pool_results(
+                        q,
+                        0,
+                        &mut ts,
+                        vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT,
+                    )
+                }
+                .map_err(|e| GpuError(format!("vkGetQueryPoolResults: {e}")))?;
+                Some(ts[1].wrapping_sub(ts[0]) as f64 * period as f64 * 1e-9)
+            }
+            _ => None,
+        };
+        let mut words = vec![0u32; w as usize * h as usize * HIT_WORDS];
+        self.gpu
+            .read(&f.down, 0, bytemuck::cast_slice_mut(&mut words));
+        let rgb = shaded.then(|| {
+            let mut c = vec![[0f32; 4]; w as usize * h as usize];
+            self.gpu
+                .read(&f.down, hit_bytes, bytemuck::cast_slice_mut(&mut c));
+            c.into_iter().map(|v| [v[0], v[1], v[2]]).collect()
+        });
+        let mut counters = CounterSums {
+            rays: w as u64 * h as u64,
+            beam_rays: if opts.beam { cw as u64 * ch as u64 } else { 0 },
+            ..Default::default()
+        };
+        let mut capped = 0;
+        let hits: Vec<Option<Hit>> = words
+            .chunks_exact(HIT_WORDS)
+            .map(|r| {
+                counters.iterations += r[6] as u64;
+                capped += (r[7] >> 1 & 1) as u64;
+                (r[7] & 1 != 0).then(|| Hit {
+                    t: f32::from_bits(r[0]),
+                    pos: Vec3::new(
+                        f32::from_bits(r[1]),
+                        f32::from_bits(r[2]),
+                        f32::from_bits(r[3]),
+                    ),
+                    node: r[4],
+                    child: r[5] & 0xff,
+                    level: r[5] >> 8,
+                    iterations: r[6],
+                })
+            })
+            .collect();
+        Ok(GpuFrame {
+            frame: Frame {
+                width: w,
+                height: h,
+                hits,
+                counters,
+                seconds: start.elapsed().as_secs_f64(),
+                scale: gen.scale,
+                pixel_angle: gen.pixel_angle,
+                capped,
+                simd_efficiency: None,
+            },
+            rgb,
+            kernel_seconds,
+        })
+    }
+}
+
+impl Drop for VulkanTracer {
+    fn drop(&mut self) {
+        self.free_frame();
+        let mut bufs = std::mem::take(&mut self.words);
+        bufs.push(std::mem::replace(&mut self.dummy, Buffer::null()));
+        bufs.push(std::mem::replace(&mut self.params, Buffer::null()));
+        for b in &mut bufs {
+            self.gpu.free(b);
+        }
+        let dev = &self.gpu.device;
+        // SAFETY: no submission is pending (each was waited for); destroying null handles is
+        // allowed, so a tracer whose construction failed half-way drops cleanly.
+        unsafe {
+            let _ = dev.device_wait_idle();
+            if let Some(q) = self.queries {
+                dev.destroy_query_pool(q, None);
+            }
+            dev.destroy_pipeline(self.beam_pipeline, None);
+            dev.destroy_pipeline(self.trace_pipeline, None);
+            dev.destroy_descriptor_pool(self.descriptor_pool, None);
+            dev.destroy_pipeline_layout(self.layout, None);
+            dev.destroy_descriptor_set_layout(self.set_layout, None);
+        }
+    }
+}
