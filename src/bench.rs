@@ -40,6 +40,8 @@ pub struct BenchOptions {
     /// `None`: one camera framing each scene.
     pub cameras: Option<Vec<Camera>>,
     pub out: PathBuf,
+    /// Also render with the Vulkan ray caster (its Mrays/s from kernel time).
+    pub vulkan: bool,
 }
 
 fn mean(v: &[f64]) -> f64 {
@@ -188,6 +190,39 @@ pub fn run(
                         step(&format!(
                             "{name}: level {level} {variant} {} beam {}",
                             backend.name(),
+                            if beam { "on" } else { "off" }
+                        ));
+                    }
+                }
+                if opts.vulkan {
+                    let mut gpu =
+                        crate::gpu_trace::VulkanTracer::new(&o, None).map_err(|e| e.to_string())?;
+                    for beam in [false, true] {
+                        let mut speeds = Vec::new();
+                        for cam in &cams {
+                            let ro = RenderOptions {
+                                width: w,
+                                height: h,
+                                camera: *cam,
+                                backend: Backend::Cpu,
+                                beam,
+                                contours,
+                                lod: 1.0,
+                            };
+                            let g = gpu.render(&ro, Shade::Color).map_err(|e| e.to_string())?;
+                            let secs = g.kernel_seconds.unwrap_or(g.frame.seconds);
+                            speeds.push(g.frame.counters.rays as f64 / secs / 1e6);
+                        }
+                        let mrays = mean(&speeds);
+                        rows.push(BenchRow {
+                            backend: "vulkan".into(),
+                            beam,
+                            mrays_per_s: mrays,
+                            speed_ratio: mrays / tri_mrays.max(1e-12),
+                            ..rows.last().expect("a CPU row of this variant").clone()
+                        });
+                        step(&format!(
+                            "{name}: level {level} {variant} vulkan beam {}",
                             if beam { "on" } else { "off" }
                         ));
                     }

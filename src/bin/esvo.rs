@@ -137,7 +137,8 @@ enum Command {
         json: bool,
     },
     /// Run time against error: build each scene at each level as cubes and with contours,
-    /// render with every CPU backend, beam off and on, and against the triangle baseline.
+    /// render with every CPU backend and Vulkan (when there is a device), beam off and on, and
+    /// against the triangle baseline.
     Bench {
         /// Meshes (.gltf, .glb, .obj, .ply).
         #[arg(required = true)]
@@ -153,6 +154,9 @@ enum Command {
         /// Output folder for bench.csv, bench.json, bench.png and the frames.
         #[arg(short, long, default_value = "esvo-bench")]
         output: PathBuf,
+        /// Skip the Vulkan backend even where a device exists.
+        #[arg(long)]
+        no_vulkan: bool,
         #[arg(long)]
         json: bool,
     },
@@ -643,6 +647,7 @@ fn bench(
     res: &str,
     cameras: &Option<PathBuf>,
     out: &std::path::Path,
+    no_vulkan: bool,
     json: bool,
 ) -> Result<(), Failure> {
     let levels = parse_levels(levels)?;
@@ -668,7 +673,20 @@ fn bench(
         }
         None => None,
     };
-    let total = scenes.len() as u64 * (1 + levels.len() as u64 * 8);
+    let vulkan = !no_vulkan
+        && match esvo::gpu_trace::list_devices() {
+            Ok(d) if d.iter().any(|d| d.compute) => true,
+            Ok(_) => {
+                eprintln!("note: no Vulkan device; benchmarking the CPU backends only");
+                false
+            }
+            Err(e) => {
+                eprintln!("note: {e}; benchmarking the CPU backends only");
+                false
+            }
+        };
+    let per_level = if vulkan { 12 } else { 8 };
+    let total = scenes.len() as u64 * (1 + levels.len() as u64 * per_level);
     let bar = indicatif::ProgressBar::new(total);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
@@ -682,6 +700,7 @@ fn bench(
         height,
         cameras,
         out: out.to_path_buf(),
+        vulkan,
     };
     let rows = esvo::bench::run(scenes, &opts, &|msg| {
         bar.set_message(msg.to_string());
@@ -1162,8 +1181,9 @@ fn main() -> ExitCode {
             res,
             cameras,
             output,
+            no_vulkan,
             json,
-        } => bench(scenes, levels, res, cameras, output, *json),
+        } => bench(scenes, levels, res, cameras, output, *no_vulkan, *json),
         Command::Shape {
             kind,
             output,

@@ -513,3 +513,32 @@ pub fn shader_words() -> Vec<u32> {
 
 pub const BEAM_ENTRY: &CStr = c"beam";
 pub const TRACE_ENTRY: &CStr = c"trace";
+
+#[cfg(test)]
+mod tests {
+    /// build.rs marked the float arithmetic NoContraction, and the module is well formed.
+    #[test]
+    fn shader_has_no_contraction_decorations() {
+        let w = super::shader_words();
+        assert_eq!(w[0], 0x0723_0203, "SPIR-V magic");
+        let (mut i, mut decorated, mut fmul) = (5, 0, 0);
+        let mut entries = Vec::new();
+        while i < w.len() {
+            let (count, op) = ((w[i] >> 16) as usize, w[i] & 0xffff);
+            assert!(count > 0 && i + count <= w.len());
+            match op {
+                71 if w[i + 2] == 42 => decorated += 1,
+                133 => fmul += 1,
+                15 => entries.push(w[i + 1]),
+                _ => {}
+            }
+            i += count;
+        }
+        assert!(fmul > 20, "{fmul} float multiplies");
+        assert!(
+            decorated >= fmul,
+            "{decorated} NoContraction for {fmul} multiplies"
+        );
+        assert_eq!(entries.len(), 2, "beam and trace entry points");
+    }
+}

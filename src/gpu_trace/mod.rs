@@ -128,6 +128,17 @@ impl VulkanTracer {
     /// Validate `octree`, pick a device (`device`: index or part of a name, see
     /// `esvo devices`; `None`: the best kind there is) and upload the words.
     pub fn new(octree: &Octree, device: Option<&str>) -> Result<VulkanTracer, GpuError> {
+        Self::with_binding_limit(octree, device, None)
+    }
+
+    /// [`VulkanTracer::new`] with the words split into bindings of at most `max_binding_bytes`
+    /// (rounded down to a power of two; at least 4 KiB) even where the device allows larger
+    /// ones: how tests exercise the split of large octrees on small data.
+    pub fn with_binding_limit(
+        octree: &Octree,
+        device: Option<&str>,
+        max_binding_bytes: Option<u64>,
+    ) -> Result<VulkanTracer, GpuError> {
         crate::octree::validate::validate(octree)
             .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
         let instance = Instance::new()?;
@@ -142,7 +153,11 @@ impl VulkanTracer {
             )));
         }
         let gpu = Gpu::new(&instance, *pd, info.clone())?;
-        let range = gpu.info.max_storage_buffer_range.min(1 << 31);
+        let range = gpu
+            .info
+            .max_storage_buffer_range
+            .min(1 << 31)
+            .min(max_binding_bytes.unwrap_or(u64::MAX).max(4096));
         let chunk_shift = (63 - (range / 4).leading_zeros()).min(29);
         let chunk = 1usize << chunk_shift;
         let chunks = octree.words.len().div_ceil(chunk);
@@ -185,6 +200,11 @@ impl VulkanTracer {
     /// The device this tracer runs on.
     pub fn device(&self) -> &DeviceInfo {
         &self.gpu.info
+    }
+
+    /// How many storage-buffer bindings the octree words occupy.
+    pub fn word_bindings(&self) -> usize {
+        self.words.len()
     }
 
     /// Whether robust buffer access is on.
