@@ -458,11 +458,21 @@ fn bench_writes_csv_json_and_plot() {
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
     let rows = v["rows"].as_array().unwrap();
+    // cpu-scalar and cpu, plus vulkan where there is a device (always under CI=true).
+    let vulkan = rows.iter().any(|r| r["backend"] == "vulkan");
+    assert!(
+        vulkan || std::env::var("CI").as_deref() != Ok("true"),
+        "no vulkan rows under CI=true"
+    );
+    let backends = if vulkan { 3 } else { 2 };
     assert_eq!(
         rows.len(),
-        2 * 2 * 2 * 2,
+        2 * 2 * backends * 2,
         "levels x variants x backends x beam"
     );
+    for r in rows.iter().filter(|r| r["backend"] == "vulkan") {
+        assert!(r["mrays_per_s"].as_f64().unwrap() > 0.0);
+    }
     for k in [
         "build_seconds",
         "bytes",
@@ -478,7 +488,7 @@ fn bench_writes_csv_json_and_plot() {
         assert!(rows[0].get(k).is_some(), "bench row lacks {k}");
     }
     let csv = std::fs::read_to_string(out.join("bench.csv")).unwrap();
-    assert_eq!(csv.lines().count(), 17);
+    assert_eq!(csv.lines().count(), rows.len() + 1);
     assert!(image::open(out.join("bench.png")).is_ok());
     assert_eq!(
         esvo(&["bench", obj.to_str().unwrap(), "--levels", "9..3"])

@@ -573,6 +573,46 @@ fn demo(dir: &std::path::Path, json: bool) -> Result<(), Failure> {
             Some(exr),
         ));
     }
+    // The Vulkan ray caster, where there is a device: the same frame, cross-checked below.
+    let vulkan = match esvo::gpu_trace::VulkanTracer::new(&o, None) {
+        Ok(mut gpu) => {
+            let ro = r::RenderOptions {
+                width: w,
+                height: h,
+                camera,
+                backend: r::Backend::Cpu,
+                beam: true,
+                contours: true,
+                lod: 1.0,
+            };
+            let g = gpu
+                .render(&ro, r::Shade::Color)
+                .map_err(|e| Failure(e.to_string()))?;
+            let png = dir.join("voxels-vulkan.png");
+            let rgb = g.rgb.as_ref().expect("device colours");
+            r::output::write_png(&png, w, h, &r::to_srgb8(rgb)).map_err(io(&png))?;
+            let exr = dir.join("voxels-vulkan.exr");
+            r::output::write_aux(
+                &exr,
+                &o,
+                &g.frame,
+                &r::RayGen::new(&camera, &o.transform, w, h),
+            )
+            .map_err(io(&exr))?;
+            let secs = g.kernel_seconds.unwrap_or(g.frame.seconds);
+            rows.push((
+                "vulkan".to_string(),
+                g.frame.counters.rays as f64 / secs / 1e6,
+                png,
+                Some(exr),
+            ));
+            Some(gpu.device().name.clone())
+        }
+        Err(e) => {
+            eprintln!("note: Vulkan ray caster skipped: {e}");
+            None
+        }
+    };
     let scene = tr::TriangleScene::new(&mesh).map_err(|e| Failure(e.to_string()))?;
     let tf = tr::render_triangles(&scene, &mesh, &camera, &scene.transform, w, h);
     let rgb = tr::shade_triangles(&mesh, &tf, r::Shade::Color);
@@ -591,6 +631,17 @@ fn demo(dir: &std::path::Path, json: bool) -> Result<(), Failure> {
         None,
     )
     .map_err(fail)?;
+    let gpu_same = match &vulkan {
+        Some(_) => Some(
+            esvo::compare::diff_aux(
+                rows[2].3.as_ref().expect("voxel aux"),
+                rows[0].3.as_ref().expect("voxel aux"),
+                None,
+            )
+            .map_err(fail)?,
+        ),
+        None => None,
+    };
     let tri_mrays = tf.mrays_per_second();
     if json {
         outln!(
@@ -598,7 +649,8 @@ fn demo(dir: &std::path::Path, json: bool) -> Result<(), Failure> {
             serde_json::json!({
                 "output": dir, "triangles": mesh.triangles.len(), "levels": levels, "voxels": built.tree.voxel_count(),
                 "bytes": o.bytes(), "build_seconds": build_seconds,
-                "mrays_per_s": {"cpu": rows[0].1, "cpu-scalar": rows[1].1, "triangles": tri_mrays},
+                "mrays_per_s": {"cpu": rows[0].1, "cpu-scalar": rows[1].1, "vulkan": rows.get(2).map(|r| r.1), "triangles": tri_mrays},
+                "vulkan_device": vulkan, "vulkan_vs_cpu_same_voxel": gpu_same.as_ref().map(|d| d.same_voxel),
                 "flip_mean": png.flip_mean, "hit_mismatch": aux.hit_mismatch, "depth_error_p99_voxels": aux.depth_voxels_p99,
                 "cpu_vs_scalar_same_voxel": same.same_voxel,
             })
@@ -615,6 +667,13 @@ fn demo(dir: &std::path::Path, json: bool) -> Result<(), Failure> {
             "cpu against cpu-scalar: same voxel on {:.2}% of pixels both hit",
             same.same_voxel.unwrap_or(0.0) * 100.0
         );
+        if let (Some(dev), Some(d)) = (&vulkan, &gpu_same) {
+            outln!(
+                "vulkan ({dev}, Mrays/s from kernel time) against cpu: same voxel on {:.2}% of pixels both hit, hit mismatch {:.4}",
+                d.same_voxel.unwrap_or(0.0) * 100.0,
+                d.hit_mismatch
+            );
+        }
     }
     Ok(())
 }
