@@ -29,3 +29,4 @@ pub mod gpu_trace;
 pub mod mesh;
 pub mod octree;
 pub mod render;
+pub mod stream;

@@ -202,6 +202,80 @@ impl VulkanTracer {
         &self.gpu.info
     }
 
+    /// Bring the device copy up to date with `octree` after a streaming update, copying only
+    /// `dirty_pages` (8 KiB pages of the words, as
+    /// [`Streamer::take_dirty_pages`](crate::stream::Streamer::take_dirty_pages) lists them).
+    /// The octree must have as many words as the uploaded one and is validated first.
+    pub fn update(&mut self, octree: &Octree, dirty_pages: &[u32]) -> Result<(), GpuError> {
+        crate::octree::validate::validate(octree)
+            .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
+        let total: usize = self.words.iter().map(|b| b.size as usize / 4).sum();
+        let chunk = 1usize << self.chunk_shift;
+        if octree.words.len().div_ceil(chunk) != self.words.len() || octree.words.len() > total {
+            return Err(GpuError(
+                "update: the octree's word count differs from the uploaded one".into(),
+            ));
+        }
+        self.root = octree.root.unwrap_or(u32::MAX);
+        // Runs of dirty pages, cut at binding boundaries.
+        let page = crate::octree::PAGE_DWORDS;
+        let mut runs: Vec<(usize, usize)> = Vec::new();
+        for &p in dirty_pages {
+            let (a, b) = (
+                p as usize * page,
+                ((p as usize + 1) * page).min(octree.words.len()),
+            );
+            if a >= b {
+                continue;
+            }
+            match runs.last_mut() {
+                Some((_, end)) if *end == a && a % chunk != 0 => *end = b,
+                _ => runs.push((a, b)),
+            }
+        }
+        let mut split = Vec::new();
+        for (a, b) in runs {
+            let mut x = a;
+            while x < b {
+                let y = b.min((x / chunk + 1) * chunk);
+                split.push((x, y));
+                x = y;
+            }
+        }
+        if split.is_empty() {
+            return Ok(());
+        }
+        let bytes: usize = split.iter().map(|(a, b)| 4 * (b - a)).sum();
+        let mut staging =
+            self.gpu
+                .buffer(bytes as u64, vk::BufferUsageFlags::TRANSFER_SRC, true)?;
+        let mut regions: Vec<(vk::Buffer, vk::BufferCopy)> = Vec::new();
+        let mut off = 0u64;
+        for (a, b) in split {
+            self.gpu
+                .write(&staging, off, bytemuck::cast_slice(&octree.words[a..b]));
+            let dst = self.words[a / chunk].buffer;
+            regions.push((
+                dst,
+                vk::BufferCopy::default()
+                    .src_offset(off)
+                    .dst_offset(4 * (a % chunk) as u64)
+                    .size(4 * (b - a) as u64),
+            ));
+            off += 4 * (b - a) as u64;
+        }
+        let src = staging.buffer;
+        let r = self.gpu.submit(TIMEOUT_S, |dev, cb| {
+            for (dst, region) in &regions {
+                // SAFETY: the staging and word buffers are live; each region lies inside both
+                // (runs were cut at binding boundaries and the word count was checked).
+                unsafe { dev.cmd_copy_buffer(cb, src, *dst, std::slice::from_ref(region)) };
+            }
+        });
+        self.gpu.free(&mut staging);
+        r
+    }
+
     /// How many storage-buffer bindings the octree words occupy.
     pub fn word_bindings(&self) -> usize {
         self.words.len()

@@ -184,6 +184,9 @@ struct Layouter<'a> {
     deferred: Vec<(usize, usize, usize)>,
     /// Set when a near pointer did not reach (a bug in the far-pointer estimate).
     overflow: bool,
+    /// Streaming blocks: reserve a far-pointer slot for these nodes (whose children lie in
+    /// other blocks, linked later), whatever their masks say.
+    slot_for: Option<Vec<bool>>,
 }
 
 impl BlockWriter {
@@ -229,10 +232,13 @@ impl Layouter<'_> {
         let k = nodes.len();
         // In the trunk every pointer is far (it is small and its targets lie in other blocks);
         // inside a block the bottom-up estimate decides.
-        let far: Vec<bool> = nodes
-            .iter()
-            .map(|&n| tree.nodes[n].nonleaf != 0 && (in_trunk || self.sizes.far[n]))
-            .collect();
+        let far: Vec<bool> = match &self.slot_for {
+            Some(slot_for) => nodes.iter().map(|&n| slot_for[n]).collect(),
+            None => nodes
+                .iter()
+                .map(|&n| tree.nodes[n].nonleaf != 0 && (in_trunk || self.sizes.far[n]))
+                .collect(),
+        };
         let nfar = far.iter().filter(|f| **f).count();
         let unit = align_up(2 * k + 2 * nfar, self.align);
         let addr = bw.alloc(unit);
@@ -292,8 +298,12 @@ impl Layouter<'_> {
                     }
                 }
             }
+            let far_bit = far[i] && node.nonleaf != 0;
+            if !far_bit && node.nonleaf == 0 && far[i] {
+                slot += 2;
+            }
             let d =
-                ChildDescriptor::new(ptr, far[i], node.valid, node.nonleaf, 0, node.contour_mask);
+                ChildDescriptor::new(ptr, far_bit, node.valid, node.nonleaf, 0, node.contour_mask);
             self.words[a] = d.0[0];
             self.words[a + 1] = d.0[1];
         }
@@ -439,6 +449,7 @@ pub fn layout(tree: &VoxelTree, transform: Transform) -> Result<Octree, LayoutEr
         trunk,
         deferred: Vec::new(),
         overflow: false,
+        slot_for: None,
     };
     let mut bw = BlockWriter::new(0, align);
     let root = lay.place_group(&mut bw, &[0], split);
@@ -473,6 +484,86 @@ pub fn layout(tree: &VoxelTree, transform: Transform) -> Result<Octree, LayoutEr
     octree.blocks = lay.blocks;
     octree.root = Some(root as u32);
     Ok(octree)
+}
+
+/// One block of a streamed octree, laid out at address 0 (blocks start on a page boundary and
+/// hold only block-relative addresses, so it can be copied to any page-aligned address).
+pub struct SliceBlock {
+    pub words: Vec<u32>,
+    /// Node area end and total length, relative to the block start.
+    pub node_end: u32,
+    /// Per group: for each node, its descriptor address and its far-pointer slot address
+    /// (`u32::MAX` when it has none), relative to the block start.
+    pub nodes: Vec<Vec<(u32, u32)>>,
+}
+
+/// Lay out the sibling `groups` (lists of node indices of `tree`, whose nodes have no non-leaf
+/// children inside this block) as one block, with a far-pointer slot for each node where
+/// `slot_for[node]`: the links to child blocks are written into those slots later. The BlockInfo
+/// and the page headers carry `id` as slice id and block index.
+pub fn layout_slice_block(
+    tree: &VoxelTree,
+    groups: &[Vec<usize>],
+    slot_for: Vec<bool>,
+    id: u32,
+) -> Result<SliceBlock, LayoutError> {
+    let align = node_align(tree.attributes);
+    let mut lay = Layouter {
+        tree,
+        sizes: Sizes {
+            total: Vec::new(),
+            far: vec![false; tree.nodes.len()],
+        },
+        words: Vec::new(),
+        blocks: Vec::new(),
+        align,
+        trunk: vec![false; tree.nodes.len()],
+        deferred: Vec::new(),
+        overflow: false,
+        slot_for: Some(slot_for),
+    };
+    let mut bw = BlockWriter::new(0, align);
+    let mut nodes = Vec::with_capacity(groups.len());
+    for g in groups {
+        if g.iter().any(|&n| tree.nodes[n].nonleaf != 0) {
+            return Err(LayoutError::Tree(
+                "a streamed block's nodes cannot have children inside it".into(),
+            ));
+        }
+        let addr = lay.place_group(&mut bw, g, false);
+        let slot_for = lay.slot_for.as_ref().expect("slot mode");
+        let mut slot = addr + 2 * g.len();
+        nodes.push(
+            g.iter()
+                .enumerate()
+                .map(|(i, &n)| {
+                    let s = if slot_for[n] {
+                        slot += 2;
+                        (slot - 2) as u32
+                    } else {
+                        u32::MAX
+                    };
+                    ((addr + 2 * i) as u32, s)
+                })
+                .collect(),
+        );
+    }
+    let range = lay.finish(bw, false)?;
+    let mut words = lay.words;
+    words.truncate(range.len as usize);
+    let info = range.node_end as usize;
+    words[info] = id;
+    words[info + 1] = id;
+    let mut page = 0;
+    while page < info {
+        words[page + 1] = id;
+        page += PAGE_DWORDS;
+    }
+    Ok(SliceBlock {
+        words,
+        node_end: range.node_end,
+        nodes,
+    })
 }
 
 impl Octree {

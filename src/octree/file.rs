@@ -24,7 +24,7 @@ pub const DIR_ENTRY_BYTES: usize = 48;
 pub const SLICE_BYTES: usize = 1 << 20;
 /// Header flag: the octree carries contours.
 pub const FLAG_CONTOURS: u32 = 1;
-const NONE: u32 = u32::MAX;
+pub(crate) const NONE: u32 = u32::MAX;
 
 /// One slice directory entry.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -86,14 +86,14 @@ pub enum FormatError {
 
 /// A voxel of a slice's node level, as its parents define it.
 #[derive(Clone, Copy, Debug)]
-struct Voxel {
+pub(crate) struct Voxel {
     /// Tree node of the parent (`NONE` for the root voxel).
-    parent: u32,
-    slot: u32,
-    xyz: [u32; 3],
+    pub(crate) parent: u32,
+    pub(crate) slot: u32,
+    pub(crate) xyz: [u32; 3],
 }
 
-fn morton(level: u32, xyz: [u32; 3]) -> u128 {
+pub(crate) fn morton(level: u32, xyz: [u32; 3]) -> u128 {
     let mut m = 0u128;
     for b in (0..level).rev() {
         for (a, c) in xyz.iter().enumerate() {
@@ -226,6 +226,16 @@ fn partition(voxels: Vec<Voxel>, level: u32, cube_level: u32) -> Vec<([u32; 3], 
 
 /// Serialise a tree: header, directory, payloads. Deterministic.
 pub fn encode(tree: &VoxelTree, transform: Transform) -> Result<Vec<u8>, FormatError> {
+    encode_with_slice_bytes(tree, transform, SLICE_BYTES)
+}
+
+/// [`encode`] with another target payload size per slice (smaller slices stream at a finer
+/// grain; tests use them to get many slices out of small trees).
+pub fn encode_with_slice_bytes(
+    tree: &VoxelTree,
+    transform: Transform,
+    slice_bytes: usize,
+) -> Result<Vec<u8>, FormatError> {
     tree.check().map_err(FormatError::Encode)?;
     let mut infos: Vec<SliceInfo> = Vec::new();
     let mut payloads: Vec<Vec<u32>> = Vec::new();
@@ -263,7 +273,7 @@ pub fn encode(tree: &VoxelTree, transform: Transform) -> Result<Vec<u8>, FormatE
             while cl < p.node_level {
                 let fits = partition(next.clone(), n1, cl)
                     .iter()
-                    .all(|(_, v)| payload_bytes(tree, v) <= SLICE_BYTES);
+                    .all(|(_, v)| payload_bytes(tree, v) <= slice_bytes);
                 if fits {
                     break;
                 }
@@ -445,44 +455,68 @@ pub fn parse_header(b: &[u8]) -> Result<Header, FormatError> {
 
 /// Decode and check the slice directory (structure only; payloads are checked when decoded).
 pub fn parse_directory(b: &[u8], header: &Header) -> Result<Vec<SliceInfo>, FormatError> {
+    let (start, end) = directory_range(header, b.len() as u64)?;
+    parse_directory_bytes(&b[start as usize..end as usize], header, b.len() as u64)
+}
+
+/// Byte range of the directory (its checksum included) in a file of `file_len` bytes.
+pub fn directory_range(header: &Header, file_len: u64) -> Result<(u64, u64), FormatError> {
     let start = header.directory_offset;
     let count = header.slice_count as u64;
-    let dir_err = |offset: u64, what: String| FormatError::Directory { offset, what };
     let end = start
         .checked_add(count * DIR_ENTRY_BYTES as u64 + 4)
-        .filter(|&e| e <= b.len() as u64 && start >= HEADER_BYTES as u64);
-    let Some(end) = end else {
-        return Err(dir_err(
-            start,
-            format!("{count} entries do not fit in the {}-byte file", b.len()),
-        ));
-    };
+        .filter(|&e| e <= file_len && start >= HEADER_BYTES as u64);
+    end.map(|e| (start, e))
+        .ok_or_else(|| FormatError::Directory {
+            offset: start,
+            what: format!("{count} entries do not fit in the {file_len}-byte file"),
+        })
+}
+
+/// [`parse_directory`] from the directory's own bytes (`dir`, as [`directory_range`] gives
+/// them) in a file of `file_len` bytes: what a streaming reader keeps in memory.
+pub fn parse_directory_bytes(
+    dir: &[u8],
+    header: &Header,
+    file_len: u64,
+) -> Result<Vec<SliceInfo>, FormatError> {
+    let (start, end) = directory_range(header, file_len)?;
+    let count = header.slice_count as u64;
+    let dir_err = |offset: u64, what: String| FormatError::Directory { offset, what };
+    if dir.len() as u64 != end - start {
+        return Err(dir_err(start, "directory bytes of the wrong length".into()));
+    }
+    let s = start as usize;
+    let e = end as usize;
+    // Offsets below are file offsets; `dir` starts at file offset `s`.
+    let byte = |o: usize| dir[o - s];
+    let u32_at = |o: usize| u32_at(dir, o - s);
+    let u64_at = |o: usize| u64_at(dir, o - s);
     if count == 0 {
         return Err(dir_err(
             start,
             "no slices (a file has at least the root slice)".into(),
         ));
     }
-    let (s, e) = (start as usize, end as usize);
-    if crc32fast::hash(&b[s..e - 4]) != u32_at(b, e - 4) {
+    if crc32fast::hash(&dir[..e - 4 - s]) != u32_at(e - 4) {
         return Err(dir_err(start, "directory checksum mismatch".into()));
     }
     let mut out = Vec::with_capacity(count as usize);
     for i in 0..count as usize {
         let o = s + i * DIR_ENTRY_BYTES;
         out.push(SliceInfo {
-            node_level: b[o] as u32,
-            cube_level: b[o + 1] as u32,
-            cube: [u32_at(b, o + 4), u32_at(b, o + 8), u32_at(b, o + 12)],
-            parent: u32_at(b, o + 16),
-            first_child: u32_at(b, o + 20),
-            child_count: u32_at(b, o + 24),
-            node_count: u32_at(b, o + 28),
-            offset: u64_at(b, o + 32),
-            len: u32_at(b, o + 40),
-            crc: u32_at(b, o + 44),
+            node_level: byte(o) as u32,
+            cube_level: byte(o + 1) as u32,
+            cube: [u32_at(o + 4), u32_at(o + 8), u32_at(o + 12)],
+            parent: u32_at(o + 16),
+            first_child: u32_at(o + 20),
+            child_count: u32_at(o + 24),
+            node_count: u32_at(o + 28),
+            offset: u64_at(o + 32),
+            len: u32_at(o + 40),
+            crc: u32_at(o + 44),
         });
-        if b[o + 2] != 0 || b[o + 3] != 0 {
+        if byte(o + 2) != 0 || byte(o + 3) != 0 {
             return Err(dir_err(
                 o as u64,
                 format!("slice {i}: reserved bytes not zero"),
@@ -519,14 +553,14 @@ pub fn parse_directory(b: &[u8], header: &Header) -> Result<Vec<SliceInfo>, Form
             || si
                 .offset
                 .checked_add(si.len as u64)
-                .is_none_or(|end| end > b.len() as u64)
+                .is_none_or(|end| end > file_len)
         {
             return bad(&format!(
                 "payload {}+{} outside the file or misaligned",
                 si.offset, si.len
             ));
         }
-        if si.node_count as u64 > 8 * b.len() as u64 {
+        if si.node_count as u64 > 8 * file_len {
             return bad("node count exceeds what the file can define");
         }
     }
@@ -591,6 +625,26 @@ fn decode_slice(
     let bytes = b
         .get(si.offset as usize..si.offset as usize + si.len as usize)
         .ok_or_else(|| fail("payload outside the file".into()))?;
+    decode_slice_payload(bytes, id, si, voxels, tree, next)
+}
+
+/// Decode slice `id` from its payload `bytes` (checksum first) over its `voxels` (its node
+/// level's voxels in Morton order, as its ancestors define them) into `tree`, appending the next
+/// level's voxels: the reader of whole files and of streamed slices.
+pub(crate) fn decode_slice_payload(
+    bytes: &[u8],
+    id: u32,
+    si: &SliceInfo,
+    voxels: &[Voxel],
+    tree: &mut VoxelTree,
+    next: &mut Vec<Voxel>,
+) -> Result<(), FormatError> {
+    let fail = |what: String| FormatError::Slice {
+        id,
+        level: si.node_level,
+        offset: si.offset,
+        what,
+    };
     if crc32fast::hash(bytes) != si.crc {
         return Err(fail("checksum mismatch".into()));
     }

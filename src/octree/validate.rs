@@ -1,8 +1,9 @@
 //! `validate`: proof that an [`Octree`] is safe to traverse, required before any ray caster
 //! (and before any upload to a GPU). After it passes, every pointer a traversal can follow,
 //! every page header, block info, attachment table entry, contour and attribute index lies in
-//! range, every child group lies inside one page of its block's node area, pointers only go
-//! forward (no cycles) and each descriptor is reachable once, within the declared depth.
+//! range, every child group lies inside one page of its block's node area, near pointers only
+//! go forward (far pointers may lead back: a streamed octree's blocks lie in any order), and each
+//! descriptor is reachable once (so there are no cycles), within the declared depth.
 
 use super::block::{node_align, Octree, BLOCK_INFO_DWORDS};
 use super::descriptor::ChildDescriptor;
@@ -250,7 +251,9 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
             let off = o.words[target as usize] as i32 as i64;
             target = (addr as i64 + 2 * off).max(0) as u64;
         }
-        if target <= addr as u64 || target + 2 * k as u64 > len {
+        // Near pointers only go forward; a far pointer may lead anywhere (a streamed octree's
+        // blocks lie in any order), as every descriptor may be reached only once (no cycles).
+        if (!d.far() && target <= addr as u64) || target + 2 * k as u64 > len {
             return err(
                 addr,
                 format!("child pointer to {target} is not forward and in range"),

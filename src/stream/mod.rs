@@ -1,0 +1,989 @@
+//! Streaming an `.esvo` file under a memory budget (paper §7): the slice directory stays in
+//! memory, slices are loaded on demand into one arena of 8 KiB pages, in the order of a score
+//! that approximates their effect on the image, and evicted when a better slice needs the room.
+//!
+//! # What is resident
+//! - The **directory** (every slice's place in the hierarchy, without contents).
+//! - One **block per loaded slice** in the [`arena`](Streamer::octree): the child descriptors
+//!   of the slice's nodes, their contours and colours/normals, laid out by
+//!   [`layout_slice_block`](crate::octree::block::layout_slice_block) (page headers, BlockInfo
+//!   with the slice id, attachments). A slice's descriptors whose children can lie in a child
+//!   slice have a far-pointer slot; loading that child slice writes the slot and sets the
+//!   parent descriptors' non-leaf bits, unloading clears them. Until then those children are
+//!   leaves: the region renders at the coarser level, with the coarser voxels' own contours and
+//!   attributes.
+//! - The slices loaded always form a tree: a slice is loaded only below a loaded parent, and only
+//!   slices without loaded children are evicted.
+//!
+//! # The arena
+//! One `u32` array of `budget / 8 KiB` pages ([`Streamer::octree`] is an ordinary
+//! [`Octree`] over it, which every ray caster reads). A block takes a run of whole pages,
+//! first fit; when no run is long enough but enough pages are free, blocks slide down into the
+//! holes, only until a run is long enough, and the far-pointer slots that lead into or out of a
+//! moved block are patched (everything inside a block is block-relative). Pages written by an
+//! update are remembered ([`Streamer::take_dirty_pages`]) so a GPU copy updates only those.
+//!
+//! # Scores
+//! Loading slice `s` (node level `M`) refines the level-`M` voxels of its cube into their
+//! children. Its score is the projected size in pixels of a level-`M` voxel at the cube's nearest
+//! point, divided by the LOD in pixels: about how much detail it adds. Cubes outside the view
+//! frustum get a thousandth of that (they still load when memory is plentiful). A camera path
+//! scores with the next frame's camera too (prefetching). An update loads the best unloaded
+//! slice whose parent is loaded while it fits; when the budget is full it evicts the
+//! lowest-scoring evictable slices, but only while their scores are below the candidate's, so
+//! every eviction raises the total score.
+//!
+//! # Reads
+//! Slice payloads are read with positional reads by several threads at once (a batch of the
+//! best candidates), then decoded and placed one by one in score order, so the result is the
+//! same for any thread count. A slice that fails its checksum or decoding is reported once and
+//! never retried; its region stays at the coarser level.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use glam::DVec3;
+
+use crate::octree::block::{layout_slice_block, BlockRange, Octree};
+use crate::octree::file::{self, decode_slice_payload, Header, SliceInfo, Voxel, NONE};
+use crate::octree::tree::{TreeNode, VoxelTree};
+use crate::octree::{PAGE_BYTES, PAGE_DWORDS};
+use crate::render::{Camera, RayGen};
+
+/// What went wrong while opening or streaming.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct StreamError(pub String);
+
+/// A page that belongs to no block.
+const FREE: u32 = u32::MAX;
+
+/// How to stream.
+#[derive(Clone, Copy, Debug)]
+pub struct StreamOptions {
+    /// Largest resident size in bytes: arena pages in use, the directory and the per-slice
+    /// bookkeeping.
+    pub budget_bytes: u64,
+    /// Threads reading slice payloads at once.
+    pub io_threads: usize,
+    /// Wall-time budget of one update in seconds (`None`: until nothing more improves).
+    pub update_seconds: Option<f64>,
+    /// The renderer's LOD footprint in pixels (scores are relative to it; 0 counts as 1).
+    pub lod: f32,
+}
+
+/// What an update did.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct UpdateStats {
+    pub slices_loaded: u64,
+    pub slices_evicted: u64,
+    /// Payload bytes read.
+    pub io_bytes: u64,
+    /// Wall time of the reads.
+    pub io_seconds: f64,
+    /// Wall time of the whole update.
+    pub seconds: f64,
+    /// Blocks moved by compaction.
+    pub blocks_moved: u64,
+    /// Nothing more would improve the score within the budget.
+    pub converged: bool,
+}
+
+impl std::ops::AddAssign for UpdateStats {
+    fn add_assign(&mut self, o: UpdateStats) {
+        self.slices_loaded += o.slices_loaded;
+        self.slices_evicted += o.slices_evicted;
+        self.io_bytes += o.io_bytes;
+        self.io_seconds += o.io_seconds;
+        self.seconds += o.seconds;
+        self.blocks_moved += o.blocks_moved;
+        self.converged = o.converged;
+    }
+}
+
+/// A camera as the scores need it, in octree coordinates.
+#[derive(Clone, Copy, Debug)]
+pub struct View {
+    eye: DVec3,
+    forward: DVec3,
+    /// Half the diagonal field of view, radians.
+    half_fov: f64,
+    /// Pixel size at unit distance.
+    pixel_angle: f64,
+}
+
+impl View {
+    pub fn new(cam: &Camera, t: &crate::octree::block::Transform, w: u32, h: u32) -> View {
+        let gen = RayGen::new(cam, t, w, h);
+        let eye = DVec3::from_array(t.to_octree(cam.eye));
+        let look = DVec3::from_array(t.to_octree(cam.look_at));
+        let tan = (cam.fov.to_radians() * 0.5).tan();
+        let aspect = w as f64 / h as f64;
+        View {
+            eye,
+            forward: (look - eye).normalize_or(DVec3::Z),
+            half_fov: (tan * (1.0 + aspect * aspect).sqrt()).atan(),
+            pixel_angle: gen.pixel_angle as f64,
+        }
+    }
+}
+
+/// One node (non-leaf voxel) of a resident slice.
+#[derive(Clone, Copy, Debug)]
+struct NodeRec {
+    xyz: [u32; 3],
+    valid: u8,
+    /// Arena address of its descriptor.
+    desc: u32,
+    /// Arena address of its far-pointer slot (`NONE`: its children are never streamed).
+    slot: u32,
+}
+
+/// A link from a parent slice's descriptor to a child group in this slice's block.
+#[derive(Clone, Copy, Debug)]
+struct Link {
+    desc: u32,
+    slot: u32,
+    group: u32,
+}
+
+#[derive(Clone, Debug)]
+struct Resident {
+    /// First page of the block.
+    page: u32,
+    pages: u32,
+    nodes: Vec<NodeRec>,
+    links: Vec<Link>,
+    children_loaded: u32,
+    bytes: u64,
+}
+
+fn bookkeeping_bytes(nodes: usize, links: usize) -> u64 {
+    (std::mem::size_of::<Resident>()
+        + nodes * std::mem::size_of::<NodeRec>()
+        + links * std::mem::size_of::<Link>()) as u64
+}
+
+/// An `.esvo` file streamed into a bounded arena.
+pub struct Streamer {
+    path: PathBuf,
+    file: File,
+    pub header: Header,
+    slices: Vec<SliceInfo>,
+    octree: Octree,
+    page_owner: Vec<u32>,
+    resident: Vec<Option<Resident>>,
+    failed: Vec<Option<String>>,
+    scores: Vec<f32>,
+    opts: StreamOptions,
+    directory_bytes: u64,
+    used_bytes: u64,
+    peak_bytes: u64,
+    dirty: Vec<bool>,
+    warnings: Vec<String>,
+    /// Blocks moved by compaction since the last update step.
+    moved: u64,
+}
+
+impl Streamer {
+    /// Open `path`: read and check the header and the directory, and load the root slice.
+    pub fn open(path: &Path, opts: StreamOptions) -> Result<Streamer, StreamError> {
+        let at = |e: &dyn std::fmt::Display| StreamError(format!("{}: {e}", path.display()));
+        let file = File::open(path).map_err(|e| at(&e))?;
+        let file_len = file.metadata().map_err(|e| at(&e))?.len();
+        let mut head = vec![0u8; file::HEADER_BYTES.min(file_len as usize)];
+        read_at(&file, &mut head, 0).map_err(|e| at(&e))?;
+        let header = file::parse_header(&head).map_err(|e| at(&e))?;
+        let (d0, d1) = file::directory_range(&header, file_len).map_err(|e| at(&e))?;
+        let mut dir = vec![0u8; (d1 - d0) as usize];
+        read_at(&file, &mut dir, d0).map_err(|e| at(&e))?;
+        let slices = file::parse_directory_bytes(&dir, &header, file_len).map_err(|e| at(&e))?;
+        let pages = opts.budget_bytes / PAGE_BYTES as u64;
+        let directory_bytes = (slices.len() * std::mem::size_of::<SliceInfo>()) as u64
+            + (slices.len() * (std::mem::size_of::<Option<Resident>>() + 4 + 24)) as u64;
+        if pages < 2 || directory_bytes >= opts.budget_bytes {
+            return Err(at(&format!(
+                "a memory budget of {} bytes cannot hold the directory ({directory_bytes} bytes) and the root slice",
+                opts.budget_bytes
+            )));
+        }
+        if pages * PAGE_DWORDS as u64 > u32::MAX as u64 / 2 {
+            return Err(at(&"memory budget above 8 GiB"));
+        }
+        let n = slices.len();
+        let mut s = Streamer {
+            path: path.to_path_buf(),
+            file,
+            header,
+            slices,
+            octree: Octree {
+                words: vec![0; pages as usize * PAGE_DWORDS],
+                root: None,
+                blocks: Vec::new(),
+                levels: header.levels,
+                attributes: header.attributes,
+                has_contours: header.flags & file::FLAG_CONTOURS != 0,
+                transform: header.transform,
+            },
+            page_owner: vec![FREE; pages as usize],
+            resident: vec![None; n],
+            failed: vec![None; n],
+            scores: vec![0.0; n],
+            opts,
+            directory_bytes,
+            used_bytes: directory_bytes,
+            peak_bytes: directory_bytes,
+            dirty: vec![false; pages as usize],
+            warnings: Vec::new(),
+            moved: 0,
+        };
+        let bytes = s.read_payload(0).map_err(|e| at(&e))?;
+        match s.place(0, &bytes) {
+            Ok(true) => {}
+            Ok(false) => {
+                return Err(at(&format!(
+                    "a memory budget of {} bytes cannot hold the root slice",
+                    opts.budget_bytes
+                )))
+            }
+            Err(e) => return Err(at(&e)),
+        }
+        Ok(s)
+    }
+
+    /// The resident octree: every ray caster can trace it as it is.
+    pub fn octree(&self) -> &Octree {
+        &self.octree
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn budget_bytes(&self) -> u64 {
+        self.opts.budget_bytes
+    }
+
+    /// Bytes resident now: arena pages in use, the directory and the bookkeeping.
+    pub fn resident_bytes(&self) -> u64 {
+        self.used_bytes
+    }
+
+    /// Largest [`resident_bytes`](Self::resident_bytes) so far.
+    pub fn peak_bytes(&self) -> u64 {
+        self.peak_bytes
+    }
+
+    pub fn slice_count(&self) -> usize {
+        self.slices.len()
+    }
+
+    /// Slices resident now.
+    pub fn resident_slices(&self) -> Vec<u32> {
+        (0..self.slices.len() as u32)
+            .filter(|&i| self.resident[i as usize].is_some())
+            .collect()
+    }
+
+    /// Slices that failed to load, with the reason.
+    pub fn failed_slices(&self) -> Vec<(u32, String)> {
+        self.failed
+            .iter()
+            .enumerate()
+            .filter_map(|(i, f)| f.clone().map(|f| (i as u32, f)))
+            .collect()
+    }
+
+    /// Messages about slices that failed (each once), drained.
+    pub fn take_warnings(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.warnings)
+    }
+
+    /// Pages written since the last call (ascending), for copying to a device.
+    pub fn take_dirty_pages(&mut self) -> Vec<u32> {
+        let out = (0..self.dirty.len() as u32)
+            .filter(|&p| self.dirty[p as usize])
+            .collect();
+        self.dirty.iter_mut().for_each(|d| *d = false);
+        out
+    }
+
+    /// Check the bookkeeping against the arena: every resident slice's parent resident, its
+    /// pages owned by it and nobody else, the byte count, the budget (tests call it after every
+    /// update).
+    pub fn check_invariants(&self) -> Result<(), String> {
+        let mut owned = vec![FREE; self.page_owner.len()];
+        let mut bytes = self.directory_bytes;
+        let mut children = vec![0u32; self.slices.len()];
+        for (i, r) in self.resident.iter().enumerate() {
+            let Some(r) = r else { continue };
+            let p = self.slices[i].parent;
+            if i > 0 {
+                if self.resident.get(p as usize).is_none_or(|x| x.is_none()) {
+                    return Err(format!("slice {i} resident without its parent {p}"));
+                }
+                children[p as usize] += 1;
+            }
+            for pg in r.page..r.page + r.pages {
+                if owned[pg as usize] != FREE {
+                    return Err(format!("page {pg} owned twice"));
+                }
+                owned[pg as usize] = i as u32;
+            }
+            bytes += r.bytes;
+        }
+        for (i, r) in self.resident.iter().enumerate() {
+            if let Some(r) = r {
+                if r.children_loaded != children[i] {
+                    return Err(format!(
+                        "slice {i}: child count {} != {}",
+                        r.children_loaded, children[i]
+                    ));
+                }
+            }
+        }
+        if owned != self.page_owner {
+            return Err("page owners differ from the resident blocks".into());
+        }
+        if bytes != self.used_bytes {
+            return Err(format!("resident bytes {} != {bytes}", self.used_bytes));
+        }
+        if self.used_bytes > self.opts.budget_bytes {
+            return Err(format!(
+                "resident {} bytes over the budget of {}",
+                self.used_bytes, self.opts.budget_bytes
+            ));
+        }
+        if !self
+            .octree
+            .blocks
+            .windows(2)
+            .all(|w| w[0].start < w[1].start)
+        {
+            return Err("block list not in address order".into());
+        }
+        Ok(())
+    }
+
+    fn read_payload(&self, id: u32) -> std::io::Result<Vec<u8>> {
+        let si = &self.slices[id as usize];
+        let mut buf = vec![0u8; si.len as usize];
+        read_at(&self.file, &mut buf, si.offset)?;
+        Ok(buf)
+    }
+
+    fn score(&self, id: usize, views: &[View]) -> f32 {
+        let si = &self.slices[id];
+        let cube = (-(si.cube_level as f64)).exp2();
+        let lo =
+            DVec3::new(si.cube[0] as f64, si.cube[1] as f64, si.cube[2] as f64) * cube + DVec3::ONE;
+        let hi = lo + DVec3::splat(cube);
+        let voxel = (-(si.node_level as f64)).exp2();
+        let lod = (self.opts.lod as f64).max(1.0);
+        let mut best = 0f64;
+        for v in views {
+            let near = v.eye.clamp(lo, hi);
+            let dist = near.distance(v.eye);
+            let mut s = voxel / (dist.max(voxel * 0.25) * v.pixel_angle) / lod;
+            let c = (lo + hi) * 0.5;
+            let to = c - v.eye;
+            let len = to.length();
+            let radius = cube * 0.87;
+            if len > radius {
+                let angle = (to.dot(v.forward) / len).clamp(-1.0, 1.0).acos();
+                if angle - (radius / len).asin() > v.half_fov {
+                    s *= 1e-3;
+                }
+            }
+            best = best.max(s);
+        }
+        best as f32
+    }
+
+    /// Load and evict slices for `views` (the current camera first; more cameras prefetch).
+    pub fn update(&mut self, views: &[View]) -> UpdateStats {
+        let start = Instant::now();
+        let mut st = UpdateStats::default();
+        for i in 0..self.slices.len() {
+            self.scores[i] = self.score(i, views);
+        }
+        // Best first: always place the best candidate next; read the next few candidates
+        // ahead on several threads meanwhile. The placement order, and so the result, does not
+        // depend on the thread count.
+        let ahead = 2 * self.opts.io_threads.max(1);
+        let mut cache: std::collections::HashMap<u32, std::io::Result<Vec<u8>>> =
+            std::collections::HashMap::new();
+        loop {
+            if let Some(limit) = self.opts.update_seconds {
+                if start.elapsed().as_secs_f64() > limit {
+                    break;
+                }
+            }
+            let mut cands: Vec<u32> = (1..self.slices.len() as u32)
+                .filter(|&i| {
+                    let si = &self.slices[i as usize];
+                    self.resident[i as usize].is_none()
+                        && self.failed[i as usize].is_none()
+                        && self.resident[si.parent as usize].is_some()
+                })
+                .collect();
+            if cands.is_empty() {
+                st.converged = true;
+                break;
+            }
+            cands.sort_by(|&a, &b| {
+                self.scores[b as usize]
+                    .total_cmp(&self.scores[a as usize])
+                    .then(a.cmp(&b))
+            });
+            let id = cands[0];
+            if !cache.contains_key(&id) {
+                let want: Vec<u32> = cands
+                    .iter()
+                    .copied()
+                    .filter(|c| !cache.contains_key(c))
+                    .take(ahead)
+                    .collect();
+                let t0 = Instant::now();
+                let got = self.read_batch(&want);
+                st.io_seconds += t0.elapsed().as_secs_f64();
+                for (c, r) in want.into_iter().zip(got) {
+                    if let Ok(b) = &r {
+                        st.io_bytes += b.len() as u64;
+                    }
+                    cache.insert(c, r);
+                }
+            }
+            let bytes = match cache.remove(&id).expect("read") {
+                Ok(b) => b,
+                Err(e) => {
+                    self.fail(id, format!("read failed: {e}"));
+                    continue;
+                }
+            };
+            let mut stop = false;
+            loop {
+                match self.place(id, &bytes) {
+                    Ok(true) => {
+                        st.slices_loaded += 1;
+                        break;
+                    }
+                    Ok(false) => match self
+                        .eviction_victim(self.scores[id as usize], self.slices[id as usize].parent)
+                    {
+                        // No room: evict a lower-scoring leaf slice (not the new one's parent).
+                        Some(v) => {
+                            self.evict(v);
+                            st.slices_evicted += 1;
+                        }
+                        _ => {
+                            stop = true;
+                            break;
+                        }
+                    },
+                    Err(e) => {
+                        self.fail(id, e);
+                        break;
+                    }
+                }
+            }
+            st.blocks_moved += std::mem::take(&mut self.moved);
+            if stop {
+                st.converged = true;
+                break;
+            }
+        }
+        st.seconds = start.elapsed().as_secs_f64();
+        st
+    }
+
+    /// Evict every slice but the root (the arena returns to its first state).
+    pub fn evict_all(&mut self) -> u64 {
+        let mut n = 0;
+        loop {
+            let leaves: Vec<u32> = (1..self.slices.len() as u32)
+                .filter(|&i| {
+                    self.resident[i as usize]
+                        .as_ref()
+                        .is_some_and(|r| r.children_loaded == 0)
+                })
+                .collect();
+            if leaves.is_empty() {
+                return n;
+            }
+            for i in leaves.into_iter().rev() {
+                self.evict(i);
+                n += 1;
+            }
+        }
+    }
+
+    fn fail(&mut self, id: u32, why: String) {
+        let si = &self.slices[id as usize];
+        let msg = format!(
+            "{}: slice {id} (level {}, payload at byte {}) not loaded: {why}; its region stays at level {}",
+            self.path.display(),
+            si.node_level,
+            si.offset,
+            si.node_level
+        );
+        self.warnings.push(msg.clone());
+        self.failed[id as usize] = Some(msg);
+    }
+
+    fn read_batch(&self, ids: &[u32]) -> Vec<std::io::Result<Vec<u8>>> {
+        let threads = self.opts.io_threads.max(1).min(ids.len());
+        if threads <= 1 {
+            return ids.iter().map(|&i| self.read_payload(i)).collect();
+        }
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let out: Vec<std::sync::Mutex<Option<std::io::Result<Vec<u8>>>>> =
+            ids.iter().map(|_| std::sync::Mutex::new(None)).collect();
+        std::thread::scope(|s| {
+            for _ in 0..threads {
+                s.spawn(|| loop {
+                    let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if k >= ids.len() {
+                        break;
+                    }
+                    let r = self.read_payload(ids[k]);
+                    *out[k].lock().expect("no panics while reading") = Some(r);
+                });
+            }
+        });
+        out.into_iter()
+            .map(|m| m.into_inner().expect("no panics").expect("every read done"))
+            .collect()
+    }
+
+    /// The lowest-scoring resident leaf slice (no loaded children, not the root, not `keep`)
+    /// scoring below `than`.
+    fn eviction_victim(&self, than: f32, keep: u32) -> Option<u32> {
+        (1..self.slices.len() as u32)
+            .filter(|&i| {
+                i != keep
+                    && self.resident[i as usize]
+                        .as_ref()
+                        .is_some_and(|r| r.children_loaded == 0)
+                    && self.scores[i as usize] < than
+            })
+            .min_by(|&a, &b| {
+                self.scores[a as usize]
+                    .total_cmp(&self.scores[b as usize])
+                    .then(b.cmp(&a))
+            })
+    }
+}
+
+fn read_at(f: &File, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+    use std::os::unix::fs::FileExt;
+    f.read_exact_at(buf, offset)
+}
+
+/// The far-pointer slot value leading from the descriptor at `desc` to the group at `group`.
+fn far_offset(group: u32, desc: u32) -> u32 {
+    ((group as i64 - desc as i64) / 2) as i32 as u32
+}
+
+const DESC_CHILD_BITS: u32 = 0xffff_0000 | 0xff;
+
+impl Streamer {
+    /// Decode slice `id` and place its block: `Ok(false)` when it does not fit the budget.
+    fn place(&mut self, id: u32, bytes: &[u8]) -> Result<bool, String> {
+        let si = self.slices[id as usize];
+        let mut mini = VoxelTree::empty(self.header.levels, self.header.attributes);
+        let mut voxels = Vec::new();
+        // The parents of this slice's voxels: the parent slice's nodes inside its cube.
+        let mut parents: Vec<NodeRec> = Vec::new();
+        if id == 0 {
+            voxels.push(Voxel {
+                parent: NONE,
+                slot: 0,
+                xyz: [0; 3],
+            });
+        } else {
+            let p = self.resident[si.parent as usize]
+                .as_ref()
+                .expect("parent resident");
+            let shift = si.node_level - 1 - si.cube_level;
+            for n in &p.nodes {
+                if n.xyz.map(|c| c >> shift) != si.cube {
+                    continue;
+                }
+                let i = mini.nodes.len() as u32;
+                mini.nodes.push(TreeNode {
+                    valid: n.valid,
+                    ..Default::default()
+                });
+                parents.push(*n);
+                for c in 0..8u32 {
+                    if n.valid >> c & 1 != 0 {
+                        voxels.push(Voxel {
+                            parent: i,
+                            slot: c,
+                            xyz: [
+                                2 * n.xyz[0] + (c & 1),
+                                2 * n.xyz[1] + (c >> 1 & 1),
+                                2 * n.xyz[2] + (c >> 2 & 1),
+                            ],
+                        });
+                    }
+                }
+            }
+        }
+        let mut next = Vec::new();
+        decode_slice_payload(bytes, id, &si, &voxels, &mut mini, &mut next)
+            .map_err(|e| e.to_string())?;
+        // Groups: the split children of each parent (the root: the root node alone).
+        let mut groups: Vec<Vec<usize>> = Vec::new();
+        let mut group_xyz: Vec<Vec<[u32; 3]>> = Vec::new();
+        let mut group_parent: Vec<usize> = Vec::new();
+        if id == 0 {
+            if !mini.nodes.is_empty() {
+                groups.push(vec![0]);
+                group_xyz.push(vec![[0; 3]]);
+                group_parent.push(usize::MAX);
+            }
+        } else {
+            for (i, p) in parents.iter().enumerate() {
+                let node = mini.nodes[i];
+                if node.nonleaf == 0 {
+                    continue;
+                }
+                let mut g = Vec::new();
+                let mut xyz = Vec::new();
+                let mut r = 0;
+                for c in 0..8u32 {
+                    if node.nonleaf >> c & 1 != 0 {
+                        g.push(node.first_child as usize + r);
+                        r += 1;
+                        xyz.push([
+                            2 * p.xyz[0] + (c & 1),
+                            2 * p.xyz[1] + (c >> 1 & 1),
+                            2 * p.xyz[2] + (c >> 2 & 1),
+                        ]);
+                    }
+                }
+                groups.push(g);
+                group_xyz.push(xyz);
+                group_parent.push(i);
+            }
+        }
+        // Slots for nodes whose children can come from a child slice.
+        let child_cubes: std::collections::HashSet<[u32; 3]> = (si.first_child
+            ..si.first_child + si.child_count)
+            .map(|c| self.slices[c as usize].cube)
+            .collect();
+        let child_cube_level = (si.child_count > 0)
+            .then(|| self.slices[si.first_child as usize].cube_level)
+            .unwrap_or(0);
+        let mut slot_for = vec![false; mini.nodes.len()];
+        for (g, xyz) in groups.iter().zip(&group_xyz) {
+            for (&n, p) in g.iter().zip(xyz) {
+                let shift = si.node_level - child_cube_level.min(si.node_level);
+                slot_for[n] = si.child_count > 0 && child_cubes.contains(&p.map(|c| c >> shift));
+            }
+        }
+        let block = layout_slice_block(&mini, &groups, slot_for, id).map_err(|e| e.to_string())?;
+        let node_count: usize = groups.iter().map(|g| g.len()).sum();
+        let pages = (block.words.len().div_ceil(PAGE_DWORDS)).max(1) as u32;
+        let bytes_needed =
+            pages as u64 * PAGE_BYTES as u64 + bookkeeping_bytes(node_count, groups.len());
+        if self.used_bytes + bytes_needed > self.opts.budget_bytes {
+            return Ok(false);
+        }
+        let Some(page) = self.allocate(pages) else {
+            return Ok(false);
+        };
+        let base = page * PAGE_DWORDS as u32;
+        self.octree.words[base as usize..base as usize + block.words.len()]
+            .copy_from_slice(&block.words);
+        for p in page..page + pages {
+            self.page_owner[p as usize] = id;
+            self.dirty[p as usize] = true;
+        }
+        let mut nodes = Vec::with_capacity(node_count);
+        let mut links = Vec::with_capacity(groups.len());
+        for ((g, xyz), (descs, &gp)) in groups
+            .iter()
+            .zip(&group_xyz)
+            .zip(block.nodes.iter().zip(&group_parent))
+        {
+            for ((&n, p), &(d, s)) in g.iter().zip(xyz).zip(descs) {
+                nodes.push(NodeRec {
+                    xyz: *p,
+                    valid: mini.nodes[n].valid,
+                    desc: base + d,
+                    slot: if s == u32::MAX { NONE } else { base + s },
+                });
+            }
+            if gp == usize::MAX {
+                continue;
+            }
+            let parent = parents[gp];
+            if parent.slot == NONE {
+                return Err(format!(
+                    "internal: slice {id} has children for a node without a far-pointer slot"
+                ));
+            }
+            links.push(Link {
+                desc: parent.desc,
+                slot: parent.slot,
+                group: base + descs[0].0,
+            });
+        }
+        // Link the parents' descriptors to the new groups.
+        for (l, &gp) in links
+            .iter()
+            .zip(group_parent.iter().filter(|&&g| g != usize::MAX))
+        {
+            let nonleaf = mini.nodes[gp].nonleaf as u32;
+            let w = &mut self.octree.words;
+            w[l.slot as usize] = far_offset(l.group, l.desc);
+            let ptr = (l.slot - l.desc) / 2;
+            w[l.desc as usize] =
+                (w[l.desc as usize] & !DESC_CHILD_BITS) | ptr << 17 | 1 << 16 | nonleaf;
+            self.dirty[l.desc as usize / PAGE_DWORDS] = true;
+            self.dirty[l.slot as usize / PAGE_DWORDS] = true;
+        }
+        if id == 0 {
+            self.octree.root = nodes.first().map(|n| n.desc);
+        } else {
+            let p = self.resident[si.parent as usize].as_mut().expect("parent");
+            p.children_loaded += 1;
+        }
+        let range = BlockRange {
+            start: base,
+            len: block.words.len() as u32,
+            node_end: block.node_end + base,
+        };
+        let at = self.octree.blocks.partition_point(|b| b.start < base);
+        self.octree.blocks.insert(at, range);
+        self.resident[id as usize] = Some(Resident {
+            page,
+            pages,
+            nodes,
+            links,
+            children_loaded: 0,
+            bytes: bytes_needed,
+        });
+        self.used_bytes += bytes_needed;
+        self.peak_bytes = self.peak_bytes.max(self.used_bytes);
+        Ok(true)
+    }
+
+    fn evict(&mut self, id: u32) {
+        let r = self.resident[id as usize].take().expect("resident");
+        debug_assert_eq!(r.children_loaded, 0);
+        let w = &mut self.octree.words;
+        for l in &r.links {
+            w[l.desc as usize] &= !DESC_CHILD_BITS;
+            w[l.slot as usize] = 0;
+            self.dirty[l.desc as usize / PAGE_DWORDS] = true;
+            self.dirty[l.slot as usize / PAGE_DWORDS] = true;
+        }
+        let base = r.page as usize * PAGE_DWORDS;
+        w[base..base + r.pages as usize * PAGE_DWORDS].fill(0);
+        for p in r.page..r.page + r.pages {
+            self.page_owner[p as usize] = FREE;
+            self.dirty[p as usize] = true;
+        }
+        let at = self
+            .octree
+            .blocks
+            .iter()
+            .position(|b| b.start as usize == base)
+            .expect("block listed");
+        self.octree.blocks.remove(at);
+        let parent = self.slices[id as usize].parent;
+        if let Some(p) = self.resident[parent as usize].as_mut() {
+            p.children_loaded -= 1;
+        }
+        self.used_bytes -= r.bytes;
+    }
+
+    /// First run of `pages` free pages, compacting when the free pages are scattered.
+    fn allocate(&mut self, pages: u32) -> Option<u32> {
+        if let Some(p) = self.free_run(pages) {
+            return Some(p);
+        }
+        let free = self.page_owner.iter().filter(|&&o| o == FREE).count() as u32;
+        if free < pages {
+            return None;
+        }
+        // Slide blocks down in address order until a long enough run opens.
+        let mut cursor = 0u32;
+        let order: Vec<(u32, u32)> = self
+            .octree
+            .blocks
+            .iter()
+            .map(|b| {
+                let page = b.start / PAGE_DWORDS as u32;
+                (page, self.page_owner[page as usize])
+            })
+            .collect();
+        for (page, id) in order {
+            if page > cursor {
+                if page - cursor >= pages {
+                    return Some(cursor);
+                }
+                self.move_block(id, cursor);
+            }
+            cursor += self.resident[id as usize].as_ref().expect("resident").pages;
+        }
+        self.free_run(pages)
+    }
+
+    fn free_run(&self, pages: u32) -> Option<u32> {
+        let mut run = 0u32;
+        for (i, &o) in self.page_owner.iter().enumerate() {
+            if o == FREE {
+                run += 1;
+                if run == pages {
+                    return Some(i as u32 + 1 - pages);
+                }
+            } else {
+                run = 0;
+            }
+        }
+        None
+    }
+
+    /// Move slice `id`'s block down to page `to`, patching the far pointers into and out of it.
+    fn move_block(&mut self, id: u32, to: u32) {
+        let (from, pages) = {
+            let r = self.resident[id as usize].as_ref().expect("resident");
+            (r.page, r.pages)
+        };
+        debug_assert!(to < from);
+        let old = from as usize * PAGE_DWORDS;
+        let new = to as usize * PAGE_DWORDS;
+        let len = pages as usize * PAGE_DWORDS;
+        let delta = (old - new) as u32;
+        self.octree.words.copy_within(old..old + len, new);
+        let tail = (new + len).max(old);
+        self.octree.words[tail..old + len].fill(0);
+        for p in from..from + pages {
+            self.page_owner[p as usize] = FREE;
+            self.dirty[p as usize] = true;
+        }
+        for p in to..to + pages {
+            self.page_owner[p as usize] = id;
+            self.dirty[p as usize] = true;
+        }
+        let b = self
+            .octree
+            .blocks
+            .iter_mut()
+            .find(|b| b.start as usize == old)
+            .expect("block listed");
+        b.start -= delta;
+        b.node_end -= delta;
+        // Into the block: the parent's slots now lead `delta` words lower.
+        let mut r = self.resident[id as usize].take().expect("resident");
+        r.page = to;
+        for n in &mut r.nodes {
+            n.desc -= delta;
+            if n.slot != NONE {
+                n.slot -= delta;
+            }
+        }
+        for l in &mut r.links {
+            l.group -= delta;
+            self.octree.words[l.slot as usize] = far_offset(l.group, l.desc);
+            self.dirty[l.slot as usize / PAGE_DWORDS] = true;
+        }
+        self.resident[id as usize] = Some(r);
+        // Out of the block: its own slots moved with it.
+        let si = self.slices[id as usize];
+        for c in si.first_child..si.first_child + si.child_count {
+            if let Some(ch) = self.resident[c as usize].as_mut() {
+                for l in &mut ch.links {
+                    l.desc -= delta;
+                    l.slot -= delta;
+                    self.octree.words[l.slot as usize] = far_offset(l.group, l.desc);
+                    self.dirty[l.slot as usize / PAGE_DWORDS] = true;
+                }
+            }
+        }
+        if id == 0 {
+            self.octree.root = self.octree.root.map(|r| r - delta);
+        }
+        self.moved += 1;
+    }
+}
+
+/// A camera per frame: a JSON list of cameras, or `{"keyframes": [...], "frames": N}` whose
+/// eye, look-at, up and field of view are interpolated linearly into N frames.
+pub fn read_path(path: &Path) -> Result<Vec<Camera>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let at = |e: String| format!("{}: {e}", path.display());
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| at(e.to_string()))?;
+    let parse = |v: &serde_json::Value| -> Result<Vec<Camera>, String> {
+        serde_json::from_value::<Vec<Camera>>(v.clone())
+            .map_err(|e| at(format!("expected a list of cameras: {e}")))
+    };
+    let cams = if v.is_array() {
+        parse(&v)?
+    } else {
+        let keys = parse(&v["keyframes"])?;
+        let frames = v["frames"]
+            .as_u64()
+            .filter(|&n| (1..=1_000_000).contains(&n))
+            .ok_or_else(|| at("\"frames\": expected a frame count 1..=1000000".into()))?;
+        if keys.is_empty() {
+            return Err(at("no keyframes".into()));
+        }
+        (0..frames)
+            .map(|f| {
+                let x = if frames == 1 {
+                    0.0
+                } else {
+                    f as f64 * (keys.len() - 1) as f64 / (frames - 1) as f64
+                };
+                let i = (x.floor() as usize).min(keys.len() - 1);
+                let j = (i + 1).min(keys.len() - 1);
+                let t = x - i as f64;
+                let lerp =
+                    |a: [f64; 3], b: [f64; 3]| std::array::from_fn(|k| a[k] + (b[k] - a[k]) * t);
+                Camera {
+                    eye: lerp(keys[i].eye, keys[j].eye),
+                    look_at: lerp(keys[i].look_at, keys[j].look_at),
+                    up: lerp(keys[i].up, keys[j].up),
+                    fov: keys[i].fov + (keys[j].fov - keys[i].fov) * t,
+                }
+            })
+            .collect()
+    };
+    if cams.is_empty() {
+        return Err(at("no cameras".into()));
+    }
+    for (i, c) in cams.iter().enumerate() {
+        c.check().map_err(|e| at(format!("camera {i}: {e}")))?;
+    }
+    Ok(cams)
+}
+
+/// Parse a byte size: `64MiB`, `512KiB`, `2GiB`, `1000000` (bytes), also `MB`/`KB`/`GB`
+/// (decimal).
+pub fn parse_bytes(s: &str) -> Option<u64> {
+    let s = s.trim();
+    let split = s
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(s.len());
+    let (num, unit) = s.split_at(split);
+    let n: f64 = num.parse().ok()?;
+    let mult = match unit.trim().to_ascii_lowercase().as_str() {
+        "" | "b" => 1.0,
+        "k" | "kib" => 1024.0,
+        "m" | "mib" => 1024.0 * 1024.0,
+        "g" | "gib" => 1024.0 * 1024.0 * 1024.0,
+        "kb" => 1e3,
+        "mb" => 1e6,
+        "gb" => 1e9,
+        _ => return None,
+    };
+    let v = n * mult;
+    (v.is_finite() && v >= 1.0 && v < 1e13).then_some(v as u64)
+}

@@ -1,0 +1,328 @@
+//! Streaming under a memory budget: the budget is never exceeded, a budget that holds
+//! everything gives the fully loaded frames exactly, evicting everything and reloading gives the
+//! same frames, many reader threads and random camera jumps keep the bookkeeping consistent, a
+//! corrupted slice fails alone, and the Vulkan ray caster renders the streamed octree too.
+
+mod common;
+use common::{vulkan, Rng};
+
+use esvo::octree::block::Transform;
+use esvo::octree::shapes::{self, ShapeOptions, Sphere};
+use esvo::octree::{file, layout, validate::validate, AttributeKind, Octree};
+use esvo::render::{self, Backend, Camera, Frame, RenderOptions, Shade};
+use esvo::stream::{StreamOptions, Streamer, View};
+use glam::DVec3;
+use std::path::{Path, PathBuf};
+
+const W: u32 = 128;
+const H: u32 = 96;
+
+/// A sphere at level 11 with contours and DXT attributes, written with 16 KiB slices so that it
+/// has many of them.
+fn sphere_file(dir: &Path, attributes: AttributeKind) -> (PathBuf, Octree) {
+    let tree = shapes::generate(
+        &Sphere {
+            center: DVec3::splat(0.5),
+            radius: 0.4,
+        },
+        ShapeOptions {
+            levels: 11,
+            attributes,
+            contours: true,
+            stop_level: Some(11),
+        },
+    );
+    let t = Transform {
+        min: [-1.0, -1.0, -1.0],
+        size: 2.0,
+    };
+    let bytes = file::encode_with_slice_bytes(&tree, t, 16 << 10).unwrap();
+    let path = dir.join(format!("sphere-{}.esvo", attributes.name()));
+    std::fs::write(&path, bytes).unwrap();
+    (path, layout(&tree, t).unwrap())
+}
+
+fn opts(camera: Camera) -> RenderOptions {
+    RenderOptions {
+        width: W,
+        height: H,
+        camera,
+        backend: Backend::Cpu,
+        beam: true,
+        contours: true,
+        lod: 1.0,
+    }
+}
+
+fn stream_opts(budget: u64, threads: usize) -> StreamOptions {
+    StreamOptions {
+        budget_bytes: budget,
+        io_threads: threads,
+        update_seconds: None,
+        lod: 1.0,
+    }
+}
+
+fn view(s: &Streamer, cam: &Camera) -> View {
+    View::new(cam, &s.header.transform, W, H)
+}
+
+/// Everything but the descriptor addresses (which depend on where blocks lie).
+fn same_frames(a: &Frame, b: &Frame) -> bool {
+    a.hits.len() == b.hits.len()
+        && a.hits.iter().zip(&b.hits).all(|(x, y)| match (x, y) {
+            (None, None) => true,
+            (Some(x), Some(y)) => {
+                (x.t, x.pos, x.child, x.level, x.iterations)
+                    == (y.t, y.pos, y.child, y.level, y.iterations)
+            }
+            _ => false,
+        })
+}
+
+/// Resident bytes with every slice loaded.
+fn resident_size_of_everything(path: &Path) -> u64 {
+    let file_len = std::fs::metadata(path).unwrap().len();
+    let mut s = Streamer::open(path, stream_opts(8 * file_len + (1 << 20), 2)).unwrap();
+    s.update(&[view(&s, &cameras()[0])]);
+    assert_eq!(s.resident_slices().len(), s.slice_count());
+    s.resident_bytes()
+}
+
+fn cameras() -> Vec<Camera> {
+    vec![
+        Camera {
+            eye: [0.0, 0.3, 2.5],
+            look_at: [0.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov: 50.0,
+        },
+        // Close to the surface: the deep slices there matter, the far side's do not.
+        Camera {
+            eye: [0.0, 0.0, -0.75],
+            look_at: [0.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov: 60.0,
+        },
+        Camera {
+            eye: [0.6, 0.55, 0.2],
+            look_at: [0.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov: 40.0,
+        },
+    ]
+}
+
+#[test]
+fn a_budget_that_holds_everything_gives_the_fully_loaded_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    for attributes in [AttributeKind::Dxt, AttributeKind::Raw, AttributeKind::None] {
+        let (path, full) = sphere_file(dir.path(), attributes);
+        let file_len = std::fs::metadata(&path).unwrap().len();
+        let mut s = Streamer::open(&path, stream_opts(4 * file_len + (1 << 20), 2)).unwrap();
+        assert!(s.slice_count() > 20, "{} slices", s.slice_count());
+        for cam in cameras() {
+            let st = s.update(&[view(&s, &cam)]);
+            assert!(st.converged);
+            s.check_invariants().unwrap();
+            validate(s.octree()).unwrap();
+            assert_eq!(
+                s.resident_slices().len(),
+                s.slice_count(),
+                "everything fits"
+            );
+            let ro = opts(cam);
+            let a = render::render(s.octree(), &ro);
+            let b = render::render(&full, &ro);
+            assert!(
+                same_frames(&a, &b),
+                "{attributes:?}: streamed frame differs"
+            );
+            let ia = render::shade(s.octree(), &a, &ro, Shade::Color);
+            let ib = render::shade(&full, &b, &ro, Shade::Color);
+            assert!(ia == ib, "{attributes:?}: colours differ");
+        }
+    }
+}
+
+#[test]
+fn budget_holds_and_evicting_everything_then_reloading_gives_the_same_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, full) = sphere_file(dir.path(), AttributeKind::Dxt);
+    let everything = resident_size_of_everything(&path);
+    let budget = everything / 3;
+    let mut s = Streamer::open(&path, stream_opts(budget, 3)).unwrap();
+    let mut frames = Vec::new();
+    for cam in cameras() {
+        let st = s.update(&[view(&s, &cam)]);
+        s.check_invariants().unwrap();
+        assert!(s.resident_bytes() <= budget && s.peak_bytes() <= budget);
+        validate(s.octree()).unwrap();
+        assert!(st.slices_loaded > 0 || frames.len() > 0);
+        assert!(
+            s.resident_slices().len() < s.slice_count(),
+            "a third cannot hold it all"
+        );
+        let f = render::render(s.octree(), &opts(cam));
+        assert!(f.hits.iter().any(|h| h.is_some()));
+        frames.push(f);
+    }
+    // Streamed frames at a third of the full size stay close to the full ones where it matters
+    // (the near camera sees fine voxels).
+    let near = &frames[1];
+    let full_near = render::render(&full, &opts(cameras()[1]));
+    let same_level = near
+        .hits
+        .iter()
+        .zip(&full_near.hits)
+        .filter(|(a, b)| matches!((a, b), (Some(a), Some(b)) if a.level == b.level))
+        .count();
+    let hits = full_near.hits.iter().flatten().count();
+    assert!(
+        same_level * 10 >= hits * 9,
+        "near view: {same_level} of {hits} pixels at full resolution"
+    );
+    // Evict everything, then reload the last view: the same frame.
+    let last = *cameras().last().unwrap();
+    let before = frames.pop().unwrap();
+    assert!(s.evict_all() > 0);
+    s.check_invariants().unwrap();
+    assert_eq!(s.resident_slices(), vec![0]);
+    s.update(&[view(&s, &last)]);
+    s.check_invariants().unwrap();
+    let again = render::render(s.octree(), &opts(last));
+    assert!(same_frames(&before, &again), "reloaded frame differs");
+}
+
+#[test]
+fn random_jumps_with_many_reader_threads_keep_every_invariant() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, _) = sphere_file(dir.path(), AttributeKind::Dxt);
+    let all = resident_size_of_everything(&path);
+    let mut rng = Rng(7);
+    for (threads, budget) in [(8, all / 3), (16, all / 8), (1, all / 2)] {
+        let mut s = Streamer::open(&path, stream_opts(budget, threads)).unwrap();
+        let mut reference = Streamer::open(&path, stream_opts(budget, 1)).unwrap();
+        for step in 0..25 {
+            let eye = [
+                rng.range(-1.2, 1.2) as f64,
+                rng.range(-1.2, 1.2) as f64,
+                rng.range(-1.2, 1.2) as f64,
+            ];
+            let cam = Camera {
+                eye,
+                look_at: [0.0, 0.0, 0.0],
+                up: [0.0, 1.0, 0.0],
+                fov: rng.range(20.0, 90.0) as f64,
+            };
+            let v = view(&s, &cam);
+            let st = s.update(&[v]);
+            s.check_invariants()
+                .unwrap_or_else(|e| panic!("threads {threads}, step {step}: {e}"));
+            validate(s.octree()).unwrap();
+            assert!(s.peak_bytes() <= budget);
+            // The same as one reader thread: the reads run in parallel, the placement in order.
+            reference.update(&[v]);
+            assert_eq!(
+                s.resident_slices(),
+                reference.resident_slices(),
+                "step {step}"
+            );
+            assert!(
+                s.octree().words == reference.octree().words,
+                "step {step}: arenas differ"
+            );
+            let _ = st;
+        }
+    }
+}
+
+#[test]
+fn a_corrupted_slice_fails_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, full) = sphere_file(dir.path(), AttributeKind::Dxt);
+    let f = file::read(&path).unwrap();
+    // Damage the payload of a deep slice.
+    let victim = (1..f.slices.len())
+        .rev()
+        .find(|&i| f.slices[i].len > 64)
+        .unwrap();
+    let mut bytes = std::fs::read(&path).unwrap();
+    bytes[f.slices[victim].offset as usize + 17] ^= 0x10;
+    let bad = dir.path().join("bad.esvo");
+    std::fs::write(&bad, &bytes).unwrap();
+    assert!(
+        file::read(&bad).is_err(),
+        "the whole-file reader rejects it"
+    );
+    let file_len = bytes.len() as u64;
+    let mut s = Streamer::open(&bad, stream_opts(4 * file_len + (1 << 20), 2)).unwrap();
+    let cam = cameras()[0];
+    s.update(&[view(&s, &cam)]);
+    s.check_invariants().unwrap();
+    let failed = s.failed_slices();
+    assert_eq!(failed.len(), 1, "{failed:?}");
+    assert_eq!(failed[0].0, victim as u32);
+    assert!(failed[0].1.contains(&format!("slice {victim}")) && failed[0].1.contains("checksum"));
+    let warnings = s.take_warnings();
+    assert_eq!(warnings.len(), 1);
+    // Everything else loaded (the failed slice's descendants cannot).
+    let resident = s.resident_slices().len();
+    assert!(resident + 1 + descendants(&f.slices, victim) == s.slice_count());
+    // It renders: the damaged region at the coarser level, the rest as the full octree.
+    let ro = opts(cam);
+    let a = render::render(s.octree(), &ro);
+    let b = render::render(&full, &ro);
+    let differ = a
+        .hits
+        .iter()
+        .zip(&b.hits)
+        .filter(|(x, y)| x.map(|h| (h.t, h.level)) != y.map(|h| (h.t, h.level)))
+        .count();
+    assert!(differ < (W * H) as usize / 4, "{differ} pixels differ");
+    // A second update does not retry it.
+    s.update(&[view(&s, &cam)]);
+    assert!(s.take_warnings().is_empty());
+}
+
+fn descendants(slices: &[file::SliceInfo], i: usize) -> usize {
+    let s = &slices[i];
+    (s.first_child..s.first_child + s.child_count)
+        .map(|c| 1 + descendants(slices, c as usize))
+        .sum()
+}
+
+#[test]
+fn bad_budgets_and_files_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, _) = sphere_file(dir.path(), AttributeKind::Dxt);
+    let e = Streamer::open(&path, stream_opts(10_000, 1)).err().unwrap();
+    assert!(e.to_string().contains("budget"), "{e}");
+    let mut bytes = std::fs::read(&path).unwrap();
+    bytes[200] ^= 1; // the directory
+    let bad = dir.path().join("bad.esvo");
+    std::fs::write(&bad, &bytes).unwrap();
+    let e = Streamer::open(&bad, stream_opts(1 << 24, 1)).err().unwrap();
+    assert!(e.to_string().contains("directory"), "{e}");
+    assert!(Streamer::open(&dir.path().join("none.esvo"), stream_opts(1 << 24, 1)).is_err());
+}
+
+#[test]
+fn vulkan_renders_the_streamed_octree() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, _) = sphere_file(dir.path(), AttributeKind::Dxt);
+    let all = resident_size_of_everything(&path);
+    let mut s = Streamer::open(&path, stream_opts(all / 3, 2)).unwrap();
+    let Some(mut gpu) = vulkan(s.octree()) else {
+        return;
+    };
+    s.take_dirty_pages();
+    for cam in cameras() {
+        s.update(&[view(&s, &cam)]);
+        let dirty = s.take_dirty_pages();
+        gpu.update(s.octree(), &dirty).unwrap();
+        let ro = opts(cam);
+        let cpu = render::render(s.octree(), &ro);
+        common::assert_gpu_matches("streamed sphere", &mut gpu, s.octree(), &ro, &cpu);
+    }
+}
