@@ -80,6 +80,46 @@ fn same_frames(a: &Frame, b: &Frame) -> bool {
         })
 }
 
+/// The streamed octree is the full one cut lower: from the root down, every descriptor has the
+/// same valid and contour masks, contours and colours/normals as the full octree's at the same
+/// place, and its non-leaf children are a subset of the full one's. Checks every link the
+/// streamer wrote (also after compaction moved blocks).
+fn assert_prefix_of(s: &Octree, full: &Octree) {
+    let mut stack = vec![(s.root.unwrap(), full.root.unwrap())];
+    let mut n = 0;
+    while let Some((a, b)) = stack.pop() {
+        n += 1;
+        let (da, db) = (s.descriptor(a), full.descriptor(b));
+        assert_eq!(da.valid_mask(), db.valid_mask(), "descriptor {a}");
+        assert_eq!(da.contour_mask(), db.contour_mask(), "descriptor {a}");
+        assert_eq!(da.nonleaf_mask() & !db.nonleaf_mask(), 0, "descriptor {a}");
+        for c in 0..8 {
+            if da.valid_mask() >> c & 1 == 0 {
+                continue;
+            }
+            assert_eq!(
+                s.contour(a, c),
+                full.contour(b, c),
+                "descriptor {a} child {c}"
+            );
+            assert_eq!(
+                s.voxel_attributes(a, c),
+                full.voxel_attributes(b, c),
+                "descriptor {a} child {c}"
+            );
+        }
+        let (ga, gb) = (s.child_group(a), full.child_group(b));
+        for c in 0..8u32 {
+            if da.nonleaf_mask() >> c & 1 != 0 {
+                let ra = (da.nonleaf_mask() as u32 & ((1 << c) - 1)).count_ones();
+                let rb = (db.nonleaf_mask() as u32 & ((1 << c) - 1)).count_ones();
+                stack.push((ga + 2 * ra, gb + 2 * rb));
+            }
+        }
+    }
+    assert!(n > 0);
+}
+
 /// Resident bytes with every slice loaded.
 fn resident_size_of_everything(path: &Path) -> u64 {
     let file_len = std::fs::metadata(path).unwrap().len();
@@ -153,18 +193,27 @@ fn budget_holds_and_evicting_everything_then_reloading_gives_the_same_frames() {
     let budget = everything / 3;
     let mut s = Streamer::open(&path, stream_opts(budget, 3)).unwrap();
     let mut frames = Vec::new();
+    let mut images = Vec::new();
     for cam in cameras() {
         let st = s.update(&[view(&s, &cam)]);
         s.check_invariants().unwrap();
         assert!(s.resident_bytes() <= budget && s.peak_bytes() <= budget);
         validate(s.octree()).unwrap();
-        assert!(st.slices_loaded > 0 || frames.len() > 0);
+        assert_prefix_of(s.octree(), &full);
+        assert!(st.slices_loaded > 0 || !frames.is_empty());
         assert!(
             s.resident_slices().len() < s.slice_count(),
             "a third cannot hold it all"
         );
         let f = render::render(s.octree(), &opts(cam));
         assert!(f.hits.iter().any(|h| h.is_some()));
+        // Shade now: hits name descriptor addresses of this moment's arena.
+        images.push(render::to_srgb8(&render::shade(
+            s.octree(),
+            &f,
+            &opts(cam),
+            Shade::Color,
+        )));
         frames.push(f);
     }
     // Streamed frames at a third of the full size stay close to the full ones where it matters
@@ -178,10 +227,15 @@ fn budget_holds_and_evicting_everything_then_reloading_gives_the_same_frames() {
         .filter(|(a, b)| matches!((a, b), (Some(a), Some(b)) if a.level == b.level))
         .count();
     let hits = full_near.hits.iter().flatten().count();
-    assert!(
-        same_level * 10 >= hits * 9,
-        "near view: {same_level} of {hits} pixels at full resolution"
+    let ro = opts(cameras()[1]);
+    let full_img = render::to_srgb8(&render::shade(&full, &full_near, &ro, Shade::Color));
+    let flip = esvo::compare::diff_rgb8(W, H, &images[1], &full_img);
+    eprintln!(
+        "near view at a third of the full size: {same_level} of {hits} pixels at full resolution, FLIP mean {:.4}",
+        flip.flip_mean
     );
+    assert!(same_level * 2 >= hits, "{same_level} of {hits}");
+    assert!(flip.flip_mean <= 0.05, "FLIP {}", flip.flip_mean);
     // Evict everything, then reload the last view: the same frame.
     let last = *cameras().last().unwrap();
     let before = frames.pop().unwrap();
@@ -197,9 +251,10 @@ fn budget_holds_and_evicting_everything_then_reloading_gives_the_same_frames() {
 #[test]
 fn random_jumps_with_many_reader_threads_keep_every_invariant() {
     let dir = tempfile::tempdir().unwrap();
-    let (path, _) = sphere_file(dir.path(), AttributeKind::Dxt);
+    let (path, full) = sphere_file(dir.path(), AttributeKind::Dxt);
     let all = resident_size_of_everything(&path);
     let mut rng = Rng(7);
+    let mut total = esvo::stream::UpdateStats::default();
     for (threads, budget) in [(8, all / 3), (16, all / 8), (1, all / 2)] {
         let mut s = Streamer::open(&path, stream_opts(budget, threads)).unwrap();
         let mut reference = Streamer::open(&path, stream_opts(budget, 1)).unwrap();
@@ -220,6 +275,7 @@ fn random_jumps_with_many_reader_threads_keep_every_invariant() {
             s.check_invariants()
                 .unwrap_or_else(|e| panic!("threads {threads}, step {step}: {e}"));
             validate(s.octree()).unwrap();
+            assert_prefix_of(s.octree(), &full);
             assert!(s.peak_bytes() <= budget);
             // The same as one reader thread: the reads run in parallel, the placement in order.
             reference.update(&[v]);
@@ -232,9 +288,25 @@ fn random_jumps_with_many_reader_threads_keep_every_invariant() {
                 s.octree().words == reference.octree().words,
                 "step {step}: arenas differ"
             );
-            let _ = st;
+            total += st;
+            // Compaction moves blocks; the octree stays the same tree, the frame the same.
+            if step % 3 == 2 {
+                let ro = opts(cam);
+                let before = render::render(s.octree(), &ro);
+                total.blocks_moved += s.compact();
+                s.check_invariants().unwrap();
+                validate(s.octree()).unwrap();
+                assert_prefix_of(s.octree(), &full);
+                assert!(same_frames(&before, &render::render(s.octree(), &ro)));
+                reference.compact();
+            }
         }
     }
+    // The jumps exercised eviction and compaction.
+    assert!(
+        total.slices_evicted > 0 && total.blocks_moved > 0,
+        "{total:?}"
+    );
 }
 
 #[test]

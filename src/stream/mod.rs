@@ -46,7 +46,7 @@ use std::time::Instant;
 use glam::DVec3;
 
 use crate::octree::block::{layout_slice_block, BlockRange, Octree};
-use crate::octree::file::{self, decode_slice_payload, Header, SliceInfo, Voxel, NONE};
+use crate::octree::file::{self, decode_slice_payload, morton, Header, SliceInfo, Voxel, NONE};
 use crate::octree::tree::{TreeNode, VoxelTree};
 use crate::octree::{PAGE_BYTES, PAGE_DWORDS};
 use crate::render::{Camera, RayGen};
@@ -58,6 +58,19 @@ pub struct StreamError(pub String);
 
 /// A page that belongs to no block.
 const FREE: u32 = u32::MAX;
+/// Score offset of the slices the feedback frame needs or uses (above any geometric score).
+const FEEDBACK: f32 = 1e6;
+/// The feedback frame's resolution divisor.
+const FEEDBACK_DIV: u32 = 4;
+
+enum Outcome {
+    /// No candidate left.
+    Done,
+    /// The budget is full and nothing may be evicted for the best candidate.
+    Budget,
+    /// The update's time budget ran out.
+    Time,
+}
 
 /// How to stream.
 #[derive(Clone, Copy, Debug)]
@@ -105,6 +118,9 @@ impl std::ops::AddAssign for UpdateStats {
 /// A camera as the scores need it, in octree coordinates.
 #[derive(Clone, Copy, Debug)]
 pub struct View {
+    camera: Camera,
+    width: u32,
+    height: u32,
     eye: DVec3,
     forward: DVec3,
     /// Half the diagonal field of view, radians.
@@ -121,6 +137,9 @@ impl View {
         let tan = (cam.fov.to_radians() * 0.5).tan();
         let aspect = w as f64 / h as f64;
         View {
+            camera: *cam,
+            width: w,
+            height: h,
             eye,
             forward: (look - eye).normalize_or(DVec3::Z),
             half_fov: (tan * (1.0 + aspect * aspect).sqrt()).atan(),
@@ -199,9 +218,10 @@ impl Streamer {
         let mut dir = vec![0u8; (d1 - d0) as usize];
         read_at(&file, &mut dir, d0).map_err(|e| at(&e))?;
         let slices = file::parse_directory_bytes(&dir, &header, file_len).map_err(|e| at(&e))?;
-        let pages = opts.budget_bytes / PAGE_BYTES as u64;
         let directory_bytes = (slices.len() * std::mem::size_of::<SliceInfo>()) as u64
             + (slices.len() * (std::mem::size_of::<Option<Resident>>() + 4 + 24)) as u64;
+        // The arena holds what the budget leaves after the directory.
+        let pages = opts.budget_bytes.saturating_sub(directory_bytes) / PAGE_BYTES as u64;
         if pages < 2 || directory_bytes >= opts.budget_bytes {
             return Err(at(&format!(
                 "a memory budget of {} bytes cannot hold the directory ({directory_bytes} bytes) and the root slice",
@@ -402,22 +422,135 @@ impl Streamer {
     }
 
     /// Load and evict slices for `views` (the current camera first; more cameras prefetch).
+    ///
+    /// Rounds of: a feedback frame of the first view at a quarter of its resolution (with the
+    /// full-resolution LOD footprint) finds the pixels whose voxel is coarser than the
+    /// renderer would go and the unloaded slice that refines it; those slices load, best first
+    /// (score: pixels × how many footprints the voxel spans), until none is needed. Then the
+    /// remaining room fills with the slices nearest in projection (geometric score, the next
+    /// views included), which evicts nothing the frame uses.
     pub fn update(&mut self, views: &[View]) -> UpdateStats {
         let start = Instant::now();
         let mut st = UpdateStats::default();
-        for i in 0..self.slices.len() {
-            self.scores[i] = self.score(i, views);
+        let geometric: Vec<f32> = (0..self.slices.len())
+            .map(|i| self.score(i, views) * 1e-3)
+            .collect();
+        let mut cache: std::collections::HashMap<u32, std::io::Result<Vec<u8>>> =
+            std::collections::HashMap::new();
+        let mut fill = views.is_empty();
+        let mut used = std::collections::HashMap::new();
+        loop {
+            let mut needed = std::collections::HashMap::new();
+            if !fill {
+                (needed, used) = self.feedback(&views[0]);
+                fill = needed.is_empty();
+            }
+            for (i, (score, g)) in self.scores.iter_mut().zip(&geometric).enumerate() {
+                let fb = needed.get(&(i as u32)).or(used.get(&(i as u32)));
+                *score = g + fb.map_or(0.0, |c| FEEDBACK + c);
+            }
+            let before = st.slices_loaded + st.slices_evicted;
+            let min = if fill { 0.0 } else { FEEDBACK };
+            match self.load_best(&mut st, &mut cache, start, min) {
+                Outcome::Time => break,
+                Outcome::Budget => {
+                    st.converged = true;
+                    break;
+                }
+                Outcome::Done if fill => {
+                    st.converged = true;
+                    break;
+                }
+                Outcome::Done => {
+                    // Needed slices that all failed: nothing more to learn from feedback.
+                    if st.slices_loaded + st.slices_evicted == before {
+                        fill = true;
+                    }
+                }
+            }
         }
+        st.seconds = start.elapsed().as_secs_f64();
+        st
+    }
+
+    /// The slices a coarse frame of `v` needs (unloaded, refining a visible voxel coarser than
+    /// the footprint) and uses (resident, on the path to a visible voxel), with their weights.
+    fn feedback(
+        &self,
+        v: &View,
+    ) -> (
+        std::collections::HashMap<u32, f32>,
+        std::collections::HashMap<u32, f32>,
+    ) {
+        let fw = (v.width / FEEDBACK_DIV).max(1);
+        let fh = (v.height / FEEDBACK_DIV).max(1);
+        let ratio = v.width as f32 / fw as f32;
+        let ro = crate::render::RenderOptions {
+            width: fw,
+            height: fh,
+            camera: v.camera,
+            backend: crate::render::Backend::Cpu,
+            beam: false,
+            contours: true,
+            lod: self.opts.lod / ratio,
+        };
+        let frame = crate::render::render(&self.octree, &ro);
+        let footprint = v.pixel_angle as f32 * self.opts.lod;
+        let mut needed = std::collections::HashMap::new();
+        let mut used = std::collections::HashMap::new();
+        for hit in frame.hits.iter().flatten() {
+            let size = (-(hit.level as f32)).exp2();
+            let over = (size / (hit.t * footprint)).min(64.0);
+            let coord = |l: u32| -> [u32; 3] {
+                hit.pos
+                    .to_array()
+                    .map(|p| (((p as f64 - 1.0) * (l as f64).exp2()) as u32).min((1 << l) - 1))
+            };
+            let mut s = 0u32;
+            loop {
+                *used.entry(s).or_insert(0.0) += 2.0;
+                let si = &self.slices[s as usize];
+                if si.node_level >= hit.level || si.child_count == 0 {
+                    break;
+                }
+                let cl = self.slices[si.first_child as usize].cube_level;
+                let key = morton(cl, coord(cl));
+                let kids = si.first_child..si.first_child + si.child_count;
+                let found = kids
+                    .clone()
+                    .collect::<Vec<u32>>()
+                    .binary_search_by(|&c| morton(cl, self.slices[c as usize].cube).cmp(&key));
+                let Ok(k) = found else { break };
+                let c = si.first_child + k as u32;
+                if self.resident[c as usize].is_none() {
+                    if self.slices[c as usize].node_level == hit.level && over > 1.0 {
+                        *needed.entry(c).or_insert(0.0) += over;
+                    }
+                    break;
+                }
+                s = c;
+            }
+        }
+        (needed, used)
+    }
+
+    /// Place candidates (unloaded, not failed, parent resident, score ≥ `min`) best first,
+    /// evicting lower-scoring leaf slices when the budget is full.
+    fn load_best(
+        &mut self,
+        st: &mut UpdateStats,
+        cache: &mut std::collections::HashMap<u32, std::io::Result<Vec<u8>>>,
+        start: Instant,
+        min: f32,
+    ) -> Outcome {
         // Best first: always place the best candidate next; read the next few candidates
         // ahead on several threads meanwhile. The placement order, and so the result, does not
         // depend on the thread count.
         let ahead = 2 * self.opts.io_threads.max(1);
-        let mut cache: std::collections::HashMap<u32, std::io::Result<Vec<u8>>> =
-            std::collections::HashMap::new();
         loop {
             if let Some(limit) = self.opts.update_seconds {
                 if start.elapsed().as_secs_f64() > limit {
-                    break;
+                    return Outcome::Time;
                 }
             }
             let mut cands: Vec<u32> = (1..self.slices.len() as u32)
@@ -426,11 +559,11 @@ impl Streamer {
                     self.resident[i as usize].is_none()
                         && self.failed[i as usize].is_none()
                         && self.resident[si.parent as usize].is_some()
+                        && self.scores[i as usize] >= min
                 })
                 .collect();
             if cands.is_empty() {
-                st.converged = true;
-                break;
+                return Outcome::Done;
             }
             cands.sort_by(|&a, &b| {
                 self.scores[b as usize]
@@ -462,7 +595,6 @@ impl Streamer {
                     continue;
                 }
             };
-            let mut stop = false;
             loop {
                 match self.place(id, &bytes) {
                     Ok(true) => {
@@ -477,9 +609,9 @@ impl Streamer {
                             self.evict(v);
                             st.slices_evicted += 1;
                         }
-                        _ => {
-                            stop = true;
-                            break;
+                        None => {
+                            st.blocks_moved += std::mem::take(&mut self.moved);
+                            return Outcome::Budget;
                         }
                     },
                     Err(e) => {
@@ -489,13 +621,7 @@ impl Streamer {
                 }
             }
             st.blocks_moved += std::mem::take(&mut self.moved);
-            if stop {
-                st.converged = true;
-                break;
-            }
         }
-        st.seconds = start.elapsed().as_secs_f64();
-        st
     }
 
     /// Evict every slice but the root (the arena returns to its first state).
@@ -675,9 +801,11 @@ impl Streamer {
             ..si.first_child + si.child_count)
             .map(|c| self.slices[c as usize].cube)
             .collect();
-        let child_cube_level = (si.child_count > 0)
-            .then(|| self.slices[si.first_child as usize].cube_level)
-            .unwrap_or(0);
+        let child_cube_level = if si.child_count > 0 {
+            self.slices[si.first_child as usize].cube_level
+        } else {
+            0
+        };
         let mut slot_for = vec![false; mini.nodes.len()];
         for (g, xyz) in groups.iter().zip(&group_xyz) {
             for (&n, p) in g.iter().zip(xyz) {
@@ -801,6 +929,28 @@ impl Streamer {
             p.children_loaded -= 1;
         }
         self.used_bytes -= r.bytes;
+    }
+
+    /// Slide every block down to close all holes (allocation does this lazily, only as far as
+    /// it needs); returns the blocks moved.
+    pub fn compact(&mut self) -> u64 {
+        let mut cursor = 0u32;
+        let order: Vec<(u32, u32)> = self
+            .octree
+            .blocks
+            .iter()
+            .map(|b| {
+                let page = b.start / PAGE_DWORDS as u32;
+                (page, self.page_owner[page as usize])
+            })
+            .collect();
+        for (page, id) in order {
+            if page > cursor {
+                self.move_block(id, cursor);
+            }
+            cursor += self.resident[id as usize].as_ref().expect("resident").pages;
+        }
+        std::mem::take(&mut self.moved)
     }
 
     /// First run of `pages` free pages, compacting when the free pages are scattered.
@@ -985,5 +1135,5 @@ pub fn parse_bytes(s: &str) -> Option<u64> {
         _ => return None,
     };
     let v = n * mult;
-    (v.is_finite() && v >= 1.0 && v < 1e13).then_some(v as u64)
+    (1.0..1e13).contains(&v).then_some(v as u64)
 }
