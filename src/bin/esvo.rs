@@ -99,6 +99,22 @@ enum Command {
         aux: Option<PathBuf>,
         #[arg(long)]
         threads: Option<usize>,
+        /// Stream the file's slices within this much memory (e.g. 64MiB, 1GiB) instead of
+        /// loading it whole.
+        #[arg(long)]
+        memory_budget: Option<String>,
+        /// Render a camera path (a JSON list of cameras, or {"keyframes": [...], "frames": N});
+        /// -o (and --aux) then take a frame-number pattern such as frames/%04d.png. Streams
+        /// within --memory-budget (default 256MiB).
+        #[arg(long, conflicts_with_all = ["camera", "eye", "look_at"])]
+        path: Option<PathBuf>,
+        /// Streaming: wall-time budget of the slice updates per frame, in milliseconds
+        /// (default: update until nothing more improves the frame).
+        #[arg(long)]
+        update_ms: Option<f64>,
+        /// Streaming: threads reading slices at once.
+        #[arg(long, default_value_t = 4)]
+        io_threads: usize,
         #[arg(long)]
         json: bool,
     },
@@ -192,6 +208,9 @@ enum Command {
         /// With contours, stop refining where the slab is thinner than a voxel of this level.
         #[arg(long)]
         contour_error: Option<u32>,
+        /// Target payload of one slice in KiB (smaller slices stream at a finer grain).
+        #[arg(long, default_value_t = 1024)]
+        slice_kib: usize,
         #[arg(long)]
         json: bool,
     },
@@ -358,6 +377,7 @@ fn shape(
     attributes: Attributes,
     contours: bool,
     contour_error: Option<u32>,
+    slice_kib: usize,
     json: bool,
 ) -> Result<(), Failure> {
     if !(1..=octree::MAX_LEVELS).contains(&levels) {
@@ -393,8 +413,16 @@ fn shape(
             opts,
         ),
     };
-    let bytes = file::write(out, &tree, octree::block::Transform::default())
-        .map_err(|e| Failure(format!("{}: {e}", out.display())))?;
+    if !(1..=1 << 20).contains(&slice_kib) {
+        return Err(Failure(format!(
+            "--slice-kib {slice_kib}: expected 1..=1048576"
+        )));
+    }
+    let encoded =
+        file::encode_with_slice_bytes(&tree, octree::block::Transform::default(), slice_kib << 10)
+            .map_err(|e| Failure(format!("{}: {e}", out.display())))?;
+    file::write_atomic(out, &encoded).map_err(|e| Failure(format!("{}: {e}", out.display())))?;
+    let bytes = encoded.len() as u64;
     let voxels = tree.voxel_count();
     if json {
         outln!(
@@ -931,6 +959,10 @@ struct RenderArgs<'a> {
     lod: f32,
     aux: &'a Option<PathBuf>,
     threads: Option<usize>,
+    memory_budget: &'a Option<String>,
+    path: &'a Option<PathBuf>,
+    update_ms: Option<f64>,
+    io_threads: usize,
     json: bool,
 }
 
@@ -1019,7 +1051,15 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
     }
     let at = |e: &dyn std::fmt::Display| Failure(format!("{}: {e}", a.file.display()));
     if is_mesh(a.file) {
+        if a.memory_budget.is_some() || a.path.is_some() {
+            return Err(Failure(
+                "--memory-budget and --path stream .esvo files, not meshes".into(),
+            ));
+        }
         return render_triangles(&a, width, height);
+    }
+    if a.memory_budget.is_some() || a.path.is_some() {
+        return render_streamed(&a, width, height);
     }
     let f = file::read(a.file).map_err(|e| at(&e))?;
     let o = octree::layout(&f.tree, f.header.transform).map_err(|e| at(&e))?;
@@ -1124,6 +1164,216 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
     Ok(())
 }
 
+/// `frames/%04d.png` with frame `i`: the first `%d` or `%0Nd` replaced by the number.
+fn frame_path(pattern: &std::path::Path, i: usize) -> Option<PathBuf> {
+    let s = pattern.to_str()?;
+    let at = s.find('%')?;
+    let rest = &s[at + 1..];
+    let digits: String = rest.chars().take_while(|c| c.is_ascii_digit()).collect();
+    if !rest[digits.len()..].starts_with('d') {
+        return None;
+    }
+    let width: usize = digits.parse().unwrap_or(0);
+    Some(PathBuf::from(format!(
+        "{}{i:0width$}{}",
+        &s[..at],
+        &rest[digits.len() + 1..]
+    )))
+}
+
+/// `esvo render FILE.esvo --memory-budget B [--path PATH.json]`: frames from the slices that
+/// each view needs, within the budget.
+fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failure> {
+    use esvo::render as r;
+    use esvo::stream::{StreamOptions, Streamer, UpdateStats, View};
+    let budget = match a.memory_budget {
+        Some(b) => esvo::stream::parse_bytes(b).ok_or_else(|| {
+            Failure(format!(
+                "--memory-budget {b}: expected a size such as 64MiB, 512KiB or 1GiB"
+            ))
+        })?,
+        None => 256 << 20,
+    };
+    if let Some(ms) = a.update_ms {
+        if !(ms > 0.0 && ms.is_finite()) {
+            return Err(Failure(format!(
+                "--update-ms {ms}: expected a positive number"
+            )));
+        }
+    }
+    let opts = StreamOptions {
+        budget_bytes: budget,
+        io_threads: a.io_threads.clamp(1, 64),
+        update_seconds: a.update_ms.map(|ms| ms / 1e3),
+        lod: a.lod,
+    };
+    let mut streamer = Streamer::open(a.file, opts).map_err(|e| Failure(e.to_string()))?;
+    let transform = streamer.header.transform;
+    let cams = match a.path {
+        Some(p) => esvo::stream::read_path(p).map_err(Failure)?,
+        None => vec![camera_of(a, &transform)?],
+    };
+    let multi = a.path.is_some();
+    let out_at = |pattern: &std::path::Path, i: usize, flag: &str| -> Result<PathBuf, Failure> {
+        if !multi {
+            return Ok(pattern.to_path_buf());
+        }
+        frame_path(pattern, i).ok_or_else(|| {
+            Failure(format!(
+                "{flag} {}: a camera path needs a frame-number pattern such as frames/%04d.png",
+                pattern.display()
+            ))
+        })
+    };
+    out_at(a.output, 0, "-o")?;
+    if let Some(aux) = a.aux {
+        out_at(aux, 0, "--aux")?;
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads.unwrap_or(0))
+        .build()
+        .map_err(|e| Failure(format!("--threads: {e}")))?;
+    let vulkan = matches!(a.backend, BackendArg::Vulkan);
+    let mut gpu = if vulkan {
+        streamer.take_dirty_pages();
+        Some(
+            esvo::gpu_trace::VulkanTracer::new(streamer.octree(), a.device.as_deref())
+                .map_err(|e| Failure(e.to_string()))?,
+        )
+    } else {
+        None
+    };
+    let shade = shade_mode(a.shade);
+    let bar = if a.json || cams.len() < 2 {
+        indicatif::ProgressBar::hidden()
+    } else {
+        let b = indicatif::ProgressBar::new(cams.len() as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:40} {pos}/{len} frames, {msg} [{elapsed}, eta {eta}]",
+            )
+            .expect("valid template"),
+        );
+        b
+    };
+    let mut frames = Vec::new();
+    let mut total = UpdateStats::default();
+    let start = std::time::Instant::now();
+    for (i, cam) in cams.iter().enumerate() {
+        let frame_start = std::time::Instant::now();
+        let mut views = vec![View::new(cam, &transform, width, height)];
+        if let Some(next) = cams.get(i + 1) {
+            views.push(View::new(next, &transform, width, height));
+        }
+        let st = pool.install(|| streamer.update(&views));
+        for w in streamer.take_warnings() {
+            bar.suspend(|| eprintln!("esvo: warning: {w}"));
+        }
+        total += st;
+        let ro = r::RenderOptions {
+            width,
+            height,
+            camera: *cam,
+            backend: match a.backend {
+                BackendArg::Cpu | BackendArg::Vulkan => r::Backend::Cpu,
+                BackendArg::CpuScalar => r::Backend::CpuScalar,
+            },
+            beam: a.beam,
+            contours: true,
+            lod: a.lod,
+        };
+        let dirty = streamer.take_dirty_pages();
+        let o = streamer.octree();
+        let (frame, rgb, kernel) = pool.install(|| -> Result<_, Failure> {
+            let (frame, rgb, kernel) = match gpu.as_mut() {
+                Some(g) => {
+                    g.update(o, &dirty).map_err(|e| Failure(e.to_string()))?;
+                    let gf = g.render(&ro, shade).map_err(|e| Failure(e.to_string()))?;
+                    let rgb = match gf.rgb {
+                        Some(rgb) => rgb,
+                        None => r::shade(o, &gf.frame, &ro, shade),
+                    };
+                    (gf.frame, rgb, gf.kernel_seconds)
+                }
+                None => {
+                    let f = r::render(o, &ro);
+                    let rgb = r::shade(o, &f, &ro, shade);
+                    (f, rgb, None)
+                }
+            };
+            let rgb = if a.blur { r::blur(&frame, &rgb) } else { rgb };
+            Ok((frame, rgb, kernel))
+        })?;
+        let png = out_at(a.output, i, "-o")?;
+        if let Some(dir) = png.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| Failure(format!("{}: {e}", dir.display())))?;
+        }
+        r::output::write_png(&png, width, height, &r::to_srgb8(&rgb))
+            .map_err(|e| Failure(format!("{}: {e}", png.display())))?;
+        if let Some(aux) = a.aux {
+            let aux = out_at(aux, i, "--aux")?;
+            let gen = r::RayGen::new(cam, &transform, width, height);
+            r::output::write_aux(&aux, o, &frame, &gen)
+                .map_err(|e| Failure(format!("{}: {e}", aux.display())))?;
+        }
+        let hits = frame.hits.iter().filter(|h| h.is_some()).count();
+        frames.push(serde_json::json!({
+            "frame": i, "output": png, "seconds": frame_start.elapsed().as_secs_f64(),
+            "render_seconds": frame.seconds, "kernel_seconds": kernel, "update_seconds": st.seconds,
+            "resident_bytes": streamer.resident_bytes(), "peak_resident_bytes": streamer.peak_bytes(),
+            "budget_bytes": budget, "slices_resident": streamer.resident_slices().len(),
+            "slices_loaded": st.slices_loaded, "slices_evicted": st.slices_evicted,
+            "io_bytes": st.io_bytes, "io_seconds": st.io_seconds, "blocks_moved": st.blocks_moved,
+            "converged": st.converged, "hits": hits,
+        }));
+        bar.set_message(format!(
+            "{} MiB resident of {} MiB, {} slices",
+            streamer.resident_bytes() >> 20,
+            budget >> 20,
+            streamer.resident_slices().len()
+        ));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let seconds = start.elapsed().as_secs_f64();
+    let failed: Vec<String> = streamer.failed_slices().into_iter().map(|f| f.1).collect();
+    let summary = serde_json::json!({
+        "backend": if vulkan { "vulkan" } else { match a.backend { BackendArg::CpuScalar => "cpu-scalar", _ => "cpu" } },
+        "width": width, "height": height, "frames": cams.len(), "seconds": seconds,
+        "resident_bytes": streamer.peak_bytes(), "budget_bytes": budget,
+        "slices": streamer.slice_count(), "slices_loaded": total.slices_loaded,
+        "slices_evicted": total.slices_evicted, "io_bytes": total.io_bytes, "io_seconds": total.io_seconds,
+        "io_mb_per_s": if total.io_seconds > 0.0 { total.io_bytes as f64 / total.io_seconds / 1e6 } else { 0.0 },
+        "update_seconds": total.seconds, "blocks_moved": total.blocks_moved, "failed_slices": failed,
+        "device": gpu.as_ref().map(|g| g.device().name.clone()),
+    });
+    if a.json {
+        let mut v = summary;
+        if multi {
+            v["per_frame"] = serde_json::Value::Array(frames);
+        } else if let Some(f) = frames.pop() {
+            for (k, x) in f.as_object().expect("object") {
+                v.as_object_mut()
+                    .expect("object")
+                    .entry(k.clone())
+                    .or_insert(x.clone());
+            }
+        }
+        outln!("{v}");
+    } else {
+        eprintln!(
+            "wrote {} frame(s) in {seconds:.2} s: peak resident {:.1} MiB of {:.1} MiB, {} slices loaded, {} evicted, {:.1} MB read",
+            cams.len(),
+            streamer.peak_bytes() as f64 / (1 << 20) as f64,
+            budget as f64 / (1 << 20) as f64,
+            total.slices_loaded,
+            total.slices_evicted,
+            total.io_bytes as f64 / 1e6
+        );
+    }
+    Ok(())
+}
+
 /// `esvo devices`: every Vulkan device the loader sees.
 fn devices(json: bool) -> Result<(), Failure> {
     let list = esvo::gpu_trace::list_devices().map_err(|e| Failure(e.to_string()))?;
@@ -1182,6 +1432,10 @@ fn main() -> ExitCode {
             lod,
             aux,
             threads,
+            memory_budget,
+            path,
+            update_ms,
+            io_threads,
             json,
         } => render(RenderArgs {
             file,
@@ -1200,6 +1454,10 @@ fn main() -> ExitCode {
             lod: *lod,
             aux,
             threads: *threads,
+            memory_budget,
+            path,
+            update_ms: *update_ms,
+            io_threads: *io_threads,
             json: *json,
         }),
         Command::Build {
@@ -1250,6 +1508,7 @@ fn main() -> ExitCode {
             attributes,
             contours,
             contour_error,
+            slice_kib,
             json,
         } => shape(
             *kind,
@@ -1258,6 +1517,7 @@ fn main() -> ExitCode {
             *attributes,
             *contours,
             *contour_error,
+            *slice_kib,
             *json,
         ),
     };

@@ -228,6 +228,11 @@ pub struct Buffer {
     mapped: Option<*mut u8>,
 }
 
+// SAFETY: the mapped pointer is owned by the buffer's memory allocation, which lives as long as
+// the Buffer; moving a Buffer to another thread moves that ownership with it. Buffer is not
+// Sync: concurrent access through shared references is not allowed.
+unsafe impl Send for Buffer {}
+
 impl Buffer {
     /// No buffer (freeing it does nothing).
     pub fn null() -> Buffer {

@@ -203,6 +203,8 @@ pub struct Streamer {
     warnings: Vec<String>,
     /// Blocks moved by compaction since the last update step.
     moved: u64,
+    /// The reader threads (none for one).
+    readers: Option<rayon::ThreadPool>,
 }
 
 impl Streamer {
@@ -257,6 +259,15 @@ impl Streamer {
             dirty: vec![false; pages as usize],
             warnings: Vec::new(),
             moved: 0,
+            readers: (opts.io_threads > 1)
+                .then(|| {
+                    rayon::ThreadPoolBuilder::new()
+                        .num_threads(opts.io_threads)
+                        .thread_name(|i| format!("esvo-read-{i}"))
+                        .build()
+                        .ok()
+                })
+                .flatten(),
         };
         let bytes = s.read_payload(0).map_err(|e| at(&e))?;
         match s.place(0, &bytes) {
@@ -543,40 +554,54 @@ impl Streamer {
         start: Instant,
         min: f32,
     ) -> Outcome {
+        use std::cmp::Reverse;
+        use std::collections::BinaryHeap;
         // Best first: always place the best candidate next; read the next few candidates
         // ahead on several threads meanwhile. The placement order, and so the result, does not
-        // depend on the thread count.
+        // depend on the thread count. Both heaps are lazy: entries are checked when popped.
+        let key = |s: f32| s.to_bits() as i32 ^ ((s.to_bits() as i32 >> 31) as u32 >> 1) as i32;
         let ahead = 2 * self.opts.io_threads.max(1);
+        let mut frontier: BinaryHeap<(i32, Reverse<u32>)> = BinaryHeap::new();
+        let mut leaves: BinaryHeap<Reverse<(i32, Reverse<u32>)>> = BinaryHeap::new();
+        for (i, r) in self.resident.iter().enumerate() {
+            let Some(r) = r else { continue };
+            let si = &self.slices[i];
+            for c in si.first_child..si.first_child + si.child_count {
+                if self.is_candidate(c, min) {
+                    frontier.push((key(self.scores[c as usize]), Reverse(c)));
+                }
+            }
+            if i > 0 && r.children_loaded == 0 {
+                leaves.push(Reverse((key(self.scores[i]), Reverse(i as u32))));
+            }
+        }
         loop {
             if let Some(limit) = self.opts.update_seconds {
                 if start.elapsed().as_secs_f64() > limit {
                     return Outcome::Time;
                 }
             }
-            let mut cands: Vec<u32> = (1..self.slices.len() as u32)
-                .filter(|&i| {
-                    let si = &self.slices[i as usize];
-                    self.resident[i as usize].is_none()
-                        && self.failed[i as usize].is_none()
-                        && self.resident[si.parent as usize].is_some()
-                        && self.scores[i as usize] >= min
-                })
-                .collect();
-            if cands.is_empty() {
-                return Outcome::Done;
+            // The best few valid candidates, in order.
+            let mut best = Vec::new();
+            while best.len() < ahead {
+                let Some((_, Reverse(c))) = frontier.pop() else {
+                    break;
+                };
+                if self.is_candidate(c, min) && !best.contains(&c) {
+                    best.push(c);
+                }
             }
-            cands.sort_by(|&a, &b| {
-                self.scores[b as usize]
-                    .total_cmp(&self.scores[a as usize])
-                    .then(a.cmp(&b))
-            });
-            let id = cands[0];
+            let Some(&id) = best.first() else {
+                return Outcome::Done;
+            };
+            for &c in &best[1..] {
+                frontier.push((key(self.scores[c as usize]), Reverse(c)));
+            }
             if !cache.contains_key(&id) {
-                let want: Vec<u32> = cands
+                let want: Vec<u32> = best
                     .iter()
                     .copied()
                     .filter(|c| !cache.contains_key(c))
-                    .take(ahead)
                     .collect();
                 let t0 = Instant::now();
                 let got = self.read_batch(&want);
@@ -595,25 +620,63 @@ impl Streamer {
                     continue;
                 }
             };
+            let parent = self.slices[id as usize].parent;
+            let score = self.scores[id as usize];
             loop {
                 match self.place(id, &bytes) {
                     Ok(true) => {
                         st.slices_loaded += 1;
+                        let si = self.slices[id as usize];
+                        for c in si.first_child..si.first_child + si.child_count {
+                            if self.is_candidate(c, min) {
+                                frontier.push((key(self.scores[c as usize]), Reverse(c)));
+                            }
+                        }
+                        leaves.push(Reverse((key(score), Reverse(id))));
                         break;
                     }
-                    Ok(false) => match self
-                        .eviction_victim(self.scores[id as usize], self.slices[id as usize].parent)
-                    {
-                        // No room: evict a lower-scoring leaf slice (not the new one's parent).
-                        Some(v) => {
-                            self.evict(v);
-                            st.slices_evicted += 1;
+                    Ok(false) => {
+                        // No room: evict the lowest-scoring leaf slice below this score
+                        // (never the new slice's parent), or stop.
+                        let mut victim = None;
+                        let mut kept = Vec::new();
+                        while let Some(Reverse((k, Reverse(v)))) = leaves.pop() {
+                            let valid = self.resident[v as usize]
+                                .as_ref()
+                                .is_some_and(|r| r.children_loaded == 0);
+                            if !valid {
+                                continue;
+                            }
+                            if v == parent {
+                                kept.push(Reverse((k, Reverse(v))));
+                                continue;
+                            }
+                            if self.scores[v as usize] < score {
+                                victim = Some(v);
+                            } else {
+                                kept.push(Reverse((k, Reverse(v))));
+                            }
+                            break;
                         }
-                        None => {
+                        leaves.extend(kept);
+                        let Some(v) = victim else {
                             st.blocks_moved += std::mem::take(&mut self.moved);
                             return Outcome::Budget;
+                        };
+                        self.evict(v);
+                        st.slices_evicted += 1;
+                        let vp = self.slices[v as usize].parent;
+                        if vp != 0
+                            && self.resident[vp as usize]
+                                .as_ref()
+                                .is_some_and(|r| r.children_loaded == 0)
+                        {
+                            leaves.push(Reverse((key(self.scores[vp as usize]), Reverse(vp))));
                         }
-                    },
+                        if self.is_candidate(v, min) {
+                            frontier.push((key(self.scores[v as usize]), Reverse(v)));
+                        }
+                    }
                     Err(e) => {
                         self.fail(id, e);
                         break;
@@ -622,6 +685,14 @@ impl Streamer {
             }
             st.blocks_moved += std::mem::take(&mut self.moved);
         }
+    }
+
+    fn is_candidate(&self, c: u32, min: f32) -> bool {
+        let si = &self.slices[c as usize];
+        self.resident[c as usize].is_none()
+            && self.failed[c as usize].is_none()
+            && self.resident[si.parent as usize].is_some()
+            && self.scores[c as usize] >= min
     }
 
     /// Evict every slice but the root (the arena returns to its first state).
@@ -659,46 +730,18 @@ impl Streamer {
     }
 
     fn read_batch(&self, ids: &[u32]) -> Vec<std::io::Result<Vec<u8>>> {
-        let threads = self.opts.io_threads.max(1).min(ids.len());
-        if threads <= 1 {
-            return ids.iter().map(|&i| self.read_payload(i)).collect();
-        }
-        let next = std::sync::atomic::AtomicUsize::new(0);
-        let out: Vec<std::sync::Mutex<Option<std::io::Result<Vec<u8>>>>> =
-            ids.iter().map(|_| std::sync::Mutex::new(None)).collect();
-        std::thread::scope(|s| {
-            for _ in 0..threads {
-                s.spawn(|| loop {
-                    let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    if k >= ids.len() {
-                        break;
-                    }
-                    let r = self.read_payload(ids[k]);
-                    *out[k].lock().expect("no panics while reading") = Some(r);
-                });
+        match &self.readers {
+            Some(pool) if ids.len() > 1 => {
+                use rayon::prelude::*;
+                pool.install(|| {
+                    ids.par_iter()
+                        .with_max_len(1)
+                        .map(|&i| self.read_payload(i))
+                        .collect()
+                })
             }
-        });
-        out.into_iter()
-            .map(|m| m.into_inner().expect("no panics").expect("every read done"))
-            .collect()
-    }
-
-    /// The lowest-scoring resident leaf slice (no loaded children, not the root, not `keep`)
-    /// scoring below `than`.
-    fn eviction_victim(&self, than: f32, keep: u32) -> Option<u32> {
-        (1..self.slices.len() as u32)
-            .filter(|&i| {
-                i != keep
-                    && self.resident[i as usize]
-                        .as_ref()
-                        .is_some_and(|r| r.children_loaded == 0)
-                    && self.scores[i as usize] < than
-            })
-            .min_by(|&a, &b| {
-                self.scores[a as usize]
-                    .total_cmp(&self.scores[b as usize])
-                    .then(b.cmp(&a))
-            })
+            _ => ids.iter().map(|&i| self.read_payload(i)).collect(),
+        }
     }
 }
 
