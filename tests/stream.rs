@@ -398,3 +398,122 @@ fn vulkan_renders_the_streamed_octree() {
         common::assert_gpu_matches("streamed sphere", &mut gpu, s.octree(), &ro, &cpu);
     }
 }
+
+#[test]
+fn render_command_streams_frames_and_paths() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (path, _) = sphere_file(d, AttributeKind::Dxt);
+    let f = path.to_str().unwrap();
+    let p = |n: &str| d.join(n).to_str().unwrap().to_string();
+    let budget = (resident_size_of_everything(&path) / 3).to_string();
+    // One frame under a budget.
+    let r = common::esvo(&[
+        "render",
+        f,
+        "-o",
+        &p("one.png"),
+        "--res",
+        "96x72",
+        "--memory-budget",
+        &budget,
+        "--json",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    for k in [
+        "resident_bytes",
+        "budget_bytes",
+        "slices_loaded",
+        "slices_evicted",
+        "io_bytes",
+        "io_seconds",
+        "seconds",
+    ] {
+        assert!(j.get(k).is_some_and(|v| !v.is_null()), "no {k} in {j}");
+    }
+    assert!(j["resident_bytes"].as_u64().unwrap() <= budget.parse::<u64>().unwrap());
+    assert!(d.join("one.png").exists());
+    // A camera path from keyframes, every frame under the budget.
+    std::fs::write(
+        d.join("walk.json"),
+        r#"{"keyframes": [{"eye": [0, 0.3, 2.5], "look_at": [0, 0, 0]}, {"eye": [0.6, 0.55, 0.2], "look_at": [0, 0, 0]}], "frames": 6}"#,
+    )
+    .unwrap();
+    let walk = p("walk.json");
+    let mut args = vec!["render", f, "--path", &walk];
+    let (o, a) = (p("frames/%03d.png"), p("frames/%03d.exr"));
+    args.extend([
+        "-o",
+        &o,
+        "--aux",
+        &a,
+        "--res",
+        "96x72",
+        "--memory-budget",
+        &budget,
+        "--json",
+    ]);
+    let r = common::esvo(&args);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    let frames = j["per_frame"].as_array().unwrap();
+    assert_eq!(frames.len(), 6);
+    for (i, fr) in frames.iter().enumerate() {
+        assert!(fr["peak_resident_bytes"].as_u64().unwrap() <= budget.parse::<u64>().unwrap());
+        assert!(d.join(format!("frames/{i:03}.png")).exists());
+        assert!(d.join(format!("frames/{i:03}.exr")).exists());
+    }
+    // Errors: a bad budget, a path without a frame pattern, a mesh.
+    let bad = common::esvo(&["render", f, "-o", &p("x.png"), "--memory-budget", "lots"]);
+    assert_eq!(bad.status.code(), Some(2));
+    let bad = common::esvo(&["render", f, "--path", &p("walk.json"), "-o", &p("x.png")]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("pattern"));
+    let bad = common::esvo(&["render", f, "-o", &p("x.png"), "--memory-budget", "1000"]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("budget"));
+    // The Vulkan back end streams the same frames.
+    if vulkan(&full_octree(&path)).is_some() {
+        let r = common::esvo(&[
+            "render",
+            f,
+            "-o",
+            &p("g.png"),
+            "--aux",
+            &p("g.exr"),
+            "--res",
+            "96x72",
+            "--memory-budget",
+            &budget,
+            "--backend",
+            "vulkan",
+            "--json",
+        ]);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let c = common::esvo(&[
+            "render",
+            f,
+            "-o",
+            &p("c.png"),
+            "--aux",
+            &p("c.exr"),
+            "--res",
+            "96x72",
+            "--memory-budget",
+            &budget,
+        ]);
+        assert!(c.status.success());
+        let diff = common::esvo(&["diff", &p("g.png"), &p("c.png"), "--max-flip-mean", "0.002"]);
+        assert!(
+            diff.status.success(),
+            "{}",
+            String::from_utf8_lossy(&diff.stdout)
+        );
+    }
+}
+
+fn full_octree(path: &Path) -> Octree {
+    let f = file::read(path).unwrap();
+    layout(&f.tree, f.header.transform).unwrap()
+}

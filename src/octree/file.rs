@@ -625,19 +625,19 @@ fn decode_slice(
     let bytes = b
         .get(si.offset as usize..si.offset as usize + si.len as usize)
         .ok_or_else(|| fail("payload outside the file".into()))?;
-    decode_slice_payload(bytes, id, si, voxels, tree, next)
+    decode_slice_payload(bytes, id, si, voxels, tree, Some(next))
 }
 
 /// Decode slice `id` from its payload `bytes` (checksum first) over its `voxels` (its node
 /// level's voxels in Morton order, as its ancestors define them) into `tree`, appending the next
-/// level's voxels: the reader of whole files and of streamed slices.
+/// level's voxels (unless `next` is `None`): the reader of whole files and of streamed slices.
 pub(crate) fn decode_slice_payload(
     bytes: &[u8],
     id: u32,
     si: &SliceInfo,
     voxels: &[Voxel],
     tree: &mut VoxelTree,
-    next: &mut Vec<Voxel>,
+    mut next: Option<&mut Vec<Voxel>>,
 ) -> Result<(), FormatError> {
     let fail = |what: String| FormatError::Slice {
         id,
@@ -751,9 +751,11 @@ pub(crate) fn decode_slice_payload(
         }
         rank += 1;
         tree.nodes.push(node);
-        for c in 0..8 {
-            if valid >> c & 1 != 0 {
-                next.push(child_voxel(&v, n, c));
+        if let Some(next) = next.as_deref_mut() {
+            for c in 0..8 {
+                if valid >> c & 1 != 0 {
+                    next.push(child_voxel(&v, n, c));
+                }
             }
         }
     }

@@ -95,6 +95,11 @@ pub struct UpdateStats {
     pub io_bytes: u64,
     /// Wall time of the reads.
     pub io_seconds: f64,
+    /// Wall time of decoding slices and placing their blocks (evictions and compaction
+    /// included).
+    pub place_seconds: f64,
+    /// Wall time of the feedback frames.
+    pub feedback_seconds: f64,
     /// Wall time of the whole update.
     pub seconds: f64,
     /// Blocks moved by compaction.
@@ -109,6 +114,8 @@ impl std::ops::AddAssign for UpdateStats {
         self.slices_evicted += o.slices_evicted;
         self.io_bytes += o.io_bytes;
         self.io_seconds += o.io_seconds;
+        self.place_seconds += o.place_seconds;
+        self.feedback_seconds += o.feedback_seconds;
         self.seconds += o.seconds;
         self.blocks_moved += o.blocks_moved;
         self.converged = o.converged;
@@ -182,6 +189,19 @@ fn bookkeeping_bytes(nodes: usize, links: usize) -> u64 {
     (std::mem::size_of::<Resident>()
         + nodes * std::mem::size_of::<NodeRec>()
         + links * std::mem::size_of::<Link>()) as u64
+}
+
+/// A decoded slice whose block is laid out, ready to be placed.
+struct Prepared {
+    /// Resident bytes it will take.
+    bytes: u64,
+    pages: u32,
+    block: crate::octree::block::SliceBlock,
+    /// Per node: position, valid mask, block-relative descriptor and slot addresses.
+    nodes: Vec<([u32; 3], u8, u32, u32)>,
+    /// Per group: the parent node (index in the parent slice's nodes), the block-relative group
+    /// address and the parent's new non-leaf mask.
+    links: Vec<(usize, u32, u8)>,
 }
 
 /// An `.esvo` file streamed into a bounded arena.
@@ -270,15 +290,12 @@ impl Streamer {
                 .flatten(),
         };
         let bytes = s.read_payload(0).map_err(|e| at(&e))?;
-        match s.place(0, &bytes) {
-            Ok(true) => {}
-            Ok(false) => {
-                return Err(at(&format!(
-                    "a memory budget of {} bytes cannot hold the root slice",
-                    opts.budget_bytes
-                )))
-            }
-            Err(e) => return Err(at(&e)),
+        let prep = s.prepare(0, &bytes).map_err(|e| at(&e))?;
+        if !s.commit(0, &prep) {
+            return Err(at(&format!(
+                "a memory budget of {} bytes cannot hold the root slice",
+                opts.budget_bytes
+            )));
         }
         Ok(s)
     }
@@ -453,7 +470,9 @@ impl Streamer {
         loop {
             let mut needed = std::collections::HashMap::new();
             if !fill {
+                let t0 = Instant::now();
                 (needed, used) = self.feedback(&views[0]);
+                st.feedback_seconds += t0.elapsed().as_secs_f64();
                 fill = needed.is_empty();
             }
             for (i, (score, g)) in self.scores.iter_mut().zip(&geometric).enumerate() {
@@ -622,8 +641,14 @@ impl Streamer {
             };
             let parent = self.slices[id as usize].parent;
             let score = self.scores[id as usize];
-            loop {
-                match self.place(id, &bytes) {
+            let t_place = Instant::now();
+            let prep = self.prepare(id, &bytes);
+            let outcome = loop {
+                let placed = match &prep {
+                    Ok(p) => Ok(self.commit(id, p)),
+                    Err(e) => Err(e.clone()),
+                };
+                match placed {
                     Ok(true) => {
                         st.slices_loaded += 1;
                         let si = self.slices[id as usize];
@@ -633,7 +658,7 @@ impl Streamer {
                             }
                         }
                         leaves.push(Reverse((key(score), Reverse(id))));
-                        break;
+                        break None;
                     }
                     Ok(false) => {
                         // No room: evict the lowest-scoring leaf slice below this score
@@ -660,8 +685,7 @@ impl Streamer {
                         }
                         leaves.extend(kept);
                         let Some(v) = victim else {
-                            st.blocks_moved += std::mem::take(&mut self.moved);
-                            return Outcome::Budget;
+                            break Some(Outcome::Budget);
                         };
                         self.evict(v);
                         st.slices_evicted += 1;
@@ -679,11 +703,15 @@ impl Streamer {
                     }
                     Err(e) => {
                         self.fail(id, e);
-                        break;
+                        break None;
                     }
                 }
-            }
+            };
+            st.place_seconds += t_place.elapsed().as_secs_f64();
             st.blocks_moved += std::mem::take(&mut self.moved);
+            if let Some(o) = outcome {
+                return o;
+            }
         }
     }
 
@@ -758,13 +786,14 @@ fn far_offset(group: u32, desc: u32) -> u32 {
 const DESC_CHILD_BITS: u32 = 0xffff_0000 | 0xff;
 
 impl Streamer {
-    /// Decode slice `id` and place its block: `Ok(false)` when it does not fit the budget.
-    fn place(&mut self, id: u32, bytes: &[u8]) -> Result<bool, String> {
+    /// Decode slice `id` and lay out its block (not placed yet: see [`Self::commit`]).
+    fn prepare(&self, id: u32, bytes: &[u8]) -> Result<Prepared, String> {
         let si = self.slices[id as usize];
         let mut mini = VoxelTree::empty(self.header.levels, self.header.attributes);
         let mut voxels = Vec::new();
         // The parents of this slice's voxels: the parent slice's nodes inside its cube.
         let mut parents: Vec<NodeRec> = Vec::new();
+        let mut parent_lo = 0;
         if id == 0 {
             voxels.push(Voxel {
                 parent: NONE,
@@ -775,11 +804,16 @@ impl Streamer {
             let p = self.resident[si.parent as usize]
                 .as_ref()
                 .expect("parent resident");
+            // The parent's nodes are in Morton order, so those inside this cube are a run.
             let shift = si.node_level - 1 - si.cube_level;
-            for n in &p.nodes {
-                if n.xyz.map(|c| c >> shift) != si.cube {
-                    continue;
-                }
+            let want = morton(si.cube_level, si.cube);
+            let key = |n: &NodeRec| morton(si.cube_level, n.xyz.map(|c| c >> shift));
+            let lo = p.nodes.partition_point(|n| key(n) < want);
+            let hi = lo + p.nodes[lo..].partition_point(|n| key(n) == want);
+            parent_lo = lo;
+            mini.nodes.reserve(hi - lo);
+            voxels.reserve(si.node_count as usize);
+            for n in &p.nodes[lo..hi] {
                 let i = mini.nodes.len() as u32;
                 mini.nodes.push(TreeNode {
                     valid: n.valid,
@@ -801,8 +835,7 @@ impl Streamer {
                 }
             }
         }
-        let mut next = Vec::new();
-        decode_slice_payload(bytes, id, &si, &voxels, &mut mini, &mut next)
+        decode_slice_payload(bytes, id, &si, &voxels, &mut mini, None)
             .map_err(|e| e.to_string())?;
         // Groups: the split children of each parent (the root: the root node alone).
         let mut groups: Vec<Vec<usize>> = Vec::new();
@@ -840,40 +873,27 @@ impl Streamer {
             }
         }
         // Slots for nodes whose children can come from a child slice.
-        let child_cubes: std::collections::HashSet<[u32; 3]> = (si.first_child
-            ..si.first_child + si.child_count)
-            .map(|c| self.slices[c as usize].cube)
-            .collect();
+        // (Child slices are in strictly increasing Morton order of their cubes.)
         let child_cube_level = if si.child_count > 0 {
             self.slices[si.first_child as usize].cube_level
         } else {
             0
         };
+        let child_keys: Vec<u128> = (si.first_child..si.first_child + si.child_count)
+            .map(|c| morton(child_cube_level, self.slices[c as usize].cube))
+            .collect();
         let mut slot_for = vec![false; mini.nodes.len()];
+        let shift = si.node_level - child_cube_level.min(si.node_level);
         for (g, xyz) in groups.iter().zip(&group_xyz) {
             for (&n, p) in g.iter().zip(xyz) {
-                let shift = si.node_level - child_cube_level.min(si.node_level);
-                slot_for[n] = si.child_count > 0 && child_cubes.contains(&p.map(|c| c >> shift));
+                slot_for[n] = child_keys
+                    .binary_search(&morton(child_cube_level, p.map(|c| c >> shift)))
+                    .is_ok();
             }
         }
         let block = layout_slice_block(&mini, &groups, slot_for, id).map_err(|e| e.to_string())?;
         let node_count: usize = groups.iter().map(|g| g.len()).sum();
         let pages = (block.words.len().div_ceil(PAGE_DWORDS)).max(1) as u32;
-        let bytes_needed =
-            pages as u64 * PAGE_BYTES as u64 + bookkeeping_bytes(node_count, groups.len());
-        if self.used_bytes + bytes_needed > self.opts.budget_bytes {
-            return Ok(false);
-        }
-        let Some(page) = self.allocate(pages) else {
-            return Ok(false);
-        };
-        let base = page * PAGE_DWORDS as u32;
-        self.octree.words[base as usize..base as usize + block.words.len()]
-            .copy_from_slice(&block.words);
-        for p in page..page + pages {
-            self.page_owner[p as usize] = id;
-            self.dirty[p as usize] = true;
-        }
         let mut nodes = Vec::with_capacity(node_count);
         let mut links = Vec::with_capacity(groups.len());
         for ((g, xyz), (descs, &gp)) in groups
@@ -882,41 +902,75 @@ impl Streamer {
             .zip(block.nodes.iter().zip(&group_parent))
         {
             for ((&n, p), &(d, s)) in g.iter().zip(xyz).zip(descs) {
-                nodes.push(NodeRec {
-                    xyz: *p,
-                    valid: mini.nodes[n].valid,
-                    desc: base + d,
-                    slot: if s == u32::MAX { NONE } else { base + s },
-                });
+                nodes.push((*p, mini.nodes[n].valid, d, s));
             }
             if gp == usize::MAX {
                 continue;
             }
-            let parent = parents[gp];
-            if parent.slot == NONE {
+            if parents[gp].slot == NONE {
                 return Err(format!(
                     "internal: slice {id} has children for a node without a far-pointer slot"
                 ));
             }
-            links.push(Link {
+            links.push((parent_lo + gp, descs[0].0, mini.nodes[gp].nonleaf));
+        }
+        Ok(Prepared {
+            bytes: pages as u64 * PAGE_BYTES as u64 + bookkeeping_bytes(node_count, links.len()),
+            pages,
+            block,
+            nodes,
+            links,
+        })
+    }
+
+    /// Place a prepared block: `false` when it does not fit the budget or the arena.
+    fn commit(&mut self, id: u32, prep: &Prepared) -> bool {
+        let si = self.slices[id as usize];
+        let (pages, bytes_needed, block) = (prep.pages, prep.bytes, &prep.block);
+        if self.used_bytes + bytes_needed > self.opts.budget_bytes {
+            return false;
+        }
+        // Allocation may compact, moving the parent: its addresses are read after it.
+        let Some(page) = self.allocate(pages) else {
+            return false;
+        };
+        let base = page * PAGE_DWORDS as u32;
+        self.octree.words[base as usize..base as usize + block.words.len()]
+            .copy_from_slice(&block.words);
+        for p in page..page + pages {
+            self.page_owner[p as usize] = id;
+            self.dirty[p as usize] = true;
+        }
+        let nodes: Vec<NodeRec> = prep
+            .nodes
+            .iter()
+            .map(|&(xyz, valid, d, s)| NodeRec {
+                xyz,
+                valid,
+                desc: base + d,
+                slot: if s == u32::MAX { NONE } else { base + s },
+            })
+            .collect();
+        let mut links = Vec::with_capacity(prep.links.len());
+        for &(pi, group, nonleaf) in &prep.links {
+            let parent = self.resident[si.parent as usize]
+                .as_ref()
+                .expect("parent")
+                .nodes[pi];
+            let l = Link {
                 desc: parent.desc,
                 slot: parent.slot,
-                group: base + descs[0].0,
-            });
-        }
-        // Link the parents' descriptors to the new groups.
-        for (l, &gp) in links
-            .iter()
-            .zip(group_parent.iter().filter(|&&g| g != usize::MAX))
-        {
-            let nonleaf = mini.nodes[gp].nonleaf as u32;
+                group: base + group,
+            };
+            // Link the parent's descriptor to the new group.
             let w = &mut self.octree.words;
             w[l.slot as usize] = far_offset(l.group, l.desc);
             let ptr = (l.slot - l.desc) / 2;
             w[l.desc as usize] =
-                (w[l.desc as usize] & !DESC_CHILD_BITS) | ptr << 17 | 1 << 16 | nonleaf;
+                (w[l.desc as usize] & !DESC_CHILD_BITS) | ptr << 17 | 1 << 16 | nonleaf as u32;
             self.dirty[l.desc as usize / PAGE_DWORDS] = true;
             self.dirty[l.slot as usize / PAGE_DWORDS] = true;
+            links.push(l);
         }
         if id == 0 {
             self.octree.root = nodes.first().map(|n| n.desc);
@@ -941,7 +995,7 @@ impl Streamer {
         });
         self.used_bytes += bytes_needed;
         self.peak_bytes = self.peak_bytes.max(self.used_bytes);
-        Ok(true)
+        true
     }
 
     fn evict(&mut self, id: u32) {
