@@ -2,8 +2,8 @@
 # Streaming benchmark: a walk-through (the five cameras of fixtures/cameras/SCENE-*.json as
 # keyframes, FRAMES frames) rendered from the slices under memory budgets of 32, 64, 128 and
 # 256 MiB, against the same frames fully resident (a budget larger than everything). Prints per
-# scene and budget: peak resident MiB, slices loaded / evicted, MB read, read MB/s (payload
-# bytes / read time, page cache), load MB/s (payload bytes / (read + decode + block layout +
+# scene and budget: peak resident MiB, slices loaded / evicted, MB loaded (payloads placed), read
+# MB/s (bytes read / read time, page cache), load MB/s (bytes placed / (read + decode + layout +
 # eviction and compaction time); the feedback frames are not counted), mean frame ms (update,
 # feedback and render), FLIP mean against the fully resident frame
 # (mean and worst over the walk).
@@ -20,7 +20,7 @@ backend=${BACKEND:-cpu}
 cargo build --release --quiet
 esvo=./target/release/esvo
 declare -A mesh=([sibenik]=sibenik/sibenik.obj [conference]=conference/conference.obj [sponza]=sponza-dabrovic/sponza.obj)
-echo "| scene | level | file MB | budget MiB | peak resident MiB | loaded | evicted | MB read | read MB/s | load MB/s | frame ms | FLIP mean | FLIP worst frame |"
+echo "| scene | level | file MB | budget MiB | peak resident MiB | loaded | evicted | MB loaded | read MB/s | load MB/s | frame ms | FLIP mean | FLIP worst frame |"
 echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 for name in ${SCENES:-sibenik conference}; do
   oct=target/bench/$name-$level.esvo
@@ -46,7 +46,7 @@ flips = []
 for i in range(int(frames)):
     out = subprocess.run(["./target/release/esvo", "diff", f"{walk}/b{budget}/{i:04d}.png", f"{walk}/full/{i:04d}.png", "--json"], capture_output=True, text=True)
     flips.append(json.loads(out.stdout)["flip_mean"])
-mb = d["io_bytes"] / 1e6
+mb = d["loaded_bytes"] / 1e6
 load = d["load_mb_per_s"]
 print(f"| {name.upper()} | {level} | {os.path.getsize(oct)/1e6:.0f} | {budget} | {d['resident_bytes']/2**20:.1f} | {d['slices_loaded']} | {d['slices_evicted']} | {mb:.0f} | {d['io_mb_per_s']:.0f} | {load:.0f} | {1e3*d['seconds']/d['frames']:.0f} | {sum(flips)/len(flips):.4f} | {max(flips):.4f} |")
 PY

@@ -232,13 +232,15 @@ impl Layouter<'_> {
         let k = nodes.len();
         // In the trunk every pointer is far (it is small and its targets lie in other blocks);
         // inside a block the bottom-up estimate decides.
-        let far: Vec<bool> = match &self.slot_for {
-            Some(slot_for) => nodes.iter().map(|&n| slot_for[n]).collect(),
-            None => nodes
-                .iter()
-                .map(|&n| tree.nodes[n].nonleaf != 0 && (in_trunk || self.sizes.far[n]))
-                .collect(),
-        };
+        // A sibling group has at most 8 descriptors (the root group 1).
+        debug_assert!(k <= 8);
+        let mut far = [false; 8];
+        for (f, &n) in far.iter_mut().zip(nodes) {
+            *f = match &self.slot_for {
+                Some(slot_for) => slot_for[n],
+                None => tree.nodes[n].nonleaf != 0 && (in_trunk || self.sizes.far[n]),
+            };
+        }
         let nfar = far.iter().filter(|f| **f).count();
         let unit = align_up(2 * k + 2 * nfar, self.align);
         let addr = bw.alloc(unit);
@@ -490,20 +492,22 @@ pub fn layout(tree: &VoxelTree, transform: Transform) -> Result<Octree, LayoutEr
 /// hold only block-relative addresses, so it can be copied to any page-aligned address).
 pub struct SliceBlock {
     pub words: Vec<u32>,
-    /// Node area end and total length, relative to the block start.
+    /// Node area end, relative to the block start.
     pub node_end: u32,
-    /// Per group: for each node, its descriptor address and its far-pointer slot address
-    /// (`u32::MAX` when it has none), relative to the block start.
-    pub nodes: Vec<Vec<(u32, u32)>>,
+    /// Per node (in the order of the groups given): its descriptor address and its far-pointer
+    /// slot address (`u32::MAX` when it has none), relative to the block start.
+    pub nodes: Vec<(u32, u32)>,
 }
 
-/// Lay out the sibling `groups` (lists of node indices of `tree`, whose nodes have no non-leaf
-/// children inside this block) as one block, with a far-pointer slot for each node where
-/// `slot_for[node]`: the links to child blocks are written into those slots later. The BlockInfo
-/// and the page headers carry `id` as slice id and block index.
+/// Lay out sibling groups as one block: `nodes` lists node indices of `tree` (none with
+/// non-leaf children inside this block), group `g` being `nodes[starts[g]..starts[g + 1]]`
+/// (`starts` ends with `nodes.len()`). Each node where `slot_for[node]` gets a far-pointer slot:
+/// the links to child blocks are written into those slots later. The BlockInfo and the page
+/// headers carry `id` as slice id and block index.
 pub fn layout_slice_block(
     tree: &VoxelTree,
-    groups: &[Vec<usize>],
+    nodes: &[usize],
+    starts: &[usize],
     slot_for: Vec<bool>,
     id: u32,
 ) -> Result<SliceBlock, LayoutError> {
@@ -512,41 +516,40 @@ pub fn layout_slice_block(
         tree,
         sizes: Sizes {
             total: Vec::new(),
-            far: vec![false; tree.nodes.len()],
+            far: Vec::new(),
         },
-        words: Vec::new(),
+        words: Vec::with_capacity(4 * nodes.len() + 64),
         blocks: Vec::new(),
         align,
-        trunk: vec![false; tree.nodes.len()],
+        trunk: Vec::new(),
         deferred: Vec::new(),
         overflow: false,
         slot_for: Some(slot_for),
     };
     let mut bw = BlockWriter::new(0, align);
-    let mut nodes = Vec::with_capacity(groups.len());
-    for g in groups {
-        if g.iter().any(|&n| tree.nodes[n].nonleaf != 0) {
+    bw.contours.reserve(tree.contours.len());
+    bw.contour_refs.reserve(nodes.len());
+    bw.dxt.reserve(tree.dxt.len());
+    let mut out = Vec::with_capacity(nodes.len());
+    for w in starts.windows(2) {
+        let g = &nodes[w[0]..w[1]];
+        if g.is_empty() || g.len() > 8 || g.iter().any(|&n| tree.nodes[n].nonleaf != 0) {
             return Err(LayoutError::Tree(
-                "a streamed block's nodes cannot have children inside it".into(),
+                "a streamed block's groups hold 1 to 8 nodes without children inside it".into(),
             ));
         }
         let addr = lay.place_group(&mut bw, g, false);
         let slot_for = lay.slot_for.as_ref().expect("slot mode");
         let mut slot = addr + 2 * g.len();
-        nodes.push(
-            g.iter()
-                .enumerate()
-                .map(|(i, &n)| {
-                    let s = if slot_for[n] {
-                        slot += 2;
-                        (slot - 2) as u32
-                    } else {
-                        u32::MAX
-                    };
-                    ((addr + 2 * i) as u32, s)
-                })
-                .collect(),
-        );
+        for (i, &n) in g.iter().enumerate() {
+            let s = if slot_for[n] {
+                slot += 2;
+                (slot - 2) as u32
+            } else {
+                u32::MAX
+            };
+            out.push(((addr + 2 * i) as u32, s));
+        }
     }
     let range = lay.finish(bw, false)?;
     let mut words = lay.words;
@@ -562,7 +565,7 @@ pub fn layout_slice_block(
     Ok(SliceBlock {
         words,
         node_end: range.node_end,
-        nodes,
+        nodes: out,
     })
 }
 

@@ -46,7 +46,7 @@ use std::time::Instant;
 use glam::DVec3;
 
 use crate::octree::block::{layout_slice_block, BlockRange, Octree};
-use crate::octree::file::{self, decode_slice_payload, morton, Header, SliceInfo, Voxel, NONE};
+use crate::octree::file::{self, decode_slice_payload, Header, SliceInfo, Voxel, NONE};
 use crate::octree::tree::{TreeNode, VoxelTree};
 use crate::octree::{PAGE_BYTES, PAGE_DWORDS};
 use crate::render::{Camera, RayGen};
@@ -91,8 +91,10 @@ pub struct StreamOptions {
 pub struct UpdateStats {
     pub slices_loaded: u64,
     pub slices_evicted: u64,
-    /// Payload bytes read.
+    /// Payload bytes read (read-ahead included).
     pub io_bytes: u64,
+    /// Payload bytes of the slices placed.
+    pub loaded_bytes: u64,
     /// Wall time of the reads.
     pub io_seconds: f64,
     /// Wall time of decoding slices and placing their blocks (evictions and compaction
@@ -113,6 +115,7 @@ impl std::ops::AddAssign for UpdateStats {
         self.slices_loaded += o.slices_loaded;
         self.slices_evicted += o.slices_evicted;
         self.io_bytes += o.io_bytes;
+        self.loaded_bytes += o.loaded_bytes;
         self.io_seconds += o.io_seconds;
         self.place_seconds += o.place_seconds;
         self.feedback_seconds += o.feedback_seconds;
@@ -463,6 +466,7 @@ impl Streamer {
         let geometric: Vec<f32> = (0..self.slices.len())
             .map(|i| self.score(i, views) * 1e-3)
             .collect();
+        // Payloads read ahead: transient, dropped when the update ends.
         let mut cache: std::collections::HashMap<u32, std::io::Result<Vec<u8>>> =
             std::collections::HashMap::new();
         let mut fill = views.is_empty();
@@ -544,12 +548,10 @@ impl Streamer {
                     break;
                 }
                 let cl = self.slices[si.first_child as usize].cube_level;
-                let key = morton(cl, coord(cl));
-                let kids = si.first_child..si.first_child + si.child_count;
-                let found = kids
-                    .clone()
-                    .collect::<Vec<u32>>()
-                    .binary_search_by(|&c| morton(cl, self.slices[c as usize].cube).cmp(&key));
+                let key = coord(cl);
+                let kids = &self.slices
+                    [si.first_child as usize..(si.first_child + si.child_count) as usize];
+                let found = kids.binary_search_by(|c| cmp_morton(c.cube, key));
                 let Ok(k) = found else { break };
                 let c = si.first_child + k as u32;
                 if self.resident[c as usize].is_none() {
@@ -651,6 +653,7 @@ impl Streamer {
                 match placed {
                     Ok(true) => {
                         st.slices_loaded += 1;
+                        st.loaded_bytes += bytes.len() as u64;
                         let si = self.slices[id as usize];
                         for c in si.first_child..si.first_child + si.child_count {
                             if self.is_candidate(c, min) {
@@ -778,6 +781,23 @@ fn read_at(f: &File, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
     f.read_exact_at(buf, offset)
 }
 
+/// Morton order of two voxels of one level (z the most significant axis of each bit triple, as
+/// [`morton`] interleaves), without interleaving: the axis whose coordinates differ in the
+/// highest bit decides.
+fn cmp_morton(a: [u32; 3], b: [u32; 3]) -> std::cmp::Ordering {
+    let less_msb = |x: u32, y: u32| x < y && x < (x ^ y);
+    let mut axis = 2;
+    let mut best = a[2] ^ b[2];
+    for k in [1, 0] {
+        let x = a[k] ^ b[k];
+        if less_msb(best, x) {
+            axis = k;
+            best = x;
+        }
+    }
+    a[axis].cmp(&b[axis])
+}
+
 /// The far-pointer slot value leading from the descriptor at `desc` to the group at `group`.
 fn far_offset(group: u32, desc: u32) -> u32 {
     ((group as i64 - desc as i64) / 2) as i32 as u32
@@ -806,10 +826,11 @@ impl Streamer {
                 .expect("parent resident");
             // The parent's nodes are in Morton order, so those inside this cube are a run.
             let shift = si.node_level - 1 - si.cube_level;
-            let want = morton(si.cube_level, si.cube);
-            let key = |n: &NodeRec| morton(si.cube_level, n.xyz.map(|c| c >> shift));
-            let lo = p.nodes.partition_point(|n| key(n) < want);
-            let hi = lo + p.nodes[lo..].partition_point(|n| key(n) == want);
+            let key = |n: &NodeRec| n.xyz.map(|c| c >> shift);
+            let lo = p
+                .nodes
+                .partition_point(|n| cmp_morton(key(n), si.cube) == std::cmp::Ordering::Less);
+            let hi = lo + p.nodes[lo..].partition_point(|n| key(n) == si.cube);
             parent_lo = lo;
             mini.nodes.reserve(hi - lo);
             voxels.reserve(si.node_count as usize);
@@ -837,14 +858,17 @@ impl Streamer {
         }
         decode_slice_payload(bytes, id, &si, &voxels, &mut mini, None)
             .map_err(|e| e.to_string())?;
-        // Groups: the split children of each parent (the root: the root node alone).
-        let mut groups: Vec<Vec<usize>> = Vec::new();
-        let mut group_xyz: Vec<Vec<[u32; 3]>> = Vec::new();
+        // Groups: the split children of each parent (the root: the root node alone), flat:
+        // group g is flat[starts[g]..starts[g + 1]].
+        let mut flat: Vec<usize> = Vec::with_capacity(mini.nodes.len());
+        let mut flat_xyz: Vec<[u32; 3]> = Vec::with_capacity(mini.nodes.len());
+        let mut starts: Vec<usize> = vec![0];
         let mut group_parent: Vec<usize> = Vec::new();
         if id == 0 {
             if !mini.nodes.is_empty() {
-                groups.push(vec![0]);
-                group_xyz.push(vec![[0; 3]]);
+                flat.push(0);
+                flat_xyz.push([0; 3]);
+                starts.push(1);
                 group_parent.push(usize::MAX);
             }
         } else {
@@ -853,22 +877,19 @@ impl Streamer {
                 if node.nonleaf == 0 {
                     continue;
                 }
-                let mut g = Vec::new();
-                let mut xyz = Vec::new();
                 let mut r = 0;
                 for c in 0..8u32 {
                     if node.nonleaf >> c & 1 != 0 {
-                        g.push(node.first_child as usize + r);
+                        flat.push(node.first_child as usize + r);
                         r += 1;
-                        xyz.push([
+                        flat_xyz.push([
                             2 * p.xyz[0] + (c & 1),
                             2 * p.xyz[1] + (c >> 1 & 1),
                             2 * p.xyz[2] + (c >> 2 & 1),
                         ]);
                     }
                 }
-                groups.push(g);
-                group_xyz.push(xyz);
+                starts.push(flat.len());
                 group_parent.push(i);
             }
         }
@@ -879,31 +900,26 @@ impl Streamer {
         } else {
             0
         };
-        let child_keys: Vec<u128> = (si.first_child..si.first_child + si.child_count)
-            .map(|c| morton(child_cube_level, self.slices[c as usize].cube))
-            .collect();
+        let kids =
+            &self.slices[si.first_child as usize..(si.first_child + si.child_count) as usize];
         let mut slot_for = vec![false; mini.nodes.len()];
         let shift = si.node_level - child_cube_level.min(si.node_level);
-        for (g, xyz) in groups.iter().zip(&group_xyz) {
-            for (&n, p) in g.iter().zip(xyz) {
-                slot_for[n] = child_keys
-                    .binary_search(&morton(child_cube_level, p.map(|c| c >> shift)))
-                    .is_ok();
-            }
+        for (&n, p) in flat.iter().zip(&flat_xyz) {
+            let cube = p.map(|c| c >> shift);
+            slot_for[n] = kids.binary_search_by(|c| cmp_morton(c.cube, cube)).is_ok();
         }
-        let block = layout_slice_block(&mini, &groups, slot_for, id).map_err(|e| e.to_string())?;
-        let node_count: usize = groups.iter().map(|g| g.len()).sum();
+        let block =
+            layout_slice_block(&mini, &flat, &starts, slot_for, id).map_err(|e| e.to_string())?;
+        let node_count = flat.len();
         let pages = (block.words.len().div_ceil(PAGE_DWORDS)).max(1) as u32;
-        let mut nodes = Vec::with_capacity(node_count);
-        let mut links = Vec::with_capacity(groups.len());
-        for ((g, xyz), (descs, &gp)) in groups
+        let nodes: Vec<_> = flat
             .iter()
-            .zip(&group_xyz)
-            .zip(block.nodes.iter().zip(&group_parent))
-        {
-            for ((&n, p), &(d, s)) in g.iter().zip(xyz).zip(descs) {
-                nodes.push((*p, mini.nodes[n].valid, d, s));
-            }
+            .zip(&flat_xyz)
+            .zip(&block.nodes)
+            .map(|((&n, p), &(d, s))| (*p, mini.nodes[n].valid, d, s))
+            .collect();
+        let mut links = Vec::with_capacity(group_parent.len());
+        for (w, &gp) in starts.windows(2).zip(&group_parent) {
             if gp == usize::MAX {
                 continue;
             }
@@ -912,7 +928,7 @@ impl Streamer {
                     "internal: slice {id} has children for a node without a far-pointer slot"
                 ));
             }
-            links.push((parent_lo + gp, descs[0].0, mini.nodes[gp].nonleaf));
+            links.push((parent_lo + gp, block.nodes[w[0]].0, mini.nodes[gp].nonleaf));
         }
         Ok(Prepared {
             bytes: pages as u64 * PAGE_BYTES as u64 + bookkeeping_bytes(node_count, links.len()),
@@ -1233,4 +1249,28 @@ pub fn parse_bytes(s: &str) -> Option<u64> {
     };
     let v = n * mult;
     (1.0..1e13).contains(&v).then_some(v as u64)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn cmp_morton_matches_the_interleaved_key() {
+        let mut x = 0x1234_5678u64;
+        for level in [1u32, 3, 7, 12, 23] {
+            for _ in 0..2000 {
+                let mut r = || {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    (x as u32) & ((1u32 << level) - 1)
+                };
+                let a = [r(), r(), r()];
+                let same = r() % 5 == 0;
+                let b = if same { a } else { [r(), r(), r()] };
+                let want = crate::octree::file::morton(level, a)
+                    .cmp(&crate::octree::file::morton(level, b));
+                assert_eq!(super::cmp_morton(a, b), want, "{a:?} {b:?}");
+            }
+        }
+    }
 }
