@@ -1341,7 +1341,7 @@ fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failur
     let summary = serde_json::json!({
         "backend": if vulkan { "vulkan" } else { match a.backend { BackendArg::CpuScalar => "cpu-scalar", _ => "cpu" } },
         "width": width, "height": height, "frames": cams.len(), "seconds": seconds,
-        "resident_bytes": streamer.peak_bytes(), "budget_bytes": budget,
+        "resident_bytes": streamer.peak_bytes(), "budget_bytes": budget, "arena_bytes": streamer.arena_bytes(),
         "slices": streamer.slice_count(), "slices_loaded": total.slices_loaded,
         "slices_evicted": total.slices_evicted, "io_bytes": total.io_bytes, "io_seconds": total.io_seconds,
         "io_mb_per_s": if total.io_seconds > 0.0 { total.io_bytes as f64 / total.io_seconds / 1e6 } else { 0.0 },

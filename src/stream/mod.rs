@@ -183,24 +183,24 @@ struct Resident {
     page: u32,
     pages: u32,
     nodes: Vec<NodeRec>,
-    links: Vec<Link>,
     children_loaded: u32,
     bytes: u64,
 }
 
-fn bookkeeping_bytes(nodes: usize, links: usize) -> u64 {
-    (std::mem::size_of::<Resident>()
-        + nodes * std::mem::size_of::<NodeRec>()
-        + links * std::mem::size_of::<Link>()) as u64
+fn bookkeeping_bytes(nodes: usize) -> u64 {
+    (std::mem::size_of::<Resident>() + nodes * std::mem::size_of::<NodeRec>()) as u64
 }
 
 /// A decoded slice whose block is laid out, ready to be placed.
 struct Prepared {
     /// Resident bytes it will take.
     bytes: u64,
+    /// Block-relative address of the first descriptor (the root's, for the root slice).
+    first_desc: Option<u32>,
     pages: u32,
     block: crate::octree::block::SliceBlock,
-    /// Per node: position, valid mask, block-relative descriptor and slot addresses.
+    /// Per node with a far-pointer slot: position, valid mask, block-relative descriptor and
+    /// slot addresses.
     nodes: Vec<([u32; 3], u8, u32, u32)>,
     /// Per group: the parent node (index in the parent slice's nodes), the block-relative group
     /// address and the parent's new non-leaf mask.
@@ -319,6 +319,11 @@ impl Streamer {
     /// Bytes resident now: arena pages in use, the directory and the bookkeeping.
     pub fn resident_bytes(&self) -> u64 {
         self.used_bytes
+    }
+
+    /// Bytes of the arena pages in use (the part of the resident bytes a GPU copy holds).
+    pub fn arena_bytes(&self) -> u64 {
+        self.page_owner.iter().filter(|&&o| o != FREE).count() as u64 * PAGE_BYTES as u64
     }
 
     /// Largest [`resident_bytes`](Self::resident_bytes) so far.
@@ -804,6 +809,7 @@ fn far_offset(group: u32, desc: u32) -> u32 {
 }
 
 const DESC_CHILD_BITS: u32 = 0xffff_0000 | 0xff;
+const FAR_BIT: u32 = 1 << 16;
 
 impl Streamer {
     /// Decode slice `id` and lay out its block (not placed yet: see [`Self::commit`]).
@@ -910,14 +916,18 @@ impl Streamer {
         }
         let block =
             layout_slice_block(&mini, &flat, &starts, slot_for, id).map_err(|e| e.to_string())?;
-        let node_count = flat.len();
         let pages = (block.words.len().div_ceil(PAGE_DWORDS)).max(1) as u32;
+        // Only nodes with a slot can become parents of a loaded slice: the others need no
+        // bookkeeping (at the deepest slice level that is every node).
         let nodes: Vec<_> = flat
             .iter()
             .zip(&flat_xyz)
             .zip(&block.nodes)
+            .filter(|(_, &(_, s))| s != u32::MAX)
             .map(|((&n, p), &(d, s))| (*p, mini.nodes[n].valid, d, s))
             .collect();
+        let node_count = nodes.len();
+        let first_desc = block.nodes.first().map(|n| n.0);
         let mut links = Vec::with_capacity(group_parent.len());
         for (w, &gp) in starts.windows(2).zip(&group_parent) {
             if gp == usize::MAX {
@@ -931,12 +941,32 @@ impl Streamer {
             links.push((parent_lo + gp, block.nodes[w[0]].0, mini.nodes[gp].nonleaf));
         }
         Ok(Prepared {
-            bytes: pages as u64 * PAGE_BYTES as u64 + bookkeeping_bytes(node_count, links.len()),
+            bytes: pages as u64 * PAGE_BYTES as u64 + bookkeeping_bytes(node_count),
+            first_desc,
             pages,
             block,
             nodes,
             links,
         })
+    }
+
+    /// The run of the parent slice's nodes inside slice `id`'s cube (its nodes are in Morton
+    /// order): the descriptors whose children lie in `id`.
+    fn parent_run(&self, id: u32) -> (usize, usize) {
+        let si = &self.slices[id as usize];
+        let Some(p) = (id != 0)
+            .then(|| self.resident[si.parent as usize].as_ref())
+            .flatten()
+        else {
+            return (0, 0);
+        };
+        let shift = si.node_level - 1 - si.cube_level;
+        let key = |n: &NodeRec| n.xyz.map(|c| c >> shift);
+        let lo = p
+            .nodes
+            .partition_point(|n| cmp_morton(key(n), si.cube) == std::cmp::Ordering::Less);
+        let hi = lo + p.nodes[lo..].partition_point(|n| key(n) == si.cube);
+        (lo, hi)
     }
 
     /// Place a prepared block: `false` when it does not fit the budget or the arena.
@@ -967,7 +997,6 @@ impl Streamer {
                 slot: if s == u32::MAX { NONE } else { base + s },
             })
             .collect();
-        let mut links = Vec::with_capacity(prep.links.len());
         for &(pi, group, nonleaf) in &prep.links {
             let parent = self.resident[si.parent as usize]
                 .as_ref()
@@ -986,10 +1015,9 @@ impl Streamer {
                 (w[l.desc as usize] & !DESC_CHILD_BITS) | ptr << 17 | 1 << 16 | nonleaf as u32;
             self.dirty[l.desc as usize / PAGE_DWORDS] = true;
             self.dirty[l.slot as usize / PAGE_DWORDS] = true;
-            links.push(l);
         }
         if id == 0 {
-            self.octree.root = nodes.first().map(|n| n.desc);
+            self.octree.root = prep.first_desc.map(|d| base + d);
         } else {
             let p = self.resident[si.parent as usize].as_mut().expect("parent");
             p.children_loaded += 1;
@@ -1005,7 +1033,6 @@ impl Streamer {
             page,
             pages,
             nodes,
-            links,
             children_loaded: 0,
             bytes: bytes_needed,
         });
@@ -1015,15 +1042,23 @@ impl Streamer {
     }
 
     fn evict(&mut self, id: u32) {
+        // Unlink the parent's descriptors that lead into this block (those of its cube).
+        let (lo, hi) = self.parent_run(id);
+        let parent = self.slices[id as usize].parent;
+        if let Some(p) = self.resident.get(parent as usize).and_then(|p| p.as_ref()) {
+            let w = &mut self.octree.words;
+            for n in &p.nodes[lo..hi] {
+                if w[n.desc as usize] & FAR_BIT != 0 {
+                    w[n.desc as usize] &= !DESC_CHILD_BITS;
+                    w[n.slot as usize] = 0;
+                    self.dirty[n.desc as usize / PAGE_DWORDS] = true;
+                    self.dirty[n.slot as usize / PAGE_DWORDS] = true;
+                }
+            }
+        }
         let r = self.resident[id as usize].take().expect("resident");
         debug_assert_eq!(r.children_loaded, 0);
         let w = &mut self.octree.words;
-        for l in &r.links {
-            w[l.desc as usize] &= !DESC_CHILD_BITS;
-            w[l.slot as usize] = 0;
-            self.dirty[l.desc as usize / PAGE_DWORDS] = true;
-            self.dirty[l.slot as usize / PAGE_DWORDS] = true;
-        }
         let base = r.page as usize * PAGE_DWORDS;
         w[base..base + r.pages as usize * PAGE_DWORDS].fill(0);
         for p in r.page..r.page + r.pages {
@@ -1152,21 +1187,28 @@ impl Streamer {
                 n.slot -= delta;
             }
         }
-        for l in &mut r.links {
-            l.group -= delta;
-            self.octree.words[l.slot as usize] = far_offset(l.group, l.desc);
-            self.dirty[l.slot as usize / PAGE_DWORDS] = true;
+        // Out of the block: its slots moved with it, their targets did not.
+        let w = &mut self.octree.words;
+        for n in &r.nodes {
+            if w[n.desc as usize] & FAR_BIT != 0 {
+                w[n.slot as usize] =
+                    (w[n.slot as usize] as i32).wrapping_add((delta / 2) as i32) as u32;
+            }
         }
         self.resident[id as usize] = Some(r);
-        // Out of the block: its own slots moved with it.
-        let si = self.slices[id as usize];
-        for c in si.first_child..si.first_child + si.child_count {
-            if let Some(ch) = self.resident[c as usize].as_mut() {
-                for l in &mut ch.links {
-                    l.desc -= delta;
-                    l.slot -= delta;
-                    self.octree.words[l.slot as usize] = far_offset(l.group, l.desc);
-                    self.dirty[l.slot as usize / PAGE_DWORDS] = true;
+        // Into the block: the parent's slots of this cube now lead `delta` words lower.
+        if id != 0 {
+            let (lo, hi) = self.parent_run(id);
+            let parent = self.slices[id as usize].parent;
+            let p = self.resident[parent as usize]
+                .as_ref()
+                .expect("parent resident");
+            let w = &mut self.octree.words;
+            for n in &p.nodes[lo..hi] {
+                if w[n.desc as usize] & FAR_BIT != 0 {
+                    w[n.slot as usize] =
+                        (w[n.slot as usize] as i32).wrapping_sub((delta / 2) as i32) as u32;
+                    self.dirty[n.slot as usize / PAGE_DWORDS] = true;
                 }
             }
         }
