@@ -126,21 +126,11 @@ fn closed_mesh_has_every_voxel_its_triangles_touch() {
     }
 }
 
-#[test]
-fn contours_enclose_the_surface_everywhere() {
-    let dir = tempfile::tempdir().unwrap();
-    let m = mesh::load(&icosphere_obj(dir.path(), 2), &LoadOptions::default()).unwrap();
-    let b = build_mesh(
-        &m,
-        BuildOptions {
-            contour_error: 9,
-            ..opts(7, true)
-        },
-    );
+/// Sample `per_triangle` points on every triangle and check that each voxel (down to `levels`)
+/// containing a point has a slab that contains it too; returns the number of checks.
+fn assert_contours_enclose(m: &Mesh, b: &build::Built, levels: u32, per_triangle: u32) -> usize {
     let all = voxels(&b.tree);
-    let with_contour = all.values().filter(|v| v.1.is_some()).count();
-    assert!(with_contour > 500, "{with_contour} contours");
-    let tris = unit_triangles(&m, &b.transform);
+    let tris = unit_triangles(m, &b.transform);
     let mut s = 0x9e37_79b9_7f4a_7c15u64;
     let mut rnd = || {
         s ^= s << 13;
@@ -150,14 +140,14 @@ fn contours_enclose_the_surface_everywhere() {
     };
     let mut checked = 0;
     for t in &tris {
-        for _ in 0..40 {
+        for _ in 0..per_triangle {
             let (mut u, mut v) = (rnd(), rnd());
             if u + v > 1.0 {
                 (u, v) = (1.0 - u, 1.0 - v);
             }
             let p = t[0] + (t[1] - t[0]) * u + (t[2] - t[0]) * v;
             // Walk down every voxel that contains p; each one's slab must contain it.
-            for level in 1..=7u32 {
+            for level in 1..=levels {
                 let n = (1u32 << level) as f64;
                 let xyz = (p * n).floor().as_uvec3().to_array();
                 let Some((_, contour)) = all.get(&(level, xyz)) else {
@@ -175,7 +165,157 @@ fn contours_enclose_the_surface_everywhere() {
             }
         }
     }
-    assert!(checked > 10_000);
+    checked
+}
+
+#[test]
+fn contours_enclose_the_surface_everywhere() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mesh::load(&icosphere_obj(dir.path(), 2), &LoadOptions::default()).unwrap();
+    let b = build_mesh(
+        &m,
+        BuildOptions {
+            contour_error: 9,
+            ..opts(7, true)
+        },
+    );
+    let with_contour = b.tree.contours.len();
+    assert!(with_contour > 500, "{with_contour} contours");
+    assert!(assert_contours_enclose(&m, &b, 7, 40) > 10_000);
+}
+
+/// A tilted open square sheet (two triangles, four boundary edges) and, beside it, a disc with
+/// a square hole (an inner boundary), as OBJ.
+fn open_sheets_obj(dir: &Path) -> PathBuf {
+    let mut s = String::from("v 0 0 0\nv 1 0.3 0\nv 1 0.45 1\nv 0 0.15 1\nf 1 2 3\nf 1 3 4\n");
+    let (cx, cz, r, k) = (2.0, 0.5, 0.5, 24);
+    // Ring: outer circle i, inner square corner i (every vertex once), at y = 0.2.
+    for i in 0..k {
+        let a = i as f64 / k as f64 * std::f64::consts::TAU;
+        s += &format!("v {} 0.2 {}\n", cx + r * a.cos(), cz + r * a.sin());
+        let q = 0.2 / a.cos().abs().max(a.sin().abs());
+        s += &format!("v {} 0.2 {}\n", cx + q * a.cos(), cz + q * a.sin());
+    }
+    for i in 0..k {
+        let (o0, i0) = (5 + 2 * i, 6 + 2 * i);
+        let (o1, i1) = (5 + 2 * ((i + 1) % k), 6 + 2 * ((i + 1) % k));
+        s += &format!("f {o0} {o1} {i1}\nf {o0} {i1} {i0}\n");
+    }
+    let path = dir.join("sheets.obj");
+    std::fs::write(&path, s).unwrap();
+    path
+}
+
+#[test]
+fn boundary_edges_are_the_unshared_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mesh::load(&open_sheets_obj(dir.path()), &LoadOptions::default()).unwrap();
+    let edges: u32 = build::boundary_edges(&m)
+        .iter()
+        .map(|b| b.count_ones())
+        .sum();
+    // The square's four sides, the ring's 24 outer and 24 inner edges.
+    assert_eq!(edges, 4 + 24 + 24);
+    let m = mesh::load(&icosphere_obj(dir.path(), 2), &LoadOptions::default()).unwrap();
+    assert!(build::boundary_edges(&m).iter().all(|b| *b == 0));
+}
+
+#[test]
+fn open_surfaces_get_slabs_across_their_boundary_and_stay_enclosed() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mesh::load(&open_sheets_obj(dir.path()), &LoadOptions::default()).unwrap();
+    let b = build_mesh(
+        &m,
+        BuildOptions {
+            contour_error: 9,
+            ..opts(7, true)
+        },
+    );
+    assert!(assert_contours_enclose(&m, &b, 7, 400) > 5_000);
+    // Some slabs lie across the surface (normal in the sheet's plane, perpendicular to an
+    // edge): only boundary-edge candidates give those.
+    let sheet = DVec3::new(1.0, 0.3, 0.0)
+        .cross(DVec3::new(0.0, 0.15, 1.0))
+        .normalize();
+    let across = |w: &u32, n: DVec3| {
+        let k = Contour(*w).normal().map(|c| c as f64);
+        let k = DVec3::from_array(k).normalize();
+        k.dot(n).abs() < 0.1
+    };
+    let square = b.tree.contours.iter().filter(|w| across(w, sheet)).count();
+    let ring = b
+        .tree
+        .contours
+        .iter()
+        .filter(|w| across(w, DVec3::Y))
+        .count();
+    assert!(square > 20 && ring > 20, "{square} and {ring} slabs across");
+}
+
+#[test]
+fn one_colour_everywhere_does_not_refine_or_vary() {
+    let dir = tempfile::tempdir().unwrap();
+    let ico = icosphere_obj(dir.path(), 3);
+    // The same sphere with a constant texture times a base colour.
+    let png = dir.path().join("flat.png");
+    image::RgbaImage::from_pixel(8, 8, image::Rgba([200, 100, 50, 255]))
+        .save(&png)
+        .unwrap();
+    std::fs::write(
+        dir.path().join("flat.mtl"),
+        "newmtl flat\nKd 1 0.5 1\nmap_Kd flat.png\n",
+    )
+    .unwrap();
+    let mut textured = String::from("mtllib flat.mtl\nusemtl flat\n");
+    textured += &std::fs::read_to_string(&ico).unwrap();
+    let flat = dir.path().join("flat.obj");
+    std::fs::write(&flat, textured).unwrap();
+    for path in [&ico, &flat] {
+        let m = mesh::load(path, &LoadOptions::default()).unwrap();
+        let strict = BuildOptions {
+            color_error: 0.0,
+            ..opts(8, true)
+        };
+        let b = build_mesh(&m, strict);
+        let color = b.uniform_color.expect("one colour");
+        assert!(!b.color_varies);
+        // Colour does not drive refinement: the tightest colour tolerance changes nothing.
+        assert_eq!(b.tree, build_mesh(&m, opts(8, true)).tree);
+        // Every texel (used or not) decodes to one colour: the mesh's, up to RGB565.
+        let decoded: HashSet<[u8; 4]> = b
+            .tree
+            .dxt
+            .iter()
+            .flat_map(|blk| (0..16).map(|t| esvo::dxt::decode_block_color(blk, t)))
+            .collect();
+        assert_eq!(decoded.len(), 1, "{}", path.display());
+        let c = decoded.into_iter().next().unwrap();
+        assert!(
+            (0..3).all(|i| (c[i] as i32 - color[i] as i32).abs() <= 4),
+            "{c:?} {color:?}"
+        );
+    }
+    // A texture with two colours does vary.
+    image::RgbaImage::from_fn(8, 8, |x, _| image::Rgba([255 * (x % 2) as u8, 0, 0, 255]))
+        .save(&png)
+        .unwrap();
+    let m = mesh::load(&flat, &LoadOptions::default()).unwrap();
+    assert!(build::uniform_color(&m).is_none());
+}
+
+#[test]
+fn progress_reaches_the_whole_build() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mesh::load(&icosphere_obj(dir.path(), 3), &LoadOptions::default()).unwrap();
+    let p = build::Progress::default();
+    let b = build::build_with_progress(&m, &opts(9, true), &p).unwrap();
+    let load = |a: &std::sync::atomic::AtomicU64| a.load(std::sync::atomic::Ordering::Relaxed);
+    assert_eq!(load(&p.work_done), build::Progress::WORK);
+    assert_eq!(p.fraction(), 1.0);
+    assert_eq!(load(&p.voxels), b.tree.voxel_count());
+    assert!(load(&p.subtrees) > 100);
+    assert_eq!(load(&p.subtrees_done), load(&p.subtrees));
+    assert_eq!(load(&p.stage), build::stage::DONE);
 }
 
 #[test]
@@ -263,10 +403,16 @@ fn bad_input_is_a_clear_error() {
         "seconds",
         "peak_rss_bytes",
         "warnings",
+        "uniform_color",
+        "color_varies",
     ] {
         assert!(v.get(k).is_some(), "--json lacks {k}");
     }
     assert_eq!(v["triangles"], 80);
+    assert_eq!(
+        v["color_varies"], false,
+        "an untextured mesh has one colour"
+    );
 }
 
 #[test]

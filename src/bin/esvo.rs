@@ -868,33 +868,30 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
         .num_threads(a.threads.unwrap_or(0))
         .build()
         .map_err(|e| Failure(format!("--threads: {e}")))?;
-    let counter = std::sync::atomic::AtomicU64::new(0);
-    let bar = indicatif::ProgressBar::new_spinner();
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} building {msg} [{elapsed}]")
-            .expect("valid template"),
-    );
+    let bar = build_progress_bar(a.json);
+    let progress = esvo::build::Progress::default();
     let done = std::sync::atomic::AtomicBool::new(false);
     let built = std::thread::scope(|s| {
         s.spawn(|| {
             while !done.load(std::sync::atomic::Ordering::Relaxed) {
-                let v = counter.load(std::sync::atomic::Ordering::Relaxed);
-                let rate = v as f64 / start.elapsed().as_secs_f64().max(1e-3);
-                bar.set_message(format!("{v} voxels, {:.2} M voxels/s", rate / 1e6));
-                bar.tick();
+                show_build_progress(&bar, &progress, start.elapsed().as_secs_f64());
                 std::thread::sleep(std::time::Duration::from_millis(100));
             }
         });
-        let r = pool.install(|| esvo::build::build(&mesh, &a.opts, &counter));
+        let r = pool.install(|| esvo::build::build_with_progress(&mesh, &a.opts, &progress));
         done.store(true, std::sync::atomic::Ordering::Relaxed);
         r
     });
+    let fail = |path: &PathBuf, e: &dyn std::fmt::Display| {
+        bar.finish_and_clear();
+        Failure(format!("{}: {e}", path.display()))
+    };
+    let built = built.map_err(|e| fail(a.input, &e))?;
+    bar.set_message("writing the file");
+    let bytes =
+        file::write(a.output, &built.tree, built.transform).map_err(|e| fail(a.output, &e))?;
+    let octree = octree::layout(&built.tree, built.transform).map_err(|e| fail(a.output, &e))?;
     bar.finish_and_clear();
-    let built = built.map_err(|e| Failure(format!("{}: {e}", a.input.display())))?;
-    let bytes = file::write(a.output, &built.tree, built.transform)
-        .map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
-    let octree = octree::layout(&built.tree, built.transform)
-        .map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
     let voxels = built.tree.voxel_count();
     let seconds = start.elapsed().as_secs_f64();
     let memory = octree.bytes();
@@ -911,12 +908,61 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
                 "contours": a.opts.contours, "attributes": a.opts.attributes.name(), "voxels": voxels,
                 "bytes": memory, "file_bytes": bytes, "bytes_per_voxel": bpv, "seconds": seconds,
                 "peak_rss_bytes": peak_rss_bytes(), "threads": pool.current_num_threads(), "warnings": warnings,
+                "color_varies": built.color_varies, "uniform_color": built.uniform_color,
+                "contour_voxels": built.tree.contours.len(),
             })
         );
     } else {
-        eprintln!("wrote {}: {} triangles, {voxels} voxels, {memory} bytes in memory ({bpv:.2} B/voxel), file {bytes} bytes, {seconds:.2} s", a.output.display(), mesh.triangles.len());
+        let color = match built.uniform_color {
+            Some([r, g, b, _]) => format!(", one colour #{r:02x}{g:02x}{b:02x}"),
+            None => String::new(),
+        };
+        eprintln!("wrote {}: {} triangles, {voxels} voxels, {memory} bytes in memory ({bpv:.2} B/voxel), file {bytes} bytes{color}, {seconds:.2} s", a.output.display(), mesh.triangles.len());
     }
     Ok(())
+}
+
+/// Steps of the build progress bar (the voxel pass's work fraction).
+const BUILD_BAR_STEPS: u64 = 10_000;
+
+/// The progress bar of `esvo build` on stderr: hidden with `--json` (and, by indicatif, when
+/// stderr is not a terminal).
+fn build_progress_bar(json: bool) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::with_draw_target(
+        Some(BUILD_BAR_STEPS),
+        if json {
+            indicatif::ProgressDrawTarget::hidden()
+        } else {
+            indicatif::ProgressDrawTarget::stderr()
+        },
+    );
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "building {bar:30} {percent:>3}% {msg} [{elapsed}, eta {eta}]",
+        )
+        .expect("valid template"),
+    );
+    bar
+}
+
+/// Show a running build's progress: subtrees and voxels done, the voxel rate; the bar's ETA
+/// follows the surface area done.
+fn show_build_progress(bar: &indicatif::ProgressBar, p: &esvo::build::Progress, seconds: f64) {
+    use esvo::build::stage;
+    use std::sync::atomic::Ordering::Relaxed;
+    let voxels = p.voxels.load(Relaxed);
+    let rate = voxels as f64 / seconds.max(1e-3) / 1e6;
+    let msg = match p.stage.load(Relaxed) {
+        stage::TOP => format!("top levels, {voxels} voxels, {rate:.2} M voxels/s"),
+        stage::SUBTREES => format!(
+            "subtrees {}/{}, {voxels} voxels, {rate:.2} M voxels/s",
+            p.subtrees_done.load(Relaxed),
+            p.subtrees.load(Relaxed)
+        ),
+        _ => format!("{voxels} voxels, encoding DXT blocks"),
+    };
+    bar.set_position((p.fraction() * BUILD_BAR_STEPS as f64) as u64);
+    bar.set_message(msg);
 }
 
 fn parse_vec3(flag: &str, s: &str) -> Result<[f64; 3], Failure> {

@@ -4,9 +4,14 @@
 //! conservatively, [`clip`]), splits them among its 8 children, gives each child a colour and a
 //! normal (area- and alpha-weighted box filter, one mip-mapped sample per piece) and, with
 //! contours, a slab ([`shaper`]). A child is refined further while its geometry (with contours)
-//! or its *encoded* attributes are outside the tolerances, up to `levels`. The subtrees below
-//! the top levels are built in parallel (rayon) and joined in child order, so the output is the
-//! same for any thread count.
+//! or its *encoded* attributes are outside the tolerances, up to `levels`; colour never drives
+//! refinement when the mesh has one colour everywhere ([`uniform_color`]).
+//!
+//! The top levels are built breadth first, each level's voxels in parallel, until the frontier
+//! holds [`SUBTREES`] voxels (or the tree ends); each frontier voxel's subtree is then built
+//! depth first as one parallel task; the tasks are handed out in order and each finished subtree
+//! is joined, in order, as soon as all before it are (so that few wait in memory). The output
+//! is the same for any thread count. [`Progress`] reports how far a build is.
 
 pub mod clip;
 pub mod shaper;
@@ -22,7 +27,7 @@ use crate::octree::block::Transform;
 use crate::octree::{AttributeKind, TreeNode, VoxelTree, MAX_LEVELS};
 
 use clip::Piece;
-use shaper::Slab;
+use shaper::Polyhedron;
 
 /// Build parameters, named as on the command line.
 #[derive(Clone, Copy, Debug)]
@@ -58,6 +63,8 @@ pub struct Built {
     pub transform: Transform,
     /// Whether colours vary over the mesh (when not, colour never drives refinement).
     pub color_varies: bool,
+    /// The mesh's one colour (sRGB RGBA8) when it has no colour variation; every voxel has it.
+    pub uniform_color: Option<[u8; 4]>,
 }
 
 /// Why a mesh cannot be built.
@@ -69,17 +76,65 @@ pub enum BuildError {
     ZeroExtent,
 }
 
-/// Children at levels above this are built as parallel tasks.
-const PARALLEL_LEVELS: u32 = 3;
+/// The breadth-first top levels stop once this many voxels wait to be refined; each becomes one
+/// parallel subtree task. A constant (not the thread count) keeps the output independent of
+/// the machine.
+pub const SUBTREES: usize = 512;
+
+/// Build stages, as reported by [`Progress::stage`].
+pub mod stage {
+    /// Breadth-first top levels.
+    pub const TOP: u64 = 0;
+    /// Subtrees below the frontier.
+    pub const SUBTREES: u64 = 1;
+    /// DXT encoding of the finished tree.
+    pub const ENCODE: u64 = 2;
+    /// Finished.
+    pub const DONE: u64 = 3;
+}
+
+/// Live counters of a running build, for a progress display (read them from another thread).
+///
+/// Work is the surface area: the root holds [`Progress::WORK`] units, each voxel hands its units
+/// to its children in proportion to the area of their pieces, and units count as done when a
+/// leaf is made or a small enough subtree is finished. `work_done` reaches `WORK` exactly at
+/// the end of the voxel pass; the fraction estimates the part of the build done.
+#[derive(Debug, Default)]
+pub struct Progress {
+    /// Voxels made so far.
+    pub voxels: AtomicU64,
+    /// Work units done, out of [`Progress::WORK`].
+    pub work_done: AtomicU64,
+    /// Subtree tasks below the breadth-first top levels (known once the top levels are built).
+    pub subtrees: AtomicU64,
+    pub subtrees_done: AtomicU64,
+    /// One of the [`stage`] constants.
+    pub stage: AtomicU64,
+}
+
+impl Progress {
+    /// Work units of the whole build.
+    pub const WORK: u64 = 1 << 32;
+    /// Below this many units a subtree reports its work when it is finished instead of handing
+    /// it down (about a millionth of the build).
+    const GRAIN: u64 = Self::WORK >> 20;
+
+    /// Part of the voxel pass done, 0..=1.
+    pub fn fraction(&self) -> f64 {
+        self.work_done.load(Ordering::Relaxed) as f64 / Self::WORK as f64
+    }
+}
 
 struct Ctx<'a> {
     mesh: &'a Mesh,
     opts: BuildOptions,
     tris: Vec<[DVec3; 3]>,
     normals: Vec<DVec3>,
+    /// Per triangle, which of its edges lie on the surface boundary (see [`boundary_edges`]).
+    boundary: Vec<u8>,
     threshold: f64,
-    color_varies: bool,
-    voxels: &'a AtomicU64,
+    uniform_color: Option<[u8; 4]>,
+    progress: &'a Progress,
 }
 
 /// Colours and normals are built raw (one pair per valid child); DXT is encoded at the end.
@@ -94,11 +149,34 @@ struct Frag {
 struct Child {
     c: u32,
     pieces: Vec<Piece>,
-    slabs: Vec<Slab>,
+    /// With contours: the voxel's cube cut by its own and its ancestors' slabs.
+    shape: Option<Polyhedron>,
     contour: Option<u32>,
     color: [u8; 4],
     normal: Vec3,
     refine: bool,
+}
+
+impl Child {
+    /// Integer coordinates at the level below a parent at `xyz`.
+    fn xyz(&self, parent: [u32; 3]) -> [u32; 3] {
+        [
+            2 * parent[0] + (self.c & 1),
+            2 * parent[1] + (self.c >> 1 & 1),
+            2 * parent[2] + (self.c >> 2 & 1),
+        ]
+    }
+}
+
+/// A voxel whose children are still to be built: its slot in the node list and its build data
+/// (the paper's REFINE flags are implied: it is refined; position, pieces, shape so far).
+struct Pending {
+    slot: usize,
+    level: u32,
+    xyz: [u32; 3],
+    pieces: Vec<Piece>,
+    shape: Option<Polyhedron>,
+    work: u64,
 }
 
 fn child_lo(lo: DVec3, size: f64, c: u32) -> DVec3 {
@@ -190,43 +268,57 @@ impl Ctx<'_> {
         max_alpha < cut
     }
 
-    fn children(&self, level: u32, xyz: [u32; 3], pieces: &[Piece], slabs: &[Slab]) -> Vec<Child> {
+    /// The children of the non-leaf voxel at `level`, `xyz` with its `pieces` and (with
+    /// contours) its `shape`: each child's pieces, shape, contour, attributes and whether it
+    /// refines further.
+    fn children(
+        &self,
+        level: u32,
+        xyz: [u32; 3],
+        pieces: &[Piece],
+        shape: Option<&Polyhedron>,
+    ) -> Vec<Child> {
         let size = (-(level as f64)).exp2();
         let lo = DVec3::new(xyz[0] as f64, xyz[1] as f64, xyz[2] as f64) * size;
-        let split = clip::split8(pieces, lo, size);
+        let mut split = clip::split8(pieces, lo, size);
         let mut kids = Vec::new();
+        // Per child, each piece's sample (linear colour, normal), for the attribute test.
+        let mut sampled: Vec<Vec<(Vec4, Vec3)>> = Vec::new();
         // Alpha masks can cut away every child of a voxel that its parent kept (the parent saw
         // a larger UV rectangle); the voxel then keeps its unmasked pieces.
-        let keep_all = split.iter().all(|ps| ps.iter().all(|p| self.masked_out(p)));
-        for (c, mut ps) in split.into_iter().enumerate() {
-            if !keep_all {
+        if !split.iter().all(|ps| ps.iter().all(|p| self.masked_out(p))) {
+            for ps in &mut split {
                 ps.retain(|p| !self.masked_out(p));
             }
+        }
+        let mask = (0..8).fold(0u8, |m, c| m | ((!split[c].is_empty()) as u8) << c);
+        // Each child inherits the part of this voxel's shape inside its octant.
+        let mut octants = shape.map(|s| s.octants(mask));
+        for (c, ps) in split.into_iter().enumerate() {
             if ps.is_empty() {
                 continue;
             }
+            let inherited = octants.as_mut().and_then(|o| o[c].take());
             let c = c as u32;
-            let mut inherited: Vec<Slab> = slabs.iter().map(|s| s.to_child(c)).collect();
-            let (contour, refine_geometry) = if self.opts.contours {
-                let s = shaper::shape(
-                    &ps,
-                    child_lo(lo, size, c),
-                    size * 0.5,
-                    &inherited,
-                    self.threshold,
-                    level + 1 < self.opts.levels,
-                    &|t| (self.tris[t as usize], self.normals[t as usize]),
-                );
-                if let Some(k) = s.contour {
-                    inherited.push(Slab::from_contour(k));
+            let (contour, refine_geometry, shape) = match inherited {
+                Some(inherited) => {
+                    let s = shaper::shape(
+                        &ps,
+                        child_lo(lo, size, c),
+                        size * 0.5,
+                        inherited,
+                        self.threshold,
+                        level + 1 < self.opts.levels,
+                        &|t| shaper::ShaperTriangle {
+                            corners: self.tris[t as usize],
+                            normal: self.normals[t as usize],
+                            boundary: self.boundary[t as usize],
+                        },
+                    );
+                    (s.contour.map(|k| k.0), s.refine, Some(s.shape))
                 }
-                (s.contour.map(|k| k.0), s.refine)
-            } else {
-                (None, true)
+                None => (None, true, None),
             };
-            if inherited.len() > shaper::INHERITED {
-                inherited.drain(..inherited.len() - shaper::INHERITED);
-            }
             let samples: Vec<(Vec4, Vec3, f64)> = ps.iter().map(|p| self.sample(p)).collect();
             let wsum: f64 = samples.iter().map(|s| s.2).sum();
             let (mut col, mut nrm) = (Vec4::ZERO, Vec3::ZERO);
@@ -244,16 +336,17 @@ impl Ctx<'_> {
             } else {
                 self.normals[ps[0].tri as usize].as_vec3()
             };
-            let color = [
+            let color = self.uniform_color.unwrap_or([
                 crate::mesh::srgb::encode(col.x),
                 crate::mesh::srgb::encode(col.y),
                 crate::mesh::srgb::encode(col.z),
                 255,
-            ];
+            ]);
+            sampled.push(samples.iter().map(|(sc, sn, _)| (*sc, *sn)).collect());
             kids.push(Child {
                 c,
                 pieces: ps,
-                slabs: inherited,
+                shape,
                 contour,
                 color,
                 normal,
@@ -263,7 +356,8 @@ impl Ctx<'_> {
         // Attribute refinement against the decoded, encoded values (children of the deepest
         // level cannot refine: no test there).
         let last = level + 1 >= self.opts.levels;
-        if self.opts.attributes != AttributeKind::None && !last {
+        let open = kids.iter().any(|k| !k.refine);
+        if self.opts.attributes != AttributeKind::None && !last && open {
             let decoded: Vec<([u8; 4], Vec3)> = match self.opts.attributes {
                 AttributeKind::Dxt => {
                     let mut texels = [None; 16];
@@ -293,20 +387,18 @@ impl Ctx<'_> {
                     })
                     .collect(),
             };
-            for (k, (dc, dn)) in kids.iter_mut().zip(decoded) {
+            for ((k, (dc, dn)), samples) in kids.iter_mut().zip(decoded).zip(&sampled) {
                 if k.refine {
                     continue;
                 }
-                let bad = k.pieces.iter().any(|p| {
-                    let (sc, sn, _) = self.sample(p);
-                    let color_bad = self.color_varies
+                k.refine = samples.iter().any(|(sc, sn)| {
+                    let color_bad = self.uniform_color.is_none()
                         && [sc.x, sc.y, sc.z].iter().zip(&dc).any(|(a, b)| {
                             (crate::mesh::srgb::encode(*a) as f32 - *b as f32).abs() / 255.0
                                 > self.opts.color_error
                         });
-                    color_bad || (sn - dn).length() > self.opts.normal_error
+                    color_bad || (*sn - dn).length() > self.opts.normal_error
                 });
-                k.refine = bad;
             }
         }
         for k in &mut kids {
@@ -315,24 +407,18 @@ impl Ctx<'_> {
         kids
     }
 
-    /// Fill `out.nodes[n]` (the voxel at `level`, `xyz`, non-leaf) and everything below it.
-    fn build_into(
-        &self,
-        out: &mut Frag,
-        n: usize,
-        level: u32,
-        xyz: [u32; 3],
-        pieces: &[Piece],
-        slabs: &[Slab],
-    ) {
-        let kids = self.children(level, xyz, pieces, slabs);
-        self.voxels.fetch_add(kids.len() as u64, Ordering::Relaxed);
+    /// Write node `n` for its children `kids` (masks, contours, raw attributes) and reserve the
+    /// slots of its non-leaf children, which follow in child order from the returned index.
+    fn store_node(&self, out: &mut Frag, n: usize, kids: &[Child]) -> usize {
+        self.progress
+            .voxels
+            .fetch_add(kids.len() as u64, Ordering::Relaxed);
         let mut node = TreeNode {
             first_contour: out.contours.len() as u32,
             attr: out.colors.len() as u32,
             ..Default::default()
         };
-        for k in &kids {
+        for k in kids {
             node.valid |= 1 << k.c;
             if let Some(w) = k.contour {
                 node.contour_mask |= 1 << k.c;
@@ -346,38 +432,172 @@ impl Ctx<'_> {
                 node.nonleaf |= 1 << k.c;
             }
         }
-        let refine: Vec<&Child> = kids.iter().filter(|k| k.refine).collect();
-        node.first_child = out.nodes.len() as u32;
-        out.nodes[n] = node;
         let first = out.nodes.len();
-        out.nodes.resize(first + refine.len(), TreeNode::default());
-        let cxyz = |k: &Child| {
-            [
-                2 * xyz[0] + (k.c & 1),
-                2 * xyz[1] + (k.c >> 1 & 1),
-                2 * xyz[2] + (k.c >> 2 & 1),
-            ]
-        };
-        if level + 1 < PARALLEL_LEVELS {
-            let frags: Vec<Frag> = refine
-                .par_iter()
-                .map(|k| {
-                    let mut f = Frag {
-                        nodes: vec![TreeNode::default()],
-                        ..Default::default()
-                    };
-                    self.build_into(&mut f, 0, level + 1, cxyz(k), &k.pieces, &k.slabs);
-                    f
-                })
-                .collect();
-            for (i, f) in frags.into_iter().enumerate() {
-                splice(out, first + i, f);
-            }
-        } else {
-            for (i, k) in refine.iter().enumerate() {
-                self.build_into(out, first + i, level + 1, cxyz(k), &k.pieces, &k.slabs);
+        node.first_child = first as u32;
+        out.nodes[n] = node;
+        out.nodes.resize(
+            first + node.nonleaf.count_ones() as usize,
+            TreeNode::default(),
+        );
+        first
+    }
+
+    /// Hand `work` progress units down to the children in proportion to the area of their
+    /// pieces (the last one takes the rounding rest). Returns the shares of the non-leaf
+    /// children and the units that stay with the parent: the leaves' shares, or all of them
+    /// below the grain.
+    fn split_work(&self, kids: &[Child], work: u64) -> (Vec<u64>, u64) {
+        if work < Progress::GRAIN || kids.is_empty() {
+            return (vec![0; kids.len()], work);
+        }
+        let areas: Vec<f64> = kids
+            .iter()
+            .map(|k| k.pieces.iter().map(|p| p.area_centroid().0).sum())
+            .collect();
+        let total: f64 = areas.iter().sum();
+        let (mut shares, mut left, mut kept) = (Vec::with_capacity(kids.len()), work, 0);
+        for (i, (k, a)) in kids.iter().zip(&areas).enumerate() {
+            let share = if i + 1 == kids.len() {
+                left
+            } else if total > 0.0 {
+                ((work as f64 * (a / total)) as u64).min(left)
+            } else {
+                work / kids.len() as u64
+            };
+            left -= share;
+            if k.refine {
+                shares.push(share);
+            } else {
+                shares.push(0);
+                kept += share;
             }
         }
+        (shares, kept)
+    }
+
+    /// Fill `out.nodes[n]` (the voxel at `level`, `xyz`, non-leaf) and everything below it,
+    /// depth first; `work` are its progress units.
+    #[allow(clippy::too_many_arguments)]
+    fn build_into(
+        &self,
+        out: &mut Frag,
+        n: usize,
+        level: u32,
+        xyz: [u32; 3],
+        pieces: &[Piece],
+        shape: Option<&Polyhedron>,
+        work: u64,
+    ) {
+        let kids = self.children(level, xyz, pieces, shape);
+        let first = self.store_node(out, n, &kids);
+        let (shares, kept) = self.split_work(&kids, work);
+        let refined = kids.iter().zip(shares).filter(|(k, _)| k.refine);
+        for (i, (k, share)) in refined.enumerate() {
+            self.build_into(
+                out,
+                first + i,
+                level + 1,
+                k.xyz(xyz),
+                &k.pieces,
+                k.shape.as_ref(),
+                share,
+            );
+        }
+        self.progress.work_done.fetch_add(kept, Ordering::Relaxed);
+    }
+
+    /// The whole tree below the root's pieces: breadth first, each level's voxels in parallel,
+    /// until [`SUBTREES`] voxels wait to be refined; then one depth-first task per waiting voxel
+    /// (in parallel), spliced into its slot in order.
+    fn build_tree(&self, pieces: Vec<Piece>) -> Frag {
+        let mut out = Frag {
+            nodes: vec![TreeNode::default()],
+            ..Default::default()
+        };
+        let mut frontier = vec![Pending {
+            slot: 0,
+            level: 0,
+            xyz: [0; 3],
+            pieces,
+            shape: self.opts.contours.then(Polyhedron::cube),
+            work: Progress::WORK,
+        }];
+        while !frontier.is_empty() && frontier.len() < SUBTREES {
+            let kids: Vec<Vec<Child>> = frontier
+                .par_iter()
+                .map(|p| self.children(p.level, p.xyz, &p.pieces, p.shape.as_ref()))
+                .collect();
+            let mut next = Vec::new();
+            for (p, kids) in frontier.into_iter().zip(kids) {
+                let mut slot = self.store_node(&mut out, p.slot, &kids);
+                let (shares, kept) = self.split_work(&kids, p.work);
+                self.progress.work_done.fetch_add(kept, Ordering::Relaxed);
+                for (k, work) in kids.into_iter().zip(shares) {
+                    if k.refine {
+                        next.push(Pending {
+                            slot,
+                            level: p.level + 1,
+                            xyz: k.xyz(p.xyz),
+                            pieces: k.pieces,
+                            shape: k.shape,
+                            work,
+                        });
+                        slot += 1;
+                    }
+                }
+            }
+            frontier = next;
+        }
+        let progress = self.progress;
+        progress
+            .subtrees
+            .store(frontier.len() as u64, Ordering::Relaxed);
+        progress.stage.store(stage::SUBTREES, Ordering::Relaxed);
+        // Subtrees are handed out in order and joined in order as soon as all before them are
+        // done, so that few finished subtrees wait (the peak memory stays near the tree's).
+        struct Join {
+            out: Frag,
+            next: usize,
+            waiting: std::collections::BTreeMap<usize, (usize, Frag)>,
+        }
+        let join = std::sync::Mutex::new(Join {
+            out,
+            next: 0,
+            waiting: Default::default(),
+        });
+        frontier
+            .into_iter()
+            .enumerate()
+            .par_bridge()
+            .for_each(|(i, p)| {
+                let mut f = Frag {
+                    nodes: vec![TreeNode::default()],
+                    ..Default::default()
+                };
+                self.build_into(
+                    &mut f,
+                    0,
+                    p.level,
+                    p.xyz,
+                    &p.pieces,
+                    p.shape.as_ref(),
+                    p.work,
+                );
+                let slot = p.slot;
+                drop(p); // its pieces
+                progress.subtrees_done.fetch_add(1, Ordering::Relaxed);
+                let mut j = join.lock().expect("no subtree task panics");
+                j.waiting.insert(i, (slot, f));
+                loop {
+                    let next = j.next;
+                    let Some((slot, f)) = j.waiting.remove(&next) else {
+                        break;
+                    };
+                    splice(&mut j.out, slot, f);
+                    j.next += 1;
+                }
+            });
+        join.into_inner().expect("no subtree task panics").out
     }
 }
 
@@ -416,8 +636,85 @@ pub fn fit_transform(min: Vec3, max: Vec3) -> Result<Transform, BuildError> {
     })
 }
 
-/// Build an octree from a mesh. `voxels` counts voxels made so far (for progress display).
+/// The one colour (sRGB RGBA8, opaque) of every surface point when the mesh has no colour
+/// variation: every material that its triangles use has the same base colour, times a texture
+/// that is constant in RGB where there is one (alpha may vary: it only weights and masks).
+/// `None` when colours vary or there are no triangles.
+pub fn uniform_color(mesh: &Mesh) -> Option<[u8; 4]> {
+    let mut used = vec![false; mesh.materials.len()];
+    for t in &mesh.triangles {
+        if let Some(u) = used.get_mut(t.material as usize) {
+            *u = true;
+        }
+    }
+    let mut color: Option<Vec3> = None;
+    for (m, _) in mesh.materials.iter().zip(&used).filter(|(_, &u)| u) {
+        let mut rgb = m.base_color.truncate();
+        if let Some(t) = m.texture.and_then(|i| mesh.textures.get(i as usize)) {
+            let (lo, hi) = t.sample_range(Vec2::NAN, Vec2::NAN);
+            if !lo.truncate().abs_diff_eq(hi.truncate(), 1e-6) {
+                return None;
+            }
+            rgb *= lo.truncate();
+        }
+        match color {
+            None => color = Some(rgb),
+            Some(c) if !c.abs_diff_eq(rgb, 1e-6) => return None,
+            Some(_) => {}
+        }
+    }
+    let c = color?;
+    let e = crate::mesh::srgb::encode;
+    Some([e(c.x), e(c.y), e(c.z), 255])
+}
+
+/// Per triangle, a 3-bit mask of its boundary edges (bit i: the edge from corner i to corner
+/// (i + 1) % 3): edges that no other triangle shares once vertices at the same position are
+/// welded. Edges shared by three or more triangles are not boundary edges.
+pub fn boundary_edges(mesh: &Mesh) -> Vec<u8> {
+    use std::collections::HashMap;
+    let mut weld: HashMap<[u32; 3], u32> = HashMap::with_capacity(mesh.positions.len());
+    let ids: Vec<u32> = mesh
+        .positions
+        .iter()
+        .map(|p| {
+            // Adding +0.0 turns -0.0 into 0.0: one position, one key.
+            let key = (*p + Vec3::ZERO).to_array().map(f32::to_bits);
+            let next = weld.len() as u32;
+            *weld.entry(key).or_insert(next)
+        })
+        .collect();
+    let edge = |t: &crate::mesh::Triangle, i: usize| {
+        let (a, b) = (ids[t.v[i] as usize], ids[t.v[(i + 1) % 3] as usize]);
+        (a.min(b), a.max(b))
+    };
+    let mut uses: HashMap<(u32, u32), u32> = HashMap::with_capacity(mesh.triangles.len() * 2);
+    for t in &mesh.triangles {
+        for i in 0..3 {
+            *uses.entry(edge(t, i)).or_insert(0) += 1;
+        }
+    }
+    mesh.triangles
+        .iter()
+        .map(|t| (0..3).fold(0u8, |m, i| m | ((uses[&edge(t, i)] == 1) as u8) << i))
+        .collect()
+}
+
+/// Build an octree from a mesh. `voxels` is incremented by the number of voxels made (the
+/// total once this returns); [`build_with_progress`] reports progress while it runs.
 pub fn build(mesh: &Mesh, opts: &BuildOptions, voxels: &AtomicU64) -> Result<Built, BuildError> {
+    let progress = Progress::default();
+    let built = build_with_progress(mesh, opts, &progress);
+    voxels.fetch_add(progress.voxels.load(Ordering::Relaxed), Ordering::Relaxed);
+    built
+}
+
+/// Build an octree from a mesh, updating `progress` as it goes.
+pub fn build_with_progress(
+    mesh: &Mesh,
+    opts: &BuildOptions,
+    progress: &Progress,
+) -> Result<Built, BuildError> {
     if !(1..=MAX_LEVELS).contains(&opts.levels) {
         return Err(BuildError::Levels(opts.levels));
     }
@@ -433,14 +730,21 @@ pub fn build(mesh: &Mesh, opts: &BuildOptions, voxels: &AtomicU64) -> Result<Bui
         .iter()
         .map(|[a, b, c]| (*b - *a).cross(*c - *a).normalize_or_zero())
         .collect();
+    let boundary = if opts.contours {
+        boundary_edges(mesh)
+    } else {
+        Vec::new()
+    };
+    let uniform_color = uniform_color(mesh);
     let ctx = Ctx {
         mesh,
         opts: *opts,
         tris,
         normals,
+        boundary,
         threshold: (-(opts.contour_error as f64)).exp2() * 3f64.sqrt(),
-        color_varies: mesh.has_color_variation(),
-        voxels,
+        uniform_color,
+        progress,
     };
     let pieces: Vec<Piece> = ctx
         .tris
@@ -448,13 +752,10 @@ pub fn build(mesh: &Mesh, opts: &BuildOptions, voxels: &AtomicU64) -> Result<Bui
         .enumerate()
         .map(|(i, t)| Piece::triangle(i as u32, *t))
         .collect();
-    let mut frag = Frag {
-        nodes: vec![TreeNode::default()],
-        ..Default::default()
-    };
     let mut tree = VoxelTree::empty(opts.levels, opts.attributes);
     if !pieces.is_empty() {
-        ctx.build_into(&mut frag, 0, 0, [0; 3], &pieces, &[]);
+        let frag = ctx.build_tree(pieces);
+        progress.stage.store(stage::ENCODE, Ordering::Relaxed);
         if frag.nodes[0].valid != 0 {
             tree.nodes = frag.nodes;
             tree.contours = frag.contours;
@@ -468,10 +769,13 @@ pub fn build(mesh: &Mesh, opts: &BuildOptions, voxels: &AtomicU64) -> Result<Bui
             }
         }
     }
+    progress.work_done.store(Progress::WORK, Ordering::Relaxed);
+    progress.stage.store(stage::DONE, Ordering::Relaxed);
     Ok(Built {
         tree,
         transform,
-        color_varies: ctx.color_varies,
+        color_varies: uniform_color.is_none(),
+        uniform_color,
     })
 }
 

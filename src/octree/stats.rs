@@ -1,7 +1,9 @@
 //! What is in an octree: the numbers of `esvo inspect` (the paper's table 2 and figure 24).
 
-use super::block::Octree;
+use super::block::{node_align, Octree};
 use super::file::EsvoFile;
+use super::tree::AttributeKind;
+use super::PAGE_DWORDS;
 
 /// One level of the report.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -46,6 +48,104 @@ pub struct Report {
     pub slices: SliceStats,
     pub checksums: &'static str,
     pub per_level: Vec<LevelStats>,
+    /// Where the in-memory bytes go.
+    pub bytes_breakdown: ByteBreakdown,
+}
+
+/// The bytes of a laid-out octree by what they hold; the fields sum to [`Octree::bytes`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ByteBreakdown {
+    /// Child descriptors (8 bytes each).
+    pub descriptors: u64,
+    /// Far-pointer slots (8 bytes each).
+    pub far_pointers: u64,
+    /// Sibling groups (with their far slots) rounded up to the node alignment.
+    pub group_padding: u64,
+    /// Page headers (the node alignment at the start of every page of a node area).
+    pub page_headers: u64,
+    /// Node area left empty where a group did not fit in the rest of a page.
+    pub page_padding: u64,
+    /// Contours (4 bytes each).
+    pub contours: u64,
+    /// DXT blocks that hold the texels of one or two descriptors.
+    pub dxt_blocks: u64,
+    /// DXT blocks of node-area units without a descriptor (headers, far slots, padding).
+    pub dxt_unused: u64,
+    /// Raw attributes: the per-slot offsets and the value pairs.
+    pub raw: u64,
+    /// BlockInfo, attachment tables, pool alignment and padding between blocks.
+    pub block_overhead: u64,
+}
+
+/// Account for every byte of `octree` (which must be valid).
+pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
+    let mut b = ByteBreakdown::default();
+    let Some(root) = octree.root else {
+        b.block_overhead = octree.bytes();
+        return b;
+    };
+    let align = node_align(octree.attributes) as u64;
+    let (mut descriptors, mut far, mut padding, mut contours) = (0u64, 0u64, 0u64, 0u64);
+    let (mut texel_units, mut valid) = (0u64, 0u64);
+    // Sibling groups: the root alone, then each descriptor's non-leaf children.
+    let mut groups = vec![(root, 1u32)];
+    while let Some((group, k)) = groups.pop() {
+        let mut nfar = 0;
+        for i in 0..k {
+            let addr = group + 2 * i;
+            let d = octree.descriptor(addr);
+            descriptors += 1;
+            contours += d.contour_mask().count_ones() as u64;
+            valid += d.valid_mask().count_ones() as u64;
+            if d.nonleaf_mask() != 0 {
+                nfar += d.far() as u64;
+                groups.push((octree.child_group(addr), d.nonleaf_mask().count_ones()));
+            }
+        }
+        let used = 2 * k as u64 + 2 * nfar;
+        far += nfar;
+        padding += used.div_ceil(align) * align - used;
+        texel_units += (k as u64).div_ceil(2);
+    }
+    let mut node_area = 0;
+    let mut headers = 0;
+    let mut dxt_pool = 0;
+    let mut raw_slots = 0;
+    for block in &octree.blocks {
+        let area = (block.node_end - block.start) as u64;
+        node_area += area;
+        headers += area.div_ceil(PAGE_DWORDS as u64) * align;
+        dxt_pool += area.div_ceil(4) * 6;
+        raw_slots += area / 2;
+    }
+    b.descriptors = 8 * descriptors;
+    b.far_pointers = 8 * far;
+    b.group_padding = 4 * padding;
+    b.page_headers = 4 * headers;
+    b.page_padding =
+        4 * node_area - b.descriptors - b.far_pointers - b.group_padding - b.page_headers;
+    b.contours = 4 * contours;
+    match octree.attributes {
+        AttributeKind::None => {}
+        AttributeKind::Dxt => {
+            b.dxt_blocks = 24 * texel_units;
+            b.dxt_unused = 4 * dxt_pool - b.dxt_blocks;
+        }
+        AttributeKind::Raw => {
+            b.raw = 4 * (raw_slots + 2 * valid);
+        }
+    }
+    let counted = b.descriptors
+        + b.far_pointers
+        + b.group_padding
+        + b.page_headers
+        + b.page_padding
+        + b.contours
+        + b.dxt_blocks
+        + b.dxt_unused
+        + b.raw;
+    b.block_overhead = octree.bytes() - counted;
+    b
 }
 
 /// Gather the report of a decoded file and its laid-out octree.
@@ -104,5 +204,50 @@ pub fn report(file: &EsvoFile, octree: &Octree) -> Report {
         slices,
         checksums: "ok",
         per_level,
+        bytes_breakdown: byte_breakdown(octree),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::octree::shapes::{generate, ShapeOptions, Sphere};
+    use glam::DVec3;
+
+    #[test]
+    fn the_breakdown_accounts_for_every_byte() {
+        let sphere = Sphere {
+            center: DVec3::splat(0.5),
+            radius: 0.3,
+        };
+        for attributes in [AttributeKind::None, AttributeKind::Dxt, AttributeKind::Raw] {
+            for contours in [false, true] {
+                let tree = generate(
+                    &sphere,
+                    ShapeOptions {
+                        attributes,
+                        contours,
+                        ..ShapeOptions::new(7)
+                    },
+                );
+                let o = crate::octree::layout(&tree, Default::default()).unwrap();
+                let b = byte_breakdown(&o);
+                let sum = b.descriptors
+                    + b.far_pointers
+                    + b.group_padding
+                    + b.page_headers
+                    + b.page_padding
+                    + b.contours
+                    + b.dxt_blocks
+                    + b.dxt_unused
+                    + b.raw
+                    + b.block_overhead;
+                assert_eq!(sum, o.bytes(), "{attributes:?} contours {contours}");
+                assert_eq!(b.descriptors, 8 * tree.nodes.len() as u64);
+                assert_eq!(b.contours, 4 * tree.contours.len() as u64);
+                assert!(b.block_overhead < 4 * PAGE_DWORDS as u64);
+                assert_eq!(b.dxt_blocks, 24 * tree.dxt.len() as u64);
+            }
+        }
     }
 }
