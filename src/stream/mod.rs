@@ -169,14 +169,6 @@ struct NodeRec {
     slot: u32,
 }
 
-/// A link from a parent slice's descriptor to a child group in this slice's block.
-#[derive(Clone, Copy, Debug)]
-struct Link {
-    desc: u32,
-    slot: u32,
-    group: u32,
-}
-
 #[derive(Clone, Debug)]
 struct Resident {
     /// First page of the block.
@@ -830,13 +822,7 @@ impl Streamer {
             let p = self.resident[si.parent as usize]
                 .as_ref()
                 .expect("parent resident");
-            // The parent's nodes are in Morton order, so those inside this cube are a run.
-            let shift = si.node_level - 1 - si.cube_level;
-            let key = |n: &NodeRec| n.xyz.map(|c| c >> shift);
-            let lo = p
-                .nodes
-                .partition_point(|n| cmp_morton(key(n), si.cube) == std::cmp::Ordering::Less);
-            let hi = lo + p.nodes[lo..].partition_point(|n| key(n) == si.cube);
+            let (lo, hi) = self.parent_run(id);
             parent_lo = lo;
             mini.nodes.reserve(hi - lo);
             voxels.reserve(si.node_count as usize);
@@ -998,23 +984,18 @@ impl Streamer {
             })
             .collect();
         for &(pi, group, nonleaf) in &prep.links {
-            let parent = self.resident[si.parent as usize]
+            // Link the parent's descriptor to the new group.
+            let n = self.resident[si.parent as usize]
                 .as_ref()
                 .expect("parent")
                 .nodes[pi];
-            let l = Link {
-                desc: parent.desc,
-                slot: parent.slot,
-                group: base + group,
-            };
-            // Link the parent's descriptor to the new group.
             let w = &mut self.octree.words;
-            w[l.slot as usize] = far_offset(l.group, l.desc);
-            let ptr = (l.slot - l.desc) / 2;
-            w[l.desc as usize] =
-                (w[l.desc as usize] & !DESC_CHILD_BITS) | ptr << 17 | 1 << 16 | nonleaf as u32;
-            self.dirty[l.desc as usize / PAGE_DWORDS] = true;
-            self.dirty[l.slot as usize / PAGE_DWORDS] = true;
+            w[n.slot as usize] = far_offset(base + group, n.desc);
+            let ptr = (n.slot - n.desc) / 2;
+            w[n.desc as usize] =
+                (w[n.desc as usize] & !DESC_CHILD_BITS) | ptr << 17 | FAR_BIT | nonleaf as u32;
+            self.dirty[n.desc as usize / PAGE_DWORDS] = true;
+            self.dirty[n.slot as usize / PAGE_DWORDS] = true;
         }
         if id == 0 {
             self.octree.root = prep.first_desc.map(|d| base + d);
@@ -1082,22 +1063,7 @@ impl Streamer {
     /// Slide every block down to close all holes (allocation does this lazily, only as far as
     /// it needs); returns the blocks moved.
     pub fn compact(&mut self) -> u64 {
-        let mut cursor = 0u32;
-        let order: Vec<(u32, u32)> = self
-            .octree
-            .blocks
-            .iter()
-            .map(|b| {
-                let page = b.start / PAGE_DWORDS as u32;
-                (page, self.page_owner[page as usize])
-            })
-            .collect();
-        for (page, id) in order {
-            if page > cursor {
-                self.move_block(id, cursor);
-            }
-            cursor += self.resident[id as usize].as_ref().expect("resident").pages;
-        }
+        self.slide_down(None);
         std::mem::take(&mut self.moved)
     }
 
@@ -1110,7 +1076,13 @@ impl Streamer {
         if free < pages {
             return None;
         }
-        // Slide blocks down in address order until a long enough run opens.
+        self.slide_down(Some(pages))
+            .or_else(|| self.free_run(pages))
+    }
+
+    /// Slide blocks down into the holes in address order; with `until`, stop as soon as a hole
+    /// of that many pages opens before the next block and return its first page.
+    fn slide_down(&mut self, until: Option<u32>) -> Option<u32> {
         let mut cursor = 0u32;
         let order: Vec<(u32, u32)> = self
             .octree
@@ -1123,14 +1095,14 @@ impl Streamer {
             .collect();
         for (page, id) in order {
             if page > cursor {
-                if page - cursor >= pages {
+                if until.is_some_and(|n| page - cursor >= n) {
                     return Some(cursor);
                 }
                 self.move_block(id, cursor);
             }
             cursor += self.resident[id as usize].as_ref().expect("resident").pages;
         }
-        self.free_run(pages)
+        None
     }
 
     fn free_run(&self, pages: u32) -> Option<u32> {
