@@ -1130,37 +1130,18 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
         .map_err(|e| Failure(format!("--threads: {e}")))?;
     let threads = pool.current_num_threads();
     let vulkan = matches!(a.backend, BackendArg::Vulkan);
-    let (frame, rgb, gpu) = pool.install(|| -> Result<_, Failure> {
-        let (frame, rgb, gpu) = if vulkan {
-            let mut tracer = esvo::gpu_trace::VulkanTracer::new(&o, a.device.as_deref())
-                .map_err(|e| Failure(e.to_string()))?;
-            let g = tracer
-                .render(&opts, shade)
-                .map_err(|e| Failure(e.to_string()))?;
-            let rgb = match g.rgb {
-                Some(rgb) => rgb,
-                None => r::shade(&o, &g.frame, &opts, shade),
-            };
-            (
-                g.frame,
-                rgb,
-                Some((tracer.device().clone(), g.kernel_seconds)),
-            )
-        } else {
-            let frame = r::render(&o, &opts);
-            let rgb = r::shade(&o, &frame, &opts, shade);
-            (frame, rgb, None)
-        };
-        let rgb = if a.blur { r::blur(&frame, &rgb) } else { rgb };
-        Ok((frame, rgb, gpu))
-    })?;
-    r::output::write_png(a.output, width, height, &r::to_srgb8(&rgb))
-        .map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
-    if let Some(aux) = a.aux {
-        let gen = r::RayGen::new(&opts.camera, &o.transform, width, height);
-        r::output::write_aux(aux, &o, &frame, &gen)
-            .map_err(|e| Failure(format!("{}: {e}", aux.display())))?;
-    }
+    let mut tracer = if vulkan {
+        Some(
+            esvo::gpu_trace::VulkanTracer::new(&o, a.device.as_deref())
+                .map_err(|e| Failure(e.to_string()))?,
+        )
+    } else {
+        None
+    };
+    let (frame, rgb, kernel) =
+        pool.install(|| trace_and_shade(&o, &opts, shade, a.blur, tracer.as_mut()))?;
+    let gpu = tracer.map(|t| (t.device().clone(), kernel));
+    write_frame(a.output, a.aux.as_deref(), &o, &opts, &frame, &rgb)?;
     let rays = frame.counters.rays;
     let hits = frame.hits.iter().filter(|h| h.is_some()).count();
     let c = frame.counters;
@@ -1206,6 +1187,58 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
         );
     } else {
         eprintln!("wrote {}: {width}x{height}, {hits} hits, {:.3} s, {wall_mrays:.2} Mrays/s on {threads} threads, {:.1} iterations/ray", a.output.display(), frame.seconds, mean(c.iterations));
+    }
+    Ok(())
+}
+
+/// A traced frame, its shaded linear RGB and the device's kernel seconds (Vulkan).
+type TracedFrame = (esvo::render::Frame, Vec<[f32; 3]>, Option<f64>);
+
+/// Trace one frame on the CPU, or on `gpu` when given; shade it (on the device for the modes it
+/// shades, on the host otherwise) and blur it when asked. Returns the device's kernel seconds.
+fn trace_and_shade(
+    o: &octree::Octree,
+    ro: &esvo::render::RenderOptions,
+    shade: esvo::render::Shade,
+    blur: bool,
+    gpu: Option<&mut esvo::gpu_trace::VulkanTracer>,
+) -> Result<TracedFrame, Failure> {
+    use esvo::render as r;
+    let (frame, rgb, kernel) = match gpu {
+        Some(g) => {
+            let gf = g.render(ro, shade).map_err(|e| Failure(e.to_string()))?;
+            let rgb = match gf.rgb {
+                Some(rgb) => rgb,
+                None => r::shade(o, &gf.frame, ro, shade),
+            };
+            (gf.frame, rgb, gf.kernel_seconds)
+        }
+        None => {
+            let f = r::render(o, ro);
+            let rgb = r::shade(o, &f, ro, shade);
+            (f, rgb, None)
+        }
+    };
+    let rgb = if blur { r::blur(&frame, &rgb) } else { rgb };
+    Ok((frame, rgb, kernel))
+}
+
+/// Write a frame's PNG and, when asked, its aux EXR.
+fn write_frame(
+    png: &std::path::Path,
+    aux: Option<&std::path::Path>,
+    o: &octree::Octree,
+    ro: &esvo::render::RenderOptions,
+    frame: &esvo::render::Frame,
+    rgb: &[[f32; 3]],
+) -> Result<(), Failure> {
+    use esvo::render as r;
+    r::output::write_png(png, ro.width, ro.height, &r::to_srgb8(rgb))
+        .map_err(|e| Failure(format!("{}: {e}", png.display())))?;
+    if let Some(aux) = aux {
+        let gen = r::RayGen::new(&ro.camera, &o.transform, ro.width, ro.height);
+        r::output::write_aux(aux, o, frame, &gen)
+            .map_err(|e| Failure(format!("{}: {e}", aux.display())))?;
     }
     Ok(())
 }
@@ -1330,38 +1363,17 @@ fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failur
         };
         let dirty = streamer.take_dirty_pages();
         let o = streamer.octree();
-        let (frame, rgb, kernel) = pool.install(|| -> Result<_, Failure> {
-            let (frame, rgb, kernel) = match gpu.as_mut() {
-                Some(g) => {
-                    g.update(o, &dirty).map_err(|e| Failure(e.to_string()))?;
-                    let gf = g.render(&ro, shade).map_err(|e| Failure(e.to_string()))?;
-                    let rgb = match gf.rgb {
-                        Some(rgb) => rgb,
-                        None => r::shade(o, &gf.frame, &ro, shade),
-                    };
-                    (gf.frame, rgb, gf.kernel_seconds)
-                }
-                None => {
-                    let f = r::render(o, &ro);
-                    let rgb = r::shade(o, &f, &ro, shade);
-                    (f, rgb, None)
-                }
-            };
-            let rgb = if a.blur { r::blur(&frame, &rgb) } else { rgb };
-            Ok((frame, rgb, kernel))
-        })?;
+        if let Some(g) = gpu.as_mut() {
+            g.update(o, &dirty).map_err(|e| Failure(e.to_string()))?;
+        }
+        let (frame, rgb, kernel) =
+            pool.install(|| trace_and_shade(o, &ro, shade, a.blur, gpu.as_mut()))?;
         let png = out_at(a.output, i, "-o")?;
         if let Some(dir) = png.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| Failure(format!("{}: {e}", dir.display())))?;
         }
-        r::output::write_png(&png, width, height, &r::to_srgb8(&rgb))
-            .map_err(|e| Failure(format!("{}: {e}", png.display())))?;
-        if let Some(aux) = a.aux {
-            let aux = out_at(aux, i, "--aux")?;
-            let gen = r::RayGen::new(cam, &transform, width, height);
-            r::output::write_aux(&aux, o, &frame, &gen)
-                .map_err(|e| Failure(format!("{}: {e}", aux.display())))?;
-        }
+        let aux = a.aux.as_ref().map(|p| out_at(p, i, "--aux")).transpose()?;
+        write_frame(&png, aux.as_deref(), o, &ro, &frame, &rgb)?;
         let hits = frame.hits.iter().filter(|h| h.is_some()).count();
         frames.push(serde_json::json!({
             "frame": i, "output": png, "seconds": frame_start.elapsed().as_secs_f64(),
