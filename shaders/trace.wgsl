@@ -252,8 +252,9 @@ fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t
                 let w = vec3<f32>((lower.x - o.x) + half_s, (lower.y - o.y) + half_s,
                                   (lower.z - o.z) + half_s);
                 let span = contour_interval(value, w, scale_exp2, d);
-                t_min = max(t_min, span.x);
-                tv_max = min(tv_max, span.y);
+                // Comparisons, as the CPU kernels (max/min leave the sign of a zero open).
+                if span.x > t_min { t_min = span.x; }
+                if span.y < tv_max { tv_max = span.y; }
             }
 
             if t_min <= tv_max {

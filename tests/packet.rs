@@ -732,6 +732,7 @@ fn trace_rays_any_length() {
                 &TraceOptions::default(),
                 &mut out,
                 &mut stats,
+                None,
             );
             for (ray, got) in rays.iter().zip(&out) {
                 assert!(
@@ -784,11 +785,35 @@ fn trace_rays_matches_scalar() {
             max_iterations: 12,
         },
     ] {
-        let want: Vec<Option<Hit>> = rays.iter().map(|r| trace(&o, r, &opts)).collect();
+        let mut want_counters = Counters::default();
+        let mut want_capped = 0u64;
+        let want: Vec<Option<Hit>> = rays
+            .iter()
+            .map(|r| {
+                let (hit, capped) = trace_counted(&o, r, &opts, &mut want_counters);
+                want_capped += u64::from(capped);
+                hit
+            })
+            .collect();
         for backend in PacketBackend::available() {
             let mut out = vec![Some(dummy_hit()); rays.len()];
             let mut stats = PacketStats::default();
-            trace_rays_with(backend, &o, &rays, &opts, &mut out, &mut stats);
+            let mut counters = Counters::default();
+            let capped = trace_rays_with(
+                backend,
+                &o,
+                &rays,
+                &opts,
+                &mut out,
+                &mut stats,
+                Some(&mut counters),
+            );
+            assert_eq!(counters, want_counters, "{backend:?} {opts:?}: counters");
+            assert_eq!(capped, want_capped, "{backend:?} {opts:?}: capped rays");
+            // Without counters: the same hits.
+            let mut plain = vec![None; rays.len()];
+            trace_rays_with(backend, &o, &rays, &opts, &mut plain, &mut stats, None);
+            assert_eq!(plain, out, "{backend:?} {opts:?}: counting changes nothing");
             for i in 0..rays.len() {
                 assert!(
                     same(&out[i], &want[i]),
@@ -907,7 +932,7 @@ fn speed_sphere_depth10() {
             let mut out = vec![None; flat.len()];
             let (streamed, shits) = mrays(n, rounds, || {
                 stats = PacketStats::default();
-                trace_rays_with(backend, &o, &flat, &opts, &mut out, &mut stats);
+                trace_rays_with(backend, &o, &flat, &opts, &mut out, &mut stats, None);
                 out.iter().filter(|h| h.is_some()).count() as u64
             });
             assert_eq!(shits, hits);

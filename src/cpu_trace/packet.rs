@@ -53,7 +53,6 @@ use glam::Vec3;
 use crate::contour::Contour;
 use crate::octree::{Octree, ROOT_SCALE};
 
-use super::scalar::voxel_center_from_origin;
 use super::{Counters, Hit, Ray, TraceOptions, DIR_EPSILON};
 
 /// Rays per packet.
@@ -211,11 +210,13 @@ pub fn trace_rays(
     out: &mut [Option<Hit>],
     stats: &mut PacketStats,
 ) {
-    trace_rays_with(PacketBackend::detect(), octree, rays, opts, out, stats);
+    trace_rays_with(PacketBackend::detect(), octree, rays, opts, out, stats, None);
 }
 
 /// [`trace_rays`] on a chosen backend (falling back to [`PacketBackend::Portable`] where this
-/// CPU cannot run it).
+/// CPU cannot run it), adding the rays' step counts to `counters` when given (the sums of what
+/// [`super::trace_counted`] adds per ray). Returns how many rays reached
+/// `opts.max_iterations` (and so missed).
 pub fn trace_rays_with(
     backend: PacketBackend,
     octree: &Octree,
@@ -223,17 +224,22 @@ pub fn trace_rays_with(
     opts: &TraceOptions,
     out: &mut [Option<Hit>],
     stats: &mut PacketStats,
-) {
+    counters: Option<&mut Counters>,
+) -> u64 {
     assert_eq!(
         rays.len(),
         out.len(),
         "trace_rays: rays and out differ in length"
     );
+    let mut unused = Counters::default();
+    let (o, r, s) = (octree, rays, opts);
     macro_rules! run {
         ($m:ident) => {
-            match opts.contours {
-                true => $m::stream::<true>(octree, rays, opts, out, stats),
-                false => $m::stream::<false>(octree, rays, opts, out, stats),
+            match (counters, opts.contours) {
+                (Some(c), true) => $m::stream::<true, true>(o, r, s, out, stats, c),
+                (Some(c), false) => $m::stream::<true, false>(o, r, s, out, stats, c),
+                (None, true) => $m::stream::<false, true>(o, r, s, out, stats, &mut unused),
+                (None, false) => $m::stream::<false, false>(o, r, s, out, stats, &mut unused),
             }
         };
     }
@@ -290,9 +296,6 @@ struct LaneRays {
 }
 
 impl LaneRays {
-    fn origin(&self, l: usize) -> Vec3 {
-        Vec3::new(self.origin[0][l], self.origin[1][l], self.origin[2][l])
-    }
     fn d_clamped(&self, l: usize) -> Vec3 {
         Vec3::new(
             self.d_clamped[0][l],
@@ -327,44 +330,6 @@ fn load_lanes(words: &[u32], idx: [u32; LANES], mask: [u32; LANES]) -> [u32; LAN
         };
     }
     r
-}
-
-/// The lanes of one step that INTERSECT a child with a contour (bits of `lanes`).
-struct ContourLanes<'a> {
-    words: &'a [u32],
-    rays: &'a LaneRays,
-    desc1: [u32; LANES],
-    child_shift: [u32; LANES],
-    parent: [u32; LANES],
-    scale_exp2: [f32; LANES],
-    octant: [u32; LANES],
-    pos: [[f32; LANES]; 3],
-}
-
-impl ContourLanes<'_> {
-    /// Narrow `t_min` and `tv_max` of each lane in `lanes` by its child's contour, with the
-    /// scalar kernel's code.
-    #[inline(never)]
-    fn narrow(&self, lanes: u32, t_min: &mut [f32; LANES], tv_max: &mut [f32; LANES]) {
-        for_lanes(lanes, |l| {
-            let contour_mask = self.desc1[l] << self.child_shift[l];
-            let rank = (contour_mask & 0x7f).count_ones();
-            let value = word(
-                self.words,
-                self.parent[l]
-                    .wrapping_add(self.desc1[l] >> 8)
-                    .wrapping_add(rank),
-            );
-            let size = self.scale_exp2[l];
-            let half = size * 0.5;
-            let pos = Vec3::new(self.pos[0][l], self.pos[1][l], self.pos[2][l]);
-            let w = voxel_center_from_origin(pos, size, half, self.octant[l], self.rays.origin(l));
-            let (t_enter, t_exit) =
-                Contour(value).ray_interval_world(w, size, Vec3::ZERO, self.rays.d_clamped(l));
-            t_min[l] = t_min[l].max(t_enter);
-            tv_max[l] = tv_max[l].min(t_exit);
-        });
-    }
 }
 
 /// Far pointers of the lanes in `lanes`: `ofs = words[parent + 2·ofs]`, as the scalar kernel.
@@ -481,6 +446,8 @@ macro_rules! packet_kernel {
             /// previous step (so that with packets interleaved the gather's latency overlaps
             /// the other packets' work).
             desc0: U,
+            /// Word 1 (contour mask and pointer), fetched with word 0 when `CONTOURS`.
+            desc1: U,
             /// Iterations of lanes that hit (0 for the others; a hit takes at least one).
             iterations: U,
             capped: u32,
@@ -578,20 +545,21 @@ macro_rules! packet_kernel {
         /// `rays` in packets of 8 with `IN_FLIGHT` packets interleaved step by step; a
         /// slot that finishes takes the next 8 rays (persistent threads, in miniature).
         $(#[$attr])*
-        pub(super) fn stream<const CONTOURS: bool>(
+        pub(super) fn stream<const COUNT: bool, const CONTOURS: bool>(
             octree: &Octree,
             rays: &[Ray],
             opts: &TraceOptions,
             out: &mut [Option<Hit>],
             stats: &mut PacketStats,
-        ) {
+            counters: &mut Counters,
+        ) -> u64 {
             let Some(root) = octree.root else {
                 out.fill(None);
-                return;
+                return 0;
             };
             let words = &octree.words[..];
-            let mut unused = Counters::default();
             let (mut steps, mut lane_steps) = (0u64, 0u64);
+            let mut capped = 0u64;
             // A non-finite origin makes a lane idle from the start.
             let idle = Ray::new(Vec3::NAN, Vec3::ONE);
             let chunk = |first: usize| -> [Ray; LANES] {
@@ -610,9 +578,8 @@ macro_rules! packet_kernel {
                 let mut running = false;
                 for s in 0..IN_FLIGHT {
                     let (p, lane_rays) = &mut slots[s];
-                    let unused = &mut unused;
                     if packet_step!(
-                        *p, lane_rays, words, opts, unused, false, CONTOURS, steps, lane_steps
+                        *p, lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps
                     ) {
                         running = true;
                         continue;
@@ -621,6 +588,7 @@ macro_rules! packet_kernel {
                         continue;
                     }
                     let f = first[s];
+                    capped += u64::from(p.capped.count_ones());
                     let mut hits = [None; LANES];
                     Packet::finish(p.end(), lane_rays, &mut hits);
                     let n = LANES.min(rays.len() - f);
@@ -639,6 +607,7 @@ macro_rules! packet_kernel {
             }
             stats.steps += steps;
             stats.active_lane_steps += lane_steps;
+            capped
         }
     };
 }
@@ -732,6 +701,7 @@ macro_rules! packet_new {
             act: ok,
             iterations: U::splat(0),
             desc0: U::gather(words, U::splat(root), ok),
+            desc1: U::gather(words, U::splat(root.wrapping_add(1)), ok),
             capped: 0,
             step: 0,
             lod: size[0].iter().chain(&size[1]).any(|&x| x != 0.0),
@@ -744,6 +714,80 @@ macro_rules! packet_new {
             d_clamped: axes!(|k| dc[k].to_array()),
         };
         (packet, lane_rays)
+    }};
+}
+
+/// The slab interval of each child in `$lanes` along its ray: [`Contour::ray_interval_world`]
+/// in vector form, the same f32 operations in the same order (the voxel centre relative to the
+/// origin as the scalar kernel's `voxel_center_from_origin`, the fields decoded by masking and sign extension).
+/// Lanes whose `num`, `hw` or `den` is not finite (inputs beyond about 1e36) take the scalar
+/// function, whose f64 fallback they need. Gives `(t_enter, t_exit)`.
+macro_rules! contour_interval {
+    ($value:expr, $lanes:expr, $pos:expr, $size:expr, $half:expr, $octant:expr, $rays:expr) => {{
+        let value: U = $value;
+        let lanes: U = $lanes;
+        let pos: [F; 3] = $pos;
+        let (size, half, octant): (F, F, U) = ($size, $half, $octant);
+        let rays: &LaneRays = $rays;
+        let w = axes!(|k| {
+            let mirrored = octant.and(U::splat(1 << k)).eq(U::splat(0));
+            let lower = F::select(mirrored, F::splat(3.0).sub(pos[k]).sub(size), pos[k]);
+            lower.sub(F::from_array(rays.origin[k])).add(half)
+        });
+        let n = [
+            value.shl::<14>().sra::<26>().i32_to_f32(),
+            value.shl::<20>().sra::<26>().i32_to_f32(),
+            value.shl::<26>().sra::<26>().i32_to_f32(),
+        ];
+        let centre = F::splat(0.75).mul(value.shl::<7>().sra::<25>().i32_to_f32());
+        let thickness = F::splat(0.375).mul(value.shr::<25>().i32_to_f32());
+        let d = axes!(|k| F::from_array(rays.d_clamped[k]));
+        let num = n[0]
+            .mul(w[0])
+            .add(n[1].mul(w[1]))
+            .add(n[2].mul(w[2]))
+            .add(centre.mul(size));
+        let hw = thickness.mul(size);
+        let den = n[0].mul(d[0]).add(n[1].mul(d[1])).add(n[2].mul(d[2]));
+        let a = num.sub(hw).div(den);
+        let b = num.add(hw).div(den);
+        let rising = den.gt(F::splat(0.0));
+        let sign = U::splat(0x8000_0000);
+        let inside = num.bits().and_not(sign).as_f32().le(hw);
+        let flat = den.eq(F::splat(0.0));
+        let (inf, neg_inf) = (F::splat(f32::INFINITY), F::splat(f32::NEG_INFINITY));
+        let t_enter = F::select(
+            flat,
+            F::select(inside, neg_inf, inf),
+            F::select(rising, a, b),
+        );
+        let t_exit = F::select(
+            flat,
+            F::select(inside, inf, neg_inf),
+            F::select(rising, b, a),
+        );
+        let exponent = U::splat(0x7f80_0000);
+        let non_finite = |x: F| x.bits().and(exponent).eq(exponent);
+        let bad = lanes
+            .and(non_finite(num).or(non_finite(hw)).or(non_finite(den)))
+            .bitmask();
+        if bad == 0 {
+            (t_enter, t_exit)
+        } else {
+            let (mut te, mut tx) = (t_enter.to_array(), t_exit.to_array());
+            let (value, size) = (value.to_array(), size.to_array());
+            let w = axes!(|k| w[k].to_array());
+            for_lanes(bad, |l| {
+                let centre = Vec3::new(w[0][l], w[1][l], w[2][l]);
+                (te[l], tx[l]) = Contour(value[l]).ray_interval_world(
+                    centre,
+                    size[l],
+                    Vec3::ZERO,
+                    rays.d_clamped(l),
+                );
+            });
+            (F::from_array(te), F::from_array(tx))
+        }
     }};
 }
 
@@ -804,24 +848,17 @@ macro_rules! packet_step {
             let mut tv_max = t_max.min(tc_max);
             let half = scale_exp2.mul(F::splat(0.5));
             if $contours {
-                let desc1 = U::gather(words, parent.add(U::splat(1)), isect);
-                let with_contour = isect.and(desc1.shl_var(child_shift).shl::<24>());
-                let lanes = with_contour.bitmask();
-                if lanes != 0 {
-                    let c = ContourLanes {
-                        words,
-                        rays: lane_rays,
-                        desc1: desc1.to_array(),
-                        child_shift: child_shift.to_array(),
-                        parent: parent.to_array(),
-                        scale_exp2: scale_exp2.to_array(),
-                        octant: octant.to_array(),
-                        pos: axes!(|k| pos[k].to_array()),
-                    };
-                    let (mut tmin, mut tvmax) = (t_min.to_array(), tv_max.to_array());
-                    c.narrow(lanes, &mut tmin, &mut tvmax);
-                    t_min = F::from_array(tmin);
-                    tv_max = F::from_array(tvmax);
+                let desc1 = p.desc1;
+                let contour_mask = desc1.shl_var(child_shift);
+                let with_contour = isect.and(contour_mask.shl::<24>());
+                if with_contour.bitmask() != 0 {
+                    let addr = parent.add(desc1.shr::<8>()).add(contour_mask.popcount7());
+                    let value = U::gather(words, addr, with_contour);
+                    let (t_enter, t_exit) =
+                        contour_interval!(value, with_contour, pos, scale_exp2, half, octant, lane_rays);
+                    // The scalar kernel's `if t_enter > t_min` and `if t_exit < tv_max`.
+                    t_min = F::select(with_contour, t_enter.max(t_min), t_min);
+                    tv_max = F::select(with_contour, t_exit.min(tv_max), tv_max);
                 }
             }
             let ok = isect.and(t_min.le(tv_max));
@@ -951,6 +988,9 @@ macro_rules! packet_step {
             p.iterations = U::select(hit_now, U::splat(p.step), p.iterations);
             p.act = act.and_not(hit_now.or(leave).or(underflow));
             p.desc0 = U::gather(words, p.parent, p.act);
+            if $contours {
+                p.desc1 = U::gather(words, p.parent.add(U::splat(1)), p.act);
+            }
             true
         }
     }};
@@ -1123,6 +1163,11 @@ mod portable {
         fn shr<const S: i32>(self) -> U {
             lanes!(U, 0, |i| self.0[i] >> S)
         }
+        /// Arithmetic (sign-extending) shift right.
+        #[inline(always)]
+        fn sra<const S: i32>(self) -> U {
+            lanes!(U, 0, |i| ((self.0[i] as i32) >> S) as u32)
+        }
         /// Per-lane shift; 0 for counts of 32 or more.
         #[inline(always)]
         fn shl_var(self, s: U) -> U {
@@ -1170,6 +1215,7 @@ mod portable {
         fn gather(words: &[u32], idx: U, mask: U) -> U {
             U(load_lanes(words, idx.0, mask.0))
         }
+
     }
 
     // Without vector registers to spare, interleaving packets only adds spills.
@@ -1316,6 +1362,9 @@ macro_rules! x86_backend {
             }
             fn shr<const S: i32>(self) -> U {
                 U(_mm256_srli_epi32::<S>(self.0))
+            }
+            fn sra<const S: i32>(self) -> U {
+                U(_mm256_srai_epi32::<S>(self.0))
             }
             /// `vpsllvd`: 0 for counts of 32 or more, as the portable backend.
             fn shl_var(self, s: U) -> U {

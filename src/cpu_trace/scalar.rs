@@ -176,8 +176,14 @@ fn traverse<const COUNT: bool>(
                 let w = voxel_center_from_origin(pos, scale_exp2, half, octant_mask, o);
                 let (t_enter, t_exit) =
                     Contour(value).ray_interval_world(w, scale_exp2, Vec3::ZERO, d);
-                t_min = t_min.max(t_enter);
-                tv_max = tv_max.min(t_exit);
+                // Comparisons rather than `f32::max`/`min`, whose result for zeros of
+                // opposite sign is unspecified: the packet kernel and the shader do the same.
+                if t_enter > t_min {
+                    t_min = t_enter;
+                }
+                if t_exit < tv_max {
+                    tv_max = t_exit;
+                }
             }
 
             if t_min <= tv_max {

@@ -10,7 +10,7 @@ pub mod triangles;
 use glam::Vec3;
 use rayon::prelude::*;
 
-use crate::cpu_trace::{self, Counters, Hit, PacketStats, Ray, TraceOptions};
+use crate::cpu_trace::{self, Counters, Hit, PacketBackend, PacketStats, Ray, TraceOptions};
 use crate::octree::Octree;
 
 pub use camera::{Camera, RayGen};
@@ -156,8 +156,16 @@ fn trace_from(
 }
 
 /// The beam pass: for each 4×4 block corner, a conservative distance that no geometry of the
-/// block's rays lies before (`+∞` where the corner ray misses).
-fn beam_pass(o: &Octree, gen: &RayGen, w: u32, h: u32, sums: &mut CounterSums) -> (Vec<f32>, u32) {
+/// block's rays lies before (`+∞` where the corner ray misses). Traced by the frame's backend,
+/// a row of corners at a time.
+fn beam_pass(
+    o: &Octree,
+    gen: &RayGen,
+    backend: Backend,
+    w: u32,
+    h: u32,
+    sums: &mut CounterSums,
+) -> (Vec<f32>, u32) {
     let cw = w.div_ceil(BEAM_BLOCK) + 1;
     let ch = h.div_ceil(BEAM_BLOCK) + 1;
     let opts = TraceOptions {
@@ -169,14 +177,35 @@ fn beam_pass(o: &Octree, gen: &RayGen, w: u32, h: u32, sums: &mut CounterSums) -
         .map(|j| {
             let mut s = CounterSums::default();
             let mut c = Counters::default();
-            let row = (0..cw)
-                .map(|i| {
-                    let ray = gen.ray((i * BEAM_BLOCK) as f64, (j * BEAM_BLOCK) as f64, BEAM_LOD);
-                    s.beam_rays += 1;
-                    match cpu_trace::trace_counted(o, &ray, &opts, &mut c).0 {
-                        Some(hit) => (hit.t - 0.5 * (-(hit.level as f32)).exp2()).max(0.0),
-                        None => f32::INFINITY,
-                    }
+            let rays: Vec<Ray> = (0..cw)
+                .map(|i| gen.ray((i * BEAM_BLOCK) as f64, (j * BEAM_BLOCK) as f64, BEAM_LOD))
+                .collect();
+            s.beam_rays += rays.len() as u64;
+            let hits: Vec<Option<Hit>> = match backend {
+                Backend::CpuScalar => rays
+                    .iter()
+                    .map(|ray| cpu_trace::trace_counted(o, ray, &opts, &mut c).0)
+                    .collect(),
+                Backend::Cpu => {
+                    let mut out = vec![None; rays.len()];
+                    let mut stats = PacketStats::default();
+                    cpu_trace::trace_rays_with(
+                        PacketBackend::detect(),
+                        o,
+                        &rays,
+                        &opts,
+                        &mut out,
+                        &mut stats,
+                        Some(&mut c),
+                    );
+                    out
+                }
+            };
+            let row = hits
+                .into_iter()
+                .map(|hit| match hit {
+                    Some(hit) => (hit.t - 0.5 * (-(hit.level as f32)).exp2()).max(0.0),
+                    None => f32::INFINITY,
                 })
                 .collect();
             s.add(&c);
@@ -197,7 +226,7 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
     let (w, h) = (opts.width, opts.height);
     let gen = RayGen::new(&opts.camera, &o.transform, w, h);
     let mut sums = CounterSums::default();
-    let beam = opts.beam.then(|| beam_pass(o, &gen, w, h, &mut sums));
+    let beam = opts.beam.then(|| beam_pass(o, &gen, opts.backend, w, h, &mut sums));
     let topts = TraceOptions {
         contours: opts.contours,
         ..Default::default()
@@ -244,48 +273,50 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                     }
                 }
                 Backend::Cpu => {
-                    // Packets of 4x2 pixels; lanes outside the image or skipped by the beam idle.
+                    // Packets of 4x2 pixels, traced with several packets in flight; lanes
+                    // outside the image or skipped by the beam idle.
                     let idle = Ray {
                         t_max: -1.0,
                         ..Ray::new(Vec3::ZERO, Vec3::ONE)
                     };
+                    let mut rays = Vec::with_capacity((TILE * TILE) as usize);
+                    let mut lanes = Vec::with_capacity((TILE * TILE) as usize);
                     for py in (ty * TILE..(ty + 1) * TILE).step_by(2) {
                         for qx in (tx * TILE..(tx + 1) * TILE).step_by(4) {
-                            let mut rays = [idle; 8];
-                            let mut t0s = [0.0f32; 8];
-                            let mut lanes = [None; 8];
                             for l in 0..8u32 {
                                 let (x, y) = (qx + l % 4, py + l / 4);
                                 if x >= w || y >= h {
+                                    rays.push(idle);
+                                    lanes.push(None);
                                     continue;
                                 }
                                 s.rays += 1;
                                 let t0 = corner_t(x, y);
-                                lanes[l as usize] = Some((y * w + x, t0.is_finite()));
                                 if t0.is_finite() {
                                     let ray = gen.ray(x as f64 + 0.5, y as f64 + 0.5, opts.lod);
-                                    rays[l as usize] = moved(&ray, t0);
-                                    t0s[l as usize] = t0.max(0.0);
+                                    rays.push(moved(&ray, t0));
+                                    lanes.push(Some((y * w + x, Some(t0.max(0.0)))));
+                                } else {
+                                    rays.push(idle);
+                                    lanes.push(Some((y * w + x, None)));
                                 }
                             }
-                            let mut out = [None; 8];
-                            let caps = cpu_trace::trace_packet_counted(
-                                o, &rays, &topts, &mut out, &mut stats, &mut c,
-                            );
-                            for l in 0..8 {
-                                if let Some((i, traced)) = lanes[l] {
-                                    capped += (traced && caps[l]) as u64;
-                                    let hit = if traced {
-                                        out[l].map(|hit| Hit {
-                                            t: hit.t + t0s[l],
-                                            ..hit
-                                        })
-                                    } else {
-                                        None
-                                    };
-                                    px.push((i, hit));
-                                }
-                            }
+                        }
+                    }
+                    let mut out = vec![None; rays.len()];
+                    capped += cpu_trace::trace_rays_with(
+                        PacketBackend::detect(),
+                        o,
+                        &rays,
+                        &topts,
+                        &mut out,
+                        &mut stats,
+                        Some(&mut c),
+                    );
+                    for (lane, hit) in lanes.into_iter().zip(out) {
+                        if let Some((i, t0)) = lane {
+                            let hit = t0.and_then(|t0| hit.map(|h| Hit { t: h.t + t0, ..h }));
+                            px.push((i, hit));
                         }
                     }
                 }
