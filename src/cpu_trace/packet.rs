@@ -1,6 +1,6 @@
-//! 8-ray packet traversal: a software model of the GPU's SIMT execution of the reference kernel.
+//! Ray packet traversal: a software model of the GPU's SIMT execution of the reference kernel.
 //!
-//! The eight rays of a packet are the eight lanes of one warp. All lanes run one shared loop;
+//! The 8 (or 16) rays of a packet are the lanes of one warp. All lanes run one shared loop;
 //! each loop *step* performs exactly one iteration of the scalar kernel ([`super::trace`]) for
 //! every lane still running (a hit, a PUSH, or an ADVANCE with or without POP), and lanes that
 //! have finished are masked off. Every lane makes the scalar algorithm's state transitions on
@@ -10,7 +10,7 @@
 //!
 //! # Structure
 //!
-//! State is structure of arrays: one 8-lane vector per variable (`F`: 8 × f32, `U`: 8 × u32;
+//! State is structure of arrays: one lane vector per variable (`F`: 8 or 16 × f32, `U`: u32;
 //! lane masks live in the sign bit, as `blendv` and `movmsk` read them). Everything uniform is
 //! vector code: the ray setup, the corner and centre t values, the LOD and span tests, the
 //! child masks (shifted so that the valid / non-leaf bit lands in the sign bit), the child
@@ -19,8 +19,9 @@
 //! variable shifts) and the hit record. PUSH, ADVANCE and POP are all evaluated for every lane
 //! and merged by lane masks. Descriptor words are gathered (bounds-checked lane by lane);
 //! the stack is kept by rows (row `s`: every lane's entry for scale `s`), written and read with
-//! one blend per distinct scale among the lanes that PUSH or POP. Only contours and far
-//! pointers run per lane, with the scalar code.
+//! one blend per distinct scale among the lanes that PUSH or POP. The contour slab test is
+//! vector code too (the scalar formula's operations in its order); only far pointers and the
+//! slab test's f64 fallback for inputs beyond about 1e36 run per lane, with the scalar code.
 //!
 //! [`trace_rays`] keeps several packets in flight and interleaves their steps, each step
 //! gathering the next step's descriptors at its end, so that one packet's gather latency
@@ -34,8 +35,9 @@
 //! divisions. Vector minima and maxima (`a < b ? a : b`) differ from `f32::min`/`max` only for
 //! NaN and in the sign of a zero result; the operands here are never NaN, and the t values
 //! they pick from are never `−0.0` (`pos·coef` and `2·coef`, `coef` are nonzero) except for
-//! `t_max`, which is only ever compared. The one place where a `−0.0` may reach `t_min` (a
-//! contour's entry) runs per lane with the scalar code. The shortcuts that replace scalar
+//! `t_max`, which is only ever compared. Where a `−0.0` may reach `t_min` (a contour's entry),
+//! the scalar kernel compares (`if t_enter > t_min`) rather than calling `f32::max`, which is
+//! exactly what `maxps` does. The shortcuts that replace scalar
 //! steps are exact: the POP's "position after the step + scale" is the position before it
 //! (positions are multiples of the voxel size in `[0.5, 2)`), and fetching the descriptor
 //! every step rather than after each PUSH or POP reads the same word.
@@ -43,10 +45,13 @@
 //! # Dispatch
 //!
 //! [`PacketBackend`], detected at run time: [`PacketBackend::Avx512`] and
-//! [`PacketBackend::Avx2`] compile the kernel with `#[target_feature]` for those extensions
-//! (8 lanes in one 256-bit register; AVX-512 adds 32 registers and mask registers);
+//! [`PacketBackend::Avx2`] compile the kernel with `#[target_feature]` for those extensions;
 //! [`PacketBackend::Portable`] compiles it for the baseline target (SSE2 on x86-64, scalar
-//! lanes elsewhere). All of them are tested against the scalar kernel.
+//! lanes elsewhere). The one-packet entry points ([`trace_packet`]) are 8 lanes in one 256-bit
+//! register everywhere (AVX-512 adds 32 registers and mask registers). The streaming entry
+//! point ([`trace_rays`]) runs the same code in 16 lanes of one 512-bit register with
+//! AVX-512 (half the instructions per ray; `esvo render` feeds it 4x4 pixel blocks) and in 8
+//! lanes otherwise. All of them are tested against the scalar kernel.
 
 use glam::Vec3;
 
@@ -55,7 +60,7 @@ use crate::octree::{Octree, ROOT_SCALE};
 
 use super::{Counters, Hit, Ray, TraceOptions, DIR_EPSILON};
 
-/// Rays per packet.
+/// Rays per packet of the one-packet entry points ([`trace_packet`]).
 pub const LANES: usize = 8;
 
 const S_MAX: u32 = ROOT_SCALE;
@@ -67,16 +72,18 @@ pub struct PacketStats {
     pub steps: u64,
     /// Sum over steps of the lanes active in the step (= the rays' total iterations).
     pub active_lane_steps: u64,
+    /// Sum over steps of the packet's width (8, or 16 for the 16-lane AVX-512 stream).
+    pub lane_slots: u64,
 }
 
 impl PacketStats {
-    /// `active_lane_steps / (8 · steps)`: the fraction of lane slots doing useful work, the
+    /// `active_lane_steps / lane_slots`: the fraction of lane slots doing useful work, the
     /// paper's measure of SIMT efficiency. 1 when no step ran.
     pub fn simd_efficiency(&self) -> f64 {
-        if self.steps == 0 {
+        if self.lane_slots == 0 {
             1.0
         } else {
-            self.active_lane_steps as f64 / (LANES as u64 * self.steps) as f64
+            self.active_lane_steps as f64 / self.lane_slots as f64
         }
     }
 }
@@ -85,14 +92,16 @@ impl std::ops::AddAssign for PacketStats {
     fn add_assign(&mut self, o: Self) {
         self.steps += o.steps;
         self.active_lane_steps += o.active_lane_steps;
+        self.lane_slots += o.lane_slots;
     }
 }
 
 /// Which compilation of the packet kernel runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum PacketBackend {
-    /// The kernel compiled for AVX-512 (F, VL, BW, DQ): still 8 lanes of 256 bits, but 32
-    /// vector registers and mask registers (x86 only).
+    /// The kernel compiled for AVX-512 (F, VL, BW, DQ): 16 lanes of 512 bits in
+    /// [`trace_rays`], 8 lanes of 256 bits with 32 vector registers and mask registers in
+    /// [`trace_packet`] (x86 only).
     Avx512,
     /// 256-bit AVX2 lanes and gathers (x86 with AVX2, POPCNT and BMI1 only).
     Avx2,
@@ -244,9 +253,10 @@ pub fn trace_rays_with(
         };
     }
     match backend {
-        // SAFETY: `avx512_available` found every feature `avx512::stream` is compiled with.
+        // SAFETY: `avx512_available` found every feature `avx512x16::stream` is compiled
+        // with.
         #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
-        PacketBackend::Avx512 if avx512_available() => unsafe { run!(avx512) },
+        PacketBackend::Avx512 if avx512_available() => unsafe { run!(avx512x16) },
         // SAFETY: `avx2_available` found every feature `avx2::stream` is compiled with.
         #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
         PacketBackend::Avx2 if avx2_available() => unsafe { run!(avx2) },
@@ -288,14 +298,14 @@ fn avx512_available() -> bool {
 
 /// What the per-lane scalar code (contours) and the hit record need of the rays, per axis.
 #[derive(Clone, Copy)]
-struct LaneRays {
-    origin: [[f32; LANES]; 3],
-    dir: [[f32; LANES]; 3],
+struct LaneRays<const N: usize> {
+    origin: [[f32; N]; 3],
+    dir: [[f32; N]; 3],
     /// The direction the kernel follows ([`super::clamp_direction`]).
-    d_clamped: [[f32; LANES]; 3],
+    d_clamped: [[f32; N]; 3],
 }
 
-impl LaneRays {
+impl<const N: usize> LaneRays<N> {
     fn d_clamped(&self, l: usize) -> Vec3 {
         Vec3::new(
             self.d_clamped[0][l],
@@ -314,13 +324,13 @@ fn word(words: &[u32], addr: u32) -> u32 {
 /// eight independent loads without branches (the index clamped into range, the value dropped
 /// afterwards).
 #[inline(always)]
-fn load_lanes(words: &[u32], idx: [u32; LANES], mask: [u32; LANES]) -> [u32; LANES] {
+fn load_lanes<const N: usize>(words: &[u32], idx: [u32; N], mask: [u32; N]) -> [u32; N] {
     let Some(last) = words.len().checked_sub(1) else {
-        return [0; LANES];
+        return [0; N];
     };
     let last = last.min(u32::MAX as usize) as u32;
-    let mut r = [0u32; LANES];
-    for l in 0..LANES {
+    let mut r = [0u32; N];
+    for l in 0..N {
         let i = idx[l];
         let v = words.get(i.min(last) as usize).copied().unwrap_or(0);
         r[l] = if i <= last && (mask[l] as i32) < 0 {
@@ -334,12 +344,12 @@ fn load_lanes(words: &[u32], idx: [u32; LANES], mask: [u32; LANES]) -> [u32; LAN
 
 /// Far pointers of the lanes in `lanes`: `ofs = words[parent + 2·ofs]`, as the scalar kernel.
 #[inline(never)]
-fn far_lanes(
+fn far_lanes<const N: usize>(
     words: &[u32],
     lanes: u32,
-    mut ofs: [u32; LANES],
-    parent: [u32; LANES],
-) -> [u32; LANES] {
+    mut ofs: [u32; N],
+    parent: [u32; N],
+) -> [u32; N] {
     for_lanes(lanes, |l| {
         ofs[l] = word(words, parent[l].wrapping_add(ofs[l].wrapping_mul(2)));
     });
@@ -347,18 +357,18 @@ fn far_lanes(
 }
 
 /// The hit records of a finished packet: lanes with `iterations[l] != 0` hit.
-struct LaneHits {
-    t: [f32; LANES],
-    pos: [[f32; LANES]; 3],
-    node: [u32; LANES],
-    child: [u32; LANES],
-    level: [u32; LANES],
-    iterations: [u32; LANES],
+struct LaneHits<const N: usize> {
+    t: [f32; N],
+    pos: [[f32; N]; 3],
+    node: [u32; N],
+    child: [u32; N],
+    level: [u32; N],
+    iterations: [u32; N],
 }
 
-impl LaneHits {
+impl<const N: usize> LaneHits<N> {
     fn write(&self, out: &mut [Option<Hit>]) {
-        for (l, out) in out.iter_mut().enumerate().take(LANES) {
+        for (l, out) in out.iter_mut().enumerate().take(N) {
             *out = (self.iterations[l] != 0).then(|| Hit {
                 t: self.t[l],
                 pos: Vec3::new(self.pos[0][l], self.pos[1][l], self.pos[2][l]),
@@ -417,10 +427,146 @@ const X86_IN_FLIGHT: usize = 4;
 // in the sign bit) and expanded per backend with that backend's function attributes.
 
 macro_rules! packet_kernel {
-    ($in_flight:expr $(, #[$attr:meta])*) => {
+    // `single`: the one-packet `kernel`; `stream, N`: the streaming `stream` with N packets in
+    // flight; `both, N`: both. The packet state types come with each.
+    (both, $in_flight:expr $(, #[$attr:meta])*) => {
+        packet_kernel!(stream, $in_flight $(, #[$attr])*);
+
+        /// One packet; `COUNT = false` compiles every counter update away, `CONTOURS` is
+        /// `opts.contours`.
+        $(#[$attr])*
+        pub(super) fn kernel<const COUNT: bool, const CONTOURS: bool>(
+            octree: &Octree,
+            rays: &[Ray; LANES],
+            opts: &TraceOptions,
+            out: &mut [Option<Hit>; LANES],
+            stats: &mut PacketStats,
+            counters: &mut Counters,
+        ) -> [bool; LANES] {
+            let Some(root) = octree.root else {
+                *out = [None; LANES];
+                return [false; LANES];
+            };
+            let words = &octree.words[..];
+            let (mut steps, mut lane_steps) = (0u64, 0u64);
+            let (mut p, lane_rays) = packet_new!(root, rays, words);
+            while packet_step!(
+                p, &lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps
+            ) {}
+            stats.steps += steps;
+            stats.active_lane_steps += lane_steps;
+            stats.lane_slots += steps * LANES as u64;
+            Packet::finish(p.end(), &lane_rays, out);
+            std::array::from_fn(|l| p.capped >> l & 1 != 0)
+        }
+    };
+    (single $(, #[$attr:meta])*) => {
+        packet_kernel!(types $(, #[$attr])*);
+
+        /// One packet; `COUNT = false` compiles every counter update away, `CONTOURS` is
+        /// `opts.contours`.
+        $(#[$attr])*
+        pub(super) fn kernel<const COUNT: bool, const CONTOURS: bool>(
+            octree: &Octree,
+            rays: &[Ray; LANES],
+            opts: &TraceOptions,
+            out: &mut [Option<Hit>; LANES],
+            stats: &mut PacketStats,
+            counters: &mut Counters,
+        ) -> [bool; LANES] {
+            let Some(root) = octree.root else {
+                *out = [None; LANES];
+                return [false; LANES];
+            };
+            let words = &octree.words[..];
+            let (mut steps, mut lane_steps) = (0u64, 0u64);
+            let (mut p, lane_rays) = packet_new!(root, rays, words);
+            while packet_step!(
+                p, &lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps
+            ) {}
+            stats.steps += steps;
+            stats.active_lane_steps += lane_steps;
+            stats.lane_slots += steps * LANES as u64;
+            Packet::finish(p.end(), &lane_rays, out);
+            std::array::from_fn(|l| p.capped >> l & 1 != 0)
+        }
+    };
+    (stream, $in_flight:expr $(, #[$attr:meta])*) => {
+        packet_kernel!(types $(, #[$attr])*);
+
         /// Packets kept in flight by `stream`.
         const IN_FLIGHT: usize = $in_flight;
 
+        /// `rays` in packets of `LANES` with `IN_FLIGHT` packets interleaved step by step;
+        /// a slot that finishes takes the next rays (persistent threads, in miniature).
+        $(#[$attr])*
+        pub(super) fn stream<const COUNT: bool, const CONTOURS: bool>(
+            octree: &Octree,
+            rays: &[Ray],
+            opts: &TraceOptions,
+            out: &mut [Option<Hit>],
+            stats: &mut PacketStats,
+            counters: &mut Counters,
+        ) -> u64 {
+            let Some(root) = octree.root else {
+                out.fill(None);
+                return 0;
+            };
+            let words = &octree.words[..];
+            let (mut steps, mut lane_steps) = (0u64, 0u64);
+            let mut capped = 0u64;
+            // A non-finite origin makes a lane idle from the start.
+            let idle = Ray::new(Vec3::NAN, Vec3::ONE);
+            let chunk = |first: usize| -> [Ray; LANES] {
+                std::array::from_fn(|i| rays.get(first.saturating_add(i)).copied().unwrap_or(idle))
+            };
+            let mut next = 0usize;
+            let mut first = [usize::MAX; IN_FLIGHT];
+            let mut slots: [(Packet, LaneRays<LANES>); IN_FLIGHT] = std::array::from_fn(|s| {
+                if next < rays.len() {
+                    first[s] = next;
+                    next += LANES;
+                }
+                packet_new!(root, &chunk(first[s]), words)
+            });
+            loop {
+                let mut running = false;
+                for s in 0..IN_FLIGHT {
+                    let (p, lane_rays) = &mut slots[s];
+                    if packet_step!(
+                        *p, lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps
+                    ) {
+                        running = true;
+                        continue;
+                    }
+                    if first[s] == usize::MAX {
+                        continue;
+                    }
+                    let f = first[s];
+                    capped += u64::from(p.capped.count_ones());
+                    let mut hits = [None; LANES];
+                    Packet::finish(p.end(), lane_rays, &mut hits);
+                    let n = LANES.min(rays.len() - f);
+                    out[f..f + n].copy_from_slice(&hits[..n]);
+                    first[s] = usize::MAX;
+                    if next < rays.len() {
+                        first[s] = next;
+                        next += LANES;
+                        slots[s] = packet_new!(root, &chunk(next - LANES), words);
+                        running = true;
+                    }
+                }
+                if !running {
+                    break;
+                }
+            }
+            stats.steps += steps;
+            stats.active_lane_steps += lane_steps;
+            stats.lane_slots += steps * LANES as u64;
+            capped
+        }
+    };
+    (types $(, #[$attr:meta])*) => {
         /// One packet in flight: per-ray constants, the traversal state of the 8 lanes, their
         /// stacks.
         ///
@@ -475,7 +621,7 @@ macro_rules! packet_kernel {
             /// the lower corner un-mirrored, `origin + t·dir` clamped into the voxel.
             $(#[$attr])*
             #[inline]
-            fn finish(end: PacketEnd, rays: &LaneRays, out: &mut [Option<Hit>]) {
+            fn finish(end: PacketEnd, rays: &LaneRays<LANES>, out: &mut [Option<Hit>]) {
                 let size = end.scale_exp2;
                 let t = end.t_min;
                 let lo_corner = axes!(|k| {
@@ -513,101 +659,6 @@ macro_rules! packet_kernel {
                     iterations: self.iterations,
                 }
             }
-        }
-
-        /// One packet; `COUNT = false` compiles every counter update away, `CONTOURS` is
-        /// `opts.contours`.
-        $(#[$attr])*
-        pub(super) fn kernel<const COUNT: bool, const CONTOURS: bool>(
-            octree: &Octree,
-            rays: &[Ray; LANES],
-            opts: &TraceOptions,
-            out: &mut [Option<Hit>; LANES],
-            stats: &mut PacketStats,
-            counters: &mut Counters,
-        ) -> [bool; LANES] {
-            let Some(root) = octree.root else {
-                *out = [None; LANES];
-                return [false; LANES];
-            };
-            let words = &octree.words[..];
-            let (mut steps, mut lane_steps) = (0u64, 0u64);
-            let (mut p, lane_rays) = packet_new!(root, rays, words);
-            while packet_step!(
-                p, &lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps
-            ) {}
-            stats.steps += steps;
-            stats.active_lane_steps += lane_steps;
-            Packet::finish(p.end(), &lane_rays, out);
-            std::array::from_fn(|l| p.capped >> l & 1 != 0)
-        }
-
-        /// `rays` in packets of 8 with `IN_FLIGHT` packets interleaved step by step; a
-        /// slot that finishes takes the next 8 rays (persistent threads, in miniature).
-        $(#[$attr])*
-        pub(super) fn stream<const COUNT: bool, const CONTOURS: bool>(
-            octree: &Octree,
-            rays: &[Ray],
-            opts: &TraceOptions,
-            out: &mut [Option<Hit>],
-            stats: &mut PacketStats,
-            counters: &mut Counters,
-        ) -> u64 {
-            let Some(root) = octree.root else {
-                out.fill(None);
-                return 0;
-            };
-            let words = &octree.words[..];
-            let (mut steps, mut lane_steps) = (0u64, 0u64);
-            let mut capped = 0u64;
-            // A non-finite origin makes a lane idle from the start.
-            let idle = Ray::new(Vec3::NAN, Vec3::ONE);
-            let chunk = |first: usize| -> [Ray; LANES] {
-                std::array::from_fn(|i| rays.get(first.saturating_add(i)).copied().unwrap_or(idle))
-            };
-            let mut next = 0usize;
-            let mut first = [usize::MAX; IN_FLIGHT];
-            let mut slots: [(Packet, LaneRays); IN_FLIGHT] = std::array::from_fn(|s| {
-                if next < rays.len() {
-                    first[s] = next;
-                    next += LANES;
-                }
-                packet_new!(root, &chunk(first[s]), words)
-            });
-            loop {
-                let mut running = false;
-                for s in 0..IN_FLIGHT {
-                    let (p, lane_rays) = &mut slots[s];
-                    if packet_step!(
-                        *p, lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps
-                    ) {
-                        running = true;
-                        continue;
-                    }
-                    if first[s] == usize::MAX {
-                        continue;
-                    }
-                    let f = first[s];
-                    capped += u64::from(p.capped.count_ones());
-                    let mut hits = [None; LANES];
-                    Packet::finish(p.end(), lane_rays, &mut hits);
-                    let n = LANES.min(rays.len() - f);
-                    out[f..f + n].copy_from_slice(&hits[..n]);
-                    first[s] = usize::MAX;
-                    if next < rays.len() {
-                        first[s] = next;
-                        next += LANES;
-                        slots[s] = packet_new!(root, &chunk(next - LANES), words);
-                        running = true;
-                    }
-                }
-                if !running {
-                    break;
-                }
-            }
-            stats.steps += steps;
-            stats.active_lane_steps += lane_steps;
-            capped
         }
     };
 }
@@ -728,7 +779,7 @@ macro_rules! contour_interval {
         let lanes: U = $lanes;
         let pos: [F; 3] = $pos;
         let (size, half, octant): (F, F, U) = ($size, $half, $octant);
-        let rays: &LaneRays = $rays;
+        let rays: &LaneRays<LANES> = $rays;
         let w = axes!(|k| {
             let mirrored = octant.and(U::splat(1 << k)).eq(U::splat(0));
             let lower = F::select(mirrored, F::splat(3.0).sub(pos[k]).sub(size), pos[k]);
@@ -799,7 +850,7 @@ macro_rules! packet_step {
     ($p:expr, $rays:expr, $words:expr, $opts:expr, $counters:expr, $count:expr, $contours:expr,
      $steps:ident, $lane_steps:ident) => {{
         let p = &mut $p;
-        let lane_rays: &LaneRays = $rays;
+        let lane_rays: &LaneRays<LANES> = $rays;
         let words: &[u32] = $words;
         let counters: &mut Counters = $counters;
         let act = p.act;
@@ -1219,7 +1270,7 @@ mod portable {
     }
 
     // Without vector registers to spare, interleaving packets only adds spills.
-    packet_kernel!(1);
+    packet_kernel!(both, 1);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1248,7 +1299,7 @@ macro_rules! x86_fns {
 
 #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
 macro_rules! x86_backend {
-    ($feat:literal) => {
+    ($feat:literal, $($kind:tt)*) => {
     #[cfg(target_arch = "x86")]
     use std::arch::x86::*;
     #[cfg(target_arch = "x86_64")]
@@ -1430,18 +1481,221 @@ macro_rules! x86_backend {
         }
     }
 
-    packet_kernel!(X86_IN_FLIGHT, #[target_feature(enable = $feat)]);
+    packet_kernel!($($kind)*, #[target_feature(enable = $feat)]);
     };
 }
 
 /// AVX2 (and POPCNT, BMI1).
 #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
 mod avx2 {
-    x86_backend!("avx2,popcnt,bmi1");
+    x86_backend!("avx2,popcnt,bmi1", both, X86_IN_FLIGHT);
 }
 
 /// The same code with AVX-512 F/VL/BW/DQ enabled.
 #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
 mod avx512 {
-    x86_backend!("avx2,avx512f,avx512vl,avx512bw,avx512dq,popcnt,bmi1");
+    x86_backend!("avx2,avx512f,avx512vl,avx512bw,avx512dq,popcnt,bmi1", single);
+}
+
+/// The streaming kernel in 16 lanes of one 512-bit register (AVX-512 F/VL/BW/DQ): the same
+/// code as the 8-lane backends with twice the rays per instruction. Lane masks stay in the sign
+/// bit of each lane, as everywhere; comparisons and blends go through mask registers.
+#[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+mod avx512x16 {
+    #[cfg(target_arch = "x86")]
+    use std::arch::x86::*;
+    #[cfg(target_arch = "x86_64")]
+    use std::arch::x86_64::*;
+
+    use super::*;
+
+    /// Rays per packet here (shadows the 8 of the other backends).
+    const LANES: usize = 16;
+
+    #[derive(Clone, Copy)]
+    struct F(__m512);
+
+    #[derive(Clone, Copy)]
+    struct U(__m512i);
+
+    impl F {
+        x86_fns! {
+            "avx2,avx512f,avx512vl,avx512bw,avx512dq,popcnt,bmi1";
+            fn splat(v: f32) -> F {
+                F(_mm512_set1_ps(v))
+            }
+            fn from_array(a: [f32; LANES]) -> F {
+                let lo: [f32; 8] = a[..8].try_into().unwrap_or([0.0; 8]);
+                let hi: [f32; 8] = a[8..].try_into().unwrap_or([0.0; 8]);
+                let (lo, hi): (__m256, __m256) = (bytemuck::cast(lo), bytemuck::cast(hi));
+                F(_mm512_insertf32x8::<1>(_mm512_castps256_ps512(lo), hi))
+            }
+            fn to_array(self) -> [f32; LANES] {
+                let lo: [f32; 8] = bytemuck::cast(_mm512_extractf32x8_ps::<0>(self.0));
+                let hi: [f32; 8] = bytemuck::cast(_mm512_extractf32x8_ps::<1>(self.0));
+                std::array::from_fn(|i| if i < 8 { lo[i] } else { hi[i - 8] })
+            }
+            fn add(self, b: F) -> F {
+                F(_mm512_add_ps(self.0, b.0))
+            }
+            fn sub(self, b: F) -> F {
+                F(_mm512_sub_ps(self.0, b.0))
+            }
+            fn mul(self, b: F) -> F {
+                F(_mm512_mul_ps(self.0, b.0))
+            }
+            fn div(self, b: F) -> F {
+                F(_mm512_div_ps(self.0, b.0))
+            }
+            /// `a < b ? a : b` (`vminps` returns its second operand for equal or NaN inputs).
+            fn min(self, b: F) -> F {
+                F(_mm512_min_ps(self.0, b.0))
+            }
+            /// `a > b ? a : b`.
+            fn max(self, b: F) -> F {
+                F(_mm512_max_ps(self.0, b.0))
+            }
+            fn lt(self, b: F) -> U {
+                U(_mm512_movm_epi32(_mm512_cmp_ps_mask::<_CMP_LT_OQ>(self.0, b.0)))
+            }
+            fn le(self, b: F) -> U {
+                U(_mm512_movm_epi32(_mm512_cmp_ps_mask::<_CMP_LE_OQ>(self.0, b.0)))
+            }
+            fn gt(self, b: F) -> U {
+                U(_mm512_movm_epi32(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(self.0, b.0)))
+            }
+            fn ge(self, b: F) -> U {
+                U(_mm512_movm_epi32(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(self.0, b.0)))
+            }
+            fn eq(self, b: F) -> U {
+                U(_mm512_movm_epi32(_mm512_cmp_ps_mask::<_CMP_EQ_OQ>(self.0, b.0)))
+            }
+            fn bits(self) -> U {
+                U(_mm512_castps_si512(self.0))
+            }
+            fn and_mask(self, m: U) -> F {
+                F(_mm512_and_ps(self.0, _mm512_castsi512_ps(m.0)))
+            }
+            fn select(m: U, a: F, b: F) -> F {
+                F(_mm512_mask_blend_ps(_mm512_movepi32_mask(m.0), b.0, a.0))
+            }
+        }
+    }
+
+    impl U {
+        x86_fns! {
+            "avx2,avx512f,avx512vl,avx512bw,avx512dq,popcnt,bmi1";
+            fn splat(v: u32) -> U {
+                U(_mm512_set1_epi32(v as i32))
+            }
+            fn from_array(a: [u32; LANES]) -> U {
+                let lo: [u32; 8] = a[..8].try_into().unwrap_or([0; 8]);
+                let hi: [u32; 8] = a[8..].try_into().unwrap_or([0; 8]);
+                let (lo, hi): (__m256i, __m256i) = (bytemuck::cast(lo), bytemuck::cast(hi));
+                U(_mm512_inserti64x4::<1>(_mm512_castsi256_si512(lo), hi))
+            }
+            fn to_array(self) -> [u32; LANES] {
+                let lo: [u32; 8] = bytemuck::cast(_mm512_extracti64x4_epi64::<0>(self.0));
+                let hi: [u32; 8] = bytemuck::cast(_mm512_extracti64x4_epi64::<1>(self.0));
+                std::array::from_fn(|i| if i < 8 { lo[i] } else { hi[i - 8] })
+            }
+            fn as_f32(self) -> F {
+                F(_mm512_castsi512_ps(self.0))
+            }
+            fn i32_to_f32(self) -> F {
+                F(_mm512_cvtepi32_ps(self.0))
+            }
+            fn add(self, b: U) -> U {
+                U(_mm512_add_epi32(self.0, b.0))
+            }
+            fn sub(self, b: U) -> U {
+                U(_mm512_sub_epi32(self.0, b.0))
+            }
+            fn and(self, b: U) -> U {
+                U(_mm512_and_si512(self.0, b.0))
+            }
+            fn or(self, b: U) -> U {
+                U(_mm512_or_si512(self.0, b.0))
+            }
+            fn xor(self, b: U) -> U {
+                U(_mm512_xor_si512(self.0, b.0))
+            }
+            fn and_not(self, b: U) -> U {
+                U(_mm512_andnot_si512(b.0, self.0))
+            }
+            fn shl<const S: i32>(self) -> U {
+                U(_mm512_sll_epi32(self.0, _mm_cvtsi32_si128(S)))
+            }
+            fn shr<const S: i32>(self) -> U {
+                U(_mm512_srl_epi32(self.0, _mm_cvtsi32_si128(S)))
+            }
+            fn sra<const S: i32>(self) -> U {
+                U(_mm512_sra_epi32(self.0, _mm_cvtsi32_si128(S)))
+            }
+            /// `vpsllvd`: 0 for counts of 32 or more, as the portable backend.
+            fn shl_var(self, s: U) -> U {
+                U(_mm512_sllv_epi32(self.0, s.0))
+            }
+            fn shr_var(self, s: U) -> U {
+                U(_mm512_srlv_epi32(self.0, s.0))
+            }
+            fn eq(self, b: U) -> U {
+                U(_mm512_movm_epi32(_mm512_cmpeq_epi32_mask(self.0, b.0)))
+            }
+            fn min_u(self, b: U) -> U {
+                U(_mm512_min_epu32(self.0, b.0))
+            }
+            fn select(m: U, a: U, b: U) -> U {
+                U(_mm512_mask_blend_epi32(_mm512_movepi32_mask(m.0), b.0, a.0))
+            }
+            fn bitmask(self) -> u32 {
+                u32::from(_mm512_movepi32_mask(self.0))
+            }
+            /// Two nibble lookups (bits 0..3 and 4..6); the other bytes are zero and look up 0.
+            fn popcount7(self) -> U {
+                let lut = _mm512_broadcast_i32x4(_mm_setr_epi8(
+                    0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4,
+                ));
+                let lo = _mm512_and_si512(self.0, _mm512_set1_epi32(0x0f));
+                let hi = _mm512_and_si512(
+                    _mm512_srl_epi32(self.0, _mm_cvtsi32_si128(4)),
+                    _mm512_set1_epi32(0x07),
+                );
+                U(_mm512_add_epi32(
+                    _mm512_shuffle_epi8(lut, lo),
+                    _mm512_shuffle_epi8(lut, hi),
+                ))
+            }
+            /// `words[idx]` where the sign bit of `mask` is set and `idx` is in range, else 0.
+            fn gather(words: &[u32], idx: U, mask: U) -> U {
+                let Some(last) = words.len().checked_sub(1) else {
+                    return U::splat(0);
+                };
+                if last > i32::MAX as usize {
+                    // Offsets would not fit the gather's signed 32-bit indices.
+                    return U::from_array(load_lanes(words, idx.to_array(), mask.to_array()));
+                }
+                let in_range = idx.min_u(U::splat(last as u32)).eq(idx);
+                let k = mask.and(in_range).bitmask() as __mmask16;
+                // SAFETY: AVX-512 F is enabled (see the x86 backends' comment). Only lanes
+                // whose bit of `k` is set are read, and each of those has
+                // `idx <= words.len() - 1 <= i32::MAX`, so the sign-extended offset `4·idx`
+                // addresses an element of `words`.
+                U(unsafe {
+                    _mm512_mask_i32gather_epi32::<4>(
+                        _mm512_setzero_si512(),
+                        k,
+                        idx.0,
+                        words.as_ptr() as *const i32,
+                    )
+                })
+            }
+        }
+    }
+
+    packet_kernel!(
+        stream,
+        X86_IN_FLIGHT,
+        #[target_feature(enable = "avx2,avx512f,avx512vl,avx512bw,avx512dq,popcnt,bmi1")]
+    );
 }

@@ -273,17 +273,18 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                     }
                 }
                 Backend::Cpu => {
-                    // Packets of 4x2 pixels, traced with several packets in flight; lanes
-                    // outside the image or skipped by the beam idle.
+                    // Blocks of 4x4 pixels (one 16-lane packet, or two 8-lane packets of
+                    // 4x2), traced with several packets in flight; lanes outside the image or
+                    // skipped by the beam idle.
                     let idle = Ray {
                         t_max: -1.0,
                         ..Ray::new(Vec3::ZERO, Vec3::ONE)
                     };
                     let mut rays = Vec::with_capacity((TILE * TILE) as usize);
                     let mut lanes = Vec::with_capacity((TILE * TILE) as usize);
-                    for py in (ty * TILE..(ty + 1) * TILE).step_by(2) {
+                    for py in (ty * TILE..(ty + 1) * TILE).step_by(4) {
                         for qx in (tx * TILE..(tx + 1) * TILE).step_by(4) {
-                            for l in 0..8u32 {
+                            for l in 0..16u32 {
                                 let (x, y) = (qx + l % 4, py + l / 4);
                                 if x >= w || y >= h {
                                     rays.push(idle);
