@@ -1,6 +1,7 @@
 //! Render speed without loading: `cargo run --release --example render_speed -- FILE.esvo
 //! CAMERA.json... [--res WxH] [--repeat N]`. Loads the octree once, then renders every camera
-//! `N` times (default 3) with each CPU backend, beam off and on, contours on, LOD 1 px, and
+//! `N` times (default 3) with each CPU backend, beam off and on, contours on, LOD 1 px (and,
+//! with `--mesh MESH`, the mesh through the obvhs triangle baseline, same rays), and
 //! prints the best frame time per camera summed over cameras as Mrays/s, and Mrays per second
 //! of CPU time of all threads (from `/proc/self/task/*/schedstat` on Linux; steadier than wall
 //! time when other work shares the cores). Used to profile the
@@ -17,6 +18,7 @@ fn main() {
     let mut files = Vec::new();
     let (mut w, mut h, mut repeat) = (1024u32, 768u32, 3usize);
     let mut only: Option<String> = None;
+    let mut mesh: Option<String> = None;
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
@@ -27,6 +29,7 @@ fn main() {
             }
             "--repeat" => repeat = it.next().expect("--repeat N").parse().expect("N"),
             "--only" => only = it.next().cloned(),
+            "--mesh" => mesh = it.next().cloned(),
             _ => files.push(a.clone()),
         }
     }
@@ -38,9 +41,39 @@ fn main() {
         .iter()
         .map(|c| Camera::from_json(Path::new(c)).expect("camera"))
         .collect();
+    if let Some(m) = &mesh {
+        let m = esvo::mesh::load(Path::new(m), &Default::default()).expect("mesh");
+        let scene = render::triangles::TriangleScene::new(&m).expect("triangles");
+        let (mut total, mut total_cpu) = (0.0, 0.0);
+        for cam in &cams {
+            let (mut best, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
+            for _ in 0..repeat {
+                let c0 = cpu_seconds();
+                let t0 = std::time::Instant::now();
+                render::triangles::render_triangles(&scene, &m, cam, &f.header.transform, w, h);
+                best = best.min(t0.elapsed().as_secs_f64());
+                best_cpu = best_cpu.min(cpu_seconds() - c0);
+            }
+            total += best;
+            total_cpu += best_cpu;
+        }
+        let rays = (w * h) as f64 * cams.len() as f64;
+        println!(
+            "{:20} {:7.2} Mrays/s {:7.2} Mrays/cpu-s ({:.3} s for {} frames)",
+            "triangles",
+            rays / total / 1e6,
+            rays / total_cpu / 1e6,
+            total,
+            cams.len()
+        );
+    }
     for backend in [Backend::CpuScalar, Backend::Cpu] {
         for beam in [false, true] {
-            let name = format!("{} {}", backend.name(), if beam { "beam" } else { "no-beam" });
+            let name = format!(
+                "{} {}",
+                backend.name(),
+                if beam { "beam" } else { "no-beam" }
+            );
             if only.as_ref().is_some_and(|o| !name.starts_with(o.as_str())) {
                 continue;
             }
@@ -89,7 +122,11 @@ fn cpu_seconds() -> f64 {
     let mut ns = 0u64;
     for t in tasks.flatten() {
         if let Ok(s) = std::fs::read_to_string(t.path().join("schedstat")) {
-            ns += s.split_whitespace().next().and_then(|v| v.parse().ok()).unwrap_or(0);
+            ns += s
+                .split_whitespace()
+                .next()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0);
         }
     }
     ns as f64 * 1e-9

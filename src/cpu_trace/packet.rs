@@ -219,7 +219,15 @@ pub fn trace_rays(
     out: &mut [Option<Hit>],
     stats: &mut PacketStats,
 ) {
-    trace_rays_with(PacketBackend::detect(), octree, rays, opts, out, stats, None);
+    trace_rays_with(
+        PacketBackend::detect(),
+        octree,
+        rays,
+        opts,
+        out,
+        stats,
+        None,
+    );
 }
 
 /// [`trace_rays`] on a chosen backend (falling back to [`PacketBackend::Portable`] where this
@@ -428,40 +436,16 @@ const X86_IN_FLIGHT: usize = 4;
 
 macro_rules! packet_kernel {
     // `single`: the one-packet `kernel`; `stream, N`: the streaming `stream` with N packets in
-    // flight; `both, N`: both. The packet state types come with each.
+    // flight; `both, N`: both; `kernel` and `types` are their parts.
     (both, $in_flight:expr $(, #[$attr:meta])*) => {
         packet_kernel!(stream, $in_flight $(, #[$attr])*);
-
-        /// One packet; `COUNT = false` compiles every counter update away, `CONTOURS` is
-        /// `opts.contours`.
-        $(#[$attr])*
-        pub(super) fn kernel<const COUNT: bool, const CONTOURS: bool>(
-            octree: &Octree,
-            rays: &[Ray; LANES],
-            opts: &TraceOptions,
-            out: &mut [Option<Hit>; LANES],
-            stats: &mut PacketStats,
-            counters: &mut Counters,
-        ) -> [bool; LANES] {
-            let Some(root) = octree.root else {
-                *out = [None; LANES];
-                return [false; LANES];
-            };
-            let words = &octree.words[..];
-            let (mut steps, mut lane_steps) = (0u64, 0u64);
-            let (mut p, lane_rays) = packet_new!(root, rays, words);
-            while packet_step!(
-                p, &lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps
-            ) {}
-            stats.steps += steps;
-            stats.active_lane_steps += lane_steps;
-            stats.lane_slots += steps * LANES as u64;
-            Packet::finish(p.end(), &lane_rays, out);
-            std::array::from_fn(|l| p.capped >> l & 1 != 0)
-        }
+        packet_kernel!(kernel $(, #[$attr])*);
     };
     (single $(, #[$attr:meta])*) => {
         packet_kernel!(types $(, #[$attr])*);
+        packet_kernel!(kernel $(, #[$attr])*);
+    };
+    (kernel $(, #[$attr:meta])*) => {
 
         /// One packet; `COUNT = false` compiles every counter update away, `CONTOURS` is
         /// `opts.contours`.
@@ -481,8 +465,10 @@ macro_rules! packet_kernel {
             let words = &octree.words[..];
             let (mut steps, mut lane_steps) = (0u64, 0u64);
             let (mut p, lane_rays) = packet_new!(root, rays, words);
+            let mut stack = Stack::new();
             while packet_step!(
-                p, &lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps
+                p, &mut stack, &lane_rays, words, opts, counters, COUNT, CONTOURS, steps,
+                lane_steps
             ) {}
             stats.steps += steps;
             stats.active_lane_steps += lane_steps;
@@ -496,6 +482,18 @@ macro_rules! packet_kernel {
 
         /// Packets kept in flight by `stream`.
         const IN_FLIGHT: usize = $in_flight;
+
+        impl Stack {
+            /// Every entry zero, as in a new stack (and the scalar kernel's).
+            $(#[$attr])*
+            #[inline]
+            fn clear(&mut self) {
+                for r in 0..STACK_ROWS {
+                    self.parent[r] = U::splat(0);
+                    self.t_max[r] = F::splat(0.0);
+                }
+            }
+        }
 
         /// `rays` in packets of `LANES` with `IN_FLIGHT` packets interleaved step by step;
         /// a slot that finishes takes the next rays (persistent threads, in miniature).
@@ -529,12 +527,14 @@ macro_rules! packet_kernel {
                 }
                 packet_new!(root, &chunk(first[s]), words)
             });
+            let mut stacks: [Stack; IN_FLIGHT] = std::array::from_fn(|_| Stack::new());
             loop {
                 let mut running = false;
                 for s in 0..IN_FLIGHT {
                     let (p, lane_rays) = &mut slots[s];
                     if packet_step!(
-                        *p, lane_rays, words, opts, counters, COUNT, CONTOURS, steps, lane_steps
+                        *p, &mut stacks[s], lane_rays, words, opts, counters, COUNT, CONTOURS,
+                        steps, lane_steps
                     ) {
                         running = true;
                         continue;
@@ -553,6 +553,7 @@ macro_rules! packet_kernel {
                         first[s] = next;
                         next += LANES;
                         slots[s] = packet_new!(root, &chunk(next - LANES), words);
+                        stacks[s].clear();
                         running = true;
                     }
                 }
@@ -567,8 +568,8 @@ macro_rules! packet_kernel {
         }
     };
     (types $(, #[$attr:meta])*) => {
-        /// One packet in flight: per-ray constants, the traversal state of the 8 lanes, their
-        /// stacks.
+        /// One packet in flight: per-ray constants and the traversal state of its lanes (their
+        /// stack is a [`Stack`]).
         ///
         /// Per lane the state is the scalar kernel's, except that the scale is kept only as
         /// `scale_exp2` (the scale is its exponent) and the descriptor is fetched every step
@@ -600,8 +601,25 @@ macro_rules! packet_kernel {
             step: u32,
             /// Whether any lane has a footprint (else the LOD test never stops a lane).
             lod: bool,
-            stack_parent: [U; STACK_ROWS],
-            stack_t_max: [F; STACK_ROWS],
+        }
+
+        /// A packet's stack by rows: row `s` holds every lane's entry for scale `s`. Kept
+        /// apart from [`Packet`] so that a slot taking new rays clears it in place.
+        struct Stack {
+            parent: [U; STACK_ROWS],
+            t_max: [F; STACK_ROWS],
+        }
+
+        impl Stack {
+            $(#[$attr])*
+            #[inline]
+            fn new() -> Stack {
+                Stack {
+                    parent: [U::splat(0); STACK_ROWS],
+                    t_max: [F::splat(0.0); STACK_ROWS],
+                }
+            }
+
         }
 
         /// What the hit records need of a finished packet.
@@ -756,8 +774,6 @@ macro_rules! packet_new {
             capped: 0,
             step: 0,
             lod: size[0].iter().chain(&size[1]).any(|&x| x != 0.0),
-            stack_parent: [U::splat(0); STACK_ROWS],
-            stack_t_max: [F::splat(0.0); STACK_ROWS],
         };
         let lane_rays = LaneRays {
             origin: o,
@@ -847,9 +863,10 @@ macro_rules! contour_interval {
 /// A macro rather than a method so that it is inlined into each loop with the backend's
 /// target features.
 macro_rules! packet_step {
-    ($p:expr, $rays:expr, $words:expr, $opts:expr, $counters:expr, $count:expr, $contours:expr,
-     $steps:ident, $lane_steps:ident) => {{
+    ($p:expr, $stack:expr, $rays:expr, $words:expr, $opts:expr, $counters:expr, $count:expr,
+     $contours:expr, $steps:ident, $lane_steps:ident) => {{
         let p = &mut $p;
+        let stack: &mut Stack = $stack;
         let lane_rays: &LaneRays<LANES> = $rays;
         let words: &[u32] = $words;
         let counters: &mut Counters = $counters;
@@ -905,8 +922,15 @@ macro_rules! packet_step {
                 if with_contour.bitmask() != 0 {
                     let addr = parent.add(desc1.shr::<8>()).add(contour_mask.popcount7());
                     let value = U::gather(words, addr, with_contour);
-                    let (t_enter, t_exit) =
-                        contour_interval!(value, with_contour, pos, scale_exp2, half, octant, lane_rays);
+                    let (t_enter, t_exit) = contour_interval!(
+                        value,
+                        with_contour,
+                        pos,
+                        scale_exp2,
+                        half,
+                        octant,
+                        lane_rays
+                    );
                     // The scalar kernel's `if t_enter > t_min` and `if t_exit < tv_max`.
                     t_min = F::select(with_contour, t_enter.max(t_min), t_min);
                     tv_max = F::select(with_contour, t_exit.min(tv_max), tv_max);
@@ -937,8 +961,8 @@ macro_rules! packet_step {
                     let s = scales[first & (LANES - 1)];
                     let m = store.and(scale.eq(U::splat(s)));
                     if let (Some(rp), Some(rt)) = (
-                        p.stack_parent.get_mut(s as usize),
-                        p.stack_t_max.get_mut(s as usize),
+                        stack.parent.get_mut(s as usize),
+                        stack.t_max.get_mut(s as usize),
                     ) {
                         // Opaque old rows: a blend of a row into itself would become a
                         // masked store, which later row loads cannot forward from.
@@ -997,10 +1021,9 @@ macro_rules! packet_step {
                     let first = (pending | 1 << LANES).trailing_zeros() as usize;
                     let s = pop_scales[first & (LANES - 1)];
                     let m = pop_in.and(pop_scale.eq(U::splat(s)));
-                    if let (Some(rp), Some(rt)) = (
-                        p.stack_parent.get(s as usize),
-                        p.stack_t_max.get(s as usize),
-                    ) {
+                    if let (Some(rp), Some(rt)) =
+                        (stack.parent.get(s as usize), stack.t_max.get(s as usize))
+                    {
                         pop_parent = U::select(m, *rp, pop_parent);
                         pop_t_max = F::select(m, *rt, pop_t_max);
                     }
@@ -1266,7 +1289,6 @@ mod portable {
         fn gather(words: &[u32], idx: U, mask: U) -> U {
             U(load_lanes(words, idx.0, mask.0))
         }
-
     }
 
     // Without vector registers to spare, interleaving packets only adds spills.
@@ -1494,7 +1516,10 @@ mod avx2 {
 /// The same code with AVX-512 F/VL/BW/DQ enabled.
 #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
 mod avx512 {
-    x86_backend!("avx2,avx512f,avx512vl,avx512bw,avx512dq,popcnt,bmi1", single);
+    x86_backend!(
+        "avx2,avx512f,avx512vl,avx512bw,avx512dq,popcnt,bmi1",
+        single
+    );
 }
 
 /// The streaming kernel in 16 lanes of one 512-bit register (AVX-512 F/VL/BW/DQ): the same

@@ -107,11 +107,25 @@ impl RayGen {
     /// The ray through image point (x, y) in pixels (pixel centres at +0.5); `lod` is the
     /// footprint in pixels at which voxels stop refining (0: none).
     pub fn ray(&self, x: f64, y: f64, lod: f32) -> Ray {
+        self.ray_from(self.column(x), self.row(y), lod)
+    }
+
+    /// The part of a ray direction that depends on the image column `x` (in pixels): a
+    /// renderer computes it once per column.
+    pub fn column(&self, x: f64) -> DVec3 {
         let sx = 2.0 * x / self.width as f64 - 1.0;
+        self.forward + self.right * sx
+    }
+
+    /// The part of a ray direction that depends on the image row `y` (in pixels).
+    pub fn row(&self, y: f64) -> DVec3 {
         let sy = 1.0 - 2.0 * y / self.height as f64;
-        let d = (self.forward + self.right * sx + self.up * sy)
-            .normalize()
-            .as_vec3();
+        self.up * sy
+    }
+
+    /// [`RayGen::ray`] from its [`RayGen::column`] and [`RayGen::row`] parts.
+    pub fn ray_from(&self, column: DVec3, row: DVec3, lod: f32) -> Ray {
+        let d = (column + row).normalize().as_vec3();
         let mut ray = Ray::new(self.origin, d);
         ray.dir_size = self.pixel_angle * lod;
         ray

@@ -7,7 +7,7 @@ pub mod camera;
 pub mod output;
 pub mod triangles;
 
-use glam::Vec3;
+use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 
 use crate::cpu_trace::{self, Counters, Hit, PacketBackend, PacketStats, Ray, TraceOptions};
@@ -60,6 +60,8 @@ pub struct RenderOptions {
 
 /// Side of a beam block in pixels.
 pub const BEAM_BLOCK: u32 = 4;
+// The packet loop of `render` takes one beam distance per 4x4 block of a tile.
+const _: () = assert!(BEAM_BLOCK == 4 && TILE.is_multiple_of(BEAM_BLOCK));
 /// LOD footprint of beam rays in pixels: 2·√2 block sizes, so geometry cannot slip between
 /// the corner rays.
 pub const BEAM_LOD: f32 = BEAM_BLOCK as f32 * 2.83;
@@ -226,7 +228,9 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
     let (w, h) = (opts.width, opts.height);
     let gen = RayGen::new(&opts.camera, &o.transform, w, h);
     let mut sums = CounterSums::default();
-    let beam = opts.beam.then(|| beam_pass(o, &gen, opts.backend, w, h, &mut sums));
+    let beam = opts
+        .beam
+        .then(|| beam_pass(o, &gen, opts.backend, w, h, &mut sums));
     let topts = TraceOptions {
         contours: opts.contours,
         ..Default::default()
@@ -282,8 +286,15 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                     };
                     let mut rays = Vec::with_capacity((TILE * TILE) as usize);
                     let mut lanes = Vec::with_capacity((TILE * TILE) as usize);
+                    let x0 = tx * TILE;
+                    let columns: [DVec3; TILE as usize] =
+                        std::array::from_fn(|i| gen.column((x0 + i as u32) as f64 + 0.5));
                     for py in (ty * TILE..(ty + 1) * TILE).step_by(4) {
-                        for qx in (tx * TILE..(tx + 1) * TILE).step_by(4) {
+                        let rows: [DVec3; 4] =
+                            std::array::from_fn(|j| gen.row((py + j as u32) as f64 + 0.5));
+                        for qx in (x0..x0 + TILE).step_by(4) {
+                            // One beam distance per 4x4 block (BEAM_BLOCK = 4).
+                            let t0 = corner_t(qx, py);
                             for l in 0..16u32 {
                                 let (x, y) = (qx + l % 4, py + l / 4);
                                 if x >= w || y >= h {
@@ -292,9 +303,10 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                                     continue;
                                 }
                                 s.rays += 1;
-                                let t0 = corner_t(x, y);
                                 if t0.is_finite() {
-                                    let ray = gen.ray(x as f64 + 0.5, y as f64 + 0.5, opts.lod);
+                                    let column = columns[(x - x0) as usize];
+                                    let row = rows[(l / 4) as usize];
+                                    let ray = gen.ray_from(column, row, opts.lod);
                                     rays.push(moved(&ray, t0));
                                     lanes.push(Some((y * w + x, Some(t0.max(0.0)))));
                                 } else {
