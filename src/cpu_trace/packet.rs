@@ -20,8 +20,9 @@
 //! and merged by lane masks. Descriptor words are gathered (bounds-checked lane by lane);
 //! the stack is kept by rows (row `s`: every lane's entry for scale `s`), written and read with
 //! one blend per distinct scale among the lanes that PUSH or POP. The contour slab test is
-//! vector code too (the scalar formula's operations in its order); only far pointers and the
-//! slab test's f64 fallback for inputs beyond about 1e36 run per lane, with the scalar code.
+//! vector code too (the scalar formula's operations in its order); only the
+//! slab test's f64 fallback for inputs beyond about 1e36 runs per lane, with the scalar code;
+//! far pointers are one more gather.
 //!
 //! [`trace_rays`] keeps several packets in flight and interleaves their steps, each step
 //! gathering the next step's descriptors at its end, so that one packet's gather latency
@@ -323,11 +324,6 @@ impl<const N: usize> LaneRays<N> {
     }
 }
 
-#[inline(always)]
-fn word(words: &[u32], addr: u32) -> u32 {
-    words.get(addr as usize).copied().unwrap_or(0)
-}
-
 /// `words[idx]` in lanes whose mask has the top bit set and `idx < words.len()`, 0 elsewhere:
 /// eight independent loads without branches (the index clamped into range, the value dropped
 /// afterwards).
@@ -348,20 +344,6 @@ fn load_lanes<const N: usize>(words: &[u32], idx: [u32; N], mask: [u32; N]) -> [
         };
     }
     r
-}
-
-/// Far pointers of the lanes in `lanes`: `ofs = words[parent + 2·ofs]`, as the scalar kernel.
-#[inline(never)]
-fn far_lanes<const N: usize>(
-    words: &[u32],
-    lanes: u32,
-    mut ofs: [u32; N],
-    parent: [u32; N],
-) -> [u32; N] {
-    for_lanes(lanes, |l| {
-        ofs[l] = word(words, parent[l].wrapping_add(ofs[l].wrapping_mul(2)));
-    });
-    ofs
 }
 
 /// The hit records of a finished packet: lanes with `iterations[l] != 0` hit.
@@ -977,9 +959,11 @@ macro_rules! packet_step {
                 }
             }
             let mut ofs = desc0.shr::<17>();
-            let far = push.and(desc0.shl::<15>()).bitmask();
-            if far != 0 {
-                ofs = U::from_array(far_lanes(words, far, ofs.to_array(), parent.to_array()));
+            // Far pointers: `ofs = words[parent + 2·ofs]`, as the scalar kernel.
+            let far = push.and(desc0.shl::<15>());
+            if far.bitmask() != 0 {
+                let slot = parent.add(ofs.shl::<1>());
+                ofs = U::select(far, U::gather(words, slot, far), ofs);
             }
             let child_parent = parent.add(ofs.add(child_masks.popcount7()).shl::<1>());
             let to_center = axes!(|k| half.mul(coef[k]).add(tc[k]).gt(t_min));
@@ -1186,10 +1170,6 @@ mod portable {
         #[inline(always)]
         fn splat(v: u32) -> U {
             U([v; LANES])
-        }
-        #[inline(always)]
-        fn from_array(a: [u32; LANES]) -> U {
-            U(a)
         }
         #[inline(always)]
         fn to_array(self) -> [u32; LANES] {
@@ -1399,9 +1379,6 @@ macro_rules! x86_backend {
             $feat;
             fn splat(v: u32) -> U {
                 U(_mm256_set1_epi32(v as i32))
-            }
-            fn from_array(a: [u32; LANES]) -> U {
-                U(bytemuck::cast(a))
             }
             fn to_array(self) -> [u32; LANES] {
                 bytemuck::cast(self.0)
