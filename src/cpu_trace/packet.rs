@@ -571,9 +571,8 @@ macro_rules! packet_kernel {
             idx: U,
             /// Lanes still running (sign bit).
             act: U,
-            /// Word 0 of each running lane's parent descriptor, fetched at the end of the
-            /// previous step (so that with packets interleaved the gather's latency overlaps
-            /// the other packets' work).
+            /// Word 0 of each running lane's parent descriptor, fetched during the previous
+            /// step (0 for stopped lanes).
             desc0: U,
             /// Word 1 (contour mask and pointer), fetched with word 0 when `CONTOURS`.
             desc1: U,
@@ -893,6 +892,25 @@ macro_rules! packet_step {
                 U::splat(0)
             };
             let isect = valid.and_not(lod);
+            let nonleaf = child_masks.shl::<24>();
+
+            // The child pointer (through the far slot where the far bit is set: `ofs =
+            // words[parent + 2·ofs]`, as the scalar kernel) and the child's descriptor, fetched
+            // now for every lane that may PUSH, so that these gathers overlap the contour test.
+            let may_push = isect.and(nonleaf);
+            let mut ofs = desc0.shr::<17>();
+            let far = may_push.and(desc0.shl::<15>());
+            if far.bitmask() != 0 {
+                let slot = parent.add(ofs.shl::<1>());
+                ofs = U::select(far, U::gather(words, slot, far), ofs);
+            }
+            let child_parent = parent.add(ofs.add(child_masks.popcount7()).shl::<1>());
+            let child_desc0 = U::gather(words, child_parent, may_push);
+            let child_desc1 = if $contours {
+                U::gather(words, child_parent.add(U::splat(1)), may_push)
+            } else {
+                U::splat(0)
+            };
 
             // INTERSECT
             let mut tv_max = t_max.min(tc_max);
@@ -919,7 +937,6 @@ macro_rules! packet_step {
                 }
             }
             let ok = isect.and(t_min.le(tv_max));
-            let nonleaf = child_masks.shl::<24>();
             let hit_now = lod.or(ok.and_not(nonleaf));
             let push = ok.and(nonleaf);
             let advance = act.and_not(hit_now.or(push));
@@ -958,14 +975,6 @@ macro_rules! packet_step {
                     }
                 }
             }
-            let mut ofs = desc0.shr::<17>();
-            // Far pointers: `ofs = words[parent + 2·ofs]`, as the scalar kernel.
-            let far = push.and(desc0.shl::<15>());
-            if far.bitmask() != 0 {
-                let slot = parent.add(ofs.shl::<1>());
-                ofs = U::select(far, U::gather(words, slot, far), ofs);
-            }
-            let child_parent = parent.add(ofs.add(child_masks.popcount7()).shl::<1>());
             let to_center = axes!(|k| half.mul(coef[k]).add(tc[k]).gt(t_min));
             let push_idx = to_center[0]
                 .and(U::splat(1))
@@ -1045,10 +1054,20 @@ macro_rules! packet_step {
             let underflow = push.and(scale_exp2.eq(F::splat(MIN_SCALE_EXP2)));
             p.iterations = U::select(hit_now, U::splat(p.step), p.iterations);
             p.act = act.and_not(hit_now.or(leave).or(underflow));
-            p.desc0 = U::gather(words, p.parent, p.act);
-            if $contours {
-                p.desc1 = U::gather(words, p.parent.add(U::splat(1)), p.act);
+            // The new parents' descriptors: the child's for PUSH lanes (gathered above), the
+            // ancestor's for POP lanes, this step's where the parent stays; 0 for lanes that
+            // stopped (so that they find no valid child).
+            let mut desc0 = U::select(push, child_desc0, desc0);
+            let mut desc1 = U::select(push, child_desc1, p.desc1);
+            if pop_in.bitmask() != 0 {
+                desc0 = U::select(pop_in, U::gather(words, pop_parent, pop_in), desc0);
+                if $contours {
+                    let at = pop_parent.add(U::splat(1));
+                    desc1 = U::select(pop_in, U::gather(words, at, pop_in), desc1);
+                }
             }
+            p.desc0 = U::select(p.act, desc0, U::splat(0));
+            p.desc1 = U::select(p.act, desc1, U::splat(0));
             true
         }
     }};
