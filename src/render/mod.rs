@@ -67,8 +67,14 @@ const _: () = assert!(BEAM_BLOCK == 4 && TILE.is_multiple_of(BEAM_BLOCK));
 pub const BEAM_LOD: f32 = BEAM_BLOCK as f32 * 2.83;
 const TILE: u32 = 8;
 
-/// One tile's pixels (index, hit), counters, capped-ray count and packet statistics.
-type TileResult = (Vec<(u32, Option<Hit>)>, CounterSums, u64, PacketStats);
+/// One tile's hits (row-major within the tile), counters, capped-ray count and packet
+/// statistics.
+type TileResult = (
+    [Option<Hit>; (TILE * TILE) as usize],
+    CounterSums,
+    u64,
+    PacketStats,
+);
 
 /// One traced frame.
 pub struct Frame {
@@ -250,14 +256,15 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
         }
         None => 0.0,
     };
-    let traced: Vec<TileResult> = tiles
+    let traced: Vec<((u32, u32), TileResult)> = tiles
         .par_iter()
         .map(|&(tx, ty)| {
             let mut s = CounterSums::default();
             let mut c = Counters::default();
             let mut stats = PacketStats::default();
             let mut capped = 0;
-            let mut px = Vec::with_capacity((TILE * TILE) as usize);
+            let mut px = [None; (TILE * TILE) as usize];
+            let at = |x: u32, y: u32| ((y - ty * TILE) * TILE + (x - tx * TILE)) as usize;
             match opts.backend {
                 Backend::CpuScalar => {
                     for y in ty * TILE..((ty + 1) * TILE).min(h) {
@@ -272,7 +279,7 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                             } else {
                                 None
                             };
-                            px.push((y * w + x, hit));
+                            px[at(x, y)] = hit;
                         }
                     }
                 }
@@ -284,8 +291,11 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                         t_max: -1.0,
                         ..Ray::new(Vec3::ZERO, Vec3::ONE)
                     };
-                    let mut rays = Vec::with_capacity((TILE * TILE) as usize);
-                    let mut lanes = Vec::with_capacity((TILE * TILE) as usize);
+                    const N: usize = (TILE * TILE) as usize;
+                    let mut rays = [idle; N];
+                    // Per ray: its pixel in the tile and the beam distance it starts at.
+                    let mut lanes: [Option<(usize, f32)>; N] = [None; N];
+                    let mut n = 0;
                     let x0 = tx * TILE;
                     let columns: [DVec3; TILE as usize] =
                         std::array::from_fn(|i| gen.column((x0 + i as u32) as f64 + 0.5));
@@ -297,26 +307,22 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                             let t0 = corner_t(qx, py);
                             for l in 0..16u32 {
                                 let (x, y) = (qx + l % 4, py + l / 4);
-                                if x >= w || y >= h {
-                                    rays.push(idle);
-                                    lanes.push(None);
-                                    continue;
+                                if x < w && y < h {
+                                    s.rays += 1;
+                                    // A block the beam found empty stays idle (a miss).
+                                    if t0.is_finite() {
+                                        let column = columns[(x - x0) as usize];
+                                        let row = rows[(l / 4) as usize];
+                                        let ray = gen.ray_from(column, row, opts.lod);
+                                        rays[n] = moved(&ray, t0);
+                                        lanes[n] = Some((at(x, y), t0.max(0.0)));
+                                    }
                                 }
-                                s.rays += 1;
-                                if t0.is_finite() {
-                                    let column = columns[(x - x0) as usize];
-                                    let row = rows[(l / 4) as usize];
-                                    let ray = gen.ray_from(column, row, opts.lod);
-                                    rays.push(moved(&ray, t0));
-                                    lanes.push(Some((y * w + x, Some(t0.max(0.0)))));
-                                } else {
-                                    rays.push(idle);
-                                    lanes.push(Some((y * w + x, None)));
-                                }
+                                n += 1;
                             }
                         }
                     }
-                    let mut out = vec![None; rays.len()];
+                    let mut out = [None; N];
                     capped += cpu_trace::trace_rays_with(
                         PacketBackend::detect(),
                         o,
@@ -328,22 +334,24 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                     );
                     for (lane, hit) in lanes.into_iter().zip(out) {
                         if let Some((i, t0)) = lane {
-                            let hit = t0.and_then(|t0| hit.map(|h| Hit { t: h.t + t0, ..h }));
-                            px.push((i, hit));
+                            px[i] = hit.map(|h| Hit { t: h.t + t0, ..h });
                         }
                     }
                 }
             }
             s.add(&c);
-            (px, s, capped, stats)
+            ((tx, ty), (px, s, capped, stats))
         })
         .collect();
     let mut hits = vec![None; (w * h) as usize];
     let mut capped = 0;
     let mut stats = PacketStats::default();
-    for (px, s, cap, st) in traced {
-        for (i, hit) in px {
-            hits[i as usize] = hit;
+    for ((tx, ty), (px, s, cap, st)) in traced {
+        for (i, hit) in px.into_iter().enumerate() {
+            let (x, y) = (tx * TILE + i as u32 % TILE, ty * TILE + i as u32 / TILE);
+            if x < w && y < h {
+                hits[(y * w + x) as usize] = hit;
+            }
         }
         sums.merge(&s);
         capped += cap;
