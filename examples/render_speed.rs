@@ -48,11 +48,11 @@ fn main() {
         for cam in &cams {
             let (mut best, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
             for _ in 0..repeat {
-                let c0 = cpu_seconds();
+                let c0 = render::process_cpu_seconds().unwrap_or(0.0);
                 let t0 = std::time::Instant::now();
                 render::triangles::render_triangles(&scene, &m, cam, &f.header.transform, w, h);
                 best = best.min(t0.elapsed().as_secs_f64());
-                best_cpu = best_cpu.min(cpu_seconds() - c0);
+                best_cpu = best_cpu.min(render::process_cpu_seconds().unwrap_or(0.0) - c0);
             }
             total += best;
             total_cpu += best_cpu;
@@ -93,9 +93,9 @@ fn main() {
                 let mut best = f64::INFINITY;
                 let mut best_cpu = f64::INFINITY;
                 for _ in 0..repeat {
-                    let c0 = cpu_seconds();
+                    let c0 = render::process_cpu_seconds().unwrap_or(0.0);
                     let frame = render::render(&o, &opts);
-                    best_cpu = best_cpu.min(cpu_seconds() - c0);
+                    best_cpu = best_cpu.min(render::process_cpu_seconds().unwrap_or(0.0) - c0);
                     best = best.min(frame.seconds);
                     iterations = frame.counters.iterations as f64 / frame.counters.rays as f64;
                 }
@@ -112,22 +112,4 @@ fn main() {
             );
         }
     }
-}
-
-/// CPU time of every thread of this process so far, in seconds (0 where `/proc` is absent).
-fn cpu_seconds() -> f64 {
-    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
-        return 0.0;
-    };
-    let mut ns = 0u64;
-    for t in tasks.flatten() {
-        if let Ok(s) = std::fs::read_to_string(t.path().join("schedstat")) {
-            ns += s
-                .split_whitespace()
-                .next()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(0);
-        }
-    }
-    ns as f64 * 1e-9
 }

@@ -4,6 +4,8 @@
 # Usage: scripts/render-bench.sh LEVEL [BACKENDS...]   (default: cpu-scalar cpu triangles)
 # `triangles` renders the original mesh with the obvhs baseline (no beam; one row).
 # Octrees are built once into target/bench/ (with contours) and reused.
+# Mrays/cpu-s divides by the CPU time of all threads (steadier than wall time on a shared
+# machine); the other rates by wall time.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scenes=../shared/scenes
@@ -14,8 +16,8 @@ backends=${*:-cpu-scalar cpu triangles}
 cargo build --release --quiet
 mkdir -p target/bench
 res=${RES:-1024x768}
-echo "| scene | level | backend | beam | Mrays/s | Mrays/s/core | iterations | intersect | push | stores | advance | pop | SIMD eff. |"
-echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+echo "| scene | level | backend | beam | Mrays/s | Mrays/s/core | Mrays/cpu-s | iterations | intersect | push | stores | advance | pop | SIMD eff. |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 for pair in sibenik:sibenik/sibenik.obj conference:conference/conference.obj sponza:sponza-dabrovic/sponza.obj; do
   name=${pair%%:*}
   oct=target/bench/$name-$level.esvo
@@ -40,7 +42,7 @@ m = lambda k: sum(r[k] or 0 for r in rs) / len(rs)
 eff = [r["simd_efficiency"] for r in rs if r["simd_efficiency"] is not None]
 e = f"{sum(eff)/len(eff):.2f}" if eff else "-"
 b = "-" if backend == "triangles" else ('on' if beam == 'beam' else 'off')
-print(f"| {name.upper()} | {level} | {backend} | {b} | {m('mrays_per_s'):.2f} | {m('mrays_per_s_per_core'):.2f} | {m('iterations'):.1f} | {m('intersect'):.1f} | {m('push'):.1f} | {m('stores'):.1f} | {m('advance'):.1f} | {m('pop'):.1f} | {e} |")
+print(f"| {name.upper()} | {level} | {backend} | {b} | {m('mrays_per_s'):.2f} | {m('mrays_per_s_per_core'):.2f} | {m('mrays_per_cpu_s'):.2f} | {m('iterations'):.1f} | {m('intersect'):.1f} | {m('push'):.1f} | {m('stores'):.1f} | {m('advance'):.1f} | {m('pop'):.1f} | {e} |")
 PY
     done
   done

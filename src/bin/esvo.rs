@@ -1065,6 +1065,7 @@ fn render_triangles(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failu
             serde_json::json!({
                 "backend": "triangles", "width": width, "height": height, "rays": frame.rays, "seconds": frame.seconds,
                 "mrays_per_s": mrays, "mrays_per_s_per_core": mrays / threads as f64, "threads": threads, "hits": hits,
+                "cpu_seconds": frame.cpu_seconds, "mrays_per_cpu_s": frame.cpu_seconds.map(|c| frame.rays as f64 / c.max(1e-12) / 1e6),
                 "triangles": scene.triangle_count(), "bvh_build_seconds": scene.build_seconds,
                 "iterations": null, "intersect": null, "push": null, "stores": null, "advance": null, "pop": null, "simd_efficiency": null,
             })
@@ -1180,6 +1181,7 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
             serde_json::json!({
                 "backend": backend, "width": width, "height": height, "rays": rays, "seconds": frame.seconds,
                 "mrays_per_s": wall_mrays, "mrays_per_s_per_core": wall_mrays / threads as f64, "threads": threads, "hits": hits,
+                "cpu_seconds": frame.cpu_seconds, "mrays_per_cpu_s": frame.cpu_seconds.map(|c| rays as f64 / c.max(1e-12) / 1e6),
                 "beam": opts.beam, "beam_rays": c.beam_rays, "capped": frame.capped,
                 "iterations": mean(c.iterations), "intersect": mean(c.intersect), "push": mean(c.push), "stores": mean(c.stores),
                 "advance": mean(c.advance), "pop": mean(c.pop), "simd_efficiency": frame.simd_efficiency,

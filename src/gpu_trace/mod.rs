@@ -720,6 +720,8 @@ impl VulkanTracer {
                 hits,
                 counters,
                 seconds: start.elapsed().as_secs_f64(),
+                // Host CPU time says nothing about a device's work.
+                cpu_seconds: None,
                 scale: gen.scale,
                 pixel_angle: gen.pixel_angle,
                 capped,

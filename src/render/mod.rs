@@ -83,6 +83,8 @@ pub struct Frame {
     pub hits: Vec<Option<Hit>>,
     pub counters: CounterSums,
     pub seconds: f64,
+    /// CPU seconds of all threads while tracing ([`process_cpu_seconds`]; `None` off Linux).
+    pub cpu_seconds: Option<f64>,
     /// World units per octree unit (t of hits × scale = world distance).
     pub scale: f64,
     pub pixel_angle: f32,
@@ -231,6 +233,7 @@ fn beam_pass(
 /// Trace every pixel.
 pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
     let start = std::time::Instant::now();
+    let cpu_start = process_cpu_seconds();
     let (w, h) = (opts.width, opts.height);
     let gen = RayGen::new(&opts.camera, &o.transform, w, h);
     let mut sums = CounterSums::default();
@@ -363,6 +366,7 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
         hits,
         counters: sums,
         seconds: start.elapsed().as_secs_f64(),
+        cpu_seconds: process_cpu_seconds().zip(cpu_start).map(|(b, a)| b - a),
         scale: gen.scale,
         pixel_angle: gen.pixel_angle,
         capped,
@@ -509,4 +513,17 @@ pub fn to_srgb8(rgb: &[[f32; 3]]) -> Vec<u8> {
     rgb.iter()
         .flat_map(|c| c.map(crate::mesh::srgb::encode))
         .collect()
+}
+
+/// CPU time used so far by every thread of this process, in seconds: the sum of the run times
+/// in `/proc/self/task/*/schedstat` (Linux; `None` elsewhere). Frame times in CPU seconds stay
+/// meaningful when other work shares the cores, where wall times do not.
+pub fn process_cpu_seconds() -> Option<f64> {
+    let tasks = std::fs::read_dir("/proc/self/task").ok()?;
+    let mut ns = 0u64;
+    for t in tasks.flatten() {
+        let s = std::fs::read_to_string(t.path().join("schedstat")).ok()?;
+        ns += s.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(ns as f64 * 1e-9)
 }

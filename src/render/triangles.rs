@@ -72,6 +72,8 @@ pub struct TriangleFrame {
     /// Row-major, `None` where the ray missed.
     pub hits: Vec<Option<TriHit>>,
     pub seconds: f64,
+    /// CPU seconds of all threads while tracing (`None` off Linux).
+    pub cpu_seconds: Option<f64>,
     pub rays: u64,
     /// World units per unit of [`TriHit::t`].
     pub scale: f64,
@@ -336,6 +338,7 @@ pub fn render_triangles(
     height: u32,
 ) -> TriangleFrame {
     let start = Instant::now();
+    let cpu_start = super::process_cpu_seconds();
     let (w, h) = (width, height);
     let gen = RayGen::new(camera, transform, w, h);
     let same = scene.transform == *transform;
@@ -379,6 +382,9 @@ pub fn render_triangles(
         height: h,
         hits,
         seconds: start.elapsed().as_secs_f64(),
+        cpu_seconds: super::process_cpu_seconds()
+            .zip(cpu_start)
+            .map(|(b, a)| b - a),
         rays: w as u64 * h as u64,
         scale: gen.scale,
         pixel_angle: gen.pixel_angle,
