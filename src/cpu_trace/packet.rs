@@ -428,7 +428,6 @@ macro_rules! packet_kernel {
         packet_kernel!(kernel $(, #[$attr])*);
     };
     (kernel $(, #[$attr:meta])*) => {
-
         /// One packet; `COUNT = false` compiles every counter update away, `CONTOURS` is
         /// `opts.contours`.
         $(#[$attr])*
