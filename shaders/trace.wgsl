@@ -18,7 +18,8 @@ struct Params {
     dir_size: f32,
     beam_dir_size: f32,
     t_max: f32,
-    // 0: no attributes, 1: DXT blocks, 2: raw colour + normal.
+    // 0: no attributes, 1: DXT blocks, 2: raw colour + normal; 3: DXT normal halves and 4: raw
+    // normals, both with uniform_color as every voxel's colour.
     attributes: u32,
     // Dword address of the root descriptor; 0xffffffff for an empty octree.
     root: u32,
@@ -28,7 +29,8 @@ struct Params {
     chunk_shift: u32,
     // +infinity (WGSL cannot spell it as a constant).
     inf: f32,
-    _pad0: u32,
+    // The octree's one colour word (ABGR) for attributes 3 and 4.
+    uniform_color: u32,
     _pad1: u32,
     _pad2: u32,
     // sRGB byte -> linear, the table of src/mesh/srgb.rs (entry b in srgb[b / 4][b % 4]).
@@ -53,6 +55,8 @@ const DIR_EPSILON: f32 = 0x1p-23f;
 const PAGE_DWORDS: u32 = 2048u;
 const ATTACH_DXT: u32 = 1u;
 const ATTACH_RAW: u32 = 3u;
+const ATTACH_NORMAL_DXT: u32 = 2u;
+const ATTACH_NORMAL_RAW: u32 = 5u;
 const HIT_WORDS: u32 = 8u;
 const BEAM_BLOCK: u32 = 4u;
 
@@ -468,37 +472,46 @@ fn voxel_attributes(addr: u32, c: u32) -> Attr {
     let page = addr & ~(PAGE_DWORDS - 1u);
     let info = page + word(page);
     let start = info - word(info + 2u);
-    if params.attributes == 1u {
-        let pool = attachment(info, ATTACH_DXT);
+    let uniform = params.attributes >= 3u;
+    let uc = params.uniform_color;
+    if params.attributes == 1u || params.attributes == 3u {
+        let pool = attachment(info, select(ATTACH_DXT, ATTACH_NORMAL_DXT, uniform));
         if pool == 0xffffffffu {
             return out;
         }
         let rel = addr - start;
-        let b = pool + rel / 4u * 6u;
         let texel = c + 8u * ((rel / 2u) & 1u);
-        let cw = word(b);
-        let e0 = expand_565(cw & 0xffffu);
-        let e1 = expand_565(cw >> 16u);
-        out.rgb = palette(e0, e1, word(b + 1u) >> (2u * texel));
-        let iu = (word(b + 3u) >> (2u * texel)) & 3u;
-        let iv = (word(b + 5u) >> (2u * texel)) & 3u;
-        let base = word(b + 2u);
-        let axes = word(b + 4u);
+        // n: the block's normal dwords (2..5 of a whole block, 0..3 of a normal half).
+        var n = pool + rel / 4u * 4u;
+        if uniform {
+            out.rgb = vec3<u32>(uc & 0xffu, (uc >> 8u) & 0xffu, (uc >> 16u) & 0xffu);
+        } else {
+            let b = pool + rel / 4u * 6u;
+            n = b + 2u;
+            let cw = word(b);
+            let e0 = expand_565(cw & 0xffffu);
+            let e1 = expand_565(cw >> 16u);
+            out.rgb = palette(e0, e1, word(b + 1u) >> (2u * texel));
+        }
+        let iu = (word(n + 1u) >> (2u * texel)) & 3u;
+        let iv = (word(n + 3u) >> (2u * texel)) & 3u;
+        let base = word(n);
+        let axes = word(n + 2u);
         let bu = normal_units(base);
         let u = axis_units(axes & 0xffffu);
         let v = axis_units(axes >> 16u);
         let ku = 2 * i32(iu) - 3;
         let kv = 2 * i32(iv) - 3;
         let r = 3 * bu + ku * u + kv * v;
-        var n = normalize_units(r);
-        if n.x == 0.0 && n.y == 0.0 && n.z == 0.0 {
-            n = decode_normal(base);
+        var nn = normalize_units(r);
+        if nn.x == 0.0 && nn.y == 0.0 && nn.z == 0.0 {
+            nn = decode_normal(base);
         }
-        out.n = n;
+        out.n = nn;
         out.ok = true;
         return out;
     }
-    let pool = attachment(info, ATTACH_RAW);
+    let pool = attachment(info, select(ATTACH_RAW, ATTACH_NORMAL_RAW, uniform));
     if pool == 0xffffffffu {
         return out;
     }
@@ -506,10 +519,15 @@ fn voxel_attributes(addr: u32, c: u32) -> Attr {
     let off = word(pool + (addr - start) / 2u);
     let valid = (word(addr) >> 8u) & 0xffu;
     let rank = countOneBits(valid & ((1u << c) - 1u));
-    let at = pool + slots + 2u * (off + rank);
-    let cv = word(at);
-    out.rgb = vec3<u32>(cv & 0xffu, (cv >> 8u) & 0xffu, (cv >> 16u) & 0xffu);
-    out.n = decode_normal(word(at + 1u));
+    if uniform {
+        out.rgb = vec3<u32>(uc & 0xffu, (uc >> 8u) & 0xffu, (uc >> 16u) & 0xffu);
+        out.n = decode_normal(word(pool + slots + off + rank));
+    } else {
+        let at = pool + slots + 2u * (off + rank);
+        let cv = word(at);
+        out.rgb = vec3<u32>(cv & 0xffu, (cv >> 8u) & 0xffu, (cv >> 16u) & 0xffu);
+        out.n = decode_normal(word(at + 1u));
+    }
     out.ok = true;
     return out;
 }

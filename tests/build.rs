@@ -281,19 +281,65 @@ fn one_colour_everywhere_does_not_refine_or_vary() {
         assert!(!b.color_varies);
         // Colour does not drive refinement: the tightest colour tolerance changes nothing.
         assert_eq!(b.tree, build_mesh(&m, opts(8, true)).tree);
-        // Every texel (used or not) decodes to one colour: the mesh's, up to RGB565.
-        let decoded: HashSet<[u8; 4]> = b
-            .tree
-            .dxt
-            .iter()
-            .flat_map(|blk| (0..16).map(|t| esvo::dxt::decode_block_color(blk, t)))
-            .collect();
-        assert_eq!(decoded.len(), 1, "{}", path.display());
-        let c = decoded.into_iter().next().unwrap();
-        assert!(
-            (0..3).all(|i| (c[i] as i32 - color[i] as i32).abs() <= 4),
-            "{c:?} {color:?}"
+        // No colour is stored per voxel: the tree, the blocks and the file hold the one colour.
+        assert_eq!(b.tree.uniform_color, Some(color));
+        assert!(b.tree.dxt.iter().all(|blk| blk.0[0] == 0 && blk.0[1] == 0));
+        let o = esvo::octree::layout(&b.tree, b.transform).unwrap();
+        esvo::octree::validate::validate(&o).unwrap();
+        let info = o.blocks[0].node_end;
+        assert!(o
+            .attachment(info, esvo::octree::attach::COLOR_NORMAL_DXT)
+            .is_none());
+        assert!(o
+            .attachment(info, esvo::octree::attach::NORMAL_DXT)
+            .is_some());
+        let bb = esvo::octree::stats::byte_breakdown(&o);
+        assert_eq!(
+            bb.dxt_blocks,
+            16 * b.tree.dxt.len() as u64,
+            "normal halves only"
         );
+        // The same build with colours stored would pay 8 more bytes per block.
+        let mut colored = b.tree.clone();
+        colored.uniform_color = None;
+        for blk in &mut colored.dxt {
+            blk.0[0] = 0x0000_ffff;
+        }
+        let oc = esvo::octree::layout(&colored, b.transform).unwrap();
+        assert!(o.bytes() + 8 * b.tree.dxt.len() as u64 <= oc.bytes());
+        let bytes = file::encode(&b.tree, b.transform).unwrap();
+        let f = file::parse(&bytes).unwrap();
+        assert_eq!(f.header.uniform_color, Some(color));
+        assert!(bytes.len() < file::encode(&colored, b.transform).unwrap().len());
+        // Every voxel reads back the one colour.
+        let mut stack = vec![o.root.unwrap()];
+        while let Some(addr) = stack.pop() {
+            let d = o.descriptor(addr);
+            for c in 0..8 {
+                if d.valid_mask() >> c & 1 != 0 {
+                    assert_eq!(o.voxel_attributes(addr, c).unwrap().0, color);
+                }
+            }
+            let g = o.child_group(addr);
+            for i in 0..d.nonleaf_mask().count_ones() {
+                stack.push(g + 2 * i);
+            }
+        }
+        // Raw attributes: normals only as well.
+        let raw = build_mesh(
+            &m,
+            BuildOptions {
+                attributes: AttributeKind::Raw,
+                ..opts(6, true)
+            },
+        );
+        assert_eq!(raw.tree.uniform_color, Some(color));
+        assert!(raw.tree.colors.is_empty() && !raw.tree.normals.is_empty());
+        let o = esvo::octree::layout(&raw.tree, raw.transform).unwrap();
+        let info = o.blocks[0].node_end;
+        assert!(o
+            .attachment(info, esvo::octree::attach::NORMAL_RAW)
+            .is_some());
     }
     // A texture with two colours does vary.
     image::RgbaImage::from_fn(8, 8, |x, _| image::Rgba([255 * (x % 2) as u8, 0, 0, 255]))

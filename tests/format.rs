@@ -129,6 +129,116 @@ fn contour_dxt_and_raw_vectors() {
 }
 
 #[test]
+fn uniform_colour_vectors_store_normals_only() {
+    let color = [0x10, 0x20, 0x30, 0xff];
+    let mut t = leaf_root(0x01, AttributeKind::Dxt);
+    t.dxt.push(DxtBlock([
+        0x1111_1111,
+        0x2222_2222,
+        0x3333_3333,
+        0x4444_4444,
+        0x5555_5555,
+        0x6666_6666,
+    ]));
+    let full = layout(&t, Transform::default()).unwrap();
+    t.make_uniform(color);
+    assert_eq!(t.dxt[0].0[..2], [0, 0], "the colour dwords are dropped");
+    let o = layout(&t, Transform::default()).unwrap();
+    check_fixture(&o, "dxt_uniform.txt");
+    assert_eq!(o.uniform_color, Some(color));
+    // The same normal as the whole block gives, the one colour.
+    let (c, n) = o.voxel_attributes(4, 0).unwrap();
+    assert_eq!(c, color);
+    assert_eq!(n, full.voxel_attributes(4, 0).unwrap().1);
+    assert_eq!(layout(&o.to_tree(), Transform::default()).unwrap(), o);
+
+    let mut t = leaf_root(0x05, AttributeKind::Raw);
+    t.colors = vec![0xff00_00ff, 0xff00_ff00];
+    t.normals = vec![0xc000_0000, 0x4000_0000];
+    t.make_uniform(color);
+    assert!(t.colors.is_empty());
+    let o = layout(&t, Transform::default()).unwrap();
+    check_fixture(&o, "raw_uniform.txt");
+    assert_eq!(
+        o.voxel_attributes(2, 2).unwrap(),
+        (color, esvo::dxt::decode_normal(0x4000_0000))
+    );
+    assert_eq!(layout(&o.to_tree(), Transform::default()).unwrap(), o);
+
+    // The file: flag bit 1, the colour word at byte 28, payloads without colours. The root
+    // slice of the raw tree: 1 split-bit word, 1 mask word, 2 normals.
+    let bytes = file::encode(&t, Transform::default()).unwrap();
+    let word = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap());
+    assert_eq!(word(12), file::FLAG_UNIFORM_COLOR);
+    assert_eq!(word(28), 0xff30_2010);
+    let dir = word(32) as usize;
+    assert_eq!(word(dir + 40), 16, "root payload bytes");
+    let payload = word(dir + 32) as usize;
+    let p: Vec<u32> = (0..4).map(|i| word(payload + 4 * i)).collect();
+    assert_eq!(p, [1, 0x05, 0xc000_0000, 0x4000_0000]);
+    let f = file::parse(&bytes).unwrap();
+    assert_eq!(f.header.uniform_color, Some(color));
+    assert_eq!(f.tree, t);
+    // The DXT tree's root payload: 1 + 1 words and the 4 normal dwords of its block.
+    let mut d = leaf_root(0x01, AttributeKind::Dxt);
+    d.dxt.push(DxtBlock([0, 0, 3, 4, 5, 6]));
+    d.make_uniform(color);
+    let bytes = file::encode(&d, Transform::default()).unwrap();
+    let dir = u32::from_le_bytes(bytes[32..36].try_into().unwrap()) as usize;
+    assert_eq!(bytes[dir + 40], 24, "root payload bytes");
+    assert_eq!(file::parse(&bytes).unwrap().tree, d);
+}
+
+#[test]
+fn uniform_colour_is_refused_where_it_does_not_belong() {
+    let color = [1, 2, 3, 255];
+    for kind in [AttributeKind::Dxt, AttributeKind::Raw] {
+        let mut t = sphere(4, kind, true, 0.3);
+        let good = layout(&t, Transform::default()).unwrap();
+        t.make_uniform(color);
+        let o = layout(&t, Transform::default()).unwrap();
+        validate(&o).unwrap();
+        assert!(o.bytes() < good.bytes());
+        round_trip(&t);
+        // The whole-colour attachment in an octree of one colour, and the other way round.
+        let info = o.blocks[0].node_end as usize;
+        let table = info + 4 + 2 * (o.has_contours as usize);
+        let mut bad = o.clone();
+        bad.words[table] = if kind == AttributeKind::Dxt { 1 } else { 3 };
+        let e = validate(&bad).unwrap_err().to_string();
+        assert!(e.contains("unexpected attachment type"), "{e}");
+        let mut bad = good.clone();
+        bad.uniform_color = Some(color);
+        let e = validate(&bad).unwrap_err().to_string();
+        assert!(e.contains("unexpected attachment type"), "{e}");
+        // Per-voxel colours in a tree that claims one colour.
+        let mut bad = sphere(4, kind, true, 0.3);
+        bad.uniform_color = Some(color);
+        assert!(layout(&bad, Transform::default()).is_err());
+    }
+    let mut none = sphere(4, AttributeKind::None, true, 0.3);
+    let mut o = layout(&none, Transform::default()).unwrap();
+    o.uniform_color = Some(color);
+    assert!(validate(&o)
+        .unwrap_err()
+        .to_string()
+        .contains("without attributes"));
+    none.make_uniform(color);
+    assert_eq!(none.uniform_color, None, "no attributes, no colour");
+    // File headers: the flag without attributes, a colour word without the flag.
+    let mut b = file::encode(&none, Transform::default()).unwrap();
+    b[12] |= file::FLAG_UNIFORM_COLOR as u8;
+    fix_checksums(&mut b);
+    let e = file::parse(&b).unwrap_err().to_string();
+    assert!(e.contains("without attributes"), "{e}");
+    let mut b = small_file();
+    b[28] = 7;
+    fix_checksums(&mut b);
+    let e = file::parse(&b).unwrap_err().to_string();
+    assert!(e.contains("byte 28"), "{e}");
+}
+
+#[test]
 fn sibling_group_moves_past_a_page_boundary() {
     let o = layout(&full_tree(5), Transform::default()).unwrap();
     check_fixture(&o, "page_cross.txt");

@@ -77,7 +77,14 @@ fn shape_octrees() -> Vec<(&'static str, Octree)> {
         },
         ShapeOptions::new(7),
     );
+    // One colour for every voxel: the attachments hold normals only.
+    let mut sphere_uniform = sphere(AttributeKind::Dxt);
+    sphere_uniform.make_uniform([200, 120, 40, 255]);
+    let mut solid_uniform = solid.clone();
+    solid_uniform.make_uniform([30, 160, 220, 255]);
     vec![
+        ("sphere-dxt-uniform", layout(&sphere_uniform, t).unwrap()),
+        ("box-raw-uniform", layout(&solid_uniform, t).unwrap()),
         (
             "sphere-dxt",
             layout(&sphere(AttributeKind::Dxt), t).unwrap(),
@@ -121,6 +128,64 @@ fn vulkan_matches_cpu_on_generated_octrees() {
             // Modes the device does not shade return no colours (the host shades the hits).
             assert!(gpu.render(&ro, Shade::Depth).unwrap().rgb.is_none());
         }
+    }
+}
+
+#[test]
+fn a_mesh_of_one_colour_renders_that_colour_on_cpu_and_vulkan() {
+    let Some(dir) = common::scenes() else { return };
+    let m = esvo::mesh::load(
+        &dir.join("stanford-bunny/stanford-bunny.obj"),
+        &Default::default(),
+    )
+    .unwrap();
+    let b = esvo::build::build(
+        &m,
+        &esvo::build::BuildOptions {
+            levels: 8,
+            ..Default::default()
+        },
+        &Default::default(),
+    )
+    .unwrap();
+    let color = b.uniform_color.expect("the bunny has one colour");
+    assert_eq!(b.tree.uniform_color, Some(color));
+    let o = layout(&b.tree, b.transform).unwrap();
+    let Some(mut gpu) = vulkan(&o) else { return };
+    let lin = color.map(esvo::mesh::srgb::decode);
+    for cam in cameras(&o.transform) {
+        let ro = opts(cam, true, true, 1.0);
+        let cpu = render::render(&o, &ro);
+        assert_gpu_matches("bunny-uniform", &mut gpu, &o, &ro, &cpu);
+        let g = gpu.render(&ro, Shade::Color).unwrap();
+        let rgb = g.rgb.unwrap();
+        let shaded = render::shade(&o, &cpu, &ro, Shade::Color);
+        let mut hits = 0;
+        for (i, h) in cpu.hits.iter().enumerate() {
+            let Some(h) = h else { continue };
+            hits += 1;
+            // The one colour on both, lit by the Lambert factor of the voxel's normal.
+            assert_eq!(o.voxel_attributes(h.node, h.child).unwrap().0, color);
+            for (px, name) in [(rgb[i], "Vulkan"), (shaded[i], "CPU")] {
+                let l = px[0] / lin[0];
+                assert!(
+                    (0..3).all(|k| (px[k] / lin[k] - l).abs() < 1e-4),
+                    "{name} pixel {i}: {px:?} is not a shade of {color:?}"
+                );
+            }
+            if g.frame.hits[i]
+                .as_ref()
+                .is_some_and(|gh| gh.node == h.node && gh.child == h.child)
+            {
+                assert!(
+                    (0..3).all(|k| (rgb[i][k] - shaded[i][k]).abs() < 2e-3),
+                    "pixel {i}: {:?} vs {:?}",
+                    rgb[i],
+                    shaded[i]
+                );
+            }
+        }
+        assert!(hits > 100, "{hits} hits");
     }
 }
 

@@ -155,6 +155,8 @@ struct Child {
     color: [u8; 4],
     normal: Vec3,
     refine: bool,
+    /// Each piece's sample (linear colour, normal), for the attribute test; emptied by it.
+    samples: Vec<(Vec4, Vec3)>,
 }
 
 impl Child {
@@ -177,6 +179,8 @@ struct Pending {
     pieces: Vec<Piece>,
     shape: Option<Polyhedron>,
     work: u64,
+    /// Rank among its parent's non-leaf children: ranks 2i and 2i + 1 share DXT blocks.
+    rank: usize,
 }
 
 fn child_lo(lo: DVec3, size: f64, c: u32) -> DVec3 {
@@ -269,8 +273,9 @@ impl Ctx<'_> {
     }
 
     /// The children of the non-leaf voxel at `level`, `xyz` with its `pieces` and (with
-    /// contours) its `shape`: each child's pieces, shape, contour, attributes and whether it
-    /// refines further.
+    /// contours) its `shape`: each child's pieces, shape, contour, attributes and whether its
+    /// geometry refines further. The attribute test ([`Ctx::attribute_test`]) comes next, once
+    /// the children of the sibling that shares their DXT blocks are known.
     fn children(
         &self,
         level: u32,
@@ -282,8 +287,6 @@ impl Ctx<'_> {
         let lo = DVec3::new(xyz[0] as f64, xyz[1] as f64, xyz[2] as f64) * size;
         let mut split = clip::split8(pieces, lo, size);
         let mut kids = Vec::new();
-        // Per child, each piece's sample (linear colour, normal), for the attribute test.
-        let mut sampled: Vec<Vec<(Vec4, Vec3)>> = Vec::new();
         // Alpha masks can cut away every child of a voxel that its parent kept (the parent saw
         // a larger UV rectangle); the voxel then keeps its unmasked pieces.
         if !split.iter().all(|ps| ps.iter().all(|p| self.masked_out(p))) {
@@ -342,7 +345,6 @@ impl Ctx<'_> {
                 crate::mesh::srgb::encode(col.z),
                 255,
             ]);
-            sampled.push(samples.iter().map(|(sc, sn, _)| (*sc, *sn)).collect());
             kids.push(Child {
                 c,
                 pieces: ps,
@@ -350,61 +352,100 @@ impl Ctx<'_> {
                 contour,
                 color,
                 normal,
-                refine: refine_geometry,
+                refine: refine_geometry && level + 1 < self.opts.levels,
+                samples: samples.iter().map(|(sc, sn, _)| (*sc, *sn)).collect(),
             });
         }
-        // Attribute refinement against the decoded, encoded values (children of the deepest
-        // level cannot refine: no test there).
+        kids
+    }
+
+    /// Attribute refinement of the children of sibling voxels at `level` (`groups[i]` = the
+    /// children of the sibling of rank i, in rank order): every child whose *stored* value —
+    /// encoded exactly as the tree stores it — differs from one of its input samples by more
+    /// than the tolerances refines. DXT encodes the children of ranks 2i and 2i + 1 as one
+    /// block of 16 texels from the same quantised colours and normals as [`encode_dxt`], so the
+    /// block tested is the block stored. Children of the deepest level cannot refine.
+    fn attribute_test(&self, level: u32, groups: &mut [&mut Vec<Child>]) {
         let last = level + 1 >= self.opts.levels;
-        let open = kids.iter().any(|k| !k.refine);
-        if self.opts.attributes != AttributeKind::None && !last && open {
-            let decoded: Vec<([u8; 4], Vec3)> = match self.opts.attributes {
-                AttributeKind::Dxt => {
-                    let mut texels = [None; 16];
-                    for k in &kids {
-                        texels[k.c as usize] = Some(Texel {
-                            color: [k.color[0], k.color[1], k.color[2]],
-                            normal: k.normal,
+        if self.opts.attributes == AttributeKind::None || last {
+            for kids in groups.iter_mut() {
+                for k in kids.iter_mut() {
+                    k.samples = Vec::new();
+                }
+            }
+            return;
+        }
+        for pair in groups.chunks_mut(2) {
+            if !pair.iter().any(|kids| kids.iter().any(|k| !k.refine)) {
+                for k in pair.iter_mut().flat_map(|kids| kids.iter_mut()) {
+                    k.samples = Vec::new();
+                }
+                continue;
+            }
+            let quantised = |k: &Child| {
+                (
+                    dxt::decode_color(dxt::encode_color(k.color)),
+                    dxt::decode_normal(dxt::encode_normal(k.normal)),
+                )
+            };
+            let block = (self.opts.attributes == AttributeKind::Dxt).then(|| {
+                let mut texels = [None; 16];
+                for (h, kids) in pair.iter().enumerate() {
+                    for k in kids.iter() {
+                        let (c, normal) = quantised(k);
+                        texels[8 * h + k.c as usize] = Some(Texel {
+                            color: [c[0], c[1], c[2]],
+                            normal,
                         });
                     }
-                    let b = dxt::encode_block(&texels);
-                    kids.iter()
-                        .map(|k| {
+                }
+                dxt::encode_block(&texels)
+            });
+            for (h, kids) in pair.iter_mut().enumerate() {
+                for k in kids.iter_mut() {
+                    let samples = std::mem::take(&mut k.samples);
+                    if k.refine {
+                        continue;
+                    }
+                    let (dc, dn) = match &block {
+                        Some(b) => {
+                            let t = 8 * h + k.c as usize;
                             (
-                                dxt::decode_block_color(&b, k.c as usize),
-                                dxt::decode_block_normal(&b, k.c as usize),
+                                dxt::decode_block_color(b, t),
+                                dxt::decode_block_normal(b, t),
                             )
-                        })
-                        .collect()
+                        }
+                        None => quantised(k),
+                    };
+                    k.refine = samples.iter().any(|(sc, sn)| {
+                        let color_bad = self.uniform_color.is_none()
+                            && [sc.x, sc.y, sc.z].iter().zip(&dc).any(|(a, b)| {
+                                (crate::mesh::srgb::encode(*a) as f32 - *b as f32).abs() / 255.0
+                                    > self.opts.color_error
+                            });
+                        color_bad || (*sn - dn).length() > self.opts.normal_error
+                    });
                 }
-                _ => kids
-                    .iter()
-                    .map(|k| {
-                        (
-                            dxt::decode_color(dxt::encode_color(k.color)),
-                            dxt::decode_normal(dxt::encode_normal(k.normal)),
-                        )
-                    })
-                    .collect(),
-            };
-            for ((k, (dc, dn)), samples) in kids.iter_mut().zip(decoded).zip(&sampled) {
-                if k.refine {
-                    continue;
-                }
-                k.refine = samples.iter().any(|(sc, sn)| {
-                    let color_bad = self.uniform_color.is_none()
-                        && [sc.x, sc.y, sc.z].iter().zip(&dc).any(|(a, b)| {
-                            (crate::mesh::srgb::encode(*a) as f32 - *b as f32).abs() / 255.0
-                                > self.opts.color_error
-                        });
-                    color_bad || (*sn - dn).length() > self.opts.normal_error
-                });
             }
         }
-        for k in &mut kids {
-            k.refine &= level + 1 < self.opts.levels;
-        }
-        kids
+    }
+
+    /// The children of each refined child in `kids` (those of the voxel at `level`, `xyz`),
+    /// attribute-tested together: what [`Ctx::build_into`] takes for each of them.
+    fn grandchildren(&self, level: u32, xyz: [u32; 3], kids: &mut [Child]) -> Vec<Vec<Child>> {
+        let mut next: Vec<Vec<Child>> = kids
+            .iter_mut()
+            .filter(|k| k.refine)
+            .map(|k| {
+                let g = self.children(level + 1, k.xyz(xyz), &k.pieces, k.shape.as_ref());
+                // Everything below this child is in its children now.
+                k.pieces = Vec::new();
+                k.shape = None;
+                g
+            })
+            .collect();
+        self.attribute_test(level + 1, &mut next.iter_mut().collect::<Vec<_>>());
+        next
     }
 
     /// Write node `n` for its children `kids` (masks, contours, raw attributes) and reserve the
@@ -475,35 +516,47 @@ impl Ctx<'_> {
         (shares, kept)
     }
 
-    /// Fill `out.nodes[n]` (the voxel at `level`, `xyz`, non-leaf) and everything below it,
-    /// depth first; `work` are its progress units.
-    #[allow(clippy::too_many_arguments)]
+    /// Fill `out.nodes[n]` (the voxel at `level`, `xyz`, non-leaf, with its attribute-tested
+    /// children `kids`) and everything below it, depth first; `work` are its progress units.
     fn build_into(
         &self,
         out: &mut Frag,
         n: usize,
         level: u32,
         xyz: [u32; 3],
-        pieces: &[Piece],
-        shape: Option<&Polyhedron>,
+        mut kids: Vec<Child>,
         work: u64,
     ) {
-        let kids = self.children(level, xyz, pieces, shape);
         let first = self.store_node(out, n, &kids);
         let (shares, kept) = self.split_work(&kids, work);
+        let next = self.grandchildren(level, xyz, &mut kids);
         let refined = kids.iter().zip(shares).filter(|(k, _)| k.refine);
-        for (i, (k, share)) in refined.enumerate() {
-            self.build_into(
-                out,
-                first + i,
-                level + 1,
-                k.xyz(xyz),
-                &k.pieces,
-                k.shape.as_ref(),
-                share,
-            );
+        for (i, ((k, share), g)) in refined.zip(next).enumerate() {
+            self.build_into(out, first + i, level + 1, k.xyz(xyz), g, share);
         }
         self.progress.work_done.fetch_add(kept, Ordering::Relaxed);
+    }
+
+    /// The children of each frontier voxel, attribute-tested: siblings (consecutive, ranks
+    /// 0, 1, …) in pairs as their DXT blocks pair them.
+    fn frontier_children(&self, frontier: &[Pending]) -> Vec<Vec<Child>> {
+        let mut kids: Vec<Vec<Child>> = frontier
+            .par_iter()
+            .map(|p| self.children(p.level, p.xyz, &p.pieces, p.shape.as_ref()))
+            .collect();
+        let mut i = 0;
+        let mut rest: &mut [Vec<Child>] = &mut kids;
+        while i < frontier.len() {
+            let mut j = i + 1;
+            while j < frontier.len() && frontier[j].rank > frontier[j - 1].rank {
+                j += 1;
+            }
+            let (group, tail) = rest.split_at_mut(j - i);
+            self.attribute_test(frontier[i].level, &mut group.iter_mut().collect::<Vec<_>>());
+            rest = tail;
+            i = j;
+        }
+        kids
     }
 
     /// The whole tree below the root's pieces: breadth first, each level's voxels in parallel,
@@ -521,17 +574,16 @@ impl Ctx<'_> {
             pieces,
             shape: self.opts.contours.then(Polyhedron::cube),
             work: Progress::WORK,
+            rank: 0,
         }];
+        let mut kids = self.frontier_children(&frontier);
         while !frontier.is_empty() && frontier.len() < SUBTREES {
-            let kids: Vec<Vec<Child>> = frontier
-                .par_iter()
-                .map(|p| self.children(p.level, p.xyz, &p.pieces, p.shape.as_ref()))
-                .collect();
             let mut next = Vec::new();
             for (p, kids) in frontier.into_iter().zip(kids) {
                 let mut slot = self.store_node(&mut out, p.slot, &kids);
                 let (shares, kept) = self.split_work(&kids, p.work);
                 self.progress.work_done.fetch_add(kept, Ordering::Relaxed);
+                let mut rank = 0;
                 for (k, work) in kids.into_iter().zip(shares) {
                     if k.refine {
                         next.push(Pending {
@@ -541,12 +593,15 @@ impl Ctx<'_> {
                             pieces: k.pieces,
                             shape: k.shape,
                             work,
+                            rank,
                         });
                         slot += 1;
+                        rank += 1;
                     }
                 }
             }
             frontier = next;
+            kids = self.frontier_children(&frontier);
         }
         let progress = self.progress;
         progress
@@ -567,24 +622,18 @@ impl Ctx<'_> {
         });
         frontier
             .into_iter()
+            .zip(kids)
             .enumerate()
             .par_bridge()
-            .for_each(|(i, p)| {
+            .for_each(|(i, (p, kids))| {
                 let mut f = Frag {
                     nodes: vec![TreeNode::default()],
                     ..Default::default()
                 };
-                self.build_into(
-                    &mut f,
-                    0,
-                    p.level,
-                    p.xyz,
-                    &p.pieces,
-                    p.shape.as_ref(),
-                    p.work,
-                );
                 let slot = p.slot;
-                drop(p); // its pieces
+                let (level, xyz, work) = (p.level, p.xyz, p.work);
+                drop(p); // its pieces: its children have theirs
+                self.build_into(&mut f, 0, level, xyz, kids, work);
                 progress.subtrees_done.fetch_add(1, Ordering::Relaxed);
                 let mut j = join.lock().expect("no subtree task panics");
                 j.waiting.insert(i, (slot, f));
@@ -766,6 +815,10 @@ pub fn build_with_progress(
                     tree.normals = frag.normals;
                 }
                 AttributeKind::Dxt => encode_dxt(&mut tree, &frag.colors, &frag.normals),
+            }
+            // One colour everywhere: stored once, not per voxel.
+            if let Some(color) = uniform_color {
+                tree.make_uniform(color);
             }
         }
     }

@@ -66,7 +66,9 @@ struct Params {
     beam_ch: u32,
     chunk_shift: u32,
     inf: f32,
-    pad: [u32; 3],
+    /// The octree's one colour word (attributes 3 and 4), else 0.
+    uniform_color: u32,
+    pad: [u32; 2],
     srgb: [[f32; 4]; 64],
 }
 
@@ -111,6 +113,7 @@ pub struct VulkanTracer {
     chunk_shift: u32,
     root: u32,
     attributes: u32,
+    uniform_color: u32,
     transform: crate::octree::block::Transform,
     // Drop order: the device before the instance.
     gpu: Gpu,
@@ -183,11 +186,14 @@ impl VulkanTracer {
             queries: None,
             chunk_shift,
             root: octree.root.unwrap_or(u32::MAX),
-            attributes: match octree.attributes {
-                AttributeKind::None => 0,
-                AttributeKind::Dxt => 1,
-                AttributeKind::Raw => 2,
+            attributes: match (octree.attributes, octree.uniform_color) {
+                (AttributeKind::None, _) => 0,
+                (AttributeKind::Dxt, None) => 1,
+                (AttributeKind::Raw, None) => 2,
+                (AttributeKind::Dxt, Some(_)) => 3,
+                (AttributeKind::Raw, Some(_)) => 4,
             },
+            uniform_color: octree.uniform_color.map_or(0, crate::dxt::encode_color),
             transform: octree.transform,
             gpu,
             _instance: instance,
@@ -552,7 +558,8 @@ impl VulkanTracer {
             beam_ch: ch,
             chunk_shift: self.chunk_shift,
             inf: f32::INFINITY,
-            pad: [0; 3],
+            uniform_color: self.uniform_color,
+            pad: [0; 2],
             srgb,
         };
         let f = self.frame.as_ref().expect("frame buffers");

@@ -67,6 +67,9 @@ pub struct Octree {
     pub attributes: AttributeKind,
     pub has_contours: bool,
     pub transform: Transform,
+    /// The one colour (sRGB RGBA8) of every voxel when the octree stores no per-voxel colours
+    /// (its attachments are then [`attach::NORMAL_DXT`] or [`attach::NORMAL_RAW`]).
+    pub uniform_color: Option<[u8; 4]>,
 }
 
 /// Dword alignment of sibling groups: 4 with DXT attachments (two descriptors share one DXT
@@ -104,10 +107,11 @@ fn group_attach(tree: &VoxelTree, n: usize) -> usize {
     for i in 0..k {
         let ch = tree.nodes[node.first_child as usize + i];
         attach += ch.contour_mask.count_ones() as usize;
+        let per_value = 2 - tree.uniform_color.is_some() as usize;
         attach += match tree.attributes {
             AttributeKind::None => 0,
-            AttributeKind::Dxt => 3,
-            AttributeKind::Raw => 1 + 2 * ch.valid.count_ones() as usize,
+            AttributeKind::Dxt => 1 + per_value,
+            AttributeKind::Raw => 1 + per_value * ch.valid.count_ones() as usize,
         };
     }
     attach
@@ -265,11 +269,15 @@ impl Layouter<'_> {
                     }
                 }
                 AttributeKind::Raw => {
+                    // Offsets count values: (colour, normal) pairs, or normals alone.
+                    let per_value = 2 - tree.uniform_color.is_some() as usize;
                     bw.raw_slots
-                        .push(((a - bw.start) / 2, (bw.raw_values.len() / 2) as u32));
+                        .push(((a - bw.start) / 2, (bw.raw_values.len() / per_value) as u32));
                     let v0 = node.attr as usize;
                     for j in 0..node.valid.count_ones() as usize {
-                        bw.raw_values.push(tree.colors[v0 + j]);
+                        if tree.uniform_color.is_none() {
+                            bw.raw_values.push(tree.colors[v0 + j]);
+                        }
                         bw.raw_values.push(tree.normals[v0 + j]);
                     }
                 }
@@ -330,10 +338,13 @@ impl Layouter<'_> {
         if !bw.contours.is_empty() || self.tree.has_contours() {
             kinds.push(attach::CONTOUR);
         }
-        match self.tree.attributes {
-            AttributeKind::None => {}
-            AttributeKind::Dxt => kinds.push(attach::COLOR_NORMAL_DXT),
-            AttributeKind::Raw => kinds.push(attach::COLOR_NORMAL_RAW),
+        let uniform = self.tree.uniform_color.is_some();
+        match (self.tree.attributes, uniform) {
+            (AttributeKind::None, _) => {}
+            (AttributeKind::Dxt, false) => kinds.push(attach::COLOR_NORMAL_DXT),
+            (AttributeKind::Dxt, true) => kinds.push(attach::NORMAL_DXT),
+            (AttributeKind::Raw, false) => kinds.push(attach::COLOR_NORMAL_RAW),
+            (AttributeKind::Raw, true) => kinds.push(attach::NORMAL_RAW),
         }
         let mut pos = align_up(info + BLOCK_INFO_DWORDS + 2 * kinds.len(), 2);
         let mut table = Vec::new();
@@ -350,11 +361,13 @@ impl Layouter<'_> {
                     }
                     bw.contours.clone()
                 }
-                attach::COLOR_NORMAL_DXT => {
+                attach::COLOR_NORMAL_DXT | attach::NORMAL_DXT => {
+                    // Normals only: the block without its colour dwords 0 and 1.
+                    let (skip, size) = if uniform { (2, 4) } else { (0, 6) };
                     let units = (node_end - bw.start).div_ceil(4);
-                    let mut d = vec![0u32; units * 6];
+                    let mut d = vec![0u32; units * size];
                     for &(u, b) in &bw.dxt {
-                        d[u * 6..u * 6 + 6].copy_from_slice(&b.0);
+                        d[u * size..u * size + size].copy_from_slice(&b.0[skip..]);
                     }
                     d
                 }
@@ -429,6 +442,9 @@ pub fn layout(tree: &VoxelTree, transform: Transform) -> Result<Octree, LayoutEr
         attributes: tree.attributes,
         has_contours: tree.has_contours(),
         transform,
+        uniform_color: tree
+            .uniform_color
+            .filter(|_| tree.attributes != AttributeKind::None),
     };
     if tree.nodes.is_empty() {
         return Ok(octree);
@@ -607,9 +623,9 @@ impl Octree {
     pub fn voxel_attributes(&self, addr: u32, c: u32) -> Option<([u8; 4], glam::Vec3)> {
         let info = self.block_info(addr);
         let start = info - self.words[info as usize + 2];
-        match self.attributes {
-            AttributeKind::None => None,
-            AttributeKind::Dxt => {
+        match (self.attributes, self.uniform_color) {
+            (AttributeKind::None, _) => None,
+            (AttributeKind::Dxt, None) => {
                 let pool = self.attachment(info, attach::COLOR_NORMAL_DXT)?;
                 let rel = addr - start;
                 let b = (pool + rel / 4 * 6) as usize;
@@ -620,17 +636,38 @@ impl Octree {
                     crate::dxt::decode_block_normal(&block, texel),
                 ))
             }
-            AttributeKind::Raw => {
-                let pool = self.attachment(info, attach::COLOR_NORMAL_RAW)?;
+            (AttributeKind::Dxt, Some(color)) => {
+                let pool = self.attachment(info, attach::NORMAL_DXT)?;
+                let rel = addr - start;
+                let b = (pool + rel / 4 * 4) as usize;
+                let n: [u32; 4] = self.words[b..b + 4].try_into().ok()?;
+                let block = DxtBlock([0, 0, n[0], n[1], n[2], n[3]]);
+                let texel = (c + 8 * ((rel / 2) & 1)) as usize;
+                Some((color, crate::dxt::decode_block_normal(&block, texel)))
+            }
+            (AttributeKind::Raw, uniform) => {
+                let kind = match uniform {
+                    None => attach::COLOR_NORMAL_RAW,
+                    Some(_) => attach::NORMAL_RAW,
+                };
+                let pool = self.attachment(info, kind)?;
                 let slots = (self.words[info as usize + 2]) / 2;
                 let off = self.words[(pool + (addr - start) / 2) as usize];
                 let d = self.descriptor(addr);
-                let v =
-                    (pool + slots + 2 * (off + ChildDescriptor::rank(d.valid_mask(), c))) as usize;
-                Some((
-                    crate::dxt::decode_color(self.words[v]),
-                    crate::dxt::decode_normal(self.words[v + 1]),
-                ))
+                let rank = off + ChildDescriptor::rank(d.valid_mask(), c);
+                Some(match uniform {
+                    None => {
+                        let v = (pool + slots + 2 * rank) as usize;
+                        (
+                            crate::dxt::decode_color(self.words[v]),
+                            crate::dxt::decode_normal(self.words[v + 1]),
+                        )
+                    }
+                    Some(color) => {
+                        let v = (pool + slots + rank) as usize;
+                        (color, crate::dxt::decode_normal(self.words[v]))
+                    }
+                })
             }
         }
     }
@@ -652,6 +689,8 @@ impl Octree {
     /// Rebuild the layout-free tree (nodes in breadth-first order). The octree must be valid.
     pub fn to_tree(&self) -> VoxelTree {
         let mut tree = VoxelTree::empty(self.levels, self.attributes);
+        tree.uniform_color = self.uniform_color;
+        let uniform = self.uniform_color.is_some();
         let Some(root) = self.root else { return tree };
         let mut queue = std::collections::VecDeque::new();
         tree.nodes.push(TreeNode::default());
@@ -674,16 +713,25 @@ impl Octree {
             match self.attributes {
                 AttributeKind::None => {}
                 AttributeKind::Raw => {
-                    node.attr = tree.colors.len() as u32;
+                    node.attr = tree.normals.len() as u32;
                     let info = self.block_info(addr);
                     let start = info - self.words[info as usize + 2];
-                    let pool = self.attachment(info, attach::COLOR_NORMAL_RAW).unwrap_or(0);
+                    let kind = match uniform {
+                        false => attach::COLOR_NORMAL_RAW,
+                        true => attach::NORMAL_RAW,
+                    };
+                    let pool = self.attachment(info, kind).unwrap_or(0);
                     let slots = self.words[info as usize + 2] / 2;
                     let off = self.words[(pool + (addr - start) / 2) as usize];
                     for j in 0..d.valid_mask().count_ones() {
-                        let v = (pool + slots + 2 * (off + j)) as usize;
-                        tree.colors.push(self.words[v]);
-                        tree.normals.push(self.words[v + 1]);
+                        if uniform {
+                            tree.normals
+                                .push(self.words[(pool + slots + off + j) as usize]);
+                        } else {
+                            let v = (pool + slots + 2 * (off + j)) as usize;
+                            tree.colors.push(self.words[v]);
+                            tree.normals.push(self.words[v + 1]);
+                        }
                     }
                 }
                 AttributeKind::Dxt => {
@@ -691,11 +739,17 @@ impl Octree {
                     let start = info - self.words[info as usize + 2];
                     let rel = addr - start;
                     if (rel / 2) & 1 == 0 {
-                        let pool = self.attachment(info, attach::COLOR_NORMAL_DXT).unwrap_or(0);
-                        let b = (pool + rel / 4 * 6) as usize;
-                        tree.dxt.push(DxtBlock(
-                            self.words[b..b + 6].try_into().unwrap_or_default(),
-                        ));
+                        let mut block = DxtBlock::default();
+                        if uniform {
+                            let pool = self.attachment(info, attach::NORMAL_DXT).unwrap_or(0);
+                            let b = (pool + rel / 4 * 4) as usize;
+                            block.0[2..].copy_from_slice(&self.words[b..b + 4]);
+                        } else {
+                            let pool = self.attachment(info, attach::COLOR_NORMAL_DXT).unwrap_or(0);
+                            let b = (pool + rel / 4 * 6) as usize;
+                            block.0.copy_from_slice(&self.words[b..b + 6]);
+                        }
+                        tree.dxt.push(block);
                     }
                     node.attr = tree.dxt.len() as u32 - 1;
                 }

@@ -24,6 +24,9 @@ pub const DIR_ENTRY_BYTES: usize = 48;
 pub const SLICE_BYTES: usize = 1 << 20;
 /// Header flag: the octree carries contours.
 pub const FLAG_CONTOURS: u32 = 1;
+/// Header flag: every voxel has the one colour at header offset 28; the payloads store normals
+/// only.
+pub const FLAG_UNIFORM_COLOR: u32 = 2;
 pub(crate) const NONE: u32 = u32::MAX;
 
 /// One slice directory entry.
@@ -51,6 +54,8 @@ pub struct Header {
     pub slice_count: u32,
     pub directory_offset: u64,
     pub transform: Transform,
+    /// The one colour (sRGB RGBA8) of every voxel ([`FLAG_UNIFORM_COLOR`]).
+    pub uniform_color: Option<[u8; 4]>,
 }
 
 /// A whole file, decoded.
@@ -138,10 +143,11 @@ fn payload_bytes(tree: &VoxelTree, voxels: &[Voxel]) -> usize {
             let node = tree.nodes[n as usize];
             split += 1;
             words += node.contour_mask.count_ones() as usize;
+            let per_value = 2 - tree.uniform_color.is_some() as usize;
             words += match tree.attributes {
                 AttributeKind::None => 0,
-                AttributeKind::Raw => 2 * node.valid.count_ones() as usize,
-                AttributeKind::Dxt => 6 * (rank % 2 == 0) as usize,
+                AttributeKind::Raw => per_value * node.valid.count_ones() as usize,
+                AttributeKind::Dxt => (2 + 2 * per_value) * (rank % 2 == 0) as usize,
             };
             rank += 1;
         }
@@ -172,13 +178,17 @@ fn encode_slice(tree: &VoxelTree, voxels: &[Voxel], next: &mut Vec<Voxel>) -> Ve
             AttributeKind::None => {}
             AttributeKind::Raw => {
                 for i in 0..node.valid.count_ones() as usize {
-                    attrs.push(tree.colors[node.attr as usize + i]);
+                    if tree.uniform_color.is_none() {
+                        attrs.push(tree.colors[node.attr as usize + i]);
+                    }
                     attrs.push(tree.normals[node.attr as usize + i]);
                 }
             }
             AttributeKind::Dxt => {
                 if rank % 2 == 0 {
-                    attrs.extend_from_slice(&tree.dxt[node.attr as usize].0);
+                    // Normals only (dwords 2..6) in a tree of one colour.
+                    let skip = 2 * tree.uniform_color.is_some() as usize;
+                    attrs.extend_from_slice(&tree.dxt[node.attr as usize].0[skip..]);
                 }
             }
         }
@@ -324,11 +334,15 @@ pub fn encode_with_slice_bytes(
             FLAG_CONTOURS
         } else {
             0
+        } | if tree.uniform_color.is_some() {
+            FLAG_UNIFORM_COLOR
+        } else {
+            0
         },
         tree.attributes as u32,
         tree.levels,
         infos.len() as u32,
-        0,
+        tree.uniform_color.map_or(0, crate::dxt::encode_color),
     ] {
         out.extend_from_slice(&w.to_le_bytes());
     }
@@ -423,11 +437,24 @@ pub fn parse_header(b: &[u8]) -> Result<Header, FormatError> {
         return Err(h("header checksum mismatch"));
     }
     let flags = u32_at(b, 12);
-    if flags & !FLAG_CONTOURS != 0 {
+    if flags & !(FLAG_CONTOURS | FLAG_UNIFORM_COLOR) != 0 {
         return Err(h(&format!("unknown flags {flags:#x}")));
     }
     let attributes = AttributeKind::from_u32(u32_at(b, 16))
         .ok_or_else(|| h(&format!("unknown attribute kind {}", u32_at(b, 16))))?;
+    let uniform_color = if flags & FLAG_UNIFORM_COLOR != 0 {
+        if attributes == AttributeKind::None {
+            return Err(h("uniform colour flag on a file without attributes"));
+        }
+        Some(crate::dxt::decode_color(u32_at(b, 28)))
+    } else {
+        if u32_at(b, 28) != 0 {
+            return Err(h(
+                "header word at byte 28 is not 0 without the uniform colour flag",
+            ));
+        }
+        None
+    };
     let levels = u32_at(b, 20);
     if levels == 0 || levels > MAX_LEVELS {
         return Err(h(&format!("{levels} levels (at most {MAX_LEVELS})")));
@@ -450,6 +477,7 @@ pub fn parse_header(b: &[u8]) -> Result<Header, FormatError> {
         slice_count: u32_at(b, 24),
         directory_offset: u64_at(b, 32),
         transform,
+        uniform_color,
     })
 }
 
@@ -732,8 +760,13 @@ pub(crate) fn decode_slice_payload(
         tree.contours.extend_from_slice(&words[r]);
         match tree.attributes {
             AttributeKind::None => {}
+            AttributeKind::Raw if tree.uniform_color.is_some() => {
+                node.attr = tree.normals.len() as u32;
+                let r = take(&mut pos, valid.count_ones() as usize)?;
+                tree.normals.extend_from_slice(&words[r]);
+            }
             AttributeKind::Raw => {
-                node.attr = tree.colors.len() as u32;
+                node.attr = tree.normals.len() as u32;
                 let r = take(&mut pos, 2 * valid.count_ones() as usize)?;
                 for pair in words[r].chunks_exact(2) {
                     tree.colors.push(pair[0]);
@@ -742,9 +775,13 @@ pub(crate) fn decode_slice_payload(
             }
             AttributeKind::Dxt => {
                 if rank % 2 == 0 {
-                    let r = take(&mut pos, 6)?;
-                    tree.dxt
-                        .push(DxtBlock(words[r].try_into().expect("6 words")));
+                    let mut block = DxtBlock::default();
+                    if tree.uniform_color.is_some() {
+                        block.0[2..].copy_from_slice(&words[take(&mut pos, 4)?]);
+                    } else {
+                        block.0.copy_from_slice(&words[take(&mut pos, 6)?]);
+                    }
+                    tree.dxt.push(block);
                 }
                 node.attr = tree.dxt.len() as u32 - 1;
             }
@@ -773,6 +810,7 @@ pub fn parse(b: &[u8]) -> Result<EsvoFile, FormatError> {
     let header = parse_header(b)?;
     let slices = parse_directory(b, &header)?;
     let mut tree = VoxelTree::empty(header.levels, header.attributes);
+    tree.uniform_color = header.uniform_color;
     let mut lists: Vec<Option<Vec<Voxel>>> = vec![None; slices.len()];
     lists[0] = Some(vec![Voxel {
         parent: NONE,

@@ -39,8 +39,14 @@ pub const MAX_CONTOUR_PTR: u32 = (1 << 24) - 1;
 pub mod attach {
     /// DXT-like colour + normal blocks, one per 4-dword node-area unit.
     pub const COLOR_NORMAL_DXT: u32 = 1;
+    /// The normal half of DXT blocks (4 dwords per 4-dword node-area unit), for octrees of one
+    /// colour (the colour is in the octree, not per voxel).
+    pub const NORMAL_DXT: u32 = 2;
     /// Uncompressed colour + normal, one offset per node qword slot plus value pairs.
     pub const COLOR_NORMAL_RAW: u32 = 3;
+    /// Uncompressed normals only (octrees of one colour): one offset per node qword slot plus
+    /// one normal per valid child.
+    pub const NORMAL_RAW: u32 = 5;
     /// Contours, 32 bits each, reached through the descriptor's contour pointer.
     pub const CONTOUR: u32 = 6;
 }

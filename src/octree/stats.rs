@@ -35,6 +35,8 @@ pub struct Report {
     pub version: u32,
     pub levels: u32,
     pub attributes: &'static str,
+    /// The one colour (sRGB RGBA8) of every voxel when no per-voxel colours are stored.
+    pub uniform_color: Option<[u8; 4]>,
     pub contours: bool,
     pub world_min: [f64; 3],
     pub world_size: f64,
@@ -67,7 +69,8 @@ pub struct ByteBreakdown {
     pub page_padding: u64,
     /// Contours (4 bytes each).
     pub contours: u64,
-    /// DXT blocks that hold the texels of one or two descriptors.
+    /// DXT blocks that hold the texels of one or two descriptors (their normal halves only in
+    /// an octree of one colour).
     pub dxt_blocks: u64,
     /// DXT blocks of node-area units without a descriptor (headers, far slots, padding).
     pub dxt_unused: u64,
@@ -85,6 +88,12 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
         return b;
     };
     let align = node_align(octree.attributes) as u64;
+    // Dwords per DXT unit and per raw value: normals only in an octree of one colour.
+    let (dxt_size, raw_size) = if octree.uniform_color.is_some() {
+        (4, 1)
+    } else {
+        (6, 2)
+    };
     let (mut descriptors, mut far, mut padding, mut contours) = (0u64, 0u64, 0u64, 0u64);
     let (mut texel_units, mut valid) = (0u64, 0u64);
     // Sibling groups: the root alone, then each descriptor's non-leaf children.
@@ -115,7 +124,7 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
         let area = (block.node_end - block.start) as u64;
         node_area += area;
         headers += area.div_ceil(PAGE_DWORDS as u64) * align;
-        dxt_pool += area.div_ceil(4) * 6;
+        dxt_pool += area.div_ceil(4) * dxt_size;
         raw_slots += area / 2;
     }
     b.descriptors = 8 * descriptors;
@@ -128,11 +137,11 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
     match octree.attributes {
         AttributeKind::None => {}
         AttributeKind::Dxt => {
-            b.dxt_blocks = 24 * texel_units;
+            b.dxt_blocks = 4 * dxt_size * texel_units;
             b.dxt_unused = 4 * dxt_pool - b.dxt_blocks;
         }
         AttributeKind::Raw => {
-            b.raw = 4 * (raw_slots + 2 * valid);
+            b.raw = 4 * (raw_slots + raw_size * valid);
         }
     }
     let counted = b.descriptors
@@ -189,6 +198,7 @@ pub fn report(file: &EsvoFile, octree: &Octree) -> Report {
         version: file.header.version,
         levels: file.header.levels,
         attributes: file.header.attributes.name(),
+        uniform_color: file.header.uniform_color,
         contours: file.tree.has_contours(),
         world_min: file.header.transform.min,
         world_size: file.header.transform.size,

@@ -67,6 +67,10 @@ pub struct VoxelTree {
     pub colors: Vec<u32>,
     pub normals: Vec<u32>,
     pub dxt: Vec<DxtBlock>,
+    /// The one colour (sRGB RGBA8) of every voxel, when the tree has no per-voxel colours:
+    /// then `Raw` trees have no `colors` (`attr` indexes `normals`) and the colour dwords
+    /// (0 and 1) of every DXT block are 0.
+    pub uniform_color: Option<[u8; 4]>,
 }
 
 /// Counts of one voxel level (level 1 = the root's children).
@@ -90,6 +94,22 @@ impl VoxelTree {
             colors: Vec::new(),
             normals: Vec::new(),
             dxt: Vec::new(),
+            uniform_color: None,
+        }
+    }
+
+    /// Give every voxel the colour `color` and drop the per-voxel colours (raw colours, the
+    /// colour dwords of DXT blocks): what a mesh without colour variation stores. No-op without
+    /// attributes.
+    pub fn make_uniform(&mut self, color: [u8; 4]) {
+        if self.attributes == AttributeKind::None {
+            return;
+        }
+        self.uniform_color = Some(color);
+        self.colors = Vec::new();
+        for b in &mut self.dxt {
+            b.0[0] = 0;
+            b.0[1] = 0;
         }
     }
 
@@ -119,6 +139,14 @@ impl VoxelTree {
         if self.levels == 0 || self.levels > MAX_LEVELS {
             return Err(format!("levels {} outside 1..=23", self.levels));
         }
+        if self.uniform_color.is_some() {
+            if self.attributes == AttributeKind::None {
+                return Err("a uniform colour without attributes".into());
+            }
+            if !self.colors.is_empty() || self.dxt.iter().any(|b| b.0[0] | b.0[1] != 0) {
+                return Err("per-voxel colours in a tree of one colour".into());
+            }
+        }
         if self.nodes.is_empty() {
             return Ok(());
         }
@@ -145,7 +173,11 @@ impl VoxelTree {
                 AttributeKind::None => {}
                 AttributeKind::Raw => {
                     let na = node.valid.count_ones() as usize;
-                    if node.attr as usize + na > self.colors.len().min(self.normals.len()) {
+                    let values = match self.uniform_color {
+                        Some(_) => self.normals.len(),
+                        None => self.colors.len().min(self.normals.len()),
+                    };
+                    if node.attr as usize + na > values {
                         return Err(format!("node {n}: attribute index out of range"));
                     }
                 }

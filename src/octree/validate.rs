@@ -42,6 +42,18 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
         return err(0u32, "more than 2^32 words");
     }
     let align = node_align(o.attributes) as u32;
+    if o.uniform_color.is_some() && o.attributes == AttributeKind::None {
+        return err(0u32, "a uniform colour on an octree without attributes");
+    }
+    let uniform = o.uniform_color.is_some();
+    // Dwords per DXT unit (a block, or its normal half in an octree of one colour) and per raw
+    // value (colour and normal, or the normal alone).
+    let (dxt_size, raw_size) = if uniform { (4u64, 1u64) } else { (6, 2) };
+    let (dxt_kind, raw_kind) = if uniform {
+        (attach::NORMAL_DXT, attach::NORMAL_RAW)
+    } else {
+        (attach::COLOR_NORMAL_DXT, attach::COLOR_NORMAL_RAW)
+    };
     let mut views = Vec::with_capacity(o.blocks.len());
     let mut prev_end = 0u64;
     for (bi, b) in o.blocks.iter().enumerate() {
@@ -124,9 +136,9 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
             let range = Some((p as u32, next as u32));
             match kind {
                 attach::CONTOUR => view.contours = range,
-                attach::COLOR_NORMAL_DXT if o.attributes == AttributeKind::Dxt => {
+                k if k == dxt_kind && o.attributes == AttributeKind::Dxt => {
                     let units = (node_end - start).div_ceil(4);
-                    if next - p < units * 6 {
+                    if next - p < units * dxt_size {
                         return err(
                             p,
                             format!("block {bi}: DXT pool holds fewer than {units} blocks"),
@@ -134,7 +146,7 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
                     }
                     view.attrs = range;
                 }
-                attach::COLOR_NORMAL_RAW if o.attributes == AttributeKind::Raw => {
+                k if k == raw_kind && o.attributes == AttributeKind::Raw => {
                     if next - p < (node_end - start) / 2 {
                         return err(p, format!("block {bi}: raw attribute slot table too short"));
                     }
@@ -217,14 +229,15 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
             let rel = (addr - v.start) as u64;
             match o.attributes {
                 AttributeKind::Dxt => {
-                    if lo as u64 + rel / 4 * 6 + 6 > hi as u64 {
+                    if lo as u64 + (rel / 4 + 1) * dxt_size > hi as u64 {
                         return err(addr, "DXT block out of its pool");
                     }
                 }
                 _ => {
                     let slots = (v.node_end - v.start) as u64 / 2;
                     let off = o.words[lo as usize + rel as usize / 2] as u64;
-                    if lo as u64 + slots + 2 * (off + valid.count_ones() as u64) > hi as u64 {
+                    if lo as u64 + slots + raw_size * (off + valid.count_ones() as u64) > hi as u64
+                    {
                         return err(addr, "raw attribute values out of their pool");
                     }
                 }

@@ -262,6 +262,7 @@ impl Streamer {
                 attributes: header.attributes,
                 has_contours: header.flags & file::FLAG_CONTOURS != 0,
                 transform: header.transform,
+                uniform_color: header.uniform_color,
             },
             page_owner: vec![FREE; pages as usize],
             resident: vec![None; n],
@@ -808,6 +809,7 @@ impl Streamer {
     fn prepare(&self, id: u32, bytes: &[u8]) -> Result<Prepared, String> {
         let si = self.slices[id as usize];
         let mut mini = VoxelTree::empty(self.header.levels, self.header.attributes);
+        mini.uniform_color = self.header.uniform_color;
         let mut voxels = Vec::new();
         // The parents of this slice's voxels: the parent slice's nodes inside its cube.
         let mut parents: Vec<NodeRec> = Vec::new();
