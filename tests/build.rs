@@ -349,6 +349,106 @@ fn one_colour_everywhere_does_not_refine_or_vary() {
     assert!(build::uniform_color(&m).is_none());
 }
 
+/// An icosphere in three flat colours (by octant of the surface), as OBJ + MTL.
+fn three_colour_sphere(dir: &Path) -> PathBuf {
+    let (v, f) = common::icosphere(3, DVec3::ZERO, 1.0);
+    std::fs::write(
+        dir.join("three.mtl"),
+        "newmtl r\nKd 0.8 0.1 0.1\nnewmtl g\nKd 0.1 0.7 0.2\nnewmtl b\nKd 0.2 0.3 0.9\n",
+    )
+    .unwrap();
+    let mut s = String::from("mtllib three.mtl\n");
+    for p in &v {
+        s += &format!("v {} {} {}\n", p.x, p.y, p.z);
+    }
+    for t in &f {
+        let c = (v[t[0]] + v[t[1]] + v[t[2]]) / 3.0;
+        let m = if c.x > 0.3 { "r" } else if c.z > 0.0 { "g" } else { "b" };
+        s += &format!("usemtl {m}\nf {} {} {}\n", t[0] + 1, t[1] + 1, t[2] + 1);
+    }
+    let path = dir.join("three.obj");
+    std::fs::write(&path, s).unwrap();
+    path
+}
+
+/// Every voxel's (level, xyz) → its parent's descriptor address and its child slot.
+fn voxel_slots(o: &esvo::octree::Octree) -> std::collections::HashMap<(u32, [u32; 3]), (u32, u32)> {
+    let mut out = std::collections::HashMap::new();
+    let mut stack = vec![(o.root.unwrap(), 0u32, [0u32; 3])];
+    while let Some((addr, level, xyz)) = stack.pop() {
+        let d = o.descriptor(addr);
+        let g = o.child_group(addr);
+        let mut rank = 0;
+        for c in 0..8u32 {
+            if d.valid_mask() >> c & 1 == 0 {
+                continue;
+            }
+            let cx = [0, 1, 2].map(|i| 2 * xyz[i] + (c >> i & 1));
+            out.insert((level + 1, cx), (addr, c));
+            if d.nonleaf_mask() >> c & 1 != 0 {
+                stack.push((g + 2 * rank, level + 1, cx));
+                rank += 1;
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn stored_attributes_are_within_the_tolerances_that_stopped_refinement() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mesh::load(&three_colour_sphere(dir.path()), &LoadOptions::default()).unwrap();
+    assert!(build::uniform_color(&m).is_none());
+    let levels = 8;
+    for attributes in [AttributeKind::Dxt, AttributeKind::Raw] {
+        let o = BuildOptions {
+            attributes,
+            color_error: 6.0 / 255.0,
+            normal_error: 0.08,
+            ..opts(levels, true)
+        };
+        let b = build_mesh(&m, o);
+        let stored = esvo::octree::layout(&b.tree, b.transform).unwrap();
+        // The filtered values of every voxel: a raw build that refines everywhere (no
+        // tolerance) has every voxel down to the deepest level, with its filtered colour and
+        // normal stored exactly (normals to 2^-13).
+        let all = build_mesh(
+            &m,
+            BuildOptions {
+                attributes: AttributeKind::Raw,
+                color_error: 0.0,
+                normal_error: 0.0,
+                ..o
+            },
+        );
+        let reference = esvo::octree::layout(&all.tree, all.transform).unwrap();
+        let ref_slots = voxel_slots(&reference);
+        let (mut checked, mut leaves) = (0, 0);
+        for ((level, xyz), (addr, c)) in voxel_slots(&stored) {
+            let leaf = stored.descriptor(addr).nonleaf_mask() >> c & 1 == 0;
+            if !leaf || level >= levels {
+                continue;
+            }
+            leaves += 1;
+            let (ra, rc) = ref_slots[&(level, xyz)];
+            let (fc, fnormal) = reference.voxel_attributes(ra, rc).unwrap();
+            let (dc, dn) = stored.voxel_attributes(addr, c).unwrap();
+            let color_err = (0..3).map(|i| fc[i].abs_diff(dc[i])).max().unwrap();
+            assert!(
+                color_err as f32 <= o.color_error * 255.0,
+                "{attributes:?} level {level} {xyz:?}: colour {dc:?}, filtered {fc:?}"
+            );
+            let normal_err = (dn - fnormal).length();
+            assert!(
+                normal_err <= o.normal_error + 1e-3,
+                "{attributes:?} level {level} {xyz:?}: normal error {normal_err}"
+            );
+            checked += 1;
+        }
+        assert!(leaves > 500 && checked == leaves, "{attributes:?}: {leaves} leaves");
+    }
+}
+
 #[test]
 fn progress_reaches_the_whole_build() {
     let dir = tempfile::tempdir().unwrap();
