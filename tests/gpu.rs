@@ -153,8 +153,8 @@ fn a_mesh_of_one_colour_renders_that_colour_on_cpu_and_vulkan() {
     let o = layout(&b.tree, b.transform).unwrap();
     let Some(mut gpu) = vulkan(&o) else { return };
     let lin = color.map(esvo::mesh::srgb::decode);
-    for cam in cameras(&o.transform) {
-        let ro = opts(cam, true, true, 1.0);
+    for lod in [0.0, 4.0] {
+        let ro = opts(Camera::framing(&o.transform), true, true, lod);
         let cpu = render::render(&o, &ro);
         assert_gpu_matches("bunny-uniform", &mut gpu, &o, &ro, &cpu);
         let g = gpu.render(&ro, Shade::Color).unwrap();
@@ -185,7 +185,7 @@ fn a_mesh_of_one_colour_renders_that_colour_on_cpu_and_vulkan() {
                 );
             }
         }
-        assert!(hits > 100, "{hits} hits");
+        assert!(hits > 1000, "{hits} hits");
     }
 }
 

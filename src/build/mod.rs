@@ -4,8 +4,10 @@
 //! conservatively, [`clip`]), splits them among its 8 children, gives each child a colour and a
 //! normal (area- and alpha-weighted box filter, one mip-mapped sample per piece) and, with
 //! contours, a slab ([`shaper`]). A child is refined further while its geometry (with contours)
-//! or its *encoded* attributes are outside the tolerances, up to `levels`; colour never drives
-//! refinement when the mesh has one colour everywhere ([`uniform_color`]).
+//! or its *encoded* attributes are outside the tolerances, up to `levels`: the attribute test
+//! encodes exactly what is stored (DXT: the children of two sibling voxels in one block, as the
+//! layout pairs them), so every voxel that stops refining keeps its tolerances. A mesh with one
+//! colour everywhere ([`uniform_color`]) never refines on colour and stores the colour once.
 //!
 //! The top levels are built breadth first, each level's voxels in parallel, until the frontier
 //! holds [`SUBTREES`] voxels (or the tree ends); each frontier voxel's subtree is then built
