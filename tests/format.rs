@@ -559,6 +559,33 @@ fn inspect_counts_match_an_independent_count() {
             .slices
             .len() as u64
     );
+    assert!(v["uniform_color"].is_null());
+    // One colour: inspect shows it and counts no colour bytes.
+    let mut uniform = tree.clone();
+    uniform.make_uniform([9, 8, 7, 255]);
+    let upath = dir.path().join("uniform.esvo");
+    file::write(&upath, &uniform, Transform::default()).unwrap();
+    let inspect = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_esvo"))
+            .arg("inspect")
+            .args(args)
+            .arg(&upath)
+            .output()
+            .unwrap();
+        assert!(out.status.success());
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let u: serde_json::Value = serde_json::from_str(&inspect(&["--json"])).unwrap();
+    assert_eq!(u["uniform_color"], serde_json::json!([9, 8, 7, 255]));
+    let uo = layout(&uniform, Transform::default()).unwrap();
+    assert_eq!(u["bytes"], uo.bytes());
+    // Raw attributes: 4 bytes (the colour) less per voxel.
+    assert_eq!(
+        u["bytes_breakdown"]["raw"].as_u64().unwrap() + 4 * total,
+        v["bytes_breakdown"]["raw"].as_u64().unwrap()
+    );
+    assert!(uo.bytes() < o.bytes());
+    assert!(inspect(&[]).contains("one colour #090807ff"));
     // A damaged file: exit 2 with the file named.
     let mut b = std::fs::read(&path).unwrap();
     b.truncate(b.len() - 3);

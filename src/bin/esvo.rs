@@ -285,11 +285,16 @@ fn inspect(path: &std::path::Path, json: bool, list: bool) -> Result<(), Failure
         return Ok(());
     }
     outln!(
-        "{}: esvo version {}, {} levels, attributes {}, contours {}",
+        "{}: esvo version {}, {} levels, attributes {}{}, contours {}",
         path.display(),
         r.version,
         r.levels,
         r.attributes,
+        match r.uniform_color {
+            Some([red, g, b, a]) =>
+                format!(" (normals only, one colour #{red:02x}{g:02x}{b:02x}{a:02x})"),
+            None => String::new(),
+        },
         if r.contours { "yes" } else { "no" }
     );
     outln!(

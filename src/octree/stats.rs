@@ -231,8 +231,8 @@ mod tests {
             radius: 0.3,
         };
         for attributes in [AttributeKind::None, AttributeKind::Dxt, AttributeKind::Raw] {
-            for contours in [false, true] {
-                let tree = generate(
+            for (contours, uniform) in [(false, false), (true, false), (true, true)] {
+                let mut tree = generate(
                     &sphere,
                     ShapeOptions {
                         attributes,
@@ -240,6 +240,9 @@ mod tests {
                         ..ShapeOptions::new(7)
                     },
                 );
+                if uniform {
+                    tree.make_uniform([1, 2, 3, 255]);
+                }
                 let o = crate::octree::layout(&tree, Default::default()).unwrap();
                 let b = byte_breakdown(&o);
                 let sum = b.descriptors
@@ -256,7 +259,8 @@ mod tests {
                 assert_eq!(b.descriptors, 8 * tree.nodes.len() as u64);
                 assert_eq!(b.contours, 4 * tree.contours.len() as u64);
                 assert!(b.block_overhead < 4 * PAGE_DWORDS as u64);
-                assert_eq!(b.dxt_blocks, 24 * tree.dxt.len() as u64);
+                let block_bytes = if uniform { 16 } else { 24 };
+                assert_eq!(b.dxt_blocks, block_bytes * tree.dxt.len() as u64);
             }
         }
     }
