@@ -363,7 +363,13 @@ fn three_colour_sphere(dir: &Path) -> PathBuf {
     }
     for t in &f {
         let c = (v[t[0]] + v[t[1]] + v[t[2]]) / 3.0;
-        let m = if c.x > 0.3 { "r" } else if c.z > 0.0 { "g" } else { "b" };
+        let m = if c.x > 0.3 {
+            "r"
+        } else if c.z > 0.0 {
+            "g"
+        } else {
+            "b"
+        };
         s += &format!("usemtl {m}\nf {} {} {}\n", t[0] + 1, t[1] + 1, t[2] + 1);
     }
     let path = dir.join("three.obj");
@@ -445,7 +451,10 @@ fn stored_attributes_are_within_the_tolerances_that_stopped_refinement() {
             );
             checked += 1;
         }
-        assert!(leaves > 500 && checked == leaves, "{attributes:?}: {leaves} leaves");
+        assert!(
+            leaves > 500 && checked == leaves,
+            "{attributes:?}: {leaves} leaves"
+        );
     }
 }
 
