@@ -479,14 +479,33 @@ fn voxel_attributes(addr: u32, c: u32) -> Attr {
         if pool == 0xffffffffu {
             return out;
         }
+        // Octree::dxt_texel: the line table's texel position at the start of the descriptor's
+        // line of 16 qword slots, advanced over the descriptors before it in the line.
         let rel = addr - start;
-        let texel = c + 8u * ((rel / 2u) & 1u);
+        let line = rel / 32u;
+        let slot = (rel % 32u) / 2u;
+        var t = word(pool + 2u * line);
+        let codes = word(pool + 2u * line + 1u);
+        let line_addr = addr - 2u * slot;
+        for (var s = 0u; s <= slot; s += 1u) {
+            let code = (codes >> (2u * s)) & 3u;
+            if code == 2u {
+                t = (t + 15u) & ~15u;
+            }
+            if s < slot && code != 0u {
+                t = t + countOneBits((word(line_addr + 2u * s) >> 8u) & 0xffu);
+            }
+        }
+        let valid = (word(addr) >> 8u) & 0xffu;
+        t = t + countOneBits(valid & ((1u << c) - 1u));
+        let texel = t % 16u;
+        let blocks = pool + 2u * ((word(info + 2u) + 31u) / 32u);
         // n: the block's normal dwords (2..5 of a whole block, 0..3 of a normal half).
-        var n = pool + rel / 4u * 4u;
+        var n = blocks + t / 16u * 4u;
         if uniform {
             out.rgb = vec3<u32>(uc & 0xffu, (uc >> 8u) & 0xffu, (uc >> 16u) & 0xffu);
         } else {
-            let b = pool + rel / 4u * 6u;
+            let b = blocks + t / 16u * 6u;
             n = b + 2u;
             let cw = word(b);
             let e0 = expand_565(cw & 0xffffu);

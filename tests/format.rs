@@ -147,9 +147,9 @@ fn uniform_colour_vectors_store_normals_only() {
     check_fixture(&o, "dxt_uniform.txt");
     assert_eq!(o.uniform_color, Some(color));
     // The same normal as the whole block gives, the one colour.
-    let (c, n) = o.voxel_attributes(4, 0).unwrap();
+    let (c, n) = o.voxel_attributes(2, 0).unwrap();
     assert_eq!(c, color);
-    assert_eq!(n, full.voxel_attributes(4, 0).unwrap().1);
+    assert_eq!(n, full.voxel_attributes(2, 0).unwrap().1);
     assert_eq!(layout(&o.to_tree(), Transform::default()).unwrap(), o);
 
     let mut t = leaf_root(0x05, AttributeKind::Raw);

@@ -5,8 +5,8 @@
 //! normal (area- and alpha-weighted box filter, one mip-mapped sample per piece) and, with
 //! contours, a slab ([`shaper`]). A child is refined further while its geometry (with contours)
 //! or its *encoded* attributes are outside the tolerances, up to `levels`: the attribute test
-//! encodes exactly what is stored (DXT: the children of two sibling voxels in one block, as the
-//! layout pairs them), so every voxel that stops refining keeps its tolerances. A mesh with one
+//! encodes exactly what is stored (DXT: the children of a group of sibling voxels packed into
+//! blocks of 16 texels, as the tree stores them), so every voxel that stops refining keeps its tolerances. A mesh with one
 //! colour everywhere ([`uniform_color`]) never refines on colour and stores the colour once.
 //!
 //! The top levels are built breadth first, each level's voxels in parallel, until the frontier
@@ -26,6 +26,7 @@ use rayon::prelude::*;
 use crate::dxt::{self, Texel};
 use crate::mesh::{AlphaMode, Mesh};
 use crate::octree::block::Transform;
+use crate::octree::tree::group_blocks;
 use crate::octree::{AttributeKind, TreeNode, VoxelTree, MAX_LEVELS};
 
 use clip::Piece;
@@ -181,7 +182,7 @@ struct Pending {
     pieces: Vec<Piece>,
     shape: Option<Polyhedron>,
     work: u64,
-    /// Rank among its parent's non-leaf children: ranks 2i and 2i + 1 share DXT blocks.
+    /// Rank among its parent's non-leaf children (siblings share DXT blocks).
     rank: usize,
 }
 
@@ -364,71 +365,66 @@ impl Ctx<'_> {
     /// Attribute refinement of the children of sibling voxels at `level` (`groups[i]` = the
     /// children of the sibling of rank i, in rank order): every child whose *stored* value —
     /// encoded exactly as the tree stores it — differs from one of its input samples by more
-    /// than the tolerances refines. DXT encodes the children of ranks 2i and 2i + 1 as one
-    /// block of 16 texels from the same quantised colours and normals as [`encode_dxt`], so the
-    /// block tested is the block stored. Children of the deepest level cannot refine.
+    /// than the tolerances refines. DXT encodes the siblings' children as one texel stream in
+    /// blocks of 16 ([`group_blocks`]) from the same quantised colours and normals as
+    /// [`encode_dxt`], so the blocks tested are the blocks stored. Children of the deepest
+    /// level cannot refine.
     fn attribute_test(&self, level: u32, groups: &mut [&mut Vec<Child>]) {
         let last = level + 1 >= self.opts.levels;
-        if self.opts.attributes == AttributeKind::None || last {
-            for kids in groups.iter_mut() {
-                for k in kids.iter_mut() {
-                    k.samples = Vec::new();
-                }
+        let open = groups.iter().any(|kids| kids.iter().any(|k| !k.refine));
+        if self.opts.attributes == AttributeKind::None || last || !open {
+            for k in groups.iter_mut().flat_map(|kids| kids.iter_mut()) {
+                k.samples = Vec::new();
             }
             return;
         }
-        for pair in groups.chunks_mut(2) {
-            if !pair.iter().any(|kids| kids.iter().any(|k| !k.refine)) {
-                for k in pair.iter_mut().flat_map(|kids| kids.iter_mut()) {
-                    k.samples = Vec::new();
-                }
-                continue;
-            }
-            let quantised = |k: &Child| {
-                (
-                    dxt::decode_color(dxt::encode_color(k.color)),
-                    dxt::decode_normal(dxt::encode_normal(k.normal)),
-                )
-            };
-            let block = (self.opts.attributes == AttributeKind::Dxt).then(|| {
-                let mut texels = [None; 16];
-                for (h, kids) in pair.iter().enumerate() {
-                    for k in kids.iter() {
+        let quantised = |k: &Child| {
+            (
+                dxt::decode_color(dxt::encode_color(k.color)),
+                dxt::decode_normal(dxt::encode_normal(k.normal)),
+            )
+        };
+        let blocks = match self.opts.attributes {
+            AttributeKind::Dxt => {
+                let texels: Vec<Texel> = groups
+                    .iter()
+                    .flat_map(|kids| kids.iter())
+                    .map(|k| {
                         let (c, normal) = quantised(k);
-                        texels[8 * h + k.c as usize] = Some(Texel {
+                        Texel {
                             color: [c[0], c[1], c[2]],
                             normal,
-                        });
-                    }
-                }
-                dxt::encode_block(&texels)
-            });
-            for (h, kids) in pair.iter_mut().enumerate() {
-                for k in kids.iter_mut() {
-                    let samples = std::mem::take(&mut k.samples);
-                    if k.refine {
-                        continue;
-                    }
-                    let (dc, dn) = match &block {
-                        Some(b) => {
-                            let t = 8 * h + k.c as usize;
-                            (
-                                dxt::decode_block_color(b, t),
-                                dxt::decode_block_normal(b, t),
-                            )
                         }
-                        None => quantised(k),
-                    };
-                    k.refine = samples.iter().any(|(sc, sn)| {
-                        let color_bad = self.uniform_color.is_none()
-                            && [sc.x, sc.y, sc.z].iter().zip(&dc).any(|(a, b)| {
-                                (crate::mesh::srgb::encode(*a) as f32 - *b as f32).abs() / 255.0
-                                    > self.opts.color_error
-                            });
-                        color_bad || (*sn - dn).length() > self.opts.normal_error
-                    });
-                }
+                    })
+                    .collect();
+                group_blocks(&texels)
             }
+            _ => Vec::new(),
+        };
+        for (t, k) in groups
+            .iter_mut()
+            .flat_map(|kids| kids.iter_mut())
+            .enumerate()
+        {
+            let samples = std::mem::take(&mut k.samples);
+            if k.refine {
+                continue;
+            }
+            let (dc, dn) = match blocks.get(t / 16) {
+                Some(b) => (
+                    dxt::decode_block_color(b, t % 16),
+                    dxt::decode_block_normal(b, t % 16),
+                ),
+                None => quantised(k),
+            };
+            k.refine = samples.iter().any(|(sc, sn)| {
+                let color_bad = self.uniform_color.is_none()
+                    && [sc.x, sc.y, sc.z].iter().zip(&dc).any(|(a, b)| {
+                        (crate::mesh::srgb::encode(*a) as f32 - *b as f32).abs() / 255.0
+                            > self.opts.color_error
+                    });
+                color_bad || (*sn - dn).length() > self.opts.normal_error
+            });
         }
     }
 
@@ -540,7 +536,7 @@ impl Ctx<'_> {
     }
 
     /// The children of each frontier voxel, attribute-tested: siblings (consecutive, ranks
-    /// 0, 1, …) in pairs as their DXT blocks pair them.
+    /// 0, 1, …) together, as their DXT blocks pack them.
     fn frontier_children(&self, frontier: &[Pending]) -> Vec<Vec<Child>> {
         let mut kids: Vec<Vec<Child>> = frontier
             .par_iter()
@@ -834,19 +830,14 @@ pub fn build_with_progress(
     })
 }
 
-/// Replace raw per-child attributes by DXT blocks, one per pair of sibling descriptors.
+/// Replace raw per-child attributes by DXT blocks: each sibling group's texel stream in blocks
+/// of 16 ([`group_blocks`]), exactly as the attribute test encoded it.
 fn encode_dxt(tree: &mut VoxelTree, colors: &[u32], normals: &[u32]) {
-    let texels_of = |node: &TreeNode, base: usize, texels: &mut [Option<Texel>; 16]| {
-        let mut j = node.attr as usize;
-        for c in 0..8 {
-            if node.valid >> c & 1 != 0 {
-                let [r, g, b, _] = dxt::decode_color(colors[j]);
-                texels[base + c] = Some(Texel {
-                    color: [r, g, b],
-                    normal: dxt::decode_normal(normals[j]),
-                });
-                j += 1;
-            }
+    let texel = |j: usize| {
+        let [r, g, b, _] = dxt::decode_color(colors[j]);
+        Texel {
+            color: [r, g, b],
+            normal: dxt::decode_normal(normals[j]),
         }
     };
     // Groups: the root alone, then each node's non-leaf children.
@@ -856,24 +847,26 @@ fn encode_dxt(tree: &mut VoxelTree, colors: &[u32], normals: &[u32]) {
             groups.push((n.first_child as usize, n.nonleaf.count_ones() as usize));
         }
     }
-    let jobs: Vec<(usize, usize)> = groups
-        .iter()
-        .flat_map(|&(f, k)| (0..k).step_by(2).map(move |i| (f + i, (k - i).min(2))))
-        .collect();
-    let blocks: Vec<dxt::DxtBlock> = jobs
+    let blocks: Vec<Vec<dxt::DxtBlock>> = groups
         .par_iter()
-        .map(|&(first, count)| {
-            let mut texels = [None; 16];
-            for i in 0..count {
-                texels_of(&tree.nodes[first + i], 8 * i, &mut texels);
-            }
-            dxt::encode_block(&texels)
+        .map(|&(first, k)| {
+            let texels: Vec<Texel> = tree.nodes[first..first + k]
+                .iter()
+                .flat_map(|n| {
+                    (0..n.valid.count_ones() as usize).map(|j| texel(n.attr as usize + j))
+                })
+                .collect();
+            group_blocks(&texels)
         })
         .collect();
-    for (b, &(first, count)) in jobs.iter().enumerate() {
-        for i in 0..count {
-            tree.nodes[first + i].attr = b as u32;
+    let mut all = Vec::with_capacity(blocks.iter().map(Vec::len).sum());
+    for (&(first, k), b) in groups.iter().zip(blocks) {
+        let mut t = 16 * all.len() as u32;
+        for node in &mut tree.nodes[first..first + k] {
+            node.attr = t;
+            t += node.valid.count_ones();
         }
+        all.extend(b);
     }
-    tree.dxt = blocks;
+    tree.dxt = all;
 }

@@ -1,5 +1,6 @@
 //! Attribute codecs: 32-bit colour, 32-bit normal and the DXT-like
-//! colour/normal block that covers two sibling octree nodes (16 child texels).
+//! colour/normal block of 16 texels (a sibling group's child voxels, packed; see
+//! docs/FORMAT.md §5).
 //!
 //! Bit layouts follow the ESVO reference (see `shared/docs/esvo-reference.md`,
 //! section 3); the code is an independent implementation.
@@ -156,8 +157,8 @@ pub fn decode_normal(word: u32) -> Vec3 {
 // ---------------------------------------------------------------------------
 
 /// One DXT-like block: 3 little-endian u64 = 6 u32 words, covering 16 texels
-/// (two sibling octree nodes x 8 children; texel = child index, + 8 for the
-/// node at the odd qword slot).
+/// (16 consecutive texels of a sibling group's texel stream: the valid
+/// children of its nodes, node by node).
 ///
 /// * `words[0]`: colour endpoints c0 (RGB565: r bits 11..15, g 5..10,
 ///   b 0..4) in bits 0..15 and c1 in bits 16..31.

@@ -72,15 +72,21 @@ pub struct Octree {
     pub uniform_color: Option<[u8; 4]>,
 }
 
-/// Dword alignment of sibling groups: 4 with DXT attachments (two descriptors share one DXT
-/// block), 2 otherwise.
-pub fn node_align(attributes: AttributeKind) -> usize {
-    if attributes == AttributeKind::Dxt {
-        4
-    } else {
-        2
-    }
+/// Dword alignment of sibling groups: 2 (one qword) whatever the attributes (the DXT pool finds
+/// a descriptor's texels through its line table, not through its address).
+pub fn node_align(_attributes: AttributeKind) -> usize {
+    2
 }
+
+/// Node-area dwords per entry of the DXT line table (16 qword slots).
+pub const DXT_LINE_DWORDS: usize = 32;
+
+/// DXT line-table code of a qword slot: no descriptor (nothing counted).
+pub const DXT_SLOT_NONE: u32 = 0;
+/// DXT line-table code: a descriptor whose texels follow the previous descriptor's.
+pub const DXT_SLOT_NEXT: u32 = 1;
+/// DXT line-table code: the first descriptor of a sibling group (its texels start a block).
+pub const DXT_SLOT_GROUP: u32 = 2;
 
 fn align_up(x: usize, a: usize) -> usize {
     x.div_ceil(a) * a
@@ -110,7 +116,7 @@ fn group_attach(tree: &VoxelTree, n: usize) -> usize {
         let per_value = 2 - tree.uniform_color.is_some() as usize;
         attach += match tree.attributes {
             AttributeKind::None => 0,
-            AttributeKind::Dxt => 1 + per_value,
+            AttributeKind::Dxt => 1 + per_value + 6 * (i == 0) as usize,
             AttributeKind::Raw => 1 + per_value * ch.valid.count_ones() as usize,
         };
     }
@@ -168,8 +174,11 @@ struct BlockWriter {
     contours: Vec<u32>,
     /// (descriptor address, offset in `contours`)
     contour_refs: Vec<(usize, usize)>,
-    /// DXT: (node-area unit index, block)
-    dxt: Vec<(usize, DxtBlock)>,
+    /// DXT: the blocks of the block's texel stream, group by group in address order.
+    dxt: Vec<DxtBlock>,
+    /// DXT: (qword slot index, line-table code, valid mask) of each descriptor, in address
+    /// order.
+    dxt_slots: Vec<(usize, u32, u8)>,
     /// Raw: (qword slot index, offset of the first value pair)
     raw_slots: Vec<(usize, u32)>,
     raw_values: Vec<u32>,
@@ -202,6 +211,7 @@ impl BlockWriter {
             contours: Vec::new(),
             contour_refs: Vec::new(),
             dxt: Vec::new(),
+            dxt_slots: Vec::new(),
             raw_slots: Vec::new(),
             raw_values: Vec::new(),
         }
@@ -263,9 +273,18 @@ impl Layouter<'_> {
             match tree.attributes {
                 AttributeKind::None => {}
                 AttributeKind::Dxt => {
-                    if i % 2 == 0 {
-                        bw.dxt
-                            .push(((a - bw.start) / 4, tree.dxt[node.attr as usize]));
+                    let code = if i == 0 {
+                        DXT_SLOT_GROUP
+                    } else {
+                        DXT_SLOT_NEXT
+                    };
+                    bw.dxt_slots.push(((a - bw.start) / 2, code, node.valid));
+                    if i + 1 == k {
+                        // The group's blocks: from its first texel to its last.
+                        let first = tree.nodes[nodes[0]].attr as usize / 16;
+                        let end =
+                            (node.attr as usize + node.valid.count_ones() as usize).div_ceil(16);
+                        bw.dxt.extend_from_slice(&tree.dxt[first..end]);
                     }
                 }
                 AttributeKind::Raw => {
@@ -362,12 +381,32 @@ impl Layouter<'_> {
                     bw.contours.clone()
                 }
                 attach::COLOR_NORMAL_DXT | attach::NORMAL_DXT => {
-                    // Normals only: the block without its colour dwords 0 and 1.
-                    let (skip, size) = if uniform { (2, 4) } else { (0, 6) };
-                    let units = (node_end - bw.start).div_ceil(4);
-                    let mut d = vec![0u32; units * size];
-                    for &(u, b) in &bw.dxt {
-                        d[u * size..u * size + size].copy_from_slice(&b.0[skip..]);
+                    // The line table: per 16 qword slots, the texel stream position at the
+                    // line's start and a 2-bit code per slot.
+                    let lines = (node_end - bw.start).div_ceil(DXT_LINE_DWORDS);
+                    let mut d = vec![0u32; 2 * lines];
+                    let (mut t, mut next_line) = (0u32, 0usize);
+                    for &(slot, code, valid) in &bw.dxt_slots {
+                        let line = slot / 16;
+                        while next_line <= line {
+                            d[2 * next_line] = t;
+                            next_line += 1;
+                        }
+                        d[2 * line + 1] |= code << (2 * (slot % 16));
+                        if code == DXT_SLOT_GROUP {
+                            t = t.next_multiple_of(16);
+                        }
+                        t += valid.count_ones();
+                    }
+                    while next_line < lines {
+                        d[2 * next_line] = t;
+                        next_line += 1;
+                    }
+                    debug_assert_eq!(t.div_ceil(16) as usize, bw.dxt.len());
+                    // Normals only: the blocks without their colour dwords 0 and 1.
+                    let skip = if uniform { 2 } else { 0 };
+                    for b in &bw.dxt {
+                        d.extend_from_slice(&b.0[skip..]);
                     }
                     d
                 }
@@ -585,6 +624,11 @@ pub fn layout_slice_block(
     })
 }
 
+/// Node-area dwords of the block whose BlockInfo is at `info`.
+fn start_to_info(o: &Octree, info: u32) -> u32 {
+    o.words[info as usize + 2]
+}
+
 impl Octree {
     pub fn descriptor(&self, addr: u32) -> ChildDescriptor {
         let a = addr as usize;
@@ -618,6 +662,35 @@ impl Octree {
         })
     }
 
+    /// Texel stream position of the first texel of the descriptor at `addr`, `rel` dwords
+    /// from its block's start, from the DXT pool at `pool`: the line table's position at the
+    /// start of the descriptor's line (16 qword slots), advanced over the line's descriptors
+    /// before it (a group's first descriptor starts a block). Wrapping arithmetic: the
+    /// validator bounds the result for every reachable descriptor.
+    pub fn dxt_texel(&self, pool: u32, addr: u32, rel: u32) -> u32 {
+        let line = rel / DXT_LINE_DWORDS as u32;
+        let slot = (rel % DXT_LINE_DWORDS as u32) / 2;
+        let e = pool.wrapping_add(2 * line) as usize;
+        let (mut t, codes) = (self.words[e], self.words[e + 1]);
+        let line_addr = addr - 2 * slot;
+        for s in 0..=slot {
+            let code = codes >> (2 * s) & 3;
+            if code == DXT_SLOT_GROUP {
+                t = t.wrapping_add(15) & !15;
+            }
+            if s < slot && code != DXT_SLOT_NONE {
+                let valid = ChildDescriptor([self.words[(line_addr + 2 * s) as usize], 0]);
+                t = t.wrapping_add(valid.valid_mask().count_ones());
+            }
+        }
+        t
+    }
+
+    /// Dwords of the DXT line table of the block whose node area spans `node_dwords`.
+    pub fn dxt_table_dwords(node_dwords: u32) -> u32 {
+        2 * node_dwords.div_ceil(DXT_LINE_DWORDS as u32)
+    }
+
     /// Colour (RGBA8) and unit normal of child `c` of the descriptor at `addr`, read through
     /// page header → BlockInfo → attachment table → pool.
     pub fn voxel_attributes(&self, addr: u32, c: u32) -> Option<([u8; 4], glam::Vec3)> {
@@ -625,25 +698,35 @@ impl Octree {
         let start = info - self.words[info as usize + 2];
         match (self.attributes, self.uniform_color) {
             (AttributeKind::None, _) => None,
-            (AttributeKind::Dxt, None) => {
-                let pool = self.attachment(info, attach::COLOR_NORMAL_DXT)?;
+            (AttributeKind::Dxt, uniform) => {
+                let kind = match uniform {
+                    None => attach::COLOR_NORMAL_DXT,
+                    Some(_) => attach::NORMAL_DXT,
+                };
+                let pool = self.attachment(info, kind)?;
                 let rel = addr - start;
-                let b = (pool + rel / 4 * 6) as usize;
-                let block = DxtBlock(self.words[b..b + 6].try_into().ok()?);
-                let texel = (c + 8 * ((rel / 2) & 1)) as usize;
-                Some((
-                    crate::dxt::decode_block_color(&block, texel),
-                    crate::dxt::decode_block_normal(&block, texel),
-                ))
-            }
-            (AttributeKind::Dxt, Some(color)) => {
-                let pool = self.attachment(info, attach::NORMAL_DXT)?;
-                let rel = addr - start;
-                let b = (pool + rel / 4 * 4) as usize;
-                let n: [u32; 4] = self.words[b..b + 4].try_into().ok()?;
-                let block = DxtBlock([0, 0, n[0], n[1], n[2], n[3]]);
-                let texel = (c + 8 * ((rel / 2) & 1)) as usize;
-                Some((color, crate::dxt::decode_block_normal(&block, texel)))
+                let d = self.descriptor(addr);
+                let t = self
+                    .dxt_texel(pool, addr, rel)
+                    .wrapping_add(ChildDescriptor::rank(d.valid_mask(), c));
+                let blocks = pool + Self::dxt_table_dwords(self.words[info as usize + 2]);
+                let texel = (t % 16) as usize;
+                Some(match uniform {
+                    None => {
+                        let b = (blocks as usize).checked_add(t as usize / 16 * 6)?;
+                        let block = DxtBlock(self.words.get(b..b + 6)?.try_into().ok()?);
+                        (
+                            crate::dxt::decode_block_color(&block, texel),
+                            crate::dxt::decode_block_normal(&block, texel),
+                        )
+                    }
+                    Some(color) => {
+                        let b = (blocks as usize).checked_add(t as usize / 16 * 4)?;
+                        let n: [u32; 4] = self.words.get(b..b + 4)?.try_into().ok()?;
+                        let block = DxtBlock([0, 0, n[0], n[1], n[2], n[3]]);
+                        (color, crate::dxt::decode_block_normal(&block, texel))
+                    }
+                })
             }
             (AttributeKind::Raw, uniform) => {
                 let kind = match uniform {
@@ -694,8 +777,11 @@ impl Octree {
         let Some(root) = self.root else { return tree };
         let mut queue = std::collections::VecDeque::new();
         tree.nodes.push(TreeNode::default());
-        queue.push_back((root, 0usize));
-        while let Some((addr, n)) = queue.pop_front() {
+        // (descriptor, node, rank in its sibling group, group size)
+        queue.push_back((root, 0usize, 0u32, 1u32));
+        // DXT: the current group's first texel in its block's stream and in the tree's.
+        let mut group_base = (0u32, 0u32);
+        while let Some((addr, n, rank, k_group)) = queue.pop_front() {
             let d = self.descriptor(addr);
             let mut node = TreeNode {
                 valid: d.valid_mask(),
@@ -737,21 +823,29 @@ impl Octree {
                 AttributeKind::Dxt => {
                     let info = self.block_info(addr);
                     let start = info - self.words[info as usize + 2];
-                    let rel = addr - start;
-                    if (rel / 2) & 1 == 0 {
-                        let mut block = DxtBlock::default();
-                        if uniform {
-                            let pool = self.attachment(info, attach::NORMAL_DXT).unwrap_or(0);
-                            let b = (pool + rel / 4 * 4) as usize;
-                            block.0[2..].copy_from_slice(&self.words[b..b + 4]);
-                        } else {
-                            let pool = self.attachment(info, attach::COLOR_NORMAL_DXT).unwrap_or(0);
-                            let b = (pool + rel / 4 * 6) as usize;
-                            block.0.copy_from_slice(&self.words[b..b + 6]);
+                    let kind = match uniform {
+                        false => attach::COLOR_NORMAL_DXT,
+                        true => attach::NORMAL_DXT,
+                    };
+                    let pool = self.attachment(info, kind).unwrap_or(0);
+                    let t = self.dxt_texel(pool, addr, addr - start);
+                    if rank == 0 {
+                        // Copy the group's blocks, from its first texel to its last.
+                        let texels: u32 = (0..k_group)
+                            .map(|i| self.descriptor(addr + 2 * i).valid_mask().count_ones())
+                            .sum();
+                        let blocks = pool + Self::dxt_table_dwords(start_to_info(self, info));
+                        let size = if uniform { 4 } else { 6 };
+                        group_base = (t & !15, 16 * tree.dxt.len() as u32);
+                        for b in t / 16..(t + texels).div_ceil(16) {
+                            let w = (blocks + b * size) as usize;
+                            let mut block = DxtBlock::default();
+                            block.0[6 - size as usize..]
+                                .copy_from_slice(&self.words[w..w + size as usize]);
+                            tree.dxt.push(block);
                         }
-                        tree.dxt.push(block);
                     }
-                    node.attr = tree.dxt.len() as u32 - 1;
+                    node.attr = group_base.1 + (t - group_base.0);
                 }
             }
             tree.nodes[n] = node;
@@ -761,7 +855,7 @@ impl Octree {
                 for i in 0..k {
                     let idx = tree.nodes.len();
                     tree.nodes.push(TreeNode::default());
-                    queue.push_back((g + 2 * i, idx));
+                    queue.push_back((g + 2 * i, idx, i, k));
                 }
             }
         }

@@ -133,25 +133,28 @@ fn payload_bytes(tree: &VoxelTree, voxels: &[Voxel]) -> usize {
     let mut split = 0usize;
     let mut words = 0usize;
     let mut group_parent = NONE - 1;
-    let mut rank = 0;
+    let per_value = 2 - tree.uniform_color.is_some() as usize;
+    let block = 2 + 2 * per_value;
+    // DXT: texels of the current sibling group.
+    let mut texels = 0usize;
     for v in voxels {
         if v.parent != group_parent {
             group_parent = v.parent;
-            rank = 0;
+            words += block * texels.div_ceil(16);
+            texels = 0;
         }
         if let Some(n) = node_of(tree, v) {
             let node = tree.nodes[n as usize];
             split += 1;
             words += node.contour_mask.count_ones() as usize;
-            let per_value = 2 - tree.uniform_color.is_some() as usize;
-            words += match tree.attributes {
-                AttributeKind::None => 0,
-                AttributeKind::Raw => per_value * node.valid.count_ones() as usize,
-                AttributeKind::Dxt => (2 + 2 * per_value) * (rank % 2 == 0) as usize,
-            };
-            rank += 1;
+            match tree.attributes {
+                AttributeKind::None => {}
+                AttributeKind::Raw => words += per_value * node.valid.count_ones() as usize,
+                AttributeKind::Dxt => texels += node.valid.count_ones() as usize,
+            }
         }
     }
+    words += block * texels.div_ceil(16);
     4 * (voxels.len().div_ceil(32) + split.div_ceil(2) + words)
 }
 
@@ -161,11 +164,21 @@ fn encode_slice(tree: &VoxelTree, voxels: &[Voxel], next: &mut Vec<Voxel>) -> Ve
     let mut contours = Vec::new();
     let mut attrs = Vec::new();
     let mut group_parent = NONE - 1;
-    let mut rank = 0;
+    // DXT: the current sibling group's texels in the tree's stream.
+    let mut group_texels: Option<(usize, usize)> = None;
+    let skip = 2 * tree.uniform_color.is_some() as usize;
+    let flush = |group: &mut Option<(usize, usize)>, attrs: &mut Vec<u32>| {
+        if let Some((first, end)) = group.take() {
+            for b in &tree.dxt[first / 16..end.div_ceil(16)] {
+                // Normals only (dwords 2..6) in a tree of one colour.
+                attrs.extend_from_slice(&b.0[skip..]);
+            }
+        }
+    };
     for (j, v) in voxels.iter().enumerate() {
         if v.parent != group_parent {
             group_parent = v.parent;
-            rank = 0;
+            flush(&mut group_texels, &mut attrs);
         }
         let Some(n) = node_of(tree, v) else { continue };
         let node = tree.nodes[n as usize];
@@ -185,20 +198,18 @@ fn encode_slice(tree: &VoxelTree, voxels: &[Voxel], next: &mut Vec<Voxel>) -> Ve
                 }
             }
             AttributeKind::Dxt => {
-                if rank % 2 == 0 {
-                    // Normals only (dwords 2..6) in a tree of one colour.
-                    let skip = 2 * tree.uniform_color.is_some() as usize;
-                    attrs.extend_from_slice(&tree.dxt[node.attr as usize].0[skip..]);
-                }
+                let end = node.attr as usize + node.valid.count_ones() as usize;
+                let first = group_texels.map_or(node.attr as usize, |g| g.0);
+                group_texels = Some((first, end));
             }
         }
-        rank += 1;
         for c in 0..8 {
             if node.valid >> c & 1 != 0 {
                 next.push(child_voxel(v, n, c));
             }
         }
     }
+    flush(&mut group_texels, &mut attrs);
     let mut out = split_bits;
     out.extend(
         masks
@@ -726,7 +737,21 @@ pub(crate) fn decode_slice_payload(
         return Err(fail("payload ends inside its contours".into()));
     }
     let mut group_parent = NONE - 1;
-    let mut rank = 0;
+    // DXT: the texels of the current sibling group so far; its blocks follow its last node.
+    let mut group_texels = 0usize;
+    let size = if tree.uniform_color.is_some() { 4 } else { 6 };
+    let read_blocks =
+        |pos: &mut usize, texels: usize, tree: &mut VoxelTree| -> Result<(), FormatError> {
+            if tree.attributes != AttributeKind::Dxt {
+                return Ok(());
+            }
+            for _ in 0..texels.div_ceil(16) {
+                let mut block = DxtBlock::default();
+                block.0[6 - size..].copy_from_slice(&words[take(pos, size)?]);
+                tree.dxt.push(block);
+            }
+            Ok(())
+        };
     for (k, &j) in split.iter().enumerate() {
         let v = voxels[j];
         let m = mask_of(k);
@@ -738,7 +763,8 @@ pub(crate) fn decode_slice_payload(
         }
         if v.parent != group_parent {
             group_parent = v.parent;
-            rank = 0;
+            read_blocks(&mut pos, group_texels, tree)?;
+            group_texels = 0;
         }
         let n = tree.nodes.len() as u32;
         if v.parent != NONE {
@@ -774,19 +800,10 @@ pub(crate) fn decode_slice_payload(
                 }
             }
             AttributeKind::Dxt => {
-                if rank % 2 == 0 {
-                    let mut block = DxtBlock::default();
-                    if tree.uniform_color.is_some() {
-                        block.0[2..].copy_from_slice(&words[take(&mut pos, 4)?]);
-                    } else {
-                        block.0.copy_from_slice(&words[take(&mut pos, 6)?]);
-                    }
-                    tree.dxt.push(block);
-                }
-                node.attr = tree.dxt.len() as u32 - 1;
+                node.attr = (16 * tree.dxt.len() + group_texels) as u32;
+                group_texels += valid.count_ones() as usize;
             }
         }
-        rank += 1;
         tree.nodes.push(node);
         if let Some(next) = next.as_deref_mut() {
             for c in 0..8 {
@@ -796,6 +813,7 @@ pub(crate) fn decode_slice_payload(
             }
         }
     }
+    read_blocks(&mut pos, group_texels, tree)?;
     if pos != words.len() {
         return Err(fail(format!(
             "{} bytes of payload left over",

@@ -132,29 +132,25 @@ impl Gen<'_> {
         let kids: Vec<Vec<(u32, Child)>> =
             members.iter().map(|&m| self.children(level, m)).collect();
         let mut grandkids = Vec::new();
+        // DXT: the group's texel stream starts a block.
+        let base = 16 * self.tree.dxt.len() as u32;
+        let mut texels = Vec::new();
         for (i, ch) in kids.iter().enumerate() {
             let n = first as usize + i;
             let mut node = TreeNode {
                 first_contour: self.tree.contours.len() as u32,
                 attr: match self.opts.attributes {
                     AttributeKind::Raw => self.tree.colors.len() as u32,
-                    AttributeKind::Dxt => (self.tree.dxt.len() - (i % 2 == 1) as usize) as u32,
+                    AttributeKind::Dxt => base + texels.len() as u32,
                     AttributeKind::None => 0,
                 },
                 ..Default::default()
             };
-            if self.opts.attributes == AttributeKind::Dxt && i % 2 == 0 {
-                let mut texels = [None; 16];
-                for j in 0..2 {
-                    for (c, k) in kids.get(i + j).into_iter().flatten() {
-                        texels[8 * j + *c as usize] = Some(Texel {
-                            color: k.color,
-                            normal: k.normal,
-                        });
-                    }
-                }
-                self.tree.dxt.push(dxt::encode_block(&texels));
-                node.attr = self.tree.dxt.len() as u32 - 1;
+            if self.opts.attributes == AttributeKind::Dxt {
+                texels.extend(ch.iter().map(|(_, k)| Texel {
+                    color: k.color,
+                    normal: k.normal,
+                }));
             }
             let mut refine = Vec::new();
             for (c, k) in ch {
@@ -176,6 +172,9 @@ impl Gen<'_> {
             self.tree.nodes[n] = node;
             grandkids.push(refine);
         }
+        self.tree
+            .dxt
+            .extend(crate::octree::tree::group_blocks(&texels));
         for (i, refine) in grandkids.into_iter().enumerate() {
             if refine.is_empty() {
                 continue;

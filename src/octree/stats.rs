@@ -69,11 +69,11 @@ pub struct ByteBreakdown {
     pub page_padding: u64,
     /// Contours (4 bytes each).
     pub contours: u64,
-    /// DXT blocks that hold the texels of one or two descriptors (their normal halves only in
+    /// DXT blocks, 16 texels each, a sibling group's texels packed (their normal halves only in
     /// an octree of one colour).
     pub dxt_blocks: u64,
-    /// DXT blocks of node-area units without a descriptor (headers, far slots, padding).
-    pub dxt_unused: u64,
+    /// DXT line tables (2 dwords per 32 dwords of node area).
+    pub dxt_line_tables: u64,
     /// Raw attributes: the per-slot offsets and the value pairs.
     pub raw: u64,
     /// BlockInfo, attachment tables, pool alignment and padding between blocks.
@@ -114,7 +114,10 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
         let used = 2 * k as u64 + 2 * nfar;
         far += nfar;
         padding += used.div_ceil(align) * align - used;
-        texel_units += (k as u64).div_ceil(2);
+        let texels: u64 = (0..k)
+            .map(|i| octree.descriptor(group + 2 * i).valid_mask().count_ones() as u64)
+            .sum();
+        texel_units += texels.div_ceil(16);
     }
     let mut node_area = 0;
     let mut headers = 0;
@@ -124,7 +127,7 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
         let area = (block.node_end - block.start) as u64;
         node_area += area;
         headers += area.div_ceil(PAGE_DWORDS as u64) * align;
-        dxt_pool += area.div_ceil(4) * dxt_size;
+        dxt_pool += 2 * area.div_ceil(super::block::DXT_LINE_DWORDS as u64);
         raw_slots += area / 2;
     }
     b.descriptors = 8 * descriptors;
@@ -138,7 +141,7 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
         AttributeKind::None => {}
         AttributeKind::Dxt => {
             b.dxt_blocks = 4 * dxt_size * texel_units;
-            b.dxt_unused = 4 * dxt_pool - b.dxt_blocks;
+            b.dxt_line_tables = 4 * dxt_pool;
         }
         AttributeKind::Raw => {
             b.raw = 4 * (raw_slots + raw_size * valid);
@@ -151,7 +154,7 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
         + b.page_padding
         + b.contours
         + b.dxt_blocks
-        + b.dxt_unused
+        + b.dxt_line_tables
         + b.raw;
     b.block_overhead = octree.bytes() - counted;
     b
@@ -252,7 +255,7 @@ mod tests {
                     + b.page_padding
                     + b.contours
                     + b.dxt_blocks
-                    + b.dxt_unused
+                    + b.dxt_line_tables
                     + b.raw
                     + b.block_overhead;
                 assert_eq!(sum, o.bytes(), "{attributes:?} contours {contours}");

@@ -4,10 +4,28 @@
 //! node are contiguous in `nodes`, in increasing child index, and always stored after their
 //! parent, so the node list is acyclic by construction. Attributes of a voxel live in its
 //! parent's node (as in the child descriptor): `Raw` stores one (colour, normal) pair per valid
-//! child; `Dxt` stores one [`DxtBlock`] per pair of consecutive non-leaf siblings, where the node
-//! of even rank uses texels 0..8 and the next one texels 8..16.
+//! child; `Dxt` packs the texels of each sibling group — the valid children of its nodes, node by
+//! node in rank order, each node's in child order — into [`DxtBlock`]s of 16 texels
+//! ([`group_blocks`]): a group's first texel starts a block, and a node's `attr` is the index of
+//! its first texel in the texel stream (block `t / 16`, texel `t % 16`).
 
-use crate::dxt::DxtBlock;
+use crate::dxt::{DxtBlock, Texel};
+
+/// The DXT blocks of one sibling group's texel stream (`texels`: the valid children of its
+/// nodes, node by node, each node's in child order): blocks of 16 consecutive texels, the last
+/// one partly unused. The builder's attribute test, the tree and every layout use exactly these.
+pub fn group_blocks(texels: &[Texel]) -> Vec<DxtBlock> {
+    texels
+        .chunks(16)
+        .map(|chunk| {
+            let mut t = [None; 16];
+            for (slot, texel) in t.iter_mut().zip(chunk) {
+                *slot = Some(*texel);
+            }
+            crate::dxt::encode_block(&t)
+        })
+        .collect()
+}
 
 use super::descriptor::ChildDescriptor;
 use super::MAX_LEVELS;
@@ -52,7 +70,9 @@ pub struct TreeNode {
     pub first_child: u32,
     /// Index in `contours` of the first child contour.
     pub first_contour: u32,
-    /// `Raw`: index in `colors`/`normals` of the first valid child. `Dxt`: index in `dxt`.
+    /// `Raw`: index in `colors`/`normals` of the first valid child. `Dxt`: index of the first
+    /// child's texel in the texel stream of `dxt` (16 per block; a multiple of 16 for the first
+    /// node of a sibling group, the previous sibling's plus its valid count for the others).
     pub attr: u32,
 }
 
@@ -182,8 +202,13 @@ impl VoxelTree {
                     }
                 }
                 AttributeKind::Dxt => {
-                    if node.attr as usize >= self.dxt.len() {
-                        return Err(format!("node {n}: DXT block index out of range"));
+                    if node.attr as u64 + node.valid.count_ones() as u64
+                        > 16 * self.dxt.len() as u64
+                    {
+                        return Err(format!("node {n}: DXT texel index out of range"));
+                    }
+                    if n == 0 && node.attr % 16 != 0 {
+                        return Err("the root's texels do not start a DXT block".into());
                     }
                 }
             }
@@ -200,10 +225,19 @@ impl VoxelTree {
                     if std::mem::replace(&mut referenced[ch as usize], true) {
                         return Err(format!("node {ch}: referenced twice"));
                     }
-                    if self.attributes == AttributeKind::Dxt && i % 2 == 1 {
-                        let prev = self.nodes[(ch - 1) as usize].attr;
-                        if self.nodes[ch as usize].attr != prev {
-                            return Err(format!("node {ch}: DXT pair does not share a block"));
+                    if self.attributes == AttributeKind::Dxt {
+                        let attr = self.nodes[ch as usize].attr;
+                        let packed = match i {
+                            0 => attr % 16 == 0,
+                            _ => {
+                                let prev = self.nodes[(ch - 1) as usize];
+                                attr == prev.attr.wrapping_add(prev.valid.count_ones())
+                            }
+                        };
+                        if !packed {
+                            return Err(format!(
+                                "node {ch}: texels not packed in its sibling group's DXT stream"
+                            ));
                         }
                     }
                     stack.push((ch, level + 1));

@@ -5,7 +5,9 @@
 //! go forward (far pointers may lead back: a streamed octree's blocks lie in any order), and each
 //! descriptor is reachable once (so there are no cycles), within the declared depth.
 
-use super::block::{node_align, Octree, BLOCK_INFO_DWORDS};
+use super::block::{
+    node_align, Octree, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NONE,
+};
 use super::descriptor::ChildDescriptor;
 use super::tree::AttributeKind;
 use super::{attach, MAX_LEVELS, PAGE_DWORDS};
@@ -137,11 +139,11 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
             match kind {
                 attach::CONTOUR => view.contours = range,
                 k if k == dxt_kind && o.attributes == AttributeKind::Dxt => {
-                    let units = (node_end - start).div_ceil(4);
-                    if next - p < units * dxt_size {
+                    let table = 2 * (node_end - start).div_ceil(DXT_LINE_DWORDS as u64);
+                    if next - p < table {
                         return err(
                             p,
-                            format!("block {bi}: DXT pool holds fewer than {units} blocks"),
+                            format!("block {bi}: DXT line table shorter than {table} dwords"),
                         );
                     }
                     view.attrs = range;
@@ -229,8 +231,29 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
             let rel = (addr - v.start) as u64;
             match o.attributes {
                 AttributeKind::Dxt => {
-                    if lo as u64 + (rel / 4 + 1) * dxt_size > hi as u64 {
-                        return err(addr, "DXT block out of its pool");
+                    // The lookup of Octree::dxt_texel, without wrapping.
+                    let line = rel / DXT_LINE_DWORDS as u64;
+                    let slot = (rel % DXT_LINE_DWORDS as u64) / 2;
+                    let e = lo as usize + 2 * line as usize;
+                    let (mut t, codes) = (o.words[e] as u64, o.words[e + 1]);
+                    if codes >> (2 * slot) & 3 == DXT_SLOT_NONE {
+                        return err(addr, "DXT line table does not mark this descriptor");
+                    }
+                    for s in 0..=slot {
+                        let code = codes >> (2 * s) & 3;
+                        if code == DXT_SLOT_GROUP {
+                            t = t.next_multiple_of(16);
+                        }
+                        if s < slot && code != DXT_SLOT_NONE {
+                            let w = o.words[(addr as u64 - 2 * (slot - s)) as usize];
+                            t += (w >> 8 & 0xff).count_ones() as u64;
+                        }
+                    }
+                    let table =
+                        2 * ((v.node_end - v.start) as u64).div_ceil(DXT_LINE_DWORDS as u64);
+                    let blocks = (hi as u64 - lo as u64 - table) / dxt_size;
+                    if t + valid.count_ones() as u64 > (16 * blocks).min(u32::MAX as u64) {
+                        return err(addr, "DXT texels out of their pool");
                     }
                 }
                 _ => {
