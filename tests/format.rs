@@ -129,6 +129,46 @@ fn contour_dxt_and_raw_vectors() {
 }
 
 #[test]
+fn dxt_line_table_vector_and_refusals() {
+    let mut t = VoxelTree::empty(2, AttributeKind::Dxt);
+    let node = |valid, nonleaf, attr| TreeNode {
+        valid,
+        nonleaf,
+        first_child: 1,
+        attr,
+        ..Default::default()
+    };
+    t.nodes = vec![node(0x03, 0x03, 0), node(0x01, 0, 16), node(0xff, 0, 17)];
+    t.dxt = vec![
+        DxtBlock(std::array::from_fn(|i| 0xa0 + i as u32)),
+        DxtBlock(std::array::from_fn(|i| 0xb0 + i as u32)),
+    ];
+    let o = layout(&t, Transform::default()).unwrap();
+    check_fixture(&o, "dxt_group.txt");
+    // Child 5 of the descriptor at 6: texel 17 + 5 = 22, i.e. texel 6 of block 1.
+    let (c, n) = o.voxel_attributes(6, 5).unwrap();
+    assert_eq!(c, esvo::dxt::decode_block_color(&t.dxt[1], 6));
+    assert_eq!(n, esvo::dxt::decode_block_normal(&t.dxt[1], 6));
+    assert_eq!(layout(&o.to_tree(), Transform::default()).unwrap(), o);
+    // Texels not packed in their group's stream: refused before layout.
+    let mut bad = t.clone();
+    bad.nodes[2].attr = 18;
+    assert!(layout(&bad, Transform::default()).is_err());
+    // A descriptor its line does not mark, a line position that runs out of the pool.
+    let mut bad = o.clone();
+    bad.words[0xf] = 0x28;
+    let e = validate(&bad).unwrap_err().to_string();
+    assert!(e.contains("does not mark"), "{e}");
+    let mut bad = o.clone();
+    bad.words[0xe] = 16;
+    let e = validate(&bad).unwrap_err().to_string();
+    assert!(e.contains("out of their pool"), "{e}");
+    let mut bad = o.clone();
+    bad.words[0xe] = u32::MAX - 3;
+    assert!(validate(&bad).is_err());
+}
+
+#[test]
 fn uniform_colour_vectors_store_normals_only() {
     let color = [0x10, 0x20, 0x30, 0xff];
     let mut t = leaf_root(0x01, AttributeKind::Dxt);

@@ -37,9 +37,10 @@ pub const MAX_CONTOUR_PTR: u32 = (1 << 24) - 1;
 
 /// Attachment type ids, as stored in a block's attachment table.
 pub mod attach {
-    /// DXT-like colour + normal blocks, one per 4-dword node-area unit.
+    /// DXT-like colour + normal blocks: a line table, then each sibling group's texels packed
+    /// in blocks of 16 (docs/FORMAT.md §5).
     pub const COLOR_NORMAL_DXT: u32 = 1;
-    /// The normal half of DXT blocks (4 dwords per 4-dword node-area unit), for octrees of one
+    /// The normal half of DXT blocks (the line table, then 4 dwords per block), for octrees of one
     /// colour (the colour is in the octree, not per voxel).
     pub const NORMAL_DXT: u32 = 2;
     /// Uncompressed colour + normal, one offset per node qword slot plus value pairs.

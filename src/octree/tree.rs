@@ -207,7 +207,7 @@ impl VoxelTree {
                     {
                         return Err(format!("node {n}: DXT texel index out of range"));
                     }
-                    if n == 0 && node.attr % 16 != 0 {
+                    if n == 0 && !node.attr.is_multiple_of(16) {
                         return Err("the root's texels do not start a DXT block".into());
                     }
                 }
@@ -228,7 +228,7 @@ impl VoxelTree {
                     if self.attributes == AttributeKind::Dxt {
                         let attr = self.nodes[ch as usize].attr;
                         let packed = match i {
-                            0 => attr % 16 == 0,
+                            0 => attr.is_multiple_of(16),
                             _ => {
                                 let prev = self.nodes[(ch - 1) as usize];
                                 attr == prev.attr.wrapping_add(prev.valid.count_ones())
