@@ -586,7 +586,7 @@ fn inspect_counts_match_an_independent_count() {
     }
     assert_eq!(v["voxels"], total);
     assert_eq!(v["levels"], 6);
-    assert_eq!(v["version"], 1);
+    assert_eq!(v["version"], 2);
     let o = layout(&tree, Transform::default()).unwrap();
     assert_eq!(v["bytes"], o.bytes());
     assert!(
@@ -713,8 +713,16 @@ fn fuzzer_regressions_fail_cleanly() {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions");
     let mut n = 0;
     for e in std::fs::read_dir(&dir).unwrap() {
-        let b = std::fs::read(e.unwrap().path()).unwrap();
+        let mut b = std::fs::read(e.unwrap().path()).unwrap();
         decode_untrusted(&b);
+        // Inputs found under an older format version: also as the current version (header
+        // checksum fixed), so that they still reach the code they once broke.
+        if b.len() >= file::HEADER_BYTES && b[8..12] != file::VERSION.to_le_bytes() {
+            b[8..12].copy_from_slice(&file::VERSION.to_le_bytes());
+            let crc = crc32fast::hash(&b[..124]);
+            b[124..128].copy_from_slice(&crc.to_le_bytes());
+            decode_untrusted(&b);
+        }
         n += 1;
     }
     assert!(n > 0);

@@ -17,7 +17,9 @@ use super::tree::{AttributeKind, TreeNode, VoxelTree};
 use super::MAX_LEVELS;
 
 pub const MAGIC: [u8; 8] = *b"ESVO\0\r\n\x1a";
-pub const VERSION: u32 = 1;
+/// File format version: 2 since DXT payloads hold packed sibling-group blocks (version 1 held one
+/// block per pair of sibling nodes).
+pub const VERSION: u32 = 2;
 pub const HEADER_BYTES: usize = 128;
 pub const DIR_ENTRY_BYTES: usize = 48;
 /// Target payload size of one slice.
