@@ -17,13 +17,18 @@ use super::tree::{AttributeKind, TreeNode, VoxelTree};
 use super::MAX_LEVELS;
 
 pub const MAGIC: [u8; 8] = *b"ESVO\0\r\n\x1a";
-pub const VERSION: u32 = 1;
+/// File format version: 2 since DXT payloads hold packed sibling-group blocks (version 1 held one
+/// block per pair of sibling nodes).
+pub const VERSION: u32 = 2;
 pub const HEADER_BYTES: usize = 128;
 pub const DIR_ENTRY_BYTES: usize = 48;
 /// Target payload size of one slice.
 pub const SLICE_BYTES: usize = 1 << 20;
 /// Header flag: the octree carries contours.
 pub const FLAG_CONTOURS: u32 = 1;
+/// Header flag: every voxel has the one colour at header offset 28; the payloads store normals
+/// only.
+pub const FLAG_UNIFORM_COLOR: u32 = 2;
 pub(crate) const NONE: u32 = u32::MAX;
 
 /// One slice directory entry.
@@ -51,6 +56,8 @@ pub struct Header {
     pub slice_count: u32,
     pub directory_offset: u64,
     pub transform: Transform,
+    /// The one colour (sRGB RGBA8) of every voxel ([`FLAG_UNIFORM_COLOR`]).
+    pub uniform_color: Option<[u8; 4]>,
 }
 
 /// A whole file, decoded.
@@ -128,24 +135,28 @@ fn payload_bytes(tree: &VoxelTree, voxels: &[Voxel]) -> usize {
     let mut split = 0usize;
     let mut words = 0usize;
     let mut group_parent = NONE - 1;
-    let mut rank = 0;
+    let per_value = 2 - tree.uniform_color.is_some() as usize;
+    let block = 2 + 2 * per_value;
+    // DXT: texels of the current sibling group.
+    let mut texels = 0usize;
     for v in voxels {
         if v.parent != group_parent {
             group_parent = v.parent;
-            rank = 0;
+            words += block * texels.div_ceil(16);
+            texels = 0;
         }
         if let Some(n) = node_of(tree, v) {
             let node = tree.nodes[n as usize];
             split += 1;
             words += node.contour_mask.count_ones() as usize;
-            words += match tree.attributes {
-                AttributeKind::None => 0,
-                AttributeKind::Raw => 2 * node.valid.count_ones() as usize,
-                AttributeKind::Dxt => 6 * (rank % 2 == 0) as usize,
-            };
-            rank += 1;
+            match tree.attributes {
+                AttributeKind::None => {}
+                AttributeKind::Raw => words += per_value * node.valid.count_ones() as usize,
+                AttributeKind::Dxt => texels += node.valid.count_ones() as usize,
+            }
         }
     }
+    words += block * texels.div_ceil(16);
     4 * (voxels.len().div_ceil(32) + split.div_ceil(2) + words)
 }
 
@@ -155,11 +166,21 @@ fn encode_slice(tree: &VoxelTree, voxels: &[Voxel], next: &mut Vec<Voxel>) -> Ve
     let mut contours = Vec::new();
     let mut attrs = Vec::new();
     let mut group_parent = NONE - 1;
-    let mut rank = 0;
+    // DXT: the current sibling group's texels in the tree's stream.
+    let mut group_texels: Option<(usize, usize)> = None;
+    let skip = 2 * tree.uniform_color.is_some() as usize;
+    let flush = |group: &mut Option<(usize, usize)>, attrs: &mut Vec<u32>| {
+        if let Some((first, end)) = group.take() {
+            for b in &tree.dxt[first / 16..end.div_ceil(16)] {
+                // Normals only (dwords 2..6) in a tree of one colour.
+                attrs.extend_from_slice(&b.0[skip..]);
+            }
+        }
+    };
     for (j, v) in voxels.iter().enumerate() {
         if v.parent != group_parent {
             group_parent = v.parent;
-            rank = 0;
+            flush(&mut group_texels, &mut attrs);
         }
         let Some(n) = node_of(tree, v) else { continue };
         let node = tree.nodes[n as usize];
@@ -172,23 +193,25 @@ fn encode_slice(tree: &VoxelTree, voxels: &[Voxel], next: &mut Vec<Voxel>) -> Ve
             AttributeKind::None => {}
             AttributeKind::Raw => {
                 for i in 0..node.valid.count_ones() as usize {
-                    attrs.push(tree.colors[node.attr as usize + i]);
+                    if tree.uniform_color.is_none() {
+                        attrs.push(tree.colors[node.attr as usize + i]);
+                    }
                     attrs.push(tree.normals[node.attr as usize + i]);
                 }
             }
             AttributeKind::Dxt => {
-                if rank % 2 == 0 {
-                    attrs.extend_from_slice(&tree.dxt[node.attr as usize].0);
-                }
+                let end = node.attr as usize + node.valid.count_ones() as usize;
+                let first = group_texels.map_or(node.attr as usize, |g| g.0);
+                group_texels = Some((first, end));
             }
         }
-        rank += 1;
         for c in 0..8 {
             if node.valid >> c & 1 != 0 {
                 next.push(child_voxel(v, n, c));
             }
         }
     }
+    flush(&mut group_texels, &mut attrs);
     let mut out = split_bits;
     out.extend(
         masks
@@ -324,11 +347,15 @@ pub fn encode_with_slice_bytes(
             FLAG_CONTOURS
         } else {
             0
+        } | if tree.uniform_color.is_some() {
+            FLAG_UNIFORM_COLOR
+        } else {
+            0
         },
         tree.attributes as u32,
         tree.levels,
         infos.len() as u32,
-        0,
+        tree.uniform_color.map_or(0, crate::dxt::encode_color),
     ] {
         out.extend_from_slice(&w.to_le_bytes());
     }
@@ -423,11 +450,24 @@ pub fn parse_header(b: &[u8]) -> Result<Header, FormatError> {
         return Err(h("header checksum mismatch"));
     }
     let flags = u32_at(b, 12);
-    if flags & !FLAG_CONTOURS != 0 {
+    if flags & !(FLAG_CONTOURS | FLAG_UNIFORM_COLOR) != 0 {
         return Err(h(&format!("unknown flags {flags:#x}")));
     }
     let attributes = AttributeKind::from_u32(u32_at(b, 16))
         .ok_or_else(|| h(&format!("unknown attribute kind {}", u32_at(b, 16))))?;
+    let uniform_color = if flags & FLAG_UNIFORM_COLOR != 0 {
+        if attributes == AttributeKind::None {
+            return Err(h("uniform colour flag on a file without attributes"));
+        }
+        Some(crate::dxt::decode_color(u32_at(b, 28)))
+    } else {
+        if u32_at(b, 28) != 0 {
+            return Err(h(
+                "header word at byte 28 is not 0 without the uniform colour flag",
+            ));
+        }
+        None
+    };
     let levels = u32_at(b, 20);
     if levels == 0 || levels > MAX_LEVELS {
         return Err(h(&format!("{levels} levels (at most {MAX_LEVELS})")));
@@ -450,6 +490,7 @@ pub fn parse_header(b: &[u8]) -> Result<Header, FormatError> {
         slice_count: u32_at(b, 24),
         directory_offset: u64_at(b, 32),
         transform,
+        uniform_color,
     })
 }
 
@@ -698,7 +739,21 @@ pub(crate) fn decode_slice_payload(
         return Err(fail("payload ends inside its contours".into()));
     }
     let mut group_parent = NONE - 1;
-    let mut rank = 0;
+    // DXT: the texels of the current sibling group so far; its blocks follow its last node.
+    let mut group_texels = 0usize;
+    let size = if tree.uniform_color.is_some() { 4 } else { 6 };
+    let read_blocks =
+        |pos: &mut usize, texels: usize, tree: &mut VoxelTree| -> Result<(), FormatError> {
+            if tree.attributes != AttributeKind::Dxt {
+                return Ok(());
+            }
+            for _ in 0..texels.div_ceil(16) {
+                let mut block = DxtBlock::default();
+                block.0[6 - size..].copy_from_slice(&words[take(pos, size)?]);
+                tree.dxt.push(block);
+            }
+            Ok(())
+        };
     for (k, &j) in split.iter().enumerate() {
         let v = voxels[j];
         let m = mask_of(k);
@@ -710,7 +765,8 @@ pub(crate) fn decode_slice_payload(
         }
         if v.parent != group_parent {
             group_parent = v.parent;
-            rank = 0;
+            read_blocks(&mut pos, group_texels, tree)?;
+            group_texels = 0;
         }
         let n = tree.nodes.len() as u32;
         if v.parent != NONE {
@@ -732,8 +788,13 @@ pub(crate) fn decode_slice_payload(
         tree.contours.extend_from_slice(&words[r]);
         match tree.attributes {
             AttributeKind::None => {}
+            AttributeKind::Raw if tree.uniform_color.is_some() => {
+                node.attr = tree.normals.len() as u32;
+                let r = take(&mut pos, valid.count_ones() as usize)?;
+                tree.normals.extend_from_slice(&words[r]);
+            }
             AttributeKind::Raw => {
-                node.attr = tree.colors.len() as u32;
+                node.attr = tree.normals.len() as u32;
                 let r = take(&mut pos, 2 * valid.count_ones() as usize)?;
                 for pair in words[r].chunks_exact(2) {
                     tree.colors.push(pair[0]);
@@ -741,15 +802,10 @@ pub(crate) fn decode_slice_payload(
                 }
             }
             AttributeKind::Dxt => {
-                if rank % 2 == 0 {
-                    let r = take(&mut pos, 6)?;
-                    tree.dxt
-                        .push(DxtBlock(words[r].try_into().expect("6 words")));
-                }
-                node.attr = tree.dxt.len() as u32 - 1;
+                node.attr = (16 * tree.dxt.len() + group_texels) as u32;
+                group_texels += valid.count_ones() as usize;
             }
         }
-        rank += 1;
         tree.nodes.push(node);
         if let Some(next) = next.as_deref_mut() {
             for c in 0..8 {
@@ -759,6 +815,7 @@ pub(crate) fn decode_slice_payload(
             }
         }
     }
+    read_blocks(&mut pos, group_texels, tree)?;
     if pos != words.len() {
         return Err(fail(format!(
             "{} bytes of payload left over",
@@ -773,6 +830,7 @@ pub fn parse(b: &[u8]) -> Result<EsvoFile, FormatError> {
     let header = parse_header(b)?;
     let slices = parse_directory(b, &header)?;
     let mut tree = VoxelTree::empty(header.levels, header.attributes);
+    tree.uniform_color = header.uniform_color;
     let mut lists: Vec<Option<Vec<Voxel>>> = vec![None; slices.len()];
     lists[0] = Some(vec![Voxel {
         parent: NONE,

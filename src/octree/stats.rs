@@ -35,6 +35,8 @@ pub struct Report {
     pub version: u32,
     pub levels: u32,
     pub attributes: &'static str,
+    /// The one colour (sRGB RGBA8) of every voxel when no per-voxel colours are stored.
+    pub uniform_color: Option<[u8; 4]>,
     pub contours: bool,
     pub world_min: [f64; 3],
     pub world_size: f64,
@@ -67,10 +69,11 @@ pub struct ByteBreakdown {
     pub page_padding: u64,
     /// Contours (4 bytes each).
     pub contours: u64,
-    /// DXT blocks that hold the texels of one or two descriptors.
+    /// DXT blocks, 16 texels each, a sibling group's texels packed (their normal halves only in
+    /// an octree of one colour).
     pub dxt_blocks: u64,
-    /// DXT blocks of node-area units without a descriptor (headers, far slots, padding).
-    pub dxt_unused: u64,
+    /// DXT line tables (2 dwords per 32 dwords of node area).
+    pub dxt_line_tables: u64,
     /// Raw attributes: the per-slot offsets and the value pairs.
     pub raw: u64,
     /// BlockInfo, attachment tables, pool alignment and padding between blocks.
@@ -85,6 +88,12 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
         return b;
     };
     let align = node_align(octree.attributes) as u64;
+    // Dwords per DXT unit and per raw value: normals only in an octree of one colour.
+    let (dxt_size, raw_size) = if octree.uniform_color.is_some() {
+        (4, 1)
+    } else {
+        (6, 2)
+    };
     let (mut descriptors, mut far, mut padding, mut contours) = (0u64, 0u64, 0u64, 0u64);
     let (mut texel_units, mut valid) = (0u64, 0u64);
     // Sibling groups: the root alone, then each descriptor's non-leaf children.
@@ -105,7 +114,10 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
         let used = 2 * k as u64 + 2 * nfar;
         far += nfar;
         padding += used.div_ceil(align) * align - used;
-        texel_units += (k as u64).div_ceil(2);
+        let texels: u64 = (0..k)
+            .map(|i| octree.descriptor(group + 2 * i).valid_mask().count_ones() as u64)
+            .sum();
+        texel_units += texels.div_ceil(16);
     }
     let mut node_area = 0;
     let mut headers = 0;
@@ -115,7 +127,7 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
         let area = (block.node_end - block.start) as u64;
         node_area += area;
         headers += area.div_ceil(PAGE_DWORDS as u64) * align;
-        dxt_pool += area.div_ceil(4) * 6;
+        dxt_pool += 2 * area.div_ceil(super::block::DXT_LINE_DWORDS as u64);
         raw_slots += area / 2;
     }
     b.descriptors = 8 * descriptors;
@@ -128,11 +140,11 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
     match octree.attributes {
         AttributeKind::None => {}
         AttributeKind::Dxt => {
-            b.dxt_blocks = 24 * texel_units;
-            b.dxt_unused = 4 * dxt_pool - b.dxt_blocks;
+            b.dxt_blocks = 4 * dxt_size * texel_units;
+            b.dxt_line_tables = 4 * dxt_pool;
         }
         AttributeKind::Raw => {
-            b.raw = 4 * (raw_slots + 2 * valid);
+            b.raw = 4 * (raw_slots + raw_size * valid);
         }
     }
     let counted = b.descriptors
@@ -142,7 +154,7 @@ pub fn byte_breakdown(octree: &Octree) -> ByteBreakdown {
         + b.page_padding
         + b.contours
         + b.dxt_blocks
-        + b.dxt_unused
+        + b.dxt_line_tables
         + b.raw;
     b.block_overhead = octree.bytes() - counted;
     b
@@ -189,6 +201,7 @@ pub fn report(file: &EsvoFile, octree: &Octree) -> Report {
         version: file.header.version,
         levels: file.header.levels,
         attributes: file.header.attributes.name(),
+        uniform_color: file.header.uniform_color,
         contours: file.tree.has_contours(),
         world_min: file.header.transform.min,
         world_size: file.header.transform.size,
@@ -221,8 +234,8 @@ mod tests {
             radius: 0.3,
         };
         for attributes in [AttributeKind::None, AttributeKind::Dxt, AttributeKind::Raw] {
-            for contours in [false, true] {
-                let tree = generate(
+            for (contours, uniform) in [(false, false), (true, false), (true, true)] {
+                let mut tree = generate(
                     &sphere,
                     ShapeOptions {
                         attributes,
@@ -230,6 +243,9 @@ mod tests {
                         ..ShapeOptions::new(7)
                     },
                 );
+                if uniform {
+                    tree.make_uniform([1, 2, 3, 255]);
+                }
                 let o = crate::octree::layout(&tree, Default::default()).unwrap();
                 let b = byte_breakdown(&o);
                 let sum = b.descriptors
@@ -239,14 +255,15 @@ mod tests {
                     + b.page_padding
                     + b.contours
                     + b.dxt_blocks
-                    + b.dxt_unused
+                    + b.dxt_line_tables
                     + b.raw
                     + b.block_overhead;
                 assert_eq!(sum, o.bytes(), "{attributes:?} contours {contours}");
                 assert_eq!(b.descriptors, 8 * tree.nodes.len() as u64);
                 assert_eq!(b.contours, 4 * tree.contours.len() as u64);
                 assert!(b.block_overhead < 4 * PAGE_DWORDS as u64);
-                assert_eq!(b.dxt_blocks, 24 * tree.dxt.len() as u64);
+                let block_bytes = if uniform { 16 } else { 24 };
+                assert_eq!(b.dxt_blocks, block_bytes * tree.dxt.len() as u64);
             }
         }
     }

@@ -5,7 +5,9 @@
 //! go forward (far pointers may lead back: a streamed octree's blocks lie in any order), and each
 //! descriptor is reachable once (so there are no cycles), within the declared depth.
 
-use super::block::{node_align, Octree, BLOCK_INFO_DWORDS};
+use super::block::{
+    node_align, Octree, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NONE,
+};
 use super::descriptor::ChildDescriptor;
 use super::tree::AttributeKind;
 use super::{attach, MAX_LEVELS, PAGE_DWORDS};
@@ -42,6 +44,18 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
         return err(0u32, "more than 2^32 words");
     }
     let align = node_align(o.attributes) as u32;
+    if o.uniform_color.is_some() && o.attributes == AttributeKind::None {
+        return err(0u32, "a uniform colour on an octree without attributes");
+    }
+    let uniform = o.uniform_color.is_some();
+    // Dwords per DXT unit (a block, or its normal half in an octree of one colour) and per raw
+    // value (colour and normal, or the normal alone).
+    let (dxt_size, raw_size) = if uniform { (4u64, 1u64) } else { (6, 2) };
+    let (dxt_kind, raw_kind) = if uniform {
+        (attach::NORMAL_DXT, attach::NORMAL_RAW)
+    } else {
+        (attach::COLOR_NORMAL_DXT, attach::COLOR_NORMAL_RAW)
+    };
     let mut views = Vec::with_capacity(o.blocks.len());
     let mut prev_end = 0u64;
     for (bi, b) in o.blocks.iter().enumerate() {
@@ -124,17 +138,17 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
             let range = Some((p as u32, next as u32));
             match kind {
                 attach::CONTOUR => view.contours = range,
-                attach::COLOR_NORMAL_DXT if o.attributes == AttributeKind::Dxt => {
-                    let units = (node_end - start).div_ceil(4);
-                    if next - p < units * 6 {
+                k if k == dxt_kind && o.attributes == AttributeKind::Dxt => {
+                    let table = 2 * (node_end - start).div_ceil(DXT_LINE_DWORDS as u64);
+                    if next - p < table {
                         return err(
                             p,
-                            format!("block {bi}: DXT pool holds fewer than {units} blocks"),
+                            format!("block {bi}: DXT line table shorter than {table} dwords"),
                         );
                     }
                     view.attrs = range;
                 }
-                attach::COLOR_NORMAL_RAW if o.attributes == AttributeKind::Raw => {
+                k if k == raw_kind && o.attributes == AttributeKind::Raw => {
                     if next - p < (node_end - start) / 2 {
                         return err(p, format!("block {bi}: raw attribute slot table too short"));
                     }
@@ -217,14 +231,36 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
             let rel = (addr - v.start) as u64;
             match o.attributes {
                 AttributeKind::Dxt => {
-                    if lo as u64 + rel / 4 * 6 + 6 > hi as u64 {
-                        return err(addr, "DXT block out of its pool");
+                    // The lookup of Octree::dxt_texel, without wrapping.
+                    let line = rel / DXT_LINE_DWORDS as u64;
+                    let slot = (rel % DXT_LINE_DWORDS as u64) / 2;
+                    let e = lo as usize + 2 * line as usize;
+                    let (mut t, codes) = (o.words[e] as u64, o.words[e + 1]);
+                    if codes >> (2 * slot) & 3 == DXT_SLOT_NONE {
+                        return err(addr, "DXT line table does not mark this descriptor");
+                    }
+                    for s in 0..=slot {
+                        let code = codes >> (2 * s) & 3;
+                        if code == DXT_SLOT_GROUP {
+                            t = t.next_multiple_of(16);
+                        }
+                        if s < slot && code != DXT_SLOT_NONE {
+                            let w = o.words[(addr as u64 - 2 * (slot - s)) as usize];
+                            t += (w >> 8 & 0xff).count_ones() as u64;
+                        }
+                    }
+                    let table =
+                        2 * ((v.node_end - v.start) as u64).div_ceil(DXT_LINE_DWORDS as u64);
+                    let blocks = (hi as u64 - lo as u64 - table) / dxt_size;
+                    if t + valid.count_ones() as u64 > (16 * blocks).min(u32::MAX as u64) {
+                        return err(addr, "DXT texels out of their pool");
                     }
                 }
                 _ => {
                     let slots = (v.node_end - v.start) as u64 / 2;
                     let off = o.words[lo as usize + rel as usize / 2] as u64;
-                    if lo as u64 + slots + 2 * (off + valid.count_ones() as u64) > hi as u64 {
+                    if lo as u64 + slots + raw_size * (off + valid.count_ones() as u64) > hi as u64
+                    {
                         return err(addr, "raw attribute values out of their pool");
                     }
                 }
