@@ -6,8 +6,9 @@
 //! contours, a slab ([`shaper`]). A child is refined further while its geometry (with contours)
 //! or its *encoded* attributes are outside the tolerances, up to `levels`: the attribute test
 //! encodes exactly what is stored (DXT: the children of a group of sibling voxels packed into
-//! blocks of 16 texels, as the tree stores them), so every voxel that stops refining keeps its tolerances. A mesh with one
-//! colour everywhere ([`uniform_color`]) never refines on colour and stores the colour once.
+//! blocks of 16 texels, as the tree stores them), so every voxel that stops refining keeps its
+//! tolerances. A mesh with one colour everywhere ([`uniform_color`]) never refines on colour and
+//! stores the colour once.
 //!
 //! The top levels are built breadth first, each level's voxels in parallel, until the frontier
 //! holds [`SUBTREES`] voxels (or the tree ends); each frontier voxel's subtree is then built
@@ -278,7 +279,7 @@ impl Ctx<'_> {
     /// The children of the non-leaf voxel at `level`, `xyz` with its `pieces` and (with
     /// contours) its `shape`: each child's pieces, shape, contour, attributes and whether its
     /// geometry refines further. The attribute test ([`Ctx::attribute_test`]) comes next, once
-    /// the children of the sibling that shares their DXT blocks are known.
+    /// the children of the siblings that share their DXT blocks are known.
     fn children(
         &self,
         level: u32,
