@@ -45,11 +45,13 @@ use std::time::Instant;
 
 use glam::DVec3;
 
-use crate::octree::block::{layout_slice_block, BlockRange, Octree};
-use crate::octree::file::{self, decode_slice_payload, Header, SliceInfo, Voxel, NONE};
-use crate::octree::tree::{TreeNode, VoxelTree};
+use crate::octree::block::{BlockRange, Octree};
+use crate::octree::file::{self, Header, SliceInfo, NONE};
 use crate::octree::{PAGE_BYTES, PAGE_DWORDS};
 use crate::render::{Camera, RayGen};
+
+mod slice;
+use slice::SliceBlock;
 
 /// What went wrong while opening or streaming.
 #[derive(Debug, thiserror::Error)]
@@ -187,17 +189,20 @@ fn bookkeeping_bytes(nodes: usize) -> u64 {
 struct Prepared {
     /// Resident bytes it will take.
     bytes: u64,
-    /// Block-relative address of the first descriptor (the root's, for the root slice).
-    first_desc: Option<u32>,
     pages: u32,
-    block: crate::octree::block::SliceBlock,
-    /// Per node with a far-pointer slot: position, valid mask, block-relative descriptor and
-    /// slot addresses.
-    nodes: Vec<([u32; 3], u8, u32, u32)>,
-    /// Per group: the parent node (index in the parent slice's nodes), the block-relative group
-    /// address and the parent's new non-leaf mask.
-    links: Vec<(usize, u32, u8)>,
+    /// The block (block-relative addresses; links index the parent slice's nodes).
+    block: SliceBlock,
 }
+
+/// The reusable buffers of one decoding reader.
+#[derive(Default)]
+struct Worker {
+    payload: Vec<u32>,
+    scratch: slice::Scratch,
+}
+
+/// Slices read and decoded ahead, by slice id (a slice's block depends only on the file).
+type Ahead = std::collections::HashMap<u32, Result<Prepared, String>>;
 
 /// An `.esvo` file streamed into a bounded arena.
 pub struct Streamer {
@@ -220,6 +225,16 @@ pub struct Streamer {
     moved: u64,
     /// The reader threads (none for one).
     readers: Option<rayon::ThreadPool>,
+    /// Slices read and decoded ahead (at most `2 × io_threads`), kept between updates.
+    ahead: Ahead,
+    /// Decoding buffers, one per reader at work.
+    workers: std::sync::Mutex<Vec<Worker>>,
+    /// Block buffers of placed slices, for the next decodes.
+    spare: std::sync::Mutex<Vec<Vec<u32>>>,
+    /// Pages without an owner.
+    free_pages: u32,
+    /// No free page lies below this one.
+    first_free: u32,
 }
 
 impl Streamer {
@@ -283,10 +298,14 @@ impl Streamer {
                         .ok()
                 })
                 .flatten(),
+            ahead: Ahead::new(),
+            workers: Default::default(),
+            spare: Default::default(),
+            free_pages: pages as u32,
+            first_free: 0,
         };
-        let bytes = s.read_payload(0).map_err(|e| at(&e))?;
-        let prep = s.prepare(0, &bytes).map_err(|e| at(&e))?;
-        if !s.commit(0, &prep) {
+        let mut prep = s.prepare(0).1.map_err(|e| at(&e))?;
+        if !s.commit(0, &mut prep) {
             return Err(at(&format!(
                 "a memory budget of {} bytes cannot hold the root slice",
                 opts.budget_bytes
@@ -315,7 +334,7 @@ impl Streamer {
 
     /// Bytes of the arena pages in use (the part of the resident bytes a GPU copy holds).
     pub fn arena_bytes(&self) -> u64 {
-        self.page_owner.iter().filter(|&&o| o != FREE).count() as u64 * PAGE_BYTES as u64
+        (self.page_owner.len() as u64 - self.free_pages as u64) * PAGE_BYTES as u64
     }
 
     /// Largest [`resident_bytes`](Self::resident_bytes) so far.
@@ -394,6 +413,13 @@ impl Streamer {
         if owned != self.page_owner {
             return Err("page owners differ from the resident blocks".into());
         }
+        let free = owned.iter().filter(|&&o| o == FREE).count() as u32;
+        if free != self.free_pages || owned[..self.first_free as usize].contains(&FREE) {
+            return Err(format!(
+                "free page count {} (counted {free}) or first free page {} wrong",
+                self.free_pages, self.first_free
+            ));
+        }
         if bytes != self.used_bytes {
             return Err(format!("resident bytes {} != {bytes}", self.used_bytes));
         }
@@ -412,13 +438,6 @@ impl Streamer {
             return Err("block list not in address order".into());
         }
         Ok(())
-    }
-
-    fn read_payload(&self, id: u32) -> std::io::Result<Vec<u8>> {
-        let si = &self.slices[id as usize];
-        let mut buf = vec![0u8; si.len as usize];
-        read_at(&self.file, &mut buf, si.offset)?;
-        Ok(buf)
     }
 
     fn score(&self, id: usize, views: &[View]) -> f32 {
@@ -463,9 +482,9 @@ impl Streamer {
         let geometric: Vec<f32> = (0..self.slices.len())
             .map(|i| self.score(i, views) * 1e-3)
             .collect();
-        // Payloads read ahead: transient, dropped when the update ends.
-        let mut cache: std::collections::HashMap<u32, std::io::Result<Vec<u8>>> =
-            std::collections::HashMap::new();
+        // Slices read and decoded ahead (kept for the next update: they depend on the file
+        // only).
+        let mut cache = std::mem::take(&mut self.ahead);
         let mut fill = views.is_empty();
         let mut used = std::collections::HashMap::new();
         loop {
@@ -500,6 +519,7 @@ impl Streamer {
                 }
             }
         }
+        self.ahead = cache;
         st.seconds = start.elapsed().as_secs_f64();
         st
     }
@@ -568,7 +588,7 @@ impl Streamer {
     fn load_best(
         &mut self,
         st: &mut UpdateStats,
-        cache: &mut std::collections::HashMap<u32, std::io::Result<Vec<u8>>>,
+        cache: &mut Ahead,
         start: Instant,
         min: f32,
     ) -> Outcome {
@@ -621,36 +641,41 @@ impl Streamer {
                     .copied()
                     .filter(|c| !cache.contains_key(c))
                     .collect();
-                let t0 = Instant::now();
-                let got = self.read_batch(&want);
-                st.io_seconds += t0.elapsed().as_secs_f64();
-                for (c, r) in want.into_iter().zip(got) {
-                    if let Ok(b) = &r {
-                        st.io_bytes += b.len() as u64;
+                // Room for the batch: drop what is no longer among the best.
+                if cache.len() + want.len() > ahead {
+                    let stale: Vec<u32> = cache
+                        .keys()
+                        .copied()
+                        .filter(|c| !best.contains(c))
+                        .collect();
+                    for c in stale {
+                        if let Some(Ok(p)) = cache.remove(&c) {
+                            self.recycle(p.block.words);
+                        }
                     }
+                }
+                let t0 = Instant::now();
+                let got = self.prepare_batch(&want);
+                st.io_seconds += t0.elapsed().as_secs_f64();
+                for (c, (read, r)) in want.into_iter().zip(got) {
+                    st.io_bytes += read;
                     cache.insert(c, r);
                 }
             }
-            let bytes = match cache.remove(&id).expect("read") {
-                Ok(b) => b,
-                Err(e) => {
-                    self.fail(id, format!("read failed: {e}"));
-                    continue;
-                }
-            };
+            let mut prep = cache.remove(&id).expect("prepared");
+            let bytes = self.slices[id as usize].len as u64;
             let parent = self.slices[id as usize].parent;
             let score = self.scores[id as usize];
             let t_place = Instant::now();
-            let prep = self.prepare(id, &bytes);
             let outcome = loop {
-                let placed = match &prep {
+                let placed = match &mut prep {
                     Ok(p) => Ok(self.commit(id, p)),
                     Err(e) => Err(e.clone()),
                 };
                 match placed {
                     Ok(true) => {
                         st.slices_loaded += 1;
-                        st.loaded_bytes += bytes.len() as u64;
+                        st.loaded_bytes += bytes;
                         let si = self.slices[id as usize];
                         for c in si.first_child..si.first_child + si.child_count {
                             if self.is_candidate(c, min) {
@@ -685,6 +710,10 @@ impl Streamer {
                         }
                         leaves.extend(kept);
                         let Some(v) = victim else {
+                            // Not placed: keep it for a later update.
+                            if let Ok(p) = std::mem::replace(&mut prep, Err(String::new())) {
+                                cache.insert(id, Ok(p));
+                            }
                             break Some(Outcome::Budget);
                         };
                         self.evict(v);
@@ -757,18 +786,19 @@ impl Streamer {
         self.failed[id as usize] = Some(msg);
     }
 
-    fn read_batch(&self, ids: &[u32]) -> Vec<std::io::Result<Vec<u8>>> {
+    /// Read and decode slices on the reader threads.
+    fn prepare_batch(&self, ids: &[u32]) -> Vec<(u64, Result<Prepared, String>)> {
         match &self.readers {
             Some(pool) if ids.len() > 1 => {
                 use rayon::prelude::*;
                 pool.install(|| {
                     ids.par_iter()
                         .with_max_len(1)
-                        .map(|&i| self.read_payload(i))
+                        .map(|&i| self.prepare(i))
                         .collect()
                 })
             }
-            _ => ids.iter().map(|&i| self.read_payload(i)).collect(),
+            _ => ids.iter().map(|&i| self.prepare(i)).collect(),
         }
     }
 }
@@ -804,136 +834,83 @@ const DESC_CHILD_BITS: u32 = 0xffff_0000 | 0xff;
 const FAR_BIT: u32 = 1 << 16;
 
 impl Streamer {
-    /// Decode slice `id` and lay out its block (not placed yet: see [`Self::commit`]).
-    fn prepare(&self, id: u32, bytes: &[u8]) -> Result<Prepared, String> {
+    /// Read slice `id` and decode it straight into its block (not placed yet: see
+    /// [`Self::commit`]); runs in the reader threads. Returns the bytes read too.
+    fn prepare(&self, id: u32) -> (u64, Result<Prepared, String>) {
         let si = self.slices[id as usize];
-        let mut mini = VoxelTree::empty(self.header.levels, self.header.attributes);
-        let mut voxels = Vec::new();
+        let mut worker = self
+            .workers
+            .lock()
+            .expect("workers")
+            .pop()
+            .unwrap_or_default();
+        let buf = &mut worker.payload;
+        buf.clear();
+        buf.resize(si.len as usize / 4, 0);
+        if let Err(e) = read_at(&self.file, bytemuck::cast_slice_mut(buf), si.offset) {
+            self.workers.lock().expect("workers").push(worker);
+            return (0, Err(format!("read failed: {e}")));
+        }
+        let r = self.decode(id, &mut worker);
+        self.workers.lock().expect("workers").push(worker);
+        (si.len as u64, r)
+    }
+
+    fn decode(&self, id: u32, worker: &mut Worker) -> Result<Prepared, String> {
+        let si = self.slices[id as usize];
+        let buf = &mut worker.payload;
+        if crc32fast::hash(bytemuck::cast_slice(buf)) != si.crc {
+            return Err(file::FormatError::Slice {
+                id,
+                level: si.node_level,
+                offset: si.offset,
+                what: "checksum mismatch".into(),
+            }
+            .to_string());
+        }
+        if cfg!(target_endian = "big") {
+            buf.iter_mut().for_each(|w| *w = u32::from_le(*w));
+        }
         // The parents of this slice's voxels: the parent slice's nodes inside its cube.
-        let mut parents: Vec<NodeRec> = Vec::new();
-        let mut parent_lo = 0;
-        if id == 0 {
-            voxels.push(Voxel {
-                parent: NONE,
-                slot: 0,
-                xyz: [0; 3],
-            });
-        } else {
-            let p = self.resident[si.parent as usize]
-                .as_ref()
-                .expect("parent resident");
-            let (lo, hi) = self.parent_run(id);
-            parent_lo = lo;
-            mini.nodes.reserve(hi - lo);
-            voxels.reserve(si.node_count as usize);
-            for n in &p.nodes[lo..hi] {
-                let i = mini.nodes.len() as u32;
-                mini.nodes.push(TreeNode {
-                    valid: n.valid,
-                    ..Default::default()
-                });
-                parents.push(*n);
-                for c in 0..8u32 {
-                    if n.valid >> c & 1 != 0 {
-                        voxels.push(Voxel {
-                            parent: i,
-                            slot: c,
-                            xyz: [
-                                2 * n.xyz[0] + (c & 1),
-                                2 * n.xyz[1] + (c >> 1 & 1),
-                                2 * n.xyz[2] + (c >> 2 & 1),
-                            ],
-                        });
-                    }
-                }
-            }
-        }
-        decode_slice_payload(bytes, id, &si, &voxels, &mut mini, None)
-            .map_err(|e| e.to_string())?;
-        // Groups: the split children of each parent (the root: the root node alone), flat:
-        // group g is flat[starts[g]..starts[g + 1]].
-        let mut flat: Vec<usize> = Vec::with_capacity(mini.nodes.len());
-        let mut flat_xyz: Vec<[u32; 3]> = Vec::with_capacity(mini.nodes.len());
-        let mut starts: Vec<usize> = vec![0];
-        let mut group_parent: Vec<usize> = Vec::new();
-        if id == 0 {
-            if !mini.nodes.is_empty() {
-                flat.push(0);
-                flat_xyz.push([0; 3]);
-                starts.push(1);
-                group_parent.push(usize::MAX);
-            }
-        } else {
-            for (i, p) in parents.iter().enumerate() {
-                let node = mini.nodes[i];
-                if node.nonleaf == 0 {
-                    continue;
-                }
-                let mut r = 0;
-                for c in 0..8u32 {
-                    if node.nonleaf >> c & 1 != 0 {
-                        flat.push(node.first_child as usize + r);
-                        r += 1;
-                        flat_xyz.push([
-                            2 * p.xyz[0] + (c & 1),
-                            2 * p.xyz[1] + (c >> 1 & 1),
-                            2 * p.xyz[2] + (c >> 2 & 1),
-                        ]);
-                    }
-                }
-                starts.push(flat.len());
-                group_parent.push(i);
-            }
-        }
-        // Slots for nodes whose children can come from a child slice.
-        // (Child slices are in strictly increasing Morton order of their cubes.)
-        let child_cube_level = if si.child_count > 0 {
-            self.slices[si.first_child as usize].cube_level
-        } else {
-            0
+        let (lo, hi) = self.parent_run(id);
+        let parents = match self.resident.get(si.parent as usize) {
+            Some(Some(p)) if id != 0 => &p.nodes[lo..hi],
+            _ => &[],
         };
         let kids =
             &self.slices[si.first_child as usize..(si.first_child + si.child_count) as usize];
-        let mut slot_for = vec![false; mini.nodes.len()];
-        let shift = si.node_level - child_cube_level.min(si.node_level);
-        for (&n, p) in flat.iter().zip(&flat_xyz) {
-            let cube = p.map(|c| c >> shift);
-            slot_for[n] = kids.binary_search_by(|c| cmp_morton(c.cube, cube)).is_ok();
+        let mut block = SliceBlock {
+            words: self.spare.lock().expect("spare").pop().unwrap_or_default(),
+            ..Default::default()
+        };
+        slice::decode_block(
+            id,
+            &si,
+            buf,
+            parents,
+            kids,
+            self.header.attributes,
+            &mut worker.scratch,
+            &mut block,
+        )?;
+        for l in &mut block.links {
+            l.0 += lo as u32;
         }
-        let block =
-            layout_slice_block(&mini, &flat, &starts, slot_for, id).map_err(|e| e.to_string())?;
+        block.nodes.shrink_to_fit();
         let pages = (block.words.len().div_ceil(PAGE_DWORDS)).max(1) as u32;
-        // Only nodes with a slot can become parents of a loaded slice: the others need no
-        // bookkeeping (at the deepest slice level that is every node).
-        let nodes: Vec<_> = flat
-            .iter()
-            .zip(&flat_xyz)
-            .zip(&block.nodes)
-            .filter(|(_, &(_, s))| s != u32::MAX)
-            .map(|((&n, p), &(d, s))| (*p, mini.nodes[n].valid, d, s))
-            .collect();
-        let node_count = nodes.len();
-        let first_desc = block.nodes.first().map(|n| n.0);
-        let mut links = Vec::with_capacity(group_parent.len());
-        for (w, &gp) in starts.windows(2).zip(&group_parent) {
-            if gp == usize::MAX {
-                continue;
-            }
-            if parents[gp].slot == NONE {
-                return Err(format!(
-                    "internal: slice {id} has children for a node without a far-pointer slot"
-                ));
-            }
-            links.push((parent_lo + gp, block.nodes[w[0]].0, mini.nodes[gp].nonleaf));
-        }
         Ok(Prepared {
-            bytes: pages as u64 * PAGE_BYTES as u64 + bookkeeping_bytes(node_count),
-            first_desc,
+            bytes: pages as u64 * PAGE_BYTES as u64 + bookkeeping_bytes(block.nodes.len()),
             pages,
             block,
-            nodes,
-            links,
         })
+    }
+
+    /// Give a prepared block's buffer back for the next decode.
+    fn recycle(&self, words: Vec<u32>) {
+        let mut spare = self.spare.lock().expect("spare");
+        if spare.len() < self.opts.io_threads.max(1) {
+            spare.push(words);
+        }
     }
 
     /// The run of the parent slice's nodes inside slice `id`'s cube (its nodes are in Morton
@@ -956,9 +933,11 @@ impl Streamer {
     }
 
     /// Place a prepared block: `false` when it does not fit the budget or the arena.
-    fn commit(&mut self, id: u32, prep: &Prepared) -> bool {
+    /// Place a prepared block: `false` when it does not fit the budget or the arena (then
+    /// `prep` is kept as it was).
+    fn commit(&mut self, id: u32, prep: &mut Prepared) -> bool {
         let si = self.slices[id as usize];
-        let (pages, bytes_needed, block) = (prep.pages, prep.bytes, &prep.block);
+        let (pages, bytes_needed, block) = (prep.pages, prep.bytes, &mut prep.block);
         if self.used_bytes + bytes_needed > self.opts.budget_bytes {
             return false;
         }
@@ -969,26 +948,18 @@ impl Streamer {
         let base = page * PAGE_DWORDS as u32;
         self.octree.words[base as usize..base as usize + block.words.len()]
             .copy_from_slice(&block.words);
-        for p in page..page + pages {
-            self.page_owner[p as usize] = id;
-            self.dirty[p as usize] = true;
+        self.take_pages(page, pages, id);
+        let mut nodes = std::mem::take(&mut block.nodes);
+        for n in &mut nodes {
+            n.desc += base;
+            n.slot += base;
         }
-        let nodes: Vec<NodeRec> = prep
-            .nodes
-            .iter()
-            .map(|&(xyz, valid, d, s)| NodeRec {
-                xyz,
-                valid,
-                desc: base + d,
-                slot: if s == u32::MAX { NONE } else { base + s },
-            })
-            .collect();
-        for &(pi, group, nonleaf) in &prep.links {
+        for &(pi, group, nonleaf) in &block.links {
             // Link the parent's descriptor to the new group.
             let n = self.resident[si.parent as usize]
                 .as_ref()
                 .expect("parent")
-                .nodes[pi];
+                .nodes[pi as usize];
             let w = &mut self.octree.words;
             w[n.slot as usize] = far_offset(base + group, n.desc);
             let ptr = (n.slot - n.desc) / 2;
@@ -998,7 +969,7 @@ impl Streamer {
             self.dirty[n.slot as usize / PAGE_DWORDS] = true;
         }
         if id == 0 {
-            self.octree.root = prep.first_desc.map(|d| base + d);
+            self.octree.root = block.first_desc.map(|d| base + d);
         } else {
             let p = self.resident[si.parent as usize].as_mut().expect("parent");
             p.children_loaded += 1;
@@ -1019,7 +990,28 @@ impl Streamer {
         });
         self.used_bytes += bytes_needed;
         self.peak_bytes = self.peak_bytes.max(self.used_bytes);
+        self.recycle(std::mem::take(&mut block.words));
         true
+    }
+
+    /// Give pages `page..page + n` to slice `id` (they were free).
+    fn take_pages(&mut self, page: u32, n: u32, id: u32) {
+        for p in page..page + n {
+            debug_assert_eq!(self.page_owner[p as usize], FREE);
+            self.page_owner[p as usize] = id;
+            self.dirty[p as usize] = true;
+        }
+        self.free_pages -= n;
+    }
+
+    /// Free pages `page..page + n`.
+    fn free_pages_at(&mut self, page: u32, n: u32) {
+        for p in page..page + n {
+            self.page_owner[p as usize] = FREE;
+            self.dirty[p as usize] = true;
+        }
+        self.free_pages += n;
+        self.first_free = self.first_free.min(page);
     }
 
     fn evict(&mut self, id: u32) {
@@ -1042,15 +1034,11 @@ impl Streamer {
         let w = &mut self.octree.words;
         let base = r.page as usize * PAGE_DWORDS;
         w[base..base + r.pages as usize * PAGE_DWORDS].fill(0);
-        for p in r.page..r.page + r.pages {
-            self.page_owner[p as usize] = FREE;
-            self.dirty[p as usize] = true;
-        }
+        self.free_pages_at(r.page, r.pages);
         let at = self
             .octree
             .blocks
-            .iter()
-            .position(|b| b.start as usize == base)
+            .binary_search_by_key(&(base as u32), |b| b.start)
             .expect("block listed");
         self.octree.blocks.remove(at);
         let parent = self.slices[id as usize].parent;
@@ -1069,12 +1057,11 @@ impl Streamer {
 
     /// First run of `pages` free pages, compacting when the free pages are scattered.
     fn allocate(&mut self, pages: u32) -> Option<u32> {
+        if self.free_pages < pages {
+            return None;
+        }
         if let Some(p) = self.free_run(pages) {
             return Some(p);
-        }
-        let free = self.page_owner.iter().filter(|&&o| o == FREE).count() as u32;
-        if free < pages {
-            return None;
         }
         self.slide_down(Some(pages))
             .or_else(|| self.free_run(pages))
@@ -1105,9 +1092,16 @@ impl Streamer {
         None
     }
 
-    fn free_run(&self, pages: u32) -> Option<u32> {
+    /// First fit, from the lowest free page.
+    fn free_run(&mut self, pages: u32) -> Option<u32> {
+        let from = self.first_free as usize;
+        let Some(first) = self.page_owner[from..].iter().position(|&o| o == FREE) else {
+            self.first_free = self.page_owner.len() as u32;
+            return None;
+        };
+        self.first_free = (from + first) as u32;
         let mut run = 0u32;
-        for (i, &o) in self.page_owner.iter().enumerate() {
+        for (i, &o) in self.page_owner.iter().enumerate().skip(from + first) {
             if o == FREE {
                 run += 1;
                 if run == pages {
@@ -1134,20 +1128,15 @@ impl Streamer {
         self.octree.words.copy_within(old..old + len, new);
         let tail = (new + len).max(old);
         self.octree.words[tail..old + len].fill(0);
-        for p in from..from + pages {
-            self.page_owner[p as usize] = FREE;
-            self.dirty[p as usize] = true;
-        }
-        for p in to..to + pages {
-            self.page_owner[p as usize] = id;
-            self.dirty[p as usize] = true;
-        }
-        let b = self
+        self.free_pages_at(from, pages);
+        // The pages of `to..to + pages` are free now (the block slides into a hole below it).
+        self.take_pages(to, pages, id);
+        let at = self
             .octree
             .blocks
-            .iter_mut()
-            .find(|b| b.start as usize == old)
+            .binary_search_by_key(&(old as u32), |b| b.start)
             .expect("block listed");
+        let b = &mut self.octree.blocks[at];
         b.start -= delta;
         b.node_end -= delta;
         // Into the block: the parent's slots now lead `delta` words lower.
@@ -1267,6 +1256,218 @@ pub fn parse_bytes(s: &str) -> Option<u64> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use crate::octree::block::layout_slice_block;
+    use crate::octree::file::{decode_slice_payload, Voxel};
+    use crate::octree::tree::{TreeNode, VoxelTree};
+
+    /// The slice's block as the decoder into a `VoxelTree` and `layout_slice_block` make it
+    /// (the path the streamer took before it decoded payloads straight into blocks).
+    #[allow(clippy::type_complexity)]
+    fn via_tree(
+        s: &Streamer,
+        id: u32,
+        bytes: &[u8],
+    ) -> Result<
+        (
+            Vec<u32>,
+            u32,
+            Option<u32>,
+            Vec<([u32; 3], u8, u32, u32)>,
+            Vec<(usize, u32, u8)>,
+        ),
+        String,
+    > {
+        let si = s.slices[id as usize];
+        let mut mini = VoxelTree::empty(s.header.levels, s.header.attributes);
+        let mut voxels = Vec::new();
+        // The parents of this slice's voxels: the parent slice's nodes inside its cube.
+        let mut parents: Vec<NodeRec> = Vec::new();
+        let mut parent_lo = 0;
+        if id == 0 {
+            voxels.push(Voxel {
+                parent: NONE,
+                slot: 0,
+                xyz: [0; 3],
+            });
+        } else {
+            let p = s.resident[si.parent as usize]
+                .as_ref()
+                .expect("parent resident");
+            let (lo, hi) = s.parent_run(id);
+            parent_lo = lo;
+            mini.nodes.reserve(hi - lo);
+            voxels.reserve(si.node_count as usize);
+            for n in &p.nodes[lo..hi] {
+                let i = mini.nodes.len() as u32;
+                mini.nodes.push(TreeNode {
+                    valid: n.valid,
+                    ..Default::default()
+                });
+                parents.push(*n);
+                for c in 0..8u32 {
+                    if n.valid >> c & 1 != 0 {
+                        voxels.push(Voxel {
+                            parent: i,
+                            slot: c,
+                            xyz: [
+                                2 * n.xyz[0] + (c & 1),
+                                2 * n.xyz[1] + (c >> 1 & 1),
+                                2 * n.xyz[2] + (c >> 2 & 1),
+                            ],
+                        });
+                    }
+                }
+            }
+        }
+        decode_slice_payload(bytes, id, &si, &voxels, &mut mini, None)
+            .map_err(|e| e.to_string())?;
+        // Groups: the split children of each parent (the root: the root node alone), flat:
+        // group g is flat[starts[g]..starts[g + 1]].
+        let mut flat: Vec<usize> = Vec::with_capacity(mini.nodes.len());
+        let mut flat_xyz: Vec<[u32; 3]> = Vec::with_capacity(mini.nodes.len());
+        let mut starts: Vec<usize> = vec![0];
+        let mut group_parent: Vec<usize> = Vec::new();
+        if id == 0 {
+            if !mini.nodes.is_empty() {
+                flat.push(0);
+                flat_xyz.push([0; 3]);
+                starts.push(1);
+                group_parent.push(usize::MAX);
+            }
+        } else {
+            for (i, p) in parents.iter().enumerate() {
+                let node = mini.nodes[i];
+                if node.nonleaf == 0 {
+                    continue;
+                }
+                let mut r = 0;
+                for c in 0..8u32 {
+                    if node.nonleaf >> c & 1 != 0 {
+                        flat.push(node.first_child as usize + r);
+                        r += 1;
+                        flat_xyz.push([
+                            2 * p.xyz[0] + (c & 1),
+                            2 * p.xyz[1] + (c >> 1 & 1),
+                            2 * p.xyz[2] + (c >> 2 & 1),
+                        ]);
+                    }
+                }
+                starts.push(flat.len());
+                group_parent.push(i);
+            }
+        }
+        // Slots for nodes whose children can come from a child slice.
+        // (Child slices are in strictly increasing Morton order of their cubes.)
+        let child_cube_level = if si.child_count > 0 {
+            s.slices[si.first_child as usize].cube_level
+        } else {
+            0
+        };
+        let kids = &s.slices[si.first_child as usize..(si.first_child + si.child_count) as usize];
+        let mut slot_for = vec![false; mini.nodes.len()];
+        let shift = si.node_level - child_cube_level.min(si.node_level);
+        for (&n, p) in flat.iter().zip(&flat_xyz) {
+            let cube = p.map(|c| c >> shift);
+            slot_for[n] = kids.binary_search_by(|c| cmp_morton(c.cube, cube)).is_ok();
+        }
+        let block =
+            layout_slice_block(&mini, &flat, &starts, slot_for, id).map_err(|e| e.to_string())?;
+        // Only nodes with a slot can become parents of a loaded slice: the others need no
+        // bookkeeping (at the deepest slice level that is every node).
+        let nodes: Vec<_> = flat
+            .iter()
+            .zip(&flat_xyz)
+            .zip(&block.nodes)
+            .filter(|(_, &(_, s))| s != u32::MAX)
+            .map(|((&n, p), &(d, s))| (*p, mini.nodes[n].valid, d, s))
+            .collect();
+        let first_desc = block.nodes.first().map(|n| n.0);
+        let mut links = Vec::with_capacity(group_parent.len());
+        for (w, &gp) in starts.windows(2).zip(&group_parent) {
+            if gp == usize::MAX {
+                continue;
+            }
+            if parents[gp].slot == NONE {
+                return Err(format!(
+                    "internal: slice {id} has children for a node without a far-pointer slot"
+                ));
+            }
+            links.push((parent_lo + gp, block.nodes[w[0]].0, mini.nodes[gp].nonleaf));
+        }
+        Ok((block.words, block.node_end, first_desc, nodes, links))
+    }
+
+    #[test]
+    fn slices_decode_straight_into_the_blocks_that_the_tree_layout_makes() {
+        use crate::octree::shapes::{generate, ShapeOptions, Sphere};
+        use crate::octree::AttributeKind;
+        let dir = tempfile::tempdir().unwrap();
+        let (mut multi_page, mut linked) = (false, false);
+        for (attributes, slice_bytes) in [
+            (AttributeKind::Dxt, 4 << 10),
+            (AttributeKind::Raw, 4 << 10),
+            (AttributeKind::None, 4 << 10),
+            (AttributeKind::Dxt, 64 << 10),
+            (AttributeKind::Raw, 64 << 10),
+        ] {
+            let tree = generate(
+                &Sphere {
+                    center: glam::DVec3::splat(0.5),
+                    radius: 0.4,
+                },
+                ShapeOptions {
+                    levels: 9,
+                    attributes,
+                    contours: attributes != AttributeKind::None,
+                    stop_level: Some(9),
+                },
+            );
+            let t = crate::octree::block::Transform::default();
+            let bytes =
+                crate::octree::file::encode_with_slice_bytes(&tree, t, slice_bytes).unwrap();
+            let path = dir
+                .path()
+                .join(format!("{}-{slice_bytes}.esvo", attributes.name()));
+            std::fs::write(&path, &bytes).unwrap();
+            let opts = super::StreamOptions {
+                budget_bytes: 64 << 20,
+                io_threads: 1,
+                update_seconds: None,
+                lod: 1.0,
+            };
+            let mut s = Streamer::open(&path, opts).unwrap();
+            s.update(&[]);
+            assert_eq!(s.resident_slices().len(), s.slice_count());
+            assert!(s.slice_count() > 4, "{} slices", s.slice_count());
+            for id in 0..s.slice_count() as u32 {
+                let si = s.slices[id as usize];
+                let payload = &bytes[si.offset as usize..si.offset as usize + si.len as usize];
+                let (words, node_end, first, nodes, links) = via_tree(&s, id, payload).unwrap();
+                let p = s.prepare(id).1.unwrap();
+                assert!(p.block.words == words, "{attributes:?} slice {id}: words");
+                multi_page |= words.len() > 2 * PAGE_DWORDS;
+                linked |= !links.is_empty() && !nodes.is_empty();
+                assert_eq!(p.block.node_end, node_end);
+                assert_eq!(p.block.first_desc, first);
+                let got: Vec<_> = p
+                    .block
+                    .nodes
+                    .iter()
+                    .map(|n| (n.xyz, n.valid, n.desc, n.slot))
+                    .collect();
+                assert_eq!(got, nodes, "{attributes:?} slice {id}: nodes");
+                let got: Vec<_> = p
+                    .block
+                    .links
+                    .iter()
+                    .map(|&(a, b, c)| (a as usize, b, c))
+                    .collect();
+                assert_eq!(got, links, "{attributes:?} slice {id}: links");
+            }
+        }
+        assert!(multi_page && linked);
+    }
     #[test]
     fn cmp_morton_matches_the_interleaved_key() {
         let mut x = 0x1234_5678u64;
