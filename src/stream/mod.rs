@@ -46,7 +46,7 @@ use std::time::Instant;
 use glam::DVec3;
 
 use crate::octree::block::{BlockRange, Octree};
-use crate::octree::file::{self, Header, SliceInfo, NONE};
+use crate::octree::file::{self, Header, SliceInfo};
 use crate::octree::{PAGE_BYTES, PAGE_DWORDS};
 use crate::render::{Camera, RayGen};
 
@@ -160,15 +160,42 @@ impl View {
     }
 }
 
-/// One node (non-leaf voxel) of a resident slice.
-#[derive(Clone, Copy, Debug)]
+/// One node (non-leaf voxel) of a resident slice that has a far-pointer slot (its children
+/// can come from a child slice): 16 bytes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 struct NodeRec {
-    xyz: [u32; 3],
-    valid: u8,
-    /// Arena address of its descriptor.
+    /// Bits 0..23: the position (nodes with slots lie above level 22); bits 24..31 of x: the
+    /// valid mask; of y: the slot's distance from the descriptor in qwords.
+    packed: [u32; 3],
+    /// Arena address of its descriptor (block-relative until placed).
     desc: u32,
-    /// Arena address of its far-pointer slot (`NONE`: its children are never streamed).
-    slot: u32,
+}
+
+const XYZ_BITS: u32 = 24;
+
+impl NodeRec {
+    fn new(xyz: [u32; 3], valid: u8, desc: u32, slot: u32) -> NodeRec {
+        debug_assert!(xyz.iter().all(|&c| c < 1 << XYZ_BITS) && slot > desc);
+        debug_assert!((slot - desc) / 2 < 256);
+        NodeRec {
+            packed: [
+                xyz[0] | (valid as u32) << XYZ_BITS,
+                xyz[1] | ((slot - desc) / 2) << XYZ_BITS,
+                xyz[2],
+            ],
+            desc,
+        }
+    }
+    fn xyz(&self) -> [u32; 3] {
+        self.packed.map(|c| c & ((1 << XYZ_BITS) - 1))
+    }
+    fn valid(&self) -> u8 {
+        (self.packed[0] >> XYZ_BITS) as u8
+    }
+    /// Arena address of its far-pointer slot.
+    fn slot(&self) -> u32 {
+        self.desc + 2 * (self.packed[1] >> XYZ_BITS)
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -200,6 +227,9 @@ struct Worker {
     payload: Vec<u32>,
     scratch: slice::Scratch,
 }
+
+/// Resident leaf slices, lowest score first (lazy: entries are checked when popped).
+type Leaves = std::collections::BinaryHeap<std::cmp::Reverse<(i32, std::cmp::Reverse<u32>)>>;
 
 /// Slices read and decoded ahead, by slice id (a slice's block depends only on the file).
 type Ahead = std::collections::HashMap<u32, Result<Prepared, String>>;
@@ -600,7 +630,7 @@ impl Streamer {
         let key = |s: f32| s.to_bits() as i32 ^ ((s.to_bits() as i32 >> 31) as u32 >> 1) as i32;
         let ahead = 2 * self.opts.io_threads.max(1);
         let mut frontier: BinaryHeap<(i32, Reverse<u32>)> = BinaryHeap::new();
-        let mut leaves: BinaryHeap<Reverse<(i32, Reverse<u32>)>> = BinaryHeap::new();
+        let mut leaves: Leaves = BinaryHeap::new();
         for (i, r) in self.resident.iter().enumerate() {
             let Some(r) = r else { continue };
             let si = &self.slices[i];
@@ -636,19 +666,40 @@ impl Streamer {
                 frontier.push((key(self.scores[c as usize]), Reverse(c)));
             }
             if !cache.contains_key(&id) {
-                let want: Vec<u32> = best
-                    .iter()
-                    .copied()
-                    .filter(|c| !cache.contains_key(c))
-                    .collect();
-                // Room for the batch: drop what is no longer among the best.
-                if cache.len() + want.len() > ahead {
-                    let stale: Vec<u32> = cache
+                // A slice that cannot fit and has nothing to evict for it is not read: its
+                // block takes at least its payload less the split bits.
+                let room = self.opts.budget_bytes - self.used_bytes;
+                if self.least_bytes(id) > room {
+                    let parent = self.slices[id as usize].parent;
+                    let Some(v) = self.victim(&mut leaves, parent, self.scores[id as usize]) else {
+                        return Outcome::Budget;
+                    };
+                    leaves.push(Reverse((key(self.scores[v as usize]), Reverse(v))));
+                }
+                // Read ahead only what fits the free room (beyond it every placement evicts,
+                // and what lies further down the list would rarely be placed).
+                let mut want = vec![id];
+                let mut sum = self.least_bytes(id);
+                for &c in &best[1..] {
+                    if !cache.contains_key(&c) {
+                        sum += self.least_bytes(c);
+                        if sum > room {
+                            break;
+                        }
+                        want.push(c);
+                    }
+                }
+                // Room for the batch: drop the lowest-scoring of what is no longer among the
+                // best, only as many as needed.
+                let excess = (cache.len() + want.len()).saturating_sub(ahead);
+                if excess > 0 {
+                    let mut stale: Vec<(i32, u32)> = cache
                         .keys()
-                        .copied()
                         .filter(|c| !best.contains(c))
+                        .map(|&c| (key(self.scores[c as usize]), c))
                         .collect();
-                    for c in stale {
+                    stale.sort_unstable();
+                    for &(_, c) in &stale[..excess] {
                         if let Some(Ok(p)) = cache.remove(&c) {
                             self.recycle(p.block.words);
                         }
@@ -688,28 +739,7 @@ impl Streamer {
                     Ok(false) => {
                         // No room: evict the lowest-scoring leaf slice below this score
                         // (never the new slice's parent), or stop.
-                        let mut victim = None;
-                        let mut kept = Vec::new();
-                        while let Some(Reverse((k, Reverse(v)))) = leaves.pop() {
-                            let valid = self.resident[v as usize]
-                                .as_ref()
-                                .is_some_and(|r| r.children_loaded == 0);
-                            if !valid {
-                                continue;
-                            }
-                            if v == parent {
-                                kept.push(Reverse((k, Reverse(v))));
-                                continue;
-                            }
-                            if self.scores[v as usize] < score {
-                                victim = Some(v);
-                            } else {
-                                kept.push(Reverse((k, Reverse(v))));
-                            }
-                            break;
-                        }
-                        leaves.extend(kept);
-                        let Some(v) = victim else {
+                        let Some(v) = self.victim(&mut leaves, parent, score) else {
                             // Not placed: keep it for a later update.
                             if let Ok(p) = std::mem::replace(&mut prep, Err(String::new())) {
                                 cache.insert(id, Ok(p));
@@ -742,6 +772,41 @@ impl Streamer {
                 return o;
             }
         }
+    }
+
+    /// A lower bound of the resident bytes slice `c` takes: its block holds at least its
+    /// payload less the split bits.
+    fn least_bytes(&self, c: u32) -> u64 {
+        let si = &self.slices[c as usize];
+        let words = (si.len as usize / 4).saturating_sub(si.node_count.div_ceil(32) as usize);
+        words.div_ceil(PAGE_DWORDS).max(1) as u64 * PAGE_BYTES as u64
+    }
+
+    /// Pop the lowest-scoring evictable leaf slice if it scores below `score` and is not
+    /// `parent` (which stays, as does everything scoring higher).
+    fn victim(&self, leaves: &mut Leaves, parent: u32, score: f32) -> Option<u32> {
+        let mut victim = None;
+        let mut kept = Vec::new();
+        while let Some(std::cmp::Reverse((k, std::cmp::Reverse(v)))) = leaves.pop() {
+            let valid = self.resident[v as usize]
+                .as_ref()
+                .is_some_and(|r| r.children_loaded == 0);
+            if !valid {
+                continue;
+            }
+            if v == parent {
+                kept.push(std::cmp::Reverse((k, std::cmp::Reverse(v))));
+                continue;
+            }
+            if self.scores[v as usize] < score {
+                victim = Some(v);
+            } else {
+                kept.push(std::cmp::Reverse((k, std::cmp::Reverse(v))));
+            }
+            break;
+        }
+        leaves.extend(kept);
+        victim
     }
 
     fn is_candidate(&self, c: u32, min: f32) -> bool {
@@ -844,9 +909,12 @@ impl Streamer {
             .expect("workers")
             .pop()
             .unwrap_or_default();
-        let buf = &mut worker.payload;
-        buf.clear();
-        buf.resize(si.len as usize / 4, 0);
+        // The buffer only grows (no zeroing of what the read overwrites).
+        let n = si.len as usize / 4;
+        if worker.payload.len() < n {
+            worker.payload.resize(n, 0);
+        }
+        let buf = &mut worker.payload[..n];
         if let Err(e) = read_at(&self.file, bytemuck::cast_slice_mut(buf), si.offset) {
             self.workers.lock().expect("workers").push(worker);
             return (0, Err(format!("read failed: {e}")));
@@ -858,7 +926,7 @@ impl Streamer {
 
     fn decode(&self, id: u32, worker: &mut Worker) -> Result<Prepared, String> {
         let si = self.slices[id as usize];
-        let buf = &mut worker.payload;
+        let buf = &mut worker.payload[..si.len as usize / 4];
         if crc32fast::hash(bytemuck::cast_slice(buf)) != si.crc {
             return Err(file::FormatError::Slice {
                 id,
@@ -896,7 +964,6 @@ impl Streamer {
         for l in &mut block.links {
             l.0 += lo as u32;
         }
-        block.nodes.shrink_to_fit();
         let pages = (block.words.len().div_ceil(PAGE_DWORDS)).max(1) as u32;
         Ok(Prepared {
             bytes: pages as u64 * PAGE_BYTES as u64 + bookkeeping_bytes(block.nodes.len()),
@@ -924,7 +991,7 @@ impl Streamer {
             return (0, 0);
         };
         let shift = si.node_level - 1 - si.cube_level;
-        let key = |n: &NodeRec| n.xyz.map(|c| c >> shift);
+        let key = |n: &NodeRec| n.xyz().map(|c| c >> shift);
         let lo = p
             .nodes
             .partition_point(|n| cmp_morton(key(n), si.cube) == std::cmp::Ordering::Less);
@@ -952,7 +1019,6 @@ impl Streamer {
         let mut nodes = std::mem::take(&mut block.nodes);
         for n in &mut nodes {
             n.desc += base;
-            n.slot += base;
         }
         for &(pi, group, nonleaf) in &block.links {
             // Link the parent's descriptor to the new group.
@@ -961,12 +1027,12 @@ impl Streamer {
                 .expect("parent")
                 .nodes[pi as usize];
             let w = &mut self.octree.words;
-            w[n.slot as usize] = far_offset(base + group, n.desc);
-            let ptr = (n.slot - n.desc) / 2;
+            w[n.slot() as usize] = far_offset(base + group, n.desc);
+            let ptr = (n.slot() - n.desc) / 2;
             w[n.desc as usize] =
                 (w[n.desc as usize] & !DESC_CHILD_BITS) | ptr << 17 | FAR_BIT | nonleaf as u32;
             self.dirty[n.desc as usize / PAGE_DWORDS] = true;
-            self.dirty[n.slot as usize / PAGE_DWORDS] = true;
+            self.dirty[n.slot() as usize / PAGE_DWORDS] = true;
         }
         if id == 0 {
             self.octree.root = block.first_desc.map(|d| base + d);
@@ -1023,9 +1089,9 @@ impl Streamer {
             for n in &p.nodes[lo..hi] {
                 if w[n.desc as usize] & FAR_BIT != 0 {
                     w[n.desc as usize] &= !DESC_CHILD_BITS;
-                    w[n.slot as usize] = 0;
+                    w[n.slot() as usize] = 0;
                     self.dirty[n.desc as usize / PAGE_DWORDS] = true;
-                    self.dirty[n.slot as usize / PAGE_DWORDS] = true;
+                    self.dirty[n.slot() as usize / PAGE_DWORDS] = true;
                 }
             }
         }
@@ -1144,16 +1210,13 @@ impl Streamer {
         r.page = to;
         for n in &mut r.nodes {
             n.desc -= delta;
-            if n.slot != NONE {
-                n.slot -= delta;
-            }
         }
         // Out of the block: its slots moved with it, their targets did not.
         let w = &mut self.octree.words;
         for n in &r.nodes {
             if w[n.desc as usize] & FAR_BIT != 0 {
-                w[n.slot as usize] =
-                    (w[n.slot as usize] as i32).wrapping_add((delta / 2) as i32) as u32;
+                w[n.slot() as usize] =
+                    (w[n.slot() as usize] as i32).wrapping_add((delta / 2) as i32) as u32;
             }
         }
         self.resident[id as usize] = Some(r);
@@ -1167,9 +1230,9 @@ impl Streamer {
             let w = &mut self.octree.words;
             for n in &p.nodes[lo..hi] {
                 if w[n.desc as usize] & FAR_BIT != 0 {
-                    w[n.slot as usize] =
-                        (w[n.slot as usize] as i32).wrapping_sub((delta / 2) as i32) as u32;
-                    self.dirty[n.slot as usize / PAGE_DWORDS] = true;
+                    w[n.slot() as usize] =
+                        (w[n.slot() as usize] as i32).wrapping_sub((delta / 2) as i32) as u32;
+                    self.dirty[n.slot() as usize / PAGE_DWORDS] = true;
                 }
             }
         }
@@ -1258,7 +1321,7 @@ pub fn parse_bytes(s: &str) -> Option<u64> {
 mod tests {
     use super::*;
     use crate::octree::block::layout_slice_block;
-    use crate::octree::file::{decode_slice_payload, Voxel};
+    use crate::octree::file::{decode_slice_payload, Voxel, NONE};
     use crate::octree::tree::{TreeNode, VoxelTree};
 
     /// The slice's block as the decoder into a `VoxelTree` and `layout_slice_block` make it
@@ -1301,19 +1364,19 @@ mod tests {
             for n in &p.nodes[lo..hi] {
                 let i = mini.nodes.len() as u32;
                 mini.nodes.push(TreeNode {
-                    valid: n.valid,
+                    valid: n.valid(),
                     ..Default::default()
                 });
                 parents.push(*n);
                 for c in 0..8u32 {
-                    if n.valid >> c & 1 != 0 {
+                    if n.valid() >> c & 1 != 0 {
                         voxels.push(Voxel {
                             parent: i,
                             slot: c,
                             xyz: [
-                                2 * n.xyz[0] + (c & 1),
-                                2 * n.xyz[1] + (c >> 1 & 1),
-                                2 * n.xyz[2] + (c >> 2 & 1),
+                                2 * n.xyz()[0] + (c & 1),
+                                2 * n.xyz()[1] + (c >> 1 & 1),
+                                2 * n.xyz()[2] + (c >> 2 & 1),
                             ],
                         });
                     }
@@ -1347,9 +1410,9 @@ mod tests {
                         flat.push(node.first_child as usize + r);
                         r += 1;
                         flat_xyz.push([
-                            2 * p.xyz[0] + (c & 1),
-                            2 * p.xyz[1] + (c >> 1 & 1),
-                            2 * p.xyz[2] + (c >> 2 & 1),
+                            2 * p.xyz()[0] + (c & 1),
+                            2 * p.xyz()[1] + (c >> 1 & 1),
+                            2 * p.xyz()[2] + (c >> 2 & 1),
                         ]);
                     }
                 }
@@ -1387,11 +1450,6 @@ mod tests {
         for (w, &gp) in starts.windows(2).zip(&group_parent) {
             if gp == usize::MAX {
                 continue;
-            }
-            if parents[gp].slot == NONE {
-                return Err(format!(
-                    "internal: slice {id} has children for a node without a far-pointer slot"
-                ));
             }
             links.push((parent_lo + gp, block.nodes[w[0]].0, mini.nodes[gp].nonleaf));
         }
@@ -1454,7 +1512,7 @@ mod tests {
                     .block
                     .nodes
                     .iter()
-                    .map(|n| (n.xyz, n.valid, n.desc, n.slot))
+                    .map(|n| (n.xyz(), n.valid(), n.desc, n.slot()))
                     .collect();
                 assert_eq!(got, nodes, "{attributes:?} slice {id}: nodes");
                 let got: Vec<_> = p
@@ -1486,6 +1544,43 @@ mod tests {
                     .cmp(&crate::octree::file::morton(level, b));
                 assert_eq!(super::cmp_morton(a, b), want, "{a:?} {b:?}");
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    /// Decode speed of every slice of a big file (not a check: prints payload MB/s of
+    /// `prepare`, read + checksum + decode + layout on one thread). `ESVO_FILE=... cargo test
+    /// --release --lib stream::speed -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn prepare_every_slice() {
+        let Ok(path) = std::env::var("ESVO_FILE") else {
+            return;
+        };
+        let opts = super::StreamOptions {
+            budget_bytes: 4 << 30,
+            io_threads: 1,
+            update_seconds: None,
+            lod: 1.0,
+        };
+        let mut s = super::Streamer::open(std::path::Path::new(&path), opts).unwrap();
+        s.update(&[]);
+        for _ in 0..3 {
+            let t = std::time::Instant::now();
+            let mut bytes = 0u64;
+            for id in 0..s.slice_count() as u32 {
+                let (n, p) = s.prepare(id);
+                bytes += n;
+                s.recycle(p.unwrap().block.words);
+            }
+            let dt = t.elapsed().as_secs_f64();
+            eprintln!(
+                "prepare: {:.0} MB in {dt:.3} s: {:.0} MB/s",
+                bytes as f64 / 1e6,
+                bytes as f64 / 1e6 / dt
+            );
         }
     }
 }

@@ -10,7 +10,7 @@ use crate::octree::block::{node_align, LayoutError, BLOCK_INFO_DWORDS, MAX_BLOCK
 use crate::octree::file::{FormatError, SliceInfo};
 use crate::octree::{attach, AttributeKind, MAX_CONTOUR_PTR, PAGE_DWORDS};
 
-use super::{cmp_morton, NodeRec, NONE};
+use super::{cmp_morton, NodeRec};
 
 /// A slice's block laid out at address 0 (everything in it is block-relative, so it can be
 /// copied to any page-aligned address), and what linking it into its parent needs.
@@ -36,6 +36,31 @@ pub(super) struct Scratch {
     contour_refs: Vec<(u32, u32)>,
     /// DXT: (node-area unit, payload word of the block); raw: (qword slot, first value pair).
     attr_refs: Vec<(u32, u32)>,
+    /// The nodes with a slot (copied to the block's exact-size list at the end).
+    nodes: Vec<NodeRec>,
+}
+
+/// Set bits of a mask (a table: the default x86-64 target has no popcount instruction).
+fn pop(m: u8) -> usize {
+    const POP: [u8; 256] = {
+        let mut t = [0u8; 256];
+        let mut i = 0;
+        while i < 256 {
+            t[i] = (i as u32).count_ones() as u8;
+            i += 1;
+        }
+        t
+    };
+    POP[m as usize] as usize
+}
+
+/// Child `c` of the voxel at `xyz`.
+fn child_xyz(xyz: [u32; 3], c: u32) -> [u32; 3] {
+    [
+        2 * xyz[0] + (c & 1),
+        2 * xyz[1] + (c >> 1 & 1),
+        2 * xyz[2] + (c >> 2 & 1),
+    ]
 }
 
 fn align_up(x: usize, a: usize) -> usize {
@@ -67,14 +92,9 @@ pub(super) fn decode_block(
         .to_string()
     };
     // The voxels: the root voxel, or the valid children of the parent nodes.
-    let root = [NodeRec {
-        xyz: [0; 3],
-        valid: 1,
-        desc: NONE,
-        slot: NONE,
-    }];
+    let root = [NodeRec::new([0; 3], 1, 0, 2)];
     let groups: &[NodeRec] = if id == 0 { &root } else { parents };
-    let voxels: u64 = groups.iter().map(|p| p.valid.count_ones() as u64).sum();
+    let voxels: u64 = groups.iter().map(|p| pop(p.valid()) as u64).sum();
     if voxels != si.node_count as u64 {
         return Err(fail(format!(
             "directory says {} voxels, its parents define {voxels}",
@@ -101,7 +121,7 @@ pub(super) fn decode_block(
     // Contours of all split voxels come first, then their attributes.
     let contour_words: usize = w[masks..pos]
         .iter()
-        .map(|m| (m & 0xff00_ff00).count_ones() as usize)
+        .map(|m| pop((m >> 8) as u8) + pop((m >> 24) as u8))
         .sum();
     let contours_at = pos;
     pos += contour_words;
@@ -118,6 +138,7 @@ pub(super) fn decode_block(
     out.links.clear();
     out.first_desc = None;
     scratch.contour_refs.clear();
+    scratch.nodes.clear();
     scratch.attr_refs.clear();
     let words = &mut out.words;
     let mut cursor = align;
@@ -126,8 +147,11 @@ pub(super) fn decode_block(
     let mut contour_off = 0u32;
     let mut pairs = 0u32;
     let mut kid = 0usize;
+    let has_kids = !kids.is_empty();
     for (pi, p) in groups.iter().enumerate() {
-        let nvalid = p.valid.count_ones() as usize;
+        let valid = p.valid() as u32;
+        let xyz = p.xyz();
+        let nvalid = pop(p.valid());
         if nvalid == 0 {
             continue;
         }
@@ -136,42 +160,42 @@ pub(super) fn decode_block(
         if sh + nvalid > 32 && lo + 1 < nbits {
             x |= (w[lo + 1] as u64) << (32 - sh);
         }
-        let bits = x & ((1u64 << nvalid) - 1);
+        let bits = (x & ((1u64 << nvalid) - 1)) as u32;
         let first_voxel = j;
         j += nvalid;
         if bits == 0 {
             continue;
         }
-        // The split children: child index, voxel index, position, far-pointer slot.
-        let mut split = [(0u32, 0usize, [0u32; 3], false); 8];
-        let mut n = 0;
-        let mut nonleaf = 0u8;
-        let mut r = 0;
-        for c in 0..8u32 {
-            if p.valid >> c & 1 == 0 {
-                continue;
-            }
-            if bits >> r & 1 != 0 {
-                let xyz = [
-                    2 * p.xyz[0] + (c & 1),
-                    2 * p.xyz[1] + (c >> 1 & 1),
-                    2 * p.xyz[2] + (c >> 2 & 1),
-                ];
-                // Nodes and child slices are both in Morton order: a merge finds the cube.
-                let cube = xyz.map(|v| v >> shift);
+        // The split children: the split bits deposited onto the valid children.
+        let mut nonleaf = 0u32;
+        let (mut v, mut b) = (valid, bits);
+        while b != 0 {
+            let low = v & v.wrapping_neg();
+            nonleaf |= low & (b & 1).wrapping_neg();
+            b >>= 1;
+            v ^= low;
+        }
+        let n = pop(nonleaf as u8);
+        // Which of them get a far-pointer slot: those in a child slice's cube (nodes and
+        // child slices are both in Morton order, so a merge finds the cubes).
+        let mut slots = 0u32;
+        if has_kids {
+            let mut m = nonleaf;
+            for i in 0..n {
+                let c = m.trailing_zeros();
+                m &= m - 1;
+                let cube = child_xyz(xyz, c).map(|v| v >> shift);
                 while kid < kids.len()
                     && cmp_morton(kids[kid].cube, cube) == std::cmp::Ordering::Less
                 {
                     kid += 1;
                 }
-                let slot = kid < kids.len() && kids[kid].cube == cube;
-                split[n] = (c, first_voxel + r, xyz, slot);
-                n += 1;
-                nonleaf |= 1 << c;
+                if kid < kids.len() && kids[kid].cube == cube {
+                    slots |= 1 << i;
+                }
             }
-            r += 1;
         }
-        let nfar = split[..n].iter().filter(|s| s.3).count();
+        let nfar = pop(slots as u8);
         // Place the group (as the block writer does: never across a page, clear of headers).
         let unit = align_up(2 * n + 2 * nfar, align);
         if cursor.is_multiple_of(PAGE_DWORDS) {
@@ -184,14 +208,19 @@ pub(super) fn decode_block(
         let addr = cursor;
         cursor += unit;
         if words.len() < cursor {
-            words.resize(cursor, 0);
+            let len = (2 * words.len()).max(cursor + 4096);
+            words.resize(len, 0);
         }
         let mut slot = addr + 2 * n;
-        for (i, &(_, voxel, xyz, has_slot)) in split[..n].iter().enumerate() {
+        let mut m = nonleaf;
+        for i in 0..n {
+            let c = m.trailing_zeros();
+            m &= m - 1;
             let m = (w[masks + k / 2] >> (16 * (k % 2))) as u16;
             k += 1;
             let (valid, cmask) = (m as u8, (m >> 8) as u8);
             if valid == 0 || cmask & !valid != 0 {
+                let voxel = first_voxel + pop(p.valid() & ((1u8 << c) - 1));
                 return Err(fail(format!(
                     "voxel {voxel}: valid mask {valid:#04x}, contour mask {cmask:#04x} inconsistent"
                 )));
@@ -201,7 +230,7 @@ pub(super) fn decode_block(
             words[a + 1] = cmask as u32;
             if cmask != 0 {
                 scratch.contour_refs.push((a as u32, contour_off));
-                contour_off += cmask.count_ones();
+                contour_off += pop(cmask) as u32;
             }
             match attributes {
                 AttributeKind::None => {}
@@ -218,7 +247,7 @@ pub(super) fn decode_block(
                     }
                 }
                 AttributeKind::Raw => {
-                    let nv = valid.count_ones();
+                    let nv = pop(valid) as u32;
                     if pos + 2 * nv as usize > w.len() {
                         return Err(fail(format!(
                             "payload ends inside its data (needs word {})",
@@ -230,23 +259,19 @@ pub(super) fn decode_block(
                     pos += 2 * nv as usize;
                 }
             }
-            if has_slot {
-                out.nodes.push(NodeRec {
-                    xyz,
+            if slots >> i & 1 != 0 {
+                scratch.nodes.push(NodeRec::new(
+                    child_xyz(xyz, c),
                     valid,
-                    desc: a as u32,
-                    slot: slot as u32,
-                });
+                    a as u32,
+                    slot as u32,
+                ));
                 slot += 2;
             }
         }
         if id != 0 {
-            if p.slot == NONE {
-                return Err(format!(
-                    "internal: slice {id} has children for a node without a far-pointer slot"
-                ));
-            }
-            out.links.push((pi as u32, addr as u32, nonleaf));
+            // (Every node of the parent run has a slot: it lies in this slice's cube.)
+            out.links.push((pi as u32, addr as u32, nonleaf as u8));
         }
         out.first_desc.get_or_insert(addr as u32);
     }
@@ -289,6 +314,7 @@ pub(super) fn decode_block(
     if end > MAX_BLOCK_DWORDS {
         return Err(too_large());
     }
+    words.truncate(cursor);
     words.resize(end, 0);
     for &(kind, pool) in &table[..kinds] {
         match kind {
@@ -330,5 +356,6 @@ pub(super) fn decode_block(
         page += PAGE_DWORDS;
     }
     out.node_end = node_end as u32;
+    out.nodes = scratch.nodes.to_vec();
     Ok(())
 }
