@@ -8,7 +8,8 @@ use common::{vulkan, Rng};
 
 use esvo::octree::block::Transform;
 use esvo::octree::shapes::{self, ShapeOptions, Sphere};
-use esvo::octree::{file, layout, validate::validate, AttributeKind, Octree};
+use esvo::octree::validate::{validate, Validator};
+use esvo::octree::{file, layout, AttributeKind, Octree};
 use esvo::render::{self, Backend, Camera, Frame, RenderOptions, Shade};
 use esvo::stream::{StreamOptions, Streamer, View};
 use glam::DVec3;
@@ -392,11 +393,88 @@ fn vulkan_renders_the_streamed_octree() {
     for cam in cameras() {
         s.update(&[view(&s, &cam)]);
         let dirty = s.take_dirty_pages();
-        gpu.update(s.octree(), &dirty).unwrap();
+        // A block that changed, corrupted: refused (only blocks that changed are checked again,
+        // and they are checked in full).
+        let bad = corrupt_a_changed_block(s.octree(), &dirty);
+        let e = gpu.update(&bad, &dirty).unwrap_err();
+        assert!(e.to_string().contains("validation"), "{e}");
+        // The refused update left the device copy behind: the next one copies everything.
+        gpu.update(s.octree(), &[]).unwrap();
         let ro = opts(cam);
         let cpu = render::render(s.octree(), &ro);
         common::assert_gpu_matches("streamed sphere", &mut gpu, s.octree(), &ro, &cpu);
     }
+}
+
+/// A copy of `o` with an empty valid mask in the first descriptor of a block (not the root's)
+/// that has a page in `dirty`.
+fn corrupt_a_changed_block(o: &Octree, dirty: &[u32]) -> Octree {
+    let page = esvo::octree::PAGE_DWORDS as u32;
+    let root_block = o
+        .blocks
+        .iter()
+        .position(|b| b.start <= o.root.unwrap() && o.root.unwrap() < b.start + b.len);
+    let (bi, b) = o
+        .blocks
+        .iter()
+        .enumerate()
+        .find(|&(i, b)| Some(i) != root_block && dirty.contains(&(b.start / page)))
+        .expect("a changed block");
+    let mut bad = o.clone();
+    let first = b.start as usize + esvo::octree::block::node_align(o.attributes);
+    assert!(
+        bad.words[first] >> 8 & 0xff != 0,
+        "block {bi}: a descriptor first"
+    );
+    bad.words[first] &= !0xff00;
+    bad
+}
+
+#[test]
+fn incremental_validation_checks_the_changed_blocks_and_refuses_corruption() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, _) = sphere_file(dir.path(), AttributeKind::Dxt);
+    let all = resident_size_of_everything(&path);
+    let mut s = Streamer::open(&path, stream_opts(all / 3, 2)).unwrap();
+    let mut v = Validator::default();
+    v.check_all(s.octree()).unwrap();
+    s.take_dirty_pages();
+    let mut rng = Rng(11);
+    let mut partial = 0;
+    for step in 0..30 {
+        let cam = Camera {
+            eye: [
+                rng.range(-1.2, 1.2) as f64,
+                rng.range(-1.2, 1.2) as f64,
+                rng.range(-1.2, 1.2) as f64,
+            ],
+            look_at: [0.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov: rng.range(20.0, 90.0) as f64,
+        };
+        s.update(&[view(&s, &cam)]);
+        if step % 4 == 3 {
+            s.compact();
+        }
+        let dirty = s.take_dirty_pages();
+        if step % 5 == 4 && !dirty.is_empty() {
+            // Refused, then everything is checked again.
+            let bad = corrupt_a_changed_block(s.octree(), &dirty);
+            assert!(validate(&bad).is_err());
+            assert!(v.update(&bad, &dirty).is_err(), "step {step}");
+            v.update(s.octree(), &dirty).unwrap();
+            assert_eq!(v.checked_blocks(), s.octree().blocks.len());
+            continue;
+        }
+        v.update(s.octree(), &dirty)
+            .unwrap_or_else(|e| panic!("step {step}: {e}"));
+        validate(s.octree()).unwrap();
+        partial += (v.checked_blocks() < s.octree().blocks.len()) as u32;
+    }
+    assert!(
+        partial > 10,
+        "{partial} updates checked fewer than all blocks"
+    );
 }
 
 #[test]

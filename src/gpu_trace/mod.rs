@@ -112,6 +112,11 @@ pub struct VulkanTracer {
     root: u32,
     attributes: u32,
     transform: crate::octree::block::Transform,
+    /// What the last validation proved (updates check again only the blocks that changed).
+    validator: crate::octree::validate::Validator,
+    /// An update was refused: the device copy lags behind; the next update checks and copies
+    /// everything.
+    stale: bool,
     // Drop order: the device before the instance.
     gpu: Gpu,
     _instance: Instance,
@@ -139,7 +144,9 @@ impl VulkanTracer {
         device: Option<&str>,
         max_binding_bytes: Option<u64>,
     ) -> Result<VulkanTracer, GpuError> {
-        crate::octree::validate::validate(octree)
+        let mut validator = crate::octree::validate::Validator::default();
+        validator
+            .check_all(octree)
             .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
         let instance = Instance::new()?;
         let devices = instance.devices()?;
@@ -189,6 +196,8 @@ impl VulkanTracer {
                 AttributeKind::Raw => 2,
             },
             transform: octree.transform,
+            validator,
+            stale: false,
             gpu,
             _instance: instance,
         };
@@ -205,17 +214,35 @@ impl VulkanTracer {
     /// Bring the device copy up to date with `octree` after a streaming update, copying only
     /// `dirty_pages` (8 KiB pages of the words, as
     /// [`Streamer::take_dirty_pages`](crate::stream::Streamer::take_dirty_pages) lists them).
-    /// The octree must have as many words as the uploaded one and is validated first.
+    /// The octree must have as many words as the uploaded one and is validated first: the
+    /// blocks whose pages changed in full, the others only where pointers lead into or out of
+    /// them ([`Validator`](crate::octree::validate::Validator)); `dirty_pages` must list every
+    /// page changed since the last update. After a refused update the next one checks and
+    /// copies everything.
     pub fn update(&mut self, octree: &Octree, dirty_pages: &[u32]) -> Result<(), GpuError> {
-        crate::octree::validate::validate(octree)
-            .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
         let total: usize = self.words.iter().map(|b| b.size as usize / 4).sum();
         let chunk = 1usize << self.chunk_shift;
         if octree.words.len().div_ceil(chunk) != self.words.len() || octree.words.len() > total {
+            self.stale = true;
             return Err(GpuError(
                 "update: the octree's word count differs from the uploaded one".into(),
             ));
         }
+        let stale = self.stale;
+        self.stale = true;
+        let checked = if stale {
+            self.validator.check_all(octree)
+        } else {
+            self.validator.update(octree, dirty_pages)
+        };
+        checked
+            .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
+        let all: Vec<u32> = if stale {
+            (0..octree.words.len().div_ceil(crate::octree::PAGE_DWORDS) as u32).collect()
+        } else {
+            Vec::new()
+        };
+        let dirty_pages = if stale { &all[..] } else { dirty_pages };
         self.root = octree.root.unwrap_or(u32::MAX);
         // Runs of dirty pages, cut at binding boundaries.
         let page = crate::octree::PAGE_DWORDS;
@@ -243,6 +270,7 @@ impl VulkanTracer {
             }
         }
         if split.is_empty() {
+            self.stale = false;
             return Ok(());
         }
         let bytes: usize = split.iter().map(|(a, b)| 4 * (b - a)).sum();
@@ -273,6 +301,7 @@ impl VulkanTracer {
             }
         });
         self.gpu.free(&mut staging);
+        self.stale = r.is_err();
         r
     }
 
