@@ -595,3 +595,45 @@ fn full_octree(path: &Path) -> Octree {
     let f = file::read(path).unwrap();
     layout(&f.tree, f.header.transform).unwrap()
 }
+
+/// Cost of validating the streamed octree before each device update, the whole octree against
+/// only what changed (not a check: prints the times). `ESVO_FILE=scene.esvo ESVO_PATH=path.json
+/// cargo test --release --test stream validation_cost -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn validation_cost() {
+    let (Ok(file), Ok(walk)) = (std::env::var("ESVO_FILE"), std::env::var("ESVO_PATH")) else {
+        return;
+    };
+    let budget = std::env::var("ESVO_BUDGET_MIB").map_or(256, |b| b.parse().unwrap()) << 20;
+    let frames: usize = std::env::var("ESVO_FRAMES").map_or(100, |f| f.parse().unwrap());
+    let cams = esvo::stream::read_path(Path::new(&walk)).unwrap();
+    let mut s = Streamer::open(Path::new(&file), stream_opts(budget, 4)).unwrap();
+    let mut v = Validator::default();
+    v.check_all(s.octree()).unwrap();
+    s.take_dirty_pages();
+    let (mut whole, mut incremental, mut checked, mut blocks) = (0.0, 0.0, 0, 0);
+    let n = cams.len().min(frames);
+    for (i, cam) in cams.iter().take(n).enumerate() {
+        let mut views = vec![View::new(cam, &s.header.transform, 512, 384)];
+        if let Some(next) = cams.get(i + 1) {
+            views.push(View::new(next, &s.header.transform, 512, 384));
+        }
+        s.update(&views);
+        let dirty = s.take_dirty_pages();
+        let t = std::time::Instant::now();
+        validate(s.octree()).unwrap();
+        whole += t.elapsed().as_secs_f64();
+        let t = std::time::Instant::now();
+        v.update(s.octree(), &dirty).unwrap();
+        incremental += t.elapsed().as_secs_f64();
+        checked += v.checked_blocks();
+        blocks += s.octree().blocks.len();
+    }
+    eprintln!(
+        "{n} frames, {} MiB: validate the whole octree {:.2} ms per frame, only what changed {:.2} ms per frame ({checked} of {blocks} blocks checked in full)",
+        budget >> 20,
+        1e3 * whole / n as f64,
+        1e3 * incremental / n as f64
+    );
+}

@@ -457,16 +457,16 @@ impl Validator {
                 self.seen[a.min(z)..z].fill(0);
             }
         }
-        let (entries, exits) = r?;
+        let (mut entries, mut exits) = r?;
         // Remember: fresh summaries of the changed blocks, the others as they were (with the
         // entries claimed now attributed to their new sources).
         let mut blocks = std::collections::HashMap::with_capacity(n);
-        let old = std::mem::take(&mut self.blocks);
+        let mut old = std::mem::take(&mut self.blocks);
         for (bi, b) in o.blocks.iter().enumerate() {
             let s = if changed[bi] {
-                let mut en = entries[bi].clone();
+                let mut en = std::mem::take(&mut entries[bi]);
                 en.sort_unstable();
-                let mut ex = exits[bi].clone();
+                let mut ex = std::mem::take(&mut exits[bi]);
                 ex.sort_unstable();
                 Summary {
                     range: *b,
@@ -475,7 +475,7 @@ impl Validator {
                     exits: ex,
                 }
             } else {
-                let mut s = old.get(&b.start).expect("kept").clone();
+                let mut s = old.remove(&b.start).expect("kept");
                 for &(a, k, d, src) in &entries[bi] {
                     let i = s
                         .entries
