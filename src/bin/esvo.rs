@@ -1381,7 +1381,7 @@ fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failur
             "resident_bytes": streamer.resident_bytes(), "peak_resident_bytes": streamer.peak_bytes(),
             "budget_bytes": budget, "slices_resident": streamer.resident_slices().len(),
             "slices_loaded": st.slices_loaded, "slices_evicted": st.slices_evicted,
-            "io_bytes": st.io_bytes, "loaded_bytes": st.loaded_bytes, "io_seconds": st.io_seconds, "place_seconds": st.place_seconds,
+            "io_bytes": st.io_bytes, "loaded_bytes": st.loaded_bytes, "io_seconds": st.io_seconds, "place_seconds": st.place_seconds, "load_cpu_seconds": st.load_cpu_seconds,
             "feedback_seconds": st.feedback_seconds, "blocks_moved": st.blocks_moved,
             "converged": st.converged, "hits": hits,
         }));
@@ -1406,6 +1406,8 @@ fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failur
         "place_seconds": total.place_seconds, "feedback_seconds": total.feedback_seconds,
         "loaded_bytes": total.loaded_bytes,
         "load_mb_per_s": if total.io_seconds + total.place_seconds > 0.0 { total.loaded_bytes as f64 / (total.io_seconds + total.place_seconds) / 1e6 } else { 0.0 },
+        "load_cpu_seconds": total.load_cpu_seconds,
+        "load_mb_per_cpu_s": if total.load_cpu_seconds > 0.0 { total.loaded_bytes as f64 / total.load_cpu_seconds / 1e6 } else { 0.0 },
         "update_seconds": total.seconds, "blocks_moved": total.blocks_moved, "failed_slices": failed,
         "device": gpu.as_ref().map(|g| g.device().name.clone()),
     });

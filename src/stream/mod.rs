@@ -5,9 +5,9 @@
 //! # What is resident
 //! - The **directory** (every slice's place in the hierarchy, without contents).
 //! - One **block per loaded slice** in the [`arena`](Streamer::octree): the child descriptors
-//!   of the slice's nodes, their contours and colours/normals, laid out by
-//!   [`layout_slice_block`](crate::octree::block::layout_slice_block) (page headers, BlockInfo
-//!   with the slice id, attachments). A slice's descriptors whose children can lie in a child
+//!   of the slice's nodes, their contours and colours/normals, decoded straight from the payload
+//!   into the layout of [`layout_slice_block`](crate::octree::block::layout_slice_block) (page
+//!   headers, BlockInfo with the slice id, attachments) by `slice::decode_block`. A slice's descriptors whose children can lie in a child
 //!   slice have a far-pointer slot; loading that child slice writes the slot and sets the
 //!   parent descriptors' non-leaf bits, unloading clears them. Until then those children are
 //!   leaves: the region renders at the coarser level, with the coarser voxels' own contours and
@@ -34,10 +34,12 @@
 //! every eviction raises the total score.
 //!
 //! # Reads
-//! Slice payloads are read with positional reads by several threads at once (a batch of the
-//! best candidates), then decoded and placed one by one in score order, so the result is the
-//! same for any thread count. A slice that fails its checksum or decoding is reported once and
-//! never retried; its region stays at the coarser level.
+//! Slice payloads are read with positional reads, checked and decoded into their blocks by
+//! several threads at once (a batch of the best candidates that fit the free room), then placed
+//! one by one in score order, so the result is the same for any thread count. Decoded blocks
+//! not placed yet are kept for the next update (at most `2 × io_threads`). A slice that fails
+//! its checksum or decoding is reported once and never retried; its region stays at the coarser
+//! level.
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -97,11 +99,15 @@ pub struct UpdateStats {
     pub io_bytes: u64,
     /// Payload bytes of the slices placed.
     pub loaded_bytes: u64,
-    /// Wall time of the reads.
+    /// Wall time of the read batches: reading, checking and decoding slices into their blocks
+    /// on the reader threads.
     pub io_seconds: f64,
-    /// Wall time of decoding slices and placing their blocks (evictions and compaction
-    /// included).
+    /// Wall time of placing blocks: copying into the arena, linking, evictions and compaction.
     pub place_seconds: f64,
+    /// CPU time of the same work (the read batches on every thread they ran on, and the
+    /// placing), from `/proc/thread-self/schedstat` (0 where that is not available): the load
+    /// rate without the time spent waiting for a busy CPU.
+    pub load_cpu_seconds: f64,
     /// Wall time of the feedback frames.
     pub feedback_seconds: f64,
     /// Wall time of the whole update.
@@ -120,6 +126,7 @@ impl std::ops::AddAssign for UpdateStats {
         self.loaded_bytes += o.loaded_bytes;
         self.io_seconds += o.io_seconds;
         self.place_seconds += o.place_seconds;
+        self.load_cpu_seconds += o.load_cpu_seconds;
         self.feedback_seconds += o.feedback_seconds;
         self.seconds += o.seconds;
         self.blocks_moved += o.blocks_moved;
@@ -708,8 +715,9 @@ impl Streamer {
                 let t0 = Instant::now();
                 let got = self.prepare_batch(&want);
                 st.io_seconds += t0.elapsed().as_secs_f64();
-                for (c, (read, r)) in want.into_iter().zip(got) {
+                for (c, (read, cpu, r)) in want.into_iter().zip(got) {
                     st.io_bytes += read;
+                    st.load_cpu_seconds += cpu;
                     cache.insert(c, r);
                 }
             }
@@ -718,6 +726,7 @@ impl Streamer {
             let parent = self.slices[id as usize].parent;
             let score = self.scores[id as usize];
             let t_place = Instant::now();
+            let cpu_place = thread_cpu_seconds();
             let outcome = loop {
                 let placed = match &mut prep {
                     Ok(p) => Ok(self.commit(id, p)),
@@ -767,6 +776,7 @@ impl Streamer {
                 }
             };
             st.place_seconds += t_place.elapsed().as_secs_f64();
+            st.load_cpu_seconds += thread_cpu_seconds() - cpu_place;
             st.blocks_moved += std::mem::take(&mut self.moved);
             if let Some(o) = outcome {
                 return o;
@@ -852,20 +862,40 @@ impl Streamer {
     }
 
     /// Read and decode slices on the reader threads.
-    fn prepare_batch(&self, ids: &[u32]) -> Vec<(u64, Result<Prepared, String>)> {
+    fn prepare_batch(&self, ids: &[u32]) -> Vec<(u64, f64, Result<Prepared, String>)> {
         match &self.readers {
             Some(pool) if ids.len() > 1 => {
                 use rayon::prelude::*;
                 pool.install(|| {
                     ids.par_iter()
                         .with_max_len(1)
-                        .map(|&i| self.prepare(i))
+                        .map(|&i| self.timed_prepare(i))
                         .collect()
                 })
             }
-            _ => ids.iter().map(|&i| self.prepare(i)).collect(),
+            _ => ids.iter().map(|&i| self.timed_prepare(i)).collect(),
         }
     }
+}
+
+/// CPU time of the calling thread in seconds (Linux: the first field of
+/// `/proc/thread-self/schedstat`, nanoseconds on the CPU; elsewhere 0).
+fn thread_cpu_seconds() -> f64 {
+    thread_local! {
+        // Opened once per thread (the path names the thread that opens it).
+        static SCHEDSTAT: Option<File> = File::open("/proc/thread-self/schedstat").ok();
+    }
+    SCHEDSTAT
+        .with(|f| {
+            let mut buf = [0u8; 64];
+            let n = f.as_ref().and_then(|f| {
+                use std::os::unix::fs::FileExt;
+                f.read_at(&mut buf, 0).ok()
+            })?;
+            let text = std::str::from_utf8(&buf[..n]).ok()?;
+            text.split_whitespace().next()?.parse::<u64>().ok()
+        })
+        .map_or(0.0, |ns| ns as f64 * 1e-9)
 }
 
 fn read_at(f: &File, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
@@ -899,6 +929,13 @@ const DESC_CHILD_BITS: u32 = 0xffff_0000 | 0xff;
 const FAR_BIT: u32 = 1 << 16;
 
 impl Streamer {
+    /// [`Self::prepare`] and the CPU time it took.
+    fn timed_prepare(&self, id: u32) -> (u64, f64, Result<Prepared, String>) {
+        let t = thread_cpu_seconds();
+        let (read, r) = self.prepare(id);
+        (read, thread_cpu_seconds() - t, r)
+    }
+
     /// Read slice `id` and decode it straight into its block (not placed yet: see
     /// [`Self::commit`]); runs in the reader threads. Returns the bytes read too.
     fn prepare(&self, id: u32) -> (u64, Result<Prepared, String>) {
