@@ -346,20 +346,32 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
             ((tx, ty), (px, s, capped, stats))
         })
         .collect();
-    let mut hits = vec![None; (w * h) as usize];
     let mut capped = 0;
     let mut stats = PacketStats::default();
-    for ((tx, ty), (px, s, cap, st)) in traced {
-        for (i, hit) in px.into_iter().enumerate() {
-            let (x, y) = (tx * TILE + i as u32 % TILE, ty * TILE + i as u32 / TILE);
-            if x < w && y < h {
-                hits[(y * w + x) as usize] = hit;
-            }
-        }
-        sums.merge(&s);
+    // Where each tile's result is (they were traced in Morton order).
+    let tw = w.div_ceil(TILE);
+    let mut at = vec![0usize; traced.len()];
+    for (i, ((tx, ty), (_, s, cap, st))) in traced.iter().enumerate() {
+        at[(ty * tw + tx) as usize] = i;
+        sums.merge(s);
         capped += cap;
-        stats += st;
+        stats += *st;
     }
+    // Rows of tiles into the image in parallel.
+    let mut hits = vec![None; (w * h) as usize];
+    hits.par_chunks_mut((w * TILE) as usize)
+        .enumerate()
+        .for_each(|(ty, rows)| {
+            for tx in 0..tw {
+                let px = &traced[at[ty * tw as usize + tx as usize]].1 .0;
+                for (r, row) in rows.chunks_mut(w as usize).enumerate() {
+                    let x0 = (tx * TILE) as usize;
+                    let n = (TILE as usize).min(w as usize - x0);
+                    let from = r * TILE as usize;
+                    row[x0..x0 + n].copy_from_slice(&px[from..from + n]);
+                }
+            }
+        });
     Frame {
         width: w,
         height: h,
