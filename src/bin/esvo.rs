@@ -878,7 +878,17 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
                 std::thread::sleep(std::time::Duration::from_millis(100));
             }
         });
-        let r = pool.install(|| esvo::build::build_with_progress(&mesh, &a.opts, &progress));
+        // Build data goes next to the output (an unnamed file: nothing is left behind).
+        let slice_opts = esvo::build::slice::SliceOptions {
+            dir: Some(
+                a.output
+                    .parent()
+                    .filter(|p| !p.as_os_str().is_empty())
+                    .map_or_else(|| PathBuf::from("."), PathBuf::from),
+            ),
+            ..Default::default()
+        };
+        let r = pool.install(|| esvo::build::build_slices(&mesh, &a.opts, &progress, &slice_opts));
         done.store(true, std::sync::atomic::Ordering::Relaxed);
         r
     });
@@ -886,7 +896,7 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
         bar.finish_and_clear();
         Failure(format!("{}: {e}", path.display()))
     };
-    let built = built.map_err(|e| fail(a.input, &e))?;
+    let (built, slices) = built.map_err(|e| fail(a.input, &e))?;
     bar.set_message("writing the file");
     let bytes =
         file::write(a.output, &built.tree, built.transform).map_err(|e| fail(a.output, &e))?;
@@ -909,7 +919,8 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
                 "bytes": memory, "file_bytes": bytes, "bytes_per_voxel": bpv, "seconds": seconds,
                 "peak_rss_bytes": peak_rss_bytes(), "threads": pool.current_num_threads(), "warnings": warnings,
                 "color_varies": built.color_varies, "uniform_color": built.uniform_color,
-                "contour_voxels": built.tree.contours.len(),
+                "contour_voxels": built.tree.contours.len(), "build_slices": slices.len(),
+                "build_data_bytes": slices.iter().map(|s| s.data_bytes as u64).sum::<u64>(),
             })
         );
     } else {
@@ -945,7 +956,7 @@ fn build_progress_bar(json: bool) -> indicatif::ProgressBar {
     bar
 }
 
-/// Show a running build's progress: subtrees and voxels done, the voxel rate; the bar's ETA
+/// Show a running build's progress: build slices and voxels done, the voxel rate; the bar's ETA
 /// follows the surface area done.
 fn show_build_progress(bar: &indicatif::ProgressBar, p: &esvo::build::Progress, seconds: f64) {
     use esvo::build::stage;
@@ -953,11 +964,11 @@ fn show_build_progress(bar: &indicatif::ProgressBar, p: &esvo::build::Progress, 
     let voxels = p.voxels.load(Relaxed);
     let rate = voxels as f64 / seconds.max(1e-3) / 1e6;
     let msg = match p.stage.load(Relaxed) {
-        stage::TOP => format!("top levels, {voxels} voxels, {rate:.2} M voxels/s"),
-        stage::SUBTREES => format!(
-            "subtrees {}/{}, {voxels} voxels, {rate:.2} M voxels/s",
-            p.subtrees_done.load(Relaxed),
-            p.subtrees.load(Relaxed)
+        stage::PREPARE => "preparing the triangles".to_string(),
+        stage::SLICES => format!(
+            "slices {}/{}, {voxels} voxels, {rate:.2} M voxels/s",
+            p.slices_done.load(Relaxed),
+            p.slices.load(Relaxed)
         ),
         _ => format!("{voxels} voxels, encoding DXT blocks"),
     };

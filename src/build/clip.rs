@@ -121,6 +121,20 @@ pub fn split8(pieces: &[Piece], lo: DVec3, size: f64) -> [Vec<Piece>; 8] {
     out
 }
 
+/// The part of `piece` that [`split8`] of the cube `[lo, lo + size]^3` gives child `c`: the same
+/// three clips with the same planes and widening, so the result is bit for bit the piece that
+/// `split8(..)[c]` holds (`None` where it holds none). The slice builder uses it to rebuild a
+/// voxel's pieces from its triangle indices, level by level from the root.
+pub fn child_piece(piece: &Piece, lo: DVec3, size: f64, c: u32) -> Option<Piece> {
+    let mid = lo + DVec3::splat(size * 0.5);
+    let eps = size * 1e-9;
+    let sign = |bit: u32| if c >> bit & 1 == 0 { 1.0 } else { -1.0 };
+    piece
+        .clip(0, mid.x, sign(0), eps)?
+        .clip(1, mid.y, sign(1), eps)?
+        .clip(2, mid.z, sign(2), eps)
+}
+
 /// Whether the triangle touches the closed box (separating axis test), used to seed the root.
 pub fn triangle_overlaps_box(t: [DVec3; 3], lo: DVec3, hi: DVec3) -> bool {
     let c = (lo + hi) * 0.5;
@@ -173,6 +187,27 @@ mod tests {
             for p in kid {
                 for v in p.verts() {
                     assert!(v.cmpge(lo - 1e-8).all() && v.cmple(lo + 0.5 + 1e-8).all());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn child_piece_is_split8_bit_for_bit() {
+        let mut seed = 7u64;
+        let mut rnd = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for _ in 0..200 {
+            let t = Piece::triangle(3, [(); 3].map(|_| DVec3::new(rnd(), rnd(), rnd())));
+            let (lo, size) = (DVec3::new(0.25, 0.5, 0.0), 0.25);
+            let kids = split8(std::slice::from_ref(&t), lo, size);
+            for (c, kid) in kids.iter().enumerate() {
+                let p = child_piece(&t, lo, size, c as u32);
+                assert_eq!(p.is_some(), !kid.is_empty());
+                if let Some(p) = p {
+                    assert_eq!(p.verts(), kid[0].verts());
                 }
             }
         }

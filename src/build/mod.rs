@@ -7,14 +7,17 @@
 //! or its *encoded* attributes are outside the tolerances, up to `levels`; colour never drives
 //! refinement when the mesh has one colour everywhere ([`uniform_color`]).
 //!
-//! The top levels are built breadth first, each level's voxels in parallel, until the frontier
-//! holds [`SUBTREES`] voxels (or the tree ends); each frontier voxel's subtree is then built
-//! depth first as one parallel task; the tasks are handed out in order and each finished subtree
-//! is joined, in order, as soon as all before it are (so that few wait in memory). The output
-//! is the same for any thread count. [`Progress`] reports how far a build is.
+//! The build goes top-down slice by slice ([`slice`]): a build slice is a cube and the build data
+//! of its root voxels (REFINE flags, position, triangle indices, ancestor contours); building it
+//! makes a few levels of voxels, depth first, and the build data of its child slices, which its
+//! parent splits from an estimate aiming at about 1 MB of output each and spills to a temporary
+//! file. Slices are the unit of parallel work; the finished slices are joined in an order given
+//! by the mesh alone, so the output is the same for any thread count. [`Progress`] reports how
+//! far a build is.
 
 pub mod clip;
 pub mod shaper;
+pub mod slice;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -74,19 +77,18 @@ pub enum BuildError {
     Levels(u32),
     #[error("the mesh has no extent (all vertices at one point)")]
     ZeroExtent,
+    #[error("build data store: {0}")]
+    Store(#[from] std::io::Error),
+    #[error("build data: {0}")]
+    BuildData(String),
 }
-
-/// The breadth-first top levels stop once this many voxels wait to be refined; each becomes one
-/// parallel subtree task. A constant (not the thread count) keeps the output independent of
-/// the machine.
-pub const SUBTREES: usize = 512;
 
 /// Build stages, as reported by [`Progress::stage`].
 pub mod stage {
-    /// Breadth-first top levels.
-    pub const TOP: u64 = 0;
-    /// Subtrees below the frontier.
-    pub const SUBTREES: u64 = 1;
+    /// Preparing the triangles.
+    pub const PREPARE: u64 = 0;
+    /// Building slices.
+    pub const SLICES: u64 = 1;
     /// DXT encoding of the finished tree.
     pub const ENCODE: u64 = 2;
     /// Finished.
@@ -97,7 +99,7 @@ pub mod stage {
 ///
 /// Work is the surface area: the root holds [`Progress::WORK`] units, each voxel hands its units
 /// to its children in proportion to the area of their pieces, and units count as done when a
-/// leaf is made or a small enough subtree is finished. `work_done` reaches `WORK` exactly at
+/// leaf is made, a small enough subtree is finished or a voxel's units stay with it. `work_done` reaches `WORK` exactly at
 /// the end of the voxel pass; the fraction estimates the part of the build done.
 #[derive(Debug, Default)]
 pub struct Progress {
@@ -105,9 +107,9 @@ pub struct Progress {
     pub voxels: AtomicU64,
     /// Work units done, out of [`Progress::WORK`].
     pub work_done: AtomicU64,
-    /// Subtree tasks below the breadth-first top levels (known once the top levels are built).
-    pub subtrees: AtomicU64,
-    pub subtrees_done: AtomicU64,
+    /// Build slices known so far (a slice's children become known when it is built).
+    pub slices: AtomicU64,
+    pub slices_done: AtomicU64,
     /// One of the [`stage`] constants.
     pub stage: AtomicU64,
 }
@@ -155,6 +157,8 @@ struct Child {
     color: [u8; 4],
     normal: Vec3,
     refine: bool,
+    /// Whether the geometry asked for refinement (REFINE-GEOMETRY; else attributes did).
+    geometry: bool,
 }
 
 impl Child {
@@ -166,17 +170,6 @@ impl Child {
             2 * parent[2] + (self.c >> 2 & 1),
         ]
     }
-}
-
-/// A voxel whose children are still to be built: its slot in the node list and its build data
-/// (the paper's REFINE flags are implied: it is refined; position, pieces, shape so far).
-struct Pending {
-    slot: usize,
-    level: u32,
-    xyz: [u32; 3],
-    pieces: Vec<Piece>,
-    shape: Option<Polyhedron>,
-    work: u64,
 }
 
 fn child_lo(lo: DVec3, size: f64, c: u32) -> DVec3 {
@@ -351,6 +344,7 @@ impl Ctx<'_> {
                 color,
                 normal,
                 refine: refine_geometry,
+                geometry: refine_geometry,
             });
         }
         // Attribute refinement against the decoded, encoded values (children of the deepest
@@ -474,150 +468,6 @@ impl Ctx<'_> {
         }
         (shares, kept)
     }
-
-    /// Fill `out.nodes[n]` (the voxel at `level`, `xyz`, non-leaf) and everything below it,
-    /// depth first; `work` are its progress units.
-    #[allow(clippy::too_many_arguments)]
-    fn build_into(
-        &self,
-        out: &mut Frag,
-        n: usize,
-        level: u32,
-        xyz: [u32; 3],
-        pieces: &[Piece],
-        shape: Option<&Polyhedron>,
-        work: u64,
-    ) {
-        let kids = self.children(level, xyz, pieces, shape);
-        let first = self.store_node(out, n, &kids);
-        let (shares, kept) = self.split_work(&kids, work);
-        let refined = kids.iter().zip(shares).filter(|(k, _)| k.refine);
-        for (i, (k, share)) in refined.enumerate() {
-            self.build_into(
-                out,
-                first + i,
-                level + 1,
-                k.xyz(xyz),
-                &k.pieces,
-                k.shape.as_ref(),
-                share,
-            );
-        }
-        self.progress.work_done.fetch_add(kept, Ordering::Relaxed);
-    }
-
-    /// The whole tree below the root's pieces: breadth first, each level's voxels in parallel,
-    /// until [`SUBTREES`] voxels wait to be refined; then one depth-first task per waiting voxel
-    /// (in parallel), spliced into its slot in order.
-    fn build_tree(&self, pieces: Vec<Piece>) -> Frag {
-        let mut out = Frag {
-            nodes: vec![TreeNode::default()],
-            ..Default::default()
-        };
-        let mut frontier = vec![Pending {
-            slot: 0,
-            level: 0,
-            xyz: [0; 3],
-            pieces,
-            shape: self.opts.contours.then(Polyhedron::cube),
-            work: Progress::WORK,
-        }];
-        while !frontier.is_empty() && frontier.len() < SUBTREES {
-            let kids: Vec<Vec<Child>> = frontier
-                .par_iter()
-                .map(|p| self.children(p.level, p.xyz, &p.pieces, p.shape.as_ref()))
-                .collect();
-            let mut next = Vec::new();
-            for (p, kids) in frontier.into_iter().zip(kids) {
-                let mut slot = self.store_node(&mut out, p.slot, &kids);
-                let (shares, kept) = self.split_work(&kids, p.work);
-                self.progress.work_done.fetch_add(kept, Ordering::Relaxed);
-                for (k, work) in kids.into_iter().zip(shares) {
-                    if k.refine {
-                        next.push(Pending {
-                            slot,
-                            level: p.level + 1,
-                            xyz: k.xyz(p.xyz),
-                            pieces: k.pieces,
-                            shape: k.shape,
-                            work,
-                        });
-                        slot += 1;
-                    }
-                }
-            }
-            frontier = next;
-        }
-        let progress = self.progress;
-        progress
-            .subtrees
-            .store(frontier.len() as u64, Ordering::Relaxed);
-        progress.stage.store(stage::SUBTREES, Ordering::Relaxed);
-        // Subtrees are handed out in order and joined in order as soon as all before them are
-        // done, so that few finished subtrees wait (the peak memory stays near the tree's).
-        struct Join {
-            out: Frag,
-            next: usize,
-            waiting: std::collections::BTreeMap<usize, (usize, Frag)>,
-        }
-        let join = std::sync::Mutex::new(Join {
-            out,
-            next: 0,
-            waiting: Default::default(),
-        });
-        frontier
-            .into_iter()
-            .enumerate()
-            .par_bridge()
-            .for_each(|(i, p)| {
-                let mut f = Frag {
-                    nodes: vec![TreeNode::default()],
-                    ..Default::default()
-                };
-                self.build_into(
-                    &mut f,
-                    0,
-                    p.level,
-                    p.xyz,
-                    &p.pieces,
-                    p.shape.as_ref(),
-                    p.work,
-                );
-                let slot = p.slot;
-                drop(p); // its pieces
-                progress.subtrees_done.fetch_add(1, Ordering::Relaxed);
-                let mut j = join.lock().expect("no subtree task panics");
-                j.waiting.insert(i, (slot, f));
-                loop {
-                    let next = j.next;
-                    let Some((slot, f)) = j.waiting.remove(&next) else {
-                        break;
-                    };
-                    splice(&mut j.out, slot, f);
-                    j.next += 1;
-                }
-            });
-        join.into_inner().expect("no subtree task panics").out
-    }
-}
-
-/// Put fragment `f` (its root at `f.nodes[0]`) into `out` with its root at `slot`.
-fn splice(out: &mut Frag, slot: usize, f: Frag) {
-    let base = out.nodes.len() as u32;
-    let (cb, ab) = (out.contours.len() as u32, out.colors.len() as u32);
-    let fix = |mut node: TreeNode| {
-        if node.nonleaf != 0 {
-            node.first_child = base + node.first_child - 1;
-        }
-        node.first_contour += cb;
-        node.attr += ab;
-        node
-    };
-    out.nodes[slot] = fix(f.nodes[0]);
-    out.nodes.extend(f.nodes[1..].iter().map(|n| fix(*n)));
-    out.contours.extend(f.contours);
-    out.colors.extend(f.colors);
-    out.normals.extend(f.normals);
 }
 
 /// The cube that holds the mesh: its largest extent, centred, with a small margin so that no
@@ -709,12 +559,24 @@ pub fn build(mesh: &Mesh, opts: &BuildOptions, voxels: &AtomicU64) -> Result<Bui
     built
 }
 
-/// Build an octree from a mesh, updating `progress` as it goes.
+/// Build an octree from a mesh, updating `progress` as it goes (build data in the system's
+/// temporary folder, slices of the default size).
 pub fn build_with_progress(
     mesh: &Mesh,
     opts: &BuildOptions,
     progress: &Progress,
 ) -> Result<Built, BuildError> {
+    build_slices(mesh, opts, progress, &slice::SliceOptions::default()).map(|(b, _)| b)
+}
+
+/// [`build_with_progress`] with the build slices' size and the folder of their build data;
+/// also reports every build slice, in the order they were joined.
+pub fn build_slices(
+    mesh: &Mesh,
+    opts: &BuildOptions,
+    progress: &Progress,
+    slice_opts: &slice::SliceOptions,
+) -> Result<(Built, Vec<slice::SliceReport>), BuildError> {
     if !(1..=MAX_LEVELS).contains(&opts.levels) {
         return Err(BuildError::Levels(opts.levels));
     }
@@ -746,15 +608,11 @@ pub fn build_with_progress(
         uniform_color,
         progress,
     };
-    let pieces: Vec<Piece> = ctx
-        .tris
-        .iter()
-        .enumerate()
-        .map(|(i, t)| Piece::triangle(i as u32, *t))
-        .collect();
     let mut tree = VoxelTree::empty(opts.levels, opts.attributes);
-    if !pieces.is_empty() {
-        let frag = ctx.build_tree(pieces);
+    let mut reports = Vec::new();
+    if !ctx.tris.is_empty() {
+        let (frag, r) = ctx.build_slices(slice_opts)?;
+        reports = r;
         progress.stage.store(stage::ENCODE, Ordering::Relaxed);
         if frag.nodes[0].valid != 0 {
             tree.nodes = frag.nodes;
@@ -771,12 +629,15 @@ pub fn build_with_progress(
     }
     progress.work_done.store(Progress::WORK, Ordering::Relaxed);
     progress.stage.store(stage::DONE, Ordering::Relaxed);
-    Ok(Built {
-        tree,
-        transform,
-        color_varies: uniform_color.is_none(),
-        uniform_color,
-    })
+    Ok((
+        Built {
+            tree,
+            transform,
+            color_varies: uniform_color.is_none(),
+            uniform_color,
+        },
+        reports,
+    ))
 }
 
 /// Replace raw per-child attributes by DXT blocks, one per pair of sibling descriptors.

@@ -1,0 +1,999 @@
+//! The slice-by-slice build (paper §7.1): the unit of parallel work and of build memory.
+//!
+//! A *build slice* is a cube (`cube_level`, `cube`) and the build data of its root voxels, all at
+//! one `level` inside the cube and in Morton order ([`SliceData`], [`VoxelData`]): REFINE flags,
+//! position, the node slot its parent slice reserved, progress units, the indices of the
+//! triangles whose pieces it holds and its ancestor contours. Building a slice builds each root's
+//! subtree depth first for `depth` levels with the per-voxel algorithm of the parent module
+//! (clipping, contours, attributes, refinement tests: untouched); the voxels at its bottom that
+//! still refine become the build data of its child slices. The parent splits its bottom into
+//! child slices (any number, see [`plan`]) from an estimate of their output, aiming at
+//! [`TARGET_BYTES`] each, and writes their build data to a [`Store`]: an unnamed temporary file
+//! (removed by the system when the build ends, also on error or a crash), so that build data
+//! waiting for a thread does not take memory. A work queue hands ready slices to rayon, the
+//! one earliest in Morton order first. Each finished slice's voxels wait in memory as a fragment;
+//! at the end the fragments are joined in the order of (root level, Morton code of the first
+//! root), which depends on the mesh only: the tree is the same for any thread count and timing.
+//!
+//! Pieces are not stored: a voxel's pieces are rebuilt from its triangle indices by replaying
+//! the clips of its ancestors ([`clip::child_piece`], the same planes and widening as
+//! [`clip::split8`]), and its shape from its ancestors' contours ([`Polyhedron::octant`] and
+//! [`Polyhedron::clip`], as the shaper made it), so both are bit for bit the ones the voxel had
+//! in its parent slice and the tree does not depend on where slices begin. docs/BUILD.md
+//! describes the layout of the build data.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::ops::Range;
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::sync::Mutex;
+
+use glam::DVec3;
+
+use crate::contour::Contour;
+use crate::octree::{TreeNode, MAX_LEVELS};
+
+use super::clip::{self, Piece};
+use super::shaper::{Polyhedron, Slab};
+use super::{stage, BuildError, Ctx, Frag, Progress};
+
+/// Output bytes a build slice aims at (the paper: about 1 MB).
+pub const TARGET_BYTES: usize = 1 << 20;
+/// File bytes per voxel assumed by the estimate (SIBENIK L14 with contours and DXT: 4.9).
+pub const BYTES_PER_VOXEL: f64 = 5.0;
+/// A group of voxels whose estimate allows fewer levels than this is split into smaller cubes
+/// (until one voxel is left): deep slices store less build data.
+pub const MIN_DEPTH: u32 = 3;
+/// The root slice aims at this part of the target, so that all threads get work early.
+const ROOT_SHARE: usize = 16;
+
+/// Build data flag: the voxel's shape is not yet within the geometry tolerance.
+pub const REFINE_GEOMETRY: u8 = 1;
+/// Build data flag: the geometry is good enough, its encoded attributes are not.
+pub const REFINE_ATTRIBUTES: u8 = 2;
+
+const MAGIC: [u8; 4] = *b"EBD1";
+const NONE: u32 = u32::MAX;
+
+/// Where and how big build slices are.
+#[derive(Clone, Debug)]
+pub struct SliceOptions {
+    /// Output bytes each slice aims at.
+    pub target_bytes: usize,
+    /// Folder of the temporary build data file (`None`: the system's temporary folder).
+    pub dir: Option<PathBuf>,
+}
+
+impl Default for SliceOptions {
+    fn default() -> Self {
+        SliceOptions {
+            target_bytes: TARGET_BYTES,
+            dir: None,
+        }
+    }
+}
+
+/// The build data of one voxel whose children are still to be built.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct VoxelData {
+    /// [`REFINE_GEOMETRY`] and/or [`REFINE_ATTRIBUTES`].
+    pub flags: u8,
+    /// Integer coordinates at the slice's level.
+    pub xyz: [u32; 3],
+    /// The node slot reserved for this voxel in the parent slice's fragment.
+    pub slot: u32,
+    /// Progress units ([`Progress::WORK`]) that the voxel's subtree reports.
+    pub work: u64,
+    /// The triangles whose pieces the voxel holds, increasing.
+    pub tris: Vec<u32>,
+    /// (level, contour word) of every ancestor with a contour, and the voxel's own, by level.
+    pub contours: Vec<(u32, u32)>,
+}
+
+/// One unbuilt slice: its place in the tree and its root voxels' build data.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SliceData {
+    /// The slice whose bottom these voxels are (`u32::MAX` for the root slice).
+    pub parent: u32,
+    /// Level of the root voxels.
+    pub level: u32,
+    pub cube_level: u32,
+    pub cube: [u32; 3],
+    /// Levels of voxels the slice builds below its roots.
+    pub depth: u32,
+    /// In Morton order.
+    pub voxels: Vec<VoxelData>,
+}
+
+/// What build data may hold, to check it on load.
+#[derive(Clone, Copy, Debug)]
+pub struct Limits {
+    pub levels: u32,
+    pub triangles: u32,
+}
+
+fn put_var(out: &mut Vec<u8>, mut v: u64) {
+    while v >= 0x80 {
+        out.push(v as u8 | 0x80);
+        v >>= 7;
+    }
+    out.push(v as u8);
+}
+
+struct Reader<'a> {
+    b: &'a [u8],
+    at: usize,
+}
+
+impl Reader<'_> {
+    fn byte(&mut self) -> Result<u8, String> {
+        let v = *self
+            .b
+            .get(self.at)
+            .ok_or_else(|| format!("truncated at byte {}", self.at))?;
+        self.at += 1;
+        Ok(v)
+    }
+    fn var(&mut self) -> Result<u64, String> {
+        let mut v = 0u64;
+        for i in 0..10 {
+            let b = self.byte()?;
+            v |= ((b & 0x7f) as u64) << (7 * i);
+            if b & 0x80 == 0 {
+                return Ok(v);
+            }
+        }
+        Err(format!("varint too long at byte {}", self.at))
+    }
+    fn var32(&mut self, what: &str) -> Result<u32, String> {
+        u32::try_from(self.var()?).map_err(|_| format!("{what} out of range"))
+    }
+    fn word(&mut self) -> Result<u32, String> {
+        let mut w = [0u8; 4];
+        for x in &mut w {
+            *x = self.byte()?;
+        }
+        Ok(u32::from_le_bytes(w))
+    }
+}
+
+impl SliceData {
+    /// Serialise: a magic, the slice header, per voxel its data (varints, triangle indices as
+    /// deltas, contour words little-endian), and a CRC-32 of all of it (docs/BUILD.md).
+    pub fn encode(&self) -> Vec<u8> {
+        let mut out = MAGIC.to_vec();
+        put_var(&mut out, self.parent as u64);
+        out.extend([self.level as u8, self.cube_level as u8, self.depth as u8]);
+        for c in self.cube {
+            put_var(&mut out, c as u64);
+        }
+        put_var(&mut out, self.voxels.len() as u64);
+        let shift = self.level - self.cube_level;
+        let mut slot = 0u32;
+        for v in &self.voxels {
+            out.push(v.flags);
+            for (x, c) in v.xyz.iter().zip(self.cube) {
+                put_var(&mut out, (x - (c << shift)) as u64);
+            }
+            put_var(&mut out, (v.slot - slot) as u64);
+            slot = v.slot;
+            put_var(&mut out, v.work);
+            put_var(&mut out, v.tris.len() as u64);
+            let mut prev = 0u32;
+            for (i, &t) in v.tris.iter().enumerate() {
+                put_var(&mut out, (t - prev - (i > 0) as u32) as u64);
+                prev = t;
+            }
+            let mask = v.contours.iter().fold(0u32, |m, &(l, _)| m | 1 << l);
+            put_var(&mut out, mask as u64);
+            for &(_, w) in &v.contours {
+                out.extend(w.to_le_bytes());
+            }
+        }
+        let crc = crc32fast::hash(&out);
+        out.extend(crc.to_le_bytes());
+        out
+    }
+
+    /// Deserialise and check what [`SliceData::encode`] wrote: any damage is an error.
+    pub fn decode(b: &[u8], limits: &Limits) -> Result<SliceData, String> {
+        if b.len() < MAGIC.len() + 4 || b[..4] != MAGIC {
+            return Err("not build data (wrong magic)".into());
+        }
+        let (body, crc) = b.split_at(b.len() - 4);
+        if crc32fast::hash(body) != u32::from_le_bytes(crc.try_into().expect("4 bytes")) {
+            return Err("checksum mismatch".into());
+        }
+        let mut r = Reader { b: body, at: 4 };
+        let parent = r.var32("parent")?;
+        let (level, cube_level, depth) = (r.byte()? as u32, r.byte()? as u32, r.byte()? as u32);
+        if cube_level > level
+            || level >= limits.levels
+            || depth == 0
+            || level + depth > limits.levels
+            || limits.levels > MAX_LEVELS
+        {
+            return Err(format!(
+                "levels out of range: cube {cube_level}, voxels {level}, depth {depth}"
+            ));
+        }
+        let mut cube = [0u32; 3];
+        for c in &mut cube {
+            *c = r.var32("cube")?;
+            if cube_level < 32 && *c >> cube_level != 0 {
+                return Err(format!("cube coordinate {c} outside level {cube_level}"));
+            }
+        }
+        let n = r.var()? as usize;
+        let shift = level - cube_level;
+        // Each voxel takes at least 7 bytes: no allocation larger than the input.
+        let mut voxels = Vec::with_capacity(n.min(body.len() / 7));
+        let mut slot = 0u32;
+        for i in 0..n {
+            let flags = r.byte()?;
+            if flags & !(REFINE_GEOMETRY | REFINE_ATTRIBUTES) != 0 {
+                return Err(format!("voxel {i}: unknown flags {flags:#x}"));
+            }
+            let mut xyz = [0u32; 3];
+            for (x, c) in xyz.iter_mut().zip(cube) {
+                let d = r.var32("position")?;
+                if shift < 32 && d >> shift != 0 {
+                    return Err(format!("voxel {i}: position outside the cube"));
+                }
+                *x = (c << shift) | d;
+            }
+            let ds = r.var32("slot")?;
+            if i > 0 && ds == 0 {
+                return Err(format!("voxel {i}: slot not increasing"));
+            }
+            slot = slot
+                .checked_add(ds)
+                .ok_or_else(|| format!("voxel {i}: slot out of range"))?;
+            let work = r.var()?;
+            let nt = r.var()? as usize;
+            if nt == 0 || nt > limits.triangles as usize {
+                return Err(format!("voxel {i}: {nt} triangles"));
+            }
+            let mut tris = Vec::with_capacity(nt.min(body.len()));
+            let mut t = 0u64;
+            for j in 0..nt {
+                t = t.saturating_add(r.var()?).saturating_add((j > 0) as u64);
+                if t >= limits.triangles as u64 {
+                    return Err(format!("voxel {i}: triangle {t} out of range"));
+                }
+                tris.push(t as u32);
+            }
+            let mask = r.var32("contour mask")?;
+            if mask & 1 != 0 || (level < 31 && mask >> (level + 1) != 0) {
+                return Err(format!("voxel {i}: contour mask {mask:#x} outside its levels"));
+            }
+            let mut contours = Vec::with_capacity(mask.count_ones() as usize);
+            for l in (1..=level).filter(|l| mask >> l & 1 != 0) {
+                contours.push((l, r.word()?));
+            }
+            voxels.push(VoxelData {
+                flags,
+                xyz,
+                slot,
+                work,
+                tris,
+                contours,
+            });
+        }
+        if r.at != body.len() {
+            return Err(format!("{} bytes after the last voxel", body.len() - r.at));
+        }
+        Ok(SliceData {
+            parent,
+            level,
+            cube_level,
+            cube,
+            depth,
+            voxels,
+        })
+    }
+}
+
+/// The build data store: one unnamed temporary file, appended to by parents and read back once
+/// by each child slice. The system removes it when it is closed, whatever ends the build.
+pub struct Store {
+    file: Mutex<(std::fs::File, u64)>,
+}
+
+impl Store {
+    pub fn new(dir: Option<&std::path::Path>) -> std::io::Result<Store> {
+        let file = match dir {
+            Some(d) => tempfile::tempfile_in(d)?,
+            None => tempfile::tempfile()?,
+        };
+        Ok(Store {
+            file: Mutex::new((file, 0)),
+        })
+    }
+
+    /// Append a record; its offset and length.
+    pub fn put(&self, bytes: &[u8]) -> std::io::Result<(u64, u32)> {
+        let len = u32::try_from(bytes.len()).map_err(std::io::Error::other)?;
+        let mut g = self.file.lock().map_err(|_| std::io::Error::other("poisoned"))?;
+        let at = g.1;
+        g.0.seek(SeekFrom::Start(at))?;
+        g.0.write_all(bytes)?;
+        g.1 += len as u64;
+        Ok((at, len))
+    }
+
+    pub fn get(&self, (at, len): (u64, u32)) -> std::io::Result<Vec<u8>> {
+        let mut g = self.file.lock().map_err(|_| std::io::Error::other("poisoned"))?;
+        g.0.seek(SeekFrom::Start(at))?;
+        let mut b = vec![0u8; len as usize];
+        g.0.read_exact(&mut b)?;
+        Ok(b)
+    }
+
+    /// Bytes written so far.
+    pub fn bytes(&self) -> u64 {
+        self.file.lock().map_or(0, |g| g.1)
+    }
+}
+
+/// Morton code of a voxel, scaled to level 23 (child bit 0 = x, 1 = y, 2 = z).
+fn morton(level: u32, xyz: [u32; 3]) -> u128 {
+    let mut m = 0u128;
+    for b in 0..level {
+        for (a, c) in xyz.iter().enumerate() {
+            m |= ((*c as u128 >> b) & 1) << (3 * b + a as u32);
+        }
+    }
+    m << (3 * (MAX_LEVELS - level))
+}
+
+/// Estimated output bytes of building `depth` levels below voxels of `level` whose pieces have
+/// the areas `areas` (unit-cube units), for every depth 1..=`max_depth`: a surface of area A
+/// crosses about 2·A/s² voxels of edge s, at least one and at most 8^d per root. Voxels that stop
+/// refining early make it an overestimate.
+pub fn estimate(areas: &[f64], level: u32, max_depth: u32) -> Vec<f64> {
+    let mut out = vec![0.0; max_depth as usize];
+    for &a in areas {
+        let (mut cap, mut cells, mut sum) = (1.0f64, 2.0 * a * 4f64.powi(level as i32), 0.0);
+        for e in out.iter_mut() {
+            cap *= 8.0;
+            cells *= 4.0;
+            sum += cap.min(cells.max(1.0));
+            *e += sum * BYTES_PER_VOXEL;
+        }
+    }
+    out
+}
+
+/// A child slice as its parent plans it: a run of the parent's bottom voxels.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Part {
+    pub cube_level: u32,
+    pub cube: [u32; 3],
+    pub depth: u32,
+    pub range: Range<usize>,
+    /// Estimated output bytes.
+    pub estimate: f64,
+}
+
+/// The slice split rule. `xyz` (Morton order) and `areas` are the voxels of `level` waiting to
+/// be refined inside the cube (`cube_level`, `cube`). The cube becomes one slice as deep as the
+/// estimate allows within `target` bytes (at least one level, at most down to `levels`) if that
+/// is at least [`MIN_DEPTH`] levels (or all that is left) or only one voxel is left; otherwise
+/// each of its 8 sub-cubes that holds voxels is planned the same way. So a parent has any number
+/// of child slices, of cubes at any level.
+pub fn plan(
+    xyz: &[[u32; 3]],
+    areas: &[f64],
+    level: u32,
+    levels: u32,
+    target: f64,
+    cube: (u32, [u32; 3]),
+    out: &mut Vec<Part>,
+) {
+    plan_range(xyz, areas, level, levels, target, cube, 0..xyz.len(), out)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn plan_range(
+    xyz: &[[u32; 3]],
+    areas: &[f64],
+    level: u32,
+    levels: u32,
+    target: f64,
+    (cube_level, cube): (u32, [u32; 3]),
+    range: Range<usize>,
+    out: &mut Vec<Part>,
+) {
+    let max_depth = levels - level;
+    let est = estimate(&areas[range.clone()], level, max_depth);
+    let depth = (1..=max_depth)
+        .rev()
+        .find(|&d| est[d as usize - 1] <= target)
+        .unwrap_or(1);
+    if depth >= MIN_DEPTH.min(max_depth) || range.len() == 1 || cube_level >= level {
+        out.push(Part {
+            cube_level,
+            cube,
+            depth,
+            range: range.clone(),
+            estimate: est[depth as usize - 1],
+        });
+        return;
+    }
+    let shift = level - cube_level - 1;
+    let mut start = range.start;
+    while start < range.end {
+        let sub = xyz[start].map(|x| x >> shift);
+        let mut end = start + 1;
+        while end < range.end && xyz[end].map(|x| x >> shift) == sub {
+            end += 1;
+        }
+        plan_range(
+            xyz,
+            areas,
+            level,
+            levels,
+            target,
+            (cube_level + 1, sub),
+            start..end,
+            out,
+        );
+        start = end;
+    }
+}
+
+/// What one build slice was and made (for tests and reports).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SliceReport {
+    pub level: u32,
+    pub cube_level: u32,
+    pub cube: [u32; 3],
+    pub depth: u32,
+    pub roots: u32,
+    /// The parent's estimate of the output bytes.
+    pub estimate_bytes: f64,
+    /// Voxels made (the roots' descendants over `depth` levels).
+    pub voxels: u64,
+    /// Output bytes as the file stores them (masks, split bits, contours, attributes).
+    pub bytes: u64,
+    /// Size of the slice's build data record.
+    pub data_bytes: u32,
+    /// Child slices.
+    pub children: u32,
+}
+
+/// File payload bytes of a fragment: 2 bytes of masks and a split bit per node, 4 per contour,
+/// attributes (raw: 8 per voxel; DXT: 24 per pair of nodes).
+fn frag_bytes(f: &Frag, dxt: bool) -> u64 {
+    let nodes = f.nodes.len() as u64;
+    let attrs = if dxt {
+        12 * nodes
+    } else {
+        4 * (f.colors.len() + f.normals.len()) as u64
+    };
+    2 * nodes + nodes.div_ceil(8) + 4 * f.contours.len() as u64 + attrs
+}
+
+/// A voxel at a slice's bottom waiting to be refined, with the area of its pieces.
+struct Frontier {
+    data: VoxelData,
+    area: f64,
+}
+
+struct Entry {
+    at: (u64, u32),
+    parent: u32,
+    level: u32,
+    key: u128,
+    report: SliceReport,
+    /// The finished fragment and its roots' slots in the parent's fragment.
+    done: Option<(Frag, Vec<u32>)>,
+}
+
+struct Shared<'s> {
+    store: &'s Store,
+    queue: Mutex<BinaryHeap<Reverse<(u128, u32, usize)>>>,
+    entries: Mutex<Vec<Entry>>,
+    error: Mutex<Option<BuildError>>,
+    limits: Limits,
+    target: f64,
+}
+
+impl Ctx<'_> {
+    /// A voxel's pieces, rebuilt from its triangles by replaying its ancestors' clips.
+    fn replay_pieces(&self, level: u32, xyz: [u32; 3], tris: &[u32]) -> Result<Vec<Piece>, String> {
+        tris.iter()
+            .map(|&t| {
+                let mut p = Piece::triangle(t, self.tris[t as usize]);
+                for j in 0..level {
+                    let size = (-(j as f64)).exp2();
+                    let a = xyz.map(|x| x >> (level - j));
+                    let lo = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64) * size;
+                    let b = level - j - 1;
+                    let c = (xyz[0] >> b & 1) | (xyz[1] >> b & 1) << 1 | (xyz[2] >> b & 1) << 2;
+                    p = clip::child_piece(&p, lo, size, c).ok_or_else(|| {
+                        format!("triangle {t} does not reach voxel {xyz:?} of level {level}")
+                    })?;
+                }
+                Ok(p)
+            })
+            .collect()
+    }
+
+    /// Build `depth` levels below the voxel in `out.nodes[n]` (level `level`, non-leaf), depth
+    /// first; refined voxels of level `bottom` go to `frontier` instead. `chain` holds the
+    /// voxel's ancestor contours and its own.
+    #[allow(clippy::too_many_arguments)]
+    fn build_voxel(
+        &self,
+        out: &mut Frag,
+        n: usize,
+        level: u32,
+        xyz: [u32; 3],
+        pieces: &[Piece],
+        shape: Option<&Polyhedron>,
+        work: u64,
+        bottom: u32,
+        chain: &mut Vec<(u32, u32)>,
+        frontier: &mut Vec<Frontier>,
+    ) {
+        let kids = self.children(level, xyz, pieces, shape);
+        let first = self.store_node(out, n, &kids);
+        let (shares, kept) = self.split_work(&kids, work);
+        let refined = kids.iter().zip(shares).filter(|(k, _)| k.refine);
+        for (i, (k, share)) in refined.enumerate() {
+            if let Some(w) = k.contour {
+                chain.push((level + 1, w));
+            }
+            if level + 1 == bottom {
+                frontier.push(Frontier {
+                    data: VoxelData {
+                        flags: if k.geometry {
+                            REFINE_GEOMETRY
+                        } else {
+                            REFINE_ATTRIBUTES
+                        },
+                        xyz: k.xyz(xyz),
+                        slot: (first + i) as u32,
+                        work: share,
+                        tris: k.pieces.iter().map(|p| p.tri).collect(),
+                        contours: chain.clone(),
+                    },
+                    area: k.pieces.iter().map(|p| p.area_centroid().0).sum(),
+                });
+            } else {
+                self.build_voxel(
+                    out,
+                    first + i,
+                    level + 1,
+                    k.xyz(xyz),
+                    &k.pieces,
+                    k.shape.as_ref(),
+                    share,
+                    bottom,
+                    chain,
+                    frontier,
+                );
+            }
+            if k.contour.is_some() {
+                chain.pop();
+            }
+        }
+        self.progress.work_done.fetch_add(kept, Ordering::Relaxed);
+    }
+
+    /// Build one slice: its fragment (root `i` in `nodes[i]`) and its bottom.
+    fn build_slice(&self, s: &SliceData) -> Result<(Frag, Vec<Frontier>), String> {
+        let mut frag = Frag {
+            nodes: vec![TreeNode::default(); s.voxels.len()],
+            ..Default::default()
+        };
+        let mut frontier = Vec::new();
+        for (i, v) in s.voxels.iter().enumerate() {
+            let pieces = self.replay_pieces(s.level, v.xyz, &v.tris)?;
+            let shape = self.opts.contours.then(|| {
+                let mut shape = Polyhedron::cube();
+                let mut contours = v.contours.iter().peekable();
+                for l in 1..=s.level {
+                    let b = s.level - l;
+                    let c = (v.xyz[0] >> b & 1) | (v.xyz[1] >> b & 1) << 1 | (v.xyz[2] >> b & 1) << 2;
+                    shape = shape.octant(c);
+                    if let Some(&(_, w)) = contours.next_if(|(cl, _)| *cl == l) {
+                        shape.clip(&Slab::from_contour(Contour(w)));
+                    }
+                }
+                shape
+            });
+            let mut chain = v.contours.clone();
+            self.build_voxel(
+                &mut frag,
+                i,
+                s.level,
+                v.xyz,
+                &pieces,
+                shape.as_ref(),
+                v.work,
+                s.level + s.depth,
+                &mut chain,
+                &mut frontier,
+            );
+        }
+        Ok((frag, frontier))
+    }
+
+    /// Take the earliest ready slice, build it, store its child slices' build data and queue
+    /// them (one task each).
+    fn run_slice<'s>(&'s self, scope: &rayon::Scope<'s>, sh: &'s Shared<'s>) {
+        let Some(Reverse((_, _, id))) = sh.queue.lock().expect("queue").pop() else {
+            return;
+        };
+        if sh.error.lock().expect("error").is_some() {
+            return;
+        }
+        if let Err(e) = self.run_slice_inner(scope, sh, id) {
+            sh.error.lock().expect("error").get_or_insert(e);
+        }
+        self.progress.slices_done.fetch_add(1, Ordering::Relaxed);
+    }
+
+    fn run_slice_inner<'s>(
+        &'s self,
+        scope: &rayon::Scope<'s>,
+        sh: &'s Shared<'s>,
+        id: usize,
+    ) -> Result<(), BuildError> {
+        let at = sh.entries.lock().expect("entries")[id].at;
+        let bad = |e: String| BuildError::BuildData(format!("slice {id}: {e}"));
+        let data = SliceData::decode(&sh.store.get(at)?, &sh.limits).map_err(bad)?;
+        let (frag, frontier) = self.build_slice(&data).map_err(bad)?;
+        let bottom = data.level + data.depth;
+        let mut parts = Vec::new();
+        if !frontier.is_empty() {
+            let xyz: Vec<[u32; 3]> = frontier.iter().map(|f| f.data.xyz).collect();
+            let areas: Vec<f64> = frontier.iter().map(|f| f.area).collect();
+            plan(
+                &xyz,
+                &areas,
+                bottom,
+                sh.limits.levels,
+                sh.target,
+                (data.cube_level, data.cube),
+                &mut parts,
+            );
+        }
+        let mut frontier = frontier.into_iter();
+        let mut children = Vec::with_capacity(parts.len());
+        for part in &parts {
+            let child = SliceData {
+                parent: id as u32,
+                level: bottom,
+                cube_level: part.cube_level,
+                cube: part.cube,
+                depth: part.depth,
+                voxels: frontier.by_ref().take(part.range.len()).map(|f| f.data).collect(),
+            };
+            let bytes = child.encode();
+            let at = sh.store.put(&bytes)?;
+            let key = morton(bottom, child.voxels[0].xyz);
+            children.push(Entry {
+                at,
+                parent: id as u32,
+                level: bottom,
+                key,
+                report: SliceReport {
+                    level: bottom,
+                    cube_level: part.cube_level,
+                    cube: part.cube,
+                    depth: part.depth,
+                    roots: child.voxels.len() as u32,
+                    estimate_bytes: part.estimate,
+                    data_bytes: at.1,
+                    ..Default::default()
+                },
+                done: None,
+            });
+        }
+        let slots = data.voxels.iter().map(|v| v.slot).collect();
+        let ids: Vec<(u128, u32, usize)> = {
+            let mut e = sh.entries.lock().expect("entries");
+            let me = &mut e[id];
+            me.report.voxels = frag.nodes.iter().map(|n| n.valid.count_ones() as u64).sum();
+            me.report.bytes = frag_bytes(&frag, self.opts.attributes == crate::octree::AttributeKind::Dxt);
+            me.report.children = children.len() as u32;
+            me.done = Some((frag, slots));
+            let first = e.len();
+            let keys = children
+                .iter()
+                .enumerate()
+                .map(|(i, c)| (c.key, c.level, first + i))
+                .collect();
+            e.extend(children);
+            keys
+        };
+        self.progress
+            .slices
+            .fetch_add(ids.len() as u64, Ordering::Relaxed);
+        sh.queue
+            .lock()
+            .expect("queue")
+            .extend(ids.iter().map(|&k| Reverse(k)));
+        for _ in &ids {
+            scope.spawn(move |s| self.run_slice(s, sh));
+        }
+        Ok(())
+    }
+
+    /// Build the whole tree below the root's triangles slice by slice; the joined fragment
+    /// (root in `nodes[0]`) and a report per slice, in the join order.
+    pub(super) fn build_slices(
+        &self,
+        slice_opts: &SliceOptions,
+    ) -> Result<(Frag, Vec<SliceReport>), BuildError> {
+        let store = Store::new(slice_opts.dir.as_deref())?;
+        let levels = self.opts.levels;
+        let target = slice_opts.target_bytes.max(1) as f64;
+        let tris: Vec<u32> = (0..self.tris.len() as u32).collect();
+        let area: f64 = self
+            .tris
+            .iter()
+            .map(|[a, b, c]| (*b - *a).cross(*c - *a).length() * 0.5)
+            .sum();
+        let mut root = Vec::new();
+        plan(
+            &[[0; 3]],
+            &[area],
+            0,
+            levels,
+            target / ROOT_SHARE as f64,
+            (0, [0; 3]),
+            &mut root,
+        );
+        let data = SliceData {
+            parent: NONE,
+            level: 0,
+            cube_level: 0,
+            cube: [0; 3],
+            depth: root[0].depth,
+            voxels: vec![VoxelData {
+                flags: REFINE_GEOMETRY,
+                xyz: [0; 3],
+                slot: 0,
+                work: Progress::WORK,
+                tris,
+                contours: Vec::new(),
+            }],
+        };
+        let at = store.put(&data.encode())?;
+        let sh = Shared {
+            store: &store,
+            queue: Mutex::new(BinaryHeap::from([Reverse((0, 0, 0))])),
+            entries: Mutex::new(vec![Entry {
+                at,
+                parent: NONE,
+                level: 0,
+                key: 0,
+                report: SliceReport {
+                    depth: data.depth,
+                    roots: 1,
+                    estimate_bytes: root[0].estimate,
+                    data_bytes: at.1,
+                    ..Default::default()
+                },
+                done: None,
+            }]),
+            error: Mutex::new(None),
+            limits: Limits {
+                levels,
+                triangles: self.tris.len() as u32,
+            },
+            target,
+        };
+        self.progress.slices.store(1, Ordering::Relaxed);
+        self.progress.stage.store(stage::SLICES, Ordering::Relaxed);
+        let sh_ref = &sh;
+        rayon::scope(|s| self.run_slice(s, sh_ref));
+        if let Some(e) = sh.error.into_inner().expect("error") {
+            return Err(e);
+        }
+        join(sh.entries.into_inner().expect("entries"))
+    }
+}
+
+/// Join the fragments, parents before children, in the order of (root level, Morton code of
+/// the first root): each slice's roots fill the slots its parent reserved, its other nodes
+/// follow the nodes joined so far. The output is sized exactly up front and each fragment is
+/// freed once copied, so joining needs no more memory than the fragments took.
+fn join(mut entries: Vec<Entry>) -> Result<(Frag, Vec<SliceReport>), BuildError> {
+    let mut order: Vec<usize> = (0..entries.len()).collect();
+    order.sort_by_key(|&i| (entries[i].level, entries[i].key));
+    let lost = || BuildError::BuildData("a slice was not built".into());
+    let (mut nodes, mut contours, mut attrs) = (1usize, 0usize, 0usize);
+    for e in &entries {
+        let (f, slots) = e.done.as_ref().ok_or_else(lost)?;
+        nodes += f.nodes.len() - slots.len();
+        contours += f.contours.len();
+        attrs += f.colors.len();
+    }
+    let mut out = Frag {
+        nodes: Vec::with_capacity(nodes),
+        contours: Vec::with_capacity(contours),
+        colors: Vec::with_capacity(attrs),
+        normals: Vec::with_capacity(attrs),
+    };
+    out.nodes.push(TreeNode::default());
+    // Per slice: where its non-root nodes start in `out`, and how many roots it has.
+    let mut base = vec![(0u32, 0u32, 0u32); entries.len()];
+    let mut reports = Vec::with_capacity(entries.len());
+    for &i in &order {
+        let (f, slots) = entries[i].done.take().ok_or_else(lost)?;
+        let k = slots.len() as u32;
+        let global: Vec<u32> = match entries[i].parent {
+            NONE => vec![0],
+            p => {
+                let (pb, pk, pn) = base[p as usize];
+                slots
+                    .iter()
+                    .map(|&s| {
+                        (s >= pk && s < pn)
+                            .then(|| pb + s - pk)
+                            .ok_or_else(|| BuildError::BuildData(format!("slot {s} out of range")))
+                    })
+                    .collect::<Result<_, _>>()?
+            }
+        };
+        if global.len() != k as usize {
+            return Err(BuildError::BuildData("root slots mismatch".into()));
+        }
+        let b = out.nodes.len() as u32;
+        base[i] = (b, k, f.nodes.len() as u32);
+        let (cb, ab) = (out.contours.len() as u32, out.colors.len() as u32);
+        let fix = |mut node: TreeNode| {
+            if node.nonleaf != 0 {
+                node.first_child = b + node.first_child - k;
+            }
+            node.first_contour += cb;
+            node.attr += ab;
+            node
+        };
+        for (r, &g) in global.iter().enumerate() {
+            out.nodes[g as usize] = fix(f.nodes[r]);
+        }
+        out.nodes.extend(f.nodes[k as usize..].iter().map(|n| fix(*n)));
+        out.contours.extend(f.contours);
+        out.colors.extend(f.colors);
+        out.normals.extend(f.normals);
+        reports.push(std::mem::take(&mut entries[i].report));
+    }
+    Ok((out, reports))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> SliceData {
+        SliceData {
+            parent: 3,
+            level: 6,
+            cube_level: 2,
+            cube: [1, 2, 3],
+            depth: 4,
+            voxels: vec![
+                VoxelData {
+                    flags: REFINE_GEOMETRY,
+                    xyz: [16, 35, 50],
+                    slot: 7,
+                    work: 1 << 40,
+                    tris: vec![0, 1, 5, 900],
+                    contours: vec![(2, 0xdead_beef), (6, 7)],
+                },
+                VoxelData {
+                    flags: REFINE_ATTRIBUTES,
+                    xyz: [31, 47, 63],
+                    slot: 9,
+                    work: 0,
+                    tris: vec![999],
+                    contours: vec![],
+                },
+            ],
+        }
+    }
+
+    const LIMITS: Limits = Limits {
+        levels: 12,
+        triangles: 1000,
+    };
+
+    #[test]
+    fn build_data_round_trips() {
+        let s = sample();
+        assert_eq!(SliceData::decode(&s.encode(), &LIMITS).unwrap(), s);
+    }
+
+    #[test]
+    fn damaged_build_data_is_an_error() {
+        let b = sample().encode();
+        for i in 0..b.len() {
+            for bit in [0x01, 0x80] {
+                let mut d = b.clone();
+                d[i] ^= bit;
+                assert!(SliceData::decode(&d, &LIMITS).is_err(), "byte {i} bit {bit}");
+            }
+        }
+        for n in 0..b.len() {
+            assert!(SliceData::decode(&b[..n], &LIMITS).is_err(), "{n} bytes");
+        }
+        // Consistent checksums over wrong contents: still errors, never panics.
+        let reseal = |mut d: Vec<u8>| {
+            d.truncate(d.len() - 4);
+            let c = crc32fast::hash(&d);
+            d.extend(c.to_le_bytes());
+            d
+        };
+        let small = Limits {
+            levels: 12,
+            triangles: 900,
+        };
+        assert!(SliceData::decode(&b, &small).is_err());
+        let shallow = Limits {
+            levels: 9,
+            triangles: 1000,
+        };
+        assert!(SliceData::decode(&b, &shallow).is_err());
+        for i in 4..b.len() - 4 {
+            for v in [0u8, 0x7f, 0x80, 0xff] {
+                let mut d = b.clone();
+                d[i] = v;
+                let _ = SliceData::decode(&reseal(d), &LIMITS);
+            }
+        }
+    }
+
+    #[test]
+    fn the_store_gives_back_what_it_got() {
+        let s = Store::new(None).unwrap();
+        let a = s.put(b"first").unwrap();
+        let b = s.put(b"second record").unwrap();
+        assert_eq!(s.get(b).unwrap(), b"second record");
+        assert_eq!(s.get(a).unwrap(), b"first");
+        assert_eq!(s.bytes(), 18);
+    }
+
+    #[test]
+    fn plans_respect_the_target() {
+        // A 32x32 sheet of level-8 voxels with some area each.
+        let mut xyz = Vec::new();
+        for i in 0..1024u32 {
+            let (mut x, mut y) = (0, 0);
+            for b in 0..5 {
+                x |= (i >> (2 * b) & 1) << b;
+                y |= (i >> (2 * b + 1) & 1) << b;
+            }
+            xyz.push([x, y, 7]);
+        }
+        let areas = vec![4f64.powi(-8); xyz.len()];
+        let target = 64.0 * 1024.0;
+        let mut parts = Vec::new();
+        plan(&xyz, &areas, 8, 16, target, (0, [0; 3]), &mut parts);
+        assert!(parts.len() > 8, "{}", parts.len());
+        let mut next = 0;
+        for p in &parts {
+            assert_eq!(p.range.start, next);
+            next = p.range.end;
+            assert!(p.estimate <= target || p.range.len() == 1);
+            assert!(p.depth >= MIN_DEPTH || p.range.len() == 1);
+            let est = estimate(&areas[p.range.clone()], 8, 8);
+            assert_eq!(est[p.depth as usize - 1], p.estimate);
+            if p.depth < 8 {
+                assert!(est[p.depth as usize] > target);
+            }
+            for v in &xyz[p.range.clone()] {
+                assert_eq!(v.map(|c| c >> (8 - p.cube_level)), p.cube);
+            }
+        }
+        assert_eq!(next, xyz.len());
+    }
+}
