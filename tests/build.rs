@@ -313,8 +313,8 @@ fn progress_reaches_the_whole_build() {
     assert_eq!(load(&p.work_done), build::Progress::WORK);
     assert_eq!(p.fraction(), 1.0);
     assert_eq!(load(&p.voxels), b.tree.voxel_count());
-    assert!(load(&p.subtrees) > 100);
-    assert_eq!(load(&p.subtrees_done), load(&p.subtrees));
+    assert!(load(&p.slices) >= 1);
+    assert_eq!(load(&p.slices_done), load(&p.slices));
     assert_eq!(load(&p.stage), build::stage::DONE);
 }
 
@@ -331,6 +331,117 @@ fn one_and_two_threads_give_the_same_bytes() {
         file::encode(&b.tree, b.transform).unwrap()
     };
     assert_eq!(bytes(1), bytes(2));
+}
+
+/// Build with build slices aiming at `target_bytes`, on `threads` threads, the build data in `dir`.
+fn build_in_slices(
+    m: &Mesh,
+    o: BuildOptions,
+    target_bytes: usize,
+    threads: usize,
+    dir: &Path,
+) -> (build::Built, Vec<build::slice::SliceReport>) {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
+    let so = build::slice::SliceOptions {
+        target_bytes,
+        dir: Some(dir.to_path_buf()),
+    };
+    pool.install(|| build::build_slices(m, &o, &build::Progress::default(), &so))
+        .unwrap()
+}
+
+#[test]
+fn the_tree_does_not_depend_on_threads_or_where_slices_begin() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mesh::load(&icosphere_obj(dir.path(), 3), &LoadOptions::default()).unwrap();
+    let scratch = tempfile::tempdir().unwrap();
+    for contours in [true, false] {
+        let o = opts(8, contours);
+        let whole = build_mesh(&m, o);
+        let bytes = file::encode(&whole.tree, whole.transform).unwrap();
+        let mut small = None;
+        for (target, threads) in [(1024, 1), (1024, 2), (1 << 30, 2)] {
+            let (b, reports) = build_in_slices(&m, o, target, threads, scratch.path());
+            assert_eq!(
+                file::encode(&b.tree, b.transform).unwrap(),
+                bytes,
+                "target {target}, {threads} threads, contours {contours}"
+            );
+            if target == 1024 {
+                assert!(reports.len() > 30, "{} slices", reports.len());
+                // The same slices and the same node order on 1 and 2 threads.
+                match &small {
+                    None => small = Some((b.tree, reports)),
+                    Some((tree, r)) => assert!(*tree == b.tree && *r == reports),
+                }
+            } else {
+                assert_eq!(reports.len(), 1);
+            }
+        }
+    }
+    // The build data file is gone.
+    assert_eq!(std::fs::read_dir(scratch.path()).unwrap().count(), 0);
+}
+
+#[test]
+fn build_slices_respect_the_size_estimate() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mesh::load(&icosphere_obj(dir.path(), 3), &LoadOptions::default()).unwrap();
+    let o = opts(9, true);
+    let target = 8192;
+    let (b, reports) = build_in_slices(&m, o, target, 2, dir.path());
+    assert!(reports.len() > 30, "{} slices", reports.len());
+    let voxels: u64 = reports.iter().map(|r| r.voxels).sum();
+    assert_eq!(voxels, b.tree.voxel_count());
+    let mut children = 0;
+    for (i, r) in reports.iter().enumerate() {
+        // The parent's estimate fits the target, unless even one level does not.
+        assert!(
+            r.estimate_bytes <= target as f64 || r.depth == 1,
+            "slice {i}: {r:?}"
+        );
+        // A slice shallower than the rule asks for is one voxel (or reaches the last level).
+        assert!(
+            r.depth >= build::slice::MIN_DEPTH || r.roots == 1 || r.level + r.depth == o.levels,
+            "slice {i}: {r:?}"
+        );
+        assert!(r.level + r.depth <= o.levels);
+        // The estimate overestimates (voxels stop refining), within reason underestimates.
+        assert!(
+            r.bytes as f64 <= 2.0 * r.estimate_bytes.max(target as f64),
+            "slice {i}: {r:?}"
+        );
+        children += r.children as usize;
+    }
+    assert_eq!(children + 1, reports.len());
+    // More than 8 children happen.
+    assert!(reports.iter().any(|r| r.children > 8));
+}
+
+#[test]
+fn threads_flag_gives_the_same_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let obj = icosphere_obj(dir.path(), 3);
+    let file_for = |threads: &str| {
+        let out = dir.path().join(format!("t{threads}.esvo"));
+        let st = std::process::Command::new(env!("CARGO_BIN_EXE_esvo"))
+            .args(["build", obj.to_str().unwrap(), "-o", out.to_str().unwrap()])
+            .args(["--levels", "9", "--threads", threads, "--json"])
+            .output()
+            .unwrap();
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        std::fs::read(out).unwrap()
+    };
+    assert_eq!(file_for("1"), file_for("2"));
+    // Only the input and the two outputs: no build data left next to them.
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 3);
 }
 
 #[test]

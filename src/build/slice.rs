@@ -23,7 +23,7 @@
 //! describes the layout of the build data.
 
 use std::cmp::Reverse;
-use std::collections::BinaryHeap;
+use std::collections::{BinaryHeap, HashMap};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::ops::Range;
 use std::path::PathBuf;
@@ -33,7 +33,7 @@ use std::sync::Mutex;
 use glam::DVec3;
 
 use crate::contour::Contour;
-use crate::octree::{TreeNode, MAX_LEVELS};
+use crate::octree::{AttributeKind, TreeNode, MAX_LEVELS};
 
 use super::clip::{self, Piece};
 use super::shaper::{Polyhedron, Slab};
@@ -41,8 +41,6 @@ use super::{stage, BuildError, Ctx, Frag, Progress};
 
 /// Output bytes a build slice aims at (the paper: about 1 MB).
 pub const TARGET_BYTES: usize = 1 << 20;
-/// File bytes per voxel assumed by the estimate (SIBENIK L14 with contours and DXT: 4.9).
-pub const BYTES_PER_VOXEL: f64 = 5.0;
 /// A group of voxels whose estimate allows fewer levels than this is split into smaller cubes
 /// (until one voxel is left): deep slices store less build data.
 pub const MIN_DEPTH: u32 = 3;
@@ -267,7 +265,9 @@ impl SliceData {
             }
             let mask = r.var32("contour mask")?;
             if mask & 1 != 0 || (level < 31 && mask >> (level + 1) != 0) {
-                return Err(format!("voxel {i}: contour mask {mask:#x} outside its levels"));
+                return Err(format!(
+                    "voxel {i}: contour mask {mask:#x} outside its levels"
+                ));
             }
             let mut contours = Vec::with_capacity(mask.count_ones() as usize);
             for l in (1..=level).filter(|l| mask >> l & 1 != 0) {
@@ -316,7 +316,10 @@ impl Store {
     /// Append a record; its offset and length.
     pub fn put(&self, bytes: &[u8]) -> std::io::Result<(u64, u32)> {
         let len = u32::try_from(bytes.len()).map_err(std::io::Error::other)?;
-        let mut g = self.file.lock().map_err(|_| std::io::Error::other("poisoned"))?;
+        let mut g = self
+            .file
+            .lock()
+            .map_err(|_| std::io::Error::other("poisoned"))?;
         let at = g.1;
         g.0.seek(SeekFrom::Start(at))?;
         g.0.write_all(bytes)?;
@@ -325,7 +328,10 @@ impl Store {
     }
 
     pub fn get(&self, (at, len): (u64, u32)) -> std::io::Result<Vec<u8>> {
-        let mut g = self.file.lock().map_err(|_| std::io::Error::other("poisoned"))?;
+        let mut g = self
+            .file
+            .lock()
+            .map_err(|_| std::io::Error::other("poisoned"))?;
         g.0.seek(SeekFrom::Start(at))?;
         let mut b = vec![0u8; len as usize];
         g.0.read_exact(&mut b)?;
@@ -349,19 +355,86 @@ fn morton(level: u32, xyz: [u32; 3]) -> u128 {
     m << (3 * (MAX_LEVELS - level))
 }
 
-/// Estimated output bytes of building `depth` levels below voxels of `level` whose pieces have
-/// the areas `areas` (unit-cube units), for every depth 1..=`max_depth`: a surface of area A
-/// crosses about 2·A/s² voxels of edge s, at least one and at most 8^d per root. Voxels that stop
-/// refining early make it an overestimate.
-pub fn estimate(areas: &[f64], level: u32, max_depth: u32) -> Vec<f64> {
-    let mut out = vec![0.0; max_depth as usize];
+/// What a parent slice saw at its last levels, to calibrate its children's estimates.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Growth {
+    /// Children per refined voxel (1..=8).
+    pub children: f64,
+    /// Voxels of a level over those of the level above below the first (children per refined
+    /// voxel times the part of voxels that refine, 1/4..=8).
+    pub growth: f64,
+    /// Output bytes per voxel (its contour, if it has one; raw attributes).
+    pub voxel_bytes: f64,
+    /// Output bytes per refined voxel (masks, split bit, DXT block share).
+    pub node_bytes: f64,
+}
+
+impl Growth {
+    /// Nothing seen yet (the root slice): only the area and the 8 children of a voxel bound the
+    /// voxel count, and every voxel has a contour.
+    pub fn unknown(attributes: AttributeKind) -> Growth {
+        Growth {
+            children: 8.0,
+            growth: 8.0,
+            voxel_bytes: Self::voxel_bytes(attributes, 1.0),
+            node_bytes: Self::node_bytes(attributes),
+        }
+    }
+
+    fn voxel_bytes(attributes: AttributeKind, contour_share: f64) -> f64 {
+        4.0 * contour_share + 8.0 * (attributes == AttributeKind::Raw) as u32 as f64
+    }
+
+    fn node_bytes(attributes: AttributeKind) -> f64 {
+        2.125 + 12.0 * (attributes == AttributeKind::Dxt) as u32 as f64
+    }
+
+    /// From a slice's voxel and refined-voxel counts per level (its roots first) and its
+    /// contour count.
+    pub fn observed(counts: &[[u64; 2]], contours: u64, attributes: AttributeKind) -> Growth {
+        let d = counts.len() - 1;
+        let ratio = |a: u64, b: u64| if b > 0 { a as f64 / b as f64 } else { 8.0 };
+        let voxels: u64 = counts[1..].iter().map(|c| c[0]).sum();
+        Growth {
+            children: ratio(counts[d][0], counts[d - 1][1]).clamp(1.0, 8.0),
+            growth: (ratio(counts[d][0], counts[d - 1][1]) * ratio(counts[d][1], counts[d][0]))
+                .clamp(0.25, 8.0),
+            voxel_bytes: Self::voxel_bytes(attributes, ratio(contours, voxels).min(1.0)),
+            node_bytes: Self::node_bytes(attributes),
+        }
+    }
+}
+
+/// Estimated output bytes of building `d` levels below voxels of `level` whose pieces have the
+/// areas `areas` (unit-cube units), for every depth d in 1..=`max_depth`. Per root, the voxels
+/// `i` levels down are at most 8^i, about 2·A/s² (a surface of area A crosses that many voxels of
+/// edge s; at least 1), and at most what the parent's growth predicts (`children` on the first
+/// level, times `growth` on each next one: the parent's last level says how many children a
+/// refined voxel has and how many voxels refine). The bytes are the voxels' and those of the
+/// refined ones (the root, and a voxel per `children` of the level below, except on the
+/// slice's last level, whose nodes its children make). Where voxels stop refining at deeper
+/// levels than in the parent (contours that become good enough) it overestimates.
+pub fn estimate(areas: &[f64], level: u32, max_depth: u32, g: &Growth) -> Vec<f64> {
+    let d = max_depth as usize;
+    let mut out = vec![0.0; d];
+    let mut n = vec![0.0; d];
     for &a in areas {
-        let (mut cap, mut cells, mut sum) = (1.0f64, 2.0 * a * 4f64.powi(level as i32), 0.0);
-        for e in out.iter_mut() {
+        let mut cap = 1.0f64;
+        let mut cells = 2.0 * a * 4f64.powi(level as i32);
+        let mut seen = g.children / g.growth;
+        for x in n.iter_mut() {
             cap *= 8.0;
             cells *= 4.0;
-            sum += cap.min(cells.max(1.0));
-            *e += sum * BYTES_PER_VOXEL;
+            seen *= g.growth;
+            *x = cap.min(cells.max(1.0)).min(seen.max(1.0));
+        }
+        let (mut voxels, mut nodes) = (0.0, 1.0);
+        for i in 0..d {
+            voxels += n[i];
+            if i > 0 {
+                nodes += n[i - 1].min(n[i] / g.children);
+            }
+            out[i] += voxels * g.voxel_bytes + nodes * g.node_bytes;
         }
     }
     out
@@ -379,69 +452,72 @@ pub struct Part {
 }
 
 /// The slice split rule. `xyz` (Morton order) and `areas` are the voxels of `level` waiting to
-/// be refined inside the cube (`cube_level`, `cube`). The cube becomes one slice as deep as the
+/// be refined inside the cube (`cube_level`, `cube`); `growth` calibrates the estimate. The cube becomes one slice as deep as the
 /// estimate allows within `target` bytes (at least one level, at most down to `levels`) if that
 /// is at least [`MIN_DEPTH`] levels (or all that is left) or only one voxel is left; otherwise
 /// each of its 8 sub-cubes that holds voxels is planned the same way. So a parent has any number
 /// of child slices, of cubes at any level.
+#[allow(clippy::too_many_arguments)]
 pub fn plan(
     xyz: &[[u32; 3]],
     areas: &[f64],
     level: u32,
     levels: u32,
     target: f64,
+    growth: &Growth,
     cube: (u32, [u32; 3]),
     out: &mut Vec<Part>,
 ) {
-    plan_range(xyz, areas, level, levels, target, cube, 0..xyz.len(), out)
+    let p = Planner {
+        xyz,
+        areas,
+        level,
+        levels,
+        target,
+        growth,
+    };
+    p.plan(cube, 0..xyz.len(), out)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn plan_range(
-    xyz: &[[u32; 3]],
-    areas: &[f64],
+struct Planner<'a> {
+    xyz: &'a [[u32; 3]],
+    areas: &'a [f64],
     level: u32,
     levels: u32,
     target: f64,
-    (cube_level, cube): (u32, [u32; 3]),
-    range: Range<usize>,
-    out: &mut Vec<Part>,
-) {
-    let max_depth = levels - level;
-    let est = estimate(&areas[range.clone()], level, max_depth);
-    let depth = (1..=max_depth)
-        .rev()
-        .find(|&d| est[d as usize - 1] <= target)
-        .unwrap_or(1);
-    if depth >= MIN_DEPTH.min(max_depth) || range.len() == 1 || cube_level >= level {
-        out.push(Part {
-            cube_level,
-            cube,
-            depth,
-            range: range.clone(),
-            estimate: est[depth as usize - 1],
-        });
-        return;
-    }
-    let shift = level - cube_level - 1;
-    let mut start = range.start;
-    while start < range.end {
-        let sub = xyz[start].map(|x| x >> shift);
-        let mut end = start + 1;
-        while end < range.end && xyz[end].map(|x| x >> shift) == sub {
-            end += 1;
+    growth: &'a Growth,
+}
+
+impl Planner<'_> {
+    fn plan(&self, (cube_level, cube): (u32, [u32; 3]), range: Range<usize>, out: &mut Vec<Part>) {
+        let (xyz, level, target) = (self.xyz, self.level, self.target);
+        let max_depth = self.levels - level;
+        let est = estimate(&self.areas[range.clone()], level, max_depth, self.growth);
+        let depth = (1..=max_depth)
+            .rev()
+            .find(|&d| est[d as usize - 1] <= target)
+            .unwrap_or(1);
+        if depth >= MIN_DEPTH.min(max_depth) || range.len() == 1 || cube_level >= level {
+            out.push(Part {
+                cube_level,
+                cube,
+                depth,
+                range: range.clone(),
+                estimate: est[depth as usize - 1],
+            });
+            return;
         }
-        plan_range(
-            xyz,
-            areas,
-            level,
-            levels,
-            target,
-            (cube_level + 1, sub),
-            start..end,
-            out,
-        );
-        start = end;
+        let shift = level - cube_level - 1;
+        let mut start = range.start;
+        while start < range.end {
+            let sub = xyz[start].map(|x| x >> shift);
+            let mut end = start + 1;
+            while end < range.end && xyz[end].map(|x| x >> shift) == sub {
+                end += 1;
+            }
+            self.plan((cube_level + 1, sub), start..end, out);
+            start = end;
+        }
     }
 }
 
@@ -466,15 +542,24 @@ pub struct SliceReport {
 }
 
 /// File payload bytes of a fragment: 2 bytes of masks and a split bit per node, 4 per contour,
-/// attributes (raw: 8 per voxel; DXT: 24 per pair of nodes).
-fn frag_bytes(f: &Frag, dxt: bool) -> u64 {
-    let nodes = f.nodes.len() as u64;
+/// attributes (raw: 8 per voxel; DXT: 24 per pair of nodes). The `open` nodes reserved for the
+/// child slices' roots are theirs.
+fn frag_bytes(f: &Frag, dxt: bool, open: usize) -> u64 {
+    let nodes = (f.nodes.len() - open) as u64;
     let attrs = if dxt {
         12 * nodes
     } else {
         4 * (f.colors.len() + f.normals.len()) as u64
     };
     2 * nodes + nodes.div_ceil(8) + 4 * f.contours.len() as u64 + attrs
+}
+
+/// The pieces of the current root's ancestors, per level (1..root level), by triangle:
+/// consecutive roots (Morton order) share ancestors, so a slice clips each triangle once per
+/// ancestor instead of once per root and level.
+#[derive(Default)]
+struct Replay {
+    levels: Vec<([u32; 3], HashMap<u32, Piece>)>,
 }
 
 /// A voxel at a slice's bottom waiting to be refined, with the area of its pieces.
@@ -489,8 +574,93 @@ struct Entry {
     level: u32,
     key: u128,
     report: SliceReport,
-    /// The finished fragment and its roots' slots in the parent's fragment.
-    done: Option<(Frag, Vec<u32>)>,
+    /// Once built: where its fragment lies in the store, its roots' slots in the parent's
+    /// fragment, and its node, contour and attribute counts.
+    done: Option<Done>,
+}
+
+struct Done {
+    at: (u64, u32),
+    slots: Vec<u32>,
+    nodes: u32,
+    contours: u32,
+    attrs: u32,
+}
+
+const FRAG_MAGIC: [u8; 4] = *b"EBF1";
+
+/// A finished slice's fragment as a store record: magic, the four counts, the nodes (4 words
+/// each: masks, first child, first contour, attributes), contours, colours, normals (native
+/// words: the record never leaves this process), and a CRC-32.
+fn encode_frag(f: &Frag) -> Vec<u8> {
+    let mut w: Vec<u32> =
+        Vec::with_capacity(5 + 4 * f.nodes.len() + f.contours.len() + 2 * f.colors.len());
+    w.push(u32::from_ne_bytes(FRAG_MAGIC));
+    w.extend(
+        [
+            f.nodes.len(),
+            f.contours.len(),
+            f.colors.len(),
+            f.normals.len(),
+        ]
+        .map(|n| n as u32),
+    );
+    for n in &f.nodes {
+        w.extend([
+            n.valid as u32 | (n.nonleaf as u32) << 8 | (n.contour_mask as u32) << 16,
+            n.first_child,
+            n.first_contour,
+            n.attr,
+        ]);
+    }
+    w.extend(&f.contours);
+    w.extend(&f.colors);
+    w.extend(&f.normals);
+    let mut b: Vec<u8> = bytemuck::cast_slice(&w).to_vec();
+    drop(w);
+    let crc = crc32fast::hash(&b);
+    b.extend(crc.to_le_bytes());
+    b
+}
+
+fn decode_frag(b: &[u8]) -> Result<Frag, String> {
+    let bad = || "damaged fragment".to_string();
+    if b.len() < 24 || !b.len().is_multiple_of(4) {
+        return Err(bad());
+    }
+    let (body, crc) = b.split_at(b.len() - 4);
+    if crc32fast::hash(body) != u32::from_le_bytes(crc.try_into().expect("4 bytes")) {
+        return Err("fragment checksum mismatch".into());
+    }
+    let w: Vec<u32> = body
+        .chunks_exact(4)
+        .map(|c| u32::from_ne_bytes(c.try_into().expect("4 bytes")))
+        .collect();
+    let [magic, n, c, a, m] = [w[0], w[1], w[2], w[3], w[4]].map(|x| x as usize);
+    if magic != u32::from_ne_bytes(FRAG_MAGIC) as usize
+        || a != m
+        || w.len() != 5 + 4 * n + c + 2 * a
+    {
+        return Err(bad());
+    }
+    let nodes = w[5..5 + 4 * n]
+        .chunks_exact(4)
+        .map(|q| TreeNode {
+            valid: q[0] as u8,
+            nonleaf: (q[0] >> 8) as u8,
+            contour_mask: (q[0] >> 16) as u8,
+            first_child: q[1],
+            first_contour: q[2],
+            attr: q[3],
+        })
+        .collect();
+    let rest = &w[5 + 4 * n..];
+    Ok(Frag {
+        nodes,
+        contours: rest[..c].to_vec(),
+        colors: rest[c..c + a].to_vec(),
+        normals: rest[c + a..].to_vec(),
+    })
 }
 
 struct Shared<'s> {
@@ -503,20 +673,48 @@ struct Shared<'s> {
 }
 
 impl Ctx<'_> {
-    /// A voxel's pieces, rebuilt from its triangles by replaying its ancestors' clips.
-    fn replay_pieces(&self, level: u32, xyz: [u32; 3], tris: &[u32]) -> Result<Vec<Piece>, String> {
+    /// A voxel's pieces, rebuilt from its triangles by replaying its ancestors' clips, from the
+    /// deepest ancestor piece that `cache` holds.
+    fn replay_pieces(
+        &self,
+        level: u32,
+        xyz: [u32; 3],
+        tris: &[u32],
+        cache: &mut Replay,
+    ) -> Result<Vec<Piece>, String> {
+        let m = level as usize;
+        cache
+            .levels
+            .resize_with(m.saturating_sub(1), || ([u32::MAX; 3], HashMap::new()));
+        let mut same = true;
+        for j in 1..m {
+            let a = xyz.map(|x| x >> (m - j));
+            let e = &mut cache.levels[j - 1];
+            same &= e.0 == a;
+            if !same {
+                e.0 = a;
+                e.1.clear();
+            }
+        }
         tris.iter()
             .map(|&t| {
-                let mut p = Piece::triangle(t, self.tris[t as usize]);
-                for j in 0..level {
+                let found = (1..m)
+                    .rev()
+                    .find_map(|j| cache.levels[j - 1].1.get(&t).map(|p| (j, p.clone())));
+                let (from, mut p) =
+                    found.unwrap_or_else(|| (0, Piece::triangle(t, self.tris[t as usize])));
+                for j in from..m {
                     let size = (-(j as f64)).exp2();
-                    let a = xyz.map(|x| x >> (level - j));
+                    let a = xyz.map(|x| x >> (m - j));
                     let lo = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64) * size;
-                    let b = level - j - 1;
+                    let b = m - j - 1;
                     let c = (xyz[0] >> b & 1) | (xyz[1] >> b & 1) << 1 | (xyz[2] >> b & 1) << 2;
                     p = clip::child_piece(&p, lo, size, c).ok_or_else(|| {
                         format!("triangle {t} does not reach voxel {xyz:?} of level {level}")
                     })?;
+                    if j + 1 < m {
+                        cache.levels[j].1.insert(t, p.clone());
+                    }
                 }
                 Ok(p)
             })
@@ -539,9 +737,13 @@ impl Ctx<'_> {
         bottom: u32,
         chain: &mut Vec<(u32, u32)>,
         frontier: &mut Vec<Frontier>,
+        counts: &mut [[u64; 2]],
     ) {
         let kids = self.children(level, xyz, pieces, shape);
         let first = self.store_node(out, n, &kids);
+        let c = &mut counts[level as usize + 1];
+        c[0] += kids.len() as u64;
+        c[1] += kids.iter().filter(|k| k.refine).count() as u64;
         let (shares, kept) = self.split_work(&kids, work);
         let refined = kids.iter().zip(shares).filter(|(k, _)| k.refine);
         for (i, (k, share)) in refined.enumerate() {
@@ -576,6 +778,7 @@ impl Ctx<'_> {
                     bottom,
                     chain,
                     frontier,
+                    counts,
                 );
             }
             if k.contour.is_some() {
@@ -585,21 +788,28 @@ impl Ctx<'_> {
         self.progress.work_done.fetch_add(kept, Ordering::Relaxed);
     }
 
-    /// Build one slice: its fragment (root `i` in `nodes[i]`) and its bottom.
-    fn build_slice(&self, s: &SliceData) -> Result<(Frag, Vec<Frontier>), String> {
+    /// Build one slice: its fragment (root `i` in `nodes[i]`), its bottom, and its voxel and
+    /// refined-voxel counts per level, its roots' first.
+    #[allow(clippy::type_complexity)]
+    fn build_slice(&self, s: &SliceData) -> Result<(Frag, Vec<Frontier>, Vec<[u64; 2]>), String> {
         let mut frag = Frag {
             nodes: vec![TreeNode::default(); s.voxels.len()],
             ..Default::default()
         };
         let mut frontier = Vec::new();
+        let mut counts = vec![[0u64; 2]; (s.level + s.depth + 1) as usize];
+        let k = s.voxels.len() as u64;
+        counts[s.level as usize] = [k, k];
+        let mut cache = Replay::default();
         for (i, v) in s.voxels.iter().enumerate() {
-            let pieces = self.replay_pieces(s.level, v.xyz, &v.tris)?;
+            let pieces = self.replay_pieces(s.level, v.xyz, &v.tris, &mut cache)?;
             let shape = self.opts.contours.then(|| {
                 let mut shape = Polyhedron::cube();
                 let mut contours = v.contours.iter().peekable();
                 for l in 1..=s.level {
                     let b = s.level - l;
-                    let c = (v.xyz[0] >> b & 1) | (v.xyz[1] >> b & 1) << 1 | (v.xyz[2] >> b & 1) << 2;
+                    let c =
+                        (v.xyz[0] >> b & 1) | (v.xyz[1] >> b & 1) << 1 | (v.xyz[2] >> b & 1) << 2;
                     shape = shape.octant(c);
                     if let Some(&(_, w)) = contours.next_if(|(cl, _)| *cl == l) {
                         shape.clip(&Slab::from_contour(Contour(w)));
@@ -619,9 +829,11 @@ impl Ctx<'_> {
                 s.level + s.depth,
                 &mut chain,
                 &mut frontier,
+                &mut counts,
             );
         }
-        Ok((frag, frontier))
+        counts.drain(..s.level as usize);
+        Ok((frag, frontier, counts))
     }
 
     /// Take the earliest ready slice, build it, store its child slices' build data and queue
@@ -648,8 +860,11 @@ impl Ctx<'_> {
         let at = sh.entries.lock().expect("entries")[id].at;
         let bad = |e: String| BuildError::BuildData(format!("slice {id}: {e}"));
         let data = SliceData::decode(&sh.store.get(at)?, &sh.limits).map_err(bad)?;
-        let (frag, frontier) = self.build_slice(&data).map_err(bad)?;
+        let (frag, frontier, counts) = self.build_slice(&data).map_err(bad)?;
         let bottom = data.level + data.depth;
+        let dxt = self.opts.attributes == AttributeKind::Dxt;
+        let bytes = frag_bytes(&frag, dxt, frontier.len());
+        let growth = Growth::observed(&counts, frag.contours.len() as u64, self.opts.attributes);
         let mut parts = Vec::new();
         if !frontier.is_empty() {
             let xyz: Vec<[u32; 3]> = frontier.iter().map(|f| f.data.xyz).collect();
@@ -660,6 +875,7 @@ impl Ctx<'_> {
                 bottom,
                 sh.limits.levels,
                 sh.target,
+                &growth,
                 (data.cube_level, data.cube),
                 &mut parts,
             );
@@ -673,7 +889,11 @@ impl Ctx<'_> {
                 cube_level: part.cube_level,
                 cube: part.cube,
                 depth: part.depth,
-                voxels: frontier.by_ref().take(part.range.len()).map(|f| f.data).collect(),
+                voxels: frontier
+                    .by_ref()
+                    .take(part.range.len())
+                    .map(|f| f.data)
+                    .collect(),
             };
             let bytes = child.encode();
             let at = sh.store.put(&bytes)?;
@@ -696,14 +916,22 @@ impl Ctx<'_> {
                 done: None,
             });
         }
-        let slots = data.voxels.iter().map(|v| v.slot).collect();
+        let done = Done {
+            at: sh.store.put(&encode_frag(&frag))?,
+            slots: data.voxels.iter().map(|v| v.slot).collect(),
+            nodes: frag.nodes.len() as u32,
+            contours: frag.contours.len() as u32,
+            attrs: frag.colors.len() as u32,
+        };
+        let voxels = frag.nodes.iter().map(|n| n.valid.count_ones() as u64).sum();
+        drop(frag);
         let ids: Vec<(u128, u32, usize)> = {
             let mut e = sh.entries.lock().expect("entries");
             let me = &mut e[id];
-            me.report.voxels = frag.nodes.iter().map(|n| n.valid.count_ones() as u64).sum();
-            me.report.bytes = frag_bytes(&frag, self.opts.attributes == crate::octree::AttributeKind::Dxt);
+            me.report.voxels = voxels;
+            me.report.bytes = bytes;
             me.report.children = children.len() as u32;
-            me.done = Some((frag, slots));
+            me.done = Some(done);
             let first = e.len();
             let keys = children
                 .iter()
@@ -748,6 +976,7 @@ impl Ctx<'_> {
             0,
             levels,
             target / ROOT_SHARE as f64,
+            &Growth::unknown(self.opts.attributes),
             (0, [0; 3]),
             &mut root,
         );
@@ -798,7 +1027,7 @@ impl Ctx<'_> {
         if let Some(e) = sh.error.into_inner().expect("error") {
             return Err(e);
         }
-        join(sh.entries.into_inner().expect("entries"))
+        join(sh.entries.into_inner().expect("entries"), &store)
     }
 }
 
@@ -806,16 +1035,16 @@ impl Ctx<'_> {
 /// the first root): each slice's roots fill the slots its parent reserved, its other nodes
 /// follow the nodes joined so far. The output is sized exactly up front and each fragment is
 /// freed once copied, so joining needs no more memory than the fragments took.
-fn join(mut entries: Vec<Entry>) -> Result<(Frag, Vec<SliceReport>), BuildError> {
+fn join(mut entries: Vec<Entry>, store: &Store) -> Result<(Frag, Vec<SliceReport>), BuildError> {
     let mut order: Vec<usize> = (0..entries.len()).collect();
     order.sort_by_key(|&i| (entries[i].level, entries[i].key));
     let lost = || BuildError::BuildData("a slice was not built".into());
     let (mut nodes, mut contours, mut attrs) = (1usize, 0usize, 0usize);
     for e in &entries {
-        let (f, slots) = e.done.as_ref().ok_or_else(lost)?;
-        nodes += f.nodes.len() - slots.len();
-        contours += f.contours.len();
-        attrs += f.colors.len();
+        let d = e.done.as_ref().ok_or_else(lost)?;
+        nodes += (d.nodes as usize).saturating_sub(d.slots.len());
+        contours += d.contours as usize;
+        attrs += d.attrs as usize;
     }
     let mut out = Frag {
         nodes: Vec::with_capacity(nodes),
@@ -828,8 +1057,15 @@ fn join(mut entries: Vec<Entry>) -> Result<(Frag, Vec<SliceReport>), BuildError>
     let mut base = vec![(0u32, 0u32, 0u32); entries.len()];
     let mut reports = Vec::with_capacity(entries.len());
     for &i in &order {
-        let (f, slots) = entries[i].done.take().ok_or_else(lost)?;
+        let Done { at, slots, .. } = entries[i].done.take().ok_or_else(lost)?;
+        let f = decode_frag(&store.get(at)?)
+            .map_err(|e| BuildError::BuildData(format!("slice {i}: {e}")))?;
         let k = slots.len() as u32;
+        if f.nodes.len() < slots.len() {
+            return Err(BuildError::BuildData(format!(
+                "slice {i}: fewer nodes than roots"
+            )));
+        }
         let global: Vec<u32> = match entries[i].parent {
             NONE => vec![0],
             p => {
@@ -851,17 +1087,19 @@ fn join(mut entries: Vec<Entry>) -> Result<(Frag, Vec<SliceReport>), BuildError>
         base[i] = (b, k, f.nodes.len() as u32);
         let (cb, ab) = (out.contours.len() as u32, out.colors.len() as u32);
         let fix = |mut node: TreeNode| {
+            // Damaged records give garbage indices, which the tree check rejects; no overflow.
             if node.nonleaf != 0 {
-                node.first_child = b + node.first_child - k;
+                node.first_child = node.first_child.wrapping_sub(k).wrapping_add(b);
             }
-            node.first_contour += cb;
-            node.attr += ab;
+            node.first_contour = node.first_contour.wrapping_add(cb);
+            node.attr = node.attr.wrapping_add(ab);
             node
         };
         for (r, &g) in global.iter().enumerate() {
             out.nodes[g as usize] = fix(f.nodes[r]);
         }
-        out.nodes.extend(f.nodes[k as usize..].iter().map(|n| fix(*n)));
+        out.nodes
+            .extend(f.nodes[k as usize..].iter().map(|n| fix(*n)));
         out.contours.extend(f.contours);
         out.colors.extend(f.colors);
         out.normals.extend(f.normals);
@@ -920,7 +1158,10 @@ mod tests {
             for bit in [0x01, 0x80] {
                 let mut d = b.clone();
                 d[i] ^= bit;
-                assert!(SliceData::decode(&d, &LIMITS).is_err(), "byte {i} bit {bit}");
+                assert!(
+                    SliceData::decode(&d, &LIMITS).is_err(),
+                    "byte {i} bit {bit}"
+                );
             }
         }
         for n in 0..b.len() {
@@ -977,7 +1218,8 @@ mod tests {
         let areas = vec![4f64.powi(-8); xyz.len()];
         let target = 64.0 * 1024.0;
         let mut parts = Vec::new();
-        plan(&xyz, &areas, 8, 16, target, (0, [0; 3]), &mut parts);
+        let g = Growth::unknown(AttributeKind::Dxt);
+        plan(&xyz, &areas, 8, 16, target, &g, (0, [0; 3]), &mut parts);
         assert!(parts.len() > 8, "{}", parts.len());
         let mut next = 0;
         for p in &parts {
@@ -985,7 +1227,7 @@ mod tests {
             next = p.range.end;
             assert!(p.estimate <= target || p.range.len() == 1);
             assert!(p.depth >= MIN_DEPTH || p.range.len() == 1);
-            let est = estimate(&areas[p.range.clone()], 8, 8);
+            let est = estimate(&areas[p.range.clone()], 8, 8, &g);
             assert_eq!(est[p.depth as usize - 1], p.estimate);
             if p.depth < 8 {
                 assert!(est[p.depth as usize] > target);
