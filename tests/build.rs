@@ -398,17 +398,19 @@ fn build_slices_respect_the_size_estimate() {
     assert_eq!(voxels, b.tree.voxel_count());
     let mut children = 0;
     for (i, r) in reports.iter().enumerate() {
-        // The parent's estimate fits the target, unless even one level does not.
+        // The parent's estimate fits the target (twice that for the last levels), unless even
+        // one level does not.
+        let last = r.level + r.depth == o.levels;
+        let t = if last { build::slice::TAIL } else { 1.0 } * target as f64;
+        assert!(r.estimate_bytes <= t || r.depth == 1, "slice {i}: {r:?}");
+        // A slice shallower than the rule asks for is one voxel or reaches the last level, and
+        // none leaves fewer levels below it than the rule asks for.
+        let min = build::slice::MIN_DEPTH;
+        assert!(r.depth >= min || r.roots == 1 || last, "slice {i}: {r:?}");
         assert!(
-            r.estimate_bytes <= target as f64 || r.depth == 1,
+            last || r.level + r.depth + min <= o.levels,
             "slice {i}: {r:?}"
         );
-        // A slice shallower than the rule asks for is one voxel (or reaches the last level).
-        assert!(
-            r.depth >= build::slice::MIN_DEPTH || r.roots == 1 || r.level + r.depth == o.levels,
-            "slice {i}: {r:?}"
-        );
-        assert!(r.level + r.depth <= o.levels);
         // The estimate overestimates (voxels stop refining), within reason underestimates.
         assert!(
             r.bytes as f64 <= 2.0 * r.estimate_bytes.max(target as f64),

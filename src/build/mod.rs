@@ -99,8 +99,9 @@ pub mod stage {
 ///
 /// Work is the surface area: the root holds [`Progress::WORK`] units, each voxel hands its units
 /// to its children in proportion to the area of their pieces, and units count as done when a
-/// leaf is made, a small enough subtree is finished or a voxel's units stay with it. `work_done` reaches `WORK` exactly at
-/// the end of the voxel pass; the fraction estimates the part of the build done.
+/// leaf is made or a small enough subtree is finished (a voxel at a slice's bottom carries its
+/// units in its build data). `work_done` reaches `WORK` exactly at the end of the voxel pass;
+/// the fraction estimates the part of the build done.
 #[derive(Debug, Default)]
 pub struct Progress {
     /// Voxels made so far.

@@ -44,6 +44,8 @@ pub const TARGET_BYTES: usize = 1 << 20;
 /// A group of voxels whose estimate allows fewer levels than this is split into smaller cubes
 /// (until one voxel is left): deep slices store less build data.
 pub const MIN_DEPTH: u32 = 3;
+/// The slice that takes the last levels may be this many times the target.
+pub const TAIL: f64 = 2.0;
 /// The root slice aims at this part of the target, so that all threads get work early.
 const ROOT_SHARE: usize = 16;
 
@@ -315,14 +317,22 @@ impl Store {
 
     /// Append a record; its offset and length.
     pub fn put(&self, bytes: &[u8]) -> std::io::Result<(u64, u32)> {
-        let len = u32::try_from(bytes.len()).map_err(std::io::Error::other)?;
+        self.put_parts(&[bytes])
+    }
+
+    /// Append a record made of `parts`, one after the other.
+    pub fn put_parts(&self, parts: &[&[u8]]) -> std::io::Result<(u64, u32)> {
+        let total: usize = parts.iter().map(|p| p.len()).sum();
+        let len = u32::try_from(total).map_err(std::io::Error::other)?;
         let mut g = self
             .file
             .lock()
             .map_err(|_| std::io::Error::other("poisoned"))?;
         let at = g.1;
         g.0.seek(SeekFrom::Start(at))?;
-        g.0.write_all(bytes)?;
+        for p in parts {
+            g.0.write_all(p)?;
+        }
         g.1 += len as u64;
         Ok((at, len))
     }
@@ -452,11 +462,12 @@ pub struct Part {
 }
 
 /// The slice split rule. `xyz` (Morton order) and `areas` are the voxels of `level` waiting to
-/// be refined inside the cube (`cube_level`, `cube`); `growth` calibrates the estimate. The cube becomes one slice as deep as the
-/// estimate allows within `target` bytes (at least one level, at most down to `levels`) if that
-/// is at least [`MIN_DEPTH`] levels (or all that is left) or only one voxel is left; otherwise
-/// each of its 8 sub-cubes that holds voxels is planned the same way. So a parent has any number
-/// of child slices, of cubes at any level.
+/// be refined inside the cube (`cube_level`, `cube`); `growth` calibrates the estimate. The cube
+/// becomes one slice down to `levels` if its estimate is within [`TAIL`] times `target` bytes,
+/// else as deep as the estimate allows within `target` (at least one level, leaving at least
+/// [`MIN_DEPTH`] below), if that is at least [`MIN_DEPTH`] levels or only one voxel is left;
+/// otherwise each of its 8 sub-cubes that holds voxels is planned the same way. So a parent has
+/// any number of child slices, of cubes at any level.
 #[allow(clippy::too_many_arguments)]
 pub fn plan(
     xyz: &[[u32; 3]],
@@ -493,10 +504,17 @@ impl Planner<'_> {
         let (xyz, level, target) = (self.xyz, self.level, self.target);
         let max_depth = self.levels - level;
         let est = estimate(&self.areas[range.clone()], level, max_depth, self.growth);
-        let depth = (1..=max_depth)
-            .rev()
-            .find(|&d| est[d as usize - 1] <= target)
-            .unwrap_or(1);
+        // The last levels go to one slice within twice the target; otherwise no slice leaves
+        // fewer than MIN_DEPTH levels below it (its children would hold many roots each
+        // rebuilt for a level or two).
+        let depth = if est[max_depth as usize - 1] <= TAIL * target {
+            max_depth
+        } else {
+            (1..=max_depth.saturating_sub(MIN_DEPTH))
+                .rev()
+                .find(|&d| est[d as usize - 1] <= target)
+                .unwrap_or(1)
+        };
         if depth >= MIN_DEPTH.min(max_depth) || range.len() == 1 || cube_level >= level {
             out.push(Part {
                 cube_level,
@@ -592,7 +610,7 @@ const FRAG_MAGIC: [u8; 4] = *b"EBF1";
 /// A finished slice's fragment as a store record: magic, the four counts, the nodes (4 words
 /// each: masks, first child, first contour, attributes), contours, colours, normals (native
 /// words: the record never leaves this process), and a CRC-32.
-fn encode_frag(f: &Frag) -> Vec<u8> {
+fn put_frag(store: &Store, f: &Frag) -> std::io::Result<(u64, u32)> {
     let mut w: Vec<u32> =
         Vec::with_capacity(5 + 4 * f.nodes.len() + f.contours.len() + 2 * f.colors.len());
     w.push(u32::from_ne_bytes(FRAG_MAGIC));
@@ -616,11 +634,8 @@ fn encode_frag(f: &Frag) -> Vec<u8> {
     w.extend(&f.contours);
     w.extend(&f.colors);
     w.extend(&f.normals);
-    let mut b: Vec<u8> = bytemuck::cast_slice(&w).to_vec();
-    drop(w);
-    let crc = crc32fast::hash(&b);
-    b.extend(crc.to_le_bytes());
-    b
+    let b: &[u8] = bytemuck::cast_slice(&w);
+    store.put_parts(&[b, &crc32fast::hash(b).to_le_bytes()])
 }
 
 fn decode_frag(b: &[u8]) -> Result<Frag, String> {
@@ -917,7 +932,7 @@ impl Ctx<'_> {
             });
         }
         let done = Done {
-            at: sh.store.put(&encode_frag(&frag))?,
+            at: put_frag(sh.store, &frag)?,
             slots: data.voxels.iter().map(|v| v.slot).collect(),
             nodes: frag.nodes.len() as u32,
             contours: frag.contours.len() as u32,
@@ -1225,12 +1240,17 @@ mod tests {
         for p in &parts {
             assert_eq!(p.range.start, next);
             next = p.range.end;
-            assert!(p.estimate <= target || p.range.len() == 1);
+            let tail = p.depth == 8 && p.estimate <= TAIL * target;
+            assert!(p.estimate <= target || tail || p.range.len() == 1);
             assert!(p.depth >= MIN_DEPTH || p.range.len() == 1);
+            assert!(p.depth == 8 || p.depth + MIN_DEPTH <= 8);
             let est = estimate(&areas[p.range.clone()], 8, 8, &g);
             assert_eq!(est[p.depth as usize - 1], p.estimate);
             if p.depth < 8 {
-                assert!(est[p.depth as usize] > target);
+                assert!(est[7] > TAIL * target);
+                for d in p.depth + 1..=8 - MIN_DEPTH {
+                    assert!(est[d as usize - 1] > target);
+                }
             }
             for v in &xyz[p.range.clone()] {
                 assert_eq!(v.map(|c| c >> (8 - p.cube_level)), p.cube);
