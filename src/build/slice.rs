@@ -307,7 +307,8 @@ pub struct Store {
 impl Store {
     pub fn new(dir: Option<&std::path::Path>) -> std::io::Result<Store> {
         let file = match dir {
-            Some(d) => tempfile::tempfile_in(d)?,
+            Some(d) => tempfile::tempfile_in(d)
+                .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", d.display())))?,
             None => tempfile::tempfile()?,
         };
         Ok(Store {
@@ -575,9 +576,43 @@ fn frag_bytes(f: &Frag, dxt: bool, open: usize) -> u64 {
 /// The pieces of the current root's ancestors, per level (1..root level), by triangle:
 /// consecutive roots (Morton order) share ancestors, so a slice clips each triangle once per
 /// ancestor instead of once per root and level.
+/// The same for the shapes of the ancestors.
 #[derive(Default)]
 struct Replay {
     levels: Vec<([u32; 3], HashMap<u32, Piece>)>,
+    shapes: Vec<([u32; 3], Polyhedron)>,
+}
+
+impl Replay {
+    /// The shape of the voxel of `level` at `xyz` with the ancestor contours `contours`: the
+    /// cube cut to each ancestor's octant and by its slab, from the deepest ancestor cached.
+    fn shape(&mut self, level: u32, xyz: [u32; 3], contours: &[(u32, u32)]) -> Polyhedron {
+        let m = level as usize;
+        let at = |j: usize| xyz.map(|x| x >> (m - j));
+        self.shapes.resize_with(m.saturating_sub(1), || {
+            ([u32::MAX; 3], Polyhedron::default())
+        });
+        let from = (1..m)
+            .take_while(|&j| self.shapes[j - 1].0 == at(j))
+            .last()
+            .unwrap_or(0);
+        let mut shape = match from {
+            0 => Polyhedron::cube(),
+            j => self.shapes[j - 1].1.clone(),
+        };
+        for l in from + 1..=m {
+            let b = m - l;
+            let c = (xyz[0] >> b & 1) | (xyz[1] >> b & 1) << 1 | (xyz[2] >> b & 1) << 2;
+            shape = shape.octant(c);
+            if let Some(&(_, w)) = contours.iter().find(|(cl, _)| *cl as usize == l) {
+                shape.clip(&Slab::from_contour(Contour(w)));
+            }
+            if l < m {
+                self.shapes[l - 1] = (at(l), shape.clone());
+            }
+        }
+        shape
+    }
 }
 
 /// A voxel at a slice's bottom waiting to be refined, with the area of its pieces.
@@ -818,20 +853,10 @@ impl Ctx<'_> {
         let mut cache = Replay::default();
         for (i, v) in s.voxels.iter().enumerate() {
             let pieces = self.replay_pieces(s.level, v.xyz, &v.tris, &mut cache)?;
-            let shape = self.opts.contours.then(|| {
-                let mut shape = Polyhedron::cube();
-                let mut contours = v.contours.iter().peekable();
-                for l in 1..=s.level {
-                    let b = s.level - l;
-                    let c =
-                        (v.xyz[0] >> b & 1) | (v.xyz[1] >> b & 1) << 1 | (v.xyz[2] >> b & 1) << 2;
-                    shape = shape.octant(c);
-                    if let Some(&(_, w)) = contours.next_if(|(cl, _)| *cl == l) {
-                        shape.clip(&Slab::from_contour(Contour(w)));
-                    }
-                }
-                shape
-            });
+            let shape = self
+                .opts
+                .contours
+                .then(|| cache.shape(s.level, v.xyz, &v.contours));
             let mut chain = v.contours.clone();
             self.build_voxel(
                 &mut frag,
