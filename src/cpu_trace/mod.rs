@@ -5,7 +5,8 @@
 //! GPU ray caster reads. Faster CPU variants and the GPU kernel are checked against it.
 //!
 //! [`trace_packet`] ([`packet`]) traces 8 rays at once as a SIMT packet (AVX2 or AVX-512 where
-//! the CPU has them), [`trace_rays`] any number of rays with several packets in flight; their
+//! the CPU has them), [`trace_rays`] any number of rays with several packets in flight (16-ray
+//! packets with AVX-512); their
 //! results are identical to [`trace`] ray for ray.
 //!
 //! # Conventions

@@ -19,7 +19,7 @@ pub use camera::{Camera, RayGen};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Backend {
-    /// The 8-ray SIMD packet traversal (AVX2 when the CPU has it).
+    /// The SIMD packet traversal (16 lanes with AVX-512, 8 with AVX2, portable otherwise).
     Cpu,
     /// The scalar reference traversal.
     CpuScalar,
