@@ -358,12 +358,10 @@ impl Layouter<'_> {
             kinds.push(attach::CONTOUR);
         }
         let uniform = self.tree.uniform_color.is_some();
-        match (self.tree.attributes, uniform) {
-            (AttributeKind::None, _) => {}
-            (AttributeKind::Dxt, false) => kinds.push(attach::COLOR_NORMAL_DXT),
-            (AttributeKind::Dxt, true) => kinds.push(attach::NORMAL_DXT),
-            (AttributeKind::Raw, false) => kinds.push(attach::COLOR_NORMAL_RAW),
-            (AttributeKind::Raw, true) => kinds.push(attach::NORMAL_RAW),
+        match self.tree.attributes {
+            AttributeKind::None => {}
+            AttributeKind::Dxt => kinds.push(attach::dxt(uniform)),
+            AttributeKind::Raw => kinds.push(attach::raw(uniform)),
         }
         let mut pos = align_up(info + BLOCK_INFO_DWORDS + 2 * kinds.len(), 2);
         let mut table = Vec::new();
@@ -699,10 +697,7 @@ impl Octree {
         match (self.attributes, self.uniform_color) {
             (AttributeKind::None, _) => None,
             (AttributeKind::Dxt, uniform) => {
-                let kind = match uniform {
-                    None => attach::COLOR_NORMAL_DXT,
-                    Some(_) => attach::NORMAL_DXT,
-                };
+                let kind = attach::dxt(uniform.is_some());
                 let pool = self.attachment(info, kind)?;
                 let rel = addr - start;
                 let d = self.descriptor(addr);
@@ -729,10 +724,7 @@ impl Octree {
                 })
             }
             (AttributeKind::Raw, uniform) => {
-                let kind = match uniform {
-                    None => attach::COLOR_NORMAL_RAW,
-                    Some(_) => attach::NORMAL_RAW,
-                };
+                let kind = attach::raw(uniform.is_some());
                 let pool = self.attachment(info, kind)?;
                 let slots = (self.words[info as usize + 2]) / 2;
                 let off = self.words[(pool + (addr - start) / 2) as usize];
@@ -802,10 +794,7 @@ impl Octree {
                     node.attr = tree.normals.len() as u32;
                     let info = self.block_info(addr);
                     let start = info - self.words[info as usize + 2];
-                    let kind = match uniform {
-                        false => attach::COLOR_NORMAL_RAW,
-                        true => attach::NORMAL_RAW,
-                    };
+                    let kind = attach::raw(uniform);
                     let pool = self.attachment(info, kind).unwrap_or(0);
                     let slots = self.words[info as usize + 2] / 2;
                     let off = self.words[(pool + (addr - start) / 2) as usize];
@@ -823,10 +812,7 @@ impl Octree {
                 AttributeKind::Dxt => {
                     let info = self.block_info(addr);
                     let start = info - self.words[info as usize + 2];
-                    let kind = match uniform {
-                        false => attach::COLOR_NORMAL_DXT,
-                        true => attach::NORMAL_DXT,
-                    };
+                    let kind = attach::dxt(uniform);
                     let pool = self.attachment(info, kind).unwrap_or(0);
                     let t = self.dxt_texel(pool, addr, addr - start);
                     if rank == 0 {

@@ -48,6 +48,24 @@ pub mod attach {
     /// Uncompressed normals only (octrees of one colour): one offset per node qword slot plus
     /// one normal per valid child.
     pub const NORMAL_RAW: u32 = 5;
+
+    /// The DXT attachment of an octree with (`uniform`) or without one colour.
+    pub fn dxt(uniform: bool) -> u32 {
+        if uniform {
+            NORMAL_DXT
+        } else {
+            COLOR_NORMAL_DXT
+        }
+    }
+
+    /// The raw attachment of an octree with (`uniform`) or without one colour.
+    pub fn raw(uniform: bool) -> u32 {
+        if uniform {
+            NORMAL_RAW
+        } else {
+            COLOR_NORMAL_RAW
+        }
+    }
     /// Contours, 32 bits each, reached through the descriptor's contour pointer.
     pub const CONTOUR: u32 = 6;
 }

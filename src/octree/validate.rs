@@ -95,11 +95,8 @@ fn block_view(o: &Octree, bi: usize) -> Result<BlockView, ValidationError> {
         b.start as u64 + b.len as u64,
         b.node_end as u64,
     );
-    let (dxt_kind, raw_kind) = if o.uniform_color.is_some() {
-        (attach::NORMAL_DXT, attach::NORMAL_RAW)
-    } else {
-        (attach::COLOR_NORMAL_DXT, attach::COLOR_NORMAL_RAW)
-    };
+    let uniform = o.uniform_color.is_some();
+    let (dxt_kind, raw_kind) = (attach::dxt(uniform), attach::raw(uniform));
     let info = node_end;
     if info + BLOCK_INFO_DWORDS as u64 > end {
         return err(info, format!("block {bi}: BlockInfo outside the block"));

@@ -339,22 +339,12 @@ pub(super) fn decode_block(
                 scratch.dxt_lines.extend_from_slice(&[texel, 0]);
                 next_line += 1;
             }
-            let kind = if uniform {
-                attach::NORMAL_DXT
-            } else {
-                attach::COLOR_NORMAL_DXT
-            };
-            table[kinds] = (kind, at);
+            table[kinds] = (attach::dxt(uniform), at);
             kinds += 1;
             at += align_up(2 * lines + (pos - attrs_at), 2);
         }
         AttributeKind::Raw => {
-            let kind = if uniform {
-                attach::NORMAL_RAW
-            } else {
-                attach::COLOR_NORMAL_RAW
-            };
-            table[kinds] = (kind, at);
+            table[kinds] = (attach::raw(uniform), at);
             kinds += 1;
             at += align_up(node_end / 2 + raw_size * pairs as usize, 2);
         }
