@@ -19,6 +19,13 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// Issue 5's accuracy targets at the level where a leaf voxel is at most one pixel.
+const TARGETS: Limits = Limits {
+    hit_mismatch: 0.005,
+    depth_voxels_p99: 1.0,
+    flip_mean: 0.05,
+};
+
 struct Limits {
     hit_mismatch: f64,
     depth_voxels_p99: f64,
@@ -54,6 +61,20 @@ fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Lim
         lod: 0.0,
     };
     let f = render::render(&o, &ro);
+    // The level must be one where a leaf voxel is at most one pixel: on 95% of the hits, the
+    // leaf's size over the pixel footprint at the hit distance.
+    let leaf_oct = (-(levels as f32)).exp2();
+    let hits: Vec<f32> = f.hits.iter().flatten().map(|h| h.t).collect();
+    let small = hits
+        .iter()
+        .filter(|&&t| leaf_oct <= t * f.pixel_angle)
+        .count() as f64
+        / hits.len().max(1) as f64;
+    assert!(
+        small >= 0.95,
+        "{name} L{levels}: a leaf voxel is at most one pixel on only {:.1}% of the hits",
+        small * 100.0
+    );
     if let Some(mut gpu) = common::vulkan(&o) {
         common::assert_gpu_matches(name, &mut gpu, &o, &ro, &f);
         let cubes = RenderOptions {
@@ -63,18 +84,30 @@ fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Lim
         };
         common::assert_gpu_matches(name, &mut gpu, &o, &cubes, &render::render(&o, &cubes));
     }
+    // Colours are compared 4×4 supersampled (as `esvo render --supersample 4`): at one ray per
+    // pixel, a third of a pixel's shift of the triangle render against itself already gives a
+    // FLIP mean above 0.05 on textured scenes (docs/BENCHMARKS.md); hits and depths at one.
+    let ss = 4;
+    let sso = RenderOptions {
+        width: w * ss,
+        height: h * ss,
+        ..ro
+    };
+    let vrgb = render::shade(&o, &render::render(&o, &sso), &sso, Shade::Color);
     let vpng = out.join(format!("{name}-actual.png"));
     let vexr = out.join(format!("{name}-voxels.exr"));
     output::write_png(
         &vpng,
         w,
         h,
-        &render::to_srgb8(&render::shade(&o, &f, &ro, Shade::Color)),
+        &render::to_srgb8(&render::downsample(&vrgb, w * ss, h * ss, ss)),
     )
     .unwrap();
     output::write_aux(&vexr, &o, &f, &RayGen::new(&camera, &o.transform, w, h)).unwrap();
     let scene = tr::TriangleScene::new(&m).unwrap();
     let tf = tr::render_triangles(&scene, &m, &camera, &scene.transform, w, h);
+    let tss = tr::render_triangles(&scene, &m, &camera, &scene.transform, w * ss, h * ss);
+    let trgb = tr::shade_triangles(&m, &tss, Shade::Color);
     let (tpng, texr) = (
         out.join(format!("{name}-triangles.png")),
         out.join(format!("{name}-triangles.exr")),
@@ -83,7 +116,7 @@ fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Lim
         &tpng,
         w,
         h,
-        &render::to_srgb8(&tr::shade_triangles(&m, &tf, Shade::Color)),
+        &render::to_srgb8(&render::downsample(&trgb, w * ss, h * ss, ss)),
     )
     .unwrap();
     tr::write_triangle_aux(&texr, &m, &tf).unwrap();
@@ -91,7 +124,8 @@ fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Lim
     let aux = diff_aux(&vexr, &texr, Some(leaf)).unwrap();
     let png = diff_png(&vpng, &tpng).unwrap();
     let report = format!(
-        "{name} L{levels}: hit mismatch {:.4}, depth p99 {:.2} leaf voxels, FLIP mean {:.4} against triangles",
+        "{name} L{levels}: leaf at most one pixel on {:.1}% of the hits, hit mismatch {:.4}, depth p99 {:.2} leaf voxels, FLIP mean {:.4} (4x4 samples) against triangles",
+        small * 100.0,
         aux.hit_mismatch,
         aux.depth_voxels_p99.unwrap_or(f64::NAN),
         png.flip_mean
@@ -138,17 +172,7 @@ fn generated_scenes_conform() {
     let d = dir.path();
     // A sphere: the demo scene's sphere alone, through the demo writer's floor-free variant.
     let obj = esvo::demo::write_scene(&d.join("demo")).unwrap();
-    conform(
-        "demo",
-        &obj,
-        9,
-        None,
-        Limits {
-            hit_mismatch: 0.005,
-            depth_voxels_p99: 1.0,
-            flip_mean: 0.05,
-        },
-    );
+    conform("demo", &obj, 9, None, TARGETS);
     // A textured cube.
     let mut tex = image::RgbImage::new(16, 16);
     for (x, y, p) in tex.enumerate_pixels_mut() {
@@ -162,34 +186,14 @@ fn generated_scenes_conform() {
         "cube.obj",
         &format!("mtllib cube.mtl\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nusemtl t\n{body}"),
     );
-    conform(
-        "textured-cube",
-        &cube,
-        8,
-        None,
-        Limits {
-            hit_mismatch: 0.005,
-            depth_voxels_p99: 1.0,
-            flip_mean: 0.08,
-        },
-    );
+    conform("textured-cube", &cube, 8, None, TARGETS);
     // A thin sheet: one quad, seen at an angle.
     let sheet = write(
         d,
         "sheet.obj",
         "v -1 0 -1\nv 1 0 -1\nv 1 0.3 1\nv -1 0.3 1\nf 1 2 3\nf 1 3 4\n",
     );
-    conform(
-        "thin-sheet",
-        &sheet,
-        9,
-        None,
-        Limits {
-            hit_mismatch: 0.01,
-            depth_voxels_p99: 1.0,
-            flip_mean: 0.05,
-        },
-    );
+    conform("thin-sheet", &sheet, 9, None, TARGETS);
     // A room like a Cornell box: five walls (open front), coloured side walls, an inner box.
     write(
         d,
@@ -211,17 +215,7 @@ fn generated_scenes_conform() {
         up: [0.0, 1.0, 0.0],
         fov: 45.0,
     };
-    conform(
-        "room",
-        &room,
-        8,
-        Some(inside),
-        Limits {
-            hit_mismatch: 0.01,
-            depth_voxels_p99: 1.0,
-            flip_mean: 0.05,
-        },
-    );
+    conform("room", &room, 8, Some(inside), TARGETS);
 }
 
 #[test]
@@ -232,11 +226,7 @@ fn shared_scenes_conform() {
         &s.join("stanford-bunny/stanford-bunny.obj"),
         8,
         None,
-        Limits {
-            hit_mismatch: 0.01,
-            depth_voxels_p99: 1.5,
-            flip_mean: 0.05,
-        },
+        TARGETS,
     );
     let nave = Camera {
         eye: [-15.0, -11.0, 0.0],
@@ -247,24 +237,16 @@ fn shared_scenes_conform() {
     conform(
         "sibenik",
         &s.join("sibenik/sibenik.obj"),
-        9,
+        11,
         Some(nave),
-        Limits {
-            hit_mismatch: 0.01,
-            depth_voxels_p99: 1.5,
-            flip_mean: 0.15,
-        },
+        TARGETS,
     );
     conform(
         "damaged-helmet",
         &s.join("damaged-helmet/DamagedHelmet.gltf"),
-        8,
+        9,
         None,
-        Limits {
-            hit_mismatch: 0.01,
-            depth_voxels_p99: 1.5,
-            flip_mean: 0.15,
-        },
+        TARGETS,
     );
     // Spot ships its texture without an MTL: a temporary OBJ/MTL pair applies it.
     let dir = tempfile::tempdir().unwrap();
@@ -280,15 +262,5 @@ fn shared_scenes_conform() {
         "spot.obj",
         &format!("mtllib spot.mtl\nusemtl spot\n{body}"),
     );
-    conform(
-        "spot",
-        &spot,
-        8,
-        None,
-        Limits {
-            hit_mismatch: 0.01,
-            depth_voxels_p99: 1.5,
-            flip_mean: 0.1,
-        },
-    );
+    conform("spot", &spot, 8, None, TARGETS);
 }

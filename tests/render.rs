@@ -250,6 +250,80 @@ fn render_command_writes_png_exr_and_json() {
 }
 
 #[test]
+fn supersampling_averages_the_traced_samples_in_linear_light() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("s.esvo");
+    let tree = shapes::generate(
+        &Sphere {
+            center: DVec3::splat(0.5),
+            radius: 0.4,
+        },
+        ShapeOptions {
+            levels: 7,
+            attributes: AttributeKind::Raw,
+            contours: true,
+            stop_level: None,
+        },
+    );
+    file::write(&f, &tree, Transform::default()).unwrap();
+    let run = |res: &str, ss: &str, png: &std::path::Path| {
+        let r = esvo(&[
+            "render",
+            f.to_str().unwrap(),
+            "-o",
+            png.to_str().unwrap(),
+            "--res",
+            res,
+            "--lod",
+            "0",
+            "--supersample",
+            ss,
+            "--json",
+        ]);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        serde_json::from_slice::<serde_json::Value>(&r.stdout).unwrap()
+    };
+    let (full, ss) = (dir.path().join("full.png"), dir.path().join("ss.png"));
+    run("64x48", "1", &full);
+    let v = run("32x24", "2", &ss);
+    assert_eq!(
+        (v["width"].as_u64(), v["supersample"].as_u64()),
+        (Some(32), Some(2))
+    );
+    assert_eq!(v["rays"], 64 * 48, "every sample is a ray");
+    let (a, b) = (
+        image::open(&full).unwrap().to_rgb8(),
+        image::open(&ss).unwrap().to_rgb8(),
+    );
+    assert_eq!((b.width(), b.height()), (32, 24));
+    let lin = |v: u8| esvo::mesh::srgb::decode(v);
+    let mut worst = 0i32;
+    let mut edge = false;
+    for (x, y, p) in b.enumerate_pixels() {
+        for c in 0..3 {
+            let s: [u8; 4] =
+                [(0, 0), (1, 0), (0, 1), (1, 1)].map(|(i, j)| a.get_pixel(2 * x + i, 2 * y + j)[c]);
+            let mean = s.iter().map(|&v| lin(v)).sum::<f32>() / 4.0;
+            let want = esvo::render::to_srgb8(&[[mean; 3]])[0] as i32;
+            worst = worst.max((want - p[c] as i32).abs());
+            edge |= s.iter().any(|&v| v != s[0]);
+        }
+    }
+    // The full image was rounded to 8 bits before averaging: a step or two of difference.
+    assert!(worst <= 2, "supersampled pixel off by {worst} steps");
+    assert!(edge, "the image has edges, so averaging was exercised");
+    let r = esvo(&[
+        "render",
+        f.to_str().unwrap(),
+        "-o",
+        ss.to_str().unwrap(),
+        "--supersample",
+        "0",
+    ]);
+    assert_eq!(r.status.code(), Some(2));
+}
+
+#[test]
 fn render_rejects_bad_input() {
     let dir = tempfile::tempdir().unwrap();
     let png = dir.path().join("x.png");

@@ -94,6 +94,9 @@ enum Command {
         /// Stop at voxels smaller than this many pixels (0: trace to the leaves).
         #[arg(long, default_value_t = 1.0)]
         lod: f32,
+        /// N×N samples per pixel, averaged in linear light (1: one ray per pixel).
+        #[arg(long, default_value_t = 1)]
+        supersample: u32,
         /// Also write hit data as EXR (channels in docs/CLI.md).
         #[arg(long)]
         aux: Option<PathBuf>,
@@ -1004,6 +1007,18 @@ fn parse_res(s: &str) -> Result<(u32, u32), Failure> {
     Ok((w, h))
 }
 
+/// The traced size of a `width`×`height` image with `--supersample n`: `n` in 1..=8 and each
+/// traced side at most 16384.
+fn traced_res(n: u32, width: u32, height: u32) -> Result<(u32, u32), Failure> {
+    let (tw, th) = (width.saturating_mul(n), height.saturating_mul(n));
+    if !(1..=8).contains(&n) || tw > 16384 || th > 16384 {
+        return Err(Failure(format!(
+            "--supersample {n}: expected 1..=8 with {width}x{height} times it at most 16384 a side"
+        )));
+    }
+    Ok((tw, th))
+}
+
 struct RenderArgs<'a> {
     file: &'a PathBuf,
     output: &'a PathBuf,
@@ -1019,6 +1034,7 @@ struct RenderArgs<'a> {
     blur: bool,
     shade: ShadeArg,
     lod: f32,
+    supersample: u32,
     aux: &'a Option<PathBuf>,
     threads: Option<usize>,
     memory_budget: &'a Option<String>,
@@ -1062,9 +1078,11 @@ fn render_triangles(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failu
         .map_err(|e| Failure(format!("--threads: {e}")))?;
     let threads = pool.current_num_threads();
     let shade = shade_mode(a.shade);
+    let ss = a.supersample;
+    let (tw, th) = traced_res(ss, width, height)?;
     let (frame, rgb) = pool.install(|| {
-        let f = tr::render_triangles(&scene, &mesh, &camera, &scene.transform, width, height);
-        let rgb = tr::shade_triangles(&mesh, &f, shade);
+        let f = tr::render_triangles(&scene, &mesh, &camera, &scene.transform, tw, th);
+        let rgb = r::downsample(&tr::shade_triangles(&mesh, &f, shade), tw, th, ss);
         (f, rgb)
     });
     r::output::write_png(a.output, width, height, &r::to_srgb8(&rgb))
@@ -1079,7 +1097,7 @@ fn render_triangles(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failu
         outln!(
             "{}",
             serde_json::json!({
-                "backend": "triangles", "width": width, "height": height, "rays": frame.rays, "seconds": frame.seconds,
+                "backend": "triangles", "width": width, "height": height, "supersample": ss, "rays": frame.rays, "seconds": frame.seconds,
                 "mrays_per_s": mrays, "mrays_per_s_per_core": mrays / threads as f64, "threads": threads, "hits": hits,
                 "cpu_seconds": frame.cpu_seconds, "mrays_per_cpu_s": frame.cpu_seconds.map(|c| frame.rays as f64 / c.max(1e-12) / 1e6),
                 "triangles": scene.triangle_count(), "bvh_build_seconds": scene.build_seconds,
@@ -1128,9 +1146,11 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
     let o = octree::layout(&f.tree, f.header.transform).map_err(|e| at(&e))?;
     octree::validate::validate(&o).map_err(|e| at(&e))?;
     let camera = camera_of(&a, &o.transform)?;
+    let ss = a.supersample;
+    let (tw, th) = traced_res(ss, width, height)?;
     let opts = r::RenderOptions {
-        width,
-        height,
+        width: tw,
+        height: th,
         camera,
         backend: match a.backend {
             BackendArg::Cpu | BackendArg::Vulkan => r::Backend::Cpu,
@@ -1138,7 +1158,7 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
         },
         beam: a.beam,
         contours: true,
-        lod: a.lod,
+        lod: a.lod * ss as f32,
     };
     let shade = shade_mode(a.shade);
     let pool = rayon::ThreadPoolBuilder::new()
@@ -1158,7 +1178,7 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
     let (frame, rgb, kernel) =
         pool.install(|| trace_and_shade(&o, &opts, shade, a.blur, tracer.as_mut()))?;
     let gpu = tracer.map(|t| (t.device().clone(), kernel));
-    write_frame(a.output, a.aux.as_deref(), &o, &opts, &frame, &rgb)?;
+    write_frame(a.output, a.aux.as_deref(), &o, &opts, ss, &frame, &rgb)?;
     let rays = frame.counters.rays;
     let hits = frame.hits.iter().filter(|h| h.is_some()).count();
     let c = frame.counters;
@@ -1175,7 +1195,7 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
             outln!(
                 "{}",
                 serde_json::json!({
-                    "backend": backend, "device": device.name, "device_kind": device.kind, "width": width, "height": height,
+                    "backend": backend, "device": device.name, "device_kind": device.kind, "width": width, "height": height, "supersample": ss,
                     "rays": rays, "seconds": frame.seconds, "kernel_seconds": kernel, "mrays_per_s": mrays,
                     "wall_mrays_per_s": wall_mrays, "hits": hits, "beam": opts.beam, "beam_rays": c.beam_rays,
                     "capped": frame.capped, "iterations": mean(c.iterations), "intersect": null, "push": null,
@@ -1195,7 +1215,7 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
         outln!(
             "{}",
             serde_json::json!({
-                "backend": backend, "width": width, "height": height, "rays": rays, "seconds": frame.seconds,
+                "backend": backend, "width": width, "height": height, "supersample": ss, "rays": rays, "seconds": frame.seconds,
                 "mrays_per_s": wall_mrays, "mrays_per_s_per_core": wall_mrays / threads as f64, "threads": threads, "hits": hits,
                 "cpu_seconds": frame.cpu_seconds, "mrays_per_cpu_s": frame.cpu_seconds.map(|c| rays as f64 / c.max(1e-12) / 1e6),
                 "beam": opts.beam, "beam_rays": c.beam_rays, "capped": frame.capped,
@@ -1241,17 +1261,20 @@ fn trace_and_shade(
     Ok((frame, rgb, kernel))
 }
 
-/// Write a frame's PNG and, when asked, its aux EXR.
+/// Write a frame's PNG (`ss`×`ss` samples averaged into a pixel) and, when asked, its aux EXR
+/// (one pixel per traced sample).
 fn write_frame(
     png: &std::path::Path,
     aux: Option<&std::path::Path>,
     o: &octree::Octree,
     ro: &esvo::render::RenderOptions,
+    ss: u32,
     frame: &esvo::render::Frame,
     rgb: &[[f32; 3]],
 ) -> Result<(), Failure> {
     use esvo::render as r;
-    r::output::write_png(png, ro.width, ro.height, &r::to_srgb8(rgb))
+    let rgb = r::downsample(rgb, ro.width, ro.height, ss);
+    r::output::write_png(png, ro.width / ss, ro.height / ss, &r::to_srgb8(&rgb))
         .map_err(|e| Failure(format!("{}: {e}", png.display())))?;
     if let Some(aux) = aux {
         let gen = r::RayGen::new(&ro.camera, &o.transform, ro.width, ro.height);
@@ -1298,11 +1321,13 @@ fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failur
             )));
         }
     }
+    let ss = a.supersample;
+    let (tw, th) = traced_res(ss, width, height)?;
     let opts = StreamOptions {
         budget_bytes: budget,
         io_threads: a.io_threads.clamp(1, 64),
         update_seconds: a.update_ms.map(|ms| ms / 1e3),
-        lod: a.lod,
+        lod: a.lod * ss as f32,
     };
     let mut streamer = Streamer::open(a.file, opts).map_err(|e| Failure(e.to_string()))?;
     let transform = streamer.header.transform;
@@ -1358,9 +1383,9 @@ fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failur
     let start = std::time::Instant::now();
     for (i, cam) in cams.iter().enumerate() {
         let frame_start = std::time::Instant::now();
-        let mut views = vec![View::new(cam, &transform, width, height)];
+        let mut views = vec![View::new(cam, &transform, tw, th)];
         if let Some(next) = cams.get(i + 1) {
-            views.push(View::new(next, &transform, width, height));
+            views.push(View::new(next, &transform, tw, th));
         }
         let st = pool.install(|| streamer.update(&views));
         for w in streamer.take_warnings() {
@@ -1368,8 +1393,8 @@ fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failur
         }
         total += st;
         let ro = r::RenderOptions {
-            width,
-            height,
+            width: tw,
+            height: th,
             camera: *cam,
             backend: match a.backend {
                 BackendArg::Cpu | BackendArg::Vulkan => r::Backend::Cpu,
@@ -1377,7 +1402,7 @@ fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failur
             },
             beam: a.beam,
             contours: true,
-            lod: a.lod,
+            lod: a.lod * ss as f32,
         };
         let dirty = streamer.take_dirty_pages();
         let o = streamer.octree();
@@ -1391,7 +1416,7 @@ fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failur
             std::fs::create_dir_all(dir).map_err(|e| Failure(format!("{}: {e}", dir.display())))?;
         }
         let aux = a.aux.as_ref().map(|p| out_at(p, i, "--aux")).transpose()?;
-        write_frame(&png, aux.as_deref(), o, &ro, &frame, &rgb)?;
+        write_frame(&png, aux.as_deref(), o, &ro, ss, &frame, &rgb)?;
         let hits = frame.hits.iter().filter(|h| h.is_some()).count();
         frames.push(serde_json::json!({
             "frame": i, "output": png, "seconds": frame_start.elapsed().as_secs_f64(),
@@ -1416,7 +1441,7 @@ fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failur
     let failed: Vec<String> = streamer.failed_slices().into_iter().map(|f| f.1).collect();
     let summary = serde_json::json!({
         "backend": if vulkan { "vulkan" } else { match a.backend { BackendArg::CpuScalar => "cpu-scalar", _ => "cpu" } },
-        "width": width, "height": height, "frames": cams.len(), "seconds": seconds,
+        "width": width, "height": height, "supersample": ss, "frames": cams.len(), "seconds": seconds,
         "resident_bytes": streamer.peak_bytes(), "budget_bytes": budget, "arena_bytes": streamer.arena_bytes(),
         "slices": streamer.slice_count(), "slices_loaded": total.slices_loaded,
         "slices_evicted": total.slices_evicted, "io_bytes": total.io_bytes, "io_seconds": total.io_seconds,
@@ -1512,6 +1537,7 @@ fn main() -> ExitCode {
             blur,
             shade,
             lod,
+            supersample,
             aux,
             threads,
             memory_budget,
@@ -1534,6 +1560,7 @@ fn main() -> ExitCode {
             blur: *blur,
             shade: *shade,
             lod: *lod,
+            supersample: *supersample,
             aux,
             threads: *threads,
             memory_budget,

@@ -422,6 +422,32 @@ pub(crate) fn depth_gray(t: f32, tmin: f32, tmax: f32) -> [f32; 3] {
     [v * v; 3]
 }
 
+/// Average `n`×`n` blocks of a `width`×`height` linear RGB image (a box filter: supersampling's
+/// resolve); `width` and `height` are multiples of `n`. `n` = 1 returns the image unchanged.
+pub fn downsample(rgb: &[[f32; 3]], width: u32, height: u32, n: u32) -> Vec<[f32; 3]> {
+    if n <= 1 {
+        return rgb.to_vec();
+    }
+    let (w, n) = (width as usize, n as usize);
+    let (ow, oh) = (w / n, height as usize / n);
+    let inv = 1.0 / (n * n) as f32;
+    (0..ow * oh)
+        .into_par_iter()
+        .map(|i| {
+            let (x, y) = (i % ow * n, i / ow * n);
+            let mut s = [0.0f32; 3];
+            for row in rgb[y * w..].chunks(w).take(n) {
+                for p in &row[x..x + n] {
+                    for c in 0..3 {
+                        s[c] += p[c];
+                    }
+                }
+            }
+            s.map(|v| v * inv)
+        })
+        .collect()
+}
+
 /// Shade a frame into linear RGB (background: dark grey-blue).
 pub fn shade(o: &Octree, f: &Frame, opts: &RenderOptions, mode: Shade) -> Vec<[f32; 3]> {
     let gen = RayGen::new(&opts.camera, &o.transform, f.width, f.height);
