@@ -67,14 +67,8 @@ const _: () = assert!(BEAM_BLOCK == 4 && TILE.is_multiple_of(BEAM_BLOCK));
 pub const BEAM_LOD: f32 = BEAM_BLOCK as f32 * 2.83;
 const TILE: u32 = 8;
 
-/// One tile's hits (row-major within the tile), counters, capped-ray count and packet
-/// statistics.
-type TileResult = (
-    [Option<Hit>; (TILE * TILE) as usize],
-    CounterSums,
-    u64,
-    PacketStats,
-);
+/// One tile's counters, capped-ray count and packet statistics.
+type TileResult = (CounterSums, u64, PacketStats);
 
 /// One traced frame.
 pub struct Frame {
@@ -127,18 +121,6 @@ impl CounterSums {
     }
 }
 
-fn morton2(x: u32, y: u32) -> u64 {
-    let spread = |v: u32| {
-        let mut v = v as u64;
-        v = (v | v << 16) & 0x0000_ffff_0000_ffff;
-        v = (v | v << 8) & 0x00ff_00ff_00ff_00ff;
-        v = (v | v << 4) & 0x0f0f_0f0f_0f0f_0f0f;
-        v = (v | v << 2) & 0x3333_3333_3333_3333;
-        (v | v << 1) & 0x5555_5555_5555_5555
-    };
-    spread(x) | spread(y) << 1
-}
-
 /// `ray` re-parameterised to start at `t0`: origin moved there, footprint kept consistent.
 fn moved(ray: &Ray, t0: f32) -> Ray {
     if t0 <= 0.0 {
@@ -182,19 +164,39 @@ fn beam_pass(
         contours: false,
         ..Default::default()
     };
-    let rows: Vec<(Vec<f32>, CounterSums)> = (0..ch)
+    // Bands of 4 corner rows, traced in 4x4 blocks of corners (one 16-lane packet, or two of
+    // 8), as the fine pass traces pixels: coherent packets.
+    let bands: Vec<(Vec<f32>, CounterSums)> = (0..ch.div_ceil(4))
         .into_par_iter()
-        .map(|j| {
+        .map(|band| {
             let mut s = CounterSums::default();
             let mut c = Counters::default();
-            let rays: Vec<Ray> = (0..cw)
-                .map(|i| gen.ray((i * BEAM_BLOCK) as f64, (j * BEAM_BLOCK) as f64, BEAM_LOD))
-                .collect();
-            s.beam_rays += rays.len() as u64;
+            let j0 = band * 4;
+            let rows = (ch - j0).min(4);
+            let idle = Ray {
+                t_max: -1.0,
+                ..Ray::new(Vec3::ZERO, Vec3::ONE)
+            };
+            let blocks = cw.div_ceil(4);
+            let mut rays = vec![idle; (blocks * 16) as usize];
+            for (k, ray) in rays.iter_mut().enumerate() {
+                let (b, l) = (k as u32 / 16, k as u32 % 16);
+                let (i, j) = (b * 4 + l % 4, j0 + l / 4);
+                if i < cw && j < ch {
+                    *ray = gen.ray((i * BEAM_BLOCK) as f64, (j * BEAM_BLOCK) as f64, BEAM_LOD);
+                }
+            }
+            s.beam_rays += (cw * rows) as u64;
             let hits: Vec<Option<Hit>> = match backend {
                 Backend::CpuScalar => rays
                     .iter()
-                    .map(|ray| cpu_trace::trace_counted(o, ray, &opts, &mut c).0)
+                    .map(|ray| {
+                        if ray.t_max < 0.0 {
+                            None
+                        } else {
+                            cpu_trace::trace_counted(o, ray, &opts, &mut c).0
+                        }
+                    })
                     .collect(),
                 Backend::Cpu => {
                     let mut out = vec![None; rays.len()];
@@ -211,23 +213,35 @@ fn beam_pass(
                     out
                 }
             };
-            let row = hits
-                .into_iter()
-                .map(|hit| match hit {
-                    Some(hit) => (hit.t - 0.5 * (-(hit.level as f32)).exp2()).max(0.0),
-                    None => f32::INFINITY,
-                })
-                .collect();
+            let mut t = vec![f32::INFINITY; (cw * rows) as usize];
+            for (k, hit) in hits.into_iter().enumerate() {
+                let (b, l) = (k as u32 / 16, k as u32 % 16);
+                let (i, jj) = (b * 4 + l % 4, l / 4);
+                if i < cw && jj < rows {
+                    if let Some(hit) = hit {
+                        t[(jj * cw + i) as usize] =
+                            (hit.t - 0.5 * (-(hit.level as f32)).exp2()).max(0.0);
+                    }
+                }
+            }
             s.add(&c);
-            (row, s)
+            (t, s)
         })
         .collect();
     let mut out = Vec::with_capacity((cw * ch) as usize);
-    for (row, s) in rows {
-        out.extend(row);
+    for (t, s) in bands {
+        out.extend(t);
         sums.merge(&s);
     }
     (out, cw)
+}
+
+/// A frame's `n` pixels, all `None`, written by all threads at once: a frame is tens of MB of
+/// fresh pages whose faults would otherwise be taken one thread at a time.
+pub(crate) fn frame_buffer<T: Clone + Send + Sync>(n: usize) -> Vec<Option<T>> {
+    let mut v = Vec::with_capacity(n);
+    v.par_extend(rayon::iter::repeat_n(None, n));
+    v
 }
 
 /// Trace every pixel.
@@ -244,10 +258,6 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
         contours: opts.contours,
         ..Default::default()
     };
-    let mut tiles: Vec<(u32, u32)> = (0..h.div_ceil(TILE))
-        .flat_map(|ty| (0..w.div_ceil(TILE)).map(move |tx| (tx, ty)))
-        .collect();
-    tiles.sort_by_key(|&(x, y)| morton2(x, y));
     let corner_t = |x: u32, y: u32| match &beam {
         Some((t, cw)) => {
             let (bx, by) = (x / BEAM_BLOCK, y / BEAM_BLOCK);
@@ -259,119 +269,116 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
         }
         None => 0.0,
     };
-    let traced: Vec<((u32, u32), TileResult)> = tiles
-        .par_iter()
-        .map(|&(tx, ty)| {
-            let mut s = CounterSums::default();
-            let mut c = Counters::default();
-            let mut stats = PacketStats::default();
-            let mut capped = 0;
-            let mut px = [None; (TILE * TILE) as usize];
-            let at = |x: u32, y: u32| ((y - ty * TILE) * TILE + (x - tx * TILE)) as usize;
-            match opts.backend {
-                Backend::CpuScalar => {
-                    for y in ty * TILE..((ty + 1) * TILE).min(h) {
-                        for x in tx * TILE..((tx + 1) * TILE).min(w) {
-                            let ray = gen.ray(x as f64 + 0.5, y as f64 + 0.5, opts.lod);
-                            let t0 = corner_t(x, y);
-                            s.rays += 1;
-                            let hit = if t0.is_finite() {
-                                let (hit, cap) = trace_from(o, &ray, t0, &topts, &mut c);
-                                capped += cap as u64;
-                                hit
-                            } else {
-                                None
-                            };
-                            px[at(x, y)] = hit;
-                        }
-                    }
-                }
-                Backend::Cpu => {
-                    // Blocks of 4x4 pixels (one 16-lane packet, or two 8-lane packets of
-                    // 4x2), traced with several packets in flight; lanes outside the image or
-                    // skipped by the beam idle.
-                    let idle = Ray {
-                        t_max: -1.0,
-                        ..Ray::new(Vec3::ZERO, Vec3::ONE)
-                    };
-                    const N: usize = (TILE * TILE) as usize;
-                    let mut rays = [idle; N];
-                    // Per ray: its pixel in the tile and the beam distance it starts at.
-                    let mut lanes: [Option<(usize, f32)>; N] = [None; N];
-                    let mut n = 0;
-                    let x0 = tx * TILE;
-                    let columns: [DVec3; TILE as usize] =
-                        std::array::from_fn(|i| gen.column((x0 + i as u32) as f64 + 0.5));
-                    for py in (ty * TILE..(ty + 1) * TILE).step_by(4) {
-                        let rows: [DVec3; 4] =
-                            std::array::from_fn(|j| gen.row((py + j as u32) as f64 + 0.5));
-                        for qx in (x0..x0 + TILE).step_by(4) {
-                            // One beam distance per 4x4 block (BEAM_BLOCK = 4).
-                            let t0 = corner_t(qx, py);
-                            for l in 0..16u32 {
-                                let (x, y) = (qx + l % 4, py + l / 4);
-                                if x < w && y < h {
-                                    s.rays += 1;
-                                    // A block the beam found empty stays idle (a miss).
-                                    if t0.is_finite() {
-                                        let column = columns[(x - x0) as usize];
-                                        let row = rows[(l / 4) as usize];
-                                        let ray = gen.ray_from(column, row, opts.lod);
-                                        rays[n] = moved(&ray, t0);
-                                        lanes[n] = Some((at(x, y), t0.max(0.0)));
-                                    }
-                                }
-                                n += 1;
-                            }
-                        }
-                    }
-                    let mut out = [None; N];
-                    capped += cpu_trace::trace_rays_with(
-                        PacketBackend::detect(),
-                        o,
-                        &rays,
-                        &topts,
-                        &mut out,
-                        &mut stats,
-                        Some(&mut c),
-                    );
-                    for (lane, hit) in lanes.into_iter().zip(out) {
-                        if let Some((i, t0)) = lane {
-                            px[i] = hit.map(|h| Hit { t: h.t + t0, ..h });
-                        }
+    // Trace tile (tx, ty) into `strip`, the frame's rows of tile row ty.
+    let trace_tile = |tx: u32, ty: u32, strip: &mut [Option<Hit>]| -> TileResult {
+        let mut s = CounterSums::default();
+        let mut c = Counters::default();
+        let mut stats = PacketStats::default();
+        let mut capped = 0;
+        let at = |x: u32, y: u32| ((y - ty * TILE) * w + x) as usize;
+        match opts.backend {
+            Backend::CpuScalar => {
+                for y in ty * TILE..((ty + 1) * TILE).min(h) {
+                    for x in tx * TILE..((tx + 1) * TILE).min(w) {
+                        let ray = gen.ray(x as f64 + 0.5, y as f64 + 0.5, opts.lod);
+                        let t0 = corner_t(x, y);
+                        s.rays += 1;
+                        let hit = if t0.is_finite() {
+                            let (hit, cap) = trace_from(o, &ray, t0, &topts, &mut c);
+                            capped += cap as u64;
+                            hit
+                        } else {
+                            None
+                        };
+                        strip[at(x, y)] = hit;
                     }
                 }
             }
-            s.add(&c);
-            ((tx, ty), (px, s, capped, stats))
+            Backend::Cpu => {
+                // Blocks of 4x4 pixels (one 16-lane packet, or two 8-lane packets of
+                // 4x2), traced with several packets in flight; lanes outside the image or
+                // skipped by the beam idle.
+                let idle = Ray {
+                    t_max: -1.0,
+                    ..Ray::new(Vec3::ZERO, Vec3::ONE)
+                };
+                const N: usize = (TILE * TILE) as usize;
+                let mut rays = [idle; N];
+                // Per ray: its pixel in the tile and the beam distance it starts at.
+                let mut lanes: [Option<(usize, f32)>; N] = [None; N];
+                let mut n = 0;
+                let x0 = tx * TILE;
+                let columns: [DVec3; TILE as usize] =
+                    std::array::from_fn(|i| gen.column((x0 + i as u32) as f64 + 0.5));
+                for py in (ty * TILE..(ty + 1) * TILE).step_by(4) {
+                    let rows: [DVec3; 4] =
+                        std::array::from_fn(|j| gen.row((py + j as u32) as f64 + 0.5));
+                    for qx in (x0..x0 + TILE).step_by(4) {
+                        // One beam distance per 4x4 block (BEAM_BLOCK = 4).
+                        let t0 = corner_t(qx, py);
+                        for l in 0..16u32 {
+                            let (x, y) = (qx + l % 4, py + l / 4);
+                            if x < w && y < h {
+                                s.rays += 1;
+                                // A block the beam found empty stays idle (a miss).
+                                if t0.is_finite() {
+                                    let column = columns[(x - x0) as usize];
+                                    let row = rows[(l / 4) as usize];
+                                    let ray = gen.ray_from(column, row, opts.lod);
+                                    rays[n] = moved(&ray, t0);
+                                    lanes[n] = Some((at(x, y), t0.max(0.0)));
+                                }
+                            }
+                            n += 1;
+                        }
+                    }
+                }
+                let mut out = [None; N];
+                capped += cpu_trace::trace_rays_with(
+                    PacketBackend::detect(),
+                    o,
+                    &rays,
+                    &topts,
+                    &mut out,
+                    &mut stats,
+                    Some(&mut c),
+                );
+                for (lane, hit) in lanes.into_iter().zip(out) {
+                    if let Some((i, t0)) = lane {
+                        strip[i] = hit.map(|h| Hit { t: h.t + t0, ..h });
+                    }
+                }
+            }
+        }
+        s.add(&c);
+        (s, capped, stats)
+    };
+    // Rows of tiles in parallel, each tile traced left to right and copied straight into the
+    // frame (no per-tile results held for a second pass: that was a frame-sized allocation,
+    // page faults and all, on every render).
+    let tw = w.div_ceil(TILE);
+    let mut hits = frame_buffer((w * h) as usize);
+    let strips: Vec<(CounterSums, u64, PacketStats)> = hits
+        .par_chunks_mut((w * TILE) as usize)
+        .enumerate()
+        .map(|(ty, rows)| {
+            let mut acc = (CounterSums::default(), 0u64, PacketStats::default());
+            for tx in 0..tw {
+                let (s, cap, st) = trace_tile(tx, ty as u32, rows);
+                acc.0.merge(&s);
+                acc.1 += cap;
+                acc.2 += st;
+            }
+            acc
         })
         .collect();
     let mut capped = 0;
     let mut stats = PacketStats::default();
-    // Where each tile's result is (they were traced in Morton order).
-    let tw = w.div_ceil(TILE);
-    let mut at = vec![0usize; traced.len()];
-    for (i, ((tx, ty), (_, s, cap, st))) in traced.iter().enumerate() {
-        at[(ty * tw + tx) as usize] = i;
+    for (s, cap, st) in &strips {
         sums.merge(s);
         capped += cap;
         stats += *st;
     }
-    // Rows of tiles into the image in parallel.
-    let mut hits = vec![None; (w * h) as usize];
-    hits.par_chunks_mut((w * TILE) as usize)
-        .enumerate()
-        .for_each(|(ty, rows)| {
-            for tx in 0..tw {
-                let px = &traced[at[ty * tw as usize + tx as usize]].1 .0;
-                for (r, row) in rows.chunks_mut(w as usize).enumerate() {
-                    let x0 = (tx * TILE) as usize;
-                    let n = (TILE as usize).min(w as usize - x0);
-                    let from = r * TILE as usize;
-                    row[x0..x0 + n].copy_from_slice(&px[from..from + n]);
-                }
-            }
-        });
     Frame {
         width: w,
         height: h,

@@ -314,18 +314,6 @@ where
     attr[v[0] as usize] * b[0] + attr[v[1] as usize] * b[1] + attr[v[2] as usize] * b[2]
 }
 
-fn morton2(x: u32, y: u32) -> u64 {
-    let spread = |v: u32| {
-        let mut v = v as u64;
-        v = (v | v << 16) & 0x0000_ffff_0000_ffff;
-        v = (v | v << 8) & 0x00ff_00ff_00ff_00ff;
-        v = (v | v << 4) & 0x0f0f_0f0f_0f0f_0f0f;
-        v = (v | v << 2) & 0x3333_3333_3333_3333;
-        (v | v << 1) & 0x5555_5555_5555_5555
-    };
-    spread(x) | spread(y) << 1
-}
-
 /// Trace every pixel of the view `camera` with the rays the voxel renderer would cast for an
 /// octree with `transform` (8×8 tiles in Morton order on the rayon pool; the result does not
 /// depend on the thread count). `mesh` must be the mesh `scene` was built from.
@@ -344,39 +332,38 @@ pub fn render_triangles(
     let same = scene.transform == *transform;
     // World distance = t_render · size_render = t_scene · size_scene.
     let to_render = (scene.transform.size / transform.size) as f32;
-    let mut tiles: Vec<(u32, u32)> = (0..h.div_ceil(TILE))
-        .flat_map(|ty| (0..w.div_ceil(TILE)).map(move |tx| (tx, ty)))
-        .collect();
-    tiles.sort_by_key(|&(x, y)| morton2(x, y));
-    let traced: Vec<Vec<(u32, Option<TriHit>)>> = tiles
-        .par_iter()
-        .map(|&(tx, ty)| {
-            let mut px = Vec::with_capacity((TILE * TILE) as usize);
-            for y in ty * TILE..((ty + 1) * TILE).min(h) {
-                for x in tx * TILE..((tx + 1) * TILE).min(w) {
-                    let ray = gen.ray(x as f64 + 0.5, y as f64 + 0.5, 0.0);
-                    let hit = if same {
-                        scene.intersect(mesh, ray.origin, ray.dir)
-                    } else {
-                        let world = transform.to_world(ray.origin.as_dvec3().to_array());
-                        let o = DVec3::from_array(scene.transform.to_octree(world)).as_vec3();
-                        scene.intersect(mesh, o, ray.dir).map(|hit| TriHit {
-                            t: hit.t * to_render,
-                            ..hit
-                        })
-                    };
-                    px.push((y * w + x, hit));
+    // Rows of tiles in parallel, each tile traced and copied straight into the frame (the same
+    // frame assembly as the voxel renderer's).
+    let (tw, wu) = (w.div_ceil(TILE), w as usize);
+    let mut hits = super::frame_buffer(wu * h as usize);
+    hits.par_chunks_mut(wu * TILE as usize)
+        .enumerate()
+        .for_each(|(ty, rows)| {
+            let mut px = [None; (TILE * TILE) as usize];
+            for tx in 0..tw {
+                let (x0, y0) = (tx * TILE, ty as u32 * TILE);
+                for y in y0..(y0 + TILE).min(h) {
+                    for x in x0..(x0 + TILE).min(w) {
+                        let ray = gen.ray(x as f64 + 0.5, y as f64 + 0.5, 0.0);
+                        px[((y - y0) * TILE + x - x0) as usize] = if same {
+                            scene.intersect(mesh, ray.origin, ray.dir)
+                        } else {
+                            let world = transform.to_world(ray.origin.as_dvec3().to_array());
+                            let o = DVec3::from_array(scene.transform.to_octree(world)).as_vec3();
+                            scene.intersect(mesh, o, ray.dir).map(|hit| TriHit {
+                                t: hit.t * to_render,
+                                ..hit
+                            })
+                        };
+                    }
+                }
+                for (r, row) in rows.chunks_mut(wu).enumerate() {
+                    let n = (TILE as usize).min(wu - x0 as usize);
+                    let from = r * TILE as usize;
+                    row[x0 as usize..x0 as usize + n].copy_from_slice(&px[from..from + n]);
                 }
             }
-            px
-        })
-        .collect();
-    let mut hits = vec![None; (w as usize) * (h as usize)];
-    for px in traced {
-        for (i, hit) in px {
-            hits[i as usize] = hit;
-        }
-    }
+        });
     TriangleFrame {
         width: w,
         height: h,
