@@ -123,11 +123,83 @@ impl RayGen {
         self.up * sy
     }
 
+    /// The unit directions of a 4×4 block of rays, lane `l` = `columns[l % 4] + rows[l / 4]`
+    /// normalised: the same bits as [`RayGen::ray_from`]'s direction (the same IEEE
+    /// operations in the same order: `glam`'s `normalize` is `v · (1 / √((x·x + y·y) + z·z))`),
+    /// computed lane by lane over arrays so that the compiler can vectorise the square roots
+    /// and divisions, which dominate ray setup.
+    pub fn block_dirs(columns: &[DVec3; 4], rows: &[DVec3; 4]) -> [Vec3; 16] {
+        let (mut x, mut y, mut z) = ([0.0f64; 16], [0.0f64; 16], [0.0f64; 16]);
+        for l in 0..16 {
+            let v = columns[l % 4] + rows[l / 4];
+            (x[l], y[l], z[l]) = (v.x, v.y, v.z);
+        }
+        let mut r = [0.0f64; 16];
+        for l in 0..16 {
+            r[l] = 1.0 / (x[l] * x[l] + y[l] * y[l] + z[l] * z[l]).sqrt();
+        }
+        std::array::from_fn(|l| {
+            Vec3::new(
+                (x[l] * r[l]) as f32,
+                (y[l] * r[l]) as f32,
+                (z[l] * r[l]) as f32,
+            )
+        })
+    }
+
+    /// The ray from `origin` along unit `dir` with this generator's footprint for `lod`.
+    pub fn ray_along(&self, dir: Vec3, lod: f32) -> Ray {
+        let mut ray = Ray::new(self.origin, dir);
+        ray.dir_size = self.pixel_angle * lod;
+        ray
+    }
+
     /// [`RayGen::ray`] from its [`RayGen::column`] and [`RayGen::row`] parts.
     pub fn ray_from(&self, column: DVec3, row: DVec3, lod: f32) -> Ray {
         let d = (column + row).normalize().as_vec3();
         let mut ray = Ray::new(self.origin, d);
         ray.dir_size = self.pixel_angle * lod;
         ray
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn block_directions_have_the_bits_of_ray_from() {
+        let t = Transform {
+            min: [-3.0, 1e6, -2.5],
+            size: 7.0,
+        };
+        for (cam, (w, h)) in [
+            (Camera::framing(&t), (1024, 768)),
+            (
+                Camera {
+                    eye: [0.1, 1e6 + 2.0, 0.3],
+                    look_at: [1.0, 1e6, 0.0],
+                    up: [0.0, 1.0, 0.0],
+                    fov: 170.0,
+                },
+                (37, 5),
+            ),
+        ] {
+            let gen = RayGen::new(&cam, &t, w, h);
+            for (bx, by) in [(0, 0), (4, 0), (w - 4, h - 4), (w / 2, h / 3)] {
+                let columns = std::array::from_fn(|i| gen.column((bx + i as u32) as f64 + 0.5));
+                let rows = std::array::from_fn(|j| gen.row((by + j as u32) as f64 + 0.5));
+                for (l, d) in RayGen::block_dirs(&columns, &rows).iter().enumerate() {
+                    let want = gen.ray_from(columns[l % 4], rows[l / 4], 1.0);
+                    assert_eq!(
+                        d.to_array().map(f32::to_bits),
+                        want.dir.to_array().map(f32::to_bits),
+                        "lane {l} of block ({bx}, {by})"
+                    );
+                    let r = gen.ray_along(*d, 1.0);
+                    assert_eq!((r.origin, r.dir_size), (want.origin, want.dir_size));
+                }
+            }
+        }
     }
 }

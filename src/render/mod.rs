@@ -179,11 +179,18 @@ fn beam_pass(
             };
             let blocks = cw.div_ceil(4);
             let mut rays = vec![idle; (blocks * 16) as usize];
-            for (k, ray) in rays.iter_mut().enumerate() {
-                let (b, l) = (k as u32 / 16, k as u32 % 16);
-                let (i, j) = (b * 4 + l % 4, j0 + l / 4);
-                if i < cw && j < ch {
-                    *ray = gen.ray((i * BEAM_BLOCK) as f64, (j * BEAM_BLOCK) as f64, BEAM_LOD);
+            let corner_rows: [DVec3; 4] =
+                std::array::from_fn(|k| gen.row(((j0 + k as u32) * BEAM_BLOCK) as f64));
+            for (b, block) in rays.chunks_mut(16).enumerate() {
+                let columns: [DVec3; 4] = std::array::from_fn(|k| {
+                    gen.column(((b as u32 * 4 + k as u32) * BEAM_BLOCK) as f64)
+                });
+                let dirs = RayGen::block_dirs(&columns, &corner_rows);
+                for (l, ray) in block.iter_mut().enumerate() {
+                    let (i, j) = (b as u32 * 4 + l as u32 % 4, j0 + l as u32 / 4);
+                    if i < cw && j < ch {
+                        *ray = gen.ray_along(dirs[l], BEAM_LOD);
+                    }
                 }
             }
             s.beam_rays += (cw * rows) as u64;
@@ -316,15 +323,17 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                     for qx in (x0..x0 + TILE).step_by(4) {
                         // One beam distance per 4x4 block (BEAM_BLOCK = 4).
                         let t0 = corner_t(qx, py);
+                        let c = (qx - x0) as usize;
+                        let dirs = t0.is_finite().then(|| {
+                            RayGen::block_dirs(&columns[c..c + 4].try_into().unwrap(), &rows)
+                        });
                         for l in 0..16u32 {
                             let (x, y) = (qx + l % 4, py + l / 4);
                             if x < w && y < h {
                                 s.rays += 1;
                                 // A block the beam found empty stays idle (a miss).
-                                if t0.is_finite() {
-                                    let column = columns[(x - x0) as usize];
-                                    let row = rows[(l / 4) as usize];
-                                    let ray = gen.ray_from(column, row, opts.lod);
+                                if let Some(dirs) = &dirs {
+                                    let ray = gen.ray_along(dirs[l as usize], opts.lod);
                                     rays[n] = moved(&ray, t0);
                                     lanes[n] = Some((at(x, y), t0.max(0.0)));
                                 }
