@@ -42,6 +42,20 @@ pub struct BenchOptions {
     pub out: PathBuf,
     /// Also render with the Vulkan ray caster (its Mrays/s from kernel time).
     pub vulkan: bool,
+    /// Frames per camera and variant, triangles included; the fastest counts (≥ 1). The first
+    /// frame of a process or of a freshly built octree pays one-time costs (page faults of
+    /// fresh memory, cold caches, thread wake-up) that the triangles, rendered first, would
+    /// otherwise pay alone.
+    pub repeat: u32,
+}
+
+/// The highest of `n` (at least one) measurements.
+fn best(n: u32, mut f: impl FnMut() -> Result<f64, String>) -> Result<f64, String> {
+    let mut b = f64::NEG_INFINITY;
+    for _ in 0..n.max(1) {
+        b = b.max(f()?);
+    }
+    Ok(b)
 }
 
 fn mean(v: &[f64]) -> f64 {
@@ -77,8 +91,13 @@ pub fn run(
         // The truth, once per camera.
         let mut tri_speed = Vec::new();
         for (i, cam) in cams.iter().enumerate() {
-            let f = tr::render_triangles(&scene, &m, cam, &scene.transform, w, h);
-            tri_speed.push(f.mrays_per_second());
+            let mut f = tr::render_triangles(&scene, &m, cam, &scene.transform, w, h);
+            let mut speed = f.mrays_per_second();
+            for _ in 1..opts.repeat {
+                f = tr::render_triangles(&scene, &m, cam, &scene.transform, w, h);
+                speed = speed.max(f.mrays_per_second());
+            }
+            tri_speed.push(speed);
             let png = tmp.join(format!("{name}-{i}-triangles.png"));
             output::write_png(
                 &png,
@@ -148,7 +167,7 @@ pub fn run(
                 }
                 for backend in [Backend::CpuScalar, Backend::Cpu] {
                     for beam in [false, true] {
-                        let speeds: Vec<f64> = cams
+                        let speeds = cams
                             .iter()
                             .map(|cam| {
                                 let ro = RenderOptions {
@@ -160,10 +179,12 @@ pub fn run(
                                     contours,
                                     lod: 1.0,
                                 };
-                                let f = render::render(&o, &ro);
-                                f.counters.rays as f64 / f.seconds / 1e6
+                                best(opts.repeat, || {
+                                    let f = render::render(&o, &ro);
+                                    Ok(f.counters.rays as f64 / f.seconds / 1e6)
+                                })
                             })
-                            .collect();
+                            .collect::<Result<Vec<f64>, String>>()?;
                         let mrays = mean(&speeds);
                         rows.push(BenchRow {
                             scene: name.clone(),
@@ -209,9 +230,12 @@ pub fn run(
                                 contours,
                                 lod: 1.0,
                             };
-                            let g = gpu.render(&ro, Shade::Color).map_err(|e| e.to_string())?;
-                            let secs = g.kernel_seconds.unwrap_or(g.frame.seconds);
-                            speeds.push(g.frame.counters.rays as f64 / secs / 1e6);
+                            speeds.push(best(opts.repeat, || {
+                                let g =
+                                    gpu.render(&ro, Shade::Color).map_err(|e| e.to_string())?;
+                                let secs = g.kernel_seconds.unwrap_or(g.frame.seconds);
+                                Ok(g.frame.counters.rays as f64 / secs / 1e6)
+                            })?);
                         }
                         let mrays = mean(&speeds);
                         rows.push(BenchRow {

@@ -176,6 +176,9 @@ enum Command {
         /// Skip the Vulkan backend even where a device exists.
         #[arg(long)]
         no_vulkan: bool,
+        /// Frames per camera and variant, triangles included; the fastest counts.
+        #[arg(long, default_value_t = 3)]
+        repeat: u32,
         #[arg(long)]
         json: bool,
     },
@@ -743,8 +746,12 @@ fn bench(
     cameras: &Option<PathBuf>,
     out: &std::path::Path,
     no_vulkan: bool,
+    repeat: u32,
     json: bool,
 ) -> Result<(), Failure> {
+    if !(1..=100).contains(&repeat) {
+        return Err(Failure(format!("--repeat {repeat}: expected 1..=100")));
+    }
     let levels = parse_levels(levels)?;
     let (width, height) = parse_res(res)?;
     let cameras = match cameras {
@@ -796,6 +803,7 @@ fn bench(
         cameras,
         out: out.to_path_buf(),
         vulkan,
+        repeat,
     };
     let rows = esvo::bench::run(scenes, &opts, &|msg| {
         bar.set_message(msg.to_string());
@@ -1608,8 +1616,11 @@ fn main() -> ExitCode {
             cameras,
             output,
             no_vulkan,
+            repeat,
             json,
-        } => bench(scenes, levels, res, cameras, output, *no_vulkan, *json),
+        } => bench(
+            scenes, levels, res, cameras, output, *no_vulkan, *repeat, *json,
+        ),
         Command::Shape {
             kind,
             output,
