@@ -42,10 +42,11 @@ pub struct BenchOptions {
     pub out: PathBuf,
     /// Also render with the Vulkan ray caster (its Mrays/s from kernel time).
     pub vulkan: bool,
-    /// Frames per camera and variant, triangles included; the fastest counts (≥ 1). The first
-    /// frame of a process or of a freshly built octree pays one-time costs (page faults of
-    /// fresh memory, cold caches, thread wake-up) that the triangles, rendered first, would
-    /// otherwise pay alone.
+    /// Frames per camera and variant, each followed by a triangle frame of the same camera
+    /// (the triangle speed of a row is measured beside it); the fastest of each counts (≥ 1).
+    /// The first frame of a process or of a freshly built octree pays one-time costs (page
+    /// faults of fresh memory, cold caches, thread wake-up) that would otherwise weigh on one
+    /// side only.
     pub repeat: u32,
 }
 
@@ -88,16 +89,9 @@ pub fn run(
             .cameras
             .clone()
             .unwrap_or_else(|| vec![Camera::framing(&scene.transform)]);
-        // The truth, once per camera.
-        let mut tri_speed = Vec::new();
+        // The truth, once per camera (its speed is measured beside each variant's).
         for (i, cam) in cams.iter().enumerate() {
-            let mut f = tr::render_triangles(&scene, &m, cam, &scene.transform, w, h);
-            let mut speed = f.mrays_per_second();
-            for _ in 1..opts.repeat {
-                f = tr::render_triangles(&scene, &m, cam, &scene.transform, w, h);
-                speed = speed.max(f.mrays_per_second());
-            }
-            tri_speed.push(speed);
+            let f = tr::render_triangles(&scene, &m, cam, &scene.transform, w, h);
             let png = tmp.join(format!("{name}-{i}-triangles.png"));
             output::write_png(
                 &png,
@@ -107,8 +101,10 @@ pub fn run(
             )?;
             tr::write_triangle_aux(&tmp.join(format!("{name}-{i}-triangles.exr")), &m, &f)?;
         }
-        let tri_mrays = mean(&tri_speed);
         step(&format!("{name}: triangles"));
+        let tri_frame = |cam: &Camera| {
+            tr::render_triangles(&scene, &m, cam, &scene.transform, w, h).mrays_per_second()
+        };
         for &level in &opts.levels {
             for contours in [false, true] {
                 let variant = if contours { "contours" } else { "cubes" };
@@ -167,25 +163,30 @@ pub fn run(
                 }
                 for backend in [Backend::CpuScalar, Backend::Cpu] {
                     for beam in [false, true] {
-                        let speeds = cams
-                            .iter()
-                            .map(|cam| {
-                                let ro = RenderOptions {
-                                    width: w,
-                                    height: h,
-                                    camera: *cam,
-                                    backend,
-                                    beam,
-                                    contours,
-                                    lod: 1.0,
-                                };
-                                best(opts.repeat, || {
-                                    let f = render::render(&o, &ro);
-                                    Ok(f.counters.rays as f64 / f.seconds / 1e6)
-                                })
-                            })
-                            .collect::<Result<Vec<f64>, String>>()?;
-                        let mrays = mean(&speeds);
+                        // Voxel and triangle frames alternate, so that both see the same
+                        // machine (a load that changes during the run would otherwise bias
+                        // the ratio).
+                        let (mut speeds, mut tri) = (Vec::new(), Vec::new());
+                        for cam in &cams {
+                            let ro = RenderOptions {
+                                width: w,
+                                height: h,
+                                camera: *cam,
+                                backend,
+                                beam,
+                                contours,
+                                lod: 1.0,
+                            };
+                            let (mut v, mut t) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+                            for _ in 0..opts.repeat.max(1) {
+                                let f = render::render(&o, &ro);
+                                v = v.max(f.counters.rays as f64 / f.seconds / 1e6);
+                                t = t.max(tri_frame(cam));
+                            }
+                            speeds.push(v);
+                            tri.push(t);
+                        }
+                        let (mrays, tri_mrays) = (mean(&speeds), mean(&tri));
                         rows.push(BenchRow {
                             scene: name.clone(),
                             level,
@@ -219,7 +220,7 @@ pub fn run(
                     let mut gpu =
                         crate::gpu_trace::VulkanTracer::new(&o, None).map_err(|e| e.to_string())?;
                     for beam in [false, true] {
-                        let mut speeds = Vec::new();
+                        let (mut speeds, mut tri) = (Vec::new(), Vec::new());
                         for cam in &cams {
                             let ro = RenderOptions {
                                 width: w,
@@ -231,17 +232,18 @@ pub fn run(
                                 lod: 1.0,
                             };
                             speeds.push(best(opts.repeat, || {
-                                let g =
-                                    gpu.render(&ro, Shade::Color).map_err(|e| e.to_string())?;
+                                let g = gpu.render(&ro, Shade::Color).map_err(|e| e.to_string())?;
                                 let secs = g.kernel_seconds.unwrap_or(g.frame.seconds);
                                 Ok(g.frame.counters.rays as f64 / secs / 1e6)
                             })?);
+                            tri.push(best(opts.repeat, || Ok(tri_frame(cam)))?);
                         }
-                        let mrays = mean(&speeds);
+                        let (mrays, tri_mrays) = (mean(&speeds), mean(&tri));
                         rows.push(BenchRow {
                             backend: "vulkan".into(),
                             beam,
                             mrays_per_s: mrays,
+                            triangle_mrays_per_s: tri_mrays,
                             speed_ratio: mrays / tri_mrays.max(1e-12),
                             ..rows.last().expect("a CPU row of this variant").clone()
                         });
