@@ -739,16 +739,25 @@ fn parse_levels(s: &str) -> Result<Vec<u32>, Failure> {
     Ok((a..=b).collect())
 }
 
-fn bench(
-    scenes: &[PathBuf],
-    levels: &str,
-    res: &str,
-    cameras: &Option<PathBuf>,
-    out: &std::path::Path,
+/// `esvo bench`'s flags.
+struct BenchArgs<'a> {
+    levels: &'a str,
+    res: &'a str,
+    cameras: &'a Option<PathBuf>,
+    out: &'a std::path::Path,
     no_vulkan: bool,
     repeat: u32,
-    json: bool,
-) -> Result<(), Failure> {
+}
+
+fn bench(scenes: &[PathBuf], a: BenchArgs, json: bool) -> Result<(), Failure> {
+    let BenchArgs {
+        levels,
+        res,
+        cameras,
+        out,
+        no_vulkan,
+        repeat,
+    } = a;
     if !(1..=100).contains(&repeat) {
         return Err(Failure(format!("--repeat {repeat}: expected 1..=100")));
     }
@@ -1619,7 +1628,16 @@ fn main() -> ExitCode {
             repeat,
             json,
         } => bench(
-            scenes, levels, res, cameras, output, *no_vulkan, *repeat, *json,
+            scenes,
+            BenchArgs {
+                levels,
+                res,
+                cameras,
+                out: output,
+                no_vulkan: *no_vulkan,
+                repeat: *repeat,
+            },
+            *json,
         ),
         Command::Shape {
             kind,
