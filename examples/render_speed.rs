@@ -1,7 +1,8 @@
 //! Render speed without loading: `cargo run --release --example render_speed -- FILE.esvo
 //! CAMERA.json... [--res WxH] [--repeat N]`. Loads the octree once, then renders every camera
 //! `N` times (default 3) with each CPU backend, beam off and on, contours on, LOD 1 px (and,
-//! with `--mesh MESH`, the mesh through the obvhs triangle baseline, same rays), and
+//! with `--mesh MESH`, the mesh through the obvhs triangle baseline, same rays), the variants
+//! taking turns camera by camera and repeat by repeat (so a changing load falls on all), and
 //! prints the best frame time per camera summed over cameras as Mrays/s, and Mrays per second
 //! of CPU time of all threads (from `/proc/self/task/*/schedstat` on Linux; steadier than wall
 //! time when other work shares the cores). Used to profile the
@@ -41,31 +42,15 @@ fn main() {
         .iter()
         .map(|c| Camera::from_json(Path::new(c)).expect("camera"))
         .collect();
-    if let Some(m) = &mesh {
-        let m = esvo::mesh::load(Path::new(m), &Default::default()).expect("mesh");
+    let mesh = mesh.map(|m| {
+        let m = esvo::mesh::load(Path::new(&m), &Default::default()).expect("mesh");
         let scene = render::triangles::TriangleScene::new(&m).expect("triangles");
-        let (mut total, mut total_cpu) = (0.0, 0.0);
-        for cam in &cams {
-            let (mut best, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
-            for _ in 0..repeat {
-                let c0 = render::process_cpu_seconds().unwrap_or(0.0);
-                let t0 = std::time::Instant::now();
-                render::triangles::render_triangles(&scene, &m, cam, &f.header.transform, w, h);
-                best = best.min(t0.elapsed().as_secs_f64());
-                best_cpu = best_cpu.min(render::process_cpu_seconds().unwrap_or(0.0) - c0);
-            }
-            total += best;
-            total_cpu += best_cpu;
-        }
-        let rays = (w * h) as f64 * cams.len() as f64;
-        println!(
-            "{:20} {:7.2} Mrays/s {:7.2} Mrays/cpu-s ({:.3} s for {} frames)",
-            "triangles",
-            rays / total / 1e6,
-            rays / total_cpu / 1e6,
-            total,
-            cams.len()
-        );
+        (m, scene)
+    });
+    // Variants: the triangles (with --mesh) and each CPU backend, beam off and on.
+    let mut names = Vec::new();
+    if mesh.is_some() {
+        names.push(("triangles".to_string(), None));
     }
     for backend in [Backend::CpuScalar, Backend::Cpu] {
         for beam in [false, true] {
@@ -77,39 +62,66 @@ fn main() {
             if only.as_ref().is_some_and(|o| !name.starts_with(o.as_str())) {
                 continue;
             }
-            let mut total = 0.0;
-            let mut total_cpu = 0.0;
-            let mut iterations = 0.0;
-            for cam in &cams {
-                let opts = RenderOptions {
-                    width: w,
-                    height: h,
-                    camera: *cam,
-                    backend,
-                    beam,
-                    contours: true,
-                    lod: 1.0,
-                };
-                let mut best = f64::INFINITY;
-                let mut best_cpu = f64::INFINITY;
-                for _ in 0..repeat {
-                    let c0 = render::process_cpu_seconds().unwrap_or(0.0);
-                    let frame = render::render(&o, &opts);
-                    best_cpu = best_cpu.min(render::process_cpu_seconds().unwrap_or(0.0) - c0);
-                    best = best.min(frame.seconds);
-                    iterations = frame.counters.iterations as f64 / frame.counters.rays as f64;
-                }
-                total += best;
-                total_cpu += best_cpu;
-            }
-            let rays = (w * h) as f64 * cams.len() as f64;
-            println!(
-                "{name:20} {:7.2} Mrays/s {:7.2} Mrays/cpu-s ({:.3} s for {} frames, last iterations/ray {iterations:.1})",
-                rays / total / 1e6,
-                rays / total_cpu / 1e6,
-                total,
-                cams.len()
-            );
+            names.push((name, Some((backend, beam))));
         }
+    }
+    // Per variant: summed best wall and CPU seconds, last iterations per ray. Every repeat
+    // renders each variant once, camera by camera, so that all variants see the same machine.
+    let mut total = vec![(0.0f64, 0.0f64, 0.0f64); names.len()];
+    for cam in &cams {
+        let mut best = vec![(f64::INFINITY, f64::INFINITY); names.len()];
+        for _ in 0..repeat {
+            for (k, (_, variant)) in names.iter().enumerate() {
+                let c0 = render::process_cpu_seconds().unwrap_or(0.0);
+                let seconds = match variant {
+                    None => {
+                        let (m, scene) = mesh.as_ref().expect("mesh");
+                        let t0 = std::time::Instant::now();
+                        render::triangles::render_triangles(
+                            scene,
+                            m,
+                            cam,
+                            &f.header.transform,
+                            w,
+                            h,
+                        );
+                        t0.elapsed().as_secs_f64()
+                    }
+                    Some((backend, beam)) => {
+                        let opts = RenderOptions {
+                            width: w,
+                            height: h,
+                            camera: *cam,
+                            backend: *backend,
+                            beam: *beam,
+                            contours: true,
+                            lod: 1.0,
+                        };
+                        let frame = render::render(&o, &opts);
+                        total[k].2 = frame.counters.iterations as f64 / frame.counters.rays as f64;
+                        frame.seconds
+                    }
+                };
+                let cpu = render::process_cpu_seconds().unwrap_or(0.0) - c0;
+                best[k] = (best[k].0.min(seconds), best[k].1.min(cpu));
+            }
+        }
+        for (t, b) in total.iter_mut().zip(&best) {
+            (t.0, t.1) = (t.0 + b.0, t.1 + b.1);
+        }
+    }
+    let rays = (w * h) as f64 * cams.len() as f64;
+    for ((name, variant), (wall, cpu, iterations)) in names.iter().zip(&total) {
+        let it = if variant.is_some() {
+            format!(", last iterations/ray {iterations:.1}")
+        } else {
+            String::new()
+        };
+        println!(
+            "{name:20} {:7.2} Mrays/s {:7.2} Mrays/cpu-s ({wall:.3} s for {} frames{it})",
+            rays / wall / 1e6,
+            rays / cpu / 1e6,
+            cams.len()
+        );
     }
 }
