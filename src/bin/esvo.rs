@@ -1162,6 +1162,8 @@ fn render(a: RenderArgs) -> Result<(), Failure> {
     let f = file::read(a.file).map_err(|e| at(&e))?;
     let o = octree::layout(&f.tree, f.header.transform).map_err(|e| at(&e))?;
     octree::validate::validate(&o).map_err(|e| at(&e))?;
+    // The decoded tree is not needed any more: its memory goes back before the frame is made.
+    drop(f);
     let camera = camera_of(&a, &o.transform)?;
     let ss = a.supersample;
     let (tw, th) = traced_res(ss, width, height)?;
