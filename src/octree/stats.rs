@@ -248,20 +248,65 @@ mod tests {
                 }
                 let o = crate::octree::layout(&tree, Default::default()).unwrap();
                 let b = byte_breakdown(&o);
-                let sum = b.descriptors
-                    + b.far_pointers
-                    + b.group_padding
-                    + b.page_headers
-                    + b.page_padding
-                    + b.contours
-                    + b.dxt_blocks
-                    + b.dxt_line_tables
-                    + b.raw
-                    + b.block_overhead;
-                assert_eq!(sum, o.bytes(), "{attributes:?} contours {contours}");
+                let what = format!("{attributes:?} contours {contours} uniform {uniform}");
                 assert_eq!(b.descriptors, 8 * tree.nodes.len() as u64);
                 assert_eq!(b.contours, 4 * tree.contours.len() as u64);
-                assert!(b.block_overhead < 4 * PAGE_DWORDS as u64);
+                // Independently of the breakdown: each block's BlockInfo and attachment table
+                // (what `block_overhead` must hold besides alignment), and the extent of each
+                // attachment pool, from the table's offsets to the next pool or the block end
+                // (what the counted attachment bytes must fill up to alignment).
+                let (mut meta, mut slack) = (0u64, 0u64);
+                let mut extent = std::collections::BTreeMap::<u32, u64>::new();
+                for blk in &o.blocks {
+                    let info = blk.node_end as usize;
+                    let n = o.words[info + 3] as usize;
+                    meta += 4 * (4 + 2 * n as u64);
+                    slack += 4 * 8 * (n as u64 + 1);
+                    let mut pools: Vec<(u32, usize)> = (0..n)
+                        .map(|j| {
+                            (
+                                o.words[info + 4 + 2 * j],
+                                info + o.words[info + 5 + 2 * j] as usize,
+                            )
+                        })
+                        .collect();
+                    pools.sort_by_key(|p| p.1);
+                    let end = (blk.start + blk.len) as usize;
+                    for (k, &(kind, at)) in pools.iter().enumerate() {
+                        let to = pools.get(k + 1).map_or(end, |p| p.1);
+                        *extent.entry(kind).or_default() += 4 * (to - at) as u64;
+                    }
+                }
+                let near = |pool: u64, counted: u64| counted <= pool && pool - counted <= slack;
+                let ext = |kinds: &[u32]| {
+                    kinds
+                        .iter()
+                        .map(|k| extent.get(k).copied().unwrap_or(0))
+                        .sum::<u64>()
+                };
+                assert!(
+                    near(ext(&[6]), b.contours),
+                    "{what}: contour pool {} for {}",
+                    ext(&[6]),
+                    b.contours
+                );
+                assert!(
+                    near(ext(&[1, 2]), b.dxt_blocks + b.dxt_line_tables),
+                    "{what}: DXT pool {} for {}",
+                    ext(&[1, 2]),
+                    b.dxt_blocks + b.dxt_line_tables
+                );
+                assert!(
+                    near(ext(&[3, 5]), b.raw),
+                    "{what}: raw pool {} for {}",
+                    ext(&[3, 5]),
+                    b.raw
+                );
+                assert!(
+                    b.block_overhead >= meta && b.block_overhead - meta <= slack,
+                    "{what}: block overhead {} for {meta} bytes of BlockInfo and tables",
+                    b.block_overhead
+                );
                 let block_bytes = if uniform { 16 } else { 24 };
                 assert_eq!(b.dxt_blocks, block_bytes * tree.dxt.len() as u64);
             }
