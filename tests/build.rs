@@ -533,18 +533,8 @@ fn the_tree_does_not_depend_on_threads_or_where_slices_begin() {
                     Some((tree, r)) => {
                         assert!(*tree == b.tree, "tree, contours {contours}");
                         assert_eq!(r.len(), reports.len(), "slice count, contours {contours}");
-                        // A build-data record names its parent slice by id, and ids are
-                        // handed out as slices finish: the record's size (`data_bytes`, a
-                        // varint) may differ by a byte between thread counts. Nothing the
-                        // build outputs depends on it; everything else must be equal.
-                        for (i, (x, y)) in r.iter().zip(&reports).enumerate() {
-                            let same = build::slice::SliceReport {
-                                data_bytes: x.data_bytes,
-                                ..y.clone()
-                            };
-                            assert_eq!(*x, same, "slice report {i}, contours {contours}");
-                            assert!(x.data_bytes.abs_diff(y.data_bytes) <= 4, "slice {i}");
-                        }
+                        // Slice reports, build-data record sizes included, are the same.
+                        assert!(*r == reports, "slice reports, contours {contours}");
                     }
                 }
             } else {

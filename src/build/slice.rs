@@ -56,7 +56,7 @@ pub const REFINE_GEOMETRY: u8 = 1;
 /// Build data flag: the geometry is good enough, its encoded attributes are not.
 pub const REFINE_ATTRIBUTES: u8 = 2;
 
-const MAGIC: [u8; 4] = *b"EBD1";
+const MAGIC: [u8; 4] = *b"EBD2";
 const NONE: u32 = u32::MAX;
 
 /// Where and how big build slices are.
@@ -97,8 +97,6 @@ pub struct VoxelData {
 /// One unbuilt slice: its place in the tree and its root voxels' build data.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct SliceData {
-    /// The slice whose bottom these voxels are (`u32::MAX` for the root slice).
-    pub parent: u32,
     /// Level of the root voxels.
     pub level: u32,
     pub cube_level: u32,
@@ -166,7 +164,6 @@ impl SliceData {
     /// deltas, contour words little-endian), and a CRC-32 of all of it (docs/BUILD.md).
     pub fn encode(&self) -> Vec<u8> {
         let mut out = MAGIC.to_vec();
-        put_var(&mut out, self.parent as u64);
         out.extend([self.level as u8, self.cube_level as u8, self.depth as u8]);
         for c in self.cube {
             put_var(&mut out, c as u64);
@@ -209,7 +206,6 @@ impl SliceData {
             return Err("checksum mismatch".into());
         }
         let mut r = Reader { b: body, at: 4 };
-        let parent = r.var32("parent")?;
         let (level, cube_level, depth) = (r.byte()? as u32, r.byte()? as u32, r.byte()? as u32);
         // A child slice's cube holds whole sibling groups (their children share DXT blocks).
         if cube_level > level
@@ -292,7 +288,6 @@ impl SliceData {
             return Err(format!("{} bytes after the last voxel", body.len() - r.at));
         }
         Ok(SliceData {
-            parent,
             level,
             cube_level,
             cube,
@@ -965,7 +960,6 @@ impl Ctx<'_> {
         let mut children = Vec::with_capacity(parts.len());
         for part in &parts {
             let child = SliceData {
-                parent: id as u32,
                 level: bottom,
                 cube_level: part.cube_level,
                 cube: part.cube,
@@ -1062,7 +1056,6 @@ impl Ctx<'_> {
             &mut root,
         );
         let data = SliceData {
-            parent: NONE,
             level: 0,
             cube_level: 0,
             cube: [0; 3],
@@ -1195,7 +1188,6 @@ mod tests {
 
     fn sample() -> SliceData {
         SliceData {
-            parent: 3,
             level: 6,
             cube_level: 2,
             cube: [1, 2, 3],
