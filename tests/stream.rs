@@ -191,7 +191,10 @@ fn budget_holds_and_evicting_everything_then_reloading_gives_the_same_frames() {
     let dir = tempfile::tempdir().unwrap();
     let (path, full) = sphere_file(dir.path(), AttributeKind::Dxt);
     let everything = resident_size_of_everything(&path);
-    let budget = everything / 3;
+    // Half of what everything takes (the blocks are compact now, so half holds about what a third
+    // held when every slice was its own block with far-pointer slots; what matters is that
+    // not everything fits).
+    let budget = everything / 2;
     let mut s = Streamer::open(&path, stream_opts(budget, 3)).unwrap();
     let mut frames = Vec::new();
     let mut images = Vec::new();
@@ -204,7 +207,7 @@ fn budget_holds_and_evicting_everything_then_reloading_gives_the_same_frames() {
         assert!(st.slices_loaded > 0 || !frames.is_empty());
         assert!(
             s.resident_slices().len() < s.slice_count(),
-            "a third cannot hold it all"
+            "half cannot hold it all"
         );
         let f = render::render(s.octree(), &opts(cam));
         assert!(f.hits.iter().any(|h| h.is_some()));
@@ -217,7 +220,7 @@ fn budget_holds_and_evicting_everything_then_reloading_gives_the_same_frames() {
         )));
         frames.push(f);
     }
-    // Streamed frames at a third of the full size stay close to the full ones where it matters
+    // Streamed frames at half the full size stay close to the full ones where it matters
     // (the near camera sees fine voxels).
     let near = &frames[1];
     let full_near = render::render(&full, &opts(cameras()[1]));
@@ -232,7 +235,7 @@ fn budget_holds_and_evicting_everything_then_reloading_gives_the_same_frames() {
     let full_img = render::to_srgb8(&render::shade(&full, &full_near, &ro, Shade::Color));
     let flip = esvo::compare::diff_rgb8(W, H, &images[1], &full_img);
     eprintln!(
-        "near view at a third of the full size: {same_level} of {hits} pixels at full resolution, FLIP mean {:.4}",
+        "near view at half the full size: {same_level} of {hits} pixels at full resolution, FLIP mean {:.4}",
         flip.flip_mean
     );
     assert!(same_level * 2 >= hits, "{same_level} of {hits}");
@@ -385,49 +388,53 @@ fn vulkan_renders_the_streamed_octree() {
     let dir = tempfile::tempdir().unwrap();
     let (path, _) = sphere_file(dir.path(), AttributeKind::Dxt);
     let all = resident_size_of_everything(&path);
-    let mut s = Streamer::open(&path, stream_opts(all / 3, 2)).unwrap();
+    let mut s = Streamer::open(&path, stream_opts(all / 2, 2)).unwrap();
     let Some(mut gpu) = vulkan(s.octree()) else {
         return;
     };
     s.take_dirty_pages();
+    let mut refused = 0;
     for cam in cameras() {
         s.update(&[view(&s, &cam)]);
         let dirty = s.take_dirty_pages();
         // A block that changed, corrupted: refused (only blocks that changed are checked again,
         // and they are checked in full).
-        let bad = corrupt_a_changed_block(s.octree(), &dirty);
-        let e = gpu.update(&bad, &dirty).unwrap_err();
-        assert!(e.to_string().contains("validation"), "{e}");
-        // The refused update left the device copy behind: the next one copies everything.
-        gpu.update(s.octree(), &[]).unwrap();
+        // (None when the update changed nothing but the trunk, which holds the root.)
+        if let Some(bad) = corrupt_a_changed_block(s.octree(), &dirty) {
+            let e = gpu.update(&bad, &dirty).unwrap_err();
+            assert!(e.to_string().contains("validation"), "{e}");
+            refused += 1;
+            // The refused update left the device copy behind: the next one copies everything.
+            gpu.update(s.octree(), &[]).unwrap();
+        } else {
+            gpu.update(s.octree(), &dirty).unwrap();
+        }
         let ro = opts(cam);
         let cpu = render::render(s.octree(), &ro);
         common::assert_gpu_matches("streamed sphere", &mut gpu, s.octree(), &ro, &cpu);
     }
+    assert!(refused > 0);
 }
 
 /// A copy of `o` with an empty valid mask in the first descriptor of a block (not the root's)
-/// that has a page in `dirty`.
-fn corrupt_a_changed_block(o: &Octree, dirty: &[u32]) -> Octree {
+/// that has a page in `dirty` and a descriptor first, if there is one.
+fn corrupt_a_changed_block(o: &Octree, dirty: &[u32]) -> Option<Octree> {
     let page = esvo::octree::PAGE_DWORDS as u32;
     let root_block = o
         .blocks
         .iter()
         .position(|b| b.start <= o.root.unwrap() && o.root.unwrap() < b.start + b.len);
-    let (bi, b) = o
-        .blocks
-        .iter()
-        .enumerate()
-        .find(|&(i, b)| Some(i) != root_block && dirty.contains(&(b.start / page)))
-        .expect("a changed block");
+    let first = |b: &esvo::octree::block::BlockRange| {
+        b.start as usize + esvo::octree::block::node_align(o.attributes)
+    };
+    let (_, b) = o.blocks.iter().enumerate().find(|&(i, b)| {
+        Some(i) != root_block
+            && dirty.contains(&(b.start / page))
+            && o.words[first(b)] >> 8 & 0xff != 0
+    })?;
     let mut bad = o.clone();
-    let first = b.start as usize + esvo::octree::block::node_align(o.attributes);
-    assert!(
-        bad.words[first] >> 8 & 0xff != 0,
-        "block {bi}: a descriptor first"
-    );
-    bad.words[first] &= !0xff00;
-    bad
+    bad.words[first(b)] &= !0xff00;
+    Some(bad)
 }
 
 #[test]
@@ -459,7 +466,9 @@ fn incremental_validation_checks_the_changed_blocks_and_refuses_corruption() {
         let dirty = s.take_dirty_pages();
         if step % 5 == 4 && !dirty.is_empty() {
             // Refused, then everything is checked again.
-            let bad = corrupt_a_changed_block(s.octree(), &dirty);
+            let Some(bad) = corrupt_a_changed_block(s.octree(), &dirty) else {
+                continue;
+            };
             assert!(validate(&bad).is_err());
             assert!(v.update(&bad, &dirty).is_err(), "step {step}");
             v.update(s.octree(), &dirty).unwrap();

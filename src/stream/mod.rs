@@ -52,8 +52,8 @@ use crate::octree::file::{self, Header, SliceInfo};
 use crate::octree::{PAGE_BYTES, PAGE_DWORDS};
 use crate::render::{Camera, RayGen};
 
-mod slice;
-use slice::SliceBlock;
+mod relayout;
+use relayout::NONE;
 
 /// What went wrong while opening or streaming.
 #[derive(Debug, thiserror::Error)]
@@ -114,6 +114,10 @@ pub struct UpdateStats {
     pub seconds: f64,
     /// Blocks moved by compaction.
     pub blocks_moved: u64,
+    /// Loads (each merges a level into its block), loads that split their block, unloads.
+    pub merges: u64,
+    pub splits: u64,
+    pub unmerges: u64,
     /// Nothing more would improve the score within the budget.
     pub converged: bool,
 }
@@ -130,6 +134,9 @@ impl std::ops::AddAssign for UpdateStats {
         self.feedback_seconds += o.feedback_seconds;
         self.seconds += o.seconds;
         self.blocks_moved += o.blocks_moved;
+        self.merges += o.merges;
+        self.splits += o.splits;
+        self.unmerges += o.unmerges;
         self.converged = o.converged;
     }
 }
@@ -167,79 +174,88 @@ impl View {
     }
 }
 
-/// One node (non-leaf voxel) of a resident slice that has a far-pointer slot (its children
-/// can come from a child slice): 16 bytes.
+/// What a block of the arena stands for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-struct NodeRec {
-    /// Bits 0..23: the position (nodes with slots lie above level 22); bits 24..31 of x: the
-    /// valid mask; of y: the slot's distance from the descriptor in qwords.
-    packed: [u32; 3],
-    /// Arena address of its descriptor (block-relative until placed).
-    desc: u32,
+enum Kind {
+    /// A trunk block: group slots of the top levels.
+    Trunk,
+    /// The block of this unloaded slice (whose parent is loaded): the resident voxels of the
+    /// slice's cube below the trunk.
+    Slice(u32),
+    /// The final block of this loaded slice: the regions of its cube that no child slice
+    /// refines (or all of its cube below the trunk when it has no child slices).
+    Final(u32),
 }
 
-const XYZ_BITS: u32 = 24;
-
-impl NodeRec {
-    fn new(xyz: [u32; 3], valid: u8, desc: u32, slot: u32) -> NodeRec {
-        debug_assert!(xyz.iter().all(|&c| c < 1 << XYZ_BITS) && slot > desc);
-        debug_assert!((slot - desc) / 2 < 256);
-        NodeRec {
-            packed: [
-                xyz[0] | (valid as u32) << XYZ_BITS,
-                xyz[1] | ((slot - desc) / 2) << XYZ_BITS,
-                xyz[2],
-            ],
-            desc,
-        }
-    }
-    fn xyz(&self) -> [u32; 3] {
-        self.packed.map(|c| c & ((1 << XYZ_BITS) - 1))
-    }
-    fn valid(&self) -> u8 {
-        (self.packed[0] >> XYZ_BITS) as u8
-    }
-    /// Arena address of its far-pointer slot.
-    fn slot(&self) -> u32 {
-        self.desc + 2 * (self.packed[1] >> XYZ_BITS)
-    }
-}
-
+/// One block of the arena.
 #[derive(Clone, Debug)]
-struct Resident {
-    /// First page of the block.
+struct BlockRec {
+    /// First page.
     page: u32,
     pages: u32,
-    nodes: Vec<NodeRec>,
+    kind: Kind,
+    /// The trunk descriptors whose far-pointer slots lead into the block (patched when it moves).
+    roots: Vec<u32>,
+}
+
+/// Bookkeeping bytes of a block record.
+fn rec_bytes(roots: usize) -> u64 {
+    (std::mem::size_of::<BlockRec>() + 4 * roots) as u64
+}
+
+/// A loaded slice.
+#[derive(Clone, Debug)]
+struct Resident {
     children_loaded: u32,
-    bytes: u64,
+    /// The trunk group slots its load added (the voxels near its cube's old block root).
+    trunk: Vec<u32>,
+    /// Its final block, or [`NONE`].
+    final_block: u32,
 }
 
-fn bookkeeping_bytes(nodes: usize) -> u64 {
-    (std::mem::size_of::<Resident>() + nodes * std::mem::size_of::<NodeRec>()) as u64
-}
-
-/// A decoded slice whose block is laid out, ready to be placed.
+/// A slice read and merged into new blocks, ready to be placed (it depends only on the file:
+/// the block it merges into holds exactly the levels of its ancestors).
 struct Prepared {
-    /// Resident bytes it will take.
-    bytes: u64,
-    pages: u32,
-    /// The block (block-relative addresses; links index the parent slice's nodes).
-    block: SliceBlock,
+    /// The new blocks (laid out at address 0) and what each stands for.
+    blocks: Vec<(Kind, relayout::NewBlock)>,
+    /// The new trunk groups in walk order; their parents are trunk-local indices (or
+    /// [`NONE`]: the cube voxel's descriptor), their contours and attributes index
+    /// `trunk_words`.
+    trunk: Vec<relayout::Group>,
+    trunk_words: Vec<u32>,
+    /// The cube voxel's new non-leaf mask.
+    root_nonleaf: u8,
+    /// Per child slice: its cube voxel's descriptor in a new trunk group (trunk-local index
+    /// and rank), when the child slices split the cube.
+    kid_desc: Option<Vec<(u32, u8)>>,
 }
 
-/// The reusable buffers of one decoding reader.
+/// The reusable buffers of one reader.
 #[derive(Default)]
 struct Worker {
     payload: Vec<u32>,
-    scratch: slice::Scratch,
+    groups: Vec<relayout::Group>,
+    scratch: relayout::Scratch,
+    members: Vec<Vec<u32>>,
 }
 
 /// Resident leaf slices, lowest score first (lazy: entries are checked when popped).
 type Leaves = std::collections::BinaryHeap<std::cmp::Reverse<(i32, std::cmp::Reverse<u32>)>>;
 
-/// Slices read and decoded ahead, by slice id (a slice's block depends only on the file).
+/// Slices read and merged ahead, by slice id.
 type Ahead = std::collections::HashMap<u32, Result<Prepared, String>>;
+
+/// What the loads and unloads of an update did to the blocks.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct BlockOps {
+    /// Loads that merged a slice's level into its block (every load).
+    pub merges: u64,
+    /// Loads that split the block: one block per child slice, the voxels near the old block
+    /// root into the trunk.
+    pub splits: u64,
+    /// Unloads: the blocks of a slice's children and its trunk voxels became its block again.
+    pub unmerges: u64,
+}
 
 /// An `.esvo` file streamed into a bounded arena.
 pub struct Streamer {
@@ -247,27 +263,42 @@ pub struct Streamer {
     file: File,
     pub header: Header,
     slices: Vec<SliceInfo>,
+    kinds: relayout::Kinds,
+    trunk_layout: relayout::TrunkLayout,
     octree: Octree,
+    /// Block record of each page.
     page_owner: Vec<u32>,
+    recs: Vec<Option<BlockRec>>,
+    free_recs: Vec<u32>,
+    /// Trunk block records, highest first (they grow down from the top of the arena).
+    trunk_blocks: Vec<u32>,
+    /// Free trunk group slots (addresses), ascending; the highest is used first.
+    trunk_free: Vec<u32>,
     resident: Vec<Option<Resident>>,
+    /// Per slice loaded or loadable: its cube voxel's descriptor (in the trunk), else [`NONE`].
+    cube_desc: Vec<u32>,
+    /// Per unloaded slice whose parent is loaded: its block record ([`NONE`]: empty).
+    frontier: Vec<u32>,
     failed: Vec<Option<String>>,
     scores: Vec<f32>,
     opts: StreamOptions,
     directory_bytes: u64,
-    used_bytes: u64,
+    /// Bookkeeping bytes of the blocks, the trunk and the loaded slices.
+    book_bytes: u64,
     peak_bytes: u64,
     dirty: Vec<bool>,
     warnings: Vec<String>,
     /// Blocks moved by compaction since the last update step.
     moved: u64,
+    ops: BlockOps,
     /// The reader threads (none for one).
     readers: Option<rayon::ThreadPool>,
-    /// Slices read and decoded ahead (at most `2 × io_threads`), kept between updates.
+    /// Slices read and merged ahead (at most `2 × io_threads`), kept between updates.
     ahead: Ahead,
-    /// Decoding buffers, one per reader at work.
+    /// Reader buffers, one per reader at work.
     workers: std::sync::Mutex<Vec<Worker>>,
-    /// Block buffers of placed slices, for the next decodes.
-    spare: std::sync::Mutex<Vec<Vec<u32>>>,
+    /// Unloading's buffers.
+    unload: UnloadBuf,
     /// Pages without an owner.
     free_pages: u32,
     /// No free page lies below this one.
@@ -287,8 +318,14 @@ impl Streamer {
         let mut dir = vec![0u8; (d1 - d0) as usize];
         read_at(&file, &mut dir, d0).map_err(|e| at(&e))?;
         let slices = file::parse_directory_bytes(&dir, &header, file_len).map_err(|e| at(&e))?;
-        let directory_bytes = (slices.len() * std::mem::size_of::<SliceInfo>()) as u64
-            + (slices.len() * (std::mem::size_of::<Option<Resident>>() + 4 + 24)) as u64;
+        // Per slice: its entry, its state, cube descriptor, frontier block, score and failure.
+        let directory_bytes = (slices.len()
+            * (std::mem::size_of::<SliceInfo>()
+                + std::mem::size_of::<Option<Resident>>()
+                + 4
+                + 4
+                + 4
+                + std::mem::size_of::<Option<String>>())) as u64;
         // The arena holds what the budget leaves after the directory.
         let pages = opts.budget_bytes.saturating_sub(directory_bytes) / PAGE_BYTES as u64;
         if pages < 2 || directory_bytes >= opts.budget_bytes {
@@ -301,32 +338,46 @@ impl Streamer {
             return Err(at(&"memory budget above 8 GiB"));
         }
         let n = slices.len();
+        let kinds = relayout::Kinds {
+            attributes: header.attributes,
+            uniform: header.uniform_color.is_some(),
+            contours: header.flags & file::FLAG_CONTOURS != 0,
+        };
         let mut s = Streamer {
             path: path.to_path_buf(),
             file,
             header,
             slices,
+            kinds,
+            trunk_layout: relayout::TrunkLayout::new(&kinds),
             octree: Octree {
                 words: vec![0; pages as usize * PAGE_DWORDS],
                 root: None,
                 blocks: Vec::new(),
                 levels: header.levels,
                 attributes: header.attributes,
-                has_contours: header.flags & file::FLAG_CONTOURS != 0,
+                has_contours: kinds.contours,
                 transform: header.transform,
                 uniform_color: header.uniform_color,
             },
             page_owner: vec![FREE; pages as usize],
+            recs: Vec::new(),
+            free_recs: Vec::new(),
+            trunk_blocks: Vec::new(),
+            trunk_free: Vec::new(),
             resident: vec![None; n],
+            cube_desc: vec![NONE; n],
+            frontier: vec![NONE; n],
             failed: vec![None; n],
             scores: vec![0.0; n],
             opts,
             directory_bytes,
-            used_bytes: directory_bytes,
+            book_bytes: 0,
             peak_bytes: directory_bytes,
             dirty: vec![false; pages as usize],
             warnings: Vec::new(),
             moved: 0,
+            ops: BlockOps::default(),
             readers: (opts.io_threads > 1)
                 .then(|| {
                     rayon::ThreadPoolBuilder::new()
@@ -338,7 +389,7 @@ impl Streamer {
                 .flatten(),
             ahead: Ahead::new(),
             workers: Default::default(),
-            spare: Default::default(),
+            unload: UnloadBuf::default(),
             free_pages: pages as u32,
             first_free: 0,
         };
@@ -349,10 +400,10 @@ impl Streamer {
                 opts.budget_bytes
             )));
         }
+        s.ops = BlockOps::default();
         Ok(s)
     }
 
-    /// The resident octree: every ray caster can trace it as it is.
     pub fn octree(&self) -> &Octree {
         &self.octree
     }
@@ -367,7 +418,26 @@ impl Streamer {
 
     /// Bytes resident now: arena pages in use, the directory and the bookkeeping.
     pub fn resident_bytes(&self) -> u64 {
-        self.used_bytes
+        self.directory_bytes + self.arena_bytes() + self.book_bytes
+    }
+
+    /// Bytes of the trunk blocks (part of [`arena_bytes`](Self::arena_bytes)).
+    pub fn trunk_bytes(&self) -> u64 {
+        self.trunk_blocks.len() as u64 * self.trunk_layout.pages() as u64 * PAGE_BYTES as u64
+    }
+
+    /// Trunk group slots in use and free.
+    pub fn trunk_slots(&self) -> (u32, u32) {
+        let all = self.trunk_blocks.len() as u32 * relayout::TRUNK_SLOTS;
+        (
+            all - self.trunk_free.len() as u32,
+            self.trunk_free.len() as u32,
+        )
+    }
+
+    /// What loads and unloads did to the blocks so far.
+    pub fn block_ops(&self) -> BlockOps {
+        self.ops
     }
 
     /// Bytes of the arena pages in use (the part of the resident bytes a GPU copy holds).
@@ -414,29 +484,32 @@ impl Streamer {
         out
     }
 
-    /// Check the bookkeeping against the arena: every resident slice's parent resident, its
-    /// pages owned by it and nobody else, the byte count, the budget (tests call it after every
-    /// update).
+    /// Check the bookkeeping against the arena (tests call it after every update): the loaded
+    /// slices form a tree; every non-trunk block stands for exactly one unloaded slice whose
+    /// parent is loaded (that slice's record naming it) or is the final block of a loaded slice;
+    /// every trunk descriptor that leads into a block is listed by it and leads into it; pages
+    /// are owned by exactly the blocks; the trunk's free group slots are zero and counted; the
+    /// byte count (arena pages, directory, bookkeeping) is right and within the budget.
     pub fn check_invariants(&self) -> Result<(), String> {
-        let mut owned = vec![FREE; self.page_owner.len()];
-        let mut bytes = self.directory_bytes;
         let mut children = vec![0u32; self.slices.len()];
+        let loaded = |i: u32| self.resident.get(i as usize).is_some_and(|x| x.is_some());
+        let mut book = 0u64;
         for (i, r) in self.resident.iter().enumerate() {
             let Some(r) = r else { continue };
             let p = self.slices[i].parent;
             if i > 0 {
-                if self.resident.get(p as usize).is_none_or(|x| x.is_none()) {
+                if !loaded(p) {
                     return Err(format!("slice {i} resident without its parent {p}"));
                 }
                 children[p as usize] += 1;
             }
-            for pg in r.page..r.page + r.pages {
-                if owned[pg as usize] != FREE {
-                    return Err(format!("page {pg} owned twice"));
-                }
-                owned[pg as usize] = i as u32;
+            book += 4 * r.trunk.len() as u64;
+            if r.final_block != NONE
+                && self.recs[r.final_block as usize].as_ref().map(|b| b.kind)
+                    != Some(Kind::Final(i as u32))
+            {
+                return Err(format!("slice {i}: final block record wrong"));
             }
-            bytes += r.bytes;
         }
         for (i, r) in self.resident.iter().enumerate() {
             if let Some(r) = r {
@@ -448,8 +521,84 @@ impl Streamer {
                 }
             }
         }
+        for i in 0..self.slices.len() as u32 {
+            let frontier = !loaded(i) && i > 0 && loaded(self.slices[i as usize].parent);
+            let f = self.frontier[i as usize];
+            if f != NONE
+                && (!frontier
+                    || self.recs[f as usize].as_ref().map(|b| b.kind) != Some(Kind::Slice(i)))
+            {
+                return Err(format!("slice {i}: block record {f} does not stand for it"));
+            }
+            if i > 0 && (loaded(i) || frontier) != (self.cube_desc[i as usize] != NONE) {
+                return Err(format!(
+                    "slice {i}: cube descriptor known when it should not be, or not known"
+                ));
+            }
+        }
+        let mut owned = vec![FREE; self.page_owner.len()];
+        let mut ranges = Vec::new();
+        for (id, b) in self.recs.iter().enumerate() {
+            let Some(b) = b else { continue };
+            book += rec_bytes(b.roots.len());
+            match b.kind {
+                Kind::Trunk => {
+                    if !self.trunk_blocks.contains(&(id as u32)) {
+                        return Err(format!("trunk block {id} not listed"));
+                    }
+                }
+                Kind::Slice(s) => {
+                    if self.frontier[s as usize] != id as u32 {
+                        return Err(format!(
+                            "block {id} stands for slice {s}, which does not name it"
+                        ));
+                    }
+                }
+                Kind::Final(s) => {
+                    if self.resident[s as usize]
+                        .as_ref()
+                        .is_none_or(|r| r.final_block != id as u32)
+                    {
+                        return Err(format!(
+                            "block {id} is final for slice {s}, which does not name it"
+                        ));
+                    }
+                }
+            }
+            for pg in b.page..b.page + b.pages {
+                if owned[pg as usize] != FREE {
+                    return Err(format!("page {pg} owned twice"));
+                }
+                owned[pg as usize] = id as u32;
+            }
+            let start = b.page * PAGE_DWORDS as u32;
+            let end = start + b.pages * PAGE_DWORDS as u32;
+            ranges.push(start);
+            if b.kind != Kind::Trunk && b.roots.is_empty() {
+                return Err(format!("block {id}: nothing leads into it"));
+            }
+            for &d in &b.roots {
+                let in_trunk = self.trunk_blocks.iter().any(|&t| {
+                    let t = self.recs[t as usize].as_ref().expect("trunk");
+                    let s = t.page * PAGE_DWORDS as u32;
+                    d >= s && d < s + relayout::TRUNK_NODE_DWORDS as u32
+                });
+                let w = self.octree.words[d as usize];
+                let target = self.octree.child_group(d);
+                if !in_trunk || w & FAR_BIT == 0 || target < start || target >= end {
+                    return Err(format!(
+                        "block {id}: the trunk descriptor at {d} does not lead into it"
+                    ));
+                }
+            }
+        }
         if owned != self.page_owner {
-            return Err("page owners differ from the resident blocks".into());
+            return Err("page owners differ from the blocks".into());
+        }
+        let listed: Vec<u32> = self.octree.blocks.iter().map(|b| b.start).collect();
+        ranges.sort_unstable();
+        if listed != ranges {
+            return Err("the octree's block list differs from the blocks".into());
         }
         let free = owned.iter().filter(|&&o| o == FREE).count() as u32;
         if free != self.free_pages || owned[..self.first_free as usize].contains(&FREE) {
@@ -458,22 +607,40 @@ impl Streamer {
                 self.free_pages, self.first_free
             ));
         }
-        if bytes != self.used_bytes {
-            return Err(format!("resident bytes {} != {bytes}", self.used_bytes));
+        // The trunk: free slots zero, in its blocks, counted.
+        book += 4 * self.trunk_free.len() as u64;
+        if !self.trunk_free.windows(2).all(|w| w[0] < w[1]) {
+            return Err("trunk free list not ascending".into());
         }
-        if self.used_bytes > self.opts.budget_bytes {
+        let used: usize = self.resident.iter().flatten().map(|r| r.trunk.len()).sum();
+        if used + self.trunk_free.len() != self.trunk_blocks.len() * relayout::TRUNK_SLOTS as usize
+        {
             return Err(format!(
-                "resident {} bytes over the budget of {}",
-                self.used_bytes, self.opts.budget_bytes
+                "trunk: {used} slots used + {} free != {} slots",
+                self.trunk_free.len(),
+                self.trunk_blocks.len() * relayout::TRUNK_SLOTS as usize
             ));
         }
-        if !self
-            .octree
-            .blocks
-            .windows(2)
-            .all(|w| w[0].start < w[1].start)
-        {
-            return Err("block list not in address order".into());
+        for &g in &self.trunk_free {
+            if self.octree.words[g as usize..(g + relayout::TRUNK_SLOT_DWORDS) as usize]
+                .iter()
+                .any(|&w| w != 0)
+            {
+                return Err(format!("free trunk slot {g} not zero"));
+            }
+        }
+        if book != self.book_bytes {
+            return Err(format!(
+                "bookkeeping bytes {} != {book} counted",
+                self.book_bytes
+            ));
+        }
+        if self.resident_bytes() > self.opts.budget_bytes {
+            return Err(format!(
+                "resident {} bytes over the budget of {}",
+                self.resident_bytes(),
+                self.opts.budget_bytes
+            ));
         }
         Ok(())
     }
@@ -517,6 +684,7 @@ impl Streamer {
     pub fn update(&mut self, views: &[View]) -> UpdateStats {
         let start = Instant::now();
         let mut st = UpdateStats::default();
+        let ops = self.ops;
         let geometric: Vec<f32> = (0..self.slices.len())
             .map(|i| self.score(i, views) * 1e-3)
             .collect();
@@ -558,6 +726,9 @@ impl Streamer {
             }
         }
         self.ahead = cache;
+        st.merges = self.ops.merges - ops.merges;
+        st.splits = self.ops.splits - ops.splits;
+        st.unmerges = self.ops.unmerges - ops.unmerges;
         st.seconds = start.elapsed().as_secs_f64();
         st
     }
@@ -676,7 +847,7 @@ impl Streamer {
             if !cache.contains_key(&id) {
                 // A slice that cannot fit and has nothing to evict for it is not read: its
                 // block takes at least its payload less the split bits.
-                let room = self.opts.budget_bytes - self.used_bytes;
+                let room = self.opts.budget_bytes.saturating_sub(self.resident_bytes());
                 if self.least_bytes(id) > room {
                     let parent = self.slices[id as usize].parent;
                     let Some(v) = self.victim(&mut leaves, parent, self.scores[id as usize]) else {
@@ -708,9 +879,7 @@ impl Streamer {
                         .collect();
                     stale.sort_unstable();
                     for &(_, c) in &stale[..excess] {
-                        if let Some(Ok(p)) = cache.remove(&c) {
-                            self.recycle(p.block.words);
-                        }
+                        cache.remove(&c);
                     }
                 }
                 let t0 = Instant::now();
@@ -749,14 +918,14 @@ impl Streamer {
                     Ok(false) => {
                         // No room: evict the lowest-scoring leaf slice below this score
                         // (never the new slice's parent), or stop.
-                        let Some(v) = self.victim(&mut leaves, parent, score) else {
+                        let victim = self.victim(&mut leaves, parent, score);
+                        let Some(v) = victim.filter(|&v| self.evict(v)) else {
                             // Not placed: keep it for a later update.
                             if let Ok(p) = std::mem::replace(&mut prep, Err(String::new())) {
                                 cache.insert(id, Ok(p));
                             }
                             break Some(Outcome::Budget);
                         };
-                        self.evict(v);
                         st.slices_evicted += 1;
                         let vp = self.slices[v as usize].parent;
                         if vp != 0
@@ -785,12 +954,12 @@ impl Streamer {
         }
     }
 
-    /// A lower bound of the resident bytes slice `c` takes: its block holds at least its
-    /// payload less the split bits.
+    /// About the least resident bytes loading slice `c` adds: its blocks grow by at least its
+    /// payload less the split bits (less a page for the rounding of the pages it frees).
     fn least_bytes(&self, c: u32) -> u64 {
         let si = &self.slices[c as usize];
         let words = (si.len as usize / 4).saturating_sub(si.node_count.div_ceil(32) as usize);
-        words.div_ceil(PAGE_DWORDS).max(1) as u64 * PAGE_BYTES as u64
+        (words / PAGE_DWORDS).saturating_sub(1) as u64 * PAGE_BYTES as u64
     }
 
     /// Pop the lowest-scoring evictable leaf slice if it scores below `score` and is not
@@ -842,9 +1011,12 @@ impl Streamer {
             if leaves.is_empty() {
                 return n;
             }
+            let before = n;
             for i in leaves.into_iter().rev() {
-                self.evict(i);
-                n += 1;
+                n += self.evict(i) as u64;
+            }
+            if n == before {
+                return n;
             }
         }
     }
@@ -926,8 +1098,21 @@ fn far_offset(group: u32, desc: u32) -> u32 {
     ((group as i64 - desc as i64) / 2) as i32 as u32
 }
 
-const DESC_CHILD_BITS: u32 = 0xffff_0000 | 0xff;
 const FAR_BIT: u32 = 1 << 16;
+
+/// Pages of a block of `dwords` words.
+fn pages_of(dwords: usize) -> u32 {
+    dwords.div_ceil(PAGE_DWORDS).max(1) as u32
+}
+
+/// Reusable buffers of unloading (on the updating thread).
+#[derive(Default)]
+struct UnloadBuf {
+    groups: Vec<relayout::Group>,
+    members: Vec<u32>,
+    scratch: relayout::Scratch,
+    block: relayout::NewBlock,
+}
 
 impl Streamer {
     /// [`Self::prepare`] and the CPU time it took.
@@ -937,7 +1122,7 @@ impl Streamer {
         (read, thread_cpu_seconds() - t, r)
     }
 
-    /// Read slice `id` and decode it straight into its block (not placed yet: see
+    /// Read slice `id` and merge it with its block into new blocks (not placed yet: see
     /// [`Self::commit`]); runs in the reader threads. Returns the bytes read too.
     fn prepare(&self, id: u32) -> (u64, Result<Prepared, String>) {
         let si = self.slices[id as usize];
@@ -957,153 +1142,456 @@ impl Streamer {
             self.workers.lock().expect("workers").push(worker);
             return (0, Err(format!("read failed: {e}")));
         }
-        let r = self.decode(id, &mut worker);
+        let r = self.merge(id, &mut worker);
         self.workers.lock().expect("workers").push(worker);
         (si.len as u64, r)
     }
 
-    fn decode(&self, id: u32, worker: &mut Worker) -> Result<Prepared, String> {
+    /// Check slice `id`'s payload (in `worker.payload`) and merge it into its block.
+    fn merge(&self, id: u32, worker: &mut Worker) -> Result<Prepared, String> {
         let si = self.slices[id as usize];
-        let buf = &mut worker.payload[..si.len as usize / 4];
-        if crc32fast::hash(bytemuck::cast_slice(buf)) != si.crc {
-            return Err(file::FormatError::Slice {
+        let fail = |what: &str| {
+            file::FormatError::Slice {
                 id,
                 level: si.node_level,
                 offset: si.offset,
-                what: "checksum mismatch".into(),
+                what: what.into(),
             }
-            .to_string());
+            .to_string()
+        };
+        let Worker {
+            payload,
+            groups,
+            scratch,
+            members,
+        } = worker;
+        let w = &mut payload[..si.len as usize / 4];
+        if crc32fast::hash(bytemuck::cast_slice(w)) != si.crc {
+            return Err(fail("checksum mismatch"));
         }
         if cfg!(target_endian = "big") {
-            buf.iter_mut().for_each(|w| *w = u32::from_le(*w));
+            w.iter_mut().for_each(|x| *x = u32::from_le(*x));
         }
-        // The parents of this slice's voxels: the parent slice's nodes inside its cube.
-        let (lo, hi) = self.parent_run(id);
-        let parents = match self.resident.get(si.parent as usize) {
-            Some(Some(p)) if id != 0 => &p.nodes[lo..hi],
-            _ => &[],
+        let w = &*w;
+        let root = if id == 0 {
+            NONE
+        } else {
+            self.cube_desc[id as usize]
         };
+        if id != 0 && root == NONE {
+            return Err(fail("its cube holds no voxel of the loaded levels"));
+        }
         let kids =
             &self.slices[si.first_child as usize..(si.first_child + si.child_count) as usize];
-        let mut block = SliceBlock {
-            words: self.spare.lock().expect("spare").pop().unwrap_or_default(),
-            ..Default::default()
-        };
-        slice::decode_block(
-            id,
-            &si,
-            buf,
-            parents,
-            kids,
-            self.header.attributes,
-            self.header.uniform_color.is_some(),
-            &mut worker.scratch,
-            &mut block,
-        )?;
-        for l in &mut block.links {
-            l.0 += lo as u32;
+        let split = kids.first().is_some_and(|k| k.cube_level > si.cube_level);
+        let (walk, root_nonleaf) =
+            relayout::Walk::load(&self.octree, self.kinds, id, si, w, root, kids, groups)?;
+        let kid_desc = walk.kid_desc;
+        // Destinations: a block per child slice and the final block (split), or one block.
+        let nblocks = if split { kids.len() + 1 } else { 1 };
+        members.resize_with(nblocks.max(members.len()), Vec::new);
+        members.iter_mut().for_each(|m| m.clear());
+        let mut local = vec![NONE; groups.len()];
+        let mut trunk = Vec::new();
+        for (i, g) in groups.iter().enumerate() {
+            if g.dest == relayout::TRUNK {
+                local[i] = trunk.len() as u32;
+                trunk.push(*g);
+            } else {
+                members[g.dest as usize].push(i as u32);
+            }
         }
-        let pages = (block.words.len().div_ceil(PAGE_DWORDS)).max(1) as u32;
+        let mut blocks = Vec::new();
+        for (d, m) in members[..nblocks].iter().enumerate() {
+            if m.is_empty() {
+                continue;
+            }
+            let kind = match (split, kids.len()) {
+                (true, n) if d < n => Kind::Slice(si.first_child + d as u32),
+                (false, 1) => Kind::Slice(si.first_child),
+                _ => Kind::Final(id),
+            };
+            let bid = match kind {
+                Kind::Slice(k) => k,
+                _ => id,
+            };
+            let mut nb = relayout::NewBlock::default();
+            relayout::write_block(
+                &self.octree,
+                w,
+                &self.kinds,
+                groups,
+                m,
+                bid,
+                scratch,
+                &mut nb,
+            )
+            .map_err(|e| fail(&e))?;
+            for r in &mut nb.roots {
+                if r.0 != NONE {
+                    r.0 = local[r.0 as usize];
+                }
+            }
+            blocks.push((kind, nb));
+        }
+        for g in &mut trunk {
+            if g.parent != NONE {
+                g.parent = local[g.parent as usize];
+            }
+        }
+        let mut trunk_words = Vec::new();
+        relayout::detach(&mut trunk, &self.octree, w, &self.kinds, &mut trunk_words);
         Ok(Prepared {
-            bytes: pages as u64 * PAGE_BYTES as u64 + bookkeeping_bytes(block.nodes.len()),
-            pages,
-            block,
+            blocks,
+            trunk,
+            trunk_words,
+            root_nonleaf,
+            kid_desc: split.then(|| {
+                kid_desc
+                    .iter()
+                    .map(|&(t, r)| {
+                        if t == NONE {
+                            (NONE, 0)
+                        } else {
+                            (local[t as usize], r)
+                        }
+                    })
+                    .collect()
+            }),
         })
     }
 
-    /// Give a prepared block's buffer back for the next decode.
-    fn recycle(&self, words: Vec<u32>) {
-        let mut spare = self.spare.lock().expect("spare");
-        if spare.len() < self.opts.io_threads.max(1) {
-            spare.push(words);
-        }
-    }
-
-    /// The run of the parent slice's nodes inside slice `id`'s cube (its nodes are in Morton
-    /// order): the descriptors whose children lie in `id`.
-    fn parent_run(&self, id: u32) -> (usize, usize) {
-        let si = &self.slices[id as usize];
-        let Some(p) = (id != 0)
-            .then(|| self.resident[si.parent as usize].as_ref())
+    /// Recount the bookkeeping bytes: block records, the loaded slices' trunk slot lists, the
+    /// trunk's free list.
+    fn recount_book(&mut self) {
+        self.book_bytes = self
+            .recs
+            .iter()
             .flatten()
-        else {
-            return (0, 0);
-        };
-        let shift = si.node_level - 1 - si.cube_level;
-        let key = |n: &NodeRec| n.xyz().map(|c| c >> shift);
-        let lo = p
-            .nodes
-            .partition_point(|n| cmp_morton(key(n), si.cube) == std::cmp::Ordering::Less);
-        let hi = lo + p.nodes[lo..].partition_point(|n| key(n) == si.cube);
-        (lo, hi)
+            .map(|b| rec_bytes(b.roots.len()))
+            .sum::<u64>()
+            + 4 * self
+                .resident
+                .iter()
+                .flatten()
+                .map(|r| r.trunk.len() as u64)
+                .sum::<u64>()
+            + 4 * self.trunk_free.len() as u64;
+        self.peak_bytes = self.peak_bytes.max(self.resident_bytes());
     }
 
-    /// Place a prepared block: `false` when it does not fit the budget or the arena.
-    /// Place a prepared block: `false` when it does not fit the budget or the arena (then
-    /// `prep` is kept as it was).
-    fn commit(&mut self, id: u32, prep: &mut Prepared) -> bool {
-        let si = self.slices[id as usize];
-        let (pages, bytes_needed, block) = (prep.pages, prep.bytes, &mut prep.block);
-        if self.used_bytes + bytes_needed > self.opts.budget_bytes {
-            return false;
+    fn new_rec(&mut self, rec: BlockRec) -> u32 {
+        match self.free_recs.pop() {
+            Some(id) => {
+                self.recs[id as usize] = Some(rec);
+                id
+            }
+            None => {
+                self.recs.push(Some(rec));
+                self.recs.len() as u32 - 1
+            }
         }
-        // Allocation may compact, moving the parent: its addresses are read after it.
-        let Some(page) = self.allocate(pages) else {
-            return false;
-        };
-        let base = page * PAGE_DWORDS as u32;
-        self.octree.words[base as usize..base as usize + block.words.len()]
-            .copy_from_slice(&block.words);
-        self.take_pages(page, pages, id);
-        let mut nodes = std::mem::take(&mut block.nodes);
-        for n in &mut nodes {
-            n.desc += base;
-        }
-        for &(pi, group, nonleaf) in &block.links {
-            // Link the parent's descriptor to the new group.
-            let n = self.resident[si.parent as usize]
-                .as_ref()
-                .expect("parent")
-                .nodes[pi as usize];
-            let w = &mut self.octree.words;
-            w[n.slot() as usize] = far_offset(base + group, n.desc);
-            let ptr = (n.slot() - n.desc) / 2;
-            w[n.desc as usize] =
-                (w[n.desc as usize] & !DESC_CHILD_BITS) | ptr << 17 | FAR_BIT | nonleaf as u32;
-            self.dirty[n.desc as usize / PAGE_DWORDS] = true;
-            self.dirty[n.slot() as usize / PAGE_DWORDS] = true;
-        }
-        if id == 0 {
-            self.octree.root = block.first_desc.map(|d| base + d);
-        } else {
-            let p = self.resident[si.parent as usize].as_mut().expect("parent");
-            p.children_loaded += 1;
-        }
+    }
+
+    /// List block `rec` in the octree (its words written).
+    fn list_block(&mut self, rec: u32, node_end: u32, len: u32) {
+        let b = self.recs[rec as usize].as_ref().expect("block");
+        let start = b.page * PAGE_DWORDS as u32;
         let range = BlockRange {
-            start: base,
-            len: block.words.len() as u32,
-            node_end: block.node_end + base,
+            start,
+            len,
+            node_end: start + node_end,
         };
-        let at = self.octree.blocks.partition_point(|b| b.start < base);
+        let at = self.octree.blocks.partition_point(|b| b.start < start);
         self.octree.blocks.insert(at, range);
-        self.resident[id as usize] = Some(Resident {
+    }
+
+    /// Free block `rec`: its pages zeroed and free, its record and listing gone, its slice's
+    /// reference to it cleared.
+    fn free_block(&mut self, rec: u32) {
+        let b = self.recs[rec as usize].take().expect("block");
+        let base = b.page as usize * PAGE_DWORDS;
+        self.octree.words[base..base + b.pages as usize * PAGE_DWORDS].fill(0);
+        self.free_pages_at(b.page, b.pages);
+        let at = self
+            .octree
+            .blocks
+            .binary_search_by_key(&(base as u32), |r| r.start)
+            .expect("block listed");
+        self.octree.blocks.remove(at);
+        match b.kind {
+            Kind::Slice(k) => self.frontier[k as usize] = NONE,
+            Kind::Final(s) => {
+                if let Some(r) = self.resident[s as usize].as_mut() {
+                    r.final_block = NONE;
+                }
+            }
+            Kind::Trunk => {}
+        }
+        self.free_recs.push(rec);
+    }
+
+    /// Point the trunk descriptor at `desc` (non-leaf mask set) to the group at `target`.
+    fn link(&mut self, desc: u32, target: u32) {
+        let w = &mut self.octree.words;
+        let d = desc as usize;
+        w[d] = (w[d] & 0xffff) | (relayout::TRUNK_FAR / 2) << 17 | FAR_BIT;
+        let slot = relayout::trunk_slot(desc) as usize;
+        w[slot] = far_offset(target, desc);
+        self.dirty[d / PAGE_DWORDS] = true;
+        self.dirty[slot / PAGE_DWORDS] = true;
+    }
+
+    /// Set the non-leaf mask of the trunk descriptor at `desc`; without non-leaf children its
+    /// pointer and slot are cleared.
+    fn set_nonleaf(&mut self, desc: u32, nonleaf: u8) {
+        let w = &mut self.octree.words;
+        let d = desc as usize;
+        w[d] = (w[d] & !0xff) | nonleaf as u32;
+        if nonleaf == 0 {
+            w[d] &= 0xff00;
+            w[relayout::trunk_slot(desc) as usize] = 0;
+        }
+        self.dirty[d / PAGE_DWORDS] = true;
+    }
+
+    /// Add a trunk block below the lowest one (compacting when ordinary blocks lie there).
+    fn add_trunk_block(&mut self) -> bool {
+        let t = self.trunk_layout.pages();
+        let bottom = self
+            .trunk_blocks
+            .last()
+            .map_or(self.page_owner.len() as u32, |&b| {
+                self.recs[b as usize].as_ref().expect("trunk").page
+            });
+        let Some(page) = bottom.checked_sub(t) else {
+            return false;
+        };
+        let free = |s: &Self| {
+            s.page_owner[page as usize..bottom as usize]
+                .iter()
+                .all(|&o| o == FREE)
+        };
+        if !free(self) {
+            self.slide_down(None);
+            if !free(self) {
+                return false;
+            }
+        }
+        let rec = self.new_rec(BlockRec {
             page,
-            pages,
-            nodes,
-            children_loaded: 0,
-            bytes: bytes_needed,
+            pages: t,
+            kind: Kind::Trunk,
+            roots: Vec::new(),
         });
-        self.used_bytes += bytes_needed;
-        self.peak_bytes = self.peak_bytes.max(self.used_bytes);
-        self.recycle(std::mem::take(&mut block.words));
+        self.take_pages(page, t, rec);
+        let base = page as usize * PAGE_DWORDS;
+        self.trunk_layout
+            .init(&mut self.octree.words, base, &self.kinds);
+        self.list_block(
+            rec,
+            relayout::TRUNK_NODE_DWORDS as u32,
+            self.trunk_layout.dwords as u32,
+        );
+        self.trunk_blocks.push(rec);
+        let slots = (0..relayout::TRUNK_SLOTS)
+            .map(|s| (base + 2 + relayout::TRUNK_SLOT_DWORDS as usize * s as usize) as u32);
+        self.trunk_free.splice(0..0, slots);
         true
     }
 
-    /// Give pages `page..page + n` to slice `id` (they were free).
-    fn take_pages(&mut self, page: u32, n: u32, id: u32) {
+    /// The trunk block holding the group slot at `addr`: (its start, slot index).
+    fn trunk_slot_of(&self, addr: u32) -> (usize, u32) {
+        let base = addr as usize & !(PAGE_DWORDS - 1);
+        (base, (addr - base as u32 - 2) / relayout::TRUNK_SLOT_DWORDS)
+    }
+
+    /// Take the highest free trunk group slot and write `g` into it.
+    fn put_trunk_group(&mut self, g: &relayout::Group, src: &[u32]) -> u32 {
+        let addr = self.trunk_free.pop().expect("a free trunk slot");
+        let (base, slot) = self.trunk_slot_of(addr);
+        self.trunk_layout
+            .write(&mut self.octree.words, base, slot, g, src, &self.kinds);
+        self.dirty_trunk(base);
+        addr
+    }
+
+    /// Free the trunk group slot at `addr` (zeroed).
+    fn free_trunk_group(&mut self, addr: u32) {
+        let (base, slot) = self.trunk_slot_of(addr);
+        self.trunk_layout
+            .clear(&mut self.octree.words, base, slot, &self.kinds);
+        self.dirty_trunk(base);
+        let at = self.trunk_free.partition_point(|&a| a < addr);
+        self.trunk_free.insert(at, addr);
+    }
+
+    fn dirty_trunk(&mut self, base: usize) {
+        let p = base / PAGE_DWORDS;
+        for d in &mut self.dirty[p..p + self.trunk_layout.pages() as usize] {
+            *d = true;
+        }
+    }
+
+    /// Free the lowest trunk blocks while all their slots are free (never the last one).
+    fn shrink_trunk(&mut self) {
+        while self.trunk_blocks.len() > 1 {
+            let rec = *self.trunk_blocks.last().expect("trunk");
+            let base = self.recs[rec as usize].as_ref().expect("trunk").page * PAGE_DWORDS as u32;
+            let n = relayout::TRUNK_SLOTS as usize;
+            let empty = self.trunk_free.len() >= n
+                && self.trunk_free[n - 1] < base + relayout::TRUNK_NODE_DWORDS as u32
+                && self.trunk_free[0] >= base;
+            if !empty {
+                break;
+            }
+            self.trunk_free.drain(..n);
+            self.trunk_blocks.pop();
+            self.free_block(rec);
+        }
+    }
+
+    /// Place a prepared load: `false` when it does not fit the budget or the arena (then
+    /// nothing changed). Frees the slice's block, writes the new trunk groups, places the new
+    /// blocks and links them from the trunk.
+    fn commit(&mut self, id: u32, prep: &mut Prepared) -> bool {
+        let si = self.slices[id as usize];
+        let old = if id == 0 {
+            NONE
+        } else {
+            self.frontier[id as usize]
+        };
+        let (old_pages, old_book) = match self.recs.get(old as usize).and_then(|r| r.as_ref()) {
+            Some(b) => (b.pages, rec_bytes(b.roots.len())),
+            None => (0, 0),
+        };
+        let new_pages: u32 = prep
+            .blocks
+            .iter()
+            .map(|(_, b)| pages_of(b.words.len()))
+            .sum();
+        let need = prep.trunk.len() as u32;
+        let new_tblocks = need
+            .saturating_sub(self.trunk_free.len() as u32)
+            .div_ceil(relayout::TRUNK_SLOTS);
+        let tpages = new_tblocks * self.trunk_layout.pages();
+        let new_book: u64 = prep
+            .blocks
+            .iter()
+            .map(|(_, b)| rec_bytes(b.roots.len()))
+            .sum::<u64>()
+            + new_tblocks as u64 * (rec_bytes(0) + 4 * relayout::TRUNK_SLOTS as u64);
+        let used_pages = self.page_owner.len() as u64 - self.free_pages as u64;
+        let after = self.directory_bytes
+            + (used_pages + new_pages as u64 + tpages as u64 - old_pages as u64)
+                * PAGE_BYTES as u64
+            + self.book_bytes
+            + new_book
+            - old_book;
+        if after > self.opts.budget_bytes || self.free_pages + old_pages < new_pages + tpages {
+            return false;
+        }
+        // Everything fits (compaction opens any run the free pages allow).
+        let root = if id == 0 {
+            NONE
+        } else {
+            self.cube_desc[id as usize]
+        };
+        if old != NONE {
+            self.free_block(old);
+        }
+        for _ in 0..new_tblocks {
+            let ok = self.add_trunk_block();
+            debug_assert!(ok, "trunk block placed");
+        }
+        if root != NONE {
+            self.set_nonleaf(root, prep.root_nonleaf);
+        }
+        let mut addr = Vec::with_capacity(prep.trunk.len());
+        let trunk = std::mem::take(&mut prep.trunk);
+        for g in &trunk {
+            let a = self.put_trunk_group(g, &prep.trunk_words);
+            addr.push(a);
+            if g.parent == NONE {
+                if id == 0 {
+                    self.octree.root = Some(a);
+                } else {
+                    self.link(root, a);
+                }
+            } else {
+                self.link(relayout::trunk_desc(addr[g.parent as usize], g.rank), a);
+            }
+        }
+        prep.trunk = trunk;
+        let mut final_block = NONE;
+        for kid in si.first_child..si.first_child + si.child_count {
+            self.frontier[kid as usize] = NONE;
+            self.cube_desc[kid as usize] = match &prep.kid_desc {
+                Some(d) => match d[(kid - si.first_child) as usize] {
+                    (NONE, _) => NONE,
+                    (t, r) => relayout::trunk_desc(addr[t as usize], r),
+                },
+                None if id == 0 => self.octree.root.unwrap_or(NONE),
+                None => root,
+            };
+        }
+        for (kind, b) in std::mem::take(&mut prep.blocks) {
+            let pages = pages_of(b.words.len());
+            let Some(page) = self.allocate(pages) else {
+                debug_assert!(false, "block placed");
+                continue;
+            };
+            let roots: Vec<u32> = b
+                .roots
+                .iter()
+                .map(|&(p, r, _)| {
+                    if p == NONE {
+                        root
+                    } else {
+                        relayout::trunk_desc(addr[p as usize], r)
+                    }
+                })
+                .collect();
+            let rec = self.new_rec(BlockRec {
+                page,
+                pages,
+                kind,
+                roots: roots.clone(),
+            });
+            self.take_pages(page, pages, rec);
+            let base = page * PAGE_DWORDS as u32;
+            self.octree.words[base as usize..base as usize + b.words.len()]
+                .copy_from_slice(&b.words);
+            self.list_block(rec, b.node_end, b.words.len() as u32);
+            for (&d, &(_, _, off)) in roots.iter().zip(&b.roots) {
+                self.link(d, base + off);
+            }
+            match kind {
+                Kind::Slice(k) => self.frontier[k as usize] = rec,
+                _ => final_block = rec,
+            }
+        }
+        if id != 0 {
+            let p = self.resident[si.parent as usize].as_mut().expect("parent");
+            p.children_loaded += 1;
+        }
+        self.frontier[id as usize] = NONE;
+        self.resident[id as usize] = Some(Resident {
+            children_loaded: 0,
+            trunk: addr,
+            final_block,
+        });
+        self.ops.merges += 1;
+        self.ops.splits += prep.kid_desc.is_some() as u64;
+        self.recount_book();
+        true
+    }
+
+    /// Give pages `page..page + n` to block `rec` (they were free).
+    fn take_pages(&mut self, page: u32, n: u32, rec: u32) {
         for p in page..page + n {
             debug_assert_eq!(self.page_owner[p as usize], FREE);
-            self.page_owner[p as usize] = id;
+            self.page_owner[p as usize] = rec;
             self.dirty[p as usize] = true;
         }
         self.free_pages -= n;
@@ -1119,42 +1607,120 @@ impl Streamer {
         self.first_free = self.first_free.min(page);
     }
 
-    fn evict(&mut self, id: u32) {
-        // Unlink the parent's descriptors that lead into this block (those of its cube).
-        let (lo, hi) = self.parent_run(id);
-        let parent = self.slices[id as usize].parent;
-        if let Some(p) = self.resident.get(parent as usize).and_then(|p| p.as_ref()) {
-            let w = &mut self.octree.words;
-            for n in &p.nodes[lo..hi] {
-                if w[n.desc as usize] & FAR_BIT != 0 {
-                    w[n.desc as usize] &= !DESC_CHILD_BITS;
-                    w[n.slot() as usize] = 0;
-                    self.dirty[n.desc as usize / PAGE_DWORDS] = true;
-                    self.dirty[n.slot() as usize / PAGE_DWORDS] = true;
-                }
-            }
+    /// Unload slice `id` (loaded, no child loaded): the blocks of its children, its final
+    /// block and its trunk groups become its block again, without its level. `false` (nothing
+    /// changed) when that block would not fit.
+    fn evict(&mut self, id: u32) -> bool {
+        let mut u = std::mem::take(&mut self.unload);
+        let done = self.unload_with(id, &mut u);
+        self.unload = u;
+        done
+    }
+
+    fn unload_with(&mut self, id: u32, u: &mut UnloadBuf) -> bool {
+        let si = self.slices[id as usize];
+        let root = self.cube_desc[id as usize];
+        if id == 0 || root == NONE {
+            return false;
+        }
+        let nonleaf =
+            match relayout::Walk::unload(&self.octree, self.kinds, id, si, root, &mut u.groups) {
+                Ok((_, nl)) => nl,
+                Err(_) => return false,
+            };
+        u.members.clear();
+        u.members.extend(0..u.groups.len() as u32);
+        let empty = u.groups.is_empty();
+        if !empty
+            && relayout::write_block(
+                &self.octree,
+                &[],
+                &self.kinds,
+                &u.groups,
+                &u.members,
+                id,
+                &mut u.scratch,
+                &mut u.block,
+            )
+            .is_err()
+        {
+            return false;
+        }
+        let new_pages = if empty {
+            0
+        } else {
+            pages_of(u.block.words.len())
+        };
+        let r = self.resident[id as usize].as_ref().expect("resident");
+        debug_assert_eq!(r.children_loaded, 0);
+        let mut gone: Vec<u32> = (si.first_child..si.first_child + si.child_count)
+            .map(|k| self.frontier[k as usize])
+            .filter(|&b| b != NONE)
+            .collect();
+        if r.final_block != NONE {
+            gone.push(r.final_block);
+        }
+        let (freed, freed_book) = gone.iter().fold((0u32, 0u64), |(p, b), &g| {
+            let g = self.recs[g as usize].as_ref().expect("block");
+            (p + g.pages, b + rec_bytes(g.roots.len()))
+        });
+        // (Trunk blocks emptied by it are freed too; not counted here.)
+        let used_pages = self.page_owner.len() as u64 - self.free_pages as u64;
+        let after = self.directory_bytes
+            + (used_pages + new_pages as u64 - freed as u64) * PAGE_BYTES as u64
+            + self.book_bytes
+            + if empty { 0 } else { rec_bytes(1) }
+            - freed_book;
+        if (after > self.opts.budget_bytes && after > self.resident_bytes())
+            || self.free_pages + freed < new_pages
+        {
+            return false;
+        }
+        for g in gone {
+            self.free_block(g);
         }
         let r = self.resident[id as usize].take().expect("resident");
-        debug_assert_eq!(r.children_loaded, 0);
-        let w = &mut self.octree.words;
-        let base = r.page as usize * PAGE_DWORDS;
-        w[base..base + r.pages as usize * PAGE_DWORDS].fill(0);
-        self.free_pages_at(r.page, r.pages);
-        let at = self
-            .octree
-            .blocks
-            .binary_search_by_key(&(base as u32), |b| b.start)
-            .expect("block listed");
-        self.octree.blocks.remove(at);
-        let parent = self.slices[id as usize].parent;
+        for &g in r.trunk.iter().rev() {
+            self.free_trunk_group(g);
+        }
+        self.shrink_trunk();
+        for k in si.first_child..si.first_child + si.child_count {
+            self.cube_desc[k as usize] = NONE;
+            self.frontier[k as usize] = NONE;
+        }
+        self.set_nonleaf(root, nonleaf);
+        if !empty {
+            let page = self
+                .allocate(new_pages)
+                .expect("room for the unloaded block");
+            let rec = self.new_rec(BlockRec {
+                page,
+                pages: new_pages,
+                kind: Kind::Slice(id),
+                roots: vec![root],
+            });
+            self.take_pages(page, new_pages, rec);
+            let base = page * PAGE_DWORDS as u32;
+            let b = &u.block;
+            self.octree.words[base as usize..base as usize + b.words.len()]
+                .copy_from_slice(&b.words);
+            let (node_end, len) = (b.node_end, b.words.len() as u32);
+            let off = b.roots[0].2;
+            self.list_block(rec, node_end, len);
+            self.link(root, base + off);
+            self.frontier[id as usize] = rec;
+        }
+        let parent = si.parent;
         if let Some(p) = self.resident[parent as usize].as_mut() {
             p.children_loaded -= 1;
         }
-        self.used_bytes -= r.bytes;
+        self.ops.unmerges += 1;
+        self.recount_book();
+        true
     }
 
-    /// Slide every block down to close all holes (allocation does this lazily, only as far as
-    /// it needs); returns the blocks moved.
+    /// Slide every ordinary block down to close the holes (allocation does this lazily, only
+    /// as far as it needs; trunk blocks stay); returns the blocks moved.
     pub fn compact(&mut self) -> u64 {
         self.slide_down(None);
         std::mem::take(&mut self.moved)
@@ -1172,8 +1738,9 @@ impl Streamer {
             .or_else(|| self.free_run(pages))
     }
 
-    /// Slide blocks down into the holes in address order; with `until`, stop as soon as a hole
-    /// of that many pages opens before the next block and return its first page.
+    /// Slide ordinary blocks down into the holes in address order (trunk blocks stay); with
+    /// `until`, stop as soon as a hole of that many pages opens before the next block and
+    /// return its first page.
     fn slide_down(&mut self, until: Option<u32>) -> Option<u32> {
         let mut cursor = 0u32;
         let order: Vec<(u32, u32)> = self
@@ -1185,14 +1752,20 @@ impl Streamer {
                 (page, self.page_owner[page as usize])
             })
             .collect();
-        for (page, id) in order {
+        for (page, rec) in order {
+            let b = self.recs[rec as usize].as_ref().expect("block");
+            let (pages, pinned) = (b.pages, b.kind == Kind::Trunk);
             if page > cursor {
                 if until.is_some_and(|n| page - cursor >= n) {
                     return Some(cursor);
                 }
-                self.move_block(id, cursor);
+                if !pinned {
+                    self.move_block(rec, cursor);
+                } else {
+                    cursor = page;
+                }
             }
-            cursor += self.resident[id as usize].as_ref().expect("resident").pages;
+            cursor += pages;
         }
         None
     }
@@ -1219,11 +1792,12 @@ impl Streamer {
         None
     }
 
-    /// Move slice `id`'s block down to page `to`, patching the far pointers into and out of it.
-    fn move_block(&mut self, id: u32, to: u32) {
+    /// Move ordinary block `rec` down to page `to`, patching the trunk's far pointers into it
+    /// (everything inside it is block-relative, and nothing leads out of it).
+    fn move_block(&mut self, rec: u32, to: u32) {
         let (from, pages) = {
-            let r = self.resident[id as usize].as_ref().expect("resident");
-            (r.page, r.pages)
+            let b = self.recs[rec as usize].as_ref().expect("block");
+            (b.page, b.pages)
         };
         debug_assert!(to < from);
         let old = from as usize * PAGE_DWORDS;
@@ -1235,7 +1809,7 @@ impl Streamer {
         self.octree.words[tail..old + len].fill(0);
         self.free_pages_at(from, pages);
         // The pages of `to..to + pages` are free now (the block slides into a hole below it).
-        self.take_pages(to, pages, id);
+        self.take_pages(to, pages, rec);
         let at = self
             .octree
             .blocks
@@ -1244,40 +1818,16 @@ impl Streamer {
         let b = &mut self.octree.blocks[at];
         b.start -= delta;
         b.node_end -= delta;
-        // Into the block: the parent's slots now lead `delta` words lower.
-        let mut r = self.resident[id as usize].take().expect("resident");
-        r.page = to;
-        for n in &mut r.nodes {
-            n.desc -= delta;
-        }
-        // Out of the block: its slots moved with it, their targets did not.
-        let w = &mut self.octree.words;
-        for n in &r.nodes {
-            if w[n.desc as usize] & FAR_BIT != 0 {
-                w[n.slot() as usize] =
-                    (w[n.slot() as usize] as i32).wrapping_add((delta / 2) as i32) as u32;
-            }
-        }
-        self.resident[id as usize] = Some(r);
-        // Into the block: the parent's slots of this cube now lead `delta` words lower.
-        if id != 0 {
-            let (lo, hi) = self.parent_run(id);
-            let parent = self.slices[id as usize].parent;
-            let p = self.resident[parent as usize]
-                .as_ref()
-                .expect("parent resident");
+        let b = self.recs[rec as usize].as_mut().expect("block");
+        b.page = to;
+        let roots = std::mem::take(&mut b.roots);
+        for &d in &roots {
+            let slot = relayout::trunk_slot(d) as usize;
             let w = &mut self.octree.words;
-            for n in &p.nodes[lo..hi] {
-                if w[n.desc as usize] & FAR_BIT != 0 {
-                    w[n.slot() as usize] =
-                        (w[n.slot() as usize] as i32).wrapping_sub((delta / 2) as i32) as u32;
-                    self.dirty[n.slot() as usize / PAGE_DWORDS] = true;
-                }
-            }
+            w[slot] = (w[slot] as i32).wrapping_sub((delta / 2) as i32) as u32;
+            self.dirty[slot / PAGE_DWORDS] = true;
         }
-        if id == 0 {
-            self.octree.root = self.octree.root.map(|r| r - delta);
-        }
+        self.recs[rec as usize].as_mut().expect("block").roots = roots;
         self.moved += 1;
     }
 }
@@ -1359,228 +1909,201 @@ pub fn parse_bytes(s: &str) -> Option<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::octree::block::layout_slice_block;
-    use crate::octree::file::{decode_slice_payload, Voxel, NONE};
-    use crate::octree::tree::{TreeNode, VoxelTree};
+    use crate::octree::shapes::{generate, ShapeOptions, Sphere};
+    use crate::octree::AttributeKind;
 
-    /// The slice's block as the decoder into a `VoxelTree` and `layout_slice_block` make it
-    /// (the path the streamer took before it decoded payloads straight into blocks).
-    #[allow(clippy::type_complexity)]
-    fn via_tree(
-        s: &Streamer,
-        id: u32,
-        bytes: &[u8],
-    ) -> Result<
-        (
-            Vec<u32>,
-            u32,
-            Option<u32>,
-            Vec<([u32; 3], u8, u32, u32)>,
-            Vec<(usize, u32, u8)>,
-        ),
-        String,
-    > {
-        let si = s.slices[id as usize];
-        let mut mini = VoxelTree::empty(s.header.levels, s.header.attributes);
-        mini.uniform_color = s.header.uniform_color;
-        let mut voxels = Vec::new();
-        // The parents of this slice's voxels: the parent slice's nodes inside its cube.
-        let mut parents: Vec<NodeRec> = Vec::new();
-        let mut parent_lo = 0;
-        if id == 0 {
-            voxels.push(Voxel {
-                parent: NONE,
-                slot: 0,
-                xyz: [0; 3],
-            });
-        } else {
-            let p = s.resident[si.parent as usize]
-                .as_ref()
-                .expect("parent resident");
-            let (lo, hi) = s.parent_run(id);
-            parent_lo = lo;
-            mini.nodes.reserve(hi - lo);
-            voxels.reserve(si.node_count as usize);
-            for n in &p.nodes[lo..hi] {
-                let i = mini.nodes.len() as u32;
-                mini.nodes.push(TreeNode {
-                    valid: n.valid(),
-                    ..Default::default()
-                });
-                parents.push(*n);
-                for c in 0..8u32 {
-                    if n.valid() >> c & 1 != 0 {
-                        voxels.push(Voxel {
-                            parent: i,
-                            slot: c,
-                            xyz: [
-                                2 * n.xyz()[0] + (c & 1),
-                                2 * n.xyz()[1] + (c >> 1 & 1),
-                                2 * n.xyz()[2] + (c >> 2 & 1),
-                            ],
-                        });
-                    }
-                }
+    fn sphere(dir: &Path, attributes: AttributeKind, uniform: bool, slice_bytes: usize) -> PathBuf {
+        let mut tree = generate(
+            &Sphere {
+                center: glam::DVec3::splat(0.5),
+                radius: 0.4,
+            },
+            ShapeOptions {
+                levels: 9,
+                attributes,
+                contours: attributes != AttributeKind::None,
+                stop_level: Some(9),
+            },
+        );
+        if uniform {
+            tree.make_uniform([200, 120, 40, 255]);
+        }
+        let t = crate::octree::block::Transform::default();
+        let bytes = crate::octree::file::encode_with_slice_bytes(&tree, t, slice_bytes).unwrap();
+        let path = dir.join(format!(
+            "{}-{uniform}-{slice_bytes}.esvo",
+            attributes.name()
+        ));
+        std::fs::write(&path, &bytes).unwrap();
+        path
+    }
+
+    fn opts(budget: u64) -> StreamOptions {
+        StreamOptions {
+            budget_bytes: budget,
+            io_threads: 1,
+            update_seconds: None,
+            lod: 1.0,
+        }
+    }
+
+    /// The words of the trunk blocks, and of every other block (block-relative), sorted.
+    /// (The far-pointer slots of the trunk that lead into other blocks hold the target's
+    /// block-relative address: blocks may land elsewhere.)
+    fn snapshot(s: &Streamer) -> (Vec<u32>, Vec<Vec<u32>>) {
+        let mut words = s.octree.words.clone();
+        for b in s.recs.iter().flatten() {
+            for &d in &b.roots {
+                let target = s.octree.child_group(d);
+                words[relayout::trunk_slot(d) as usize] =
+                    (target - b.page * PAGE_DWORDS as u32) | 1 << 31;
             }
         }
-        decode_slice_payload(bytes, id, &si, &voxels, &mut mini, None)
-            .map_err(|e| e.to_string())?;
-        // Groups: the split children of each parent (the root: the root node alone), flat:
-        // group g is flat[starts[g]..starts[g + 1]].
-        let mut flat: Vec<usize> = Vec::with_capacity(mini.nodes.len());
-        let mut flat_xyz: Vec<[u32; 3]> = Vec::with_capacity(mini.nodes.len());
-        let mut starts: Vec<usize> = vec![0];
-        let mut group_parent: Vec<usize> = Vec::new();
-        if id == 0 {
-            if !mini.nodes.is_empty() {
-                flat.push(0);
-                flat_xyz.push([0; 3]);
-                starts.push(1);
-                group_parent.push(usize::MAX);
-            }
-        } else {
-            for (i, p) in parents.iter().enumerate() {
-                let node = mini.nodes[i];
-                if node.nonleaf == 0 {
-                    continue;
-                }
-                let mut r = 0;
-                for c in 0..8u32 {
-                    if node.nonleaf >> c & 1 != 0 {
-                        flat.push(node.first_child as usize + r);
-                        r += 1;
-                        flat_xyz.push([
-                            2 * p.xyz()[0] + (c & 1),
-                            2 * p.xyz()[1] + (c >> 1 & 1),
-                            2 * p.xyz()[2] + (c >> 2 & 1),
-                        ]);
-                    }
-                }
-                starts.push(flat.len());
-                group_parent.push(i);
+        let mut trunk = Vec::new();
+        let mut others = Vec::new();
+        for b in s.recs.iter().flatten() {
+            let w = &words[b.page as usize * PAGE_DWORDS..][..b.pages as usize * PAGE_DWORDS];
+            match b.kind {
+                Kind::Trunk => trunk.extend_from_slice(w),
+                _ => others.push(w.to_vec()),
             }
         }
-        // Slots for nodes whose children can come from a child slice.
-        // (Child slices are in strictly increasing Morton order of their cubes.)
-        let child_cube_level = if si.child_count > 0 {
-            s.slices[si.first_child as usize].cube_level
-        } else {
-            0
-        };
-        let kids = &s.slices[si.first_child as usize..(si.first_child + si.child_count) as usize];
-        let mut slot_for = vec![false; mini.nodes.len()];
-        let shift = si.node_level - child_cube_level.min(si.node_level);
-        for (&n, p) in flat.iter().zip(&flat_xyz) {
-            let cube = p.map(|c| c >> shift);
-            slot_for[n] = kids.binary_search_by(|c| cmp_morton(c.cube, cube)).is_ok();
-        }
-        let block =
-            layout_slice_block(&mini, &flat, &starts, slot_for, id).map_err(|e| e.to_string())?;
-        // Only nodes with a slot can become parents of a loaded slice: the others need no
-        // bookkeeping (at the deepest slice level that is every node).
-        let nodes: Vec<_> = flat
-            .iter()
-            .zip(&flat_xyz)
-            .zip(&block.nodes)
-            .filter(|(_, &(_, s))| s != u32::MAX)
-            .map(|((&n, p), &(d, s))| (*p, mini.nodes[n].valid, d, s))
-            .collect();
-        let first_desc = block.nodes.first().map(|n| n.0);
-        let mut links = Vec::with_capacity(group_parent.len());
-        for (w, &gp) in starts.windows(2).zip(&group_parent) {
-            if gp == usize::MAX {
-                continue;
-            }
-            links.push((parent_lo + gp, block.nodes[w[0]].0, mini.nodes[gp].nonleaf));
-        }
-        Ok((block.words, block.node_end, first_desc, nodes, links))
+        others.sort();
+        (trunk, others)
+    }
+
+    fn load(s: &mut Streamer, id: u32) -> bool {
+        let mut p = s.prepare(id).1.unwrap();
+        s.commit(id, &mut p)
     }
 
     #[test]
-    fn slices_decode_straight_into_the_blocks_that_the_tree_layout_makes() {
-        use crate::octree::shapes::{generate, ShapeOptions, Sphere};
-        use crate::octree::AttributeKind;
+    fn fully_loaded_streams_are_the_file_tree_for_every_attribute_kind() {
         let dir = tempfile::tempdir().unwrap();
-        let (mut multi_page, mut linked) = (false, false);
+        let mut ops = BlockOps::default();
         for (attributes, uniform, slice_bytes) in [
             (AttributeKind::Dxt, false, 4 << 10),
             (AttributeKind::Raw, false, 4 << 10),
             (AttributeKind::None, false, 4 << 10),
             (AttributeKind::Dxt, false, 64 << 10),
-            (AttributeKind::Raw, false, 64 << 10),
-            (AttributeKind::Dxt, true, 4 << 10),
             (AttributeKind::Raw, true, 4 << 10),
-            (AttributeKind::Dxt, true, 64 << 10),
+            (AttributeKind::Dxt, true, 4 << 10),
         ] {
-            let mut tree = generate(
-                &Sphere {
-                    center: glam::DVec3::splat(0.5),
-                    radius: 0.4,
-                },
-                ShapeOptions {
-                    levels: 9,
-                    attributes,
-                    contours: attributes != AttributeKind::None,
-                    stop_level: Some(9),
-                },
-            );
-            if uniform {
-                tree.make_uniform([200, 120, 40, 255]);
-            }
-            let t = crate::octree::block::Transform::default();
-            let bytes =
-                crate::octree::file::encode_with_slice_bytes(&tree, t, slice_bytes).unwrap();
-            let path = dir.path().join(format!(
-                "{}-{uniform}-{slice_bytes}.esvo",
-                attributes.name()
-            ));
-            std::fs::write(&path, &bytes).unwrap();
-            let opts = super::StreamOptions {
-                budget_bytes: 64 << 20,
-                io_threads: 1,
-                update_seconds: None,
-                lod: 1.0,
-            };
-            let mut s = Streamer::open(&path, opts).unwrap();
+            let path = sphere(dir.path(), attributes, uniform, slice_bytes);
+            let f = crate::octree::file::read(&path).unwrap();
+            let mut s = Streamer::open(&path, opts(64 << 20)).unwrap();
             s.update(&[]);
+            s.check_invariants().unwrap();
             assert_eq!(s.resident_slices().len(), s.slice_count());
-            assert!(s.slice_count() > 4, "{} slices", s.slice_count());
-            for id in 0..s.slice_count() as u32 {
-                let si = s.slices[id as usize];
-                let payload = &bytes[si.offset as usize..si.offset as usize + si.len as usize];
-                let (words, node_end, first, nodes, links) = via_tree(&s, id, payload).unwrap();
-                let p = s.prepare(id).1.unwrap();
-                assert!(
-                    p.block.words == words,
-                    "{attributes:?} uniform {uniform} slice {id}: words"
-                );
-                multi_page |= words.len() > 2 * PAGE_DWORDS;
-                linked |= !links.is_empty() && !nodes.is_empty();
-                assert_eq!(p.block.node_end, node_end);
-                assert_eq!(p.block.first_desc, first);
-                let got: Vec<_> = p
-                    .block
-                    .nodes
-                    .iter()
-                    .map(|n| (n.xyz(), n.valid(), n.desc, n.slot()))
-                    .collect();
-                assert_eq!(
-                    got, nodes,
-                    "{attributes:?} uniform {uniform} slice {id}: nodes"
-                );
-                let got: Vec<_> = p
-                    .block
-                    .links
-                    .iter()
-                    .map(|&(a, b, c)| (a as usize, b, c))
-                    .collect();
-                assert_eq!(
-                    got, links,
-                    "{attributes:?} uniform {uniform} slice {id}: links"
-                );
-            }
+            crate::octree::validate::validate(s.octree()).unwrap();
+            let got = s.octree().to_tree();
+            let want = crate::octree::layout(&f.tree, f.header.transform)
+                .unwrap()
+                .to_tree();
+            assert!(
+                got == want,
+                "{attributes:?} uniform {uniform}: trees differ"
+            );
+            let o = s.block_ops();
+            ops.merges += o.merges;
+            ops.splits += o.splits;
+            // Evict everything: back to the root slice's state.
+            let first = {
+                let t = Streamer::open(&path, opts(64 << 20)).unwrap();
+                t.check_invariants().unwrap();
+                snapshot(&t)
+            };
+            s.evict_all();
+            s.check_invariants().unwrap();
+            assert!(snapshot(&s) == first, "{attributes:?}: evicting everything");
         }
-        assert!(multi_page && linked);
+        assert!(ops.merges > 20 && ops.splits > 2, "{ops:?}");
+    }
+
+    #[test]
+    fn unloading_a_slice_reverses_its_load() {
+        let dir = tempfile::tempdir().unwrap();
+        for attributes in [AttributeKind::Dxt, AttributeKind::Raw] {
+            let path = sphere(dir.path(), attributes, false, 4 << 10);
+            let mut s = Streamer::open(&path, opts(64 << 20)).unwrap();
+            let (mut splits, mut tested) = (0, 0);
+            // Load slices in id order (breadth first: parents first); around each load,
+            // unload and reload it.
+            for id in 1..s.slice_count() as u32 {
+                if s.resident[s.slices[id as usize].parent as usize].is_none() {
+                    continue;
+                }
+                let before = snapshot(&s);
+                let frame_before = s.octree().to_tree();
+                let ops = s.block_ops();
+                assert!(load(&mut s, id));
+                s.check_invariants().unwrap();
+                crate::octree::validate::validate(s.octree()).unwrap();
+                splits += (s.block_ops().splits > ops.splits) as u32;
+                let after = snapshot(&s);
+                assert!(s.evict(id));
+                s.check_invariants().unwrap();
+                let now = snapshot(&s);
+                if now != before {
+                    let si = s.slices[id as usize];
+                    eprintln!(
+                        "slice {id} {si:?}: trunk same {} blocks {} vs {}",
+                        now.0 == before.0,
+                        now.1.len(),
+                        before.1.len()
+                    );
+                    for (a, b) in now.1.iter().zip(&before.1) {
+                        if a != b {
+                            let i = a.iter().zip(b).position(|(x, y)| x != y);
+                            eprintln!("len {} vs {}, first diff {i:?}", a.len(), b.len());
+                        }
+                    }
+                }
+                assert!(now == before, "{attributes:?} slice {id}: unload");
+                assert!(s.octree().to_tree() == frame_before);
+                assert!(load(&mut s, id));
+                assert!(snapshot(&s) == after, "{attributes:?} slice {id}: reload");
+                tested += 1;
+            }
+            assert!(
+                tested > 20 && splits >= 1,
+                "{tested} loads, {splits} splits"
+            );
+        }
+    }
+
+    #[test]
+    fn the_trunk_reuses_its_free_slots() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = sphere(dir.path(), AttributeKind::Dxt, false, 4 << 10);
+        let mut s = Streamer::open(&path, opts(64 << 20)).unwrap();
+        s.update(&[]);
+        let (used, free) = s.trunk_slots();
+        let trunk = s.trunk_bytes();
+        assert!(used > 1, "{used} trunk slots");
+        for _ in 0..3 {
+            s.evict_all();
+            s.check_invariants().unwrap();
+            let (u, _) = s.trunk_slots();
+            assert!(u < used);
+            s.update(&[]);
+            s.check_invariants().unwrap();
+            // The same slots again: nothing grew.
+            assert_eq!(s.trunk_slots(), (used, free));
+            assert_eq!(s.trunk_bytes(), trunk);
+        }
+        // A slot freed is the next one taken (the highest free one first).
+        let g = relayout::Group {
+            k: 1,
+            desc: [1, 0, 0, 0, 0, 0, 0, 0],
+            from_payload: true,
+            ..Default::default()
+        };
+        let a = s.put_trunk_group(&g, &[0; 64]);
+        s.free_trunk_group(a);
+        assert_eq!(s.put_trunk_group(&g, &[0; 64]), a);
+        s.free_trunk_group(a);
+        s.check_invariants().unwrap();
     }
     #[test]
     fn cmp_morton_matches_the_interleaved_key() {
@@ -1606,36 +2129,41 @@ mod tests {
 
 #[cfg(test)]
 mod speed {
-    /// Decode speed of every slice of a big file (not a check: prints payload MB/s of
-    /// `prepare`, read + checksum + decode + layout on one thread). `ESVO_FILE=... cargo test
-    /// --release --lib stream::speed -- --ignored --nocapture`.
+    /// Load speed of every slice of a big file (not a check: prints payload MB per second of
+    /// loading everything, wall and CPU, one reader thread, then unloading everything).
+    /// `ESVO_FILE=... cargo test --release --lib stream::speed -- --ignored --nocapture`.
     #[test]
     #[ignore]
-    fn prepare_every_slice() {
+    fn load_every_slice() {
         let Ok(path) = std::env::var("ESVO_FILE") else {
             return;
         };
+        let threads = std::env::var("ESVO_THREADS").map_or(1, |t| t.parse().unwrap());
         let opts = super::StreamOptions {
             budget_bytes: 4 << 30,
-            io_threads: 1,
+            io_threads: threads,
             update_seconds: None,
             lod: 1.0,
         };
         let mut s = super::Streamer::open(std::path::Path::new(&path), opts).unwrap();
-        s.update(&[]);
         for _ in 0..3 {
+            let st = s.update(&[]);
             let t = std::time::Instant::now();
-            let mut bytes = 0u64;
-            for id in 0..s.slice_count() as u32 {
-                let (n, p) = s.prepare(id);
-                bytes += n;
-                s.recycle(p.unwrap().block.words);
-            }
-            let dt = t.elapsed().as_secs_f64();
+            let n = s.evict_all();
+            let evict = t.elapsed().as_secs_f64();
+            let mb = st.loaded_bytes as f64 / 1e6;
+            let wall = st.io_seconds + st.place_seconds;
             eprintln!(
-                "prepare: {:.0} MB in {dt:.3} s: {:.0} MB/s",
-                bytes as f64 / 1e6,
-                bytes as f64 / 1e6 / dt
+                "load {} slices, {mb:.0} MB: {:.3} s wall ({:.0} MB/s), {:.3} CPU s ({:.0} MB per CPU s); {} merges, {} splits; arena {:.1} MiB (trunk {:.2} MiB); unload {n} in {evict:.3} s",
+                st.slices_loaded,
+                wall,
+                mb / wall,
+                st.load_cpu_seconds,
+                mb / st.load_cpu_seconds,
+                st.merges,
+                st.splits,
+                s.arena_bytes() as f64 / 1048576.0,
+                s.trunk_bytes() as f64 / 1048576.0,
             );
         }
     }

@@ -1,0 +1,1077 @@
+//! Re-laying the blocks of a cube when a slice loads or unloads (paper §7: a slice's level
+//! merges into its block, a block splits where the file's slices split, the voxels near a split
+//! move into the trunk; unloading reverses it).
+//!
+//! Both directions are one depth-first walk from the cube voxel's descriptor in the trunk,
+//! which lists the cube's sibling groups in depth-first order (a [`Group`] per sibling group:
+//! its descriptors' masks and where its contours and colours/normals lie, in the arena or in the
+//! payload). Loading walks the arena block of the slice and, below its deepest level, takes the
+//! new level's groups from the payload (split bits, masks, contours and attributes are read in
+//! order: the payload lists the nodes in Morton order, which is the walk's order); unloading walks
+//! the blocks and trunk groups of the cube and stops above the slice's level. Each group goes to
+//! the trunk (the levels down to the child slices' cube level, when they split the cube), or to
+//! the block of the child slice whose cube holds it, or to the final block (regions no child slice
+//! refines). [`write_block`] lays one destination out as an ordinary compact block: depth first,
+//! near pointers where an upper bound of the distance fits 15 bits, far-pointer slots otherwise,
+//! contours, raw values and each group's packed DXT blocks copied verbatim, the DXT line table and
+//! the raw slot table written as the block writer of `octree::block` writes them. No per-voxel
+//! tree, no sort: the walk reads every word once and the writer writes it once.
+
+use crate::octree::block::{
+    Octree, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NEXT, MAX_BLOCK_DWORDS,
+};
+use crate::octree::file::{FormatError, SliceInfo};
+use crate::octree::{attach, AttributeKind, MAX_CONTOUR_PTR, MAX_NEAR_PTR, PAGE_DWORDS};
+
+use super::cmp_morton;
+
+/// No index / no address.
+pub(super) const NONE: u32 = u32::MAX;
+/// The destination of a group that goes into the trunk.
+pub(super) const TRUNK: u32 = u32::MAX - 1;
+
+/// Trunk block: node-area dwords (a quarter page: 15 group slots of 32 dwords at `2 + 32 s`,
+/// so that a DXT trunk block with its pools takes one page).
+pub(super) const TRUNK_NODE_DWORDS: usize = PAGE_DWORDS / 4;
+/// Group slots per trunk block.
+pub(super) const TRUNK_SLOTS: u32 = 15;
+/// Dwords of one trunk group slot: 8 descriptors and 8 far-pointer slots.
+pub(super) const TRUNK_SLOT_DWORDS: u32 = 32;
+/// Distance of a trunk descriptor's far-pointer slot, in dwords.
+pub(super) const TRUNK_FAR: u32 = 16;
+
+/// What the file stores per voxel.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Kinds {
+    pub attributes: AttributeKind,
+    pub uniform: bool,
+    pub contours: bool,
+}
+
+impl Kinds {
+    /// Dwords of a DXT block (its normal half with one colour).
+    pub fn dxt_size(&self) -> usize {
+        if self.uniform {
+            4
+        } else {
+            6
+        }
+    }
+    /// Dwords of a raw value (colour and normal, or the normal alone).
+    pub fn raw_size(&self) -> usize {
+        if self.uniform {
+            1
+        } else {
+            2
+        }
+    }
+    /// The attachment types of a block, in pool order, and their pool sizes in a trunk block.
+    fn table(&self) -> ([(u32, usize); 2], usize) {
+        let mut t = [(0, 0); 2];
+        let mut n = 0;
+        let lines = TRUNK_NODE_DWORDS / DXT_LINE_DWORDS;
+        if self.contours {
+            t[n] = (attach::CONTOUR, 64 * lines);
+            n += 1;
+        }
+        match self.attributes {
+            AttributeKind::None => {}
+            AttributeKind::Dxt => {
+                t[n] = (
+                    attach::dxt(self.uniform),
+                    2 * lines + 4 * self.dxt_size() * lines,
+                );
+                n += 1;
+            }
+            AttributeKind::Raw => {
+                t[n] = (
+                    attach::raw(self.uniform),
+                    TRUNK_NODE_DWORDS / 2 + 64 * self.raw_size() * lines,
+                );
+                n += 1;
+            }
+        }
+        (t, n)
+    }
+}
+
+/// One sibling group of the walk.
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct Group {
+    /// Per descriptor: valid mask | non-leaf mask << 8 | contour mask << 16.
+    pub desc: [u32; 8],
+    /// Per descriptor: offset of its first contour in the source words.
+    pub contours: [u32; 8],
+    /// Raw: per descriptor, offset of its first value; DXT: `[0]`, the group's first block.
+    pub attrs: [u32; 8],
+    pub k: u8,
+    /// The source words: the payload (or, in a prepared load, its trunk words) or the arena.
+    pub from_payload: bool,
+    /// Rank of the parent descriptor in its group.
+    pub rank: u8,
+    /// Walk index of the parent group, or [`NONE`]: the cube voxel's descriptor.
+    pub parent: u32,
+    /// [`TRUNK`] or the output block.
+    pub dest: u32,
+}
+
+pub(super) fn valid(d: u32) -> u8 {
+    d as u8
+}
+pub(super) fn nonleaf(d: u32) -> u8 {
+    (d >> 8) as u8
+}
+pub(super) fn cmask(d: u32) -> u8 {
+    (d >> 16) as u8
+}
+
+fn pop(m: u8) -> usize {
+    m.count_ones() as usize
+}
+
+fn align_up(x: usize, a: usize) -> usize {
+    x.div_ceil(a) * a
+}
+
+/// Child `c` of the voxel at `xyz`.
+pub(super) fn child_xyz(xyz: [u32; 3], c: u32) -> [u32; 3] {
+    [
+        2 * xyz[0] + (c & 1),
+        2 * xyz[1] + (c >> 1 & 1),
+        2 * xyz[2] + (c >> 2 & 1),
+    ]
+}
+
+/// The `r`-th set bit of `m`.
+fn nth_bit(m: u8, r: usize) -> u32 {
+    let mut m = m as u32;
+    for _ in 0..r {
+        m &= m - 1;
+    }
+    m.trailing_zeros()
+}
+
+/// Where a group's contours and attributes lie in its arena block.
+struct View {
+    start: u32,
+    node_end: u32,
+    contours: bool,
+    pool: u32,
+}
+
+fn view(o: &Octree, addr: u32, kinds: &Kinds) -> View {
+    let info = o.block_info(addr);
+    let node = o.words[info as usize + 2];
+    let kind = match kinds.attributes {
+        AttributeKind::None => 0,
+        AttributeKind::Dxt => attach::dxt(kinds.uniform),
+        AttributeKind::Raw => attach::raw(kinds.uniform),
+    };
+    View {
+        start: info - node,
+        node_end: info,
+        contours: kinds.contours,
+        pool: if kind == 0 {
+            0
+        } else {
+            o.attachment(info, kind).unwrap_or(0)
+        },
+    }
+}
+
+/// The walk of one cube.
+pub(super) struct Walk<'a> {
+    o: &'a Octree,
+    w: &'a [u32],
+    kinds: Kinds,
+    /// Loading: the level the payload adds; unloading: the level dropped.
+    n: u32,
+    merge: bool,
+    id: u32,
+    si: SliceInfo,
+    // Payload cursors: voxels, split voxels, the masks, contours and attributes.
+    nvox: usize,
+    j: usize,
+    k: usize,
+    nsplit: usize,
+    masks: usize,
+    cpos: usize,
+    cend: usize,
+    apos: usize,
+    /// The child slices' cube level when they split the cube (below the slice's cube level).
+    split: Option<u32>,
+    kids: &'a [SliceInfo],
+    kid: usize,
+    pub groups: &'a mut Vec<Group>,
+    /// Per child slice: the walk index and rank of its cube voxel's descriptor when it lies in
+    /// a new trunk group, else `(NONE, 0)`.
+    pub kid_desc: Vec<(u32, u8)>,
+}
+
+impl<'a> Walk<'a> {
+    fn fail(&self, what: String) -> String {
+        FormatError::Slice {
+            id: self.id,
+            level: self.si.node_level,
+            offset: self.si.offset,
+            what,
+        }
+        .to_string()
+    }
+
+    /// Loading slice `id` (`si`, payload words `w`, checksum checked) into the arena block of
+    /// its cube, whose voxel's descriptor is `root` (ignored for the root slice); `kids` its
+    /// child slices. Returns the walk and the cube voxel's new non-leaf mask.
+    #[allow(clippy::too_many_arguments)]
+    pub fn load(
+        o: &'a Octree,
+        kinds: Kinds,
+        id: u32,
+        si: SliceInfo,
+        w: &'a [u32],
+        root: u32,
+        kids: &'a [SliceInfo],
+        groups: &'a mut Vec<Group>,
+    ) -> Result<(Walk<'a>, u8), String> {
+        groups.clear();
+        let mut walk = Walk {
+            o,
+            w,
+            kinds,
+            n: si.node_level,
+            merge: true,
+            id,
+            si,
+            nvox: si.node_count as usize,
+            j: 0,
+            k: 0,
+            nsplit: 0,
+            masks: 0,
+            cpos: 0,
+            cend: 0,
+            apos: 0,
+            split: kids
+                .first()
+                .map(|k| k.cube_level)
+                .filter(|&c| c > si.cube_level),
+            kids,
+            kid: 0,
+            groups,
+            kid_desc: vec![(NONE, 0); kids.len()],
+        };
+        walk.parse_head()?;
+        let c = si.cube_level;
+        let root_nonleaf;
+        if id == 0 {
+            // The root voxel, a group of one in the trunk.
+            let bits = walk.split_bits(1)?;
+            root_nonleaf = bits;
+            if bits != 0 {
+                walk.payload_group(bits, NONE, 0, TRUNK, [0; 3])?;
+            }
+        } else {
+            let d = o.descriptor(root);
+            let xyz = si.cube;
+            if c + 1 == si.node_level {
+                root_nonleaf = walk.split_bits(d.valid_mask())?;
+                if root_nonleaf != 0 {
+                    let dest = walk.route(c + 1, 0);
+                    walk.payload_group(root_nonleaf, NONE, 0, dest, xyz)?;
+                }
+            } else {
+                root_nonleaf = d.nonleaf_mask();
+                if root_nonleaf != 0 {
+                    let dest = walk.route(c + 1, 0);
+                    walk.arena_group(o.child_group(root), c + 1, NONE, 0, dest, xyz, root_nonleaf)?;
+                }
+            }
+        }
+        walk.finish_payload()?;
+        Ok((walk, root_nonleaf))
+    }
+
+    /// Unloading slice `id` (`si`): the cube's groups above its level, all into output block 0.
+    /// Returns the walk and the cube voxel's non-leaf mask after it.
+    pub fn unload(
+        o: &'a Octree,
+        kinds: Kinds,
+        id: u32,
+        si: SliceInfo,
+        root: u32,
+        groups: &'a mut Vec<Group>,
+    ) -> Result<(Walk<'a>, u8), String> {
+        groups.clear();
+        let mut walk = Walk {
+            o,
+            w: &[],
+            kinds,
+            n: si.node_level,
+            merge: false,
+            id,
+            si,
+            nvox: 0,
+            j: 0,
+            k: 0,
+            nsplit: 0,
+            masks: 0,
+            cpos: 0,
+            cend: 0,
+            apos: 0,
+            split: None,
+            kids: &[],
+            kid: 0,
+            groups,
+            kid_desc: Vec::new(),
+        };
+        let c = si.cube_level;
+        let d = o.descriptor(root);
+        if c + 1 == si.node_level {
+            return Ok((walk, 0));
+        }
+        let nl = d.nonleaf_mask();
+        if nl != 0 {
+            walk.arena_group(o.child_group(root), c + 1, NONE, 0, 0, si.cube, nl)?;
+        }
+        Ok((walk, nl))
+    }
+
+    /// Split bits, masks and the start of the contours and attributes.
+    fn parse_head(&mut self) -> Result<(), String> {
+        let w = self.w;
+        let nbits = self.nvox.div_ceil(32);
+        if w.len() < nbits {
+            return Err(self.fail("payload shorter than its split bits".into()));
+        }
+        if !self.nvox.is_multiple_of(32) && w[nbits - 1] >> (self.nvox % 32) != 0 {
+            return Err(self.fail("split bits set past the last voxel".into()));
+        }
+        self.nsplit = w[..nbits].iter().map(|x| x.count_ones() as usize).sum();
+        self.masks = nbits;
+        let pos = nbits + self.nsplit.div_ceil(2);
+        if w.len() < pos {
+            return Err(self.fail("payload shorter than its masks".into()));
+        }
+        if self.nsplit % 2 == 1 && w[pos - 1] >> 16 != 0 {
+            return Err(self.fail("padding of the mask words not zero".into()));
+        }
+        let contour_words: usize = w[nbits..pos]
+            .iter()
+            .map(|m| pop((m >> 8) as u8) + pop((m >> 24) as u8))
+            .sum();
+        self.cpos = pos;
+        self.cend = pos + contour_words;
+        if self.cend > w.len() {
+            return Err(self.fail("payload ends inside its contours".into()));
+        }
+        self.apos = self.cend;
+        Ok(())
+    }
+
+    fn finish_payload(&self) -> Result<(), String> {
+        if self.j != self.nvox {
+            return Err(self.fail(format!(
+                "directory says {} voxels, its parents define {}",
+                self.nvox, self.j
+            )));
+        }
+        if self.apos != self.w.len() {
+            return Err(self.fail(format!(
+                "{} bytes of payload left over",
+                4 * (self.w.len() - self.apos)
+            )));
+        }
+        Ok(())
+    }
+
+    /// The split bits of the next voxels (the valid children of a descriptor), deposited onto
+    /// its valid mask: the new non-leaf mask.
+    fn split_bits(&mut self, valid: u8) -> Result<u8, String> {
+        let nv = pop(valid);
+        if self.j + nv > self.nvox {
+            return Err(self.fail(format!(
+                "directory says {} voxels, its parents define more",
+                self.nvox
+            )));
+        }
+        let (lo, sh) = (self.j / 32, self.j % 32);
+        let mut x = self.w[lo] as u64 >> sh;
+        if sh + nv > 32 {
+            x |= (self.w[lo + 1] as u64) << (32 - sh);
+        }
+        let mut b = (x & ((1u64 << nv) - 1)) as u32;
+        self.j += nv;
+        let (mut v, mut nonleaf) = (valid as u32, 0u32);
+        while b != 0 {
+            let low = v & v.wrapping_neg();
+            nonleaf |= low & (b & 1).wrapping_neg();
+            b >>= 1;
+            v ^= low;
+        }
+        Ok(nonleaf as u8)
+    }
+
+    /// The destination of a group of voxels at `level` whose parent group went to `dest`.
+    fn route(&self, level: u32, dest: u32) -> u32 {
+        match self.split {
+            Some(cs) if level <= cs => TRUNK,
+            _ => dest,
+        }
+    }
+
+    /// Push a group; at the child slices' cube level, find the child slices of its voxels and
+    /// return the destination of each descriptor's children.
+    fn push(&mut self, g: Group, level: u32, pxyz: [u32; 3], pnonleaf: u8) -> [u32; 8] {
+        let idx = self.groups.len() as u32;
+        let mut dests = [g.dest; 8];
+        if self.split == Some(level) {
+            for (r, d) in dests.iter_mut().enumerate().take(g.k as usize) {
+                let xyz = child_xyz(pxyz, nth_bit(pnonleaf, r));
+                while self.kid < self.kids.len()
+                    && cmp_morton(self.kids[self.kid].cube, xyz) == std::cmp::Ordering::Less
+                {
+                    self.kid += 1;
+                }
+                if self.kid < self.kids.len() && self.kids[self.kid].cube == xyz {
+                    *d = self.kid as u32;
+                    self.kid_desc[self.kid] = (idx, r as u8);
+                } else {
+                    // Final: no child slice refines it.
+                    *d = self.kids.len() as u32;
+                }
+            }
+        }
+        self.groups.push(g);
+        dests
+    }
+
+    /// The group of arena descriptors at `addr` (voxels of `level`, children of the voxel at
+    /// `pxyz` whose non-leaf mask is `pnonleaf`), then its subtrees.
+    #[allow(clippy::too_many_arguments)]
+    fn arena_group(
+        &mut self,
+        addr: u32,
+        level: u32,
+        parent: u32,
+        rank: u8,
+        dest: u32,
+        pxyz: [u32; 3],
+        pnonleaf: u8,
+    ) -> Result<(), String> {
+        let o = self.o;
+        let k = pop(pnonleaf);
+        let v = view(o, addr, &self.kinds);
+        let mut g = Group {
+            k: k as u8,
+            rank,
+            parent,
+            dest,
+            ..Default::default()
+        };
+        let deepest = level + 1 == self.n;
+        for r in 0..k {
+            let a = addr + 2 * r as u32;
+            let d = o.descriptor(a);
+            let mut nl = d.nonleaf_mask();
+            if deepest {
+                nl = if self.merge {
+                    self.split_bits(d.valid_mask())?
+                } else {
+                    0
+                };
+            }
+            g.desc[r] = d.valid_mask() as u32 | (nl as u32) << 8 | (d.contour_mask() as u32) << 16;
+            if v.contours && d.contour_mask() != 0 {
+                g.contours[r] = a + d.contour_ptr();
+            }
+            match self.kinds.attributes {
+                AttributeKind::None => {}
+                AttributeKind::Dxt => {
+                    if r == 0 {
+                        let t = o.dxt_texel(v.pool, a, a - v.start);
+                        let blocks = v.pool + Octree::dxt_table_dwords(v.node_end - v.start);
+                        g.attrs[0] = blocks + self.kinds.dxt_size() as u32 * (t / 16);
+                    }
+                }
+                AttributeKind::Raw => {
+                    let off = o.words[(v.pool + (a - v.start) / 2) as usize];
+                    g.attrs[r] =
+                        v.pool + (v.node_end - v.start) / 2 + self.kinds.raw_size() as u32 * off;
+                }
+            }
+        }
+        let idx = self.groups.len() as u32;
+        let dests = self.push(g, level, pxyz, pnonleaf);
+        for (r, &d) in g.desc.iter().enumerate().take(k) {
+            let nl = nonleaf(d);
+            if nl == 0 {
+                continue;
+            }
+            let xyz = child_xyz(pxyz, nth_bit(pnonleaf, r));
+            let child_dest = self.route(level + 1, dests[r]);
+            if deepest {
+                self.payload_group(nl, idx, r as u8, child_dest, xyz)?;
+            } else {
+                let a = addr + 2 * r as u32;
+                self.arena_group(
+                    o.child_group(a),
+                    level + 1,
+                    idx,
+                    r as u8,
+                    child_dest,
+                    xyz,
+                    nl,
+                )?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The payload group of the split children (`nonleaf`) of a voxel at `pxyz`: voxels of
+    /// the slice's level, leaves.
+    fn payload_group(
+        &mut self,
+        pnonleaf: u8,
+        parent: u32,
+        rank: u8,
+        dest: u32,
+        pxyz: [u32; 3],
+    ) -> Result<(), String> {
+        let k = pop(pnonleaf);
+        let w = self.w;
+        let mut g = Group {
+            k: k as u8,
+            from_payload: true,
+            rank,
+            parent,
+            dest,
+            ..Default::default()
+        };
+        let (raw_size, dxt_size) = (self.kinds.raw_size(), self.kinds.dxt_size());
+        let mut texels = 0usize;
+        for r in 0..k {
+            let m = (w[self.masks + self.k / 2] >> (16 * (self.k % 2))) as u16;
+            self.k += 1;
+            let (valid, cm) = (m as u8, (m >> 8) as u8);
+            if valid == 0 || cm & !valid != 0 {
+                let voxel = self.j; // (the split voxels of this group were counted already)
+                return Err(self.fail(format!(
+                    "voxel near {voxel}: valid mask {valid:#04x}, contour mask {cm:#04x} inconsistent"
+                )));
+            }
+            g.desc[r] = valid as u32 | (cm as u32) << 16;
+            g.contours[r] = self.cpos as u32;
+            self.cpos += pop(cm);
+            match self.kinds.attributes {
+                AttributeKind::None => {}
+                AttributeKind::Dxt => texels += pop(valid),
+                AttributeKind::Raw => {
+                    let need = raw_size * pop(valid);
+                    if self.apos + need > w.len() {
+                        return Err(self.fail(format!(
+                            "payload ends inside its data (needs word {})",
+                            self.apos + need
+                        )));
+                    }
+                    g.attrs[r] = self.apos as u32;
+                    self.apos += need;
+                }
+            }
+        }
+        if self.kinds.attributes == AttributeKind::Dxt {
+            let need = dxt_size * texels.div_ceil(16);
+            if self.apos + need > w.len() {
+                let end = self.apos + dxt_size * ((w.len() - self.apos) / dxt_size + 1);
+                return Err(self.fail(format!("payload ends inside its data (needs word {end})")));
+            }
+            g.attrs[0] = self.apos as u32;
+            self.apos += need;
+        }
+        self.push(g, self.n, pxyz, pnonleaf);
+        Ok(())
+    }
+}
+
+/// DXT blocks of a group.
+fn group_blocks(g: &Group) -> usize {
+    g.desc[..g.k as usize]
+        .iter()
+        .map(|&d| pop(valid(d)))
+        .sum::<usize>()
+        .div_ceil(16)
+}
+
+/// Copy the contours and attributes of trunk groups into one buffer (a prepared load keeps
+/// them while its source block may move or go): the groups' offsets then index `out`.
+pub(super) fn detach(
+    groups: &mut [Group],
+    o: &Octree,
+    w: &[u32],
+    kinds: &Kinds,
+    out: &mut Vec<u32>,
+) {
+    out.clear();
+    for g in groups {
+        let src: &[u32] = if g.from_payload { w } else { &o.words };
+        for r in 0..g.k as usize {
+            let n = pop(cmask(g.desc[r]));
+            let at = out.len() as u32;
+            out.extend_from_slice(&src[g.contours[r] as usize..g.contours[r] as usize + n]);
+            g.contours[r] = at;
+        }
+        match kinds.attributes {
+            AttributeKind::None => {}
+            AttributeKind::Dxt => {
+                let n = kinds.dxt_size() * group_blocks(g);
+                let at = out.len() as u32;
+                out.extend_from_slice(&src[g.attrs[0] as usize..g.attrs[0] as usize + n]);
+                g.attrs[0] = at;
+            }
+            AttributeKind::Raw => {
+                for r in 0..g.k as usize {
+                    let n = kinds.raw_size() * pop(valid(g.desc[r]));
+                    let at = out.len() as u32;
+                    out.extend_from_slice(&src[g.attrs[r] as usize..g.attrs[r] as usize + n]);
+                    g.attrs[r] = at;
+                }
+            }
+        }
+        g.from_payload = true;
+    }
+}
+
+/// A block laid out at address 0, and the links into it.
+#[derive(Default, Debug)]
+pub(super) struct NewBlock {
+    pub words: Vec<u32>,
+    pub node_end: u32,
+    /// The groups whose parent lies outside the block: (the parent group's walk index, or
+    /// [`NONE`] for the cube voxel; the parent's rank; the group's block-relative address).
+    pub roots: Vec<(u32, u8, u32)>,
+}
+
+/// Reusable buffers of [`write_block`].
+#[derive(Default)]
+pub(super) struct Scratch {
+    local: Vec<u32>,
+    area: Vec<u32>,
+    child_area: Vec<[u32; 8]>,
+    far: Vec<u8>,
+    addr: Vec<u32>,
+    contours: Vec<u32>,
+    contour_refs: Vec<(u32, u32)>,
+    attrs: Vec<u32>,
+    raw_slots: Vec<(u32, u32)>,
+    dxt_lines: Vec<u32>,
+}
+
+/// Upper bound of a span of node-area words once page headers and page-crossing padding are
+/// added (as `octree::block` bounds it).
+fn inflate(raw: usize) -> usize {
+    (raw + 36) * PAGE_DWORDS / (PAGE_DWORDS - 36) + 1
+}
+
+/// Lay out the groups `members` (walk indices, in walk order) of `groups` as one compact block
+/// whose BlockInfo and page headers carry `id`. `w` holds the payload-sourced words.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn write_block(
+    o: &Octree,
+    w: &[u32],
+    kinds: &Kinds,
+    groups: &[Group],
+    members: &[u32],
+    id: u32,
+    s: &mut Scratch,
+    out: &mut NewBlock,
+) -> Result<(), String> {
+    let too_large = || format!("a block of the slice exceeds {MAX_BLOCK_DWORDS} dwords");
+    let m = members.len();
+    s.local.resize(groups.len(), NONE);
+    for (i, &g) in members.iter().enumerate() {
+        s.local[g as usize] = i as u32;
+    }
+    let local = |s: &Scratch, g: &Group, dest: u32| -> Option<usize> {
+        (g.parent != NONE && groups[g.parent as usize].dest == dest)
+            .then(|| s.local[g.parent as usize] as usize)
+    };
+    let dest = groups[members[0] as usize].dest;
+    // Sizes, bottom up: node-area dwords of each group's subtree, and which of its
+    // descriptors need a far pointer.
+    s.area.clear();
+    s.area.resize(m, 0);
+    s.child_area.clear();
+    s.child_area.resize(m, [0; 8]);
+    s.far.clear();
+    s.far.resize(m, 0);
+    for i in (0..m).rev() {
+        let g = &groups[members[i] as usize];
+        let k = g.k as usize;
+        let mut before = align_up(6 * k, 2);
+        let (mut a, mut nfar, mut far) = (0usize, 0usize, 0u8);
+        for r in 0..k {
+            if nonleaf(g.desc[r]) != 0 {
+                let ca = s.child_area[i][r] as usize;
+                if inflate(before) > 2 * MAX_NEAR_PTR as usize {
+                    far |= 1 << r;
+                    nfar += 1;
+                }
+                before += ca;
+                a += ca;
+            }
+        }
+        s.far[i] = far;
+        let area = a + align_up(2 * k + 2 * nfar, 2);
+        s.area[i] = area.min(u32::MAX as usize) as u32;
+        if let Some(p) = local(s, g, dest) {
+            s.child_area[p][g.rank as usize] = s.area[i];
+        }
+    }
+    // Place the groups in walk order (depth first), patching each parent's pointer.
+    out.words.clear();
+    out.roots.clear();
+    s.addr.clear();
+    s.contours.clear();
+    s.contour_refs.clear();
+    s.attrs.clear();
+    s.raw_slots.clear();
+    s.dxt_lines.clear();
+    let (raw_size, dxt_size) = (kinds.raw_size(), kinds.dxt_size());
+    let (mut texel, mut next_line) = (0u32, 0usize);
+    let mut cursor = 2usize;
+    let words = &mut out.words;
+    for (i, &gi) in members.iter().enumerate() {
+        let g = &groups[gi as usize];
+        let src: &[u32] = if g.from_payload { w } else { &o.words };
+        let k = g.k as usize;
+        let unit = 2 * k + 2 * s.far[i].count_ones() as usize;
+        if cursor.is_multiple_of(PAGE_DWORDS) {
+            cursor += 2;
+        }
+        let page_end = (cursor / PAGE_DWORDS + 1) * PAGE_DWORDS;
+        if cursor + unit > page_end {
+            cursor = page_end + 2;
+        }
+        let addr = cursor;
+        cursor += unit;
+        if cursor > MAX_BLOCK_DWORDS {
+            return Err(too_large());
+        }
+        if words.len() < cursor {
+            let len = (2 * words.len()).max(cursor + 4096);
+            words.resize(len, 0);
+        }
+        s.addr.push(addr as u32);
+        match local(s, g, dest) {
+            Some(p) => {
+                let pg = &groups[members[p] as usize];
+                let pdesc = s.addr[p] as usize + 2 * g.rank as usize;
+                let pfar = s.far[p];
+                if pfar >> g.rank & 1 != 0 {
+                    let before = (pfar & ((1u8 << g.rank) - 1)).count_ones() as usize;
+                    let slot = s.addr[p] as usize + 2 * pg.k as usize + 2 * before;
+                    words[slot] = ((addr - pdesc) / 2) as u32;
+                    words[pdesc] |= (((slot - pdesc) / 2) as u32) << 17 | 1 << 16;
+                } else {
+                    let ptr = (addr - pdesc) / 2;
+                    if ptr > MAX_NEAR_PTR as usize {
+                        return Err("near pointer out of reach (far-pointer estimate)".into());
+                    }
+                    words[pdesc] |= (ptr as u32) << 17;
+                }
+            }
+            None => out.roots.push((g.parent, g.rank, addr as u32)),
+        }
+        for r in 0..k {
+            let d = g.desc[r];
+            let a = addr + 2 * r;
+            let (v, nl, cm) = (valid(d), nonleaf(d), cmask(d));
+            words[a] = (v as u32) << 8 | nl as u32;
+            words[a + 1] = cm as u32;
+            if cm != 0 {
+                s.contour_refs.push((a as u32, s.contours.len() as u32));
+                let c0 = g.contours[r] as usize;
+                s.contours.extend_from_slice(&src[c0..c0 + pop(cm)]);
+            }
+            match kinds.attributes {
+                AttributeKind::None => {}
+                AttributeKind::Dxt => {
+                    let (slot, line) = (a / 2, a / DXT_LINE_DWORDS);
+                    while next_line <= line {
+                        s.dxt_lines.extend_from_slice(&[texel, 0]);
+                        next_line += 1;
+                    }
+                    let code = if r == 0 {
+                        texel = texel.next_multiple_of(16);
+                        DXT_SLOT_GROUP
+                    } else {
+                        DXT_SLOT_NEXT
+                    };
+                    s.dxt_lines[2 * line + 1] |= code << (2 * (slot % 16));
+                    texel += pop(v) as u32;
+                }
+                AttributeKind::Raw => {
+                    s.raw_slots
+                        .push(((a / 2) as u32, (s.attrs.len() / raw_size) as u32));
+                    let a0 = g.attrs[r] as usize;
+                    s.attrs.extend_from_slice(&src[a0..a0 + raw_size * pop(v)]);
+                }
+            }
+        }
+        if kinds.attributes == AttributeKind::Dxt {
+            let a0 = g.attrs[0] as usize;
+            s.attrs
+                .extend_from_slice(&src[a0..a0 + dxt_size * group_blocks(g)]);
+        }
+    }
+    for &gi in members {
+        s.local[gi as usize] = NONE;
+    }
+    // BlockInfo, attachment table, pools.
+    let node_end = align_up(cursor, 2);
+    let info = node_end;
+    let mut table: [(u32, usize); 2] = [(0, 0); 2];
+    let mut nat = 0;
+    let kinds_n = kinds.contours as usize + (kinds.attributes != AttributeKind::None) as usize;
+    let mut at = align_up(info + BLOCK_INFO_DWORDS + 2 * kinds_n, 2);
+    if kinds.contours {
+        table[nat] = (attach::CONTOUR, at);
+        nat += 1;
+        at += align_up(s.contours.len(), 2);
+    }
+    match kinds.attributes {
+        AttributeKind::None => {}
+        AttributeKind::Dxt => {
+            let lines = node_end.div_ceil(DXT_LINE_DWORDS);
+            while next_line < lines {
+                s.dxt_lines.extend_from_slice(&[texel, 0]);
+                next_line += 1;
+            }
+            table[nat] = (attach::dxt(kinds.uniform), at);
+            nat += 1;
+            at += align_up(2 * lines + s.attrs.len(), 2);
+        }
+        AttributeKind::Raw => {
+            table[nat] = (attach::raw(kinds.uniform), at);
+            nat += 1;
+            at += align_up(node_end / 2 + s.attrs.len(), 2);
+        }
+    }
+    let end = at;
+    if end > MAX_BLOCK_DWORDS {
+        return Err(too_large());
+    }
+    words.truncate(cursor);
+    words.resize(end, 0);
+    for &(kind, pool) in &table[..nat] {
+        match kind {
+            attach::CONTOUR => {
+                for &(a, off) in &s.contour_refs {
+                    let ptr = pool + off as usize - a as usize;
+                    if ptr > MAX_CONTOUR_PTR as usize {
+                        return Err(too_large());
+                    }
+                    words[a as usize + 1] |= (ptr as u32) << 8;
+                }
+                words[pool..pool + s.contours.len()].copy_from_slice(&s.contours);
+            }
+            attach::COLOR_NORMAL_DXT | attach::NORMAL_DXT => {
+                let t = s.dxt_lines.len();
+                words[pool..pool + t].copy_from_slice(&s.dxt_lines);
+                words[pool + t..pool + t + s.attrs.len()].copy_from_slice(&s.attrs);
+            }
+            _ => {
+                for &(slot, off) in &s.raw_slots {
+                    words[pool + slot as usize] = off;
+                }
+                let values = pool + node_end / 2;
+                words[values..values + s.attrs.len()].copy_from_slice(&s.attrs);
+            }
+        }
+    }
+    write_info(words, 0, info, id, &table[..nat]);
+    out.node_end = node_end as u32;
+    Ok(())
+}
+
+/// BlockInfo, attachment table and page headers of the block at `start` whose node area ends
+/// at `info`.
+fn write_info(words: &mut [u32], start: usize, info: usize, id: u32, table: &[(u32, usize)]) {
+    words[info..info + BLOCK_INFO_DWORDS].copy_from_slice(&[
+        id,
+        id,
+        (info - start) as u32,
+        table.len() as u32,
+    ]);
+    for (i, &(kind, pool)) in table.iter().enumerate() {
+        words[info + BLOCK_INFO_DWORDS + 2 * i] = kind;
+        words[info + BLOCK_INFO_DWORDS + 2 * i + 1] = (pool - info) as u32;
+    }
+    let mut page = start;
+    while page < info {
+        words[page] = (info - page) as u32;
+        words[page + 1] = id;
+        page += PAGE_DWORDS;
+    }
+}
+
+/// The trunk block layout: pool addresses (relative to the block start) by attachment.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct TrunkLayout {
+    pub contours: usize,
+    pub attrs: usize,
+    /// Dwords of the block (whole pages).
+    pub dwords: usize,
+    table: [(u32, usize); 2],
+    nat: usize,
+}
+
+impl TrunkLayout {
+    pub fn new(kinds: &Kinds) -> TrunkLayout {
+        let (sizes, nat) = kinds.table();
+        let info = TRUNK_NODE_DWORDS;
+        let mut at = align_up(info + BLOCK_INFO_DWORDS + 2 * nat, 2);
+        let mut t = TrunkLayout {
+            contours: 0,
+            attrs: 0,
+            dwords: 0,
+            table: [(0, 0); 2],
+            nat,
+        };
+        for (i, &(kind, size)) in sizes[..nat].iter().enumerate() {
+            t.table[i] = (kind, at);
+            if kind == attach::CONTOUR {
+                t.contours = at;
+            } else {
+                t.attrs = at;
+            }
+            at += align_up(size, 2);
+        }
+        t.dwords = align_up(at, PAGE_DWORDS);
+        t
+    }
+
+    pub fn pages(&self) -> u32 {
+        (self.dwords / PAGE_DWORDS) as u32
+    }
+
+    /// An empty trunk block at `base` (its words zero): BlockInfo, page header and the DXT line
+    /// table's stream positions (64 texels per group slot).
+    pub fn init(&self, words: &mut [u32], base: usize, kinds: &Kinds) {
+        write_info(
+            words,
+            base,
+            base + TRUNK_NODE_DWORDS,
+            crate::octree::block::NO_SLICE,
+            &self.table.map(|(k, p)| (k, p + base))[..self.nat],
+        );
+        if kinds.attributes == AttributeKind::Dxt {
+            for l in 0..TRUNK_NODE_DWORDS / DXT_LINE_DWORDS {
+                words[base + self.attrs + 2 * l] = 64 * l as u32;
+            }
+        }
+    }
+
+    /// Write group `g` (contours and attributes in `src`) into group slot `slot` of the
+    /// trunk block at `base`; its descriptors with non-leaf children get the far bit (the
+    /// slots are written when their targets are placed).
+    pub fn write(
+        &self,
+        words: &mut [u32],
+        base: usize,
+        slot: u32,
+        g: &Group,
+        src: &[u32],
+        kinds: &Kinds,
+    ) {
+        let s = slot as usize;
+        let addr = base + 2 + 32 * s;
+        let (raw_size, dxt_size) = (kinds.raw_size(), kinds.dxt_size());
+        let mut codes = 0u32;
+        for r in 0..g.k as usize {
+            let d = g.desc[r];
+            let a = addr + 2 * r;
+            let (v, nl, cm) = (valid(d), nonleaf(d), cmask(d));
+            let far = if nl != 0 {
+                (TRUNK_FAR / 2) << 17 | 1 << 16
+            } else {
+                0
+            };
+            words[a] = far | (v as u32) << 8 | nl as u32;
+            let cptr = self.contours + 64 * s + 8 * r;
+            words[a + 1] = cm as u32
+                | if cm != 0 {
+                    ((base + cptr - a) as u32) << 8
+                } else {
+                    0
+                };
+            if cm != 0 {
+                let c0 = g.contours[r] as usize;
+                words[base + cptr..base + cptr + pop(cm)].copy_from_slice(&src[c0..c0 + pop(cm)]);
+            }
+            match kinds.attributes {
+                AttributeKind::None => {}
+                AttributeKind::Dxt => {
+                    codes |= if r == 0 {
+                        DXT_SLOT_GROUP
+                    } else {
+                        DXT_SLOT_NEXT
+                    } << (2 * (1 + r));
+                }
+                AttributeKind::Raw => {
+                    let off = 64 * s + 8 * r;
+                    words[base + self.attrs + (a - base) / 2] = off as u32;
+                    let at = base + self.attrs + TRUNK_NODE_DWORDS / 2 + raw_size * off;
+                    let a0 = g.attrs[r] as usize;
+                    let n = raw_size * pop(v);
+                    words[at..at + n].copy_from_slice(&src[a0..a0 + n]);
+                }
+            }
+        }
+        if kinds.attributes == AttributeKind::Dxt {
+            words[base + self.attrs + 2 * s + 1] = codes;
+            let lines = TRUNK_NODE_DWORDS / DXT_LINE_DWORDS;
+            let at = base + self.attrs + 2 * lines + dxt_size * 4 * s;
+            let a0 = g.attrs[0] as usize;
+            let n = dxt_size * group_blocks(g);
+            words[at..at + n].copy_from_slice(&src[a0..a0 + n]);
+        }
+    }
+
+    /// Clear group slot `slot` of the trunk block at `base` (descriptors, slots, contours,
+    /// attributes, line-table codes): a free slot is all zero.
+    pub fn clear(&self, words: &mut [u32], base: usize, slot: u32, kinds: &Kinds) {
+        let s = slot as usize;
+        let addr = base + 2 + 32 * s;
+        words[addr..addr + 32].fill(0);
+        if kinds.contours {
+            let c = base + self.contours + 64 * s;
+            words[c..c + 64].fill(0);
+        }
+        match kinds.attributes {
+            AttributeKind::None => {}
+            AttributeKind::Dxt => {
+                words[base + self.attrs + 2 * s + 1] = 0;
+                let lines = TRUNK_NODE_DWORDS / DXT_LINE_DWORDS;
+                let n = kinds.dxt_size() * 4;
+                let at = base + self.attrs + 2 * lines + n * s;
+                words[at..at + n].fill(0);
+            }
+            AttributeKind::Raw => {
+                let t = base + self.attrs + (addr - base) / 2;
+                words[t..t + 16].fill(0);
+                let n = kinds.raw_size() * 64;
+                let at = base + self.attrs + TRUNK_NODE_DWORDS / 2 + n * s;
+                words[at..at + n].fill(0);
+            }
+        }
+    }
+}
+
+/// The descriptor address of rank `r` in the trunk group slot at `group`.
+pub(super) fn trunk_desc(group: u32, r: u8) -> u32 {
+    group + 2 * r as u32
+}
+
+/// Address of a trunk descriptor's far-pointer slot.
+pub(super) fn trunk_slot(desc: u32) -> u32 {
+    desc + TRUNK_FAR
+}
