@@ -2148,13 +2148,15 @@ mod speed {
         let mut s = super::Streamer::open(std::path::Path::new(&path), opts).unwrap();
         for _ in 0..3 {
             let st = s.update(&[]);
+            assert_eq!(s.resident_slices().len(), s.slice_count());
+            let (arena, trunk, resident) = (s.arena_bytes(), s.trunk_bytes(), s.resident_bytes());
             let t = std::time::Instant::now();
             let n = s.evict_all();
             let evict = t.elapsed().as_secs_f64();
             let mb = st.loaded_bytes as f64 / 1e6;
             let wall = st.io_seconds + st.place_seconds;
             eprintln!(
-                "load {} slices, {mb:.0} MB: {:.3} s wall ({:.0} MB/s), {:.3} CPU s ({:.0} MB per CPU s); {} merges, {} splits; arena {:.1} MiB (trunk {:.2} MiB); unload {n} in {evict:.3} s",
+                "load {} slices, {mb:.0} MB: {:.3} s wall ({:.0} MB/s), {:.3} CPU s ({:.0} MB per CPU s); {} merges, {} splits; arena {:.1} MiB (trunk {:.2} MiB), resident {:.1} MiB; unload {n} in {evict:.3} s",
                 st.slices_loaded,
                 wall,
                 mb / wall,
@@ -2162,8 +2164,9 @@ mod speed {
                 mb / st.load_cpu_seconds,
                 st.merges,
                 st.splits,
-                s.arena_bytes() as f64 / 1048576.0,
-                s.trunk_bytes() as f64 / 1048576.0,
+                arena as f64 / 1048576.0,
+                trunk as f64 / 1048576.0,
+                resident as f64 / 1048576.0,
             );
         }
     }

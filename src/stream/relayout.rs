@@ -100,13 +100,17 @@ impl Kinds {
 pub(super) struct Group {
     /// Per descriptor: valid mask | non-leaf mask << 8 | contour mask << 16.
     pub desc: [u32; 8],
-    /// Per descriptor: offset of its first contour in the source words.
-    pub contours: [u32; 8],
-    /// Raw: per descriptor, offset of its first value; DXT: `[0]`, the group's first block.
-    pub attrs: [u32; 8],
+    /// Offset of the first descriptor's contours in the source words (in descriptor order, or
+    /// `strided`: 8 words per descriptor).
+    pub contours: u32,
+    /// Raw: offset of the first descriptor's values (in descriptor order, or `strided`: 8 values
+    /// per descriptor); DXT: the group's first block.
+    pub attrs: u32,
     pub k: u8,
     /// The source words: the payload (or, in a prepared load, its trunk words) or the arena.
     pub from_payload: bool,
+    /// The group lies in a trunk slot (its contours and values at fixed places per descriptor).
+    pub strided: bool,
     /// Rank of the parent descriptor in its group.
     pub rank: u8,
     /// Walk index of the parent group, or [`NONE`]: the cube voxel's descriptor.
@@ -152,7 +156,10 @@ fn nth_bit(m: u8, r: usize) -> u32 {
 }
 
 /// Where a group's contours and attributes lie in its arena block.
+#[derive(Clone, Copy)]
 struct View {
+    info: u32,
+    trunk: bool,
     start: u32,
     node_end: u32,
     contours: bool,
@@ -168,6 +175,8 @@ fn view(o: &Octree, addr: u32, kinds: &Kinds) -> View {
         AttributeKind::Raw => attach::raw(kinds.uniform),
     };
     View {
+        info,
+        trunk: o.words[info as usize] == crate::octree::block::NO_SLICE,
         start: info - node,
         node_end: info,
         contours: kinds.contours,
@@ -206,6 +215,10 @@ pub(super) struct Walk<'a> {
     /// Per child slice: the walk index and rank of its cube voxel's descriptor when it lies in
     /// a new trunk group, else `(NONE, 0)`.
     pub kid_desc: Vec<(u32, u8)>,
+    /// The block of the last arena group, and (loading: the walk visits the groups of the
+    /// slice's block in address order, so their DXT blocks follow each other) where the next
+    /// group's DXT blocks start.
+    last: Option<(View, u32)>,
 }
 
 impl<'a> Walk<'a> {
@@ -258,6 +271,7 @@ impl<'a> Walk<'a> {
             kid: 0,
             groups,
             kid_desc: vec![(NONE, 0); kids.len()],
+            last: None,
         };
         walk.parse_head()?;
         let c = si.cube_level;
@@ -322,6 +336,7 @@ impl<'a> Walk<'a> {
             kid: 0,
             groups,
             kid_desc: Vec::new(),
+            last: None,
         };
         let c = si.cube_level;
         let d = o.descriptor(root);
@@ -459,12 +474,21 @@ impl<'a> Walk<'a> {
     ) -> Result<(), String> {
         let o = self.o;
         let k = pop(pnonleaf);
-        let v = view(o, addr, &self.kinds);
+        let v = match self.last {
+            Some((v, _)) if v.info == o.block_info(addr) => v,
+            _ => {
+                let v = view(o, addr, &self.kinds);
+                self.last = Some((v, NONE));
+                v
+            }
+        };
         let mut g = Group {
             k: k as u8,
             rank,
             parent,
             dest,
+            strided: v.trunk,
+            contours: NONE,
             ..Default::default()
         };
         let deepest = level + 1 == self.n;
@@ -480,24 +504,38 @@ impl<'a> Walk<'a> {
                 };
             }
             g.desc[r] = d.valid_mask() as u32 | (nl as u32) << 8 | (d.contour_mask() as u32) << 16;
-            if v.contours && d.contour_mask() != 0 {
-                g.contours[r] = a + d.contour_ptr();
+            if v.contours && d.contour_mask() != 0 && g.contours == NONE {
+                // (In a trunk slot descriptor r's contours lie 8 r words after the slot's.)
+                g.contours = a + d.contour_ptr() - if v.trunk { 8 * r as u32 } else { 0 };
             }
-            match self.kinds.attributes {
-                AttributeKind::None => {}
-                AttributeKind::Dxt => {
-                    if r == 0 {
-                        let t = o.dxt_texel(v.pool, a, a - v.start);
-                        let blocks = v.pool + Octree::dxt_table_dwords(v.node_end - v.start);
-                        g.attrs[0] = blocks + self.kinds.dxt_size() as u32 * (t / 16);
+            if r == 0 {
+                match self.kinds.attributes {
+                    AttributeKind::None => {}
+                    AttributeKind::Dxt => {
+                        let next = self.last.map_or(NONE, |l| l.1);
+                        g.attrs = if self.merge && next != NONE {
+                            next
+                        } else {
+                            let t = o.dxt_texel(v.pool, a, a - v.start);
+                            let blocks = v.pool + Octree::dxt_table_dwords(v.node_end - v.start);
+                            blocks + self.kinds.dxt_size() as u32 * (t / 16)
+                        };
+                    }
+                    AttributeKind::Raw => {
+                        let off = o.words[(v.pool + (a - v.start) / 2) as usize];
+                        g.attrs = v.pool
+                            + (v.node_end - v.start) / 2
+                            + self.kinds.raw_size() as u32 * off;
                     }
                 }
-                AttributeKind::Raw => {
-                    let off = o.words[(v.pool + (a - v.start) / 2) as usize];
-                    g.attrs[r] =
-                        v.pool + (v.node_end - v.start) / 2 + self.kinds.raw_size() as u32 * off;
-                }
             }
+        }
+        if g.contours == NONE {
+            g.contours = 0;
+        }
+        if self.kinds.attributes == AttributeKind::Dxt {
+            let next = g.attrs + (self.kinds.dxt_size() * group_blocks(&g)) as u32;
+            self.last = Some((v, next));
         }
         let idx = self.groups.len() as u32;
         let dests = self.push(g, level, pxyz, pnonleaf);
@@ -559,7 +597,10 @@ impl<'a> Walk<'a> {
                 )));
             }
             g.desc[r] = valid as u32 | (cm as u32) << 16;
-            g.contours[r] = self.cpos as u32;
+            if r == 0 {
+                g.contours = self.cpos as u32;
+                g.attrs = self.apos as u32;
+            }
             self.cpos += pop(cm);
             match self.kinds.attributes {
                 AttributeKind::None => {}
@@ -572,7 +613,6 @@ impl<'a> Walk<'a> {
                             self.apos + need
                         )));
                     }
-                    g.attrs[r] = self.apos as u32;
                     self.apos += need;
                 }
             }
@@ -583,7 +623,7 @@ impl<'a> Walk<'a> {
                 let end = self.apos + dxt_size * ((w.len() - self.apos) / dxt_size + 1);
                 return Err(self.fail(format!("payload ends inside its data (needs word {end})")));
             }
-            g.attrs[0] = self.apos as u32;
+            g.attrs = self.apos as u32;
             self.apos += need;
         }
         self.push(g, self.n, pxyz, pnonleaf);
@@ -600,8 +640,22 @@ fn group_blocks(g: &Group) -> usize {
         .div_ceil(16)
 }
 
+/// Where descriptor `r` of `g` has its contours and raw values in the source, given the
+/// running offsets of a group stored in descriptor order.
+fn sources(g: &Group, r: usize, run_c: usize, run_a: usize, raw_size: usize) -> (usize, usize) {
+    if g.strided {
+        (
+            g.contours as usize + 8 * r,
+            g.attrs as usize + 8 * raw_size * r,
+        )
+    } else {
+        (g.contours as usize + run_c, g.attrs as usize + run_a)
+    }
+}
+
 /// Copy the contours and attributes of trunk groups into one buffer (a prepared load keeps
-/// them while its source block may move or go): the groups' offsets then index `out`.
+/// them while its source block may move or go), in descriptor order: the groups' offsets then
+/// index `out`.
 pub(super) fn detach(
     groups: &mut [Group],
     o: &Octree,
@@ -610,32 +664,38 @@ pub(super) fn detach(
     out: &mut Vec<u32>,
 ) {
     out.clear();
+    let raw_size = kinds.raw_size();
     for g in groups {
         let src: &[u32] = if g.from_payload { w } else { &o.words };
+        let c_at = out.len() as u32;
+        let mut run_c = 0;
         for r in 0..g.k as usize {
             let n = pop(cmask(g.desc[r]));
-            let at = out.len() as u32;
-            out.extend_from_slice(&src[g.contours[r] as usize..g.contours[r] as usize + n]);
-            g.contours[r] = at;
+            let (c0, _) = sources(g, r, run_c, 0, raw_size);
+            out.extend_from_slice(&src[c0..c0 + n]);
+            run_c += n;
         }
+        let a_at = out.len() as u32;
         match kinds.attributes {
             AttributeKind::None => {}
             AttributeKind::Dxt => {
                 let n = kinds.dxt_size() * group_blocks(g);
-                let at = out.len() as u32;
-                out.extend_from_slice(&src[g.attrs[0] as usize..g.attrs[0] as usize + n]);
-                g.attrs[0] = at;
+                out.extend_from_slice(&src[g.attrs as usize..g.attrs as usize + n]);
             }
             AttributeKind::Raw => {
+                let mut run_a = 0;
                 for r in 0..g.k as usize {
-                    let n = kinds.raw_size() * pop(valid(g.desc[r]));
-                    let at = out.len() as u32;
-                    out.extend_from_slice(&src[g.attrs[r] as usize..g.attrs[r] as usize + n]);
-                    g.attrs[r] = at;
+                    let n = raw_size * pop(valid(g.desc[r]));
+                    let (_, a0) = sources(g, r, 0, run_a, raw_size);
+                    out.extend_from_slice(&src[a0..a0 + n]);
+                    run_a += n;
                 }
             }
         }
+        g.contours = c_at;
+        g.attrs = a_at;
         g.from_payload = true;
+        g.strided = false;
     }
 }
 
@@ -657,11 +717,6 @@ pub(super) struct Scratch {
     child_area: Vec<[u32; 8]>,
     far: Vec<u8>,
     addr: Vec<u32>,
-    contours: Vec<u32>,
-    contour_refs: Vec<(u32, u32)>,
-    attrs: Vec<u32>,
-    raw_slots: Vec<(u32, u32)>,
-    dxt_lines: Vec<u32>,
 }
 
 /// Upper bound of a span of node-area words once page headers and page-crossing padding are
@@ -671,7 +726,9 @@ fn inflate(raw: usize) -> usize {
 }
 
 /// Lay out the groups `members` (walk indices, in walk order) of `groups` as one compact block
-/// whose BlockInfo and page headers carry `id`. `w` holds the payload-sourced words.
+/// whose BlockInfo and page headers carry `id`; `w` holds the payload-sourced words. Three
+/// passes over the groups: subtree sizes bottom up (which pointers must be far), addresses,
+/// then every word straight into place (a group's contours and values copied at once).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn write_block(
     o: &Octree,
@@ -689,11 +746,12 @@ pub(super) fn write_block(
     for (i, &g) in members.iter().enumerate() {
         s.local[g as usize] = i as u32;
     }
-    let local = |s: &Scratch, g: &Group, dest: u32| -> Option<usize> {
+    let dest = groups[members[0] as usize].dest;
+    let local = |s: &Scratch, g: &Group| -> Option<usize> {
         (g.parent != NONE && groups[g.parent as usize].dest == dest)
             .then(|| s.local[g.parent as usize] as usize)
     };
-    let dest = groups[members[0] as usize].dest;
+    let (raw_size, dxt_size) = (kinds.raw_size(), kinds.dxt_size());
     // Sizes, bottom up: node-area dwords of each group's subtree, and which of its
     // descriptors need a far pointer.
     s.area.clear();
@@ -721,26 +779,16 @@ pub(super) fn write_block(
         s.far[i] = far;
         let area = a + align_up(2 * k + 2 * nfar, 2);
         s.area[i] = area.min(u32::MAX as usize) as u32;
-        if let Some(p) = local(s, g, dest) {
+        if let Some(p) = local(s, g) {
             s.child_area[p][g.rank as usize] = s.area[i];
         }
     }
-    // Place the groups in walk order (depth first), patching each parent's pointer.
-    out.words.clear();
-    out.roots.clear();
+    // Addresses in walk order (depth first; a group never crosses a page), and the pool sizes.
     s.addr.clear();
-    s.contours.clear();
-    s.contour_refs.clear();
-    s.attrs.clear();
-    s.raw_slots.clear();
-    s.dxt_lines.clear();
-    let (raw_size, dxt_size) = (kinds.raw_size(), kinds.dxt_size());
-    let (mut texel, mut next_line) = (0u32, 0usize);
     let mut cursor = 2usize;
-    let words = &mut out.words;
+    let (mut ncontours, mut nattrs) = (0usize, 0usize);
     for (i, &gi) in members.iter().enumerate() {
         let g = &groups[gi as usize];
-        let src: &[u32] = if g.from_payload { w } else { &o.words };
         let k = g.k as usize;
         let unit = 2 * k + 2 * s.far[i].count_ones() as usize;
         if cursor.is_multiple_of(PAGE_DWORDS) {
@@ -750,24 +798,79 @@ pub(super) fn write_block(
         if cursor + unit > page_end {
             cursor = page_end + 2;
         }
-        let addr = cursor;
+        s.addr.push(cursor as u32);
         cursor += unit;
         if cursor > MAX_BLOCK_DWORDS {
             return Err(too_large());
         }
-        if words.len() < cursor {
-            let len = (2 * words.len()).max(cursor + 4096);
-            words.resize(len, 0);
+        let (mut valid_sum, mut c_sum) = (0usize, 0usize);
+        for &d in &g.desc[..k] {
+            valid_sum += pop(valid(d));
+            c_sum += pop(cmask(d));
         }
-        s.addr.push(addr as u32);
-        match local(s, g, dest) {
+        ncontours += c_sum;
+        nattrs += match kinds.attributes {
+            AttributeKind::None => 0,
+            AttributeKind::Dxt => dxt_size * valid_sum.div_ceil(16),
+            AttributeKind::Raw => raw_size * valid_sum,
+        };
+    }
+    // BlockInfo, attachment table, pools.
+    let node_end = align_up(cursor, 2);
+    let info = node_end;
+    let mut table: [(u32, usize); 2] = [(0, 0); 2];
+    let mut nat = 0;
+    let kinds_n = kinds.contours as usize + (kinds.attributes != AttributeKind::None) as usize;
+    let mut at = align_up(info + BLOCK_INFO_DWORDS + 2 * kinds_n, 2);
+    let (mut cpool, mut apool, mut avalues) = (0usize, 0usize, 0usize);
+    if kinds.contours {
+        table[nat] = (attach::CONTOUR, at);
+        nat += 1;
+        cpool = at;
+        at += align_up(ncontours, 2);
+    }
+    let lines = node_end.div_ceil(DXT_LINE_DWORDS);
+    match kinds.attributes {
+        AttributeKind::None => {}
+        AttributeKind::Dxt => {
+            table[nat] = (attach::dxt(kinds.uniform), at);
+            nat += 1;
+            apool = at;
+            avalues = at + 2 * lines;
+            at += align_up(2 * lines + nattrs, 2);
+        }
+        AttributeKind::Raw => {
+            table[nat] = (attach::raw(kinds.uniform), at);
+            nat += 1;
+            apool = at;
+            avalues = at + node_end / 2;
+            at += align_up(node_end / 2 + nattrs, 2);
+        }
+    }
+    let end = at;
+    if end > MAX_BLOCK_DWORDS || cpool + ncontours > MAX_CONTOUR_PTR as usize {
+        return Err(too_large());
+    }
+    out.words.clear();
+    out.words.resize(end, 0);
+    out.roots.clear();
+    let words = &mut out.words;
+    // Descriptors, pointers, contours and attributes, straight into place.
+    let (mut texel, mut next_line) = (0u32, 0usize);
+    let (mut c_at, mut a_at) = (cpool, avalues);
+    for (i, &gi) in members.iter().enumerate() {
+        let g = &groups[gi as usize];
+        let src: &[u32] = if g.from_payload { w } else { &o.words };
+        let k = g.k as usize;
+        let addr = s.addr[i] as usize;
+        match local(s, g) {
             Some(p) => {
-                let pg = &groups[members[p] as usize];
                 let pdesc = s.addr[p] as usize + 2 * g.rank as usize;
                 let pfar = s.far[p];
                 if pfar >> g.rank & 1 != 0 {
+                    let pk = groups[members[p] as usize].k as usize;
                     let before = (pfar & ((1u8 << g.rank) - 1)).count_ones() as usize;
-                    let slot = s.addr[p] as usize + 2 * pg.k as usize + 2 * before;
+                    let slot = s.addr[p] as usize + 2 * pk + 2 * before;
                     words[slot] = ((addr - pdesc) / 2) as u32;
                     words[pdesc] |= (((slot - pdesc) / 2) as u32) << 17 | 1 << 16;
                 } else {
@@ -780,23 +883,30 @@ pub(super) fn write_block(
             }
             None => out.roots.push((g.parent, g.rank, addr as u32)),
         }
+        let (c_first, a_first) = (c_at, a_at);
+        let (mut run_c, mut run_a) = (0usize, 0usize);
+        let mut valid_sum = 0usize;
         for r in 0..k {
             let d = g.desc[r];
             let a = addr + 2 * r;
             let (v, nl, cm) = (valid(d), nonleaf(d), cmask(d));
             words[a] = (v as u32) << 8 | nl as u32;
             words[a + 1] = cm as u32;
+            let (c0, a0) = sources(g, r, run_c, run_a, raw_size);
             if cm != 0 {
-                s.contour_refs.push((a as u32, s.contours.len() as u32));
-                let c0 = g.contours[r] as usize;
-                s.contours.extend_from_slice(&src[c0..c0 + pop(cm)]);
+                words[a + 1] |= ((c_at - a) as u32) << 8;
+                if g.strided {
+                    words[c_at..c_at + pop(cm)].copy_from_slice(&src[c0..c0 + pop(cm)]);
+                }
+                c_at += pop(cm);
+                run_c += pop(cm);
             }
             match kinds.attributes {
                 AttributeKind::None => {}
                 AttributeKind::Dxt => {
                     let (slot, line) = (a / 2, a / DXT_LINE_DWORDS);
                     while next_line <= line {
-                        s.dxt_lines.extend_from_slice(&[texel, 0]);
+                        words[apool + 2 * next_line] = texel;
                         next_line += 1;
                     }
                     let code = if r == 0 {
@@ -805,87 +915,43 @@ pub(super) fn write_block(
                     } else {
                         DXT_SLOT_NEXT
                     };
-                    s.dxt_lines[2 * line + 1] |= code << (2 * (slot % 16));
+                    words[apool + 2 * line + 1] |= code << (2 * (slot % 16));
                     texel += pop(v) as u32;
                 }
                 AttributeKind::Raw => {
-                    s.raw_slots
-                        .push(((a / 2) as u32, (s.attrs.len() / raw_size) as u32));
-                    let a0 = g.attrs[r] as usize;
-                    s.attrs.extend_from_slice(&src[a0..a0 + raw_size * pop(v)]);
+                    words[apool + a / 2] = ((a_at - avalues) / raw_size) as u32;
+                    let n = raw_size * pop(v);
+                    if g.strided {
+                        words[a_at..a_at + n].copy_from_slice(&src[a0..a0 + n]);
+                    }
+                    a_at += n;
+                    run_a += n;
                 }
+            }
+            valid_sum += pop(v);
+        }
+        if !g.strided {
+            // In descriptor order in the source: the group's words at once.
+            let c0 = g.contours as usize;
+            words[c_first..c_at].copy_from_slice(&src[c0..c0 + (c_at - c_first)]);
+            if kinds.attributes == AttributeKind::Raw {
+                let a0 = g.attrs as usize;
+                words[a_first..a_at].copy_from_slice(&src[a0..a0 + (a_at - a_first)]);
             }
         }
         if kinds.attributes == AttributeKind::Dxt {
-            let a0 = g.attrs[0] as usize;
-            s.attrs
-                .extend_from_slice(&src[a0..a0 + dxt_size * group_blocks(g)]);
+            let a0 = g.attrs as usize;
+            let n = dxt_size * valid_sum.div_ceil(16);
+            words[a_at..a_at + n].copy_from_slice(&src[a0..a0 + n]);
+            a_at += n;
         }
+    }
+    while kinds.attributes == AttributeKind::Dxt && next_line < lines {
+        words[apool + 2 * next_line] = texel;
+        next_line += 1;
     }
     for &gi in members {
         s.local[gi as usize] = NONE;
-    }
-    // BlockInfo, attachment table, pools.
-    let node_end = align_up(cursor, 2);
-    let info = node_end;
-    let mut table: [(u32, usize); 2] = [(0, 0); 2];
-    let mut nat = 0;
-    let kinds_n = kinds.contours as usize + (kinds.attributes != AttributeKind::None) as usize;
-    let mut at = align_up(info + BLOCK_INFO_DWORDS + 2 * kinds_n, 2);
-    if kinds.contours {
-        table[nat] = (attach::CONTOUR, at);
-        nat += 1;
-        at += align_up(s.contours.len(), 2);
-    }
-    match kinds.attributes {
-        AttributeKind::None => {}
-        AttributeKind::Dxt => {
-            let lines = node_end.div_ceil(DXT_LINE_DWORDS);
-            while next_line < lines {
-                s.dxt_lines.extend_from_slice(&[texel, 0]);
-                next_line += 1;
-            }
-            table[nat] = (attach::dxt(kinds.uniform), at);
-            nat += 1;
-            at += align_up(2 * lines + s.attrs.len(), 2);
-        }
-        AttributeKind::Raw => {
-            table[nat] = (attach::raw(kinds.uniform), at);
-            nat += 1;
-            at += align_up(node_end / 2 + s.attrs.len(), 2);
-        }
-    }
-    let end = at;
-    if end > MAX_BLOCK_DWORDS {
-        return Err(too_large());
-    }
-    words.truncate(cursor);
-    words.resize(end, 0);
-    for &(kind, pool) in &table[..nat] {
-        match kind {
-            attach::CONTOUR => {
-                for &(a, off) in &s.contour_refs {
-                    let ptr = pool + off as usize - a as usize;
-                    if ptr > MAX_CONTOUR_PTR as usize {
-                        return Err(too_large());
-                    }
-                    words[a as usize + 1] |= (ptr as u32) << 8;
-                }
-                words[pool..pool + s.contours.len()].copy_from_slice(&s.contours);
-            }
-            attach::COLOR_NORMAL_DXT | attach::NORMAL_DXT => {
-                let t = s.dxt_lines.len();
-                words[pool..pool + t].copy_from_slice(&s.dxt_lines);
-                words[pool + t..pool + t + s.attrs.len()].copy_from_slice(&s.attrs);
-            }
-            _ => {
-                for &(slot, off) in &s.raw_slots {
-                    words[pool + slot as usize] = off;
-                }
-                let values = pool + node_end / 2;
-                words[values..values + s.attrs.len()].copy_from_slice(&s.attrs);
-            }
-        }
     }
     write_info(words, 0, info, id, &table[..nat]);
     out.node_end = node_end as u32;
@@ -986,6 +1052,7 @@ impl TrunkLayout {
         let addr = base + 2 + 32 * s;
         let (raw_size, dxt_size) = (kinds.raw_size(), kinds.dxt_size());
         let mut codes = 0u32;
+        let (mut run_c, mut run_a) = (0usize, 0usize);
         for r in 0..g.k as usize {
             let d = g.desc[r];
             let a = addr + 2 * r;
@@ -1004,8 +1071,9 @@ impl TrunkLayout {
                     0
                 };
             if cm != 0 {
-                let c0 = g.contours[r] as usize;
+                let c0 = g.contours as usize + run_c;
                 words[base + cptr..base + cptr + pop(cm)].copy_from_slice(&src[c0..c0 + pop(cm)]);
+                run_c += pop(cm);
             }
             match kinds.attributes {
                 AttributeKind::None => {}
@@ -1020,9 +1088,10 @@ impl TrunkLayout {
                     let off = 64 * s + 8 * r;
                     words[base + self.attrs + (a - base) / 2] = off as u32;
                     let at = base + self.attrs + TRUNK_NODE_DWORDS / 2 + raw_size * off;
-                    let a0 = g.attrs[r] as usize;
+                    let a0 = g.attrs as usize + run_a;
                     let n = raw_size * pop(v);
                     words[at..at + n].copy_from_slice(&src[a0..a0 + n]);
+                    run_a += n;
                 }
             }
         }
@@ -1030,7 +1099,7 @@ impl TrunkLayout {
             words[base + self.attrs + 2 * s + 1] = codes;
             let lines = TRUNK_NODE_DWORDS / DXT_LINE_DWORDS;
             let at = base + self.attrs + 2 * lines + dxt_size * 4 * s;
-            let a0 = g.attrs[0] as usize;
+            let a0 = g.attrs as usize;
             let n = dxt_size * group_blocks(g);
             words[at..at + n].copy_from_slice(&src[a0..a0 + n]);
         }
