@@ -299,6 +299,8 @@ pub struct Streamer {
     workers: std::sync::Mutex<Vec<Worker>>,
     /// Unloading's buffers.
     unload: UnloadBuf,
+    /// Block buffers of placed loads, for the next merges (no fresh pages to fault in).
+    spare: std::sync::Mutex<Vec<Vec<u32>>>,
     /// Pages without an owner.
     free_pages: u32,
     /// No free page lies below this one.
@@ -390,6 +392,7 @@ impl Streamer {
             ahead: Ahead::new(),
             workers: Default::default(),
             unload: UnloadBuf::default(),
+            spare: Default::default(),
             free_pages: pages as u32,
             first_free: 0,
         };
@@ -1215,7 +1218,10 @@ impl Streamer {
                 Kind::Slice(k) => k,
                 _ => id,
             };
-            let mut nb = relayout::NewBlock::default();
+            let mut nb = relayout::NewBlock {
+                words: self.spare.lock().expect("spare").pop().unwrap_or_default(),
+                ..Default::default()
+            };
             relayout::write_block(
                 &self.octree,
                 w,
@@ -1565,6 +1571,10 @@ impl Streamer {
             self.list_block(rec, b.node_end, b.words.len() as u32);
             for (&d, &(_, _, off)) in roots.iter().zip(&b.roots) {
                 self.link(d, base + off);
+            }
+            let mut spare = self.spare.lock().expect("spare");
+            if spare.len() < 4 * self.opts.io_threads.max(1) {
+                spare.push(b.words);
             }
             match kind {
                 Kind::Slice(k) => self.frontier[k as usize] = rec,
