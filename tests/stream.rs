@@ -306,9 +306,13 @@ fn random_jumps_with_many_reader_threads_keep_every_invariant() {
             }
         }
     }
-    // The jumps exercised eviction and compaction.
+    // The jumps exercised eviction and compaction, merges, splits and unloads.
     assert!(
         total.slices_evicted > 0 && total.blocks_moved > 0,
+        "{total:?}"
+    );
+    assert!(
+        total.merges == total.slices_loaded && total.splits > 0 && total.unmerges > 0,
         "{total:?}"
     );
 }

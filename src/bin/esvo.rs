@@ -1427,6 +1427,7 @@ fn render_streamed(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failur
         "load_cpu_seconds": total.load_cpu_seconds,
         "load_mb_per_cpu_s": if total.load_cpu_seconds > 0.0 { total.loaded_bytes as f64 / total.load_cpu_seconds / 1e6 } else { 0.0 },
         "update_seconds": total.seconds, "blocks_moved": total.blocks_moved, "failed_slices": failed,
+        "merges": total.merges, "splits": total.splits, "unmerges": total.unmerges, "trunk_bytes": streamer.trunk_bytes(),
         "device": gpu.as_ref().map(|g| g.device().name.clone()),
     });
     if a.json {
