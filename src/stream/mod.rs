@@ -4,24 +4,42 @@
 //!
 //! # What is resident
 //! - The **directory** (every slice's place in the hierarchy, without contents).
-//! - One **block per loaded slice** in the [`arena`](Streamer::octree): the child descriptors
-//!   of the slice's nodes, their contours and colours/normals, decoded straight from the payload
-//!   into the layout of [`layout_slice_block`](crate::octree::block::layout_slice_block) (page
-//!   headers, BlockInfo with the slice id, attachments) by `slice::decode_block`. A slice's descriptors whose children can lie in a child
-//!   slice have a far-pointer slot; loading that child slice writes the slot and sets the
-//!   parent descriptors' non-leaf bits, unloading clears them. Until then those children are
-//!   leaves: the region renders at the coarser level, with the coarser voxels' own contours and
-//!   attributes.
+//! - The **trunk**: blocks of fixed-size sibling-group slots (`relayout::TrunkLayout`: 15 slots
+//!   of 32 dwords, 8 descriptors and 8 far-pointer slots each, and pools with a fixed place for
+//!   every slot's contours and colours/normals, so a DXT trunk block takes one page), grown down
+//!   from the top of the arena; free slots are all zero and kept in a list, the highest taken
+//!   first, and the lowest trunk block goes when all its slots are free. Every trunk descriptor
+//!   with children points through its far-pointer slot. The trunk holds the root and, for every
+//!   loaded slice whose child slices split its cube, the levels from its cube down to theirs.
+//! - **Ordinary blocks**, compact and depth first (near pointers, far-pointer slots only where
+//!   an upper bound of the distance needs one), each standing for exactly one slice: the block
+//!   of an unloaded slice `S` whose parent is loaded holds every resident voxel of `S`'s cube
+//!   below the trunk (`S`'s nodes are its deepest voxels, leaves), hanging from the trunk
+//!   descriptor of `S`'s cube voxel; the *final* block of a loaded slice holds the regions of
+//!   its cube that no child slice refines (all of its cube below the trunk when it has no child
+//!   slices). A block is empty (no pages) when it would hold no sibling group.
+//! - **Loading** `S` merges its level into its block (`relayout`): one depth-first walk of the
+//!   block, taking the new level from the payload below its deepest voxels, writes one new
+//!   block per child slice (the child slices have the cube of `S`: the one block of that child;
+//!   they split it: the levels down to the child slices' cube level move into the trunk, and
+//!   each child slice's cube becomes its block) and the final block. **Unloading** a loaded
+//!   slice without loaded children reverses it: its trunk groups, its children's blocks and its
+//!   final block become its block again, without its level (a test checks that the words are
+//!   those before the load). Until a slice loads, its voxels are leaves: the region renders at
+//!   the coarser level, with the coarser voxels' own contours and attributes. Updates happen
+//!   between frames: no ray caster sees a half-updated block.
 //! - The slices loaded always form a tree: a slice is loaded only below a loaded parent, and only
 //!   slices without loaded children are evicted.
 //!
 //! # The arena
 //! One `u32` array of `budget / 8 KiB` pages ([`Streamer::octree`] is an ordinary
-//! [`Octree`] over it, which every ray caster reads). A block takes a run of whole pages,
-//! first fit; when no run is long enough but enough pages are free, blocks slide down into the
-//! holes, only until a run is long enough, and the far-pointer slots that lead into or out of a
-//! moved block are patched (everything inside a block is block-relative). Pages written by an
-//! update are remembered ([`Streamer::take_dirty_pages`]) so a GPU copy updates only those.
+//! [`Octree`] over it, which every ray caster reads and `octree::validate` accepts). An ordinary
+//! block takes a run of whole pages, first fit; when no run is long enough but enough pages are
+//! free, ordinary blocks slide down into the holes (trunk blocks stay), only until a run is long
+//! enough, and the trunk's far-pointer slots that lead into a moved block are patched
+//! (everything inside a block is block-relative, and nothing leads out of an ordinary block).
+//! Pages written by an update are remembered ([`Streamer::take_dirty_pages`]) so a GPU copy
+//! updates only those.
 //!
 //! # Scores
 //! Loading slice `s` (node level `M`) refines the level-`M` voxels of its cube into their
@@ -34,10 +52,13 @@
 //! every eviction raises the total score.
 //!
 //! # Reads
-//! Slice payloads are read with positional reads, checked and decoded into their blocks by
-//! several threads at once (a batch of the best candidates that fit the free room), then placed
-//! one by one in score order, so the result is the same for any thread count. Decoded blocks
-//! not placed yet are kept for the next update (at most `2 × io_threads`). A slice that fails
+//! Slice payloads are read with positional reads, checked and merged with their blocks into new
+//! blocks by several threads at once (a batch of the best candidates that fit the free room;
+//! the walk reads the arena, which does not change during a batch), then placed one by one in
+//! score order, so the result is the same for any thread count. A merge depends only on the
+//! file (a slice's block holds exactly the levels of its ancestors in its cube; where the
+//! trunk slots lie is decided when it is placed), so merged slices not placed yet are kept for
+//! the next update (at most `2 × io_threads`). A slice that fails
 //! its checksum or decoding is reported once and never retried; its region stays at the coarser
 //! level.
 
