@@ -129,8 +129,18 @@ pub(super) fn cmask(d: u32) -> u8 {
     (d >> 16) as u8
 }
 
+/// Set bits of a mask (a table: the default x86-64 target has no popcount instruction).
 fn pop(m: u8) -> usize {
-    m.count_ones() as usize
+    const POP: [u8; 256] = {
+        let mut t = [0u8; 256];
+        let mut i = 0;
+        while i < 256 {
+            t[i] = (i as u32).count_ones() as u8;
+            i += 1;
+        }
+        t
+    };
+    POP[m as usize] as usize
 }
 
 fn align_up(x: usize, a: usize) -> usize {
@@ -544,7 +554,12 @@ impl<'a> Walk<'a> {
             if nl == 0 {
                 continue;
             }
-            let xyz = child_xyz(pxyz, nth_bit(pnonleaf, r));
+            // (Positions matter only to find the child slices' cubes.)
+            let xyz = if self.split.is_some_and(|cs| level < cs) {
+                child_xyz(pxyz, nth_bit(pnonleaf, r))
+            } else {
+                pxyz
+            };
             let child_dest = self.route(level + 1, dests[r]);
             if deepest {
                 self.payload_group(nl, idx, r as u8, child_dest, xyz)?;
@@ -790,7 +805,7 @@ pub(super) fn write_block(
     for (i, &gi) in members.iter().enumerate() {
         let g = &groups[gi as usize];
         let k = g.k as usize;
-        let unit = 2 * k + 2 * s.far[i].count_ones() as usize;
+        let unit = 2 * k + 2 * pop(s.far[i]);
         if cursor.is_multiple_of(PAGE_DWORDS) {
             cursor += 2;
         }
@@ -869,7 +884,7 @@ pub(super) fn write_block(
                 let pfar = s.far[p];
                 if pfar >> g.rank & 1 != 0 {
                     let pk = groups[members[p] as usize].k as usize;
-                    let before = (pfar & ((1u8 << g.rank) - 1)).count_ones() as usize;
+                    let before = pop(pfar & ((1u8 << g.rank) - 1));
                     let slot = s.addr[p] as usize + 2 * pk + 2 * before;
                     words[slot] = ((addr - pdesc) / 2) as u32;
                     words[pdesc] |= (((slot - pdesc) / 2) as u32) << 17 | 1 << 16;
