@@ -1333,12 +1333,12 @@ impl Streamer {
         self.octree.blocks.insert(at, range);
     }
 
-    /// Free block `rec`: its pages zeroed and free, its record and listing gone, its slice's
-    /// reference to it cleared.
+    /// Free block `rec`: its pages free (not cleared: nothing reaches them, and the next block
+    /// there is written over them, the rest of its last page cleared), its record and listing
+    /// gone, its slice's reference to it cleared.
     fn free_block(&mut self, rec: u32) {
         let b = self.recs[rec as usize].take().expect("block");
         let base = b.page as usize * PAGE_DWORDS;
-        self.octree.words[base..base + b.pages as usize * PAGE_DWORDS].fill(0);
         self.free_pages_at(b.page, b.pages);
         let at = self
             .octree
@@ -1356,6 +1356,13 @@ impl Streamer {
             Kind::Trunk => {}
         }
         self.free_recs.push(rec);
+    }
+
+    /// Write a block's words at `base` and clear the rest of its `pages` pages.
+    fn put_words(&mut self, base: usize, pages: u32, words: &[u32]) {
+        let w = &mut self.octree.words[base..base + pages as usize * PAGE_DWORDS];
+        w[..words.len()].copy_from_slice(words);
+        w[words.len()..].fill(0);
     }
 
     /// Point the trunk descriptor at `desc` (non-leaf mask set) to the group at `target`.
@@ -1413,6 +1420,7 @@ impl Streamer {
         });
         self.take_pages(page, t, rec);
         let base = page as usize * PAGE_DWORDS;
+        self.octree.words[base..base + t as usize * PAGE_DWORDS].fill(0);
         self.trunk_layout
             .init(&mut self.octree.words, base, &self.kinds);
         self.list_block(
@@ -1587,8 +1595,7 @@ impl Streamer {
             });
             self.take_pages(page, pages, rec);
             let base = page * PAGE_DWORDS as u32;
-            self.octree.words[base as usize..base as usize + b.words.len()]
-                .copy_from_slice(&b.words);
+            self.put_words(base as usize, pages, &b.words);
             self.list_block(rec, b.node_end, b.words.len() as u32);
             for (&d, &(_, _, off)) in roots.iter().zip(&b.roots) {
                 self.link(d, base + off);
@@ -1733,8 +1740,7 @@ impl Streamer {
             self.take_pages(page, new_pages, rec);
             let base = page * PAGE_DWORDS as u32;
             let b = &u.block;
-            self.octree.words[base as usize..base as usize + b.words.len()]
-                .copy_from_slice(&b.words);
+            self.put_words(base as usize, new_pages, &b.words);
             let (node_end, len) = (b.node_end, b.words.len() as u32);
             let off = b.roots[0].2;
             self.list_block(rec, node_end, len);

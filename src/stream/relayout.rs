@@ -775,7 +775,14 @@ pub(super) fn write_block(
     s.child_area.resize(m, [0; 8]);
     s.far.clear();
     s.far.resize(m, 0);
-    for i in (0..m).rev() {
+    // When the whole node area (every group with a slot per descriptor) is within reach of a
+    // near pointer, no pointer is far: the bottom-up pass would find the same.
+    let bound: usize = members
+        .iter()
+        .map(|&g| 6 * groups[g as usize].k as usize)
+        .sum();
+    let all_near = inflate(bound) <= 2 * MAX_NEAR_PTR as usize;
+    for i in (0..m).rev().filter(|_| !all_near) {
         let g = &groups[members[i] as usize];
         let k = g.k as usize;
         let mut before = align_up(6 * k, 2);
@@ -870,9 +877,12 @@ pub(super) fn write_block(
     out.words.resize(end, 0);
     out.roots.clear();
     let words = &mut out.words;
-    // Descriptors, pointers, contours and attributes, straight into place.
+    // Descriptors, pointers, contours and attributes, straight into place; the copies of
+    // groups whose words follow each other in the source and the block are joined.
     let (mut texel, mut next_line) = (0u32, 0usize);
     let (mut c_at, mut a_at) = (cpool, avalues);
+    let mut pend_c = Copy::default();
+    let mut pend_a = Copy::default();
     for (i, &gi) in members.iter().enumerate() {
         let g = &groups[gi as usize];
         let src: &[u32] = if g.from_payload { w } else { &o.words };
@@ -947,20 +957,43 @@ pub(super) fn write_block(
         }
         if !g.strided {
             // In descriptor order in the source: the group's words at once.
-            let c0 = g.contours as usize;
-            words[c_first..c_at].copy_from_slice(&src[c0..c0 + (c_at - c_first)]);
+            pend_c.add(
+                words,
+                w,
+                &o.words,
+                g.from_payload,
+                g.contours as usize,
+                c_first,
+                c_at - c_first,
+            );
             if kinds.attributes == AttributeKind::Raw {
-                let a0 = g.attrs as usize;
-                words[a_first..a_at].copy_from_slice(&src[a0..a0 + (a_at - a_first)]);
+                pend_a.add(
+                    words,
+                    w,
+                    &o.words,
+                    g.from_payload,
+                    g.attrs as usize,
+                    a_first,
+                    a_at - a_first,
+                );
             }
         }
         if kinds.attributes == AttributeKind::Dxt {
-            let a0 = g.attrs as usize;
             let n = dxt_size * valid_sum.div_ceil(16);
-            words[a_at..a_at + n].copy_from_slice(&src[a0..a0 + n]);
+            pend_a.add(
+                words,
+                w,
+                &o.words,
+                g.from_payload,
+                g.attrs as usize,
+                a_at,
+                n,
+            );
             a_at += n;
         }
     }
+    pend_c.flush(words, w, &o.words);
+    pend_a.flush(words, w, &o.words);
     while kinds.attributes == AttributeKind::Dxt && next_line < lines {
         words[apool + 2 * next_line] = texel;
         next_line += 1;
@@ -971,6 +1004,57 @@ pub(super) fn write_block(
     write_info(words, 0, info, id, &table[..nat]);
     out.node_end = node_end as u32;
     Ok(())
+}
+
+/// A copy of source words into a block, grown while the next one continues it.
+#[derive(Default)]
+struct Copy {
+    from_payload: bool,
+    src: usize,
+    dst: usize,
+    len: usize,
+}
+
+impl Copy {
+    #[allow(clippy::too_many_arguments)]
+    fn add(
+        &mut self,
+        words: &mut [u32],
+        w: &[u32],
+        arena: &[u32],
+        from_payload: bool,
+        src: usize,
+        dst: usize,
+        len: usize,
+    ) {
+        if len == 0 {
+            return;
+        }
+        if self.len > 0
+            && self.from_payload == from_payload
+            && self.src + self.len == src
+            && self.dst + self.len == dst
+        {
+            self.len += len;
+            return;
+        }
+        self.flush(words, w, arena);
+        *self = Copy {
+            from_payload,
+            src,
+            dst,
+            len,
+        };
+    }
+
+    fn flush(&mut self, words: &mut [u32], w: &[u32], arena: &[u32]) {
+        if self.len > 0 {
+            let src = if self.from_payload { w } else { arena };
+            words[self.dst..self.dst + self.len]
+                .copy_from_slice(&src[self.src..self.src + self.len]);
+            self.len = 0;
+        }
+    }
 }
 
 /// BlockInfo, attachment table and page headers of the block at `start` whose node area ends
