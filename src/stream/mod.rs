@@ -1771,8 +1771,85 @@ impl Streamer {
         if let Some(p) = self.free_run(pages) {
             return Some(p);
         }
-        self.slide_down(Some(pages))
+        self.open_run(pages)
+            .or_else(|| self.slide_down(Some(pages)))
             .or_else(|| self.free_run(pages))
+    }
+
+    /// Open a run of `pages` free pages sliding as few block pages as it can: of the windows of
+    /// consecutive holes below the trunk that hold enough free pages together, the one with the
+    /// fewest block pages between its holes; those blocks slide down to the window's first
+    /// hole, which joins its holes into one run at the window's end. Returns the run's first
+    /// page.
+    fn open_run(&mut self, pages: u32) -> Option<u32> {
+        let limit = self
+            .trunk_blocks
+            .last()
+            .map_or(self.page_owner.len() as u32, |&b| {
+                self.recs[b as usize].as_ref().expect("trunk").page
+            });
+        // Holes (first page, pages) in address order, and the block pages after each hole up
+        // to the next one.
+        let mut holes: Vec<(u32, u32)> = Vec::new();
+        let mut between: Vec<u32> = Vec::new();
+        let mut cursor = 0u32;
+        for b in &self.octree.blocks {
+            let page = b.start / PAGE_DWORDS as u32;
+            if page >= limit {
+                break;
+            }
+            let n = self.recs[self.page_owner[page as usize] as usize]
+                .as_ref()
+                .expect("block")
+                .pages;
+            if page > cursor {
+                holes.push((cursor, page - cursor));
+                between.push(0);
+            }
+            if let Some(w) = between.last_mut() {
+                *w += n;
+            }
+            cursor = page + n;
+        }
+        if limit > cursor {
+            holes.push((cursor, limit - cursor));
+            between.push(0);
+        }
+        // Two pointers over the holes: the lightest window with enough free pages.
+        let (mut i, mut free, mut cost) = (0usize, 0u32, 0u64);
+        let mut best: Option<(u64, usize, usize)> = None;
+        for j in 0..holes.len() {
+            free += holes[j].1;
+            if j > i {
+                cost += between[j - 1] as u64;
+            }
+            while i < j && free - holes[i].1 >= pages {
+                free -= holes[i].1;
+                cost -= between[i] as u64;
+                i += 1;
+            }
+            if free >= pages && best.is_none_or(|(c, _, _)| cost < c) {
+                best = Some((cost, i, j));
+            }
+        }
+        let (_, i, j) = best?;
+        let (from, to) = (holes[i].0, holes[j].0);
+        let moving: Vec<(u32, u32)> = self
+            .octree
+            .blocks
+            .iter()
+            .map(|b| b.start / PAGE_DWORDS as u32)
+            .filter(|&p| p > from && p < to)
+            .map(|p| (p, self.page_owner[p as usize]))
+            .collect();
+        let mut cursor = from;
+        for (page, rec) in moving {
+            if page > cursor {
+                self.move_block(rec, cursor);
+            }
+            cursor += self.recs[rec as usize].as_ref().expect("block").pages;
+        }
+        Some(cursor)
     }
 
     /// Slide ordinary blocks down into the holes in address order (trunk blocks stay); with
