@@ -15,7 +15,9 @@
 //! near pointers where an upper bound of the distance fits 15 bits, far-pointer slots otherwise,
 //! contours, raw values and each group's packed DXT blocks copied verbatim, the DXT line table and
 //! the raw slot table written as the block writer of `octree::block` writes them. No per-voxel
-//! tree, no sort: the walk reads every word once and the writer writes it once.
+//! tree, no sort: the walk reads every word once and the writer (three passes over the groups:
+//! subtree sizes, addresses, words) writes it once. [`TrunkLayout`] places groups in trunk
+//! slots.
 
 use crate::octree::block::{
     Octree, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NEXT, MAX_BLOCK_DWORDS,
