@@ -1536,8 +1536,8 @@ impl Streamer {
             self.free_block(old);
         }
         for _ in 0..new_tblocks {
-            let ok = self.add_trunk_block();
-            debug_assert!(ok, "trunk block placed");
+            // (The free pages were counted: after a compaction they lie below the trunk.)
+            assert!(self.add_trunk_block(), "room for a trunk block");
         }
         if root != NONE {
             self.set_nonleaf(root, prep.root_nonleaf);
@@ -1572,10 +1572,8 @@ impl Streamer {
         }
         for (kind, b) in std::mem::take(&mut prep.blocks) {
             let pages = pages_of(b.words.len());
-            let Some(page) = self.allocate(pages) else {
-                debug_assert!(false, "block placed");
-                continue;
-            };
+            // (The free pages were counted, and compaction opens any run they allow.)
+            let page = self.allocate(pages).expect("room for a new block");
             let roots: Vec<u32> = b
                 .roots
                 .iter()
