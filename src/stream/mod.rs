@@ -712,7 +712,7 @@ impl Streamer {
         let geometric: Vec<f32> = (0..self.slices.len())
             .map(|i| self.score(i, views) * 1e-3)
             .collect();
-        // Slices read and decoded ahead (kept for the next update: they depend on the file
+        // Slices read and merged ahead (kept for the next update: they depend on the file
         // only).
         let mut cache = std::mem::take(&mut self.ahead);
         let mut fill = views.is_empty();
@@ -1058,7 +1058,7 @@ impl Streamer {
         self.failed[id as usize] = Some(msg);
     }
 
-    /// Read and decode slices on the reader threads.
+    /// Read slices and merge them into new blocks on the reader threads.
     fn prepare_batch(&self, ids: &[u32]) -> Vec<(u64, f64, Result<Prepared, String>)> {
         match &self.readers {
             Some(pool) if ids.len() > 1 => {
