@@ -143,10 +143,9 @@ fn beam_never_changes_the_hit_voxel() {
     );
 }
 
-#[test]
-fn render_command_writes_png_exr_and_json() {
-    let dir = tempfile::tempdir().unwrap();
-    let f = dir.path().join("s.esvo");
+/// A level-7 sphere with contours and raw attributes, written to `dir/s.esvo` with `t`.
+fn sphere_file(dir: &std::path::Path, t: Transform) -> std::path::PathBuf {
+    let f = dir.join("s.esvo");
     let tree = shapes::generate(
         &Sphere {
             center: DVec3::splat(0.5),
@@ -159,15 +158,20 @@ fn render_command_writes_png_exr_and_json() {
             stop_level: None,
         },
     );
-    file::write(
-        &f,
-        &tree,
+    file::write(&f, &tree, t).unwrap();
+    f
+}
+
+#[test]
+fn render_command_writes_png_exr_and_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = sphere_file(
+        dir.path(),
         Transform {
             min: [10.0, 0.0, 0.0],
             size: 2.0,
         },
-    )
-    .unwrap();
+    );
     let (png, exr) = (dir.path().join("s.png"), dir.path().join("s.exr"));
     let cam = dir.path().join("cam.json");
     std::fs::write(
@@ -252,20 +256,7 @@ fn render_command_writes_png_exr_and_json() {
 #[test]
 fn supersampling_averages_the_traced_samples_in_linear_light() {
     let dir = tempfile::tempdir().unwrap();
-    let f = dir.path().join("s.esvo");
-    let tree = shapes::generate(
-        &Sphere {
-            center: DVec3::splat(0.5),
-            radius: 0.4,
-        },
-        ShapeOptions {
-            levels: 7,
-            attributes: AttributeKind::Raw,
-            contours: true,
-            stop_level: None,
-        },
-    );
-    file::write(&f, &tree, Transform::default()).unwrap();
+    let f = sphere_file(dir.path(), Transform::default());
     let run = |res: &str, ss: &str, png: &std::path::Path| {
         let r = esvo(&[
             "render",
