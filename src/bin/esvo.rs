@@ -1097,11 +1097,12 @@ fn render_triangles(a: &RenderArgs, width: u32, height: u32) -> Result<(), Failu
     let shade = shade_mode(a.shade);
     let ss = a.supersample;
     let (tw, th) = traced_res(ss, width, height)?;
-    let (frame, rgb) = pool.install(|| {
+    let (frame, shaded) = pool.install(|| {
         let f = tr::render_triangles(&scene, &mesh, &camera, &scene.transform, tw, th);
-        let rgb = r::downsample(&tr::shade_triangles(&mesh, &f, shade), tw, th, ss);
+        let rgb = tr::shade_triangles(&mesh, &f, shade);
         (f, rgb)
     });
+    let rgb = pool.install(|| r::downsample(&shaded, tw, th, ss));
     r::output::write_png(a.output, width, height, &r::to_srgb8(&rgb))
         .map_err(|e| Failure(format!("{}: {e}", a.output.display())))?;
     if let Some(aux) = a.aux {

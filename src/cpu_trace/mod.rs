@@ -67,6 +67,15 @@ impl Ray {
             t_max: f32::INFINITY,
         }
     }
+
+    /// A ray whose segment is empty (`t_max < 0`): every traversal misses it before its loop.
+    /// Fills the lanes of a packet that have no ray.
+    pub fn idle() -> Self {
+        Ray {
+            t_max: -1.0,
+            ..Ray::new(Vec3::ZERO, Vec3::ONE)
+        }
+    }
 }
 
 /// The direction the kernel follows: `dir` with every component of magnitude below

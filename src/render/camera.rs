@@ -156,10 +156,7 @@ impl RayGen {
 
     /// [`RayGen::ray`] from its [`RayGen::column`] and [`RayGen::row`] parts.
     pub fn ray_from(&self, column: DVec3, row: DVec3, lod: f32) -> Ray {
-        let d = (column + row).normalize().as_vec3();
-        let mut ray = Ray::new(self.origin, d);
-        ray.dir_size = self.pixel_angle * lod;
-        ray
+        self.ray_along((column + row).normalize().as_vec3(), lod)
     }
 }
 

@@ -173,12 +173,12 @@ fn beam_pass(
             let mut c = Counters::default();
             let j0 = band * 4;
             let rows = (ch - j0).min(4);
-            let idle = Ray {
-                t_max: -1.0,
-                ..Ray::new(Vec3::ZERO, Vec3::ONE)
+            // Lane l of block b holds corner (i, j0 + jj).
+            let corner = |k: usize| {
+                let (b, l) = (k as u32 / 16, k as u32 % 16);
+                (b * 4 + l % 4, l / 4)
             };
-            let blocks = cw.div_ceil(4);
-            let mut rays = vec![idle; (blocks * 16) as usize];
+            let mut rays = vec![Ray::idle(); (cw.div_ceil(4) * 16) as usize];
             let corner_rows: [DVec3; 4] =
                 std::array::from_fn(|k| gen.row(((j0 + k as u32) * BEAM_BLOCK) as f64));
             for (b, block) in rays.chunks_mut(16).enumerate() {
@@ -187,8 +187,8 @@ fn beam_pass(
                 });
                 let dirs = RayGen::block_dirs(&columns, &corner_rows);
                 for (l, ray) in block.iter_mut().enumerate() {
-                    let (i, j) = (b as u32 * 4 + l as u32 % 4, j0 + l as u32 / 4);
-                    if i < cw && j < ch {
+                    let (i, jj) = corner(b * 16 + l);
+                    if i < cw && jj < rows {
                         *ray = gen.ray_along(dirs[l], BEAM_LOD);
                     }
                 }
@@ -222,8 +222,7 @@ fn beam_pass(
             };
             let mut t = vec![f32::INFINITY; (cw * rows) as usize];
             for (k, hit) in hits.into_iter().enumerate() {
-                let (b, l) = (k as u32 / 16, k as u32 % 16);
-                let (i, jj) = (b * 4 + l % 4, l / 4);
+                let (i, jj) = corner(k);
                 if i < cw && jj < rows {
                     if let Some(hit) = hit {
                         t[(jj * cw + i) as usize] =
@@ -305,12 +304,8 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                 // Blocks of 4x4 pixels (one 16-lane packet, or two 8-lane packets of
                 // 4x2), traced with several packets in flight; lanes outside the image or
                 // skipped by the beam idle.
-                let idle = Ray {
-                    t_max: -1.0,
-                    ..Ray::new(Vec3::ZERO, Vec3::ONE)
-                };
                 const N: usize = (TILE * TILE) as usize;
-                let mut rays = [idle; N];
+                let mut rays = [Ray::idle(); N];
                 // Per ray: its pixel in the tile and the beam distance it starts at.
                 let mut lanes: [Option<(usize, f32)>; N] = [None; N];
                 let mut n = 0;
@@ -439,10 +434,15 @@ pub(crate) fn depth_gray(t: f32, tmin: f32, tmax: f32) -> [f32; 3] {
 }
 
 /// Average `n`×`n` blocks of a `width`×`height` linear RGB image (a box filter: supersampling's
-/// resolve); `width` and `height` are multiples of `n`. `n` = 1 returns the image unchanged.
-pub fn downsample(rgb: &[[f32; 3]], width: u32, height: u32, n: u32) -> Vec<[f32; 3]> {
+/// resolve); `width` and `height` are multiples of `n`. `n` = 1 borrows the image unchanged.
+pub fn downsample(
+    rgb: &[[f32; 3]],
+    width: u32,
+    height: u32,
+    n: u32,
+) -> std::borrow::Cow<'_, [[f32; 3]]> {
     if n <= 1 {
-        return rgb.to_vec();
+        return rgb.into();
     }
     let (w, n) = (width as usize, n as usize);
     let (ow, oh) = (w / n, height as usize / n);
@@ -461,7 +461,8 @@ pub fn downsample(rgb: &[[f32; 3]], width: u32, height: u32, n: u32) -> Vec<[f32
             }
             s.map(|v| v * inv)
         })
-        .collect()
+        .collect::<Vec<_>>()
+        .into()
 }
 
 /// Shade a frame into linear RGB (background: dark grey-blue).
