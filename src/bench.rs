@@ -50,13 +50,20 @@ pub struct BenchOptions {
     pub repeat: u32,
 }
 
-/// The highest of `n` (at least one) measurements.
-fn best(n: u32, mut f: impl FnMut() -> Result<f64, String>) -> Result<f64, String> {
-    let mut b = f64::NEG_INFINITY;
+/// The highest of `n` (at least one) voxel and triangle speeds, their frames taking turns so
+/// that both see the same machine (a load that changes during the run would otherwise bias
+/// the ratio).
+fn side_by_side(
+    n: u32,
+    mut voxels: impl FnMut() -> Result<f64, String>,
+    mut triangles: impl FnMut() -> f64,
+) -> Result<(f64, f64), String> {
+    let (mut v, mut t) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
     for _ in 0..n.max(1) {
-        b = b.max(f()?);
+        v = v.max(voxels()?);
+        t = t.max(triangles());
     }
-    Ok(b)
+    Ok((v, t))
 }
 
 fn mean(v: &[f64]) -> f64 {
@@ -163,9 +170,6 @@ pub fn run(
                 }
                 for backend in [Backend::CpuScalar, Backend::Cpu] {
                     for beam in [false, true] {
-                        // Voxel and triangle frames alternate, so that both see the same
-                        // machine (a load that changes during the run would otherwise bias
-                        // the ratio).
                         let (mut speeds, mut tri) = (Vec::new(), Vec::new());
                         for cam in &cams {
                             let ro = RenderOptions {
@@ -177,12 +181,14 @@ pub fn run(
                                 contours,
                                 lod: 1.0,
                             };
-                            let (mut v, mut t) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
-                            for _ in 0..opts.repeat.max(1) {
-                                let f = render::render(&o, &ro);
-                                v = v.max(f.counters.rays as f64 / f.seconds / 1e6);
-                                t = t.max(tri_frame(cam));
-                            }
+                            let (v, t) = side_by_side(
+                                opts.repeat,
+                                || {
+                                    let f = render::render(&o, &ro);
+                                    Ok(f.counters.rays as f64 / f.seconds / 1e6)
+                                },
+                                || tri_frame(cam),
+                            )?;
                             speeds.push(v);
                             tri.push(t);
                         }
@@ -231,12 +237,18 @@ pub fn run(
                                 contours,
                                 lod: 1.0,
                             };
-                            speeds.push(best(opts.repeat, || {
-                                let g = gpu.render(&ro, Shade::Color).map_err(|e| e.to_string())?;
-                                let secs = g.kernel_seconds.unwrap_or(g.frame.seconds);
-                                Ok(g.frame.counters.rays as f64 / secs / 1e6)
-                            })?);
-                            tri.push(best(opts.repeat, || Ok(tri_frame(cam)))?);
+                            let (v, t) = side_by_side(
+                                opts.repeat,
+                                || {
+                                    let g =
+                                        gpu.render(&ro, Shade::Color).map_err(|e| e.to_string())?;
+                                    let secs = g.kernel_seconds.unwrap_or(g.frame.seconds);
+                                    Ok(g.frame.counters.rays as f64 / secs / 1e6)
+                                },
+                                || tri_frame(cam),
+                            )?;
+                            speeds.push(v);
+                            tri.push(t);
                         }
                         let (mrays, tri_mrays) = (mean(&speeds), mean(&tri));
                         rows.push(BenchRow {
