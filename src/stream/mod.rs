@@ -73,6 +73,7 @@ use crate::octree::file::{self, Header, SliceInfo};
 use crate::octree::{PAGE_BYTES, PAGE_DWORDS};
 use crate::render::{Camera, RayGen};
 
+mod reader;
 mod relayout;
 use relayout::NONE;
 
@@ -251,17 +252,17 @@ struct Prepared {
     kid_desc: Option<Vec<(u32, u8)>>,
 }
 
-/// The reusable buffers of one reader.
-#[derive(Default)]
-struct Worker {
-    payload: Vec<u32>,
-    groups: Vec<relayout::Group>,
-    scratch: relayout::Scratch,
-    members: Vec<Vec<u32>>,
-}
-
 /// Resident leaf slices, lowest score first (lazy: entries are checked when popped).
 type Leaves = std::collections::BinaryHeap<std::cmp::Reverse<(i32, std::cmp::Reverse<u32>)>>;
+
+/// Slices being read and merged by the readers.
+#[derive(Default)]
+struct Pending {
+    /// Submitted and still wanted (dropped from the read-ahead: no longer listed).
+    wanted: std::collections::HashSet<u32>,
+    /// Merges submitted and not received.
+    in_flight: usize,
+}
 
 /// Slices read and merged ahead, by slice id.
 type Ahead = std::collections::HashMap<u32, Result<Prepared, String>>;
@@ -281,9 +282,9 @@ pub struct BlockOps {
 /// An `.esvo` file streamed into a bounded arena.
 pub struct Streamer {
     path: PathBuf,
-    file: File,
     pub header: Header,
-    slices: Vec<SliceInfo>,
+    /// The file, its directory and the readers' buffer pools.
+    shared: std::sync::Arc<reader::Shared>,
     kinds: relayout::Kinds,
     trunk_layout: relayout::TrunkLayout,
     octree: Octree,
@@ -313,15 +314,11 @@ pub struct Streamer {
     moved: u64,
     ops: BlockOps,
     /// The reader threads (none for one).
-    readers: Option<rayon::ThreadPool>,
+    readers: reader::Readers,
     /// Slices read and merged ahead (at most `2 × io_threads`), kept between updates.
     ahead: Ahead,
-    /// Reader buffers, one per reader at work.
-    workers: std::sync::Mutex<Vec<Worker>>,
     /// Unloading's buffers.
     unload: UnloadBuf,
-    /// Block buffers of placed loads, for the next merges (no fresh pages to fault in).
-    spare: std::sync::Mutex<Vec<Vec<u32>>>,
     /// Pages without an owner.
     free_pages: u32,
     /// No free page lies below this one.
@@ -366,11 +363,18 @@ impl Streamer {
             uniform: header.uniform_color.is_some(),
             contours: header.flags & file::FLAG_CONTOURS != 0,
         };
-        let mut s = Streamer {
-            path: path.to_path_buf(),
+        let shared = std::sync::Arc::new(reader::Shared::new(
             file,
             header,
             slices,
+            kinds,
+            opts.io_threads,
+        ));
+        let mut s = Streamer {
+            path: path.to_path_buf(),
+            header,
+            readers: reader::Readers::new(shared.clone(), opts.io_threads),
+            shared,
             kinds,
             trunk_layout: relayout::TrunkLayout::new(&kinds),
             octree: Octree {
@@ -401,19 +405,8 @@ impl Streamer {
             warnings: Vec::new(),
             moved: 0,
             ops: BlockOps::default(),
-            readers: (opts.io_threads > 1)
-                .then(|| {
-                    rayon::ThreadPoolBuilder::new()
-                        .num_threads(opts.io_threads)
-                        .thread_name(|i| format!("esvo-read-{i}"))
-                        .build()
-                        .ok()
-                })
-                .flatten(),
             ahead: Ahead::new(),
-            workers: Default::default(),
             unload: UnloadBuf::default(),
-            spare: Default::default(),
             free_pages: pages as u32,
             first_free: 0,
         };
@@ -475,12 +468,12 @@ impl Streamer {
     }
 
     pub fn slice_count(&self) -> usize {
-        self.slices.len()
+        self.shared.slices.len()
     }
 
     /// Slices resident now.
     pub fn resident_slices(&self) -> Vec<u32> {
-        (0..self.slices.len() as u32)
+        (0..self.shared.slices.len() as u32)
             .filter(|&i| self.resident[i as usize].is_some())
             .collect()
     }
@@ -515,12 +508,12 @@ impl Streamer {
     /// are owned by exactly the blocks; the trunk's free group slots are zero and counted; the
     /// byte count (arena pages, directory, bookkeeping) is right and within the budget.
     pub fn check_invariants(&self) -> Result<(), String> {
-        let mut children = vec![0u32; self.slices.len()];
+        let mut children = vec![0u32; self.shared.slices.len()];
         let loaded = |i: u32| self.resident.get(i as usize).is_some_and(|x| x.is_some());
         let mut book = 0u64;
         for (i, r) in self.resident.iter().enumerate() {
             let Some(r) = r else { continue };
-            let p = self.slices[i].parent;
+            let p = self.shared.slices[i].parent;
             if i > 0 {
                 if !loaded(p) {
                     return Err(format!("slice {i} resident without its parent {p}"));
@@ -545,8 +538,8 @@ impl Streamer {
                 }
             }
         }
-        for i in 0..self.slices.len() as u32 {
-            let frontier = !loaded(i) && i > 0 && loaded(self.slices[i as usize].parent);
+        for i in 0..self.shared.slices.len() as u32 {
+            let frontier = !loaded(i) && i > 0 && loaded(self.shared.slices[i as usize].parent);
             let f = self.frontier[i as usize];
             if f != NONE
                 && (!frontier
@@ -670,7 +663,7 @@ impl Streamer {
     }
 
     fn score(&self, id: usize, views: &[View]) -> f32 {
-        let si = &self.slices[id];
+        let si = &self.shared.slices[id];
         let cube = (-(si.cube_level as f64)).exp2();
         let lo =
             DVec3::new(si.cube[0] as f64, si.cube[1] as f64, si.cube[2] as f64) * cube + DVec3::ONE;
@@ -709,7 +702,7 @@ impl Streamer {
         let start = Instant::now();
         let mut st = UpdateStats::default();
         let ops = self.ops;
-        let geometric: Vec<f32> = (0..self.slices.len())
+        let geometric: Vec<f32> = (0..self.shared.slices.len())
             .map(|i| self.score(i, views) * 1e-3)
             .collect();
         // Slices read and merged ahead (kept for the next update: they depend on the file
@@ -793,19 +786,19 @@ impl Streamer {
             let mut s = 0u32;
             loop {
                 *used.entry(s).or_insert(0.0) += 2.0;
-                let si = &self.slices[s as usize];
+                let si = &self.shared.slices[s as usize];
                 if si.node_level >= hit.level || si.child_count == 0 {
                     break;
                 }
-                let cl = self.slices[si.first_child as usize].cube_level;
+                let cl = self.shared.slices[si.first_child as usize].cube_level;
                 let key = coord(cl);
-                let kids = &self.slices
+                let kids = &self.shared.slices
                     [si.first_child as usize..(si.first_child + si.child_count) as usize];
                 let found = kids.binary_search_by(|c| cmp_morton(c.cube, key));
                 let Ok(k) = found else { break };
                 let c = si.first_child + k as u32;
                 if self.resident[c as usize].is_none() {
-                    if self.slices[c as usize].node_level == hit.level && over > 1.0 {
+                    if self.shared.slices[c as usize].node_level == hit.level && over > 1.0 {
                         *needed.entry(c).or_insert(0.0) += over;
                     }
                     break;
@@ -827,16 +820,18 @@ impl Streamer {
     ) -> Outcome {
         use std::cmp::Reverse;
         use std::collections::BinaryHeap;
-        // Best first: always place the best candidate next; read the next few candidates
-        // ahead on several threads meanwhile. The placement order, and so the result, does not
-        // depend on the thread count. Both heaps are lazy: entries are checked when popped.
+        // Best first: always place the best candidate next; the reader threads read and merge
+        // the next few candidates meanwhile. What is read ahead depends on the state only
+        // (a slice submitted counts as at hand), and a merge on the file only, so the
+        // placements, and so the result, do not depend on the thread count or on timing.
+        // Both heaps are lazy: entries are checked when popped.
         let key = |s: f32| s.to_bits() as i32 ^ ((s.to_bits() as i32 >> 31) as u32 >> 1) as i32;
         let ahead = 2 * self.opts.io_threads.max(1);
         let mut frontier: BinaryHeap<(i32, Reverse<u32>)> = BinaryHeap::new();
         let mut leaves: Leaves = BinaryHeap::new();
         for (i, r) in self.resident.iter().enumerate() {
             let Some(r) = r else { continue };
-            let si = &self.slices[i];
+            let si = &self.shared.slices[i];
             for c in si.first_child..si.first_child + si.child_count {
                 if self.is_candidate(c, min) {
                     frontier.push((key(self.scores[c as usize]), Reverse(c)));
@@ -846,10 +841,11 @@ impl Streamer {
                 leaves.push(Reverse((key(self.scores[i]), Reverse(i as u32))));
             }
         }
-        loop {
+        let mut pending = Pending::default();
+        let outcome = loop {
             if let Some(limit) = self.opts.update_seconds {
                 if start.elapsed().as_secs_f64() > limit {
-                    return Outcome::Time;
+                    break Outcome::Time;
                 }
             }
             // The best few valid candidates, in order.
@@ -863,61 +859,67 @@ impl Streamer {
                 }
             }
             let Some(&id) = best.first() else {
-                return Outcome::Done;
+                break Outcome::Done;
             };
             for &c in &best[1..] {
                 frontier.push((key(self.scores[c as usize]), Reverse(c)));
             }
-            if !cache.contains_key(&id) {
-                // A slice that cannot fit and has nothing to evict for it is not read: its
-                // block takes at least its payload less the split bits.
-                let room = self.opts.budget_bytes.saturating_sub(self.resident_bytes());
-                if self.least_bytes(id) > room {
-                    let parent = self.slices[id as usize].parent;
-                    let Some(v) = self.victim(&mut leaves, parent, self.scores[id as usize]) else {
-                        return Outcome::Budget;
-                    };
-                    leaves.push(Reverse((key(self.scores[v as usize]), Reverse(v))));
-                }
-                // Read ahead only what fits the free room (beyond it every placement evicts,
-                // and what lies further down the list would rarely be placed).
-                let mut want = vec![id];
-                let mut sum = self.least_bytes(id);
-                for &c in &best[1..] {
-                    if !cache.contains_key(&c) {
-                        sum += self.least_bytes(c);
-                        if sum > room {
-                            break;
-                        }
-                        want.push(c);
+            let at_hand = |c: &u32| cache.contains_key(c) || pending.wanted.contains(c);
+            let room = self.opts.budget_bytes.saturating_sub(self.resident_bytes());
+            if self.least_bytes(id) > room {
+                // A slice that cannot fit and has nothing to evict for it is not read (or
+                // placed: whether it was read ahead changes nothing): its block takes at
+                // least its payload less the split bits.
+                let parent = self.shared.slices[id as usize].parent;
+                let Some(v) = self.victim(&mut leaves, parent, self.scores[id as usize]) else {
+                    break Outcome::Budget;
+                };
+                leaves.push(Reverse((key(self.scores[v as usize]), Reverse(v))));
+            }
+            // Read ahead only what fits the free room (beyond it every placement evicts, and
+            // what lies further down the list would rarely be placed); the best always.
+            let mut want = Vec::new();
+            let mut sum = 0;
+            for (i, c) in best.iter().enumerate() {
+                if !at_hand(c) {
+                    sum += self.least_bytes(*c);
+                    if i > 0 && sum > room {
+                        break;
                     }
-                }
-                // Room for the batch: drop the lowest-scoring of what is no longer among the
-                // best, only as many as needed.
-                let excess = (cache.len() + want.len()).saturating_sub(ahead);
-                if excess > 0 {
-                    let mut stale: Vec<(i32, u32)> = cache
-                        .keys()
-                        .filter(|c| !best.contains(c))
-                        .map(|&c| (key(self.scores[c as usize]), c))
-                        .collect();
-                    stale.sort_unstable();
-                    for &(_, c) in &stale[..excess] {
-                        cache.remove(&c);
-                    }
-                }
-                let t0 = Instant::now();
-                let got = self.prepare_batch(&want);
-                st.io_seconds += t0.elapsed().as_secs_f64();
-                for (c, (read, cpu, r)) in want.into_iter().zip(got) {
-                    st.io_bytes += read;
-                    st.load_cpu_seconds += cpu;
-                    cache.insert(c, r);
+                    want.push(*c);
                 }
             }
+            // Room for them: drop the lowest-scoring of what is no longer among the best,
+            // only as many as needed.
+            let excess = (cache.len() + pending.wanted.len() + want.len()).saturating_sub(ahead);
+            if excess > 0 {
+                let mut stale: Vec<(i32, u32)> = cache
+                    .keys()
+                    .chain(&pending.wanted)
+                    .filter(|c| !best.contains(c))
+                    .map(|&c| (key(self.scores[c as usize]), c))
+                    .collect();
+                stale.sort_unstable();
+                for &(_, c) in &stale[..excess] {
+                    if cache.remove(&c).is_none() {
+                        pending.wanted.remove(&c);
+                    }
+                }
+            }
+            let t0 = Instant::now();
+            for c in want {
+                let job = self.job(c);
+                self.readers.submit(job, c == id);
+                pending.wanted.insert(c);
+                pending.in_flight += 1;
+            }
+            while !cache.contains_key(&id) {
+                self.receive(&mut pending, cache, st, id);
+            }
+            st.io_seconds += t0.elapsed().as_secs_f64();
             let mut prep = cache.remove(&id).expect("prepared");
-            let bytes = self.slices[id as usize].len as u64;
-            let parent = self.slices[id as usize].parent;
+            let bytes = self.shared.slices[id as usize].len as u64;
+            let parent = self.shared.slices[id as usize].parent;
             let score = self.scores[id as usize];
             let t_place = Instant::now();
             let cpu_place = thread_cpu_seconds();
@@ -930,7 +932,7 @@ impl Streamer {
                     Ok(true) => {
                         st.slices_loaded += 1;
                         st.loaded_bytes += bytes;
-                        let si = self.slices[id as usize];
+                        let si = self.shared.slices[id as usize];
                         for c in si.first_child..si.first_child + si.child_count {
                             if self.is_candidate(c, min) {
                                 frontier.push((key(self.scores[c as usize]), Reverse(c)));
@@ -951,7 +953,7 @@ impl Streamer {
                             break Some(Outcome::Budget);
                         };
                         st.slices_evicted += 1;
-                        let vp = self.slices[v as usize].parent;
+                        let vp = self.shared.slices[v as usize].parent;
                         if vp != 0
                             && self.resident[vp as usize]
                                 .as_ref()
@@ -973,15 +975,43 @@ impl Streamer {
             st.load_cpu_seconds += thread_cpu_seconds() - cpu_place;
             st.blocks_moved += std::mem::take(&mut self.moved);
             if let Some(o) = outcome {
-                return o;
+                break o;
             }
+        };
+        // What is still being read is kept for the next update.
+        let t0 = Instant::now();
+        while pending.in_flight > 0 {
+            self.receive(&mut pending, cache, st, NONE);
+        }
+        st.io_seconds += t0.elapsed().as_secs_f64();
+        outcome
+    }
+
+    /// Wait for the next merge of the readers (this thread merges slice `next` meanwhile if
+    /// no reader has taken it) and keep it, unless it is no longer wanted.
+    fn receive(
+        &mut self,
+        pending: &mut Pending,
+        cache: &mut Ahead,
+        st: &mut UpdateStats,
+        next: u32,
+    ) {
+        let d = self
+            .readers
+            .recv(next)
+            .expect("a reader for every slice submitted");
+        pending.in_flight -= 1;
+        st.io_bytes += d.read;
+        st.load_cpu_seconds += d.cpu;
+        if pending.wanted.remove(&d.id) {
+            cache.insert(d.id, d.result);
         }
     }
 
     /// About the least resident bytes loading slice `c` adds: its blocks grow by at least its
     /// payload less the split bits (less a page for the rounding of the pages it frees).
     fn least_bytes(&self, c: u32) -> u64 {
-        let si = &self.slices[c as usize];
+        let si = &self.shared.slices[c as usize];
         let words = (si.len as usize / 4).saturating_sub(si.node_count.div_ceil(32) as usize);
         (words / PAGE_DWORDS).saturating_sub(1) as u64 * PAGE_BYTES as u64
     }
@@ -1014,7 +1044,7 @@ impl Streamer {
     }
 
     fn is_candidate(&self, c: u32, min: f32) -> bool {
-        let si = &self.slices[c as usize];
+        let si = &self.shared.slices[c as usize];
         self.resident[c as usize].is_none()
             && self.failed[c as usize].is_none()
             && self.resident[si.parent as usize].is_some()
@@ -1025,7 +1055,7 @@ impl Streamer {
     pub fn evict_all(&mut self) -> u64 {
         let mut n = 0;
         loop {
-            let leaves: Vec<u32> = (1..self.slices.len() as u32)
+            let leaves: Vec<u32> = (1..self.shared.slices.len() as u32)
                 .filter(|&i| {
                     self.resident[i as usize]
                         .as_ref()
@@ -1046,7 +1076,7 @@ impl Streamer {
     }
 
     fn fail(&mut self, id: u32, why: String) {
-        let si = &self.slices[id as usize];
+        let si = &self.shared.slices[id as usize];
         let msg = format!(
             "{}: slice {id} (level {}, payload at byte {}) not loaded: {why}; its region stays at level {}",
             self.path.display(),
@@ -1056,22 +1086,6 @@ impl Streamer {
         );
         self.warnings.push(msg.clone());
         self.failed[id as usize] = Some(msg);
-    }
-
-    /// Read slices and merge them into new blocks on the reader threads.
-    fn prepare_batch(&self, ids: &[u32]) -> Vec<(u64, f64, Result<Prepared, String>)> {
-        match &self.readers {
-            Some(pool) if ids.len() > 1 => {
-                use rayon::prelude::*;
-                pool.install(|| {
-                    ids.par_iter()
-                        .with_max_len(1)
-                        .map(|&i| self.timed_prepare(i))
-                        .collect()
-                })
-            }
-            _ => ids.iter().map(|&i| self.timed_prepare(i)).collect(),
-        }
     }
 }
 
@@ -1139,153 +1153,38 @@ struct UnloadBuf {
 }
 
 impl Streamer {
-    /// [`Self::prepare`] and the CPU time it took.
-    fn timed_prepare(&self, id: u32) -> (u64, f64, Result<Prepared, String>) {
-        let t = thread_cpu_seconds();
-        let (read, r) = self.prepare(id);
-        (read, thread_cpu_seconds() - t, r)
+    /// The job of loading slice `id` (unloaded, its parent loaded): a copy of its block and
+    /// its cube voxel's masks.
+    fn job(&self, id: u32) -> reader::Job {
+        let mut words = self.shared.buffer();
+        let root = (id != 0 && self.cube_desc[id as usize] != NONE).then(|| {
+            let r = self.cube_desc[id as usize];
+            let d = self.octree.descriptor(r);
+            let rec = self.frontier[id as usize];
+            let child = match self.recs.get(rec as usize).and_then(|b| b.as_ref()) {
+                Some(b) => {
+                    let base = b.page as usize * PAGE_DWORDS;
+                    words.extend_from_slice(
+                        &self.octree.words[base..base + b.pages as usize * PAGE_DWORDS],
+                    );
+                    self.octree.child_group(r).wrapping_sub(base as u32)
+                }
+                None => NONE,
+            };
+            (d.valid_mask(), d.nonleaf_mask(), child)
+        });
+        reader::Job {
+            id,
+            root,
+            block: self.shared.octree(words),
+        }
     }
 
     /// Read slice `id` and merge it with its block into new blocks (not placed yet: see
-    /// [`Self::commit`]); runs in the reader threads. Returns the bytes read too.
+    /// [`Self::commit`]), on this thread. Returns the bytes read too.
     fn prepare(&self, id: u32) -> (u64, Result<Prepared, String>) {
-        let si = self.slices[id as usize];
-        let mut worker = self
-            .workers
-            .lock()
-            .expect("workers")
-            .pop()
-            .unwrap_or_default();
-        // The buffer only grows (no zeroing of what the read overwrites).
-        let n = si.len as usize / 4;
-        if worker.payload.len() < n {
-            worker.payload.resize(n, 0);
-        }
-        let buf = &mut worker.payload[..n];
-        if let Err(e) = read_at(&self.file, bytemuck::cast_slice_mut(buf), si.offset) {
-            self.workers.lock().expect("workers").push(worker);
-            return (0, Err(format!("read failed: {e}")));
-        }
-        let r = self.merge(id, &mut worker);
-        self.workers.lock().expect("workers").push(worker);
-        (si.len as u64, r)
-    }
-
-    /// Check slice `id`'s payload (in `worker.payload`) and merge it into its block.
-    fn merge(&self, id: u32, worker: &mut Worker) -> Result<Prepared, String> {
-        let si = self.slices[id as usize];
-        let fail = |what: &str| {
-            file::FormatError::Slice {
-                id,
-                level: si.node_level,
-                offset: si.offset,
-                what: what.into(),
-            }
-            .to_string()
-        };
-        let Worker {
-            payload,
-            groups,
-            scratch,
-            members,
-        } = worker;
-        let w = &mut payload[..si.len as usize / 4];
-        if crc32fast::hash(bytemuck::cast_slice(w)) != si.crc {
-            return Err(fail("checksum mismatch"));
-        }
-        if cfg!(target_endian = "big") {
-            w.iter_mut().for_each(|x| *x = u32::from_le(*x));
-        }
-        let w = &*w;
-        let root = if id == 0 {
-            NONE
-        } else {
-            self.cube_desc[id as usize]
-        };
-        if id != 0 && root == NONE {
-            return Err(fail("its cube holds no voxel of the loaded levels"));
-        }
-        let kids =
-            &self.slices[si.first_child as usize..(si.first_child + si.child_count) as usize];
-        let split = kids.first().is_some_and(|k| k.cube_level > si.cube_level);
-        let (walk, root_nonleaf) =
-            relayout::Walk::load(&self.octree, self.kinds, id, si, w, root, kids, groups)?;
-        let kid_desc = walk.kid_desc;
-        // Destinations: a block per child slice and the final block (split), or one block.
-        let nblocks = if split { kids.len() + 1 } else { 1 };
-        members.resize_with(nblocks.max(members.len()), Vec::new);
-        members.iter_mut().for_each(|m| m.clear());
-        let mut local = vec![NONE; groups.len()];
-        let mut trunk = Vec::new();
-        for (i, g) in groups.iter().enumerate() {
-            if g.dest == relayout::TRUNK {
-                local[i] = trunk.len() as u32;
-                trunk.push(*g);
-            } else {
-                members[g.dest as usize].push(i as u32);
-            }
-        }
-        let mut blocks = Vec::new();
-        for (d, m) in members[..nblocks].iter().enumerate() {
-            if m.is_empty() {
-                continue;
-            }
-            let kind = match (split, kids.len()) {
-                (true, n) if d < n => Kind::Slice(si.first_child + d as u32),
-                (false, 1) => Kind::Slice(si.first_child),
-                _ => Kind::Final(id),
-            };
-            let bid = match kind {
-                Kind::Slice(k) => k,
-                _ => id,
-            };
-            let mut nb = relayout::NewBlock {
-                words: self.spare.lock().expect("spare").pop().unwrap_or_default(),
-                ..Default::default()
-            };
-            relayout::write_block(
-                &self.octree,
-                w,
-                &self.kinds,
-                groups,
-                m,
-                bid,
-                scratch,
-                &mut nb,
-            )
-            .map_err(|e| fail(&e))?;
-            for r in &mut nb.roots {
-                if r.0 != NONE {
-                    r.0 = local[r.0 as usize];
-                }
-            }
-            blocks.push((kind, nb));
-        }
-        for g in &mut trunk {
-            if g.parent != NONE {
-                g.parent = local[g.parent as usize];
-            }
-        }
-        let mut trunk_words = Vec::new();
-        relayout::detach(&mut trunk, &self.octree, w, &self.kinds, &mut trunk_words);
-        Ok(Prepared {
-            blocks,
-            trunk,
-            trunk_words,
-            root_nonleaf,
-            kid_desc: split.then(|| {
-                kid_desc
-                    .iter()
-                    .map(|&(t, r)| {
-                        if t == NONE {
-                            (NONE, 0)
-                        } else {
-                            (local[t as usize], r)
-                        }
-                    })
-                    .collect()
-            }),
-        })
+        let d = self.shared.run(self.job(id));
+        (d.read, d.result)
     }
 
     /// Recount the bookkeeping bytes: block records, the loaded slices' trunk slot lists, the
@@ -1490,7 +1389,7 @@ impl Streamer {
     /// nothing changed). Frees the slice's block, writes the new trunk groups, places the new
     /// blocks and links them from the trunk.
     fn commit(&mut self, id: u32, prep: &mut Prepared) -> bool {
-        let si = self.slices[id as usize];
+        let si = self.shared.slices[id as usize];
         let old = if id == 0 {
             NONE
         } else {
@@ -1598,10 +1497,7 @@ impl Streamer {
             for (&d, &(_, _, off)) in roots.iter().zip(&b.roots) {
                 self.link(d, base + off);
             }
-            let mut spare = self.spare.lock().expect("spare");
-            if spare.len() < 4 * self.opts.io_threads.max(1) {
-                spare.push(b.words);
-            }
+            self.shared.give_back(b.words);
             match kind {
                 Kind::Slice(k) => self.frontier[k as usize] = rec,
                 _ => final_block = rec,
@@ -1654,7 +1550,7 @@ impl Streamer {
     }
 
     fn unload_with(&mut self, id: u32, u: &mut UnloadBuf) -> bool {
-        let si = self.slices[id as usize];
+        let si = self.shared.slices[id as usize];
         let root = self.cube_desc[id as usize];
         if id == 0 || root == NONE {
             return false;
@@ -2142,7 +2038,7 @@ mod tests {
             // Load slices in id order (breadth first: parents first); around each load,
             // unload and reload it.
             for id in 1..s.slice_count() as u32 {
-                if s.resident[s.slices[id as usize].parent as usize].is_none() {
+                if s.resident[s.shared.slices[id as usize].parent as usize].is_none() {
                     continue;
                 }
                 let before = snapshot(&s);
@@ -2157,7 +2053,7 @@ mod tests {
                 s.check_invariants().unwrap();
                 let now = snapshot(&s);
                 if now != before {
-                    let si = s.slices[id as usize];
+                    let si = s.shared.slices[id as usize];
                     eprintln!(
                         "slice {id} {si:?}: trunk same {} blocks {} vs {}",
                         now.0 == before.0,
@@ -2258,7 +2154,8 @@ mod speed {
             lod: 1.0,
         };
         let mut s = super::Streamer::open(std::path::Path::new(&path), opts).unwrap();
-        for _ in 0..3 {
+        let rounds = std::env::var("ESVO_ROUNDS").map_or(3, |t| t.parse().unwrap());
+        for _ in 0..rounds {
             let st = s.update(&[]);
             assert_eq!(s.resident_slices().len(), s.slice_count());
             let (arena, trunk, resident) = (s.arena_bytes(), s.trunk_bytes(), s.resident_bytes());

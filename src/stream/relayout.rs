@@ -115,6 +115,10 @@ pub(super) struct Group {
     pub strided: bool,
     /// Rank of the parent descriptor in its group.
     pub rank: u8,
+    /// In a block: the descriptors whose child group needs a far pointer (an upper bound of
+    /// the distance, as `octree::block` bounds it, exceeds a near pointer's reach). The walk
+    /// finds them bottom up from the subtree sizes; meaningless for groups going to the trunk.
+    pub far: u8,
     /// Walk index of the parent group, or [`NONE`]: the cube voxel's descriptor.
     pub parent: u32,
     /// [`TRUNK`] or the output block.
@@ -244,9 +248,10 @@ impl<'a> Walk<'a> {
         .to_string()
     }
 
-    /// Loading slice `id` (`si`, payload words `w`, checksum checked) into the arena block of
-    /// its cube, whose voxel's descriptor is `root` (ignored for the root slice); `kids` its
-    /// child slices. Returns the walk and the cube voxel's new non-leaf mask.
+    /// Loading slice `id` (`si`, payload words `w`, checksum checked) into the block of its
+    /// cube in `o`, whose voxel has the valid and non-leaf masks and the child group address
+    /// `root` (ignored for the root slice; the address is [`NONE`] when the block is empty);
+    /// `kids` its child slices. Returns the walk and the cube voxel's new non-leaf mask.
     #[allow(clippy::too_many_arguments)]
     pub fn load(
         o: &'a Octree,
@@ -254,7 +259,7 @@ impl<'a> Walk<'a> {
         id: u32,
         si: SliceInfo,
         w: &'a [u32],
-        root: u32,
+        root: Option<(u8, u8, u32)>,
         kids: &'a [SliceInfo],
         groups: &'a mut Vec<Group>,
     ) -> Result<(Walk<'a>, u8), String> {
@@ -296,19 +301,24 @@ impl<'a> Walk<'a> {
                 walk.payload_group(bits, NONE, 0, TRUNK, [0; 3])?;
             }
         } else {
-            let d = o.descriptor(root);
+            let Some((valid, nonleaf, child)) = root else {
+                return Err(walk.fail("its cube holds no voxel of the loaded levels".into()));
+            };
             let xyz = si.cube;
             if c + 1 == si.node_level {
-                root_nonleaf = walk.split_bits(d.valid_mask())?;
+                root_nonleaf = walk.split_bits(valid)?;
                 if root_nonleaf != 0 {
                     let dest = walk.route(c + 1, 0);
                     walk.payload_group(root_nonleaf, NONE, 0, dest, xyz)?;
                 }
             } else {
-                root_nonleaf = d.nonleaf_mask();
+                root_nonleaf = nonleaf;
                 if root_nonleaf != 0 {
+                    if child as usize >= o.words.len() {
+                        return Err(walk.fail("its cube's voxels lie outside its block".into()));
+                    }
                     let dest = walk.route(c + 1, 0);
-                    walk.arena_group(o.child_group(root), c + 1, NONE, 0, dest, xyz, root_nonleaf)?;
+                    walk.arena_group(child, c + 1, NONE, 0, dest, xyz, root_nonleaf)?;
                 }
             }
         }
@@ -447,10 +457,23 @@ impl<'a> Walk<'a> {
 
     /// Push a group; at the child slices' cube level, find the child slices of its voxels and
     /// return the destination of each descriptor's children.
+    #[inline]
     fn push(&mut self, g: Group, level: u32, pxyz: [u32; 3], pnonleaf: u8) -> [u32; 8] {
-        let idx = self.groups.len() as u32;
         let mut dests = [g.dest; 8];
         if self.split == Some(level) {
+            self.kid_dests(&g, pxyz, pnonleaf, &mut dests);
+        }
+        self.groups.push(g);
+        dests
+    }
+
+    /// The destinations of the children of group `g` (about to be pushed) at the child
+    /// slices' cube level: the block of the child slice whose cube each descriptor is, or
+    /// the final block.
+    #[inline(never)]
+    fn kid_dests(&mut self, g: &Group, pxyz: [u32; 3], pnonleaf: u8, dests: &mut [u32; 8]) {
+        let idx = self.groups.len() as u32;
+        {
             for (r, d) in dests.iter_mut().enumerate().take(g.k as usize) {
                 let xyz = child_xyz(pxyz, nth_bit(pnonleaf, r));
                 while self.kid < self.kids.len()
@@ -467,12 +490,11 @@ impl<'a> Walk<'a> {
                 }
             }
         }
-        self.groups.push(g);
-        dests
     }
 
     /// The group of arena descriptors at `addr` (voxels of `level`, children of the voxel at
-    /// `pxyz` whose non-leaf mask is `pnonleaf`), then its subtrees.
+    /// `pxyz` whose non-leaf mask is `pnonleaf`), then its subtrees. Returns the node-area
+    /// dwords of its subtree in a block (see [`Group::far`]).
     #[allow(clippy::too_many_arguments)]
     fn arena_group(
         &mut self,
@@ -483,7 +505,7 @@ impl<'a> Walk<'a> {
         dest: u32,
         pxyz: [u32; 3],
         pnonleaf: u8,
-    ) -> Result<(), String> {
+    ) -> Result<u32, String> {
         let o = self.o;
         let k = pop(pnonleaf);
         let v = match self.last {
@@ -551,10 +573,18 @@ impl<'a> Walk<'a> {
         }
         let idx = self.groups.len() as u32;
         let dests = self.push(g, level, pxyz, pnonleaf);
+        // Subtree sizes, bottom up: a child group is within a near pointer's reach when an
+        // upper bound of the node-area words between the descriptor and it is.
+        let mut before = align_up(6 * k, 2);
+        let (mut sub, mut nfar, mut far) = (0usize, 0usize, 0u8);
         for (r, &d) in g.desc.iter().enumerate().take(k) {
             let nl = nonleaf(d);
             if nl == 0 {
                 continue;
+            }
+            if before > NEAR_SPAN {
+                far |= 1 << r;
+                nfar += 1;
             }
             // (Positions matter only to find the child slices' cubes.)
             let xyz = if self.split.is_some_and(|cs| level < cs) {
@@ -563,8 +593,8 @@ impl<'a> Walk<'a> {
                 pxyz
             };
             let child_dest = self.route(level + 1, dests[r]);
-            if deepest {
-                self.payload_group(nl, idx, r as u8, child_dest, xyz)?;
+            let area = if deepest {
+                self.payload_group(nl, idx, r as u8, child_dest, xyz)?
             } else {
                 let a = addr + 2 * r as u32;
                 self.arena_group(
@@ -575,14 +605,17 @@ impl<'a> Walk<'a> {
                     child_dest,
                     xyz,
                     nl,
-                )?;
-            }
+                )?
+            } as usize;
+            before += area;
+            sub += area;
         }
-        Ok(())
+        self.groups[idx as usize].far = far;
+        Ok((sub + align_up(2 * k + 2 * nfar, 2)).min(u32::MAX as usize) as u32)
     }
 
     /// The payload group of the split children (`nonleaf`) of a voxel at `pxyz`: voxels of
-    /// the slice's level, leaves.
+    /// the slice's level, leaves. Returns its node-area dwords.
     fn payload_group(
         &mut self,
         pnonleaf: u8,
@@ -590,7 +623,7 @@ impl<'a> Walk<'a> {
         rank: u8,
         dest: u32,
         pxyz: [u32; 3],
-    ) -> Result<(), String> {
+    ) -> Result<u32, String> {
         let k = pop(pnonleaf);
         let w = self.w;
         let mut g = Group {
@@ -644,7 +677,7 @@ impl<'a> Walk<'a> {
             self.apos += need;
         }
         self.push(g, self.n, pxyz, pnonleaf);
-        Ok(())
+        Ok(2 * k as u32)
     }
 }
 
@@ -730,17 +763,49 @@ pub(super) struct NewBlock {
 #[derive(Default)]
 pub(super) struct Scratch {
     local: Vec<u32>,
-    area: Vec<u32>,
-    child_area: Vec<[u32; 8]>,
-    far: Vec<u8>,
     addr: Vec<u32>,
+    par: Vec<u32>,
+    nv: Vec<u8>,
 }
+
+/// The DXT line-table codes of a group of `k` descriptors in consecutive slots: the first
+/// starts the group's texels, the others follow it.
+const GROUP_CODES: [u32; 9] = {
+    let mut t = [0u32; 9];
+    let mut k = 1;
+    while k <= 8 {
+        let mut c = DXT_SLOT_GROUP;
+        let mut r = 1;
+        while r < k {
+            c |= DXT_SLOT_NEXT << (2 * r);
+            r += 1;
+        }
+        t[k] = c;
+        k += 1;
+    }
+    t
+};
 
 /// Upper bound of a span of node-area words once page headers and page-crossing padding are
 /// added (as `octree::block` bounds it).
-fn inflate(raw: usize) -> usize {
+const fn inflate(raw: usize) -> usize {
     (raw + 36) * PAGE_DWORDS / (PAGE_DWORDS - 36) + 1
 }
+
+/// The longest span of node-area words whose [`inflate`]d bound a near pointer reaches.
+const NEAR_SPAN: usize = {
+    let (mut lo, mut hi) = (0usize, 2 * MAX_NEAR_PTR as usize);
+    // (inflate grows with its argument; inflate(0) is within reach.)
+    while lo < hi {
+        let mid = (lo + hi).div_ceil(2);
+        if inflate(mid) <= 2 * MAX_NEAR_PTR as usize {
+            lo = mid;
+        } else {
+            hi = mid - 1;
+        }
+    }
+    lo
+};
 
 /// Lay out the groups `members` (walk indices, in walk order) of `groups` as one compact block
 /// whose BlockInfo and page headers carry `id`; `w` holds the payload-sourced words. Three
@@ -758,63 +823,37 @@ pub(super) fn write_block(
     out: &mut NewBlock,
 ) -> Result<(), String> {
     let too_large = || format!("a block of the slice exceeds {MAX_BLOCK_DWORDS} dwords");
-    let m = members.len();
-    s.local.resize(groups.len(), NONE);
-    for (i, &g) in members.iter().enumerate() {
-        s.local[g as usize] = i as u32;
+    // Every group is a member (one block, nothing to the trunk): walk indices are local.
+    let all = members.len() == groups.len();
+    if !all {
+        s.local.resize(groups.len(), NONE);
+        for (i, &g) in members.iter().enumerate() {
+            s.local[g as usize] = i as u32;
+        }
     }
     let dest = groups[members[0] as usize].dest;
-    let local = |s: &Scratch, g: &Group| -> Option<usize> {
-        (g.parent != NONE && groups[g.parent as usize].dest == dest)
-            .then(|| s.local[g.parent as usize] as usize)
-    };
     let (raw_size, dxt_size) = (kinds.raw_size(), kinds.dxt_size());
-    // Sizes, bottom up: node-area dwords of each group's subtree, and which of its
-    // descriptors need a far pointer.
-    s.area.clear();
-    s.area.resize(m, 0);
-    s.child_area.clear();
-    s.child_area.resize(m, [0; 8]);
-    s.far.clear();
-    s.far.resize(m, 0);
-    // When the whole node area (every group with a slot per descriptor) is within reach of a
-    // near pointer, no pointer is far: the bottom-up pass would find the same.
-    let bound: usize = members
-        .iter()
-        .map(|&g| 6 * groups[g as usize].k as usize)
-        .sum();
-    let all_near = inflate(bound) <= 2 * MAX_NEAR_PTR as usize;
-    for i in (0..m).rev().filter(|_| !all_near) {
-        let g = &groups[members[i] as usize];
-        let k = g.k as usize;
-        let mut before = align_up(6 * k, 2);
-        let (mut a, mut nfar, mut far) = (0usize, 0usize, 0u8);
-        for r in 0..k {
-            if nonleaf(g.desc[r]) != 0 {
-                let ca = s.child_area[i][r] as usize;
-                if inflate(before) > 2 * MAX_NEAR_PTR as usize {
-                    far |= 1 << r;
-                    nfar += 1;
-                }
-                before += ca;
-                a += ca;
-            }
-        }
-        s.far[i] = far;
-        let area = a + align_up(2 * k + 2 * nfar, 2);
-        s.area[i] = area.min(u32::MAX as usize) as u32;
-        if let Some(p) = local(s, g) {
-            s.child_area[p][g.rank as usize] = s.area[i];
-        }
-    }
-    // Addresses in walk order (depth first; a group never crosses a page), and the pool sizes.
+    // Addresses in walk order (depth first; a group never crosses a page), the parent's
+    // member index (or NONE: it lies outside the block), the valid children of each group,
+    // and the pool sizes.
     s.addr.clear();
+    s.par.clear();
+    s.nv.clear();
     let mut cursor = 2usize;
     let (mut ncontours, mut nattrs) = (0usize, 0usize);
-    for (i, &gi) in members.iter().enumerate() {
+    for &gi in members {
         let g = &groups[gi as usize];
         let k = g.k as usize;
-        let unit = 2 * k + 2 * pop(s.far[i]);
+        s.par.push(if g.parent == NONE {
+            NONE
+        } else if all {
+            g.parent
+        } else if groups[g.parent as usize].dest == dest {
+            s.local[g.parent as usize]
+        } else {
+            NONE
+        });
+        let unit = 2 * k + 2 * pop(g.far);
         if cursor.is_multiple_of(PAGE_DWORDS) {
             cursor += 2;
         }
@@ -832,6 +871,7 @@ pub(super) fn write_block(
             valid_sum += pop(valid(d));
             c_sum += pop(cmask(d));
         }
+        s.nv.push(valid_sum as u8);
         ncontours += c_sum;
         nattrs += match kinds.attributes {
             AttributeKind::None => 0,
@@ -890,10 +930,12 @@ pub(super) fn write_block(
         let src: &[u32] = if g.from_payload { w } else { &o.words };
         let k = g.k as usize;
         let addr = s.addr[i] as usize;
-        match local(s, g) {
-            Some(p) => {
+        match s.par[i] {
+            NONE => out.roots.push((g.parent, g.rank, addr as u32)),
+            p => {
+                let p = p as usize;
                 let pdesc = s.addr[p] as usize + 2 * g.rank as usize;
-                let pfar = s.far[p];
+                let pfar = groups[g.parent as usize].far;
                 if pfar >> g.rank & 1 != 0 {
                     let pk = groups[members[p] as usize].k as usize;
                     let before = pop(pfar & ((1u8 << g.rank) - 1));
@@ -908,7 +950,72 @@ pub(super) fn write_block(
                     words[pdesc] |= (ptr as u32) << 17;
                 }
             }
-            None => out.roots.push((g.parent, g.rank, addr as u32)),
+        }
+        let nv = s.nv[i] as usize;
+        if !g.strided && kinds.attributes != AttributeKind::Raw {
+            // (Most groups.) Descriptors and contour pointers; with DXT, the group's slot
+            // codes at once when it lies in one line of the line table.
+            let c_first = c_at;
+            for (r, dw) in words[addr..addr + 2 * k].chunks_exact_mut(2).enumerate() {
+                let d = g.desc[r];
+                let cm = cmask(d);
+                dw[0] = (valid(d) as u32) << 8 | nonleaf(d) as u32;
+                dw[1] = cm as u32
+                    | if cm != 0 {
+                        ((c_at - addr - 2 * r) as u32) << 8
+                    } else {
+                        0
+                    };
+                c_at += pop(cm);
+            }
+            pend_c.add(
+                words,
+                w,
+                &o.words,
+                g.from_payload,
+                g.contours as usize,
+                c_first,
+                c_at - c_first,
+            );
+            if kinds.attributes == AttributeKind::Dxt {
+                let (slot, line) = (addr / 2, addr / DXT_LINE_DWORDS);
+                while next_line <= line {
+                    words[apool + 2 * next_line] = texel;
+                    next_line += 1;
+                }
+                texel = texel.next_multiple_of(16);
+                if (slot % 16) + k <= 16 {
+                    words[apool + 2 * line + 1] |= GROUP_CODES[k] << (2 * (slot % 16));
+                    texel += nv as u32;
+                } else {
+                    for r in 0..k {
+                        let (slot, line) = (slot + r, (addr + 2 * r) / DXT_LINE_DWORDS);
+                        while next_line <= line {
+                            words[apool + 2 * next_line] = texel;
+                            next_line += 1;
+                        }
+                        let code = if r == 0 {
+                            DXT_SLOT_GROUP
+                        } else {
+                            DXT_SLOT_NEXT
+                        };
+                        words[apool + 2 * line + 1] |= code << (2 * (slot % 16));
+                        texel += pop(valid(g.desc[r])) as u32;
+                    }
+                }
+                let n = dxt_size * nv.div_ceil(16);
+                pend_a.add(
+                    words,
+                    w,
+                    &o.words,
+                    g.from_payload,
+                    g.attrs as usize,
+                    a_at,
+                    n,
+                );
+                a_at += n;
+            }
+            continue;
         }
         let (c_first, a_first) = (c_at, a_at);
         let (mut run_c, mut run_a) = (0usize, 0usize);
@@ -1000,8 +1107,10 @@ pub(super) fn write_block(
         words[apool + 2 * next_line] = texel;
         next_line += 1;
     }
-    for &gi in members {
-        s.local[gi as usize] = NONE;
+    if !all {
+        for &gi in members {
+            s.local[gi as usize] = NONE;
+        }
     }
     write_info(words, 0, info, id, &table[..nat]);
     out.node_end = node_end as u32;

@@ -1,0 +1,378 @@
+//! The reader threads (paper §7: asynchronous I/O with several reads in flight): each reads a
+//! slice's payload, checks its checksum and merges it with a copy of its block into new blocks
+//! ([`Prepared`]), while the updating thread places earlier results into the arena.
+//!
+//! A job carries everything its merge reads besides the file: a copy of the slice's block (the
+//! block's pages, at address 0; everything in an ordinary block is block-relative) and its cube
+//! voxel's masks. So the arena may change while a merge runs, and since a slice's block holds
+//! exactly the levels of its ancestors, the result depends on the file only: it stays valid
+//! while it waits to be placed, whatever is loaded, evicted or moved meanwhile.
+
+use std::collections::VecDeque;
+use std::fs::File;
+use std::sync::{mpsc, Arc, Condvar, Mutex};
+
+use crate::octree::block::Octree;
+use crate::octree::file::{self, Header, SliceInfo};
+
+use super::relayout::{self, Kinds, NONE};
+use super::{Kind, Prepared};
+
+/// What the streamer and its readers share (read only, but for the buffer pools).
+pub(super) struct Shared {
+    pub file: File,
+    pub header: Header,
+    pub slices: Vec<SliceInfo>,
+    pub kinds: Kinds,
+    /// Reader buffers, one per merge at work.
+    workers: Mutex<Vec<Worker>>,
+    /// Buffers of placed blocks and of block copies, for the next ones (no fresh pages to
+    /// fault in).
+    spare: Mutex<Vec<Vec<u32>>>,
+    spare_max: usize,
+}
+
+/// The reusable buffers of one merge.
+#[derive(Default)]
+struct Worker {
+    payload: Vec<u32>,
+    groups: Vec<relayout::Group>,
+    scratch: relayout::Scratch,
+    members: Vec<Vec<u32>>,
+}
+
+/// A slice to read and merge.
+pub(super) struct Job {
+    pub id: u32,
+    /// The cube voxel's valid and non-leaf masks and the address of its child group in
+    /// `block` ([`NONE`] when the block is empty); `None` for the root slice, or when the
+    /// slice's cube holds no voxel of the loaded levels (an error of the file).
+    pub root: Option<(u8, u8, u32)>,
+    /// A copy of the slice's block at address 0 (no words when it is empty).
+    pub block: Octree,
+}
+
+/// A merged slice.
+pub(super) struct Done {
+    pub id: u32,
+    /// Payload bytes read.
+    pub read: u64,
+    /// CPU seconds of the reader on it.
+    pub cpu: f64,
+    pub result: Result<Prepared, String>,
+}
+
+impl Shared {
+    pub fn new(
+        file: File,
+        header: Header,
+        slices: Vec<SliceInfo>,
+        kinds: Kinds,
+        io_threads: usize,
+    ) -> Shared {
+        Shared {
+            file,
+            header,
+            slices,
+            kinds,
+            workers: Mutex::default(),
+            spare: Mutex::default(),
+            spare_max: 6 * io_threads.max(1),
+        }
+    }
+
+    /// An empty buffer (reused when one is spare).
+    pub fn buffer(&self) -> Vec<u32> {
+        let mut b = self.spare.lock().expect("spare").pop().unwrap_or_default();
+        b.clear();
+        b
+    }
+
+    /// Keep a buffer for reuse (up to a few).
+    pub fn give_back(&self, b: Vec<u32>) {
+        let mut spare = self.spare.lock().expect("spare");
+        if spare.len() < self.spare_max {
+            spare.push(b);
+        }
+    }
+
+    /// An octree over `words` with the file's attributes (for a block copy).
+    pub fn octree(&self, words: Vec<u32>) -> Octree {
+        Octree {
+            words,
+            root: None,
+            blocks: Vec::new(),
+            levels: self.header.levels,
+            attributes: self.header.attributes,
+            has_contours: self.kinds.contours,
+            transform: self.header.transform,
+            uniform_color: self.header.uniform_color,
+        }
+    }
+
+    /// Read, check and merge a slice; the block copy's buffer goes back to the pool.
+    pub fn run(&self, job: Job) -> Done {
+        let t = super::thread_cpu_seconds();
+        let si = self.slices[job.id as usize];
+        let mut worker = self
+            .workers
+            .lock()
+            .expect("workers")
+            .pop()
+            .unwrap_or_default();
+        // The buffer only grows (no zeroing of what the read overwrites).
+        let n = si.len as usize / 4;
+        if worker.payload.len() < n {
+            worker.payload.resize(n, 0);
+        }
+        let buf = &mut worker.payload[..n];
+        let (read, result) =
+            match super::read_at(&self.file, bytemuck::cast_slice_mut(buf), si.offset) {
+                Err(e) => (0, Err(format!("read failed: {e}"))),
+                Ok(()) => (si.len as u64, self.merge(&job, &mut worker)),
+            };
+        self.workers.lock().expect("workers").push(worker);
+        let Job { id, block, .. } = job;
+        self.give_back(block.words);
+        Done {
+            id,
+            read,
+            cpu: super::thread_cpu_seconds() - t,
+            result,
+        }
+    }
+
+    /// Check the slice's payload (in `worker.payload`) and merge it into its block.
+    fn merge(&self, job: &Job, worker: &mut Worker) -> Result<Prepared, String> {
+        let id = job.id;
+        let si = self.slices[id as usize];
+        let fail = |what: &str| {
+            file::FormatError::Slice {
+                id,
+                level: si.node_level,
+                offset: si.offset,
+                what: what.into(),
+            }
+            .to_string()
+        };
+        let Worker {
+            payload,
+            groups,
+            scratch,
+            members,
+        } = worker;
+        let w = &mut payload[..si.len as usize / 4];
+        if crc32fast::hash(bytemuck::cast_slice(w)) != si.crc {
+            return Err(fail("checksum mismatch"));
+        }
+        if cfg!(target_endian = "big") {
+            w.iter_mut().for_each(|x| *x = u32::from_le(*x));
+        }
+        let w = &*w;
+        if id != 0 && job.root.is_none() {
+            return Err(fail("its cube holds no voxel of the loaded levels"));
+        }
+        let o = &job.block;
+        let kids =
+            &self.slices[si.first_child as usize..(si.first_child + si.child_count) as usize];
+        let split = kids.first().is_some_and(|k| k.cube_level > si.cube_level);
+        let (walk, root_nonleaf) =
+            relayout::Walk::load(o, self.kinds, id, si, w, job.root, kids, groups)?;
+        let kid_desc = walk.kid_desc;
+        // Destinations: a block per child slice and the final block (split), or one block.
+        let nblocks = if split { kids.len() + 1 } else { 1 };
+        members.resize_with(nblocks.max(members.len()), Vec::new);
+        members.iter_mut().for_each(|m| m.clear());
+        let mut local = vec![NONE; groups.len()];
+        let mut trunk = Vec::new();
+        for (i, g) in groups.iter().enumerate() {
+            if g.dest == relayout::TRUNK {
+                local[i] = trunk.len() as u32;
+                trunk.push(*g);
+            } else {
+                members[g.dest as usize].push(i as u32);
+            }
+        }
+        let mut blocks = Vec::new();
+        for (d, m) in members[..nblocks].iter().enumerate() {
+            if m.is_empty() {
+                continue;
+            }
+            let kind = match (split, kids.len()) {
+                (true, n) if d < n => Kind::Slice(si.first_child + d as u32),
+                (false, 1) => Kind::Slice(si.first_child),
+                _ => Kind::Final(id),
+            };
+            let bid = match kind {
+                Kind::Slice(k) => k,
+                _ => id,
+            };
+            let mut nb = relayout::NewBlock {
+                words: self.buffer(),
+                ..Default::default()
+            };
+            relayout::write_block(o, w, &self.kinds, groups, m, bid, scratch, &mut nb)
+                .map_err(|e| fail(&e))?;
+            for r in &mut nb.roots {
+                if r.0 != NONE {
+                    r.0 = local[r.0 as usize];
+                }
+            }
+            blocks.push((kind, nb));
+        }
+        for g in &mut trunk {
+            if g.parent != NONE {
+                g.parent = local[g.parent as usize];
+            }
+        }
+        let mut trunk_words = Vec::new();
+        relayout::detach(&mut trunk, o, w, &self.kinds, &mut trunk_words);
+        Ok(Prepared {
+            blocks,
+            trunk,
+            trunk_words,
+            root_nonleaf,
+            kid_desc: split.then(|| {
+                kid_desc
+                    .iter()
+                    .map(|&(t, r)| {
+                        if t == NONE {
+                            (NONE, 0)
+                        } else {
+                            (local[t as usize], r)
+                        }
+                    })
+                    .collect()
+            }),
+        })
+    }
+}
+
+/// Jobs waiting for a reader: those the updating thread waits for first.
+#[derive(Default)]
+struct Queue {
+    urgent: VecDeque<Job>,
+    ahead: VecDeque<Job>,
+    closed: bool,
+}
+
+type JobQueue = Arc<(Mutex<Queue>, Condvar)>;
+
+/// The reader threads, or (one reader) merges on the updating thread.
+pub(super) struct Readers {
+    shared: Arc<Shared>,
+    queue: Option<JobQueue>,
+    done: Option<mpsc::Receiver<Done>>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+    /// Results of merges run on this thread, in submission order.
+    inline: VecDeque<Done>,
+}
+
+impl Readers {
+    /// `threads` reader threads; 1 or fewer: none (each job runs when it is submitted).
+    pub fn new(shared: Arc<Shared>, threads: usize) -> Readers {
+        let mut r = Readers {
+            shared,
+            queue: None,
+            done: None,
+            threads: Vec::new(),
+            inline: VecDeque::new(),
+        };
+        if threads > 1 {
+            let queue: JobQueue = Arc::default();
+            let (done_tx, done) = mpsc::channel::<Done>();
+            for i in 0..threads {
+                let (shared, queue, done_tx) = (r.shared.clone(), queue.clone(), done_tx.clone());
+                let spawned = std::thread::Builder::new()
+                    .name(format!("esvo-read-{i}"))
+                    .spawn(move || loop {
+                        let job = {
+                            let (lock, ready) = &*queue;
+                            let mut q = lock.lock().expect("queue");
+                            loop {
+                                if let Some(j) =
+                                    q.urgent.pop_front().or_else(|| q.ahead.pop_front())
+                                {
+                                    break Some(j);
+                                }
+                                if q.closed {
+                                    break None;
+                                }
+                                q = ready.wait(q).expect("queue");
+                            }
+                        };
+                        let Some(job) = job else { break };
+                        if done_tx.send(shared.run(job)).is_err() {
+                            break;
+                        }
+                    });
+                if let Ok(h) = spawned {
+                    r.threads.push(h);
+                }
+            }
+            if !r.threads.is_empty() {
+                r.queue = Some(queue);
+                r.done = Some(done);
+            }
+        }
+        r
+    }
+
+    /// Start reading and merging a slice: `urgent` when the updating thread is to place it
+    /// next, else it is read ahead (after every urgent job).
+    pub fn submit(&mut self, job: Job, urgent: bool) {
+        match &self.queue {
+            Some(queue) => {
+                let (lock, ready) = &**queue;
+                let mut q = lock.lock().expect("queue");
+                if urgent {
+                    q.urgent.push_back(job);
+                } else {
+                    q.ahead.push_back(job);
+                }
+                ready.notify_one();
+            }
+            None => self.inline.push_back(self.shared.run(job)),
+        }
+    }
+
+    /// The next finished merge; while none is finished, this thread merges slice `help` if
+    /// no reader has taken it yet (so it never waits idle for a job in the queue). `None`
+    /// when nothing was submitted that is not received yet.
+    pub fn recv(&mut self, help: u32) -> Option<Done> {
+        if let Some(d) = self.inline.pop_front() {
+            return Some(d);
+        }
+        let done = self.done.as_ref()?;
+        if let Ok(d) = done.try_recv() {
+            return Some(d);
+        }
+        if let Some(queue) = &self.queue {
+            let job = {
+                let mut q = queue.0.lock().expect("queue");
+                let at = |v: &VecDeque<Job>| v.iter().position(|j| j.id == help);
+                match (at(&q.urgent), at(&q.ahead)) {
+                    (Some(i), _) => q.urgent.remove(i),
+                    (None, Some(i)) => q.ahead.remove(i),
+                    _ => None,
+                }
+            };
+            if let Some(job) = job {
+                return Some(self.shared.run(job));
+            }
+        }
+        done.recv().ok()
+    }
+}
+
+impl Drop for Readers {
+    fn drop(&mut self) {
+        if let Some(queue) = &self.queue {
+            queue.0.lock().expect("queue").closed = true;
+            queue.1.notify_all();
+        }
+        for h in self.threads.drain(..) {
+            let _ = h.join();
+        }
+    }
+}
