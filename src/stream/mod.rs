@@ -1156,18 +1156,22 @@ impl Streamer {
     /// The job of loading slice `id` (unloaded, its parent loaded): a copy of its block and
     /// its cube voxel's masks.
     fn job(&self, id: u32) -> reader::Job {
-        let mut words = self.shared.buffer();
-        let root = (id != 0 && self.cube_desc[id as usize] != NONE).then(|| {
-            let r = self.cube_desc[id as usize];
+        let block = self
+            .recs
+            .get(self.frontier[id as usize] as usize)
+            .and_then(|b| b.as_ref())
+            .map(|b| {
+                let base = b.page as usize * PAGE_DWORDS;
+                base..base + b.pages as usize * PAGE_DWORDS
+            });
+        let mut words = self.shared.buffer(block.as_ref().map_or(0, |b| b.len()));
+        let r = self.cube_desc[id as usize];
+        let root = (id != 0 && r != NONE).then(|| {
             let d = self.octree.descriptor(r);
-            let rec = self.frontier[id as usize];
-            let child = match self.recs.get(rec as usize).and_then(|b| b.as_ref()) {
+            let child = match &block {
                 Some(b) => {
-                    let base = b.page as usize * PAGE_DWORDS;
-                    words.extend_from_slice(
-                        &self.octree.words[base..base + b.pages as usize * PAGE_DWORDS],
-                    );
-                    self.octree.child_group(r).wrapping_sub(base as u32)
+                    words.extend_from_slice(&self.octree.words[b.clone()]);
+                    self.octree.child_group(r).wrapping_sub(b.start as u32)
                 }
                 None => NONE,
             };

@@ -39,6 +39,8 @@ struct Worker {
     groups: Vec<relayout::Group>,
     scratch: relayout::Scratch,
     members: Vec<Vec<u32>>,
+    /// Per group of the walk: its index among the trunk groups.
+    local: Vec<u32>,
 }
 
 /// A slice to read and merge.
@@ -81,18 +83,28 @@ impl Shared {
         }
     }
 
-    /// An empty buffer (reused when one is spare).
-    pub fn buffer(&self) -> Vec<u32> {
-        let mut b = self.spare.lock().expect("spare").pop().unwrap_or_default();
+    /// An empty buffer for about `words` words: the smallest spare one that holds them, else
+    /// the largest (so that buffers rarely grow: fresh pages fault in, and growing copies).
+    pub fn buffer(&self, words: usize) -> Vec<u32> {
+        let mut spare = self.spare.lock().expect("spare");
+        let fits = (0..spare.len())
+            .filter(|&i| spare[i].capacity() >= words)
+            .min_by_key(|&i| spare[i].capacity());
+        let pick = fits.or_else(|| (0..spare.len()).max_by_key(|&i| spare[i].capacity()));
+        let mut b = pick.map(|i| spare.swap_remove(i)).unwrap_or_default();
         b.clear();
         b
     }
 
-    /// Keep a buffer for reuse (up to a few).
+    /// Keep a buffer for reuse (up to a few: the largest).
     pub fn give_back(&self, b: Vec<u32>) {
         let mut spare = self.spare.lock().expect("spare");
         if spare.len() < self.spare_max {
             spare.push(b);
+        } else if let Some(i) = (0..spare.len()).min_by_key(|&i| spare[i].capacity()) {
+            if spare[i].capacity() < b.capacity() {
+                spare[i] = b;
+            }
         }
     }
 
@@ -160,6 +172,7 @@ impl Shared {
             groups,
             scratch,
             members,
+            local,
         } = worker;
         let w = &mut payload[..si.len as usize / 4];
         if crc32fast::hash(bytemuck::cast_slice(w)) != si.crc {
@@ -183,7 +196,8 @@ impl Shared {
         let nblocks = if split { kids.len() + 1 } else { 1 };
         members.resize_with(nblocks.max(members.len()), Vec::new);
         members.iter_mut().for_each(|m| m.clear());
-        let mut local = vec![NONE; groups.len()];
+        local.clear();
+        local.resize(groups.len(), NONE);
         let mut trunk = Vec::new();
         for (i, g) in groups.iter().enumerate() {
             if g.dest == relayout::TRUNK {
@@ -208,7 +222,7 @@ impl Shared {
                 _ => id,
             };
             let mut nb = relayout::NewBlock {
-                words: self.buffer(),
+                words: self.buffer(o.words.len() + w.len()),
                 ..Default::default()
             };
             relayout::write_block(o, w, &self.kinds, groups, m, bid, scratch, &mut nb)
