@@ -53,13 +53,16 @@
 //!
 //! # Reads
 //! Slice payloads are read with positional reads, checked and merged with their blocks into new
-//! blocks by several threads at once (a batch of the best candidates that fit the free room;
-//! the walk reads the arena, which does not change during a batch), then placed one by one in
-//! score order, so the result is the same for any thread count. A merge depends only on the
-//! file (a slice's block holds exactly the levels of its ancestors in its cube; where the
-//! trunk slots lie is decided when it is placed), so merged slices not placed yet are kept for
-//! the next update (at most `2 × io_threads`). A slice that fails
-//! its checksum or decoding is reported once and never retried; its region stays at the coarser
+//! blocks by reader threads (`reader`): a job carries a copy of the slice's block, so the
+//! updating thread goes on placing earlier results while the readers work. The updating thread
+//! keeps the best candidates that fit the free room submitted (the one to place next first in
+//! the queue, and merged by the updating thread itself if no reader has taken it yet), then
+//! places them one by one in score order. What is submitted depends only on the state, and a
+//! merge only on the file (a slice's block holds exactly the levels of its ancestors in its
+//! cube; where the trunk slots lie is decided when it is placed), so the result is the same
+//! for any thread count and timing, and merged slices not placed yet are kept for the next
+//! update (at most `2 × io_threads`, with those still being read). A slice that fails its
+//! checksum or decoding is reported once and never retried; its region stays at the coarser
 //! level.
 
 use std::fs::File;

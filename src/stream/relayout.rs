@@ -15,8 +15,9 @@
 //! near pointers where an upper bound of the distance fits 15 bits, far-pointer slots otherwise,
 //! contours, raw values and each group's packed DXT blocks copied verbatim, the DXT line table and
 //! the raw slot table written as the block writer of `octree::block` writes them. No per-voxel
-//! tree, no sort: the walk reads every word once and the writer (three passes over the groups:
-//! subtree sizes, addresses, words) writes it once. [`TrunkLayout`] places groups in trunk
+//! tree, no sort: the walk reads every word once (and, returning from each group's subtrees,
+//! finds which of its pointers must be far from their sizes) and the writer (two passes over the
+//! groups: addresses, then words) writes it once. [`TrunkLayout`] places groups in trunk
 //! slots.
 
 use crate::octree::block::{
@@ -231,10 +232,11 @@ pub(super) struct Walk<'a> {
     /// Per child slice: the walk index and rank of its cube voxel's descriptor when it lies in
     /// a new trunk group, else `(NONE, 0)`.
     pub kid_desc: Vec<(u32, u8)>,
-    /// The block of the last arena group, and (loading: the walk visits the groups of the
-    /// slice's block in address order, so their DXT blocks follow each other) where the next
-    /// group's DXT blocks start.
-    last: Option<(View, u32)>,
+    /// The block of the last arena group (loading: the one block of the slice).
+    last: Option<View>,
+    /// Loading: where the next group's DXT blocks start (the walk visits the groups of the
+    /// slice's block in address order, so their DXT blocks follow each other).
+    next_dxt: u32,
 }
 
 impl<'a> Walk<'a> {
@@ -289,6 +291,7 @@ impl<'a> Walk<'a> {
             groups,
             kid_desc: vec![(NONE, 0); kids.len()],
             last: None,
+            next_dxt: NONE,
         };
         walk.parse_head()?;
         let c = si.cube_level;
@@ -359,6 +362,7 @@ impl<'a> Walk<'a> {
             groups,
             kid_desc: Vec::new(),
             last: None,
+            next_dxt: NONE,
         };
         let c = si.cube_level;
         let d = o.descriptor(root);
@@ -508,11 +512,13 @@ impl<'a> Walk<'a> {
     ) -> Result<u32, String> {
         let o = self.o;
         let k = pop(pnonleaf);
+        // (A load walks one block, an unload several.)
         let v = match self.last {
-            Some((v, _)) if v.info == o.block_info(addr) => v,
+            Some(v) if self.merge || v.info == o.block_info(addr) => v,
             _ => {
                 let v = view(o, addr, &self.kinds);
-                self.last = Some((v, NONE));
+                self.last = Some(v);
+                self.next_dxt = NONE;
                 v
             }
         };
@@ -526,19 +532,19 @@ impl<'a> Walk<'a> {
             ..Default::default()
         };
         let deepest = level + 1 == self.n;
+        let mut nvalid = 0;
         for r in 0..k {
             let a = addr + 2 * r as u32;
             let d = o.descriptor(a);
-            let mut nl = d.nonleaf_mask();
-            if deepest {
-                nl = if self.merge {
-                    self.split_bits(d.valid_mask())?
-                } else {
-                    0
-                };
-            }
-            g.desc[r] = d.valid_mask() as u32 | (nl as u32) << 8 | (d.contour_mask() as u32) << 16;
-            if v.contours && d.contour_mask() != 0 && g.contours == NONE {
+            let (valid, cm) = (d.valid_mask(), d.contour_mask());
+            nvalid += pop(valid);
+            let nl = match (deepest, self.merge) {
+                (false, _) => d.nonleaf_mask(),
+                (true, true) => self.split_bits(valid)?,
+                (true, false) => 0,
+            };
+            g.desc[r] = valid as u32 | (nl as u32) << 8 | (cm as u32) << 16;
+            if v.contours && cm != 0 && g.contours == NONE {
                 // (In a trunk slot descriptor r's contours lie 8 r words after the slot's.)
                 g.contours = a + d.contour_ptr() - if v.trunk { 8 * r as u32 } else { 0 };
             }
@@ -546,9 +552,8 @@ impl<'a> Walk<'a> {
                 match self.kinds.attributes {
                     AttributeKind::None => {}
                     AttributeKind::Dxt => {
-                        let next = self.last.map_or(NONE, |l| l.1);
-                        g.attrs = if self.merge && next != NONE {
-                            next
+                        g.attrs = if self.merge && self.next_dxt != NONE {
+                            self.next_dxt
                         } else {
                             let t = o.dxt_texel(v.pool, a, a - v.start);
                             let blocks = v.pool + Octree::dxt_table_dwords(v.node_end - v.start);
@@ -568,8 +573,7 @@ impl<'a> Walk<'a> {
             g.contours = 0;
         }
         if self.kinds.attributes == AttributeKind::Dxt {
-            let next = g.attrs + (self.kinds.dxt_size() * group_blocks(&g)) as u32;
-            self.last = Some((v, next));
+            self.next_dxt = g.attrs + (self.kinds.dxt_size() * nvalid.div_ceil(16)) as u32;
         }
         let idx = self.groups.len() as u32;
         let dests = self.push(g, level, pxyz, pnonleaf);
@@ -808,9 +812,10 @@ const NEAR_SPAN: usize = {
 };
 
 /// Lay out the groups `members` (walk indices, in walk order) of `groups` as one compact block
-/// whose BlockInfo and page headers carry `id`; `w` holds the payload-sourced words. Three
-/// passes over the groups: subtree sizes bottom up (which pointers must be far), addresses,
-/// then every word straight into place (a group's contours and values copied at once).
+/// whose BlockInfo and page headers carry `id`; `w` holds the payload-sourced words. Two
+/// passes over the groups (which pointers are far, the walk found: [`Group::far`]): addresses
+/// and pool sizes, then every word straight into place (a group's contours and values copied
+/// at once).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn write_block(
     o: &Octree,
