@@ -3,11 +3,12 @@
 # keyframes, FRAMES frames) rendered from the slices under memory budgets of 32, 64, 128 and
 # 256 MiB, against the same frames fully resident (a budget larger than everything). Prints per
 # scene and budget: peak resident MiB, slices loaded / evicted, MB loaded (payloads placed),
-# batch MB/s (payload bytes read / wall time of the read batches, which read, check and decode
-# the slices into their blocks on the reader threads; page cache), load MB/s (payload bytes
-# placed / (batch + placement time: copy into the arena, linking, eviction and compaction); the
-# feedback frames are not counted), mean frame ms (update, feedback and render), FLIP mean
-# against the fully resident frame (mean and worst over the walk).
+# read MB/s (payload bytes read / the updating thread's wait for the reader threads, which
+# read, check and merge the slices into their blocks while it places earlier ones; page
+# cache), load MB/s (payload bytes placed / (that wait + placement time: copy into the arena,
+# linking, eviction and compaction); the feedback frames are not counted), mean frame ms
+# (update, feedback and render), FLIP mean against the fully resident frame (mean and worst
+# over the walk).
 # Usage: scripts/stream-bench.sh [LEVEL]  (default 14; env RES=WxH (512x384), FRAMES (300),
 #        SCENES ("sibenik conference"), BUDGETS ("32 64 128 256"), BACKEND (cpu))
 set -euo pipefail
@@ -21,7 +22,7 @@ backend=${BACKEND:-cpu}
 cargo build --release --quiet
 esvo=./target/release/esvo
 declare -A mesh=([sibenik]=sibenik/sibenik.obj [conference]=conference/conference.obj [sponza]=sponza-dabrovic/sponza.obj)
-echo "| scene | level | file MB | budget MiB | peak resident MiB | loaded | evicted | MB loaded | batch MB/s | load MB/s | frame ms | FLIP mean | FLIP worst frame |"
+echo "| scene | level | file MB | budget MiB | peak resident MiB | loaded | evicted | MB loaded | read MB/s | load MB/s | frame ms | FLIP mean | FLIP worst frame |"
 echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 for name in ${SCENES:-sibenik conference}; do
   oct=target/bench/$name-$level.esvo
