@@ -926,13 +926,13 @@ pub(super) fn write_block(
     let words = &mut out.words;
     // Descriptors, pointers, contours and attributes, straight into place; the copies of
     // groups whose words follow each other in the source and the block are joined.
-    let (mut texel, mut next_line) = (0u32, 0usize);
+    let mut texel = 0u32;
+    let mut lt = LineTable { apool, next: 0 };
     let (mut c_at, mut a_at) = (cpool, avalues);
     let mut pend_c = Copy::default();
     let mut pend_a = Copy::default();
     for (i, &gi) in members.iter().enumerate() {
         let g = &groups[gi as usize];
-        let src: &[u32] = if g.from_payload { w } else { &o.words };
         let k = g.k as usize;
         let addr = s.addr[i] as usize;
         match s.par[i] {
@@ -957,10 +957,10 @@ pub(super) fn write_block(
             }
         }
         let nv = s.nv[i] as usize;
+        let (c_first, a_first) = (c_at, a_at);
         if !g.strided && kinds.attributes != AttributeKind::Raw {
             // (Most groups.) Descriptors and contour pointers; with DXT, the group's slot
             // codes at once when it lies in one line of the line table.
-            let c_first = c_at;
             for (r, dw) in words[addr..addr + 2 * k].chunks_exact_mut(2).enumerate() {
                 let d = g.desc[r];
                 let cm = cmask(d);
@@ -973,101 +973,52 @@ pub(super) fn write_block(
                     };
                 c_at += pop(cm);
             }
-            pend_c.add(
-                words,
-                w,
-                &o.words,
-                g.from_payload,
-                g.contours as usize,
-                c_first,
-                c_at - c_first,
-            );
             if kinds.attributes == AttributeKind::Dxt {
-                let (slot, line) = (addr / 2, addr / DXT_LINE_DWORDS);
-                while next_line <= line {
-                    words[apool + 2 * next_line] = texel;
-                    next_line += 1;
-                }
-                texel = texel.next_multiple_of(16);
+                let slot = addr / 2;
                 if (slot % 16) + k <= 16 {
-                    words[apool + 2 * line + 1] |= GROUP_CODES[k] << (2 * (slot % 16));
+                    lt.reach(words, addr, texel);
+                    texel = texel.next_multiple_of(16);
+                    words[apool + 2 * (addr / DXT_LINE_DWORDS) + 1] |=
+                        GROUP_CODES[k] << (2 * (slot % 16));
                     texel += nv as u32;
                 } else {
                     for r in 0..k {
-                        let (slot, line) = (slot + r, (addr + 2 * r) / DXT_LINE_DWORDS);
-                        while next_line <= line {
-                            words[apool + 2 * next_line] = texel;
-                            next_line += 1;
-                        }
-                        let code = if r == 0 {
-                            DXT_SLOT_GROUP
-                        } else {
-                            DXT_SLOT_NEXT
-                        };
-                        words[apool + 2 * line + 1] |= code << (2 * (slot % 16));
-                        texel += pop(valid(g.desc[r])) as u32;
+                        lt.slot(words, &mut texel, addr + 2 * r, r, valid(g.desc[r]));
                     }
                 }
-                let n = dxt_size * nv.div_ceil(16);
-                pend_a.add(
-                    words,
-                    w,
-                    &o.words,
-                    g.from_payload,
-                    g.attrs as usize,
-                    a_at,
-                    n,
-                );
-                a_at += n;
             }
-            continue;
-        }
-        let (c_first, a_first) = (c_at, a_at);
-        let (mut run_c, mut run_a) = (0usize, 0usize);
-        let mut valid_sum = 0usize;
-        for r in 0..k {
-            let d = g.desc[r];
-            let a = addr + 2 * r;
-            let (v, nl, cm) = (valid(d), nonleaf(d), cmask(d));
-            words[a] = (v as u32) << 8 | nl as u32;
-            words[a + 1] = cm as u32;
-            let (c0, a0) = sources(g, r, run_c, run_a, raw_size);
-            if cm != 0 {
-                words[a + 1] |= ((c_at - a) as u32) << 8;
-                if g.strided {
-                    words[c_at..c_at + pop(cm)].copy_from_slice(&src[c0..c0 + pop(cm)]);
-                }
-                c_at += pop(cm);
-                run_c += pop(cm);
-            }
-            match kinds.attributes {
-                AttributeKind::None => {}
-                AttributeKind::Dxt => {
-                    let (slot, line) = (a / 2, a / DXT_LINE_DWORDS);
-                    while next_line <= line {
-                        words[apool + 2 * next_line] = texel;
-                        next_line += 1;
-                    }
-                    let code = if r == 0 {
-                        texel = texel.next_multiple_of(16);
-                        DXT_SLOT_GROUP
-                    } else {
-                        DXT_SLOT_NEXT
-                    };
-                    words[apool + 2 * line + 1] |= code << (2 * (slot % 16));
-                    texel += pop(v) as u32;
-                }
-                AttributeKind::Raw => {
-                    words[apool + a / 2] = ((a_at - avalues) / raw_size) as u32;
-                    let n = raw_size * pop(v);
+        } else {
+            let src: &[u32] = if g.from_payload { w } else { &o.words };
+            let (mut run_c, mut run_a) = (0usize, 0usize);
+            for r in 0..k {
+                let d = g.desc[r];
+                let a = addr + 2 * r;
+                let (v, nl, cm) = (valid(d), nonleaf(d), cmask(d));
+                words[a] = (v as u32) << 8 | nl as u32;
+                words[a + 1] = cm as u32;
+                let (c0, a0) = sources(g, r, run_c, run_a, raw_size);
+                if cm != 0 {
+                    words[a + 1] |= ((c_at - a) as u32) << 8;
                     if g.strided {
-                        words[a_at..a_at + n].copy_from_slice(&src[a0..a0 + n]);
+                        words[c_at..c_at + pop(cm)].copy_from_slice(&src[c0..c0 + pop(cm)]);
                     }
-                    a_at += n;
-                    run_a += n;
+                    c_at += pop(cm);
+                    run_c += pop(cm);
+                }
+                match kinds.attributes {
+                    AttributeKind::None => {}
+                    AttributeKind::Dxt => lt.slot(words, &mut texel, a, r, v),
+                    AttributeKind::Raw => {
+                        words[apool + a / 2] = ((a_at - avalues) / raw_size) as u32;
+                        let n = raw_size * pop(v);
+                        if g.strided {
+                            words[a_at..a_at + n].copy_from_slice(&src[a0..a0 + n]);
+                        }
+                        a_at += n;
+                        run_a += n;
+                    }
                 }
             }
-            valid_sum += pop(v);
         }
         if !g.strided {
             // In descriptor order in the source: the group's words at once.
@@ -1093,7 +1044,7 @@ pub(super) fn write_block(
             }
         }
         if kinds.attributes == AttributeKind::Dxt {
-            let n = dxt_size * valid_sum.div_ceil(16);
+            let n = dxt_size * nv.div_ceil(16);
             pend_a.add(
                 words,
                 w,
@@ -1108,9 +1059,8 @@ pub(super) fn write_block(
     }
     pend_c.flush(words, w, &o.words);
     pend_a.flush(words, w, &o.words);
-    while kinds.attributes == AttributeKind::Dxt && next_line < lines {
-        words[apool + 2 * next_line] = texel;
-        next_line += 1;
+    if kinds.attributes == AttributeKind::Dxt && lines > 0 {
+        lt.reach(words, (lines - 1) * DXT_LINE_DWORDS, texel);
     }
     if !all {
         for &gi in members {
@@ -1120,6 +1070,41 @@ pub(super) fn write_block(
     write_info(words, 0, info, id, &table[..nat]);
     out.node_end = node_end as u32;
     Ok(())
+}
+
+/// The DXT line table as the writer fills it in node-area order: each line's first texel and
+/// the slot codes.
+struct LineTable {
+    apool: usize,
+    /// The next line to start.
+    next: usize,
+}
+
+impl LineTable {
+    /// Start every line up to that of node-area word `a` at `texel`.
+    #[inline]
+    fn reach(&mut self, words: &mut [u32], a: usize, texel: u32) {
+        let line = a / DXT_LINE_DWORDS;
+        while self.next <= line {
+            words[self.apool + 2 * self.next] = texel;
+            self.next += 1;
+        }
+    }
+
+    /// Descriptor `r` of a group, at node-area word `a`, with valid mask `v`: its line
+    /// started, its slot code, its texels counted (a group's texels start on a block).
+    #[inline]
+    fn slot(&mut self, words: &mut [u32], texel: &mut u32, a: usize, r: usize, v: u8) {
+        self.reach(words, a, *texel);
+        let code = if r == 0 {
+            *texel = texel.next_multiple_of(16);
+            DXT_SLOT_GROUP
+        } else {
+            DXT_SLOT_NEXT
+        };
+        words[self.apool + 2 * (a / DXT_LINE_DWORDS) + 1] |= code << (2 * ((a / 2) % 16));
+        *texel += pop(v) as u32;
+    }
 }
 
 /// A copy of source words into a block, grown while the next one continues it.
