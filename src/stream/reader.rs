@@ -316,7 +316,19 @@ impl Readers {
                             }
                         };
                         let Some(job) = job else { break };
-                        if done_tx.send(shared.run(job)).is_err() {
+                        // (A merge that panics, a bug, still answers: the updating thread
+                        // waits for every job it submitted.)
+                        let id = job.id;
+                        let done = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                            shared.run(job)
+                        }))
+                        .unwrap_or_else(|_| Done {
+                            id,
+                            read: 0,
+                            cpu: 0.0,
+                            result: Err(format!("slice {id}: the merge failed (a bug)")),
+                        });
+                        if done_tx.send(done).is_err() {
                             break;
                         }
                     });
