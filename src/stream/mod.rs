@@ -124,13 +124,13 @@ pub struct UpdateStats {
     pub io_bytes: u64,
     /// Payload bytes of the slices placed.
     pub loaded_bytes: u64,
-    /// Wall time of the read batches: reading, checking and decoding slices into their blocks
-    /// on the reader threads.
+    /// Wall time the updating thread spent on reads: submitting them (with a copy of each
+    /// slice's block) and waiting for, or doing, the merge of the slice it places next (the
+    /// readers' work that overlaps placing is not in it).
     pub io_seconds: f64,
     /// Wall time of placing blocks: copying into the arena, linking, evictions and compaction.
     pub place_seconds: f64,
-    /// CPU time of the same work (the read batches on every thread they ran on, and the
-    /// placing), from `/proc/thread-self/schedstat` (0 where that is not available): the load
+    /// CPU time of reading, merging and placing on every thread it ran on, from `/proc/thread-self/schedstat` (0 where that is not available): the load
     /// rate without the time spent waiting for a busy CPU.
     pub load_cpu_seconds: f64,
     /// Wall time of the feedback frames.
