@@ -250,6 +250,42 @@ impl<'a> Walk<'a> {
         .to_string()
     }
 
+    /// A walk of slice `id`'s cube in `o` that reads no payload and splits nothing (what an
+    /// unload is; a load sets its payload and child slices).
+    fn new(
+        o: &'a Octree,
+        kinds: Kinds,
+        id: u32,
+        si: SliceInfo,
+        groups: &'a mut Vec<Group>,
+    ) -> Walk<'a> {
+        groups.clear();
+        Walk {
+            o,
+            w: &[],
+            kinds,
+            n: si.node_level,
+            merge: false,
+            id,
+            si,
+            nvox: 0,
+            j: 0,
+            k: 0,
+            nsplit: 0,
+            masks: 0,
+            cpos: 0,
+            cend: 0,
+            apos: 0,
+            split: None,
+            kids: &[],
+            kid: 0,
+            groups,
+            kid_desc: Vec::new(),
+            last: None,
+            next_dxt: NONE,
+        }
+    }
+
     /// Loading slice `id` (`si`, payload words `w`, checksum checked) into the block of its
     /// cube in `o`, whose voxel has the valid and non-leaf masks and the child group address
     /// `root` (ignored for the root slice; the address is [`NONE`] when the block is empty);
@@ -265,34 +301,16 @@ impl<'a> Walk<'a> {
         kids: &'a [SliceInfo],
         groups: &'a mut Vec<Group>,
     ) -> Result<(Walk<'a>, u8), String> {
-        groups.clear();
-        let mut walk = Walk {
-            o,
-            w,
-            kinds,
-            n: si.node_level,
-            merge: true,
-            id,
-            si,
-            nvox: si.node_count as usize,
-            j: 0,
-            k: 0,
-            nsplit: 0,
-            masks: 0,
-            cpos: 0,
-            cend: 0,
-            apos: 0,
-            split: kids
-                .first()
-                .map(|k| k.cube_level)
-                .filter(|&c| c > si.cube_level),
-            kids,
-            kid: 0,
-            groups,
-            kid_desc: vec![(NONE, 0); kids.len()],
-            last: None,
-            next_dxt: NONE,
-        };
+        let mut walk = Walk::new(o, kinds, id, si, groups);
+        walk.merge = true;
+        walk.w = w;
+        walk.nvox = si.node_count as usize;
+        walk.split = kids
+            .first()
+            .map(|k| k.cube_level)
+            .filter(|&c| c > si.cube_level);
+        walk.kids = kids;
+        walk.kid_desc = vec![(NONE, 0); kids.len()];
         walk.parse_head()?;
         let c = si.cube_level;
         let root_nonleaf;
@@ -339,31 +357,7 @@ impl<'a> Walk<'a> {
         root: u32,
         groups: &'a mut Vec<Group>,
     ) -> Result<(Walk<'a>, u8), String> {
-        groups.clear();
-        let mut walk = Walk {
-            o,
-            w: &[],
-            kinds,
-            n: si.node_level,
-            merge: false,
-            id,
-            si,
-            nvox: 0,
-            j: 0,
-            k: 0,
-            nsplit: 0,
-            masks: 0,
-            cpos: 0,
-            cend: 0,
-            apos: 0,
-            split: None,
-            kids: &[],
-            kid: 0,
-            groups,
-            kid_desc: Vec::new(),
-            last: None,
-            next_dxt: NONE,
-        };
+        let mut walk = Walk::new(o, kinds, id, si, groups);
         let c = si.cube_level;
         let d = o.descriptor(root);
         if c + 1 == si.node_level {
