@@ -131,18 +131,19 @@ pub fn run(
                 crate::octree::validate::validate(&o).map_err(|e| e.to_string())?;
                 let voxels = b.tree.voxel_count();
                 let leaf = (b.transform.size * (-(level as f64)).exp2()) as f32;
+                let frame_opts = |camera: &Camera, backend, beam, contours| RenderOptions {
+                    width: w,
+                    height: h,
+                    camera: *camera,
+                    backend,
+                    beam,
+                    contours,
+                    lod: 1.0,
+                };
                 // Errors: from the packet backend with the beam (all variants give the same hits).
                 let (mut hm, mut d50, mut d99, mut flip) = (vec![], vec![], vec![], vec![]);
                 for (i, cam) in cams.iter().enumerate() {
-                    let ro = RenderOptions {
-                        width: w,
-                        height: h,
-                        camera: *cam,
-                        backend: Backend::Cpu,
-                        beam: true,
-                        contours: true,
-                        lod: 1.0,
-                    };
+                    let ro = frame_opts(cam, Backend::Cpu, true, true);
                     let f = render::render(&o, &ro);
                     let (png, exr) = (
                         tmp.join(format!("{name}-{i}-voxels.png")),
@@ -172,15 +173,7 @@ pub fn run(
                     for beam in [false, true] {
                         let (mut speeds, mut tri) = (Vec::new(), Vec::new());
                         for cam in &cams {
-                            let ro = RenderOptions {
-                                width: w,
-                                height: h,
-                                camera: *cam,
-                                backend,
-                                beam,
-                                contours,
-                                lod: 1.0,
-                            };
+                            let ro = frame_opts(cam, backend, beam, contours);
                             let (v, t) = side_by_side(
                                 opts.repeat,
                                 || {
@@ -228,15 +221,7 @@ pub fn run(
                     for beam in [false, true] {
                         let (mut speeds, mut tri) = (Vec::new(), Vec::new());
                         for cam in &cams {
-                            let ro = RenderOptions {
-                                width: w,
-                                height: h,
-                                camera: *cam,
-                                backend: Backend::Cpu,
-                                beam,
-                                contours,
-                                lod: 1.0,
-                            };
+                            let ro = frame_opts(cam, Backend::Cpu, beam, contours);
                             let (v, t) = side_by_side(
                                 opts.repeat,
                                 || {
