@@ -130,8 +130,9 @@ pub struct UpdateStats {
     pub io_seconds: f64,
     /// Wall time of placing blocks: copying into the arena, linking, evictions and compaction.
     pub place_seconds: f64,
-    /// CPU time of reading, merging and placing on every thread it ran on, from `/proc/thread-self/schedstat` (0 where that is not available): the load
-    /// rate without the time spent waiting for a busy CPU.
+    /// CPU time of reading, merging and placing on every thread it ran on, from
+    /// `/proc/thread-self/schedstat` (0 where that is not available): the load rate without
+    /// the time spent waiting for a busy CPU.
     pub load_cpu_seconds: f64,
     /// Wall time of the feedback frames.
     pub feedback_seconds: f64,
@@ -373,6 +374,7 @@ impl Streamer {
             kinds,
             opts.io_threads,
         ));
+        let octree = shared.octree(vec![0; pages as usize * PAGE_DWORDS]);
         let mut s = Streamer {
             path: path.to_path_buf(),
             header,
@@ -380,16 +382,7 @@ impl Streamer {
             shared,
             kinds,
             trunk_layout: relayout::TrunkLayout::new(&kinds),
-            octree: Octree {
-                words: vec![0; pages as usize * PAGE_DWORDS],
-                root: None,
-                blocks: Vec::new(),
-                levels: header.levels,
-                attributes: header.attributes,
-                has_contours: kinds.contours,
-                transform: header.transform,
-                uniform_color: header.uniform_color,
-            },
+            octree,
             page_owner: vec![FREE; pages as usize],
             recs: Vec::new(),
             free_recs: Vec::new(),

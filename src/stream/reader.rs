@@ -108,7 +108,7 @@ impl Shared {
         }
     }
 
-    /// An octree over `words` with the file's attributes (for a block copy).
+    /// An octree over `words` with the file's attributes (the arena, or a block copy).
     pub fn octree(&self, words: Vec<u32>) -> Octree {
         Octree {
             words,
@@ -275,8 +275,8 @@ type JobQueue = Arc<(Mutex<Queue>, Condvar)>;
 /// The reader threads, or (one reader) merges on the updating thread.
 pub(super) struct Readers {
     shared: Arc<Shared>,
-    queue: Option<JobQueue>,
-    done: Option<mpsc::Receiver<Done>>,
+    /// With reader threads: their job queue and their results.
+    queue: Option<(JobQueue, mpsc::Receiver<Done>)>,
     threads: Vec<std::thread::JoinHandle<()>>,
     /// Results of merges run on this thread, in submission order.
     inline: VecDeque<Done>,
@@ -288,7 +288,6 @@ impl Readers {
         let mut r = Readers {
             shared,
             queue: None,
-            done: None,
             threads: Vec::new(),
             inline: VecDeque::new(),
         };
@@ -337,8 +336,7 @@ impl Readers {
                 }
             }
             if !r.threads.is_empty() {
-                r.queue = Some(queue);
-                r.done = Some(done);
+                r.queue = Some((queue, done));
             }
         }
         r
@@ -348,7 +346,7 @@ impl Readers {
     /// next, else it is read ahead (after every urgent job).
     pub fn submit(&mut self, job: Job, urgent: bool) {
         match &self.queue {
-            Some(queue) => {
+            Some((queue, _)) => {
                 let (lock, ready) = &**queue;
                 let mut q = lock.lock().expect("queue");
                 if urgent {
@@ -362,38 +360,37 @@ impl Readers {
         }
     }
 
-    /// The next finished merge; while none is finished, this thread merges slice `help` if
-    /// no reader has taken it yet (so it never waits idle for a job in the queue). `None`
-    /// when nothing was submitted that is not received yet.
+    /// The next finished merge (call it only with merges submitted and not received: with
+    /// reader threads it waits); while none is finished, this thread merges slice `help` if no
+    /// reader has taken it yet (so it never waits idle for a job in the queue). `None` when
+    /// there is nothing to receive without threads, or the threads are gone.
     pub fn recv(&mut self, help: u32) -> Option<Done> {
         if let Some(d) = self.inline.pop_front() {
             return Some(d);
         }
-        let done = self.done.as_ref()?;
+        let (queue, done) = self.queue.as_ref()?;
         if let Ok(d) = done.try_recv() {
             return Some(d);
         }
-        if let Some(queue) = &self.queue {
-            let job = {
-                let mut q = queue.0.lock().expect("queue");
-                let at = |v: &VecDeque<Job>| v.iter().position(|j| j.id == help);
-                match (at(&q.urgent), at(&q.ahead)) {
-                    (Some(i), _) => q.urgent.remove(i),
-                    (None, Some(i)) => q.ahead.remove(i),
-                    _ => None,
-                }
-            };
-            if let Some(job) = job {
-                return Some(self.shared.run(job));
+        let job = {
+            let mut q = queue.0.lock().expect("queue");
+            let at = |v: &VecDeque<Job>| v.iter().position(|j| j.id == help);
+            match (at(&q.urgent), at(&q.ahead)) {
+                (Some(i), _) => q.urgent.remove(i),
+                (None, Some(i)) => q.ahead.remove(i),
+                _ => None,
             }
+        };
+        match job {
+            Some(job) => Some(self.shared.run(job)),
+            None => done.recv().ok(),
         }
-        done.recv().ok()
     }
 }
 
 impl Drop for Readers {
     fn drop(&mut self) {
-        if let Some(queue) = &self.queue {
+        if let Some((queue, _)) = &self.queue {
             queue.0.lock().expect("queue").closed = true;
             queue.1.notify_all();
         }
