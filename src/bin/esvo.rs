@@ -20,14 +20,29 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Build an octree from a triangle mesh (.gltf, .glb, .obj, .ply).
+    /// Build an octree from a triangle mesh (.gltf, .glb, .obj, .ply); with --plan, in steps
+    /// that other processes or machines run (docs/DISTRIBUTED.md).
     Build {
-        input: PathBuf,
+        /// The mesh (not with --shard or --merge, which take it from the plan).
+        input: Option<PathBuf>,
         #[arg(short, long)]
-        output: PathBuf,
+        output: Option<PathBuf>,
         /// Deepest voxel level (1..=23).
         #[arg(long)]
-        levels: u32,
+        levels: Option<u32>,
+        /// A plan folder (shared by the machines): with MESH, build the top of the tree and
+        /// write the plan; with --shard, build one shard; with --merge, write the file.
+        #[arg(long)]
+        plan: Option<PathBuf>,
+        /// Shards of the plan (with MESH and --plan).
+        #[arg(long, requires = "plan", conflicts_with_all = ["shard", "merge"], default_value_t = 1)]
+        shards: u32,
+        /// Build shard I of K of the plan (0 <= I < K).
+        #[arg(long, requires = "plan", conflicts_with = "merge")]
+        shard: Option<String>,
+        /// Check the plan's shards and write the output (-o).
+        #[arg(long, requires = "plan", requires = "output")]
+        merge: bool,
         /// Attach contours (the default).
         #[arg(long, overrides_with = "no_contours")]
         contours: bool,
@@ -867,17 +882,21 @@ fn peak_rss_bytes() -> u64 {
 }
 
 struct BuildArgs<'a> {
-    input: &'a PathBuf,
-    output: &'a PathBuf,
+    input: &'a Option<PathBuf>,
+    output: &'a Option<PathBuf>,
+    plan: &'a Option<PathBuf>,
+    shards: u32,
+    shard: &'a Option<String>,
+    merge: bool,
     opts: esvo::build::BuildOptions,
     threads: Option<usize>,
     strict: bool,
     json: bool,
 }
 
-fn build(a: BuildArgs) -> Result<(), Failure> {
-    let start = std::time::Instant::now();
-    let mesh = esvo::mesh::load(a.input, &esvo::mesh::LoadOptions { strict: a.strict })
+/// Load a mesh, printing its warnings; the warnings.
+fn load_mesh(path: &std::path::Path, strict: bool) -> Result<(esvo::mesh::Mesh, Vec<String>), Failure> {
+    let mesh = esvo::mesh::load(path, &esvo::mesh::LoadOptions { strict })
         .map_err(|e| Failure(e.to_string()))?;
     let mut warnings = mesh.report.warnings.clone();
     if mesh.report.degenerate_skipped > 0 {
@@ -889,11 +908,129 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
     for w in &warnings {
         eprintln!("esvo: warning: {w}");
     }
+    Ok((mesh, warnings))
+}
+
+/// `esvo build --plan`: the plan (with MESH), one shard (--shard) or the merge (--merge).
+fn build_step(a: BuildArgs, dir: &std::path::Path) -> Result<(), Failure> {
+    use esvo::build::shard;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads.unwrap_or(0))
+        .build()
+        .map_err(|e| Failure(format!("--threads: {e}")))?;
+    let fail = |e: shard::PlanError| Failure(e.to_string());
+    fn json<T: serde::Serialize>(on: bool, r: &T) {
+        if on {
+            outln!("{}", serde_json::to_string(r).expect("reports serialise"));
+        }
+    }
+    if a.merge {
+        if a.input.is_some() {
+            return Err(Failure("--merge takes the mesh from the plan: no MESH".into()));
+        }
+        let out = a.output.as_ref().expect("clap requires -o with --merge");
+        let r = with_bar(a.json, "merging", |p| {
+            p.slices.load(std::sync::atomic::Ordering::Relaxed) as f64
+        }, |p| pool.install(|| shard::merge(dir, out, p)), |p| p.slices_done.load(std::sync::atomic::Ordering::Relaxed) as f64)
+        .map_err(fail)?;
+        json(a.json, &r);
+        if !a.json {
+            eprintln!("wrote {}: {} slices from {} shards, {} voxels, file {} bytes, {:.2} s", out.display(), r.slices, r.shards, r.voxels, r.file_bytes, r.seconds);
+        }
+        return Ok(());
+    }
+    if let Some(s) = a.shard {
+        if a.input.is_some() || a.output.is_some() {
+            return Err(Failure("--shard takes the mesh from the plan and writes into it: no MESH, no -o".into()));
+        }
+        let (i, k) = shard::parse_shard(s).map_err(Failure)?;
+        let m = shard::Manifest::read(dir).map_err(fail)?;
+        let (mesh, _) = load_mesh(&m.mesh, m.strict)?;
+        let work = m.shards.get(i as usize).map_or(0, |s| s.work).max(1) as f64;
+        let r = with_bar(a.json, "shard", |_| work, |p| pool.install(|| shard::build_shard(&m, &mesh, dir, i, k, p)), |p| p.work_done.load(std::sync::atomic::Ordering::Relaxed) as f64)
+            .map_err(fail)?;
+        json(a.json, &r);
+        if !a.json {
+            eprintln!("wrote {}: shard {i}/{k}, {} slices, {} voxels, {} bytes, {:.2} s", r.output.display(), r.slices, r.voxels, r.bytes, r.seconds);
+        }
+        return Ok(());
+    }
+    let Some(input) = a.input else {
+        return Err(Failure("--plan needs MESH (to plan), --shard I/K or --merge".into()));
+    };
+    if a.output.is_some() {
+        return Err(Failure("--plan with MESH writes the plan only: -o goes with --merge".into()));
+    }
+    if a.opts.levels == 0 {
+        return Err(Failure("--levels is required".into()));
+    }
+    let (mesh, _) = load_mesh(input, a.strict)?;
+    let slice_opts = esvo::build::slice::SliceOptions {
+        dir: Some(dir.to_path_buf()),
+        ..Default::default()
+    };
+    std::fs::create_dir_all(dir).map_err(|e| Failure(format!("{}: {e}", dir.display())))?;
+    let r = with_bar(a.json, "planning", |_| esvo::build::Progress::WORK as f64, |p| {
+        pool.install(|| shard::plan(&mesh, input, a.strict, &a.opts, &slice_opts, dir, a.shards, p))
+    }, |p| p.work_done.load(std::sync::atomic::Ordering::Relaxed) as f64)
+    .map_err(fail)?;
+    json(a.json, &r);
+    if !a.json {
+        eprintln!("wrote the plan {} ({}): {} slices built, {} in {} shards (largest {:.2}x the mean), {} bytes, {:.2} s", dir.display(), r.plan_id, r.top_slices, r.planned_slices, r.shards, r.imbalance, r.bytes, r.seconds);
+    }
+    Ok(())
+}
+
+/// Run `f` with a progress bar on stderr (hidden with `--json`): `done(p)` of `total(p)`.
+fn with_bar<T>(
+    json: bool,
+    label: &str,
+    total: impl Fn(&esvo::build::Progress) -> f64 + Sync,
+    f: impl FnOnce(&esvo::build::Progress) -> T,
+    done: impl Fn(&esvo::build::Progress) -> f64 + Sync,
+) -> T {
+    let bar = build_progress_bar(json);
+    bar.set_prefix(label.to_string());
+    let progress = esvo::build::Progress::default();
+    let finished = std::sync::atomic::AtomicBool::new(false);
+    let start = std::time::Instant::now();
+    let r = std::thread::scope(|s| {
+        s.spawn(|| {
+            while !finished.load(std::sync::atomic::Ordering::Relaxed) {
+                show_build_progress(&bar, &progress, start.elapsed().as_secs_f64());
+                let t = total(&progress);
+                if t > 0.0 {
+                    bar.set_position((done(&progress) / t).min(1.0).mul_add(BUILD_BAR_STEPS as f64, 0.0) as u64);
+                }
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
+        });
+        let r = f(&progress);
+        finished.store(true, std::sync::atomic::Ordering::Relaxed);
+        r
+    });
+    bar.finish_and_clear();
+    r
+}
+
+fn build(a: BuildArgs) -> Result<(), Failure> {
+    if let Some(dir) = a.plan {
+        return build_step(a, dir);
+    }
+    let (Some(input), Some(output)) = (a.input, a.output) else {
+        return Err(Failure("esvo build needs MESH and -o OUT (or --plan DIR)".into()));
+    };
+    if a.opts.levels == 0 {
+        return Err(Failure("--levels is required".into()));
+    }
+    let start = std::time::Instant::now();
+    let (mesh, warnings) = load_mesh(input, a.strict)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(a.threads.unwrap_or(0))
         .build()
         .map_err(|e| Failure(format!("--threads: {e}")))?;
     let bar = build_progress_bar(a.json);
+    bar.set_prefix("building");
     let progress = esvo::build::Progress::default();
     let done = std::sync::atomic::AtomicBool::new(false);
     let built = std::thread::scope(|s| {
@@ -906,7 +1043,7 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
         // Build data goes next to the output (an unnamed file: nothing is left behind).
         let slice_opts = esvo::build::slice::SliceOptions {
             dir: Some(
-                a.output
+                output
                     .parent()
                     .filter(|p| !p.as_os_str().is_empty())
                     .map_or_else(|| PathBuf::from("."), PathBuf::from),
@@ -917,15 +1054,15 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
         done.store(true, std::sync::atomic::Ordering::Relaxed);
         r
     });
-    let fail = |path: &PathBuf, e: &dyn std::fmt::Display| {
+    let fail = |path: &std::path::Path, e: &dyn std::fmt::Display| {
         bar.finish_and_clear();
         Failure(format!("{}: {e}", path.display()))
     };
-    let (built, slices) = built.map_err(|e| fail(a.input, &e))?;
+    let (built, slices) = built.map_err(|e| fail(input, &e))?;
     bar.set_message("writing the file");
     let bytes =
-        file::write(a.output, &built.tree, built.transform).map_err(|e| fail(a.output, &e))?;
-    let octree = octree::layout(&built.tree, built.transform).map_err(|e| fail(a.output, &e))?;
+        file::write(output, &built.tree, built.transform).map_err(|e| fail(output, &e))?;
+    let octree = octree::layout(&built.tree, built.transform).map_err(|e| fail(output, &e))?;
     bar.finish_and_clear();
     let voxels = built.tree.voxel_count();
     let seconds = start.elapsed().as_secs_f64();
@@ -939,7 +1076,7 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
         outln!(
             "{}",
             serde_json::json!({
-                "input": a.input, "output": a.output, "triangles": mesh.triangles.len(), "levels": a.opts.levels,
+                "input": input, "output": output, "triangles": mesh.triangles.len(), "levels": a.opts.levels,
                 "contours": a.opts.contours, "attributes": a.opts.attributes.name(), "voxels": voxels,
                 "bytes": memory, "file_bytes": bytes, "bytes_per_voxel": bpv, "seconds": seconds,
                 "peak_rss_bytes": peak_rss_bytes(), "threads": pool.current_num_threads(), "warnings": warnings,
@@ -953,7 +1090,7 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
             Some([r, g, b, _]) => format!(", one colour #{r:02x}{g:02x}{b:02x}"),
             None => String::new(),
         };
-        eprintln!("wrote {}: {} triangles, {voxels} voxels, {memory} bytes in memory ({bpv:.2} B/voxel), file {bytes} bytes{color}, {seconds:.2} s", a.output.display(), mesh.triangles.len());
+        eprintln!("wrote {}: {} triangles, {voxels} voxels, {memory} bytes in memory ({bpv:.2} B/voxel), file {bytes} bytes{color}, {seconds:.2} s", output.display(), mesh.triangles.len());
     }
     Ok(())
 }
@@ -974,7 +1111,7 @@ fn build_progress_bar(json: bool) -> indicatif::ProgressBar {
     );
     bar.set_style(
         indicatif::ProgressStyle::with_template(
-            "building {bar:30} {percent:>3}% {msg} [{elapsed}, eta {eta}]",
+            "{prefix} {bar:30} {percent:>3}% {msg} [{elapsed}, eta {eta}]",
         )
         .expect("valid template"),
     );
@@ -1594,6 +1731,10 @@ fn main() -> ExitCode {
             input,
             output,
             levels,
+            plan,
+            shards,
+            shard,
+            merge,
             contours: _,
             no_contours,
             contour_error,
@@ -1606,8 +1747,12 @@ fn main() -> ExitCode {
         } => build(BuildArgs {
             input,
             output,
+            plan,
+            shards: *shards,
+            shard,
+            merge: *merge,
             opts: esvo::build::BuildOptions {
-                levels: *levels,
+                levels: levels.unwrap_or(0),
                 contours: !*no_contours,
                 contour_error: *contour_error,
                 color_error: *color_error / 255.0,

@@ -21,6 +21,7 @@
 
 pub mod clip;
 pub mod shaper;
+pub mod shard;
 pub mod slice;
 
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -617,42 +618,78 @@ pub fn build_slices(
     progress: &Progress,
     slice_opts: &slice::SliceOptions,
 ) -> Result<(Built, Vec<slice::SliceReport>), BuildError> {
-    if !(1..=MAX_LEVELS).contains(&opts.levels) {
-        return Err(BuildError::Levels(opts.levels));
-    }
-    let transform = fit_transform(mesh.bounds.0, mesh.bounds.1)?;
-    let min = DVec3::from_array(transform.min);
-    let to_unit = |p: Vec3| (p.as_dvec3() - min) / transform.size;
-    let tris: Vec<[DVec3; 3]> = mesh
-        .triangles
-        .iter()
-        .map(|t| t.v.map(|i| to_unit(mesh.positions[i as usize])))
-        .collect();
-    let normals = tris
-        .iter()
-        .map(|[a, b, c]| (*b - *a).cross(*c - *a).normalize_or_zero())
-        .collect();
-    let boundary = if opts.contours {
-        boundary_edges(mesh)
-    } else {
-        Vec::new()
-    };
-    let uniform_color = uniform_color(mesh);
-    let ctx = Ctx {
-        mesh,
-        opts: *opts,
-        tris,
-        normals,
-        boundary,
-        threshold: (-(opts.contour_error as f64)).exp2() * 3f64.sqrt(),
-        uniform_color,
-        progress,
-    };
-    let mut tree = VoxelTree::empty(opts.levels, opts.attributes);
+    let (ctx, transform) = Ctx::new(mesh, opts, progress)?;
     let mut reports = Vec::new();
+    let mut frag = None;
     if !ctx.tris.is_empty() {
-        let (frag, r) = ctx.build_slices(slice_opts)?;
+        let (f, r) = ctx.build_slices(slice_opts)?;
         reports = r;
+        frag = Some(f);
+    }
+    let tree = finish(opts, ctx.uniform_color, frag, progress);
+    Ok((
+        Built {
+            tree,
+            transform,
+            color_varies: ctx.uniform_color.is_none(),
+            uniform_color: ctx.uniform_color,
+        },
+        reports,
+    ))
+}
+
+impl<'a> Ctx<'a> {
+    /// What building `mesh` needs: its triangles in the unit cube of the returned transform,
+    /// their normals and boundary edges, the geometry threshold, the one colour if any.
+    fn new(
+        mesh: &'a Mesh,
+        opts: &BuildOptions,
+        progress: &'a Progress,
+    ) -> Result<(Ctx<'a>, Transform), BuildError> {
+        if !(1..=MAX_LEVELS).contains(&opts.levels) {
+            return Err(BuildError::Levels(opts.levels));
+        }
+        let transform = fit_transform(mesh.bounds.0, mesh.bounds.1)?;
+        let min = DVec3::from_array(transform.min);
+        let to_unit = |p: Vec3| (p.as_dvec3() - min) / transform.size;
+        let tris: Vec<[DVec3; 3]> = mesh
+            .triangles
+            .iter()
+            .map(|t| t.v.map(|i| to_unit(mesh.positions[i as usize])))
+            .collect();
+        let normals = tris
+            .iter()
+            .map(|[a, b, c]| (*b - *a).cross(*c - *a).normalize_or_zero())
+            .collect();
+        let boundary = if opts.contours {
+            boundary_edges(mesh)
+        } else {
+            Vec::new()
+        };
+        let ctx = Ctx {
+            mesh,
+            opts: *opts,
+            tris,
+            normals,
+            boundary,
+            threshold: (-(opts.contour_error as f64)).exp2() * 3f64.sqrt(),
+            uniform_color: uniform_color(mesh),
+            progress,
+        };
+        Ok((ctx, transform))
+    }
+}
+
+/// The tree of the joined fragment (`None`: no triangles): attributes encoded as `opts` asks,
+/// one colour stored once.
+fn finish(
+    opts: &BuildOptions,
+    uniform_color: Option<[u8; 4]>,
+    frag: Option<Frag>,
+    progress: &Progress,
+) -> VoxelTree {
+    let mut tree = VoxelTree::empty(opts.levels, opts.attributes);
+    if let Some(frag) = frag {
         progress.stage.store(stage::ENCODE, Ordering::Relaxed);
         if frag.nodes[0].valid != 0 {
             tree.nodes = frag.nodes;
@@ -673,15 +710,7 @@ pub fn build_slices(
     }
     progress.work_done.store(Progress::WORK, Ordering::Relaxed);
     progress.stage.store(stage::DONE, Ordering::Relaxed);
-    Ok((
-        Built {
-            tree,
-            transform,
-            color_varies: uniform_color.is_none(),
-            uniform_color,
-        },
-        reports,
-    ))
+    tree
 }
 
 /// Replace raw per-child attributes by DXT blocks: each sibling group's texel stream in blocks

@@ -57,7 +57,7 @@ pub const REFINE_GEOMETRY: u8 = 1;
 pub const REFINE_ATTRIBUTES: u8 = 2;
 
 const MAGIC: [u8; 4] = *b"EBD2";
-const NONE: u32 = u32::MAX;
+pub(super) const NONE: u32 = u32::MAX;
 
 /// Where and how big build slices are.
 #[derive(Clone, Debug)]
@@ -315,6 +315,21 @@ impl Store {
         })
     }
 
+    /// A store in an open file whose records start at `start` (what lies before is the
+    /// caller's).
+    pub fn from_file(file: std::fs::File, start: u64) -> Store {
+        Store {
+            file: Mutex::new((file, start)),
+        }
+    }
+
+    /// The file and the offset where the next record would go.
+    pub fn into_file(self) -> std::io::Result<(std::fs::File, u64)> {
+        self.file
+            .into_inner()
+            .map_err(|_| std::io::Error::other("poisoned"))
+    }
+
     /// Append a record; its offset and length.
     pub fn put(&self, bytes: &[u8]) -> std::io::Result<(u64, u32)> {
         self.put_parts(&[bytes])
@@ -355,7 +370,7 @@ impl Store {
 }
 
 /// Morton code of a voxel, scaled to level 23 (child bit 0 = x, 1 = y, 2 = z).
-fn morton(level: u32, xyz: [u32; 3]) -> u128 {
+pub(super) fn morton(level: u32, xyz: [u32; 3]) -> u128 {
     let mut m = 0u128;
     for b in 0..level {
         for (a, c) in xyz.iter().enumerate() {
@@ -632,34 +647,42 @@ struct Frontier {
     area: f64,
 }
 
-struct Entry {
-    at: (u64, u32),
-    parent: u32,
-    level: u32,
-    key: u128,
-    report: SliceReport,
+/// A build slice in the builder's slice table.
+pub(super) struct Entry {
+    /// Its build data record in the build data store.
+    pub(super) at: (u64, u32),
+    /// The parent's index in the table ([`NONE`]: the root slice, or a slice whose parent was
+    /// built by another process).
+    pub(super) parent: u32,
+    pub(super) level: u32,
+    /// Morton code (level 23) of its first root.
+    pub(super) key: u128,
+    pub(super) report: SliceReport,
     /// Once built: where its fragment lies in the store, its roots' slots in the parent's
     /// fragment, and its node, contour and attribute counts.
-    done: Option<Done>,
+    pub(super) done: Option<Done>,
 }
 
-struct Done {
-    at: (u64, u32),
-    slots: Vec<u32>,
-    nodes: u32,
-    contours: u32,
-    attrs: u32,
+pub(super) struct Done {
+    /// Which fragment source (0 in one process; one per file when fragments of several
+    /// processes are joined) and where in it.
+    pub(super) src: u32,
+    pub(super) at: (u64, u32),
+    pub(super) slots: Vec<u32>,
+    pub(super) nodes: u32,
+    pub(super) contours: u32,
+    pub(super) attrs: u32,
 }
 
 const FRAG_MAGIC: [u8; 4] = *b"EBF1";
 
 /// A finished slice's fragment as a store record: magic, the four counts, the nodes (4 words
-/// each: masks, first child, first contour, attributes), contours, colours, normals (native
-/// words: the record never leaves this process), and a CRC-32.
-fn put_frag(store: &Store, f: &Frag) -> std::io::Result<(u64, u32)> {
+/// each: masks, first child, first contour, attributes), contours, colours, normals (words
+/// little-endian: a shard's fragments go to other machines), and a CRC-32.
+pub(super) fn put_frag(store: &Store, f: &Frag) -> std::io::Result<(u64, u32)> {
     let mut w: Vec<u32> =
         Vec::with_capacity(5 + 4 * f.nodes.len() + f.contours.len() + 2 * f.colors.len());
-    w.push(u32::from_ne_bytes(FRAG_MAGIC));
+    w.push(u32::from_le_bytes(FRAG_MAGIC));
     w.extend(
         [
             f.nodes.len(),
@@ -680,11 +703,14 @@ fn put_frag(store: &Store, f: &Frag) -> std::io::Result<(u64, u32)> {
     w.extend(&f.contours);
     w.extend(&f.colors);
     w.extend(&f.normals);
+    if cfg!(target_endian = "big") {
+        w.iter_mut().for_each(|x| *x = x.to_le());
+    }
     let b: &[u8] = bytemuck::cast_slice(&w);
     store.put_parts(&[b, &crc32fast::hash(b).to_le_bytes()])
 }
 
-fn decode_frag(b: &[u8]) -> Result<Frag, String> {
+pub(super) fn decode_frag(b: &[u8]) -> Result<Frag, String> {
     let bad = || "damaged fragment".to_string();
     if b.len() < 24 || !b.len().is_multiple_of(4) {
         return Err(bad());
@@ -695,10 +721,10 @@ fn decode_frag(b: &[u8]) -> Result<Frag, String> {
     }
     let w: Vec<u32> = body
         .chunks_exact(4)
-        .map(|c| u32::from_ne_bytes(c.try_into().expect("4 bytes")))
+        .map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes")))
         .collect();
     let [magic, n, c, a, m] = [w[0], w[1], w[2], w[3], w[4]].map(|x| x as usize);
-    if magic != u32::from_ne_bytes(FRAG_MAGIC) as usize
+    if magic != u32::from_le_bytes(FRAG_MAGIC) as usize
         || a != m
         || w.len() != 5 + 4 * n + c + 2 * a
     {
@@ -724,13 +750,18 @@ fn decode_frag(b: &[u8]) -> Result<Frag, String> {
     })
 }
 
-struct Shared<'s> {
-    store: &'s Store,
-    queue: Mutex<BinaryHeap<Reverse<(u128, u32, usize)>>>,
-    entries: Mutex<Vec<Entry>>,
-    error: Mutex<Option<BuildError>>,
-    limits: Limits,
-    target: f64,
+pub(super) struct Shared<'s> {
+    /// Build data records.
+    pub(super) store: &'s Store,
+    /// Finished fragments (the build data store in one process; a shard's output file).
+    pub(super) frags: &'s Store,
+    pub(super) queue: Mutex<BinaryHeap<Reverse<(u128, u32, usize)>>>,
+    pub(super) entries: Mutex<Vec<Entry>>,
+    pub(super) error: Mutex<Option<BuildError>>,
+    pub(super) limits: Limits,
+    pub(super) target: f64,
+    /// Whether a built slice's children are built too (else they wait in the table).
+    pub(super) recurse: bool,
 }
 
 impl Ctx<'_> {
@@ -914,7 +945,7 @@ impl Ctx<'_> {
 
     /// Take the earliest ready slice, build it, store its child slices' build data and queue
     /// them (one task each).
-    fn run_slice<'s>(&'s self, scope: &rayon::Scope<'s>, sh: &'s Shared<'s>) {
+    pub(super) fn run_slice<'s>(&'s self, scope: &rayon::Scope<'s>, sh: &'s Shared<'s>) {
         let Some(Reverse((_, _, id))) = sh.queue.lock().expect("queue").pop() else {
             return;
         };
@@ -992,7 +1023,8 @@ impl Ctx<'_> {
             });
         }
         let done = Done {
-            at: put_frag(sh.store, &frag)?,
+            src: 0,
+            at: put_frag(sh.frags, &frag)?,
             slots: data.voxels.iter().map(|v| v.slot).collect(),
             nodes: frag.nodes.len() as u32,
             contours: frag.contours.len() as u32,
@@ -1019,6 +1051,9 @@ impl Ctx<'_> {
         self.progress
             .slices
             .fetch_add(ids.len() as u64, Ordering::Relaxed);
+        if !sh.recurse {
+            return Ok(());
+        }
         sh.queue
             .lock()
             .expect("queue")
@@ -1036,6 +1071,29 @@ impl Ctx<'_> {
         slice_opts: &SliceOptions,
     ) -> Result<(Frag, Vec<SliceReport>), BuildError> {
         let store = Store::new(slice_opts.dir.as_deref())?;
+        let sh = self.root_slice(&store, &store, slice_opts, true)?;
+        self.progress.stage.store(stage::SLICES, Ordering::Relaxed);
+        let sh_ref = &sh;
+        rayon::scope(|s| self.run_slice(s, sh_ref));
+        if let Some(e) = sh.error.into_inner().expect("error") {
+            return Err(e);
+        }
+        join(
+            sh.entries.into_inner().expect("entries"),
+            &|_, at| store.get(at),
+            None,
+        )
+    }
+
+    /// The slice table and queue of a build that starts at the root slice: its build data in
+    /// `store`, queued; fragments go to `frags`.
+    pub(super) fn root_slice<'s>(
+        &self,
+        store: &'s Store,
+        frags: &'s Store,
+        slice_opts: &SliceOptions,
+        recurse: bool,
+    ) -> Result<Shared<'s>, BuildError> {
         let levels = self.opts.levels;
         let target = slice_opts.target_bytes.max(1) as f64;
         let tris: Vec<u32> = (0..self.tris.len() as u32).collect();
@@ -1071,7 +1129,8 @@ impl Ctx<'_> {
         };
         let at = store.put(&data.encode())?;
         let sh = Shared {
-            store: &store,
+            store,
+            frags,
             queue: Mutex::new(BinaryHeap::from([Reverse((0, 0, 0))])),
             entries: Mutex::new(vec![Entry {
                 at,
@@ -1093,15 +1152,10 @@ impl Ctx<'_> {
                 triangles: self.tris.len() as u32,
             },
             target,
+            recurse,
         };
         self.progress.slices.store(1, Ordering::Relaxed);
-        self.progress.stage.store(stage::SLICES, Ordering::Relaxed);
-        let sh_ref = &sh;
-        rayon::scope(|s| self.run_slice(s, sh_ref));
-        if let Some(e) = sh.error.into_inner().expect("error") {
-            return Err(e);
-        }
-        join(sh.entries.into_inner().expect("entries"), &store)
+        Ok(sh)
     }
 }
 
@@ -1109,7 +1163,13 @@ impl Ctx<'_> {
 /// the first root): each slice's roots fill the slots its parent reserved, its other nodes
 /// follow the nodes joined so far. The output is sized exactly up front and each fragment is
 /// freed once copied, so joining needs no more memory than the fragments took.
-fn join(mut entries: Vec<Entry>, store: &Store) -> Result<(Frag, Vec<SliceReport>), BuildError> {
+/// `get` reads a fragment record (source, place); `progress` counts the slices joined in its
+/// `slices_done`.
+pub(super) fn join(
+    mut entries: Vec<Entry>,
+    get: &dyn Fn(u32, (u64, u32)) -> std::io::Result<Vec<u8>>,
+    progress: Option<&Progress>,
+) -> Result<(Frag, Vec<SliceReport>), BuildError> {
     let mut order: Vec<usize> = (0..entries.len()).collect();
     order.sort_by_key(|&i| (entries[i].level, entries[i].key));
     let lost = || BuildError::BuildData("a slice was not built".into());
@@ -1131,8 +1191,8 @@ fn join(mut entries: Vec<Entry>, store: &Store) -> Result<(Frag, Vec<SliceReport
     let mut base = vec![(0u32, 0u32, 0u32); entries.len()];
     let mut reports = Vec::with_capacity(entries.len());
     for &i in &order {
-        let Done { at, slots, .. } = entries[i].done.take().ok_or_else(lost)?;
-        let f = decode_frag(&store.get(at)?)
+        let Done { src, at, slots, .. } = entries[i].done.take().ok_or_else(lost)?;
+        let f = decode_frag(&get(src, at)?)
             .map_err(|e| BuildError::BuildData(format!("slice {i}: {e}")))?;
         let k = slots.len() as u32;
         if f.nodes.len() < slots.len() {
@@ -1178,6 +1238,9 @@ fn join(mut entries: Vec<Entry>, store: &Store) -> Result<(Frag, Vec<SliceReport
         out.colors.extend(f.colors);
         out.normals.extend(f.normals);
         reports.push(std::mem::take(&mut entries[i].report));
+        if let Some(p) = progress {
+            p.slices_done.fetch_add(1, Ordering::Relaxed);
+        }
     }
     Ok((out, reports))
 }

@@ -1,0 +1,1360 @@
+//! Builds beyond one process (docs/DISTRIBUTED.md): a *plan* builds the top of the tree and
+//! leaves the build slices below a cut, with their build data, in a plan folder split into K
+//! *shards* balanced by their estimated work; each shard builds its slices (and everything below
+//! them) in another process, on any machine that sees the folder, into a part file written
+//! atomically; the *merge* checks the parts against the manifest and joins all fragments exactly
+//! as one process joins them, so the file has the same bytes as a build in one process.
+//!
+//! The work estimate is the builder's progress units ([`Progress::WORK`] for the whole build,
+//! handed down in proportion to the surface area of the voxels' pieces): a slice's work is its
+//! roots' units. The plan keeps building the slices whose work is more than 1/([`SPREAD`]·K) of
+//! all that is left, so that the greedy split (the largest slice first, to the least loaded
+//! shard) comes out within about 1/`SPREAD` of even.
+//!
+//! Files in the plan folder:
+//! - `manifest.json` ([`Manifest`]): written last by the plan (its presence means the plan is
+//!   complete); mesh, options, plan id, and per shard its slices (where their build data lies,
+//!   checksums, work).
+//! - `slices.ebd`: the build data records of the planned slices (the layout of docs/BUILD.md).
+//! - `top.part` and `shard-IIII-of-KKKK.part`: fragments and the slice table of the plan's and of
+//!   each shard's slices (layout in docs/DISTRIBUTED.md), each written to a temporary file and
+//!   renamed once complete.
+
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::Mutex;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::mesh::Mesh;
+use crate::octree::block::Transform;
+use crate::octree::{AttributeKind, MAX_LEVELS};
+
+use super::slice::{
+    join, morton, Done, Entry, Limits, Shared, SliceData, SliceOptions, SliceReport, Store,
+    NONE,
+};
+use super::{finish, stage, BuildError, BuildOptions, Built, Ctx, Progress};
+
+/// The plan builds slices whose work is over 1/(SPREAD·K) of what is left.
+pub const SPREAD: u64 = 4;
+/// At most this many rounds of plan-side slice building.
+const MAX_ROUNDS: usize = 24;
+/// The manifest's file name.
+pub const MANIFEST: &str = "manifest.json";
+/// The planned slices' build data.
+pub const SLICES: &str = "slices.ebd";
+/// The plan's own fragments.
+pub const TOP: &str = "top.part";
+const FORMAT: u32 = 1;
+const PART_MAGIC: [u8; 8] = *b"ESVOPRT1";
+const END_MAGIC: [u8; 8] = *b"ESVOEND1";
+const HEADER: u64 = 28;
+const FOOTER: u64 = 24;
+/// The shard index that marks the plan's own part.
+const TOP_INDEX: u32 = u32::MAX;
+
+/// The part file of shard `index` of `shards`.
+pub fn shard_file(index: u32, shards: u32) -> String {
+    format!("shard-{index:04}-of-{shards:04}.part")
+}
+
+/// Why a plan, shard or merge step failed: every message names the file it is about.
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    /// Missing, stale or damaged plan files, a mesh that changed, bad arguments.
+    #[error("{0}")]
+    Input(String),
+    #[error("{0}: {1}")]
+    Io(PathBuf, std::io::Error),
+    #[error(transparent)]
+    Build(#[from] BuildError),
+}
+
+fn io_at(path: &Path) -> impl Fn(std::io::Error) -> PlanError + '_ {
+    move |e| PlanError::Io(path.to_path_buf(), e)
+}
+
+/// The build options as the manifest stores them (floats also as their bits, read back
+/// exactly).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PlanOptions {
+    pub levels: u32,
+    pub contours: bool,
+    pub contour_error: u32,
+    pub color_error: f32,
+    pub color_error_bits: u32,
+    pub normal_error: f32,
+    pub normal_error_bits: u32,
+    pub attributes: String,
+    /// Output bytes a build slice aims at.
+    pub slice_target_bytes: u64,
+}
+
+impl PlanOptions {
+    fn new(o: &BuildOptions, target: usize) -> PlanOptions {
+        PlanOptions {
+            levels: o.levels,
+            contours: o.contours,
+            contour_error: o.contour_error,
+            color_error: o.color_error,
+            color_error_bits: o.color_error.to_bits(),
+            normal_error: o.normal_error,
+            normal_error_bits: o.normal_error.to_bits(),
+            attributes: o.attributes.name().to_string(),
+            slice_target_bytes: target as u64,
+        }
+    }
+
+    /// The build options (from the bits), or why not.
+    pub fn build_options(&self) -> Result<BuildOptions, String> {
+        let attributes = match self.attributes.as_str() {
+            "dxt" => AttributeKind::Dxt,
+            "raw" => AttributeKind::Raw,
+            "none" => AttributeKind::None,
+            a => return Err(format!("unknown attributes {a:?}")),
+        };
+        if !(1..=MAX_LEVELS).contains(&self.levels) {
+            return Err(format!("levels {} outside 1..={MAX_LEVELS}", self.levels));
+        }
+        Ok(BuildOptions {
+            levels: self.levels,
+            contours: self.contours,
+            contour_error: self.contour_error,
+            color_error: f32::from_bits(self.color_error_bits),
+            normal_error: f32::from_bits(self.normal_error_bits),
+            attributes,
+        })
+    }
+}
+
+/// One planned slice: where its build data lies in `slices.ebd` and where it hangs in the tree.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PlannedSlice {
+    /// Index in the plan's slice table (`top.part`), whose entry its shard fills.
+    pub entry: u32,
+    /// The parent's index in that table.
+    pub parent: u32,
+    pub level: u32,
+    /// Morton code (level 23) of its first root, hexadecimal.
+    pub key: String,
+    pub roots: u32,
+    /// Estimated work: its roots' progress units.
+    pub work: u64,
+    pub offset: u64,
+    pub bytes: u32,
+    /// CRC-32 of the record.
+    pub crc: u32,
+}
+
+/// One shard's share of the planned slices.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShardPlan {
+    pub index: u32,
+    pub file: String,
+    /// Estimated work, progress units (the whole build: [`Progress::WORK`]).
+    pub work: u64,
+    pub slices: Vec<PlannedSlice>,
+}
+
+/// `manifest.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: u32,
+    /// Hash of everything else in the manifest (16 hex digits); every part file carries it.
+    pub plan_id: String,
+    /// The mesh as given to the plan, made absolute.
+    pub mesh: PathBuf,
+    pub strict: bool,
+    /// Hash of the loaded mesh (positions, normals, UVs, triangles, materials, texture sizes).
+    pub mesh_fingerprint: String,
+    pub triangles: u64,
+    pub options: PlanOptions,
+    /// The octree's cube in world space: min corner and size, as f64 bits (hexadecimal).
+    pub transform_bits: [String; 4],
+    pub uniform_color: Option<[u8; 4]>,
+    /// Slices built by the plan (in `top.part`).
+    pub top_slices: u32,
+    pub slices_bytes: u64,
+    pub slices_crc: u32,
+    /// Work units left to the shards.
+    pub work: u64,
+    pub shards: Vec<ShardPlan>,
+}
+
+impl Manifest {
+    fn transform(&self) -> Result<Transform, String> {
+        let mut v = [0f64; 4];
+        for (x, s) in v.iter_mut().zip(&self.transform_bits) {
+            *x = f64::from_bits(
+                u64::from_str_radix(s, 16).map_err(|_| format!("bad transform word {s:?}"))?,
+            );
+        }
+        Ok(Transform {
+            min: [v[0], v[1], v[2]],
+            size: v[3],
+        })
+    }
+
+    fn id(&self) -> String {
+        let mut m = self.clone();
+        m.plan_id = String::new();
+        let body = serde_json::to_vec(&m).expect("manifest serialises");
+        format!("{:016x}", fnv(FNV_START, &body))
+    }
+
+    /// Read and check `DIR/manifest.json`.
+    pub fn read(dir: &Path) -> Result<Manifest, PlanError> {
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read(&path).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::NotFound {
+                PlanError::Input(format!(
+                    "{}: no plan there (run `esvo build MESH --levels N --plan {}` first)",
+                    path.display(),
+                    dir.display()
+                ))
+            } else {
+                PlanError::Io(path.clone(), e)
+            }
+        })?;
+        let bad = |e: String| PlanError::Input(format!("{}: {e}", path.display()));
+        let m: Manifest = serde_json::from_slice(&text).map_err(|e| bad(e.to_string()))?;
+        if m.format != FORMAT {
+            return Err(bad(format!("format {} (expected {FORMAT})", m.format)));
+        }
+        if m.id() != m.plan_id {
+            return Err(bad("the plan id does not match the contents (edited?)".into()));
+        }
+        m.options.build_options().map_err(bad)?;
+        m.transform().map_err(bad)?;
+        for (i, s) in m.shards.iter().enumerate() {
+            if s.index as usize != i || s.file != shard_file(i as u32, m.shards.len() as u32) {
+                return Err(bad(format!("shard {i} is listed as {}", s.file)));
+            }
+        }
+        Ok(m)
+    }
+}
+
+const FNV_START: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// 64-bit FNV-1a.
+fn fnv(mut h: u64, bytes: &[u8]) -> u64 {
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// A hash of what a build reads from a mesh: positions, normals, UVs, triangles, materials
+/// and texture sizes (16 hex digits).
+pub fn mesh_fingerprint(mesh: &Mesh) -> String {
+    let mut h = FNV_START;
+    let words = |h: &mut u64, w: &[u32]| *h = fnv(*h, bytemuck::cast_slice(w));
+    for p in [&mesh.positions, &mesh.normals] {
+        words(&mut h, &[p.len() as u32]);
+        words(&mut h, &p.iter().flat_map(|v| v.to_array()).map(f32::to_bits).collect::<Vec<_>>());
+    }
+    words(&mut h, &mesh.uvs.iter().flat_map(|v| v.to_array()).map(f32::to_bits).collect::<Vec<_>>());
+    words(
+        &mut h,
+        &mesh
+            .triangles
+            .iter()
+            .flat_map(|t| [t.v[0], t.v[1], t.v[2], t.material])
+            .collect::<Vec<_>>(),
+    );
+    for m in &mesh.materials {
+        words(&mut h, &m.base_color.to_array().map(f32::to_bits));
+        words(&mut h, &[
+            m.texture.map_or(NONE, |t| t),
+            m.alpha_texture.map_or(NONE, |t| t),
+        ]);
+        h = fnv(h, format!("{:?}", m.alpha_mode).as_bytes());
+    }
+    for t in &mesh.textures {
+        h = fnv(h, &[t.width.to_le_bytes(), t.height.to_le_bytes()].concat());
+    }
+    format!("{h:016x}")
+}
+
+/// CPU seconds (user + system) and peak resident set size in bytes of this process, from
+/// /proc (zeros where unavailable; /proc counts CPU time in ticks of 1/100 s).
+pub fn process_usage() -> (f64, u64) {
+    let cpu = std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|s| {
+            // Fields after the command name (which may hold spaces) in parentheses.
+            let rest = &s[s.rfind(')')? + 2..];
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            Some((f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?) as f64 / 100.0)
+        })
+        .unwrap_or(0.0);
+    let rss = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
+        })
+        .map_or(0, |kb| kb * 1024);
+    (cpu, rss)
+}
+
+/// What `esvo build --plan` did (its `--json`).
+#[derive(Clone, Debug, Serialize)]
+pub struct PlanReport {
+    pub plan: PathBuf,
+    pub plan_id: String,
+    pub triangles: u64,
+    pub levels: u32,
+    pub shards: u32,
+    /// Slices the plan built (the top of the tree).
+    pub top_slices: u32,
+    /// Slices left to the shards.
+    pub planned_slices: u32,
+    /// Per shard: its slices, estimated work (part of the whole build, 0..1).
+    pub shard_slices: Vec<u32>,
+    pub shard_work: Vec<f64>,
+    /// Largest shard's estimated work over the mean (1 = even).
+    pub imbalance: f64,
+    /// Bytes written to the plan folder.
+    pub bytes: u64,
+    pub seconds: f64,
+    pub cpu_seconds: f64,
+    pub peak_rss_bytes: u64,
+}
+
+/// What `esvo build --plan DIR --shard I/K` did (its `--json`).
+#[derive(Clone, Debug, Serialize)]
+pub struct ShardReport {
+    pub plan: PathBuf,
+    pub shard: u32,
+    pub shards: u32,
+    pub output: PathBuf,
+    /// Planned slices the shard was given.
+    pub planned_slices: u32,
+    /// Slices built (the planned ones and all below them).
+    pub slices: u64,
+    pub voxels: u64,
+    /// Output bytes of its slices as the file stores them.
+    pub output_bytes: u64,
+    /// Size of its part file.
+    pub bytes: u64,
+    /// Build data it spilled (its own temporary file).
+    pub build_data_bytes: u64,
+    pub seconds: f64,
+    pub cpu_seconds: f64,
+    pub peak_rss_bytes: u64,
+}
+
+/// What `esvo build --plan DIR --merge` did (its `--json`).
+#[derive(Clone, Debug, Serialize)]
+pub struct MergeReport {
+    pub plan: PathBuf,
+    pub output: PathBuf,
+    pub shards: u32,
+    pub voxels: u64,
+    /// Size of the file written.
+    pub file_bytes: u64,
+    /// Slices joined (the plan's and the shards').
+    pub slices: u64,
+    /// Bytes read from the plan folder's part files.
+    pub part_bytes: u64,
+    pub seconds: f64,
+    pub cpu_seconds: f64,
+    pub peak_rss_bytes: u64,
+}
+
+fn put_var(out: &mut Vec<u8>, mut v: u64) {
+    while v >= 0x80 {
+        out.push(v as u8 | 0x80);
+        v >>= 7;
+    }
+    out.push(v as u8);
+}
+
+struct Cursor<'a> {
+    b: &'a [u8],
+    at: usize,
+}
+
+impl Cursor<'_> {
+    fn take(&mut self, n: usize) -> Result<&[u8], String> {
+        let s = self
+            .b
+            .get(self.at..self.at.saturating_add(n))
+            .ok_or_else(|| format!("table truncated at byte {}", self.at))?;
+        self.at += n;
+        Ok(s)
+    }
+    fn var(&mut self) -> Result<u64, String> {
+        let mut v = 0u64;
+        for i in 0..10 {
+            let b = self.take(1)?[0];
+            v |= ((b & 0x7f) as u64) << (7 * i);
+            if b & 0x80 == 0 {
+                return Ok(v);
+            }
+        }
+        Err(format!("varint too long at byte {}", self.at))
+    }
+    fn var32(&mut self) -> Result<u32, String> {
+        u32::try_from(self.var()?).map_err(|_| format!("value out of range at byte {}", self.at))
+    }
+}
+
+/// A slice as a part file's table stores it.
+struct PartEntry {
+    /// Parent: `Some(local index)` or, for a planned slice, the plan's table.
+    parent: u32,
+    /// The planned slice (its index in the plan's table) this entry is, if it is one.
+    planned: Option<u32>,
+    level: u32,
+    key: u128,
+    report: SliceReport,
+    done: Option<Done>,
+}
+
+fn encode_table(entries: &[PartEntry]) -> Vec<u8> {
+    let mut t = Vec::new();
+    put_var(&mut t, entries.len() as u64);
+    for e in entries {
+        put_var(&mut t, e.parent as u64);
+        put_var(&mut t, e.planned.map_or(0, |p| p as u64 + 1));
+        t.push(e.level as u8);
+        t.extend(e.key.to_le_bytes());
+        let r = &e.report;
+        t.extend([r.cube_level as u8, r.depth as u8]);
+        for c in r.cube {
+            put_var(&mut t, c as u64);
+        }
+        put_var(&mut t, r.roots as u64);
+        t.extend(r.estimate_bytes.to_bits().to_le_bytes());
+        for v in [r.voxels, r.bytes, r.data_bytes as u64, r.children as u64] {
+            put_var(&mut t, v);
+        }
+        match &e.done {
+            None => t.push(0),
+            Some(d) => {
+                t.push(1);
+                put_var(&mut t, d.at.0);
+                put_var(&mut t, d.at.1 as u64);
+                for v in [d.nodes, d.contours, d.attrs] {
+                    put_var(&mut t, v as u64);
+                }
+                put_var(&mut t, d.slots.len() as u64);
+                let mut prev = 0;
+                for &s in &d.slots {
+                    put_var(&mut t, (s - prev) as u64);
+                    prev = s;
+                }
+            }
+        }
+    }
+    t
+}
+
+fn decode_table(b: &[u8], src: u32) -> Result<Vec<PartEntry>, String> {
+    let mut c = Cursor { b, at: 0 };
+    let n = c.var()? as usize;
+    let mut out = Vec::with_capacity(n.min(b.len() / 20));
+    for i in 0..n {
+        let parent = c.var32()?;
+        let planned = match c.var32()? {
+            0 => None,
+            p => Some(p - 1),
+        };
+        let level = c.take(1)?[0] as u32;
+        let key = u128::from_le_bytes(c.take(16)?.try_into().expect("16 bytes"));
+        let h = c.take(2)?;
+        let (cube_level, depth) = (h[0] as u32, h[1] as u32);
+        let cube = [c.var32()?, c.var32()?, c.var32()?];
+        let roots = c.var32()?;
+        let estimate = f64::from_bits(u64::from_le_bytes(c.take(8)?.try_into().expect("8")));
+        let (voxels, bytes) = (c.var()?, c.var()?);
+        let (data_bytes, children) = (c.var32()?, c.var32()?);
+        if level > MAX_LEVELS || cube_level > level || depth == 0 || level + depth > MAX_LEVELS {
+            return Err(format!("slice {i}: levels out of range"));
+        }
+        let done = match c.take(1)?[0] {
+            0 => None,
+            1 => {
+                let at = (c.var()?, c.var32()?);
+                let (nodes, contours, attrs) = (c.var32()?, c.var32()?, c.var32()?);
+                let k = c.var()? as usize;
+                if k != roots as usize {
+                    return Err(format!("slice {i}: {k} root slots for {roots} roots"));
+                }
+                let mut slots = Vec::with_capacity(k.min(b.len()));
+                let mut s = 0u32;
+                for j in 0..k {
+                    let d = c.var32()?;
+                    if j > 0 && d == 0 {
+                        return Err(format!("slice {i}: slots not increasing"));
+                    }
+                    s = s
+                        .checked_add(d)
+                        .ok_or_else(|| format!("slice {i}: slot out of range"))?;
+                    slots.push(s);
+                }
+                Some(Done {
+                    src,
+                    at,
+                    slots,
+                    nodes,
+                    contours,
+                    attrs,
+                })
+            }
+            f => return Err(format!("slice {i}: unknown flag {f}")),
+        };
+        out.push(PartEntry {
+            parent,
+            planned,
+            level,
+            key,
+            report: SliceReport {
+                level,
+                cube_level,
+                cube,
+                depth,
+                roots,
+                estimate_bytes: estimate,
+                voxels,
+                bytes,
+                data_bytes,
+                children,
+            },
+            done,
+        });
+    }
+    if c.at != b.len() {
+        return Err(format!("{} bytes after the table", b.len() - c.at));
+    }
+    Ok(out)
+}
+
+fn header(plan_id: u64, index: u32, shards: u32) -> Vec<u8> {
+    let mut h = PART_MAGIC.to_vec();
+    h.extend(plan_id.to_le_bytes());
+    h.extend(index.to_le_bytes());
+    h.extend(shards.to_le_bytes());
+    let crc = crc32fast::hash(&h);
+    h.extend(crc.to_le_bytes());
+    h
+}
+
+/// A part file being written: a temporary file in the plan folder, renamed to its name once
+/// complete, so a process that dies leaves nothing that the merge would take.
+struct PartWriter {
+    tmp: tempfile::NamedTempFile,
+    path: PathBuf,
+}
+
+impl PartWriter {
+    fn new(dir: &Path, name: &str, plan_id: u64, index: u32, shards: u32) -> Result<(PartWriter, Store), PlanError> {
+        let path = dir.join(name);
+        let mut tmp = tempfile::Builder::new()
+            .prefix(&format!(".{name}."))
+            .suffix(".tmp")
+            .tempfile_in(dir)
+            .map_err(io_at(dir))?;
+        tmp.write_all(&header(plan_id, index, shards))
+            .map_err(io_at(tmp.path()))?;
+        let file = tmp.as_file().try_clone().map_err(io_at(tmp.path()))?;
+        Ok((PartWriter { tmp, path }, Store::from_file(file, HEADER)))
+    }
+
+    /// Write the table and the footer after the fragments in `store`, sync and rename.
+    fn finish(self, store: Store, entries: &[PartEntry]) -> Result<u64, PlanError> {
+        let tmp_path = self.tmp.path().to_path_buf();
+        let at = io_at(&tmp_path);
+        let (mut file, end) = store.into_file().map_err(&at)?;
+        let table = encode_table(entries);
+        let mut tail = table.clone();
+        tail.extend(end.to_le_bytes());
+        tail.extend((table.len() as u32).to_le_bytes());
+        tail.extend(crc32fast::hash(&table).to_le_bytes());
+        tail.extend(END_MAGIC);
+        file.seek(SeekFrom::Start(end)).map_err(&at)?;
+        file.write_all(&tail).map_err(&at)?;
+        file.sync_all().map_err(&at)?;
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&tmp_path, std::fs::Permissions::from_mode(0o644))
+                .map_err(&at)?;
+        }
+        let path = self.path;
+        self.tmp
+            .persist(&path)
+            .map_err(|e| PlanError::Io(path.clone(), e.error))?;
+        Ok(end + tail.len() as u64)
+    }
+}
+
+/// A part file opened for the merge: header and table checked.
+struct Part {
+    path: PathBuf,
+    file: File,
+    len: u64,
+    entries: Vec<PartEntry>,
+}
+
+fn open_part(path: &Path, plan_id: u64, index: u32, shards: u32, src: u32) -> Result<Part, PlanError> {
+    let name = path.display();
+    let rerun = if index == TOP_INDEX {
+        "rerun the plan".to_string()
+    } else {
+        format!("rerun shard {index}/{shards}")
+    };
+    let bad = |what: String| PlanError::Input(format!("{name}: {what}; {rerun}"));
+    let mut file = match File::open(path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(bad("missing (the step did not finish)".into()))
+        }
+        Err(e) => return Err(PlanError::Io(path.to_path_buf(), e)),
+    };
+    let len = file.metadata().map_err(io_at(path))?.len();
+    if len < HEADER + FOOTER {
+        return Err(bad(format!("corrupt: {len} bytes, too short")));
+    }
+    let mut h = vec![0u8; HEADER as usize];
+    file.read_exact(&mut h).map_err(io_at(path))?;
+    let word = |b: &[u8], o: usize| u32::from_le_bytes(b[o..o + 4].try_into().expect("4"));
+    if h[..8] != PART_MAGIC || crc32fast::hash(&h[..24]) != word(&h, 24) {
+        return Err(bad("corrupt: not a part file (header)".into()));
+    }
+    let id = u64::from_le_bytes(h[8..16].try_into().expect("8"));
+    let (i, k) = (word(&h, 16), word(&h, 20));
+    if id != plan_id {
+        return Err(bad(format!(
+            "stale: written for plan {id:016x}, the manifest's is {plan_id:016x}"
+        )));
+    }
+    if (i, k) != (index, shards) {
+        return Err(bad(format!("stale: holds shard {i}/{k}")));
+    }
+    let mut f = vec![0u8; FOOTER as usize];
+    file.seek(SeekFrom::Start(len - FOOTER)).map_err(io_at(path))?;
+    file.read_exact(&mut f).map_err(io_at(path))?;
+    let start = u64::from_le_bytes(f[..8].try_into().expect("8"));
+    let (tlen, crc) = (word(&f, 8) as u64, word(&f, 12));
+    if f[16..] != END_MAGIC || start < HEADER || start.checked_add(tlen) != Some(len - FOOTER) {
+        return Err(bad("corrupt: truncated or damaged (footer)".into()));
+    }
+    let mut table = vec![0u8; tlen as usize];
+    file.seek(SeekFrom::Start(start)).map_err(io_at(path))?;
+    file.read_exact(&mut table).map_err(io_at(path))?;
+    if crc32fast::hash(&table) != crc {
+        return Err(bad("corrupt: table checksum mismatch".into()));
+    }
+    let entries = decode_table(&table, src).map_err(|e| bad(format!("corrupt: {e}")))?;
+    for (j, e) in entries.iter().enumerate() {
+        if let Some(d) = &e.done {
+            if d.at.0 < HEADER || d.at.0 + d.at.1 as u64 > start {
+                return Err(bad(format!("corrupt: slice {j} outside the file")));
+            }
+        }
+    }
+    Ok(Part {
+        path: path.to_path_buf(),
+        file,
+        len,
+        entries,
+    })
+}
+
+fn entries_to_part(entries: Vec<Entry>, planned: &dyn Fn(usize) -> Option<u32>, parent_of_root: &dyn Fn(usize) -> u32) -> Vec<PartEntry> {
+    entries
+        .into_iter()
+        .enumerate()
+        .map(|(i, e)| PartEntry {
+            parent: if e.parent == NONE { parent_of_root(i) } else { e.parent },
+            planned: planned(i),
+            level: e.level,
+            key: e.key,
+            report: e.report,
+            done: e.done,
+        })
+        .collect()
+}
+
+/// Plan a build of `mesh` in `shards` shards into `dir` (created if needed): build the top of
+/// the tree, split the slices below among the shards by estimated work, write the build data,
+/// the plan's fragments and the manifest (last). `mesh_path` and `strict` are what the shards
+/// load.
+#[allow(clippy::too_many_arguments)]
+pub fn plan(
+    mesh: &Mesh,
+    mesh_path: &Path,
+    strict: bool,
+    opts: &BuildOptions,
+    slice_opts: &SliceOptions,
+    dir: &Path,
+    shards: u32,
+    progress: &Progress,
+) -> Result<PlanReport, PlanError> {
+    let start = Instant::now();
+    if shards == 0 || shards > 1 << 16 {
+        return Err(PlanError::Input(format!("--shards {shards}: expected 1..=65536")));
+    }
+    std::fs::create_dir_all(dir).map_err(io_at(dir))?;
+    let mesh_abs = std::path::absolute(mesh_path).map_err(io_at(mesh_path))?;
+    let (ctx, transform) = Ctx::new(mesh, opts, progress)?;
+    let store = Store::new(Some(dir)).map_err(io_at(dir))?;
+    let mut entries: Vec<Entry> = Vec::new();
+    if !ctx.tris.is_empty() {
+        let sh = ctx.root_slice(&store, &store, slice_opts, false)?;
+        progress.stage.store(stage::SLICES, Ordering::Relaxed);
+        let mut ready = vec![0usize];
+        for _ in 0..MAX_ROUNDS {
+            if ready.is_empty() {
+                break;
+            }
+            {
+                let e = sh.entries.lock().expect("entries");
+                let mut q = sh.queue.lock().expect("queue");
+                // The root slice comes queued; each round queues exactly what it builds.
+                q.clear();
+                q.extend(
+                    ready
+                        .iter()
+                        .map(|&id| std::cmp::Reverse((e[id].key, e[id].level, id))),
+                );
+            }
+            let sh_ref = &sh;
+            let ctx_ref = &ctx;
+            rayon::scope(|s| {
+                for _ in &ready {
+                    s.spawn(move |s| ctx_ref.run_slice(s, sh_ref));
+                }
+            });
+            if let Some(e) = sh.error.lock().expect("error").take() {
+                return Err(e.into());
+            }
+            // The slices still to build, and whether any is too large a share.
+            let e = sh.entries.lock().expect("entries");
+            let pending: Vec<(usize, u64)> = e
+                .iter()
+                .enumerate()
+                .filter(|(_, x)| x.done.is_none())
+                .map(|(i, x)| slice_work(&sh, x).map(|w| (i, w)))
+                .collect::<Result<_, _>>()?;
+            let total: u64 = pending.iter().map(|p| p.1).sum();
+            let limit = total / (SPREAD * shards as u64);
+            ready = pending
+                .iter()
+                .filter(|&&(i, w)| w > limit && e[i].level + e[i].report.depth < opts.levels)
+                .map(|p| p.0)
+                .collect();
+        }
+        drop(ready);
+        entries = sh.entries.into_inner().expect("entries");
+    }
+    // Number the slices in (level, Morton) order: the plan's files depend on the mesh only.
+    let mut order: Vec<usize> = (0..entries.len()).collect();
+    order.sort_by_key(|&i| (entries[i].level, entries[i].key));
+    let mut rank = vec![0u32; entries.len()];
+    for (r, &i) in order.iter().enumerate() {
+        rank[i] = r as u32;
+    }
+    let mut slots: Vec<Option<Entry>> = entries.into_iter().map(Some).collect();
+    let mut entries: Vec<Entry> = order
+        .iter()
+        .map(|&i| slots[i].take().expect("each once"))
+        .collect();
+    for e in &mut entries {
+        if e.parent != NONE {
+            e.parent = rank[e.parent as usize];
+        }
+    }
+    // Split the pending slices: the largest first, to the least loaded shard.
+    let limits = Limits {
+        levels: opts.levels,
+        triangles: ctx.tris.len() as u32,
+    };
+    let mut pending: Vec<(u32, u64)> = Vec::new();
+    let mut records: Vec<Vec<u8>> = vec![Vec::new(); entries.len()];
+    for (i, e) in entries.iter().enumerate() {
+        if e.done.is_none() {
+            let b = store.get(e.at).map_err(io_at(dir))?;
+            let data = SliceData::decode(&b, &limits)
+                .map_err(|m| BuildError::BuildData(format!("slice {i}: {m}")))?;
+            pending.push((i as u32, data.voxels.iter().map(|v| v.work).sum()));
+            records[i] = b;
+        }
+    }
+    let mut by_size = pending.clone();
+    by_size.sort_by_key(|&(i, w)| (std::cmp::Reverse(w), i));
+    let mut load = vec![0u64; shards as usize];
+    let mut share: Vec<Vec<(u32, u64)>> = vec![Vec::new(); shards as usize];
+    for (i, w) in by_size {
+        let s = (0..shards as usize)
+            .min_by_key(|&s| (load[s], share[s].len(), s))
+            .expect("a shard");
+        load[s] += w.max(1);
+        share[s].push((i, w));
+    }
+    // The build data, shard by shard, in table order.
+    let mut data = Vec::new();
+    let mut plans = Vec::with_capacity(shards as usize);
+    for (s, mut list) in share.into_iter().enumerate() {
+        list.sort_unstable();
+        let mut slices = Vec::with_capacity(list.len());
+        for (i, w) in &list {
+            let e = &entries[*i as usize];
+            let b = &records[*i as usize];
+            slices.push(PlannedSlice {
+                entry: *i,
+                parent: e.parent,
+                level: e.level,
+                key: format!("{:032x}", e.key),
+                roots: e.report.roots,
+                work: *w,
+                offset: data.len() as u64,
+                bytes: b.len() as u32,
+                crc: crc32fast::hash(b),
+            });
+            data.extend_from_slice(b);
+        }
+        plans.push(ShardPlan {
+            index: s as u32,
+            file: shard_file(s as u32, shards),
+            work: list.iter().map(|p| p.1).sum(),
+            slices,
+        });
+    }
+    drop(records);
+    let mut manifest = Manifest {
+        format: FORMAT,
+        plan_id: String::new(),
+        mesh: mesh_abs,
+        strict,
+        mesh_fingerprint: mesh_fingerprint(mesh),
+        triangles: mesh.triangles.len() as u64,
+        options: PlanOptions::new(opts, slice_opts.target_bytes),
+        transform_bits: [
+            transform.min[0],
+            transform.min[1],
+            transform.min[2],
+            transform.size,
+        ]
+        .map(|x| format!("{:016x}", x.to_bits())),
+        uniform_color: ctx.uniform_color,
+        top_slices: entries.iter().filter(|e| e.done.is_some()).count() as u32,
+        slices_bytes: data.len() as u64,
+        slices_crc: crc32fast::hash(&data),
+        work: pending.iter().map(|p| p.1).sum(),
+        shards: plans,
+    };
+    manifest.plan_id = manifest.id();
+    let id = u64::from_str_radix(&manifest.plan_id, 16).expect("hex");
+    // Remove an older plan's manifest first: while the new plan is written, none is complete.
+    match std::fs::remove_file(dir.join(MANIFEST)) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(PlanError::Io(dir.join(MANIFEST), e)),
+    }
+    let slices_path = dir.join(SLICES);
+    crate::octree::file::write_atomic(&slices_path, &data).map_err(io_at(&slices_path))?;
+    // The plan's own fragments.
+    let (writer, frags) = PartWriter::new(dir, TOP, id, TOP_INDEX, shards)?;
+    let mut fixed = Vec::with_capacity(entries.len());
+    let planned: std::collections::HashMap<u32, u32> =
+        pending.iter().map(|&(i, _)| (i, i)).collect();
+    for (i, mut e) in entries.into_iter().enumerate() {
+        if let Some(d) = &mut e.done {
+            let b = store.get(d.at).map_err(io_at(dir))?;
+            d.at = frags.put(&b).map_err(io_at(dir))?;
+        }
+        fixed.push(PartEntry {
+            parent: e.parent,
+            planned: planned.get(&(i as u32)).copied(),
+            level: e.level,
+            key: e.key,
+            report: e.report,
+            done: e.done,
+        });
+    }
+    let top_bytes = writer.finish(frags, &fixed)?;
+    let json = serde_json::to_vec_pretty(&manifest).expect("manifest serialises");
+    let mpath = dir.join(MANIFEST);
+    crate::octree::file::write_atomic(&mpath, &json).map_err(io_at(&mpath))?;
+    progress.stage.store(stage::DONE, Ordering::Relaxed);
+    let mean = manifest.work as f64 / shards as f64;
+    let (cpu, rss) = process_usage();
+    Ok(PlanReport {
+        plan: dir.to_path_buf(),
+        plan_id: manifest.plan_id.clone(),
+        triangles: manifest.triangles,
+        levels: opts.levels,
+        shards,
+        top_slices: manifest.top_slices,
+        planned_slices: pending.len() as u32,
+        shard_slices: manifest.shards.iter().map(|s| s.slices.len() as u32).collect(),
+        shard_work: manifest
+            .shards
+            .iter()
+            .map(|s| s.work as f64 / Progress::WORK as f64)
+            .collect(),
+        imbalance: if mean > 0.0 {
+            manifest.shards.iter().map(|s| s.work).max().unwrap_or(0) as f64 / mean
+        } else {
+            1.0
+        },
+        bytes: data.len() as u64 + top_bytes + json.len() as u64,
+        seconds: start.elapsed().as_secs_f64(),
+        cpu_seconds: cpu,
+        peak_rss_bytes: rss,
+    })
+}
+
+/// A slice's roots' work units, from its build data.
+fn slice_work(sh: &Shared, e: &Entry) -> Result<u64, BuildError> {
+    let b = sh.store.get(e.at)?;
+    let d = SliceData::decode(&b, &sh.limits).map_err(BuildError::BuildData)?;
+    Ok(d.voxels.iter().map(|v| v.work).sum())
+}
+
+/// Parse `I/K`.
+pub fn parse_shard(s: &str) -> Result<(u32, u32), String> {
+    let (i, k) = s
+        .split_once('/')
+        .ok_or_else(|| format!("--shard {s}: expected I/K (e.g. 0/8)"))?;
+    let (i, k) = (
+        i.trim().parse::<u32>().map_err(|_| format!("--shard {s}: I is not a number"))?,
+        k.trim().parse::<u32>().map_err(|_| format!("--shard {s}: K is not a number"))?,
+    );
+    if i >= k {
+        return Err(format!("--shard {s}: expected 0 <= I < K"));
+    }
+    Ok((i, k))
+}
+
+/// Check the mesh that a shard loaded against the manifest.
+pub fn check_mesh(m: &Manifest, mesh: &Mesh, dir: &Path) -> Result<(), PlanError> {
+    let f = mesh_fingerprint(mesh);
+    if f != m.mesh_fingerprint || mesh.triangles.len() as u64 != m.triangles {
+        return Err(PlanError::Input(format!(
+            "{}: the mesh changed since the plan in {} was made (fingerprint {f}, the plan's {}); rerun the plan",
+            m.mesh.display(),
+            dir.display(),
+            m.mesh_fingerprint
+        )));
+    }
+    Ok(())
+}
+
+/// Build shard `index` of the plan in `dir` (of `shards`, which must be the plan's count) from
+/// `mesh` (the plan's mesh: [`check_mesh`]) into its part file, atomically. Running it again
+/// rebuilds and replaces the part with an equivalent one.
+pub fn build_shard(
+    m: &Manifest,
+    mesh: &Mesh,
+    dir: &Path,
+    index: u32,
+    shards: u32,
+    progress: &Progress,
+) -> Result<ShardReport, PlanError> {
+    let start = Instant::now();
+    if shards as usize != m.shards.len() {
+        return Err(PlanError::Input(format!(
+            "--shard {index}/{shards}: the plan in {} has {} shards",
+            dir.display(),
+            m.shards.len()
+        )));
+    }
+    check_mesh(m, mesh, dir)?;
+    let opts = m.options.build_options().map_err(PlanError::Input)?;
+    let plan = &m.shards[index as usize];
+    let (ctx, _) = Ctx::new(mesh, &opts, progress)?;
+    let id = u64::from_str_radix(&m.plan_id, 16).map_err(|_| PlanError::Input("bad plan id".into()))?;
+    let spath = dir.join(SLICES);
+    let mut sfile = File::open(&spath).map_err(|e| {
+        PlanError::Input(format!("{}: {e}; rerun the plan", spath.display()))
+    })?;
+    let store = Store::new(None).map_err(|e| PlanError::Io(std::env::temp_dir(), e))?;
+    let limits = Limits {
+        levels: opts.levels,
+        triangles: ctx.tris.len() as u32,
+    };
+    let mut entries = Vec::with_capacity(plan.slices.len());
+    for p in &plan.slices {
+        let mut b = vec![0u8; p.bytes as usize];
+        sfile
+            .seek(SeekFrom::Start(p.offset))
+            .and_then(|_| sfile.read_exact(&mut b))
+            .map_err(io_at(&spath))?;
+        let bad = |what: &str| {
+            PlanError::Input(format!(
+                "{}: slice {} (offset {}): {what}; rerun the plan",
+                spath.display(),
+                p.entry,
+                p.offset
+            ))
+        };
+        if crc32fast::hash(&b) != p.crc {
+            return Err(bad("checksum mismatch"));
+        }
+        let data = SliceData::decode(&b, &limits).map_err(|e| bad(&e))?;
+        let key = morton(data.level, data.voxels[0].xyz);
+        if format!("{key:032x}") != p.key || data.level != p.level {
+            return Err(bad("not the slice the manifest names"));
+        }
+        let at = store.put(&b).map_err(|e| PlanError::Io(std::env::temp_dir(), e))?;
+        entries.push(Entry {
+            at,
+            parent: NONE,
+            level: data.level,
+            key,
+            report: SliceReport {
+                level: data.level,
+                cube_level: data.cube_level,
+                cube: data.cube,
+                depth: data.depth,
+                roots: data.voxels.len() as u32,
+                data_bytes: p.bytes,
+                ..Default::default()
+            },
+            done: None,
+        });
+    }
+    let name = shard_file(index, shards);
+    let (writer, frags) = PartWriter::new(dir, &name, id, index, shards)?;
+    let n = entries.len();
+    let sh = Shared {
+        store: &store,
+        frags: &frags,
+        queue: Mutex::new(
+            entries
+                .iter()
+                .enumerate()
+                .map(|(i, e)| std::cmp::Reverse((e.key, e.level, i)))
+                .collect(),
+        ),
+        entries: Mutex::new(entries),
+        error: Mutex::new(None),
+        limits,
+        target: m.options.slice_target_bytes.max(1) as f64,
+        recurse: true,
+    };
+    progress.slices.store(n as u64, Ordering::Relaxed);
+    progress.stage.store(stage::SLICES, Ordering::Relaxed);
+    let sh_ref = &sh;
+    let ctx_ref = &ctx;
+    rayon::scope(|s| {
+        for _ in 0..n {
+            s.spawn(move |s| ctx_ref.run_slice(s, sh_ref));
+        }
+    });
+    if let Some(e) = sh.error.into_inner().expect("error") {
+        return Err(e.into());
+    }
+    let entries = sh.entries.into_inner().expect("entries");
+    let build_data_bytes = store.bytes();
+    let slices = entries.len() as u64;
+    let voxels = entries.iter().map(|e| e.report.voxels).sum();
+    let output_bytes = entries.iter().map(|e| e.report.bytes).sum();
+    let part = entries_to_part(
+        entries,
+        &|i| (i < n).then(|| plan.slices[i].entry),
+        &|i| plan.slices[i].parent,
+    );
+    let bytes = writer.finish(frags, &part)?;
+    progress.stage.store(stage::DONE, Ordering::Relaxed);
+    let (cpu, rss) = process_usage();
+    Ok(ShardReport {
+        plan: dir.to_path_buf(),
+        shard: index,
+        shards,
+        output: dir.join(name),
+        planned_slices: n as u32,
+        slices,
+        voxels,
+        output_bytes,
+        bytes,
+        build_data_bytes,
+        seconds: start.elapsed().as_secs_f64(),
+        cpu_seconds: cpu,
+        peak_rss_bytes: rss,
+    })
+}
+
+/// Check every part of the plan in `dir` against the manifest, join them into the tree and
+/// write it to `out` (atomically): the same bytes as a build in one process. `progress` counts
+/// the slices joined (`slices_done` of `slices`).
+pub fn merge(dir: &Path, out: &Path, progress: &Progress) -> Result<MergeReport, PlanError> {
+    let start = Instant::now();
+    let (built, mut report) = merge_tree(dir, progress)?;
+    report.file_bytes = crate::octree::file::write(out, &built.tree, built.transform)
+        .map_err(|e| PlanError::Input(format!("{}: {e}", out.display())))?;
+    report.output = out.to_path_buf();
+    report.voxels = built.tree.voxel_count();
+    let (cpu, rss) = process_usage();
+    report.cpu_seconds = cpu;
+    report.peak_rss_bytes = rss;
+    report.seconds = start.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+/// [`merge`] without writing: the tree and the report.
+pub fn merge_tree(dir: &Path, progress: &Progress) -> Result<(Built, MergeReport), PlanError> {
+    let start = Instant::now();
+    let m = Manifest::read(dir)?;
+    let opts = m.options.build_options().map_err(PlanError::Input)?;
+    let transform = m.transform().map_err(PlanError::Input)?;
+    let id = u64::from_str_radix(&m.plan_id, 16).map_err(|_| PlanError::Input("bad plan id".into()))?;
+    let k = m.shards.len() as u32;
+    let top = open_part(&dir.join(TOP), id, TOP_INDEX, k, 0)?;
+    let mut parts = vec![];
+    for s in &m.shards {
+        parts.push(open_part(&dir.join(&s.file), id, s.index, k, s.index + 1)?);
+    }
+    // The plan's table, then each shard's slices: the planned ones fill the plan's entries.
+    let name = |p: &Part| p.path.display().to_string();
+    let mut entries: Vec<Entry> = Vec::with_capacity(top.entries.len());
+    for (i, e) in top.entries.iter().enumerate() {
+        if e.parent != NONE && e.parent as usize >= i {
+            return Err(PlanError::Input(format!("{}: corrupt: slice {i}'s parent", name(&top))));
+        }
+        entries.push(Entry {
+            at: (0, 0),
+            parent: e.parent,
+            level: e.level,
+            key: e.key,
+            report: e.report.clone(),
+            done: None,
+        });
+    }
+    let mut top_parts = top;
+    for (i, e) in std::mem::take(&mut top_parts.entries).into_iter().enumerate() {
+        entries[i].done = e.done;
+    }
+    let mut part_bytes = top_parts.len;
+    for (s, part) in parts.iter_mut().enumerate() {
+        part_bytes += part.len;
+        let plan = &m.shards[s];
+        let pname = name(part);
+        let bad = |what: String| {
+            PlanError::Input(format!("{pname}: {what}; rerun shard {s}/{k}"))
+        };
+        let list = std::mem::take(&mut part.entries);
+        let mut seen = vec![false; plan.slices.len()];
+        let mut global = Vec::with_capacity(list.len());
+        for (j, e) in list.iter().enumerate() {
+            match e.planned {
+                Some(p) => {
+                    let at = plan
+                        .slices
+                        .iter()
+                        .position(|x| x.entry == p)
+                        .ok_or_else(|| bad(format!("stale: slice {p} is not this shard's")))?;
+                    let x = &plan.slices[at];
+                    let t = entries
+                        .get(p as usize)
+                        .ok_or_else(|| bad(format!("corrupt: slice {p}")))?;
+                    if seen[at]
+                        || t.done.is_some()
+                        || format!("{:032x}", e.key) != x.key
+                        || e.level != x.level
+                        || e.parent != x.parent
+                    {
+                        return Err(bad(format!("stale: slice {p} does not match the plan")));
+                    }
+                    seen[at] = true;
+                    global.push(p);
+                }
+                None => {
+                    if e.parent as usize >= j {
+                        return Err(bad(format!("corrupt: slice {j}'s parent")));
+                    }
+                    global.push(u32::MAX);
+                }
+            }
+        }
+        if let Some(miss) = seen.iter().position(|s| !s) {
+            return Err(bad(format!(
+                "incomplete: planned slice {} is missing",
+                plan.slices[miss].entry
+            )));
+        }
+        for (j, e) in list.into_iter().enumerate() {
+            if e.done.is_none() {
+                return Err(bad(format!("incomplete: slice {j} was not built")));
+            }
+            if let Some(p) = e.planned {
+                let t = &mut entries[p as usize];
+                let estimate = t.report.estimate_bytes;
+                t.report = e.report;
+                t.report.estimate_bytes = estimate;
+                t.done = e.done;
+            } else {
+                let parent = global[e.parent as usize];
+                global[j] = entries.len() as u32;
+                entries.push(Entry {
+                    at: (0, 0),
+                    parent,
+                    level: e.level,
+                    key: e.key,
+                    report: e.report,
+                    done: e.done,
+                });
+            }
+        }
+    }
+    if let Some((i, _)) = entries.iter().enumerate().find(|(_, e)| e.done.is_none()) {
+        return Err(PlanError::Input(format!(
+            "{}: slice {i} is in no shard",
+            dir.join(MANIFEST).display()
+        )));
+    }
+    let mut files: Vec<(PathBuf, File)> = vec![(top_parts.path, top_parts.file)];
+    files.extend(parts.into_iter().map(|p| (p.path, p.file)));
+    let files = Mutex::new(files);
+    let failure: Mutex<Option<String>> = Mutex::new(None);
+    let get = |src: u32, (at, len): (u64, u32)| -> std::io::Result<Vec<u8>> {
+        let mut f = files.lock().map_err(|_| std::io::Error::other("poisoned"))?;
+        let (path, file) = &mut f[src as usize];
+        let mut b = vec![0u8; len as usize];
+        file.seek(SeekFrom::Start(at))?;
+        file.read_exact(&mut b)?;
+        let ok = b.len() >= 8 && {
+            let (body, crc) = b.split_at(b.len() - 4);
+            crc32fast::hash(body).to_le_bytes() == crc
+        };
+        if !ok {
+            let what = if src == 0 {
+                "rerun the plan".to_string()
+            } else {
+                format!("rerun shard {}/{k}", src - 1)
+            };
+            let msg = format!(
+                "{}: corrupt: fragment at offset {at} fails its checksum; {what}",
+                path.display()
+            );
+            *failure.lock().expect("failure") = Some(msg.clone());
+            return Err(std::io::Error::new(std::io::ErrorKind::InvalidData, msg));
+        }
+        Ok(b)
+    };
+    progress.slices.store(entries.len() as u64, Ordering::Relaxed);
+    progress.stage.store(stage::SLICES, Ordering::Relaxed);
+    let slices = entries.len() as u64;
+    let frag = if m.triangles > 0 {
+        let r = join(entries, &get, Some(progress));
+        if let Some(msg) = failure.lock().expect("failure").take() {
+            return Err(PlanError::Input(msg));
+        }
+        Some(r.map_err(|e| PlanError::Input(format!("{}: {e}", dir.display())))?.0)
+    } else {
+        None
+    };
+    let tree = finish(&opts, m.uniform_color, frag, progress);
+    let (cpu, rss) = process_usage();
+    Ok((
+        Built {
+            tree,
+            transform,
+            color_varies: m.uniform_color.is_none(),
+            uniform_color: m.uniform_color,
+        },
+        MergeReport {
+            plan: dir.to_path_buf(),
+            output: PathBuf::new(),
+            shards: k,
+            voxels: 0,
+            file_bytes: 0,
+            slices,
+            part_bytes,
+            seconds: start.elapsed().as_secs_f64(),
+            cpu_seconds: cpu,
+            peak_rss_bytes: rss,
+        },
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shard_arguments_parse() {
+        assert_eq!(parse_shard("3/8"), Ok((3, 8)));
+        assert!(parse_shard("8/8").is_err());
+        assert!(parse_shard("x/8").is_err());
+        assert!(parse_shard("3").is_err());
+    }
+
+    #[test]
+    fn tables_round_trip_and_damage_is_an_error() {
+        let e = vec![
+            PartEntry {
+                parent: 5,
+                planned: Some(9),
+                level: 6,
+                key: 0x1234_5678_9abc_def0_1122_3344,
+                report: SliceReport {
+                    level: 6,
+                    cube_level: 4,
+                    cube: [1, 2, 3],
+                    depth: 5,
+                    roots: 2,
+                    estimate_bytes: 1.5e5,
+                    voxels: 1000,
+                    bytes: 7000,
+                    data_bytes: 300,
+                    children: 3,
+                },
+                done: Some(Done {
+                    src: 2,
+                    at: (28, 4000),
+                    slots: vec![3, 17],
+                    nodes: 50,
+                    contours: 40,
+                    attrs: 60,
+                }),
+            },
+            PartEntry {
+                parent: 0,
+                planned: None,
+                level: 11,
+                key: 7,
+                report: SliceReport {
+                    level: 11,
+                    depth: 1,
+                    roots: 0,
+                    ..Default::default()
+                },
+                done: None,
+            },
+        ];
+        let b = encode_table(&e);
+        let d = decode_table(&b, 2).unwrap();
+        assert_eq!(encode_table(&d), b);
+        assert_eq!(d[0].done.as_ref().unwrap().slots, vec![3, 17]);
+        assert_eq!(d[0].planned, Some(9));
+        for n in 0..b.len() {
+            assert!(decode_table(&b[..n], 2).is_err(), "{n} bytes");
+        }
+    }
+
+    #[test]
+    fn the_fingerprint_sees_the_geometry() {
+        let mut b = crate::mesh::MeshBuilder::new(Path::new("t.obj"));
+        let m = b.default_material();
+        let v = [glam::Vec3::ZERO, glam::Vec3::X, glam::Vec3::Y]
+            .map(|p| b.push_vertex(p, glam::Vec3::Z, glam::Vec2::ZERO));
+        b.triangles.push(crate::mesh::Triangle { v, material: m });
+        let mut m = b.finish().unwrap();
+        let a = mesh_fingerprint(&m);
+        m.positions[1].x = 2.0;
+        assert_ne!(a, mesh_fingerprint(&m));
+    }
+}
