@@ -1079,7 +1079,7 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
                 "input": input, "output": output, "triangles": mesh.triangles.len(), "levels": a.opts.levels,
                 "contours": a.opts.contours, "attributes": a.opts.attributes.name(), "voxels": voxels,
                 "bytes": memory, "file_bytes": bytes, "bytes_per_voxel": bpv, "seconds": seconds,
-                "peak_rss_bytes": peak_rss_bytes(), "threads": pool.current_num_threads(), "warnings": warnings,
+                "peak_rss_bytes": peak_rss_bytes(), "cpu_seconds": esvo::build::shard::process_usage().0, "threads": pool.current_num_threads(), "warnings": warnings,
                 "color_varies": built.color_varies, "uniform_color": built.uniform_color,
                 "contour_voxels": built.tree.contours.len(), "build_slices": slices.len(),
                 "build_data_bytes": slices.iter().map(|s| s.data_bytes as u64).sum::<u64>(),

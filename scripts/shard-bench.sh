@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# Sharded build benchmark (docs/DISTRIBUTED.md): per scene, one `esvo build` and, for each K, the
+# plan, the K shards one after the other (each with all threads) and the merge; the file must be
+# the same bytes. Prints a markdown table: CPU seconds of the single build and the sum of the
+# steps' (plan + shards + merge, and shards alone), the largest shard's peak RSS against the
+# single build's, bytes in the plan folder, and the per-slice figures that docs/DISTRIBUTED.md
+# extrapolates from. The JSON of every step goes to $ESVO_BENCH_LOG (default: a temp file).
+# Usage: scripts/shard-bench.sh LEVEL "K..." SCENE...   e.g. 14 "1 2 4 8" sibenik/sibenik.obj
+set -euo pipefail
+cd "$(dirname "$0")/.."
+scenes=../shared/scenes
+[ -d "$scenes" ] || { echo "$scenes not found" >&2; exit 2; }
+[ $# -ge 3 ] || { echo "usage: $0 LEVEL \"K...\" SCENE..." >&2; exit 2; }
+level=$1; ks=$2; shift 2
+esvo=${ESVO:-./target/release/esvo}
+[ -n "${ESVO:-}" ] || cargo build --release --quiet
+out=$(mktemp -d)
+log=${ESVO_BENCH_LOG:-$out/log.jsonl}
+trap 'rm -rf "$out"' EXIT
+echo "| scene | level | K | single CPU s | plan+shards+merge CPU s | shards CPU s | overhead | single peak RSS MB | largest shard RSS MB | merge RSS MB | plan dir MB | slices | same bytes |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+for scene in "$@"; do
+  single=$("$esvo" build "$scenes/$scene" -o "$out/single.esvo" --levels "$level" --json 2>/dev/null)
+  echo "{\"scene\":\"$scene\",\"step\":\"single\",\"report\":$single}" >>"$log"
+  for k in $ks; do
+    rm -rf "$out/plan"
+    plan=$("$esvo" build "$scenes/$scene" --levels "$level" --plan "$out/plan" --shards "$k" --json 2>/dev/null)
+    echo "{\"scene\":\"$scene\",\"step\":\"plan\",\"k\":$k,\"report\":$plan}" >>"$log"
+    shards="["
+    for ((i = 0; i < k; i++)); do
+      s=$("$esvo" build --plan "$out/plan" --shard "$i/$k" --json 2>/dev/null)
+      echo "{\"scene\":\"$scene\",\"step\":\"shard\",\"k\":$k,\"report\":$s}" >>"$log"
+      shards+="$s"; [ $i -lt $((k - 1)) ] && shards+=","
+    done
+    shards+="]"
+    dir_bytes=$(du -sb "$out/plan" | cut -f1)
+    merge=$("$esvo" build --plan "$out/plan" --merge -o "$out/merged.esvo" --json 2>/dev/null)
+    echo "{\"scene\":\"$scene\",\"step\":\"merge\",\"k\":$k,\"report\":$merge}" >>"$log"
+    same=no; cmp -s "$out/single.esvo" "$out/merged.esvo" && same=yes
+    python3 - "$scene" "$level" "$k" "$single" "$plan" "$shards" "$merge" "$dir_bytes" "$same" <<'PY'
+import json, sys
+scene, level, k = sys.argv[1].split('/')[0].upper(), sys.argv[2], sys.argv[3]
+single, plan, shards, merge = (json.loads(a) for a in sys.argv[4:8])
+dir_mb, same = int(sys.argv[8]) / 2**20, sys.argv[9]
+mb = lambda b: b / 2**20
+scpu = single["cpu_seconds"]
+steps = plan["cpu_seconds"] + sum(s["cpu_seconds"] for s in shards) + merge["cpu_seconds"]
+sh = sum(s["cpu_seconds"] for s in shards)
+over = f"{100 * (steps / scpu - 1):+.1f}%" if scpu else "-"
+slices = plan["top_slices"] + sum(s["slices"] for s in shards)
+print(f"| {scene} | {level} | {k} | {scpu:.1f} | {steps:.1f} | {sh:.1f} | {over} | {mb(single['peak_rss_bytes']):.0f} | {mb(max(s['peak_rss_bytes'] for s in shards)):.0f} | {mb(merge['peak_rss_bytes']):.0f} | {dir_mb:.1f} | {slices} | {same} |")
+PY
+  done
+done
