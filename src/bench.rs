@@ -282,10 +282,10 @@ pub fn write_outputs(dir: &Path, rows: &[BenchRow]) -> Result<(), String> {
         );
     }
     let p = dir.join("bench.csv");
-    crate::octree::file::write_atomic(&p, csv.as_bytes()).map_err(|e| io(&p, &e))?;
+    crate::io::write_atomic(&p, csv.as_bytes()).map_err(|e| io(&p, &e))?;
     let p = dir.join("bench.json");
     let json = serde_json::to_vec_pretty(rows).map_err(|e| io(&p, &e))?;
-    crate::octree::file::write_atomic(&p, &json).map_err(|e| io(&p, &e))?;
+    crate::io::write_atomic(&p, &json).map_err(|e| io(&p, &e))?;
     plot(&dir.join("bench.png"), rows)
 }
 

@@ -5,7 +5,7 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::octree::file::write_atomic;
+use crate::io::write_atomic;
 
 /// Write `demo.obj`, `demo.mtl` and `checker.png` into `dir`; returns the OBJ's path.
 pub fn write_scene(dir: &Path) -> std::io::Result<PathBuf> {

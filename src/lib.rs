@@ -5,7 +5,8 @@
 //!
 //! ```
 //! use esvo::cpu_trace::{trace, Ray, TraceOptions};
-//! use esvo::octree::{layout, shapes, validate::validate};
+//! use esvo::octree::{layout, validate::validate};
+//! use esvo::shapes;
 //! use glam::{DVec3, Vec3};
 //!
 //! // A sphere octree made in code, laid out, validated, and hit by a ray along -z.
@@ -25,8 +26,12 @@ pub mod cpu_trace;
 pub mod demo;
 pub mod dxt;
 pub mod gpu_trace;
-
+pub mod io;
 pub mod mesh;
 pub mod octree;
 pub mod render;
+pub mod shapes;
+pub mod srgb;
 pub mod stream;
+#[cfg(test)]
+mod test_rng;

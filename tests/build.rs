@@ -9,7 +9,7 @@ use std::sync::atomic::AtomicU64;
 use esvo::build::{self, clip, BuildOptions};
 use esvo::contour::Contour;
 use esvo::mesh::{self, LoadOptions, Mesh};
-use esvo::octree::block::Transform;
+use esvo::octree::transform::Transform;
 use esvo::octree::{file, AttributeKind, VoxelTree};
 use glam::{DVec3, Vec3};
 
@@ -495,12 +495,12 @@ fn build_in_slices(
     target_bytes: usize,
     threads: usize,
     dir: &Path,
-) -> (build::Built, Vec<build::slice::SliceReport>) {
+) -> (build::Built, Vec<build::build_slice::SliceReport>) {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
         .unwrap();
-    let so = build::slice::SliceOptions {
+    let so = build::build_slice::SliceOptions {
         target_bytes,
         dir: Some(dir.to_path_buf()),
     };
@@ -561,12 +561,12 @@ fn build_slices_respect_the_size_estimate() {
         // The parent's estimate fits the target (twice that for the last levels), unless even
         // one level does not.
         let last = r.level + r.depth == o.levels;
-        let t = if last { build::slice::TAIL } else { 1.0 } * target as f64;
+        let t = if last { build::build_slice::TAIL } else { 1.0 } * target as f64;
         assert!(r.estimate_bytes <= t || r.depth == 1, "slice {i}: {r:?}");
         // A slice shallower than the rule asks for is one voxel, one sibling group (never
         // split: its children share DXT blocks) or reaches the last level, and none leaves
         // fewer levels below it than the rule asks for.
-        let min = build::slice::MIN_DEPTH;
+        let min = build::build_slice::MIN_DEPTH;
         let group = r.cube_level + 1 == r.level;
         assert!(
             r.depth >= min || r.roots == 1 || group || last,

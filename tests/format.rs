@@ -4,10 +4,10 @@ use std::collections::HashSet;
 use std::path::PathBuf;
 
 use esvo::dxt::DxtBlock;
-use esvo::octree::block::Transform;
-use esvo::octree::shapes::{self, ShapeOptions, Sphere, VoxelSet};
+use esvo::octree::transform::Transform;
 use esvo::octree::validate::validate;
 use esvo::octree::{file, layout, AttributeKind, Octree, TreeNode, VoxelTree, PAGE_DWORDS};
+use esvo::shapes::{self, ShapeOptions, Sphere, VoxelSet};
 use glam::DVec3;
 
 fn fixture(name: &str) -> (Option<usize>, Vec<(usize, u32)>) {

@@ -9,10 +9,10 @@ mod common;
 use common::{assert_gpu_matches, esvo, vulkan};
 
 use esvo::gpu_trace::VulkanTracer;
-use esvo::octree::block::Transform;
-use esvo::octree::shapes::{self, ShapeOptions, SolidBox, Sphere, VoxelSet};
+use esvo::octree::transform::Transform;
 use esvo::octree::{file, layout, validate::validate, AttributeKind, Octree};
 use esvo::render::{self, Backend, Camera, RenderOptions, Shade};
+use esvo::shapes::{self, ShapeOptions, SolidBox, Sphere, VoxelSet};
 use glam::DVec3;
 
 fn root() -> std::path::PathBuf {
@@ -152,7 +152,7 @@ fn a_mesh_of_one_colour_renders_that_colour_on_cpu_and_vulkan() {
     assert_eq!(b.tree.uniform_color, Some(color));
     let o = layout(&b.tree, b.transform).unwrap();
     let Some(mut gpu) = vulkan(&o) else { return };
-    let lin = color.map(esvo::mesh::srgb::decode);
+    let lin = color.map(esvo::srgb::decode);
     for lod in [0.0, 4.0] {
         let ro = opts(Camera::framing(&o.transform), true, true, lod);
         let cpu = render::render(&o, &ro);

@@ -10,10 +10,10 @@ use esvo::cpu_trace::{
     trace, trace_counted, trace_packet, trace_packet_with, trace_rays, trace_rays_with, Counters,
     Hit, PacketBackend, PacketStats, Ray, TraceOptions,
 };
-use esvo::octree::block::Transform;
-use esvo::octree::shapes::{generate, Plane, Shape, ShapeOptions, SolidBox, Sphere, VoxelSet};
+use esvo::octree::transform::Transform;
 use esvo::octree::validate::validate;
 use esvo::octree::{layout, AttributeKind, Octree};
+use esvo::shapes::{generate, Plane, Shape, ShapeOptions, SolidBox, Sphere, VoxelSet};
 use glam::{DVec3, Vec3};
 
 mod common;

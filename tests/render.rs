@@ -5,10 +5,10 @@ use common::{esvo, scenes};
 use std::sync::atomic::AtomicU64;
 
 use esvo::build::{self, BuildOptions};
-use esvo::octree::block::Transform;
-use esvo::octree::shapes::{self, ShapeOptions, SolidBox, Sphere};
+use esvo::octree::transform::Transform;
 use esvo::octree::{file, layout, validate::validate, AttributeKind, Octree};
 use esvo::render::{self, Backend, Camera, RenderOptions};
+use esvo::shapes::{self, ShapeOptions, SolidBox, Sphere};
 use glam::DVec3;
 
 fn opts(camera: Camera, beam: bool) -> RenderOptions {
@@ -287,7 +287,7 @@ fn supersampling_averages_the_traced_samples_in_linear_light() {
         image::open(&ss).unwrap().to_rgb8(),
     );
     assert_eq!((b.width(), b.height()), (32, 24));
-    let lin = |v: u8| esvo::mesh::srgb::decode(v);
+    let lin = |v: u8| esvo::srgb::decode(v);
     let mut worst = 0i32;
     let mut edge = false;
     for (x, y, p) in b.enumerate_pixels() {

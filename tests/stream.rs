@@ -6,11 +6,11 @@
 mod common;
 use common::{vulkan, Rng};
 
-use esvo::octree::block::Transform;
-use esvo::octree::shapes::{self, ShapeOptions, Sphere};
+use esvo::octree::transform::Transform;
 use esvo::octree::validate::{validate, Validator};
 use esvo::octree::{file, layout, AttributeKind, Octree};
 use esvo::render::{self, Backend, Camera, Frame, RenderOptions, Shade};
+use esvo::shapes::{self, ShapeOptions, Sphere};
 use esvo::stream::{StreamOptions, Streamer, View};
 use glam::DVec3;
 use std::path::{Path, PathBuf};

@@ -6,8 +6,8 @@ use std::sync::atomic::AtomicU64;
 use esvo::build::{self, BuildOptions};
 use esvo::cpu_trace::{self, Ray, TraceOptions};
 use esvo::mesh::{self, LoadOptions};
-use esvo::octree::shapes::{self, ShapeOptions, VoxelSet};
 use esvo::render::{self, triangles as tr, Backend, Camera, RenderOptions};
+use esvo::shapes::{self, ShapeOptions, VoxelSet};
 use glam::Vec3;
 
 /// The demo scene with every coordinate mapped through `x * scale + offset`.

@@ -20,10 +20,10 @@ use esvo::contour::Contour;
 use esvo::cpu_trace::{
     clamp_direction, trace, trace_counted, Counters, Hit, Ray, TraceOptions, MAX_ITERATIONS,
 };
-use esvo::octree::block::Transform;
-use esvo::octree::shapes::{generate, Plane, Shape, ShapeOptions, SolidBox, Sphere, VoxelSet};
+use esvo::octree::transform::Transform;
 use esvo::octree::validate::validate;
 use esvo::octree::{layout, AttributeKind, ChildDescriptor, Octree};
+use esvo::shapes::{generate, Plane, Shape, ShapeOptions, SolidBox, Sphere, VoxelSet};
 use glam::{DVec3, Vec3};
 
 mod common;

@@ -4,10 +4,11 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicU64;
 
-use esvo::build::{self, fit_transform, BuildOptions};
+use esvo::build::{self, BuildOptions};
 use esvo::compare;
 use esvo::mesh::Mesh;
 use esvo::octree::layout;
+use esvo::octree::transform::fit_transform;
 use esvo::render::triangles::{
     render_triangles, shade_triangles, write_triangle_aux, TriangleFrame, TriangleScene,
 };

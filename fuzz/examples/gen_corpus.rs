@@ -6,7 +6,7 @@
 
 use std::path::Path;
 
-use esvo::octree::shapes::{self, Shape, ShapeOptions};
+use esvo::shapes::{self, Shape, ShapeOptions};
 use esvo::octree::{file, AttributeKind};
 use glam::DVec3;
 

@@ -7,7 +7,7 @@
 
 use std::sync::OnceLock;
 
-use esvo::octree::shapes::{self, ShapeOptions};
+use esvo::shapes::{self, ShapeOptions};
 use esvo::octree::{layout, validate, AttributeKind, Octree};
 use libfuzzer_sys::fuzz_target;
 

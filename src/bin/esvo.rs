@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
-use esvo::octree::{self, file, shapes, stats, AttributeKind};
+use esvo::octree::{self, file, stats, AttributeKind};
+use esvo::shapes;
 
 #[derive(Parser)]
 #[command(
@@ -429,10 +430,14 @@ fn shape(
             "--slice-kib {slice_kib}: expected 1..=1048576"
         )));
     }
-    let encoded =
-        file::encode_with_slice_bytes(&tree, octree::block::Transform::default(), slice_kib << 10)
-            .map_err(|e| Failure(format!("{}: {e}", out.display())))?;
-    file::write_atomic(out, &encoded).map_err(|e| Failure(format!("{}: {e}", out.display())))?;
+    let encoded = file::encode_with_slice_bytes(
+        &tree,
+        octree::transform::Transform::default(),
+        slice_kib << 10,
+    )
+    .map_err(|e| Failure(format!("{}: {e}", out.display())))?;
+    esvo::io::write_atomic(out, &encoded)
+        .map_err(|e| Failure(format!("{}: {e}", out.display())))?;
     let bytes = encoded.len() as u64;
     let voxels = tree.voxel_count();
     if json {
@@ -904,7 +909,7 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
             }
         });
         // Build data goes next to the output (an unnamed file: nothing is left behind).
-        let slice_opts = esvo::build::slice::SliceOptions {
+        let slice_opts = esvo::build::build_slice::SliceOptions {
             dir: Some(
                 a.output
                     .parent()
@@ -1063,7 +1068,7 @@ struct RenderArgs<'a> {
 
 fn camera_of(
     a: &RenderArgs,
-    t: &octree::block::Transform,
+    t: &octree::transform::Transform,
 ) -> Result<esvo::render::Camera, Failure> {
     use esvo::render::Camera;
     Ok(match (a.camera, a.eye, a.look_at) {

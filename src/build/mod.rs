@@ -10,7 +10,7 @@
 //! tolerances. A mesh with one colour everywhere ([`uniform_color`]) never refines on colour and
 //! stores the colour once.
 //!
-//! The build goes top-down slice by slice ([`slice`]): a build slice is a cube and the build data
+//! The build goes top-down slice by slice ([`build_slice`]): a build slice is a cube and the build data
 //! of its root voxels (REFINE flags, position, triangle indices, ancestor contours); building it
 //! makes a few levels of voxels, depth first, and the build data of its child slices, which its
 //! parent splits from an estimate aiming at about 1 MB of output each and spills to a temporary
@@ -19,9 +19,9 @@
 //! by the mesh alone, so the output is the same for any thread count. [`Progress`] reports how
 //! far a build is.
 
+pub mod build_slice;
 pub mod clip;
 pub mod shaper;
-pub mod slice;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -30,7 +30,7 @@ use rayon::prelude::*;
 
 use crate::dxt::{self, Texel};
 use crate::mesh::{AlphaMode, Mesh};
-use crate::octree::block::Transform;
+use crate::octree::transform::{fit_transform, Transform};
 use crate::octree::tree::group_blocks;
 use crate::octree::{AttributeKind, TreeNode, VoxelTree, MAX_LEVELS};
 
@@ -337,9 +337,9 @@ impl Ctx<'_> {
                 self.normals[ps[0].tri as usize].as_vec3()
             };
             let color = self.uniform_color.unwrap_or([
-                crate::mesh::srgb::encode(col.x),
-                crate::mesh::srgb::encode(col.y),
-                crate::mesh::srgb::encode(col.z),
+                crate::srgb::encode(col.x),
+                crate::srgb::encode(col.y),
+                crate::srgb::encode(col.z),
                 255,
             ]);
             kids.push(Child {
@@ -415,7 +415,7 @@ impl Ctx<'_> {
             k.refine = samples.iter().any(|(sc, sn)| {
                 let color_bad = self.uniform_color.is_none()
                     && [sc.x, sc.y, sc.z].iter().zip(&dc).any(|(a, b)| {
-                        (crate::mesh::srgb::encode(*a) as f32 - *b as f32).abs() / 255.0
+                        (crate::srgb::encode(*a) as f32 - *b as f32).abs() / 255.0
                             > self.opts.color_error
                     });
                 color_bad || (*sn - dn).length() > self.opts.normal_error
@@ -510,22 +510,6 @@ impl Ctx<'_> {
     }
 }
 
-/// The cube that holds the mesh: its largest extent, centred, with a small margin so that no
-/// vertex lies on the octree boundary.
-pub fn fit_transform(min: Vec3, max: Vec3) -> Result<Transform, BuildError> {
-    let (min, max) = (min.as_dvec3(), max.as_dvec3());
-    let extent = (max - min).max_element();
-    if !(extent > 0.0 && extent.is_finite()) {
-        return Err(BuildError::ZeroExtent);
-    }
-    let size = extent * (1.0 + 1.0 / 1024.0);
-    let centre = (min + max) * 0.5;
-    Ok(Transform {
-        min: (centre - DVec3::splat(size * 0.5)).to_array(),
-        size,
-    })
-}
-
 /// The one colour (sRGB RGBA8, opaque) of every surface point when the mesh has no colour
 /// variation: every material that its triangles use has the same base colour, times a texture
 /// that is constant in RGB where there is one (alpha may vary: it only weights and masks).
@@ -554,7 +538,7 @@ pub fn uniform_color(mesh: &Mesh) -> Option<[u8; 4]> {
         }
     }
     let c = color?;
-    let e = crate::mesh::srgb::encode;
+    let e = crate::srgb::encode;
     Some([e(c.x), e(c.y), e(c.z), 255])
 }
 
@@ -606,7 +590,7 @@ pub fn build_with_progress(
     opts: &BuildOptions,
     progress: &Progress,
 ) -> Result<Built, BuildError> {
-    build_slices(mesh, opts, progress, &slice::SliceOptions::default()).map(|(b, _)| b)
+    build_slices(mesh, opts, progress, &build_slice::SliceOptions::default()).map(|(b, _)| b)
 }
 
 /// [`build_with_progress`] with the build slices' size and the folder of their build data;
@@ -615,12 +599,13 @@ pub fn build_slices(
     mesh: &Mesh,
     opts: &BuildOptions,
     progress: &Progress,
-    slice_opts: &slice::SliceOptions,
-) -> Result<(Built, Vec<slice::SliceReport>), BuildError> {
+    slice_opts: &build_slice::SliceOptions,
+) -> Result<(Built, Vec<build_slice::SliceReport>), BuildError> {
     if !(1..=MAX_LEVELS).contains(&opts.levels) {
         return Err(BuildError::Levels(opts.levels));
     }
-    let transform = fit_transform(mesh.bounds.0, mesh.bounds.1)?;
+    let transform =
+        fit_transform(mesh.bounds.0, mesh.bounds.1).map_err(|_| BuildError::ZeroExtent)?;
     let min = DVec3::from_array(transform.min);
     let to_unit = |p: Vec3| (p.as_dvec3() - min) / transform.size;
     let tris: Vec<[DVec3; 3]> = mesh

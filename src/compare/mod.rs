@@ -7,14 +7,14 @@
 //! Percentiles are nearest-rank over the exact per-pixel values (`p50` of `n` values is the
 //! `ceil(0.5·n)`-th smallest). Statistics over an empty set (no pixel both hit) are 0.
 
-mod aux;
+mod auxiliary;
 mod frames;
 mod png;
 mod stats;
 
 use std::path::{Path, PathBuf};
 
-pub use aux::{diff_aux, AuxDiff, AuxKind};
+pub use auxiliary::{diff_aux, AuxDiff, AuxKind};
 pub use frames::{diff_frames, FrameDiff};
 pub use png::{diff_png, diff_rgb8, PngDiff};
 pub use stats::{percentile, Summary};

@@ -1,33 +1,21 @@
 use super::*;
 use proptest::prelude::*;
 
-/// SplitMix64: a deterministic generator for the large sweeps below.
-struct Rng(u64);
+use crate::test_rng::Rng;
 
-impl Rng {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
+/// Cube points and contour normals for the large sweeps below.
+trait ContourRng {
+    fn cube_coord(&mut self) -> f32;
+    fn cube_point(&mut self) -> Vec3;
+    fn normal(&mut self) -> [i32; 3];
+}
 
-    /// Uniform in [lo, hi).
-    fn range(&mut self, lo: f32, hi: f32) -> f32 {
-        let u = (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
-        lo + (hi - lo) * u
-    }
-
-    fn index(&mut self, n: u64) -> u64 {
-        self.next_u64() % n
-    }
-
+impl ContourRng for Rng {
     /// A cube coordinate, often on a face, at the centre or on a fine dyadic grid, to hit ties.
     fn cube_coord(&mut self) -> f32 {
-        match self.index(8) {
-            0 => [-0.5, 0.5, 0.0][self.index(3) as usize],
-            1 => (self.index(129) as f32 - 64.0) / 128.0,
+        match self.below(8) {
+            0 => [-0.5, 0.5, 0.0][self.below(3) as usize],
+            1 => (self.below(129) as f32 - 64.0) / 128.0,
             _ => self.range(-0.5, 0.5),
         }
     }
@@ -44,7 +32,7 @@ impl Rng {
                 self.range(-1.0, 1.0),
             );
             // Some axis-aligned and diagonal normals, as real meshes have many.
-            let d = match self.index(6) {
+            let d = match self.below(6) {
                 0 => Vec3::Z * d.z.signum(),
                 1 => d.signum(),
                 _ => d,
@@ -331,7 +319,7 @@ fn enclosing_sweep_conservative_and_tight() {
     let cases = 200_000;
     for _ in 0..cases {
         let n = rng.normal();
-        let count = 1 + rng.index(12) as usize;
+        let count = 1 + rng.below(12) as usize;
         let points: Vec<Vec3> = (0..count).map(|_| rng.cube_point()).collect();
         let c = Contour::enclosing(n, &points).expect("points in the cube always fit");
         assert_eq!(c.normal(), n);

@@ -114,7 +114,7 @@ pub struct VulkanTracer {
     root: u32,
     attributes: u32,
     uniform_color: u32,
-    transform: crate::octree::block::Transform,
+    transform: crate::octree::transform::Transform,
     /// What the last validation proved (updates check again only the blocks that changed).
     validator: crate::octree::validate::Validator,
     /// An update was refused: the device copy lags behind; the next update checks and copies
@@ -566,7 +566,7 @@ impl VulkanTracer {
         let shaded = matches!(shade, Shade::Color | Shade::Normal);
         let mut srgb = [[0f32; 4]; 64];
         for b in 0..256 {
-            srgb[b / 4][b % 4] = crate::mesh::srgb::decode(b as u8);
+            srgb[b / 4][b % 4] = crate::srgb::decode(b as u8);
         }
         let params = Params {
             origin: center.origin.to_array(),

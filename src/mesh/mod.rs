@@ -61,7 +61,6 @@ use std::path::{Path, PathBuf};
 mod gltf;
 mod obj;
 mod ply;
-pub mod srgb;
 mod texture;
 mod util;
 

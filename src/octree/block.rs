@@ -11,6 +11,7 @@
 use crate::dxt::DxtBlock;
 
 use super::descriptor::ChildDescriptor;
+use super::transform::Transform;
 use super::tree::{AttributeKind, TreeNode, VoxelTree};
 use super::{attach, MAX_CONTOUR_PTR, MAX_NEAR_PTR, PAGE_DWORDS};
 
@@ -29,31 +30,6 @@ pub struct BlockRange {
     pub len: u32,
     /// End of the node area (exclusive); the BlockInfo starts here.
     pub node_end: u32,
-}
-
-/// The map from octree space [1,2]^3 to the mesh's world: `world = min + (p - 1) * size`.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
-pub struct Transform {
-    pub min: [f64; 3],
-    pub size: f64,
-}
-
-impl Default for Transform {
-    fn default() -> Self {
-        Transform {
-            min: [0.0; 3],
-            size: 1.0,
-        }
-    }
-}
-
-impl Transform {
-    pub fn to_world(&self, p: [f64; 3]) -> [f64; 3] {
-        std::array::from_fn(|i| self.min[i] + (p[i] - 1.0) * self.size)
-    }
-    pub fn to_octree(&self, w: [f64; 3]) -> [f64; 3] {
-        std::array::from_fn(|i| (w[i] - self.min[i]) / self.size + 1.0)
-    }
 }
 
 /// A laid-out octree: the words every ray caster reads.
@@ -197,9 +173,6 @@ struct Layouter<'a> {
     deferred: Vec<(usize, usize, usize)>,
     /// Set when a near pointer did not reach (a bug in the far-pointer estimate).
     overflow: bool,
-    /// Streaming blocks: reserve a far-pointer slot for these nodes (whose children lie in
-    /// other blocks, linked later), whatever their masks say.
-    slot_for: Option<Vec<bool>>,
 }
 
 impl BlockWriter {
@@ -250,10 +223,7 @@ impl Layouter<'_> {
         debug_assert!(k <= 8);
         let mut far = [false; 8];
         for (f, &n) in far.iter_mut().zip(nodes) {
-            *f = match &self.slot_for {
-                Some(slot_for) => slot_for[n],
-                None => tree.nodes[n].nonleaf != 0 && (in_trunk || self.sizes.far[n]),
-            };
+            *f = tree.nodes[n].nonleaf != 0 && (in_trunk || self.sizes.far[n]);
         }
         let nfar = far.iter().filter(|f| **f).count();
         let unit = align_up(2 * k + 2 * nfar, self.align);
@@ -504,7 +474,6 @@ pub fn layout(tree: &VoxelTree, transform: Transform) -> Result<Octree, LayoutEr
         trunk,
         deferred: Vec::new(),
         overflow: false,
-        slot_for: None,
     };
     let mut bw = BlockWriter::new(0, align);
     let root = lay.place_group(&mut bw, &[0], split);
@@ -539,87 +508,6 @@ pub fn layout(tree: &VoxelTree, transform: Transform) -> Result<Octree, LayoutEr
     octree.blocks = lay.blocks;
     octree.root = Some(root as u32);
     Ok(octree)
-}
-
-/// One block of a streamed octree, laid out at address 0 (blocks start on a page boundary and
-/// hold only block-relative addresses, so it can be copied to any page-aligned address).
-pub struct SliceBlock {
-    pub words: Vec<u32>,
-    /// Node area end, relative to the block start.
-    pub node_end: u32,
-    /// Per node (in the order of the groups given): its descriptor address and its far-pointer
-    /// slot address (`u32::MAX` when it has none), relative to the block start.
-    pub nodes: Vec<(u32, u32)>,
-}
-
-/// Lay out sibling groups as one block: `nodes` lists node indices of `tree` (none with
-/// non-leaf children inside this block), group `g` being `nodes[starts[g]..starts[g + 1]]`
-/// (`starts` ends with `nodes.len()`). Each node where `slot_for[node]` gets a far-pointer slot:
-/// the links to child blocks are written into those slots later. The BlockInfo and the page
-/// headers carry `id` as slice id and block index.
-pub fn layout_slice_block(
-    tree: &VoxelTree,
-    nodes: &[usize],
-    starts: &[usize],
-    slot_for: Vec<bool>,
-    id: u32,
-) -> Result<SliceBlock, LayoutError> {
-    let align = node_align(tree.attributes);
-    let mut lay = Layouter {
-        tree,
-        sizes: Sizes {
-            total: Vec::new(),
-            far: Vec::new(),
-        },
-        words: Vec::with_capacity(4 * nodes.len() + 64),
-        blocks: Vec::new(),
-        align,
-        trunk: Vec::new(),
-        deferred: Vec::new(),
-        overflow: false,
-        slot_for: Some(slot_for),
-    };
-    let mut bw = BlockWriter::new(0, align);
-    bw.contours.reserve(tree.contours.len());
-    bw.contour_refs.reserve(nodes.len());
-    bw.dxt.reserve(tree.dxt.len());
-    let mut out = Vec::with_capacity(nodes.len());
-    for w in starts.windows(2) {
-        let g = &nodes[w[0]..w[1]];
-        if g.is_empty() || g.len() > 8 || g.iter().any(|&n| tree.nodes[n].nonleaf != 0) {
-            return Err(LayoutError::Tree(
-                "a streamed block's groups hold 1 to 8 nodes without children inside it".into(),
-            ));
-        }
-        let addr = lay.place_group(&mut bw, g, false);
-        let slot_for = lay.slot_for.as_ref().expect("slot mode");
-        let mut slot = addr + 2 * g.len();
-        for (i, &n) in g.iter().enumerate() {
-            let s = if slot_for[n] {
-                slot += 2;
-                (slot - 2) as u32
-            } else {
-                u32::MAX
-            };
-            out.push(((addr + 2 * i) as u32, s));
-        }
-    }
-    let range = lay.finish(bw, false)?;
-    let mut words = lay.words;
-    words.truncate(range.len as usize);
-    let info = range.node_end as usize;
-    words[info] = id;
-    words[info + 1] = id;
-    let mut page = 0;
-    while page < info {
-        words[page + 1] = id;
-        page += PAGE_DWORDS;
-    }
-    Ok(SliceBlock {
-        words,
-        node_end: range.node_end,
-        nodes: out,
-    })
 }
 
 /// Node-area dwords of the block whose BlockInfo is at `info`.

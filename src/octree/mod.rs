@@ -6,20 +6,26 @@
 //! - [`block::Octree`]: the bit-exact in-memory words (child descriptors, far pointers, page
 //!   headers, block info and attachments), laid out by [`block::layout`] and checked by
 //!   [`validate::validate`] before any ray caster (CPU or GPU) may read it;
-//! - [`file`]: the `.esvo` file, a header, a slice directory and checksummed slice payloads.
+//! - [`file`]: the `.esvo` file, a header, a slice directory and checksummed slice payloads,
+//!   each payload (a *file slice*) encoded and decoded by [`slice`].
+//!
+//! [`transform::Transform`] places the octree cube in the world and [`descriptor`] defines the
+//! child descriptor's bits.
 //!
 //! `docs/FORMAT.md` documents every bit.
 
 pub mod block;
 pub mod descriptor;
 pub mod file;
-pub mod shapes;
+pub mod slice;
 pub mod stats;
+pub mod transform;
 pub mod tree;
 pub mod validate;
 
 pub use block::{layout, Octree};
 pub use descriptor::ChildDescriptor;
+pub use transform::Transform;
 pub use tree::{AttributeKind, TreeNode, VoxelTree};
 
 /// Scale of the root voxel: the octree spans [1, 2)^3 and a voxel at level L has size 2^-L.

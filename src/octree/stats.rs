@@ -224,7 +224,7 @@ pub fn report(file: &EsvoFile, octree: &Octree) -> Report {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::octree::shapes::{generate, ShapeOptions, Sphere};
+    use crate::shapes::{generate, ShapeOptions, Sphere};
     use glam::DVec3;
 
     #[test]

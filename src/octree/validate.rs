@@ -643,8 +643,9 @@ impl Validator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::octree::block::{layout, Transform};
-    use crate::octree::shapes::{generate, ShapeOptions, Sphere};
+    use crate::octree::block::layout;
+    use crate::octree::transform::Transform;
+    use crate::shapes::{generate, ShapeOptions, Sphere};
 
     /// The incremental validator gives the verdict of `validate` on every attribute kind of
     /// format version 2 (DXT line tables, uniform colour attachments, raw slot tables), on the

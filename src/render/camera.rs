@@ -5,7 +5,7 @@ use std::path::Path;
 use glam::{DVec3, Vec3};
 
 use crate::cpu_trace::Ray;
-use crate::octree::block::Transform;
+use crate::octree::transform::Transform;
 
 /// A camera in world coordinates (the same numbers frame a mesh and its octree).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]

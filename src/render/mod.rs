@@ -420,7 +420,7 @@ pub(crate) fn lambert(n: Vec3, d: Vec3) -> f32 {
 /// False colour of a unit normal: `(n + 1) / 2` as sRGB bytes, back in linear RGB.
 pub(crate) fn normal_color(n: Vec3) -> [f32; 3] {
     let n = n * 0.5 + 0.5;
-    [n.x, n.y, n.z].map(|c| crate::mesh::srgb::decode((c * 255.0) as u8))
+    [n.x, n.y, n.z].map(|c| crate::srgb::decode((c * 255.0) as u8))
 }
 
 /// Grey of the depth shading: near white, far dark, over the frame's hit range.
@@ -487,9 +487,9 @@ pub fn shade(o: &Octree, f: &Frame, opts: &RenderOptions, mode: Shade) -> Vec<[f
                     let (c, n) = hit_attributes(o, hit, d);
                     let lambert = lambert(n, d);
                     [
-                        crate::mesh::srgb::decode(c[0]) * lambert,
-                        crate::mesh::srgb::decode(c[1]) * lambert,
-                        crate::mesh::srgb::decode(c[2]) * lambert,
+                        crate::srgb::decode(c[0]) * lambert,
+                        crate::srgb::decode(c[1]) * lambert,
+                        crate::srgb::decode(c[2]) * lambert,
                     ]
                 }
                 Shade::Normal => normal_color(hit_attributes(o, hit, d).1),
@@ -566,7 +566,7 @@ pub fn blur(f: &Frame, rgb: &[[f32; 3]]) -> Vec<[f32; 3]> {
 /// Linear RGB to sRGB bytes.
 pub fn to_srgb8(rgb: &[[f32; 3]]) -> Vec<u8> {
     rgb.iter()
-        .flat_map(|c| c.map(crate::mesh::srgb::encode))
+        .flat_map(|c| c.map(crate::srgb::encode))
         .collect()
 }
 

@@ -15,7 +15,7 @@ use std::path::Path;
 use exr::prelude::*;
 
 use super::{hit_attributes, Frame, RayGen};
-use crate::octree::file::write_atomic;
+use crate::io::write_atomic;
 use crate::octree::Octree;
 
 /// Write sRGB bytes (RGB, row-major) as PNG through a temporary file.

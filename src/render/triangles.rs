@@ -28,9 +28,8 @@ use obvhs::cwbvh::CwBvh;
 use rayon::prelude::*;
 
 use super::{Camera, RayGen, Shade};
-use crate::build::{fit_transform, BuildError};
 use crate::mesh::{AlphaMode, Mesh};
-use crate::octree::block::Transform;
+use crate::octree::transform::{fit_transform, Transform, ZeroExtent};
 
 const TILE: u32 = 8;
 /// Background of shaded images (as in [`super::shade`]).
@@ -212,7 +211,7 @@ fn node_hits(
 impl TriangleScene {
     /// Build the BVH of `mesh` (obvhs' PLOC builder, `medium_build` parameters) in the octree
     /// space of [`fit_transform`] of its bounds.
-    pub fn new(mesh: &Mesh) -> Result<TriangleScene, BuildError> {
+    pub fn new(mesh: &Mesh) -> Result<TriangleScene, ZeroExtent> {
         let start = Instant::now();
         let transform = fit_transform(mesh.bounds.0, mesh.bounds.1)?;
         let min = DVec3::from_array(transform.min);

@@ -182,7 +182,7 @@ pub struct View {
 }
 
 impl View {
-    pub fn new(cam: &Camera, t: &crate::octree::block::Transform, w: u32, h: u32) -> View {
+    pub fn new(cam: &Camera, t: &crate::octree::transform::Transform, w: u32, h: u32) -> View {
         let gen = RayGen::new(cam, t, w, h);
         let eye = DVec3::from_array(t.to_octree(cam.eye));
         let look = DVec3::from_array(t.to_octree(cam.look_at));
@@ -1917,8 +1917,8 @@ pub fn parse_bytes(s: &str) -> Option<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::octree::shapes::{generate, ShapeOptions, Sphere};
     use crate::octree::AttributeKind;
+    use crate::shapes::{generate, ShapeOptions, Sphere};
 
     fn sphere(dir: &Path, attributes: AttributeKind, uniform: bool, slice_bytes: usize) -> PathBuf {
         let mut tree = generate(
@@ -1936,7 +1936,7 @@ mod tests {
         if uniform {
             tree.make_uniform([200, 120, 40, 255]);
         }
-        let t = crate::octree::block::Transform::default();
+        let t = crate::octree::transform::Transform::default();
         let bytes = crate::octree::file::encode_with_slice_bytes(&tree, t, slice_bytes).unwrap();
         let path = dir.join(format!(
             "{}-{uniform}-{slice_bytes}.esvo",
@@ -2127,8 +2127,8 @@ mod tests {
                 let a = [r(), r(), r()];
                 let same = r() % 5 == 0;
                 let b = if same { a } else { [r(), r(), r()] };
-                let want = crate::octree::file::morton(level, a)
-                    .cmp(&crate::octree::file::morton(level, b));
+                let want = crate::octree::slice::morton(level, a)
+                    .cmp(&crate::octree::slice::morton(level, b));
                 assert_eq!(super::cmp_morton(a, b), want, "{a:?} {b:?}");
             }
         }

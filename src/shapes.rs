@@ -11,8 +11,8 @@ use glam::{DVec3, Vec3};
 use crate::contour::Contour;
 use crate::dxt::{self, Texel};
 
-use super::tree::{AttributeKind, TreeNode, VoxelTree};
-use super::MAX_LEVELS;
+use crate::octree::tree::{AttributeKind, TreeNode, VoxelTree};
+use crate::octree::MAX_LEVELS;
 
 /// A surface or solid that can say which voxels it touches.
 pub trait Shape: Sync {
