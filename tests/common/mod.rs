@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use glam::{DVec3, Vec3};
+use glam::DVec3;
 
 /// `../shared/scenes`, or `None` (with a note) outside CI when it is absent; under CI=true a
 /// missing folder fails the test.
@@ -35,6 +35,7 @@ pub fn esvo(args: &[&str]) -> std::process::Output {
 
 #[path = "../../src/test_rng.rs"]
 mod test_rng;
+#[allow(unused_imports)]
 pub use test_rng::Rng;
 
 /// Vertices and triangles.
