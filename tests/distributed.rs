@@ -68,7 +68,14 @@ fn generated_mesh(dir: &Path) -> PathBuf {
 }
 
 fn single(mesh: &Path, out: &Path, levels: u32) -> Vec<u8> {
-    let o = esvo(&["build", s(mesh), "-o", s(out), "--levels", &levels.to_string()]);
+    let o = esvo(&[
+        "build",
+        s(mesh),
+        "-o",
+        s(out),
+        "--levels",
+        &levels.to_string(),
+    ]);
     ok(&o, "single build");
     std::fs::read(out).unwrap()
 }
@@ -282,7 +289,16 @@ fn missing_stale_damaged_and_killed_shards_are_clear_errors() {
         vec!["build", "--plan", s(&d)],
         vec!["build", "--plan", s(&d), "--shard", "3/3"],
         vec!["build", "--plan", s(&d), "--shard", "x"],
-        vec!["build", s(&mesh), "--plan", s(&d), "--shards", "0", "--levels", "5"],
+        vec![
+            "build",
+            s(&mesh),
+            "--plan",
+            s(&d),
+            "--shards",
+            "0",
+            "--levels",
+            "5",
+        ],
         vec!["build", "--plan", s(&d), "--merge"],
     ] {
         let o = esvo(&args);
@@ -377,7 +393,10 @@ fn slurm_available() -> bool {
         .arg("-u")
         .output()
         .is_ok_and(|o| o.stdout.starts_with(b"0\n"));
-    let ok = root && ["slurmctld", "slurmd", "munged", "sbatch", "mungekey"].iter().all(|c| have(c));
+    let ok = root
+        && ["slurmctld", "slurmd", "munged", "sbatch", "mungekey"]
+            .iter()
+            .all(|c| have(c));
     if !ok {
         assert!(
             std::env::var("CI").as_deref() != Ok("true"),

@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
-use esvo::octree::{self, file, shapes, stats, AttributeKind};
+use esvo::octree::{self, file, stats, AttributeKind};
+use esvo::shapes;
 
 #[derive(Parser)]
 #[command(
@@ -444,10 +445,14 @@ fn shape(
             "--slice-kib {slice_kib}: expected 1..=1048576"
         )));
     }
-    let encoded =
-        file::encode_with_slice_bytes(&tree, octree::block::Transform::default(), slice_kib << 10)
-            .map_err(|e| Failure(format!("{}: {e}", out.display())))?;
-    file::write_atomic(out, &encoded).map_err(|e| Failure(format!("{}: {e}", out.display())))?;
+    let encoded = file::encode_with_slice_bytes(
+        &tree,
+        octree::transform::Transform::default(),
+        slice_kib << 10,
+    )
+    .map_err(|e| Failure(format!("{}: {e}", out.display())))?;
+    esvo::io::write_atomic(out, &encoded)
+        .map_err(|e| Failure(format!("{}: {e}", out.display())))?;
     let bytes = encoded.len() as u64;
     let voxels = tree.voxel_count();
     if json {
@@ -895,7 +900,10 @@ struct BuildArgs<'a> {
 }
 
 /// Load a mesh, printing its warnings; the warnings.
-fn load_mesh(path: &std::path::Path, strict: bool) -> Result<(esvo::mesh::Mesh, Vec<String>), Failure> {
+fn load_mesh(
+    path: &std::path::Path,
+    strict: bool,
+) -> Result<(esvo::mesh::Mesh, Vec<String>), Failure> {
     let mesh = esvo::mesh::load(path, &esvo::mesh::LoadOptions { strict })
         .map_err(|e| Failure(e.to_string()))?;
     let mut warnings = mesh.report.warnings.clone();
@@ -926,53 +934,103 @@ fn build_step(a: BuildArgs, dir: &std::path::Path) -> Result<(), Failure> {
     }
     if a.merge {
         if a.input.is_some() {
-            return Err(Failure("--merge takes the mesh from the plan: no MESH".into()));
+            return Err(Failure(
+                "--merge takes the mesh from the plan: no MESH".into(),
+            ));
         }
         let out = a.output.as_ref().expect("clap requires -o with --merge");
-        let r = with_bar(a.json, "merging", |p| {
-            p.slices.load(std::sync::atomic::Ordering::Relaxed) as f64
-        }, |p| pool.install(|| shard::merge(dir, out, p)), |p| p.slices_done.load(std::sync::atomic::Ordering::Relaxed) as f64)
+        let r = with_bar(
+            a.json,
+            "merging",
+            |p| p.slices.load(std::sync::atomic::Ordering::Relaxed) as f64,
+            |p| pool.install(|| shard::merge(dir, out, p)),
+            |p| p.slices_done.load(std::sync::atomic::Ordering::Relaxed) as f64,
+        )
         .map_err(fail)?;
         json(a.json, &r);
         if !a.json {
-            eprintln!("wrote {}: {} slices from {} shards, {} voxels, file {} bytes, {:.2} s", out.display(), r.slices, r.shards, r.voxels, r.file_bytes, r.seconds);
+            eprintln!(
+                "wrote {}: {} slices from {} shards, {} voxels, file {} bytes, {:.2} s",
+                out.display(),
+                r.slices,
+                r.shards,
+                r.voxels,
+                r.file_bytes,
+                r.seconds
+            );
         }
         return Ok(());
     }
     if let Some(s) = a.shard {
         if a.input.is_some() || a.output.is_some() {
-            return Err(Failure("--shard takes the mesh from the plan and writes into it: no MESH, no -o".into()));
+            return Err(Failure(
+                "--shard takes the mesh from the plan and writes into it: no MESH, no -o".into(),
+            ));
         }
         let (i, k) = shard::parse_shard(s).map_err(Failure)?;
         let m = shard::Manifest::read(dir).map_err(fail)?;
         let (mesh, _) = load_mesh(&m.mesh, m.strict)?;
         let work = m.shards.get(i as usize).map_or(0, |s| s.work).max(1) as f64;
-        let r = with_bar(a.json, "shard", |_| work, |p| pool.install(|| shard::build_shard(&m, &mesh, dir, i, k, p)), |p| p.work_done.load(std::sync::atomic::Ordering::Relaxed) as f64)
-            .map_err(fail)?;
+        let r = with_bar(
+            a.json,
+            "shard",
+            |_| work,
+            |p| pool.install(|| shard::build_shard(&m, &mesh, dir, i, k, p)),
+            |p| p.work_done.load(std::sync::atomic::Ordering::Relaxed) as f64,
+        )
+        .map_err(fail)?;
         json(a.json, &r);
         if !a.json {
-            eprintln!("wrote {}: shard {i}/{k}, {} slices, {} voxels, {} bytes, {:.2} s", r.output.display(), r.slices, r.voxels, r.bytes, r.seconds);
+            eprintln!(
+                "wrote {}: shard {i}/{k}, {} slices, {} voxels, {} bytes, {:.2} s",
+                r.output.display(),
+                r.slices,
+                r.voxels,
+                r.bytes,
+                r.seconds
+            );
         }
         return Ok(());
     }
     let Some(input) = a.input else {
-        return Err(Failure("--plan needs MESH (to plan), --shard I/K or --merge".into()));
+        return Err(Failure(
+            "--plan needs MESH (to plan), --shard I/K or --merge".into(),
+        ));
     };
     if a.output.is_some() {
-        return Err(Failure("--plan with MESH writes the plan only: -o goes with --merge".into()));
+        return Err(Failure(
+            "--plan with MESH writes the plan only: -o goes with --merge".into(),
+        ));
     }
     if a.opts.levels == 0 {
         return Err(Failure("--levels is required".into()));
     }
     let (mesh, _) = load_mesh(input, a.strict)?;
-    let slice_opts = esvo::build::slice::SliceOptions {
+    let slice_opts = esvo::build::build_slice::SliceOptions {
         dir: Some(dir.to_path_buf()),
         ..Default::default()
     };
     std::fs::create_dir_all(dir).map_err(|e| Failure(format!("{}: {e}", dir.display())))?;
-    let r = with_bar(a.json, "planning", |_| esvo::build::Progress::WORK as f64, |p| {
-        pool.install(|| shard::plan(&mesh, input, a.strict, &a.opts, &slice_opts, dir, a.shards, p))
-    }, |p| p.work_done.load(std::sync::atomic::Ordering::Relaxed) as f64)
+    let r = with_bar(
+        a.json,
+        "planning",
+        |_| esvo::build::Progress::WORK as f64,
+        |p| {
+            pool.install(|| {
+                shard::plan(
+                    &mesh,
+                    input,
+                    a.strict,
+                    &a.opts,
+                    &slice_opts,
+                    dir,
+                    a.shards,
+                    p,
+                )
+            })
+        },
+        |p| p.work_done.load(std::sync::atomic::Ordering::Relaxed) as f64,
+    )
     .map_err(fail)?;
     json(a.json, &r);
     if !a.json {
@@ -1000,7 +1058,11 @@ fn with_bar<T>(
                 show_build_progress(&bar, &progress, start.elapsed().as_secs_f64());
                 let t = total(&progress);
                 if t > 0.0 {
-                    bar.set_position((done(&progress) / t).min(1.0).mul_add(BUILD_BAR_STEPS as f64, 0.0) as u64);
+                    bar.set_position(
+                        (done(&progress) / t)
+                            .min(1.0)
+                            .mul_add(BUILD_BAR_STEPS as f64, 0.0) as u64,
+                    );
                 }
                 std::thread::sleep(std::time::Duration::from_millis(100));
             }
@@ -1018,7 +1080,9 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
         return build_step(a, dir);
     }
     let (Some(input), Some(output)) = (a.input, a.output) else {
-        return Err(Failure("esvo build needs MESH and -o OUT (or --plan DIR)".into()));
+        return Err(Failure(
+            "esvo build needs MESH and -o OUT (or --plan DIR)".into(),
+        ));
     };
     if a.opts.levels == 0 {
         return Err(Failure("--levels is required".into()));
@@ -1041,7 +1105,7 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
             }
         });
         // Build data goes next to the output (an unnamed file: nothing is left behind).
-        let slice_opts = esvo::build::slice::SliceOptions {
+        let slice_opts = esvo::build::build_slice::SliceOptions {
             dir: Some(
                 output
                     .parent()
@@ -1060,8 +1124,7 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
     };
     let (built, slices) = built.map_err(|e| fail(input, &e))?;
     bar.set_message("writing the file");
-    let bytes =
-        file::write(output, &built.tree, built.transform).map_err(|e| fail(output, &e))?;
+    let bytes = file::write(output, &built.tree, built.transform).map_err(|e| fail(output, &e))?;
     let octree = octree::layout(&built.tree, built.transform).map_err(|e| fail(output, &e))?;
     bar.finish_and_clear();
     let voxels = built.tree.voxel_count();
@@ -1200,7 +1263,7 @@ struct RenderArgs<'a> {
 
 fn camera_of(
     a: &RenderArgs,
-    t: &octree::block::Transform,
+    t: &octree::transform::Transform,
 ) -> Result<esvo::render::Camera, Failure> {
     use esvo::render::Camera;
     Ok(match (a.camera, a.eye, a.look_at) {

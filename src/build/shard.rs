@@ -30,12 +30,11 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::mesh::Mesh;
-use crate::octree::block::Transform;
+use crate::octree::transform::Transform;
 use crate::octree::{AttributeKind, MAX_LEVELS};
 
-use super::slice::{
-    join, morton, Done, Entry, Limits, Shared, SliceData, SliceOptions, SliceReport, Store,
-    NONE,
+use super::build_slice::{
+    join, morton, Done, Entry, Limits, Shared, SliceData, SliceOptions, SliceReport, Store, NONE,
 };
 use super::{finish, stage, BuildError, BuildOptions, Built, Ctx, Progress};
 
@@ -226,7 +225,9 @@ impl Manifest {
             return Err(bad(format!("format {} (expected {FORMAT})", m.format)));
         }
         if m.id() != m.plan_id {
-            return Err(bad("the plan id does not match the contents (edited?)".into()));
+            return Err(bad(
+                "the plan id does not match the contents (edited?)".into()
+            ));
         }
         m.options.build_options().map_err(bad)?;
         m.transform().map_err(bad)?;
@@ -257,9 +258,23 @@ pub fn mesh_fingerprint(mesh: &Mesh) -> String {
     let words = |h: &mut u64, w: &[u32]| *h = fnv(*h, bytemuck::cast_slice(w));
     for p in [&mesh.positions, &mesh.normals] {
         words(&mut h, &[p.len() as u32]);
-        words(&mut h, &p.iter().flat_map(|v| v.to_array()).map(f32::to_bits).collect::<Vec<_>>());
+        words(
+            &mut h,
+            &p.iter()
+                .flat_map(|v| v.to_array())
+                .map(f32::to_bits)
+                .collect::<Vec<_>>(),
+        );
     }
-    words(&mut h, &mesh.uvs.iter().flat_map(|v| v.to_array()).map(f32::to_bits).collect::<Vec<_>>());
+    words(
+        &mut h,
+        &mesh
+            .uvs
+            .iter()
+            .flat_map(|v| v.to_array())
+            .map(f32::to_bits)
+            .collect::<Vec<_>>(),
+    );
     words(
         &mut h,
         &mesh
@@ -270,10 +285,13 @@ pub fn mesh_fingerprint(mesh: &Mesh) -> String {
     );
     for m in &mesh.materials {
         words(&mut h, &m.base_color.to_array().map(f32::to_bits));
-        words(&mut h, &[
-            m.texture.map_or(NONE, |t| t),
-            m.alpha_texture.map_or(NONE, |t| t),
-        ]);
+        words(
+            &mut h,
+            &[
+                m.texture.map_or(NONE, |t| t),
+                m.alpha_texture.map_or(NONE, |t| t),
+            ],
+        );
         h = fnv(h, format!("{:?}", m.alpha_mode).as_bytes());
     }
     for t in &mesh.textures {
@@ -557,7 +575,13 @@ struct PartWriter {
 }
 
 impl PartWriter {
-    fn new(dir: &Path, name: &str, plan_id: u64, index: u32, shards: u32) -> Result<(PartWriter, Store), PlanError> {
+    fn new(
+        dir: &Path,
+        name: &str,
+        plan_id: u64,
+        index: u32,
+        shards: u32,
+    ) -> Result<(PartWriter, Store), PlanError> {
         let path = dir.join(name);
         let mut tmp = tempfile::Builder::new()
             .prefix(&format!(".{name}."))
@@ -606,7 +630,13 @@ struct Part {
     entries: Vec<PartEntry>,
 }
 
-fn open_part(path: &Path, plan_id: u64, index: u32, shards: u32, src: u32) -> Result<Part, PlanError> {
+fn open_part(
+    path: &Path,
+    plan_id: u64,
+    index: u32,
+    shards: u32,
+    src: u32,
+) -> Result<Part, PlanError> {
     let name = path.display();
     let rerun = if index == TOP_INDEX {
         "rerun the plan".to_string()
@@ -642,7 +672,8 @@ fn open_part(path: &Path, plan_id: u64, index: u32, shards: u32, src: u32) -> Re
         return Err(bad(format!("stale: holds shard {i}/{k}")));
     }
     let mut f = vec![0u8; FOOTER as usize];
-    file.seek(SeekFrom::Start(len - FOOTER)).map_err(io_at(path))?;
+    file.seek(SeekFrom::Start(len - FOOTER))
+        .map_err(io_at(path))?;
     file.read_exact(&mut f).map_err(io_at(path))?;
     let start = u64::from_le_bytes(f[..8].try_into().expect("8"));
     let (tlen, crc) = (word(&f, 8) as u64, word(&f, 12));
@@ -671,12 +702,20 @@ fn open_part(path: &Path, plan_id: u64, index: u32, shards: u32, src: u32) -> Re
     })
 }
 
-fn entries_to_part(entries: Vec<Entry>, planned: &dyn Fn(usize) -> Option<u32>, parent_of_root: &dyn Fn(usize) -> u32) -> Vec<PartEntry> {
+fn entries_to_part(
+    entries: Vec<Entry>,
+    planned: &dyn Fn(usize) -> Option<u32>,
+    parent_of_root: &dyn Fn(usize) -> u32,
+) -> Vec<PartEntry> {
     entries
         .into_iter()
         .enumerate()
         .map(|(i, e)| PartEntry {
-            parent: if e.parent == NONE { parent_of_root(i) } else { e.parent },
+            parent: if e.parent == NONE {
+                parent_of_root(i)
+            } else {
+                e.parent
+            },
             planned: planned(i),
             level: e.level,
             key: e.key,
@@ -703,7 +742,9 @@ pub fn plan(
 ) -> Result<PlanReport, PlanError> {
     let start = Instant::now();
     if shards == 0 || shards > 1 << 16 {
-        return Err(PlanError::Input(format!("--shards {shards}: expected 1..=65536")));
+        return Err(PlanError::Input(format!(
+            "--shards {shards}: expected 1..=65536"
+        )));
     }
     std::fs::create_dir_all(dir).map_err(io_at(dir))?;
     let mesh_abs = std::path::absolute(mesh_path).map_err(io_at(mesh_path))?;
@@ -863,7 +904,7 @@ pub fn plan(
         Err(e) => return Err(PlanError::Io(dir.join(MANIFEST), e)),
     }
     let slices_path = dir.join(SLICES);
-    crate::octree::file::write_atomic(&slices_path, &data).map_err(io_at(&slices_path))?;
+    crate::io::write_atomic(&slices_path, &data).map_err(io_at(&slices_path))?;
     // The plan's own fragments.
     let (writer, frags) = PartWriter::new(dir, TOP, id, TOP_INDEX, shards)?;
     let mut fixed = Vec::with_capacity(entries.len());
@@ -886,7 +927,7 @@ pub fn plan(
     let top_bytes = writer.finish(frags, &fixed)?;
     let json = serde_json::to_vec_pretty(&manifest).expect("manifest serialises");
     let mpath = dir.join(MANIFEST);
-    crate::octree::file::write_atomic(&mpath, &json).map_err(io_at(&mpath))?;
+    crate::io::write_atomic(&mpath, &json).map_err(io_at(&mpath))?;
     progress.stage.store(stage::DONE, Ordering::Relaxed);
     let mean = manifest.work as f64 / shards as f64;
     let (cpu, rss) = process_usage();
@@ -898,7 +939,11 @@ pub fn plan(
         shards,
         top_slices: manifest.top_slices,
         planned_slices: pending.len() as u32,
-        shard_slices: manifest.shards.iter().map(|s| s.slices.len() as u32).collect(),
+        shard_slices: manifest
+            .shards
+            .iter()
+            .map(|s| s.slices.len() as u32)
+            .collect(),
         shard_work: manifest
             .shards
             .iter()
@@ -929,8 +974,12 @@ pub fn parse_shard(s: &str) -> Result<(u32, u32), String> {
         .split_once('/')
         .ok_or_else(|| format!("--shard {s}: expected I/K (e.g. 0/8)"))?;
     let (i, k) = (
-        i.trim().parse::<u32>().map_err(|_| format!("--shard {s}: I is not a number"))?,
-        k.trim().parse::<u32>().map_err(|_| format!("--shard {s}: K is not a number"))?,
+        i.trim()
+            .parse::<u32>()
+            .map_err(|_| format!("--shard {s}: I is not a number"))?,
+        k.trim()
+            .parse::<u32>()
+            .map_err(|_| format!("--shard {s}: K is not a number"))?,
     );
     if i >= k {
         return Err(format!("--shard {s}: expected 0 <= I < K"));
@@ -975,11 +1024,11 @@ pub fn build_shard(
     let opts = m.options.build_options().map_err(PlanError::Input)?;
     let plan = &m.shards[index as usize];
     let (ctx, _) = Ctx::new(mesh, &opts, progress)?;
-    let id = u64::from_str_radix(&m.plan_id, 16).map_err(|_| PlanError::Input("bad plan id".into()))?;
+    let id =
+        u64::from_str_radix(&m.plan_id, 16).map_err(|_| PlanError::Input("bad plan id".into()))?;
     let spath = dir.join(SLICES);
-    let mut sfile = File::open(&spath).map_err(|e| {
-        PlanError::Input(format!("{}: {e}; rerun the plan", spath.display()))
-    })?;
+    let mut sfile = File::open(&spath)
+        .map_err(|e| PlanError::Input(format!("{}: {e}; rerun the plan", spath.display())))?;
     let store = Store::new(None).map_err(|e| PlanError::Io(std::env::temp_dir(), e))?;
     let limits = Limits {
         levels: opts.levels,
@@ -1008,7 +1057,9 @@ pub fn build_shard(
         if format!("{key:032x}") != p.key || data.level != p.level {
             return Err(bad("not the slice the manifest names"));
         }
-        let at = store.put(&b).map_err(|e| PlanError::Io(std::env::temp_dir(), e))?;
+        let at = store
+            .put(&b)
+            .map_err(|e| PlanError::Io(std::env::temp_dir(), e))?;
         entries.push(Entry {
             at,
             parent: NONE,
@@ -1062,11 +1113,9 @@ pub fn build_shard(
     let slices = entries.len() as u64;
     let voxels = entries.iter().map(|e| e.report.voxels).sum();
     let output_bytes = entries.iter().map(|e| e.report.bytes).sum();
-    let part = entries_to_part(
-        entries,
-        &|i| (i < n).then(|| plan.slices[i].entry),
-        &|i| plan.slices[i].parent,
-    );
+    let part = entries_to_part(entries, &|i| (i < n).then(|| plan.slices[i].entry), &|i| {
+        plan.slices[i].parent
+    });
     let bytes = writer.finish(frags, &part)?;
     progress.stage.store(stage::DONE, Ordering::Relaxed);
     let (cpu, rss) = process_usage();
@@ -1110,7 +1159,8 @@ pub fn merge_tree(dir: &Path, progress: &Progress) -> Result<(Built, MergeReport
     let m = Manifest::read(dir)?;
     let opts = m.options.build_options().map_err(PlanError::Input)?;
     let transform = m.transform().map_err(PlanError::Input)?;
-    let id = u64::from_str_radix(&m.plan_id, 16).map_err(|_| PlanError::Input("bad plan id".into()))?;
+    let id =
+        u64::from_str_radix(&m.plan_id, 16).map_err(|_| PlanError::Input("bad plan id".into()))?;
     let k = m.shards.len() as u32;
     let top = open_part(&dir.join(TOP), id, TOP_INDEX, k, 0)?;
     let mut parts = vec![];
@@ -1122,7 +1172,10 @@ pub fn merge_tree(dir: &Path, progress: &Progress) -> Result<(Built, MergeReport
     let mut entries: Vec<Entry> = Vec::with_capacity(top.entries.len());
     for (i, e) in top.entries.iter().enumerate() {
         if e.parent != NONE && e.parent as usize >= i {
-            return Err(PlanError::Input(format!("{}: corrupt: slice {i}'s parent", name(&top))));
+            return Err(PlanError::Input(format!(
+                "{}: corrupt: slice {i}'s parent",
+                name(&top)
+            )));
         }
         entries.push(Entry {
             at: (0, 0),
@@ -1134,7 +1187,10 @@ pub fn merge_tree(dir: &Path, progress: &Progress) -> Result<(Built, MergeReport
         });
     }
     let mut top_parts = top;
-    for (i, e) in std::mem::take(&mut top_parts.entries).into_iter().enumerate() {
+    for (i, e) in std::mem::take(&mut top_parts.entries)
+        .into_iter()
+        .enumerate()
+    {
         entries[i].done = e.done;
     }
     let mut part_bytes = top_parts.len;
@@ -1142,9 +1198,7 @@ pub fn merge_tree(dir: &Path, progress: &Progress) -> Result<(Built, MergeReport
         part_bytes += part.len;
         let plan = &m.shards[s];
         let pname = name(part);
-        let bad = |what: String| {
-            PlanError::Input(format!("{pname}: {what}; rerun shard {s}/{k}"))
-        };
+        let bad = |what: String| PlanError::Input(format!("{pname}: {what}; rerun shard {s}/{k}"));
         let list = std::mem::take(&mut part.entries);
         let mut seen = vec![false; plan.slices.len()];
         let mut global = Vec::with_capacity(list.len());
@@ -1220,7 +1274,9 @@ pub fn merge_tree(dir: &Path, progress: &Progress) -> Result<(Built, MergeReport
     let files = Mutex::new(files);
     let failure: Mutex<Option<String>> = Mutex::new(None);
     let get = |src: u32, (at, len): (u64, u32)| -> std::io::Result<Vec<u8>> {
-        let mut f = files.lock().map_err(|_| std::io::Error::other("poisoned"))?;
+        let mut f = files
+            .lock()
+            .map_err(|_| std::io::Error::other("poisoned"))?;
         let (path, file) = &mut f[src as usize];
         let mut b = vec![0u8; len as usize];
         file.seek(SeekFrom::Start(at))?;
@@ -1244,7 +1300,9 @@ pub fn merge_tree(dir: &Path, progress: &Progress) -> Result<(Built, MergeReport
         }
         Ok(b)
     };
-    progress.slices.store(entries.len() as u64, Ordering::Relaxed);
+    progress
+        .slices
+        .store(entries.len() as u64, Ordering::Relaxed);
     progress.stage.store(stage::SLICES, Ordering::Relaxed);
     let slices = entries.len() as u64;
     let frag = if m.triangles > 0 {
@@ -1252,7 +1310,10 @@ pub fn merge_tree(dir: &Path, progress: &Progress) -> Result<(Built, MergeReport
         if let Some(msg) = failure.lock().expect("failure").take() {
             return Err(PlanError::Input(msg));
         }
-        Some(r.map_err(|e| PlanError::Input(format!("{}: {e}", dir.display())))?.0)
+        Some(
+            r.map_err(|e| PlanError::Input(format!("{}: {e}", dir.display())))?
+                .0,
+        )
     } else {
         None
     };
