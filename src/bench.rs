@@ -9,7 +9,7 @@ use std::sync::atomic::AtomicU64;
 use crate::build::{self, BuildOptions};
 use crate::compare::{diff_aux, diff_png};
 use crate::mesh::{self, LoadOptions};
-use crate::render::{self, output, triangles as tr, Backend, Camera, RayGen, RenderOptions, Shade};
+use crate::render::{self, output, triangles as tr, Backend, Camera, Shade, Tracer, TracerOptions};
 
 /// One measured configuration (means over the cameras).
 #[derive(Clone, Debug, serde::Serialize)]
@@ -131,31 +131,23 @@ pub fn run(
                 crate::octree::validate::validate(&o).map_err(|e| e.to_string())?;
                 let voxels = b.tree.voxel_count();
                 let leaf = (b.transform.size * (-(level as f64)).exp2()) as f32;
-                let frame_opts = |camera: &Camera, backend, beam, contours| RenderOptions {
-                    width: w,
-                    height: h,
-                    camera: *camera,
+                let tracer_opts = |backend, beam, contours| TracerOptions {
                     backend,
                     beam,
                     contours,
-                    lod: 1.0,
+                    ..Default::default()
                 };
                 // Errors: from the packet backend with the beam (all variants give the same hits).
                 let (mut hm, mut d50, mut d99, mut flip) = (vec![], vec![], vec![], vec![]);
+                let mut errors = Tracer::new(&o, tracer_opts(Backend::Cpu, true, true))
+                    .map_err(|e| e.to_string())?;
                 for (i, cam) in cams.iter().enumerate() {
-                    let ro = frame_opts(cam, Backend::Cpu, true, true);
-                    let f = render::render(&o, &ro);
+                    let f = errors.render(&o, cam, w, h).map_err(|e| e.to_string())?;
                     let (png, exr) = (
                         tmp.join(format!("{name}-{i}-voxels.png")),
                         tmp.join(format!("{name}-{i}-voxels.exr")),
                     );
-                    output::write_png(
-                        &png,
-                        w,
-                        h,
-                        &render::to_srgb8(&render::shade(&o, &f, &ro, Shade::Color)),
-                    )?;
-                    output::write_aux(&exr, &o, &f, &RayGen::new(cam, &o.transform, w, h))?;
+                    f.write(&o, &png, Some(&exr))?;
                     let a = diff_aux(
                         &exr,
                         &tmp.join(format!("{name}-{i}-triangles.exr")),
@@ -169,16 +161,25 @@ pub fn run(
                     d99.push(a.depth_voxels_p99.unwrap_or(0.0));
                     flip.push(p.flip_mean);
                 }
-                for backend in [Backend::CpuScalar, Backend::Cpu] {
+                let mut backends = vec![Backend::CpuScalar, Backend::Cpu];
+                if opts.vulkan {
+                    backends.push(Backend::Vulkan);
+                }
+                for backend in backends {
+                    let mut tracer = Tracer::new(&o, tracer_opts(backend, false, contours))
+                        .map_err(|e| e.to_string())?;
                     for beam in [false, true] {
+                        tracer
+                            .set_options(tracer_opts(backend, beam, contours))
+                            .map_err(|e| e.to_string())?;
                         let (mut speeds, mut tri) = (Vec::new(), Vec::new());
                         for cam in &cams {
-                            let ro = frame_opts(cam, backend, beam, contours);
                             let (v, t) = side_by_side(
                                 opts.repeat,
                                 || {
-                                    let f = render::render(&o, &ro);
-                                    Ok(f.counters.rays as f64 / f.seconds / 1e6)
+                                    let f =
+                                        tracer.trace(&o, cam, w, h).map_err(|e| e.to_string())?;
+                                    Ok(f.mrays_per_s())
                                 },
                                 || tri_frame(cam),
                             )?;
@@ -215,45 +216,33 @@ pub fn run(
                         ));
                     }
                 }
-                if opts.vulkan {
-                    let mut gpu =
-                        crate::gpu_trace::VulkanTracer::new(&o, None).map_err(|e| e.to_string())?;
-                    for beam in [false, true] {
-                        let (mut speeds, mut tri) = (Vec::new(), Vec::new());
-                        for cam in &cams {
-                            let ro = frame_opts(cam, Backend::Cpu, beam, contours);
-                            let (v, t) = side_by_side(
-                                opts.repeat,
-                                || {
-                                    let g =
-                                        gpu.render(&ro, Shade::Color).map_err(|e| e.to_string())?;
-                                    let secs = g.kernel_seconds.unwrap_or(g.frame.seconds);
-                                    Ok(g.frame.counters.rays as f64 / secs / 1e6)
-                                },
-                                || tri_frame(cam),
-                            )?;
-                            speeds.push(v);
-                            tri.push(t);
-                        }
-                        let (mrays, tri_mrays) = (mean(&speeds), mean(&tri));
-                        rows.push(BenchRow {
-                            backend: "vulkan".into(),
-                            beam,
-                            mrays_per_s: mrays,
-                            triangle_mrays_per_s: tri_mrays,
-                            speed_ratio: mrays / tri_mrays.max(1e-12),
-                            ..rows.last().expect("a CPU row of this variant").clone()
-                        });
-                        step(&format!(
-                            "{name}: level {level} {variant} vulkan beam {}",
-                            if beam { "on" } else { "off" }
-                        ));
-                    }
-                }
             }
         }
     }
     Ok(rows)
+}
+
+/// The `--json` object of `esvo bench` (docs/CLI.md): the files written and the rows.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BenchReport {
+    pub output: PathBuf,
+    pub csv: PathBuf,
+    pub json: PathBuf,
+    pub plot: PathBuf,
+    pub rows: Vec<BenchRow>,
+}
+
+impl BenchReport {
+    /// The report of `rows` written into `dir` by [`write_outputs`].
+    pub fn new(dir: &Path, rows: Vec<BenchRow>) -> BenchReport {
+        BenchReport {
+            output: dir.to_path_buf(),
+            csv: dir.join("bench.csv"),
+            json: dir.join("bench.json"),
+            plot: dir.join("bench.png"),
+            rows,
+        }
+    }
 }
 
 /// Write `bench.csv`, `bench.json` and `bench.png` into `dir`.

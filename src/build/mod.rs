@@ -20,6 +20,7 @@
 //! far a build is.
 
 pub mod clip;
+pub mod report;
 pub mod shaper;
 pub mod slice;
 

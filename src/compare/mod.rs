@@ -36,6 +36,9 @@ pub enum CompareError {
         b: PathBuf,
         b_size: (u32, u32),
     },
+    /// A PNG compared with an EXR (or the other way round).
+    #[error("{} and {}: both must be PNG or both EXR", .a.display(), .b.display())]
+    Kinds { a: PathBuf, b: PathBuf },
     /// An output (heat map) could not be written.
     #[error("{}: cannot write: {message}", .file.display())]
     Write { file: PathBuf, message: String },
@@ -114,4 +117,96 @@ impl Thresholds {
     pub fn check(&self, png: Option<&PngDiff>, aux: Option<&AuxDiff>) -> bool {
         self.failures(png, aux).is_empty()
     }
+}
+
+/// Compare the files `a` and `b` (the reference), two PNGs ([`diff_png`]; `heatmap`: write the
+/// FLIP heat map there) or two aux EXRs ([`diff_aux`]; `leaf_voxel`: the leaf voxel's world
+/// size, for depth errors in voxels), against `thresholds`: `esvo diff`.
+pub fn diff_files(
+    a: &Path,
+    b: &Path,
+    heatmap: Option<&Path>,
+    thresholds: &Thresholds,
+    leaf_voxel: Option<f32>,
+) -> Result<DiffReport, CompareError> {
+    let ext = |p: &Path| {
+        p.extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+    };
+    let (ea, eb) = (ext(a), ext(b));
+    if ea != eb {
+        return Err(CompareError::Kinds {
+            a: a.to_path_buf(),
+            b: b.to_path_buf(),
+        });
+    }
+    let (png, aux) = match ea.as_deref() {
+        Some("png") => (Some(diff_png(a, b)?), None),
+        Some("exr") => (None, Some(diff_aux(a, b, leaf_voxel)?)),
+        _ => {
+            return Err(CompareError::Format {
+                file: a.to_path_buf(),
+                message: "expected a .png or .exr file".into(),
+            })
+        }
+    };
+    if let (Some(p), Some(out)) = (&png, heatmap) {
+        p.write_heatmap(out)?;
+    }
+    let failures = thresholds.failures(png.as_ref(), aux.as_ref());
+    Ok(DiffReport {
+        pass: failures.is_empty(),
+        failures,
+        png: png.map(|diff| PngPair {
+            diff,
+            hit_mismatch: None,
+            depth_error_p50: None,
+            depth_error_p99: None,
+            same_voxel: None,
+        }),
+        aux: aux.map(|diff| AuxPair {
+            diff,
+            flip_mean: None,
+            flip_p99: None,
+            psnr: None,
+        }),
+    })
+}
+
+/// The `--json` object of `esvo diff` (docs/CLI.md): the pass, the failed criteria and the
+/// statistics of the pair, with the headline statistics of the other kind of pair `null`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct DiffReport {
+    pub pass: bool,
+    /// One line per failed criterion ([`Thresholds::failures`]).
+    pub failures: Vec<String>,
+    #[serde(flatten)]
+    pub png: Option<PngPair>,
+    #[serde(flatten)]
+    pub aux: Option<AuxPair>,
+}
+
+/// [`DiffReport`] of two PNGs (`psnr` is `null` for identical images: serde_json writes
+/// infinity as `null`).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PngPair {
+    #[serde(flatten)]
+    pub diff: PngDiff,
+    /// Always `null`: aux statistics.
+    pub hit_mismatch: Option<f64>,
+    pub depth_error_p50: Option<f64>,
+    pub depth_error_p99: Option<f64>,
+    pub same_voxel: Option<f64>,
+}
+
+/// [`DiffReport`] of two aux EXRs.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct AuxPair {
+    #[serde(flatten)]
+    pub diff: AuxDiff,
+    /// Always `null`: PNG statistics.
+    pub flip_mean: Option<f64>,
+    pub flip_p99: Option<f64>,
+    pub psnr: Option<f64>,
 }

@@ -42,6 +42,12 @@ const HIT_WORDS: usize = 8;
 /// Longest wait for one submission.
 const TIMEOUT_S: u64 = 120;
 
+/// The `--json` object of `esvo devices` (docs/CLI.md).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct DevicesReport {
+    pub devices: Vec<DeviceInfo>,
+}
+
 /// Every Vulkan device the loader sees.
 pub fn list_devices() -> Result<Vec<DeviceInfo>, GpuError> {
     let inst = Instance::new()?;

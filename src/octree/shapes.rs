@@ -397,3 +397,81 @@ impl Shape for VoxelSet {
         ]
     }
 }
+
+/// The shapes of `esvo shape`, in the unit cube.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Builtin {
+    /// A sphere surface of radius 0.4 at the centre.
+    Sphere,
+    /// A solid box from 0.3 to 0.7.
+    Box,
+    /// A plane through the centre, tilted.
+    Plane,
+}
+
+impl Builtin {
+    /// The octree of this shape.
+    pub fn generate(self, opts: ShapeOptions) -> VoxelTree {
+        match self {
+            Builtin::Sphere => generate(
+                &Sphere {
+                    center: DVec3::splat(0.5),
+                    radius: 0.4,
+                },
+                opts,
+            ),
+            Builtin::Box => generate(
+                &SolidBox {
+                    min: DVec3::splat(0.3),
+                    max: DVec3::splat(0.7),
+                },
+                opts,
+            ),
+            Builtin::Plane => generate(
+                &Plane {
+                    normal: DVec3::new(0.3, 1.0, 0.2).normalize(),
+                    offset: 0.5,
+                },
+                opts,
+            ),
+        }
+    }
+
+    /// `esvo shape`: generate the shape and write it to `output` atomically in slices of about
+    /// `slice_bytes` payload. Errors name the file.
+    pub fn write(
+        self,
+        opts: ShapeOptions,
+        slice_bytes: usize,
+        output: &std::path::Path,
+    ) -> Result<ShapeReport, String> {
+        let start = std::time::Instant::now();
+        let tree = self.generate(opts);
+        let at = |e: &dyn std::fmt::Display| format!("{}: {e}", output.display());
+        let encoded = crate::octree::file::encode_with_slice_bytes(
+            &tree,
+            crate::octree::block::Transform::default(),
+            slice_bytes,
+        )
+        .map_err(|e| at(&e))?;
+        crate::octree::file::write_atomic(output, &encoded).map_err(|e| at(&e))?;
+        Ok(ShapeReport {
+            output: output.to_path_buf(),
+            levels: opts.levels,
+            voxels: tree.voxel_count(),
+            bytes: encoded.len() as u64,
+            seconds: start.elapsed().as_secs_f64(),
+        })
+    }
+}
+
+/// The `--json` object of `esvo shape` (docs/CLI.md).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ShapeReport {
+    pub output: std::path::PathBuf,
+    pub levels: u32,
+    pub voxels: u64,
+    /// File size.
+    pub bytes: u64,
+    pub seconds: f64,
+}

@@ -313,3 +313,13 @@ mod tests {
         }
     }
 }
+
+/// The `--json` object of `esvo inspect` (docs/CLI.md): the [`Report`], and with `--slices`
+/// the slice directory.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct InspectReport {
+    #[serde(flatten)]
+    pub report: Report,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub slice_list: Option<Vec<crate::octree::file::SliceInfo>>,
+}

@@ -3,19 +3,30 @@
 //! (paper §6). The output buffers (hits, depths, normals) feed the PNG, the auxiliary EXR and
 //! `esvo diff`.
 
+pub mod beam;
+pub mod blur;
 pub mod camera;
 pub mod output;
+pub mod shade;
+pub mod tracer;
 pub mod triangles;
 
-use glam::{DVec3, Vec3};
+use glam::DVec3;
 use rayon::prelude::*;
 
 use crate::cpu_trace::{self, Counters, Hit, PacketBackend, PacketStats, Ray, TraceOptions};
 use crate::octree::Octree;
 
+use beam::{beam_pass, moved, trace_from};
+pub use beam::{BEAM_BLOCK, BEAM_LOD};
+pub use blur::blur;
 pub use camera::{Camera, RayGen};
+pub use shade::{hit_attributes, shade, to_srgb8, Shade, BACKGROUND};
+pub use tracer::{load_octree, RenderReport, Rendered, TraceError, Traced, Tracer, TracerOptions};
 
-/// Which ray caster runs.
+/// Which ray caster runs. [`Tracer`] runs each; [`render`] is the CPU frame loop, which
+/// traces [`Backend::Vulkan`] frames with the packet traversal (the rays and hit records the
+/// device makes).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Backend {
@@ -23,26 +34,19 @@ pub enum Backend {
     Cpu,
     /// The scalar reference traversal.
     CpuScalar,
+    /// The Vulkan compute ray caster ([`crate::gpu_trace`]).
+    Vulkan,
 }
 
 impl Backend {
+    /// The name the command line and the reports use.
     pub fn name(self) -> &'static str {
         match self {
             Backend::Cpu => "cpu",
             Backend::CpuScalar => "cpu-scalar",
+            Backend::Vulkan => "vulkan",
         }
     }
-}
-
-/// What to show.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Shade {
-    /// Voxel colour with headlight Lambert shading.
-    Color,
-    Normal,
-    Depth,
-    Iterations,
-    Level,
 }
 
 /// How to render.
@@ -58,14 +62,9 @@ pub struct RenderOptions {
     pub lod: f32,
 }
 
-/// Side of a beam block in pixels.
-pub const BEAM_BLOCK: u32 = 4;
+const TILE: u32 = 8;
 // The packet loop of `render` takes one beam distance per 4x4 block of a tile.
 const _: () = assert!(BEAM_BLOCK == 4 && TILE.is_multiple_of(BEAM_BLOCK));
-/// LOD footprint of beam rays in pixels: 2·√2 block sizes, so geometry cannot slip between
-/// the corner rays.
-pub const BEAM_LOD: f32 = BEAM_BLOCK as f32 * 2.83;
-const TILE: u32 = 8;
 
 /// One tile's counters, capped-ray count and packet statistics.
 type TileResult = (CounterSums, u64, PacketStats);
@@ -119,127 +118,6 @@ impl CounterSums {
         self.pop += o.pop;
         self.beam_rays += o.beam_rays;
     }
-}
-
-/// `ray` re-parameterised to start at `t0`: origin moved there, footprint kept consistent.
-fn moved(ray: &Ray, t0: f32) -> Ray {
-    if t0 <= 0.0 {
-        return *ray;
-    }
-    Ray {
-        origin: ray.origin + ray.dir * t0,
-        origin_size: ray.origin_size + t0 * ray.dir_size,
-        t_max: ray.t_max - t0,
-        ..*ray
-    }
-}
-
-/// Trace `ray` starting at `t0` (its origin moved there, footprint kept consistent).
-fn trace_from(
-    o: &Octree,
-    ray: &Ray,
-    t0: f32,
-    opts: &TraceOptions,
-    c: &mut Counters,
-) -> (Option<Hit>, bool) {
-    let t0 = t0.max(0.0);
-    let (hit, capped) = cpu_trace::trace_counted(o, &moved(ray, t0), opts, c);
-    (hit.map(|h| Hit { t: h.t + t0, ..h }), capped)
-}
-
-/// The beam pass: for each 4×4 block corner, a conservative distance that no geometry of the
-/// block's rays lies before (`+∞` where the corner ray misses). Traced by the frame's backend,
-/// a row of corners at a time.
-fn beam_pass(
-    o: &Octree,
-    gen: &RayGen,
-    backend: Backend,
-    w: u32,
-    h: u32,
-    sums: &mut CounterSums,
-) -> (Vec<f32>, u32) {
-    let cw = w.div_ceil(BEAM_BLOCK) + 1;
-    let ch = h.div_ceil(BEAM_BLOCK) + 1;
-    let opts = TraceOptions {
-        contours: false,
-        ..Default::default()
-    };
-    // Bands of 4 corner rows, traced in 4x4 blocks of corners (one 16-lane packet, or two of
-    // 8), as the fine pass traces pixels: coherent packets.
-    let bands: Vec<(Vec<f32>, CounterSums)> = (0..ch.div_ceil(4))
-        .into_par_iter()
-        .map(|band| {
-            let mut s = CounterSums::default();
-            let mut c = Counters::default();
-            let j0 = band * 4;
-            let rows = (ch - j0).min(4);
-            // Lane l of block b holds corner (i, j0 + jj).
-            let corner = |k: usize| {
-                let (b, l) = (k as u32 / 16, k as u32 % 16);
-                (b * 4 + l % 4, l / 4)
-            };
-            let mut rays = vec![Ray::idle(); (cw.div_ceil(4) * 16) as usize];
-            let corner_rows: [DVec3; 4] =
-                std::array::from_fn(|k| gen.row(((j0 + k as u32) * BEAM_BLOCK) as f64));
-            for (b, block) in rays.chunks_mut(16).enumerate() {
-                let columns: [DVec3; 4] = std::array::from_fn(|k| {
-                    gen.column(((b as u32 * 4 + k as u32) * BEAM_BLOCK) as f64)
-                });
-                let dirs = RayGen::block_dirs(&columns, &corner_rows);
-                for (l, ray) in block.iter_mut().enumerate() {
-                    let (i, jj) = corner(b * 16 + l);
-                    if i < cw && jj < rows {
-                        *ray = gen.ray_along(dirs[l], BEAM_LOD);
-                    }
-                }
-            }
-            s.beam_rays += (cw * rows) as u64;
-            let hits: Vec<Option<Hit>> = match backend {
-                Backend::CpuScalar => rays
-                    .iter()
-                    .map(|ray| {
-                        if ray.t_max < 0.0 {
-                            None
-                        } else {
-                            cpu_trace::trace_counted(o, ray, &opts, &mut c).0
-                        }
-                    })
-                    .collect(),
-                Backend::Cpu => {
-                    let mut out = vec![None; rays.len()];
-                    let mut stats = PacketStats::default();
-                    cpu_trace::trace_rays_with(
-                        PacketBackend::detect(),
-                        o,
-                        &rays,
-                        &opts,
-                        &mut out,
-                        &mut stats,
-                        Some(&mut c),
-                    );
-                    out
-                }
-            };
-            let mut t = vec![f32::INFINITY; (cw * rows) as usize];
-            for (k, hit) in hits.into_iter().enumerate() {
-                let (i, jj) = corner(k);
-                if i < cw && jj < rows {
-                    if let Some(hit) = hit {
-                        t[(jj * cw + i) as usize] =
-                            (hit.t - 0.5 * (-(hit.level as f32)).exp2()).max(0.0);
-                    }
-                }
-            }
-            s.add(&c);
-            (t, s)
-        })
-        .collect();
-    let mut out = Vec::with_capacity((cw * ch) as usize);
-    for (t, s) in bands {
-        out.extend(t);
-        sums.merge(&s);
-    }
-    (out, cw)
 }
 
 /// A frame's `n` pixels, all `None`, written by all threads at once: a frame is tens of MB of
@@ -300,7 +178,7 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                     }
                 }
             }
-            Backend::Cpu => {
+            Backend::Cpu | Backend::Vulkan => {
                 // Blocks of 4x4 pixels (one 16-lane packet, or two 8-lane packets of
                 // 4x2), traced with several packets in flight; lanes outside the image or
                 // skipped by the beam idle.
@@ -393,44 +271,8 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
         scale: gen.scale,
         pixel_angle: gen.pixel_angle,
         capped,
-        simd_efficiency: (opts.backend == Backend::Cpu).then(|| stats.simd_efficiency()),
+        simd_efficiency: (opts.backend != Backend::CpuScalar).then(|| stats.simd_efficiency()),
     }
-}
-
-/// Colour and normal of a hit voxel (white and the view-facing normal without attributes).
-pub fn hit_attributes(o: &Octree, hit: &Hit, view: Vec3) -> ([u8; 4], Vec3) {
-    o.voxel_attributes(hit.node, hit.child)
-        .unwrap_or(([255, 255, 255, 255], -view))
-}
-
-fn heat(v: f32) -> [f32; 3] {
-    let v = v.clamp(0.0, 1.0);
-    [
-        (1.5 - (4.0 * v - 3.0).abs()).clamp(0.0, 1.0),
-        (1.5 - (4.0 * v - 2.0).abs()).clamp(0.0, 1.0),
-        (1.5 - (4.0 * v - 1.0).abs()).clamp(0.0, 1.0),
-    ]
-}
-
-/// Headlight Lambert factor of the colour shading: `0.15 + 0.85·|n·(−d)|`.
-pub(crate) fn lambert(n: Vec3, d: Vec3) -> f32 {
-    0.15 + 0.85 * n.dot(-d).abs()
-}
-
-/// False colour of a unit normal: `(n + 1) / 2` as sRGB bytes, back in linear RGB.
-pub(crate) fn normal_color(n: Vec3) -> [f32; 3] {
-    let n = n * 0.5 + 0.5;
-    [n.x, n.y, n.z].map(|c| crate::mesh::srgb::decode((c * 255.0) as u8))
-}
-
-/// Grey of the depth shading: near white, far dark, over the frame's hit range.
-pub(crate) fn depth_gray(t: f32, tmin: f32, tmax: f32) -> [f32; 3] {
-    let v = if tmax > tmin {
-        1.0 - (t - tmin) / (tmax - tmin)
-    } else {
-        1.0
-    };
-    [v * v; 3]
 }
 
 /// Average `n`×`n` blocks of a `width`×`height` linear RGB image (a box filter: supersampling's
@@ -463,111 +305,6 @@ pub fn downsample(
         })
         .collect::<Vec<_>>()
         .into()
-}
-
-/// Shade a frame into linear RGB (background: dark grey-blue).
-pub fn shade(o: &Octree, f: &Frame, opts: &RenderOptions, mode: Shade) -> Vec<[f32; 3]> {
-    let gen = RayGen::new(&opts.camera, &o.transform, f.width, f.height);
-    let (mut tmin, mut tmax) = (f32::INFINITY, 0.0f32);
-    for h in f.hits.iter().flatten() {
-        tmin = tmin.min(h.t);
-        tmax = tmax.max(h.t);
-    }
-    f.hits
-        .par_iter()
-        .enumerate()
-        .map(|(i, hit)| {
-            let Some(hit) = hit else {
-                return [0.05, 0.06, 0.09];
-            };
-            let (x, y) = (i as u32 % f.width, i as u32 / f.width);
-            let d = gen.ray(x as f64 + 0.5, y as f64 + 0.5, 0.0).dir;
-            match mode {
-                Shade::Color => {
-                    let (c, n) = hit_attributes(o, hit, d);
-                    let lambert = lambert(n, d);
-                    [
-                        crate::mesh::srgb::decode(c[0]) * lambert,
-                        crate::mesh::srgb::decode(c[1]) * lambert,
-                        crate::mesh::srgb::decode(c[2]) * lambert,
-                    ]
-                }
-                Shade::Normal => normal_color(hit_attributes(o, hit, d).1),
-                Shade::Depth => depth_gray(hit.t, tmin, tmax),
-                Shade::Iterations => heat(hit.iterations as f32 / 100.0),
-                Shade::Level => heat(hit.level as f32 / 16.0),
-            }
-        })
-        .collect()
-}
-
-/// The post-process blur of paper §6: each pixel averages a disc whose radius is its voxel's
-/// projected size in pixels, shrunk to any smaller radius it meets (no bleeding from finer
-/// voxels). Pixels whose voxel is at most one pixel wide are copied.
-pub fn blur(f: &Frame, rgb: &[[f32; 3]]) -> Vec<[f32; 3]> {
-    const MAX_R: i32 = 24;
-    let radius: Vec<f32> = f
-        .hits
-        .iter()
-        .map(|h| match h {
-            Some(h) => ((-(h.level as f32)).exp2() / (h.t.max(1e-30) * f.pixel_angle))
-                .clamp(1.0, MAX_R as f32),
-            None => 1.0,
-        })
-        .collect();
-    let mut offsets: Vec<(i32, i32, f32)> = Vec::new();
-    for dy in -MAX_R..=MAX_R {
-        for dx in -MAX_R..=MAX_R {
-            let d = ((dx * dx + dy * dy) as f32).sqrt();
-            if d <= MAX_R as f32 {
-                offsets.push((dx, dy, d));
-            }
-        }
-    }
-    offsets.sort_by(|a, b| a.2.total_cmp(&b.2));
-    let (w, h) = (f.width as i32, f.height as i32);
-    (0..(w * h) as usize)
-        .into_par_iter()
-        .map(|i| {
-            let mut r = radius[i];
-            if r <= 1.0 || f.hits[i].is_none() {
-                return rgb[i];
-            }
-            let (x, y) = (i as i32 % w, i as i32 / w);
-            let (mut acc, mut wsum) = ([0.0f32; 3], 0.0f32);
-            for &(dx, dy, d) in &offsets {
-                if d >= r {
-                    break;
-                }
-                let (sx, sy) = (x + dx, y + dy);
-                if sx < 0 || sy < 0 || sx >= w || sy >= h {
-                    continue;
-                }
-                let j = (sy * w + sx) as usize;
-                if f.hits[j].is_none() {
-                    continue;
-                }
-                r = r.min(radius[j].max(d + 0.5));
-                let wt = (r - d).clamp(0.0, 1.0);
-                for k in 0..3 {
-                    acc[k] += rgb[j][k] * wt;
-                }
-                wsum += wt;
-            }
-            if wsum > 0.0 {
-                acc.map(|a| a / wsum)
-            } else {
-                rgb[i]
-            }
-        })
-        .collect()
-}
-
-/// Linear RGB to sRGB bytes.
-pub fn to_srgb8(rgb: &[[f32; 3]]) -> Vec<u8> {
-    rgb.iter()
-        .flat_map(|c| c.map(crate::mesh::srgb::encode))
-        .collect()
 }
 
 /// CPU time used so far by every thread of this process, in seconds: the sum of the run times

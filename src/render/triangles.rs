@@ -27,14 +27,14 @@ use obvhs::cwbvh::node::{extract_byte64, CwBvhNode};
 use obvhs::cwbvh::CwBvh;
 use rayon::prelude::*;
 
-use super::{Camera, RayGen, Shade};
+pub use super::shade::shade_triangles;
+use super::{Camera, RayGen};
 use crate::build::{fit_transform, BuildError};
 use crate::mesh::{AlphaMode, Mesh};
 use crate::octree::block::Transform;
 
 const TILE: u32 = 8;
 /// Background of shaded images (as in [`super::shade`]).
-const BACKGROUND: [f32; 3] = [0.05, 0.06, 0.09];
 /// Colour of hit pixels in the modes that have no meaning for triangles (iterations, level).
 pub const NO_MEANING: [f32; 3] = [0.0, 0.0, 0.0];
 /// The box test accepts a child when `t_near <= t_far * BOX_PAD`: a few ulps of slack.
@@ -425,43 +425,6 @@ pub fn hit_color(mesh: &Mesh, f: &TriangleFrame, hit: &TriHit, dir: Vec3) -> Vec
     };
     let uv: Vec2 = interp(&mesh.uvs, tri.v, hit.bary);
     mesh.sample_color(tri.material, uv, footprint).truncate()
-}
-
-/// Shade a triangle frame into linear RGB, mode for mode like [`super::shade`]:
-/// - `Color`: surface colour ([`hit_color`]) × headlight Lambert `0.15 + 0.85·|n·(-d)|` with
-///   the interpolated normal ([`hit_normal`]);
-/// - `Normal`: `n·0.5 + 0.5` through 8 bits, as the voxel renderer shows it;
-/// - `Depth`: `(1 - (t - t_min)/(t_max - t_min))²` over the frame's hits;
-/// - `Iterations`, `Level`: meaningless for triangles; hits are [`NO_MEANING`] (black).
-///
-/// Misses get the voxel renderer's background.
-pub fn shade_triangles(mesh: &Mesh, f: &TriangleFrame, mode: Shade) -> Vec<[f32; 3]> {
-    let (mut tmin, mut tmax) = (f32::INFINITY, 0.0f32);
-    for h in f.hits.iter().flatten() {
-        tmin = tmin.min(h.t);
-        tmax = tmax.max(h.t);
-    }
-    f.hits
-        .par_iter()
-        .enumerate()
-        .map(|(i, hit)| {
-            let Some(hit) = hit else {
-                return BACKGROUND;
-            };
-            let (x, y) = (i as u32 % f.width, i as u32 / f.width);
-            let d = f.gen.ray(x as f64 + 0.5, y as f64 + 0.5, 0.0).dir;
-            match mode {
-                Shade::Color => {
-                    let n = hit_normal(mesh, hit);
-                    let c = hit_color(mesh, f, hit, d);
-                    (c * super::lambert(n, d)).to_array()
-                }
-                Shade::Normal => super::normal_color(hit_normal(mesh, hit)),
-                Shade::Depth => super::depth_gray(hit.t, tmin, tmax),
-                Shade::Iterations | Shade::Level => NO_MEANING,
-            }
-        })
-        .collect()
 }
 
 /// Write the auxiliary EXR of a triangle frame through a temporary file (one layer `aux`,

@@ -76,6 +76,7 @@ use crate::octree::file::{self, Header, SliceInfo};
 use crate::octree::{PAGE_BYTES, PAGE_DWORDS};
 use crate::render::{Camera, RayGen};
 
+pub mod path;
 mod reader;
 mod relayout;
 use relayout::NONE;
