@@ -70,6 +70,12 @@ fn documented3(heading: &str) -> (BTreeSet<String>, BTreeSet<String>, BTreeSet<S
                     continue;
                 }
                 let whole = is_name(span);
+                // `{"devices": [...]}`: an object literal's key is a top-level field.
+                if let Some(key) = span.strip_prefix("{\"").and_then(|r| r.split('"').next()) {
+                    if can_be_top {
+                        top.insert(key.to_string());
+                    }
+                }
                 for n in name(span) {
                     let n = if let (Some(rest), Some(cut)) = (n.strip_prefix('_'), prev.rfind('_'))
                     {
