@@ -6,8 +6,9 @@
 //! (lavapipe on a machine without a GPU), writes `OUT_DIR/frame-NN.png` (default: a temporary
 //! folder) and prints the stream's figures. A missing Vulkan device is an error (exit 1).
 
-use esvo::octree::{file, shapes};
+use esvo::octree::file;
 use esvo::render::{Backend, Camera, TracerOptions};
+use esvo::shapes;
 use esvo::stream::path::{render_path, Event, PathOptions, PathOutput, StreamedRenderer};
 
 fn main() -> Result<(), String> {
@@ -20,7 +21,7 @@ fn main() -> Result<(), String> {
             let bytes = file::encode_with_slice_bytes(&tree, Default::default(), 8 << 10)
                 .map_err(|e| e.to_string())?;
             let path = tmp.path().join("sphere.esvo");
-            file::write_atomic(&path, &bytes).map_err(|e| e.to_string())?;
+            esvo::io::write_atomic(&path, &bytes).map_err(|e| e.to_string())?;
             path
         }
     };

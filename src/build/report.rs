@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{build_slices, slice::SliceOptions, BuildOptions, Progress};
+use super::{build_slice::SliceOptions, build_slices, BuildOptions, Progress};
 use crate::mesh::{self, LoadOptions};
 
 /// What a running [`build_file`] tells its caller besides [`Progress`].

@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use super::{StreamOptions, Streamer, UpdateStats, View};
-use crate::octree::block::{Octree, Transform};
+use crate::octree::{Octree, Transform};
 use crate::render::{Backend, Camera, Rendered, Tracer, TracerOptions};
 
 /// How to stream and render.

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use clap::ValueEnum;
-use esvo::octree::block::Transform;
+use esvo::octree::Transform;
 use esvo::render::{self as r, tracer, Backend, Camera, Shade, Tracer, TracerOptions};
 use esvo::stream::path::{self as sp, PathOptions, PathOutput, StreamedRenderer};
 

@@ -1,9 +1,9 @@
-//! `esvo shape`: flags into [`esvo::octree::shapes::ShapeOptions`], the report printed.
+//! `esvo shape`: flags into [`esvo::shapes::ShapeOptions`], the report printed.
 
 use std::path::PathBuf;
 
 use clap::ValueEnum;
-use esvo::octree::shapes::{Builtin, ShapeOptions};
+use esvo::shapes::{Builtin, ShapeOptions};
 
 use crate::{print_json, Attributes, Failure};
 

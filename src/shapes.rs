@@ -11,8 +11,8 @@ use glam::{DVec3, Vec3};
 use crate::contour::Contour;
 use crate::dxt::{self, Texel};
 
-use super::tree::{AttributeKind, TreeNode, VoxelTree};
-use super::MAX_LEVELS;
+use crate::octree::tree::{AttributeKind, TreeNode, VoxelTree};
+use crate::octree::MAX_LEVELS;
 
 /// A surface or solid that can say which voxels it touches.
 pub trait Shape: Sync {
@@ -450,11 +450,11 @@ impl Builtin {
         let at = |e: &dyn std::fmt::Display| format!("{}: {e}", output.display());
         let encoded = crate::octree::file::encode_with_slice_bytes(
             &tree,
-            crate::octree::block::Transform::default(),
+            crate::octree::Transform::default(),
             slice_bytes,
         )
         .map_err(|e| at(&e))?;
-        crate::octree::file::write_atomic(output, &encoded).map_err(|e| at(&e))?;
+        crate::io::write_atomic(output, &encoded).map_err(|e| at(&e))?;
         Ok(ShapeReport {
             output: output.to_path_buf(),
             levels: opts.levels,
