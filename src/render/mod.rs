@@ -194,8 +194,13 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                     let rows: [DVec3; 4] =
                         std::array::from_fn(|j| gen.row((py + j as u32) as f64 + 0.5));
                     for qx in (x0..x0 + TILE).step_by(4) {
-                        // One beam distance per 4x4 block (BEAM_BLOCK = 4).
-                        let t0 = corner_t(qx, py);
+                        // One beam distance per 4x4 block (BEAM_BLOCK = 4). A block wholly
+                        // outside the image (a side of 4 mod 8) has no beam corners: it idles.
+                        let t0 = if qx < w && py < h {
+                            corner_t(qx, py)
+                        } else {
+                            f32::INFINITY
+                        };
                         let c = (qx - x0) as usize;
                         let dirs = t0.is_finite().then(|| {
                             RayGen::block_dirs(&columns[c..c + 4].try_into().unwrap(), &rows)
