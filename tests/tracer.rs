@@ -27,21 +27,6 @@ fn camera() -> Camera {
     }
 }
 
-/// Whether a Vulkan tracer can be made here (under CI=true it must).
-fn vulkan_tracer(o: &esvo::octree::Octree, opts: TracerOptions) -> Option<Tracer> {
-    match Tracer::new(o, opts) {
-        Ok(t) => Some(t),
-        Err(e) => {
-            assert!(
-                std::env::var("CI").as_deref() != Ok("true"),
-                "no usable Vulkan device under CI=true: {e}"
-            );
-            eprintln!("note: skipping the Vulkan part: {e}");
-            None
-        }
-    }
-}
-
 #[test]
 fn the_cpu_tracer_is_the_frame_loop_the_shading_and_the_blur() {
     let o = sphere();
@@ -126,7 +111,7 @@ fn the_vulkan_tracer_hits_the_cpu_voxels() {
         backend: Backend::Vulkan,
         ..Default::default()
     };
-    let Some(mut gpu) = vulkan_tracer(&o, opts) else {
+    let Some(mut gpu) = common::on_device(Tracer::new(&o, opts)) else {
         return;
     };
     assert!(gpu.device().is_some());
@@ -172,17 +157,13 @@ fn a_streamed_path_renders_alike_on_every_back_end() {
             },
             ..PathOptions::new(64, 48)
         };
-        let mut r = match StreamedRenderer::open(&file, opts) {
-            Ok(r) => r,
-            Err(e) if backend == Backend::Vulkan => {
-                assert!(
-                    std::env::var("CI").as_deref() != Ok("true"),
-                    "no usable Vulkan device under CI=true: {e}"
-                );
-                eprintln!("note: skipping the Vulkan path: {e}");
-                continue;
-            }
-            Err(e) => panic!("{e}"),
+        let opened = StreamedRenderer::open(&file, opts);
+        let mut r = match backend {
+            Backend::Vulkan => match common::on_device(opened) {
+                Some(r) => r,
+                None => continue,
+            },
+            _ => opened.unwrap(),
         };
         let out = PathOutput::numbered(dir.path().join(format!("{}-%d.png", backend.name())), None)
             .unwrap();

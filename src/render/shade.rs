@@ -61,40 +61,58 @@ pub(crate) fn depth_gray(t: f32, tmin: f32, tmax: f32) -> [f32; 3] {
     [v * v; 3]
 }
 
-/// Shade a frame into linear RGB (background: dark grey-blue).
-pub fn shade(o: &Octree, f: &Frame, opts: &RenderOptions, mode: Shade) -> Vec<[f32; 3]> {
-    let gen = RayGen::new(&opts.camera, &o.transform, f.width, f.height);
+/// The linear RGB of every pixel of a `width`-wide hit buffer traced by `gen`: [`BACKGROUND`]
+/// for a miss, `color(hit, d, t_range)` for a hit, with `d` the pixel's ray direction and
+/// `t_range` the frame's smallest and largest hit distance (`t` of a hit).
+fn shade_hits<H: Sync>(
+    hits: &[Option<H>],
+    width: u32,
+    gen: &RayGen,
+    t: impl Fn(&H) -> f32,
+    color: impl Fn(&H, Vec3, (f32, f32)) -> [f32; 3] + Sync,
+) -> Vec<[f32; 3]> {
     let (mut tmin, mut tmax) = (f32::INFINITY, 0.0f32);
-    for h in f.hits.iter().flatten() {
-        tmin = tmin.min(h.t);
-        tmax = tmax.max(h.t);
+    for h in hits.iter().flatten() {
+        tmin = tmin.min(t(h));
+        tmax = tmax.max(t(h));
     }
-    f.hits
-        .par_iter()
+    hits.par_iter()
         .enumerate()
         .map(|(i, hit)| {
             let Some(hit) = hit else {
                 return BACKGROUND;
             };
-            let (x, y) = (i as u32 % f.width, i as u32 / f.width);
+            let (x, y) = (i as u32 % width, i as u32 / width);
             let d = gen.ray(x as f64 + 0.5, y as f64 + 0.5, 0.0).dir;
-            match mode {
-                Shade::Color => {
-                    let (c, n) = hit_attributes(o, hit, d);
-                    let lambert = lambert(n, d);
-                    [
-                        crate::srgb::decode(c[0]) * lambert,
-                        crate::srgb::decode(c[1]) * lambert,
-                        crate::srgb::decode(c[2]) * lambert,
-                    ]
-                }
-                Shade::Normal => normal_color(hit_attributes(o, hit, d).1),
-                Shade::Depth => depth_gray(hit.t, tmin, tmax),
-                Shade::Iterations => heat(hit.iterations as f32 / 100.0),
-                Shade::Level => heat(hit.level as f32 / 16.0),
-            }
+            color(hit, d, (tmin, tmax))
         })
         .collect()
+}
+
+/// Shade a frame into linear RGB (misses: [`BACKGROUND`]).
+pub fn shade(o: &Octree, f: &Frame, opts: &RenderOptions, mode: Shade) -> Vec<[f32; 3]> {
+    let gen = RayGen::new(&opts.camera, &o.transform, f.width, f.height);
+    shade_hits(
+        &f.hits,
+        f.width,
+        &gen,
+        |h| h.t,
+        |hit, d, (tmin, tmax)| match mode {
+            Shade::Color => {
+                let (c, n) = hit_attributes(o, hit, d);
+                let lambert = lambert(n, d);
+                [
+                    crate::srgb::decode(c[0]) * lambert,
+                    crate::srgb::decode(c[1]) * lambert,
+                    crate::srgb::decode(c[2]) * lambert,
+                ]
+            }
+            Shade::Normal => normal_color(hit_attributes(o, hit, d).1),
+            Shade::Depth => depth_gray(hit.t, tmin, tmax),
+            Shade::Iterations => heat(hit.iterations as f32 / 100.0),
+            Shade::Level => heat(hit.level as f32 / 16.0),
+        },
+    )
 }
 
 /// Shade a triangle frame into linear RGB, mode for mode like [`shade`]:
@@ -106,32 +124,22 @@ pub fn shade(o: &Octree, f: &Frame, opts: &RenderOptions, mode: Shade) -> Vec<[f
 ///
 /// Misses get the voxel renderer's background.
 pub fn shade_triangles(mesh: &Mesh, f: &TriangleFrame, mode: Shade) -> Vec<[f32; 3]> {
-    let (mut tmin, mut tmax) = (f32::INFINITY, 0.0f32);
-    for h in f.hits.iter().flatten() {
-        tmin = tmin.min(h.t);
-        tmax = tmax.max(h.t);
-    }
-    f.hits
-        .par_iter()
-        .enumerate()
-        .map(|(i, hit)| {
-            let Some(hit) = hit else {
-                return BACKGROUND;
-            };
-            let (x, y) = (i as u32 % f.width, i as u32 / f.width);
-            let d = f.gen.ray(x as f64 + 0.5, y as f64 + 0.5, 0.0).dir;
-            match mode {
-                Shade::Color => {
-                    let n = hit_normal(mesh, hit);
-                    let c = hit_color(mesh, f, hit, d);
-                    (c * lambert(n, d)).to_array()
-                }
-                Shade::Normal => normal_color(hit_normal(mesh, hit)),
-                Shade::Depth => depth_gray(hit.t, tmin, tmax),
-                Shade::Iterations | Shade::Level => NO_MEANING,
+    shade_hits(
+        &f.hits,
+        f.width,
+        &f.gen,
+        |h| h.t,
+        |hit, d, (tmin, tmax)| match mode {
+            Shade::Color => {
+                let n = hit_normal(mesh, hit);
+                let c = hit_color(mesh, f, hit, d);
+                (c * lambert(n, d)).to_array()
             }
-        })
-        .collect()
+            Shade::Normal => normal_color(hit_normal(mesh, hit)),
+            Shade::Depth => depth_gray(hit.t, tmin, tmax),
+            Shade::Iterations | Shade::Level => NO_MEANING,
+        },
+    )
 }
 
 /// Linear RGB to sRGB bytes.

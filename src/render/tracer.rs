@@ -311,9 +311,13 @@ impl Rendered {
     /// Write the output image as an sRGB PNG and, when asked, the aux EXR of the hit data (one
     /// pixel per traced sample). Errors name the file.
     pub fn write(&self, octree: &Octree, png: &Path, aux: Option<&Path>) -> Result<(), String> {
-        let (w, h) = self.size();
-        super::output::write_png(png, w, h, &super::to_srgb8(&self.image()))
-            .map_err(|e| format!("{}: {e}", png.display()))?;
+        write_resolved(
+            png,
+            &self.rgb,
+            self.options.width,
+            self.options.height,
+            self.supersample,
+        )?;
         if let Some(aux) = aux {
             let gen = RayGen::new(
                 &self.options.camera,
@@ -500,15 +504,13 @@ impl RenderedTriangles {
 
     /// Write the output image as an sRGB PNG and, when asked, the triangle aux EXR.
     pub fn write(&self, mesh: &Mesh, png: &Path, aux: Option<&Path>) -> Result<(), String> {
-        let (w, h) = self.size();
-        let rgb = super::downsample(
+        write_resolved(
+            png,
             &self.rgb,
             self.frame.width,
             self.frame.height,
             self.supersample,
-        );
-        super::output::write_png(png, w, h, &super::to_srgb8(&rgb))
-            .map_err(|e| format!("{}: {e}", png.display()))?;
+        )?;
         if let Some(aux) = aux {
             tr::write_triangle_aux(aux, mesh, &self.frame)
                 .map_err(|e| format!("{}: {e}", aux.display()))?;
@@ -549,6 +551,20 @@ impl RenderedTriangles {
             simd_efficiency: None,
         }
     }
+}
+
+/// Write the `width`×`height` linear RGB samples `rgb`, averaged `n`×`n` into a pixel, as an
+/// sRGB PNG; errors name the file.
+fn write_resolved(
+    png: &Path,
+    rgb: &[[f32; 3]],
+    width: u32,
+    height: u32,
+    n: u32,
+) -> Result<(), String> {
+    let rgb = super::downsample(rgb, width, height, n);
+    super::output::write_png(png, width / n, height / n, &super::to_srgb8(&rgb))
+        .map_err(|e| format!("{}: {e}", png.display()))
 }
 
 /// Read an `.esvo` file whole, lay it out in memory and validate it; errors name the file.

@@ -104,7 +104,13 @@ pub fn icosphere(subdiv: u32, centre: DVec3, radius: f64) -> Shape {
 /// The Vulkan ray caster with `o` uploaded, or `None` (with a note) when this machine has no
 /// Vulkan device; under CI=true that fails the test (CI installs lavapipe).
 pub fn vulkan(o: &esvo::octree::Octree) -> Option<esvo::gpu_trace::VulkanTracer> {
-    match esvo::gpu_trace::VulkanTracer::new(o, None) {
+    on_device(esvo::gpu_trace::VulkanTracer::new(o, None))
+}
+
+/// What needed a Vulkan device, or `None` (with a note) when this machine has none; under
+/// CI=true that fails the test (CI installs lavapipe).
+pub fn on_device<T>(made: Result<T, impl std::fmt::Display>) -> Option<T> {
+    match made {
         Ok(t) => Some(t),
         Err(e) => {
             assert!(
