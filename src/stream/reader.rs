@@ -16,7 +16,7 @@ use crate::octree::block::Octree;
 use crate::octree::file::{self, Header, SliceInfo};
 
 use super::relayout::{self, Kinds, NONE};
-use super::{Kind, Prepared};
+use super::{writer, Kind, Prepared};
 
 /// What the streamer and its readers share (read only, but for the buffer pools).
 pub(super) struct Shared {
@@ -37,7 +37,7 @@ pub(super) struct Shared {
 struct Worker {
     payload: Vec<u32>,
     groups: Vec<relayout::Group>,
-    scratch: relayout::Scratch,
+    scratch: writer::Scratch,
     members: Vec<Vec<u32>>,
     /// Per group of the walk: its index among the trunk groups.
     local: Vec<u32>,
@@ -221,11 +221,11 @@ impl Shared {
                 Kind::Slice(k) => k,
                 _ => id,
             };
-            let mut nb = relayout::NewBlock {
+            let mut nb = writer::NewBlock {
                 words: self.buffer(o.words.len() + w.len()),
                 ..Default::default()
             };
-            relayout::write_block(o, w, &self.kinds, groups, m, bid, scratch, &mut nb)
+            writer::write_block(o, w, &self.kinds, groups, m, bid, scratch, &mut nb)
                 .map_err(|e| fail(&e))?;
             for r in &mut nb.roots {
                 if r.0 != NONE {

@@ -11,37 +11,27 @@
 //! the blocks and trunk groups of the cube and stops above the slice's level. Each group goes to
 //! the trunk (the levels down to the child slices' cube level, when they split the cube), or to
 //! the block of the child slice whose cube holds it, or to the final block (regions no child slice
-//! refines). [`write_block`] lays one destination out as an ordinary compact block: depth first,
+//! refines). [`super::writer::write_block`] lays one destination out as an ordinary compact block: depth first,
 //! near pointers where an upper bound of the distance fits 15 bits, far-pointer slots otherwise,
 //! contours, raw values and each group's packed DXT blocks copied verbatim, the DXT line table and
 //! the raw slot table written as the block writer of `octree::block` writes them. No per-voxel
 //! tree, no sort: the walk reads every word once (and, returning from each group's subtrees,
 //! finds which of its pointers must be far from their sizes) and the writer (two passes over the
-//! groups: addresses, then words) writes it once. [`TrunkLayout`] places groups in trunk
+//! groups: addresses, then words) writes it once. [`super::trunk::TrunkLayout`] places groups in trunk
 //! slots.
 
-use crate::octree::block::{
-    Octree, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NEXT, MAX_BLOCK_DWORDS,
-};
+use crate::octree::block::{Octree, DXT_LINE_DWORDS};
 use crate::octree::file::{FormatError, SliceInfo};
-use crate::octree::{attach, AttributeKind, MAX_CONTOUR_PTR, MAX_NEAR_PTR, PAGE_DWORDS};
+use crate::octree::{attach, AttributeKind};
 
 use super::cmp_morton;
+use super::trunk::TRUNK_NODE_DWORDS;
+use super::writer::NEAR_SPAN;
 
 /// No index / no address.
 pub(super) const NONE: u32 = u32::MAX;
 /// The destination of a group that goes into the trunk.
 pub(super) const TRUNK: u32 = u32::MAX - 1;
-
-/// Trunk block: node-area dwords (a quarter page: 15 group slots of 32 dwords at `2 + 32 s`,
-/// so that a DXT trunk block with its pools takes one page).
-pub(super) const TRUNK_NODE_DWORDS: usize = PAGE_DWORDS / 4;
-/// Group slots per trunk block.
-pub(super) const TRUNK_SLOTS: u32 = 15;
-/// Dwords of one trunk group slot: 8 descriptors and 8 far-pointer slots.
-pub(super) const TRUNK_SLOT_DWORDS: u32 = 32;
-/// Distance of a trunk descriptor's far-pointer slot, in dwords.
-pub(super) const TRUNK_FAR: u32 = 16;
 
 /// What the file stores per voxel.
 #[derive(Clone, Copy, Debug)]
@@ -69,7 +59,7 @@ impl Kinds {
         }
     }
     /// The attachment types of a block, in pool order, and their pool sizes in a trunk block.
-    fn table(&self) -> ([(u32, usize); 2], usize) {
+    pub(super) fn table(&self) -> ([(u32, usize); 2], usize) {
         let mut t = [(0, 0); 2];
         let mut n = 0;
         let lines = TRUNK_NODE_DWORDS / DXT_LINE_DWORDS;
@@ -137,7 +127,7 @@ pub(super) fn cmask(d: u32) -> u8 {
 }
 
 /// Set bits of a mask (a table: the default x86-64 target has no popcount instruction).
-fn pop(m: u8) -> usize {
+pub(super) fn pop(m: u8) -> usize {
     const POP: [u8; 256] = {
         let mut t = [0u8; 256];
         let mut i = 0;
@@ -150,7 +140,7 @@ fn pop(m: u8) -> usize {
     POP[m as usize] as usize
 }
 
-fn align_up(x: usize, a: usize) -> usize {
+pub(super) fn align_up(x: usize, a: usize) -> usize {
     x.div_ceil(a) * a
 }
 
@@ -164,7 +154,7 @@ pub(super) fn child_xyz(xyz: [u32; 3], c: u32) -> [u32; 3] {
 }
 
 /// The `r`-th set bit of `m`.
-fn nth_bit(m: u8, r: usize) -> u32 {
+pub(super) fn nth_bit(m: u8, r: usize) -> u32 {
     let mut m = m as u32;
     for _ in 0..r {
         m &= m - 1;
@@ -174,7 +164,7 @@ fn nth_bit(m: u8, r: usize) -> u32 {
 
 /// Where a group's contours and attributes lie in its arena block.
 #[derive(Clone, Copy)]
-struct View {
+pub(super) struct View {
     info: u32,
     trunk: bool,
     start: u32,
@@ -183,7 +173,7 @@ struct View {
     pool: u32,
 }
 
-fn view(o: &Octree, addr: u32, kinds: &Kinds) -> View {
+pub(super) fn view(o: &Octree, addr: u32, kinds: &Kinds) -> View {
     let info = o.block_info(addr);
     let node = o.words[info as usize + 2];
     let kind = match kinds.attributes {
@@ -680,7 +670,7 @@ impl<'a> Walk<'a> {
 }
 
 /// DXT blocks of a group.
-fn group_blocks(g: &Group) -> usize {
+pub(super) fn group_blocks(g: &Group) -> usize {
     g.desc[..g.k as usize]
         .iter()
         .map(|&d| pop(valid(d)))
@@ -690,7 +680,13 @@ fn group_blocks(g: &Group) -> usize {
 
 /// Where descriptor `r` of `g` has its contours and raw values in the source, given the
 /// running offsets of a group stored in descriptor order.
-fn sources(g: &Group, r: usize, run_c: usize, run_a: usize, raw_size: usize) -> (usize, usize) {
+pub(super) fn sources(
+    g: &Group,
+    r: usize,
+    run_c: usize,
+    run_a: usize,
+    raw_size: usize,
+) -> (usize, usize) {
     if g.strided {
         (
             g.contours as usize + 8 * r,
@@ -745,596 +741,4 @@ pub(super) fn detach(
         g.from_payload = true;
         g.strided = false;
     }
-}
-
-/// A block laid out at address 0, and the links into it.
-#[derive(Default, Debug)]
-pub(super) struct NewBlock {
-    pub words: Vec<u32>,
-    pub node_end: u32,
-    /// The groups whose parent lies outside the block: (the parent group's walk index, or
-    /// [`NONE`] for the cube voxel; the parent's rank; the group's block-relative address).
-    pub roots: Vec<(u32, u8, u32)>,
-}
-
-/// Reusable buffers of [`write_block`].
-#[derive(Default)]
-pub(super) struct Scratch {
-    local: Vec<u32>,
-    addr: Vec<u32>,
-    par: Vec<u32>,
-    nv: Vec<u8>,
-}
-
-/// The DXT line-table codes of a group of `k` descriptors in consecutive slots: the first
-/// starts the group's texels, the others follow it.
-const GROUP_CODES: [u32; 9] = {
-    let mut t = [0u32; 9];
-    let mut k = 1;
-    while k <= 8 {
-        let mut c = DXT_SLOT_GROUP;
-        let mut r = 1;
-        while r < k {
-            c |= DXT_SLOT_NEXT << (2 * r);
-            r += 1;
-        }
-        t[k] = c;
-        k += 1;
-    }
-    t
-};
-
-/// Upper bound of a span of node-area words once page headers and page-crossing padding are
-/// added (as `octree::block` bounds it).
-const fn inflate(raw: usize) -> usize {
-    (raw + 36) * PAGE_DWORDS / (PAGE_DWORDS - 36) + 1
-}
-
-/// The longest span of node-area words whose [`inflate`]d bound a near pointer reaches.
-const NEAR_SPAN: usize = {
-    let (mut lo, mut hi) = (0usize, 2 * MAX_NEAR_PTR as usize);
-    // (inflate grows with its argument; inflate(0) is within reach.)
-    while lo < hi {
-        let mid = (lo + hi).div_ceil(2);
-        if inflate(mid) <= 2 * MAX_NEAR_PTR as usize {
-            lo = mid;
-        } else {
-            hi = mid - 1;
-        }
-    }
-    lo
-};
-
-/// Lay out the groups `members` (walk indices, in walk order) of `groups` as one compact block
-/// whose BlockInfo and page headers carry `id`; `w` holds the payload-sourced words. Two
-/// passes over the groups (which pointers are far, the walk found: [`Group::far`]): addresses
-/// and pool sizes, then every word straight into place (a group's contours and values copied
-/// at once).
-#[allow(clippy::too_many_arguments)]
-pub(super) fn write_block(
-    o: &Octree,
-    w: &[u32],
-    kinds: &Kinds,
-    groups: &[Group],
-    members: &[u32],
-    id: u32,
-    s: &mut Scratch,
-    out: &mut NewBlock,
-) -> Result<(), String> {
-    let too_large = || format!("a block of the slice exceeds {MAX_BLOCK_DWORDS} dwords");
-    // Every group is a member (one block, nothing to the trunk): walk indices are local.
-    let all = members.len() == groups.len();
-    if !all {
-        s.local.resize(groups.len(), NONE);
-        for (i, &g) in members.iter().enumerate() {
-            s.local[g as usize] = i as u32;
-        }
-    }
-    let dest = groups[members[0] as usize].dest;
-    let (raw_size, dxt_size) = (kinds.raw_size(), kinds.dxt_size());
-    // Addresses in walk order (depth first; a group never crosses a page), the parent's
-    // member index (or NONE: it lies outside the block), the valid children of each group,
-    // and the pool sizes.
-    s.addr.clear();
-    s.par.clear();
-    s.nv.clear();
-    let mut cursor = 2usize;
-    let (mut ncontours, mut nattrs) = (0usize, 0usize);
-    for &gi in members {
-        let g = &groups[gi as usize];
-        let k = g.k as usize;
-        s.par.push(if g.parent == NONE {
-            NONE
-        } else if all {
-            g.parent
-        } else if groups[g.parent as usize].dest == dest {
-            s.local[g.parent as usize]
-        } else {
-            NONE
-        });
-        let unit = 2 * k + 2 * pop(g.far);
-        if cursor.is_multiple_of(PAGE_DWORDS) {
-            cursor += 2;
-        }
-        let page_end = (cursor / PAGE_DWORDS + 1) * PAGE_DWORDS;
-        if cursor + unit > page_end {
-            cursor = page_end + 2;
-        }
-        s.addr.push(cursor as u32);
-        cursor += unit;
-        if cursor > MAX_BLOCK_DWORDS {
-            return Err(too_large());
-        }
-        let (mut valid_sum, mut c_sum) = (0usize, 0usize);
-        for &d in &g.desc[..k] {
-            valid_sum += pop(valid(d));
-            c_sum += pop(cmask(d));
-        }
-        s.nv.push(valid_sum as u8);
-        ncontours += c_sum;
-        nattrs += match kinds.attributes {
-            AttributeKind::None => 0,
-            AttributeKind::Dxt => dxt_size * valid_sum.div_ceil(16),
-            AttributeKind::Raw => raw_size * valid_sum,
-        };
-    }
-    // BlockInfo, attachment table, pools.
-    let node_end = align_up(cursor, 2);
-    let info = node_end;
-    let mut table: [(u32, usize); 2] = [(0, 0); 2];
-    let mut nat = 0;
-    let kinds_n = kinds.contours as usize + (kinds.attributes != AttributeKind::None) as usize;
-    let mut at = align_up(info + BLOCK_INFO_DWORDS + 2 * kinds_n, 2);
-    let (mut cpool, mut apool, mut avalues) = (0usize, 0usize, 0usize);
-    if kinds.contours {
-        table[nat] = (attach::CONTOUR, at);
-        nat += 1;
-        cpool = at;
-        at += align_up(ncontours, 2);
-    }
-    let lines = node_end.div_ceil(DXT_LINE_DWORDS);
-    match kinds.attributes {
-        AttributeKind::None => {}
-        AttributeKind::Dxt => {
-            table[nat] = (attach::dxt(kinds.uniform), at);
-            nat += 1;
-            apool = at;
-            avalues = at + 2 * lines;
-            at += align_up(2 * lines + nattrs, 2);
-        }
-        AttributeKind::Raw => {
-            table[nat] = (attach::raw(kinds.uniform), at);
-            nat += 1;
-            apool = at;
-            avalues = at + node_end / 2;
-            at += align_up(node_end / 2 + nattrs, 2);
-        }
-    }
-    let end = at;
-    if end > MAX_BLOCK_DWORDS || cpool + ncontours > MAX_CONTOUR_PTR as usize {
-        return Err(too_large());
-    }
-    out.words.clear();
-    out.words.resize(end, 0);
-    out.roots.clear();
-    let words = &mut out.words;
-    // Descriptors, pointers, contours and attributes, straight into place; the copies of
-    // groups whose words follow each other in the source and the block are joined.
-    let mut texel = 0u32;
-    let mut lt = LineTable { apool, next: 0 };
-    let (mut c_at, mut a_at) = (cpool, avalues);
-    let mut pend_c = Copy::default();
-    let mut pend_a = Copy::default();
-    for (i, &gi) in members.iter().enumerate() {
-        let g = &groups[gi as usize];
-        let k = g.k as usize;
-        let addr = s.addr[i] as usize;
-        match s.par[i] {
-            NONE => out.roots.push((g.parent, g.rank, addr as u32)),
-            p => {
-                let p = p as usize;
-                let pdesc = s.addr[p] as usize + 2 * g.rank as usize;
-                let pfar = groups[g.parent as usize].far;
-                if pfar >> g.rank & 1 != 0 {
-                    let pk = groups[members[p] as usize].k as usize;
-                    let before = pop(pfar & ((1u8 << g.rank) - 1));
-                    let slot = s.addr[p] as usize + 2 * pk + 2 * before;
-                    words[slot] = ((addr - pdesc) / 2) as u32;
-                    words[pdesc] |= (((slot - pdesc) / 2) as u32) << 17 | 1 << 16;
-                } else {
-                    let ptr = (addr - pdesc) / 2;
-                    if ptr > MAX_NEAR_PTR as usize {
-                        return Err("near pointer out of reach (far-pointer estimate)".into());
-                    }
-                    words[pdesc] |= (ptr as u32) << 17;
-                }
-            }
-        }
-        let nv = s.nv[i] as usize;
-        let (c_first, a_first) = (c_at, a_at);
-        if !g.strided && kinds.attributes != AttributeKind::Raw {
-            // (Most groups.) Descriptors and contour pointers; with DXT, the group's slot
-            // codes at once when it lies in one line of the line table.
-            for (r, dw) in words[addr..addr + 2 * k].chunks_exact_mut(2).enumerate() {
-                let d = g.desc[r];
-                let cm = cmask(d);
-                dw[0] = (valid(d) as u32) << 8 | nonleaf(d) as u32;
-                dw[1] = cm as u32
-                    | if cm != 0 {
-                        ((c_at - addr - 2 * r) as u32) << 8
-                    } else {
-                        0
-                    };
-                c_at += pop(cm);
-            }
-            if kinds.attributes == AttributeKind::Dxt {
-                let slot = addr / 2;
-                if (slot % 16) + k <= 16 {
-                    lt.reach(words, addr, texel);
-                    texel = texel.next_multiple_of(16);
-                    words[apool + 2 * (addr / DXT_LINE_DWORDS) + 1] |=
-                        GROUP_CODES[k] << (2 * (slot % 16));
-                    texel += nv as u32;
-                } else {
-                    for r in 0..k {
-                        lt.slot(words, &mut texel, addr + 2 * r, r, valid(g.desc[r]));
-                    }
-                }
-            }
-        } else {
-            let src: &[u32] = if g.from_payload { w } else { &o.words };
-            let (mut run_c, mut run_a) = (0usize, 0usize);
-            for r in 0..k {
-                let d = g.desc[r];
-                let a = addr + 2 * r;
-                let (v, nl, cm) = (valid(d), nonleaf(d), cmask(d));
-                words[a] = (v as u32) << 8 | nl as u32;
-                words[a + 1] = cm as u32;
-                let (c0, a0) = sources(g, r, run_c, run_a, raw_size);
-                if cm != 0 {
-                    words[a + 1] |= ((c_at - a) as u32) << 8;
-                    if g.strided {
-                        words[c_at..c_at + pop(cm)].copy_from_slice(&src[c0..c0 + pop(cm)]);
-                    }
-                    c_at += pop(cm);
-                    run_c += pop(cm);
-                }
-                match kinds.attributes {
-                    AttributeKind::None => {}
-                    AttributeKind::Dxt => lt.slot(words, &mut texel, a, r, v),
-                    AttributeKind::Raw => {
-                        words[apool + a / 2] = ((a_at - avalues) / raw_size) as u32;
-                        let n = raw_size * pop(v);
-                        if g.strided {
-                            words[a_at..a_at + n].copy_from_slice(&src[a0..a0 + n]);
-                        }
-                        a_at += n;
-                        run_a += n;
-                    }
-                }
-            }
-        }
-        if !g.strided {
-            // In descriptor order in the source: the group's words at once.
-            pend_c.add(
-                words,
-                w,
-                &o.words,
-                g.from_payload,
-                g.contours as usize,
-                c_first,
-                c_at - c_first,
-            );
-            if kinds.attributes == AttributeKind::Raw {
-                pend_a.add(
-                    words,
-                    w,
-                    &o.words,
-                    g.from_payload,
-                    g.attrs as usize,
-                    a_first,
-                    a_at - a_first,
-                );
-            }
-        }
-        if kinds.attributes == AttributeKind::Dxt {
-            let n = dxt_size * nv.div_ceil(16);
-            pend_a.add(
-                words,
-                w,
-                &o.words,
-                g.from_payload,
-                g.attrs as usize,
-                a_at,
-                n,
-            );
-            a_at += n;
-        }
-    }
-    pend_c.flush(words, w, &o.words);
-    pend_a.flush(words, w, &o.words);
-    if kinds.attributes == AttributeKind::Dxt && lines > 0 {
-        lt.reach(words, (lines - 1) * DXT_LINE_DWORDS, texel);
-    }
-    if !all {
-        for &gi in members {
-            s.local[gi as usize] = NONE;
-        }
-    }
-    write_info(words, 0, info, id, &table[..nat]);
-    out.node_end = node_end as u32;
-    Ok(())
-}
-
-/// The DXT line table as the writer fills it in node-area order: each line's first texel and
-/// the slot codes.
-struct LineTable {
-    apool: usize,
-    /// The next line to start.
-    next: usize,
-}
-
-impl LineTable {
-    /// Start every line up to that of node-area word `a` at `texel`.
-    #[inline]
-    fn reach(&mut self, words: &mut [u32], a: usize, texel: u32) {
-        let line = a / DXT_LINE_DWORDS;
-        while self.next <= line {
-            words[self.apool + 2 * self.next] = texel;
-            self.next += 1;
-        }
-    }
-
-    /// Descriptor `r` of a group, at node-area word `a`, with valid mask `v`: its line
-    /// started, its slot code, its texels counted (a group's texels start on a block).
-    #[inline]
-    fn slot(&mut self, words: &mut [u32], texel: &mut u32, a: usize, r: usize, v: u8) {
-        self.reach(words, a, *texel);
-        let code = if r == 0 {
-            *texel = texel.next_multiple_of(16);
-            DXT_SLOT_GROUP
-        } else {
-            DXT_SLOT_NEXT
-        };
-        words[self.apool + 2 * (a / DXT_LINE_DWORDS) + 1] |= code << (2 * ((a / 2) % 16));
-        *texel += pop(v) as u32;
-    }
-}
-
-/// A copy of source words into a block, grown while the next one continues it.
-#[derive(Default)]
-struct Copy {
-    from_payload: bool,
-    src: usize,
-    dst: usize,
-    len: usize,
-}
-
-impl Copy {
-    #[allow(clippy::too_many_arguments)]
-    fn add(
-        &mut self,
-        words: &mut [u32],
-        w: &[u32],
-        arena: &[u32],
-        from_payload: bool,
-        src: usize,
-        dst: usize,
-        len: usize,
-    ) {
-        if len == 0 {
-            return;
-        }
-        if self.len > 0
-            && self.from_payload == from_payload
-            && self.src + self.len == src
-            && self.dst + self.len == dst
-        {
-            self.len += len;
-            return;
-        }
-        self.flush(words, w, arena);
-        *self = Copy {
-            from_payload,
-            src,
-            dst,
-            len,
-        };
-    }
-
-    fn flush(&mut self, words: &mut [u32], w: &[u32], arena: &[u32]) {
-        if self.len > 0 {
-            let src = if self.from_payload { w } else { arena };
-            words[self.dst..self.dst + self.len]
-                .copy_from_slice(&src[self.src..self.src + self.len]);
-            self.len = 0;
-        }
-    }
-}
-
-/// BlockInfo, attachment table and page headers of the block at `start` whose node area ends
-/// at `info`.
-fn write_info(words: &mut [u32], start: usize, info: usize, id: u32, table: &[(u32, usize)]) {
-    words[info..info + BLOCK_INFO_DWORDS].copy_from_slice(&[
-        id,
-        id,
-        (info - start) as u32,
-        table.len() as u32,
-    ]);
-    for (i, &(kind, pool)) in table.iter().enumerate() {
-        words[info + BLOCK_INFO_DWORDS + 2 * i] = kind;
-        words[info + BLOCK_INFO_DWORDS + 2 * i + 1] = (pool - info) as u32;
-    }
-    let mut page = start;
-    while page < info {
-        words[page] = (info - page) as u32;
-        words[page + 1] = id;
-        page += PAGE_DWORDS;
-    }
-}
-
-/// The trunk block layout: pool addresses (relative to the block start) by attachment.
-#[derive(Clone, Copy, Debug)]
-pub(super) struct TrunkLayout {
-    pub contours: usize,
-    pub attrs: usize,
-    /// Dwords of the block (whole pages).
-    pub dwords: usize,
-    table: [(u32, usize); 2],
-    nat: usize,
-}
-
-impl TrunkLayout {
-    pub fn new(kinds: &Kinds) -> TrunkLayout {
-        let (sizes, nat) = kinds.table();
-        let info = TRUNK_NODE_DWORDS;
-        let mut at = align_up(info + BLOCK_INFO_DWORDS + 2 * nat, 2);
-        let mut t = TrunkLayout {
-            contours: 0,
-            attrs: 0,
-            dwords: 0,
-            table: [(0, 0); 2],
-            nat,
-        };
-        for (i, &(kind, size)) in sizes[..nat].iter().enumerate() {
-            t.table[i] = (kind, at);
-            if kind == attach::CONTOUR {
-                t.contours = at;
-            } else {
-                t.attrs = at;
-            }
-            at += align_up(size, 2);
-        }
-        t.dwords = align_up(at, PAGE_DWORDS);
-        t
-    }
-
-    pub fn pages(&self) -> u32 {
-        (self.dwords / PAGE_DWORDS) as u32
-    }
-
-    /// An empty trunk block at `base` (its words zero): BlockInfo, page header and the DXT line
-    /// table's stream positions (64 texels per group slot).
-    pub fn init(&self, words: &mut [u32], base: usize, kinds: &Kinds) {
-        write_info(
-            words,
-            base,
-            base + TRUNK_NODE_DWORDS,
-            crate::octree::block::NO_SLICE,
-            &self.table.map(|(k, p)| (k, p + base))[..self.nat],
-        );
-        if kinds.attributes == AttributeKind::Dxt {
-            for l in 0..TRUNK_NODE_DWORDS / DXT_LINE_DWORDS {
-                words[base + self.attrs + 2 * l] = 64 * l as u32;
-            }
-        }
-    }
-
-    /// Write group `g` (contours and attributes in `src`) into group slot `slot` of the
-    /// trunk block at `base`; its descriptors with non-leaf children get the far bit (the
-    /// slots are written when their targets are placed).
-    pub fn write(
-        &self,
-        words: &mut [u32],
-        base: usize,
-        slot: u32,
-        g: &Group,
-        src: &[u32],
-        kinds: &Kinds,
-    ) {
-        let s = slot as usize;
-        let addr = base + 2 + 32 * s;
-        let (raw_size, dxt_size) = (kinds.raw_size(), kinds.dxt_size());
-        let mut codes = 0u32;
-        let (mut run_c, mut run_a) = (0usize, 0usize);
-        for r in 0..g.k as usize {
-            let d = g.desc[r];
-            let a = addr + 2 * r;
-            let (v, nl, cm) = (valid(d), nonleaf(d), cmask(d));
-            let far = if nl != 0 {
-                (TRUNK_FAR / 2) << 17 | 1 << 16
-            } else {
-                0
-            };
-            words[a] = far | (v as u32) << 8 | nl as u32;
-            let cptr = self.contours + 64 * s + 8 * r;
-            words[a + 1] = cm as u32
-                | if cm != 0 {
-                    ((base + cptr - a) as u32) << 8
-                } else {
-                    0
-                };
-            if cm != 0 {
-                let c0 = g.contours as usize + run_c;
-                words[base + cptr..base + cptr + pop(cm)].copy_from_slice(&src[c0..c0 + pop(cm)]);
-                run_c += pop(cm);
-            }
-            match kinds.attributes {
-                AttributeKind::None => {}
-                AttributeKind::Dxt => {
-                    codes |= if r == 0 {
-                        DXT_SLOT_GROUP
-                    } else {
-                        DXT_SLOT_NEXT
-                    } << (2 * (1 + r));
-                }
-                AttributeKind::Raw => {
-                    let off = 64 * s + 8 * r;
-                    words[base + self.attrs + (a - base) / 2] = off as u32;
-                    let at = base + self.attrs + TRUNK_NODE_DWORDS / 2 + raw_size * off;
-                    let a0 = g.attrs as usize + run_a;
-                    let n = raw_size * pop(v);
-                    words[at..at + n].copy_from_slice(&src[a0..a0 + n]);
-                    run_a += n;
-                }
-            }
-        }
-        if kinds.attributes == AttributeKind::Dxt {
-            words[base + self.attrs + 2 * s + 1] = codes;
-            let lines = TRUNK_NODE_DWORDS / DXT_LINE_DWORDS;
-            let at = base + self.attrs + 2 * lines + dxt_size * 4 * s;
-            let a0 = g.attrs as usize;
-            let n = dxt_size * group_blocks(g);
-            words[at..at + n].copy_from_slice(&src[a0..a0 + n]);
-        }
-    }
-
-    /// Clear group slot `slot` of the trunk block at `base` (descriptors, slots, contours,
-    /// attributes, line-table codes): a free slot is all zero.
-    pub fn clear(&self, words: &mut [u32], base: usize, slot: u32, kinds: &Kinds) {
-        let s = slot as usize;
-        let addr = base + 2 + 32 * s;
-        words[addr..addr + 32].fill(0);
-        if kinds.contours {
-            let c = base + self.contours + 64 * s;
-            words[c..c + 64].fill(0);
-        }
-        match kinds.attributes {
-            AttributeKind::None => {}
-            AttributeKind::Dxt => {
-                words[base + self.attrs + 2 * s + 1] = 0;
-                let lines = TRUNK_NODE_DWORDS / DXT_LINE_DWORDS;
-                let n = kinds.dxt_size() * 4;
-                let at = base + self.attrs + 2 * lines + n * s;
-                words[at..at + n].fill(0);
-            }
-            AttributeKind::Raw => {
-                let t = base + self.attrs + (addr - base) / 2;
-                words[t..t + 16].fill(0);
-                let n = kinds.raw_size() * 64;
-                let at = base + self.attrs + TRUNK_NODE_DWORDS / 2 + n * s;
-                words[at..at + n].fill(0);
-            }
-        }
-    }
-}
-
-/// The descriptor address of rank `r` in the trunk group slot at `group`.
-pub(super) fn trunk_desc(group: u32, r: u8) -> u32 {
-    group + 2 * r as u32
-}
-
-/// Address of a trunk descriptor's far-pointer slot.
-pub(super) fn trunk_slot(desc: u32) -> u32 {
-    desc + TRUNK_FAR
 }
