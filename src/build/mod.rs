@@ -21,6 +21,7 @@
 
 pub mod build_slice;
 pub mod clip;
+pub mod report;
 pub mod shaper;
 
 use std::sync::atomic::{AtomicU64, Ordering};

@@ -37,6 +37,7 @@
 //! - [`arena`]: pages, block records, first-fit allocation and compaction;
 //! - [`trunk`]: the trunk's group slots and blocks;
 //! - [`invariants`]: the full consistency check of the arena, the trunk and the bookkeeping;
+//! - [`path`]: a streamed camera path rendered on any back end;
 //! - `relayout` and `writer`: the walk that merges a slice's level into its block (or takes it
 //!   out) and the writer of the new blocks; `reader`: the reader threads.
 
@@ -52,6 +53,7 @@ use crate::render::Camera;
 mod arena;
 mod invariants;
 mod load;
+pub mod path;
 mod reader;
 mod relayout;
 mod scores;
