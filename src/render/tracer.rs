@@ -5,7 +5,8 @@
 //! A further back end (wgpu) is one more [`Backend`] and one more arm of [`Engine`].
 //!
 //! ```
-//! use esvo::octree::{layout, shapes};
+//! use esvo::octree::layout;
+//! use esvo::shapes;
 //! use esvo::render::{Camera, Tracer, TracerOptions};
 //!
 //! let tree = shapes::generate(&shapes::Sphere { center: glam::DVec3::splat(0.5), radius: 0.3 },
