@@ -368,13 +368,10 @@ impl Rendered {
                 mrays_per_cpu_s: None,
                 triangles: None,
                 beam,
-                iterations: Some(mean(c.iterations)),
-                intersect: None,
-                push: None,
-                stores: None,
-                advance: None,
-                pop: None,
-                simd_efficiency: None,
+                steps: StepFields {
+                    iterations: Some(mean(c.iterations)),
+                    ..Default::default()
+                },
             },
             None => RenderReport {
                 backend: self.options.backend.name().into(),
@@ -392,13 +389,15 @@ impl Rendered {
                 mrays_per_cpu_s: f.cpu_seconds.map(|s| rays as f64 / s.max(1e-12) / 1e6),
                 triangles: None,
                 beam,
-                iterations: Some(mean(c.iterations)),
-                intersect: Some(mean(c.intersect)),
-                push: Some(mean(c.push)),
-                stores: Some(mean(c.stores)),
-                advance: Some(mean(c.advance)),
-                pop: Some(mean(c.pop)),
-                simd_efficiency: f.simd_efficiency,
+                steps: StepFields {
+                    iterations: Some(mean(c.iterations)),
+                    intersect: Some(mean(c.intersect)),
+                    push: Some(mean(c.push)),
+                    stores: Some(mean(c.stores)),
+                    advance: Some(mean(c.advance)),
+                    pop: Some(mean(c.pop)),
+                    simd_efficiency: f.simd_efficiency,
+                },
             },
         }
     }
@@ -430,7 +429,14 @@ pub struct RenderReport {
     pub triangles: Option<TriangleFields>,
     #[serde(flatten)]
     pub beam: Option<BeamFields>,
-    /// Mean per-ray counters.
+    #[serde(flatten)]
+    pub steps: StepFields,
+}
+
+/// [`RenderReport`]'s mean per-ray counters and SIMD efficiency (`null` where a back end does
+/// not count them).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct StepFields {
     pub iterations: Option<f64>,
     pub intersect: Option<f64>,
     pub push: Option<f64>,
@@ -543,13 +549,7 @@ impl RenderedTriangles {
                 bvh_build_seconds: scene.build_seconds,
             }),
             beam: None,
-            iterations: None,
-            intersect: None,
-            push: None,
-            stores: None,
-            advance: None,
-            pop: None,
-            simd_efficiency: None,
+            steps: StepFields::default(),
         }
     }
 }

@@ -195,7 +195,7 @@ pub fn run(a: Args) -> Result<(), Failure> {
         print_json(&report);
         return Ok(());
     }
-    let mean_iterations = report.iterations.unwrap_or(0.0);
+    let mean_iterations = report.steps.iterations.unwrap_or(0.0);
     match &report.device {
         Some(d) => {
             let k = match (d.kernel_seconds, report.mrays_per_s) {
