@@ -30,11 +30,12 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::mesh::Mesh;
+use crate::octree::slice::morton;
 use crate::octree::transform::Transform;
 use crate::octree::{AttributeKind, MAX_LEVELS};
 
 use super::build_slice::{
-    join, morton, Done, Entry, Limits, Shared, SliceData, SliceOptions, SliceReport, Store, NONE,
+    join, Done, Entry, Limits, Shared, SliceData, SliceOptions, SliceReport, Store, NONE,
 };
 use super::{finish, stage, BuildError, BuildOptions, Built, Ctx, Progress};
 
