@@ -74,10 +74,7 @@ fn unit_triangles(m: &Mesh, t: &Transform) -> Vec<[DVec3; 3]> {
     let min = DVec3::from_array(t.min);
     m.triangles
         .iter()
-        .map(|tri| {
-            tri.v
-                .map(|i| (m.positions[i as usize].as_dvec3() - min) / t.size)
-        })
+        .map(|tri| tri.v.map(|i| (m.positions[i as usize] - min) / t.size))
         .collect()
 }
 

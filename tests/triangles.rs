@@ -117,7 +117,7 @@ fn closed_meshes_have_no_holes_outside_or_inside() {
         let mesh = load(&write_obj(dir.path(), name, &v, &f));
         let scene = TriangleScene::new(&mesh).unwrap();
         assert_eq!(scene.triangle_count(), f.len());
-        let centre = (mesh.bounds.0 + mesh.bounds.1).as_dvec3() * 0.5;
+        let centre = (mesh.bounds.0 + mesh.bounds.1) * 0.5;
         let mut hits = 0;
         let (w, h) = (241, 181);
         for camera in &hole_cameras(&v, centre) {
@@ -221,7 +221,7 @@ fn depth_of_planes_is_exact() {
             assert!((b[0] + b[1] + b[2] - 1.0).abs() < 1e-5);
             let tri = mesh.triangles[hit.triangle as usize].v;
             let p: DVec3 = (0..3)
-                .map(|k| mesh.positions[tri[k] as usize].as_dvec3() * b[k] as f64)
+                .map(|k| mesh.positions[tri[k] as usize] * b[k] as f64)
                 .sum();
             assert!((p - (eye + d * expected)).length() < 1e-4);
             checked += 1;

@@ -946,6 +946,7 @@ fn build(a: BuildArgs) -> Result<(), Failure> {
                 "color_varies": built.color_varies, "uniform_color": built.uniform_color,
                 "contour_voxels": built.tree.contours.len(), "build_slices": slices.len(),
                 "build_data_bytes": slices.iter().map(|s| s.data_bytes as u64).sum::<u64>(),
+                "reader": mesh.report,
             })
         );
     } else {

@@ -215,7 +215,7 @@ impl Ctx<'_> {
         };
         let material = &m.materials[tri.material as usize];
         let textured = material.texture.is_some() || material.alpha_texture.is_some();
-        let color = if textured {
+        let mut color = if textured {
             let uv = m.uvs[i0] * b.x + m.uvs[i1] * b.y + m.uvs[i2] * b.z;
             let [t0, t1, t2] = self.tris[p.tri as usize];
             let tri_area = (t1 - t0).cross(t2 - t0).length() * 0.5;
@@ -230,6 +230,11 @@ impl Ctx<'_> {
         } else {
             material.base_color
         };
+        if let Some(vc) = &m.colors {
+            // Vertex colours are linear in the triangle: the value at the piece's centroid is
+            // their average over the piece, so they filter like texture colours.
+            color *= vc[i0] * b.x + vc[i1] * b.y + vc[i2] * b.z;
+        }
         let alpha = match material.alpha_mode {
             AlphaMode::Opaque => 1.0,
             AlphaMode::Mask(cut) => (color.w >= cut) as u32 as f32,
@@ -257,6 +262,13 @@ impl Ctx<'_> {
             hi = hi.max(uv);
         }
         let mut max_alpha = material.base_color.w;
+        if let Some(vc) = &m.colors {
+            max_alpha *= tri
+                .v
+                .map(|i| vc[i as usize].w)
+                .into_iter()
+                .fold(0.0, f32::max);
+        }
         if let Some(t) = material.texture.and_then(|i| m.textures.get(i as usize)) {
             max_alpha *= t.sample_range(lo, hi).1.w;
         }
@@ -512,8 +524,11 @@ impl Ctx<'_> {
 
 /// The cube that holds the mesh: its largest extent, centred, with a small margin so that no
 /// vertex lies on the octree boundary.
-pub fn fit_transform(min: Vec3, max: Vec3) -> Result<Transform, BuildError> {
-    let (min, max) = (min.as_dvec3(), max.as_dvec3());
+pub fn fit_transform(
+    min: impl Into<DVec3>,
+    max: impl Into<DVec3>,
+) -> Result<Transform, BuildError> {
+    let (min, max) = (min.into(), max.into());
     let extent = (max - min).max_element();
     if !(extent > 0.0 && extent.is_finite()) {
         return Err(BuildError::ZeroExtent);
@@ -526,11 +541,35 @@ pub fn fit_transform(min: Vec3, max: Vec3) -> Result<Transform, BuildError> {
     })
 }
 
+/// The octree cube of a mesh ([`fit_transform`] of its bounds) and the map from its world-space
+/// positions into the unit cube `[0, 1)^3` of that octree. [`Mesh::origin`] is subtracted first,
+/// in f64, and the cube is fitted to the bounds relative to it, so the unit coordinates depend
+/// only on the mesh's shape and size, not on how far it is from the world origin (a mesh moved
+/// by a multiple of its coordinates' spacing maps to the same unit coordinates bit for bit).
+pub fn mesh_space(mesh: &Mesh) -> Result<(Transform, impl Fn(DVec3) -> DVec3), BuildError> {
+    let origin = mesh.origin();
+    let rel = fit_transform(mesh.bounds.0 - origin, mesh.bounds.1 - origin)?;
+    let (rel_min, size) = (DVec3::from_array(rel.min), rel.size);
+    let transform = Transform {
+        min: (origin + rel_min).to_array(),
+        size,
+    };
+    Ok((transform, move |p: DVec3| ((p - origin) - rel_min) / size))
+}
+
 /// The one colour (sRGB RGBA8, opaque) of every surface point when the mesh has no colour
 /// variation: every material that its triangles use has the same base colour, times a texture
 /// that is constant in RGB where there is one (alpha may vary: it only weights and masks).
 /// `None` when colours vary or there are no triangles.
 pub fn uniform_color(mesh: &Mesh) -> Option<[u8; 4]> {
+    if mesh.vertex_colors_vary() {
+        return None;
+    }
+    let vertex = mesh
+        .colors
+        .as_ref()
+        .and_then(|c| c.first())
+        .map_or(Vec3::ONE, |c| c.truncate());
     let mut used = vec![false; mesh.materials.len()];
     for t in &mesh.triangles {
         if let Some(u) = used.get_mut(t.material as usize) {
@@ -553,7 +592,7 @@ pub fn uniform_color(mesh: &Mesh) -> Option<[u8; 4]> {
             Some(_) => {}
         }
     }
-    let c = color?;
+    let c = color? * vertex;
     let e = crate::mesh::srgb::encode;
     Some([e(c.x), e(c.y), e(c.z), 255])
 }
@@ -563,13 +602,13 @@ pub fn uniform_color(mesh: &Mesh) -> Option<[u8; 4]> {
 /// welded. Edges shared by three or more triangles are not boundary edges.
 pub fn boundary_edges(mesh: &Mesh) -> Vec<u8> {
     use std::collections::HashMap;
-    let mut weld: HashMap<[u32; 3], u32> = HashMap::with_capacity(mesh.positions.len());
+    let mut weld: HashMap<[u64; 3], u32> = HashMap::with_capacity(mesh.positions.len());
     let ids: Vec<u32> = mesh
         .positions
         .iter()
         .map(|p| {
             // Adding +0.0 turns -0.0 into 0.0: one position, one key.
-            let key = (*p + Vec3::ZERO).to_array().map(f32::to_bits);
+            let key = (*p + DVec3::ZERO).to_array().map(f64::to_bits);
             let next = weld.len() as u32;
             *weld.entry(key).or_insert(next)
         })
@@ -620,9 +659,7 @@ pub fn build_slices(
     if !(1..=MAX_LEVELS).contains(&opts.levels) {
         return Err(BuildError::Levels(opts.levels));
     }
-    let transform = fit_transform(mesh.bounds.0, mesh.bounds.1)?;
-    let min = DVec3::from_array(transform.min);
-    let to_unit = |p: Vec3| (p.as_dvec3() - min) / transform.size;
+    let (transform, to_unit) = mesh_space(mesh)?;
     let tris: Vec<[DVec3; 3]> = mesh
         .triangles
         .iter()

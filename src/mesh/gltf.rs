@@ -9,7 +9,7 @@
 use ::gltf as gl;
 use gl::accessor::{DataType, Dimensions};
 use gl::mesh::{Mode, Semantic};
-use glam::{Mat3, Mat4, Vec2, Vec3, Vec4};
+use glam::{Affine2, DVec3, Mat3, Mat4, Vec2, Vec3, Vec4};
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -234,6 +234,28 @@ fn read_vec2(acc: &gl::Accessor, buffers: &[Vec<u8>]) -> Result<Vec<Vec2>, Strin
         .collect())
 }
 
+/// COLOR_0: VEC3 or VEC4 of floats or normalised unsigned bytes/shorts, as linear RGBA.
+fn read_color(acc: &gl::Accessor, buffers: &[Vec<u8>]) -> Result<Vec<Vec4>, String> {
+    let (dt, norm) = (acc.data_type(), acc.normalized());
+    let dims = match acc.dimensions() {
+        Dimensions::Vec3 => 3,
+        Dimensions::Vec4 => 4,
+        d => {
+            return Err(format!(
+                "accessor {}: expected VEC3 or VEC4, found {d:?}",
+                acc.index()
+            ))
+        }
+    };
+    // Integer colours are normalised whether or not the file says so (the spec requires it).
+    let norm = norm || dt != DataType::F32;
+    let flat = read_accessor(acc, buffers, dims, |b| component_f32(b, dt, norm))?;
+    Ok(flat
+        .chunks_exact(dims)
+        .map(|c| Vec4::new(c[0], c[1], c[2], if dims == 4 { c[3] } else { 1.0 }))
+        .collect())
+}
+
 fn read_indices(acc: &gl::Accessor, buffers: &[Vec<u8>]) -> Result<Vec<u32>, String> {
     let dt = acc.data_type();
     if !matches!(dt, DataType::U8 | DataType::U16 | DataType::U32) {
@@ -251,6 +273,15 @@ fn wrap_of(m: gl::texture::WrappingMode) -> Wrap {
         gl::texture::WrappingMode::MirroredRepeat => Wrap::MirroredRepeat,
         gl::texture::WrappingMode::Repeat => Wrap::Repeat,
     }
+}
+
+/// The texture coordinates a material samples its base colour texture with.
+#[derive(Clone, Copy)]
+struct UvSet {
+    /// `TEXCOORD_n`.
+    set: u32,
+    /// `KHR_texture_transform`, applied to the coordinates as they are read.
+    transform: Option<Affine2>,
 }
 
 /// A failed image: its label, the missing file if that was the cause, and the message.
@@ -314,8 +345,22 @@ fn parse_document(path: &Path, bytes: &[u8]) -> Result<(gl::Document, Option<Vec
 
 pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
     let bytes = read_file(path)?;
-    let (doc, mut blob) = parse_document(path, &bytes)?;
+    let (doc, blob) = parse_document(path, &bytes)?;
     drop(bytes);
+    load_document(path, doc, blob, opts)
+}
+
+pub(crate) fn load_bytes(path: &Path, bytes: &[u8], opts: &LoadOptions) -> Result<Mesh, MeshError> {
+    let (doc, blob) = parse_document(path, bytes)?;
+    load_document(path, doc, blob, opts)
+}
+
+fn load_document(
+    path: &Path,
+    doc: gl::Document,
+    mut blob: Option<Vec<u8>>,
+    opts: &LoadOptions,
+) -> Result<Mesh, MeshError> {
     let base = parent_dir(path);
     let mut b = MeshBuilder::new(path);
 
@@ -358,18 +403,11 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
         buffers.push(data);
     }
 
-    if doc.extensions_used().any(|e| e == "KHR_texture_transform") {
-        b.warn(format!(
-            "{}: KHR_texture_transform is not supported; texture transforms are ignored",
-            path.display()
-        ));
-    }
-
     // Materials and the images they need.
     let mut jobs: Vec<ImageJob> = Vec::new();
     let mut job_of: HashMap<(usize, Wrap, Wrap), usize> = HashMap::new();
     let mut material_job: Vec<Option<usize>> = Vec::new();
-    let mut uv_set: Vec<u32> = Vec::new();
+    let mut uv_set: Vec<UvSet> = Vec::new();
     for m in doc.materials() {
         let pbr = m.pbr_metallic_roughness();
         let f = pbr.base_color_factor();
@@ -379,9 +417,36 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
             gl::material::AlphaMode::Blend => AlphaMode::Blend,
         };
         let mut job = None;
-        let mut set = 0;
+        let mut set = UvSet {
+            set: 0,
+            transform: None,
+        };
         if let Some(info) = pbr.base_color_texture() {
-            set = info.tex_coord();
+            set.set = info.tex_coord();
+            if let Some(t) = info.texture_transform() {
+                // KHR_texture_transform: uv' = T * R * S * uv, and texCoord overrides the set.
+                let [ox, oy] = t.offset();
+                let [sx, sy] = t.scale();
+                let (sin, cos) = t.rotation().sin_cos();
+                let m = Affine2::from_cols(
+                    Vec2::new(cos * sx, -sin * sx),
+                    Vec2::new(sin * sy, cos * sy),
+                    Vec2::new(ox, oy),
+                );
+                if m.is_finite() {
+                    set.transform = Some(m);
+                    b.report.texture_transforms += 1;
+                } else {
+                    b.warn(format!(
+                        "{}: material {}: non-finite KHR_texture_transform ignored",
+                        path.display(),
+                        b.materials.len()
+                    ));
+                }
+                if let Some(tc) = t.tex_coord() {
+                    set.set = tc;
+                }
+            }
             let tex = info.texture();
             let sampler = tex.sampler();
             let key = (
@@ -558,7 +623,7 @@ fn emit_mesh(
     node: &gl::Node,
     world: Mat4,
     buffers: &[Vec<u8>],
-    uv_sets: &[u32],
+    uv_sets: &[UvSet],
     b: &mut MeshBuilder,
 ) -> Result<(), MeshError> {
     let normal_matrix = {
@@ -632,7 +697,10 @@ fn emit_mesh(
             Some(i) => i as u32,
             None => b.default_material(),
         };
-        let set = uv_sets.get(material as usize).copied().unwrap_or(0);
+        let UvSet { set, transform } = uv_sets.get(material as usize).copied().unwrap_or(UvSet {
+            set: 0,
+            transform: None,
+        });
         let mut uvs = match prim.get(&Semantic::TexCoords(set)) {
             Some(a) => Some(
                 read_vec2(&a, buffers)
@@ -646,6 +714,31 @@ fn emit_mesh(
                 path.display()
             ));
             uvs = None;
+        }
+        if let (Some(uv), Some(m)) = (uvs.as_mut(), transform) {
+            for t in uv.iter_mut() {
+                *t = m.transform_point2(*t);
+            }
+        }
+        // COLOR_0 (linear RGB or RGBA, float or normalised integers) multiplies the base
+        // colour and texture.
+        let mut colors = match prim.get(&Semantic::Colors(0)) {
+            Some(a) => Some(
+                read_color(&a, buffers)
+                    .map_err(|e| perr(path, format!("{element}: COLOR_0"), e))?,
+            ),
+            None => None,
+        };
+        if colors.as_ref().is_some_and(|v| v.len() != n) {
+            b.warn(format!(
+                "{}: {element}: COLOR_0 count differs from POSITION; ignored",
+                path.display()
+            ));
+            colors = None;
+        }
+        if colors.is_some() && b.colors.len() < b.positions.len() {
+            // The first primitive with colours: earlier vertices are white.
+            b.colors.resize(b.positions.len(), Vec4::ONE);
         }
         let indices: Vec<u32> = match prim.indices() {
             Some(a) => read_indices(&a, buffers)
@@ -690,9 +783,10 @@ fn emit_mesh(
                 t.swap(1, 2);
             }
         }
-        let world_pos: Vec<Vec3> = positions
+        let world_d = world.as_dmat4();
+        let world_pos: Vec<DVec3> = positions
             .iter()
-            .map(|&p| world.transform_point3(p))
+            .map(|&p| world_d.transform_point3(p.as_dvec3()))
             .collect();
         if let Some(i) = world_pos.iter().position(|p| !p.is_finite()) {
             return Err(MeshError::NonFinite {
@@ -705,12 +799,17 @@ fn emit_mesh(
             return Err(perr(path, element, "scene has more than 2^32 vertices"));
         }
         let uv = |i: u32| uvs.as_ref().map_or(Vec2::ZERO, |u| u[i as usize]);
+        let color = |i: u32| colors.as_ref().map_or(Vec4::ONE, |c| c[i as usize]);
+        let colored = colors.is_some() || !b.colors.is_empty();
         match &normals {
             Some(nrm) => {
                 let base = b.positions.len() as u32;
                 for i in 0..n {
                     let nn = (normal_matrix * nrm[i]).normalize_or_zero();
                     b.push_vertex(world_pos[i], nn, uv(i as u32));
+                    if colored {
+                        b.colors.push(color(i as u32));
+                    }
                 }
                 b.triangles.extend(tris.iter().map(|t| Triangle {
                     v: [base + t[0], base + t[1], base + t[2]],
@@ -721,7 +820,12 @@ fn emit_mesh(
                 // glTF asks for flat normals when NORMAL is absent: give each triangle its own
                 // vertices so the builder computes per-face normals.
                 for t in &tris {
-                    let v = t.map(|i| b.push_vertex(world_pos[i as usize], Vec3::ZERO, uv(i)));
+                    let v = t.map(|i| {
+                        if colored {
+                            b.colors.push(color(i));
+                        }
+                        b.push_vertex(world_pos[i as usize], Vec3::ZERO, uv(i))
+                    });
                     b.triangles.push(Triangle { v, material });
                 }
             }

@@ -61,6 +61,7 @@ use std::path::{Path, PathBuf};
 mod gltf;
 mod obj;
 mod ply;
+mod polygon;
 pub mod srgb;
 mod texture;
 mod util;
@@ -114,12 +115,29 @@ impl Default for Material {
     }
 }
 
-/// What happened during a load that did not stop it.
-#[derive(Clone, Debug, Default)]
+/// What happened during a load that did not stop it (`esvo build --json` prints it as
+/// `reader`, see docs/CLI.md).
+#[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct LoadReport {
+    /// Faces with more than three vertices (OBJ, PLY) that were triangulated.
+    pub polygons_triangulated: usize,
+    /// Of those, the non-convex ones triangulated exactly (constrained Delaunay, `spade`).
+    pub polygons_nonconvex: usize,
+    /// Of those, the self-intersecting or degenerate ones that fell back to a fan from their
+    /// first vertex (each also has a warning).
+    pub polygons_fallback: usize,
     /// Triangles dropped because they have repeated indices or zero area.
     pub degenerate_skipped: usize,
-    /// Human-readable notes: missing textures, skipped primitives, ignored features.
+    /// Vertex colours (glTF `COLOR_0`, PLY `red`/`green`/`blue`) were read and are used.
+    pub vertex_colors: bool,
+    /// glTF materials whose `KHR_texture_transform` was applied to the texture coordinates.
+    pub texture_transforms: usize,
+    /// The world-space point subtracted (in f64) from every position before anything is
+    /// rounded: [`Mesh::origin`].
+    pub offset_removed: [f64; 3],
+    /// Human-readable notes: missing textures, skipped primitives, ignored features (not in
+    /// the JSON report: `esvo build --json` lists them in its `warnings`).
+    #[serde(skip)]
     pub warnings: Vec<String>,
 }
 
@@ -134,19 +152,23 @@ pub struct LoadOptions {
 /// A loaded, validated triangle mesh.
 #[derive(Clone)]
 pub struct Mesh {
-    /// World-space positions, all finite.
-    pub positions: Vec<Vec3>,
+    /// World-space positions, all finite, in double precision as read (coordinates far from
+    /// the origin keep their digits; the builder subtracts [`Mesh::origin`] before rounding).
+    pub positions: Vec<DVec3>,
     /// Unit normals, one per vertex.
     pub normals: Vec<Vec3>,
     /// UVs, one per vertex; `(0, 0)` is the top-left of the image. All zero when absent.
     pub uvs: Vec<Vec2>,
+    /// Linear RGBA vertex colours, one per vertex, when the file has them (glTF `COLOR_0`,
+    /// PLY colour properties); they multiply the material colour.
+    pub colors: Option<Vec<Vec4>>,
     /// Non-degenerate triangles; every index is in range.
     pub triangles: Vec<Triangle>,
     /// At least one material; every triangle's material index is in range.
     pub materials: Vec<Material>,
     pub textures: Vec<Texture>,
     /// Axis-aligned bounds `(min, max)` of the vertices used by the triangles.
-    pub bounds: (Vec3, Vec3),
+    pub bounds: (DVec3, DVec3),
     pub report: LoadReport,
 }
 
@@ -237,26 +259,46 @@ fn plural(what: &str) -> String {
 /// inside the third-party parsers, a panic during loading is caught and returned as a
 /// [`MeshError::Parse`] (the panic message is still printed by the panic hook).
 pub fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
-    std::panic::catch_unwind(|| load_unguarded(path, opts)).unwrap_or_else(|panic| {
-        let what = panic
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| panic.downcast_ref::<String>().cloned())
-            .unwrap_or_default();
-        Err(MeshError::Parse {
+    std::panic::catch_unwind(|| load_unguarded(path, opts))
+        .unwrap_or_else(|panic| Err(panic_error(path, panic)))
+}
+
+/// [`load`] of a file's content already in memory: `path` picks the reader by its extension,
+/// names the file in errors and is the base that referenced files (MTL, textures, buffers) are
+/// resolved against. Panics are caught as in [`load`].
+pub fn load_bytes(path: &Path, bytes: &[u8], opts: &LoadOptions) -> Result<Mesh, MeshError> {
+    std::panic::catch_unwind(|| match extension(path).as_deref() {
+        Some("gltf") | Some("glb") => gltf::load_bytes(path, bytes, opts),
+        Some("obj") => obj::load_bytes(path, bytes, opts),
+        Some("ply") => ply::load_bytes(path, bytes, opts),
+        _ => Err(MeshError::UnsupportedFormat {
             file: path.to_path_buf(),
-            element: "file".into(),
-            message: format!("malformed input made the parser panic: {what}"),
-        })
+        }),
     })
+    .unwrap_or_else(|panic| Err(panic_error(path, panic)))
+}
+
+fn extension(path: &Path) -> Option<String> {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
+}
+
+fn panic_error(path: &Path, panic: Box<dyn std::any::Any + Send>) -> MeshError {
+    let what = panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_default();
+    MeshError::Parse {
+        file: path.to_path_buf(),
+        element: "file".into(),
+        message: format!("malformed input made the parser panic: {what}"),
+    }
 }
 
 fn load_unguarded(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(|e| e.to_ascii_lowercase());
-    match ext.as_deref() {
+    match extension(path).as_deref() {
         Some("gltf") | Some("glb") => gltf::load(path, opts),
         Some("obj") => obj::load(path, opts),
         Some("ply") => ply::load(path, opts),
@@ -267,9 +309,28 @@ fn load_unguarded(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
 }
 
 impl Mesh {
+    /// The point the builder and the triangle baseline subtract from every position (in f64)
+    /// before anything else: the minimum corner of the bounds, or zero for a mesh whose bounds
+    /// lie within [`ORIGIN_NEAR`] extents of the world origin (there the subtraction gains
+    /// nothing, and without it such meshes build exactly as they always have).
+    pub fn origin(&self) -> DVec3 {
+        origin_of(self.bounds)
+    }
+
+    /// `true` when the vertex colours are not all the same.
+    pub fn vertex_colors_vary(&self) -> bool {
+        self.colors.as_ref().is_some_and(|c| {
+            let first = c.first().copied().unwrap_or(Vec4::ONE);
+            c.iter().any(|v| !v.abs_diff_eq(first, 1e-6))
+        })
+    }
+
     /// `false` when all materials used by triangles share one RGBA colour and none of them has
     /// a texture (the builder can then skip per-voxel colours).
     pub fn has_color_variation(&self) -> bool {
+        if self.vertex_colors_vary() {
+            return true;
+        }
         let mut used = vec![false; self.materials.len()];
         for t in &self.triangles {
             if let Some(u) = used.get_mut(t.material as usize) {
@@ -309,18 +370,39 @@ impl Mesh {
     }
 }
 
+/// A mesh whose bounds' corners are all within this many extents (its largest side) of the
+/// world origin keeps the origin at zero (see [`Mesh::origin`]).
+pub const ORIGIN_NEAR: f64 = 16.0;
+
+fn origin_of((lo, hi): (DVec3, DVec3)) -> DVec3 {
+    let extent = (hi - lo).max_element();
+    let far = lo.abs().max(hi.abs()).max_element();
+    if far <= ORIGIN_NEAR * extent {
+        DVec3::ZERO
+    } else {
+        lo
+    }
+}
+
+/// Self-intersecting or degenerate polygons warned about one by one; more are counted.
+const MAX_POLYGON_WARNINGS: usize = 20;
+
 /// Accumulates loader output; [`MeshBuilder::finish`] validates it and computes what is missing.
 pub(crate) struct MeshBuilder {
     pub file: PathBuf,
-    pub positions: Vec<Vec3>,
+    pub positions: Vec<DVec3>,
     /// `Vec3::ZERO` (or anything non-finite) means "no normal given".
     pub normals: Vec<Vec3>,
     pub uvs: Vec<Vec2>,
+    /// Linear RGBA vertex colours; empty when the file has none, else one per vertex.
+    pub colors: Vec<Vec4>,
     pub triangles: Vec<Triangle>,
     pub materials: Vec<Material>,
     pub textures: Vec<Texture>,
     pub report: LoadReport,
     default_material: Option<u32>,
+    /// Scratch for [`MeshBuilder::push_polygon`].
+    polygon: Vec<[u32; 3]>,
 }
 
 impl MeshBuilder {
@@ -330,11 +412,13 @@ impl MeshBuilder {
             positions: Vec::new(),
             normals: Vec::new(),
             uvs: Vec::new(),
+            colors: Vec::new(),
             triangles: Vec::new(),
             materials: Vec::new(),
             textures: Vec::new(),
             report: LoadReport::default(),
             default_material: None,
+            polygon: Vec::new(),
         }
     }
 
@@ -353,7 +437,55 @@ impl MeshBuilder {
         i
     }
 
-    pub fn push_vertex(&mut self, p: Vec3, n: Vec3, uv: Vec2) -> u32 {
+    /// Triangulates face `face` (vertex indices `idx`, all in range, at least three; see
+    /// [`polygon`]) with material `material`, counting what was done in the report.
+    pub fn push_polygon(&mut self, idx: &[u32], material: u32, face: &str) {
+        let mut tris = std::mem::take(&mut self.polygon);
+        tris.clear();
+        // A corner repeated in a row (quads that are triangles, closing vertex repeated)
+        // is one corner.
+        let mut corners = idx.to_vec();
+        corners.dedup();
+        while corners.len() > 1 && corners.first() == corners.last() {
+            corners.pop();
+        }
+        let outcome = if corners.len() < 3 {
+            // Degenerate: the fan's triangles are dropped and counted by finish().
+            for k in 1..idx.len() - 1 {
+                tris.push([idx[0], idx[k], idx[k + 1]]);
+            }
+            polygon::Outcome::Triangle
+        } else {
+            polygon::triangulate(&self.positions, &corners, &mut tris)
+        };
+        match outcome {
+            polygon::Outcome::Triangle => {}
+            polygon::Outcome::Convex => self.report.polygons_triangulated += 1,
+            polygon::Outcome::Exact => {
+                self.report.polygons_triangulated += 1;
+                self.report.polygons_nonconvex += 1;
+            }
+            polygon::Outcome::Fallback(why) => {
+                self.report.polygons_triangulated += 1;
+                self.report.polygons_fallback += 1;
+                // One warning per face up to a limit, then a count in finish().
+                if self.report.polygons_fallback <= MAX_POLYGON_WARNINGS {
+                    let msg = format!(
+                        "{}: {face}: {} vertices, {why}: triangulated as a fan from its first \
+                         vertex, which may cover area outside the polygon",
+                        self.file.display(),
+                        idx.len()
+                    );
+                    self.warn(msg);
+                }
+            }
+        }
+        self.triangles
+            .extend(tris.iter().map(|&v| Triangle { v, material }));
+        self.polygon = tris;
+    }
+
+    pub fn push_vertex(&mut self, p: DVec3, n: Vec3, uv: Vec2) -> u32 {
         let i = self.positions.len() as u32;
         self.positions.push(p);
         self.normals.push(n);
@@ -374,6 +506,16 @@ impl MeshBuilder {
         }
         self.normals.resize(n, Vec3::ZERO);
         self.uvs.resize(n, Vec2::ZERO);
+        if !self.colors.is_empty() {
+            self.colors.resize(n, Vec4::ONE);
+        }
+        if self.report.polygons_fallback > MAX_POLYGON_WARNINGS {
+            let more = self.report.polygons_fallback - MAX_POLYGON_WARNINGS;
+            self.warn(format!(
+                "{}: {more} more self-intersecting or degenerate polygons triangulated as fans",
+                self.file.display()
+            ));
+        }
         if self.materials.is_empty() {
             self.default_material();
         }
@@ -403,9 +545,9 @@ impl MeshBuilder {
             }
             let [a, b, c] = t.v;
             let degenerate_here = a == b || b == c || a == c || {
-                let pa = self.positions[a as usize].as_dvec3();
-                let pb = self.positions[b as usize].as_dvec3();
-                let pc = self.positions[c as usize].as_dvec3();
+                let pa = self.positions[a as usize];
+                let pb = self.positions[b as usize];
+                let pc = self.positions[c as usize];
                 (pb - pa).cross(pc - pa) == DVec3::ZERO
             };
             if degenerate_here {
@@ -451,10 +593,11 @@ impl MeshBuilder {
             .collect();
         if missing.iter().any(|&m| m) {
             let mut acc = vec![Vec3::ZERO; n];
+            // Face normals in f64 relative to a corner, so far-away meshes get the same ones.
             for t in &kept {
                 let [a, b, c] = t.v.map(|k| k as usize);
                 let (pa, pb, pc) = (self.positions[a], self.positions[b], self.positions[c]);
-                let face = (pb - pa).cross(pc - pa);
+                let face = (pb - pa).cross(pc - pa).as_vec3();
                 if face.is_finite() {
                     for k in [a, b, c] {
                         if missing[k] {
@@ -484,8 +627,17 @@ impl MeshBuilder {
             ));
         }
 
-        let mut lo = Vec3::splat(f32::INFINITY);
-        let mut hi = Vec3::splat(f32::NEG_INFINITY);
+        let bad_colors = self.colors.iter().filter(|c| !c.is_finite()).count();
+        if bad_colors > 0 {
+            for c in self.colors.iter_mut().filter(|c| !c.is_finite()) {
+                *c = Vec4::ONE;
+            }
+            self.warn(format!(
+                "{bad_colors} vertices had non-finite colours; set to white"
+            ));
+        }
+        let mut lo = DVec3::splat(f64::INFINITY);
+        let mut hi = DVec3::splat(f64::NEG_INFINITY);
         for t in &kept {
             for &k in &t.v {
                 let p = self.positions[k as usize];
@@ -493,10 +645,13 @@ impl MeshBuilder {
                 hi = hi.max(p);
             }
         }
+        self.report.offset_removed = origin_of((lo, hi)).to_array();
+        self.report.vertex_colors = !self.colors.is_empty();
         Ok(Mesh {
             positions: self.positions,
             normals: self.normals,
             uvs: self.uvs,
+            colors: (!self.colors.is_empty()).then_some(self.colors),
             triangles: kept,
             materials: self.materials,
             textures: self.textures,

@@ -1,13 +1,14 @@
 //! Wavefront OBJ (geometry through `tobj`) and MTL (own parser).
 //!
-//! `tobj` runs in multi-index mode with triangulation on: quads are split along the 0-2
-//! diagonal and n-gons are fan-triangulated from their first vertex (exact for convex polygons
-//! only); points and two-vertex lines are ignored. We then build one vertex per distinct
+//! `tobj` runs in multi-index mode with positions in f64 and without triangulation: faces with
+//! more than three vertices are triangulated exactly by [`super::polygon`] (convex ones as a
+//! fan from the first vertex, as before; non-convex ones by constrained Delaunay
+//! triangulation); points and two-vertex lines are ignored. We then build one vertex per distinct
 //! (position, texcoord, normal) triple. When `tobj` rejects the file, a second, diagnostic pass
 //! over the text finds the offending line so the error can name it. The file is read as lossy
 //! UTF-8, so Latin-1 comments and names do not make the load fail.
 
-use glam::{Vec2, Vec3, Vec4};
+use glam::{DVec3, Vec2, Vec3, Vec4};
 use rayon::prelude::*;
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -47,8 +48,11 @@ struct MtlState {
 }
 
 pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
-    let bytes = read_file(path)?;
-    let text = String::from_utf8_lossy(&bytes);
+    load_bytes(path, &read_file(path)?, opts)
+}
+
+pub(crate) fn load_bytes(path: &Path, bytes: &[u8], opts: &LoadOptions) -> Result<Mesh, MeshError> {
+    let text = String::from_utf8_lossy(bytes);
     let dir = parent_dir(path);
     let mut usemtl = Vec::new();
     if let Some(e) = scan(path, &text, false, Some(&mut usemtl)) {
@@ -58,7 +62,8 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
     // The struct update keeps this compiling when tobj's optional features add fields.
     #[allow(clippy::needless_update)]
     let tobj_opts = tobj::LoadOptions {
-        triangulate: true,
+        // Polygons are triangulated by MeshBuilder::push_polygon (exactly, see polygon.rs).
+        triangulate: false,
         single_index: false,
         ignore_points: true,
         ignore_lines: true,
@@ -96,51 +101,67 @@ pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
             _ => b.default_material(),
         };
         let np = m.positions.len() / 3;
-        let pos = |i: u32| -> Vec3 {
+        let pos = |i: u32| -> DVec3 {
             let i = i as usize * 3;
             match m.positions.get(i..i + 3) {
-                Some(p) => Vec3::new(p[0], p[1], p[2]),
-                None => Vec3::NAN, // cannot happen with tobj's output; rejected by finish()
+                Some(p) => DVec3::new(p[0], p[1], p[2]),
+                None => DVec3::NAN, // cannot happen with tobj's output; rejected by finish()
             }
         };
         let has_uv = !m.texcoords.is_empty() && m.texcoord_indices.len() == m.indices.len();
         let has_n = !m.normals.is_empty() && m.normal_indices.len() == m.indices.len();
+        // Corner c of the model -> builder vertex.
+        let mut corner = Vec::with_capacity(m.indices.len());
         if !has_uv && !has_n {
             let base = b.positions.len() as u32;
             for i in 0..np as u32 {
                 b.push_vertex(pos(i), Vec3::ZERO, Vec2::ZERO);
             }
-            for t in m.indices.chunks_exact(3) {
+            corner.extend(m.indices.iter().map(|&i| base + i));
+        } else {
+            let mut map: HashMap<(u32, u32, u32), u32> = HashMap::with_capacity(m.indices.len());
+            for (c, &vi) in m.indices.iter().enumerate() {
+                let ti = if has_uv {
+                    m.texcoord_indices[c]
+                } else {
+                    u32::MAX
+                };
+                let ni = if has_n { m.normal_indices[c] } else { u32::MAX };
+                let idx = *map.entry((vi, ti, ni)).or_insert_with(|| {
+                    let uv = m
+                        .texcoords
+                        .get(ti as usize * 2..ti as usize * 2 + 2)
+                        .map_or(Vec2::ZERO, |t| Vec2::new(t[0] as f32, 1.0 - t[1] as f32));
+                    let n = m
+                        .normals
+                        .get(ni as usize * 3..ni as usize * 3 + 3)
+                        .map_or(Vec3::ZERO, |n| {
+                            Vec3::new(n[0] as f32, n[1] as f32, n[2] as f32)
+                        });
+                    b.push_vertex(pos(vi), n, uv)
+                });
+                corner.push(idx);
+            }
+        }
+        // Faces: tobj leaves face_arities empty when every face is a triangle.
+        if m.face_arities.is_empty() {
+            for t in corner.chunks_exact(3) {
                 b.triangles.push(Triangle {
-                    v: [base + t[0], base + t[1], base + t[2]],
+                    v: [t[0], t[1], t[2]],
                     material,
                 });
             }
-            continue;
-        }
-        let mut map: HashMap<(u32, u32, u32), u32> = HashMap::with_capacity(m.indices.len());
-        let mut tri = [0u32; 3];
-        for (c, &vi) in m.indices.iter().enumerate() {
-            let ti = if has_uv {
-                m.texcoord_indices[c]
-            } else {
-                u32::MAX
-            };
-            let ni = if has_n { m.normal_indices[c] } else { u32::MAX };
-            let idx = *map.entry((vi, ti, ni)).or_insert_with(|| {
-                let uv = m
-                    .texcoords
-                    .get(ti as usize * 2..ti as usize * 2 + 2)
-                    .map_or(Vec2::ZERO, |t| Vec2::new(t[0], 1.0 - t[1]));
-                let n = m
-                    .normals
-                    .get(ni as usize * 3..ni as usize * 3 + 3)
-                    .map_or(Vec3::ZERO, |n| Vec3::new(n[0], n[1], n[2]));
-                b.push_vertex(pos(vi), n, uv)
-            });
-            tri[c % 3] = idx;
-            if c % 3 == 2 {
-                b.triangles.push(Triangle { v: tri, material });
+        } else {
+            let mut start = 0usize;
+            for (f, &arity) in m.face_arities.iter().enumerate() {
+                let end = start + arity as usize;
+                let Some(face) = corner.get(start..end) else {
+                    break; // cannot happen with tobj's output
+                };
+                start = end;
+                if face.len() >= 3 {
+                    b.push_polygon(face, material, &format!("'{}' face {}", model.name, f + 1));
+                }
             }
         }
     }

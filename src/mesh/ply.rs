@@ -11,12 +11,13 @@
 //! Every element count is checked against the bytes left in the file before anything is
 //! allocated from it; truncated or malformed data is an error naming the element, never a panic.
 
-use glam::{Vec2, Vec3, Vec4};
+use glam::{DVec3, Vec2, Vec3, Vec4};
 use std::path::Path;
 
+use super::srgb::decode_f32 as srgb_decode_f;
 use super::texture::{decode_texture, TexKind};
 use super::util::{parent_dir, read_file, resolve_reference};
-use super::{LoadOptions, Material, Mesh, MeshBuilder, MeshError, Triangle, Wrap};
+use super::{LoadOptions, Material, Mesh, MeshBuilder, MeshError, Wrap};
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Scalar {
@@ -198,13 +199,16 @@ impl Source for Ascii<'_> {
 }
 
 pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
-    let data = read_file(path)?;
+    load_bytes(path, &read_file(path)?, opts)
+}
+
+pub(crate) fn load_bytes(path: &Path, data: &[u8], opts: &LoadOptions) -> Result<Mesh, MeshError> {
     let perr = |element: &str, message: String| MeshError::Parse {
         file: path.to_path_buf(),
         element: element.to_string(),
         message,
     };
-    let header = parse_header(&data).map_err(|(el, msg)| perr(&el, msg))?;
+    let header = parse_header(data).map_err(|(el, msg)| perr(&el, msg))?;
     let mut b = MeshBuilder::new(path);
     let body = &data[header.body_start..];
     match header.format {
@@ -378,6 +382,10 @@ enum Role {
     Nz,
     U,
     V,
+    R,
+    G,
+    B,
+    A,
     Skip,
 }
 
@@ -391,6 +399,10 @@ fn vertex_role(name: &str) -> Role {
         "nz" | "normal_z" => Role::Nz,
         "u" | "s" | "texture_u" | "texture_s" => Role::U,
         "v" | "t" | "texture_v" | "texture_t" => Role::V,
+        "red" | "diffuse_red" | "r" => Role::R,
+        "green" | "diffuse_green" | "g" => Role::G,
+        "blue" | "diffuse_blue" | "b" => Role::B,
+        "alpha" | "diffuse_alpha" | "a" => Role::A,
         _ => Role::Skip,
     }
 }
@@ -425,6 +437,7 @@ fn parse_body<S: Source>(
         .ok_or_else(|| perr("header".into(), "no 'vertex' element"))?;
     let mut seen_vertex = false;
     let mut seen_face = false;
+    let mut deferred = Vec::new();
     for el in elements {
         if el.props.is_empty() {
             continue;
@@ -445,7 +458,7 @@ fn parse_body<S: Source>(
             read_vertices(path, el, count, src, b)?;
         } else if el.name == "face" && !seen_face {
             seen_face = true;
-            read_faces(path, el, count, vertex_count, src, b)?;
+            read_faces(path, el, count, vertex_count, src, b, &mut deferred)?;
         } else {
             for i in 0..count {
                 for p in &el.props {
@@ -456,6 +469,11 @@ fn parse_body<S: Source>(
                     r.map_err(|m| perr(format!("{} {i}", el.name), m))?;
                 }
             }
+        }
+    }
+    if b.positions.len() as u64 == vertex_count {
+        for (f, idx) in deferred {
+            b.push_polygon(&idx, 0, &format!("face {f}"));
         }
     }
     if !seen_face {
@@ -485,23 +503,41 @@ fn read_vertices<S: Source>(
     }
     let has_n = has(Role::Nx) && has(Role::Ny) && has(Role::Nz);
     let has_uv = has(Role::U) && has(Role::V);
-    if el
-        .props
-        .iter()
-        .any(|p| matches!(p.name.as_str(), "red" | "diffuse_red" | "r"))
-    {
-        b.warn(format!("{}: vertex colours are ignored", path.display()));
+    let has_rgb = has(Role::R) && has(Role::G) && has(Role::B);
+    // Colour channels are normalised by their type: integers by their maximum, floats as is.
+    let scale: [f64; 12] = std::array::from_fn(|k| {
+        let role = [Role::R, Role::G, Role::B, Role::A].get(k.wrapping_sub(8));
+        let ty = role.and_then(|r| roles.iter().position(|x| x == r));
+        match ty.map(|i| el.props[i].ty) {
+            Some(PropType::Scalar(Scalar::U8)) => 1.0 / 255.0,
+            Some(PropType::Scalar(Scalar::U16)) => 1.0 / 65535.0,
+            Some(PropType::Scalar(Scalar::I8)) => 1.0 / 127.0,
+            Some(PropType::Scalar(Scalar::I16)) => 1.0 / 32767.0,
+            Some(PropType::Scalar(Scalar::U32)) => 1.0 / u32::MAX as f64,
+            Some(PropType::Scalar(Scalar::I32)) => 1.0 / i32::MAX as f64,
+            _ => 1.0,
+        }
+    });
+    if has(Role::R) && !has_rgb {
+        b.warn(format!(
+            "{}: vertex colours need red, green and blue; ignored",
+            path.display()
+        ));
     }
     b.positions.reserve(count);
     b.normals.reserve(count);
     b.uvs.reserve(count);
+    if has_rgb {
+        b.colors.reserve(count);
+    }
     for i in 0..count {
-        let mut v = [0f64; 8];
+        let mut v = [0f64; 12];
+        v[11] = 1.0;
         for (p, role) in el.props.iter().zip(&roles) {
             let r = match p.ty {
                 PropType::Scalar(s) => src.read(s).map(|x| {
                     if *role != Role::Skip {
-                        v[*role as usize] = x;
+                        v[*role as usize] = x * scale[*role as usize];
                     }
                 }),
                 PropType::List(c, it) => read_count(src, c).and_then(|n| src.skip(it, n)),
@@ -512,7 +548,7 @@ fn read_vertices<S: Source>(
                 message: m.to_string(),
             })?;
         }
-        let p = Vec3::new(v[0] as f32, v[1] as f32, v[2] as f32);
+        let p = DVec3::new(v[0], v[1], v[2]);
         if !p.is_finite() {
             return Err(MeshError::NonFinite {
                 file: path.to_path_buf(),
@@ -531,6 +567,16 @@ fn read_vertices<S: Source>(
             Vec2::ZERO
         };
         b.push_vertex(p, n, uv);
+        if has_rgb {
+            // Colours are display (sRGB-encoded) values, like texels: decoded to linear.
+            let c = |x: f64| srgb_decode_f(x.clamp(0.0, 1.0) as f32);
+            b.colors.push(Vec4::new(
+                c(v[8]),
+                c(v[9]),
+                c(v[10]),
+                v[11].clamp(0.0, 1.0) as f32,
+            ));
+        }
     }
     Ok(())
 }
@@ -542,6 +588,7 @@ fn read_faces<S: Source>(
     vertex_count: u64,
     src: &mut S,
     b: &mut MeshBuilder,
+    deferred: &mut Vec<(usize, Vec<u32>)>,
 ) -> Result<(), MeshError> {
     let list = el
         .props
@@ -596,11 +643,11 @@ fn read_faces<S: Source>(
             b.report.degenerate_skipped += 1;
             continue;
         }
-        for k in 1..idx.len() - 1 {
-            b.triangles.push(Triangle {
-                v: [idx[0], idx[k], idx[k + 1]],
-                material,
-            });
+        if b.positions.len() as u64 >= vertex_count {
+            b.push_polygon(&idx, material, &format!("face {f}"));
+        } else {
+            // Faces before the vertices (legal, rare): triangulated once the vertices are read.
+            deferred.push((f, idx.clone()));
         }
     }
     Ok(())

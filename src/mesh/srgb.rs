@@ -13,7 +13,11 @@ pub fn encode(c: f32) -> u8 {
 
 /// An sRGB byte to linear 0..1.
 pub fn decode(c: u8) -> f32 {
-    let c = c as f32 / 255.0;
+    decode_f32(c as f32 / 255.0)
+}
+
+/// An sRGB-encoded value 0..1 to linear 0..1.
+pub fn decode_f32(c: f32) -> f32 {
     if c <= 0.04045 {
         c / 12.92
     } else {

@@ -28,7 +28,7 @@ use obvhs::cwbvh::CwBvh;
 use rayon::prelude::*;
 
 use super::{Camera, RayGen, Shade};
-use crate::build::{fit_transform, BuildError};
+use crate::build::BuildError;
 use crate::mesh::{AlphaMode, Mesh};
 use crate::octree::block::Transform;
 
@@ -214,12 +214,13 @@ impl TriangleScene {
     /// space of [`fit_transform`] of its bounds.
     pub fn new(mesh: &Mesh) -> Result<TriangleScene, BuildError> {
         let start = Instant::now();
-        let transform = fit_transform(mesh.bounds.0, mesh.bounds.1)?;
-        let min = DVec3::from_array(transform.min);
+        // The builder's map (origin subtracted in f64 first), so far-away meshes keep their
+        // precision and the baseline sees the octree's geometry.
+        let (transform, to_unit) = crate::build::mesh_space(mesh)?;
         let pos: Vec<Vec3> = mesh
             .positions
             .par_iter()
-            .map(|p| ((p.as_dvec3() - min) / transform.size + 1.0).as_vec3())
+            .map(|p| (to_unit(*p) + 1.0).as_vec3())
             .collect();
         let all: Vec<[Vec3; 3]> = mesh
             .triangles
@@ -383,7 +384,7 @@ pub fn render_triangles(
 fn face_normal(mesh: &Mesh, tri: u32) -> Vec3 {
     let [a, b, c] = mesh.triangles[tri as usize]
         .v
-        .map(|i| mesh.positions[i as usize].as_dvec3());
+        .map(|i| mesh.positions[i as usize]);
     (b - a).cross(c - a).normalize_or(DVec3::Z).as_vec3()
 }
 
@@ -409,7 +410,7 @@ pub fn hit_color(mesh: &Mesh, f: &TriangleFrame, hit: &TriHit, dir: Vec3) -> Vec
         .get(tri.material as usize)
         .is_some_and(|m| m.texture.is_some());
     let footprint = if textured {
-        let [p0, p1, p2] = tri.v.map(|i| mesh.positions[i as usize].as_dvec3());
+        let [p0, p1, p2] = tri.v.map(|i| mesh.positions[i as usize]);
         let area = (p1 - p0).cross(p2 - p0).length() * 0.5;
         let [u0, u1, u2] = tri.v.map(|i| mesh.uvs[i as usize]);
         let uv_area = ((u1 - u0).perp_dot(u2 - u0) * 0.5).abs() as f64;
@@ -424,7 +425,11 @@ pub fn hit_color(mesh: &Mesh, f: &TriangleFrame, hit: &TriHit, dir: Vec3) -> Vec
         0.0
     };
     let uv: Vec2 = interp(&mesh.uvs, tri.v, hit.bary);
-    mesh.sample_color(tri.material, uv, footprint).truncate()
+    let mut c = mesh.sample_color(tri.material, uv, footprint);
+    if let Some(vc) = &mesh.colors {
+        c *= interp(vc, tri.v, hit.bary);
+    }
+    c.truncate()
 }
 
 /// Shade a triangle frame into linear RGB, mode for mode like [`super::shade`]:

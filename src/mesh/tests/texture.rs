@@ -1,0 +1,171 @@
+//! Mesh input tests: textures.
+
+use super::*;
+
+fn linear_texture(w: u32, h: u32, px: &[[u8; 4]], wrap: Wrap) -> Texture {
+    let bytes: Vec<u8> = px.iter().flatten().copied().collect();
+    Texture::from_rgba8(w, h, &bytes, false, wrap, wrap).unwrap()
+}
+
+#[test]
+fn texture_wrap_modes() {
+    let px: Vec<[u8; 4]> = [0u8, 85, 170, 255]
+        .iter()
+        .map(|&v| [v, v, v, 255])
+        .collect();
+    let r = |t: &Texture, u: f32| t.sample(Vec2::new(u, 0.5), 0.0).x;
+    let rep = linear_texture(4, 1, &px, Wrap::Repeat);
+    let mir = linear_texture(4, 1, &px, Wrap::MirroredRepeat);
+    let clamp = linear_texture(4, 1, &px, Wrap::ClampToEdge);
+    // Texel centres are at 0.125, 0.375, ...
+    assert_eq!(r(&rep, 0.375), 85.0 / 255.0);
+    assert_eq!(r(&rep, 1.125), 0.0);
+    assert_eq!(r(&rep, -0.125), 1.0);
+    assert_eq!(r(&mir, 1.125), 1.0);
+    assert_eq!(r(&mir, 1.375), 170.0 / 255.0);
+    assert_eq!(r(&mir, -0.125), 0.0);
+    assert_eq!(r(&clamp, 1.125), 1.0);
+    assert_eq!(r(&clamp, -3.0), 0.0);
+    // Bilinear between texel 0 and 1, and across the repeat seam.
+    assert!((r(&rep, 0.25) - 42.5 / 255.0).abs() < 1e-6);
+    assert!((r(&rep, 0.0) - 0.5).abs() < 1e-6);
+    assert!((r(&clamp, 0.0) - 0.0).abs() < 1e-6);
+    // Non-finite UVs do not propagate.
+    assert!(rep.sample(Vec2::new(f32::NAN, 0.0), f32::NAN).is_finite());
+}
+
+#[test]
+fn texture_mips_average_in_linear_space() {
+    // sRGB black and white: the linear average is 0.5, not sRGB 0.5 (= 0.214 linear).
+    let bytes = [
+        0, 0, 0, 255, 255, 255, 255, 255, 255, 255, 255, 255, 0, 0, 0, 255,
+    ];
+    let t = Texture::from_rgba8(2, 2, &bytes, true, Wrap::Repeat, Wrap::Repeat).unwrap();
+    assert_eq!(t.level_count(), 2);
+    let (avg, mn, mx) = t.texel(1, 0, 0);
+    assert!((avg.x - 0.5).abs() < 0.003, "{avg}");
+    assert_eq!((mn.x, mx.x, avg.w), (0.0, 1.0, 1.0));
+    // Footprint of the whole texture selects the top level; one texel selects level 0.
+    assert!((t.sample(Vec2::splat(0.25), 1.0).x - 0.5).abs() < 0.003);
+    assert_eq!(t.sample(Vec2::splat(0.25), 0.5).x, 0.0);
+    // Half-way between levels blends them.
+    let s = t.sample(Vec2::splat(0.25), 0.5f32 * 2f32.sqrt()).x;
+    assert!((s - 0.25).abs() < 0.003, "{s}");
+
+    // Non-power-of-two: 5x3 -> 3x2 -> 2x1 -> 1x1; edge texels average what exists.
+    let mut px = vec![[0u8, 0, 0, 255]; 15];
+    for (i, p) in px.iter_mut().enumerate() {
+        let v = (i * 17) as u8;
+        *p = [v, 255 - v, (i % 5) as u8 * 60, 255];
+    }
+    let t = linear_texture(5, 3, &px, Wrap::Repeat);
+    assert_eq!(t.level_count(), 4);
+    assert_eq!(
+        (0..4).map(|l| t.level_size(l)).collect::<Vec<_>>(),
+        vec![(5, 3), (3, 2), (2, 1), (1, 1)]
+    );
+    let at = |x: usize, y: usize| px[y * 5 + x][0] as f32 / 255.0;
+    let (avg, mn, mx) = t.texel(1, 2, 1); // covers only level-0 texel (4, 2)
+    assert!((avg.x - at(4, 2)).abs() < 1.0 / 255.0);
+    assert_eq!((mn.x, mx.x), (at(4, 2), at(4, 2)));
+    let (avg, mn, mx) = t.texel(1, 2, 0); // covers (4, 0) and (4, 1)
+    assert!((avg.x - 0.5 * (at(4, 0) + at(4, 1))).abs() <= 0.5 / 255.0 + 1e-6);
+    assert_eq!((mn.x, mx.x), (at(4, 0), at(4, 1)));
+    let (avg, mn, mx) = t.texel(3, 0, 0);
+    let all: Vec<f32> = px.iter().map(|p| p[0] as f32 / 255.0).collect();
+    assert_eq!(mn.x, all.iter().cloned().fold(1.0, f32::min));
+    assert_eq!(mx.x, all.iter().cloned().fold(0.0, f32::max));
+    assert!(avg.x >= mn.x && avg.x <= mx.x);
+}
+
+/// Brute force: min/max of the level-0 texels bilinear filtering touches inside the rectangle.
+fn brute_range(t: &Texture, lo: Vec2, hi: Vec2) -> (Vec4, Vec4) {
+    let axis = |lo: f32, hi: f32, n: u32, wrap: Wrap| -> Vec<u32> {
+        let a = (lo as f64 * n as f64 - 0.5).floor() as i64;
+        let b = (hi as f64 * n as f64 - 0.5).floor() as i64 + 1;
+        let b = b.min(a + 4 * n as i64);
+        (a..=b)
+            .map(|i| {
+                let n = n as i64;
+                (match wrap {
+                    Wrap::Repeat => i.rem_euclid(n),
+                    Wrap::MirroredRepeat => {
+                        let t = i.rem_euclid(2 * n);
+                        if t < n {
+                            t
+                        } else {
+                            2 * n - 1 - t
+                        }
+                    }
+                    Wrap::ClampToEdge => i.clamp(0, n - 1),
+                }) as u32
+            })
+            .collect()
+    };
+    let mut mn = Vec4::splat(f32::INFINITY);
+    let mut mx = Vec4::splat(f32::NEG_INFINITY);
+    for &y in &axis(lo.y, hi.y, t.height, t.wrap_t) {
+        for &x in &axis(lo.x, hi.x, t.width, t.wrap_s) {
+            let (v, _, _) = t.texel(0, x, y);
+            mn = mn.min(v);
+            mx = mx.max(v);
+        }
+    }
+    (mn, mx)
+}
+
+#[test]
+fn texture_sample_range_is_conservative() {
+    let mut rng = Rng(0x9E3779B97F4A7C15);
+    for (w, h) in [(37u32, 19u32), (16, 16), (1, 7), (64, 3)] {
+        let px: Vec<u8> = (0..w * h * 4).map(|_| rng.next() as u8).collect();
+        for wrap in [Wrap::Repeat, Wrap::MirroredRepeat, Wrap::ClampToEdge] {
+            for srgb in [false, true] {
+                let t = Texture::from_rgba8(w, h, &px, srgb, wrap, wrap).unwrap();
+                for _ in 0..300 {
+                    let size = if rng.below(3) == 0 { 2.0 } else { 0.2 };
+                    let a = Vec2::new(rng.f32() * 4.0 - 2.0, rng.f32() * 4.0 - 2.0);
+                    let b = a + Vec2::new(rng.f32() * size, rng.f32() * size);
+                    let (mn, mx) = t.sample_range(a, b);
+                    let (bmn, bmx) = brute_range(&t, a, b);
+                    assert!(
+                        mn.cmple(bmn).all() && mx.cmpge(bmx).all(),
+                        "{w}x{h} {wrap:?}: {a}..{b}: {mn}..{mx} vs brute {bmn}..{bmx}"
+                    );
+                    // Corners in any order.
+                    assert_eq!(t.sample_range(b, a), (mn, mx));
+                    for _ in 0..4 {
+                        let uv = a + (b - a) * Vec2::new(rng.f32(), rng.f32());
+                        let s = t.sample(uv, 0.0);
+                        let eps = Vec4::splat(1e-5);
+                        assert!(
+                            (s + eps).cmpge(mn).all() && (s - eps).cmple(mx).all(),
+                            "sample {s} at {uv} outside {mn}..{mx}"
+                        );
+                    }
+                }
+                // The whole texture gives the global range, a tiny rect a tight one.
+                let (mn, mx) = t.sample_range(Vec2::splat(-1.0), Vec2::splat(2.0));
+                assert_eq!((mn, mx), t.sample_range(Vec2::NAN, Vec2::ZERO));
+                let (v, _, _) = t.texel(0, 0, 0);
+                let c = Vec2::new(0.5 / w as f32, 0.5 / h as f32);
+                if wrap == Wrap::ClampToEdge {
+                    let (tmn, tmx) = t.sample_range(c - 1e-4, c - 1e-4);
+                    assert!(tmn.cmple(v).all() && tmx.cmpge(v).all());
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn srgb_decoding_matches_formula() {
+    let bytes: Vec<u8> = (0..=255u8).flat_map(|v| [v, v, v, v]).collect();
+    let t =
+        Texture::from_rgba8(256, 1, &bytes, true, Wrap::ClampToEdge, Wrap::ClampToEdge).unwrap();
+    for v in [0u32, 1, 10, 11, 128, 200, 255] {
+        let (c, _, _) = t.texel(0, v, 0);
+        assert!((c.x - srgb_to_linear(v as f32 / 255.0)).abs() < 1e-6);
+        assert!((c.w - v as f32 / 255.0).abs() < 1e-6, "alpha stays linear");
+    }
+}
