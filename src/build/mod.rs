@@ -549,7 +549,16 @@ pub fn fit_transform(
 pub fn mesh_space(mesh: &Mesh) -> Result<(Transform, impl Fn(DVec3) -> DVec3), BuildError> {
     let origin = mesh.origin();
     let rel = fit_transform(mesh.bounds.0 - origin, mesh.bounds.1 - origin)?;
-    let (rel_min, size) = (DVec3::from_array(rel.min), rel.size);
+    let (mut rel_min, size) = (DVec3::from_array(rel.min), rel.size);
+    if origin != DVec3::ZERO {
+        // The cube's corner on a grid of about size / 2^24 (far inside the margin), so that
+        // for coordinates that f64 holds exactly the world corner is exact too; then the
+        // corner as stored, minus the origin, is what positions are measured from, so a camera
+        // in world coordinates (Transform::to_octree) sees exactly the geometry that was built.
+        let grid = (size.log2().floor() - 24.0).exp2();
+        rel_min = (rel_min / grid).floor() * grid;
+        rel_min = (origin + rel_min) - origin;
+    }
     let transform = Transform {
         min: (origin + rel_min).to_array(),
         size,

@@ -10,7 +10,6 @@ mod gltf;
 mod obj;
 mod ply;
 mod polygon;
-mod precision;
 mod robust;
 mod scenes;
 mod texture;
