@@ -107,7 +107,11 @@ fn offsets_up_to_1e9_build_the_same_octree_and_render_the_same_hits() {
         let m = mesh::load(&obj, &LoadOptions::default()).unwrap();
         assert_eq!(m.report.offset_removed, m.origin().to_array());
         if offset == 0.0 {
-            assert_eq!(m.origin(), DVec3::ZERO, "a mesh at the origin keeps origin 0");
+            assert_eq!(
+                m.origin(),
+                DVec3::ZERO,
+                "a mesh at the origin keeps origin 0"
+            );
         } else {
             assert_eq!(m.origin(), off, "the bounds' minimum corner is subtracted");
         }
@@ -205,7 +209,10 @@ fn millimetre_sphere_far_from_the_origin_builds_and_renders_without_holes() {
         }
         let hits = fr.hits.iter().flatten().count();
         let tri_hits = tf.hits.iter().flatten().count();
-        assert!(tri_hits > 1000, "{dir_}: the camera sees the sphere ({tri_hits})");
+        assert!(
+            tri_hits > 1000,
+            "{dir_}: the camera sees the sphere ({tri_hits})"
+        );
         assert_eq!(holes, 0, "{dir_}: {holes} holes");
         assert!(
             hits.abs_diff(tri_hits) * 50 <= tri_hits,

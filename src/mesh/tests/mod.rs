@@ -6,6 +6,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+mod color;
 mod gltf;
 mod obj;
 mod ply;

@@ -10,7 +10,14 @@ fn outlines() -> Vec<(&'static str, Vec<[f64; 2]>, f64)> {
     vec![
         (
             "L",
-            vec![[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [1.0, 1.0], [1.0, 2.0], [0.0, 2.0]],
+            vec![
+                [0.0, 0.0],
+                [2.0, 0.0],
+                [2.0, 1.0],
+                [1.0, 1.0],
+                [1.0, 2.0],
+                [0.0, 2.0],
+            ],
             3.0,
         ),
         (
@@ -73,11 +80,18 @@ fn check(m: &Mesh, poly: &[[f64; 2]], area: f64, name: &str) {
             assert!(inside(poly, p.truncate()), "{name}: {p} outside");
         }
     }
-    assert!((sum - area).abs() < 1e-9 * area, "{name}: area {sum}, expected {area}");
+    assert!(
+        (sum - area).abs() < 1e-9 * area,
+        "{name}: area {sum}, expected {area}"
+    );
     assert_eq!(m.report.polygons_triangulated, 1, "{name}");
     assert_eq!(m.report.polygons_nonconvex, 1, "{name}");
     assert_eq!(m.report.polygons_fallback, 0, "{name}");
-    assert!(m.report.warnings.is_empty(), "{name}: {:?}", m.report.warnings);
+    assert!(
+        m.report.warnings.is_empty(),
+        "{name}: {:?}",
+        m.report.warnings
+    );
 }
 
 #[test]
@@ -144,7 +158,11 @@ fn tilted_and_clockwise_polygons_keep_their_winding() {
         }
         obj += &format!(
             "f {}\n",
-            order.iter().map(|k| k.to_string()).collect::<Vec<_>>().join(" ")
+            order
+                .iter()
+                .map(|k| k.to_string())
+                .collect::<Vec<_>>()
+                .join(" ")
         );
         let m = load(&write(dir.path(), "tilted.obj", obj), &lenient()).unwrap();
         let want = rot * DVec3::Z * if reversed { -1.0 } else { 1.0 };
@@ -200,7 +218,9 @@ fn convex_polygons_keep_the_fan() {
         let a = std::f64::consts::TAU * k as f64 / 6.0;
         DVec3::new(a.cos(), a.sin(), 0.0)
     };
-    let want: Vec<[DVec3; 3]> = (1..5).map(|k| [corner(0), corner(k), corner(k + 1)]).collect();
+    let want: Vec<[DVec3; 3]> = (1..5)
+        .map(|k| [corner(0), corner(k), corner(k + 1)])
+        .collect();
     for (t, w) in tris.iter().zip(&want) {
         for i in 0..3 {
             assert!((t[i] - w[i]).length() < 1e-12, "{tris:?}");
@@ -231,7 +251,10 @@ fn self_intersecting_and_degenerate_polygons_warn_and_fall_back_to_the_fan() {
     for w in &m.report.warnings {
         assert_contains(w, "as a fan from its first vertex");
     }
-    assert_contains(&m.report.warnings[0], "face 1: 4 vertices, self-intersecting");
+    assert_contains(
+        &m.report.warnings[0],
+        "face 1: 4 vertices, self-intersecting",
+    );
     assert_contains(&m.report.warnings[2], "degenerate");
     // Bow tie: 2 fan triangles; pentagram: 3; the collinear quad's fan is all degenerate; the
     // repeated-corner quad is one triangle.
