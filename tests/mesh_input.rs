@@ -4,6 +4,9 @@
 mod common;
 use std::sync::atomic::AtomicU64;
 
+#[path = "../fuzz/common/mesh_check.rs"]
+mod mesh_check;
+
 use esvo::build::{self, BuildOptions};
 use esvo::mesh::{self, LoadOptions};
 use esvo::octree::{self, AttributeKind};
@@ -56,7 +59,7 @@ fn ply_vertex_colours_are_filtered_into_voxels() {
         let size = 0.5f64.powi(h.level as i32);
         let ox = ((h.pos.x as f64 - 1.0) / size).floor() * size + size * 0.5;
         let x = (b.transform.min[0] + ox * b.transform.size).clamp(0.0, 1.0) as f32;
-        let d = esvo::mesh::srgb::decode;
+        let d = esvo::srgb::decode;
         let (r, g, bl) = (d(c[0]), d(c[1]), d(c[2]));
         assert!((r - (1.0 - x)).abs() < 0.03, "x {x}: red {r} ({c:?})");
         assert!((bl - x).abs() < 0.03, "x {x}: blue {bl} ({c:?})");
@@ -110,4 +113,23 @@ fn build_json_reports_what_the_reader_did() {
             .any(|w| w.as_str().unwrap().contains("self-intersecting")),
         "{warnings:?}"
     );
+}
+
+#[test]
+fn fuzz_regressions_load_and_keep_the_mesh_invariants() {
+    // Every mesh reproducer the fuzz targets found (fuzz/regressions/*.obj, .ply, .gltf, .glb)
+    // goes through the same check as the fuzz targets: no panic, every invariant kept.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        let ext = p.extension().and_then(|x| x.to_str()).unwrap_or("");
+        if !matches!(ext, "obj" | "ply" | "gltf" | "glb") {
+            continue;
+        }
+        let data = std::fs::read(&p).unwrap();
+        mesh_check::check(&format!("fuzz.{ext}"), &data);
+        n += 1;
+    }
+    assert!(n >= 1, "no mesh regressions found in {}", dir.display());
 }

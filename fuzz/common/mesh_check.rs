@@ -28,13 +28,19 @@ pub fn check(name: &str, data: &[u8]) {
         for &k in &t.v {
             let p = m.positions[k as usize];
             assert!(p.is_finite(), "finite position");
-            assert!(p.cmpge(lo).all() && p.cmple(hi).all(), "bounds hold the vertices");
+            assert!(
+                p.cmpge(lo).all() && p.cmple(hi).all(),
+                "bounds hold the vertices"
+            );
         }
         let [a, b, c] = t.v;
         assert!(a != b && b != c && a != c, "degenerate triangle kept");
     }
     for v in &m.normals {
-        assert!(v.is_finite() && (v.length() - 1.0).abs() < 1e-3, "unit normal {v}");
+        assert!(
+            v.is_finite() && (v.length() - 1.0).abs() < 1e-3,
+            "unit normal {v}"
+        );
     }
     assert!(m.uvs.iter().all(|uv| uv.is_finite()), "finite uvs");
     for mat in &m.materials {

@@ -10,7 +10,7 @@
 //! tolerances. A mesh with one colour everywhere ([`uniform_color`]) never refines on colour and
 //! stores the colour once.
 //!
-//! The build goes top-down slice by slice ([`slice`]): a build slice is a cube and the build data
+//! The build goes top-down slice by slice ([`build_slice`]): a build slice is a cube and the build data
 //! of its root voxels (REFINE flags, position, triangle indices, ancestor contours); building it
 //! makes a few levels of voxels, depth first, and the build data of its child slices, which its
 //! parent splits from an estimate aiming at about 1 MB of output each and spills to a temporary
@@ -19,9 +19,9 @@
 //! by the mesh alone, so the output is the same for any thread count. [`Progress`] reports how
 //! far a build is.
 
+pub mod build_slice;
 pub mod clip;
 pub mod shaper;
-pub mod slice;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -30,7 +30,7 @@ use rayon::prelude::*;
 
 use crate::dxt::{self, Texel};
 use crate::mesh::{AlphaMode, Mesh};
-use crate::octree::block::Transform;
+use crate::octree::transform::{mesh_space, Transform};
 use crate::octree::tree::group_blocks;
 use crate::octree::{AttributeKind, TreeNode, VoxelTree, MAX_LEVELS};
 
@@ -349,9 +349,9 @@ impl Ctx<'_> {
                 self.normals[ps[0].tri as usize].as_vec3()
             };
             let color = self.uniform_color.unwrap_or([
-                crate::mesh::srgb::encode(col.x),
-                crate::mesh::srgb::encode(col.y),
-                crate::mesh::srgb::encode(col.z),
+                crate::srgb::encode(col.x),
+                crate::srgb::encode(col.y),
+                crate::srgb::encode(col.z),
                 255,
             ]);
             kids.push(Child {
@@ -427,7 +427,7 @@ impl Ctx<'_> {
             k.refine = samples.iter().any(|(sc, sn)| {
                 let color_bad = self.uniform_color.is_none()
                     && [sc.x, sc.y, sc.z].iter().zip(&dc).any(|(a, b)| {
-                        (crate::mesh::srgb::encode(*a) as f32 - *b as f32).abs() / 255.0
+                        (crate::srgb::encode(*a) as f32 - *b as f32).abs() / 255.0
                             > self.opts.color_error
                     });
                 color_bad || (*sn - dn).length() > self.opts.normal_error
@@ -522,50 +522,6 @@ impl Ctx<'_> {
     }
 }
 
-/// The cube that holds the mesh: its largest extent, centred, with a small margin so that no
-/// vertex lies on the octree boundary.
-pub fn fit_transform(
-    min: impl Into<DVec3>,
-    max: impl Into<DVec3>,
-) -> Result<Transform, BuildError> {
-    let (min, max) = (min.into(), max.into());
-    let extent = (max - min).max_element();
-    if !(extent > 0.0 && extent.is_finite()) {
-        return Err(BuildError::ZeroExtent);
-    }
-    let size = extent * (1.0 + 1.0 / 1024.0);
-    let centre = (min + max) * 0.5;
-    Ok(Transform {
-        min: (centre - DVec3::splat(size * 0.5)).to_array(),
-        size,
-    })
-}
-
-/// The octree cube of a mesh ([`fit_transform`] of its bounds) and the map from its world-space
-/// positions into the unit cube `[0, 1)^3` of that octree. [`Mesh::origin`] is subtracted first,
-/// in f64, and the cube is fitted to the bounds relative to it, so the unit coordinates depend
-/// only on the mesh's shape and size, not on how far it is from the world origin (a mesh moved
-/// by a multiple of its coordinates' spacing maps to the same unit coordinates bit for bit).
-pub fn mesh_space(mesh: &Mesh) -> Result<(Transform, impl Fn(DVec3) -> DVec3), BuildError> {
-    let origin = mesh.origin();
-    let rel = fit_transform(mesh.bounds.0 - origin, mesh.bounds.1 - origin)?;
-    let (mut rel_min, size) = (DVec3::from_array(rel.min), rel.size);
-    if origin != DVec3::ZERO {
-        // The cube's corner on a grid of about size / 2^24 (far inside the margin), so that
-        // for coordinates that f64 holds exactly the world corner is exact too; then the
-        // corner as stored, minus the origin, is what positions are measured from, so a camera
-        // in world coordinates (Transform::to_octree) sees exactly the geometry that was built.
-        let grid = (size.log2().floor() - 24.0).exp2();
-        rel_min = (rel_min / grid).floor() * grid;
-        rel_min = (origin + rel_min) - origin;
-    }
-    let transform = Transform {
-        min: (origin + rel_min).to_array(),
-        size,
-    };
-    Ok((transform, move |p: DVec3| ((p - origin) - rel_min) / size))
-}
-
 /// The one colour (sRGB RGBA8, opaque) of every surface point when the mesh has no colour
 /// variation: every material that its triangles use has the same base colour, times a texture
 /// that is constant in RGB where there is one (alpha may vary: it only weights and masks).
@@ -602,7 +558,7 @@ pub fn uniform_color(mesh: &Mesh) -> Option<[u8; 4]> {
         }
     }
     let c = color? * vertex;
-    let e = crate::mesh::srgb::encode;
+    let e = crate::srgb::encode;
     Some([e(c.x), e(c.y), e(c.z), 255])
 }
 
@@ -654,7 +610,7 @@ pub fn build_with_progress(
     opts: &BuildOptions,
     progress: &Progress,
 ) -> Result<Built, BuildError> {
-    build_slices(mesh, opts, progress, &slice::SliceOptions::default()).map(|(b, _)| b)
+    build_slices(mesh, opts, progress, &build_slice::SliceOptions::default()).map(|(b, _)| b)
 }
 
 /// [`build_with_progress`] with the build slices' size and the folder of their build data;
@@ -663,12 +619,13 @@ pub fn build_slices(
     mesh: &Mesh,
     opts: &BuildOptions,
     progress: &Progress,
-    slice_opts: &slice::SliceOptions,
-) -> Result<(Built, Vec<slice::SliceReport>), BuildError> {
+    slice_opts: &build_slice::SliceOptions,
+) -> Result<(Built, Vec<build_slice::SliceReport>), BuildError> {
     if !(1..=MAX_LEVELS).contains(&opts.levels) {
         return Err(BuildError::Levels(opts.levels));
     }
-    let (transform, to_unit) = mesh_space(mesh)?;
+    let (transform, to_unit) =
+        mesh_space(mesh.bounds, mesh.origin()).map_err(|_| BuildError::ZeroExtent)?;
     let tris: Vec<[DVec3; 3]> = mesh
         .triangles
         .iter()

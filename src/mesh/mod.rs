@@ -62,7 +62,6 @@ mod gltf;
 mod obj;
 mod ply;
 mod polygon;
-pub mod srgb;
 mod texture;
 mod util;
 
@@ -370,6 +369,22 @@ impl Mesh {
     }
 }
 
+/// `v` normalised, `+Z` when it is zero or not finite. Vectors whose squared length is
+/// outside f32's comfortable range (it underflows to a subnormal or overflows) are scaled by
+/// their largest component first, so the result is always unit length.
+fn unit_or_z(v: Vec3) -> Vec3 {
+    let l2 = v.length_squared();
+    if l2 > 1e-30 && l2 < 1e30 {
+        return v.normalize_or(Vec3::Z);
+    }
+    let m = v.abs().max_element();
+    if m > 0.0 && m.is_finite() {
+        (v / m).normalize_or(Vec3::Z)
+    } else {
+        Vec3::Z
+    }
+}
+
 /// A mesh whose bounds' corners are all within this many extents (its largest side) of the
 /// world origin keeps the origin at zero (see [`Mesh::origin`]).
 pub const ORIGIN_NEAR: f64 = 16.0;
@@ -608,13 +623,13 @@ impl MeshBuilder {
             }
             for k in 0..n {
                 if missing[k] {
-                    self.normals[k] = acc[k].normalize_or(Vec3::Z);
+                    self.normals[k] = unit_or_z(acc[k]);
                 }
             }
         }
         for (v, m) in self.normals.iter_mut().zip(&missing) {
             if !m {
-                *v = v.normalize_or(Vec3::Z);
+                *v = unit_or_z(*v);
             }
         }
         let bad_uvs = self.uvs.iter().filter(|uv| !uv.is_finite()).count();

@@ -14,10 +14,10 @@
 use glam::{DVec3, Vec2, Vec3, Vec4};
 use std::path::Path;
 
-use super::srgb::decode_f32 as srgb_decode_f;
 use super::texture::{decode_texture, TexKind};
 use super::util::{parent_dir, read_file, resolve_reference};
 use super::{LoadOptions, Material, Mesh, MeshBuilder, MeshError, Wrap};
+use crate::srgb::decode_f32 as srgb_decode_f;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Scalar {

@@ -28,9 +28,8 @@ use obvhs::cwbvh::CwBvh;
 use rayon::prelude::*;
 
 use super::{Camera, RayGen, Shade};
-use crate::build::BuildError;
 use crate::mesh::{AlphaMode, Mesh};
-use crate::octree::block::Transform;
+use crate::octree::transform::{mesh_space, Transform, ZeroExtent};
 
 const TILE: u32 = 8;
 /// Background of shaded images (as in [`super::shade`]).
@@ -212,11 +211,11 @@ fn node_hits(
 impl TriangleScene {
     /// Build the BVH of `mesh` (obvhs' PLOC builder, `medium_build` parameters) in the octree
     /// space of [`fit_transform`] of its bounds.
-    pub fn new(mesh: &Mesh) -> Result<TriangleScene, BuildError> {
+    pub fn new(mesh: &Mesh) -> Result<TriangleScene, ZeroExtent> {
         let start = Instant::now();
         // The builder's map (origin subtracted in f64 first), so far-away meshes keep their
         // precision and the baseline sees the octree's geometry.
-        let (transform, to_unit) = crate::build::mesh_space(mesh)?;
+        let (transform, to_unit) = mesh_space(mesh.bounds, mesh.origin())?;
         let pos: Vec<Vec3> = mesh
             .positions
             .par_iter()
