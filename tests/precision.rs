@@ -100,7 +100,7 @@ fn render(o: &octree::Octree, camera: Camera, w: u32, h: u32) -> render::Frame {
 #[test]
 fn offsets_up_to_1e9_build_the_same_octree_and_render_the_same_hits() {
     let dir = tempfile::tempdir().unwrap();
-    let mut base: Option<(Vec<u8>, octree::block::Transform, render::Frame)> = None;
+    let mut base: Option<(Vec<u8>, octree::transform::Transform, render::Frame)> = None;
     for offset in [0.0, 1e4, 1e7, 1e9] {
         let off = DVec3::new(offset, -offset, offset * 0.5);
         let obj = sphere_obj(dir.path(), "s.obj", off, 3);

@@ -7,24 +7,38 @@
 //!   images; every mesh instance of the default scene (or scene 0, or all root nodes when the file
 //!   has no scene) with the full node hierarchy applied; primitive modes triangles, strips and fans
 //!   (points and lines are skipped with a warning); `POSITION`, `NORMAL` and the `TEXCOORD_n` set
-//!   named by the material's base colour texture; `baseColorFactor`, `baseColorTexture` with its
-//!   sampler's wrap modes, `alphaMode`/`alphaCutoff`. Other textures (normal, ORM, emissive) are
-//!   not decoded. `KHR_texture_transform` is ignored (warning); `KHR_mesh_quantization` works
+//!   named by the material's base colour texture (or by its `KHR_texture_transform`, which is
+//!   applied to the UVs as they are read); `COLOR_0` (float or normalised integer RGB/RGBA,
+//!   linear, multiplying the base colour and texture); `baseColorFactor`, `baseColorTexture` with
+//!   its sampler's wrap modes, `alphaMode`/`alphaCutoff`. Other textures (normal, ORM, emissive)
+//!   are not decoded. Node transforms are f32 in the `gltf` crate; they are applied in f64.
+//!   `KHR_mesh_quantization` works
 //!   (integer attributes are read); compressed geometry (Draco, meshopt) is rejected.
 //! * **Wavefront OBJ + MTL** (`.obj`) through `tobj`: `Kd`, `map_Kd`, `d` (or `Tr` as `1 - Tr`
-//!   when `d` is absent) and `map_d`; quads and n-gons are fan-triangulated (exact for convex
-//!   polygons only). The MTL parser is our own (tobj's panics on short `Kd` lines and keeps texture
+//!   when `d` is absent) and `map_d`; positions in f64; quads and n-gons are triangulated
+//!   exactly (see below). The MTL parser is our own (tobj's panics on short `Kd` lines and keeps texture
 //!   options in the file name); it understands `-clamp on` and skips the other `-option`s. A
 //!   pre-pass checks every face index first, so errors name the line and face
 //!   (`scene.obj: line 9: face 4: vertex index 2001 out of range (2000 vertices)`).
 //! * **PLY** (`.ply`): ASCII, binary little- and big-endian, hand-written parser: `x y z`,
-//!   optional `nx ny nz` and `u v`/`s t`, `vertex_indices` lists fan-triangulated, optional
-//!   `comment TextureFile` texture.
+//!   optional `nx ny nz` and `u v`/`s t`, optional vertex colours `red green blue [alpha]`
+//!   (integers normalised by their type's maximum, floats as 0..1; RGB taken as sRGB-encoded
+//!   like texels and decoded to linear, alpha linear), `vertex_indices` lists triangulated
+//!   exactly (see below), optional `comment TextureFile` texture.
+//!
+//! Polygons (OBJ faces and PLY lists with more than three vertices): see [`polygon`]. Convex
+//! ones become the fan from their first vertex; others are projected onto the plane of their
+//! Newell normal and get a constrained Delaunay triangulation (`spade`) with the boundary as
+//! constraint edges, keeping the triangles inside, so the area is exact and nothing outside is
+//! covered. Self-intersecting or degenerate polygons fall back to the fan with a warning
+//! ([`LoadReport::polygons_fallback`]).
 //!
 //! Conventions:
 //!
-//! * Positions are in world space (glTF node transforms applied; a transform with a negative
-//!   determinant flips the winding so faces keep their orientation).
+//! * Positions are in world space, f64 (glTF node transforms applied; a transform with a
+//!   negative determinant flips the winding so faces keep their orientation). Consumers subtract
+//!   [`Mesh::origin`] in f64 before rounding anything, so precision follows the mesh's size and
+//!   not its distance from the world origin.
 //! * Normals are unit length. Missing normals are replaced by *geometric* ones: area-weighted
 //!   averages of the normals of the triangles sharing a vertex. Vertices that are shared by index
 //!   therefore get smooth normals (OBJ/PLY without normals); input whose vertices are not shared

@@ -91,7 +91,8 @@ pub(crate) fn load_bytes(path: &Path, bytes: &[u8], opts: &LoadOptions) -> Resul
         }
     }
 
-    for model in &models {
+    // Each model is dropped once copied, so its f64 positions are not held twice for long.
+    for model in models {
         let m = &model.mesh;
         if m.positions.iter().any(|v| !v.is_finite()) {
             return Err(diagnose_nonfinite(path, &text));

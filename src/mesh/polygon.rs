@@ -133,7 +133,7 @@ pub(crate) fn triangulate(positions: &[DVec3], idx: &[u32], out: &mut Vec<[u32; 
 /// triangles as corner numbers, counter-clockwise. `None` when the polygon is not simple.
 fn cdt(q: &[DVec2]) -> Option<Vec<[usize; 3]>> {
     let total = area2(q);
-    if !(total.abs() > 0.0) {
+    if total == 0.0 || !total.is_finite() {
         return None;
     }
     let mut t: ConstrainedDelaunayTriangulation<Point2<f64>> =
