@@ -614,6 +614,16 @@ impl MeshBuilder {
             });
         }
 
+        let mut lo = DVec3::splat(f64::INFINITY);
+        let mut hi = DVec3::splat(f64::NEG_INFINITY);
+        for t in &kept {
+            for &k in &t.v {
+                let p = self.positions[k as usize];
+                lo = lo.min(p);
+                hi = hi.max(p);
+            }
+        }
+        let origin = origin_of((lo, hi));
         // Normals: keep the given ones (normalised), compute the missing ones.
         let missing: Vec<bool> = self
             .normals
@@ -622,11 +632,13 @@ impl MeshBuilder {
             .collect();
         if missing.iter().any(|&m| m) {
             let mut acc = vec![Vec3::ZERO; n];
-            // Face normals in f64 relative to a corner, so far-away meshes get the same ones.
             for t in &kept {
                 let [a, b, c] = t.v.map(|k| k as usize);
-                let (pa, pb, pc) = (self.positions[a], self.positions[b], self.positions[c]);
-                let face = (pb - pa).cross(pc - pa).as_vec3();
+                // In f32 relative to the origin: for meshes at the origin with f32 input this
+                // is exactly the f32 arithmetic the normals have always come from.
+                let rel = |k: usize| (self.positions[k] - origin).as_vec3();
+                let (pa, pb, pc) = (rel(a), rel(b), rel(c));
+                let face = (pb - pa).cross(pc - pa);
                 if face.is_finite() {
                     for k in [a, b, c] {
                         if missing[k] {
@@ -665,16 +677,7 @@ impl MeshBuilder {
                 "{bad_colors} vertices had non-finite colours; set to white"
             ));
         }
-        let mut lo = DVec3::splat(f64::INFINITY);
-        let mut hi = DVec3::splat(f64::NEG_INFINITY);
-        for t in &kept {
-            for &k in &t.v {
-                let p = self.positions[k as usize];
-                lo = lo.min(p);
-                hi = hi.max(p);
-            }
-        }
-        self.report.offset_removed = origin_of((lo, hi)).to_array();
+        self.report.offset_removed = origin.to_array();
         self.report.vertex_colors = !self.colors.is_empty();
         Ok(Mesh {
             positions: self.positions,
