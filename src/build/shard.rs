@@ -257,16 +257,24 @@ fn fnv(mut h: u64, bytes: &[u8]) -> u64 {
 pub fn mesh_fingerprint(mesh: &Mesh) -> String {
     let mut h = FNV_START;
     let words = |h: &mut u64, w: &[u32]| *h = fnv(*h, bytemuck::cast_slice(w));
-    for p in [&mesh.positions, &mesh.normals] {
-        words(&mut h, &[p.len() as u32]);
-        words(
-            &mut h,
-            &p.iter()
-                .flat_map(|v| v.to_array())
-                .map(f32::to_bits)
-                .collect::<Vec<_>>(),
-        );
-    }
+    words(&mut h, &[mesh.positions.len() as u32]);
+    let positions: Vec<u64> = mesh
+        .positions
+        .iter()
+        .flat_map(|v| v.to_array())
+        .map(f64::to_bits)
+        .collect();
+    h = fnv(h, bytemuck::cast_slice(&positions));
+    words(&mut h, &[mesh.normals.len() as u32]);
+    words(
+        &mut h,
+        &mesh
+            .normals
+            .iter()
+            .flat_map(|v| v.to_array())
+            .map(f32::to_bits)
+            .collect::<Vec<_>>(),
+    );
     words(
         &mut h,
         &mesh
@@ -1411,7 +1419,7 @@ mod tests {
     fn the_fingerprint_sees_the_geometry() {
         let mut b = crate::mesh::MeshBuilder::new(Path::new("t.obj"));
         let m = b.default_material();
-        let v = [glam::Vec3::ZERO, glam::Vec3::X, glam::Vec3::Y]
+        let v = [glam::DVec3::ZERO, glam::DVec3::X, glam::DVec3::Y]
             .map(|p| b.push_vertex(p, glam::Vec3::Z, glam::Vec2::ZERO));
         b.triangles.push(crate::mesh::Triangle { v, material: m });
         let mut m = b.finish().unwrap();
