@@ -48,12 +48,12 @@ use std::time::Instant;
 use crate::octree::block::Octree;
 use crate::octree::file::{self, Header, SliceInfo};
 use crate::octree::{PAGE_BYTES, PAGE_DWORDS};
-use crate::render::Camera;
 
 mod arena;
 mod invariants;
 mod load;
 pub mod path;
+pub use path::read_path;
 mod reader;
 mod relayout;
 mod scores;
@@ -529,57 +529,6 @@ fn far_offset(group: u32, desc: u32) -> u32 {
 }
 
 const FAR_BIT: u32 = 1 << 16;
-
-/// A camera per frame: a JSON list of cameras, or `{"keyframes": [...], "frames": N}` whose
-/// eye, look-at, up and field of view are interpolated linearly into N frames.
-pub fn read_path(path: &Path) -> Result<Vec<Camera>, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let at = |e: String| format!("{}: {e}", path.display());
-    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| at(e.to_string()))?;
-    let parse = |v: &serde_json::Value| -> Result<Vec<Camera>, String> {
-        serde_json::from_value::<Vec<Camera>>(v.clone())
-            .map_err(|e| at(format!("expected a list of cameras: {e}")))
-    };
-    let cams = if v.is_array() {
-        parse(&v)?
-    } else {
-        let keys = parse(&v["keyframes"])?;
-        let frames = v["frames"]
-            .as_u64()
-            .filter(|&n| (1..=1_000_000).contains(&n))
-            .ok_or_else(|| at("\"frames\": expected a frame count 1..=1000000".into()))?;
-        if keys.is_empty() {
-            return Err(at("no keyframes".into()));
-        }
-        (0..frames)
-            .map(|f| {
-                let x = if frames == 1 {
-                    0.0
-                } else {
-                    f as f64 * (keys.len() - 1) as f64 / (frames - 1) as f64
-                };
-                let i = (x.floor() as usize).min(keys.len() - 1);
-                let j = (i + 1).min(keys.len() - 1);
-                let t = x - i as f64;
-                let lerp =
-                    |a: [f64; 3], b: [f64; 3]| std::array::from_fn(|k| a[k] + (b[k] - a[k]) * t);
-                Camera {
-                    eye: lerp(keys[i].eye, keys[j].eye),
-                    look_at: lerp(keys[i].look_at, keys[j].look_at),
-                    up: lerp(keys[i].up, keys[j].up),
-                    fov: keys[i].fov + (keys[j].fov - keys[i].fov) * t,
-                }
-            })
-            .collect()
-    };
-    if cams.is_empty() {
-        return Err(at("no cameras".into()));
-    }
-    for (i, c) in cams.iter().enumerate() {
-        c.check().map_err(|e| at(format!("camera {i}: {e}")))?;
-    }
-    Ok(cams)
-}
 
 /// Parse a byte size: `64MiB`, `512KiB`, `2GiB`, `1000000` (bytes), also `MB`/`KB`/`GB`
 /// (decimal).
