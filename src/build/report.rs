@@ -37,6 +37,9 @@ pub struct BuildReport {
     pub contour_voxels: usize,
     pub build_slices: usize,
     pub build_data_bytes: u64,
+    /// What the mesh reader did (polygons triangulated, degenerate triangles skipped, vertex
+    /// colours, texture transforms, the offset removed).
+    pub reader: mesh::LoadReport,
 }
 
 /// Load the mesh `input` (`strict`: a missing texture or material is an error), build it with
@@ -104,6 +107,7 @@ pub fn build_file(
         contour_voxels: built.tree.contours.len(),
         build_slices: slices.len(),
         build_data_bytes: slices.iter().map(|s| s.data_bytes as u64).sum(),
+        reader: mesh.report,
     })
 }
 
