@@ -26,7 +26,7 @@
 use glam::Vec3;
 
 use crate::contour::Contour;
-use crate::octree::{Octree, ROOT_SCALE};
+use crate::octree::{descriptor, Octree, ROOT_SCALE};
 
 use super::{clamp_direction, Counters, Hit, Ray, TraceOptions, DIR_EPSILON};
 
@@ -150,11 +150,12 @@ fn traverse<const COUNT: bool>(
         let t_corner = pos * coef - bias;
         let tc_max = t_corner.min_element();
 
-        // Shifting by idx ^ octant_mask puts the real child's valid bit at bit 15 and its
-        // non-leaf bit at bit 7 (real child = idx ^ octant_mask ^ 7 = 7 − shift).
+        // Shifting by idx ^ octant_mask puts the real child's valid bit at
+        // `SHIFTED_VALID_BIT` and its non-leaf bit at `SHIFTED_MASK_BIT` (real child =
+        // idx ^ octant_mask ^ 7 = 7 − shift).
         let child_shift = idx ^ octant_mask;
         let child_masks = desc0 << child_shift;
-        if child_masks & 0x8000 != 0 && t_min <= t_max {
+        if child_masks & descriptor::SHIFTED_VALID_BIT != 0 && t_min <= t_max {
             // LOD: the voxel is no larger than the ray's footprint at its exit.
             if tc_max * ray.dir_size + ray.origin_size >= scale_exp2 {
                 hit = true;
@@ -170,9 +171,10 @@ fn traverse<const COUNT: bool>(
             let t_center = half * coef + t_corner;
 
             let contour_mask = desc1 << child_shift;
-            if opts.contours && contour_mask & 0x80 != 0 {
-                let rank = (contour_mask & 0x7f).count_ones();
-                let value = word(octree, parent.wrapping_add(desc1 >> 8).wrapping_add(rank));
+            if opts.contours && contour_mask & descriptor::SHIFTED_MASK_BIT != 0 {
+                let rank = (contour_mask & (descriptor::SHIFTED_MASK_BIT - 1)).count_ones();
+                let at = parent.wrapping_add(descriptor::contour_ptr(desc1));
+                let value = word(octree, at.wrapping_add(rank));
                 let w = voxel_center_from_origin(pos, scale_exp2, half, octant_mask, o);
                 let (t_enter, t_exit) =
                     Contour(value).ray_interval_world(w, scale_exp2, Vec3::ZERO, d);
@@ -187,7 +189,7 @@ fn traverse<const COUNT: bool>(
             }
 
             if t_min <= tv_max {
-                if child_masks & 0x80 == 0 {
+                if child_masks & descriptor::SHIFTED_MASK_BIT == 0 {
                     hit = true;
                     break;
                 }
@@ -207,11 +209,12 @@ fn traverse<const COUNT: bool>(
 
                 // Child pointer in qwords, through the far slot (an i32 relative to this
                 // descriptor) when the far bit is set, plus the rank among non-leaf children.
-                let mut ofs = desc0 >> 17;
-                if desc0 & 0x1_0000 != 0 {
+                let mut ofs = descriptor::child_ptr(desc0);
+                if descriptor::is_far(desc0) {
                     ofs = word(octree, parent.wrapping_add(ofs.wrapping_mul(2)));
                 }
-                ofs = ofs.wrapping_add((child_masks & 0x7f).count_ones());
+                ofs = ofs
+                    .wrapping_add((child_masks & (descriptor::SHIFTED_MASK_BIT - 1)).count_ones());
                 parent = parent.wrapping_add(ofs.wrapping_mul(2));
 
                 idx = 0;

@@ -149,6 +149,16 @@ pub(super) fn has_split(tree: &VoxelTree, voxels: &[Voxel]) -> bool {
     voxels.iter().any(|v| node_of(tree, v).is_some())
 }
 
+/// The error of slice `id`: `what` is wrong with it.
+pub(crate) fn slice_error(id: u32, si: &SliceInfo, what: String) -> FormatError {
+    FormatError::Slice {
+        id,
+        level: si.node_level,
+        offset: si.offset,
+        what,
+    }
+}
+
 /// Decode one slice over its voxels into `tree`, appending the next level's voxels.
 pub(super) fn decode_slice(
     b: &[u8],
@@ -158,12 +168,7 @@ pub(super) fn decode_slice(
     tree: &mut VoxelTree,
     next: &mut Vec<Voxel>,
 ) -> Result<(), FormatError> {
-    let fail = |what: String| FormatError::Slice {
-        id,
-        level: si.node_level,
-        offset: si.offset,
-        what,
-    };
+    let fail = |what: String| slice_error(id, si, what);
     // The directory check guarantees offset + len ≤ file length (no overflow).
     let bytes = b
         .get(si.offset as usize..si.offset as usize + si.len as usize)
@@ -182,12 +187,7 @@ pub(crate) fn decode_slice_payload(
     tree: &mut VoxelTree,
     mut next: Option<&mut Vec<Voxel>>,
 ) -> Result<(), FormatError> {
-    let fail = |what: String| FormatError::Slice {
-        id,
-        level: si.node_level,
-        offset: si.offset,
-        what,
-    };
+    let fail = |what: String| slice_error(id, si, what);
     if crc32fast::hash(bytes) != si.crc {
         return Err(fail("checksum mismatch".into()));
     }

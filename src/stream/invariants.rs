@@ -1,10 +1,10 @@
 //! The full consistency check of a [`Streamer`]: the arena, the trunk, the blocks and the
 //! bookkeeping (tests and `--validate` run it).
 
-use crate::octree::PAGE_DWORDS;
+use crate::octree::{descriptor, PAGE_DWORDS};
 
 use super::relayout::NONE;
-use super::{rec_bytes, trunk, Kind, Streamer, FAR_BIT, FREE};
+use super::{rec_bytes, trunk, Kind, Streamer, FREE};
 
 impl Streamer {
     /// Check the bookkeeping against the arena (tests call it after every update): the loaded
@@ -108,7 +108,7 @@ impl Streamer {
                 });
                 let w = self.octree.words[d as usize];
                 let target = self.octree.child_group(d);
-                if !in_trunk || w & FAR_BIT == 0 || target < start || target >= end {
+                if !in_trunk || !descriptor::is_far(w) || target < start || target >= end {
                     return Err(format!(
                         "block {id}: the trunk descriptor at {d} does not lead into it"
                     ));

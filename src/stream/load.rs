@@ -16,14 +16,14 @@
 
 use std::time::Instant;
 
-use crate::octree::{PAGE_BYTES, PAGE_DWORDS};
+use crate::octree::{descriptor, PAGE_BYTES, PAGE_DWORDS};
 
 use super::arena::pages_of;
 use super::relayout::NONE;
 use super::scores::Leaves;
 use super::{
     far_offset, reader, rec_bytes, relayout, thread_cpu_seconds, trunk, writer, BlockRec, Kind,
-    Prepared, Resident, Streamer, UpdateStats, FAR_BIT,
+    Prepared, Resident, Streamer, UpdateStats,
 };
 
 pub(super) enum Outcome {
@@ -342,7 +342,7 @@ impl Streamer {
     pub(super) fn link(&mut self, desc: u32, target: u32) {
         let w = &mut self.octree.words;
         let d = desc as usize;
-        w[d] = (w[d] & 0xffff) | (trunk::TRUNK_FAR / 2) << 17 | FAR_BIT;
+        w[d] = descriptor::with_child_ptr(w[d], trunk::TRUNK_FAR / 2, true);
         let slot = trunk::trunk_slot(desc) as usize;
         w[slot] = far_offset(target, desc);
         self.dirty[d / PAGE_DWORDS] = true;

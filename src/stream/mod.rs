@@ -528,8 +528,6 @@ fn far_offset(group: u32, desc: u32) -> u32 {
     ((group as i64 - desc as i64) / 2) as i32 as u32
 }
 
-const FAR_BIT: u32 = 1 << 16;
-
 /// A camera per frame: a JSON list of cameras, or `{"keyframes": [...], "frames": N}` whose
 /// eye, look-at, up and field of view are interpolated linearly into N frames.
 pub fn read_path(path: &Path) -> Result<Vec<Camera>, String> {

@@ -13,7 +13,8 @@ use std::fs::File;
 use std::sync::{mpsc, Arc, Condvar, Mutex};
 
 use crate::octree::block::Octree;
-use crate::octree::file::{self, Header, SliceInfo};
+use crate::octree::file::{Header, SliceInfo};
+use crate::octree::slice::slice_error;
 
 use super::relayout::{self, Kinds, NONE};
 use super::{writer, Kind, Prepared};
@@ -158,15 +159,7 @@ impl Shared {
     fn merge(&self, job: &Job, worker: &mut Worker) -> Result<Prepared, String> {
         let id = job.id;
         let si = self.slices[id as usize];
-        let fail = |what: &str| {
-            file::FormatError::Slice {
-                id,
-                level: si.node_level,
-                offset: si.offset,
-                what: what.into(),
-            }
-            .to_string()
-        };
+        let fail = |what: &str| slice_error(id, &si, what.into()).to_string();
         let Worker {
             payload,
             groups,

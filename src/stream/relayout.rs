@@ -21,7 +21,8 @@
 //! slots.
 
 use crate::octree::block::{Octree, DXT_LINE_DWORDS};
-use crate::octree::file::{FormatError, SliceInfo};
+use crate::octree::file::SliceInfo;
+use crate::octree::slice::slice_error;
 use crate::octree::{attach, AttributeKind};
 
 use super::cmp_morton;
@@ -231,13 +232,7 @@ pub(super) struct Walk<'a> {
 
 impl<'a> Walk<'a> {
     fn fail(&self, what: String) -> String {
-        FormatError::Slice {
-            id: self.id,
-            level: self.si.node_level,
-            offset: self.si.offset,
-            what,
-        }
-        .to_string()
+        slice_error(self.id, &self.si, what).to_string()
     }
 
     /// A walk of slice `id`'s cube in `o` that reads no payload and splits nothing (what an

@@ -2,7 +2,7 @@
 //! arena (see the module docs of [`super`]).
 
 use crate::octree::block::{BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NEXT};
-use crate::octree::{attach, AttributeKind, PAGE_DWORDS};
+use crate::octree::{attach, descriptor, AttributeKind, PAGE_DWORDS};
 
 use super::relayout::{align_up, cmask, group_blocks, nonleaf, pop, valid, Group, Kinds};
 use super::writer::write_info;
@@ -100,18 +100,14 @@ impl TrunkLayout {
             let a = addr + 2 * r;
             let (v, nl, cm) = (valid(d), nonleaf(d), cmask(d));
             let far = if nl != 0 {
-                (TRUNK_FAR / 2) << 17 | 1 << 16
+                descriptor::pointer_bits(TRUNK_FAR / 2, true)
             } else {
                 0
             };
-            words[a] = far | (v as u32) << 8 | nl as u32;
+            words[a] = far | descriptor::masks_word(v, nl);
             let cptr = self.contours + 64 * s + 8 * r;
-            words[a + 1] = cm as u32
-                | if cm != 0 {
-                    ((base + cptr - a) as u32) << 8
-                } else {
-                    0
-                };
+            let rel = if cm != 0 { (base + cptr - a) as u32 } else { 0 };
+            words[a + 1] = descriptor::contour_word(rel, cm);
             if cm != 0 {
                 let c0 = g.contours as usize + run_c;
                 words[base + cptr..base + cptr + pop(cm)].copy_from_slice(&src[c0..c0 + pop(cm)]);

@@ -8,7 +8,9 @@
 use crate::octree::block::{
     Octree, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NEXT, MAX_BLOCK_DWORDS,
 };
-use crate::octree::{attach, AttributeKind, MAX_CONTOUR_PTR, MAX_NEAR_PTR, PAGE_DWORDS};
+use crate::octree::{
+    attach, descriptor, AttributeKind, MAX_CONTOUR_PTR, MAX_NEAR_PTR, PAGE_DWORDS,
+};
 
 use super::relayout::{align_up, cmask, nonleaf, pop, sources, valid, Group, Kinds, NONE};
 
@@ -205,13 +207,13 @@ pub(super) fn write_block(
                     let before = pop(pfar & ((1u8 << g.rank) - 1));
                     let slot = s.addr[p] as usize + 2 * pk + 2 * before;
                     words[slot] = ((addr - pdesc) / 2) as u32;
-                    words[pdesc] |= (((slot - pdesc) / 2) as u32) << 17 | 1 << 16;
+                    words[pdesc] |= descriptor::pointer_bits(((slot - pdesc) / 2) as u32, true);
                 } else {
                     let ptr = (addr - pdesc) / 2;
                     if ptr > MAX_NEAR_PTR as usize {
                         return Err("near pointer out of reach (far-pointer estimate)".into());
                     }
-                    words[pdesc] |= (ptr as u32) << 17;
+                    words[pdesc] |= descriptor::pointer_bits(ptr as u32, false);
                 }
             }
         }
@@ -223,13 +225,13 @@ pub(super) fn write_block(
             for (r, dw) in words[addr..addr + 2 * k].chunks_exact_mut(2).enumerate() {
                 let d = g.desc[r];
                 let cm = cmask(d);
-                dw[0] = (valid(d) as u32) << 8 | nonleaf(d) as u32;
-                dw[1] = cm as u32
-                    | if cm != 0 {
-                        ((c_at - addr - 2 * r) as u32) << 8
-                    } else {
-                        0
-                    };
+                dw[0] = descriptor::masks_word(valid(d), nonleaf(d));
+                let cptr = if cm != 0 {
+                    (c_at - addr - 2 * r) as u32
+                } else {
+                    0
+                };
+                dw[1] = descriptor::contour_word(cptr, cm);
                 c_at += pop(cm);
             }
             if kinds.attributes == AttributeKind::Dxt {
@@ -253,11 +255,11 @@ pub(super) fn write_block(
                 let d = g.desc[r];
                 let a = addr + 2 * r;
                 let (v, nl, cm) = (valid(d), nonleaf(d), cmask(d));
-                words[a] = (v as u32) << 8 | nl as u32;
-                words[a + 1] = cm as u32;
+                words[a] = descriptor::masks_word(v, nl);
+                words[a + 1] = descriptor::contour_word(0, cm);
                 let (c0, a0) = sources(g, r, run_c, run_a, raw_size);
                 if cm != 0 {
-                    words[a + 1] |= ((c_at - a) as u32) << 8;
+                    words[a + 1] = descriptor::contour_word((c_at - a) as u32, cm);
                     if g.strided {
                         words[c_at..c_at + pop(cm)].copy_from_slice(&src[c0..c0 + pop(cm)]);
                     }

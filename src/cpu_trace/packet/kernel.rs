@@ -463,12 +463,12 @@ macro_rules! packet_step {
             let tc = axes!(|k| pos[k].mul(coef[k]).sub(bias[k]));
             let tc_max = tc[0].min(tc[1].min(tc[2]));
 
-            // Shifting the child masks left by 16 (24) puts the child's valid (non-leaf) bit
-            // into the sign bit, where masks live.
+            // Shifting the child masks left by VALID_TO_SIGN (MASK_TO_SIGN) puts the child's
+            // valid (non-leaf) bit into the sign bit, where masks live.
             let child_shift = idx.xor(octant);
             let child_masks = desc0.shl_var(child_shift);
             // (Idle lanes have desc0 = 0, hence no valid child.)
-            let valid = child_masks.shl::<16>().and(t_min.le(t_max));
+            let valid = child_masks.shl::<VALID_TO_SIGN>().and(t_min.le(t_max));
             // LOD: with both sizes zero, the footprint `tc_max·0 + 0` is never ≥ scale_exp2.
             let lod = if p.lod {
                 valid.and(tc_max.mul(p.dir_size).add(p.origin_size).ge(scale_exp2))
@@ -476,14 +476,14 @@ macro_rules! packet_step {
                 U::splat(0)
             };
             let isect = valid.and_not(lod);
-            let nonleaf = child_masks.shl::<24>();
+            let nonleaf = child_masks.shl::<MASK_TO_SIGN>();
 
             // The child pointer (through the far slot where the far bit is set: `ofs =
             // words[parent + 2·ofs]`, as the scalar kernel) and the child's descriptor, fetched
             // now for every lane that may PUSH, so that these gathers overlap the contour test.
             let may_push = isect.and(nonleaf);
-            let mut ofs = desc0.shr::<17>();
-            let far = may_push.and(desc0.shl::<15>());
+            let mut ofs = desc0.shr::<CHILD_PTR_SHIFT>();
+            let far = may_push.and(desc0.shl::<FAR_TO_SIGN>());
             if far.bitmask() != 0 {
                 let slot = parent.add(ofs.shl::<1>());
                 ofs = U::select(far, U::gather(words, slot, far), ofs);
@@ -502,9 +502,11 @@ macro_rules! packet_step {
             if $contours {
                 let desc1 = p.desc1;
                 let contour_mask = desc1.shl_var(child_shift);
-                let with_contour = isect.and(contour_mask.shl::<24>());
+                let with_contour = isect.and(contour_mask.shl::<MASK_TO_SIGN>());
                 if with_contour.bitmask() != 0 {
-                    let addr = parent.add(desc1.shr::<8>()).add(contour_mask.popcount7());
+                    let addr = parent
+                        .add(desc1.shr::<CONTOUR_PTR_SHIFT>())
+                        .add(contour_mask.popcount7());
                     let value = U::gather(words, addr, with_contour);
                     let (t_enter, t_exit) = contour_interval!(
                         value,

@@ -57,7 +57,7 @@
 use glam::Vec3;
 
 use crate::contour::Contour;
-use crate::octree::{Octree, ROOT_SCALE};
+use crate::octree::{descriptor, Octree, ROOT_SCALE};
 
 use super::{Counters, Hit, Ray, TraceOptions, DIR_EPSILON};
 
@@ -400,6 +400,15 @@ macro_rules! axes {
         ]
     };
 }
+
+/// Descriptor bits for the kernel's shifts ([`descriptor`] defines them): the left shifts that
+/// move a shifted child-mask word's valid bit and non-leaf (contour) bit, and word 0's far bit,
+/// into the sign bit where lane masks live, and the pointer fields' shifts.
+const VALID_TO_SIGN: i32 = 31 - descriptor::SHIFTED_VALID_BIT.trailing_zeros() as i32;
+const MASK_TO_SIGN: i32 = 31 - descriptor::SHIFTED_MASK_BIT.trailing_zeros() as i32;
+const FAR_TO_SIGN: i32 = 31 - descriptor::FAR_SHIFT as i32;
+const CHILD_PTR_SHIFT: i32 = descriptor::CHILD_PTR_SHIFT as i32;
+const CONTOUR_PTR_SHIFT: i32 = descriptor::CONTOUR_PTR_SHIFT as i32;
 
 /// Stack rows: row `s` holds every lane's entry for scale `s`.
 const STACK_ROWS: usize = S_MAX as usize;
