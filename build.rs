@@ -3,14 +3,28 @@
 //! divide `NoContraction`: drivers may otherwise fuse `a * b + c` into one FMA, which the CPU
 //! ray caster does not do, and the two would round differently.
 
+//!
+//! The shader's constants and uniform block are not written in the shader: they are generated
+//! from `src/interface.rs` (the crate's definitions) and put ahead of it; the whole source is
+//! kept as `trace.wgsl` in OUT_DIR, where tests/shader_interface.rs reflects it.
+
 use std::path::PathBuf;
+
+#[allow(dead_code)]
+#[path = "src/interface.rs"]
+mod interface;
 
 const SHADER: &str = "shaders/trace.wgsl";
 
 fn main() {
     println!("cargo:rerun-if-changed={SHADER}");
+    println!("cargo:rerun-if-changed=src/interface.rs");
     println!("cargo:rerun-if-changed=build.rs");
-    let source = std::fs::read_to_string(SHADER).unwrap_or_else(|e| panic!("{SHADER}: {e}"));
+    let shader = std::fs::read_to_string(SHADER).unwrap_or_else(|e| panic!("{SHADER}: {e}"));
+    let source = interface::wgsl() + &shader;
+    let out_dir = PathBuf::from(std::env::var("OUT_DIR").unwrap());
+    let wgsl = out_dir.join("trace.wgsl");
+    std::fs::write(&wgsl, &source).unwrap_or_else(|e| panic!("{}: {e}", wgsl.display()));
     let module = naga::front::wgsl::parse_str(&source)
         .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(&source, SHADER)));
     let info = naga::valid::Validator::new(
@@ -35,7 +49,7 @@ fn main() {
         .unwrap_or_else(|e| panic!("{SHADER}: SPIR-V: {e}"));
     let words = no_contraction(&words);
     let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
-    let out = PathBuf::from(std::env::var("OUT_DIR").unwrap()).join("trace.spv");
+    let out = out_dir.join("trace.spv");
     std::fs::write(&out, bytes).unwrap_or_else(|e| panic!("{}: {e}", out.display()));
 }
 

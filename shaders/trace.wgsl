@@ -6,36 +6,9 @@
 //
 // One invocation per pixel (or per beam corner), 8x8 invocations per workgroup.
 
-struct Params {
-    origin: vec3<f32>,
-    origin_size: f32,
-    width: u32,
-    height: u32,
-    // bit 0: contours, bit 1: beam (the trace pass reads beam_t), bit 2: write colours,
-    // bit 3: colours are the normal false colour instead of shaded voxel colours.
-    flags: u32,
-    max_iterations: u32,
-    dir_size: f32,
-    beam_dir_size: f32,
-    t_max: f32,
-    // 0: no attributes, 1: DXT blocks, 2: raw colour + normal; 3: DXT normal halves and 4: raw
-    // normals, both with uniform_color as every voxel's colour.
-    attributes: u32,
-    // Dword address of the root descriptor; 0xffffffff for an empty octree.
-    root: u32,
-    beam_cw: u32,
-    beam_ch: u32,
-    // The octree words are split over the bindings w0..w5 in chunks of 2^chunk_shift dwords.
-    chunk_shift: u32,
-    // +infinity (WGSL cannot spell it as a constant).
-    inf: f32,
-    // The octree's one colour word (ABGR) for attributes 3 and 4.
-    uniform_color: u32,
-    _pad1: u32,
-    _pad2: u32,
-    // sRGB byte -> linear, the table of src/mesh/srgb.rs (entry b in srgb[b / 4][b % 4]).
-    srgb: array<vec4<f32>, 64>,
-}
+// `Params` (the uniform block) and the constants S_MAX, DIR_EPSILON, PAGE_DWORDS, ATTACH_*,
+// HIT_WORDS and BEAM_BLOCK are declared ahead of this file by build.rs, generated from
+// src/interface.rs, the crate's definitions.
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> dirs: array<f32>;
@@ -49,16 +22,6 @@ struct Params {
 @group(0) @binding(9) var<storage, read> w3: array<u32>;
 @group(0) @binding(10) var<storage, read> w4: array<u32>;
 @group(0) @binding(11) var<storage, read> w5: array<u32>;
-
-const S_MAX: u32 = 23u;
-const DIR_EPSILON: f32 = 0x1p-23f;
-const PAGE_DWORDS: u32 = 2048u;
-const ATTACH_DXT: u32 = 1u;
-const ATTACH_RAW: u32 = 3u;
-const ATTACH_NORMAL_DXT: u32 = 2u;
-const ATTACH_NORMAL_RAW: u32 = 5u;
-const HIT_WORDS: u32 = 8u;
-const BEAM_BLOCK: u32 = 4u;
 
 // One octree dword; 0 outside the words (as the CPU kernel's `word`).
 fn word(a: u32) -> u32 {

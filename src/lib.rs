@@ -26,6 +26,7 @@ pub mod cpu_trace;
 pub mod demo;
 pub mod dxt;
 pub mod gpu_trace;
+pub mod interface;
 pub mod io;
 pub mod mesh;
 pub mod octree;

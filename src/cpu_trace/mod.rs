@@ -36,8 +36,9 @@ pub use scalar::{trace, trace_counted};
 
 use glam::Vec3;
 
-/// Direction components below this magnitude are clamped to it (2^-23, as in the reference).
-pub const DIR_EPSILON: f32 = 1.0 / (1u32 << 23) as f32;
+/// Direction components below this magnitude are clamped to it (2^-23, as in the reference;
+/// in [`crate::interface`], shared with the shader).
+pub use crate::interface::DIR_EPSILON;
 
 /// Iteration cap of the reference kernel (`MAX_RAYCAST_ITERATIONS`).
 pub const MAX_ITERATIONS: u32 = 10_000;

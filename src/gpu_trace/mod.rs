@@ -25,6 +25,7 @@ pub use context::DeviceInfo;
 use context::{Buffer, Gpu, Instance};
 
 use crate::cpu_trace::{Hit, MAX_ITERATIONS};
+use crate::interface::{Params, HIT_WORDS};
 use crate::octree::{AttributeKind, Octree};
 use crate::render::{CounterSums, Frame, RayGen, RenderOptions, Shade, BEAM_BLOCK, BEAM_LOD};
 
@@ -37,8 +38,6 @@ pub struct GpuError(pub String);
 pub const WORD_BINDINGS: usize = 6;
 /// Bindings of the frame: params, dirs, beam dirs, beam t, hits, colours.
 const FRAME_BINDINGS: u32 = 6;
-/// Dwords per hit record: t, pos.xyz, node, child | level << 8, iterations, flags.
-const HIT_WORDS: usize = 8;
 /// Longest wait for one submission.
 const TIMEOUT_S: u64 = 120;
 
@@ -54,29 +53,13 @@ pub fn list_devices() -> Result<Vec<DeviceInfo>, GpuError> {
     Ok(inst.devices()?.into_iter().map(|(_, d)| d).collect())
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    origin: [f32; 3],
-    origin_size: f32,
-    width: u32,
-    height: u32,
-    flags: u32,
-    max_iterations: u32,
-    dir_size: f32,
-    beam_dir_size: f32,
-    t_max: f32,
-    attributes: u32,
-    root: u32,
-    beam_cw: u32,
-    beam_ch: u32,
-    chunk_shift: u32,
-    inf: f32,
-    /// The octree's one colour word (attributes 3 and 4), else 0.
-    uniform_color: u32,
-    pad: [u32; 2],
-    srgb: [[f32; 4]; 64],
-}
+// SAFETY: `Params` is `repr(C)` of `f32`/`u32` scalars and arrays, without padding (the
+// fields are 4-byte values laid out back to back up to `srgb`, which starts at a 16-byte
+// boundary; tests/shader_interface.rs checks the offsets against the shader's), so every bit
+// pattern is valid and it has no uninitialised bytes.
+unsafe impl bytemuck::Zeroable for Params {}
+// SAFETY: as above.
+unsafe impl bytemuck::Pod for Params {}
 
 /// Per-resolution buffers.
 struct FrameBuffers {

@@ -28,12 +28,13 @@ pub use descriptor::ChildDescriptor;
 pub use transform::Transform;
 pub use tree::{AttributeKind, TreeNode, VoxelTree};
 
-/// Scale of the root voxel: the octree spans [1, 2)^3 and a voxel at level L has size 2^-L.
-pub const ROOT_SCALE: u32 = 23;
+/// Scale of the root voxel (in [`crate::interface`], shared with the shader).
+pub use crate::interface::ROOT_SCALE;
 /// Deepest voxel level (voxel size 2^-23, one float ulp in [1, 2)).
 pub const MAX_LEVELS: u32 = 23;
-/// A page header sits at every page boundary of a block.
-pub const PAGE_DWORDS: usize = 2048;
+/// A page header sits at every page boundary of a block (in [`crate::interface`], shared with
+/// the shader).
+pub use crate::interface::PAGE_DWORDS;
 /// Bytes per page (8 KiB).
 pub const PAGE_BYTES: usize = PAGE_DWORDS * 4;
 /// Largest near child pointer (15 bits, in qwords).
@@ -41,19 +42,10 @@ pub const MAX_NEAR_PTR: u32 = (1 << 15) - 1;
 /// Largest contour pointer (24 bits, in dwords).
 pub const MAX_CONTOUR_PTR: u32 = (1 << 24) - 1;
 
-/// Attachment type ids, as stored in a block's attachment table.
+/// Attachment type ids, as stored in a block's attachment table (defined in
+/// [`crate::interface::attach`], shared with the shader).
 pub mod attach {
-    /// DXT-like colour + normal blocks: a line table, then each sibling group's texels packed
-    /// in blocks of 16 (docs/FORMAT.md §5).
-    pub const COLOR_NORMAL_DXT: u32 = 1;
-    /// The normal half of DXT blocks (the line table, then 4 dwords per block), for octrees of one
-    /// colour (the colour is in the octree, not per voxel).
-    pub const NORMAL_DXT: u32 = 2;
-    /// Uncompressed colour + normal, one offset per node qword slot plus value pairs.
-    pub const COLOR_NORMAL_RAW: u32 = 3;
-    /// Uncompressed normals only (octrees of one colour): one offset per node qword slot plus
-    /// one normal per valid child.
-    pub const NORMAL_RAW: u32 = 5;
+    pub use crate::interface::attach::*;
 
     /// The DXT attachment of an octree with (`uniform`) or without one colour.
     pub fn dxt(uniform: bool) -> u32 {
@@ -72,6 +64,4 @@ pub mod attach {
             COLOR_NORMAL_RAW
         }
     }
-    /// Contours, 32 bits each, reached through the descriptor's contour pointer.
-    pub const CONTOUR: u32 = 6;
 }

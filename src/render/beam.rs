@@ -9,8 +9,8 @@ use super::{Backend, CounterSums, RayGen};
 use crate::cpu_trace::{self, Counters, Hit, PacketBackend, PacketStats, Ray, TraceOptions};
 use crate::octree::Octree;
 
-/// Side of a beam block in pixels.
-pub const BEAM_BLOCK: u32 = 4;
+/// Side of a beam block in pixels (in [`crate::interface`], shared with the shader).
+pub use crate::interface::BEAM_BLOCK;
 /// LOD footprint of beam rays in pixels: 2·√2 block sizes, so geometry cannot slip between
 /// the corner rays.
 pub const BEAM_LOD: f32 = BEAM_BLOCK as f32 * 2.83;
