@@ -312,9 +312,13 @@ impl Rendered {
     /// Write the output image as an sRGB PNG and, when asked, the aux EXR of the hit data (one
     /// pixel per traced sample). Errors name the file.
     pub fn write(&self, octree: &Octree, png: &Path, aux: Option<&Path>) -> Result<(), String> {
-        let (w, h) = self.size();
-        super::output::write_png(png, w, h, &super::to_srgb8(&self.image()))
-            .map_err(|e| format!("{}: {e}", png.display()))?;
+        write_resolved(
+            png,
+            &self.rgb,
+            self.options.width,
+            self.options.height,
+            self.supersample,
+        )?;
         if let Some(aux) = aux {
             let gen = RayGen::new(
                 &self.options.camera,
@@ -364,13 +368,10 @@ impl Rendered {
                 mrays_per_cpu_s: None,
                 triangles: None,
                 beam,
-                iterations: Some(mean(c.iterations)),
-                intersect: None,
-                push: None,
-                stores: None,
-                advance: None,
-                pop: None,
-                simd_efficiency: None,
+                steps: StepFields {
+                    iterations: Some(mean(c.iterations)),
+                    ..Default::default()
+                },
             },
             None => RenderReport {
                 backend: self.options.backend.name().into(),
@@ -388,13 +389,15 @@ impl Rendered {
                 mrays_per_cpu_s: f.cpu_seconds.map(|s| rays as f64 / s.max(1e-12) / 1e6),
                 triangles: None,
                 beam,
-                iterations: Some(mean(c.iterations)),
-                intersect: Some(mean(c.intersect)),
-                push: Some(mean(c.push)),
-                stores: Some(mean(c.stores)),
-                advance: Some(mean(c.advance)),
-                pop: Some(mean(c.pop)),
-                simd_efficiency: f.simd_efficiency,
+                steps: StepFields {
+                    iterations: Some(mean(c.iterations)),
+                    intersect: Some(mean(c.intersect)),
+                    push: Some(mean(c.push)),
+                    stores: Some(mean(c.stores)),
+                    advance: Some(mean(c.advance)),
+                    pop: Some(mean(c.pop)),
+                    simd_efficiency: f.simd_efficiency,
+                },
             },
         }
     }
@@ -426,7 +429,14 @@ pub struct RenderReport {
     pub triangles: Option<TriangleFields>,
     #[serde(flatten)]
     pub beam: Option<BeamFields>,
-    /// Mean per-ray counters.
+    #[serde(flatten)]
+    pub steps: StepFields,
+}
+
+/// [`RenderReport`]'s mean per-ray counters and SIMD efficiency (`null` where a back end does
+/// not count them).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct StepFields {
     pub iterations: Option<f64>,
     pub intersect: Option<f64>,
     pub push: Option<f64>,
@@ -501,15 +511,13 @@ impl RenderedTriangles {
 
     /// Write the output image as an sRGB PNG and, when asked, the triangle aux EXR.
     pub fn write(&self, mesh: &Mesh, png: &Path, aux: Option<&Path>) -> Result<(), String> {
-        let (w, h) = self.size();
-        let rgb = super::downsample(
+        write_resolved(
+            png,
             &self.rgb,
             self.frame.width,
             self.frame.height,
             self.supersample,
-        );
-        super::output::write_png(png, w, h, &super::to_srgb8(&rgb))
-            .map_err(|e| format!("{}: {e}", png.display()))?;
+        )?;
         if let Some(aux) = aux {
             tr::write_triangle_aux(aux, mesh, &self.frame)
                 .map_err(|e| format!("{}: {e}", aux.display()))?;
@@ -541,15 +549,23 @@ impl RenderedTriangles {
                 bvh_build_seconds: scene.build_seconds,
             }),
             beam: None,
-            iterations: None,
-            intersect: None,
-            push: None,
-            stores: None,
-            advance: None,
-            pop: None,
-            simd_efficiency: None,
+            steps: StepFields::default(),
         }
     }
+}
+
+/// Write the `width`×`height` linear RGB samples `rgb`, averaged `n`×`n` into a pixel, as an
+/// sRGB PNG; errors name the file.
+fn write_resolved(
+    png: &Path,
+    rgb: &[[f32; 3]],
+    width: u32,
+    height: u32,
+    n: u32,
+) -> Result<(), String> {
+    let rgb = super::downsample(rgb, width, height, n);
+    super::output::write_png(png, width / n, height / n, &super::to_srgb8(&rgb))
+        .map_err(|e| format!("{}: {e}", png.display()))
 }
 
 /// Read an `.esvo` file whole, lay it out in memory and validate it; errors name the file.
