@@ -31,7 +31,7 @@ use rayon::prelude::*;
 
 use crate::dxt::{self, Texel};
 use crate::mesh::{AlphaMode, Mesh};
-use crate::octree::transform::{fit_transform, Transform};
+use crate::octree::transform::{mesh_space, Transform};
 use crate::octree::tree::group_blocks;
 use crate::octree::{AttributeKind, TreeNode, VoxelTree, MAX_LEVELS};
 
@@ -216,7 +216,7 @@ impl Ctx<'_> {
         };
         let material = &m.materials[tri.material as usize];
         let textured = material.texture.is_some() || material.alpha_texture.is_some();
-        let color = if textured {
+        let mut color = if textured {
             let uv = m.uvs[i0] * b.x + m.uvs[i1] * b.y + m.uvs[i2] * b.z;
             let [t0, t1, t2] = self.tris[p.tri as usize];
             let tri_area = (t1 - t0).cross(t2 - t0).length() * 0.5;
@@ -231,6 +231,11 @@ impl Ctx<'_> {
         } else {
             material.base_color
         };
+        if let Some(vc) = &m.colors {
+            // Vertex colours are linear in the triangle: the value at the piece's centroid is
+            // their average over the piece, so they filter like texture colours.
+            color *= vc[i0] * b.x + vc[i1] * b.y + vc[i2] * b.z;
+        }
         let alpha = match material.alpha_mode {
             AlphaMode::Opaque => 1.0,
             AlphaMode::Mask(cut) => (color.w >= cut) as u32 as f32,
@@ -258,6 +263,13 @@ impl Ctx<'_> {
             hi = hi.max(uv);
         }
         let mut max_alpha = material.base_color.w;
+        if let Some(vc) = &m.colors {
+            max_alpha *= tri
+                .v
+                .map(|i| vc[i as usize].w)
+                .into_iter()
+                .fold(0.0, f32::max);
+        }
         if let Some(t) = material.texture.and_then(|i| m.textures.get(i as usize)) {
             max_alpha *= t.sample_range(lo, hi).1.w;
         }
@@ -516,6 +528,14 @@ impl Ctx<'_> {
 /// that is constant in RGB where there is one (alpha may vary: it only weights and masks).
 /// `None` when colours vary or there are no triangles.
 pub fn uniform_color(mesh: &Mesh) -> Option<[u8; 4]> {
+    if mesh.vertex_colors_vary() {
+        return None;
+    }
+    let vertex = mesh
+        .colors
+        .as_ref()
+        .and_then(|c| c.first())
+        .map_or(Vec3::ONE, |c| c.truncate());
     let mut used = vec![false; mesh.materials.len()];
     for t in &mesh.triangles {
         if let Some(u) = used.get_mut(t.material as usize) {
@@ -538,7 +558,7 @@ pub fn uniform_color(mesh: &Mesh) -> Option<[u8; 4]> {
             Some(_) => {}
         }
     }
-    let c = color?;
+    let c = color? * vertex;
     let e = crate::srgb::encode;
     Some([e(c.x), e(c.y), e(c.z), 255])
 }
@@ -548,13 +568,13 @@ pub fn uniform_color(mesh: &Mesh) -> Option<[u8; 4]> {
 /// welded. Edges shared by three or more triangles are not boundary edges.
 pub fn boundary_edges(mesh: &Mesh) -> Vec<u8> {
     use std::collections::HashMap;
-    let mut weld: HashMap<[u32; 3], u32> = HashMap::with_capacity(mesh.positions.len());
+    let mut weld: HashMap<[u64; 3], u32> = HashMap::with_capacity(mesh.positions.len());
     let ids: Vec<u32> = mesh
         .positions
         .iter()
         .map(|p| {
             // Adding +0.0 turns -0.0 into 0.0: one position, one key.
-            let key = (*p + Vec3::ZERO).to_array().map(f32::to_bits);
+            let key = (*p + DVec3::ZERO).to_array().map(f64::to_bits);
             let next = weld.len() as u32;
             *weld.entry(key).or_insert(next)
         })
@@ -605,10 +625,8 @@ pub fn build_slices(
     if !(1..=MAX_LEVELS).contains(&opts.levels) {
         return Err(BuildError::Levels(opts.levels));
     }
-    let transform =
-        fit_transform(mesh.bounds.0, mesh.bounds.1).map_err(|_| BuildError::ZeroExtent)?;
-    let min = DVec3::from_array(transform.min);
-    let to_unit = |p: Vec3| (p.as_dvec3() - min) / transform.size;
+    let (transform, to_unit) =
+        mesh_space(mesh.bounds, mesh.origin()).map_err(|_| BuildError::ZeroExtent)?;
     let tris: Vec<[DVec3; 3]> = mesh
         .triangles
         .iter()
