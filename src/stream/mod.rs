@@ -528,8 +528,6 @@ fn far_offset(group: u32, desc: u32) -> u32 {
     ((group as i64 - desc as i64) / 2) as i32 as u32
 }
 
-const FAR_BIT: u32 = 1 << 16;
-
 /// Parse a byte size: `64MiB`, `512KiB`, `2GiB`, `1000000` (bytes), also `MB`/`KB`/`GB`
 /// (decimal).
 pub fn parse_bytes(s: &str) -> Option<u64> {
