@@ -1097,63 +1097,6 @@ fn signed_zero_picks_the_side() {
 
 // ---------------------------------------------------------------------------------------------
 
-/// Nanoseconds this thread has run on a CPU (Linux schedstat), to time on a busy machine.
-fn thread_cpu_ns() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    s.split_whitespace().next()?.parse().ok()
-}
-
-/// `cargo test --release --test trace -- --ignored --nocapture speed`
-#[test]
-#[ignore]
-fn speed_sphere_depth10() {
-    for levels in [10, 6] {
-        let o = build(&SPHERE, levels, false, None);
-        let mut rng = Rng(1234);
-        let rays: Vec<Ray> = (0..1_000_000)
-            .map(|_| {
-                let origin = Vec3::splat(1.5) + rng.direction() * rng.range(1.0, 3.0);
-                Ray::new(origin, rng.point_in(1.0, 2.0) - origin)
-            })
-            .collect();
-        let opts = TraceOptions {
-            contours: false,
-            ..Default::default()
-        };
-        for round in 0..3 {
-            let (start, cpu0) = (std::time::Instant::now(), thread_cpu_ns());
-            let mut hits = 0u64;
-            for ray in &rays {
-                hits += trace(&o, ray, &opts).is_some() as u64;
-            }
-            let wall = start.elapsed().as_secs_f64();
-            let cpu = thread_cpu_ns()
-                .zip(cpu0)
-                .map(|(b, a)| (b - a) as f64 * 1e-9);
-            println!(
-                "sphere L{levels} ({} MB), round {round}: {:.2} Mrays/s single core (wall), {} (on-CPU time), {hits} hits of {}",
-                o.bytes() >> 20,
-                rays.len() as f64 / wall / 1e6,
-                cpu.map_or("-".into(), |c| format!("{:.2}", rays.len() as f64 / c / 1e6)),
-                rays.len()
-            );
-        }
-        let mut c = Counters::default();
-        for ray in &rays {
-            trace_counted(&o, ray, &opts, &mut c);
-        }
-        let n = rays.len() as f64;
-        println!(
-            "sphere L{levels} per ray: {:.1} iterations, {:.1} push, {:.1} stores, {:.1} advance, {:.1} pop",
-            c.iterations as f64 / n,
-            c.push as f64 / n,
-            c.stores as f64 / n,
-            c.advance as f64 / n,
-            c.pop as f64 / n
-        );
-    }
-}
-
 proptest::proptest! {
     #![proptest_config(proptest::prelude::ProptestConfig { cases: 256, failure_persistence: None, ..Default::default() })]
 

@@ -451,53 +451,6 @@ fn empty_block() {
     }
 }
 
-/// Not run by default: `cargo test --release -- --ignored --nocapture`.
-#[test]
-#[ignore]
-fn encode_speed() {
-    let mut rng = Rng(12);
-    let blocks: Vec<[Option<Texel>; 16]> = (0..20000)
-        .map(|_| {
-            let axis = rng.unit();
-            block_of(|_| {
-                Some(Texel {
-                    color: rng.color(),
-                    normal: rng.in_cone(axis, 0.5),
-                })
-            })
-        })
-        .collect();
-    let t = cpu_time();
-    let mut acc = 0u32;
-    for b in &blocks {
-        acc ^= encode_block(b).0[4];
-    }
-    let dt = cpu_time() - t;
-    eprintln!(
-        "encode, random colours + 16 normals in 0.5 rad cones: {:.2} us/block ({acc})",
-        dt * 1e6 / blocks.len() as f64
-    );
-    let blocks: Vec<[Option<Texel>; 16]> = (0..20000)
-        .map(|_| {
-            let mut b = smooth_block(&mut rng, 0.5, 0.1);
-            let c = rng.color();
-            for t in b.iter_mut().flatten() {
-                t.color = c;
-            }
-            b
-        })
-        .collect();
-    let t = cpu_time();
-    for b in &blocks {
-        acc ^= encode_block(b).0[4];
-    }
-    let dt = cpu_time() - t;
-    eprintln!(
-        "encode, one colour + smooth 0.5 rad patch: {:.2} us/block ({acc})",
-        dt * 1e6 / blocks.len() as f64
-    );
-}
-
 // ---------------------------------------------------------------- proptest --
 
 fn component() -> impl Strategy<Value = f32> {
@@ -587,15 +540,6 @@ proptest! {
     }
 }
 
-/// CPU time of this thread in seconds (robust against a loaded machine).
-fn cpu_time() -> f64 {
-    let s = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap_or_default();
-    s.split_whitespace()
-        .next()
-        .and_then(|x| x.parse::<f64>().ok())
-        .unwrap_or(0.0)
-        * 1e-9
-}
 
 #[test]
 fn encoder_lattice_matches_decoder() {
