@@ -5,6 +5,7 @@
 use std::hint::black_box;
 use std::time::Duration;
 
+use criterion::measurement::WallTime;
 use criterion::{criterion_group, criterion_main, BenchmarkGroup, Criterion, Throughput};
 use esvo::build::clip::{split8, triangle_overlaps_box, Piece};
 use esvo::contour::Contour;
@@ -51,7 +52,7 @@ impl Rng {
     }
 }
 
-fn short(c: &mut Criterion, name: &str) -> BenchmarkGroup<'_, criterion::measurement::WallTime> {
+fn short<'a>(c: &'a mut Criterion, name: &str) -> BenchmarkGroup<'a, WallTime> {
     let mut g = c.benchmark_group(name);
     g.sample_size(10)
         .warm_up_time(Duration::from_millis(300))

@@ -540,7 +540,6 @@ proptest! {
     }
 }
 
-
 #[test]
 fn encoder_lattice_matches_decoder() {
     // The encoder's vectorised lattice must equal the decoder bit for bit.
