@@ -30,6 +30,8 @@ pub struct BuildReport {
     pub bytes_per_voxel: f64,
     pub seconds: f64,
     pub peak_rss_bytes: u64,
+    /// User + system CPU seconds of the process.
+    pub cpu_seconds: f64,
     pub threads: usize,
     pub warnings: Vec<String>,
     pub color_varies: bool,
@@ -100,6 +102,7 @@ pub fn build_file(
         },
         seconds: start.elapsed().as_secs_f64(),
         peak_rss_bytes: peak_rss_bytes(),
+        cpu_seconds: super::shard::process_usage().0,
         threads: rayon::current_num_threads(),
         warnings,
         color_varies: built.color_varies,

@@ -249,6 +249,21 @@ impl Store {
         })
     }
 
+    /// A store in an open file whose records start at `start` (what lies before is the
+    /// caller's).
+    pub fn from_file(file: std::fs::File, start: u64) -> Store {
+        Store {
+            file: Mutex::new((file, start)),
+        }
+    }
+
+    /// The file and the offset where the next record would go.
+    pub fn into_file(self) -> std::io::Result<(std::fs::File, u64)> {
+        self.file
+            .into_inner()
+            .map_err(|_| std::io::Error::other("poisoned"))
+    }
+
     /// Append a record; its offset and length.
     pub fn put(&self, bytes: &[u8]) -> std::io::Result<(u64, u32)> {
         self.put_parts(&[bytes])
