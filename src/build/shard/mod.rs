@@ -252,6 +252,11 @@ fn fnv(mut h: u64, bytes: &[u8]) -> u64 {
     h
 }
 
+/// The bit patterns of a list of f32 vectors, in order (what the fingerprint hashes).
+fn f32_bits<const N: usize>(v: impl Iterator<Item = [f32; N]>) -> Vec<u32> {
+    v.flat_map(|a| a.map(f32::to_bits)).collect()
+}
+
 /// A hash of what a build reads from a mesh: positions, normals, UVs, triangles, materials
 /// and texture sizes (16 hex digits).
 pub fn mesh_fingerprint(mesh: &Mesh) -> String {
@@ -266,24 +271,8 @@ pub fn mesh_fingerprint(mesh: &Mesh) -> String {
         .collect();
     h = fnv(h, bytemuck::cast_slice(&positions));
     words(&mut h, &[mesh.normals.len() as u32]);
-    words(
-        &mut h,
-        &mesh
-            .normals
-            .iter()
-            .flat_map(|v| v.to_array())
-            .map(f32::to_bits)
-            .collect::<Vec<_>>(),
-    );
-    words(
-        &mut h,
-        &mesh
-            .uvs
-            .iter()
-            .flat_map(|v| v.to_array())
-            .map(f32::to_bits)
-            .collect::<Vec<_>>(),
-    );
+    words(&mut h, &f32_bits(mesh.normals.iter().map(|v| v.to_array())));
+    words(&mut h, &f32_bits(mesh.uvs.iter().map(|v| v.to_array())));
     words(
         &mut h,
         &mesh
