@@ -111,6 +111,18 @@ fn merge(dir: &Path, out: &Path) -> Output {
     esvo(&["build", "--plan", s(dir), "--merge", "-o", s(out), "--json"])
 }
 
+fn tris(dir: &Path, i: u32, k: u32) -> PathBuf {
+    dir.join(format!("shard-{i:04}-of-{k:04}.tris"))
+}
+
+fn shard_fails(dir: &Path, i: u32, k: u32, name: &str, what: &str) {
+    let o = shard(dir, i, k);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains(name) && err.contains(what), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
 fn part(dir: &Path, i: u32, k: u32) -> PathBuf {
     dir.join(format!("shard-{i:04}-of-{k:04}.part"))
 }
@@ -130,11 +142,29 @@ fn sharded_matches(mesh: &Path, dir: &Path, levels: u32, k: u32, want: &[u8]) {
         let r = json(&o);
         assert_eq!(r["shard"], i);
         assert!(r["peak_rss_bytes"].as_u64().unwrap() > 0);
+        assert_eq!(r["triangles"], p["shard_triangles"][i as usize]);
         if i != order[0] || slices == 0 {
             slices += r["planned_slices"].as_u64().unwrap();
         }
     }
     assert_eq!(slices, planned, "every planned slice in one shard");
+    // Each shard reads a region's triangles: together about the mesh, not K times it.
+    let subsets: u64 = p["shard_triangles"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_u64().unwrap())
+        .sum();
+    let all = p["triangles"].as_u64().unwrap();
+    assert!(
+        subsets <= all + all * (k as u64 - 1) / 2,
+        "K = {k}: {subsets} of {all}"
+    );
+    if k > 1 {
+        let largest = p["shard_triangles"].as_array().unwrap().iter();
+        let largest = largest.map(|t| t.as_u64().unwrap()).max().unwrap();
+        assert!(largest < all, "K = {k}: a shard reads every triangle");
+    }
     let out = dir.join("merged.esvo");
     let o = merge(dir, &out);
     ok(&o, "merge");
@@ -256,6 +286,8 @@ fn missing_stale_damaged_and_killed_shards_are_clear_errors() {
     std::fs::copy(part(&d, 2, k), &p0).unwrap();
     merge_fails(&d, "shard-0000-of-0003.part", "stale");
     std::fs::write(&p0, &good).unwrap();
+    let t0 = tris(&d, 0, k);
+    let old_tris = std::fs::read(&t0).unwrap();
     let o = esvo(&[
         "build",
         s(&mesh),
@@ -271,16 +303,52 @@ fn missing_stale_damaged_and_killed_shards_are_clear_errors() {
     ok(&o, "replan");
     merge_fails(&d, "shard-0000-of-0003.part", "stale");
 
-    // A shard of the wrong count, a mesh that changed since the plan, no plan at all.
+    // Triangle subsets: another plan's, another shard's, damaged, truncated, missing.
+    let name = "shard-0000-of-0003.tris";
+    let good_tris = std::fs::read(&t0).unwrap();
+    assert_ne!(good_tris, old_tris, "the replan wrote a new subset");
+    std::fs::write(&t0, &old_tris).unwrap();
+    shard_fails(&d, 0, k, name, "stale");
+    std::fs::copy(tris(&d, 1, k), &t0).unwrap();
+    shard_fails(&d, 0, k, name, "stale");
+    let mut bad = good_tris.clone();
+    bad[good_tris.len() / 2] ^= 0x04;
+    std::fs::write(&t0, &bad).unwrap();
+    shard_fails(&d, 0, k, name, "corrupt");
+    std::fs::write(&t0, &good_tris[..good_tris.len() - 9]).unwrap();
+    shard_fails(&d, 0, k, name, "corrupt");
+    std::fs::write(&t0, b"ESVOTRI1").unwrap();
+    shard_fails(&d, 0, k, name, "corrupt");
+    std::fs::remove_file(&t0).unwrap();
+    shard_fails(&d, 0, k, name, "missing");
+    std::fs::write(&t0, &good_tris).unwrap();
+
+    // The shards read only their subsets: with the mesh gone they build the same bytes.
+    let single14 = dir.path().join("single14.esvo");
+    let o = esvo(&[
+        "build",
+        s(&mesh),
+        "-o",
+        s(&single14),
+        "--levels",
+        &levels.to_string(),
+        "--contour-error",
+        "14",
+    ]);
+    ok(&o, "single build, --contour-error 14");
+    let moved = mesh.with_extension("moved");
+    std::fs::rename(&mesh, &moved).unwrap();
+    for i in 0..k {
+        ok(&shard(&d, i, k), &format!("shard {i} without the mesh"));
+    }
+    ok(&merge(&d, &out), "merge without the mesh");
+    assert!(std::fs::read(&out).unwrap() == std::fs::read(&single14).unwrap());
+    std::fs::rename(&moved, &mesh).unwrap();
+
+    // A shard of the wrong count, no plan at all.
     let o = shard(&d, 0, 4);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("3 shards"));
-    let obj = std::fs::read_to_string(&mesh).unwrap();
-    std::fs::write(&mesh, obj + "f 1 2 4\n").unwrap();
-    let o = shard(&d, 0, 3);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("changed since the plan"), "{err}");
     let o = merge(&dir.path().join("nothing"), &out);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("manifest.json"));

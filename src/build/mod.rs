@@ -661,26 +661,40 @@ impl<'a> Ctx<'a> {
             .iter()
             .map(|t| t.v.map(|i| to_unit(mesh.positions[i as usize])))
             .collect();
-        let normals = tris
-            .iter()
-            .map(|[a, b, c]| (*b - *a).cross(*c - *a).normalize_or_zero())
-            .collect();
         let boundary = if opts.contours {
             boundary_edges(mesh)
         } else {
             Vec::new()
         };
-        let ctx = Ctx {
+        let ctx = Ctx::from_parts(mesh, opts, tris, boundary, uniform_color(mesh), progress);
+        Ok((ctx, transform))
+    }
+
+    /// What building needs, from parts made elsewhere (a shard's triangle subset): `mesh`'s
+    /// triangles (their attributes, materials and textures) with `tris`, their corners in the
+    /// unit cube, and `boundary`, their boundary edges (empty without contours).
+    fn from_parts(
+        mesh: &'a Mesh,
+        opts: &BuildOptions,
+        tris: Vec<[DVec3; 3]>,
+        boundary: Vec<u8>,
+        uniform_color: Option<[u8; 4]>,
+        progress: &'a Progress,
+    ) -> Ctx<'a> {
+        let normals = tris
+            .iter()
+            .map(|[a, b, c]| (*b - *a).cross(*c - *a).normalize_or_zero())
+            .collect();
+        Ctx {
             mesh,
             opts: *opts,
             tris,
             normals,
             boundary,
             threshold: (-(opts.contour_error as f64)).exp2() * 3f64.sqrt(),
-            uniform_color: uniform_color(mesh),
+            uniform_color,
             progress,
-        };
-        Ok((ctx, transform))
+        }
     }
 }
 

@@ -242,6 +242,13 @@ impl Texture {
         self.srgb
     }
 
+    /// The full image (level 0) as tightly packed RGBA8 rows, top row first: what
+    /// [`Texture::from_rgba8`] takes back (with [`Texture::is_srgb`] and the wrap modes) to make
+    /// the same texture, mip chains included.
+    pub fn rgba8(&self) -> Vec<u8> {
+        self.levels[0].avg.iter().flatten().copied().collect()
+    }
+
     /// Number of mip levels (level 0 is the full image, the last one is 1x1).
     pub fn level_count(&self) -> usize {
         self.levels.len()

@@ -217,13 +217,12 @@ fn step(a: &Args, dir: &Path, opts: &BuildOptions) -> Result<(), Failure> {
         }
         let (i, k) = shard::parse_shard(s).map_err(Failure)?;
         let m = shard::Manifest::read(dir).map_err(fail)?;
-        let mesh = load_mesh(&m.mesh, m.strict)?;
         let work = m.shards.get(i as usize).map_or(0, |s| s.work).max(1);
         let r = with_bar(
             a.json,
             "shard",
             |p| (p.work_done.load(Relaxed), work),
-            |p| pool.install(|| shard::build_shard(&m, &mesh, dir, i, k, p)),
+            |p| pool.install(|| shard::build_shard(&m, dir, i, k, p)),
         )
         .map_err(fail)?;
         if a.json {

@@ -8,14 +8,17 @@
 //! The work estimate is the builder's progress units ([`Progress::WORK`] for the whole build,
 //! handed down in proportion to the surface area of the voxels' pieces): a slice's work is its
 //! roots' units. The plan keeps building the slices whose work is more than 1/([`SPREAD`]·K) of
-//! all that is left, so that the greedy split (the largest slice first, to the least loaded
-//! shard) comes out within about 1/`SPREAD` of even.
+//! all that is left; the slices left, in Morton order, are cut into K runs of about equal work,
+//! so each shard builds one region of space and reads only the triangles there (its triangle
+//! subset, [`subset`]).
 //!
 //! Files in the plan folder:
 //! - `manifest.json` ([`Manifest`]): written last by the plan (its presence means the plan is
 //!   complete); mesh, options, plan id, and per shard its slices (where their build data lies,
 //!   checksums, work).
-//! - `slices.ebd`: the build data records of the planned slices (the layout of docs/BUILD.md).
+//! - `slices.ebd`: the build data records of the planned slices (the layout of docs/BUILD.md),
+//!   their triangle indices renumbered to their shard's subset.
+//! - `shard-IIII-of-KKKK.tris`: each shard's triangle subset.
 //! - `top.part` and `shard-IIII-of-KKKK.part`: fragments and the slice table of the plan's and of
 //!   each shard's slices (layout in docs/DISTRIBUTED.md), each written to a temporary file and
 //!   renamed once complete.
@@ -49,7 +52,7 @@ pub const MANIFEST: &str = "manifest.json";
 pub const SLICES: &str = "slices.ebd";
 /// The plan's own fragments.
 pub const TOP: &str = "top.part";
-const FORMAT: u32 = 1;
+const FORMAT: u32 = 2;
 const PART_MAGIC: [u8; 8] = *b"ESVOPRT1";
 const END_MAGIC: [u8; 8] = *b"ESVOEND1";
 const HEADER: u64 = 28;
@@ -158,6 +161,15 @@ pub struct ShardPlan {
     /// Estimated work, progress units (the whole build: [`Progress::WORK`]).
     pub work: u64,
     pub slices: Vec<PlannedSlice>,
+    /// Its triangle subset file (all the shard reads of the mesh).
+    pub triangles_file: String,
+    /// Triangles in it.
+    pub triangles: u32,
+    pub triangles_bytes: u64,
+    /// CRC-32 of the file but its last 4 bytes (which hold it).
+    pub triangles_crc: u32,
+    /// The subset's tag (16 hex digits), which its header carries.
+    pub triangles_tag: String,
 }
 
 /// `manifest.json`.
@@ -233,7 +245,12 @@ impl Manifest {
         m.options.build_options().map_err(bad)?;
         m.transform().map_err(bad)?;
         for (i, s) in m.shards.iter().enumerate() {
-            if s.index as usize != i || s.file != shard_file(i as u32, m.shards.len() as u32) {
+            let k = m.shards.len() as u32;
+            if s.index as usize != i
+                || s.file != shard_file(i as u32, k)
+                || s.triangles_file != subset_file(i as u32, k)
+                || u64::from_str_radix(&s.triangles_tag, 16).is_err()
+            {
                 return Err(bad(format!("shard {i} is listed as {}", s.file)));
             }
         }
@@ -327,6 +344,10 @@ pub use report::{MergeReport, PlanReport, ShardReport};
 mod part;
 use part::*;
 
+mod subset;
+pub use subset::subset_file;
+use subset::*;
+
 /// Plan a build of `mesh` in `shards` shards into `dir` (created if needed): build the top of
 /// the tree, split the slices below among the shards by estimated work, write the build data,
 /// the plan's fragments and the manifest (last). `mesh_path` and `strict` are what the shards
@@ -418,7 +439,7 @@ pub fn plan(
             e.parent = rank[e.parent as usize];
         }
     }
-    // Split the pending slices: the largest first, to the least loaded shard.
+    // Split the pending slices among the shards (below).
     let limits = Limits {
         levels: opts.levels,
         triangles: ctx.tris.len() as u32,
@@ -434,26 +455,76 @@ pub fn plan(
             records[i] = b;
         }
     }
-    let mut by_size = pending.clone();
-    by_size.sort_by_key(|&(i, w)| (std::cmp::Reverse(w), i));
-    let mut load = vec![0u64; shards as usize];
+    // In Morton order of their first roots (the key is a level-23 code, so slices of all levels
+    // compare), cut into K runs of about equal work: each shard's slices are one region of
+    // space, so its triangle subset is about 1/K of the mesh. A slice goes to the shard whose
+    // share of the work holds the middle of the slice's.
+    let mut by_place = pending.clone();
+    by_place.sort_by_key(|&(i, _)| (entries[i as usize].key, i));
+    let total: u128 = by_place.iter().map(|p| p.1.max(1) as u128).sum();
     let mut share: Vec<Vec<(u32, u64)>> = vec![Vec::new(); shards as usize];
-    for (i, w) in by_size {
-        let s = (0..shards as usize)
-            .min_by_key(|&s| (load[s], share[s].len(), s))
-            .expect("a shard");
-        load[s] += w.max(1);
+    let mut before = 0u128;
+    for (i, w) in by_place {
+        let w1 = w.max(1) as u128;
+        let mid = 2 * before + w1;
+        let s = ((mid * shards as u128) / (2 * total)).min(shards as u128 - 1) as usize;
+        before += w1;
         share[s].push((i, w));
     }
-    // The build data, shard by shard, in table order.
+    let options = PlanOptions::new(opts, slice_opts.target_bytes);
+    let options_json = serde_json::to_vec(&options).expect("options serialise");
+    let transform_bits = [
+        transform.min[0],
+        transform.min[1],
+        transform.min[2],
+        transform.size,
+    ]
+    .map(|x| format!("{:016x}", x.to_bits()));
+    let fingerprint = mesh_fingerprint(mesh);
+    // The build data, shard by shard, in table order, its triangles renumbered to the shard's
+    // subset; and each shard's subset file.
     let mut data = Vec::new();
+    let mut subset_bytes = 0u64;
     let mut plans = Vec::with_capacity(shards as usize);
     for (s, mut list) in share.into_iter().enumerate() {
         list.sort_unstable();
+        let mut decoded = Vec::with_capacity(list.len());
+        for (i, _) in &list {
+            decoded.push(
+                SliceData::decode(&records[*i as usize], &limits)
+                    .map_err(|m| BuildError::BuildData(format!("slice {i}: {m}")))?,
+            );
+        }
+        let mut tris: Vec<u32> = decoded
+            .iter()
+            .flat_map(|d| d.voxels.iter().flat_map(|v| v.tris.iter().copied()))
+            .collect();
+        tris.sort_unstable();
+        tris.dedup();
+        let local: Vec<Vec<u8>> = decoded
+            .into_iter()
+            .map(|mut d| {
+                for v in &mut d.voxels {
+                    for t in &mut v.tris {
+                        *t = tris.binary_search(t).expect("in the subset") as u32;
+                    }
+                }
+                d.encode()
+            })
+            .collect();
+        let tag = subset_tag(
+            &fingerprint,
+            &options_json,
+            &transform_bits,
+            &local.iter().map(|r| r.as_slice()).collect::<Vec<_>>(),
+        );
+        let sub = encode_subset(mesh, &ctx.tris, &ctx.boundary, &tris, s as u32, shards, tag);
+        let sub_name = subset_file(s as u32, shards);
+        let sub_path = dir.join(&sub_name);
+        crate::io::write_atomic(&sub_path, &sub).map_err(io_at(&sub_path))?;
         let mut slices = Vec::with_capacity(list.len());
-        for (i, w) in &list {
+        for ((i, w), b) in list.iter().zip(&local) {
             let e = &entries[*i as usize];
-            let b = &records[*i as usize];
             slices.push(PlannedSlice {
                 entry: *i,
                 parent: e.parent,
@@ -472,7 +543,13 @@ pub fn plan(
             file: shard_file(s as u32, shards),
             work: list.iter().map(|p| p.1).sum(),
             slices,
+            triangles_file: sub_name,
+            triangles: tris.len() as u32,
+            triangles_bytes: sub.len() as u64,
+            triangles_crc: crc32fast::hash(&sub[..sub.len() - 4]),
+            triangles_tag: format!("{tag:016x}"),
         });
+        subset_bytes += sub.len() as u64;
     }
     drop(records);
     let mut manifest = Manifest {
@@ -480,16 +557,10 @@ pub fn plan(
         plan_id: String::new(),
         mesh: mesh_abs,
         strict,
-        mesh_fingerprint: mesh_fingerprint(mesh),
+        mesh_fingerprint: fingerprint,
         triangles: mesh.triangles.len() as u64,
-        options: PlanOptions::new(opts, slice_opts.target_bytes),
-        transform_bits: [
-            transform.min[0],
-            transform.min[1],
-            transform.min[2],
-            transform.size,
-        ]
-        .map(|x| format!("{:016x}", x.to_bits())),
+        options,
+        transform_bits,
         uniform_color: ctx.uniform_color,
         top_slices: entries.iter().filter(|e| e.done.is_some()).count() as u32,
         slices_bytes: data.len() as u64,
@@ -556,7 +627,8 @@ pub fn plan(
         } else {
             1.0
         },
-        bytes: data.len() as u64 + top_bytes + json.len() as u64,
+        bytes: data.len() as u64 + top_bytes + json.len() as u64 + subset_bytes,
+        shard_triangles: manifest.shards.iter().map(|s| s.triangles).collect(),
         seconds: start.elapsed().as_secs_f64(),
         cpu_seconds: cpu,
         peak_rss_bytes: rss,
@@ -589,26 +661,11 @@ pub fn parse_shard(s: &str) -> Result<(u32, u32), String> {
     Ok((i, k))
 }
 
-/// Check the mesh that a shard loaded against the manifest.
-pub fn check_mesh(m: &Manifest, mesh: &Mesh, dir: &Path) -> Result<(), PlanError> {
-    let f = mesh_fingerprint(mesh);
-    if f != m.mesh_fingerprint || mesh.triangles.len() as u64 != m.triangles {
-        return Err(PlanError::Input(format!(
-            "{}: the mesh changed since the plan in {} was made (fingerprint {f}, the plan's {}); rerun the plan",
-            m.mesh.display(),
-            dir.display(),
-            m.mesh_fingerprint
-        )));
-    }
-    Ok(())
-}
-
 /// Build shard `index` of the plan in `dir` (of `shards`, which must be the plan's count) from
-/// `mesh` (the plan's mesh: [`check_mesh`]) into its part file, atomically. Running it again
-/// rebuilds and replaces the part with an equivalent one.
+/// its triangle subset file (the shard never reads the mesh) into its part file, atomically.
+/// Running it again rebuilds and replaces the part with an equivalent one.
 pub fn build_shard(
     m: &Manifest,
-    mesh: &Mesh,
     dir: &Path,
     index: u32,
     shards: u32,
@@ -622,10 +679,32 @@ pub fn build_shard(
             m.shards.len()
         )));
     }
-    check_mesh(m, mesh, dir)?;
     let opts = m.options.build_options().map_err(PlanError::Input)?;
     let plan = &m.shards[index as usize];
-    let (ctx, _) = Ctx::new(mesh, &opts, progress)?;
+    let tag = u64::from_str_radix(&plan.triangles_tag, 16)
+        .map_err(|_| PlanError::Input("bad triangle subset tag".into()))?;
+    let sub = read_subset(
+        &dir.join(&plan.triangles_file),
+        index,
+        shards,
+        tag,
+        plan.triangles,
+        plan.triangles_bytes,
+        plan.triangles_crc,
+    )?;
+    let boundary = if opts.contours {
+        sub.boundary
+    } else {
+        Vec::new()
+    };
+    let ctx = Ctx::from_parts(
+        &sub.mesh,
+        &opts,
+        sub.tris,
+        boundary,
+        m.uniform_color,
+        progress,
+    );
     let id =
         u64::from_str_radix(&m.plan_id, 16).map_err(|_| PlanError::Input("bad plan id".into()))?;
     let spath = dir.join(SLICES);
@@ -727,6 +806,8 @@ pub fn build_shard(
         shards,
         output: dir.join(name),
         planned_slices: n as u32,
+        triangles: plan.triangles,
+        triangles_bytes: plan.triangles_bytes,
         slices,
         voxels,
         output_bytes,

@@ -19,6 +19,8 @@ pub struct PlanReport {
     /// Per shard: its slices, estimated work (part of the whole build, 0..1).
     pub shard_slices: Vec<u32>,
     pub shard_work: Vec<f64>,
+    /// Per shard: the triangles in its subset file (what it reads instead of the mesh).
+    pub shard_triangles: Vec<u32>,
     /// Largest shard's estimated work over the mean (1 = even).
     pub imbalance: f64,
     /// Bytes written to the plan folder.
@@ -37,6 +39,9 @@ pub struct ShardReport {
     pub output: PathBuf,
     /// Planned slices the shard was given.
     pub planned_slices: u32,
+    /// Triangles it read (its subset of the mesh) and the size of that file.
+    pub triangles: u32,
+    pub triangles_bytes: u64,
     /// Slices built (the planned ones and all below them).
     pub slices: u64,
     pub voxels: u64,
