@@ -5,6 +5,10 @@
 # steps' (plan + shards + merge, and shards alone), the largest shard's peak RSS against the
 # single build's, bytes in the plan folder, and the per-slice figures that docs/DISTRIBUTED.md
 # extrapolates from. The JSON of every step goes to $ESVO_BENCH_LOG (default: a temp file).
+# Each line also goes to stderr with the time it finished, so a long run shows its progress; the
+# single build runs again after the sharded runs of a scene (its CPU s before and after go to
+# stderr: how much the machine's load moved; ESVO_BENCH_AGAIN=0 skips it). ESVO_BENCH_REF=DIR
+# compares the single build with DIR/NAME-LEVEL.esvo.
 # Usage: scripts/shard-bench.sh LEVEL "K..." SCENE...   e.g. 14 "1 2 4 8" sibenik/sibenik.obj
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,11 +21,17 @@ esvo=${ESVO:-./target/release/esvo}
 out=$(mktemp -d)
 log=${ESVO_BENCH_LOG:-$out/log.jsonl}
 trap 'rm -rf "$out"' EXIT
-echo "| scene | level | K | single CPU s | plan+shards+merge CPU s | shards CPU s | overhead | single peak RSS MB | largest shard RSS MB | merge RSS MB | plan dir MB | slices | same bytes |"
-echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+echo "| scene | level | K | single CPU s | plan+shards+merge CPU s | shards CPU s | overhead | single peak RSS MB | largest shard RSS MB | merge RSS MB | plan dir MB | largest shard triangles | slices | same bytes |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 for scene in "$@"; do
   single=$("$esvo" build "$scenes/$scene" -o "$out/single.esvo" --levels "$level" --json 2>/dev/null)
   echo "{\"scene\":\"$scene\",\"step\":\"single\",\"report\":$single}" >>"$log"
+  # ESVO_BENCH_REF=DIR: compare the single build with DIR/NAME-LEVEL.esvo (another build's).
+  ref=${ESVO_BENCH_REF:-}/$(basename "$scene" .obj)-$level.esvo
+  if [ -n "${ESVO_BENCH_REF:-}" ] && [ -f "$ref" ]; then
+    if cmp -s "$out/single.esvo" "$ref"; then echo "$scene: the single build equals $ref" >&2
+    else echo "$scene: the single build DIFFERS from $ref" >&2; fi
+  fi
   for k in $ks; do
     rm -rf "$out/plan"
     plan=$("$esvo" build "$scenes/$scene" --levels "$level" --plan "$out/plan" --shards "$k" --json 2>/dev/null)
@@ -48,7 +58,16 @@ steps = plan["cpu_seconds"] + sum(s["cpu_seconds"] for s in shards) + merge["cpu
 sh = sum(s["cpu_seconds"] for s in shards)
 over = f"{100 * (steps / scpu - 1):+.1f}%" if scpu else "-"
 slices = plan["top_slices"] + sum(s["slices"] for s in shards)
-print(f"| {scene} | {level} | {k} | {scpu:.1f} | {steps:.1f} | {sh:.1f} | {over} | {mb(single['peak_rss_bytes']):.0f} | {mb(max(s['peak_rss_bytes'] for s in shards)):.0f} | {mb(merge['peak_rss_bytes']):.0f} | {dir_mb:.1f} | {slices} | {same} |")
+line = (f"| {scene} | {level} | {k} | {scpu:.1f} | {steps:.1f} | {sh:.1f} | {over} | {mb(single['peak_rss_bytes']):.0f} | {mb(max(s['peak_rss_bytes'] for s in shards)):.0f} | {mb(merge['peak_rss_bytes']):.0f} | {dir_mb:.1f} | {max(plan['shard_triangles'])} of {plan['triangles']} | {slices} | {same} |")
+print(line, flush=True)
+import time
+print(time.strftime("%H:%M:%S"), line, file=sys.stderr, flush=True)
 PY
   done
+  # The single build again, after the sharded runs: how far the machine's load moved its CPU s
+  # (ESVO_BENCH_AGAIN=0 skips it).
+  [ "${ESVO_BENCH_AGAIN:-1}" = 1 ] || continue
+  again=$("$esvo" build "$scenes/$scene" -o "$out/single.esvo" --levels "$level" --json 2>/dev/null)
+  echo "{\"scene\":\"$scene\",\"step\":\"single-again\",\"report\":$again}" >>"$log"
+  python3 -c 'import json,sys; a,b=(json.loads(x) for x in sys.argv[2:4]); print(f"{sys.argv[1]}: single build CPU s {a[\"cpu_seconds\"]:.1f} before the sharded runs, {b[\"cpu_seconds\"]:.1f} after", file=sys.stderr)' "$scene" "$single" "$again"
 done

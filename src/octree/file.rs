@@ -7,7 +7,7 @@
 
 use std::path::Path;
 
-use crate::io::write_atomic;
+use crate::io::write_atomic_with;
 
 use super::slice::{decode_slice, encode_slice, has_split, morton, payload_bytes, Voxel};
 use super::transform::Transform;
@@ -121,9 +121,27 @@ pub fn encode_with_slice_bytes(
     transform: Transform,
     slice_bytes: usize,
 ) -> Result<Vec<u8>, FormatError> {
+    let mut payloads: Vec<u8> = Vec::new();
+    let head = encode_to(tree, transform, slice_bytes, &mut |w| {
+        payloads.extend_from_slice(bytemuck::cast_slice(w));
+        Ok(())
+    })?;
+    let mut out = head;
+    out.extend_from_slice(&payloads);
+    Ok(out)
+}
+
+/// Encode the slices of `tree` one by one, handing each payload to `payload` as it is made
+/// (in file order); returns the header and the directory, which precede the payloads in the
+/// file. The payloads are never all in memory at once.
+fn encode_to(
+    tree: &VoxelTree,
+    transform: Transform,
+    slice_bytes: usize,
+    payload: &mut dyn FnMut(&[u32]) -> std::io::Result<()>,
+) -> Result<Vec<u8>, FormatError> {
     tree.check().map_err(FormatError::Encode)?;
     let mut infos: Vec<SliceInfo> = Vec::new();
-    let mut payloads: Vec<Vec<u32>> = Vec::new();
     let mut queue = std::collections::VecDeque::new();
     queue.push_back(Pending {
         node_level: 0,
@@ -147,10 +165,19 @@ pub fn encode_with_slice_bytes(
         crc: 0,
     });
     let mut id = 0usize;
+    // Payload offsets from the first payload's start, until the directory's size is known.
+    let mut offset = 0u64;
     while let Some(p) = queue.pop_front() {
         let mut next = Vec::new();
         let words = encode_slice(tree, &p.voxels, &mut next);
-        payloads.push(words);
+        drop(p.voxels);
+        let bytes: &[u8] = bytemuck::cast_slice(&words);
+        infos[id].offset = offset;
+        infos[id].len = bytes.len() as u32;
+        infos[id].crc = crc32fast::hash(bytes);
+        offset += bytes.len() as u64;
+        payload(&words)?;
+        drop(words);
         let n1 = p.node_level + 1;
         if n1 < tree.levels && has_split(tree, &next) {
             // Smallest cube level whose parts all fit the slice target.
@@ -193,15 +220,11 @@ pub fn encode_with_slice_bytes(
         id += 1;
     }
     let dir_offset = HEADER_BYTES as u64;
-    let mut offset = dir_offset + (infos.len() * DIR_ENTRY_BYTES) as u64 + 4;
-    for (info, words) in infos.iter_mut().zip(&payloads) {
-        let bytes: &[u8] = bytemuck::cast_slice(words);
-        info.offset = offset;
-        info.len = bytes.len() as u32;
-        info.crc = crc32fast::hash(bytes);
-        offset += bytes.len() as u64;
+    let base = dir_offset + (infos.len() * DIR_ENTRY_BYTES) as u64 + 4;
+    for info in &mut infos {
+        info.offset += base;
     }
-    let mut out = Vec::with_capacity(offset as usize);
+    let mut out = Vec::with_capacity(base as usize);
     out.extend_from_slice(&MAGIC);
     for w in [
         VERSION,
@@ -250,17 +273,35 @@ pub fn encode_with_slice_bytes(
     }
     let crc = crc32fast::hash(&out[dir_start..]);
     out.extend_from_slice(&crc.to_le_bytes());
-    for words in &payloads {
-        out.extend_from_slice(bytemuck::cast_slice(words));
-    }
     Ok(out)
 }
 
-/// Write a tree to `path` atomically (a temporary file in the same folder, then a rename).
+/// Write a tree to `path` atomically (a temporary file in the same folder, then a rename),
+/// slice by slice: the payloads go to an unnamed temporary file in that folder as they are
+/// made, and follow the header and directory once those are known, so the file is never in
+/// memory (the same bytes as [`encode`]). Returns the file's size.
 pub fn write(path: &Path, tree: &VoxelTree, transform: Transform) -> Result<u64, FormatError> {
-    let bytes = encode(tree, transform)?;
-    write_atomic(path, &bytes)?;
-    Ok(bytes.len() as u64)
+    use std::io::{Seek, Write};
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let mut spool = std::io::BufWriter::with_capacity(1 << 20, tempfile::tempfile_in(dir)?);
+    let head = encode_to(tree, transform, SLICE_BYTES, &mut |w| {
+        spool.write_all(bytemuck::cast_slice(w))
+    })?;
+    let mut spool = spool.into_inner().map_err(|e| e.into_error())?;
+    let payload_bytes = spool.stream_position()?;
+    spool.rewind()?;
+    write_atomic_with(path, &mut |out| {
+        out.write_all(&head)?;
+        let copied = std::io::copy(&mut spool, out)?;
+        if copied != payload_bytes {
+            return Err(std::io::Error::other("payload spool ended early"));
+        }
+        Ok(())
+    })?;
+    Ok(head.len() as u64 + payload_bytes)
 }
 
 fn u32_at(b: &[u8], o: usize) -> u32 {
