@@ -8,7 +8,9 @@
 # Each line also goes to stderr with the time it finished, so a long run shows its progress; the
 # single build runs again after the sharded runs of a scene (its CPU s before and after go to
 # stderr: how much the machine's load moved; ESVO_BENCH_AGAIN=0 skips it). ESVO_BENCH_REF=DIR
-# compares the single build with DIR/NAME-LEVEL.esvo.
+# compares the single build with DIR/NAME-LEVEL.esvo; with ESVO_BENCH_SINGLE_LOG=LOG as well, the
+# script builds no single file but takes the report from LOG (another run's ESVO_BENCH_LOG) and
+# the file from DIR, so that several runs share one single build.
 # Usage: scripts/shard-bench.sh LEVEL "K..." SCENE...   e.g. 14 "1 2 4 8" sibenik/sibenik.obj
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,7 +26,20 @@ trap 'rm -rf "$out"' EXIT
 echo "| scene | level | K | single CPU s | plan+shards+merge CPU s | shards CPU s | overhead | single peak RSS MB | largest shard RSS MB | merge RSS MB | plan dir MB | largest shard triangles | slices | same bytes |"
 echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 for scene in "$@"; do
-  single=$("$esvo" build "$scenes/$scene" -o "$out/single.esvo" --levels "$level" --json 2>/dev/null)
+  if [ -n "${ESVO_BENCH_SINGLE_LOG:-}" ]; then
+    # Another run of this script builds the single file (its log ESVO_BENCH_SINGLE_LOG, its
+    # file the same bytes as ESVO_BENCH_REF's): wait for its report and compare with that file,
+    # so several K run side by side.
+    until single=$(python3 -c 'import json,sys
+for l in open(sys.argv[1]):
+    r = json.loads(l)
+    if r["scene"] == sys.argv[2] and r["step"] == "single":
+        print(json.dumps(r["report"])); break
+else: sys.exit(1)' "$ESVO_BENCH_SINGLE_LOG" "$scene" 2>/dev/null); do sleep 10; done
+    cp "$ESVO_BENCH_REF/$(basename "$scene" .obj)-$level.esvo" "$out/single.esvo"
+  else
+    single=$("$esvo" build "$scenes/$scene" -o "$out/single.esvo" --levels "$level" --json 2>/dev/null)
+  fi
   echo "{\"scene\":\"$scene\",\"step\":\"single\",\"report\":$single}" >>"$log"
   # ESVO_BENCH_REF=DIR: compare the single build with DIR/NAME-LEVEL.esvo (another build's).
   ref=${ESVO_BENCH_REF:-}/$(basename "$scene" .obj)-$level.esvo
