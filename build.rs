@@ -4,9 +4,10 @@
 //! ray caster does not do, and the two would round differently.
 
 //!
-//! The shader's constants and uniform block are not written in the shader: they are generated
-//! from `src/interface.rs` (the crate's definitions) and put ahead of it; the whole source is
-//! kept as `trace.wgsl` in OUT_DIR, where tests/shader_interface.rs reflects it.
+//! The shader's constants, descriptor accessors and uniform block are not written in the shader:
+//! they are generated from `src/interface.rs` and `src/octree/descriptor.rs` (the crate's
+//! definitions, included here at the crate's module paths) and put ahead of it; the whole
+//! source is kept as `trace.wgsl` in OUT_DIR, where tests/shader_interface.rs reflects it.
 
 use std::path::PathBuf;
 
@@ -14,11 +15,21 @@ use std::path::PathBuf;
 #[path = "src/interface.rs"]
 mod interface;
 
+#[allow(dead_code)]
+#[path = "src/octree/descriptor.rs"]
+mod descriptor;
+
+/// `crate::octree::descriptor`, as `src/interface.rs` names it.
+mod octree {
+    pub(crate) use super::descriptor;
+}
+
 const SHADER: &str = "shaders/trace.wgsl";
 
 fn main() {
     println!("cargo:rerun-if-changed={SHADER}");
     println!("cargo:rerun-if-changed=src/interface.rs");
+    println!("cargo:rerun-if-changed=src/octree/descriptor.rs");
     println!("cargo:rerun-if-changed=build.rs");
     let shader = std::fs::read_to_string(SHADER).unwrap_or_else(|e| panic!("{SHADER}: {e}"));
     let source = interface::wgsl() + &shader;

@@ -6,9 +6,12 @@
 //
 // One invocation per pixel (or per beam corner), 8x8 invocations per workgroup.
 
-// `Params` (the uniform block) and the constants S_MAX, DIR_EPSILON, PAGE_DWORDS, ATTACH_*,
-// HIT_WORDS and BEAM_BLOCK are declared ahead of this file by build.rs, generated from
-// src/interface.rs, the crate's definitions.
+// `Params` (the uniform block), the constants (S_MAX, DIR_EPSILON, PAGE_DWORDS, HIT_WORDS,
+// BEAM_BLOCK, NO_ROOT, FLAG_*, HIT_FLAG_*, ATTACH_*, BLOCK_INFO_DWORDS, DXT_*, the descriptor's
+// DESCRIPTOR_DWORDS, CHILD_PTR_SHIFT, FAR_BIT, VALID_SHIFT, CONTOUR_PTR_SHIFT, SHIFTED_*_BIT and
+// the contour word's CONTOUR_*) and the descriptor accessors (child_ptr, is_far, valid_mask,
+// nonleaf_mask, contour_ptr, contour_mask) are declared ahead of this file by build.rs,
+// generated from src/interface.rs and src/octree/descriptor.rs, the crate's definitions.
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> dirs: array<f32>;
@@ -65,11 +68,11 @@ fn sext(v: u32, shift: u32, bits: u32) -> i32 {
 
 // Contour::ray_interval_world with the centre relative to the origin (`w = c - o`).
 fn contour_interval(value: u32, w: vec3<f32>, size: f32, d: vec3<f32>) -> vec2<f32> {
-    let nx = f32(sext(value, 12u, 6u));
-    let ny = f32(sext(value, 6u, 6u));
-    let nz = f32(sext(value, 0u, 6u));
-    let centre = 0.75 * f32(sext(value, 18u, 7u));
-    let half_w = 0.375 * f32(value >> 25u);
+    let nx = f32(sext(value, CONTOUR_NX_SHIFT, CONTOUR_NORMAL_BITS));
+    let ny = f32(sext(value, CONTOUR_NY_SHIFT, CONTOUR_NORMAL_BITS));
+    let nz = f32(sext(value, CONTOUR_NZ_SHIFT, CONTOUR_NORMAL_BITS));
+    let centre = 0.75 * f32(sext(value, CONTOUR_POSITION_SHIFT, CONTOUR_POSITION_BITS));
+    let half_w = 0.375 * f32(value >> CONTOUR_THICKNESS_SHIFT);
     let num = ((nx * w.x + ny * w.y) + nz * w.z) + centre * size;
     let hw = half_w * size;
     let den = (nx * d.x + ny * d.y) + nz * d.z;
@@ -102,18 +105,19 @@ struct Hit {
     child: u32,
     level: u32,
     iterations: u32,
-    // bit 0: hit, bit 1: reached the iteration cap.
+    // HIT_FLAG_HIT: hit, HIT_FLAG_CAPPED: reached the iteration cap.
     flags: u32,
 }
 
 fn miss(iterations: u32, capped: bool) -> Hit {
-    return Hit(0.0, vec3<f32>(0.0), 0xffffffffu, 0u, 0u, iterations, select(0u, 2u, capped));
+    return Hit(0.0, vec3<f32>(0.0), 0xffffffffu, 0u, 0u, iterations,
+               select(0u, HIT_FLAG_CAPPED, capped));
 }
 
 fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t_max: f32,
             contours: bool) -> Hit {
     let root = params.root;
-    if root == 0xffffffffu {
+    if root == NO_ROOT {
         return miss(0u, false);
     }
     if !(finite3(o) && finite3(dir)) || ray_t_max != ray_t_max {
@@ -189,7 +193,7 @@ fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t
         iterations += 1u;
         if desc0 == 0u {
             desc0 = word(parent);
-            desc1 = word(parent + 1u);
+            desc1 = word(parent + 1u);  // the descriptor's two dwords
         }
 
         let t_corner = pos * coef - bias;
@@ -198,7 +202,7 @@ fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t
         let child_shift = idx ^ octant_mask;
         let child_masks = desc0 << child_shift;
         var pushed = false;
-        if (child_masks & 0x8000u) != 0u && t_min <= t_max {
+        if (child_masks & SHIFTED_VALID_BIT) != 0u && t_min <= t_max {
             if tc_max * dir_size + origin_size >= scale_exp2 {
                 hit = true;
                 break;
@@ -208,10 +212,10 @@ fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t
             let half_s = scale_exp2 * 0.5;
             let t_center = half_s * coef + t_corner;
 
-            let contour_mask = desc1 << child_shift;
-            if contours && (contour_mask & 0x80u) != 0u {
-                let rank = countOneBits(contour_mask & 0x7fu);
-                let value = word(parent + (desc1 >> 8u) + rank);
+            let contour_bits = desc1 << child_shift;
+            if contours && (contour_bits & SHIFTED_MASK_BIT) != 0u {
+                let rank = countOneBits(contour_bits & (SHIFTED_MASK_BIT - 1u));
+                let value = word(parent + contour_ptr(desc1) + rank);
                 var lower = pos;
                 if (octant_mask & 1u) == 0u { lower.x = unmirror_lower(pos.x, scale_exp2); }
                 if (octant_mask & 2u) == 0u { lower.y = unmirror_lower(pos.y, scale_exp2); }
@@ -225,7 +229,7 @@ fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t
             }
 
             if t_min <= tv_max {
-                if (child_masks & 0x80u) == 0u {
+                if (child_masks & SHIFTED_MASK_BIT) == 0u {
                     hit = true;
                     break;
                 }
@@ -237,12 +241,12 @@ fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t
                 }
                 h = tc_max;
 
-                var ofs = desc0 >> 17u;
-                if (desc0 & 0x10000u) != 0u {
-                    ofs = word(parent + ofs * 2u);
+                var ofs = child_ptr(desc0);
+                if is_far(desc0) {
+                    ofs = word(parent + ofs * DESCRIPTOR_DWORDS);
                 }
-                ofs = ofs + countOneBits(child_masks & 0x7fu);
-                parent = parent + ofs * 2u;
+                ofs = ofs + countOneBits(child_masks & (SHIFTED_MASK_BIT - 1u));
+                parent = parent + ofs * DESCRIPTOR_DWORDS;
 
                 idx = 0u;
                 scale -= 1u;
@@ -330,7 +334,8 @@ fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t
     let hi = pos + vec3<f32>(scale_exp2 - DIR_EPSILON);
     let hit_pos = vec3<f32>(min(max(p.x, lo.x), hi.x), min(max(p.y, lo.y), hi.y),
                             min(max(p.z, lo.z), hi.z));
-    return Hit(t_min, hit_pos, parent, idx ^ octant_mask ^ 7u, S_MAX - scale, iterations, 1u);
+    return Hit(t_min, hit_pos, parent, idx ^ octant_mask ^ 7u, S_MAX - scale, iterations,
+               HIT_FLAG_HIT);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -420,7 +425,7 @@ fn attachment(info: u32, kind: u32) -> u32 {
     // The validator bounds the table; 16 entries bound the loop on any words.
     let n = min(word(info + 3u), 16u);
     for (var j = 0u; j < n; j += 1u) {
-        let e = info + 4u + 2u * j;
+        let e = info + BLOCK_INFO_DWORDS + 2u * j;
         if word(e) == kind {
             return info + word(e + 1u);
         }
@@ -446,24 +451,24 @@ fn voxel_attributes(addr: u32, c: u32) -> Attr {
         // Octree::dxt_texel: the line table's texel position at the start of the descriptor's
         // line of 16 qword slots, advanced over the descriptors before it in the line.
         let rel = addr - start;
-        let line = rel / 32u;
-        let slot = (rel % 32u) / 2u;
+        let line = rel / DXT_LINE_DWORDS;
+        let slot = (rel % DXT_LINE_DWORDS) / DESCRIPTOR_DWORDS;
         var t = word(pool + 2u * line);
         let codes = word(pool + 2u * line + 1u);
-        let line_addr = addr - 2u * slot;
+        let line_addr = addr - DESCRIPTOR_DWORDS * slot;
         for (var s = 0u; s <= slot; s += 1u) {
             let code = (codes >> (2u * s)) & 3u;
-            if code == 2u {
+            if code == DXT_SLOT_GROUP {
                 t = (t + 15u) & ~15u;
             }
-            if s < slot && code != 0u {
-                t = t + countOneBits((word(line_addr + 2u * s) >> 8u) & 0xffu);
+            if s < slot && code != DXT_SLOT_NONE {
+                t = t + countOneBits(valid_mask(word(line_addr + DESCRIPTOR_DWORDS * s)));
             }
         }
-        let valid = (word(addr) >> 8u) & 0xffu;
+        let valid = valid_mask(word(addr));
         t = t + countOneBits(valid & ((1u << c) - 1u));
         let texel = t % 16u;
-        let blocks = pool + 2u * ((word(info + 2u) + 31u) / 32u);
+        let blocks = pool + 2u * ((word(info + 2u) + DXT_LINE_DWORDS - 1u) / DXT_LINE_DWORDS);
         // n: the block's normal dwords (2..5 of a whole block, 0..3 of a normal half).
         var n = blocks + t / 16u * 4u;
         if uniform {
@@ -498,9 +503,9 @@ fn voxel_attributes(addr: u32, c: u32) -> Attr {
     if pool == 0xffffffffu {
         return out;
     }
-    let slots = word(info + 2u) / 2u;
-    let off = word(pool + (addr - start) / 2u);
-    let valid = (word(addr) >> 8u) & 0xffu;
+    let slots = word(info + 2u) / DESCRIPTOR_DWORDS;
+    let off = word(pool + (addr - start) / DESCRIPTOR_DWORDS);
+    let valid = valid_mask(word(addr));
     let rank = countOneBits(valid & ((1u << c) - 1u));
     if uniform {
         out.rgb = vec3<u32>(uc & 0xffu, (uc >> 8u) & 0xffu, (uc >> 16u) & 0xffu);
@@ -516,7 +521,7 @@ fn voxel_attributes(addr: u32, c: u32) -> Attr {
 }
 
 fn shade(r: Hit, d: vec3<f32>) -> vec4<f32> {
-    if (r.flags & 1u) == 0u {
+    if (r.flags & HIT_FLAG_HIT) == 0u {
         return vec4<f32>(0.05, 0.06, 0.09, 1.0);
     }
     var a = voxel_attributes(r.node, r.child);
@@ -524,7 +529,7 @@ fn shade(r: Hit, d: vec3<f32>) -> vec4<f32> {
         a.rgb = vec3<u32>(255u);
         a.n = -d;
     }
-    if (params.flags & 8u) != 0u {
+    if (params.flags & FLAG_NORMAL_COLORS) != 0u {
         let c = a.n * 0.5 + vec3<f32>(0.5);
         let b = vec3<u32>(clamp(c * 255.0, vec3<f32>(0.0), vec3<f32>(255.0)));
         return vec4<f32>(srgb_decode(b.x), srgb_decode(b.y), srgb_decode(b.z), 1.0);
@@ -549,7 +554,7 @@ fn beam(@builtin(global_invocation_id) gid: vec3<u32>) {
     let d = vec3<f32>(beam_dirs[3u * j], beam_dirs[3u * j + 1u], beam_dirs[3u * j + 2u]);
     let r = traverse(params.origin, d, 0.0, params.beam_dir_size, params.inf, false);
     var t = params.inf;
-    if (r.flags & 1u) != 0u {
+    if (r.flags & HIT_FLAG_HIT) != 0u {
         t = max(r.t - 0.5 * exp2i(-i32(r.level)), 0.0);
     }
     beam_t[j] = t;
@@ -564,7 +569,7 @@ fn trace(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = gid.y * params.width + gid.x;
     let d = vec3<f32>(dirs[3u * i], dirs[3u * i + 1u], dirs[3u * i + 2u]);
     var t0 = 0.0;
-    if (params.flags & 2u) != 0u {
+    if (params.flags & FLAG_BEAM) != 0u {
         let cw = params.beam_cw;
         let bx = gid.x / BEAM_BLOCK;
         let by = gid.y / BEAM_BLOCK;
@@ -582,8 +587,8 @@ fn trace(@builtin(global_invocation_id) gid: vec3<u32>) {
             osize = osize + t0 * params.dir_size;
             tmax = tmax - t0;
         }
-        r = traverse(o, d, osize, params.dir_size, tmax, (params.flags & 1u) != 0u);
-        if (r.flags & 1u) != 0u {
+        r = traverse(o, d, osize, params.dir_size, tmax, (params.flags & FLAG_CONTOURS) != 0u);
+        if (r.flags & HIT_FLAG_HIT) != 0u {
             r.t = r.t + t0;
         }
     }
@@ -596,7 +601,7 @@ fn trace(@builtin(global_invocation_id) gid: vec3<u32>) {
     hits[base + 5u] = r.child | (r.level << 8u);
     hits[base + 6u] = r.iterations;
     hits[base + 7u] = r.flags;
-    if (params.flags & 4u) != 0u {
+    if (params.flags & FLAG_COLORS) != 0u {
         colors[i] = shade(r, d);
     }
 }

@@ -6,7 +6,14 @@
 //! records and uniform block). A test reflects the compiled shader (naga) and checks that the
 //! uniform block's size and member offsets are [`Params`]'s.
 //!
-//! This file uses nothing from the crate or from other crates, so that build.rs can include it.
+//! The child descriptor's bits are defined in `octree::descriptor`; [`wgsl`] writes them too,
+//! with one WGSL accessor function per field, so that the shader shifts no descriptor bit by
+//! hand.
+//!
+//! This file uses nothing from other crates and, from the crate, only `octree::descriptor`
+//! (which uses only `core`): build.rs includes both, at the same module paths.
+
+use crate::octree::descriptor;
 
 /// Scale of the root voxel: the octree spans [1, 2)^3 and a voxel at level L has size 2^-L.
 pub const ROOT_SCALE: u32 = 23;
@@ -18,6 +25,55 @@ pub const PAGE_DWORDS: usize = 2048;
 pub const BEAM_BLOCK: u32 = 4;
 /// Dwords per hit record: t, pos.xyz, node, child | level << 8, iterations, flags.
 pub const HIT_WORDS: usize = 8;
+
+/// Value of [`Params::root`] for an empty octree.
+pub const NO_ROOT: u32 = u32::MAX;
+/// Dwords of BlockInfo: `[slice id, index in slice, offset back to the block start, attachment
+/// count]`; the attachment table (`[type, offset from the BlockInfo]` pairs) follows.
+pub const BLOCK_INFO_DWORDS: usize = 4;
+/// Node-area dwords per entry of the DXT line table (16 qword slots).
+pub const DXT_LINE_DWORDS: usize = 32;
+/// DXT line-table code of a qword slot: no descriptor (nothing counted).
+pub const DXT_SLOT_NONE: u32 = 0;
+/// DXT line-table code: a descriptor whose texels follow the previous descriptor's.
+pub const DXT_SLOT_NEXT: u32 = 1;
+/// DXT line-table code: the first descriptor of a sibling group (its texels start a block).
+pub const DXT_SLOT_GROUP: u32 = 2;
+
+/// A contour word's fields (`contour::Contour`): thickness T (7 bits, unsigned) at the top, then
+/// position P (7 bits, signed) and the normal's x, y, z (6 bits each, signed).
+pub mod contour_bits {
+    /// Lowest bit of the thickness field.
+    pub const THICKNESS_SHIFT: u32 = 25;
+    /// Lowest bit of the position field.
+    pub const POSITION_SHIFT: u32 = 18;
+    /// Width of the position field.
+    pub const POSITION_BITS: u32 = 7;
+    /// Lowest bits of the normal's x, y and z fields.
+    pub const NORMAL_SHIFTS: [u32; 3] = [12, 6, 0];
+    /// Width of each normal field.
+    pub const NORMAL_BITS: u32 = 6;
+}
+
+/// Bits of [`Params::flags`].
+pub mod flags {
+    /// Contours narrow the voxels.
+    pub const CONTOURS: u32 = 1;
+    /// The beam pass ran: the trace pass starts each ray at its block's beam distance.
+    pub const BEAM: u32 = 2;
+    /// The trace pass writes shaded colours.
+    pub const COLORS: u32 = 4;
+    /// The colours are the normal false colour instead of the shaded voxel colours.
+    pub const NORMAL_COLORS: u32 = 8;
+}
+
+/// Bits of a hit record's flags word (its last dword).
+pub mod hit_flags {
+    /// The ray hit a voxel.
+    pub const HIT: u32 = 1;
+    /// The traversal stopped at the iteration cap.
+    pub const CAPPED: u32 = 2;
+}
 
 /// Attachment type ids, as stored in a block's attachment table.
 pub mod attach {
@@ -63,8 +119,8 @@ uniform_block! {
         pub origin_size: f32 => "f32",
         pub width: u32 => "u32",
         pub height: u32 => "u32",
-        /// Bit 0: contours, bit 1: beam (the trace pass reads beam_t), bit 2: write colours,
-        /// bit 3: colours are the normal false colour instead of shaded voxel colours.
+        /// [`flags`](mod@flags) bits: contours, beam (the trace pass reads beam_t), write colours, the
+        /// colours are the normal false colour instead of shaded voxel colours.
         pub flags: u32 => "u32",
         pub max_iterations: u32 => "u32",
         pub dir_size: f32 => "f32",
@@ -73,7 +129,7 @@ uniform_block! {
         /// 0: no attributes, 1: DXT blocks, 2: raw colour + normal; 3: DXT normal halves and
         /// 4: raw normals, both with `uniform_color` as every voxel's colour.
         pub attributes: u32 => "u32",
-        /// Dword address of the root descriptor; 0xffffffff for an empty octree.
+        /// Dword address of the root descriptor; [`NO_ROOT`] for an empty octree.
         pub root: u32 => "u32",
         pub beam_cw: u32 => "u32",
         pub beam_ch: u32 => "u32",
@@ -89,34 +145,74 @@ uniform_block! {
     }
 }
 
-/// The WGSL declarations of the constants and of `Params` that `shaders/trace.wgsl` uses.
+/// The WGSL constants that `shaders/trace.wgsl` uses: name, type and value, in the order
+/// [`wgsl`] declares them.
+pub fn wgsl_constants() -> Vec<(String, &'static str, String)> {
+    let u = |name: &str, v: u32| (name.to_string(), "u32", format!("{v}u"));
+    let cb = contour_bits::NORMAL_SHIFTS;
+    vec![
+        u("S_MAX", ROOT_SCALE),
+        ("DIR_EPSILON".into(), "f32", format!("{DIR_EPSILON:e}f")),
+        u("PAGE_DWORDS", PAGE_DWORDS as u32),
+        u("HIT_WORDS", HIT_WORDS as u32),
+        u("BEAM_BLOCK", BEAM_BLOCK),
+        u("NO_ROOT", NO_ROOT),
+        u("FLAG_CONTOURS", flags::CONTOURS),
+        u("FLAG_BEAM", flags::BEAM),
+        u("FLAG_COLORS", flags::COLORS),
+        u("FLAG_NORMAL_COLORS", flags::NORMAL_COLORS),
+        u("HIT_FLAG_HIT", hit_flags::HIT),
+        u("HIT_FLAG_CAPPED", hit_flags::CAPPED),
+        u("ATTACH_DXT", attach::COLOR_NORMAL_DXT),
+        u("ATTACH_RAW", attach::COLOR_NORMAL_RAW),
+        u("ATTACH_NORMAL_DXT", attach::NORMAL_DXT),
+        u("ATTACH_NORMAL_RAW", attach::NORMAL_RAW),
+        u("BLOCK_INFO_DWORDS", BLOCK_INFO_DWORDS as u32),
+        u("DXT_LINE_DWORDS", DXT_LINE_DWORDS as u32),
+        u("DXT_SLOT_NONE", DXT_SLOT_NONE),
+        u("DXT_SLOT_GROUP", DXT_SLOT_GROUP),
+        u("DESCRIPTOR_DWORDS", descriptor::DESCRIPTOR_DWORDS),
+        u("CHILD_PTR_SHIFT", descriptor::CHILD_PTR_SHIFT),
+        u("FAR_BIT", descriptor::FAR_BIT),
+        u("VALID_SHIFT", descriptor::VALID_SHIFT),
+        u("CONTOUR_PTR_SHIFT", descriptor::CONTOUR_PTR_SHIFT),
+        u("SHIFTED_VALID_BIT", descriptor::SHIFTED_VALID_BIT),
+        u("SHIFTED_MASK_BIT", descriptor::SHIFTED_MASK_BIT),
+        u("CONTOUR_THICKNESS_SHIFT", contour_bits::THICKNESS_SHIFT),
+        u("CONTOUR_POSITION_SHIFT", contour_bits::POSITION_SHIFT),
+        u("CONTOUR_POSITION_BITS", contour_bits::POSITION_BITS),
+        u("CONTOUR_NX_SHIFT", cb[0]),
+        u("CONTOUR_NY_SHIFT", cb[1]),
+        u("CONTOUR_NZ_SHIFT", cb[2]),
+        u("CONTOUR_NORMAL_BITS", contour_bits::NORMAL_BITS),
+    ]
+}
+
+/// The WGSL accessor functions of the child descriptor's fields, the `octree::descriptor`
+/// functions of the same names (masks as `u32`, `is_far` as `bool`).
+const DESCRIPTOR_FUNCTIONS: &str = "\
+fn child_ptr(w0: u32) -> u32 { return w0 >> CHILD_PTR_SHIFT; }
+fn is_far(w0: u32) -> bool { return (w0 & FAR_BIT) != 0u; }
+fn valid_mask(w0: u32) -> u32 { return (w0 >> VALID_SHIFT) & 0xffu; }
+fn nonleaf_mask(w0: u32) -> u32 { return w0 & 0xffu; }
+fn contour_ptr(w1: u32) -> u32 { return w1 >> CONTOUR_PTR_SHIFT; }
+fn contour_mask(w1: u32) -> u32 { return w1 & 0xffu; }
+";
+
+/// The WGSL declarations of the constants, the descriptor accessors and `Params` that
+/// `shaders/trace.wgsl` uses.
 pub fn wgsl() -> String {
-    let consts: [(&str, String); 9] = [
-        ("S_MAX", format!("u32 = {ROOT_SCALE}u")),
-        ("DIR_EPSILON", format!("f32 = {DIR_EPSILON:e}f")),
-        ("PAGE_DWORDS", format!("u32 = {PAGE_DWORDS}u")),
-        ("ATTACH_DXT", format!("u32 = {}u", attach::COLOR_NORMAL_DXT)),
-        ("ATTACH_RAW", format!("u32 = {}u", attach::COLOR_NORMAL_RAW)),
-        (
-            "ATTACH_NORMAL_DXT",
-            format!("u32 = {}u", attach::NORMAL_DXT),
-        ),
-        (
-            "ATTACH_NORMAL_RAW",
-            format!("u32 = {}u", attach::NORMAL_RAW),
-        ),
-        ("HIT_WORDS", format!("u32 = {HIT_WORDS}u")),
-        ("BEAM_BLOCK", format!("u32 = {BEAM_BLOCK}u")),
-    ];
     let mut s = String::from("// Generated by build.rs from src/interface.rs: do not edit.\n\n");
     s.push_str("struct Params {\n");
     for (name, ty) in Params::WGSL_MEMBERS {
         s.push_str(&format!("    {name}: {ty},\n"));
     }
     s.push_str("}\n\n");
-    for (name, decl) in consts {
-        s.push_str(&format!("const {name}: {decl};\n"));
+    for (name, ty, value) in wgsl_constants() {
+        s.push_str(&format!("const {name}: {ty} = {value};\n"));
     }
+    s.push('\n');
+    s.push_str(DESCRIPTOR_FUNCTIONS);
     s.push('\n');
     s
 }

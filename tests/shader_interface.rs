@@ -1,13 +1,18 @@
 //! The shader interface is one definition: the WGSL that build.rs generated from
 //! `src/interface.rs` and compiled (kept in OUT_DIR) declares a uniform block whose size and
-//! member offsets, as naga lays them out, are those of the Rust `Params` the crate uploads, and
-//! constants whose values are the crate's.
+//! member offsets, as naga lays them out, are those of the Rust `Params` the crate uploads,
+//! constants whose values are the crate's (the child descriptor's bits from
+//! `octree::descriptor`, the block and DXT line-table geometry, the contour word's fields, the
+//! uniform block's and the hit record's flag bits), and the descriptor accessor functions; the
+//! hand-written shader restates none of the descriptor's bits.
 
 use std::mem::{offset_of, size_of};
 
 use esvo::interface::{
-    attach, Params, BEAM_BLOCK, DIR_EPSILON, HIT_WORDS, PAGE_DWORDS, ROOT_SCALE,
+    attach, contour_bits, flags, hit_flags, Params, BEAM_BLOCK, DIR_EPSILON, HIT_WORDS, NO_ROOT,
+    PAGE_DWORDS, ROOT_SCALE,
 };
+use esvo::octree::{block, descriptor};
 
 const SOURCE: &str = include_str!(concat!(env!("OUT_DIR"), "/trace.wgsl"));
 
@@ -92,6 +97,43 @@ fn the_shader_constants_are_the_crates() {
     assert_eq!(u("ATTACH_RAW"), attach::COLOR_NORMAL_RAW);
     assert_eq!(u("ATTACH_NORMAL_DXT"), attach::NORMAL_DXT);
     assert_eq!(u("ATTACH_NORMAL_RAW"), attach::NORMAL_RAW);
+    assert_eq!(u("NO_ROOT"), NO_ROOT);
+    assert_eq!(u("FLAG_CONTOURS"), flags::CONTOURS);
+    assert_eq!(u("FLAG_BEAM"), flags::BEAM);
+    assert_eq!(u("FLAG_COLORS"), flags::COLORS);
+    assert_eq!(u("FLAG_NORMAL_COLORS"), flags::NORMAL_COLORS);
+    assert_eq!(u("HIT_FLAG_HIT"), hit_flags::HIT);
+    assert_eq!(u("HIT_FLAG_CAPPED"), hit_flags::CAPPED);
+    // The block's and the DXT line table's geometry, at their crate homes.
+    assert_eq!(u("BLOCK_INFO_DWORDS") as usize, block::BLOCK_INFO_DWORDS);
+    assert_eq!(u("DXT_LINE_DWORDS") as usize, block::DXT_LINE_DWORDS);
+    assert_eq!(u("DXT_SLOT_NONE"), block::DXT_SLOT_NONE);
+    assert_eq!(u("DXT_SLOT_GROUP"), block::DXT_SLOT_GROUP);
+    // The child descriptor's bits, from octree::descriptor.
+    assert_eq!(u("DESCRIPTOR_DWORDS"), descriptor::DESCRIPTOR_DWORDS);
+    assert_eq!(u("CHILD_PTR_SHIFT"), descriptor::CHILD_PTR_SHIFT);
+    assert_eq!(u("FAR_BIT"), descriptor::FAR_BIT);
+    assert_eq!(u("VALID_SHIFT"), descriptor::VALID_SHIFT);
+    assert_eq!(u("CONTOUR_PTR_SHIFT"), descriptor::CONTOUR_PTR_SHIFT);
+    assert_eq!(u("SHIFTED_VALID_BIT"), descriptor::SHIFTED_VALID_BIT);
+    assert_eq!(u("SHIFTED_MASK_BIT"), descriptor::SHIFTED_MASK_BIT);
+    // The contour word's fields.
+    assert_eq!(u("CONTOUR_THICKNESS_SHIFT"), contour_bits::THICKNESS_SHIFT);
+    assert_eq!(u("CONTOUR_POSITION_SHIFT"), contour_bits::POSITION_SHIFT);
+    assert_eq!(u("CONTOUR_POSITION_BITS"), contour_bits::POSITION_BITS);
+    assert_eq!(
+        [
+            u("CONTOUR_NX_SHIFT"),
+            u("CONTOUR_NY_SHIFT"),
+            u("CONTOUR_NZ_SHIFT")
+        ],
+        contour_bits::NORMAL_SHIFTS
+    );
+    assert_eq!(u("CONTOUR_NORMAL_BITS"), contour_bits::NORMAL_BITS);
+    // Every generated constant is checked above (S_MAX and DIR_EPSILON included).
+    assert_eq!(esvo::interface::wgsl_constants().len(), 34);
+    let declared = module.constants.iter().filter(|(_, c)| c.name.is_some());
+    assert_eq!(declared.count(), 34, "constants the shader declares");
     match value("DIR_EPSILON") {
         naga::Literal::F32(v) => assert_eq!(v.to_bits(), DIR_EPSILON.to_bits()),
         l => panic!("DIR_EPSILON: {l:?}"),
@@ -103,4 +145,88 @@ fn the_shader_constants_are_the_crates() {
         DIR_EPSILON.to_bits()
     );
     assert_eq!(esvo::render::BEAM_BLOCK, BEAM_BLOCK);
+}
+
+/// The crate's contour word, decoded by the shader's field constants, is the crate's decoding.
+#[test]
+fn the_contour_fields_decode_as_the_crates() {
+    use esvo::contour::Contour;
+    let sext = |v: u32, shift: u32, bits: u32| ((v << (32 - shift - bits)) as i32) >> (32 - bits);
+    for (n, p, t) in [
+        ([31, -32, 5], -64, 127),
+        ([-1, 0, 31], 63, 0),
+        ([7, -9, -32], 1, 64),
+    ] {
+        let c = Contour::from_fields(n, p, t).unwrap();
+        let b = contour_bits::NORMAL_SHIFTS.map(|s| sext(c.0, s, contour_bits::NORMAL_BITS));
+        assert_eq!(b, c.normal());
+        assert_eq!(
+            sext(
+                c.0,
+                contour_bits::POSITION_SHIFT,
+                contour_bits::POSITION_BITS
+            ),
+            c.position()
+        );
+        assert_eq!(c.0 >> contour_bits::THICKNESS_SHIFT, c.thickness());
+    }
+}
+
+#[test]
+fn the_descriptor_accessors_are_declared() {
+    let module = module();
+    for name in [
+        "child_ptr",
+        "is_far",
+        "valid_mask",
+        "nonleaf_mask",
+        "contour_ptr",
+        "contour_mask",
+    ] {
+        let (_, f) = module
+            .functions
+            .iter()
+            .find(|(_, f)| f.name.as_deref() == Some(name))
+            .unwrap_or_else(|| panic!("the shader declares {name}"));
+        assert_eq!(f.arguments.len(), 1, "{name} takes one descriptor word");
+        assert!(
+            matches!(
+                module.types[f.arguments[0].ty].inner,
+                naga::TypeInner::Scalar(naga::Scalar::U32)
+            ),
+            "{name}: its argument is a u32"
+        );
+    }
+}
+
+/// The hand-written part of the shader uses the generated names, not the descriptor's bits.
+#[test]
+fn the_shader_shifts_no_descriptor_bit_by_hand() {
+    let shader = include_str!("../shaders/trace.wgsl");
+    let code: String = shader
+        .lines()
+        .map(|l| l.split("//").next().unwrap_or(""))
+        .collect::<Vec<_>>()
+        .join("\n");
+    for literal in [
+        "desc0 >>",
+        "desc0 &",
+        "desc1 >>",
+        "desc1 &",
+        "0x8000u",
+        "0x10000u",
+        "0x80u",
+        "0x7fu",
+        ") >> 8u) & 0xffu",
+        "/ 32u",
+        "% 32u",
+        ">> 25u",
+        "18u, 7u",
+        "12u, 6u",
+    ] {
+        assert!(
+            !code.contains(literal),
+            "shaders/trace.wgsl restates a descriptor or format bit: `{literal}`"
+        );
+    }
 }

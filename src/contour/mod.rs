@@ -62,9 +62,10 @@ mod tests;
 #[repr(transparent)]
 pub struct Contour(pub u32);
 
-const THICKNESS_SHIFT: u32 = 25;
-const POSITION_SHIFT: u32 = 18;
-const NORMAL_SHIFTS: [u32; 3] = [12, 6, 0];
+// The field positions are in `crate::interface`, shared with the Vulkan shader.
+use crate::interface::contour_bits::{
+    NORMAL_BITS, NORMAL_SHIFTS, POSITION_BITS, POSITION_SHIFT, THICKNESS_SHIFT,
+};
 
 /// Quantisation step of the slab bounds in `n·x` units: the centre moves by 0.75 (two steps) per
 /// unit of P, the half-width by 0.375 per unit of T.
@@ -84,12 +85,12 @@ impl Contour {
 
     /// The integer normal `(nx, ny, nz)`, each in −32..=31.
     pub fn normal(self) -> [i32; 3] {
-        NORMAL_SHIFTS.map(|shift| sign_extend(self.0, shift, 6))
+        NORMAL_SHIFTS.map(|shift| sign_extend(self.0, shift, NORMAL_BITS))
     }
 
     /// The position field P, in −64..=63.
     pub fn position(self) -> i32 {
-        sign_extend(self.0, POSITION_SHIFT, 7)
+        sign_extend(self.0, POSITION_SHIFT, POSITION_BITS)
     }
 
     /// The thickness field T, in 0..=127.
@@ -109,9 +110,10 @@ impl Contour {
         {
             return None;
         }
-        let mut word = thickness << THICKNESS_SHIFT | (position as u32 & 0x7F) << POSITION_SHIFT;
+        let mut word = thickness << THICKNESS_SHIFT
+            | (position as u32 & ((1 << POSITION_BITS) - 1)) << POSITION_SHIFT;
         for (c, shift) in n.into_iter().zip(NORMAL_SHIFTS) {
-            word |= (c as u32 & 0x3F) << shift;
+            word |= (c as u32 & ((1 << NORMAL_BITS) - 1)) << shift;
         }
         Some(Contour(word))
     }

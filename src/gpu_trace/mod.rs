@@ -25,7 +25,7 @@ pub use context::DeviceInfo;
 use context::{Buffer, Gpu, Instance};
 
 use crate::cpu_trace::{Hit, MAX_ITERATIONS};
-use crate::interface::{Params, HIT_WORDS};
+use crate::interface::{flags, hit_flags, Params, HIT_WORDS, NO_ROOT};
 use crate::octree::{AttributeKind, Octree};
 use crate::render::{CounterSums, Frame, RayGen, RenderOptions, Shade, BEAM_BLOCK, BEAM_LOD};
 
@@ -181,7 +181,7 @@ impl VulkanTracer {
             set: vk::DescriptorSet::null(),
             queries: None,
             chunk_shift,
-            root: octree.root.unwrap_or(u32::MAX),
+            root: octree.root.unwrap_or(NO_ROOT),
             attributes: match (octree.attributes, octree.uniform_color) {
                 (AttributeKind::None, _) => 0,
                 (AttributeKind::Dxt, None) => 1,
@@ -238,7 +238,7 @@ impl VulkanTracer {
             Vec::new()
         };
         let dirty_pages = if stale { &all[..] } else { dirty_pages };
-        self.root = octree.root.unwrap_or(u32::MAX);
+        self.root = octree.root.unwrap_or(NO_ROOT);
         // Runs of dirty pages, cut at binding boundaries.
         let page = crate::octree::PAGE_DWORDS;
         let mut runs: Vec<(usize, usize)> = Vec::new();
@@ -562,10 +562,14 @@ impl VulkanTracer {
             origin_size: center.origin_size,
             width: w,
             height: h,
-            flags: opts.contours as u32
-                | (opts.beam as u32) << 1
-                | (shaded as u32) << 2
-                | ((shade == Shade::Normal) as u32) << 3,
+            flags: if opts.contours { flags::CONTOURS } else { 0 }
+                | if opts.beam { flags::BEAM } else { 0 }
+                | if shaded { flags::COLORS } else { 0 }
+                | if shade == Shade::Normal {
+                    flags::NORMAL_COLORS
+                } else {
+                    0
+                },
             max_iterations: MAX_ITERATIONS,
             dir_size: center.dir_size,
             beam_dir_size: beam.dir_size,
@@ -723,8 +727,8 @@ impl VulkanTracer {
             .chunks_exact(HIT_WORDS)
             .map(|r| {
                 counters.iterations += r[6] as u64;
-                capped += (r[7] >> 1 & 1) as u64;
-                (r[7] & 1 != 0).then(|| Hit {
+                capped += (r[7] & hit_flags::CAPPED != 0) as u64;
+                (r[7] & hit_flags::HIT != 0).then(|| Hit {
                     t: f32::from_bits(r[0]),
                     pos: Vec3::new(
                         f32::from_bits(r[1]),

@@ -20,8 +20,11 @@ pub const NO_SLICE: u32 = u32::MAX;
 /// Largest block, in dwords (16 MiB): keeps contour pointers in 24 bits and a block well inside
 /// one storage-buffer binding of any Vulkan device.
 pub const MAX_BLOCK_DWORDS: usize = 1 << 22;
-/// Dwords of BlockInfo.
-pub const BLOCK_INFO_DWORDS: usize = 4;
+/// Dwords of BlockInfo, and the DXT line table's geometry and slot codes (in
+/// [`crate::interface`], shared with the shader).
+pub use crate::interface::{
+    BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NEXT, DXT_SLOT_NONE,
+};
 
 /// Where one block lies in [`Octree::words`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -53,16 +56,6 @@ pub struct Octree {
 pub fn node_align(_attributes: AttributeKind) -> usize {
     2
 }
-
-/// Node-area dwords per entry of the DXT line table (16 qword slots).
-pub const DXT_LINE_DWORDS: usize = 32;
-
-/// DXT line-table code of a qword slot: no descriptor (nothing counted).
-pub const DXT_SLOT_NONE: u32 = 0;
-/// DXT line-table code: a descriptor whose texels follow the previous descriptor's.
-pub const DXT_SLOT_NEXT: u32 = 1;
-/// DXT line-table code: the first descriptor of a sibling group (its texels start a block).
-pub const DXT_SLOT_GROUP: u32 = 2;
 
 fn align_up(x: usize, a: usize) -> usize {
     x.div_ceil(a) * a

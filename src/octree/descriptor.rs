@@ -7,7 +7,12 @@
 //!
 //! This module is the one definition of those bits: the builder, the validator, the ray casters
 //! (scalar and packet kernels) and the streaming code read and write descriptor words through
-//! the constants and `#[inline]` functions below.
+//! the constants and `#[inline]` functions below, and build.rs generates the Vulkan shader's
+//! constants and accessor functions from them (`crate::interface::wgsl`). It uses nothing but
+//! `core`, so that build.rs can include it.
+
+/// Dwords per child descriptor (and per far-pointer slot): child pointers count qwords.
+pub const DESCRIPTOR_DWORDS: u32 = 2;
 
 /// Word 0: the lowest bit of the child pointer.
 pub const CHILD_PTR_SHIFT: u32 = 17;
@@ -25,6 +30,10 @@ pub const SHIFTED_VALID_BIT: u32 = 1 << (VALID_SHIFT + 7);
 /// ... and its non-leaf bit (word 0) or contour bit (word 1) to this one; the bits below it are
 /// then the mask bits of the children before `c` (their count is `c`'s rank).
 pub const SHIFTED_MASK_BIT: u32 = 1 << 7;
+/// Largest near child pointer (15 bits, in qwords).
+pub const MAX_NEAR_PTR: u32 = u32::MAX >> CHILD_PTR_SHIFT;
+/// Largest contour pointer (24 bits, in dwords).
+pub const MAX_CONTOUR_PTR: u32 = u32::MAX >> CONTOUR_PTR_SHIFT;
 
 /// The child pointer of descriptor word 0 (qwords, or the far slot's distance when far).
 #[inline(always)]
@@ -91,7 +100,7 @@ impl ChildDescriptor {
         contour_ptr: u32,
         contour_mask: u8,
     ) -> Self {
-        debug_assert!(child_ptr <= super::MAX_NEAR_PTR && contour_ptr <= super::MAX_CONTOUR_PTR);
+        debug_assert!(child_ptr <= MAX_NEAR_PTR && contour_ptr <= MAX_CONTOUR_PTR);
         let w0 = masks_word(valid, nonleaf) | pointer_bits(child_ptr, far);
         let w1 = contour_word(contour_ptr, contour_mask);
         ChildDescriptor([w0, w1])
@@ -137,6 +146,10 @@ mod tests {
         assert_eq!((d.contour_ptr(), d.contour_mask()), (0xabcdef, 0x81));
         let n = ChildDescriptor::new(3, false, 0x01, 0x00, 0, 0);
         assert_eq!(n.0, [(3 << 17) | (1 << 8), 0]);
+        assert_eq!(
+            (MAX_NEAR_PTR, MAX_CONTOUR_PTR),
+            ((1 << 15) - 1, (1 << 24) - 1)
+        );
     }
 
     #[test]

@@ -37,10 +37,9 @@ pub const MAX_LEVELS: u32 = 23;
 pub use crate::interface::PAGE_DWORDS;
 /// Bytes per page (8 KiB).
 pub const PAGE_BYTES: usize = PAGE_DWORDS * 4;
-/// Largest near child pointer (15 bits, in qwords).
-pub const MAX_NEAR_PTR: u32 = (1 << 15) - 1;
-/// Largest contour pointer (24 bits, in dwords).
-pub const MAX_CONTOUR_PTR: u32 = (1 << 24) - 1;
+/// Largest near child pointer (15 bits, in qwords) and largest contour pointer (24 bits, in
+/// dwords), from the descriptor's bit layout.
+pub use descriptor::{MAX_CONTOUR_PTR, MAX_NEAR_PTR};
 
 /// Attachment type ids, as stored in a block's attachment table (defined in
 /// [`crate::interface::attach`], shared with the shader).
