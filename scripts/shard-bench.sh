@@ -10,7 +10,8 @@
 # stderr: how much the machine's load moved; ESVO_BENCH_AGAIN=0 skips it). ESVO_BENCH_REF=DIR
 # compares the single build with DIR/NAME-LEVEL.esvo; with ESVO_BENCH_SINGLE_LOG=LOG as well, the
 # script builds no single file but takes the report from LOG (another run's ESVO_BENCH_LOG) and
-# the file from DIR, so that several runs share one single build.
+# the file from DIR, so that several runs share one single build (ESVO_BENCH_KEEP=DIR makes the
+# run that builds it keep the file there).
 # Usage: scripts/shard-bench.sh LEVEL "K..." SCENE...   e.g. 14 "1 2 4 8" sibenik/sibenik.obj
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -39,6 +40,8 @@ else: sys.exit(1)' "$ESVO_BENCH_SINGLE_LOG" "$scene" 2>/dev/null); do sleep 10; 
     cp "$ESVO_BENCH_REF/$(basename "$scene" .obj)-$level.esvo" "$out/single.esvo"
   else
     single=$("$esvo" build "$scenes/$scene" -o "$out/single.esvo" --levels "$level" --json 2>/dev/null)
+    # ESVO_BENCH_KEEP=DIR: keep the single file as DIR/NAME-LEVEL.esvo (another run's REF).
+    [ -z "${ESVO_BENCH_KEEP:-}" ] || cp "$out/single.esvo" "$ESVO_BENCH_KEEP/$(basename "$scene" .obj)-$level.esvo"
   fi
   echo "{\"scene\":\"$scene\",\"step\":\"single\",\"report\":$single}" >>"$log"
   # ESVO_BENCH_REF=DIR: compare the single build with DIR/NAME-LEVEL.esvo (another build's).
