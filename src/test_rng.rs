@@ -24,6 +24,10 @@ impl Rng {
     pub fn below(&mut self, n: u64) -> u64 {
         self.next() % n
     }
+    /// Uniform in 0..n (0 for n = 0).
+    pub fn index(&mut self, n: usize) -> usize {
+        (self.next() % n.max(1) as u64) as usize
+    }
     pub fn chance(&mut self, p: f32) -> bool {
         self.unit() < p
     }
@@ -39,6 +43,19 @@ impl Rng {
                 return v / l;
             }
         }
+    }
+    /// Uniform direction within `half_angle` (radians) of the unit vector `axis`.
+    pub fn in_cone(&mut self, axis: Vec3, half_angle: f32) -> Vec3 {
+        let (t1, t2) = axis.any_orthonormal_pair();
+        let cos_t = 1.0 - self.unit() * (1.0 - half_angle.cos());
+        let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+        let phi = self.unit() * std::f32::consts::TAU;
+        (axis * cos_t + (t1 * phi.cos() + t2 * phi.sin()) * sin_t).normalize()
+    }
+    /// Three random bytes (an sRGB colour).
+    pub fn color(&mut self) -> [u8; 3] {
+        let x = self.next();
+        [(x >> 40) as u8, (x >> 48) as u8, (x >> 56) as u8]
     }
     pub fn point_in(&mut self, lo: f32, hi: f32) -> Vec3 {
         Vec3::new(self.range(lo, hi), self.range(lo, hi), self.range(lo, hi))

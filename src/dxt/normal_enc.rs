@@ -703,5 +703,76 @@ pub(super) fn encode_normals(ns: &[Option<Vec3>; 16]) -> NormalFit {
             }
         }
     }
+    if best.1 .0 < SEARCH_BELOW_COS {
+        best = quantized_search(best, &ts);
+    }
     best.0
+}
+
+/// Worst-case cosine below which the quantised block is refined by [`quantized_search`]
+/// (about 2.5e-3 rad: below it the error is the base normal's and the lattice's own).
+const SEARCH_BELOW_COS: f64 = 1.0 - 3e-6;
+
+/// Rounds of [`quantized_search`] at most (it stops earlier when no step helps).
+const SEARCH_ROUNDS: usize = 8;
+
+/// Hill climbing on the stored fields: the continuous fit is quantised to 4-bit axis components
+/// with one exponent each, which can land a whole quantisation step from the best lattice of
+/// those fields (two normals 90 degrees apart: up to 0.04 rad where a neighbouring field value
+/// gives 0.006). Each round tries every axis component one step up and down, each exponent one
+/// step, and the base tilted by a few sizes in four directions, with the indices re-assigned
+/// under the exact decoder, and keeps the best that improves the score.
+fn quantized_search(mut best: (NormalFit, Score), ts: &Targets) -> (NormalFit, Score) {
+    for _ in 0..SEARCH_ROUNDS {
+        let start = best.1;
+        let (base, axes) = (best.0.base, best.0.axes);
+        let mut try_fields = |base: u32, axes: u32| {
+            let (f, s) = assign_exact(base, axes, ts);
+            if s > best.1 {
+                best = (f, s);
+            }
+        };
+        for half in 0..2 {
+            let shift = 16 * half;
+            let field = (axes >> shift) & 0xffff;
+            let with = |f: u32| (axes & !(0xffff << shift)) | (f << shift);
+            for comp_shift in [12, 8, 4] {
+                let q = ((((field >> comp_shift) & 15) << 28) as i32) >> 28;
+                for nq in [q - 1, q + 1] {
+                    if (-8..=7).contains(&nq) {
+                        let f = (field & !(15 << comp_shift)) | (((nq as u32) & 15) << comp_shift);
+                        try_fields(base, with(f));
+                    }
+                }
+            }
+            let e = field & 15;
+            if e > 0 {
+                try_fields(base, with(field - 1));
+            }
+            if e < 15 {
+                try_fields(base, with(field + 1));
+            }
+        }
+        let b = super::decode_normal(base).as_dvec3().to_array();
+        let h = if b[0].abs() < 0.9 {
+            [1.0, 0.0, 0.0]
+        } else {
+            [0.0, 1.0, 0.0]
+        };
+        if let Some(t1) = normalize(cross(b, h)) {
+            let t2 = cross(b, t1);
+            for step in [0.002, 0.01, 0.03] {
+                for t in [t1, t2] {
+                    for sign in [-1.0, 1.0] {
+                        let tilted = add(b, mul(t, sign * step));
+                        try_fields(encode_normal_f64(tilted), axes);
+                    }
+                }
+            }
+        }
+        if best.1 <= start {
+            break;
+        }
+    }
+    best
 }

@@ -1,42 +1,7 @@
 use super::*;
 use proptest::prelude::*;
 
-/// Small deterministic RNG (splitmix64) for the sampled tests.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    fn f(&mut self) -> f32 {
-        (self.next() >> 40) as f32 / (1u64 << 24) as f32
-    }
-    fn unit(&mut self) -> Vec3 {
-        loop {
-            let v = Vec3::new(self.f(), self.f(), self.f()) * 2.0 - Vec3::ONE;
-            let l = v.length_squared();
-            if l > 1e-4 && l <= 1.0 {
-                return v / l.sqrt();
-            }
-        }
-    }
-    /// Uniform direction within `half_angle` of `axis`.
-    fn in_cone(&mut self, axis: Vec3, half_angle: f32) -> Vec3 {
-        let (t1, t2) = axis.any_orthonormal_pair();
-        let cos_t = 1.0 - self.f() * (1.0 - half_angle.cos());
-        let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
-        let phi = self.f() * std::f32::consts::TAU;
-        (axis * cos_t + (t1 * phi.cos() + t2 * phi.sin()) * sin_t).normalize()
-    }
-    fn color(&mut self) -> [u8; 3] {
-        let x = self.next();
-        [x as u8, (x >> 8) as u8, (x >> 16) as u8]
-    }
-}
+use crate::test_rng::Rng;
 
 fn angle(a: Vec3, b: Vec3) -> f32 {
     angle_between(a, unit_target(b)) as f32
@@ -108,7 +73,7 @@ fn normal_round_trip_error() {
         max_err = max_err.max(e);
     };
     for _ in 0..20000 {
-        let n = rng.unit();
+        let n = rng.direction();
         check(n);
         check(n * 1e-20);
         check(n * 3e30);
@@ -307,7 +272,7 @@ fn identical_normals() {
                 Vec3::NEG_Z,
             ][k]
         } else {
-            rng.unit() * (0.01 + 10.0 * rng.f())
+            rng.direction() * (0.01 + 10.0 * rng.unit())
         };
         let texels = block_of(|i| {
             (i != 3).then_some(Texel {
@@ -328,11 +293,11 @@ fn cone_worst(seed: u64, half_angle: f32, blocks: usize, used: usize) -> (f32, f
     let mut worst = 0f32;
     let mut sum = 0f32;
     for _ in 0..blocks {
-        let axis = rng.unit();
+        let axis = rng.direction();
         let texels = block_of(|i| {
             (i < used).then(|| Texel {
                 color: [0, 0, 0],
-                normal: rng.in_cone(axis, half_angle) * (0.5 + rng.f()),
+                normal: rng.in_cone(axis, half_angle) * (0.5 + rng.unit()),
             })
         });
         let b = encode_block(&texels);
@@ -364,9 +329,9 @@ fn cone_normals_error() {
 /// nodes (a 4x2x2 box) gets a normal tilted linearly with its position,
 /// spanning about `span` radians along x.
 fn smooth_block(rng: &mut Rng, span: f32, zterm: f32) -> [Option<Texel>; 16] {
-    let axis = rng.unit();
+    let axis = rng.direction();
     let (t1, t2) = axis.any_orthonormal_pair();
-    let ga = (rng.f() - 0.5) * 2.0;
+    let ga = (rng.unit() - 0.5) * 2.0;
     block_of(|i| {
         let x = (i & 1) as f32 + 2.0 * (i >> 3) as f32; // 0..3
         let y = ((i >> 1) & 1) as f32;
@@ -396,9 +361,12 @@ fn smooth_patch_normals() {
         }
     }
     eprintln!("smooth patch worst: {worst:?}");
-    // Measured: [0.051, 0.109, 0.070, 0.130]; the limit is mostly the 4-bit
-    // (at worst ~3 significant bits) quantisation of the axes.
-    let bound = [0.06, 0.125, 0.08, 0.15];
+    // The limit is mostly the 4-bit (at worst ~3 significant bits)
+    // quantisation of the axes. Measured with seeds 1..=200 (1000 blocks
+    // each), the worst block per seed: median [0.042, 0.087, 0.062, 0.121],
+    // largest [0.054, 0.102, 0.076, 0.138] (before the encoder's search of
+    // the quantised fields: [0.061, 0.136, 0.089, 0.166]).
+    let bound = [0.06, 0.11, 0.085, 0.15];
     for k in 0..4 {
         assert!(worst[k] < bound[k], "{worst:?}");
     }
@@ -411,8 +379,8 @@ fn two_normals_are_close() {
     let mut rng = Rng(10);
     let mut worst = 0f32;
     for _ in 0..1000 {
-        let a = rng.unit();
-        let c = rng.unit();
+        let a = rng.direction();
+        let c = rng.direction();
         let texels = block_of(|i| {
             Some(Texel {
                 color: [9, 9, 9],
@@ -423,8 +391,12 @@ fn two_normals_are_close() {
         worst = worst.max(block_error(&texels, &b).1);
     }
     eprintln!("two normals worst {worst}");
-    // Measured: 0.027 (most pairs < 0.01).
-    assert!(worst < 0.035, "two normals worst {worst}");
+    // Measured with seeds 1..=200 (1000 pairs each): the worst pair per seed
+    // has median 0.013, largest 0.027 (over the 200k pairs: median 0.0019,
+    // 99.99th percentile 0.018), the hardest pairs being ~90 degrees apart.
+    // Before the encoder's search of the quantised fields the worst per seed
+    // had median 0.026, largest 0.043.
+    assert!(worst < 0.03, "two normals worst {worst}");
 }
 
 #[test]
@@ -434,7 +406,7 @@ fn deterministic() {
         let texels = block_of(|i| {
             (!rng.next().is_multiple_of(4) || i == 0).then(|| Texel {
                 color: rng.color(),
-                normal: rng.unit(),
+                normal: rng.direction(),
             })
         });
         assert_eq!(encode_block(&texels), encode_block(&texels));

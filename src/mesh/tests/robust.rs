@@ -19,19 +19,19 @@ fn mutate_and_load_via(
     for round in 0..rounds {
         let mut data = original.to_vec();
         match round % 3 {
-            0 => data.truncate(rng.below(original.len())),
+            0 => data.truncate(rng.index(original.len())),
             1 => {
-                for _ in 0..1 + rng.below(4) {
-                    let i = rng.below(data.len());
+                for _ in 0..1 + rng.index(4) {
+                    let i = rng.index(data.len());
                     data[i] = rng.next() as u8;
                 }
             }
             _ => {
                 // Replace a digit run with a large number.
-                let i = rng.below(data.len());
+                let i = rng.index(data.len());
                 if let Some(k) = data[i..].iter().position(u8::is_ascii_digit) {
                     let at = i + k;
-                    let big = ["4294967295", "99999999999", "-7", "1e30", "nan"][rng.below(5)];
+                    let big = ["4294967295", "99999999999", "-7", "1e30", "nan"][rng.index(5)];
                     data.splice(at..at + 1, big.bytes());
                 }
             }

@@ -123,9 +123,9 @@ fn texture_sample_range_is_conservative() {
             for srgb in [false, true] {
                 let t = Texture::from_rgba8(w, h, &px, srgb, wrap, wrap).unwrap();
                 for _ in 0..300 {
-                    let size = if rng.below(3) == 0 { 2.0 } else { 0.2 };
-                    let a = Vec2::new(rng.f32() * 4.0 - 2.0, rng.f32() * 4.0 - 2.0);
-                    let b = a + Vec2::new(rng.f32() * size, rng.f32() * size);
+                    let size = if rng.index(3) == 0 { 2.0 } else { 0.2 };
+                    let a = Vec2::new(rng.unit() * 4.0 - 2.0, rng.unit() * 4.0 - 2.0);
+                    let b = a + Vec2::new(rng.unit() * size, rng.unit() * size);
                     let (mn, mx) = t.sample_range(a, b);
                     let (bmn, bmx) = brute_range(&t, a, b);
                     assert!(
@@ -135,7 +135,7 @@ fn texture_sample_range_is_conservative() {
                     // Corners in any order.
                     assert_eq!(t.sample_range(b, a), (mn, mx));
                     for _ in 0..4 {
-                        let uv = a + (b - a) * Vec2::new(rng.f32(), rng.f32());
+                        let uv = a + (b - a) * Vec2::new(rng.unit(), rng.unit());
                         let s = t.sample(uv, 0.0);
                         let eps = Vec4::splat(1e-5);
                         assert!(
