@@ -25,8 +25,61 @@ pub fn decode_f32(c: f32) -> f32 {
     }
 }
 
+/// Every sRGB byte's linear value, evaluated in f64 and rounded once to f32 (the texture
+/// sampler's table: its bilinear filtering mixes these).
+pub fn decode_table() -> &'static [f32; 256] {
+    static TABLE: std::sync::OnceLock<[f32; 256]> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        let mut t = [0.0; 256];
+        for (i, v) in t.iter_mut().enumerate() {
+            let c = i as f64 / 255.0;
+            *v = if c <= 0.04045 {
+                c / 12.92
+            } else {
+                ((c + 0.055) / 1.055).powf(2.4)
+            } as f32;
+        }
+        t
+    })
+}
+
+/// Linear 0..1 to the sRGB byte whose [`decode_table`] value is nearest (ties to the lower
+/// byte; NaN and values below the first midpoint give 0).
+pub fn encode_nearest(v: f32) -> u8 {
+    static MID: std::sync::OnceLock<[f32; 255]> = std::sync::OnceLock::new();
+    let mid = MID.get_or_init(|| {
+        let t = decode_table();
+        std::array::from_fn(|i| 0.5 * (t[i] + t[i + 1]))
+    });
+    mid.partition_point(|&m| m < v) as u8
+}
+
 #[cfg(test)]
 mod tests {
+    /// The table the texture sampler decodes with (moved here from `mesh/texture.rs`, the same
+    /// expression): each entry is the f64 transfer function rounded once to f32, bit for bit,
+    /// and every byte encodes back to itself.
+    #[test]
+    fn decode_table_is_the_f64_function_rounded_once() {
+        let t = super::decode_table();
+        for b in 0..=255u8 {
+            let c = f64::from(b) / 255.0;
+            let linear = if c <= 0.04045 {
+                c / 12.92
+            } else {
+                ((c + 0.055) / 1.055).powf(2.4)
+            };
+            assert_eq!(
+                t[b as usize].to_bits(),
+                (linear as f32).to_bits(),
+                "byte {b}"
+            );
+            assert_eq!(super::encode_nearest(t[b as usize]), b);
+        }
+        assert_eq!((t[0], t[255]), (0.0, 1.0));
+        assert_eq!(super::encode_nearest(f32::NAN), 0);
+        assert_eq!(super::encode_nearest(2.0), 255);
+    }
     #[test]
     fn round_trip_every_byte() {
         for b in 0..=255u8 {

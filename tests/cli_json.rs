@@ -381,17 +381,7 @@ fn every_json_object_has_the_documented_keys() {
     }
     let png_stats = set(&["width", "height", "flip_p50", "flip_p90", "flip_max"]);
     let v = json(&["diff", &a_png, &b_png, "--json"]);
-    let always: BTreeSet<String> = set(&[
-        "pass",
-        "failures",
-        "flip_mean",
-        "flip_p99",
-        "psnr",
-        "hit_mismatch",
-        "depth_error_p50",
-        "depth_error_p99",
-        "same_voxel",
-    ]);
+    let always: BTreeSet<String> = set(common::DIFF_KEYS);
     assert!(always.is_subset(&top), "{top:?}");
     check("diff png", &v, &all, &(&always | &png_stats));
     let v = json(&["diff", &a_exr, &b_exr, "--json"]);

@@ -13,7 +13,7 @@ use std::sync::atomic::AtomicU64;
 use esvo::build::{self, BuildOptions};
 use esvo::compare::{diff_aux, diff_png};
 use esvo::mesh::{self, LoadOptions};
-use esvo::render::{self, output, triangles as tr, Backend, Camera, RayGen, RenderOptions, Shade};
+use esvo::render::{self, output, triangles as tr, Camera, RayGen, RenderOptions, Shade};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -51,16 +51,8 @@ fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Lim
     let o = esvo::octree::layout(&b.tree, b.transform).unwrap();
     esvo::octree::validate::validate(&o).unwrap();
     let camera = camera.unwrap_or_else(|| Camera::framing(&b.transform));
-    let ro = RenderOptions {
-        width: w,
-        height: h,
-        camera,
-        backend: Backend::Cpu,
-        beam: true,
-        contours: true,
-        lod: 0.0,
-    };
-    let f = render::render(&o, &ro);
+    let ro = common::leaf_options(camera, w, h);
+    let f = common::trace_frame(&o, &ro);
     // The level must be one where a leaf voxel is at most one pixel: on 95% of the hits, the
     // leaf's size over the pixel footprint at the hit distance.
     let leaf_oct = (-(levels as f32)).exp2();
@@ -82,7 +74,7 @@ fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Lim
             contours: false,
             ..ro
         };
-        common::assert_gpu_matches(name, &mut gpu, &o, &cubes, &render::render(&o, &cubes));
+        common::assert_gpu_matches(name, &mut gpu, &o, &cubes, &common::trace_frame(&o, &cubes));
     }
     // Colours are compared 4×4 supersampled (as `esvo render --supersample 4`): at one ray per
     // pixel, a third of a pixel's shift of the triangle render against itself already gives a
@@ -93,7 +85,7 @@ fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Lim
         height: h * ss,
         ..ro
     };
-    let vrgb = render::shade(&o, &render::render(&o, &sso), &sso, Shade::Color);
+    let vrgb = render::shade(&o, &common::trace_frame(&o, &sso), &sso, Shade::Color);
     let vpng = out.join(format!("{name}-actual.png"));
     let vexr = out.join(format!("{name}-voxels.exr"));
     output::write_png(

@@ -110,12 +110,12 @@ fn vulkan_matches_cpu_on_generated_octrees() {
                 (true, true, 4.0),
             ] {
                 let ro = opts(cam, beam, contours, lod);
-                let cpu = render::render(&o, &ro);
+                let cpu = common::trace_frame(&o, &ro);
                 assert_gpu_matches(name, &mut gpu, &o, &ro, &cpu);
             }
             // The normal false colour is shaded on the device too.
             let ro = opts(cam, true, true, 1.0);
-            let cpu = render::render(&o, &ro);
+            let cpu = common::trace_frame(&o, &ro);
             let g = gpu.render(&ro, Shade::Normal).unwrap();
             let a = render::to_srgb8(g.rgb.as_ref().unwrap());
             let b = render::to_srgb8(&render::shade(&o, &cpu, &ro, Shade::Normal));
@@ -155,7 +155,7 @@ fn a_mesh_of_one_colour_renders_that_colour_on_cpu_and_vulkan() {
     let lin = color.map(esvo::srgb::decode);
     for lod in [0.0, 4.0] {
         let ro = opts(Camera::framing(&o.transform), true, true, lod);
-        let cpu = render::render(&o, &ro);
+        let cpu = common::trace_frame(&o, &ro);
         assert_gpu_matches("bunny-uniform", &mut gpu, &o, &ro, &cpu);
         let g = gpu.render(&ro, Shade::Color).unwrap();
         let rgb = g.rgb.unwrap();
@@ -210,7 +210,13 @@ fn octree_split_over_several_bindings_renders_the_same() {
         let b = split.render(&ro, Shade::Color).unwrap();
         assert!(a.frame.hits == b.frame.hits, "split bindings changed hits");
         assert!(a.rgb == b.rgb, "split bindings changed colours");
-        assert_gpu_matches("sphere-10", &mut split, &o, &ro, &render::render(&o, &ro));
+        assert_gpu_matches(
+            "sphere-10",
+            &mut split,
+            &o,
+            &ro,
+            &common::trace_frame(&o, &ro),
+        );
     }
     // Too large for 6 bindings of this size: a clear error, nothing uploaded.
     let e = VulkanTracer::with_binding_limit(&o, None, Some(4096))
@@ -248,7 +254,7 @@ fn deep_23_level_tree_matches() {
             fov: 4.0,
         };
         let ro = opts(cam, true, false, 0.0);
-        let cpu = render::render(&o, &ro);
+        let cpu = common::trace_frame(&o, &ro);
         let hits = cpu.hits.iter().flatten().filter(|h| h.level == 23).count();
         assert!(
             hits > 100,

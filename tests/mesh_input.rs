@@ -10,7 +10,7 @@ mod mesh_check;
 use esvo::build::{self, BuildOptions};
 use esvo::mesh::{self, LoadOptions};
 use esvo::octree::{self, AttributeKind};
-use esvo::render::{self, Backend, Camera, RenderOptions};
+use esvo::render::{Backend, Camera, RenderOptions};
 
 #[test]
 fn ply_vertex_colours_are_filtered_into_voxels() {
@@ -40,7 +40,7 @@ fn ply_vertex_colours_are_filtered_into_voxels() {
         up: [0.0, 1.0, 0.0],
         fov: 30.0,
     };
-    let fr = render::render(
+    let fr = common::trace_frame(
         &o,
         &RenderOptions {
             width: 64,

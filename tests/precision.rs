@@ -10,7 +10,7 @@ use esvo::build::{self, BuildOptions};
 use esvo::mesh::{self, LoadOptions, Mesh};
 use esvo::octree::{self, file, AttributeKind};
 use esvo::render::triangles as tr;
-use esvo::render::{self, Backend, Camera, RenderOptions};
+use esvo::render::{self, Camera};
 use glam::DVec3;
 
 /// Rounds to a multiple of 2^-10, which f64 holds exactly next to 1e9.
@@ -83,18 +83,7 @@ fn build(m: &Mesh, levels: u32) -> build::Built {
 }
 
 fn render(o: &octree::Octree, camera: Camera, w: u32, h: u32) -> render::Frame {
-    render::render(
-        o,
-        &RenderOptions {
-            width: w,
-            height: h,
-            camera,
-            backend: Backend::Cpu,
-            beam: true,
-            contours: true,
-            lod: 0.0,
-        },
-    )
+    common::trace_frame(o, &common::leaf_options(camera, w, h))
 }
 
 #[test]

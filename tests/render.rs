@@ -7,7 +7,7 @@ use std::sync::atomic::AtomicU64;
 use esvo::build::{self, BuildOptions};
 use esvo::octree::transform::Transform;
 use esvo::octree::{file, layout, validate::validate, AttributeKind, Octree};
-use esvo::render::{self, Backend, Camera, RenderOptions};
+use esvo::render::{Backend, Camera, RenderOptions};
 use esvo::shapes::{self, ShapeOptions, SolidBox, Sphere};
 use glam::DVec3;
 
@@ -25,8 +25,8 @@ fn opts(camera: Camera, beam: bool) -> RenderOptions {
 
 /// The packet backend gives the scalar backend's hits, pixel for pixel and bit for bit.
 fn assert_backends_agree(o: &Octree, camera: Camera, beam: bool) {
-    let a = render::render(o, &opts(camera, beam));
-    let b = render::render(
+    let a = common::trace_frame(o, &opts(camera, beam));
+    let b = common::trace_frame(
         o,
         &RenderOptions {
             backend: Backend::Cpu,
@@ -41,8 +41,8 @@ fn assert_backends_agree(o: &Octree, camera: Camera, beam: bool) {
 
 fn assert_beam_agrees(o: &Octree, camera: Camera) -> usize {
     validate(o).unwrap();
-    let a = render::render(o, &opts(camera, false));
-    let b = render::render(o, &opts(camera, true));
+    let a = common::trace_frame(o, &opts(camera, false));
+    let b = common::trace_frame(o, &opts(camera, true));
     let mut hits = 0;
     for (i, (x, y)) in a.hits.iter().zip(&b.hits).enumerate() {
         match (x, y) {
@@ -427,16 +427,7 @@ fn diff_command_exit_codes_and_triangle_baseline() {
         String::from_utf8_lossy(&r.stdout)
     );
     let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
-    for k in [
-        "flip_mean",
-        "flip_p99",
-        "psnr",
-        "hit_mismatch",
-        "depth_error_p50",
-        "depth_error_p99",
-        "same_voxel",
-        "pass",
-    ] {
+    for k in common::DIFF_KEYS {
         assert!(v.get(k).is_some(), "diff --json lacks {k}");
     }
     assert_eq!(

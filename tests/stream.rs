@@ -173,8 +173,8 @@ fn a_budget_that_holds_everything_gives_the_fully_loaded_frames() {
                 "everything fits"
             );
             let ro = opts(cam);
-            let a = render::render(s.octree(), &ro);
-            let b = render::render(&full, &ro);
+            let a = common::trace_frame(s.octree(), &ro);
+            let b = common::trace_frame(&full, &ro);
             assert!(
                 same_frames(&a, &b),
                 "{attributes:?}: streamed frame differs"
@@ -209,7 +209,7 @@ fn budget_holds_and_evicting_everything_then_reloading_gives_the_same_frames() {
             s.resident_slices().len() < s.slice_count(),
             "half cannot hold it all"
         );
-        let f = render::render(s.octree(), &opts(cam));
+        let f = common::trace_frame(s.octree(), &opts(cam));
         assert!(f.hits.iter().any(|h| h.is_some()));
         // Shade now: hits name descriptor addresses of this moment's arena.
         images.push(render::to_srgb8(&render::shade(
@@ -223,7 +223,7 @@ fn budget_holds_and_evicting_everything_then_reloading_gives_the_same_frames() {
     // Streamed frames at half the full size stay close to the full ones where it matters
     // (the near camera sees fine voxels).
     let near = &frames[1];
-    let full_near = render::render(&full, &opts(cameras()[1]));
+    let full_near = common::trace_frame(&full, &opts(cameras()[1]));
     let same_level = near
         .hits
         .iter()
@@ -248,7 +248,7 @@ fn budget_holds_and_evicting_everything_then_reloading_gives_the_same_frames() {
     assert_eq!(s.resident_slices(), vec![0]);
     s.update(&[view(&s, &last)]);
     s.check_invariants().unwrap();
-    let again = render::render(s.octree(), &opts(last));
+    let again = common::trace_frame(s.octree(), &opts(last));
     assert!(same_frames(&before, &again), "reloaded frame differs");
 }
 
@@ -296,12 +296,12 @@ fn random_jumps_with_many_reader_threads_keep_every_invariant() {
             // Compaction moves blocks; the octree stays the same tree, the frame the same.
             if step % 3 == 2 {
                 let ro = opts(cam);
-                let before = render::render(s.octree(), &ro);
+                let before = common::trace_frame(s.octree(), &ro);
                 total.blocks_moved += s.compact();
                 s.check_invariants().unwrap();
                 validate(s.octree()).unwrap();
                 assert_prefix_of(s.octree(), &full);
-                assert!(same_frames(&before, &render::render(s.octree(), &ro)));
+                assert!(same_frames(&before, &common::trace_frame(s.octree(), &ro)));
                 reference.compact();
             }
         }
@@ -351,8 +351,8 @@ fn a_corrupted_slice_fails_alone() {
     assert!(resident + 1 + descendants(&f.slices, victim) == s.slice_count());
     // It renders: the damaged region at the coarser level, the rest as the full octree.
     let ro = opts(cam);
-    let a = render::render(s.octree(), &ro);
-    let b = render::render(&full, &ro);
+    let a = common::trace_frame(s.octree(), &ro);
+    let b = common::trace_frame(&full, &ro);
     let differ = a
         .hits
         .iter()
@@ -414,7 +414,7 @@ fn vulkan_renders_the_streamed_octree() {
             gpu.update(s.octree(), &dirty).unwrap();
         }
         let ro = opts(cam);
-        let cpu = render::render(s.octree(), &ro);
+        let cpu = common::trace_frame(s.octree(), &ro);
         common::assert_gpu_matches("streamed sphere", &mut gpu, s.octree(), &ro, &cpu);
     }
     assert!(refused > 0);

@@ -3,10 +3,12 @@
 
 use std::sync::atomic::AtomicU64;
 
+mod common;
+
 use esvo::build::{self, BuildOptions};
 use esvo::cpu_trace::{self, Ray, TraceOptions};
 use esvo::mesh::{self, LoadOptions};
-use esvo::render::{self, triangles as tr, Backend, Camera, RenderOptions};
+use esvo::render::{triangles as tr, Camera};
 use esvo::shapes::{self, ShapeOptions, VoxelSet};
 use glam::Vec3;
 
@@ -63,18 +65,7 @@ fn tiny_huge_and_offset_scenes_render_without_holes() {
             fov: 45.0,
         };
         let (w, h) = (96, 72);
-        let fr = render::render(
-            &o,
-            &RenderOptions {
-                width: w,
-                height: h,
-                camera,
-                backend: Backend::Cpu,
-                beam: true,
-                contours: true,
-                lod: 0.0,
-            },
-        );
+        let fr = common::trace_frame(&o, &common::leaf_options(camera, w, h));
         assert_eq!(fr.capped, 0, "scale {scale} offset {offset}: runaway rays");
         assert!(fr
             .hits

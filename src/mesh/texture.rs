@@ -17,7 +17,6 @@ use glam::{Vec2, Vec4};
 use rayon::prelude::*;
 use std::fmt;
 use std::path::Path;
-use std::sync::OnceLock;
 
 use super::util::read_file;
 use super::MeshError;
@@ -103,41 +102,24 @@ impl fmt::Debug for Texture {
     }
 }
 
-fn srgb_lut() -> &'static [f32; 256] {
-    static LUT: OnceLock<[f32; 256]> = OnceLock::new();
-    LUT.get_or_init(|| {
-        let mut t = [0.0; 256];
-        for (i, v) in t.iter_mut().enumerate() {
-            let c = i as f64 / 255.0;
-            *v = if c <= 0.04045 {
-                c / 12.92
-            } else {
-                ((c + 0.055) / 1.055).powf(2.4)
-            } as f32;
-        }
-        t
-    })
-}
-
-/// Midpoints between consecutive decoded sRGB values, for nearest-byte encoding.
-fn srgb_midpoints() -> &'static [f32; 255] {
-    static MID: OnceLock<[f32; 255]> = OnceLock::new();
-    MID.get_or_init(|| {
-        let lut = srgb_lut();
-        let mut m = [0.0; 255];
-        for (i, v) in m.iter_mut().enumerate() {
-            *v = 0.5 * (lut[i] + lut[i + 1]);
-        }
-        m
-    })
+/// A stored texel in linear RGBA: RGB through [`crate::srgb::decode_table`] when `srgb`, alpha
+/// (and RGB otherwise) as byte / 255.
+fn decode_texel(t: [u8; 4], srgb: bool) -> Vec4 {
+    if srgb {
+        let lut = crate::srgb::decode_table();
+        Vec4::new(
+            lut[t[0] as usize],
+            lut[t[1] as usize],
+            lut[t[2] as usize],
+            t[3] as f32 / 255.0,
+        )
+    } else {
+        Vec4::new(t[0] as f32, t[1] as f32, t[2] as f32, t[3] as f32) / 255.0
+    }
 }
 
 fn encode_linear(v: f32) -> u8 {
     (v * 255.0).round().clamp(0.0, 255.0) as u8
-}
-
-fn encode_srgb(v: f32) -> u8 {
-    srgb_midpoints().partition_point(|&m| m < v) as u8
 }
 
 fn min4(a: [u8; 4], b: [u8; 4]) -> [u8; 4] {
@@ -265,17 +247,7 @@ impl Texture {
     }
 
     fn decode(&self, t: [u8; 4]) -> Vec4 {
-        if self.srgb {
-            let lut = srgb_lut();
-            Vec4::new(
-                lut[t[0] as usize],
-                lut[t[1] as usize],
-                lut[t[2] as usize],
-                t[3] as f32 / 255.0,
-            )
-        } else {
-            Vec4::new(t[0] as f32, t[1] as f32, t[2] as f32, t[3] as f32) / 255.0
-        }
+        decode_texel(t, self.srgb)
     }
 
     /// Trilinear sample in linear RGBA. `footprint` is the UV-space extent of the sampled area;
@@ -419,25 +391,13 @@ fn axis_intervals(lo: f32, hi: f32, n: u32, wrap: Wrap) -> [Option<(u32, u32)>; 
 type Row = (Vec<[u8; 4]>, Vec<[u8; 4]>, Vec<[u8; 4]>, Vec<Vec4>);
 
 fn build_levels(w: u32, h: u32, base: Vec<[u8; 4]>, srgb: bool) -> Vec<Level> {
-    let lut = srgb_lut();
-    let decode = |t: &[u8; 4]| -> Vec4 {
-        if srgb {
-            Vec4::new(
-                lut[t[0] as usize],
-                lut[t[1] as usize],
-                lut[t[2] as usize],
-                t[3] as f32 / 255.0,
-            )
-        } else {
-            Vec4::new(t[0] as f32, t[1] as f32, t[2] as f32, t[3] as f32) / 255.0
-        }
-    };
+    let decode = |t: &[u8; 4]| decode_texel(*t, srgb);
     let encode = |v: Vec4| -> [u8; 4] {
         if srgb {
             [
-                encode_srgb(v.x),
-                encode_srgb(v.y),
-                encode_srgb(v.z),
+                crate::srgb::encode_nearest(v.x),
+                crate::srgb::encode_nearest(v.y),
+                crate::srgb::encode_nearest(v.z),
                 encode_linear(v.w),
             ]
         } else {

@@ -148,3 +148,60 @@ pub fn assert_gpu_matches(
     assert!(d.t_rel_max <= 1e-5, "{report}");
     assert!(flip.flip_mean <= 0.002, "{report}");
 }
+
+/// The render options the precision, stress and conformance tests share: CPU packets with the
+/// beam pass and contours, traced to the leaves (LOD 0), one ray per pixel.
+pub fn leaf_options(
+    camera: esvo::render::Camera,
+    width: u32,
+    height: u32,
+) -> esvo::render::RenderOptions {
+    esvo::render::RenderOptions {
+        width,
+        height,
+        camera,
+        backend: esvo::render::Backend::Cpu,
+        beam: true,
+        contours: true,
+        lod: 0.0,
+    }
+}
+
+/// The frame of `ro` traced through `render::Tracer` (the library's one way to render), with
+/// `ro`'s back end, beam, contours and LOD, one sample per pixel.
+pub fn trace_frame(
+    o: &esvo::octree::Octree,
+    ro: &esvo::render::RenderOptions,
+) -> esvo::render::Frame {
+    use esvo::render::{Tracer, TracerOptions};
+    let opts = TracerOptions {
+        backend: ro.backend,
+        beam: ro.beam,
+        contours: ro.contours,
+        lod: ro.lod,
+        supersample: 1,
+        ..TracerOptions::default()
+    };
+    let mut t = Tracer::new(o, opts).expect("a CPU tracer");
+    let traced = t
+        .trace(o, &ro.camera, ro.width, ro.height)
+        .expect("the frame's options are valid");
+    assert_eq!(
+        (traced.options.width, traced.options.height),
+        (ro.width, ro.height)
+    );
+    traced.frame
+}
+
+/// The keys `esvo diff --json` always prints (docs/CLI.md), whatever it compares.
+pub const DIFF_KEYS: &[&str] = &[
+    "pass",
+    "failures",
+    "flip_mean",
+    "flip_p99",
+    "psnr",
+    "hit_mismatch",
+    "depth_error_p50",
+    "depth_error_p99",
+    "same_voxel",
+];

@@ -169,3 +169,30 @@ fn srgb_decoding_matches_formula() {
         assert!((c.w - v as f32 / 255.0).abs() < 1e-6, "alpha stays linear");
     }
 }
+
+/// Every stored sRGB byte decodes to the f64 transfer function rounded once to f32, bit for bit
+/// (the table this module kept before `srgb::decode_table` held it), in R, G and B alike.
+#[test]
+fn srgb_texels_decode_bit_exactly() {
+    let px: Vec<u8> = (0..=255u8)
+        .flat_map(|b| [b, b.wrapping_add(85), b.wrapping_add(170), b])
+        .collect();
+    let t = Texture::from_rgba8(16, 16, &px, true, Wrap::Repeat, Wrap::Repeat).unwrap();
+    let reference = |b: u8| {
+        let c = f64::from(b) / 255.0;
+        let l = if c <= 0.04045 {
+            c / 12.92
+        } else {
+            ((c + 0.055) / 1.055).powf(2.4)
+        };
+        (l as f32).to_bits()
+    };
+    for i in 0..256u32 {
+        let (avg, _, _) = t.texel(0, i % 16, i / 16);
+        let b = i as u8;
+        assert_eq!(avg.x.to_bits(), reference(b), "byte {b}");
+        assert_eq!(avg.y.to_bits(), reference(b.wrapping_add(85)));
+        assert_eq!(avg.z.to_bits(), reference(b.wrapping_add(170)));
+        assert_eq!(avg.w.to_bits(), (b as f32 / 255.0).to_bits());
+    }
+}
