@@ -36,3 +36,4 @@ pub mod srgb;
 pub mod stream;
 #[cfg(test)]
 mod test_rng;
+pub mod wgpu_trace;

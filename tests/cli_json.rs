@@ -305,6 +305,15 @@ fn every_json_object_has_the_documented_keys() {
         for d in v["devices"].as_array().unwrap() {
             check("devices entry", d, &all, &(&nested - &top));
         }
+        let (aall, atop, anested) = documented3("`esvo devices`: the wgpu adapters");
+        let adapters = v["adapters"].as_array().expect("adapters");
+        assert!(
+            !adapters.is_empty(),
+            "wgpu found no adapter beside a Vulkan device"
+        );
+        for d in adapters {
+            check("adapters entry", d, &aall, &(&anested - &atop));
+        }
     }
 
     // streamed: one view (the frame's fields merged), then a path (per_frame)

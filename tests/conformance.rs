@@ -75,14 +75,21 @@ fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Lim
         "{name} L{levels}: a leaf voxel is at most one pixel on only {:.1}% of the hits",
         small * 100.0
     );
-    if let Some(mut gpu) = common::vulkan(&o) {
-        common::assert_gpu_matches(name, &mut gpu, &o, &ro, &f);
-        let cubes = RenderOptions {
-            beam: false,
-            contours: false,
-            ..ro
-        };
-        common::assert_gpu_matches(name, &mut gpu, &o, &cubes, &render::render(&o, &cubes));
+    let cubes = RenderOptions {
+        beam: false,
+        contours: false,
+        ..ro
+    };
+    let mut vk = common::vulkan(&o);
+    if let Some(gpu) = vk.as_mut() {
+        common::assert_gpu_matches(name, gpu, &o, &ro, &f);
+        common::assert_gpu_matches(name, gpu, &o, &cubes, &render::render(&o, &cubes));
+    }
+    // wgpu: the same hits as the CPU and as the Vulkan ray caster, bit for bit.
+    if let Some(mut w) = common::wgpu(&o) {
+        common::assert_wgpu_bit_exact(name, &mut w, vk.as_mut(), &o, &ro, &f);
+        let cpu_cubes = render::render(&o, &cubes);
+        common::assert_wgpu_bit_exact(name, &mut w, vk.as_mut(), &o, &cubes, &cpu_cubes);
     }
     // Colours are compared 4×4 supersampled (as `esvo render --supersample 4`): at one ray per
     // pixel, a third of a pixel's shift of the triangle render against itself already gives a

@@ -30,7 +30,7 @@ pub struct DeviceInfo {
     pub compute: bool,
     /// Preference of its kind (0 best).
     #[serde(skip)]
-    rank: u32,
+    pub(crate) rank: u32,
 }
 
 fn kind_name(t: vk::PhysicalDeviceType) -> &'static str {

@@ -14,20 +14,20 @@
 //! docs/GPU.md says what makes the two ray casters agree and what may still differ.
 
 mod context;
+pub(crate) mod frame;
 
 use std::time::Instant;
 
 use ash::vk;
-use glam::Vec3;
-use rayon::prelude::*;
 
+pub(crate) use context::shader_words;
 pub use context::DeviceInfo;
 use context::{Buffer, Gpu, Instance};
 
-use crate::cpu_trace::{Hit, MAX_ITERATIONS};
 use crate::interface::{Params, HIT_WORDS};
-use crate::octree::{AttributeKind, Octree};
-use crate::render::{CounterSums, Frame, RayGen, RenderOptions, Shade, BEAM_BLOCK, BEAM_LOD};
+use crate::octree::Octree;
+use crate::render::{Frame, RenderOptions, Shade};
+use frame::OctreeFacts;
 
 /// A Vulkan failure, with what was being done.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -44,7 +44,27 @@ const TIMEOUT_S: u64 = 120;
 /// The `--json` object of `esvo devices` (docs/CLI.md).
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct DevicesReport {
+    /// The Vulkan devices (`--backend vulkan`).
     pub devices: Vec<DeviceInfo>,
+    /// Why the Vulkan devices could not be listed (no loader); `None` when they could.
+    pub vulkan_error: Option<String>,
+    /// The wgpu adapters (`--backend wgpu`).
+    pub adapters: Vec<crate::wgpu_trace::AdapterInfo>,
+}
+
+impl DevicesReport {
+    /// Every Vulkan device and every wgpu adapter this machine has.
+    pub fn find() -> DevicesReport {
+        let (devices, vulkan_error) = match list_devices() {
+            Ok(d) => (d, None),
+            Err(e) => (Vec::new(), Some(e.to_string())),
+        };
+        DevicesReport {
+            devices,
+            vulkan_error,
+            adapters: crate::wgpu_trace::list_adapters(),
+        }
+    }
 }
 
 /// Every Vulkan device the loader sees.
@@ -100,10 +120,7 @@ pub struct VulkanTracer {
     set: vk::DescriptorSet,
     queries: Option<vk::QueryPool>,
     chunk_shift: u32,
-    root: u32,
-    attributes: u32,
-    uniform_color: u32,
-    transform: crate::octree::transform::Transform,
+    facts: OctreeFacts,
     /// What the last validation proved (updates check again only the blocks that changed).
     validator: crate::octree::validate::Validator,
     /// An update was refused: the device copy lags behind; the next update checks and copies
@@ -157,7 +174,7 @@ impl VulkanTracer {
             .max_storage_buffer_range
             .min(1 << 31)
             .min(max_binding_bytes.unwrap_or(u64::MAX).max(4096));
-        let chunk_shift = (63 - (range / 4).leading_zeros()).min(29);
+        let chunk_shift = frame::chunk_shift(range);
         let chunk = 1usize << chunk_shift;
         let chunks = octree.words.len().div_ceil(chunk);
         if chunks > WORD_BINDINGS {
@@ -181,16 +198,7 @@ impl VulkanTracer {
             set: vk::DescriptorSet::null(),
             queries: None,
             chunk_shift,
-            root: octree.root.unwrap_or(u32::MAX),
-            attributes: match (octree.attributes, octree.uniform_color) {
-                (AttributeKind::None, _) => 0,
-                (AttributeKind::Dxt, None) => 1,
-                (AttributeKind::Raw, None) => 2,
-                (AttributeKind::Dxt, Some(_)) => 3,
-                (AttributeKind::Raw, Some(_)) => 4,
-            },
-            uniform_color: octree.uniform_color.map_or(0, crate::dxt::encode_color),
-            transform: octree.transform,
+            facts: OctreeFacts::of(octree),
             validator,
             stale: false,
             gpu,
@@ -238,32 +246,8 @@ impl VulkanTracer {
             Vec::new()
         };
         let dirty_pages = if stale { &all[..] } else { dirty_pages };
-        self.root = octree.root.unwrap_or(u32::MAX);
-        // Runs of dirty pages, cut at binding boundaries.
-        let page = crate::octree::PAGE_DWORDS;
-        let mut runs: Vec<(usize, usize)> = Vec::new();
-        for &p in dirty_pages {
-            let (a, b) = (
-                p as usize * page,
-                ((p as usize + 1) * page).min(octree.words.len()),
-            );
-            if a >= b {
-                continue;
-            }
-            match runs.last_mut() {
-                Some((_, end)) if *end == a && a % chunk != 0 => *end = b,
-                _ => runs.push((a, b)),
-            }
-        }
-        let mut split = Vec::new();
-        for (a, b) in runs {
-            let mut x = a;
-            while x < b {
-                let y = b.min((x / chunk + 1) * chunk);
-                split.push((x, y));
-                x = y;
-            }
-        }
+        self.facts.root = octree.root.unwrap_or(u32::MAX);
+        let split = frame::dirty_runs(dirty_pages, octree.words.len(), chunk);
         if split.is_empty() {
             self.stale = false;
             return Ok(());
@@ -531,60 +515,15 @@ impl VulkanTracer {
     pub fn render(&mut self, opts: &RenderOptions, shade: Shade) -> Result<GpuFrame, GpuError> {
         let start = Instant::now();
         let (w, h) = (opts.width, opts.height);
-        let gen = RayGen::new(&opts.camera, &self.transform, w, h);
-        let cw = w.div_ceil(BEAM_BLOCK) + 1;
-        let ch = h.div_ceil(BEAM_BLOCK) + 1;
+        let setup = frame::frame_setup(opts, shade, &self.facts, self.chunk_shift);
+        let (cw, ch, shaded) = (setup.cw, setup.ch, setup.shaded);
         self.frame_buffers(w, h, cw, ch)?;
-        let mut up = vec![0f32; 3 * (w as usize * h as usize + cw as usize * ch as usize)];
-        let (pix, corners) = up.split_at_mut(3 * w as usize * h as usize);
-        pix.par_chunks_mut(3 * w as usize)
-            .enumerate()
-            .for_each(|(y, row)| {
-                for (x, d) in row.chunks_exact_mut(3).enumerate() {
-                    let r = gen.ray(x as f64 + 0.5, y as f64 + 0.5, opts.lod);
-                    d.copy_from_slice(&r.dir.to_array());
-                }
-            });
-        for (k, d) in corners.chunks_exact_mut(3).enumerate() {
-            let (i, j) = (k as u32 % cw, k as u32 / cw);
-            let r = gen.ray((i * BEAM_BLOCK) as f64, (j * BEAM_BLOCK) as f64, BEAM_LOD);
-            d.copy_from_slice(&r.dir.to_array());
-        }
-        let center = gen.ray(0.5, 0.5, opts.lod);
-        let beam = gen.ray(0.0, 0.0, BEAM_LOD);
-        let shaded = matches!(shade, Shade::Color | Shade::Normal);
-        let mut srgb = [[0f32; 4]; 64];
-        for b in 0..256 {
-            srgb[b / 4][b % 4] = crate::srgb::decode(b as u8);
-        }
-        let params = Params {
-            origin: center.origin.to_array(),
-            origin_size: center.origin_size,
-            width: w,
-            height: h,
-            flags: opts.contours as u32
-                | (opts.beam as u32) << 1
-                | (shaded as u32) << 2
-                | ((shade == Shade::Normal) as u32) << 3,
-            max_iterations: MAX_ITERATIONS,
-            dir_size: center.dir_size,
-            beam_dir_size: beam.dir_size,
-            t_max: center.t_max,
-            attributes: self.attributes,
-            root: self.root,
-            beam_cw: cw,
-            beam_ch: ch,
-            chunk_shift: self.chunk_shift,
-            inf: f32::INFINITY,
-            uniform_color: self.uniform_color,
-            pad: [0; 2],
-            srgb,
-        };
         let f = self.frame.as_ref().expect("frame buffers");
-        self.gpu.write(&self.params, 0, bytemuck::bytes_of(&params));
-        self.gpu.write(&f.up, 0, bytemuck::cast_slice(&up));
-        let pix_bytes = w as u64 * h as u64 * 12;
-        let corner_bytes = cw as u64 * ch as u64 * 12;
+        self.gpu
+            .write(&self.params, 0, bytemuck::bytes_of(&setup.params));
+        self.gpu.write(&f.up, 0, bytemuck::cast_slice(&setup.dirs));
+        let pix_bytes = setup.pixel_dir_bytes();
+        let corner_bytes = setup.corner_dir_bytes();
         let hit_bytes = w as u64 * h as u64 * HIT_WORDS as u64 * 4;
         let color_bytes = w as u64 * h as u64 * 16;
         let (set, layout, beam_p, trace_p, queries) = (
@@ -713,45 +652,8 @@ impl VulkanTracer {
                 .read(&f.down, hit_bytes, bytemuck::cast_slice_mut(&mut c));
             c.into_iter().map(|v| [v[0], v[1], v[2]]).collect()
         });
-        let mut counters = CounterSums {
-            rays: w as u64 * h as u64,
-            beam_rays: if opts.beam { cw as u64 * ch as u64 } else { 0 },
-            ..Default::default()
-        };
-        let mut capped = 0;
-        let hits: Vec<Option<Hit>> = words
-            .chunks_exact(HIT_WORDS)
-            .map(|r| {
-                counters.iterations += r[6] as u64;
-                capped += (r[7] >> 1 & 1) as u64;
-                (r[7] & 1 != 0).then(|| Hit {
-                    t: f32::from_bits(r[0]),
-                    pos: Vec3::new(
-                        f32::from_bits(r[1]),
-                        f32::from_bits(r[2]),
-                        f32::from_bits(r[3]),
-                    ),
-                    node: r[4],
-                    child: r[5] & 0xff,
-                    level: r[5] >> 8,
-                    iterations: r[6],
-                })
-            })
-            .collect();
         Ok(GpuFrame {
-            frame: Frame {
-                width: w,
-                height: h,
-                hits,
-                counters,
-                seconds: start.elapsed().as_secs_f64(),
-                // Host CPU time says nothing about a device's work.
-                cpu_seconds: None,
-                scale: gen.scale,
-                pixel_angle: gen.pixel_angle,
-                capped,
-                simd_efficiency: None,
-            },
+            frame: frame::decode_hits(&words, &setup, opts.beam, start.elapsed().as_secs_f64()),
             rgb,
             kernel_seconds,
         })

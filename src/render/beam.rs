@@ -99,7 +99,7 @@ pub(super) fn beam_pass(
                         }
                     })
                     .collect(),
-                Backend::Cpu | Backend::Vulkan => {
+                Backend::Cpu | Backend::Vulkan | Backend::Wgpu => {
                     let mut out = vec![None; rays.len()];
                     let mut stats = PacketStats::default();
                     cpu_trace::trace_rays_with(

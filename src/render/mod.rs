@@ -36,6 +36,8 @@ pub enum Backend {
     CpuScalar,
     /// The Vulkan compute ray caster ([`crate::gpu_trace`]).
     Vulkan,
+    /// The same shader through wgpu, on any adapter ([`crate::wgpu_trace`]).
+    Wgpu,
 }
 
 impl Backend {
@@ -45,6 +47,7 @@ impl Backend {
             Backend::Cpu => "cpu",
             Backend::CpuScalar => "cpu-scalar",
             Backend::Vulkan => "vulkan",
+            Backend::Wgpu => "wgpu",
         }
     }
 }
@@ -178,7 +181,7 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                     }
                 }
             }
-            Backend::Cpu | Backend::Vulkan => {
+            Backend::Cpu | Backend::Vulkan | Backend::Wgpu => {
                 // Blocks of 4x4 pixels (one 16-lane packet, or two 8-lane packets of
                 // 4x2), traced with several packets in flight; lanes outside the image or
                 // skipped by the beam idle.

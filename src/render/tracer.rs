@@ -1,8 +1,8 @@
 //! One interface to every ray caster: a [`Tracer`] made from [`TracerOptions`] (back end, beam,
 //! blur, LOD, supersampling, shading) renders a frame of an octree, loaded whole or streamed
-//! (`crate::stream::path`), on the CPU (scalar or SIMD packets) or on a Vulkan device, and
-//! [`Rendered`] writes it out and reports it ([`RenderReport`], the `--json` of `esvo render`).
-//! A further back end (wgpu) is one more [`Backend`] and one more arm of [`Engine`].
+//! (`crate::stream::path`), on the CPU (scalar or SIMD packets), on a Vulkan device (ash) or on
+//! any wgpu adapter, and [`Rendered`] writes it out and reports it ([`RenderReport`], the
+//! `--json` of `esvo render`).
 //!
 //! ```
 //! use esvo::octree::layout;
@@ -26,6 +26,7 @@ use super::{Backend, Camera, Frame, RayGen, RenderOptions, Shade};
 use crate::gpu_trace::{DeviceInfo, GpuError, VulkanTracer};
 use crate::mesh::Mesh;
 use crate::octree::Octree;
+use crate::wgpu_trace::WgpuTracer;
 
 /// Largest traced image side (output side × supersampling).
 pub const MAX_SIDE: u32 = 16384;
@@ -45,8 +46,9 @@ impl From<GpuError> for TraceError {
 #[derive(Clone, Debug)]
 pub struct TracerOptions {
     pub backend: Backend,
-    /// The Vulkan device: an index or part of a name from [`crate::gpu_trace::list_devices`]
-    /// (`None`: a discrete GPU, then integrated, then the CPU device lavapipe).
+    /// The device: an index or part of a name from [`crate::gpu_trace::list_devices`]
+    /// (Vulkan) or [`crate::wgpu_trace::list_adapters`] (wgpu); `None`: a discrete GPU, then
+    /// integrated, then a CPU device such as lavapipe.
     pub device: Option<String>,
     /// Start each ray from the beam pass (paper §5).
     pub beam: bool,
@@ -132,6 +134,7 @@ enum Engine {
     /// [`super::render`] with the scalar or packet traversal.
     Cpu,
     Vulkan(Box<VulkanTracer>),
+    Wgpu(Box<WgpuTracer>),
 }
 
 /// A ray caster ready to render frames of one octree (on a device: uploaded there).
@@ -150,6 +153,9 @@ impl Tracer {
             Backend::Vulkan => {
                 Engine::Vulkan(Box::new(VulkanTracer::new(octree, opts.device.as_deref())?))
             }
+            Backend::Wgpu => {
+                Engine::Wgpu(Box::new(WgpuTracer::new(octree, opts.device.as_deref())?))
+            }
         };
         Ok(Tracer { opts, engine })
     }
@@ -163,6 +169,7 @@ impl Tracer {
         match &self.engine {
             Engine::Cpu => None,
             Engine::Vulkan(g) => Some(g.device()),
+            Engine::Wgpu(g) => Some(g.device()),
         }
     }
 
@@ -172,6 +179,7 @@ impl Tracer {
         match &mut self.engine {
             Engine::Cpu => Ok(()),
             Engine::Vulkan(g) => Ok(g.update(octree, dirty_pages)?),
+            Engine::Wgpu(g) => Ok(g.update(octree, dirty_pages)?),
         }
     }
 
@@ -200,22 +208,23 @@ impl Tracer {
         height: u32,
     ) -> Result<Traced, TraceError> {
         let options = self.opts.frame(camera, width, height)?;
-        Ok(match &mut self.engine {
-            Engine::Vulkan(g) => {
-                let gf = g.render(&options, self.opts.shade)?;
-                Traced {
-                    frame: gf.frame,
+        let gf = match &mut self.engine {
+            Engine::Cpu => {
+                return Ok(Traced {
+                    frame: super::render(octree, &options),
                     options,
-                    kernel_seconds: gf.kernel_seconds,
-                    device_rgb: gf.rgb,
-                }
+                    kernel_seconds: None,
+                    device_rgb: None,
+                })
             }
-            Engine::Cpu => Traced {
-                frame: super::render(octree, &options),
-                options,
-                kernel_seconds: None,
-                device_rgb: None,
-            },
+            Engine::Vulkan(g) => g.render(&options, self.opts.shade)?,
+            Engine::Wgpu(g) => g.render(&options, self.opts.shade)?,
+        };
+        Ok(Traced {
+            frame: gf.frame,
+            options,
+            kernel_seconds: gf.kernel_seconds,
+            device_rgb: gf.rgb,
         })
     }
 
@@ -348,7 +357,7 @@ impl Rendered {
         });
         match device {
             Some(d) => RenderReport {
-                backend: Backend::Vulkan.name().into(),
+                backend: self.options.backend.name().into(),
                 device: Some(DeviceFields {
                     device: d.name.clone(),
                     device_kind: d.kind,
@@ -407,7 +416,7 @@ impl Rendered {
 /// triangle baseline. Fields a back end does not measure are `null`.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct RenderReport {
-    /// `cpu`, `cpu-scalar`, `vulkan` or `triangles`.
+    /// `cpu`, `cpu-scalar`, `vulkan`, `wgpu` or `triangles`.
     pub backend: String,
     #[serde(flatten)]
     pub device: Option<DeviceFields>,
@@ -418,7 +427,7 @@ pub struct RenderReport {
     /// Samples traced.
     pub rays: u64,
     pub seconds: f64,
-    /// Rays per second of `seconds` (CPU) or of `kernel_seconds` (Vulkan).
+    /// Rays per second of `seconds` (CPU) or of `kernel_seconds` (a device).
     pub mrays_per_s: Option<f64>,
     pub mrays_per_s_per_core: Option<f64>,
     pub threads: Option<usize>,

@@ -24,7 +24,7 @@ use std::time::Instant;
 
 use super::{StreamOptions, Streamer, UpdateStats, View};
 use crate::octree::{Octree, Transform};
-use crate::render::{Backend, Camera, Rendered, Tracer, TracerOptions};
+use crate::render::{Camera, Rendered, Tracer, TracerOptions};
 
 /// How to stream and render.
 #[derive(Clone, Debug)]
@@ -374,9 +374,7 @@ pub fn render_path(
         splits: total.splits,
         unmerges: total.unmerges,
         trunk_bytes: s.trunk_bytes(),
-        device: (opts.backend == Backend::Vulkan)
-            .then(|| r.tracer.device().map(|d| d.name.clone()))
-            .flatten(),
+        device: r.tracer.device().map(|d| d.name.clone()),
         frame,
         per_frame,
     })

@@ -148,3 +148,99 @@ pub fn assert_gpu_matches(
     assert!(d.t_rel_max <= 1e-5, "{report}");
     assert!(flip.flip_mean <= 0.002, "{report}");
 }
+
+/// The wgpu ray caster with `o` uploaded, or `None` (with a note) when wgpu finds no usable
+/// adapter; under CI=true that fails the test (CI installs lavapipe).
+pub fn wgpu(o: &esvo::octree::Octree) -> Option<esvo::wgpu_trace::WgpuTracer> {
+    on_device(esvo::wgpu_trace::WgpuTracer::new(o, None))
+}
+
+/// A hit record's bits (t, pos, node, child, level, iterations), for bit-for-bit comparisons.
+pub fn hit_bits(h: &Option<esvo::cpu_trace::Hit>) -> Option<[u32; 8]> {
+    h.map(|h| {
+        [
+            h.t.to_bits(),
+            h.pos.x.to_bits(),
+            h.pos.y.to_bits(),
+            h.pos.z.to_bits(),
+            h.node,
+            h.child,
+            h.level,
+            h.iterations,
+        ]
+    })
+}
+
+/// The pixels where two frames' hits differ in any bit (at most 5 listed), and how many.
+pub fn differing_hits(a: &esvo::render::Frame, b: &esvo::render::Frame) -> (usize, Vec<String>) {
+    assert_eq!((a.width, a.height), (b.width, b.height));
+    let mut n = 0;
+    let mut shown = Vec::new();
+    for (i, (x, y)) in a.hits.iter().zip(&b.hits).enumerate() {
+        if hit_bits(x) != hit_bits(y) {
+            n += 1;
+            if shown.len() < 5 {
+                shown.push(format!(
+                    "({}, {}): {x:?} vs {y:?}",
+                    i as u32 % a.width,
+                    i as u32 / a.width
+                ));
+            }
+        }
+    }
+    (n, shown)
+}
+
+/// Render `ro` with the wgpu ray caster and require its hits to equal the CPU frame `cpu` (and
+/// the Vulkan ray caster's, where `vk` is given) bit for bit, and its device-shaded colours to
+/// equal the Vulkan ray caster's bit for bit (else to be within FLIP mean 0.002 of the CPU's).
+pub fn assert_wgpu_bit_exact(
+    name: &str,
+    gpu: &mut esvo::wgpu_trace::WgpuTracer,
+    vk: Option<&mut esvo::gpu_trace::VulkanTracer>,
+    o: &esvo::octree::Octree,
+    ro: &esvo::render::RenderOptions,
+    cpu: &esvo::render::Frame,
+) {
+    use esvo::render::{self, Shade};
+    let g = gpu.render(ro, Shade::Color).unwrap();
+    let (n, shown) = differing_hits(&g.frame, cpu);
+    assert!(
+        n == 0,
+        "{name} (beam {}, contours {}, lod {}): wgpu vs CPU: {n} pixels differ: {shown:?}",
+        ro.beam,
+        ro.contours,
+        ro.lod
+    );
+    assert_eq!(g.frame.capped, cpu.capped, "{name}: capped rays");
+    let g_rgb = g.rgb.as_ref().expect("device colours");
+    let with_vk = vk.is_some();
+    if let Some(vk) = vk {
+        let v = vk.render(ro, Shade::Color).unwrap();
+        let (n, shown) = differing_hits(&g.frame, &v.frame);
+        assert!(
+            n == 0,
+            "{name}: wgpu vs Vulkan: {n} pixels differ: {shown:?}"
+        );
+        let same = g_rgb
+            .iter()
+            .zip(v.rgb.as_ref().unwrap())
+            .all(|(a, b)| a.map(f32::to_bits) == b.map(f32::to_bits));
+        assert!(same, "{name}: wgpu and Vulkan shaded colours differ");
+    }
+    let cpu_rgb = render::to_srgb8(&render::shade(o, cpu, ro, Shade::Color));
+    let flip = esvo::compare::diff_rgb8(ro.width, ro.height, &render::to_srgb8(g_rgb), &cpu_rgb);
+    assert!(
+        flip.flip_mean <= 0.002,
+        "{name}: wgpu colours vs CPU: FLIP {}",
+        flip.flip_mean
+    );
+    eprintln!(
+        "{name} (beam {}, contours {}, lod {}): wgpu == CPU{} bit for bit on {} pixels",
+        ro.beam,
+        ro.contours,
+        ro.lod,
+        if with_vk { " == Vulkan" } else { "" },
+        cpu.hits.len()
+    );
+}

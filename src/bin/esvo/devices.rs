@@ -1,6 +1,6 @@
-//! `esvo devices`: the Vulkan devices the loader sees.
+//! `esvo devices`: the Vulkan devices the loader sees and the adapters wgpu finds.
 
-use esvo::gpu_trace::{list_devices, DevicesReport};
+use esvo::gpu_trace::DevicesReport;
 
 use crate::{outln, print_json, Failure};
 
@@ -11,17 +11,22 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<(), Failure> {
-    let devices = list_devices().map_err(|e| Failure(e.to_string()))?;
+    let report = DevicesReport::find();
+    if let (Some(e), true) = (&report.vulkan_error, report.adapters.is_empty()) {
+        return Err(Failure(format!("{e}; and wgpu found no adapter")));
+    }
     if a.json {
-        print_json(&DevicesReport { devices });
+        print_json(&report);
         return Ok(());
     }
-    if devices.is_empty() {
-        outln!("no Vulkan devices");
+    match &report.vulkan_error {
+        Some(e) => outln!("Vulkan (--backend vulkan): {e}"),
+        None if report.devices.is_empty() => outln!("Vulkan (--backend vulkan): no devices"),
+        None => outln!("Vulkan (--backend vulkan):"),
     }
-    for d in &devices {
+    for d in &report.devices {
         outln!(
-            "{}: {} ({}, Vulkan {}), storage binding {} MiB, {} storage buffers/stage, {} MiB device-local, timestamps {}{}",
+            "  {}: {} ({}, Vulkan {}), storage binding {} MiB, {} storage buffers/stage, {} MiB device-local, timestamps {}{}",
             d.index,
             d.name,
             d.kind,
@@ -34,6 +39,26 @@ pub fn run(a: Args) -> Result<(), Failure> {
                 None => "no".into(),
             },
             if d.compute { "" } else { ", no compute queue" }
+        );
+    }
+    if report.adapters.is_empty() {
+        outln!("wgpu (--backend wgpu): no adapters");
+    } else {
+        outln!("wgpu (--backend wgpu):");
+    }
+    for d in &report.adapters {
+        outln!(
+            "  {}: {} ({}, {}, driver {} {}), storage binding {} MiB, {} storage buffers/stage, timestamps {}{}",
+            d.index,
+            d.name,
+            d.api,
+            d.kind,
+            d.driver,
+            d.driver_info,
+            d.max_storage_buffer_binding_size >> 20,
+            d.max_storage_buffers_per_stage,
+            if d.timestamps { "yes" } else { "no" },
+            if d.usable { "" } else { ", not usable by esvo" }
         );
     }
     Ok(())

@@ -33,8 +33,8 @@ pub struct Args {
     camera: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
     backend: BackendArg,
-    /// Vulkan device for --backend vulkan: an index or part of a name from `esvo devices`
-    /// (default: a discrete GPU, then integrated, then the CPU device lavapipe).
+    /// Device for --backend vulkan or wgpu: an index or part of a name from `esvo devices`
+    /// (default: a discrete GPU, then integrated, then a CPU device such as lavapipe).
     #[arg(long)]
     device: Option<String>,
     /// Start each ray from the beam pass (default).
@@ -86,6 +86,8 @@ enum BackendArg {
     CpuScalar,
     /// The Vulkan compute ray caster (see `esvo devices`).
     Vulkan,
+    /// The same shader through wgpu, on any adapter (Vulkan, Metal, DX12, GL; see `esvo devices`).
+    Wgpu,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -104,6 +106,7 @@ impl Args {
                 BackendArg::Cpu => Backend::Cpu,
                 BackendArg::CpuScalar => Backend::CpuScalar,
                 BackendArg::Vulkan => Backend::Vulkan,
+                BackendArg::Wgpu => Backend::Wgpu,
             },
             device: self.device.clone(),
             beam: !self.no_beam,

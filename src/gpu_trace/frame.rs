@@ -1,0 +1,239 @@
+//! The host side of one device frame, shared by both GPU back ends (ash here, wgpu in
+//! [`crate::wgpu_trace`]): the uniform block, the rays, the hit records read back, and the
+//! octree facts the shader needs. Nothing here touches a device.
+
+use glam::Vec3;
+use rayon::prelude::*;
+
+use crate::cpu_trace::{Hit, MAX_ITERATIONS};
+use crate::interface::{Params, HIT_WORDS};
+use crate::octree::transform::Transform;
+use crate::octree::{AttributeKind, Octree};
+use crate::render::{CounterSums, Frame, RayGen, RenderOptions, Shade, BEAM_BLOCK, BEAM_LOD};
+
+/// What the shader needs to know of an octree besides its words.
+#[derive(Clone, Copy, Debug)]
+pub struct OctreeFacts {
+    /// Dword address of the root descriptor; `u32::MAX` for an empty octree.
+    pub root: u32,
+    /// `Params::attributes`.
+    pub attributes: u32,
+    pub uniform_color: u32,
+    pub transform: Transform,
+}
+
+impl OctreeFacts {
+    pub fn of(octree: &Octree) -> OctreeFacts {
+        OctreeFacts {
+            root: octree.root.unwrap_or(u32::MAX),
+            attributes: match (octree.attributes, octree.uniform_color) {
+                (AttributeKind::None, _) => 0,
+                (AttributeKind::Dxt, None) => 1,
+                (AttributeKind::Raw, None) => 2,
+                (AttributeKind::Dxt, Some(_)) => 3,
+                (AttributeKind::Raw, Some(_)) => 4,
+            },
+            uniform_color: octree.uniform_color.map_or(0, crate::dxt::encode_color),
+            transform: octree.transform,
+        }
+    }
+}
+
+/// log2 of the dwords per word binding for a largest binding of `range` bytes: a power of two,
+/// at most 2^29 dwords (2 GiB).
+pub fn chunk_shift(range: u64) -> u32 {
+    (63 - (range / 4).max(1).leading_zeros()).min(29)
+}
+
+/// The host's half of one frame: the uniform block and the rays to upload.
+pub struct FrameSetup {
+    pub gen: RayGen,
+    /// Beam corners per row and column.
+    pub cw: u32,
+    pub ch: u32,
+    /// The pixel-centre directions (xyz per pixel, row by row), then the beam corners'.
+    pub dirs: Vec<f32>,
+    pub params: Params,
+    /// Whether the device shades the pixels.
+    pub shaded: bool,
+}
+
+impl FrameSetup {
+    /// Bytes of the pixel directions (the first part of `dirs`).
+    pub fn pixel_dir_bytes(&self) -> u64 {
+        self.params.width as u64 * self.params.height as u64 * 12
+    }
+
+    /// Bytes of the beam corner directions (the second part of `dirs`).
+    pub fn corner_dir_bytes(&self) -> u64 {
+        self.cw as u64 * self.ch as u64 * 12
+    }
+}
+
+/// Beam corners per row and column of a `w`×`h` frame.
+pub fn beam_corners(w: u32, h: u32) -> (u32, u32) {
+    (w.div_ceil(BEAM_BLOCK) + 1, h.div_ceil(BEAM_BLOCK) + 1)
+}
+
+/// The uniform block and rays of one frame of `opts` (the same [`RayGen`] rays as the CPU
+/// back ends trace), with the octree words in chunks of 2^`chunk_shift` dwords.
+pub fn frame_setup(
+    opts: &RenderOptions,
+    shade: Shade,
+    facts: &OctreeFacts,
+    chunk_shift: u32,
+) -> FrameSetup {
+    let (w, h) = (opts.width, opts.height);
+    let gen = RayGen::new(&opts.camera, &facts.transform, w, h);
+    let (cw, ch) = beam_corners(w, h);
+    let mut dirs = vec![0f32; 3 * (w as usize * h as usize + cw as usize * ch as usize)];
+    let (pix, corners) = dirs.split_at_mut(3 * w as usize * h as usize);
+    pix.par_chunks_mut(3 * w as usize)
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (x, d) in row.chunks_exact_mut(3).enumerate() {
+                let r = gen.ray(x as f64 + 0.5, y as f64 + 0.5, opts.lod);
+                d.copy_from_slice(&r.dir.to_array());
+            }
+        });
+    for (k, d) in corners.chunks_exact_mut(3).enumerate() {
+        let (i, j) = (k as u32 % cw, k as u32 / cw);
+        let r = gen.ray((i * BEAM_BLOCK) as f64, (j * BEAM_BLOCK) as f64, BEAM_LOD);
+        d.copy_from_slice(&r.dir.to_array());
+    }
+    let center = gen.ray(0.5, 0.5, opts.lod);
+    let beam = gen.ray(0.0, 0.0, BEAM_LOD);
+    let shaded = matches!(shade, Shade::Color | Shade::Normal);
+    let mut srgb = [[0f32; 4]; 64];
+    for b in 0..256 {
+        srgb[b / 4][b % 4] = crate::srgb::decode(b as u8);
+    }
+    let params = Params {
+        origin: center.origin.to_array(),
+        origin_size: center.origin_size,
+        width: w,
+        height: h,
+        flags: opts.contours as u32
+            | (opts.beam as u32) << 1
+            | (shaded as u32) << 2
+            | ((shade == Shade::Normal) as u32) << 3,
+        max_iterations: MAX_ITERATIONS,
+        dir_size: center.dir_size,
+        beam_dir_size: beam.dir_size,
+        t_max: center.t_max,
+        attributes: facts.attributes,
+        root: facts.root,
+        beam_cw: cw,
+        beam_ch: ch,
+        chunk_shift,
+        inf: f32::INFINITY,
+        uniform_color: facts.uniform_color,
+        pad: [0; 2],
+        srgb,
+    };
+    FrameSetup {
+        gen,
+        cw,
+        ch,
+        dirs,
+        params,
+        shaded,
+    }
+}
+
+/// The [`Frame`] of the hit records `words` read back ([`HIT_WORDS`] dwords per pixel),
+/// traced in `seconds` of wall time.
+pub fn decode_hits(words: &[u32], setup: &FrameSetup, beam: bool, seconds: f64) -> Frame {
+    let (w, h) = (setup.params.width, setup.params.height);
+    let mut counters = CounterSums {
+        rays: w as u64 * h as u64,
+        beam_rays: if beam {
+            setup.cw as u64 * setup.ch as u64
+        } else {
+            0
+        },
+        ..Default::default()
+    };
+    let mut capped = 0;
+    let hits: Vec<Option<Hit>> = words
+        .chunks_exact(HIT_WORDS)
+        .map(|r| {
+            counters.iterations += r[6] as u64;
+            capped += (r[7] >> 1 & 1) as u64;
+            (r[7] & 1 != 0).then(|| Hit {
+                t: f32::from_bits(r[0]),
+                pos: Vec3::new(
+                    f32::from_bits(r[1]),
+                    f32::from_bits(r[2]),
+                    f32::from_bits(r[3]),
+                ),
+                node: r[4],
+                child: r[5] & 0xff,
+                level: r[5] >> 8,
+                iterations: r[6],
+            })
+        })
+        .collect();
+    Frame {
+        width: w,
+        height: h,
+        hits,
+        counters,
+        seconds,
+        // Host CPU time says nothing about a device's work.
+        cpu_seconds: None,
+        scale: setup.gen.scale,
+        pixel_angle: setup.gen.pixel_angle,
+        capped,
+        simd_efficiency: None,
+    }
+}
+
+/// The dword ranges `[a, b)` of `dirty_pages` (8 KiB pages of an octree of `n_words` words),
+/// merged where adjacent and cut at the bindings' boundaries (`chunk` dwords each).
+pub fn dirty_runs(dirty_pages: &[u32], n_words: usize, chunk: usize) -> Vec<(usize, usize)> {
+    let page = crate::octree::PAGE_DWORDS;
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    for &p in dirty_pages {
+        let (a, b) = (p as usize * page, ((p as usize + 1) * page).min(n_words));
+        if a >= b {
+            continue;
+        }
+        match runs.last_mut() {
+            Some((_, end)) if *end == a && a % chunk != 0 => *end = b,
+            _ => runs.push((a, b)),
+        }
+    }
+    let mut split = Vec::new();
+    for (a, b) in runs {
+        let mut x = a;
+        while x < b {
+            let y = b.min((x / chunk + 1) * chunk);
+            split.push((x, y));
+            x = y;
+        }
+    }
+    split
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dirty_runs_merge_and_cut_at_bindings() {
+        let page = crate::octree::PAGE_DWORDS;
+        // Pages 0, 1 and 2 with bindings of two pages: [0, 2 pages) and [2 pages, ...).
+        let r = dirty_runs(&[0, 1, 2], 3 * page - 5, 2 * page);
+        assert_eq!(r, vec![(0, 2 * page), (2 * page, 3 * page - 5)]);
+        // A page past the end is skipped.
+        assert!(dirty_runs(&[9], page, page).is_empty());
+    }
+
+    #[test]
+    fn chunk_shift_is_a_power_of_two_of_the_range() {
+        assert_eq!(chunk_shift(128 << 20), 25);
+        assert_eq!(chunk_shift(u64::MAX), 29);
+        assert_eq!(chunk_shift(4096), 10);
+    }
+}

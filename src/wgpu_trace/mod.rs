@@ -1,0 +1,743 @@
+//! The portable GPU ray caster (through `wgpu`): the traversal and shading of
+//! `shaders/trace.wgsl`, the shader the Vulkan back end ([`crate::gpu_trace`]) runs, on
+//! whatever adapter wgpu finds: Vulkan, Metal, DX12 or GL.
+//!
+//! - On a Vulkan adapter the shader is the SPIR-V build.rs made (every float operation marked
+//!   `NoContraction`, as the ash back end runs it), handed to the driver as it is; elsewhere
+//!   wgpu translates the WGSL (the same source) for the platform, with its bounds checks on.
+//! - Rays, the uniform block and the hit records are the ash back end's
+//!   ([`crate::gpu_trace::frame`]), so the two back ends trace bit-identical rays and return the
+//!   same records.
+//! - The octree words are spread over up to [`WORD_BINDINGS`] storage-buffer bindings of at most
+//!   the adapter's `max_storage_buffer_binding_size` each (lavapipe: 128 MiB).
+//! - Only octrees that pass [`validate`](crate::octree::validate::validate) are uploaded
+//!   ([`WgpuTracer::new`] runs it; [`WgpuTracer::update`] checks what changed), and every wait
+//!   has a timeout.
+
+use std::borrow::Cow;
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use crate::gpu_trace::frame::{self, OctreeFacts};
+use crate::gpu_trace::{DeviceInfo, GpuError, GpuFrame, WORD_BINDINGS};
+use crate::interface::{Params, HIT_WORDS};
+use crate::octree::Octree;
+use crate::render::{RenderOptions, Shade};
+
+/// Bindings of the frame: params, dirs, beam dirs, beam t, hits, colours.
+const FRAME_BINDINGS: u32 = 6;
+/// Storage buffers the shader binds.
+const STORAGE_BINDINGS: u32 = FRAME_BINDINGS - 1 + WORD_BINDINGS as u32;
+/// Longest wait for one submission.
+const TIMEOUT: Duration = Duration::from_secs(120);
+
+fn err(what: &str, e: impl std::fmt::Display) -> GpuError {
+    GpuError(format!("wgpu: {what}: {e}"))
+}
+
+/// One wgpu adapter as `esvo devices` lists it.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct AdapterInfo {
+    /// Position in wgpu's enumeration (what `--device N` takes with `--backend wgpu`).
+    pub index: usize,
+    pub name: String,
+    /// The API wgpu drives it through: `vulkan`, `metal`, `dx12` or `gl`.
+    pub api: &'static str,
+    /// `discrete`, `integrated`, `virtual`, `cpu` or `other`.
+    pub kind: &'static str,
+    pub driver: String,
+    pub driver_info: String,
+    /// Largest storage-buffer binding in bytes.
+    pub max_storage_buffer_binding_size: u64,
+    pub max_storage_buffers_per_stage: u32,
+    /// Largest buffer in bytes.
+    pub max_buffer_size: u64,
+    /// Whether compute passes can write timestamps (the kernel time of `esvo render --json`).
+    pub timestamps: bool,
+    /// Whether esvo can trace on it (compute shaders and enough storage buffers).
+    pub usable: bool,
+    /// Preference: kind, then API (Vulkan, Metal, DX12, GL).
+    #[serde(skip)]
+    rank: (u32, u32),
+}
+
+fn kind_name(t: wgpu::DeviceType) -> (&'static str, u32) {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => ("discrete", 0),
+        wgpu::DeviceType::IntegratedGpu => ("integrated", 1),
+        wgpu::DeviceType::VirtualGpu => ("virtual", 2),
+        wgpu::DeviceType::Cpu => ("cpu", 3),
+        _ => ("other", 4),
+    }
+}
+
+fn api_name(b: wgpu::Backend) -> (&'static str, u32) {
+    match b {
+        wgpu::Backend::Vulkan => ("vulkan", 0),
+        wgpu::Backend::Metal => ("metal", 1),
+        wgpu::Backend::Dx12 => ("dx12", 2),
+        wgpu::Backend::Gl => ("gl", 3),
+        _ => ("other", 4),
+    }
+}
+
+fn describe(index: usize, a: &wgpu::Adapter) -> AdapterInfo {
+    let info = a.get_info();
+    let limits = a.limits();
+    let (kind, kr) = kind_name(info.device_type);
+    let (api, ar) = api_name(info.backend);
+    let compute = a
+        .get_downlevel_capabilities()
+        .flags
+        .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS);
+    AdapterInfo {
+        index,
+        name: info.name,
+        api,
+        kind,
+        driver: info.driver,
+        driver_info: info.driver_info,
+        max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
+        max_storage_buffers_per_stage: limits.max_storage_buffers_per_shader_stage,
+        max_buffer_size: limits.max_buffer_size,
+        timestamps: a.features().contains(wgpu::Features::TIMESTAMP_QUERY),
+        usable: compute && limits.max_storage_buffers_per_shader_stage >= STORAGE_BINDINGS,
+        rank: (kr, ar),
+    }
+}
+
+fn instance() -> wgpu::Instance {
+    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+}
+
+fn adapters(instance: &wgpu::Instance) -> Vec<(wgpu::Adapter, AdapterInfo)> {
+    pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
+        .into_iter()
+        .enumerate()
+        .map(|(i, a)| {
+            let d = describe(i, &a);
+            (a, d)
+        })
+        .collect()
+}
+
+/// Every adapter wgpu finds.
+pub fn list_adapters() -> Vec<AdapterInfo> {
+    adapters(&instance()).into_iter().map(|(_, d)| d).collect()
+}
+
+/// Which adapter to use: `None` picks the best (discrete, integrated, virtual, CPU; then Vulkan,
+/// Metal, DX12, GL); a number is the enumeration index, anything else a case-insensitive part of
+/// the name. Only usable adapters are chosen.
+fn choose(
+    list: Vec<(wgpu::Adapter, AdapterInfo)>,
+    want: Option<&str>,
+) -> Result<(wgpu::Adapter, AdapterInfo), GpuError> {
+    let names = list
+        .iter()
+        .map(|(_, d)| {
+            format!(
+                "{}: {} ({}, {}{})",
+                d.index,
+                d.name,
+                d.api,
+                d.kind,
+                if d.usable { "" } else { ", not usable" }
+            )
+        })
+        .collect::<Vec<_>>()
+        .join(", ");
+    let mut usable: Vec<_> = list.into_iter().filter(|(_, d)| d.usable).collect();
+    let pos = match want {
+        None => usable
+            .iter()
+            .enumerate()
+            .min_by_key(|(_, (_, d))| (d.rank, d.index))
+            .map(|(i, _)| i),
+        Some(w) => match w.parse::<usize>() {
+            Ok(n) => usable.iter().position(|(_, d)| d.index == n),
+            Err(_) => {
+                let w = w.to_lowercase();
+                usable
+                    .iter()
+                    .position(|(_, d)| d.name.to_lowercase().contains(&w))
+            }
+        },
+    };
+    let names = if names.is_empty() {
+        "none".to_string()
+    } else {
+        names
+    };
+    match pos {
+        Some(i) => Ok(usable.swap_remove(i)),
+        None => Err(GpuError(match want {
+            None => format!(
+                "wgpu: no adapter with compute shaders and {STORAGE_BINDINGS} storage buffers per \
+                 stage (adapters: {names}; on Linux, mesa-vulkan-drivers gives the CPU device \
+                 lavapipe)"
+            ),
+            Some(w) => format!("--device {w}: no such usable wgpu adapter (there are: {names})"),
+        })),
+    }
+}
+
+/// How a [`WgpuTracer`] is made beyond the adapter: what tests use to reach the code paths of
+/// other adapters on the one they have.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct WgpuOptions {
+    /// Split the words into bindings of at most this many bytes (rounded down to a power of two;
+    /// at least 4 KiB) even where the adapter allows larger ones.
+    pub max_binding_bytes: Option<u64>,
+    /// Run the WGSL through wgpu's translation even on Vulkan (as on Metal, DX12 and GL).
+    pub translated_shader: bool,
+}
+
+/// Per-resolution buffers and their bind group.
+struct FrameBuffers {
+    width: u32,
+    height: u32,
+    dirs: wgpu::Buffer,
+    beam_dirs: wgpu::Buffer,
+    hits: wgpu::Buffer,
+    colors: wgpu::Buffer,
+    down: wgpu::Buffer,
+    bind_group: wgpu::BindGroup,
+    // Kept alive for the bind group.
+    _beam_t: wgpu::Buffer,
+}
+
+/// Timestamp queries of the compute pass.
+struct Timestamps {
+    set: wgpu::QuerySet,
+    resolve: wgpu::Buffer,
+    read: wgpu::Buffer,
+    period_ns: f32,
+}
+
+/// An octree uploaded to one wgpu adapter, ready to render frames.
+pub struct WgpuTracer {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: AdapterInfo,
+    device_info: DeviceInfo,
+    words: Vec<wgpu::Buffer>,
+    dummy: wgpu::Buffer,
+    params: wgpu::Buffer,
+    layout: wgpu::BindGroupLayout,
+    beam_pipeline: wgpu::ComputePipeline,
+    trace_pipeline: wgpu::ComputePipeline,
+    frame: Option<FrameBuffers>,
+    timestamps: Option<Timestamps>,
+    passthrough: bool,
+    max_binding: u64,
+    chunk_shift: u32,
+    n_words: usize,
+    facts: OctreeFacts,
+    /// What the last validation proved (updates check again only the blocks that changed).
+    validator: crate::octree::validate::Validator,
+    /// An update was refused: the device copy lags behind; the next update checks and copies
+    /// everything.
+    stale: bool,
+}
+
+/// Wait for the device's work with [`TIMEOUT`].
+fn wait(device: &wgpu::Device) -> Result<(), GpuError> {
+    device
+        .poll(wgpu::PollType::Wait {
+            submission_index: None,
+            timeout: Some(TIMEOUT),
+        })
+        .map(|_| ())
+        .map_err(|e| err("waiting for the device", e))
+}
+
+/// Run `f` inside validation and out-of-memory error scopes; their errors become `what` errors.
+fn scoped<T>(
+    device: &wgpu::Device,
+    what: &str,
+    f: impl FnOnce() -> Result<T, GpuError>,
+) -> Result<T, GpuError> {
+    let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+    let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let r = f();
+    let v = pollster::block_on(validation.pop());
+    let o = pollster::block_on(oom.pop());
+    if let Some(e) = v.or(o) {
+        return Err(err(what, e));
+    }
+    r
+}
+
+/// Read `len` bytes of the mappable buffer `b` from its start (after the work that wrote it
+/// was submitted).
+fn read_back(
+    device: &wgpu::Device,
+    b: &wgpu::Buffer,
+    len: u64,
+    out: &mut [u8],
+) -> Result<(), GpuError> {
+    if len == 0 {
+        return Ok(());
+    }
+    let slice = b.slice(0..len);
+    let (tx, rx) = mpsc::channel();
+    slice.map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    wait(device)?;
+    rx.recv_timeout(TIMEOUT)
+        .map_err(|e| err("mapping the read-back buffer", e))?
+        .map_err(|e| err("mapping the read-back buffer", e))?;
+    {
+        let view = slice
+            .get_mapped_range()
+            .map_err(|e| err("mapping the read-back buffer", e))?;
+        out.copy_from_slice(&view[..out.len()]);
+    }
+    b.unmap();
+    Ok(())
+}
+
+impl WgpuTracer {
+    /// Validate `octree`, pick an adapter (`device`: index or part of a name, see
+    /// `esvo devices`; `None`: the best there is) and upload the words.
+    pub fn new(octree: &Octree, device: Option<&str>) -> Result<WgpuTracer, GpuError> {
+        Self::with_options(octree, device, WgpuOptions::default())
+    }
+
+    /// [`WgpuTracer::new`] with [`WgpuOptions`].
+    pub fn with_options(
+        octree: &Octree,
+        device: Option<&str>,
+        options: WgpuOptions,
+    ) -> Result<WgpuTracer, GpuError> {
+        let mut validator = crate::octree::validate::Validator::default();
+        validator
+            .check_all(octree)
+            .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
+        let instance = instance();
+        let (adapter, info) = choose(adapters(&instance), device)?;
+        let limits = adapter.limits();
+        let passthrough = info.api == "vulkan"
+            && !options.translated_shader
+            && adapter
+                .features()
+                .contains(wgpu::Features::PASSTHROUGH_SHADERS);
+        let mut features = wgpu::Features::empty();
+        if info.timestamps {
+            features |= wgpu::Features::TIMESTAMP_QUERY;
+        }
+        if passthrough {
+            features |= wgpu::Features::PASSTHROUGH_SHADERS;
+        }
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("esvo"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| err(&format!("opening {}", info.name), e))?;
+        let max_binding = limits
+            .max_storage_buffer_binding_size
+            .min(limits.max_buffer_size);
+        let range = max_binding
+            .min(1 << 31)
+            .min(options.max_binding_bytes.unwrap_or(u64::MAX).max(4096));
+        let chunk_shift = frame::chunk_shift(range);
+        let chunk = 1usize << chunk_shift;
+        let chunks = octree.words.len().div_ceil(chunk);
+        if chunks > WORD_BINDINGS {
+            return Err(GpuError(format!(
+                "wgpu: the octree ({} MiB) exceeds {WORD_BINDINGS} storage-buffer bindings of {} MiB on {}",
+                octree.words.len() >> 18,
+                (chunk * 4) >> 20,
+                info.name
+            )));
+        }
+        let device_info = DeviceInfo {
+            index: info.index,
+            name: info.name.clone(),
+            kind: info.kind,
+            api_version: format!("{} ({})", info.api, info.driver_info),
+            driver_version: 0,
+            max_storage_buffer_range: max_binding,
+            max_storage_buffers_per_stage: info.max_storage_buffers_per_stage,
+            max_compute_workgroup_count: [limits.max_compute_workgroups_per_dimension; 3],
+            max_compute_invocations: limits.max_compute_invocations_per_workgroup,
+            device_local_bytes: 0,
+            timestamp_period_ns: info.timestamps.then(|| queue.get_timestamp_period()),
+            compute: true,
+            rank: info.rank.0,
+        };
+        let (layout, beam_pipeline, trace_pipeline) =
+            scoped(&device, "creating the pipelines", || {
+                Ok(Self::pipelines(&device, passthrough))
+            })?;
+        let (words, dummy, params, timestamps) = scoped(&device, "uploading the octree", || {
+            use wgpu::BufferUsages as U;
+            let mut words = Vec::new();
+            for part in octree.words.chunks(chunk) {
+                let b = device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("octree words"),
+                    size: (part.len() as u64 * 4).max(16),
+                    usage: U::STORAGE | U::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                queue.write_buffer(&b, 0, bytemuck::cast_slice(part));
+                words.push(b);
+            }
+            let dummy = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("no words"),
+                size: 16,
+                usage: U::STORAGE,
+                mapped_at_creation: false,
+            });
+            let params = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("params"),
+                size: std::mem::size_of::<Params>() as u64,
+                usage: U::UNIFORM | U::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let timestamps = info.timestamps.then(|| Timestamps {
+                set: device.create_query_set(&wgpu::QuerySetDescriptor {
+                    label: Some("kernel time"),
+                    ty: wgpu::QueryType::Timestamp,
+                    count: 2,
+                }),
+                resolve: device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("timestamps"),
+                    size: 16,
+                    usage: U::QUERY_RESOLVE | U::COPY_SRC,
+                    mapped_at_creation: false,
+                }),
+                read: device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("timestamps read back"),
+                    size: 16,
+                    usage: U::MAP_READ | U::COPY_DST,
+                    mapped_at_creation: false,
+                }),
+                period_ns: queue.get_timestamp_period(),
+            });
+            queue.submit([]);
+            Ok((words, dummy, params, timestamps))
+        })?;
+        wait(&device)?;
+        Ok(WgpuTracer {
+            device,
+            queue,
+            info,
+            device_info,
+            words,
+            dummy,
+            params,
+            layout,
+            beam_pipeline,
+            trace_pipeline,
+            frame: None,
+            timestamps,
+            passthrough,
+            max_binding,
+            chunk_shift,
+            n_words: octree.words.len(),
+            facts: OctreeFacts::of(octree),
+            validator,
+            stale: false,
+        })
+    }
+
+    fn pipelines(
+        device: &wgpu::Device,
+        passthrough: bool,
+    ) -> (
+        wgpu::BindGroupLayout,
+        wgpu::ComputePipeline,
+        wgpu::ComputePipeline,
+    ) {
+        let entries: Vec<_> = (0..FRAME_BINDINGS + WORD_BINDINGS as u32)
+            .map(|b| wgpu::BindGroupLayoutEntry {
+                binding: b,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: if b == 0 {
+                        wgpu::BufferBindingType::Uniform
+                    } else {
+                        // dirs, beam dirs and the words are read only.
+                        wgpu::BufferBindingType::Storage {
+                            read_only: !(3..=5).contains(&b),
+                        }
+                    },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            })
+            .collect();
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("esvo trace"),
+            entries: &entries,
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("esvo trace"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let module = if passthrough {
+            let spirv = crate::gpu_trace::shader_words();
+            let entry = |name: &'static str| wgpu::PassthroughShaderEntryPoint {
+                name: Cow::Borrowed(name),
+                workgroup_size: (8, 8, 1),
+            };
+            let entries = [entry("beam"), entry("trace")];
+            // SAFETY: the SPIR-V is what naga produced from shaders/trace.wgsl and validated at
+            // build time (build.rs), with NoContraction decorations added; it is the module the
+            // ash back end runs. Its bindings are set 0, bindings 0..12, matching `layout`
+            // above binding for binding (uniform params, then storage buffers of the declared
+            // access), and every storage read in it is bounded by `arrayLength` or clamped by
+            // naga's `Restrict` bounds-check policy.
+            unsafe {
+                device.create_shader_module_passthrough(wgpu::ShaderModuleDescriptorPassthrough {
+                    label: Some("trace.spv"),
+                    entry_points: Cow::Borrowed(&entries),
+                    spirv: Some(Cow::Owned(spirv)),
+                    ..Default::default()
+                })
+            }
+        } else {
+            device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some("trace.wgsl"),
+                source: wgpu::ShaderSource::Wgsl(Cow::Borrowed(WGSL)),
+            })
+        };
+        let pipeline = |entry: &str| {
+            device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(entry),
+                layout: Some(&pipeline_layout),
+                module: &module,
+                entry_point: Some(entry),
+                compilation_options: Default::default(),
+                cache: None,
+            })
+        };
+        let beam = pipeline("beam");
+        let trace = pipeline("trace");
+        (layout, beam, trace)
+    }
+
+    /// The adapter this tracer runs on.
+    pub fn adapter(&self) -> &AdapterInfo {
+        &self.info
+    }
+
+    /// The adapter as [`DeviceInfo`] (what the reports name).
+    pub fn device(&self) -> &DeviceInfo {
+        &self.device_info
+    }
+
+    /// Whether the shader is the build's SPIR-V handed to a Vulkan driver as it is (`false`:
+    /// wgpu translated the WGSL).
+    pub fn passthrough(&self) -> bool {
+        self.passthrough
+    }
+
+    /// How many storage-buffer bindings the octree words occupy.
+    pub fn word_bindings(&self) -> usize {
+        self.words.len()
+    }
+
+    /// Bring the device copy up to date with `octree` after a streaming update, copying only
+    /// `dirty_pages` (as [`crate::gpu_trace::VulkanTracer::update`], whose checks it makes).
+    pub fn update(&mut self, octree: &Octree, dirty_pages: &[u32]) -> Result<(), GpuError> {
+        let chunk = 1usize << self.chunk_shift;
+        if octree.words.len() != self.n_words {
+            self.stale = true;
+            return Err(GpuError(
+                "update: the octree's word count differs from the uploaded one".into(),
+            ));
+        }
+        let stale = self.stale;
+        self.stale = true;
+        let checked = if stale {
+            self.validator.check_all(octree)
+        } else {
+            self.validator.update(octree, dirty_pages)
+        };
+        checked
+            .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
+        let all: Vec<u32> = if stale {
+            (0..octree.words.len().div_ceil(crate::octree::PAGE_DWORDS) as u32).collect()
+        } else {
+            Vec::new()
+        };
+        let dirty_pages = if stale { &all[..] } else { dirty_pages };
+        self.facts.root = octree.root.unwrap_or(u32::MAX);
+        let runs = frame::dirty_runs(dirty_pages, octree.words.len(), chunk);
+        let (device, queue, words) = (&self.device, &self.queue, &self.words);
+        scoped(device, "updating the octree", || {
+            for (a, b) in runs {
+                queue.write_buffer(
+                    &words[a / chunk],
+                    4 * (a % chunk) as u64,
+                    bytemuck::cast_slice(&octree.words[a..b]),
+                );
+            }
+            queue.submit([]);
+            Ok(())
+        })?;
+        wait(&self.device)?;
+        self.stale = false;
+        Ok(())
+    }
+
+    fn frame_buffers(&mut self, w: u32, h: u32, cw: u32, ch: u32) -> Result<(), GpuError> {
+        if let Some(f) = &self.frame {
+            if f.width == w && f.height == h {
+                return Ok(());
+            }
+        }
+        self.frame = None;
+        let px = w as u64 * h as u64;
+        let corners = cw as u64 * ch as u64;
+        let hit_bytes = px * HIT_WORDS as u64 * 4;
+        let max = self.max_binding;
+        if hit_bytes > max || px * 16 > max {
+            return Err(GpuError(format!(
+                "{w}x{h}: the hit buffer ({} MiB) exceeds the largest storage-buffer binding of {} \
+                 ({} MiB); render at a lower --res",
+                hit_bytes >> 20,
+                self.info.name,
+                max >> 20
+            )));
+        }
+        let device = &self.device;
+        let f = scoped(device, "allocating the frame buffers", || {
+            use wgpu::BufferUsages as U;
+            let buffer = |label: &str, size: u64, usage: U| {
+                device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some(label),
+                    size: size.max(16),
+                    usage,
+                    mapped_at_creation: false,
+                })
+            };
+            let dirs = buffer("dirs", px * 12, U::STORAGE | U::COPY_DST);
+            let beam_dirs = buffer("beam dirs", corners * 12, U::STORAGE | U::COPY_DST);
+            let beam_t = buffer("beam t", corners * 4, U::STORAGE);
+            let hits = buffer("hits", hit_bytes, U::STORAGE | U::COPY_SRC);
+            let colors = buffer("colours", px * 16, U::STORAGE | U::COPY_SRC);
+            let down = buffer("read back", hit_bytes + px * 16, U::MAP_READ | U::COPY_DST);
+            let mut buffers = vec![&self.params, &dirs, &beam_dirs, &beam_t, &hits, &colors];
+            for i in 0..WORD_BINDINGS {
+                buffers.push(self.words.get(i).unwrap_or(&self.dummy));
+            }
+            let entries: Vec<_> = buffers
+                .iter()
+                .enumerate()
+                .map(|(b, buf)| wgpu::BindGroupEntry {
+                    binding: b as u32,
+                    resource: buf.as_entire_binding(),
+                })
+                .collect();
+            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("esvo frame"),
+                layout: &self.layout,
+                entries: &entries,
+            });
+            Ok(FrameBuffers {
+                width: w,
+                height: h,
+                dirs,
+                beam_dirs,
+                hits,
+                colors,
+                down,
+                bind_group,
+                _beam_t: beam_t,
+            })
+        })?;
+        self.frame = Some(f);
+        Ok(())
+    }
+
+    /// Render one frame: the same rays, beam pass and hit records as
+    /// [`render`](crate::render::render); with `shade` [`Shade::Color`] or [`Shade::Normal`]
+    /// the device also shades the pixels.
+    pub fn render(&mut self, opts: &RenderOptions, shade: Shade) -> Result<GpuFrame, GpuError> {
+        let start = Instant::now();
+        let (w, h) = (opts.width, opts.height);
+        let setup = frame::frame_setup(opts, shade, &self.facts, self.chunk_shift);
+        let (cw, ch, shaded) = (setup.cw, setup.ch, setup.shaded);
+        self.frame_buffers(w, h, cw, ch)?;
+        let f = self.frame.as_ref().expect("frame buffers");
+        let pix_bytes = setup.pixel_dir_bytes() as usize;
+        let hit_bytes = w as u64 * h as u64 * HIT_WORDS as u64 * 4;
+        let color_bytes = w as u64 * h as u64 * 16;
+        let (device, queue) = (&self.device, &self.queue);
+        scoped(device, "tracing a frame", || {
+            queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&setup.params));
+            let dirs: &[u8] = bytemuck::cast_slice(&setup.dirs);
+            queue.write_buffer(&f.dirs, 0, &dirs[..pix_bytes]);
+            queue.write_buffer(&f.beam_dirs, 0, &dirs[pix_bytes..]);
+            let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("esvo frame"),
+            });
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("beam and trace"),
+                    timestamp_writes: self.timestamps.as_ref().map(|t| {
+                        wgpu::ComputePassTimestampWrites {
+                            query_set: &t.set,
+                            beginning_of_pass_write_index: Some(0),
+                            end_of_pass_write_index: Some(1),
+                        }
+                    }),
+                });
+                pass.set_bind_group(0, &f.bind_group, &[]);
+                if opts.beam {
+                    pass.set_pipeline(&self.beam_pipeline);
+                    pass.dispatch_workgroups(cw.div_ceil(8), ch.div_ceil(8), 1);
+                }
+                pass.set_pipeline(&self.trace_pipeline);
+                pass.dispatch_workgroups(w.div_ceil(8), h.div_ceil(8), 1);
+            }
+            enc.copy_buffer_to_buffer(&f.hits, 0, &f.down, 0, hit_bytes);
+            if shaded {
+                enc.copy_buffer_to_buffer(&f.colors, 0, &f.down, hit_bytes, color_bytes);
+            }
+            if let Some(t) = &self.timestamps {
+                enc.resolve_query_set(&t.set, 0..2, &t.resolve, 0);
+                enc.copy_buffer_to_buffer(&t.resolve, 0, &t.read, 0, 16);
+            }
+            queue.submit([enc.finish()]);
+            Ok(())
+        })?;
+        let down_len = hit_bytes + if shaded { color_bytes } else { 0 };
+        let mut bytes = vec![0u8; down_len as usize];
+        read_back(device, &f.down, down_len, &mut bytes)?;
+        let kernel_seconds = match &self.timestamps {
+            Some(t) => {
+                let mut ts = [0u64; 2];
+                read_back(device, &t.read, 16, bytemuck::cast_slice_mut(&mut ts))?;
+                Some(ts[1].wrapping_sub(ts[0]) as f64 * t.period_ns as f64 * 1e-9)
+            }
+            None => None,
+        };
+        let (hit_part, color_part) = bytes.split_at(hit_bytes as usize);
+        let words: Vec<u32> = bytemuck::pod_collect_to_vec(hit_part);
+        let rgb = shaded.then(|| {
+            let c: Vec<[f32; 4]> = bytemuck::pod_collect_to_vec(color_part);
+            c.into_iter().map(|v| [v[0], v[1], v[2]]).collect()
+        });
+        Ok(GpuFrame {
+            frame: frame::decode_hits(&words, &setup, opts.beam, start.elapsed().as_secs_f64()),
+            rgb,
+            kernel_seconds,
+        })
+    }
+}
+
+/// The whole WGSL source (the generated declarations and `shaders/trace.wgsl`), as build.rs
+/// wrote it.
+const WGSL: &str = include_str!(concat!(env!("OUT_DIR"), "/trace.wgsl"));

@@ -1,0 +1,334 @@
+//! The wgpu ray caster against the CPU reference and the Vulkan (ash) ray caster: on lavapipe
+//! the same hits bit for bit and the same device-shaded colours as ash, on generated octrees
+//! (attributes DXT, raw and none, one colour; contours on and off; beam on and off; LOD; 23
+//! levels), with the words split over several bindings, through wgpu's own translation of the
+//! WGSL, from `esvo render --backend wgpu`, and invalid octrees that never reach the device.
+//! Without an adapter these tests say so and pass, except under CI=true, where CI installs
+//! lavapipe and a missing adapter fails them. tests/conformance.rs checks every conformance
+//! scene the same way.
+
+mod common;
+use common::{assert_wgpu_bit_exact, differing_hits, esvo, on_device};
+
+use esvo::octree::transform::Transform;
+use esvo::octree::{file, layout, validate::validate, AttributeKind, Octree};
+use esvo::render::{self, Backend, Camera, RenderOptions, Shade};
+use esvo::shapes::{self, ShapeOptions, SolidBox, Sphere, VoxelSet};
+use esvo::wgpu_trace::{WgpuOptions, WgpuTracer};
+use glam::DVec3;
+
+fn root() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn opts(camera: Camera, beam: bool, contours: bool, lod: f32) -> RenderOptions {
+    RenderOptions {
+        width: 160,
+        height: 120,
+        camera,
+        backend: Backend::Cpu,
+        beam,
+        contours,
+        lod,
+    }
+}
+
+fn cameras(t: &Transform) -> Vec<Camera> {
+    vec![
+        Camera::framing(t),
+        Camera {
+            eye: [0.1, 0.2, 0.3],
+            look_at: [1.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov: 90.0,
+        },
+        Camera {
+            eye: [0.0, 0.0, 9.0],
+            look_at: [0.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov: 30.0,
+        },
+    ]
+}
+
+fn shape_octrees() -> Vec<(&'static str, Octree)> {
+    let t = Transform {
+        min: [-2.0, -2.0, -2.0],
+        size: 4.0,
+    };
+    let sphere = |attributes| {
+        shapes::generate(
+            &Sphere {
+                center: DVec3::splat(0.5),
+                radius: 0.35,
+            },
+            ShapeOptions {
+                levels: 9,
+                attributes,
+                contours: true,
+                stop_level: Some(9),
+            },
+        )
+    };
+    let solid = shapes::generate(
+        &SolidBox {
+            min: DVec3::splat(0.2),
+            max: DVec3::new(0.7, 0.5, 0.8),
+        },
+        ShapeOptions::new(7),
+    );
+    let mut sphere_uniform = sphere(AttributeKind::Dxt);
+    sphere_uniform.make_uniform([200, 120, 40, 255]);
+    let mut solid_uniform = solid.clone();
+    solid_uniform.make_uniform([30, 160, 220, 255]);
+    vec![
+        ("sphere-dxt-uniform", layout(&sphere_uniform, t).unwrap()),
+        ("box-raw-uniform", layout(&solid_uniform, t).unwrap()),
+        (
+            "sphere-dxt",
+            layout(&sphere(AttributeKind::Dxt), t).unwrap(),
+        ),
+        (
+            "sphere-none",
+            layout(&sphere(AttributeKind::None), t).unwrap(),
+        ),
+        ("box-raw", layout(&solid, t).unwrap()),
+    ]
+}
+
+#[test]
+fn wgpu_equals_cpu_and_vulkan_bit_for_bit_on_generated_octrees() {
+    for (name, o) in shape_octrees() {
+        validate(&o).unwrap();
+        let Some(mut gpu) = common::wgpu(&o) else {
+            return;
+        };
+        let mut vk = common::vulkan(&o);
+        for cam in cameras(&o.transform) {
+            for (beam, contours, lod) in [
+                (true, true, 1.0),
+                (false, true, 0.0),
+                (false, false, 0.0),
+                (true, true, 4.0),
+            ] {
+                let ro = opts(cam, beam, contours, lod);
+                let cpu = render::render(&o, &ro);
+                assert_wgpu_bit_exact(name, &mut gpu, vk.as_mut(), &o, &ro, &cpu);
+            }
+            let ro = opts(cam, true, true, 1.0);
+            let cpu = render::render(&o, &ro);
+            let g = gpu.render(&ro, Shade::Normal).unwrap();
+            let a = render::to_srgb8(g.rgb.as_ref().unwrap());
+            let b = render::to_srgb8(&render::shade(&o, &cpu, &ro, Shade::Normal));
+            let flip = esvo::compare::diff_rgb8(ro.width, ro.height, &a, &b);
+            assert!(
+                flip.flip_mean <= 0.002,
+                "{name} normals: FLIP {}",
+                flip.flip_mean
+            );
+            assert!(gpu.render(&ro, Shade::Depth).unwrap().rgb.is_none());
+        }
+    }
+}
+
+#[test]
+fn wgpu_with_words_split_over_several_bindings_renders_the_same() {
+    let f = file::read(&root().join("fixtures/sphere-10.esvo")).unwrap();
+    let o = layout(&f.tree, f.header.transform).unwrap();
+    let Some(mut whole) = common::wgpu(&o) else {
+        return;
+    };
+    let limit = ((o.words.len() as u64 * 4 / 4).next_power_of_two() / 2).max(4096);
+    let split_opts = WgpuOptions {
+        max_binding_bytes: Some(limit),
+        ..Default::default()
+    };
+    let mut split = WgpuTracer::with_options(&o, None, split_opts).unwrap();
+    assert!(
+        split.word_bindings() >= 4,
+        "{} bindings for {} words in chunks of {limit} bytes",
+        split.word_bindings(),
+        o.words.len()
+    );
+    assert_eq!(whole.word_bindings(), 1);
+    for cam in cameras(&o.transform) {
+        let ro = opts(cam, true, true, 1.0);
+        let a = whole.render(&ro, Shade::Color).unwrap();
+        let b = split.render(&ro, Shade::Color).unwrap();
+        assert_eq!(
+            differing_hits(&a.frame, &b.frame).0,
+            0,
+            "split changed hits"
+        );
+        assert!(a.rgb == b.rgb, "split bindings changed colours");
+        assert_wgpu_bit_exact(
+            "sphere-10 split",
+            &mut split,
+            None,
+            &o,
+            &ro,
+            &render::render(&o, &ro),
+        );
+    }
+    let small = WgpuOptions {
+        max_binding_bytes: Some(4096),
+        ..Default::default()
+    };
+    let e = WgpuTracer::with_options(&o, None, small)
+        .err()
+        .expect("6 x 4 KiB cannot hold the sphere");
+    assert!(e.to_string().contains("exceeds"), "{e}");
+}
+
+#[test]
+fn a_23_level_tree_matches_bit_for_bit() {
+    let c = 1u32 << 22;
+    let voxels: Vec<[u32; 3]> = (0..27)
+        .map(|i| [c - 1 + i % 3, c - 1 + i / 3 % 3, c - 1 + i / 9])
+        .collect();
+    let tree = shapes::generate(
+        &VoxelSet::new(23, voxels),
+        ShapeOptions {
+            attributes: AttributeKind::Dxt,
+            ..ShapeOptions::new(23)
+        },
+    );
+    let t = Transform {
+        min: [0.0, 0.0, 0.0],
+        size: 1.0,
+    };
+    let o = layout(&tree, t).unwrap();
+    let Some(mut gpu) = common::wgpu(&o) else {
+        return;
+    };
+    let mut vk = common::vulkan(&o);
+    for eye in [[0.5, 0.5, 0.5 + 1e-5], [0.5 + 6e-6, 0.5 - 4e-6, 0.5 + 7e-6]] {
+        let cam = Camera {
+            eye,
+            look_at: [0.5, 0.5, 0.5],
+            up: [0.0, 1.0, 0.0],
+            fov: 4.0,
+        };
+        let ro = opts(cam, true, false, 0.0);
+        let cpu = render::render(&o, &ro);
+        assert!(cpu.hits.iter().flatten().filter(|h| h.level == 23).count() > 100);
+        assert_wgpu_bit_exact("voxels-23", &mut gpu, vk.as_mut(), &o, &ro, &cpu);
+    }
+}
+
+/// wgpu's own translation of the WGSL (what Metal, DX12 and GL adapters run) on the Vulkan
+/// adapter: without the NoContraction decorations the driver may fuse multiply-adds, so the
+/// hits are held to the Vulkan test's tolerance (the same voxel on 99.99% of pixels) rather
+/// than to bit equality.
+#[test]
+fn the_translated_wgsl_agrees_with_the_cpu() {
+    let (name, o) = shape_octrees().swap_remove(2);
+    let translated = WgpuOptions {
+        translated_shader: true,
+        ..Default::default()
+    };
+    let Some(mut gpu) = on_device(WgpuTracer::with_options(&o, None, translated)) else {
+        return;
+    };
+    assert!(!gpu.passthrough());
+    for cam in cameras(&o.transform) {
+        let ro = opts(cam, true, true, 1.0);
+        let cpu = render::render(&o, &ro);
+        let g = gpu.render(&ro, Shade::Color).unwrap();
+        let d = esvo::compare::diff_frames(&g.frame, &cpu);
+        let (n, _) = differing_hits(&g.frame, &cpu);
+        eprintln!(
+            "{name}: translated WGSL vs CPU: same voxel {:.6}, {n} of {} hit records differ in some bit",
+            d.same_voxel,
+            cpu.hits.len()
+        );
+        assert!(d.same_voxel >= 0.9999, "same voxel {}", d.same_voxel);
+        assert!(d.t_rel_max <= 1e-5, "t rel max {}", d.t_rel_max);
+    }
+}
+
+#[test]
+fn invalid_octrees_never_reach_the_adapter() {
+    let f = file::read(&root().join("fixtures/sphere-10.esvo")).unwrap();
+    let good = layout(&f.tree, f.header.transform).unwrap();
+    let root_addr = good.root.unwrap() as usize;
+    let mut cases = Vec::new();
+    let mut o = good.clone();
+    o.words[root_addr] |= 0x7fff << 17;
+    cases.push(o);
+    let mut o = good.clone();
+    o.words[root_addr] = 0x0000_0001;
+    cases.push(o);
+    let mut o = good.clone();
+    o.root = Some(o.words.len() as u32 + 8);
+    cases.push(o);
+    for o in cases {
+        // Validation runs before any wgpu call, so this holds with or without an adapter.
+        let e = WgpuTracer::new(&o, None).err().expect("rejected");
+        assert!(e.to_string().contains("validation"), "{e}");
+    }
+}
+
+#[test]
+fn render_backend_wgpu_equals_vulkan_and_cpu_images() {
+    let Some(_) = on_device(
+        esvo::wgpu_trace::list_adapters()
+            .into_iter()
+            .find(|a| a.usable)
+            .ok_or("wgpu found no usable adapter"),
+    ) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let fixture = root().join("fixtures/sphere-10.esvo");
+    let fx = fixture.to_str().unwrap();
+    let run = |backend: &str, png: &str, exr: &str| {
+        let out = esvo(&[
+            "render",
+            fx,
+            "-o",
+            png,
+            "--aux",
+            exr,
+            "--res",
+            "200x150",
+            "--backend",
+            backend,
+            "--json",
+        ]);
+        assert!(
+            out.status.success(),
+            "{backend}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    let j = run("wgpu", &p("w.png"), &p("w.exr"));
+    assert_eq!(j["backend"], "wgpu");
+    assert!(j["device"].as_str().is_some_and(|s| !s.is_empty()));
+    assert!(j["wall_mrays_per_s"].as_f64().is_some_and(|m| m > 0.0));
+    assert_eq!(j["kernel_seconds"].is_null(), j["mrays_per_s"].is_null());
+    assert!(j["hits"].as_u64().is_some_and(|h| h > 0));
+    run("cpu", &p("c.png"), &p("c.exr"));
+    // The same hits as the CPU: the aux EXRs agree on every pixel.
+    let a = esvo::compare::diff_aux(
+        std::path::Path::new(&p("w.exr")),
+        std::path::Path::new(&p("c.exr")),
+        None,
+    )
+    .unwrap();
+    assert_eq!(a.hit_mismatch, 0.0, "wgpu vs cpu aux");
+    let bad = esvo(&[
+        "render",
+        fx,
+        "-o",
+        &p("x.png"),
+        "--backend",
+        "wgpu",
+        "--device",
+        "no-such-adapter",
+    ]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("no-such-adapter"));
+}
