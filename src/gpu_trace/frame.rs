@@ -6,7 +6,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 
 use crate::cpu_trace::{Hit, MAX_ITERATIONS};
-use crate::interface::{Params, HIT_WORDS};
+use crate::interface::{flags, hit_flags, Params, HIT_WORDS, NO_ROOT};
 use crate::octree::transform::Transform;
 use crate::octree::{AttributeKind, Octree};
 use crate::render::{CounterSums, Frame, RayGen, RenderOptions, Shade, BEAM_BLOCK, BEAM_LOD};
@@ -14,7 +14,7 @@ use crate::render::{CounterSums, Frame, RayGen, RenderOptions, Shade, BEAM_BLOCK
 /// What the shader needs to know of an octree besides its words.
 #[derive(Clone, Copy, Debug)]
 pub struct OctreeFacts {
-    /// Dword address of the root descriptor; `u32::MAX` for an empty octree.
+    /// Dword address of the root descriptor; [`NO_ROOT`] for an empty octree.
     pub root: u32,
     /// `Params::attributes`.
     pub attributes: u32,
@@ -25,7 +25,7 @@ pub struct OctreeFacts {
 impl OctreeFacts {
     pub fn of(octree: &Octree) -> OctreeFacts {
         OctreeFacts {
-            root: octree.root.unwrap_or(u32::MAX),
+            root: octree.root.unwrap_or(NO_ROOT),
             attributes: match (octree.attributes, octree.uniform_color) {
                 (AttributeKind::None, _) => 0,
                 (AttributeKind::Dxt, None) => 1,
@@ -113,10 +113,14 @@ pub fn frame_setup(
         origin_size: center.origin_size,
         width: w,
         height: h,
-        flags: opts.contours as u32
-            | (opts.beam as u32) << 1
-            | (shaded as u32) << 2
-            | ((shade == Shade::Normal) as u32) << 3,
+        flags: if opts.contours { flags::CONTOURS } else { 0 }
+            | if opts.beam { flags::BEAM } else { 0 }
+            | if shaded { flags::COLORS } else { 0 }
+            | if shade == Shade::Normal {
+                flags::NORMAL_COLORS
+            } else {
+                0
+            },
         max_iterations: MAX_ITERATIONS,
         dir_size: center.dir_size,
         beam_dir_size: beam.dir_size,
@@ -159,8 +163,8 @@ pub fn decode_hits(words: &[u32], setup: &FrameSetup, beam: bool, seconds: f64) 
         .chunks_exact(HIT_WORDS)
         .map(|r| {
             counters.iterations += r[6] as u64;
-            capped += (r[7] >> 1 & 1) as u64;
-            (r[7] & 1 != 0).then(|| Hit {
+            capped += (r[7] & hit_flags::CAPPED != 0) as u64;
+            (r[7] & hit_flags::HIT != 0).then(|| Hit {
                 t: f32::from_bits(r[0]),
                 pos: Vec3::new(
                     f32::from_bits(r[1]),

@@ -246,7 +246,7 @@ impl VulkanTracer {
             Vec::new()
         };
         let dirty_pages = if stale { &all[..] } else { dirty_pages };
-        self.facts.root = octree.root.unwrap_or(u32::MAX);
+        self.facts.root = octree.root.unwrap_or(crate::interface::NO_ROOT);
         let split = frame::dirty_runs(dirty_pages, octree.words.len(), chunk);
         if split.is_empty() {
             self.stale = false;

@@ -572,7 +572,7 @@ impl WgpuTracer {
             Vec::new()
         };
         let dirty_pages = if stale { &all[..] } else { dirty_pages };
-        self.facts.root = octree.root.unwrap_or(u32::MAX);
+        self.facts.root = octree.root.unwrap_or(crate::interface::NO_ROOT);
         let runs = frame::dirty_runs(dirty_pages, octree.words.len(), chunk);
         let (device, queue, words) = (&self.device, &self.queue, &self.words);
         scoped(device, "updating the octree", || {
