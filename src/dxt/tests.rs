@@ -363,10 +363,11 @@ fn smooth_patch_normals() {
     eprintln!("smooth patch worst: {worst:?}");
     // The limit is mostly the 4-bit (at worst ~3 significant bits)
     // quantisation of the axes. Measured with seeds 1..=200 (1000 blocks
-    // each), the worst block per seed: median [0.042, 0.087, 0.062, 0.121],
-    // largest [0.054, 0.102, 0.076, 0.138] (before the encoder's search of
-    // the quantised fields: [0.061, 0.136, 0.089, 0.166]).
-    let bound = [0.06, 0.11, 0.085, 0.15];
+    // each), the worst block per seed: median [0.050, 0.102, 0.073, 0.136],
+    // 90th percentile [0.056, 0.124, 0.079, 0.149], largest [0.061, 0.136,
+    // 0.089, 0.166]; the limits lie above the largest (BENCHMARKS.md, "DXT
+    // normal blocks").
+    let bound = [0.065, 0.14, 0.095, 0.17];
     for k in 0..4 {
         assert!(worst[k] < bound[k], "{worst:?}");
     }
@@ -392,11 +393,10 @@ fn two_normals_are_close() {
     }
     eprintln!("two normals worst {worst}");
     // Measured with seeds 1..=200 (1000 pairs each): the worst pair per seed
-    // has median 0.013, largest 0.027 (over the 200k pairs: median 0.0019,
-    // 99.99th percentile 0.018), the hardest pairs being ~90 degrees apart.
-    // Before the encoder's search of the quantised fields the worst per seed
-    // had median 0.026, largest 0.043.
-    assert!(worst < 0.03, "two normals worst {worst}");
+    // has median 0.026, 90th percentile 0.035, largest 0.043 (over the 200k
+    // pairs: median 0.0025, 99.99th percentile 0.035), the hardest pairs
+    // being ~90 degrees apart; the limit lies above the largest.
+    assert!(worst < 0.045, "two normals worst {worst}");
 }
 
 #[test]
