@@ -9,7 +9,7 @@
 use ::gltf as gl;
 use gl::accessor::{DataType, Dimensions};
 use gl::mesh::{Mode, Semantic};
-use glam::{Affine2, DVec3, Mat3, Mat4, Vec2, Vec3, Vec4};
+use glam::{Affine2, DMat3, DMat4, DVec4, Mat4, Vec2, Vec3, Vec4};
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -293,6 +293,73 @@ struct ImageJob {
     wrap_t: Wrap,
 }
 
+/// A node's local transform as the file writes it. The `gltf` crate stores node transforms as
+/// f32, which cannot place a node 1e7 units from the origin to better than a unit, so they are
+/// read again from the JSON text in f64.
+#[derive(serde::Deserialize)]
+struct RawNode {
+    matrix: Option<[f64; 16]>,
+    translation: Option<[f64; 3]>,
+    rotation: Option<[f64; 4]>,
+    scale: Option<[f64; 3]>,
+}
+
+#[derive(serde::Deserialize)]
+struct RawNodes {
+    #[serde(default)]
+    nodes: Vec<RawNode>,
+}
+
+impl RawNode {
+    /// The local matrix: `matrix` when present (column-major), else `T * R * S`. The rotation
+    /// quaternion is used as written (glTF requires a unit quaternion), with the same formula
+    /// the `gltf` crate uses, so only the precision changes.
+    fn matrix(&self) -> DMat4 {
+        if let Some(m) = &self.matrix {
+            return DMat4::from_cols_array(m);
+        }
+        let [tx, ty, tz] = self.translation.unwrap_or([0.0; 3]);
+        let [x, y, z, w] = self.rotation.unwrap_or([0.0, 0.0, 0.0, 1.0]);
+        let [sx, sy, sz] = self.scale.unwrap_or([1.0; 3]);
+        let (x2, y2, z2) = (x + x, y + y, z + z);
+        let (xx, xy, xz) = (x2 * x, x2 * y, x2 * z);
+        let (yy, yz, zz) = (y2 * y, y2 * z, z2 * z);
+        let (wx, wy, wz) = (x2 * w, y2 * w, z2 * w);
+        DMat4::from_cols(
+            DVec4::new(1.0 - yy - zz, xy + wz, xz - wy, 0.0) * sx,
+            DVec4::new(xy - wz, 1.0 - xx - zz, yz + wx, 0.0) * sy,
+            DVec4::new(xz + wy, yz - wx, 1.0 - xx - yy, 0.0) * sz,
+            DVec4::new(tx, ty, tz, 1.0),
+        )
+    }
+}
+
+/// The JSON text of a `.gltf` file or of a GLB's JSON chunk.
+fn json_text(bytes: &[u8]) -> Result<std::borrow::Cow<'_, [u8]>, String> {
+    if bytes.starts_with(b"glTF") {
+        gl::binary::Glb::from_slice(bytes)
+            .map(|g| g.json)
+            .map_err(|e| e.to_string())
+    } else {
+        Ok(bytes.into())
+    }
+}
+
+/// Every node's local transform in f64, read from the JSON text (see [`RawNode`]).
+fn node_matrices(path: &Path, bytes: &[u8], nodes: usize) -> Result<Vec<DMat4>, MeshError> {
+    let json = json_text(bytes).map_err(|e| perr(path, "document", e))?;
+    let raw: RawNodes = serde_json::from_slice(&json)
+        .map_err(|e| perr(path, "document: node transforms", e.to_string()))?;
+    if raw.nodes.len() != nodes {
+        return Err(perr(
+            path,
+            "document: node transforms",
+            format!("{} nodes read, {nodes} expected", raw.nodes.len()),
+        ));
+    }
+    Ok(raw.nodes.iter().map(RawNode::matrix).collect())
+}
+
 /// Parses and validates the document. The `gltf` crate's validation indexes the accessor array
 /// with the unchecked `POSITION` index, and its GLB reader subtracts the header size from the
 /// declared length unchecked, so both are checked here first.
@@ -346,19 +413,22 @@ fn parse_document(path: &Path, bytes: &[u8]) -> Result<(gl::Document, Option<Vec
 pub(crate) fn load(path: &Path, opts: &LoadOptions) -> Result<Mesh, MeshError> {
     let bytes = read_file(path)?;
     let (doc, blob) = parse_document(path, &bytes)?;
+    let nodes = node_matrices(path, &bytes, doc.nodes().len())?;
     drop(bytes);
-    load_document(path, doc, blob, opts)
+    load_document(path, doc, blob, &nodes, opts)
 }
 
 pub(crate) fn load_bytes(path: &Path, bytes: &[u8], opts: &LoadOptions) -> Result<Mesh, MeshError> {
     let (doc, blob) = parse_document(path, bytes)?;
-    load_document(path, doc, blob, opts)
+    let nodes = node_matrices(path, bytes, doc.nodes().len())?;
+    load_document(path, doc, blob, &nodes, opts)
 }
 
 fn load_document(
     path: &Path,
     doc: gl::Document,
     mut blob: Option<Vec<u8>>,
+    node_matrix: &[DMat4],
     opts: &LoadOptions,
 ) -> Result<Mesh, MeshError> {
     let base = parent_dir(path);
@@ -568,10 +638,11 @@ fn load_document(
             doc.nodes().filter(|n| !is_child[n.index()]).collect()
         }
     };
-    let mut stack: Vec<(gl::Node, Mat4, usize)> = roots
+    // The hierarchy is composed in f64, so a node far from the origin places its mesh exactly.
+    let mut stack: Vec<(gl::Node, DMat4, usize)> = roots
         .into_iter()
         .rev()
-        .map(|n| (n, Mat4::IDENTITY, 0))
+        .map(|n| (n, DMat4::IDENTITY, 0))
         .collect();
     let mut visits = 0usize;
     let mut instanced = false;
@@ -584,7 +655,12 @@ fn load_document(
                 "node hierarchy is cyclic or too large",
             ));
         }
-        let world = parent * Mat4::from_cols_array_2d(&node.transform().matrix());
+        // `node_matrix` has one entry per node (checked when it is read).
+        let local = node_matrix
+            .get(node.index())
+            .copied()
+            .unwrap_or_else(|| Mat4::from_cols_array_2d(&node.transform().matrix()).as_dmat4());
+        let world = parent * local;
         if let Some(mesh) = node.mesh() {
             instanced = true;
             emit_mesh(path, &mesh, &node, world, &buffers, &uv_set, &mut b)?;
@@ -604,7 +680,7 @@ fn load_document(
                     path,
                     &mesh,
                     &node,
-                    Mat4::IDENTITY,
+                    DMat4::IDENTITY,
                     &buffers,
                     &uv_set,
                     &mut b,
@@ -621,21 +697,20 @@ fn emit_mesh(
     path: &Path,
     mesh: &gl::Mesh,
     node: &gl::Node,
-    world: Mat4,
+    world: DMat4,
     buffers: &[Vec<u8>],
     uv_sets: &[UvSet],
     b: &mut MeshBuilder,
 ) -> Result<(), MeshError> {
-    let normal_matrix = {
-        let m3 = Mat3::from_mat4(world);
-        let det = m3.determinant();
-        if det.abs() > 1e-30 && det.is_finite() {
-            m3.inverse().transpose()
-        } else {
-            m3
-        }
-    };
-    let flip = Mat3::from_mat4(world).determinant() < 0.0;
+    let m3 = DMat3::from_mat4(world);
+    let det = m3.determinant();
+    let normal_matrix = if det.abs() > 1e-30 && det.is_finite() {
+        m3.inverse().transpose()
+    } else {
+        m3
+    }
+    .as_mat3();
+    let flip = det < 0.0;
     for prim in mesh.primitives() {
         let element = match mesh.name() {
             Some(n) => format!(
@@ -783,16 +858,14 @@ fn emit_mesh(
                 t.swap(1, 2);
             }
         }
-        let world_d = world.as_dmat4();
-        let world_pos: Vec<DVec3> = positions
-            .iter()
-            .map(|&p| world_d.transform_point3(p.as_dvec3()))
-            .collect();
-        if let Some(i) = world_pos.iter().position(|p| !p.is_finite()) {
+        // Transformed as they are pushed (here only checked), so the f64 vertex data exists
+        // once, in the builder.
+        let world_pos = |i: usize| world.transform_point3(positions[i].as_dvec3());
+        if let Some(i) = (0..n).find(|&i| !world_pos(i).is_finite()) {
             return Err(MeshError::NonFinite {
                 file: path.to_path_buf(),
                 element: format!("{element}: POSITION {i} (after the node transform)"),
-                value: format!("{}", world_pos[i]),
+                value: format!("{}", world_pos(i)),
             });
         }
         if b.positions.len() + 3 * tris.len().max(n) > u32::MAX as usize {
@@ -806,7 +879,7 @@ fn emit_mesh(
                 let base = b.positions.len() as u32;
                 for i in 0..n {
                     let nn = (normal_matrix * nrm[i]).normalize_or_zero();
-                    b.push_vertex(world_pos[i], nn, uv(i as u32));
+                    b.push_vertex(world_pos(i), nn, uv(i as u32));
                     if colored {
                         b.colors.push(color(i as u32));
                     }
@@ -824,7 +897,7 @@ fn emit_mesh(
                         if colored {
                             b.colors.push(color(i));
                         }
-                        b.push_vertex(world_pos[i as usize], Vec3::ZERO, uv(i))
+                        b.push_vertex(world_pos(i as usize), Vec3::ZERO, uv(i))
                     });
                     b.triangles.push(Triangle { v, material });
                 }

@@ -11,13 +11,16 @@
 //!   applied to the UVs as they are read); `COLOR_0` (float or normalised integer RGB/RGBA,
 //!   linear, multiplying the base colour and texture); `baseColorFactor`, `baseColorTexture` with
 //!   its sampler's wrap modes, `alphaMode`/`alphaCutoff`. Other textures (normal, ORM, emissive)
-//!   are not decoded. Node transforms are f32 in the `gltf` crate; they are applied in f64.
+//!   are not decoded. Node transforms (`matrix`, or `translation`/`rotation`/`scale`) are read
+//!   from the JSON text in f64 (the `gltf` crate keeps them as f32) and composed in f64, so a
+//!   node 1e7 units from the origin places its mesh to the precision the file writes.
 //!   `KHR_mesh_quantization` works
 //!   (integer attributes are read); compressed geometry (Draco, meshopt) is rejected.
-//! * **Wavefront OBJ + MTL** (`.obj`) through `tobj`: `Kd`, `map_Kd`, `d` (or `Tr` as `1 - Tr`
-//!   when `d` is absent) and `map_d`; positions in f64; quads and n-gons are triangulated
-//!   exactly (see below). The MTL parser is our own (tobj's panics on short `Kd` lines and keeps texture
-//!   options in the file name); it understands `-clamp on` and skips the other `-option`s. A
+//! * **Wavefront OBJ + MTL** (`.obj`), own parser: `Kd`, `map_Kd`, `d` (or `Tr` as `1 - Tr`
+//!   when `d` is absent) and `map_d`; positions in f64, read straight into the mesh (one f64
+//!   copy of the vertex data; `tobj` kept two, and more than that again in face lists); quads
+//!   and n-gons are triangulated exactly (see below). The MTL parser understands `-clamp on` and
+//!   skips the other `-option`s. A
 //!   pre-pass checks every face index first, so errors name the line and face
 //!   (`scene.obj: line 9: face 4: vertex index 2001 out of range (2000 vertices)`).
 //! * **PLY** (`.ply`): ASCII, binary little- and big-endian, hand-written parser: `x y z`,
@@ -64,7 +67,7 @@
 //!   [`LoadOptions::strict`] is set; a missing glTF buffer is always an error.
 //!
 //! No input makes the loaders panic: every count read from a file is checked against the file
-//! size before anything is allocated from it, the known panics of the `gltf` and `tobj` crates
+//! size before anything is allocated from it, the known panics of the `gltf` crate
 //! are avoided by checking their input first, and all errors are [`MeshError`]s that name the
 //! file and the offending element. As a last line of defence [`load`] also catches panics.
 

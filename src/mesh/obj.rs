@@ -1,18 +1,20 @@
-//! Wavefront OBJ (geometry through `tobj`) and MTL (own parser).
+//! Wavefront OBJ and MTL, both parsed here.
 //!
-//! `tobj` runs in multi-index mode with positions in f64 and without triangulation: faces with
-//! more than three vertices are triangulated exactly by [`super::polygon`] (convex ones as a
-//! fan from the first vertex, as before; non-convex ones by constrained Delaunay
-//! triangulation); points and two-vertex lines are ignored. We then build one vertex per distinct
-//! (position, texcoord, normal) triple. When `tobj` rejects the file, a second, diagnostic pass
-//! over the text finds the offending line so the error can name it. The file is read as lossy
-//! UTF-8, so Latin-1 comments and names do not make the load fail.
+//! The geometry is read in two passes over the text (after [`scan`] has checked every face
+//! index). The first puts every `v` line straight into the mesh's f64 position array and `vt`/`vn`
+//! into f32 arrays; the second reads the faces and builds one vertex per distinct (position,
+//! texcoord, normal) triple within a model (faces between `o`/`g` lines and material changes),
+//! reusing the position's own slot for the first triple and appending a vertex only for the
+//! others. So the reader holds one copy of the positions in f64 (`tobj`, used before, held two,
+//! plus a face list several times larger than the vertex data). Faces with more than three
+//! vertices are triangulated exactly by [`super::polygon`] (convex ones as a fan from the first
+//! vertex, as before; non-convex ones by constrained Delaunay triangulation); points and
+//! two-vertex lines are ignored. Errors name the line. The file is read as lossy UTF-8, so
+//! Latin-1 comments and names do not make the load fail.
 
 use glam::{DVec3, Vec2, Vec3, Vec4};
 use rayon::prelude::*;
-use std::cell::RefCell;
 use std::collections::HashMap;
-use std::io::Cursor;
 use std::path::{Path, PathBuf};
 
 use super::texture::{decode_texture, TexKind, Texture};
@@ -55,33 +57,34 @@ pub(crate) fn load_bytes(path: &Path, bytes: &[u8], opts: &LoadOptions) -> Resul
     let text = String::from_utf8_lossy(bytes);
     let dir = parent_dir(path);
     let mut usemtl = Vec::new();
-    if let Some(e) = scan(path, &text, false, Some(&mut usemtl)) {
-        return Err(e);
+    let counts = scan(path, &text, false, Some(&mut usemtl))?;
+    if counts.v > u32::MAX as usize {
+        return Err(parse_err(
+            path,
+            "file".into(),
+            format!(
+                "{} vertices exceed the supported maximum of 2^32 - 1",
+                counts.v
+            ),
+        ));
     }
-    let state = RefCell::new(MtlState::default());
-    // The struct update keeps this compiling when tobj's optional features add fields.
-    #[allow(clippy::needless_update)]
-    let tobj_opts = tobj::LoadOptions {
-        // Polygons are triangulated by MeshBuilder::push_polygon (exactly, see polygon.rs).
-        triangulate: false,
-        single_index: false,
-        ignore_points: true,
-        ignore_lines: true,
-        ..Default::default()
-    };
-    let loaded = tobj::load_obj_buf(&mut Cursor::new(text.as_bytes()), &tobj_opts, |p| {
-        load_mtllib(path, &dir, p, opts, &state)
-    });
-    let state = state.into_inner();
+    let mut b = MeshBuilder::new(path);
+    let attrs = read_vertices(path, &text, counts, &mut b)?;
+    let mut state = MtlState::default();
+    read_faces(path, &text, &dir, opts, &attrs, &mut state, &mut b)?;
+    drop(attrs);
     if let Some(e) = state.error {
         return Err(e);
     }
-    let (models, _) = loaded.map_err(|e| diagnose(path, &text, e))?;
+    if b.positions.iter().any(|v| !v.is_finite()) {
+        return Err(diagnose_nonfinite(path, &text));
+    }
 
-    let mut b = MeshBuilder::new(path);
+    // Materials are added once all MTL files are read; the polygon warnings that came up while
+    // the faces were read follow the material warnings, as they did when tobj read the faces.
+    let polygon_warnings = std::mem::take(&mut b.report.warnings);
     b.report.warnings.extend(state.warnings);
     add_materials(&mut b, &state.materials, opts)?;
-    let material_count = state.materials.len();
     for name in usemtl {
         if !state.materials.iter().any(|m| m.name == name) {
             b.warn(format!(
@@ -90,107 +93,298 @@ pub(crate) fn load_bytes(path: &Path, bytes: &[u8], opts: &LoadOptions) -> Resul
             ));
         }
     }
-
-    // Each model is dropped once copied, so its f64 positions are not held twice for long.
-    for model in models {
-        let m = &model.mesh;
-        if m.positions.iter().any(|v| !v.is_finite()) {
-            return Err(diagnose_nonfinite(path, &text));
-        }
-        let material = match m.material_id {
-            Some(id) if id < material_count => id as u32,
-            _ => b.default_material(),
-        };
-        let np = m.positions.len() / 3;
-        let pos = |i: u32| -> DVec3 {
-            let i = i as usize * 3;
-            match m.positions.get(i..i + 3) {
-                Some(p) => DVec3::new(p[0], p[1], p[2]),
-                None => DVec3::NAN, // cannot happen with tobj's output; rejected by finish()
-            }
-        };
-        let has_uv = !m.texcoords.is_empty() && m.texcoord_indices.len() == m.indices.len();
-        let has_n = !m.normals.is_empty() && m.normal_indices.len() == m.indices.len();
-        // Corner c of the model -> builder vertex.
-        let mut corner = Vec::with_capacity(m.indices.len());
-        if !has_uv && !has_n {
-            let base = b.positions.len() as u32;
-            for i in 0..np as u32 {
-                b.push_vertex(pos(i), Vec3::ZERO, Vec2::ZERO);
-            }
-            corner.extend(m.indices.iter().map(|&i| base + i));
-        } else {
-            let mut map: HashMap<(u32, u32, u32), u32> = HashMap::with_capacity(m.indices.len());
-            for (c, &vi) in m.indices.iter().enumerate() {
-                let ti = if has_uv {
-                    m.texcoord_indices[c]
-                } else {
-                    u32::MAX
-                };
-                let ni = if has_n { m.normal_indices[c] } else { u32::MAX };
-                let idx = *map.entry((vi, ti, ni)).or_insert_with(|| {
-                    let uv = m
-                        .texcoords
-                        .get(ti as usize * 2..ti as usize * 2 + 2)
-                        .map_or(Vec2::ZERO, |t| Vec2::new(t[0] as f32, 1.0 - t[1] as f32));
-                    let n = m
-                        .normals
-                        .get(ni as usize * 3..ni as usize * 3 + 3)
-                        .map_or(Vec3::ZERO, |n| {
-                            Vec3::new(n[0] as f32, n[1] as f32, n[2] as f32)
-                        });
-                    b.push_vertex(pos(vi), n, uv)
-                });
-                corner.push(idx);
-            }
-        }
-        // Faces: tobj leaves face_arities empty when every face is a triangle.
-        if m.face_arities.is_empty() {
-            for t in corner.chunks_exact(3) {
-                b.triangles.push(Triangle {
-                    v: [t[0], t[1], t[2]],
-                    material,
-                });
-            }
-        } else {
-            let mut start = 0usize;
-            for (f, &arity) in m.face_arities.iter().enumerate() {
-                let end = start + arity as usize;
-                let Some(face) = corner.get(start..end) else {
-                    break; // cannot happen with tobj's output
-                };
-                start = end;
-                if face.len() >= 3 {
-                    b.push_polygon(face, material, &format!("'{}' face {}", model.name, f + 1));
-                }
-            }
+    b.report.warnings.extend(polygon_warnings);
+    if b.triangles.iter().any(|t| t.material == NO_MATERIAL) {
+        let d = b.default_material();
+        for t in b.triangles.iter_mut().filter(|t| t.material == NO_MATERIAL) {
+            t.material = d;
         }
     }
     b.finish()
 }
 
-/// tobj's material loader callback: resolves, reads and parses one `mtllib` argument.
+/// Material of the faces read before any `usemtl` names a loaded material; replaced by the
+/// builder's default material once the MTL materials are in place.
+const NO_MATERIAL: u32 = u32::MAX;
+
+/// Texture coordinates and normals as the file lists them (f32: they are stored as f32).
+struct Attributes {
+    vt: Vec<Vec2>,
+    vn: Vec<Vec3>,
+}
+
+/// First pass: every `v` line straight into the builder's f64 position array (in file order,
+/// so vertex `i` of the file is builder vertex `i`), `vt` and `vn` into f32 arrays. The builder
+/// holds the only f64 copy of the positions; the second pass ([`read_faces`]) adds vertices only
+/// where one position needs several texture coordinates or normals.
+fn read_vertices(
+    path: &Path,
+    text: &str,
+    counts: Counts,
+    b: &mut MeshBuilder,
+) -> Result<Attributes, MeshError> {
+    b.positions.reserve_exact(counts.v);
+    b.normals.reserve_exact(counts.v);
+    b.uvs.reserve_exact(counts.v);
+    let mut attrs = Attributes {
+        vt: Vec::with_capacity(counts.vt),
+        vn: Vec::with_capacity(counts.vn),
+    };
+    let fail = |line: usize, what: &str| {
+        scan(path, text, true, None).err().unwrap_or_else(|| {
+            parse_err(path, format!("line {line}"), format!("cannot parse {what}"))
+        })
+    };
+    for (i, line) in text.lines().enumerate() {
+        let mut words = line.split_whitespace();
+        match words.next() {
+            Some("v") => {
+                let p = parse_position(&mut words).ok_or_else(|| fail(i + 1, "the position"))?;
+                b.push_vertex(p, Vec3::ZERO, Vec2::ZERO);
+            }
+            Some("vt") => {
+                let [u, v] = parse_floats::<2>(&mut words)
+                    .ok_or_else(|| fail(i + 1, "the texture coordinate"))?;
+                attrs.vt.push(Vec2::new(u as f32, 1.0 - v as f32));
+            }
+            Some("vn") => {
+                let [x, y, z] =
+                    parse_floats::<3>(&mut words).ok_or_else(|| fail(i + 1, "the normal"))?;
+                attrs.vn.push(Vec3::new(x as f32, y as f32, z as f32));
+            }
+            _ => {}
+        }
+    }
+    Ok(attrs)
+}
+
+/// The first `N` words as numbers (further words are ignored).
+fn parse_floats<const N: usize>(words: &mut std::str::SplitWhitespace) -> Option<[f64; N]> {
+    let mut out = [0.0; N];
+    for c in &mut out {
+        *c = words.next()?.parse().ok()?;
+    }
+    Some(out)
+}
+
+/// `v x y z`, `v x y z w` (divided by `w`, which must not be zero) or `v x y z r g b` (the
+/// colour is not used).
+fn parse_position(words: &mut std::str::SplitWhitespace) -> Option<DVec3> {
+    let p = DVec3::from_array(parse_floats::<3>(words)?);
+    let Some(first) = words.next() else {
+        return Some(p);
+    };
+    match (words.next(), words.next()) {
+        (None, _) => {
+            let w: f64 = first.parse().ok()?;
+            (w != 0.0).then(|| p / w)
+        }
+        (Some(_), None) => None,
+        (Some(_), Some(_)) => words.next().is_none().then_some(p),
+    }
+}
+
+/// Second pass: faces, groups, `mtllib` and `usemtl`, in file order.
+///
+/// One builder vertex per distinct (position, texture coordinate, normal) triple within a model
+/// (a run of faces between `o`/`g` lines and material changes, as tobj split the file): the
+/// first triple that uses a position takes the position's own vertex, any other triple gets a
+/// new vertex appended with a copy of the position. Positions no face uses are removed at the
+/// end, in place.
+#[allow(clippy::too_many_arguments)]
+fn read_faces(
+    path: &Path,
+    text: &str,
+    dir: &Path,
+    opts: &LoadOptions,
+    attrs: &Attributes,
+    state: &mut MtlState,
+    b: &mut MeshBuilder,
+) -> Result<(), MeshError> {
+    let n_raw = b.positions.len();
+    // For each position of the file: the (model, texcoord, normal) that owns its vertex.
+    const FREE: [u32; 3] = [u32::MAX; 3];
+    let mut owner: Vec<[u32; 3]> = vec![FREE; n_raw];
+    let mut extra: HashMap<(u32, u32, u32), u32> = HashMap::new();
+    let mut mat_map: HashMap<String, usize> = HashMap::new();
+    let (mut nv, mut nvt, mut nvn) = (0usize, 0usize, 0usize);
+    let mut model = 0u32;
+    let mut model_name = String::new();
+    let mut model_has_faces = false;
+    let mut model_face = 0usize;
+    let mut material: Option<usize> = None;
+    let mut face: Vec<u32> = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let mut words = line.split_whitespace();
+        let Some(key) = words.next() else { continue };
+        match key {
+            "v" => nv += 1,
+            "vt" => nvt += 1,
+            "vn" => nvn += 1,
+            "f" | "l" => {
+                model_has_faces = true;
+                if key == "l" {
+                    continue;
+                }
+                face.clear();
+                for corner in words {
+                    let (vi, ti, ni) = resolve_corner(corner, nv, nvt, nvn).ok_or_else(|| {
+                        parse_err(
+                            path,
+                            format!("line {}", i + 1),
+                            format!("malformed corner '{corner}'"),
+                        )
+                    })?;
+                    let key = [model, ti, ni];
+                    let o = &mut owner[vi as usize];
+                    let id = if *o == FREE || *o == key {
+                        if *o == FREE {
+                            *o = key;
+                            if let Some(&n) = attrs.vn.get(ni as usize) {
+                                b.normals[vi as usize] = n;
+                            }
+                            if let Some(&t) = attrs.vt.get(ti as usize) {
+                                b.uvs[vi as usize] = t;
+                            }
+                        }
+                        vi
+                    } else if let Some(&id) = extra.get(&(vi, ti, ni)) {
+                        id
+                    } else {
+                        if b.positions.len() >= u32::MAX as usize {
+                            return Err(parse_err(
+                                path,
+                                format!("line {}", i + 1),
+                                "more than 2^32 - 1 vertices",
+                            ));
+                        }
+                        let n = attrs.vn.get(ni as usize).copied().unwrap_or(Vec3::ZERO);
+                        let t = attrs.vt.get(ti as usize).copied().unwrap_or(Vec2::ZERO);
+                        let id = b.push_vertex(b.positions[vi as usize], n, t);
+                        extra.insert((vi, ti, ni), id);
+                        id
+                    };
+                    face.push(id);
+                }
+                if face.len() < 3 {
+                    continue; // points and two-vertex lines are ignored
+                }
+                model_face += 1;
+                let material = material.map_or(NO_MATERIAL, |m| m as u32);
+                if face.len() == 3 {
+                    b.triangles.push(Triangle {
+                        v: [face[0], face[1], face[2]],
+                        material,
+                    });
+                } else {
+                    b.push_polygon(
+                        &face,
+                        material,
+                        &format!("'{model_name}' face {model_face}"),
+                    );
+                }
+            }
+            "o" | "g" => {
+                if model_has_faces {
+                    (model, model_has_faces, model_face) = (model.wrapping_add(1), false, 0);
+                    extra.clear();
+                }
+                model_name = line.trim_start()[1..].trim().to_string();
+                if model_name.is_empty() {
+                    model_name = "unnamed_object".to_string();
+                }
+            }
+            "mtllib" => {
+                let name = line.trim_start()["mtllib".len()..].trim();
+                for m in load_mtllib(path, dir, name, opts, state) {
+                    mat_map.insert(m.name.clone(), state.materials.len());
+                    state.materials.push(m);
+                }
+            }
+            "usemtl" => {
+                let name = line.trim_start()["usemtl".len()..].trim();
+                let new = mat_map.get(name).copied();
+                if new != material && model_has_faces {
+                    (model, model_has_faces, model_face) = (model.wrapping_add(1), false, 0);
+                    extra.clear();
+                }
+                material = new;
+            }
+            _ => {}
+        }
+    }
+    // Remove the positions no face uses (they would widen nothing, but the mesh keeps only
+    // vertices its triangles use), keeping the order of the rest.
+    if owner.iter().any(|o| *o == FREE) {
+        let n = b.positions.len();
+        let mut remap: Vec<u32> = Vec::with_capacity(n);
+        let mut kept = 0u32;
+        for k in 0..n {
+            remap.push(kept);
+            if k >= n_raw || owner[k] != FREE {
+                b.positions[kept as usize] = b.positions[k];
+                b.normals[kept as usize] = b.normals[k];
+                b.uvs[kept as usize] = b.uvs[k];
+                kept += 1;
+            }
+        }
+        for v in [&mut b.positions] {
+            v.truncate(kept as usize);
+        }
+        b.normals.truncate(kept as usize);
+        b.uvs.truncate(kept as usize);
+        for t in &mut b.triangles {
+            t.v = t.v.map(|k| remap[k as usize]);
+        }
+    }
+    Ok(())
+}
+
+/// A face corner `v`, `v/t`, `v//n` or `v/t/n` (1-based, or negative: relative to the count so
+/// far) as 0-based indices; `u32::MAX` for a missing texture coordinate or normal. `scan` has
+/// already checked every corner, so `None` does not happen for a file that got here.
+fn resolve_corner(corner: &str, nv: usize, nvt: usize, nvn: usize) -> Option<(u32, u32, u32)> {
+    let mut out = [u32::MAX; 3];
+    for (k, part) in corner.split('/').enumerate() {
+        let count = [nv, nvt, nvn].get(k).copied()?;
+        if part.is_empty() {
+            if k == 0 {
+                return None;
+            }
+            continue;
+        }
+        let x: i64 = part.parse().ok()?;
+        let r = if x < 0 {
+            (count as i64).checked_add(x)?
+        } else {
+            x - 1
+        };
+        if r < 0 || r >= count as i64 {
+            return None;
+        }
+        out[k] = u32::try_from(r).ok()?;
+    }
+    Some((out[0], out[1], out[2]))
+}
+
+/// One `mtllib` line: resolves, reads and parses its MTL files. Returns their materials (in
+/// order); warnings, and in strict mode the first missing file as an error, go to `st`.
 fn load_mtllib(
     obj: &Path,
     dir: &Path,
-    requested: &Path,
+    raw: &str,
     opts: &LoadOptions,
-    state: &RefCell<MtlState>,
-) -> tobj::MTLLoadResult {
-    let raw = requested.to_string_lossy().to_string();
-    let mut st = state.borrow_mut();
-    // `mtllib a.mtl b.mtl` reaches us as one name; split it when the whole does not exist.
-    let names: Vec<String> = match resolve_reference(dir, &raw) {
-        Ok(_) => vec![raw.clone()],
-        Err(_) if raw.split_whitespace().count() > 1 => {
-            raw.split_whitespace().map(str::to_string).collect()
-        }
-        Err(_) => vec![raw.clone()],
+    st: &mut MtlState,
+) -> Vec<MtlMaterial> {
+    // `mtllib a.mtl b.mtl` names two files, unless the whole names one that exists.
+    let names: Vec<&str> = match resolve_reference(dir, raw) {
+        Ok(_) => vec![raw],
+        Err(_) if raw.split_whitespace().count() > 1 => raw.split_whitespace().collect(),
+        Err(_) => vec![raw],
     };
-    let mut result: tobj::MTLLoadResult = Ok((Vec::new(), Default::default()));
-    let mut loaded_any = false;
+    let mut out = Vec::new();
     for name in names {
-        let read = match resolve_reference(dir, &name) {
+        let read = match resolve_reference(dir, name) {
             Ok(p) => std::fs::read(&p)
                 .map(|b| (p.clone(), b))
                 .map_err(|e| (p, e.to_string())),
@@ -199,18 +393,7 @@ fn load_mtllib(
         match read {
             Ok((mtl_path, bytes)) => {
                 let text = String::from_utf8_lossy(&bytes);
-                let parsed = parse_mtl(&text, &mtl_path, &mut st.warnings);
-                if let Ok((mats, map)) = &mut result {
-                    for m in parsed {
-                        map.insert(m.name.clone(), mats.len());
-                        mats.push(tobj::Material {
-                            name: m.name.clone(),
-                            ..Default::default()
-                        });
-                        st.materials.push(m);
-                    }
-                }
-                loaded_any = true;
+                out.extend(parse_mtl(&text, &mtl_path, &mut st.warnings));
             }
             Err((p, msg)) => {
                 if opts.strict {
@@ -234,11 +417,7 @@ fn load_mtllib(
             }
         }
     }
-    if loaded_any {
-        result
-    } else {
-        Err(tobj::LoadError::OpenFileFailed)
-    }
+    out
 }
 
 /// Parses MTL text. Unknown statements are ignored; malformed values become warnings.
@@ -485,18 +664,23 @@ fn parse_err(path: &Path, element: String, message: impl Into<String>) -> MeshEr
     }
 }
 
-/// Checks the face lines of the file: every index must parse and be in range. With `full`, the
-/// `v`/`vt`/`vn` lines are parsed too (only done to explain a tobj error). Returns the first
-/// problem found.
-///
-/// The cheap variant runs before tobj, which does unchecked arithmetic on face indices (and so
-/// panics on overflow in debug builds) and gives no position in its errors.
+/// Numbers of `v`, `vt` and `vn` lines.
+#[derive(Clone, Copy)]
+struct Counts {
+    v: usize,
+    vt: usize,
+    vn: usize,
+}
+
+/// Checks the face lines of the file: every index must parse and be in range, and counts the
+/// vertex lines. With `full`, the `v`/`vt`/`vn` lines are parsed too (only done to explain a
+/// parse error with the line's number). Returns the first problem found.
 fn scan(
     path: &Path,
     text: &str,
     full: bool,
     mut usemtl: Option<&mut Vec<String>>,
-) -> Option<MeshError> {
+) -> Result<Counts, MeshError> {
     let (mut nv, mut nvt, mut nvn, mut nf) = (0usize, 0usize, 0usize, 0usize);
     let floats = |words: std::str::SplitWhitespace, n: usize| {
         let mut k = 0;
@@ -520,21 +704,21 @@ fn scan(
                 }
                 let rest: Vec<&str> = words.clone().collect();
                 if !floats(words, 3) {
-                    return Some(parse_err(
+                    return Err(parse_err(
                         path,
                         format!("line {ln}: vertex {nv}"),
                         "cannot parse position (expected 3 numbers)",
                     ));
                 }
                 if rest.len() == 4 && rest[3].parse::<f32>() == Ok(0.0) {
-                    return Some(parse_err(
+                    return Err(parse_err(
                         path,
                         format!("line {ln}: vertex {nv}"),
                         "w is zero",
                     ));
                 }
                 if rest.len() == 5 || rest.len() > 6 {
-                    return Some(parse_err(
+                    return Err(parse_err(
                         path,
                         format!("line {ln}: vertex {nv}"),
                         "expected x y z [w] or x y z r g b",
@@ -544,7 +728,7 @@ fn scan(
             "vt" => {
                 nvt += 1;
                 if full && !floats(words, 2) {
-                    return Some(parse_err(
+                    return Err(parse_err(
                         path,
                         format!("line {ln}: texture coordinate {nvt}"),
                         "cannot parse (expected u v)",
@@ -554,7 +738,7 @@ fn scan(
             "vn" => {
                 nvn += 1;
                 if full && !floats(words, 3) {
-                    return Some(parse_err(
+                    return Err(parse_err(
                         path,
                         format!("line {ln}: normal {nvn}"),
                         "cannot parse (expected 3 numbers)",
@@ -580,7 +764,7 @@ fn scan(
                         parts += 1;
                         if part.is_empty() {
                             if k == 0 || k > 2 {
-                                return Some(parse_err(
+                                return Err(parse_err(
                                     path,
                                     element(),
                                     format!("malformed corner '{corner}'"),
@@ -589,7 +773,7 @@ fn scan(
                             continue;
                         }
                         let Ok(x) = part.parse::<i64>() else {
-                            return Some(parse_err(
+                            return Err(parse_err(
                                 path,
                                 element(),
                                 format!("malformed corner '{corner}'"),
@@ -606,7 +790,7 @@ fn scan(
                             Some(x - 1)
                         };
                         if !resolved.is_some_and(|r| r >= 0 && r < count as i64) {
-                            return Some(MeshError::IndexOutOfRange {
+                            return Err(MeshError::IndexOutOfRange {
                                 file: path.to_path_buf(),
                                 element: element(),
                                 what,
@@ -616,7 +800,7 @@ fn scan(
                         }
                     }
                     if parts > 3 {
-                        return Some(parse_err(
+                        return Err(parse_err(
                             path,
                             element(),
                             format!("malformed corner '{corner}'"),
@@ -624,13 +808,13 @@ fn scan(
                     }
                 }
                 if corners == 0 {
-                    return Some(parse_err(path, element(), "face without vertices"));
+                    return Err(parse_err(path, element(), "face without vertices"));
                 }
             }
             "usemtl" => {
                 let name = line.trim_start()["usemtl".len()..].trim();
                 if name.is_empty() {
-                    return Some(parse_err(
+                    return Err(parse_err(
                         path,
                         format!("line {ln}"),
                         "usemtl without a name",
@@ -645,13 +829,11 @@ fn scan(
             _ => {}
         }
     }
-    None
-}
-
-/// Describes why tobj rejected the file, naming the line when the scan finds it.
-fn diagnose(path: &Path, text: &str, err: tobj::LoadError) -> MeshError {
-    scan(path, text, true, None)
-        .unwrap_or_else(|| parse_err(path, "file".into(), format!("OBJ parse error: {err}")))
+    Ok(Counts {
+        v: nv,
+        vt: nvt,
+        vn: nvn,
+    })
 }
 
 /// Finds the first `v` line with a non-finite coordinate.

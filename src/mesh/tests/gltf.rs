@@ -320,3 +320,69 @@ fn gltf_bad_index_and_nan() {
     assert_contains(&load_err(&p, &lenient()), "POSITION 0");
     assert_contains(&load_err(&p, &lenient()), "non-finite");
 }
+
+/// A quad (triangle strip) under a parent and a child node whose transforms f32 cannot hold:
+/// the parent's translation is 1e7 + 0.123 etc.; the child is given as a matrix.
+fn far_nodes_gltf(uri: &str) -> String {
+    format!(
+        r#"{{
+  "asset": {{"version": "2.0"}},
+  "scene": 0,
+  "scenes": [{{"nodes": [0]}}],
+  "nodes": [
+    {{"translation": [10000000.123, -20000000.456, 3000000.789], "children": [1]}},
+    {{"matrix": [2, 0, 0, 0,  0, 2, 0, 0,  0, 0, 2, 0,  0.0001, 0.5, 1e9, 1], "mesh": 0}}
+  ],
+  "meshes": [{{"primitives": [{{"attributes": {{"POSITION": 0}}, "mode": 5}}]}}],
+  "buffers": [{{"byteLength": 48, "uri": "{uri}"}}],
+  "bufferViews": [{{"buffer": 0, "byteOffset": 0, "byteLength": 48}}],
+  "accessors": [{{"bufferView": 0, "componentType": 5126, "count": 4, "type": "VEC3",
+                  "min": [0, 0, 0], "max": [1, 1, 0]}}]
+}}"#
+    )
+}
+
+#[test]
+fn gltf_node_transforms_are_read_and_composed_in_f64() {
+    let (tx, ty, tz) = (10000000.123f64, -20000000.456f64, 3000000.789f64);
+    assert_ne!(
+        tx as f32 as f64, tx,
+        "the test needs a translation f32 cannot hold"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let uri = format!(
+        "data:application/octet-stream;base64,{}",
+        base64(&quad_positions())
+    );
+    let p = write(dir.path(), "far.gltf", far_nodes_gltf(&uri));
+    let m = load(&p, &lenient()).unwrap();
+    assert_eq!(m.triangles.len(), 2);
+    // world = T(parent) * M(child): translation (tx + 0.0001, ty + 0.5, tz + 1e9), scale 2.
+    let origin = DVec3::new(tx + 0.0001, ty + 0.5, tz + 1e9);
+    let quad = [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]];
+    for p in &m.positions {
+        assert!(
+            quad.iter()
+                .any(|&[x, y]| *p == DVec3::new(2.0 * x + origin.x, 2.0 * y + origin.y, origin.z)),
+            "{p} is not exactly a transformed quad corner"
+        );
+    }
+    assert_eq!(m.bounds.0, origin);
+    assert_eq!(m.bounds.1, origin + DVec3::new(2.0, 2.0, 0.0));
+
+    // The same document as GLB (the JSON chunk is where the transforms are read from).
+    let mut json = far_nodes_gltf(&uri).into_bytes();
+    while json.len() % 4 != 0 {
+        json.push(b' ');
+    }
+    let mut glb = Vec::new();
+    glb.extend(b"glTF");
+    glb.extend(2u32.to_le_bytes());
+    glb.extend(((12 + 8 + json.len()) as u32).to_le_bytes());
+    glb.extend((json.len() as u32).to_le_bytes());
+    glb.extend(b"JSON");
+    glb.extend(&json);
+    let p = write(dir.path(), "far.glb", glb);
+    let g = load(&p, &lenient()).unwrap();
+    assert_eq!(g.positions, m.positions);
+}

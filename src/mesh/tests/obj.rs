@@ -352,3 +352,59 @@ fn missing_file_and_unknown_extension() {
     let p = write(dir.path(), "x.stl", "solid");
     assert_contains(&load_err(&p, &lenient()), "unsupported file type");
 }
+
+#[test]
+fn obj_positions_are_read_in_place_and_split_only_where_attributes_differ() {
+    let dir = tempfile::tempdir().unwrap();
+    // Vertex 5 is used by no face; vertex 1 is used with two texture coordinates in the first
+    // group and again (same triple) in a second group; vertex 4 only in the second group.
+    let p = write(
+        dir.path(),
+        "split.obj",
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0.5\nv 9 9 9\nvt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\n\
+         g a\nf 1/1 2/2 3/3\nf 1/4 3/3 2/2\ng b\nf 1/1 2/2 4/4\n",
+    );
+    let m = load(&p, &lenient()).unwrap();
+    assert_eq!(m.triangles.len(), 3);
+    // Group a: vertices 1, 2, 3 keep their own slots (file order), 1/4 is appended. Group b:
+    // 1/1 and 2/2 belong to group a, so they are new vertices; 4/4 takes vertex 4's slot.
+    // Vertex 5 is removed and the later vertices move down.
+    let expect = [
+        DVec3::new(0.0, 0.0, 0.0),
+        DVec3::new(1.0, 0.0, 0.0),
+        DVec3::new(0.0, 1.0, 0.0),
+        DVec3::new(1.0, 1.0, 0.5),
+        DVec3::new(0.0, 0.0, 0.0),
+        DVec3::new(0.0, 0.0, 0.0),
+        DVec3::new(1.0, 0.0, 0.0),
+    ];
+    assert_eq!(m.positions, expect);
+    assert_eq!(m.triangles[0].v, [0, 1, 2]);
+    assert_eq!(m.triangles[1].v, [4, 2, 1]);
+    assert_eq!(m.triangles[2].v, [5, 6, 3]);
+    assert_eq!(m.uvs[4], Vec2::new(1.0, 0.0), "vt 1 1 flipped to (1, 0)");
+    assert_eq!(m.uvs[3], Vec2::new(1.0, 0.0));
+    assert_eq!(m.uvs[1], Vec2::new(1.0, 1.0));
+    assert_eq!(m.bounds.1, DVec3::new(1.0, 1.0, 0.5));
+}
+
+#[test]
+fn obj_large_coordinates_and_w_are_exact_in_f64() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(
+        dir.path(),
+        "far.obj",
+        "v 10000000.123 -20000000.456 3000000.789\nv 10000001.123 -20000000.456 3000000.789 2\n\
+         v 10000000.123 -19999999.456 3000000.789\nf 1 2 3\nf -3 -1 -2\n",
+    );
+    let m = load(&p, &lenient()).unwrap();
+    assert_eq!(
+        m.positions[0],
+        DVec3::new(10000000.123, -20000000.456, 3000000.789)
+    );
+    assert_eq!(
+        m.positions[1],
+        DVec3::new(10000001.123, -20000000.456, 3000000.789) / 2.0
+    );
+    assert_eq!(m.triangles[1].v, [0, 2, 1], "negative indices are relative");
+}
