@@ -191,7 +191,6 @@ fn parse_position(words: &mut std::str::SplitWhitespace) -> Option<DVec3> {
 /// first triple that uses a position takes the position's own vertex, any other triple gets a
 /// new vertex appended with a copy of the position. Positions no face uses are removed at the
 /// end, in place.
-#[allow(clippy::too_many_arguments)]
 fn read_faces(
     path: &Path,
     text: &str,
@@ -328,9 +327,7 @@ fn read_faces(
                 kept += 1;
             }
         }
-        for v in [&mut b.positions] {
-            v.truncate(kept as usize);
-        }
+        b.positions.truncate(kept as usize);
         b.normals.truncate(kept as usize);
         b.uvs.truncate(kept as usize);
         for t in &mut b.triangles {
