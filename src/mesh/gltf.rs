@@ -877,8 +877,8 @@ fn emit_mesh(
         match &normals {
             Some(nrm) => {
                 let base = b.positions.len() as u32;
-                for i in 0..n {
-                    let nn = (normal_matrix * nrm[i]).normalize_or_zero();
+                for (i, &nv) in nrm.iter().enumerate().take(n) {
+                    let nn = (normal_matrix * nv).normalize_or_zero();
                     b.push_vertex(world_pos(i), nn, uv(i as u32));
                     if colored {
                         b.colors.push(color(i as u32));

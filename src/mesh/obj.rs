@@ -314,13 +314,14 @@ fn read_faces(
     }
     // Remove the positions no face uses (they would widen nothing, but the mesh keeps only
     // vertices its triangles use), keeping the order of the rest.
-    if owner.iter().any(|o| *o == FREE) {
+    if owner.contains(&FREE) {
         let n = b.positions.len();
         let mut remap: Vec<u32> = Vec::with_capacity(n);
         let mut kept = 0u32;
+        // Slots past the file's positions (k >= owner.len()) are appended vertices: all used.
         for k in 0..n {
             remap.push(kept);
-            if k >= n_raw || owner[k] != FREE {
+            if owner.get(k).is_none_or(|o| *o != FREE) {
                 b.positions[kept as usize] = b.positions[k];
                 b.normals[kept as usize] = b.normals[k];
                 b.uvs[kept as usize] = b.uvs[k];

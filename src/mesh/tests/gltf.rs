@@ -372,7 +372,7 @@ fn gltf_node_transforms_are_read_and_composed_in_f64() {
 
     // The same document as GLB (the JSON chunk is where the transforms are read from).
     let mut json = far_nodes_gltf(&uri).into_bytes();
-    while json.len() % 4 != 0 {
+    while !json.len().is_multiple_of(4) {
         json.push(b' ');
     }
     let mut glb = Vec::new();
