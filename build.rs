@@ -1,5 +1,6 @@
-//! Compiles the Vulkan ray caster (`shaders/trace.wgsl`) to SPIR-V with naga, so that building
-//! esvo needs no shader compiler installed, and marks every float add, subtract, multiply and
+//! Compiles the GPU ray caster (`shaders/trace.wgsl`) and its ray generation pass
+//! (`shaders/raygen.wgsl`) to SPIR-V with naga, so that building esvo needs no shader compiler
+//! installed, and marks every float add, subtract, multiply and
 //! divide `NoContraction`: drivers may otherwise fuse `a * b + c` into one FMA, which the CPU
 //! ray caster does not do, and the two would round differently.
 
@@ -24,26 +25,42 @@ mod octree {
     pub(crate) use super::descriptor;
 }
 
-const SHADER: &str = "shaders/trace.wgsl";
+/// The shaders: file, and whether it computes in f64 (the ray generation pass, which devices
+/// without 64-bit floats cannot run; the host generates their rays).
+const SHADERS: [(&str, bool); 2] = [("shaders/trace.wgsl", false), ("shaders/raygen.wgsl", true)];
 
 fn main() {
-    println!("cargo:rerun-if-changed={SHADER}");
     println!("cargo:rerun-if-changed=src/interface.rs");
     println!("cargo:rerun-if-changed=src/octree/descriptor.rs");
     println!("cargo:rerun-if-changed=build.rs");
-    let shader = std::fs::read_to_string(SHADER).unwrap_or_else(|e| panic!("{SHADER}: {e}"));
-    let source = interface::wgsl() + &shader;
     let out_dir = PathBuf::from(std::env::var("OUT_DIR").unwrap());
-    let wgsl = out_dir.join("trace.wgsl");
+    for (path, f64) in SHADERS {
+        compile(path, f64, &out_dir);
+    }
+}
+
+/// Compile `path` (with the generated declarations ahead of it) to `OUT_DIR/NAME.spv`, keeping
+/// the whole source as `OUT_DIR/NAME.wgsl`.
+fn compile(path: &str, f64: bool, out_dir: &std::path::Path) {
+    println!("cargo:rerun-if-changed={path}");
+    let shader = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let source = interface::wgsl() + &shader;
+    let stem = std::path::Path::new(path)
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap();
+    let wgsl = out_dir.join(format!("{stem}.wgsl"));
     std::fs::write(&wgsl, &source).unwrap_or_else(|e| panic!("{}: {e}", wgsl.display()));
     let module = naga::front::wgsl::parse_str(&source)
-        .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(&source, SHADER)));
-    let info = naga::valid::Validator::new(
-        naga::valid::ValidationFlags::all(),
-        naga::valid::Capabilities::empty(),
-    )
-    .validate(&module)
-    .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(&source, SHADER)));
+        .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(&source, path)));
+    let caps = if f64 {
+        naga::valid::Capabilities::FLOAT64
+    } else {
+        naga::valid::Capabilities::empty()
+    };
+    let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps)
+        .validate(&module)
+        .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(&source, path)));
     let policy = naga::proc::BoundsCheckPolicy::Restrict;
     let options = naga::back::spv::Options {
         lang_version: (1, 0),
@@ -57,10 +74,10 @@ fn main() {
         ..Default::default()
     };
     let words = naga::back::spv::write_vec(&module, &info, &options, None)
-        .unwrap_or_else(|e| panic!("{SHADER}: SPIR-V: {e}"));
+        .unwrap_or_else(|e| panic!("{path}: SPIR-V: {e}"));
     let words = no_contraction(&words);
     let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
-    let out = out_dir.join("trace.spv");
+    let out = out_dir.join(format!("{stem}.spv"));
     std::fs::write(&out, bytes).unwrap_or_else(|e| panic!("{}: {e}", out.display()));
 }
 

@@ -332,3 +332,69 @@ fn render_backend_wgpu_equals_vulkan_and_cpu_images() {
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("no-such-adapter"));
 }
+
+/// Rays made on the device (f64, `shaders/raygen.wgsl`) against rays made on the host and
+/// uploaded: the same hits and colours bit for bit, on both GPU back ends; on lavapipe (which
+/// has f64) the device makes them.
+#[test]
+fn rays_made_on_the_device_equal_the_host_rays() {
+    let (name, o) = shape_octrees().swap_remove(2);
+    let Some(mut dev) = common::wgpu(&o) else {
+        return;
+    };
+    let host_opts = WgpuOptions {
+        host_rays: true,
+        ..Default::default()
+    };
+    let mut host = WgpuTracer::with_options(&o, None, host_opts).unwrap();
+    assert!(!host.device_rays());
+    if dev.adapter().float64 {
+        assert!(
+            dev.device_rays(),
+            "{name}: an adapter with f64 generates the rays"
+        );
+    }
+    let mut vk = common::vulkan(&o);
+    let mut vk_host = vk
+        .as_ref()
+        .map(|_| esvo::gpu_trace::VulkanTracer::with_host_rays(&o, None).unwrap());
+    for cam in cameras(&o.transform) {
+        for beam in [false, true] {
+            let ro = RenderOptions {
+                width: 203,
+                height: 101,
+                ..opts(cam, beam, true, 1.0)
+            };
+            let a = dev.render(&ro, Shade::Color).unwrap();
+            let b = host.render(&ro, Shade::Color).unwrap();
+            assert_eq!(a.device_rays, dev.device_rays());
+            assert_eq!(
+                differing_hits(&a.frame, &b.frame).0,
+                0,
+                "{name}: wgpu device vs host rays"
+            );
+            assert!(a.rgb == b.rgb, "{name}: colours");
+            let cpu = render::render(&o, &ro);
+            assert_eq!(
+                differing_hits(&a.frame, &cpu).0,
+                0,
+                "{name}: wgpu device rays vs CPU"
+            );
+            if let (Some(v), Some(vh)) = (vk.as_mut(), vk_host.as_mut()) {
+                let c = v.render(&ro, Shade::Color).unwrap();
+                let d = vh.render(&ro, Shade::Color).unwrap();
+                assert!(c.device_rays && !d.device_rays || !v.device_rays());
+                assert_eq!(
+                    differing_hits(&c.frame, &d.frame).0,
+                    0,
+                    "{name}: Vulkan device vs host rays"
+                );
+                assert_eq!(
+                    differing_hits(&c.frame, &cpu).0,
+                    0,
+                    "{name}: Vulkan device rays vs CPU"
+                );
+            }
+        }
+    }
+}

@@ -253,6 +253,8 @@ pub struct Gpu {
     memory: vk::PhysicalDeviceMemoryProperties,
     pool: vk::CommandPool,
     pub robust: bool,
+    /// Whether shaders may use f64 (the device generates the rays: `shaders/raygen.wgsl`).
+    pub float64: bool,
 }
 
 impl Gpu {
@@ -266,7 +268,10 @@ impl Gpu {
                 .ok_or_else(|| GpuError(format!("{}: no compute queue", info.name)))?;
             let supported = inst.instance.get_physical_device_features(pd);
             let robust = supported.robust_buffer_access == vk::TRUE;
-            let features = vk::PhysicalDeviceFeatures::default().robust_buffer_access(robust);
+            let float64 = supported.shader_float64 == vk::TRUE;
+            let features = vk::PhysicalDeviceFeatures::default()
+                .robust_buffer_access(robust)
+                .shader_float64(float64);
             let priorities = [1.0f32];
             let queues = [vk::DeviceQueueCreateInfo::default()
                 .queue_family_index(family)
@@ -302,6 +307,7 @@ impl Gpu {
                 memory: inst.instance.get_physical_device_memory_properties(pd),
                 pool,
                 robust,
+                float64,
             })
         }
     }
@@ -507,17 +513,26 @@ impl Drop for Gpu {
     }
 }
 
-/// The compiled traversal shader (SPIR-V words, see build.rs).
-pub fn shader_words() -> Vec<u32> {
-    let bytes: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/trace.spv"));
+fn spirv(bytes: &[u8]) -> Vec<u32> {
     bytes
         .chunks_exact(4)
         .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect()
 }
 
+/// The compiled traversal shader (SPIR-V words, see build.rs).
+pub fn shader_words() -> Vec<u32> {
+    spirv(include_bytes!(concat!(env!("OUT_DIR"), "/trace.spv")))
+}
+
+/// The compiled ray generation shader (f64; SPIR-V words, see build.rs).
+pub fn raygen_words() -> Vec<u32> {
+    spirv(include_bytes!(concat!(env!("OUT_DIR"), "/raygen.spv")))
+}
+
 pub const BEAM_ENTRY: &CStr = c"beam";
 pub const TRACE_ENTRY: &CStr = c"trace";
+pub const RAYGEN_ENTRY: &CStr = c"raygen";
 
 #[cfg(test)]
 mod tests {

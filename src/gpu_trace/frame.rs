@@ -51,8 +51,11 @@ pub struct FrameSetup {
     /// Beam corners per row and column.
     pub cw: u32,
     pub ch: u32,
-    /// The pixel-centre directions (xyz per pixel, row by row), then the beam corners'.
+    /// The pixel-centre directions (xyz per pixel, row by row), then the beam corners', for a
+    /// device that does not generate them (empty where it does).
     pub dirs: Vec<f32>,
+    /// [`RayGen::basis`]: what a device generates the directions from.
+    pub basis: [f64; 11],
     pub params: Params,
     /// Whether the device shades the pixels.
     pub shaded: bool,
@@ -76,18 +79,29 @@ pub fn beam_corners(w: u32, h: u32) -> (u32, u32) {
 }
 
 /// The uniform block and rays of one frame of `opts` (the same [`RayGen`] rays as the CPU
-/// back ends trace), with the octree words in chunks of 2^`chunk_shift` dwords.
+/// back ends trace; with `host_rays` their directions, else only what the device generates
+/// them from), with the octree words in chunks of 2^`chunk_shift` dwords.
 pub fn frame_setup(
     opts: &RenderOptions,
     shade: Shade,
     facts: &OctreeFacts,
     chunk_shift: u32,
+    host_rays: bool,
 ) -> FrameSetup {
     let (w, h) = (opts.width, opts.height);
     let gen = RayGen::new(&opts.camera, &facts.transform, w, h);
     let (cw, ch) = beam_corners(w, h);
-    let mut dirs = vec![0f32; 3 * (w as usize * h as usize + cw as usize * ch as usize)];
-    let (pix, corners) = dirs.split_at_mut(3 * w as usize * h as usize);
+    let n = if host_rays {
+        w as usize * h as usize + cw as usize * ch as usize
+    } else {
+        0
+    };
+    let mut dirs = vec![0f32; 3 * n];
+    let (pix, corners) = dirs.split_at_mut(if host_rays {
+        3 * w as usize * h as usize
+    } else {
+        0
+    });
     pix.par_chunks_mut(3 * w as usize)
         .enumerate()
         .for_each(|(y, row)| {
@@ -136,6 +150,7 @@ pub fn frame_setup(
         srgb,
     };
     FrameSetup {
+        basis: gen.basis(),
         gen,
         cw,
         ch,

@@ -20,8 +20,8 @@ use std::time::Instant;
 
 use ash::vk;
 
-pub(crate) use context::shader_words;
 pub use context::DeviceInfo;
+pub(crate) use context::{raygen_words, shader_words};
 use context::{Buffer, Gpu, Instance};
 
 use crate::interface::{Params, HIT_WORDS};
@@ -101,9 +101,22 @@ pub struct GpuFrame {
     pub frame: Frame,
     /// Shaded linear RGB for [`Shade::Color`] and [`Shade::Normal`], computed on the device.
     pub rgb: Option<Vec<[f32; 3]>>,
-    /// Device time of the beam and trace dispatches (timestamp queries); `None` where the
-    /// queue has no timestamps.
+    /// Device time of the ray generation, beam and trace dispatches (timestamp queries);
+    /// `None` where the queue has no timestamps.
     pub kernel_seconds: Option<f64>,
+    /// Whether the device generated the primary rays (else the host uploaded them).
+    pub device_rays: bool,
+}
+
+/// The ray generation pass: its pipeline, descriptor set and the f64 camera basis
+/// ([`crate::render::RayGen::basis`]).
+struct RayGenPass {
+    set_layout: vk::DescriptorSetLayout,
+    layout: vk::PipelineLayout,
+    pipeline: vk::Pipeline,
+    pool: vk::DescriptorPool,
+    set: vk::DescriptorSet,
+    basis: Buffer,
 }
 
 /// An octree uploaded to one Vulkan device, ready to render frames.
@@ -119,6 +132,8 @@ pub struct VulkanTracer {
     descriptor_pool: vk::DescriptorPool,
     set: vk::DescriptorSet,
     queries: Option<vk::QueryPool>,
+    /// The ray generation pass, where the device has f64 (else the host uploads the rays).
+    raygen: Option<RayGenPass>,
     chunk_shift: u32,
     facts: OctreeFacts,
     /// What the last validation proved (updates check again only the blocks that changed).
@@ -145,6 +160,13 @@ impl VulkanTracer {
         Self::with_binding_limit(octree, device, None)
     }
 
+    /// [`VulkanTracer::new`] with the rays generated on the host and uploaded each frame even
+    /// where the device could generate them (what a device without f64 does): how tests reach
+    /// that path.
+    pub fn with_host_rays(octree: &Octree, device: Option<&str>) -> Result<VulkanTracer, GpuError> {
+        Self::make(octree, device, None, true)
+    }
+
     /// [`VulkanTracer::new`] with the words split into bindings of at most `max_binding_bytes`
     /// (rounded down to a power of two; at least 4 KiB) even where the device allows larger
     /// ones: how tests exercise the split of large octrees on small data.
@@ -152,6 +174,15 @@ impl VulkanTracer {
         octree: &Octree,
         device: Option<&str>,
         max_binding_bytes: Option<u64>,
+    ) -> Result<VulkanTracer, GpuError> {
+        Self::make(octree, device, max_binding_bytes, false)
+    }
+
+    fn make(
+        octree: &Octree,
+        device: Option<&str>,
+        max_binding_bytes: Option<u64>,
+        host_rays: bool,
     ) -> Result<VulkanTracer, GpuError> {
         let mut validator = crate::octree::validate::Validator::default();
         validator
@@ -197,6 +228,7 @@ impl VulkanTracer {
             descriptor_pool: vk::DescriptorPool::null(),
             set: vk::DescriptorSet::null(),
             queries: None,
+            raygen: None,
             chunk_shift,
             facts: OctreeFacts::of(octree),
             validator,
@@ -205,6 +237,9 @@ impl VulkanTracer {
             _instance: instance,
         };
         t.create_pipelines()?;
+        if t.gpu.float64 && !host_rays {
+            t.create_raygen()?;
+        }
         t.upload_words(&octree.words, chunk)?;
         Ok(t)
     }
@@ -287,6 +322,131 @@ impl VulkanTracer {
     /// How many storage-buffer bindings the octree words occupy.
     pub fn word_bindings(&self) -> usize {
         self.words.len()
+    }
+
+    /// Whether the device generates the primary rays (`shaders/raygen.wgsl`; it needs f64),
+    /// rather than the host uploading them.
+    pub fn device_rays(&self) -> bool {
+        self.raygen.is_some()
+    }
+
+    fn create_raygen(&mut self) -> Result<(), GpuError> {
+        let dev = &self.gpu.device;
+        let e = |what: &'static str| move |r: vk::Result| GpuError(format!("{what}: {r}"));
+        let bindings: Vec<_> = (0..4)
+            .map(|b| {
+                vk::DescriptorSetLayoutBinding::default()
+                    .binding(b)
+                    .descriptor_type(if b == 0 {
+                        vk::DescriptorType::UNIFORM_BUFFER
+                    } else {
+                        vk::DescriptorType::STORAGE_BUFFER
+                    })
+                    .descriptor_count(1)
+                    .stage_flags(vk::ShaderStageFlags::COMPUTE)
+            })
+            .collect();
+        let code = context::raygen_words();
+        let mut pass = RayGenPass {
+            set_layout: vk::DescriptorSetLayout::null(),
+            layout: vk::PipelineLayout::null(),
+            pipeline: vk::Pipeline::null(),
+            pool: vk::DescriptorPool::null(),
+            set: vk::DescriptorSet::null(),
+            basis: Buffer::null(),
+        };
+        // SAFETY: as in create_pipelines; `pass` is stored in self before any error is returned
+        // past this block (the closure's result is checked after the assignment), so Drop
+        // destroys whatever was created.
+        let r = unsafe {
+            (|| -> Result<(), GpuError> {
+                pass.set_layout = dev
+                    .create_descriptor_set_layout(
+                        &vk::DescriptorSetLayoutCreateInfo::default().bindings(&bindings),
+                        None,
+                    )
+                    .map_err(e("vkCreateDescriptorSetLayout"))?;
+                let layouts = [pass.set_layout];
+                pass.layout = dev
+                    .create_pipeline_layout(
+                        &vk::PipelineLayoutCreateInfo::default().set_layouts(&layouts),
+                        None,
+                    )
+                    .map_err(e("vkCreatePipelineLayout"))?;
+                let module = dev
+                    .create_shader_module(&vk::ShaderModuleCreateInfo::default().code(&code), None)
+                    .map_err(e("vkCreateShaderModule"))?;
+                let info = [vk::ComputePipelineCreateInfo::default()
+                    .stage(
+                        vk::PipelineShaderStageCreateInfo::default()
+                            .stage(vk::ShaderStageFlags::COMPUTE)
+                            .module(module)
+                            .name(context::RAYGEN_ENTRY),
+                    )
+                    .layout(pass.layout)];
+                let pipes = dev.create_compute_pipelines(vk::PipelineCache::null(), &info, None);
+                dev.destroy_shader_module(module, None);
+                pass.pipeline = pipes.map_err(|(p, r)| {
+                    for p in p {
+                        dev.destroy_pipeline(p, None);
+                    }
+                    GpuError(format!("vkCreateComputePipelines (raygen): {r}"))
+                })?[0];
+                let sizes = [
+                    vk::DescriptorPoolSize::default()
+                        .ty(vk::DescriptorType::UNIFORM_BUFFER)
+                        .descriptor_count(1),
+                    vk::DescriptorPoolSize::default()
+                        .ty(vk::DescriptorType::STORAGE_BUFFER)
+                        .descriptor_count(3),
+                ];
+                pass.pool = dev
+                    .create_descriptor_pool(
+                        &vk::DescriptorPoolCreateInfo::default()
+                            .max_sets(1)
+                            .pool_sizes(&sizes),
+                        None,
+                    )
+                    .map_err(e("vkCreateDescriptorPool"))?;
+                pass.set = dev
+                    .allocate_descriptor_sets(
+                        &vk::DescriptorSetAllocateInfo::default()
+                            .descriptor_pool(pass.pool)
+                            .set_layouts(&layouts),
+                    )
+                    .map_err(e("vkAllocateDescriptorSets"))?[0];
+                Ok(())
+            })()
+        };
+        let basis = self
+            .gpu
+            .buffer(11 * 8, vk::BufferUsageFlags::STORAGE_BUFFER, true);
+        let r = match basis {
+            Ok(b) => {
+                pass.basis = b;
+                r
+            }
+            Err(e) => r.and(Err(e)),
+        };
+        self.raygen = Some(pass);
+        if r.is_err() {
+            self.drop_raygen();
+        }
+        r
+    }
+
+    fn drop_raygen(&mut self) {
+        if let Some(mut p) = self.raygen.take() {
+            self.gpu.free(&mut p.basis);
+            let dev = &self.gpu.device;
+            // SAFETY: no submission is pending (each was waited for); null handles are allowed.
+            unsafe {
+                dev.destroy_pipeline(p.pipeline, None);
+                dev.destroy_descriptor_pool(p.pool, None);
+                dev.destroy_pipeline_layout(p.layout, None);
+                dev.destroy_descriptor_set_layout(p.set_layout, None);
+            }
+        }
     }
 
     /// Whether robust buffer access is on.
@@ -455,7 +615,16 @@ impl VulkanTracer {
             beam_t: g.buffer(corners * 4, U::STORAGE_BUFFER, false)?,
             hits: g.buffer(hit_bytes, U::STORAGE_BUFFER | U::TRANSFER_SRC, false)?,
             colors: g.buffer(px * 16, U::STORAGE_BUFFER | U::TRANSFER_SRC, false)?,
-            up: g.buffer((px + corners) * 12, U::TRANSFER_SRC, true)?,
+            // Host rays only where the device does not generate them.
+            up: g.buffer(
+                if self.raygen.is_some() {
+                    16
+                } else {
+                    (px + corners) * 12
+                },
+                U::TRANSFER_SRC,
+                true,
+            )?,
             down: g.buffer(px * (HIT_WORDS as u64 * 4 + 16), U::TRANSFER_DST, true)?,
         };
         let mut infos = vec![
@@ -489,6 +658,33 @@ impl VulkanTracer {
         // SAFETY: the set is not in use (every submission was waited for) and all buffers are
         // live; they stay live until the next update or Drop.
         unsafe { self.gpu.device.update_descriptor_sets(&writes, &[]) };
+        if let Some(rg) = &self.raygen {
+            let infos = [
+                vk::DescriptorBufferInfo::default()
+                    .buffer(self.params.buffer)
+                    .range(vk::WHOLE_SIZE),
+                storage(&rg.basis),
+                storage(&f.dirs),
+                storage(&f.beam_dirs),
+            ];
+            let writes: Vec<_> = infos
+                .iter()
+                .enumerate()
+                .map(|(b, info)| {
+                    vk::WriteDescriptorSet::default()
+                        .dst_set(rg.set)
+                        .dst_binding(b as u32)
+                        .descriptor_type(if b == 0 {
+                            vk::DescriptorType::UNIFORM_BUFFER
+                        } else {
+                            vk::DescriptorType::STORAGE_BUFFER
+                        })
+                        .buffer_info(std::slice::from_ref(info))
+                })
+                .collect();
+            // SAFETY: as above, for the ray generation pass's set.
+            unsafe { self.gpu.device.update_descriptor_sets(&writes, &[]) };
+        }
         self.frame = Some(f);
         Ok(())
     }
@@ -515,13 +711,24 @@ impl VulkanTracer {
     pub fn render(&mut self, opts: &RenderOptions, shade: Shade) -> Result<GpuFrame, GpuError> {
         let start = Instant::now();
         let (w, h) = (opts.width, opts.height);
-        let setup = frame::frame_setup(opts, shade, &self.facts, self.chunk_shift);
+        let host_rays = self.raygen.is_none();
+        let setup = frame::frame_setup(opts, shade, &self.facts, self.chunk_shift, host_rays);
         let (cw, ch, shaded) = (setup.cw, setup.ch, setup.shaded);
         self.frame_buffers(w, h, cw, ch)?;
         let f = self.frame.as_ref().expect("frame buffers");
         self.gpu
             .write(&self.params, 0, bytemuck::bytes_of(&setup.params));
-        self.gpu.write(&f.up, 0, bytemuck::cast_slice(&setup.dirs));
+        let raygen = match &self.raygen {
+            Some(rg) => {
+                self.gpu
+                    .write(&rg.basis, 0, bytemuck::cast_slice(&setup.basis));
+                Some((rg.pipeline, rg.layout, rg.set))
+            }
+            None => {
+                self.gpu.write(&f.up, 0, bytemuck::cast_slice(&setup.dirs));
+                None
+            }
+        };
         let pix_bytes = setup.pixel_dir_bytes();
         let corner_bytes = setup.corner_dir_bytes();
         let hit_bytes = w as u64 * h as u64 * HIT_WORDS as u64 * 4;
@@ -539,20 +746,22 @@ impl VulkanTracer {
             // submission finished (submit waits); the copy regions lie inside the buffers,
             // sized for this resolution by frame_buffers.
             unsafe {
-                dev.cmd_copy_buffer(
-                    cb,
-                    f.up.buffer,
-                    f.dirs.buffer,
-                    &[vk::BufferCopy::default().size(pix_bytes)],
-                );
-                dev.cmd_copy_buffer(
-                    cb,
-                    f.up.buffer,
-                    f.beam_dirs.buffer,
-                    &[vk::BufferCopy::default()
-                        .src_offset(pix_bytes)
-                        .size(corner_bytes)],
-                );
+                if raygen.is_none() {
+                    dev.cmd_copy_buffer(
+                        cb,
+                        f.up.buffer,
+                        f.dirs.buffer,
+                        &[vk::BufferCopy::default().size(pix_bytes)],
+                    );
+                    dev.cmd_copy_buffer(
+                        cb,
+                        f.up.buffer,
+                        f.beam_dirs.buffer,
+                        &[vk::BufferCopy::default()
+                            .src_offset(pix_bytes)
+                            .size(corner_bytes)],
+                    );
+                }
                 let barrier = |dev: &ash::Device,
                                src: vk::PipelineStageFlags,
                                src_a: vk::AccessFlags,
@@ -575,6 +784,25 @@ impl VulkanTracer {
                 if let Some(q) = queries {
                     dev.cmd_reset_query_pool(cb, q, 0, 2);
                     dev.cmd_write_timestamp(cb, S::ALL_COMMANDS, q, 0);
+                }
+                if let Some((pipeline, rg_layout, rg_set)) = raygen {
+                    dev.cmd_bind_descriptor_sets(
+                        cb,
+                        vk::PipelineBindPoint::COMPUTE,
+                        rg_layout,
+                        0,
+                        &[rg_set],
+                        &[],
+                    );
+                    dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, pipeline);
+                    dev.cmd_dispatch(cb, w.max(cw).div_ceil(8), h.max(ch).div_ceil(8), 1);
+                    barrier(
+                        dev,
+                        S::COMPUTE_SHADER,
+                        A::SHADER_WRITE,
+                        S::COMPUTE_SHADER,
+                        A::SHADER_READ,
+                    );
                 }
                 dev.cmd_bind_descriptor_sets(
                     cb,
@@ -656,6 +884,7 @@ impl VulkanTracer {
             frame: frame::decode_hits(&words, &setup, opts.beam, start.elapsed().as_secs_f64()),
             rgb,
             kernel_seconds,
+            device_rays: !host_rays,
         })
     }
 }
@@ -663,6 +892,7 @@ impl VulkanTracer {
 impl Drop for VulkanTracer {
     fn drop(&mut self) {
         self.free_frame();
+        self.drop_raygen();
         let mut bufs = std::mem::take(&mut self.words);
         bufs.push(std::mem::replace(&mut self.dummy, Buffer::null()));
         bufs.push(std::mem::replace(&mut self.params, Buffer::null()));

@@ -154,6 +154,26 @@ impl RayGen {
         ray
     }
 
+    /// What a device needs to generate the same directions as [`RayGen::ray`]
+    /// (`shaders/raygen.wgsl`): forward, right and up (xyz each, right and up scaled by the
+    /// field of view), then the width and height, as f64.
+    pub fn basis(&self) -> [f64; 11] {
+        let (f, r, u) = (self.forward, self.right, self.up);
+        [
+            f.x,
+            f.y,
+            f.z,
+            r.x,
+            r.y,
+            r.z,
+            u.x,
+            u.y,
+            u.z,
+            self.width as f64,
+            self.height as f64,
+        ]
+    }
+
     /// [`RayGen::ray`] from its [`RayGen::column`] and [`RayGen::row`] parts.
     pub fn ray_from(&self, column: DVec3, row: DVec3, lod: f32) -> Ray {
         self.ray_along((column + row).normalize().as_vec3(), lod)

@@ -215,6 +215,7 @@ impl Tracer {
                     options,
                     kernel_seconds: None,
                     device_rgb: None,
+                    device_rays: false,
                 })
             }
             Engine::Vulkan(g) => g.render(&options, self.opts.shade)?,
@@ -225,6 +226,7 @@ impl Tracer {
             options,
             kernel_seconds: gf.kernel_seconds,
             device_rgb: gf.rgb,
+            device_rays: gf.device_rays,
         })
     }
 
@@ -254,6 +256,7 @@ impl Tracer {
             rgb,
             kernel_seconds: t.kernel_seconds,
             supersample: self.opts.supersample,
+            device_rays: t.device_rays,
         })
     }
 }
@@ -269,6 +272,8 @@ pub struct Traced {
     /// Linear RGB per sample where the device shaded them ([`Shade::Color`],
     /// [`Shade::Normal`]).
     pub device_rgb: Option<Vec<[f32; 3]>>,
+    /// Whether the device generated the primary rays (else the host made them).
+    pub device_rays: bool,
 }
 
 impl Traced {
@@ -289,9 +294,12 @@ pub struct Rendered {
     pub options: RenderOptions,
     /// Linear RGB per traced sample.
     pub rgb: Vec<[f32; 3]>,
-    /// Device time of the beam and trace dispatches (Vulkan with timestamps).
+    /// Device time of the ray generation, beam and trace dispatches (a device with
+    /// timestamps).
     pub kernel_seconds: Option<f64>,
     pub supersample: u32,
+    /// Whether the device generated the primary rays (else the host made them).
+    pub device_rays: bool,
 }
 
 impl Rendered {
@@ -363,6 +371,7 @@ impl Rendered {
                     device_kind: d.kind,
                     kernel_seconds: self.kernel_seconds,
                     wall_mrays_per_s: wall_mrays,
+                    device_rays: self.device_rays,
                 }),
                 width,
                 height,
@@ -462,6 +471,9 @@ pub struct DeviceFields {
     pub device_kind: &'static str,
     pub kernel_seconds: Option<f64>,
     pub wall_mrays_per_s: f64,
+    /// Whether the device generated the primary rays (f64 on the device), else the host
+    /// uploaded them.
+    pub device_rays: bool,
 }
 
 /// [`RenderReport`] fields of the triangle baseline.

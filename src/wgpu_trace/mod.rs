@@ -54,6 +54,9 @@ pub struct AdapterInfo {
     pub max_buffer_size: u64,
     /// Whether compute passes can write timestamps (the kernel time of `esvo render --json`).
     pub timestamps: bool,
+    /// Whether shaders may use f64: the adapter then generates the primary rays itself
+    /// (`shaders/raygen.wgsl`); otherwise the host uploads them each frame.
+    pub float64: bool,
     /// Whether esvo can trace on it (compute shaders and enough storage buffers).
     pub usable: bool,
     /// Preference: kind, then API (Vulkan, Metal, DX12, GL).
@@ -101,6 +104,7 @@ fn describe(index: usize, a: &wgpu::Adapter) -> AdapterInfo {
         max_storage_buffers_per_stage: limits.max_storage_buffers_per_shader_stage,
         max_buffer_size: limits.max_buffer_size,
         timestamps: a.features().contains(wgpu::Features::TIMESTAMP_QUERY),
+        float64: a.features().contains(wgpu::Features::SHADER_F64),
         usable: compute && limits.max_storage_buffers_per_shader_stage >= STORAGE_BINDINGS,
         rank: (kr, ar),
     }
@@ -191,6 +195,16 @@ pub struct WgpuOptions {
     pub max_binding_bytes: Option<u64>,
     /// Run the WGSL through wgpu's translation even on Vulkan (as on Metal, DX12 and GL).
     pub translated_shader: bool,
+    /// Generate the rays on the host and upload them each frame even where the adapter could
+    /// generate them (what an adapter without f64 does).
+    pub host_rays: bool,
+}
+
+/// The ray generation pass and its f64 camera basis ([`crate::render::RayGen::basis`]).
+struct RayGenPass {
+    layout: wgpu::BindGroupLayout,
+    pipeline: wgpu::ComputePipeline,
+    basis: wgpu::Buffer,
 }
 
 /// Per-resolution buffers and their bind group.
@@ -203,6 +217,7 @@ struct FrameBuffers {
     colors: wgpu::Buffer,
     down: wgpu::Buffer,
     bind_group: wgpu::BindGroup,
+    raygen_group: Option<wgpu::BindGroup>,
     // Kept alive for the bind group.
     _beam_t: wgpu::Buffer,
 }
@@ -229,6 +244,7 @@ pub struct WgpuTracer {
     trace_pipeline: wgpu::ComputePipeline,
     frame: Option<FrameBuffers>,
     timestamps: Option<Timestamps>,
+    raygen: Option<RayGenPass>,
     passthrough: bool,
     max_binding: u64,
     chunk_shift: u32,
@@ -331,6 +347,10 @@ impl WgpuTracer {
         if passthrough {
             features |= wgpu::Features::PASSTHROUGH_SHADERS;
         }
+        let device_rays = info.float64 && !options.host_rays;
+        if device_rays {
+            features |= wgpu::Features::SHADER_F64;
+        }
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("esvo"),
             required_features: features,
@@ -376,6 +396,13 @@ impl WgpuTracer {
             scoped(&device, "creating the pipelines", || {
                 Ok(Self::pipelines(&device, passthrough))
             })?;
+        let raygen = if device_rays {
+            Some(scoped(&device, "creating the ray generation pass", || {
+                Ok(Self::raygen_pass(&device, passthrough))
+            })?)
+        } else {
+            None
+        };
         let (words, dummy, params, timestamps) = scoped(&device, "uploading the octree", || {
             use wgpu::BufferUsages as U;
             let mut words = Vec::new();
@@ -438,6 +465,7 @@ impl WgpuTracer {
             trace_pipeline,
             frame: None,
             timestamps,
+            raygen,
             passthrough,
             max_binding,
             chunk_shift,
@@ -524,6 +552,83 @@ impl WgpuTracer {
         let beam = pipeline("beam");
         let trace = pipeline("trace");
         (layout, beam, trace)
+    }
+
+    fn raygen_pass(device: &wgpu::Device, passthrough: bool) -> RayGenPass {
+        let entries: Vec<_> = (0..4)
+            .map(|b| wgpu::BindGroupLayoutEntry {
+                binding: b,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: if b == 0 {
+                        wgpu::BufferBindingType::Uniform
+                    } else {
+                        wgpu::BufferBindingType::Storage { read_only: b == 1 }
+                    },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            })
+            .collect();
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("esvo raygen"),
+            entries: &entries,
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("esvo raygen"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let module = if passthrough {
+            let entries = [wgpu::PassthroughShaderEntryPoint {
+                name: Cow::Borrowed("raygen"),
+                workgroup_size: (8, 8, 1),
+            }];
+            // SAFETY: the SPIR-V is what naga produced from shaders/raygen.wgsl and validated
+            // at build time (with f64, which the device was opened with), NoContraction added;
+            // its bindings are set 0, bindings 0..4, matching `layout` (uniform params, the
+            // read-only basis, the two direction buffers it writes), and every index it writes
+            // is checked against the frame's size and clamped by naga's `Restrict` policy.
+            unsafe {
+                device.create_shader_module_passthrough(wgpu::ShaderModuleDescriptorPassthrough {
+                    label: Some("raygen.spv"),
+                    entry_points: Cow::Borrowed(&entries),
+                    spirv: Some(Cow::Owned(crate::gpu_trace::raygen_words())),
+                    ..Default::default()
+                })
+            }
+        } else {
+            device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some("raygen.wgsl"),
+                source: wgpu::ShaderSource::Wgsl(Cow::Borrowed(RAYGEN_WGSL)),
+            })
+        };
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some("raygen"),
+            layout: Some(&pipeline_layout),
+            module: &module,
+            entry_point: Some("raygen"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        let basis = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("camera basis"),
+            size: 11 * 8,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        RayGenPass {
+            layout,
+            pipeline,
+            basis,
+        }
+    }
+
+    /// Whether the adapter generates the primary rays (`shaders/raygen.wgsl`; it needs f64),
+    /// rather than the host uploading them.
+    pub fn device_rays(&self) -> bool {
+        self.raygen.is_some()
     }
 
     /// The adapter this tracer runs on.
@@ -645,6 +750,22 @@ impl WgpuTracer {
                 layout: &self.layout,
                 entries: &entries,
             });
+            let raygen_group = self.raygen.as_ref().map(|rg| {
+                let buffers = [&self.params, &rg.basis, &dirs, &beam_dirs];
+                let entries: Vec<_> = buffers
+                    .iter()
+                    .enumerate()
+                    .map(|(b, buf)| wgpu::BindGroupEntry {
+                        binding: b as u32,
+                        resource: buf.as_entire_binding(),
+                    })
+                    .collect();
+                device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("esvo raygen"),
+                    layout: &rg.layout,
+                    entries: &entries,
+                })
+            });
             Ok(FrameBuffers {
                 width: w,
                 height: h,
@@ -654,6 +775,7 @@ impl WgpuTracer {
                 colors,
                 down,
                 bind_group,
+                raygen_group,
                 _beam_t: beam_t,
             })
         })?;
@@ -667,7 +789,8 @@ impl WgpuTracer {
     pub fn render(&mut self, opts: &RenderOptions, shade: Shade) -> Result<GpuFrame, GpuError> {
         let start = Instant::now();
         let (w, h) = (opts.width, opts.height);
-        let setup = frame::frame_setup(opts, shade, &self.facts, self.chunk_shift);
+        let host_rays = self.raygen.is_none();
+        let setup = frame::frame_setup(opts, shade, &self.facts, self.chunk_shift, host_rays);
         let (cw, ch, shaded) = (setup.cw, setup.ch, setup.shaded);
         self.frame_buffers(w, h, cw, ch)?;
         let f = self.frame.as_ref().expect("frame buffers");
@@ -677,9 +800,14 @@ impl WgpuTracer {
         let (device, queue) = (&self.device, &self.queue);
         scoped(device, "tracing a frame", || {
             queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&setup.params));
-            let dirs: &[u8] = bytemuck::cast_slice(&setup.dirs);
-            queue.write_buffer(&f.dirs, 0, &dirs[..pix_bytes]);
-            queue.write_buffer(&f.beam_dirs, 0, &dirs[pix_bytes..]);
+            match &self.raygen {
+                Some(rg) => queue.write_buffer(&rg.basis, 0, bytemuck::cast_slice(&setup.basis)),
+                None => {
+                    let dirs: &[u8] = bytemuck::cast_slice(&setup.dirs);
+                    queue.write_buffer(&f.dirs, 0, &dirs[..pix_bytes]);
+                    queue.write_buffer(&f.beam_dirs, 0, &dirs[pix_bytes..]);
+                }
+            }
             let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
                 label: Some("esvo frame"),
             });
@@ -694,6 +822,11 @@ impl WgpuTracer {
                         }
                     }),
                 });
+                if let (Some(rg), Some(group)) = (&self.raygen, &f.raygen_group) {
+                    pass.set_bind_group(0, group, &[]);
+                    pass.set_pipeline(&rg.pipeline);
+                    pass.dispatch_workgroups(w.max(cw).div_ceil(8), h.max(ch).div_ceil(8), 1);
+                }
                 pass.set_bind_group(0, &f.bind_group, &[]);
                 if opts.beam {
                     pass.set_pipeline(&self.beam_pipeline);
@@ -734,6 +867,7 @@ impl WgpuTracer {
             frame: frame::decode_hits(&words, &setup, opts.beam, start.elapsed().as_secs_f64()),
             rgb,
             kernel_seconds,
+            device_rays: !host_rays,
         })
     }
 }
@@ -741,3 +875,6 @@ impl WgpuTracer {
 /// The whole WGSL source (the generated declarations and `shaders/trace.wgsl`), as build.rs
 /// wrote it.
 const WGSL: &str = include_str!(concat!(env!("OUT_DIR"), "/trace.wgsl"));
+
+/// The ray generation pass's whole WGSL source (f64), as build.rs wrote it.
+const RAYGEN_WGSL: &str = include_str!(concat!(env!("OUT_DIR"), "/raygen.wgsl"));
