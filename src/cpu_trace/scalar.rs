@@ -189,7 +189,10 @@ fn traverse<const COUNT: bool>(
             }
 
             if t_min <= tv_max {
-                if child_masks & descriptor::SHIFTED_MASK_BIT == 0 {
+                // A leaf, or a non-leaf child at scale 0: nothing finer is representable (the
+                // words are not validated; a valid octree has no such child), so the voxel is
+                // the hit rather than a PUSH whose `scale - 1` would underflow.
+                if child_masks & descriptor::SHIFTED_MASK_BIT == 0 || scale == 0 {
                     hit = true;
                     break;
                 }
@@ -367,4 +370,49 @@ pub(super) fn voxel_center_from_origin(
 #[inline(always)]
 fn unmirror_lower(p: f32, size: f32) -> f32 {
     (3.0 - p) - size
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::octree::{AttributeKind, Transform};
+
+    /// Unvalidated words whose every descriptor has eight non-leaf children and a zero child
+    /// pointer: every PUSH leads to the same kind of descriptor, down past the finest scale.
+    /// The kernel stops at scale 0 with a hit there (it used to underflow `scale`: a panic in
+    /// debug builds, a miss in release ones), and never panics.
+    #[test]
+    fn a_non_leaf_child_at_scale_zero_is_a_hit_not_an_underflow() {
+        let d0 = descriptor::masks_word(0xff, 0xff);
+        let mut words = Vec::new();
+        for _ in 0..2048 {
+            words.extend_from_slice(&[d0, 0]);
+        }
+        let octree = Octree {
+            words,
+            root: Some(0),
+            blocks: Vec::new(),
+            levels: 12,
+            attributes: AttributeKind::None,
+            has_contours: false,
+            transform: Transform::default(),
+            uniform_color: None,
+        };
+        let opts = TraceOptions {
+            contours: false,
+            ..Default::default()
+        };
+        for (origin, dir) in [
+            (Vec3::new(1.3, 1.6, 3.0), Vec3::new(0.01, -0.02, -1.0)),
+            (Vec3::new(0.0, 0.0, 0.0), Vec3::new(1.0, 1.1, 1.2)),
+            (Vec3::new(2.5, 1.2, 1.7), Vec3::new(-1.0, 0.3, -0.1)),
+        ] {
+            let hit = trace(&octree, &Ray::new(origin, dir), &opts)
+                .unwrap_or_else(|| panic!("ray from {origin} missed"));
+            assert_eq!(hit.level, S_MAX, "ray from {origin}");
+            let mut c = Counters::default();
+            let (counted, capped) = trace_counted(&octree, &Ray::new(origin, dir), &opts, &mut c);
+            assert!(!capped && counted.is_some_and(|h| h.level == S_MAX));
+        }
+    }
 }

@@ -100,6 +100,12 @@ impl Streamer {
             self.dirty[p as usize] = true;
         }
         self.free_pages -= n;
+        if self.recs[rec as usize]
+            .as_ref()
+            .is_some_and(|b| b.kind != Kind::Trunk)
+        {
+            self.high_water = self.high_water.max(page + n);
+        }
     }
 
     /// Free pages `page..page + n`.
@@ -299,5 +305,104 @@ impl Streamer {
         }
         self.recs[rec as usize].as_mut().expect("block").roots = roots;
         self.moved += 1;
+    }
+}
+
+impl Streamer {
+    /// Lay the arena out again at its size when more than `slack` of the pages once written
+    /// are free (they stay in memory until then); returns whether it did.
+    pub(super) fn trim_arena(&mut self, slack: u32) -> bool {
+        let used = self.page_owner.len() as u32 - self.free_pages;
+        let touched = self.high_water + self.trunk_blocks.len() as u32 * self.trunk_layout.pages();
+        if touched.saturating_sub(used) <= slack {
+            return false;
+        }
+        self.lay_arena(self.page_owner.len() as u32);
+        true
+    }
+
+    /// Lay the arena out again in a new allocation of `pages` pages: the ordinary blocks
+    /// compacted at its bottom, the trunk blocks at its top (moved as one: the trunk's pointers
+    /// between its own slots are relative, those into ordinary blocks are patched, and so are
+    /// the addresses the bookkeeping holds). The old allocation goes back to the allocator, and
+    /// with it every page it had touched; the new one is zeroed lazily by the OS, so only the
+    /// pages in use are in memory. Every page is dirty afterwards (a device copy must be made
+    /// again: the word count changes with the page count). The pages in use must fit.
+    pub(super) fn lay_arena(&mut self, pages: u32) {
+        self.slide_down(None);
+        self.moved = 0;
+        let old_pages = self.page_owner.len() as u32;
+        let tp = self.trunk_layout.pages();
+        let trunk_pages = self.trunk_blocks.len() as u32 * tp;
+        let low = self.page_owner[..(old_pages - trunk_pages) as usize]
+            .iter()
+            .rposition(|&o| o != FREE)
+            .map_or(0, |p| p as u32 + 1);
+        assert!(
+            low + trunk_pages <= pages,
+            "the pages in use fit the new arena"
+        );
+        let (old_top, new_top) = (
+            (old_pages - trunk_pages) as usize * PAGE_DWORDS,
+            (pages - trunk_pages) as usize * PAGE_DWORDS,
+        );
+        // Trunk addresses move by this many dwords (down when the arena shrinks).
+        let shift = |a: u32| -> u32 {
+            if a != NONE && a as usize >= old_top {
+                (a as usize - old_top + new_top) as u32
+            } else {
+                a
+            }
+        };
+        // The targets of the trunk pointers into ordinary blocks (which do not move).
+        let targets: Vec<Vec<u32>> = self
+            .recs
+            .iter()
+            .map(|b| {
+                b.as_ref().map_or(Vec::new(), |b| {
+                    b.roots
+                        .iter()
+                        .map(|&d| self.octree.child_group(d))
+                        .collect()
+                })
+            })
+            .collect();
+        let mut words = vec![0u32; pages as usize * PAGE_DWORDS];
+        let low_words = low as usize * PAGE_DWORDS;
+        words[..low_words].copy_from_slice(&self.octree.words[..low_words]);
+        words[new_top..].copy_from_slice(&self.octree.words[old_top..]);
+        let old = std::mem::replace(&mut self.octree.words, words);
+        drop(old);
+        let mut owner = vec![FREE; pages as usize];
+        owner[..low as usize].copy_from_slice(&self.page_owner[..low as usize]);
+        owner[(pages - trunk_pages) as usize..]
+            .copy_from_slice(&self.page_owner[(old_pages - trunk_pages) as usize..]);
+        self.page_owner = owner;
+        self.dirty = vec![true; pages as usize];
+        let page_shift = |p: u32| shift(p * PAGE_DWORDS as u32) / PAGE_DWORDS as u32;
+        for (b, t) in self.recs.iter_mut().zip(&targets) {
+            let Some(b) = b else { continue };
+            if b.kind == Kind::Trunk {
+                b.page = page_shift(b.page);
+            }
+            for (d, &target) in b.roots.iter_mut().zip(t) {
+                *d = shift(*d);
+                self.octree.words[trunk::trunk_slot(*d) as usize] = super::far_offset(target, *d);
+            }
+        }
+        for r in &mut self.octree.blocks {
+            let start = shift(r.start);
+            r.node_end = r.node_end - r.start + start;
+            r.start = start;
+        }
+        self.octree.root = self.octree.root.map(shift);
+        self.cube_desc.iter_mut().for_each(|a| *a = shift(*a));
+        for r in self.resident.iter_mut().flatten() {
+            r.trunk.iter_mut().for_each(|a| *a = shift(*a));
+        }
+        self.trunk_free.iter_mut().for_each(|a| *a = shift(*a));
+        self.free_pages = pages - low - trunk_pages;
+        self.first_free = low;
+        self.high_water = low;
     }
 }

@@ -10,7 +10,8 @@ impl Streamer {
     /// Check the bookkeeping against the arena (tests call it after every update): the loaded
     /// slices form a tree; every non-trunk block stands for exactly one unloaded slice whose
     /// parent is loaded (that slice's record naming it) or is the final block of a loaded slice;
-    /// every trunk descriptor that leads into a block is listed by it and leads into it; pages
+    /// every trunk descriptor that a block lists leads into it, and every trunk descriptor with
+    /// children leads into a trunk slot in use or into a block that lists it; pages
     /// are owned by exactly the blocks; the trunk's free group slots are zero and counted; the
     /// byte count (arena pages, directory, bookkeeping) is right and within the budget.
     pub fn check_invariants(&self) -> Result<(), String> {
@@ -117,6 +118,58 @@ impl Streamer {
         }
         if owned != self.page_owner {
             return Err("page owners differ from the blocks".into());
+        }
+        // The converse: every trunk descriptor with children leads into a trunk slot in use
+        // or into an ordinary block that lists it (so a move patches every pointer into it).
+        let word_owner = |a: u32| owned.get(a as usize / PAGE_DWORDS).copied().unwrap_or(FREE);
+        let slots_in_use: std::collections::HashSet<u32> = self
+            .resident
+            .iter()
+            .flatten()
+            .flat_map(|r| r.trunk.iter().copied())
+            .collect();
+        let used_slot = |a: u32| slots_in_use.contains(&a);
+        let mut leading = 0usize;
+        for r in self.resident.iter().flatten() {
+            for &g in &r.trunk {
+                for rank in 0..8u32 {
+                    let d = g + 2 * rank;
+                    if self.octree.descriptor(d).nonleaf_mask() == 0 {
+                        continue;
+                    }
+                    let target = self.octree.child_group(d);
+                    let owner = word_owner(target);
+                    let rec = self.recs.get(owner as usize).and_then(|b| b.as_ref());
+                    match rec {
+                        None => {
+                            return Err(format!(
+                                "the trunk descriptor at {d} leads to {target}, in no block"
+                            ))
+                        }
+                        Some(b) if b.kind == Kind::Trunk => {
+                            if !used_slot(target) {
+                                return Err(format!(
+                                    "the trunk descriptor at {d} leads to {target}, not a trunk slot in use"
+                                ));
+                            }
+                        }
+                        Some(b) => {
+                            leading += 1;
+                            if !b.roots.contains(&d) {
+                                return Err(format!(
+                                    "block {owner}: the trunk descriptor at {d} leads into it but is not listed"
+                                ));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let listed_roots: usize = self.recs.iter().flatten().map(|b| b.roots.len()).sum();
+        if listed_roots != leading {
+            return Err(format!(
+                "{listed_roots} trunk descriptors listed by the blocks, {leading} lead into them"
+            ));
         }
         let listed: Vec<u32> = self.octree.blocks.iter().map(|b| b.start).collect();
         ranges.sort_unstable();

@@ -27,10 +27,9 @@ use super::{
 };
 
 pub(super) enum Outcome {
-    /// No candidate left.
+    /// No candidate left (those that cannot fit, even evicting everything that may be
+    /// evicted for them, skipped).
     Done,
-    /// The budget is full and nothing may be evicted for the best candidate.
-    Budget,
     /// The update's time budget ran out.
     Time,
 }
@@ -90,6 +89,10 @@ impl Streamer {
             }
         }
         let mut pending = Pending::default();
+        // Candidates that cannot be placed in this update: they cannot fit even evicting
+        // everything that may be evicted for them (so nothing is evicted for them), or what
+        // may be evicted is gone. They no longer block the candidates below them.
+        let mut skip = std::collections::HashSet::new();
         let outcome = loop {
             if let Some(limit) = self.opts.update_seconds {
                 if start.elapsed().as_secs_f64() > limit {
@@ -102,7 +105,7 @@ impl Streamer {
                 let Some((_, Reverse(c))) = frontier.pop() else {
                     break;
                 };
-                if self.is_candidate(c, min) && !best.contains(&c) {
+                if self.is_candidate(c, min) && !best.contains(&c) && !skip.contains(&c) {
                     best.push(c);
                 }
             }
@@ -115,12 +118,22 @@ impl Streamer {
             let at_hand = |c: &u32| cache.contains_key(c) || pending.wanted.contains(c);
             let room = self.opts.budget_bytes.saturating_sub(self.resident_bytes());
             if self.least_bytes(id) > room {
-                // A slice that cannot fit and has nothing to evict for it is not read (or
-                // placed: whether it was read ahead changes nothing): its block takes at
-                // least its payload less the split bits.
-                let parent = self.shared.slices[id as usize].parent;
-                let Some(v) = self.victim(&mut leaves, parent, self.scores[id as usize]) else {
-                    break Outcome::Budget;
+                // A slice that cannot fit, and has nothing to evict for it or needs more than
+                // evicting could ever free, is not read (or placed: whether it was read ahead
+                // changes nothing): its block takes at least its payload less the split bits.
+                let (parent, score) = (
+                    self.shared.slices[id as usize].parent,
+                    self.scores[id as usize],
+                );
+                let hopeless = self.least_bytes(id) > room + self.evictable_bytes(parent, score);
+                let v = if hopeless {
+                    None
+                } else {
+                    self.victim(&mut leaves, parent, score)
+                };
+                let Some(v) = v else {
+                    skip.insert(id);
+                    continue;
                 };
                 leaves.push(Reverse((key(self.scores[v as usize]), Reverse(v))));
             }
@@ -171,6 +184,10 @@ impl Streamer {
             let score = self.scores[id as usize];
             let t_place = Instant::now();
             let cpu_place = thread_cpu_seconds();
+            // Victims whose eviction was refused (they go back into the heap afterwards), and
+            // whether the slice was found able to fit at all.
+            let mut refused = Vec::new();
+            let mut feasible = false;
             let outcome = loop {
                 let placed = match &mut prep {
                     Ok(p) => Ok(self.commit(id, p)),
@@ -191,15 +208,35 @@ impl Streamer {
                     }
                     Ok(false) => {
                         // No room: evict the lowest-scoring leaf slice below this score
-                        // (never the new slice's parent), or stop.
-                        let victim = self.victim(&mut leaves, parent, score);
-                        let Some(v) = victim.filter(|&v| self.evict(v)) else {
+                        // (never the new slice's parent), unless even evicting all that may
+                        // be evicted for it would not make room; else skip it.
+                        if !feasible {
+                            let after = match &prep {
+                                Ok(p) => self.commit_cost(id, p).0,
+                                Err(_) => 0,
+                            };
+                            let free = self.evictable_bytes(parent, score);
+                            feasible = after.saturating_sub(free) <= self.opts.budget_bytes;
+                        }
+                        let victim = if feasible {
+                            self.victim(&mut leaves, parent, score)
+                        } else {
+                            None
+                        };
+                        let Some(v) = victim else {
                             // Not placed: keep it for a later update.
                             if let Ok(p) = std::mem::replace(&mut prep, Err(String::new())) {
                                 cache.insert(id, Ok(p));
                             }
-                            break Some(Outcome::Budget);
+                            skip.insert(id);
+                            break None;
                         };
+                        if !self.evict(v) {
+                            // Refused (its re-laid block would not fit): try the next one; it
+                            // stays a leaf to evict for later candidates.
+                            refused.push(Reverse((key(self.scores[v as usize]), Reverse(v))));
+                            continue;
+                        }
                         st.slices_evicted += 1;
                         let vp = self.shared.slices[v as usize].parent;
                         if vp != 0
@@ -219,6 +256,7 @@ impl Streamer {
                     }
                 }
             };
+            leaves.extend(refused);
             st.place_seconds += t_place.elapsed().as_secs_f64();
             st.load_cpu_seconds += thread_cpu_seconds() - cpu_place;
             st.blocks_moved += std::mem::take(&mut self.moved);
@@ -365,8 +403,9 @@ impl Streamer {
     /// Place a prepared load: `false` when it does not fit the budget or the arena (then
     /// nothing changed). Frees the slice's block, writes the new trunk groups, places the new
     /// blocks and links them from the trunk.
-    pub(super) fn commit(&mut self, id: u32, prep: &mut Prepared) -> bool {
-        let si = self.shared.slices[id as usize];
+    /// What placing `prep` (slice `id`) would make of the resident bytes, and the arena
+    /// pages it would take beyond those it frees (negative: it frees more).
+    pub(super) fn commit_cost(&self, id: u32, prep: &Prepared) -> (u64, i64) {
         let old = if id == 0 {
             NONE
         } else {
@@ -393,15 +432,29 @@ impl Streamer {
             .sum::<u64>()
             + new_tblocks as u64 * (rec_bytes(0) + 4 * trunk::TRUNK_SLOTS as u64);
         let used_pages = self.page_owner.len() as u64 - self.free_pages as u64;
-        let after = self.directory_bytes
+        let after = self.fixed_bytes
             + (used_pages + new_pages as u64 + tpages as u64 - old_pages as u64)
                 * PAGE_BYTES as u64
             + self.book_bytes
             + new_book
             - old_book;
-        if after > self.opts.budget_bytes || self.free_pages + old_pages < new_pages + tpages {
+        (after, new_pages as i64 + tpages as i64 - old_pages as i64)
+    }
+
+    pub(super) fn commit(&mut self, id: u32, prep: &mut Prepared) -> bool {
+        let si = self.shared.slices[id as usize];
+        let old = if id == 0 {
+            NONE
+        } else {
+            self.frontier[id as usize]
+        };
+        let (after, pages) = self.commit_cost(id, prep);
+        if after > self.opts.budget_bytes || pages > self.free_pages as i64 {
             return false;
         }
+        let new_tblocks = (prep.trunk.len() as u32)
+            .saturating_sub(self.trunk_free.len() as u32)
+            .div_ceil(trunk::TRUNK_SLOTS);
         // Everything fits (compaction opens any run the free pages allow).
         let root = if id == 0 {
             NONE
@@ -500,6 +553,10 @@ impl Streamer {
     /// block and its trunk groups become its block again, without its level. `false` (nothing
     /// changed) when that block would not fit.
     pub(super) fn evict(&mut self, id: u32) -> bool {
+        #[cfg(test)]
+        if self.refuse_evict.contains(&id) {
+            return false;
+        }
         let mut u = std::mem::take(&mut self.unload);
         let done = self.unload_with(id, &mut u);
         self.unload = u;
@@ -555,7 +612,7 @@ impl Streamer {
         });
         // (Trunk blocks emptied by it are freed too; not counted here.)
         let used_pages = self.page_owner.len() as u64 - self.free_pages as u64;
-        let after = self.directory_bytes
+        let after = self.fixed_bytes
             + (used_pages + new_pages as u64 - freed as u64) * PAGE_BYTES as u64
             + self.book_bytes
             + if empty { 0 } else { rec_bytes(1) }

@@ -72,6 +72,17 @@ pub struct StreamError(pub String);
 
 /// A page that belongs to no block.
 const FREE: u32 = u32::MAX;
+/// Free pages once written (beside a quarter of the arena) that make an update lay the arena
+/// out again: 8 MiB.
+const TRIM_PAGES: u32 = 1024;
+/// Bookkeeping bytes per arena page: its owner (`page_owner`) and its dirty flag.
+const PAGE_BOOK_BYTES: u64 = (std::mem::size_of::<u32>() + std::mem::size_of::<bool>()) as u64;
+
+/// Arena pages a budget holds beside `fixed` bytes (the directory and per-slice state), each
+/// with its bookkeeping.
+fn arena_pages_for(budget: u64, fixed: u64) -> u64 {
+    budget.saturating_sub(fixed) / (PAGE_BYTES as u64 + PAGE_BOOK_BYTES)
+}
 /// How to stream.
 #[derive(Clone, Copy, Debug)]
 pub struct StreamOptions {
@@ -117,6 +128,8 @@ pub struct UpdateStats {
     pub unmerges: u64,
     /// Nothing more would improve the score within the budget.
     pub converged: bool,
+    /// Times the arena was laid out again to give its free pages back.
+    pub arena_trims: u64,
 }
 
 impl std::ops::AddAssign for UpdateStats {
@@ -135,6 +148,7 @@ impl std::ops::AddAssign for UpdateStats {
         self.splits += o.splits;
         self.unmerges += o.unmerges;
         self.converged = o.converged;
+        self.arena_trims += o.arena_trims;
     }
 }
 
@@ -232,6 +246,13 @@ pub struct Streamer {
     scores: Vec<f32>,
     opts: StreamOptions,
     directory_bytes: u64,
+    /// The directory bytes and the per-page bookkeeping of the arena.
+    fixed_bytes: u64,
+    /// Pages below this one may have been written since the arena was laid out (the trunk
+    /// aside): the part of the arena in memory.
+    high_water: u32,
+    /// The arena pages and bookkeeping of the root slice's blocks alone.
+    root_bytes: u64,
     /// Bookkeeping bytes of the blocks, the trunk and the loaded slices.
     book_bytes: u64,
     peak_bytes: u64,
@@ -250,6 +271,9 @@ pub struct Streamer {
     free_pages: u32,
     /// No free page lies below this one.
     first_free: u32,
+    /// Tests: slices whose eviction is refused (as when the re-laid block would not fit).
+    #[cfg(test)]
+    refuse_evict: Vec<u32>,
 }
 
 impl Streamer {
@@ -273,9 +297,10 @@ impl Streamer {
                 + 4
                 + 4
                 + std::mem::size_of::<Option<String>>())) as u64;
-        // The arena holds what the budget leaves after the directory.
-        let pages = opts.budget_bytes.saturating_sub(directory_bytes) / PAGE_BYTES as u64;
-        if pages < 2 || directory_bytes >= opts.budget_bytes {
+        // The arena holds what the budget leaves after the directory (each page with its
+        // owner and dirty flag).
+        let pages = arena_pages_for(opts.budget_bytes, directory_bytes);
+        if pages < 2 {
             return Err(at(&format!(
                 "a memory budget of {} bytes cannot hold the directory ({directory_bytes} bytes) and the root slice",
                 opts.budget_bytes
@@ -318,6 +343,9 @@ impl Streamer {
             scores: vec![0.0; n],
             opts,
             directory_bytes,
+            fixed_bytes: directory_bytes + pages * PAGE_BOOK_BYTES,
+            high_water: 0,
+            root_bytes: 0,
             book_bytes: 0,
             peak_bytes: directory_bytes,
             dirty: vec![false; pages as usize],
@@ -328,6 +356,8 @@ impl Streamer {
             unload: UnloadBuf::default(),
             free_pages: pages as u32,
             first_free: 0,
+            #[cfg(test)]
+            refuse_evict: Vec::new(),
         };
         let mut prep = s.prepare(0).1.map_err(|e| at(&e))?;
         if !s.commit(0, &mut prep) {
@@ -337,6 +367,7 @@ impl Streamer {
             )));
         }
         s.ops = BlockOps::default();
+        s.root_bytes = s.resident_bytes() - s.fixed_bytes;
         Ok(s)
     }
 
@@ -352,9 +383,22 @@ impl Streamer {
         self.opts.budget_bytes
     }
 
-    /// Bytes resident now: arena pages in use, the directory and the bookkeeping.
+    /// Bytes resident now: arena pages in use, the directory and the bookkeeping (per slice,
+    /// per block, per trunk slot and per arena page).
     pub fn resident_bytes(&self) -> u64 {
-        self.directory_bytes + self.arena_bytes() + self.book_bytes
+        self.fixed_bytes + self.arena_bytes() + self.book_bytes
+    }
+
+    /// Pages of the arena (in use or not; each counts its bookkeeping in the resident bytes).
+    pub fn arena_pages(&self) -> u32 {
+        self.page_owner.len() as u32
+    }
+
+    /// Bytes of the arena that may be in memory: the pages written since it was laid out (the
+    /// ordinary blocks' high-water mark and the trunk); the rest was never touched.
+    pub fn touched_bytes(&self) -> u64 {
+        let trunk = self.trunk_blocks.len() as u64 * self.trunk_layout.pages() as u64;
+        (self.high_water as u64 + trunk) * PAGE_BYTES as u64
     }
 
     /// Bytes of the trunk blocks (part of [`arena_bytes`](Self::arena_bytes)).
@@ -411,6 +455,80 @@ impl Streamer {
         std::mem::take(&mut self.warnings)
     }
 
+    /// Change the budget. A lower one first evicts the lowest-scoring leaf slices (by the
+    /// scores of the last update) until the resident bytes fit it; then the arena is laid out
+    /// again at the size the budget allows ([`Self::arena_pages`]), in a new allocation: the
+    /// old arena's pages go back to the OS, and of the new one only the pages in use are in
+    /// memory. Every page is dirty afterwards and the word count changes: a device copy must be
+    /// made again. An error (nothing evicted) when the budget cannot hold the root slice's
+    /// blocks with the directory; the streamer keeps its old budget then.
+    pub fn set_budget(&mut self, budget_bytes: u64) -> Result<(), StreamError> {
+        let name = self.path.display().to_string();
+        let err = |what: String| StreamError(format!("{name}: {what}"));
+        let pages = arena_pages_for(budget_bytes, self.directory_bytes);
+        if pages * PAGE_DWORDS as u64 > u32::MAX as u64 / 2 {
+            return Err(err("memory budget above 8 GiB".into()));
+        }
+        let fixed = self.directory_bytes + pages * PAGE_BOOK_BYTES;
+        // What stays at least: the root slice's blocks and the trunk blocks they need.
+        let root_floor = fixed + self.root_bytes;
+        if pages < 2 || root_floor > budget_bytes {
+            return Err(err(format!(
+                "a memory budget of {budget_bytes} bytes cannot hold the directory ({} bytes) and the root slice",
+                self.directory_bytes
+            )));
+        }
+        let fits = |s: &Streamer| {
+            let used = s.page_owner.len() as u64 - s.free_pages as u64;
+            fixed + used * PAGE_BYTES as u64 + s.book_bytes <= budget_bytes && used <= pages
+        };
+        while !fits(self) {
+            let mut leaves: Vec<(f32, u32)> = (1..self.shared.slices.len() as u32)
+                .filter(|&i| {
+                    self.resident[i as usize]
+                        .as_ref()
+                        .is_some_and(|r| r.children_loaded == 0)
+                })
+                .map(|i| (self.scores[i as usize], i))
+                .collect();
+            leaves.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            // Refused evictions (a re-laid block that does not fit) are tried again once the
+            // others made room.
+            let before = leaves.len();
+            let mut evicted = 0;
+            for (_, i) in leaves {
+                if fits(self) {
+                    break;
+                }
+                evicted += self.evict(i) as usize;
+            }
+            if evicted == 0 || before == 0 {
+                break;
+            }
+        }
+        if !fits(self) {
+            return Err(err(format!(
+                "a memory budget of {budget_bytes} bytes cannot hold what stays resident"
+            )));
+        }
+        self.opts.budget_bytes = budget_bytes;
+        self.fixed_bytes = fixed;
+        self.lay_arena(pages as u32);
+        self.recount_book();
+        self.peak_bytes = self.resident_bytes();
+        Ok(())
+    }
+
+    #[cfg(test)]
+    pub(crate) fn octree_mut_for_tests(&mut self) -> &mut Octree {
+        &mut self.octree
+    }
+
+    #[cfg(test)]
+    pub(crate) fn mark_dirty_for_tests(&mut self, page: u32) {
+        self.dirty[page as usize] = true;
+    }
+
     /// Pages written since the last call (ascending), for copying to a device.
     pub fn take_dirty_pages(&mut self) -> Vec<u32> {
         let out = (0..self.dirty.len() as u32)
@@ -456,10 +574,6 @@ impl Streamer {
             let min = if fill { 0.0 } else { FEEDBACK };
             match self.load_best(&mut st, &mut cache, start, min) {
                 Outcome::Time => break,
-                Outcome::Budget => {
-                    st.converged = true;
-                    break;
-                }
                 Outcome::Done if fill => {
                     st.converged = true;
                     break;
@@ -473,6 +587,11 @@ impl Streamer {
             }
         }
         self.ahead = cache;
+        // Pages once written stay in memory: when those free exceed a quarter of the arena
+        // (and 8 MiB), the arena is laid out again, its free pages given back.
+        if self.trim_arena((self.page_owner.len() as u32 / 4).max(TRIM_PAGES)) {
+            st.arena_trims += 1;
+        }
         st.merges = self.ops.merges - ops.merges;
         st.splits = self.ops.splits - ops.splits;
         st.unmerges = self.ops.unmerges - ops.unmerges;

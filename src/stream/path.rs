@@ -23,6 +23,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use super::{StreamOptions, Streamer, UpdateStats, View};
+use crate::octree::validate::Validator;
 use crate::octree::{Octree, Transform};
 use crate::render::{Backend, Camera, Rendered, Tracer, TracerOptions};
 
@@ -60,6 +61,13 @@ impl PathOptions {
 pub struct StreamedRenderer {
     streamer: Streamer,
     tracer: Tracer,
+    /// The tracer's options (to make it again when the arena is laid out again).
+    tracer_opts: TracerOptions,
+    /// Checks the octree after every update before the CPU back end traces it (the Vulkan
+    /// tracer checks what it copies itself), incrementally: the blocks that changed in full.
+    validator: Validator,
+    /// The last check failed, or nothing was checked yet: the next one checks everything.
+    stale: bool,
     width: u32,
     height: u32,
 }
@@ -88,13 +96,59 @@ impl StreamedRenderer {
         let mut streamer = Streamer::open(file, stream).map_err(|e| e.to_string())?;
         // The device copy starts from the octree as it is now.
         streamer.take_dirty_pages();
-        let tracer = Tracer::new(streamer.octree(), opts.tracer).map_err(|e| e.to_string())?;
+        let tracer =
+            Tracer::new(streamer.octree(), opts.tracer.clone()).map_err(|e| e.to_string())?;
         Ok(StreamedRenderer {
             streamer,
             tracer,
+            tracer_opts: opts.tracer,
+            validator: Validator::default(),
+            stale: true,
             width: opts.width,
             height: opts.height,
         })
+    }
+
+    /// Change the memory budget ([`Streamer::set_budget`]: evicting down to a lower one, and
+    /// the arena laid out again at the new size, its old pages given back). The tracer's
+    /// device copy is made again.
+    pub fn set_budget(&mut self, budget_bytes: u64) -> Result<(), String> {
+        self.streamer
+            .set_budget(budget_bytes)
+            .map_err(|e| e.to_string())?;
+        self.streamer.take_dirty_pages();
+        if self.tracer_opts.backend != Backend::Cpu {
+            // (The word count changed: a new device copy.)
+            self.tracer = Tracer::new(self.streamer.octree(), self.tracer_opts.clone())
+                .map_err(|e| e.to_string())?;
+        }
+        self.stale = true;
+        Ok(())
+    }
+
+    /// Bring the tracer up to date with the streamer's octree: the pages an update changed
+    /// are checked (CPU back end: by the validator here; Vulkan: by the tracer) and copied.
+    /// A refused check leaves the tracer behind and names what failed; the next call checks
+    /// everything.
+    fn sync(&mut self) -> Result<(), String> {
+        let dirty = self.streamer.take_dirty_pages();
+        let o = self.streamer.octree();
+        if self.tracer_opts.backend == Backend::Cpu {
+            let stale = std::mem::replace(&mut self.stale, true);
+            let checked = if stale {
+                self.validator.check_all(o)
+            } else {
+                self.validator.update(o, &dirty)
+            };
+            checked.map_err(|e| {
+                format!(
+                    "{}: the streamed octree failed validation, not rendered: {e}",
+                    self.streamer.path().display()
+                )
+            })?;
+            self.stale = false;
+        }
+        self.tracer.update(o, &dirty).map_err(|e| e.to_string())
     }
 
     /// The octree-to-world transform (for a default camera).
@@ -138,9 +192,8 @@ impl StreamedRenderer {
             views.push(View::new(next, &transform, tw, th));
         }
         let st = self.streamer.update(&views);
-        let dirty = self.streamer.take_dirty_pages();
+        self.sync()?;
         let o = self.streamer.octree();
-        self.tracer.update(o, &dirty).map_err(|e| e.to_string())?;
         let r = self
             .tracer
             .render(o, camera, self.width, self.height)
@@ -478,4 +531,59 @@ pub struct PathReport {
     /// A path: every frame.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub per_frame: Option<Vec<FrameReport>>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The CPU back end traces the streamed octree only after it passed validation: a block
+    /// an update changed and that is corrupt is refused with a message (it used to be traced
+    /// unchecked: only the Vulkan tracer checked what it copied).
+    #[test]
+    fn the_cpu_streaming_render_validates_after_an_update() {
+        let dir = tempfile::tempdir().unwrap();
+        let tree = crate::shapes::generate(
+            &crate::shapes::Sphere {
+                center: glam::DVec3::splat(0.5),
+                radius: 0.4,
+            },
+            crate::shapes::ShapeOptions {
+                levels: 9,
+                attributes: crate::octree::AttributeKind::Dxt,
+                contours: true,
+                stop_level: Some(9),
+            },
+        );
+        let t = Transform::default();
+        let bytes = crate::octree::file::encode_with_slice_bytes(&tree, t, 4 << 10).unwrap();
+        let path = dir.path().join("sphere.esvo");
+        std::fs::write(&path, bytes).unwrap();
+        let mut r = StreamedRenderer::open(&path, PathOptions::new(64, 48)).unwrap();
+        let cam = Camera {
+            eye: [0.0, 0.3, 2.5],
+            look_at: [0.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov: 50.0,
+        };
+        r.frame(&cam, None).unwrap();
+        assert!(r.streamer().resident_slices().len() > 1);
+        // An update changes a block (here by hand: the first descriptor of an ordinary block
+        // with an empty valid mask, its page dirty), then the frame is traced.
+        let o = r.streamer.octree_mut_for_tests();
+        let root = o.root.unwrap();
+        let b = *o
+            .blocks
+            .iter()
+            .find(|b| !(b.start..b.start + b.len).contains(&root))
+            .unwrap();
+        let first = b.start as usize + 2;
+        o.words[first] &= !0xff00;
+        let page = first / crate::octree::PAGE_DWORDS;
+        r.streamer.mark_dirty_for_tests(page as u32);
+        let e = r.sync().unwrap_err();
+        assert!(e.contains("failed validation"), "{e}");
+        // Refused: the next check is a whole one (and still refuses).
+        assert!(r.sync().is_err());
+    }
 }

@@ -14,7 +14,7 @@ use glam::DVec3;
 use crate::octree::{PAGE_BYTES, PAGE_DWORDS};
 use crate::render::{Camera, RayGen};
 
-use super::{cmp_morton, Streamer};
+use super::{cmp_morton, rec_bytes, trunk, Streamer};
 
 /// Score offset of the slices the feedback frame needs or uses (above any geometric score).
 pub(super) const FEEDBACK: f32 = 1e6;
@@ -153,6 +153,72 @@ impl Streamer {
         let si = &self.shared.slices[c as usize];
         let words = (si.len as usize / 4).saturating_sub(si.node_count.div_ceil(32) as usize);
         (words / PAGE_DWORDS).saturating_sub(1) as u64 * PAGE_BYTES as u64
+    }
+
+    /// An upper bound of the resident bytes that evicting for a candidate of `score` whose
+    /// parent is `parent` could ever free, as [`Self::victim`] picks victims: every block of
+    /// the resident slices (not the root) that score below it and are not its ancestors, when
+    /// every resident descendant of theirs does too (a slice is evicted only once its children
+    /// are), with their records, and the trunk blocks their trunk slots could empty (the blocks
+    /// that their unloads lay again are not subtracted).
+    pub(super) fn evictable_bytes(&self, parent: u32, score: f32) -> u64 {
+        let n = self.shared.slices.len();
+        let mut keep = vec![false; n];
+        let mut a = parent;
+        loop {
+            keep[a as usize] = true;
+            if a == 0 {
+                break;
+            }
+            a = self.shared.slices[a as usize].parent;
+        }
+        // Post order over the resident slices: evictable when it scores below `score`, is not
+        // kept and all its resident children are evictable.
+        let mut evictable = vec![false; n];
+        let mut stack = vec![(0u32, false)];
+        let (mut bytes, mut slots) = (0u64, 0u64);
+        let block = |b: u32| {
+            self.recs
+                .get(b as usize)
+                .and_then(|r| r.as_ref())
+                .map_or(0, |r| {
+                    r.pages as u64 * PAGE_BYTES as u64 + rec_bytes(r.roots.len())
+                })
+        };
+        while let Some((i, done)) = stack.pop() {
+            let si = &self.shared.slices[i as usize];
+            let kids = si.first_child..si.first_child + si.child_count;
+            if !done {
+                stack.push((i, true));
+                for c in kids {
+                    if self.resident[c as usize].is_some() {
+                        stack.push((c, false));
+                    }
+                }
+                continue;
+            }
+            let Some(r) = self.resident[i as usize].as_ref() else {
+                continue;
+            };
+            let ok = i != 0
+                && !keep[i as usize]
+                && self.scores[i as usize] < score
+                && kids
+                    .clone()
+                    .all(|c| self.resident[c as usize].is_none() || evictable[c as usize]);
+            if ok {
+                evictable[i as usize] = true;
+                bytes += block(r.final_block);
+                bytes += kids.map(|c| block(self.frontier[c as usize])).sum::<u64>();
+                slots += r.trunk.len() as u64;
+            }
+        }
+        let tblocks = slots.min(self.trunk_blocks.len().saturating_sub(1) as u64);
+        bytes
+            + tblocks
+                * (self.trunk_layout.pages() as u64 * PAGE_BYTES as u64
+                    + rec_bytes(0)
+                    + 4 * trunk::TRUNK_SLOTS as u64)
     }
 
     /// Pop the lowest-scoring evictable leaf slice if it scores below `score` and is not

@@ -31,6 +31,9 @@ pub(super) struct Scratch {
     addr: Vec<u32>,
     par: Vec<u32>,
     nv: Vec<u8>,
+    /// Per member: the descriptors whose child group gets a far pointer (the walk's estimate,
+    /// [`Group::far`], plus those whose near pointer turned out out of reach).
+    far: Vec<u8>,
 }
 
 /// The DXT line-table codes of a group of `k` descriptors in consecutive slots: the first
@@ -99,13 +102,11 @@ pub(super) fn write_block(
     }
     let dest = groups[members[0] as usize].dest;
     let (raw_size, dxt_size) = (kinds.raw_size(), kinds.dxt_size());
-    // Addresses in walk order (depth first; a group never crosses a page), the parent's
-    // member index (or NONE: it lies outside the block), the valid children of each group,
-    // and the pool sizes.
-    s.addr.clear();
+    // The parent's member index (or NONE: it lies outside the block), the valid children of
+    // each group, the far pointers the walk estimated, and the pool sizes.
     s.par.clear();
     s.nv.clear();
-    let mut cursor = 2usize;
+    s.far.clear();
     let (mut ncontours, mut nattrs) = (0usize, 0usize);
     for &gi in members {
         let g = &groups[gi as usize];
@@ -119,19 +120,7 @@ pub(super) fn write_block(
         } else {
             NONE
         });
-        let unit = 2 * k + 2 * pop(g.far);
-        if cursor.is_multiple_of(PAGE_DWORDS) {
-            cursor += 2;
-        }
-        let page_end = (cursor / PAGE_DWORDS + 1) * PAGE_DWORDS;
-        if cursor + unit > page_end {
-            cursor = page_end + 2;
-        }
-        s.addr.push(cursor as u32);
-        cursor += unit;
-        if cursor > MAX_BLOCK_DWORDS {
-            return Err(too_large());
-        }
+        s.far.push(g.far);
         let (mut valid_sum, mut c_sum) = (0usize, 0usize);
         for &d in &g.desc[..k] {
             valid_sum += pop(valid(d));
@@ -144,6 +133,50 @@ pub(super) fn write_block(
             AttributeKind::Dxt => dxt_size * valid_sum.div_ceil(16),
             AttributeKind::Raw => raw_size * valid_sum,
         };
+    }
+    // Addresses in walk order (depth first; a group never crosses a page). The walk's
+    // estimate of which pointers must be far is an upper bound; should a near pointer still
+    // be out of reach, its descriptor gets a far-pointer slot and the addresses are laid
+    // again (far slots only push groups further, so each round adds far pointers until
+    // every near one reaches).
+    let mut cursor;
+    loop {
+        s.addr.clear();
+        cursor = 2usize;
+        for (i, &gi) in members.iter().enumerate() {
+            let unit = 2 * groups[gi as usize].k as usize + 2 * pop(s.far[i]);
+            if cursor.is_multiple_of(PAGE_DWORDS) {
+                cursor += 2;
+            }
+            let page_end = (cursor / PAGE_DWORDS + 1) * PAGE_DWORDS;
+            if cursor + unit > page_end {
+                cursor = page_end + 2;
+            }
+            s.addr.push(cursor as u32);
+            cursor += unit;
+            if cursor > MAX_BLOCK_DWORDS {
+                return Err(too_large());
+            }
+        }
+        let mut out_of_reach = false;
+        for (i, &gi) in members.iter().enumerate() {
+            let p = s.par[i];
+            if p == NONE {
+                continue;
+            }
+            let rank = groups[gi as usize].rank;
+            if s.far[p as usize] >> rank & 1 != 0 {
+                continue;
+            }
+            let pdesc = s.addr[p as usize] as usize + 2 * rank as usize;
+            if (s.addr[i] as usize - pdesc) / 2 > MAX_NEAR_PTR as usize {
+                s.far[p as usize] |= 1 << rank;
+                out_of_reach = true;
+            }
+        }
+        if !out_of_reach {
+            break;
+        }
     }
     // BlockInfo, attachment table, pools.
     let node_end = align_up(cursor, 2);
@@ -201,7 +234,7 @@ pub(super) fn write_block(
             p => {
                 let p = p as usize;
                 let pdesc = s.addr[p] as usize + 2 * g.rank as usize;
-                let pfar = groups[g.parent as usize].far;
+                let pfar = s.far[p];
                 if pfar >> g.rank & 1 != 0 {
                     let pk = groups[members[p] as usize].k as usize;
                     let before = pop(pfar & ((1u8 << g.rank) - 1));
@@ -209,10 +242,9 @@ pub(super) fn write_block(
                     words[slot] = ((addr - pdesc) / 2) as u32;
                     words[pdesc] |= descriptor::pointer_bits(((slot - pdesc) / 2) as u32, true);
                 } else {
+                    // (Within reach: the layout above made every out-of-reach pointer far.)
                     let ptr = (addr - pdesc) / 2;
-                    if ptr > MAX_NEAR_PTR as usize {
-                        return Err("near pointer out of reach (far-pointer estimate)".into());
-                    }
+                    debug_assert!(ptr <= MAX_NEAR_PTR as usize);
                     words[pdesc] |= descriptor::pointer_bits(ptr as u32, false);
                 }
             }
