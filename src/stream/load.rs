@@ -88,7 +88,11 @@ impl Streamer {
                 leaves.push(Reverse((key(self.scores[i]), Reverse(i as u32))));
             }
         }
-        let mut pending = Pending::default();
+        let mut pending = std::mem::take(&mut self.pending);
+        let deadline = self
+            .opts
+            .update_seconds
+            .map(|t| start + std::time::Duration::from_secs_f64(t));
         // Candidates that cannot be placed in this update: they cannot fit even evicting
         // everything that may be evicted for them (so nothing is evicted for them), or what
         // may be evicted is gone. They no longer block the candidates below them.
@@ -174,10 +178,18 @@ impl Streamer {
                 pending.wanted.insert(c);
                 pending.in_flight += 1;
             }
+            let mut late = false;
             while !cache.contains_key(&id) {
-                self.receive(&mut pending, cache, st, id);
+                if !self.receive(&mut pending, cache, st, id, deadline) {
+                    late = true;
+                    break;
+                }
             }
             st.io_seconds += t0.elapsed().as_secs_f64();
+            if late {
+                // (The read goes on; its result is taken by a later update.)
+                break Outcome::Time;
+            }
             let mut prep = cache.remove(&id).expect("prepared");
             let bytes = self.shared.slices[id as usize].len as u64;
             let parent = self.shared.slices[id as usize].parent;
@@ -264,34 +276,42 @@ impl Streamer {
                 break o;
             }
         };
-        // What is still being read is kept for the next update.
+        // What is still being read is kept for the next update: waited for, or with a time
+        // budget, taken when it is done (the reads go on meanwhile).
         let t0 = Instant::now();
         while pending.in_flight > 0 {
-            self.receive(&mut pending, cache, st, NONE);
+            let now = deadline.map(|_| Instant::now());
+            if !self.receive(&mut pending, cache, st, NONE, now) {
+                break;
+            }
         }
         st.io_seconds += t0.elapsed().as_secs_f64();
+        self.pending = pending;
         outcome
     }
 
     /// Wait for the next merge of the readers (this thread merges slice `next` meanwhile if
     /// no reader has taken it) and keep it, unless it is no longer wanted.
+    /// With a `deadline`, waits only until then: `false` when nothing came.
     pub(super) fn receive(
         &mut self,
         pending: &mut Pending,
         cache: &mut Ahead,
         st: &mut UpdateStats,
         next: u32,
-    ) {
-        let d = self
-            .readers
-            .recv(next)
-            .expect("a reader for every slice submitted");
+        deadline: Option<Instant>,
+    ) -> bool {
+        let Some(d) = self.readers.recv(next, deadline) else {
+            assert!(deadline.is_some(), "a reader for every slice submitted");
+            return false;
+        };
         pending.in_flight -= 1;
         st.io_bytes += d.read;
         st.load_cpu_seconds += d.cpu;
         if pending.wanted.remove(&d.id) {
             cache.insert(d.id, d.result);
         }
+        true
     }
 
     /// Evict every slice but the root (the arena returns to its first state).

@@ -61,6 +61,7 @@ mod trunk;
 mod writer;
 
 use load::{Ahead, Outcome, UnloadBuf};
+pub use reader::{Fault, FaultHook, ReadAt};
 use relayout::NONE;
 pub use scores::View;
 use scores::FEEDBACK;
@@ -265,6 +266,8 @@ pub struct Streamer {
     readers: reader::Readers,
     /// Slices read and merged ahead (at most `2 × io_threads`), kept between updates.
     ahead: Ahead,
+    /// Reads still under way when a time-limited update ended (they go on meanwhile).
+    pending: load::Pending,
     /// Unloading's buffers.
     unload: UnloadBuf,
     /// Pages without an owner.
@@ -326,7 +329,12 @@ impl Streamer {
         let mut s = Streamer {
             path: path.to_path_buf(),
             header,
-            readers: reader::Readers::new(shared.clone(), opts.io_threads),
+            readers: reader::Readers::new(
+                shared.clone(),
+                opts.io_threads,
+                opts.update_seconds.is_some(),
+            ),
+            pending: load::Pending::default(),
             shared,
             kinds,
             trunk_layout: trunk::TrunkLayout::new(&kinds),
@@ -430,6 +438,16 @@ impl Streamer {
         self.peak_bytes
     }
 
+    /// The largest slice payload of the file, bytes.
+    pub fn largest_payload_bytes(&self) -> u64 {
+        self.shared
+            .slices
+            .iter()
+            .map(|s| s.len as u64)
+            .max()
+            .unwrap_or(0)
+    }
+
     pub fn slice_count(&self) -> usize {
         self.shared.slices.len()
     }
@@ -527,6 +545,58 @@ impl Streamer {
     #[cfg(test)]
     pub(crate) fn mark_dirty_for_tests(&mut self, page: u32) {
         self.dirty[page as usize] = true;
+    }
+
+    /// Make exactly `slices` resident (with the root; each with its parent), evicting the
+    /// others and loading the missing ones, parents first, on this thread: for comparing
+    /// another streamer's octree with the same slices. An error when one does not fit the
+    /// budget or fails to load.
+    pub fn set_resident(&mut self, slices: &[u32]) -> Result<(), StreamError> {
+        let n = self.shared.slices.len();
+        let mut want = vec![false; n];
+        want[0] = true;
+        for &i in slices {
+            let mut a = i as usize;
+            while a < n && !want[a] {
+                want[a] = true;
+                a = self.shared.slices[a].parent as usize;
+            }
+        }
+        loop {
+            let extra: Vec<u32> = (1..n as u32)
+                .filter(|&i| {
+                    !want[i as usize]
+                        && self.resident[i as usize]
+                            .as_ref()
+                            .is_some_and(|r| r.children_loaded == 0)
+                })
+                .collect();
+            if extra.is_empty() {
+                break;
+            }
+            for i in extra {
+                if !self.evict(i) {
+                    return Err(StreamError(format!("slice {i}: its eviction was refused")));
+                }
+            }
+        }
+        // (Slice ids are breadth first: parents before children.)
+        for i in 1..n as u32 {
+            if want[i as usize] && self.resident[i as usize].is_none() {
+                let mut prep = self.prepare(i).1.map_err(StreamError)?;
+                if !self.commit(i, &mut prep) {
+                    return Err(StreamError(format!("slice {i} does not fit the budget")));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Install (or remove) a hook that decides a fault for every payload read from now on:
+    /// errors, short, slow or corrupted reads (testing how streaming copes with a bad disk;
+    /// the file itself is untouched).
+    pub fn set_fault_hook(&mut self, hook: Option<FaultHook>) {
+        *self.shared.hook.write().expect("hook") = hook;
     }
 
     /// Pages written since the last call (ascending), for copying to a device.

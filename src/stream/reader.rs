@@ -19,9 +19,41 @@ use crate::octree::slice::slice_error;
 use super::relayout::{self, Kinds, NONE};
 use super::{writer, Kind, Prepared};
 
+/// What a [`FaultHook`] makes of one read of a slice's payload (tests: faults injected into the
+/// reader, not a mock file system).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Fault {
+    /// Read as asked.
+    None,
+    /// The read returns at most this many bytes (at least 1; the reader asks again for the
+    /// rest, as after a short read of the OS).
+    Short(usize),
+    /// The read fails with an error of this kind.
+    Error(std::io::ErrorKind),
+    /// The read takes this long first.
+    Delay(std::time::Duration),
+    /// The read succeeds with byte `i` of what it read flipped (`i` modulo its length): a
+    /// checksum failure.
+    Flip(usize),
+}
+
+/// One read of the reader: the slice, the file offset and the bytes asked (the rest of the
+/// payload after earlier short reads).
+#[derive(Clone, Copy, Debug)]
+pub struct ReadAt {
+    pub slice: u32,
+    pub offset: u64,
+    pub len: usize,
+}
+
+/// Decides a [`Fault`] for every read of a payload; called on the reader threads.
+pub type FaultHook = Arc<dyn Fn(ReadAt) -> Fault + Send + Sync>;
+
 /// What the streamer and its readers share (read only, but for the buffer pools).
 pub(super) struct Shared {
     pub file: File,
+    /// The reads' fault hook (tests), if any.
+    pub hook: std::sync::RwLock<Option<FaultHook>>,
     pub header: Header,
     pub slices: Vec<SliceInfo>,
     pub kinds: Kinds,
@@ -75,6 +107,7 @@ impl Shared {
     ) -> Shared {
         Shared {
             file,
+            hook: std::sync::RwLock::new(None),
             header,
             slices,
             kinds,
@@ -140,8 +173,11 @@ impl Shared {
         }
         let buf = &mut worker.payload[..n];
         let (read, result) =
-            match super::read_at(&self.file, bytemuck::cast_slice_mut(buf), si.offset) {
-                Err(e) => (0, Err(format!("read failed: {e}"))),
+            match self.read_payload(job.id, bytemuck::cast_slice_mut(buf), si.offset) {
+                Err(e) => (
+                    0,
+                    Err(slice_error(job.id, &si, format!("read failed: {e}")).to_string()),
+                ),
                 Ok(()) => (si.len as u64, self.merge(&job, &mut worker)),
             };
         self.workers.lock().expect("workers").push(worker);
@@ -153,6 +189,57 @@ impl Shared {
             cpu: super::thread_cpu_seconds() - t,
             result,
         }
+    }
+
+    /// Read slice `id`'s payload at `offset` into `buf`: positional reads until it is full
+    /// (the file ending first is an error: truncated), each through the fault hook if there
+    /// is one.
+    fn read_payload(&self, id: u32, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+        use std::os::unix::fs::FileExt;
+        let hook = self.hook.read().expect("hook").clone();
+        let mut done = 0;
+        while done < buf.len() {
+            let at = offset + done as u64;
+            let rest = &mut buf[done..];
+            let fault = hook.as_ref().map_or(Fault::None, |h| {
+                h(ReadAt {
+                    slice: id,
+                    offset: at,
+                    len: rest.len(),
+                })
+            });
+            let (n, flip) = match fault {
+                Fault::None => (self.file.read_at(rest, at), None),
+                Fault::Short(k) => {
+                    let k = k.clamp(1, rest.len());
+                    (self.file.read_at(&mut rest[..k], at), None)
+                }
+                Fault::Error(kind) => (Err(std::io::Error::new(kind, "injected fault")), None),
+                Fault::Delay(t) => {
+                    std::thread::sleep(t);
+                    (self.file.read_at(rest, at), None)
+                }
+                Fault::Flip(i) => (self.file.read_at(rest, at), Some(i)),
+            };
+            let n = match n {
+                Ok(0) => {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::UnexpectedEof,
+                        format!(
+                            "the file ends at byte {at}, inside the payload (truncated since it was opened?)"
+                        ),
+                    ))
+                }
+                Ok(n) => n,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(e),
+            };
+            if let Some(i) = flip {
+                rest[i % n] ^= 0x10;
+            }
+            done += n;
+        }
+        Ok(())
     }
 
     /// Check the slice's payload (in `worker.payload`) and merge it into its block.
@@ -276,15 +363,18 @@ pub(super) struct Readers {
 }
 
 impl Readers {
-    /// `threads` reader threads; 1 or fewer: none (each job runs when it is submitted).
-    pub fn new(shared: Arc<Shared>, threads: usize) -> Readers {
+    /// `threads` reader threads; 1 or fewer: none (each job runs when it is submitted),
+    /// unless `threaded` (one thread then: an update with a time budget must not wait for a
+    /// slow read).
+    pub fn new(shared: Arc<Shared>, threads: usize, threaded: bool) -> Readers {
         let mut r = Readers {
             shared,
             queue: None,
             threads: Vec::new(),
             inline: VecDeque::new(),
         };
-        if threads > 1 {
+        let threads = if threaded { threads.max(1) } else { threads };
+        if threads > 1 || threaded {
             let queue: JobQueue = Arc::default();
             let (done_tx, done) = mpsc::channel::<Done>();
             for i in 0..threads {
@@ -357,13 +447,20 @@ impl Readers {
     /// reader threads it waits); while none is finished, this thread merges slice `help` if no
     /// reader has taken it yet (so it never waits idle for a job in the queue). `None` when
     /// there is nothing to receive without threads, or the threads are gone.
-    pub fn recv(&mut self, help: u32) -> Option<Done> {
+    ///
+    /// With a `deadline`, this thread merges nothing itself and waits for the readers only
+    /// until then: `None` when it passed.
+    pub fn recv(&mut self, help: u32, deadline: Option<std::time::Instant>) -> Option<Done> {
         if let Some(d) = self.inline.pop_front() {
             return Some(d);
         }
         let (queue, done) = self.queue.as_ref()?;
         if let Ok(d) = done.try_recv() {
             return Some(d);
+        }
+        if let Some(t) = deadline {
+            let left = t.saturating_duration_since(std::time::Instant::now());
+            return done.recv_timeout(left).ok();
         }
         let job = {
             let mut q = queue.0.lock().expect("queue");
