@@ -25,7 +25,7 @@ use std::time::Instant;
 use super::{StreamOptions, Streamer, UpdateStats, View};
 use crate::octree::validate::Validator;
 use crate::octree::{Octree, Transform};
-use crate::render::{Backend, Camera, Rendered, Tracer, TracerOptions};
+use crate::render::{Camera, Rendered, Tracer, TracerOptions};
 
 /// How to stream and render.
 #[derive(Clone, Debug)]
@@ -427,9 +427,7 @@ pub fn render_path(
         splits: total.splits,
         unmerges: total.unmerges,
         trunk_bytes: s.trunk_bytes(),
-        device: (opts.backend == Backend::Vulkan)
-            .then(|| r.tracer.device().map(|d| d.name.clone()))
-            .flatten(),
+        device: r.tracer.device().map(|d| d.name.clone()),
         frame,
         per_frame,
     })
