@@ -180,7 +180,7 @@ fn checksum_failures_read_errors_and_short_reads_fail_alone_or_not_at_all() {
         let mut s = Streamer::open(&path, opts(everything(&path), 3, None)).unwrap();
         let v = victims.clone();
         s.set_fault_hook(Some(Arc::new(move |r: ReadAt| {
-            if v.contains(&r.slice) || r.slice % 5 == 0 {
+            if v.contains(&r.slice) || r.slice.is_multiple_of(5) {
                 Fault::Short(k)
             } else {
                 Fault::None

@@ -157,8 +157,8 @@ fn soak(c: Setup) -> Soak {
     let mut validator = Validator::default();
     validator.check_all(s.octree()).unwrap();
     let t = s.header.transform;
-    let centre = DVec3::from_array(t.min.map(|x| x as f64)) + DVec3::splat(t.size as f64 / 2.0);
-    let size = t.size as f64;
+    let centre = DVec3::from_array(t.min) + DVec3::splat(t.size / 2.0);
+    let size = t.size;
     let mut eye = centre + DVec3::new(0.0, 0.1, 1.2) * size;
     let mut dir = (centre - eye).normalize();
     let mut out = Soak::default();

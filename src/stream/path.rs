@@ -25,7 +25,7 @@ use std::time::Instant;
 use super::{StreamOptions, Streamer, UpdateStats, View};
 use crate::octree::validate::Validator;
 use crate::octree::{Octree, Transform};
-use crate::render::{Camera, Rendered, Tracer, TracerOptions};
+use crate::render::{Backend, Camera, Rendered, Tracer, TracerOptions};
 
 /// How to stream and render.
 #[derive(Clone, Debug)]
