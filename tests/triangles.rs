@@ -274,7 +274,7 @@ fn agrees_with_the_voxel_renderer() {
             contours: true,
             lod: 0.0,
         };
-        let vf = render::render(&o, &opts);
+        let vf = common::trace_frame(&o, &opts);
         let tf = render_triangles(&scene, &mesh, &camera, &o.transform, 160, 120);
         assert_eq!(vf.scale, tf.scale);
         let (mut both, mut mismatch, mut far) = (0, 0, 0);
@@ -367,7 +367,7 @@ fn deterministic_shaded_and_aux_round_trip() {
         contours: true,
         lod: 0.0,
     };
-    let vf = render::render(&o, &opts);
+    let vf = common::trace_frame(&o, &opts);
     let vaux = dir.path().join("vox.exr");
     output::write_aux(&vaux, &o, &vf, &RayGen::new(&camera, &o.transform, w, h)).unwrap();
     let leaf = (b.transform.size / 256.0) as f32;
