@@ -727,3 +727,48 @@ fn fuzzer_regressions_fail_cleanly() {
     }
     assert!(n > 0);
 }
+
+#[test]
+fn octree_validate_regressions_are_rejected() {
+    // fuzz/regressions/octree_validate_*.bin, rebuilt as the octree_validate target does (byte
+    // 0 picks a level-4 sphere: attributes none/raw/dxt, without/with contours; the rest are
+    // 8-byte word patches). Each is a corrupt octree that validate once accepted and to_tree
+    // then panicked on (in release builds it wraps instead), so validate must reject it.
+    let sphere = Sphere {
+        center: DVec3::splat(0.5),
+        radius: 0.3,
+    };
+    let mut bases = Vec::new();
+    for attributes in [AttributeKind::None, AttributeKind::Raw, AttributeKind::Dxt] {
+        for contours in [false, true] {
+            let opts = ShapeOptions {
+                attributes,
+                contours,
+                ..ShapeOptions::new(4)
+            };
+            bases.push(layout(&shapes::generate(&sphere, opts), Default::default()).unwrap());
+        }
+    }
+    for b in &bases {
+        validate(b).unwrap();
+    }
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        if !name.starts_with("octree_validate_") {
+            continue;
+        }
+        let data = std::fs::read(&p).unwrap();
+        let mut o = bases[data[0] as usize % bases.len()].clone();
+        let len = o.words.len();
+        for c in data[1..].chunks_exact(8) {
+            let i = u32::from_le_bytes(c[..4].try_into().unwrap()) as usize % len;
+            o.words[i] = u32::from_le_bytes(c[4..].try_into().unwrap());
+        }
+        assert!(validate(&o).is_err(), "{name}: accepted");
+        n += 1;
+    }
+    assert!(n > 0, "no octree_validate regressions in {}", dir.display());
+}

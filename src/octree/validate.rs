@@ -215,7 +215,8 @@ pub fn validate(o: &Octree) -> Result<(), ValidationError> {
         let Some((target, k)) = check_descriptor(o, v, addr, depth)? else {
             continue;
         };
-        check_group(&views, target, k, align)?;
+        let tb = check_group(&views, target, k, align)?;
+        check_dxt_group(o, &views[tb], target, k)?;
         for i in (0..k).rev() {
             stack.push((target + 2 * i, depth + 1));
         }
@@ -258,6 +259,70 @@ fn check_group(
     Ok(bi)
 }
 
+/// The texel of the descriptor at `addr` in DXT block `v` whose attachment pool starts at `lo`
+/// (the lookup of `Octree::dxt_texel`, without wrapping); `None` when the line table does not
+/// mark the descriptor.
+fn dxt_texel(o: &Octree, v: &BlockView, lo: u32, addr: u32) -> Option<u64> {
+    let rel = (addr - v.start) as u64;
+    let line = rel / DXT_LINE_DWORDS as u64;
+    let slot = (rel % DXT_LINE_DWORDS as u64) / 2;
+    let e = lo as usize + 2 * line as usize;
+    let (mut t, codes) = (o.words[e] as u64, o.words[e + 1]);
+    if codes >> (2 * slot) & 3 == DXT_SLOT_NONE {
+        return None;
+    }
+    for s in 0..=slot {
+        let code = codes >> (2 * s) & 3;
+        if code == DXT_SLOT_GROUP {
+            t = t.next_multiple_of(16);
+        }
+        if s < slot && code != DXT_SLOT_NONE {
+            let w = o.words[(addr as u64 - 2 * (slot - s)) as usize];
+            t += (w >> 8 & 0xff).count_ones() as u64;
+        }
+    }
+    Some(t)
+}
+
+/// Texels the DXT pool of block `v` holds (0 without attributes).
+fn dxt_pool_texels(o: &Octree, v: &BlockView) -> u64 {
+    let Some((lo, hi)) = v.attrs else { return 0 };
+    let (dxt_size, _) = unit_sizes(o);
+    let table = 2 * ((v.node_end - v.start) as u64).div_ceil(DXT_LINE_DWORDS as u64);
+    let blocks = (hi as u64 - lo as u64).saturating_sub(table) / dxt_size;
+    (16 * blocks).min(u32::MAX as u64)
+}
+
+/// `Octree::to_tree` copies the texels of a DXT child group as one run, from its first
+/// descriptor's texel over the group's texel count: every sibling's texels must lie in that
+/// run, and the run in the pool. (A layout's groups are contiguous runs.)
+fn check_dxt_group(o: &Octree, v: &BlockView, g: u32, k: u32) -> Result<(), ValidationError> {
+    if o.attributes != AttributeKind::Dxt {
+        return Ok(());
+    }
+    let Some((lo, _)) = v.attrs else {
+        return Ok(());
+    };
+    let count = |a: u32| (o.words[a as usize] >> 8 & 0xff).count_ones() as u64;
+    // An unmarked descriptor is reported when it is checked itself.
+    let Some(t0) = dxt_texel(o, v, lo, g) else {
+        return Ok(());
+    };
+    let end = t0 + (0..k).map(|i| count(g + 2 * i)).sum::<u64>();
+    if end > dxt_pool_texels(o, v) {
+        return err(g, "DXT texels of the child group out of their pool");
+    }
+    for i in 1..k {
+        let a = g + 2 * i;
+        if let Some(t) = dxt_texel(o, v, lo, a) {
+            if t < t0 || t + count(a) > end {
+                return err(a, "DXT texels outside their child group's run");
+            }
+        }
+    }
+    Ok(())
+}
+
 /// The checks of one descriptor at `addr` (in the node area of `v`, at `depth`): masks,
 /// contour and attribute indices, its child pointer. Returns its children's group (address,
 /// descriptor count), not checked yet, when it has non-leaf children.
@@ -289,31 +354,14 @@ fn check_descriptor(
         return err(addr + 1, "contour pointer without contours");
     }
     if let Some((lo, hi)) = v.attrs {
-        let (dxt_size, raw_size) = unit_sizes(o);
+        let (_, raw_size) = unit_sizes(o);
         let rel = (addr - v.start) as u64;
         match o.attributes {
             AttributeKind::Dxt => {
-                // The lookup of Octree::dxt_texel, without wrapping.
-                let line = rel / DXT_LINE_DWORDS as u64;
-                let slot = (rel % DXT_LINE_DWORDS as u64) / 2;
-                let e = lo as usize + 2 * line as usize;
-                let (mut t, codes) = (o.words[e] as u64, o.words[e + 1]);
-                if codes >> (2 * slot) & 3 == DXT_SLOT_NONE {
+                let Some(t) = dxt_texel(o, v, lo, addr) else {
                     return err(addr, "DXT line table does not mark this descriptor");
-                }
-                for s in 0..=slot {
-                    let code = codes >> (2 * s) & 3;
-                    if code == DXT_SLOT_GROUP {
-                        t = t.next_multiple_of(16);
-                    }
-                    if s < slot && code != DXT_SLOT_NONE {
-                        let w = o.words[(addr as u64 - 2 * (slot - s)) as usize];
-                        t += (w >> 8 & 0xff).count_ones() as u64;
-                    }
-                }
-                let table = 2 * ((v.node_end - v.start) as u64).div_ceil(DXT_LINE_DWORDS as u64);
-                let blocks = (hi as u64 - lo as u64 - table) / dxt_size;
-                if t + valid.count_ones() as u64 > (16 * blocks).min(u32::MAX as u64) {
+                };
+                if t + valid.count_ones() as u64 > dxt_pool_texels(o, v) {
                     return err(addr, "DXT texels out of their pool");
                 }
             }
@@ -601,6 +649,7 @@ impl Validator {
                     };
                     let tb = check_group(views, t, k, align)?;
                     if tb == bi {
+                        check_dxt_group(o, &views[tb], t, k)?;
                         for i in (0..k).rev() {
                             work.push(Work::Desc(t + 2 * i, depth + 1, bi));
                         }
@@ -612,6 +661,7 @@ impl Validator {
                 Work::Arrive(addr, k, depth, src, from) => {
                     let tb = check_group(views, addr, k, align)?;
                     if changed[tb] {
+                        check_dxt_group(o, &views[tb], addr, k)?;
                         entries[tb].push((addr, k, depth, src));
                         for i in (0..k).rev() {
                             work.push(Work::Desc(addr + 2 * i, depth, tb));
