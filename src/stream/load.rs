@@ -30,6 +30,9 @@ pub(super) enum Outcome {
     /// No candidate left (those that cannot fit, even evicting everything that may be
     /// evicted for them, skipped).
     Done,
+    /// No candidate left, and some were skipped because they do not fit the budget: more
+    /// feedback rounds would only trade the needed slices for one another.
+    Full,
     /// The update's time budget ran out.
     Time,
 }
@@ -114,7 +117,11 @@ impl Streamer {
                 }
             }
             let Some(&id) = best.first() else {
-                break Outcome::Done;
+                break if skip.is_empty() {
+                    Outcome::Done
+                } else {
+                    Outcome::Full
+                };
             };
             for &c in &best[1..] {
                 frontier.push((key(self.scores[c as usize]), Reverse(c)));

@@ -628,9 +628,17 @@ impl Streamer {
         let mut cache = std::mem::take(&mut self.ahead);
         let mut fill = views.is_empty();
         let mut used = std::collections::HashMap::new();
+        // Each feedback round loads what the last frame needed; the rounds end when nothing
+        // more is needed, when the needed slices do not fit (a later round would evict one
+        // needed slice for another), or after MAX_FEEDBACK_ROUNDS, whichever comes first.
+        let mut rounds = 0;
         loop {
             let mut needed = std::collections::HashMap::new();
+            if !fill && rounds == MAX_FEEDBACK_ROUNDS {
+                fill = true;
+            }
             if !fill {
+                rounds += 1;
                 let t0 = Instant::now();
                 (needed, used) = self.feedback(&views[0]);
                 st.feedback_seconds += t0.elapsed().as_secs_f64();
@@ -644,10 +652,11 @@ impl Streamer {
             let min = if fill { 0.0 } else { FEEDBACK };
             match self.load_best(&mut st, &mut cache, start, min) {
                 Outcome::Time => break,
-                Outcome::Done if fill => {
+                Outcome::Done | Outcome::Full if fill => {
                     st.converged = true;
                     break;
                 }
+                Outcome::Full => fill = true,
                 Outcome::Done => {
                     // Needed slices that all failed: nothing more to learn from feedback.
                     if st.slices_loaded + st.slices_evicted == before {
@@ -669,6 +678,10 @@ impl Streamer {
         st
     }
 }
+
+/// The most feedback rounds in one update (each renders a feedback frame and loads what it
+/// needs); a bound that keeps an update finite whatever the scores do.
+const MAX_FEEDBACK_ROUNDS: u32 = 16;
 
 /// CPU time of the calling thread in seconds (Linux: the first field of
 /// `/proc/thread-self/schedstat`, nanoseconds on the CPU; elsewhere 0).
