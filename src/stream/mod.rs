@@ -629,8 +629,8 @@ impl Streamer {
         let mut fill = views.is_empty();
         let mut used = std::collections::HashMap::new();
         // Each feedback round loads what the last frame needed; the rounds end when nothing
-        // more is needed, when the needed slices do not fit (a later round would evict one
-        // needed slice for another), or after MAX_FEEDBACK_ROUNDS, whichever comes first.
+        // more is needed, when a round changes nothing, or after MAX_FEEDBACK_ROUNDS (where
+        // the needed slices do not all fit, rounds could trade one for another forever).
         let mut rounds = 0;
         loop {
             let mut needed = std::collections::HashMap::new();
@@ -656,9 +656,10 @@ impl Streamer {
                     st.converged = true;
                     break;
                 }
-                Outcome::Full => fill = true,
-                Outcome::Done => {
-                    // Needed slices that all failed: nothing more to learn from feedback.
+                Outcome::Done | Outcome::Full => {
+                    // Needed slices that all failed or did not fit: nothing more to learn
+                    // from feedback. (Rounds that keep trading needed slices for one another
+                    // end at MAX_FEEDBACK_ROUNDS.)
                     if st.slices_loaded + st.slices_evicted == before {
                         fill = true;
                     }
@@ -681,7 +682,7 @@ impl Streamer {
 
 /// The most feedback rounds in one update (each renders a feedback frame and loads what it
 /// needs); a bound that keeps an update finite whatever the scores do.
-const MAX_FEEDBACK_ROUNDS: u32 = 16;
+const MAX_FEEDBACK_ROUNDS: u32 = 8;
 
 /// CPU time of the calling thread in seconds (Linux: the first field of
 /// `/proc/thread-self/schedstat`, nanoseconds on the CPU; elsewhere 0).
