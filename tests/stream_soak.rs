@@ -234,14 +234,12 @@ fn soak(c: Setup) -> Soak {
         match (&streamed, gpu.as_mut()) {
             (Some(f), _) => assert!(same_frames(f, &want), "frame {i}: the frames differ"),
             (None, Some(g)) => {
-                // (The CPU frame is the reference's: shaded from its octree.)
-                common::assert_gpu_matches(
-                    &format!("soak frame {i}"),
-                    g,
-                    reference.octree(),
-                    &ro,
-                    &want,
-                )
+                // The device holds the streamer's arena: its hits name that arena's
+                // descriptors, so it is compared with the CPU frame of the same arena, and
+                // that frame with the cut reference.
+                let f = render::render(s.octree(), &ro);
+                assert!(same_frames(&f, &want), "frame {i}: the frames differ");
+                common::assert_gpu_matches(&format!("soak frame {i}"), g, s.octree(), &ro, &f)
             }
             _ => unreachable!(),
         }
