@@ -348,7 +348,12 @@ fn soak_on_a_generated_sphere_cpu_vulkan_and_every_fault() {
         assert_eq!(r.frames, frames);
         assert_eq!(r.violations, 0);
         assert!(r.budget_changes > 0);
-        assert!(r.rss_over_budget_max <= 0, "{r:?}");
+        // On lavapipe the device's memory (the octree's copy, the driver, its compiled
+        // shaders) is host memory of this process, which the streamer's bound does not
+        // count: the RSS bound is checked on the CPU runs.
+        if !vulkan {
+            assert!(r.rss_over_budget_max <= 0, "{r:?}");
+        }
         if matches!(fault, FaultKind::Checksum | FaultKind::Error) {
             assert!(r.faults > 0 && r.failed_slices > 0, "{r:?}");
         }
