@@ -5,9 +5,12 @@
 use glam::Vec3;
 use rayon::prelude::*;
 
+use super::{GpuError, WORD_BINDINGS};
+
 use crate::cpu_trace::{Hit, MAX_ITERATIONS};
 use crate::interface::{flags, hit_flags, Params, HIT_WORDS, NO_ROOT};
 use crate::octree::transform::Transform;
+use crate::octree::validate::Validator;
 use crate::octree::{AttributeKind, Octree};
 use crate::render::{CounterSums, Frame, RayGen, RenderOptions, Shade, BEAM_BLOCK, BEAM_LOD};
 
@@ -37,6 +40,96 @@ impl OctreeFacts {
             transform: octree.transform,
         }
     }
+}
+
+/// What a device tracer knows of its copy of an octree: the facts the shader needs, what the
+/// last validation proved (an update checks again only the blocks that changed), and whether
+/// the copy lags behind (an update was refused: the next one checks and copies everything).
+pub struct DeviceCopy {
+    pub facts: OctreeFacts,
+    validator: Validator,
+    stale: bool,
+}
+
+impl DeviceCopy {
+    /// Validate `octree` in full before its first upload.
+    pub fn new(octree: &Octree) -> Result<DeviceCopy, GpuError> {
+        let mut validator = Validator::default();
+        validator.check_all(octree).map_err(refused)?;
+        Ok(DeviceCopy {
+            facts: OctreeFacts::of(octree),
+            validator,
+            stale: false,
+        })
+    }
+
+    /// Begin bringing the copy, in bindings of `chunk` dwords, up to date with `octree` (which
+    /// must `fit` the uploaded words): validate what `dirty_pages` changed (everything after a
+    /// refused update) and return the runs of words to copy ([`dirty_runs`] of those pages).
+    /// The copy counts as stale until [`DeviceCopy::copied`] reports the runs on the device.
+    pub fn begin_update(
+        &mut self,
+        octree: &Octree,
+        dirty_pages: &[u32],
+        fits: bool,
+        chunk: usize,
+    ) -> Result<Vec<(usize, usize)>, GpuError> {
+        if !fits {
+            self.stale = true;
+            return Err(GpuError(
+                "update: the octree's word count differs from the uploaded one".into(),
+            ));
+        }
+        let stale = self.stale;
+        self.stale = true;
+        let checked = if stale {
+            self.validator.check_all(octree)
+        } else {
+            self.validator.update(octree, dirty_pages)
+        };
+        checked.map_err(refused)?;
+        let all: Vec<u32> = if stale {
+            (0..octree.words.len().div_ceil(crate::octree::PAGE_DWORDS) as u32).collect()
+        } else {
+            Vec::new()
+        };
+        let dirty_pages = if stale { &all[..] } else { dirty_pages };
+        self.facts.root = octree.root.unwrap_or(NO_ROOT);
+        Ok(dirty_runs(dirty_pages, octree.words.len(), chunk))
+    }
+
+    /// Whether the runs [`DeviceCopy::begin_update`] returned reached the device.
+    pub fn copied(&mut self, ok: bool) {
+        self.stale = !ok;
+    }
+}
+
+fn refused(e: impl std::fmt::Display) -> GpuError {
+    GpuError(format!("the octree failed validation, not uploaded: {e}"))
+}
+
+/// log2 of the dwords per binding of an octree of `n_words` words on a device (named `device`)
+/// whose largest storage-buffer binding is `range` bytes: bindings of at most `range` and
+/// 2 GiB, and of at most `limit` bytes where given (at least 4 KiB; how tests split small
+/// octrees). An error where the words need more than [`WORD_BINDINGS`] bindings.
+pub fn word_chunks(
+    n_words: usize,
+    range: u64,
+    limit: Option<u64>,
+    device: &str,
+) -> Result<u32, String> {
+    let range = range.min(1 << 31).min(limit.unwrap_or(u64::MAX).max(4096));
+    let shift = chunk_shift(range);
+    let chunk = 1usize << shift;
+    if n_words.div_ceil(chunk) > WORD_BINDINGS {
+        return Err(format!(
+            "the octree ({} MiB) exceeds {WORD_BINDINGS} storage-buffer bindings of {} MiB on {}",
+            n_words >> 18,
+            (chunk * 4) >> 20,
+            device
+        ));
+    }
+    Ok(shift)
 }
 
 /// log2 of the dwords per word binding for a largest binding of `range` bytes: a power of two,

@@ -15,6 +15,7 @@
 
 mod context;
 pub(crate) mod frame;
+mod pass;
 
 use std::time::Instant;
 
@@ -27,7 +28,8 @@ use context::{Buffer, Gpu, Instance};
 use crate::interface::{Params, HIT_WORDS};
 use crate::octree::Octree;
 use crate::render::{Frame, RenderOptions, Shade};
-use frame::OctreeFacts;
+use frame::DeviceCopy;
+use pass::ComputePass;
 
 /// A Vulkan failure, with what was being done.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -111,11 +113,7 @@ pub struct GpuFrame {
 /// The ray generation pass: its pipeline, descriptor set and the f64 camera basis
 /// ([`crate::render::RayGen::basis`]).
 struct RayGenPass {
-    set_layout: vk::DescriptorSetLayout,
-    layout: vk::PipelineLayout,
-    pipeline: vk::Pipeline,
-    pool: vk::DescriptorPool,
-    set: vk::DescriptorSet,
+    pass: ComputePass<1>,
     basis: Buffer,
 }
 
@@ -125,28 +123,20 @@ pub struct VulkanTracer {
     dummy: Buffer,
     params: Buffer,
     frame: Option<FrameBuffers>,
-    set_layout: vk::DescriptorSetLayout,
-    layout: vk::PipelineLayout,
-    beam_pipeline: vk::Pipeline,
-    trace_pipeline: vk::Pipeline,
-    descriptor_pool: vk::DescriptorPool,
-    set: vk::DescriptorSet,
+    /// The beam and trace pipelines (in that order) and their descriptor set.
+    pass: ComputePass<2>,
     queries: Option<vk::QueryPool>,
     /// The ray generation pass, where the device has f64 (else the host uploads the rays).
     raygen: Option<RayGenPass>,
     chunk_shift: u32,
-    facts: OctreeFacts,
-    /// What the last validation proved (updates check again only the blocks that changed).
-    validator: crate::octree::validate::Validator,
-    /// An update was refused: the device copy lags behind; the next update checks and copies
-    /// everything.
-    stale: bool,
+    copy: DeviceCopy,
     // Drop order: the device before the instance.
     gpu: Gpu,
     _instance: Instance,
 }
 
-fn storage(b: &Buffer) -> vk::DescriptorBufferInfo {
+/// The whole of `b`, for a descriptor set.
+fn whole(b: &Buffer) -> vk::DescriptorBufferInfo {
     vk::DescriptorBufferInfo::default()
         .buffer(b.buffer)
         .offset(0)
@@ -184,10 +174,7 @@ impl VulkanTracer {
         max_binding_bytes: Option<u64>,
         host_rays: bool,
     ) -> Result<VulkanTracer, GpuError> {
-        let mut validator = crate::octree::validate::Validator::default();
-        validator
-            .check_all(octree)
-            .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
+        let copy = DeviceCopy::new(octree)?;
         let instance = Instance::new()?;
         let devices = instance.devices()?;
         let (pd, info) = context::choose(&devices, device)?;
@@ -200,39 +187,24 @@ impl VulkanTracer {
             )));
         }
         let gpu = Gpu::new(&instance, *pd, info.clone())?;
-        let range = gpu
-            .info
-            .max_storage_buffer_range
-            .min(1 << 31)
-            .min(max_binding_bytes.unwrap_or(u64::MAX).max(4096));
-        let chunk_shift = frame::chunk_shift(range);
+        let chunk_shift = frame::word_chunks(
+            octree.words.len(),
+            gpu.info.max_storage_buffer_range,
+            max_binding_bytes,
+            &gpu.info.name,
+        )
+        .map_err(GpuError)?;
         let chunk = 1usize << chunk_shift;
-        let chunks = octree.words.len().div_ceil(chunk);
-        if chunks > WORD_BINDINGS {
-            return Err(GpuError(format!(
-                "the octree ({} MiB) exceeds {WORD_BINDINGS} storage-buffer bindings of {} MiB on {}",
-                octree.words.len() >> 18,
-                (chunk * 4) >> 20,
-                gpu.info.name
-            )));
-        }
         let mut t = VulkanTracer {
             words: Vec::new(),
             dummy: Buffer::null(),
             params: Buffer::null(),
             frame: None,
-            set_layout: vk::DescriptorSetLayout::null(),
-            layout: vk::PipelineLayout::null(),
-            beam_pipeline: vk::Pipeline::null(),
-            trace_pipeline: vk::Pipeline::null(),
-            descriptor_pool: vk::DescriptorPool::null(),
-            set: vk::DescriptorSet::null(),
+            pass: ComputePass::NULL,
             queries: None,
             raygen: None,
             chunk_shift,
-            facts: OctreeFacts::of(octree),
-            validator,
-            stale: false,
+            copy,
             gpu,
             _instance: instance,
         };
@@ -260,31 +232,11 @@ impl VulkanTracer {
     pub fn update(&mut self, octree: &Octree, dirty_pages: &[u32]) -> Result<(), GpuError> {
         let total: usize = self.words.iter().map(|b| b.size as usize / 4).sum();
         let chunk = 1usize << self.chunk_shift;
-        if octree.words.len().div_ceil(chunk) != self.words.len() || octree.words.len() > total {
-            self.stale = true;
-            return Err(GpuError(
-                "update: the octree's word count differs from the uploaded one".into(),
-            ));
-        }
-        let stale = self.stale;
-        self.stale = true;
-        let checked = if stale {
-            self.validator.check_all(octree)
-        } else {
-            self.validator.update(octree, dirty_pages)
-        };
-        checked
-            .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
-        let all: Vec<u32> = if stale {
-            (0..octree.words.len().div_ceil(crate::octree::PAGE_DWORDS) as u32).collect()
-        } else {
-            Vec::new()
-        };
-        let dirty_pages = if stale { &all[..] } else { dirty_pages };
-        self.facts.root = octree.root.unwrap_or(crate::interface::NO_ROOT);
-        let split = frame::dirty_runs(dirty_pages, octree.words.len(), chunk);
+        let fits =
+            octree.words.len().div_ceil(chunk) == self.words.len() && octree.words.len() <= total;
+        let split = self.copy.begin_update(octree, dirty_pages, fits, chunk)?;
         if split.is_empty() {
-            self.stale = false;
+            self.copy.copied(true);
             return Ok(());
         }
         let bytes: usize = split.iter().map(|(a, b)| 4 * (b - a)).sum();
@@ -315,7 +267,7 @@ impl VulkanTracer {
             }
         });
         self.gpu.free(&mut staging);
-        self.stale = r.is_err();
+        self.copy.copied(r.is_ok());
         r
     }
 
@@ -331,93 +283,19 @@ impl VulkanTracer {
     }
 
     fn create_raygen(&mut self) -> Result<(), GpuError> {
-        let dev = &self.gpu.device;
-        let e = |what: &'static str| move |r: vk::Result| GpuError(format!("{what}: {r}"));
-        let bindings: Vec<_> = (0..4)
-            .map(|b| {
-                vk::DescriptorSetLayoutBinding::default()
-                    .binding(b)
-                    .descriptor_type(if b == 0 {
-                        vk::DescriptorType::UNIFORM_BUFFER
-                    } else {
-                        vk::DescriptorType::STORAGE_BUFFER
-                    })
-                    .descriptor_count(1)
-                    .stage_flags(vk::ShaderStageFlags::COMPUTE)
-            })
-            .collect();
-        let code = context::raygen_words();
         let mut pass = RayGenPass {
-            set_layout: vk::DescriptorSetLayout::null(),
-            layout: vk::PipelineLayout::null(),
-            pipeline: vk::Pipeline::null(),
-            pool: vk::DescriptorPool::null(),
-            set: vk::DescriptorSet::null(),
+            pass: ComputePass::NULL,
             basis: Buffer::null(),
         };
-        // SAFETY: as in create_pipelines; `pass` is stored in self before any error is returned
-        // past this block (the closure's result is checked after the assignment), so Drop
-        // destroys whatever was created.
-        let r = unsafe {
-            (|| -> Result<(), GpuError> {
-                pass.set_layout = dev
-                    .create_descriptor_set_layout(
-                        &vk::DescriptorSetLayoutCreateInfo::default().bindings(&bindings),
-                        None,
-                    )
-                    .map_err(e("vkCreateDescriptorSetLayout"))?;
-                let layouts = [pass.set_layout];
-                pass.layout = dev
-                    .create_pipeline_layout(
-                        &vk::PipelineLayoutCreateInfo::default().set_layouts(&layouts),
-                        None,
-                    )
-                    .map_err(e("vkCreatePipelineLayout"))?;
-                let module = dev
-                    .create_shader_module(&vk::ShaderModuleCreateInfo::default().code(&code), None)
-                    .map_err(e("vkCreateShaderModule"))?;
-                let info = [vk::ComputePipelineCreateInfo::default()
-                    .stage(
-                        vk::PipelineShaderStageCreateInfo::default()
-                            .stage(vk::ShaderStageFlags::COMPUTE)
-                            .module(module)
-                            .name(context::RAYGEN_ENTRY),
-                    )
-                    .layout(pass.layout)];
-                let pipes = dev.create_compute_pipelines(vk::PipelineCache::null(), &info, None);
-                dev.destroy_shader_module(module, None);
-                pass.pipeline = pipes.map_err(|(p, r)| {
-                    for p in p {
-                        dev.destroy_pipeline(p, None);
-                    }
-                    GpuError(format!("vkCreateComputePipelines (raygen): {r}"))
-                })?[0];
-                let sizes = [
-                    vk::DescriptorPoolSize::default()
-                        .ty(vk::DescriptorType::UNIFORM_BUFFER)
-                        .descriptor_count(1),
-                    vk::DescriptorPoolSize::default()
-                        .ty(vk::DescriptorType::STORAGE_BUFFER)
-                        .descriptor_count(3),
-                ];
-                pass.pool = dev
-                    .create_descriptor_pool(
-                        &vk::DescriptorPoolCreateInfo::default()
-                            .max_sets(1)
-                            .pool_sizes(&sizes),
-                        None,
-                    )
-                    .map_err(e("vkCreateDescriptorPool"))?;
-                pass.set = dev
-                    .allocate_descriptor_sets(
-                        &vk::DescriptorSetAllocateInfo::default()
-                            .descriptor_pool(pass.pool)
-                            .set_layouts(&layouts),
-                    )
-                    .map_err(e("vkAllocateDescriptorSets"))?[0];
-                Ok(())
-            })()
-        };
+        // `pass` is stored in self before any error is returned, so Drop destroys whatever was
+        // created.
+        let r = pass.pass.create(
+            &self.gpu.device,
+            4,
+            &context::raygen_words(),
+            [context::RAYGEN_ENTRY],
+            " (raygen)",
+        );
         let basis = self
             .gpu
             .buffer(11 * 8, vk::BufferUsageFlags::STORAGE_BUFFER, true);
@@ -438,14 +316,8 @@ impl VulkanTracer {
     fn drop_raygen(&mut self) {
         if let Some(mut p) = self.raygen.take() {
             self.gpu.free(&mut p.basis);
-            let dev = &self.gpu.device;
-            // SAFETY: no submission is pending (each was waited for); null handles are allowed.
-            unsafe {
-                dev.destroy_pipeline(p.pipeline, None);
-                dev.destroy_descriptor_pool(p.pool, None);
-                dev.destroy_pipeline_layout(p.layout, None);
-                dev.destroy_descriptor_set_layout(p.set_layout, None);
-            }
+            // SAFETY: no submission is pending (each was waited for).
+            unsafe { p.pass.destroy(&self.gpu.device) };
         }
     }
 
@@ -455,96 +327,22 @@ impl VulkanTracer {
     }
 
     fn create_pipelines(&mut self) -> Result<(), GpuError> {
-        let dev = &self.gpu.device;
-        let e = |what: &'static str| move |r: vk::Result| GpuError(format!("{what}: {r}"));
-        let bindings: Vec<_> = (0..FRAME_BINDINGS + WORD_BINDINGS as u32)
-            .map(|b| {
-                vk::DescriptorSetLayoutBinding::default()
-                    .binding(b)
-                    .descriptor_type(if b == 0 {
-                        vk::DescriptorType::UNIFORM_BUFFER
-                    } else {
-                        vk::DescriptorType::STORAGE_BUFFER
-                    })
-                    .descriptor_count(1)
-                    .stage_flags(vk::ShaderStageFlags::COMPUTE)
-            })
-            .collect();
-        let code = context::shader_words();
-        // SAFETY: the create infos live until each call returns; every handle is stored in self
-        // at once, so Drop destroys whatever was created if a later step fails. The SPIR-V is
-        // what naga produced and validated at build time.
-        unsafe {
-            self.set_layout = dev
-                .create_descriptor_set_layout(
-                    &vk::DescriptorSetLayoutCreateInfo::default().bindings(&bindings),
-                    None,
-                )
-                .map_err(e("vkCreateDescriptorSetLayout"))?;
-            let layouts = [self.set_layout];
-            self.layout = dev
-                .create_pipeline_layout(
-                    &vk::PipelineLayoutCreateInfo::default().set_layouts(&layouts),
-                    None,
-                )
-                .map_err(e("vkCreatePipelineLayout"))?;
-            let module = dev
-                .create_shader_module(&vk::ShaderModuleCreateInfo::default().code(&code), None)
-                .map_err(e("vkCreateShaderModule"))?;
-            let infos = [context::BEAM_ENTRY, context::TRACE_ENTRY].map(|name| {
-                vk::ComputePipelineCreateInfo::default()
-                    .stage(
-                        vk::PipelineShaderStageCreateInfo::default()
-                            .stage(vk::ShaderStageFlags::COMPUTE)
-                            .module(module)
-                            .name(name),
-                    )
-                    .layout(self.layout)
-            });
-            let pipes = dev.create_compute_pipelines(vk::PipelineCache::null(), &infos, None);
-            dev.destroy_shader_module(module, None);
-            let pipes = pipes.map_err(|(p, r)| {
-                for p in p {
-                    dev.destroy_pipeline(p, None);
-                }
-                GpuError(format!("vkCreateComputePipelines: {r}"))
-            })?;
-            self.beam_pipeline = pipes[0];
-            self.trace_pipeline = pipes[1];
-            let sizes = [
-                vk::DescriptorPoolSize::default()
-                    .ty(vk::DescriptorType::UNIFORM_BUFFER)
-                    .descriptor_count(1),
-                vk::DescriptorPoolSize::default()
-                    .ty(vk::DescriptorType::STORAGE_BUFFER)
-                    .descriptor_count(FRAME_BINDINGS - 1 + WORD_BINDINGS as u32),
-            ];
-            self.descriptor_pool = dev
-                .create_descriptor_pool(
-                    &vk::DescriptorPoolCreateInfo::default()
-                        .max_sets(1)
-                        .pool_sizes(&sizes),
-                    None,
-                )
-                .map_err(e("vkCreateDescriptorPool"))?;
-            self.set = dev
-                .allocate_descriptor_sets(
-                    &vk::DescriptorSetAllocateInfo::default()
-                        .descriptor_pool(self.descriptor_pool)
-                        .set_layouts(&layouts),
-                )
-                .map_err(e("vkAllocateDescriptorSets"))?[0];
-            if self.gpu.info.timestamp_period_ns.is_some() {
-                self.queries = Some(
-                    dev.create_query_pool(
-                        &vk::QueryPoolCreateInfo::default()
-                            .query_type(vk::QueryType::TIMESTAMP)
-                            .query_count(2),
-                        None,
-                    )
-                    .map_err(e("vkCreateQueryPool"))?,
-                );
-            }
+        self.pass.create(
+            &self.gpu.device,
+            FRAME_BINDINGS + WORD_BINDINGS as u32,
+            &context::shader_words(),
+            [context::BEAM_ENTRY, context::TRACE_ENTRY],
+            "",
+        )?;
+        if self.gpu.info.timestamp_period_ns.is_some() {
+            let info = vk::QueryPoolCreateInfo::default()
+                .query_type(vk::QueryType::TIMESTAMP)
+                .query_count(2);
+            // SAFETY: the create info lives until the call returns; the pool is stored in self
+            // at once, so Drop destroys it.
+            let q = unsafe { self.gpu.device.create_query_pool(&info, None) }
+                .map_err(|r| GpuError(format!("vkCreateQueryPool: {r}")))?;
+            self.queries = Some(q);
         }
         self.params = self.gpu.buffer(
             std::mem::size_of::<Params>() as u64,
@@ -628,62 +426,28 @@ impl VulkanTracer {
             down: g.buffer(px * (HIT_WORDS as u64 * 4 + 16), U::TRANSFER_DST, true)?,
         };
         let mut infos = vec![
-            vk::DescriptorBufferInfo::default()
-                .buffer(self.params.buffer)
-                .range(vk::WHOLE_SIZE),
-            storage(&f.dirs),
-            storage(&f.beam_dirs),
-            storage(&f.beam_t),
-            storage(&f.hits),
-            storage(&f.colors),
+            whole(&self.params),
+            whole(&f.dirs),
+            whole(&f.beam_dirs),
+            whole(&f.beam_t),
+            whole(&f.hits),
+            whole(&f.colors),
         ];
         for i in 0..WORD_BINDINGS {
-            infos.push(storage(self.words.get(i).unwrap_or(&self.dummy)));
+            infos.push(whole(self.words.get(i).unwrap_or(&self.dummy)));
         }
-        let writes: Vec<_> = infos
-            .iter()
-            .enumerate()
-            .map(|(b, info)| {
-                vk::WriteDescriptorSet::default()
-                    .dst_set(self.set)
-                    .dst_binding(b as u32)
-                    .descriptor_type(if b == 0 {
-                        vk::DescriptorType::UNIFORM_BUFFER
-                    } else {
-                        vk::DescriptorType::STORAGE_BUFFER
-                    })
-                    .buffer_info(std::slice::from_ref(info))
-            })
-            .collect();
         // SAFETY: the set is not in use (every submission was waited for) and all buffers are
         // live; they stay live until the next update or Drop.
-        unsafe { self.gpu.device.update_descriptor_sets(&writes, &[]) };
+        unsafe { self.pass.write(&self.gpu.device, &infos) };
         if let Some(rg) = &self.raygen {
             let infos = [
-                vk::DescriptorBufferInfo::default()
-                    .buffer(self.params.buffer)
-                    .range(vk::WHOLE_SIZE),
-                storage(&rg.basis),
-                storage(&f.dirs),
-                storage(&f.beam_dirs),
+                whole(&self.params),
+                whole(&rg.basis),
+                whole(&f.dirs),
+                whole(&f.beam_dirs),
             ];
-            let writes: Vec<_> = infos
-                .iter()
-                .enumerate()
-                .map(|(b, info)| {
-                    vk::WriteDescriptorSet::default()
-                        .dst_set(rg.set)
-                        .dst_binding(b as u32)
-                        .descriptor_type(if b == 0 {
-                            vk::DescriptorType::UNIFORM_BUFFER
-                        } else {
-                            vk::DescriptorType::STORAGE_BUFFER
-                        })
-                        .buffer_info(std::slice::from_ref(info))
-                })
-                .collect();
             // SAFETY: as above, for the ray generation pass's set.
-            unsafe { self.gpu.device.update_descriptor_sets(&writes, &[]) };
+            unsafe { rg.pass.write(&self.gpu.device, &infos) };
         }
         self.frame = Some(f);
         Ok(())
@@ -712,7 +476,7 @@ impl VulkanTracer {
         let start = Instant::now();
         let (w, h) = (opts.width, opts.height);
         let host_rays = self.raygen.is_none();
-        let setup = frame::frame_setup(opts, shade, &self.facts, self.chunk_shift, host_rays);
+        let setup = frame::frame_setup(opts, shade, &self.copy.facts, self.chunk_shift, host_rays);
         let (cw, ch, shaded) = (setup.cw, setup.ch, setup.shaded);
         self.frame_buffers(w, h, cw, ch)?;
         let f = self.frame.as_ref().expect("frame buffers");
@@ -722,7 +486,7 @@ impl VulkanTracer {
             Some(rg) => {
                 self.gpu
                     .write(&rg.basis, 0, bytemuck::cast_slice(&setup.basis));
-                Some((rg.pipeline, rg.layout, rg.set))
+                Some((rg.pass.pipelines[0], rg.pass.layout, rg.pass.set))
             }
             None => {
                 self.gpu.write(&f.up, 0, bytemuck::cast_slice(&setup.dirs));
@@ -734,10 +498,10 @@ impl VulkanTracer {
         let hit_bytes = w as u64 * h as u64 * HIT_WORDS as u64 * 4;
         let color_bytes = w as u64 * h as u64 * 16;
         let (set, layout, beam_p, trace_p, queries) = (
-            self.set,
-            self.layout,
-            self.beam_pipeline,
-            self.trace_pipeline,
+            self.pass.set,
+            self.pass.layout,
+            self.pass.pipelines[0],
+            self.pass.pipelines[1],
             self.queries,
         );
         let do_beam = opts.beam;
@@ -781,6 +545,19 @@ impl VulkanTracer {
                     S::COMPUTE_SHADER,
                     A::SHADER_READ,
                 );
+                // One 8 x 8 workgroup per tile of a w x h grid, its writes then visible to the
+                // next dispatch.
+                let dispatch_then_barrier = |pipeline: vk::Pipeline, w: u32, h: u32| {
+                    dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, pipeline);
+                    dev.cmd_dispatch(cb, w.div_ceil(8), h.div_ceil(8), 1);
+                    barrier(
+                        dev,
+                        S::COMPUTE_SHADER,
+                        A::SHADER_WRITE,
+                        S::COMPUTE_SHADER,
+                        A::SHADER_READ,
+                    );
+                };
                 if let Some(q) = queries {
                     dev.cmd_reset_query_pool(cb, q, 0, 2);
                     dev.cmd_write_timestamp(cb, S::ALL_COMMANDS, q, 0);
@@ -794,15 +571,7 @@ impl VulkanTracer {
                         &[rg_set],
                         &[],
                     );
-                    dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, pipeline);
-                    dev.cmd_dispatch(cb, w.max(cw).div_ceil(8), h.max(ch).div_ceil(8), 1);
-                    barrier(
-                        dev,
-                        S::COMPUTE_SHADER,
-                        A::SHADER_WRITE,
-                        S::COMPUTE_SHADER,
-                        A::SHADER_READ,
-                    );
+                    dispatch_then_barrier(pipeline, w.max(cw), h.max(ch));
                 }
                 dev.cmd_bind_descriptor_sets(
                     cb,
@@ -813,15 +582,7 @@ impl VulkanTracer {
                     &[],
                 );
                 if do_beam {
-                    dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, beam_p);
-                    dev.cmd_dispatch(cb, cw.div_ceil(8), ch.div_ceil(8), 1);
-                    barrier(
-                        dev,
-                        S::COMPUTE_SHADER,
-                        A::SHADER_WRITE,
-                        S::COMPUTE_SHADER,
-                        A::SHADER_READ,
-                    );
+                    dispatch_then_barrier(beam_p, cw, ch);
                 }
                 dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, trace_p);
                 dev.cmd_dispatch(cb, w.div_ceil(8), h.div_ceil(8), 1);
@@ -907,11 +668,7 @@ impl Drop for VulkanTracer {
             if let Some(q) = self.queries {
                 dev.destroy_query_pool(q, None);
             }
-            dev.destroy_pipeline(self.beam_pipeline, None);
-            dev.destroy_pipeline(self.trace_pipeline, None);
-            dev.destroy_descriptor_pool(self.descriptor_pool, None);
-            dev.destroy_pipeline_layout(self.layout, None);
-            dev.destroy_descriptor_set_layout(self.set_layout, None);
+            self.pass.destroy(dev);
         }
     }
 }

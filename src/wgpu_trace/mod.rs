@@ -18,7 +18,7 @@ use std::borrow::Cow;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use crate::gpu_trace::frame::{self, OctreeFacts};
+use crate::gpu_trace::frame::{self, DeviceCopy};
 use crate::gpu_trace::{DeviceInfo, GpuError, GpuFrame, WORD_BINDINGS};
 use crate::interface::{Params, HIT_WORDS};
 use crate::octree::Octree;
@@ -249,12 +249,125 @@ pub struct WgpuTracer {
     max_binding: u64,
     chunk_shift: u32,
     n_words: usize,
-    facts: OctreeFacts,
-    /// What the last validation proved (updates check again only the blocks that changed).
-    validator: crate::octree::validate::Validator,
-    /// An update was refused: the device copy lags behind; the next update checks and copies
-    /// everything.
-    stale: bool,
+    copy: DeviceCopy,
+}
+
+/// A bind group layout of `bindings` buffers for the compute stage (binding 0 the uniform
+/// block, the others storage buffers, read only where `read_only` says so) and the pipeline
+/// layout of it alone, both labelled `label`.
+fn layouts(
+    device: &wgpu::Device,
+    label: &str,
+    bindings: u32,
+    read_only: impl Fn(u32) -> bool,
+) -> (wgpu::BindGroupLayout, wgpu::PipelineLayout) {
+    let entries: Vec<_> = (0..bindings)
+        .map(|b| wgpu::BindGroupLayoutEntry {
+            binding: b,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: if b == 0 {
+                    wgpu::BufferBindingType::Uniform
+                } else {
+                    wgpu::BufferBindingType::Storage {
+                        read_only: read_only(b),
+                    }
+                },
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        })
+        .collect();
+    let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        label: Some(label),
+        entries: &entries,
+    });
+    let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+        label: Some(label),
+        bind_group_layouts: &[Some(&layout)],
+        immediate_size: 0,
+    });
+    (layout, pipeline_layout)
+}
+
+/// The shader module `name`: the SPIR-V `spirv` handed to the driver as it is (entry points
+/// `entries`, workgroups of 8 x 8) where given, else the WGSL `wgsl` for wgpu to translate.
+///
+/// # Safety
+/// `spirv` is valid SPIR-V whose bindings match the layout its pipelines get, binding for
+/// binding, and whose every memory access is bounded.
+unsafe fn shader_module(
+    device: &wgpu::Device,
+    spirv: Option<Vec<u32>>,
+    name: &str,
+    wgsl: &'static str,
+    entries: &[&'static str],
+) -> wgpu::ShaderModule {
+    match spirv {
+        Some(spirv) => {
+            let entries: Vec<_> = entries
+                .iter()
+                .map(|&name| wgpu::PassthroughShaderEntryPoint {
+                    name: Cow::Borrowed(name),
+                    workgroup_size: (8, 8, 1),
+                })
+                .collect();
+            let label = format!("{name}.spv");
+            // SAFETY: the caller's promise.
+            unsafe {
+                device.create_shader_module_passthrough(wgpu::ShaderModuleDescriptorPassthrough {
+                    label: Some(&label),
+                    entry_points: Cow::Owned(entries),
+                    spirv: Some(Cow::Owned(spirv)),
+                    ..Default::default()
+                })
+            }
+        }
+        None => device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(&format!("{name}.wgsl")),
+            source: wgpu::ShaderSource::Wgsl(Cow::Borrowed(wgsl)),
+        }),
+    }
+}
+
+/// A bind group of `layout` with binding `b` the whole of `buffers[b]`.
+fn bind_group(
+    device: &wgpu::Device,
+    label: &str,
+    layout: &wgpu::BindGroupLayout,
+    buffers: &[&wgpu::Buffer],
+) -> wgpu::BindGroup {
+    let entries: Vec<_> = buffers
+        .iter()
+        .enumerate()
+        .map(|(b, buf)| wgpu::BindGroupEntry {
+            binding: b as u32,
+            resource: buf.as_entire_binding(),
+        })
+        .collect();
+    device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: Some(label),
+        layout,
+        entries: &entries,
+    })
+}
+
+/// The compute pipeline of `module`'s entry point `entry`.
+fn pipeline(
+    device: &wgpu::Device,
+    layout: &wgpu::PipelineLayout,
+    module: &wgpu::ShaderModule,
+    entry: &str,
+) -> wgpu::ComputePipeline {
+    device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some(entry),
+        layout: Some(layout),
+        module,
+        entry_point: Some(entry),
+        compilation_options: Default::default(),
+        cache: None,
+    })
 }
 
 /// Wait for the device's work with [`TIMEOUT`].
@@ -328,10 +441,7 @@ impl WgpuTracer {
         device: Option<&str>,
         options: WgpuOptions,
     ) -> Result<WgpuTracer, GpuError> {
-        let mut validator = crate::octree::validate::Validator::default();
-        validator
-            .check_all(octree)
-            .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
+        let copy = DeviceCopy::new(octree)?;
         let instance = instance();
         let (adapter, info) = choose(adapters(&instance), device)?;
         let limits = adapter.limits();
@@ -363,20 +473,14 @@ impl WgpuTracer {
         let max_binding = limits
             .max_storage_buffer_binding_size
             .min(limits.max_buffer_size);
-        let range = max_binding
-            .min(1 << 31)
-            .min(options.max_binding_bytes.unwrap_or(u64::MAX).max(4096));
-        let chunk_shift = frame::chunk_shift(range);
+        let chunk_shift = frame::word_chunks(
+            octree.words.len(),
+            max_binding,
+            options.max_binding_bytes,
+            &info.name,
+        )
+        .map_err(|e| GpuError(format!("wgpu: {e}")))?;
         let chunk = 1usize << chunk_shift;
-        let chunks = octree.words.len().div_ceil(chunk);
-        if chunks > WORD_BINDINGS {
-            return Err(GpuError(format!(
-                "wgpu: the octree ({} MiB) exceeds {WORD_BINDINGS} storage-buffer bindings of {} MiB on {}",
-                octree.words.len() >> 18,
-                (chunk * 4) >> 20,
-                info.name
-            )));
-        }
         let device_info = DeviceInfo {
             index: info.index,
             name: info.name.clone(),
@@ -470,9 +574,7 @@ impl WgpuTracer {
             max_binding,
             chunk_shift,
             n_words: octree.words.len(),
-            facts: OctreeFacts::of(octree),
-            validator,
-            stale: false,
+            copy,
         })
     }
 
@@ -484,134 +586,51 @@ impl WgpuTracer {
         wgpu::ComputePipeline,
         wgpu::ComputePipeline,
     ) {
-        let entries: Vec<_> = (0..FRAME_BINDINGS + WORD_BINDINGS as u32)
-            .map(|b| wgpu::BindGroupLayoutEntry {
-                binding: b,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
-                    ty: if b == 0 {
-                        wgpu::BufferBindingType::Uniform
-                    } else {
-                        // dirs, beam dirs and the words are read only.
-                        wgpu::BufferBindingType::Storage {
-                            read_only: !(3..=5).contains(&b),
-                        }
-                    },
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-                count: None,
-            })
-            .collect();
-        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("esvo trace"),
-            entries: &entries,
-        });
-        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("esvo trace"),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        let module = if passthrough {
-            let spirv = crate::gpu_trace::shader_words();
-            let entry = |name: &'static str| wgpu::PassthroughShaderEntryPoint {
-                name: Cow::Borrowed(name),
-                workgroup_size: (8, 8, 1),
-            };
-            let entries = [entry("beam"), entry("trace")];
-            // SAFETY: the SPIR-V is what naga produced from shaders/trace.wgsl and validated at
-            // build time (build.rs), with NoContraction decorations added; it is the module the
-            // ash back end runs. Its bindings are set 0, bindings 0..12, matching `layout`
-            // above binding for binding (uniform params, then storage buffers of the declared
-            // access), and every storage read in it is bounded by `arrayLength` or clamped by
-            // naga's `Restrict` bounds-check policy.
-            unsafe {
-                device.create_shader_module_passthrough(wgpu::ShaderModuleDescriptorPassthrough {
-                    label: Some("trace.spv"),
-                    entry_points: Cow::Borrowed(&entries),
-                    spirv: Some(Cow::Owned(spirv)),
-                    ..Default::default()
-                })
-            }
-        } else {
-            device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some("trace.wgsl"),
-                source: wgpu::ShaderSource::Wgsl(Cow::Borrowed(WGSL)),
-            })
+        // dirs, beam dirs and the words are read only.
+        let (layout, pipeline_layout) = layouts(
+            device,
+            "esvo trace",
+            FRAME_BINDINGS + WORD_BINDINGS as u32,
+            |b| !(3..=5).contains(&b),
+        );
+        // SAFETY: the SPIR-V is what naga produced from shaders/trace.wgsl and validated at
+        // build time (build.rs), with NoContraction decorations added; it is the module the ash
+        // back end runs. Its bindings are set 0, bindings 0..12, matching `layout` above binding
+        // for binding (uniform params, then storage buffers of the declared access), and every
+        // storage read in it is bounded by `arrayLength` or clamped by naga's `Restrict`
+        // bounds-check policy.
+        let module = unsafe {
+            shader_module(
+                device,
+                passthrough.then(crate::gpu_trace::shader_words),
+                "trace",
+                WGSL,
+                &["beam", "trace"],
+            )
         };
-        let pipeline = |entry: &str| {
-            device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(entry),
-                layout: Some(&pipeline_layout),
-                module: &module,
-                entry_point: Some(entry),
-                compilation_options: Default::default(),
-                cache: None,
-            })
-        };
-        let beam = pipeline("beam");
-        let trace = pipeline("trace");
+        let beam = pipeline(device, &pipeline_layout, &module, "beam");
+        let trace = pipeline(device, &pipeline_layout, &module, "trace");
         (layout, beam, trace)
     }
 
     fn raygen_pass(device: &wgpu::Device, passthrough: bool) -> RayGenPass {
-        let entries: Vec<_> = (0..4)
-            .map(|b| wgpu::BindGroupLayoutEntry {
-                binding: b,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
-                    ty: if b == 0 {
-                        wgpu::BufferBindingType::Uniform
-                    } else {
-                        wgpu::BufferBindingType::Storage { read_only: b == 1 }
-                    },
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-                count: None,
-            })
-            .collect();
-        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("esvo raygen"),
-            entries: &entries,
-        });
-        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("esvo raygen"),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        let module = if passthrough {
-            let entries = [wgpu::PassthroughShaderEntryPoint {
-                name: Cow::Borrowed("raygen"),
-                workgroup_size: (8, 8, 1),
-            }];
-            // SAFETY: the SPIR-V is what naga produced from shaders/raygen.wgsl and validated
-            // at build time (with f64, which the device was opened with), NoContraction added;
-            // its bindings are set 0, bindings 0..4, matching `layout` (uniform params, the
-            // read-only basis, the two direction buffers it writes), and every index it writes
-            // is checked against the frame's size and clamped by naga's `Restrict` policy.
-            unsafe {
-                device.create_shader_module_passthrough(wgpu::ShaderModuleDescriptorPassthrough {
-                    label: Some("raygen.spv"),
-                    entry_points: Cow::Borrowed(&entries),
-                    spirv: Some(Cow::Owned(crate::gpu_trace::raygen_words())),
-                    ..Default::default()
-                })
-            }
-        } else {
-            device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some("raygen.wgsl"),
-                source: wgpu::ShaderSource::Wgsl(Cow::Borrowed(RAYGEN_WGSL)),
-            })
+        // The basis is read only.
+        let (layout, pipeline_layout) = layouts(device, "esvo raygen", 4, |b| b == 1);
+        // SAFETY: the SPIR-V is what naga produced from shaders/raygen.wgsl and validated at
+        // build time (with f64, which the device was opened with), NoContraction added; its
+        // bindings are set 0, bindings 0..4, matching `layout` (uniform params, the read-only
+        // basis, the two direction buffers it writes), and every index it writes is checked
+        // against the frame's size and clamped by naga's `Restrict` policy.
+        let module = unsafe {
+            shader_module(
+                device,
+                passthrough.then(crate::gpu_trace::raygen_words),
+                "raygen",
+                RAYGEN_WGSL,
+                &["raygen"],
+            )
         };
-        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some("raygen"),
-            layout: Some(&pipeline_layout),
-            module: &module,
-            entry_point: Some("raygen"),
-            compilation_options: Default::default(),
-            cache: None,
-        });
+        let pipeline = pipeline(device, &pipeline_layout, &module, "raygen");
         let basis = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("camera basis"),
             size: 11 * 8,
@@ -656,29 +675,8 @@ impl WgpuTracer {
     /// `dirty_pages` (as [`crate::gpu_trace::VulkanTracer::update`], whose checks it makes).
     pub fn update(&mut self, octree: &Octree, dirty_pages: &[u32]) -> Result<(), GpuError> {
         let chunk = 1usize << self.chunk_shift;
-        if octree.words.len() != self.n_words {
-            self.stale = true;
-            return Err(GpuError(
-                "update: the octree's word count differs from the uploaded one".into(),
-            ));
-        }
-        let stale = self.stale;
-        self.stale = true;
-        let checked = if stale {
-            self.validator.check_all(octree)
-        } else {
-            self.validator.update(octree, dirty_pages)
-        };
-        checked
-            .map_err(|e| GpuError(format!("the octree failed validation, not uploaded: {e}")))?;
-        let all: Vec<u32> = if stale {
-            (0..octree.words.len().div_ceil(crate::octree::PAGE_DWORDS) as u32).collect()
-        } else {
-            Vec::new()
-        };
-        let dirty_pages = if stale { &all[..] } else { dirty_pages };
-        self.facts.root = octree.root.unwrap_or(crate::interface::NO_ROOT);
-        let runs = frame::dirty_runs(dirty_pages, octree.words.len(), chunk);
+        let fits = octree.words.len() == self.n_words;
+        let runs = self.copy.begin_update(octree, dirty_pages, fits, chunk)?;
         let (device, queue, words) = (&self.device, &self.queue, &self.words);
         scoped(device, "updating the octree", || {
             for (a, b) in runs {
@@ -692,7 +690,7 @@ impl WgpuTracer {
             Ok(())
         })?;
         wait(&self.device)?;
-        self.stale = false;
+        self.copy.copied(true);
         Ok(())
     }
 
@@ -737,34 +735,10 @@ impl WgpuTracer {
             for i in 0..WORD_BINDINGS {
                 buffers.push(self.words.get(i).unwrap_or(&self.dummy));
             }
-            let entries: Vec<_> = buffers
-                .iter()
-                .enumerate()
-                .map(|(b, buf)| wgpu::BindGroupEntry {
-                    binding: b as u32,
-                    resource: buf.as_entire_binding(),
-                })
-                .collect();
-            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("esvo frame"),
-                layout: &self.layout,
-                entries: &entries,
-            });
+            let frame_group = bind_group(device, "esvo frame", &self.layout, &buffers);
             let raygen_group = self.raygen.as_ref().map(|rg| {
                 let buffers = [&self.params, &rg.basis, &dirs, &beam_dirs];
-                let entries: Vec<_> = buffers
-                    .iter()
-                    .enumerate()
-                    .map(|(b, buf)| wgpu::BindGroupEntry {
-                        binding: b as u32,
-                        resource: buf.as_entire_binding(),
-                    })
-                    .collect();
-                device.create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some("esvo raygen"),
-                    layout: &rg.layout,
-                    entries: &entries,
-                })
+                bind_group(device, "esvo raygen", &rg.layout, &buffers)
             });
             Ok(FrameBuffers {
                 width: w,
@@ -774,7 +748,7 @@ impl WgpuTracer {
                 hits,
                 colors,
                 down,
-                bind_group,
+                bind_group: frame_group,
                 raygen_group,
                 _beam_t: beam_t,
             })
@@ -790,7 +764,7 @@ impl WgpuTracer {
         let start = Instant::now();
         let (w, h) = (opts.width, opts.height);
         let host_rays = self.raygen.is_none();
-        let setup = frame::frame_setup(opts, shade, &self.facts, self.chunk_shift, host_rays);
+        let setup = frame::frame_setup(opts, shade, &self.copy.facts, self.chunk_shift, host_rays);
         let (cw, ch, shaded) = (setup.cw, setup.ch, setup.shaded);
         self.frame_buffers(w, h, cw, ch)?;
         let f = self.frame.as_ref().expect("frame buffers");
