@@ -154,6 +154,38 @@ pub fn trace_packet(
     );
 }
 
+/// Call the entry point `$f` of the backend module `backend` picks (`$avx512` for
+/// [`PacketBackend::Avx512`], `avx2`, or `portable`, the fallback where this CPU cannot run the
+/// one asked for) with `(octree, rays, opts, out, stats)`, in the instance for whether
+/// `counters` is given and for `opts.contours`.
+macro_rules! dispatch {
+    ($backend:expr, $avx512:ident, $f:ident, $counters:expr, ($o:expr, $r:expr, $s:expr, $out:expr, $stats:expr)) => {{
+        let mut unused = Counters::default();
+        let (o, r, s, out, stats) = ($o, $r, $s, $out, $stats);
+        macro_rules! run {
+            ($m:ident) => {
+                match ($counters, s.contours) {
+                    (Some(c), true) => $m::$f::<true, true>(o, r, s, out, stats, c),
+                    (Some(c), false) => $m::$f::<true, false>(o, r, s, out, stats, c),
+                    (None, true) => $m::$f::<false, true>(o, r, s, out, stats, &mut unused),
+                    (None, false) => $m::$f::<false, false>(o, r, s, out, stats, &mut unused),
+                }
+            };
+        }
+        match $backend {
+            // SAFETY: `avx512_available` found every feature the AVX-512 modules' entry points
+            // (`avx512::kernel`, `avx512x16::stream`) are compiled with.
+            #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+            PacketBackend::Avx512 if avx512_available() => unsafe { run!($avx512) },
+            // SAFETY: `avx2_available` found every feature `avx2::kernel` and `avx2::stream`
+            // are compiled with.
+            #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+            PacketBackend::Avx2 if avx2_available() => unsafe { run!(avx2) },
+            _ => run!(portable),
+        }
+    }};
+}
+
 /// [`trace_packet`], adding the rays' step counts to `counters` (the sums of what
 /// [`super::trace_counted`] adds per ray). Returns, per lane, whether the ray reached
 /// `opts.max_iterations` (and so missed).
@@ -187,27 +219,13 @@ pub fn trace_packet_with(
     stats: &mut PacketStats,
     counters: Option<&mut Counters>,
 ) -> [bool; LANES] {
-    let mut unused = Counters::default();
-    let (o, r, s) = (octree, rays, opts);
-    macro_rules! run {
-        ($m:ident) => {
-            match (counters, opts.contours) {
-                (Some(c), true) => $m::kernel::<true, true>(o, r, s, out, stats, c),
-                (Some(c), false) => $m::kernel::<true, false>(o, r, s, out, stats, c),
-                (None, true) => $m::kernel::<false, true>(o, r, s, out, stats, &mut unused),
-                (None, false) => $m::kernel::<false, false>(o, r, s, out, stats, &mut unused),
-            }
-        };
-    }
-    match backend {
-        // SAFETY: `avx512_available` found every feature `avx512::kernel` is compiled with.
-        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
-        PacketBackend::Avx512 if avx512_available() => unsafe { run!(avx512) },
-        // SAFETY: `avx2_available` found every feature `avx2::kernel` is compiled with.
-        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
-        PacketBackend::Avx2 if avx2_available() => unsafe { run!(avx2) },
-        _ => run!(portable),
-    }
+    dispatch!(
+        backend,
+        avx512,
+        kernel,
+        counters,
+        (octree, rays, opts, out, stats)
+    )
 }
 
 /// Trace any number of rays in packets of 8 (the last one padded with idle lanes) with the
@@ -249,28 +267,13 @@ pub fn trace_rays_with(
         out.len(),
         "trace_rays: rays and out differ in length"
     );
-    let mut unused = Counters::default();
-    let (o, r, s) = (octree, rays, opts);
-    macro_rules! run {
-        ($m:ident) => {
-            match (counters, opts.contours) {
-                (Some(c), true) => $m::stream::<true, true>(o, r, s, out, stats, c),
-                (Some(c), false) => $m::stream::<true, false>(o, r, s, out, stats, c),
-                (None, true) => $m::stream::<false, true>(o, r, s, out, stats, &mut unused),
-                (None, false) => $m::stream::<false, false>(o, r, s, out, stats, &mut unused),
-            }
-        };
-    }
-    match backend {
-        // SAFETY: `avx512_available` found every feature `avx512x16::stream` is compiled
-        // with.
-        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
-        PacketBackend::Avx512 if avx512_available() => unsafe { run!(avx512x16) },
-        // SAFETY: `avx2_available` found every feature `avx2::stream` is compiled with.
-        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
-        PacketBackend::Avx2 if avx2_available() => unsafe { run!(avx2) },
-        _ => run!(portable),
-    }
+    dispatch!(
+        backend,
+        avx512x16,
+        stream,
+        counters,
+        (octree, rays, opts, out, stats)
+    )
 }
 
 /// Whether this CPU runs the AVX2 backend (AVX2, POPCNT and BMI1, detected at run time).
