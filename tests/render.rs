@@ -253,6 +253,43 @@ fn render_command_writes_png_exr_and_json() {
     assert!((centre - 3.2).abs() < 0.05, "depth {centre}");
 }
 
+/// `esvo render --aux` writes the same bytes for the same frame: two runs, and one and two
+/// threads, give identical EXRs (the tiles are compressed in parallel but written in
+/// increasing order, which the header says).
+#[test]
+fn aux_exr_bytes_are_the_same_for_the_same_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = sphere_file(dir.path(), Transform::default());
+    let run = |name: &str, threads: &str| {
+        let exr = dir.path().join(name);
+        let r = esvo(&[
+            "render",
+            f.to_str().unwrap(),
+            "-o",
+            dir.path().join("a.png").to_str().unwrap(),
+            // 12 x 9 tiles of 64 x 64 pixels, compressed on several threads.
+            "--res",
+            "768x576",
+            "--threads",
+            threads,
+            "--aux",
+            exr.to_str().unwrap(),
+        ]);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let meta = exr::meta::MetaData::read_from_file(&exr, false).unwrap();
+        assert_eq!(
+            meta.headers[0].line_order,
+            exr::meta::attribute::LineOrder::Increasing,
+            "{name}"
+        );
+        std::fs::read(&exr).unwrap()
+    };
+    let first = run("a.exr", "2");
+    for (name, threads) in [("b.exr", "2"), ("c.exr", "1"), ("d.exr", "2")] {
+        assert!(run(name, threads) == first, "{name} differs from a.exr");
+    }
+}
+
 #[test]
 fn supersampling_averages_the_traced_samples_in_linear_light() {
     let dir = tempfile::tempdir().unwrap();

@@ -444,26 +444,15 @@ pub fn write_triangle_aux(
 ) -> std::result::Result<(), String> {
     use exr::prelude::*;
     let n = f.hits.len();
-    let (mut z, mut nx, mut ny, mut nz) = (
-        vec![f32::INFINITY; n],
-        vec![0f32; n],
-        vec![0f32; n],
-        vec![0f32; n],
-    );
     let mut tri = vec![u32::MAX; n];
-    for (i, hit) in f.hits.iter().enumerate() {
-        let Some(h) = hit else { continue };
-        let nrm = hit_normal(mesh, h);
-        z[i] = (h.t as f64 * f.scale) as f32;
-        (nx[i], ny[i], nz[i]) = (nrm.x, nrm.y, nrm.z);
-        tri[i] = h.triangle;
-    }
-    let channels = vec![
-        AnyChannel::new("Z", FlatSamples::F32(z)),
-        AnyChannel::new("N.X", FlatSamples::F32(nx)),
-        AnyChannel::new("N.Y", FlatSamples::F32(ny)),
-        AnyChannel::new("N.Z", FlatSamples::F32(nz)),
-        AnyChannel::new("triangle", FlatSamples::U32(tri)),
-    ];
+    let mut channels = super::output::surface_channels(
+        n,
+        f.hits.iter().enumerate().filter_map(|(i, hit)| {
+            let h = hit.as_ref()?;
+            tri[i] = h.triangle;
+            Some((i, (h.t as f64 * f.scale) as f32, hit_normal(mesh, h)))
+        }),
+    );
+    channels.push(AnyChannel::new("triangle", FlatSamples::U32(tri)));
     super::output::write_exr(path, f.width, f.height, channels)
 }
