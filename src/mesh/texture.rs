@@ -32,7 +32,7 @@ pub enum Wrap {
 
 impl Wrap {
     /// Maps texel index `i` into `0..n` (`n >= 1`).
-    fn apply(self, i: i64, n: i64) -> i64 {
+    pub(super) fn apply(self, i: i64, n: i64) -> i64 {
         match self {
             Wrap::Repeat => i.rem_euclid(n),
             Wrap::MirroredRepeat => {

@@ -84,23 +84,7 @@ fn brute_range(t: &Texture, lo: Vec2, hi: Vec2) -> (Vec4, Vec4) {
         let a = (lo as f64 * n as f64 - 0.5).floor() as i64;
         let b = (hi as f64 * n as f64 - 0.5).floor() as i64 + 1;
         let b = b.min(a + 4 * n as i64);
-        (a..=b)
-            .map(|i| {
-                let n = n as i64;
-                (match wrap {
-                    Wrap::Repeat => i.rem_euclid(n),
-                    Wrap::MirroredRepeat => {
-                        let t = i.rem_euclid(2 * n);
-                        if t < n {
-                            t
-                        } else {
-                            2 * n - 1 - t
-                        }
-                    }
-                    Wrap::ClampToEdge => i.clamp(0, n - 1),
-                }) as u32
-            })
-            .collect()
+        (a..=b).map(|i| wrap.apply(i, n as i64) as u32).collect()
     };
     let mut mn = Vec4::splat(f32::INFINITY);
     let mut mx = Vec4::splat(f32::NEG_INFINITY);
