@@ -6,95 +6,17 @@
 //! The conformance suite (tests/conformance.rs) cross-checks every conformance scene as well.
 
 mod common;
-use common::{assert_gpu_matches, esvo, vulkan};
+use common::{assert_gpu_matches, esvo, gpu_cameras as cameras, gpu_octrees as shape_octrees};
+use common::{gpu_options as opts, vulkan};
 
 use esvo::gpu_trace::VulkanTracer;
 use esvo::octree::transform::Transform;
-use esvo::octree::{file, layout, validate::validate, AttributeKind, Octree};
-use esvo::render::{self, Backend, Camera, RenderOptions, Shade};
-use esvo::shapes::{self, ShapeOptions, SolidBox, Sphere, VoxelSet};
-use glam::DVec3;
+use esvo::octree::{file, layout, validate::validate, AttributeKind};
+use esvo::render::{self, Camera, Shade};
+use esvo::shapes::{self, ShapeOptions, VoxelSet};
 
 fn root() -> std::path::PathBuf {
     std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn opts(camera: Camera, beam: bool, contours: bool, lod: f32) -> RenderOptions {
-    RenderOptions {
-        width: 160,
-        height: 120,
-        camera,
-        backend: Backend::Cpu,
-        beam,
-        contours,
-        lod,
-    }
-}
-
-fn cameras(t: &Transform) -> Vec<Camera> {
-    vec![
-        Camera::framing(t),
-        // Inside the volume, looking out.
-        Camera {
-            eye: [0.1, 0.2, 0.3],
-            look_at: [1.0, 0.0, 0.0],
-            up: [0.0, 1.0, 0.0],
-            fov: 90.0,
-        },
-        // Axis-aligned view: many zero direction components along the centre row and column.
-        Camera {
-            eye: [0.0, 0.0, 9.0],
-            look_at: [0.0, 0.0, 0.0],
-            up: [0.0, 1.0, 0.0],
-            fov: 30.0,
-        },
-    ]
-}
-
-fn shape_octrees() -> Vec<(&'static str, Octree)> {
-    let t = Transform {
-        min: [-2.0, -2.0, -2.0],
-        size: 4.0,
-    };
-    let sphere = |attributes| {
-        shapes::generate(
-            &Sphere {
-                center: DVec3::splat(0.5),
-                radius: 0.35,
-            },
-            ShapeOptions {
-                levels: 9,
-                attributes,
-                contours: true,
-                stop_level: Some(9),
-            },
-        )
-    };
-    let solid = shapes::generate(
-        &SolidBox {
-            min: DVec3::splat(0.2),
-            max: DVec3::new(0.7, 0.5, 0.8),
-        },
-        ShapeOptions::new(7),
-    );
-    // One colour for every voxel: the attachments hold normals only.
-    let mut sphere_uniform = sphere(AttributeKind::Dxt);
-    sphere_uniform.make_uniform([200, 120, 40, 255]);
-    let mut solid_uniform = solid.clone();
-    solid_uniform.make_uniform([30, 160, 220, 255]);
-    vec![
-        ("sphere-dxt-uniform", layout(&sphere_uniform, t).unwrap()),
-        ("box-raw-uniform", layout(&solid_uniform, t).unwrap()),
-        (
-            "sphere-dxt",
-            layout(&sphere(AttributeKind::Dxt), t).unwrap(),
-        ),
-        (
-            "sphere-none",
-            layout(&sphere(AttributeKind::None), t).unwrap(),
-        ),
-        ("box-raw", layout(&solid, t).unwrap()),
-    ]
 }
 
 #[test]

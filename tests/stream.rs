@@ -4,15 +4,12 @@
 //! corrupted slice fails alone, and the Vulkan ray caster renders the streamed octree too.
 
 mod common;
-use common::{vulkan, Rng};
+use common::{same_frames, vulkan, Rng};
 
-use esvo::octree::transform::Transform;
 use esvo::octree::validate::{validate, Validator};
 use esvo::octree::{file, layout, AttributeKind, Octree};
-use esvo::render::{self, Backend, Camera, Frame, RenderOptions, Shade};
-use esvo::shapes::{self, ShapeOptions, Sphere};
+use esvo::render::{self, Backend, Camera, RenderOptions, Shade};
 use esvo::stream::{StreamOptions, Streamer, View};
-use glam::DVec3;
 use std::path::{Path, PathBuf};
 
 const W: u32 = 128;
@@ -21,22 +18,7 @@ const H: u32 = 96;
 /// A sphere at level 11 with contours and DXT attributes, written with 16 KiB slices so that it
 /// has many of them.
 fn sphere_file(dir: &Path, attributes: AttributeKind) -> (PathBuf, Octree) {
-    let tree = shapes::generate(
-        &Sphere {
-            center: DVec3::splat(0.5),
-            radius: 0.4,
-        },
-        ShapeOptions {
-            levels: 11,
-            attributes,
-            contours: true,
-            stop_level: Some(11),
-        },
-    );
-    let t = Transform {
-        min: [-1.0, -1.0, -1.0],
-        size: 2.0,
-    };
+    let (tree, t) = common::stream_sphere(0.4, attributes);
     let bytes = file::encode_with_slice_bytes(&tree, t, 16 << 10).unwrap();
     let path = dir.join(format!("sphere-{}.esvo", attributes.name()));
     std::fs::write(&path, bytes).unwrap();
@@ -66,19 +48,6 @@ fn stream_opts(budget: u64, threads: usize) -> StreamOptions {
 
 fn view(s: &Streamer, cam: &Camera) -> View {
     View::new(cam, &s.header.transform, W, H)
-}
-
-/// Everything but the descriptor addresses (which depend on where blocks lie).
-fn same_frames(a: &Frame, b: &Frame) -> bool {
-    a.hits.len() == b.hits.len()
-        && a.hits.iter().zip(&b.hits).all(|(x, y)| match (x, y) {
-            (None, None) => true,
-            (Some(x), Some(y)) => {
-                (x.t, x.pos, x.child, x.level, x.iterations)
-                    == (y.t, y.pos, y.child, y.level, y.iterations)
-            }
-            _ => false,
-        })
 }
 
 /// The streamed octree is the full one cut lower: from the root down, every descriptor has the

@@ -5,46 +5,18 @@
 //! exceeds the budget.
 
 mod common;
+use common::{same_frames, stream_sphere_file as sphere_file};
 
-use esvo::octree::transform::Transform;
 use esvo::octree::validate::validate;
 use esvo::octree::{file, AttributeKind};
 use esvo::render::{self, Backend, Camera, Frame, RenderOptions};
-use esvo::shapes::{self, ShapeOptions, Sphere};
 use esvo::stream::{Fault, ReadAt, StreamOptions, Streamer, View};
-use glam::DVec3;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 const W: u32 = 96;
 const H: u32 = 72;
-
-fn sphere_bytes(radius: f64) -> Vec<u8> {
-    let tree = shapes::generate(
-        &Sphere {
-            center: DVec3::splat(0.5),
-            radius,
-        },
-        ShapeOptions {
-            levels: 11,
-            attributes: AttributeKind::Dxt,
-            contours: true,
-            stop_level: Some(11),
-        },
-    );
-    let t = Transform {
-        min: [-1.0, -1.0, -1.0],
-        size: 2.0,
-    };
-    file::encode_with_slice_bytes(&tree, t, 16 << 10).unwrap()
-}
-
-fn sphere_file(dir: &Path) -> PathBuf {
-    let path = dir.join("sphere.esvo");
-    std::fs::write(&path, sphere_bytes(0.4)).unwrap();
-    path
-}
 
 fn opts(budget: u64, threads: usize, update: Option<f64>) -> StreamOptions {
     StreamOptions {
@@ -77,18 +49,6 @@ fn frame(s: &Streamer, cam: Camera) -> Frame {
             lod: 1.0,
         },
     )
-}
-
-fn same_frames(a: &Frame, b: &Frame) -> bool {
-    a.hits.len() == b.hits.len()
-        && a.hits.iter().zip(&b.hits).all(|(x, y)| match (x, y) {
-            (None, None) => true,
-            (Some(x), Some(y)) => {
-                (x.t, x.pos, x.child, x.level, x.iterations)
-                    == (y.t, y.pos, y.child, y.level, y.iterations)
-            }
-            _ => false,
-        })
 }
 
 fn everything(path: &Path) -> u64 {
@@ -297,7 +257,7 @@ fn a_file_replaced_while_streamed_keeps_streaming_the_file_opened() {
         if i == 1 {
             // An atomic replace (as `esvo build` writes): a new file renamed over the path.
             let tmp = dir.path().join("new.tmp");
-            std::fs::write(&tmp, sphere_bytes(0.3)).unwrap();
+            std::fs::write(&tmp, common::stream_sphere_bytes(0.3, AttributeKind::Dxt)).unwrap();
             std::fs::rename(&tmp, &path).unwrap();
         }
         let v = View::new(cam, &s.header.transform, W, H);

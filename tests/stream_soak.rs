@@ -13,12 +13,10 @@
 //! [ESVO_SOAK_VULKAN=1] cargo test --release --test stream_soak -- --ignored --nocapture`.
 
 mod common;
+use common::same_frames;
 
-use esvo::octree::transform::Transform;
 use esvo::octree::validate::Validator;
-use esvo::octree::{file, AttributeKind};
-use esvo::render::{self, Backend, Camera, Frame, RenderOptions};
-use esvo::shapes::{self, ShapeOptions, Sphere};
+use esvo::render::{self, Backend, Camera, RenderOptions};
 use esvo::stream::{Fault, ReadAt, StreamOptions, Streamer, View};
 use glam::DVec3;
 use std::path::Path;
@@ -31,18 +29,6 @@ fn rss_bytes() -> u64 {
         .find(|l| l.starts_with("VmRSS:"))
         .and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
         .map_or(0, |kb| kb * 1024)
-}
-
-fn same_frames(a: &Frame, b: &Frame) -> bool {
-    a.hits.len() == b.hits.len()
-        && a.hits.iter().zip(&b.hits).all(|(x, y)| match (x, y) {
-            (None, None) => true,
-            (Some(x), Some(y)) => {
-                (x.t, x.pos, x.child, x.level, x.iterations)
-                    == (y.t, y.pos, y.child, y.level, y.iterations)
-            }
-            _ => false,
-        })
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -292,33 +278,10 @@ fn report(name: &str, mut r: Soak) -> Soak {
     r
 }
 
-fn sphere(dir: &Path) -> std::path::PathBuf {
-    let tree = shapes::generate(
-        &Sphere {
-            center: DVec3::splat(0.5),
-            radius: 0.4,
-        },
-        ShapeOptions {
-            levels: 11,
-            attributes: AttributeKind::Dxt,
-            contours: true,
-            stop_level: Some(11),
-        },
-    );
-    let t = Transform {
-        min: [-1.0, -1.0, -1.0],
-        size: 2.0,
-    };
-    let bytes = file::encode_with_slice_bytes(&tree, t, 16 << 10).unwrap();
-    let path = dir.join("sphere.esvo");
-    std::fs::write(&path, bytes).unwrap();
-    path
-}
-
 #[test]
 fn soak_on_a_generated_sphere_cpu_vulkan_and_every_fault() {
     let dir = tempfile::tempdir().unwrap();
-    let path = sphere(dir.path());
+    let path = common::stream_sphere_file(dir.path());
     let len = std::fs::metadata(&path).unwrap().len();
     let budgets = (256 << 10, 6 * len);
     for (fault, frames, vulkan) in [

@@ -9,91 +9,16 @@
 
 mod common;
 use common::{assert_wgpu_bit_exact, differing_hits, esvo, on_device};
+use common::{gpu_cameras as cameras, gpu_octrees as shape_octrees, gpu_options as opts};
 
 use esvo::octree::transform::Transform;
-use esvo::octree::{file, layout, validate::validate, AttributeKind, Octree};
-use esvo::render::{self, Backend, Camera, RenderOptions, Shade};
-use esvo::shapes::{self, ShapeOptions, SolidBox, Sphere, VoxelSet};
+use esvo::octree::{file, layout, validate::validate, AttributeKind};
+use esvo::render::{self, Camera, RenderOptions, Shade};
+use esvo::shapes::{self, ShapeOptions, VoxelSet};
 use esvo::wgpu_trace::{WgpuOptions, WgpuTracer};
-use glam::DVec3;
 
 fn root() -> std::path::PathBuf {
     std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn opts(camera: Camera, beam: bool, contours: bool, lod: f32) -> RenderOptions {
-    RenderOptions {
-        width: 160,
-        height: 120,
-        camera,
-        backend: Backend::Cpu,
-        beam,
-        contours,
-        lod,
-    }
-}
-
-fn cameras(t: &Transform) -> Vec<Camera> {
-    vec![
-        Camera::framing(t),
-        Camera {
-            eye: [0.1, 0.2, 0.3],
-            look_at: [1.0, 0.0, 0.0],
-            up: [0.0, 1.0, 0.0],
-            fov: 90.0,
-        },
-        Camera {
-            eye: [0.0, 0.0, 9.0],
-            look_at: [0.0, 0.0, 0.0],
-            up: [0.0, 1.0, 0.0],
-            fov: 30.0,
-        },
-    ]
-}
-
-fn shape_octrees() -> Vec<(&'static str, Octree)> {
-    let t = Transform {
-        min: [-2.0, -2.0, -2.0],
-        size: 4.0,
-    };
-    let sphere = |attributes| {
-        shapes::generate(
-            &Sphere {
-                center: DVec3::splat(0.5),
-                radius: 0.35,
-            },
-            ShapeOptions {
-                levels: 9,
-                attributes,
-                contours: true,
-                stop_level: Some(9),
-            },
-        )
-    };
-    let solid = shapes::generate(
-        &SolidBox {
-            min: DVec3::splat(0.2),
-            max: DVec3::new(0.7, 0.5, 0.8),
-        },
-        ShapeOptions::new(7),
-    );
-    let mut sphere_uniform = sphere(AttributeKind::Dxt);
-    sphere_uniform.make_uniform([200, 120, 40, 255]);
-    let mut solid_uniform = solid.clone();
-    solid_uniform.make_uniform([30, 160, 220, 255]);
-    vec![
-        ("sphere-dxt-uniform", layout(&sphere_uniform, t).unwrap()),
-        ("box-raw-uniform", layout(&solid_uniform, t).unwrap()),
-        (
-            "sphere-dxt",
-            layout(&sphere(AttributeKind::Dxt), t).unwrap(),
-        ),
-        (
-            "sphere-none",
-            layout(&sphere(AttributeKind::None), t).unwrap(),
-        ),
-        ("box-raw", layout(&solid, t).unwrap()),
-    ]
 }
 
 #[test]
@@ -112,11 +37,11 @@ fn wgpu_equals_cpu_and_vulkan_bit_for_bit_on_generated_octrees() {
                 (true, true, 4.0),
             ] {
                 let ro = opts(cam, beam, contours, lod);
-                let cpu = render::render(&o, &ro);
+                let cpu = common::trace_frame(&o, &ro);
                 assert_wgpu_bit_exact(name, &mut gpu, vk.as_mut(), &o, &ro, &cpu);
             }
             let ro = opts(cam, true, true, 1.0);
-            let cpu = render::render(&o, &ro);
+            let cpu = common::trace_frame(&o, &ro);
             let g = gpu.render(&ro, Shade::Normal).unwrap();
             let a = render::to_srgb8(g.rgb.as_ref().unwrap());
             let b = render::to_srgb8(&render::shade(&o, &cpu, &ro, Shade::Normal));
@@ -167,7 +92,7 @@ fn wgpu_with_words_split_over_several_bindings_renders_the_same() {
             None,
             &o,
             &ro,
-            &render::render(&o, &ro),
+            &common::trace_frame(&o, &ro),
         );
     }
     let small = WgpuOptions {
@@ -210,7 +135,7 @@ fn a_23_level_tree_matches_bit_for_bit() {
             fov: 4.0,
         };
         let ro = opts(cam, true, false, 0.0);
-        let cpu = render::render(&o, &ro);
+        let cpu = common::trace_frame(&o, &ro);
         assert!(cpu.hits.iter().flatten().filter(|h| h.level == 23).count() > 100);
         assert_wgpu_bit_exact("voxels-23", &mut gpu, vk.as_mut(), &o, &ro, &cpu);
     }
@@ -233,7 +158,7 @@ fn the_translated_wgsl_agrees_with_the_cpu() {
     assert!(!gpu.passthrough());
     for cam in cameras(&o.transform) {
         let ro = opts(cam, true, true, 1.0);
-        let cpu = render::render(&o, &ro);
+        let cpu = common::trace_frame(&o, &ro);
         let g = gpu.render(&ro, Shade::Color).unwrap();
         let d = esvo::compare::diff_frames(&g.frame, &cpu);
         let (n, _) = differing_hits(&g.frame, &cpu);
@@ -374,7 +299,7 @@ fn rays_made_on_the_device_equal_the_host_rays() {
                 "{name}: wgpu device vs host rays"
             );
             assert!(a.rgb == b.rgb, "{name}: colours");
-            let cpu = render::render(&o, &ro);
+            let cpu = common::trace_frame(&o, &ro);
             assert_eq!(
                 differing_hits(&a.frame, &cpu).0,
                 0,

@@ -301,3 +301,151 @@ pub fn assert_wgpu_bit_exact(
         cpu.hits.len()
     );
 }
+
+/// Whether two frames have the same hits: t, position, child, level and iterations (not the
+/// descriptor addresses, which depend on where a streamer placed the blocks).
+pub fn same_frames(a: &esvo::render::Frame, b: &esvo::render::Frame) -> bool {
+    a.hits.len() == b.hits.len()
+        && a.hits.iter().zip(&b.hits).all(|(x, y)| match (x, y) {
+            (None, None) => true,
+            (Some(x), Some(y)) => {
+                (x.t, x.pos, x.child, x.level, x.iterations)
+                    == (y.t, y.pos, y.child, y.level, y.iterations)
+            }
+            _ => false,
+        })
+}
+
+/// The streaming tests' scene: a sphere of `radius` about the centre of the unit cube, 11 levels
+/// with contours and `attributes`, placed in the cube of side 2 about the origin.
+pub fn stream_sphere(
+    radius: f64,
+    attributes: esvo::octree::AttributeKind,
+) -> (esvo::octree::VoxelTree, esvo::octree::transform::Transform) {
+    let tree = esvo::shapes::generate(
+        &esvo::shapes::Sphere {
+            center: DVec3::splat(0.5),
+            radius,
+        },
+        esvo::shapes::ShapeOptions {
+            levels: 11,
+            attributes,
+            contours: true,
+            stop_level: Some(11),
+        },
+    );
+    let t = esvo::octree::transform::Transform {
+        min: [-1.0, -1.0, -1.0],
+        size: 2.0,
+    };
+    (tree, t)
+}
+
+/// The `.esvo` bytes of [`stream_sphere`], written with 16 KiB slices so that it has many.
+pub fn stream_sphere_bytes(radius: f64, attributes: esvo::octree::AttributeKind) -> Vec<u8> {
+    let (tree, t) = stream_sphere(radius, attributes);
+    esvo::octree::file::encode_with_slice_bytes(&tree, t, 16 << 10).unwrap()
+}
+
+/// [`stream_sphere_bytes`] of radius 0.4 with DXT attributes, written to `dir/sphere.esvo`.
+pub fn stream_sphere_file(dir: &std::path::Path) -> PathBuf {
+    let path = dir.join("sphere.esvo");
+    std::fs::write(
+        &path,
+        stream_sphere_bytes(0.4, esvo::octree::AttributeKind::Dxt),
+    )
+    .unwrap();
+    path
+}
+
+/// The device tests' render options: 160 x 120, CPU packets (the reference), `beam`, `contours`
+/// and `lod` as given.
+pub fn gpu_options(
+    camera: esvo::render::Camera,
+    beam: bool,
+    contours: bool,
+    lod: f32,
+) -> esvo::render::RenderOptions {
+    esvo::render::RenderOptions {
+        width: 160,
+        height: 120,
+        camera,
+        backend: esvo::render::Backend::Cpu,
+        beam,
+        contours,
+        lod,
+    }
+}
+
+/// The device tests' cameras: framing `t`, inside the volume looking out, and an axis-aligned
+/// view.
+pub fn gpu_cameras(t: &esvo::octree::transform::Transform) -> Vec<esvo::render::Camera> {
+    use esvo::render::Camera;
+    vec![
+        Camera::framing(t),
+        // Inside the volume, looking out.
+        Camera {
+            eye: [0.1, 0.2, 0.3],
+            look_at: [1.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov: 90.0,
+        },
+        // Axis-aligned view: many zero direction components along the centre row and column.
+        Camera {
+            eye: [0.0, 0.0, 9.0],
+            look_at: [0.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+            fov: 30.0,
+        },
+    ]
+}
+
+/// The device tests' generated octrees: a sphere of 9 levels with contours (DXT, no attributes,
+/// DXT of one colour) and a box of 7 levels (raw, raw of one colour), named.
+pub fn gpu_octrees() -> Vec<(&'static str, esvo::octree::Octree)> {
+    use esvo::octree::{layout, AttributeKind};
+    use esvo::shapes::{self, ShapeOptions, SolidBox, Sphere};
+    let t = esvo::octree::transform::Transform {
+        min: [-2.0, -2.0, -2.0],
+        size: 4.0,
+    };
+    let sphere = |attributes| {
+        shapes::generate(
+            &Sphere {
+                center: DVec3::splat(0.5),
+                radius: 0.35,
+            },
+            ShapeOptions {
+                levels: 9,
+                attributes,
+                contours: true,
+                stop_level: Some(9),
+            },
+        )
+    };
+    let solid = shapes::generate(
+        &SolidBox {
+            min: DVec3::splat(0.2),
+            max: DVec3::new(0.7, 0.5, 0.8),
+        },
+        ShapeOptions::new(7),
+    );
+    // One colour for every voxel: the attachments hold normals only.
+    let mut sphere_uniform = sphere(AttributeKind::Dxt);
+    sphere_uniform.make_uniform([200, 120, 40, 255]);
+    let mut solid_uniform = solid.clone();
+    solid_uniform.make_uniform([30, 160, 220, 255]);
+    vec![
+        ("sphere-dxt-uniform", layout(&sphere_uniform, t).unwrap()),
+        ("box-raw-uniform", layout(&solid_uniform, t).unwrap()),
+        (
+            "sphere-dxt",
+            layout(&sphere(AttributeKind::Dxt), t).unwrap(),
+        ),
+        (
+            "sphere-none",
+            layout(&sphere(AttributeKind::None), t).unwrap(),
+        ),
+        ("box-raw", layout(&solid, t).unwrap()),
+    ]
+}
