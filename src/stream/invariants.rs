@@ -13,7 +13,8 @@ impl Streamer {
     /// every trunk descriptor that a block lists leads into it, and every trunk descriptor with
     /// children leads into a trunk slot in use or into a block that lists it; pages
     /// are owned by exactly the blocks; the trunk's free group slots are zero and counted; the
-    /// byte count (arena pages, directory, bookkeeping) is right and within the budget.
+    /// byte count (arena pages, directory, bookkeeping) is right and within the budget; no
+    /// update's feedback rounds ran into the safety net ([`super::MAX_FEEDBACK_ROUNDS`]).
     pub fn check_invariants(&self) -> Result<(), String> {
         let mut children = vec![0u32; self.shared.slices.len()];
         let loaded = |i: u32| self.resident.get(i as usize).is_some_and(|x| x.is_some());
@@ -215,6 +216,13 @@ impl Streamer {
                 "resident {} bytes over the budget of {}",
                 self.resident_bytes(),
                 self.opts.budget_bytes
+            ));
+        }
+        if self.capped_updates > 0 {
+            return Err(format!(
+                "{} updates ended at the feedback-round safety net ({} rounds), not by themselves",
+                self.capped_updates,
+                super::MAX_FEEDBACK_ROUNDS
             ));
         }
         Ok(())

@@ -27,15 +27,18 @@ use super::{
 };
 
 pub(super) enum Outcome {
-    /// No candidate left (those that cannot fit, even evicting everything that may be
-    /// evicted for them, skipped).
+    /// No candidate left (those held out of the update skipped).
     Done,
-    /// No candidate left, and some were skipped because they do not fit the budget: more
-    /// feedback rounds would only trade the needed slices for one another.
-    Full,
     /// The update's time budget ran out.
     Time,
 }
+
+/// Slices that may not load again in this update: those skipped for lack of room (they cannot
+/// fit even evicting everything that may be evicted for them, or what may be evicted ran out)
+/// and those evicted to make room. Kept across the update's feedback rounds, so that each slice
+/// loads at most once and is evicted at most once per update: the rounds cannot trade one
+/// needed slice for another and back, and end by themselves.
+pub(super) type Held = std::collections::HashSet<u32>;
 
 /// Slices being read and merged by the readers.
 #[derive(Default)]
@@ -59,14 +62,16 @@ pub(super) struct UnloadBuf {
 }
 
 impl Streamer {
-    /// Place candidates (unloaded, not failed, parent resident, score ≥ `min`) best first,
-    /// evicting lower-scoring leaf slices when the budget is full.
+    /// Place candidates (unloaded, not failed, parent resident, score ≥ `min`, not `held`)
+    /// best first, evicting lower-scoring leaf slices when the budget is full. The candidates
+    /// skipped for lack of room and the slices evicted join `held`.
     pub(super) fn load_best(
         &mut self,
         st: &mut UpdateStats,
         cache: &mut Ahead,
         start: Instant,
         min: f32,
+        held: &mut Held,
     ) -> Outcome {
         use std::cmp::Reverse;
         use std::collections::BinaryHeap;
@@ -96,10 +101,6 @@ impl Streamer {
             .opts
             .update_seconds
             .map(|t| start + std::time::Duration::from_secs_f64(t));
-        // Candidates that cannot be placed in this update: they cannot fit even evicting
-        // everything that may be evicted for them (so nothing is evicted for them), or what
-        // may be evicted is gone. They no longer block the candidates below them.
-        let mut skip = std::collections::HashSet::new();
         let outcome = loop {
             if let Some(limit) = self.opts.update_seconds {
                 if start.elapsed().as_secs_f64() > limit {
@@ -112,16 +113,12 @@ impl Streamer {
                 let Some((_, Reverse(c))) = frontier.pop() else {
                     break;
                 };
-                if self.is_candidate(c, min) && !best.contains(&c) && !skip.contains(&c) {
+                if self.is_candidate(c, min) && !best.contains(&c) && !held.contains(&c) {
                     best.push(c);
                 }
             }
             let Some(&id) = best.first() else {
-                break if skip.is_empty() {
-                    Outcome::Done
-                } else {
-                    Outcome::Full
-                };
+                break Outcome::Done;
             };
             for &c in &best[1..] {
                 frontier.push((key(self.scores[c as usize]), Reverse(c)));
@@ -143,7 +140,11 @@ impl Streamer {
                     self.victim(&mut leaves, parent, score)
                 };
                 let Some(v) = v else {
-                    skip.insert(id);
+                    // Candidates that cannot be placed in this update: they cannot fit even
+                    // evicting everything that may be evicted for them (so nothing is evicted
+                    // for them), or what may be evicted is gone. They no longer block the
+                    // candidates below them.
+                    held.insert(id);
                     continue;
                 };
                 leaves.push(Reverse((key(self.scores[v as usize]), Reverse(v))));
@@ -247,7 +248,7 @@ impl Streamer {
                             if let Ok(p) = std::mem::replace(&mut prep, Err(String::new())) {
                                 cache.insert(id, Ok(p));
                             }
-                            skip.insert(id);
+                            held.insert(id);
                             break None;
                         };
                         if !self.evict(v) {
@@ -257,6 +258,8 @@ impl Streamer {
                             continue;
                         }
                         st.slices_evicted += 1;
+                        // (Not a candidate again in this update.)
+                        held.insert(v);
                         let vp = self.shared.slices[v as usize].parent;
                         if vp != 0
                             && self.resident[vp as usize]
@@ -264,9 +267,6 @@ impl Streamer {
                                 .is_some_and(|r| r.children_loaded == 0)
                         {
                             leaves.push(Reverse((key(self.scores[vp as usize]), Reverse(vp))));
-                        }
-                        if self.is_candidate(v, min) {
-                            frontier.push((key(self.scores[v as usize]), Reverse(v)));
                         }
                     }
                     Err(e) => {
@@ -323,6 +323,7 @@ impl Streamer {
 
     /// Evict every slice but the root (the arena returns to its first state).
     pub fn evict_all(&mut self) -> u64 {
+        self.held.clear();
         let mut n = 0;
         loop {
             let leaves: Vec<u32> = (1..self.shared.slices.len() as u32)

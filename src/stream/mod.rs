@@ -131,6 +131,9 @@ pub struct UpdateStats {
     pub converged: bool,
     /// Times the arena was laid out again to give its free pages back.
     pub arena_trims: u64,
+    /// Feedback frames rendered (one per round; the rounds end by themselves, at most
+    /// [`MAX_FEEDBACK_ROUNDS`]).
+    pub feedback_rounds: u64,
 }
 
 impl std::ops::AddAssign for UpdateStats {
@@ -150,6 +153,7 @@ impl std::ops::AddAssign for UpdateStats {
         self.unmerges += o.unmerges;
         self.converged = o.converged;
         self.arena_trims += o.arena_trims;
+        self.feedback_rounds += o.feedback_rounds;
     }
 }
 
@@ -274,6 +278,13 @@ pub struct Streamer {
     free_pages: u32,
     /// No free page lies below this one.
     first_free: u32,
+    /// Slices skipped for lack of room or evicted by the updates for `held_views` (not loaded
+    /// again until the views or the budget change, or slices are evicted or loaded outside an
+    /// update): the choice an update made stays, so an identical update changes nothing.
+    held: load::Held,
+    held_views: Vec<View>,
+    /// Updates whose feedback rounds reached [`MAX_FEEDBACK_ROUNDS`] (never, unless a bug).
+    capped_updates: u64,
     /// Tests: slices whose eviction is refused (as when the re-laid block would not fit).
     #[cfg(test)]
     refuse_evict: Vec<u32>,
@@ -364,6 +375,9 @@ impl Streamer {
             unload: UnloadBuf::default(),
             free_pages: pages as u32,
             first_free: 0,
+            capped_updates: 0,
+            held: load::Held::new(),
+            held_views: Vec::new(),
             #[cfg(test)]
             refuse_evict: Vec::new(),
         };
@@ -431,6 +445,12 @@ impl Streamer {
     /// Bytes of the arena pages in use (the part of the resident bytes a GPU copy holds).
     pub fn arena_bytes(&self) -> u64 {
         (self.page_owner.len() as u64 - self.free_pages as u64) * PAGE_BYTES as u64
+    }
+
+    /// Updates whose feedback rounds ended at the safety net [`MAX_FEEDBACK_ROUNDS`] instead
+    /// of by themselves: 0 unless a bug (`check_invariants` reports it).
+    pub fn capped_updates(&self) -> u64 {
+        self.capped_updates
     }
 
     /// Largest [`resident_bytes`](Self::resident_bytes) so far.
@@ -531,6 +551,7 @@ impl Streamer {
         }
         self.opts.budget_bytes = budget_bytes;
         self.fixed_bytes = fixed;
+        self.held.clear();
         self.lay_arena(pages as u32);
         self.recount_book();
         self.peak_bytes = self.resident_bytes();
@@ -552,6 +573,7 @@ impl Streamer {
     /// another streamer's octree with the same slices. An error when one does not fit the
     /// budget or fails to load.
     pub fn set_resident(&mut self, slices: &[u32]) -> Result<(), StreamError> {
+        self.held.clear();
         let n = self.shared.slices.len();
         let mut want = vec![false; n];
         want[0] = true;
@@ -629,16 +651,26 @@ impl Streamer {
         let mut fill = views.is_empty();
         let mut used = std::collections::HashMap::new();
         // Each feedback round loads what the last frame needed; the rounds end when nothing
-        // more is needed, when a round changes nothing, or after MAX_FEEDBACK_ROUNDS (where
-        // the needed slices do not all fit, rounds could trade one for another forever).
-        let mut rounds = 0;
+        // more is needed or when a round changes nothing. A slice skipped for lack of room or
+        // evicted stays out for the rest of the update (`held`), so each slice loads at most
+        // once and is evicted at most once: the rounds are monotone and end by themselves
+        // (they cannot trade one needed slice for another and back). MAX_FEEDBACK_ROUNDS is
+        // only a safety net (`capped_updates`, checked by `check_invariants`). The held slices
+        // stay held for the next updates of the same views: they would only make the same
+        // choices again, or trade.
+        if views != self.held_views.as_slice() {
+            self.held.clear();
+            self.held_views = views.to_vec();
+        }
+        let mut held = std::mem::take(&mut self.held);
         loop {
             let mut needed = std::collections::HashMap::new();
-            if !fill && rounds == MAX_FEEDBACK_ROUNDS {
+            if !fill && st.feedback_rounds == MAX_FEEDBACK_ROUNDS {
+                self.capped_updates += 1;
                 fill = true;
             }
             if !fill {
-                rounds += 1;
+                st.feedback_rounds += 1;
                 let t0 = Instant::now();
                 (needed, used) = self.feedback(&views[0]);
                 st.feedback_seconds += t0.elapsed().as_secs_f64();
@@ -650,16 +682,15 @@ impl Streamer {
             }
             let before = st.slices_loaded + st.slices_evicted;
             let min = if fill { 0.0 } else { FEEDBACK };
-            match self.load_best(&mut st, &mut cache, start, min) {
+            match self.load_best(&mut st, &mut cache, start, min, &mut held) {
                 Outcome::Time => break,
-                Outcome::Done | Outcome::Full if fill => {
+                Outcome::Done if fill => {
                     st.converged = true;
                     break;
                 }
-                Outcome::Done | Outcome::Full => {
-                    // Needed slices that all failed or did not fit: nothing more to learn
-                    // from feedback. (Rounds that keep trading needed slices for one another
-                    // end at MAX_FEEDBACK_ROUNDS.)
+                Outcome::Done => {
+                    // Needed slices that all failed, did not fit or are held: nothing more to
+                    // learn from feedback.
                     if st.slices_loaded + st.slices_evicted == before {
                         fill = true;
                     }
@@ -667,6 +698,7 @@ impl Streamer {
             }
         }
         self.ahead = cache;
+        self.held = held;
         // Pages once written stay in memory: when those free exceed a quarter of the arena
         // (and 8 MiB), the arena is laid out again, its free pages given back.
         if self.trim_arena((self.page_owner.len() as u32 / 4).max(TRIM_PAGES)) {
@@ -681,8 +713,10 @@ impl Streamer {
 }
 
 /// The most feedback rounds in one update (each renders a feedback frame and loads what it
-/// needs); a bound that keeps an update finite whatever the scores do.
-const MAX_FEEDBACK_ROUNDS: u32 = 8;
+/// needs): a safety net only. The rounds end by themselves (a round that goes on changed
+/// something, and each slice loads and is evicted at most once per update); an update that
+/// reaches it is counted ([`Streamer::capped_updates`]) and breaks the invariants.
+pub const MAX_FEEDBACK_ROUNDS: u64 = 64;
 
 /// CPU time of the calling thread in seconds (Linux: the first field of
 /// `/proc/thread-self/schedstat`, nanoseconds on the CPU; elsewhere 0).

@@ -23,7 +23,7 @@ pub(super) const FEEDBACK: f32 = 1e6;
 pub(super) const FEEDBACK_DIV: u32 = 4;
 
 /// A camera as the scores need it, in octree coordinates.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct View {
     camera: Camera,
     width: u32,

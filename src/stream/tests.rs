@@ -444,7 +444,13 @@ fn a_candidate_that_can_never_fit_evicts_nothing_and_blocks_nothing() {
         tried += 1;
         let mut st = UpdateStats::default();
         let mut cache = Ahead::new();
-        s.load_best(&mut st, &mut cache, Instant::now(), 1.0);
+        s.load_best(
+            &mut st,
+            &mut cache,
+            Instant::now(),
+            1.0,
+            &mut load::Held::new(),
+        );
         s.check_invariants().unwrap();
         assert_eq!(st.slices_evicted, 0, "budget {budget}: {st:?}");
         assert!(s.resident[l as usize].is_some());
@@ -509,7 +515,13 @@ fn a_refused_eviction_tries_the_next_victim() {
         s.refuse_evict = vec![l1];
         let mut st = UpdateStats::default();
         let mut cache = Ahead::new();
-        s.load_best(&mut st, &mut cache, Instant::now(), 1.0);
+        s.load_best(
+            &mut st,
+            &mut cache,
+            Instant::now(),
+            1.0,
+            &mut load::Held::new(),
+        );
         s.check_invariants().unwrap();
         assert!(s.resident[x as usize].is_some(), "budget {budget}: {st:?}");
         assert!(s.resident[l1 as usize].is_some());
@@ -613,4 +625,67 @@ fn free_pages_once_written_are_given_back() {
     s.update(&[]);
     s.check_invariants().unwrap();
     assert!(s.octree().to_tree() == full);
+}
+
+/// A view whose needed slices do not all fit the budget (a sphere of 8 levels in 8 KiB slices,
+/// as `examples/stream_path.rs` streams it, at budgets of 0.75-3 MiB): the feedback rounds of
+/// one update used to trade needed slices for one another (a round evicted what the last one
+/// loaded, the next one loaded it back) until a round cap stopped them. A slice skipped for lack
+/// of room or evicted now stays out for the rest of the update: the rounds end by themselves,
+/// well below the safety net, each slice loads at most once and is evicted at most once, and a
+/// second identical update finds the choice stable (it loads and evicts nothing).
+#[test]
+fn feedback_rounds_under_a_full_budget_end_by_themselves_with_a_stable_choice() {
+    let dir = tempfile::tempdir().unwrap();
+    let tree = crate::shapes::Builtin::Sphere.generate(ShapeOptions::new(8));
+    let t = crate::octree::transform::Transform::default();
+    let path = dir.path().join("sphere-8.esvo");
+    let bytes = crate::octree::file::encode_with_slice_bytes(&tree, t, 8 << 10).unwrap();
+    std::fs::write(&path, bytes).unwrap();
+    let framing = crate::render::Camera::framing(&t);
+    let near = crate::render::Camera {
+        eye: [0.5, 0.6, 1.2],
+        look_at: [0.5, 0.5, 0.5],
+        ..framing
+    };
+    let (mut tried, mut full) = (0, 0);
+    for budget in [768u64 << 10, 1 << 20, 3 << 19, 2 << 20, 3 << 20] {
+        for cam in [framing, near] {
+            let Ok(mut s) = Streamer::open(&path, opts(budget)) else {
+                continue;
+            };
+            let v = View::new(&cam, &t, 320, 240);
+            let st = s.update(&[v]);
+            s.check_invariants().unwrap();
+            assert_eq!(s.capped_updates(), 0, "budget {budget}: {st:?}");
+            assert!(
+                st.feedback_rounds < MAX_FEEDBACK_ROUNDS / 4,
+                "budget {budget}: {st:?}"
+            );
+            // Each slice at most once loaded and once evicted.
+            assert!(
+                st.slices_loaded as usize <= s.slice_count()
+                    && st.slices_evicted <= st.slices_loaded,
+                "budget {budget}: {st:?}"
+            );
+            tried += 1;
+            // The view still needs slices: they did not fit together with what it uses.
+            let (needed, _) = s.feedback(&v);
+            full += !needed.is_empty() as u32;
+            let resident = s.resident_slices();
+            let words = s.octree().words.clone();
+            let again = s.update(&[v]);
+            s.check_invariants().unwrap();
+            assert_eq!(
+                (again.slices_loaded, again.slices_evicted),
+                (0, 0),
+                "budget {budget}, {} needed: the second update changed the choice: {again:?}",
+                needed.len()
+            );
+            assert_eq!(s.resident_slices(), resident);
+            assert!(s.octree().words == words);
+            assert!(again.converged);
+        }
+    }
+    assert!(tried > 4 && full > 2, "{tried} budgets, {full} full");
 }
