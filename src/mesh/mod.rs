@@ -561,9 +561,12 @@ impl MeshBuilder {
         }
         let material_count = self.materials.len() as u32;
         let mut bad_material = false;
-        let mut kept = Vec::with_capacity(self.triangles.len());
+        // The kept triangles are compacted in place (no second triangle list).
+        let mut kept = std::mem::take(&mut self.triangles);
+        let mut count = 0usize;
         let mut degenerate = 0usize;
-        for (i, t) in self.triangles.iter().enumerate() {
+        for i in 0..kept.len() {
+            let t = &kept[i];
             for &k in &t.v {
                 if k as usize >= n {
                     return Err(MeshError::IndexOutOfRange {
@@ -591,8 +594,10 @@ impl MeshBuilder {
                 bad_material = true;
                 t.material = u32::MAX;
             }
-            kept.push(t);
+            kept[count] = t;
+            count += 1;
         }
+        kept.truncate(count);
         if bad_material {
             let d = self.default_material();
             for t in kept.iter_mut().filter(|t| t.material == u32::MAX) {
