@@ -5,6 +5,10 @@
 //! them); it orbits the octree in 12 frames within a 2 MiB budget on the first Vulkan device
 //! (lavapipe on a machine without a GPU), writes `OUT_DIR/frame-NN.png` (default: a temporary
 //! folder) and prints the stream's figures. A missing Vulkan device is an error (exit 1).
+//!
+//! The whole sphere takes about 6 MiB resident, so within 2 MiB each frame replaces about a
+//! hundred slices as the orbit turns (the loads and evictions it prints; BENCHMARKS.md,
+//! "Streaming under faults").
 
 use esvo::octree::file;
 use esvo::render::{Backend, Camera, TracerOptions};
@@ -44,10 +48,12 @@ fn main() -> Result<(), String> {
     let report = render_path(&mut renderer, &cameras, &frames, &mut |e| {
         if let Event::Frame(f) = e {
             println!(
-                "frame {:2}: {} hits, {} slices resident, {} KiB",
+                "frame {:2}: {} hits, {} slices resident ({} loaded, {} evicted), {} KiB",
                 f.frame,
                 f.hits,
                 f.slices_resident,
+                f.slices_loaded,
+                f.slices_evicted,
                 f.resident_bytes >> 10
             );
         }
