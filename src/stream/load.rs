@@ -37,7 +37,9 @@ pub(super) enum Outcome {
 /// fit even evicting everything that may be evicted for them, or what may be evicted ran out)
 /// and those evicted to make room. Kept across the update's feedback rounds, so that each slice
 /// loads at most once and is evicted at most once per update: the rounds cannot trade one
-/// needed slice for another and back, and end by themselves.
+/// needed slice for another and back, and end by themselves. The streamer keeps them for the
+/// next updates of the same views (until the views or the budget change), which so change
+/// nothing.
 pub(super) type Held = std::collections::HashSet<u32>;
 
 /// Slices being read and merged by the readers.
