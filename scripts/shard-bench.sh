@@ -87,5 +87,5 @@ PY
   [ "${ESVO_BENCH_AGAIN:-1}" = 1 ] || continue
   again=$("$esvo" build "$scenes/$scene" -o "$out/single.esvo" --levels "$level" --json 2>/dev/null)
   echo "{\"scene\":\"$scene\",\"step\":\"single-again\",\"report\":$again}" >>"$log"
-  python3 -c 'import json,sys; a,b=(json.loads(x) for x in sys.argv[2:4]); print(f"{sys.argv[1]}: single build CPU s {a[\"cpu_seconds\"]:.1f} before the sharded runs, {b[\"cpu_seconds\"]:.1f} after", file=sys.stderr)' "$scene" "$single" "$again"
+  python3 -c 'import json,sys; a,b=(json.loads(x)["cpu_seconds"] for x in sys.argv[2:4]); print(f"{sys.argv[1]}: single build CPU s {a:.1f} before the sharded runs, {b:.1f} after", file=sys.stderr)' "$scene" "$single" "$again"
 done
