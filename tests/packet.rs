@@ -2,8 +2,8 @@
 //! (t and position bitwise), the same iteration counts, cap flags and step counters, on every
 //! backend this CPU runs.
 //!
-//! `cargo test --release --test packet`; speed: `cargo test --release --test packet --
-//! --ignored --nocapture speed`.
+//! `cargo test --release --test packet`; speed: `cargo bench --bench kernels` (the traversal
+//! benches in benches/kernels.rs, every backend this CPU runs).
 
 use esvo::cpu_trace::packet::LANES;
 use esvo::cpu_trace::{
@@ -823,124 +823,6 @@ fn trace_rays_matches_scalar() {
                     rays[i]
                 );
             }
-        }
-    }
-}
-
-// ---------------------------------------------------------------------------------------------
-// Speed.
-
-/// Nanoseconds this thread has run on a CPU (Linux schedstat), to time on a busy machine.
-fn thread_cpu_ns() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    s.split_whitespace().next()?.parse().ok()
-}
-
-/// Best of `rounds` runs of `f`, in Mrays/s of on-CPU time (wall time without schedstat).
-fn mrays(rays: usize, rounds: usize, mut f: impl FnMut() -> u64) -> (f64, u64) {
-    let mut best = 0.0f64;
-    let mut hits = 0;
-    for _ in 0..rounds {
-        let (start, cpu0) = (std::time::Instant::now(), thread_cpu_ns());
-        hits = f();
-        let wall = start.elapsed().as_secs_f64();
-        let secs = thread_cpu_ns()
-            .zip(cpu0)
-            .map_or(wall, |(b, a)| (b - a) as f64 * 1e-9);
-        best = best.max(rays as f64 / secs / 1e6);
-    }
-    (best, hits)
-}
-
-fn only_backend_set() -> bool {
-    std::env::var("ESVO_BACKEND").is_ok_and(|b| !b.is_empty())
-}
-
-/// `cargo test --release --test packet -- --ignored --nocapture speed` (`ESVO_SPEED=coherent`
-/// or `random` and `ESVO_BACKEND=Avx2` or `Portable` restrict it, for profiling).
-#[test]
-#[ignore]
-fn speed_sphere_depth10() {
-    let o = build(&SPHERE, 10, false, None);
-    let opts = contours(false);
-    let mut rng = Rng(1234);
-    // ESVO_SPEED_PIXELS: image side (and √ of the random ray count), for runs under valgrind.
-    let side: u32 = std::env::var("ESVO_SPEED_PIXELS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(1024);
-    let coherent: Vec<[Ray; 8]> = camera_packets(
-        Vec3::new(1.5, 1.5, -1.0),
-        Vec3::splat(1.5),
-        0.45,
-        side,
-        side,
-        false,
-    );
-    let random: Vec<[Ray; 8]> = (0..(side * side) as usize / 8)
-        .map(|_| {
-            std::array::from_fn(|_| {
-                let origin = Vec3::splat(1.5) + rng.direction() * rng.range(1.0, 3.0);
-                Ray::new(origin, rng.point_in(1.0, 2.0) - origin)
-            })
-        })
-        .collect();
-    let only = std::env::var("ESVO_SPEED").unwrap_or_default();
-    for (name, packets) in [("coherent camera", &coherent), ("random", &random)] {
-        if !only.is_empty() && !name.starts_with(only.as_str()) {
-            continue;
-        }
-        let n = packets.len() * 8;
-        let rounds = if only_backend_set() { 3 } else { 5 };
-        let (scalar, hits) = mrays(n, rounds, || {
-            let mut hits = 0;
-            for p in packets {
-                for r in p {
-                    hits += trace(&o, r, &opts).is_some() as u64;
-                }
-            }
-            hits
-        });
-        println!(
-            "sphere L10 ({} MB), {name}: {n} rays, {hits} hits; scalar {scalar:.2} Mrays/s single thread",
-            o.bytes() >> 20
-        );
-        let only_backend = std::env::var("ESVO_BACKEND").unwrap_or_default();
-        for backend in PacketBackend::available() {
-            if !only_backend.is_empty() && format!("{backend:?}") != only_backend {
-                continue;
-            }
-            let mut stats = PacketStats::default();
-            let (packet, phits) = mrays(n, rounds, || {
-                stats = PacketStats::default();
-                let mut hits = 0;
-                let mut out = [None; 8];
-                for p in packets {
-                    trace_packet_with(backend, &o, p, &opts, &mut out, &mut stats, None);
-                    hits += out.iter().filter(|h| h.is_some()).count() as u64;
-                }
-                hits
-            });
-            assert_eq!(phits, hits);
-            println!(
-                "sphere L10, {name}: trace_packet {backend:?} {packet:.2} Mrays/s ({:.2}x scalar), SIMD efficiency {:.3}, {:.1} steps per packet",
-                packet / scalar,
-                stats.simd_efficiency(),
-                stats.steps as f64 / packets.len() as f64
-            );
-            let flat: Vec<Ray> = packets.iter().flatten().copied().collect();
-            let mut out = vec![None; flat.len()];
-            let (streamed, shits) = mrays(n, rounds, || {
-                stats = PacketStats::default();
-                trace_rays_with(backend, &o, &flat, &opts, &mut out, &mut stats, None);
-                out.iter().filter(|h| h.is_some()).count() as u64
-            });
-            assert_eq!(shits, hits);
-            println!(
-                "sphere L10, {name}: trace_rays {backend:?} {streamed:.2} Mrays/s ({:.2}x scalar), SIMD efficiency {:.3}",
-                streamed / scalar,
-                stats.simd_efficiency(),
-            );
         }
     }
 }
