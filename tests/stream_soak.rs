@@ -348,6 +348,10 @@ fn soak_long() {
             }),
         );
         assert_eq!(r.violations, 0);
-        assert!(r.rss_over_budget_max <= 0, "{r:?}");
+        // As in the CI soak: on lavapipe the device's memory is this process's, outside the
+        // streamer's bound.
+        if !vulkan {
+            assert!(r.rss_over_budget_max <= 0, "{r:?}");
+        }
     }
 }
