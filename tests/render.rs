@@ -97,21 +97,7 @@ fn beam_never_changes_the_hit_voxel() {
     );
     for tree in [&sphere, &solid] {
         let o = octree(tree, t);
-        for cam in [
-            Camera::framing(&t),
-            Camera {
-                eye: [0.1, 0.2, 0.3],
-                look_at: [1.0, 0.0, 0.0],
-                up: [0.0, 1.0, 0.0],
-                fov: 90.0,
-            },
-            Camera {
-                eye: [0.0, 0.0, 9.0],
-                look_at: [0.0, 0.0, 0.0],
-                up: [0.0, 1.0, 0.0],
-                fov: 30.0,
-            },
-        ] {
+        for cam in common::gpu_cameras(&t) {
             assert_beam_agrees(&o, cam);
             assert_backends_agree(&o, cam, true);
             assert_backends_agree(&o, cam, false);
