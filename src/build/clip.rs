@@ -28,6 +28,18 @@ impl Piece {
         &self.v[..self.n as usize]
     }
 
+    /// Whether the two are the same polygon bit for bit (the triangle, the vertices in order).
+    pub fn same_as(&self, other: &Piece) -> bool {
+        let bits = |v: &DVec3| v.to_array().map(f64::to_bits);
+        self.tri == other.tri
+            && self.n == other.n
+            && self
+                .verts()
+                .iter()
+                .zip(other.verts())
+                .all(|(a, b)| bits(a) == bits(b))
+    }
+
     /// Area and centroid of the polygon (a fan from vertex 0).
     pub fn area_centroid(&self) -> (f64, DVec3) {
         let v = self.verts();

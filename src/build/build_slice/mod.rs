@@ -115,14 +115,33 @@ fn frag_bytes(f: &Frag, dxt: bool, open: usize) -> u64 {
     2 * nodes + nodes.div_ceil(8) + 4 * f.contours.len() as u64 + attrs
 }
 
-/// The pieces of the current root's ancestors, per level (1..root level), by triangle:
-/// consecutive roots (Morton order) share ancestors, so a slice clips each triangle once per
-/// ancestor instead of once per root and level.
+/// The pieces of the current root's ancestors (levels 1..root level), by triangle: consecutive
+/// roots (Morton order) share ancestors, so a slice clips each triangle once per ancestor
+/// instead of once per root and level. One record per triangle: the last root that replayed it
+/// (`time`), how deep its pieces were then known, and the pieces only at the levels where a clip
+/// changed them (most pieces stay the triangle where triangles are small against the voxels, and
+/// a dense region's triangles times its ancestor levels of 9-vertex polygons were most of a
+/// slice's memory). `ancestors` holds, per level, the current root's ancestor and the time it
+/// became so: a record holds for the levels whose ancestor has not changed since it was made
+/// (a prefix, since an ancestor that changes changes every level below it).
 /// The same for the shapes of the ancestors.
 #[derive(Default)]
 struct Replay {
-    levels: Vec<([u32; 3], HashMap<u32, Piece>)>,
+    now: u32,
+    ancestors: Vec<([u32; 3], u32)>,
+    pieces: HashMap<u32, Known>,
     shapes: Vec<([u32; 3], Polyhedron)>,
+}
+
+/// What [`Replay`] knows of one triangle's pieces.
+struct Known {
+    /// When the record was made (the replaying root's [`Replay::now`]).
+    time: u32,
+    /// Its pieces were known for levels 1..=depth.
+    depth: u32,
+    /// (level, piece) where the level's clips changed the piece, by level; at any other level the
+    /// piece is the one of the level above (at level 0: the triangle).
+    changes: Vec<(u32, Piece)>,
 }
 
 impl Replay {
@@ -291,39 +310,60 @@ impl Ctx<'_> {
         cache: &mut Replay,
     ) -> Result<Vec<Piece>, String> {
         let m = level as usize;
+        cache.now += 1;
+        let now = cache.now;
         cache
-            .levels
-            .resize_with(m.saturating_sub(1), || ([u32::MAX; 3], HashMap::new()));
+            .ancestors
+            .resize(m.saturating_sub(1), ([u32::MAX; 3], 0));
         let mut same = true;
         for j in 1..m {
             let a = xyz.map(|x| x >> (m - j));
-            let e = &mut cache.levels[j - 1];
+            let e = &mut cache.ancestors[j - 1];
             same &= e.0 == a;
             if !same {
-                e.0 = a;
-                e.1.clear();
+                *e = (a, now);
             }
         }
+        let ancestors = &cache.ancestors;
         tris.iter()
             .map(|&t| {
-                let found = (1..m)
-                    .rev()
-                    .find_map(|j| cache.levels[j - 1].1.get(&t).map(|p| (j, p.clone())));
-                let (from, mut p) =
-                    found.unwrap_or_else(|| (0, Piece::triangle(t, self.tris[t as usize])));
+                let k = cache.pieces.entry(t).or_insert_with(|| Known {
+                    time: 0,
+                    depth: 0,
+                    changes: Vec::new(),
+                });
+                // The deepest level whose piece the record still knows: its ancestors are the
+                // ones it was made with.
+                let from = (1..=(k.depth as usize).min(m.saturating_sub(1)))
+                    .take_while(|&j| ancestors[j - 1].1 <= k.time)
+                    .last()
+                    .unwrap_or(0);
+                while k.changes.last().is_some_and(|c| c.0 as usize > from) {
+                    k.changes.pop();
+                }
+                let mut p = match k.changes.last() {
+                    Some((_, q)) => q.clone(),
+                    None => Piece::triangle(t, self.tris[t as usize]),
+                };
+                k.depth = from as u32;
                 for j in from..m {
                     let size = (-(j as f64)).exp2();
                     let a = xyz.map(|x| x >> (m - j));
                     let lo = DVec3::new(a[0] as f64, a[1] as f64, a[2] as f64) * size;
                     let b = m - j - 1;
                     let c = (xyz[0] >> b & 1) | (xyz[1] >> b & 1) << 1 | (xyz[2] >> b & 1) << 2;
-                    p = clip::child_piece(&p, lo, size, c).ok_or_else(|| {
+                    let q = clip::child_piece(&p, lo, size, c).ok_or_else(|| {
                         format!("triangle {t} does not reach voxel {xyz:?} of level {level}")
                     })?;
-                    if j + 1 < m {
-                        cache.levels[j].1.insert(t, p.clone());
+                    if !q.same_as(&p) {
+                        p = q;
+                        if j + 1 < m {
+                            k.changes.push((j as u32 + 1, p.clone()));
+                        }
                     }
                 }
+                k.time = now;
+                k.depth = m.saturating_sub(1) as u32;
                 Ok(p)
             })
             .collect()
