@@ -4,9 +4,20 @@
 //! stay within the budget, the frame equals the frame of a streamer with every slice at hand
 //! cut to the same slices, and the process's RSS stays within the bound of the budget below.
 //!
-//! The RSS bound (BENCHMARKS.md): RSS − the RSS before the streamers opened ≤ the budget + the
-//! reference streamer's touched arena and directory + 16 MiB + 8 × the largest payload × the
-//! reader threads (the read-ahead blocks and buffers, not counted in the budget).
+//! The RSS bound (BENCHMARKS.md): RSS − the RSS before the streamers opened ≤ the sum of
+//! - the budget;
+//! - the most bytes the two streamers have held outside their budgets so far
+//!   ([`Streamer::held_bytes`]: the slices read and merged ahead, the buffers kept for reuse);
+//! - the reference streamer's touched arena, directory and bookkeeping;
+//! - 8 × the largest payload × the reader threads (the merges under way: payloads, block
+//!   copies, new blocks);
+//! - 16 MiB (the validator, the frames, the threads, the allocator).
+//!
+//! The held bytes count at their most so far, not as they are now: what the allocator gets
+//! back below its mapping threshold stays with the process for the next allocations. The
+//! streamer's arenas and its large buffers are mapped allocations that go back to the OS
+//! when dropped (stream/arena.rs), so a budget that falls takes the RSS down with it; any
+//! memory that grows with the frames outside these terms breaks the bound.
 //!
 //! CI runs a short soak on a generated sphere; the long one (`#[ignore]`):
 //! `ESVO_SOAK=a.esvo,b.esvo [ESVO_SOAK_FRAMES=10000] [ESVO_SOAK_FAULT=none|checksum|error|short|slow]
@@ -63,6 +74,8 @@ struct Soak {
     rss_over_budget_max: i64,
     /// Largest RSS − baseline (bytes) and the budget at that frame.
     rss_max: (u64, u64),
+    /// Most bytes the streamer and the reference held outside their budgets (together).
+    held_max: u64,
     frame_seconds: Vec<f64>,
 }
 
@@ -230,8 +243,10 @@ fn soak(c: Setup) -> Soak {
             _ => unreachable!(),
         }
         let rss = rss_bytes().saturating_sub(baseline);
+        out.held_max = out.held_max.max(s.held_bytes() + reference.held_bytes());
         let allowance = reference.touched_bytes()
-            + reference.resident_bytes()
+            + (reference.resident_bytes() - reference.arena_bytes())
+            + out.held_max
             + (16 << 20)
             + 8 * largest * threads as u64;
         let over = rss as i64 - allowance as i64 - budget as i64;
@@ -265,7 +280,7 @@ fn percentiles(v: &mut [f64]) -> String {
 fn report(name: &str, mut r: Soak) -> Soak {
     let pct = percentiles(&mut r.frame_seconds);
     eprintln!(
-        "soak {name}: {} frames, {} budget changes, {} faults injected, {} slices failed, {} budget violations, RSS max {:.1} MiB above the baseline (budget then {:.1} MiB), RSS over its bound by at most {:.1} MiB; update+render {pct}",
+        "soak {name}: {} frames, {} budget changes, {} faults injected, {} slices failed, {} budget violations, RSS max {:.1} MiB above the baseline (budget then {:.1} MiB), RSS over its bound by at most {:.1} MiB (held outside the budgets at most {:.1} MiB); update+render {pct}",
         r.frames,
         r.budget_changes,
         r.faults,
@@ -274,6 +289,7 @@ fn report(name: &str, mut r: Soak) -> Soak {
         r.rss_max.0 as f64 / 1048576.0,
         r.rss_max.1 as f64 / 1048576.0,
         r.rss_over_budget_max as f64 / 1048576.0,
+        r.held_max as f64 / 1048576.0,
     );
     r
 }

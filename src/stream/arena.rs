@@ -14,11 +14,46 @@ use crate::octree::block::BlockRange;
 use crate::octree::PAGE_DWORDS;
 
 use super::relayout::NONE;
-use super::{rec_bytes, trunk, BlockRec, Kind, Streamer, FREE};
+use super::{rec_bytes, trunk, BlockRec, Kind, Streamer, FREE, KEEP_BYTES};
 
 /// Pages of a block of `dwords` words.
 pub(super) fn pages_of(dwords: usize) -> u32 {
     dwords.div_ceil(PAGE_DWORDS).max(1) as u32
+}
+
+/// Bytes an arena allocation asks for at least: above the largest threshold up to which
+/// glibc's malloc serves a request from its heaps (`DEFAULT_MMAP_THRESHOLD_MAX`, 32 MiB on
+/// 64-bit systems; the threshold rises to the size of each mapped block freed below it).
+const ARENA_ALLOC_MIN: usize = (32 << 20) + (1 << 20);
+
+/// The words of an arena of `pages` pages, zero: one allocation of at least
+/// [`ARENA_ALLOC_MIN`] bytes, which the allocator maps from the OS on its own (untouched pages
+/// take no memory, the OS zeroes them lazily) and unmaps when it is dropped, every page given
+/// back. An arena served from the heaps instead (after a budget change, once the threshold
+/// rose) is zeroed page by page, and when it is freed its pages stay with the process for
+/// later allocations: the RSS kept what the largest budget of the session touched.
+pub(super) fn arena_words(pages: u32) -> Vec<u32> {
+    let n = pages as usize * PAGE_DWORDS;
+    let mut words = vec![0u32; n.max(ARENA_ALLOC_MIN / 4)];
+    words.truncate(n);
+    words
+}
+
+/// An empty buffer for `words` words. One of more than [`KEEP_BYTES`] is a mapped
+/// allocation of at least [`ARENA_ALLOC_MIN`] bytes (only the pages written take memory), so
+/// that it goes back to the OS when it is dropped instead of staying in the allocator's heaps.
+pub(super) fn words_buffer(words: usize) -> Vec<u32> {
+    if 4 * words > KEEP_BYTES {
+        Vec::with_capacity(words.max(ARENA_ALLOC_MIN / 4))
+    } else {
+        Vec::with_capacity(words)
+    }
+}
+
+/// Whether a buffer of `capacity` words has the mapped size of [`words_buffer`] and
+/// [`arena_words`] (shrinking it would make it a heap block once more).
+pub(super) fn is_mapped_size(capacity: usize) -> bool {
+    4 * capacity >= ARENA_ALLOC_MIN
 }
 
 impl Streamer {
@@ -367,7 +402,7 @@ impl Streamer {
                 })
             })
             .collect();
-        let mut words = vec![0u32; pages as usize * PAGE_DWORDS];
+        let mut words = arena_words(pages);
         let low_words = low as usize * PAGE_DWORDS;
         words[..low_words].copy_from_slice(&self.octree.words[..low_words]);
         words[new_top..].copy_from_slice(&self.octree.words[old_top..]);

@@ -21,6 +21,7 @@ use crate::octree::{descriptor, PAGE_BYTES, PAGE_DWORDS};
 use super::arena::pages_of;
 use super::relayout::NONE;
 use super::scores::Leaves;
+use super::KEEP_BYTES;
 use super::{
     far_offset, reader, rec_bytes, relayout, thread_cpu_seconds, trunk, writer, BlockRec, Kind,
     Prepared, Resident, Streamer, UpdateStats,
@@ -61,6 +62,28 @@ pub(super) struct UnloadBuf {
     members: Vec<u32>,
     scratch: writer::Scratch,
     block: writer::NewBlock,
+}
+
+impl UnloadBuf {
+    pub(super) fn bytes(&self) -> u64 {
+        (std::mem::size_of::<relayout::Group>() * self.groups.capacity()
+            + 4 * self.members.capacity()) as u64
+            + self.scratch.bytes()
+            + self.block.bytes()
+    }
+
+    /// Cut the buffers to [`KEEP_BYTES`] each (they grow with the largest block unloaded).
+    fn trim(&mut self) {
+        self.groups.clear();
+        super::trim_vec(&mut self.groups, KEEP_BYTES);
+        self.members.clear();
+        super::trim_vec(&mut self.members, KEEP_BYTES);
+        self.block.words.clear();
+        super::trim_vec(&mut self.block.words, KEEP_BYTES);
+        self.block.roots.clear();
+        super::trim_vec(&mut self.block.roots, KEEP_BYTES);
+        self.scratch.trim(KEEP_BYTES);
+    }
 }
 
 impl Streamer {
@@ -589,6 +612,7 @@ impl Streamer {
         }
         let mut u = std::mem::take(&mut self.unload);
         let done = self.unload_with(id, &mut u);
+        u.trim();
         self.unload = u;
         done
     }

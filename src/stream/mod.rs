@@ -76,6 +76,19 @@ const FREE: u32 = u32::MAX;
 /// Free pages once written (beside a quarter of the arena) that make an update lay the arena
 /// out again: 8 MiB.
 const TRIM_PAGES: u32 = 1024;
+/// Capacity a reused buffer keeps (each; what exceeds it goes back to the allocator): 1 MiB.
+/// A merge's buffers grow with the block it merges, the largest blocks are rare, and buffers
+/// kept at their largest would keep the memory of every large block for good.
+const KEEP_BYTES: usize = 1 << 20;
+
+/// Cut `v`'s capacity to about `bytes` (never below its length).
+fn trim_vec<T>(v: &mut Vec<T>, bytes: usize) {
+    let cap = bytes / std::mem::size_of::<T>().max(1);
+    if v.capacity() > cap.max(v.len()) {
+        v.shrink_to(cap.max(v.len()));
+    }
+}
+
 /// Bookkeeping bytes per arena page: its owner (`page_owner`) and its dirty flag.
 const PAGE_BOOK_BYTES: u64 = (std::mem::size_of::<u32>() + std::mem::size_of::<bool>()) as u64;
 
@@ -336,7 +349,7 @@ impl Streamer {
             kinds,
             opts.io_threads,
         ));
-        let octree = shared.octree(vec![0; pages as usize * PAGE_DWORDS]);
+        let octree = shared.octree(arena::arena_words(pages as u32));
         let mut s = Streamer {
             path: path.to_path_buf(),
             header,
@@ -421,6 +434,22 @@ impl Streamer {
     pub fn touched_bytes(&self) -> u64 {
         let trunk = self.trunk_blocks.len() as u64 * self.trunk_layout.pages() as u64;
         (self.high_water as u64 + trunk) * PAGE_BYTES as u64
+    }
+
+    /// Bytes held outside the budget: the slices read and merged ahead (their new blocks and
+    /// trunk groups), the buffers kept for reuse by the readers and by unloading.
+    pub fn held_bytes(&self) -> u64 {
+        let ahead: u64 = self
+            .ahead
+            .values()
+            .filter_map(|p| p.as_ref().ok())
+            .map(|p| {
+                p.blocks.iter().map(|(_, b)| b.bytes()).sum::<u64>()
+                    + (std::mem::size_of::<relayout::Group>() * p.trunk.capacity()) as u64
+                    + 4 * p.trunk_words.capacity() as u64
+            })
+            .sum();
+        ahead + self.shared.pool_bytes() + self.unload.bytes()
     }
 
     /// Bytes of the trunk blocks (part of [`arena_bytes`](Self::arena_bytes)).

@@ -151,6 +151,26 @@ impl StreamedRenderer {
         self.tracer.update(o, &dirty).map_err(|e| e.to_string())
     }
 
+    /// Change the output size of the next frames.
+    pub fn set_size(&mut self, width: u32, height: u32) -> Result<(), String> {
+        self.tracer_opts
+            .traced_size(width, height)
+            .map_err(|e| e.to_string())?;
+        self.width = width;
+        self.height = height;
+        Ok(())
+    }
+
+    /// Change the per-frame tracer options (beam, blur, shading, LOD, supersampling); the back
+    /// end and the device stay ([`Tracer::set_options`]).
+    pub fn set_tracer_options(&mut self, opts: TracerOptions) -> Result<(), String> {
+        self.tracer
+            .set_options(opts.clone())
+            .map_err(|e| e.to_string())?;
+        self.tracer_opts = opts;
+        Ok(())
+    }
+
     /// The octree-to-world transform (for a default camera).
     pub fn transform(&self) -> Transform {
         self.streamer.header.transform

@@ -9,6 +9,9 @@
 //! while it waits to be placed, whatever is loaded, evicted or moved meanwhile.
 
 use std::collections::VecDeque;
+
+use super::{arena, KEEP_BYTES};
+use crate::octree::PAGE_DWORDS;
 use std::fs::File;
 use std::sync::{mpsc, Arc, Condvar, Mutex};
 
@@ -76,6 +79,35 @@ struct Worker {
     local: Vec<u32>,
 }
 
+impl Worker {
+    fn bytes(&self) -> u64 {
+        (4 * self.payload.capacity()
+            + std::mem::size_of::<relayout::Group>() * self.groups.capacity()
+            + 4 * self.local.capacity()
+            + std::mem::size_of::<Vec<u32>>() * self.members.capacity()) as u64
+            + 4 * self
+                .members
+                .iter()
+                .map(|m| m.capacity() as u64)
+                .sum::<u64>()
+            + self.scratch.bytes()
+    }
+
+    /// Cut the buffers that depend on the block merged to [`KEEP_BYTES`] each (the payload's
+    /// is at most the largest payload of the file).
+    fn trim(&mut self) {
+        self.groups.clear();
+        super::trim_vec(&mut self.groups, KEEP_BYTES);
+        self.local.clear();
+        super::trim_vec(&mut self.local, KEEP_BYTES);
+        for m in &mut self.members {
+            m.clear();
+            super::trim_vec(m, KEEP_BYTES);
+        }
+        self.scratch.trim(KEEP_BYTES);
+    }
+}
+
 /// A slice to read and merge.
 pub(super) struct Job {
     pub id: u32,
@@ -118,8 +150,13 @@ impl Shared {
     }
 
     /// An empty buffer for about `words` words: the smallest spare one that holds them, else
-    /// the largest (so that buffers rarely grow: fresh pages fault in, and growing copies).
+    /// the largest (so that buffers rarely grow: fresh pages fault in, and growing copies);
+    /// for more than the spare buffers keep ([`KEEP_BYTES`]), a fresh one of the mapped
+    /// size ([`arena::words_buffer`]: it goes back to the OS when dropped).
     pub fn buffer(&self, words: usize) -> Vec<u32> {
+        if 4 * words > KEEP_BYTES {
+            return arena::words_buffer(words);
+        }
         let mut spare = self.spare.lock().expect("spare");
         let fits = (0..spare.len())
             .filter(|&i| spare[i].capacity() >= words)
@@ -130,8 +167,14 @@ impl Shared {
         b
     }
 
-    /// Keep a buffer for reuse (up to a few: the largest).
-    pub fn give_back(&self, b: Vec<u32>) {
+    /// Keep a buffer for reuse (up to a few: the largest) unless it holds more than
+    /// [`KEEP_BYTES`]: a large block's buffer would stay in memory for good, and with the pool
+    /// keeping the largest, what it keeps would grow with every larger block seen.
+    pub fn give_back(&self, mut b: Vec<u32>) {
+        if 4 * b.capacity() > KEEP_BYTES {
+            return;
+        }
+        b.clear();
         let mut spare = self.spare.lock().expect("spare");
         if spare.len() < self.spare_max {
             spare.push(b);
@@ -140,6 +183,14 @@ impl Shared {
                 spare[i] = b;
             }
         }
+    }
+
+    /// Bytes of the buffers kept for reuse: the spare buffers and the merges' buffers.
+    pub fn pool_bytes(&self) -> u64 {
+        let spare = self.spare.lock().expect("spare");
+        let workers = self.workers.lock().expect("workers");
+        4 * spare.iter().map(|b| b.capacity() as u64).sum::<u64>()
+            + workers.iter().map(Worker::bytes).sum::<u64>()
     }
 
     /// An octree over `words` with the file's attributes (the arena, or a block copy).
@@ -180,6 +231,7 @@ impl Shared {
                 ),
                 Ok(()) => (si.len as u64, self.merge(&job, &mut worker)),
             };
+        worker.trim();
         self.workers.lock().expect("workers").push(worker);
         let Job { id, block, .. } = job;
         self.give_back(block.words);
@@ -307,6 +359,15 @@ impl Shared {
             };
             writer::write_block(o, w, &self.kinds, groups, m, bid, scratch, &mut nb)
                 .map_err(|e| fail(&e))?;
+            // The buffer was sized for the whole block and payload (or is the pool's
+            // largest): a block read ahead keeps only its words. (One of the mapped size
+            // takes memory only for the pages written, and shrunk it would be a heap block.)
+            let cap = nb.words.capacity();
+            if cap > nb.words.len() + nb.words.len() / 4 + PAGE_DWORDS
+                && !arena::is_mapped_size(cap)
+            {
+                nb.words.shrink_to_fit();
+            }
             for r in &mut nb.roots {
                 if r.0 != NONE {
                     r.0 = local[r.0 as usize];

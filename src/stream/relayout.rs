@@ -20,7 +20,7 @@
 //! groups: addresses, then words) writes it once. [`super::trunk::TrunkLayout`] places groups in trunk
 //! slots.
 
-use crate::octree::block::{Octree, DXT_LINE_DWORDS};
+use crate::octree::block::{block_info, Octree, DXT_LINE_DWORDS};
 use crate::octree::file::SliceInfo;
 use crate::octree::slice::slice_error;
 use crate::octree::{attach, AttributeKind};
@@ -176,7 +176,7 @@ pub(super) struct View {
 
 pub(super) fn view(o: &Octree, addr: u32, kinds: &Kinds) -> View {
     let info = o.block_info(addr);
-    let node = o.words[info as usize + 2];
+    let node = o.words[(info + block_info::BACK) as usize];
     let kind = match kinds.attributes {
         AttributeKind::None => 0,
         AttributeKind::Dxt => attach::dxt(kinds.uniform),

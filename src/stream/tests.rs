@@ -383,6 +383,21 @@ fn added_bytes(s: &Streamer, c: u32) -> u64 {
     s.commit_cost(c, &p).0.saturating_sub(s.resident_bytes())
 }
 
+/// One round of `load_best` with a fresh read-ahead cache and no held slices (the scores as the
+/// test set them), then the invariants; what the round did.
+fn one_load_round(s: &mut Streamer) -> UpdateStats {
+    let mut st = UpdateStats::default();
+    s.load_best(
+        &mut st,
+        &mut Ahead::new(),
+        Instant::now(),
+        1.0,
+        &mut load::Held::new(),
+    );
+    s.check_invariants().unwrap();
+    st
+}
+
 /// The best candidate can never fit (evicting all that scores below it would not make room):
 /// nothing is evicted for it, and the candidates below it still load (the update used to
 /// evict every lower-scoring leaf for it, one by one, and then stop).
@@ -442,16 +457,7 @@ fn a_candidate_that_can_never_fit_evicts_nothing_and_blocks_nothing() {
             continue;
         }
         tried += 1;
-        let mut st = UpdateStats::default();
-        let mut cache = Ahead::new();
-        s.load_best(
-            &mut st,
-            &mut cache,
-            Instant::now(),
-            1.0,
-            &mut load::Held::new(),
-        );
-        s.check_invariants().unwrap();
+        let st = one_load_round(&mut s);
         assert_eq!(st.slices_evicted, 0, "budget {budget}: {st:?}");
         assert!(s.resident[l as usize].is_some());
         assert!(s.resident[x as usize].is_none());
@@ -513,16 +519,7 @@ fn a_refused_eviction_tries_the_next_victim() {
         s.scores[l1 as usize] = 0.5;
         s.scores[l2 as usize] = 0.7;
         s.refuse_evict = vec![l1];
-        let mut st = UpdateStats::default();
-        let mut cache = Ahead::new();
-        s.load_best(
-            &mut st,
-            &mut cache,
-            Instant::now(),
-            1.0,
-            &mut load::Held::new(),
-        );
-        s.check_invariants().unwrap();
+        let st = one_load_round(&mut s);
         assert!(s.resident[x as usize].is_some(), "budget {budget}: {st:?}");
         assert!(s.resident[l1 as usize].is_some());
         assert!(s.resident[l2 as usize].is_none());
@@ -688,4 +685,51 @@ fn feedback_rounds_under_a_full_budget_end_by_themselves_with_a_stable_choice() 
         }
     }
     assert!(tried > 4 && full > 2, "{tried} budgets, {full} full");
+}
+
+/// The readers' pool keeps no buffer above [`KEEP_BYTES`]: a large block's buffer is a mapped
+/// allocation of its own, given back to the OS when dropped. (The pool kept the largest
+/// buffers it was given: after the largest blocks of a session they stayed in memory for
+/// good, outside the budget, and grew with every larger block seen.)
+#[test]
+fn the_reader_pool_keeps_no_large_buffer() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = sphere(dir.path(), AttributeKind::Dxt, false, 16 << 10);
+    let s = Streamer::open(&path, opts(8 << 20)).unwrap();
+    let words = KEEP_BYTES; // 4 × KEEP_BYTES bytes
+    let mut big = s.shared.buffer(words);
+    assert!(arena::is_mapped_size(big.capacity()), "{}", big.capacity());
+    big.resize(words, 7);
+    let before = s.shared.pool_bytes();
+    s.shared.give_back(big);
+    assert_eq!(s.shared.pool_bytes(), before);
+    let mut small = s.shared.buffer(1000);
+    assert!(!arena::is_mapped_size(small.capacity()));
+    small.resize(1000, 7);
+    s.shared.give_back(small);
+    assert!(s.shared.pool_bytes() >= before + 4000);
+    let again = s.shared.buffer(900);
+    assert!(again.is_empty() && again.capacity() >= 1000);
+}
+
+/// An arena is one mapped allocation of exactly its pages' words, zero, at every budget (a
+/// small arena served from the allocator's heaps stayed in memory after a budget change).
+#[test]
+fn arenas_are_mapped_allocations_at_every_budget() {
+    let w = arena::arena_words(3);
+    assert_eq!(w.len(), 3 * PAGE_DWORDS);
+    assert!(w.iter().all(|&x| x == 0));
+    assert!(arena::is_mapped_size(w.capacity()));
+    let dir = tempfile::tempdir().unwrap();
+    let path = sphere(dir.path(), AttributeKind::Dxt, false, 16 << 10);
+    let mut s = Streamer::open(&path, opts(2 << 20)).unwrap();
+    assert!(arena::is_mapped_size(s.octree.words.capacity()));
+    s.update(&[]);
+    for budget in [1 << 20, 3 << 20, 96 << 20, 2 << 20] {
+        s.set_budget(budget).unwrap();
+        assert!(arena::is_mapped_size(s.octree.words.capacity()));
+        assert_eq!(s.octree.words.len(), s.arena_pages() as usize * PAGE_DWORDS);
+        s.check_invariants().unwrap();
+        s.update(&[]);
+    }
 }

@@ -1,7 +1,9 @@
 //! The trunk: blocks of fixed-size sibling-group slots grown down from the top of the
 //! arena (see the module docs of [`super`]).
 
-use crate::octree::block::{BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NEXT};
+use crate::octree::block::{
+    block_info, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NEXT,
+};
 use crate::octree::{attach, descriptor, AttributeKind, PAGE_DWORDS};
 
 use super::relayout::{align_up, cmask, group_blocks, nonleaf, pop, valid, Group, Kinds};
@@ -36,7 +38,10 @@ impl TrunkLayout {
     pub fn new(kinds: &Kinds) -> TrunkLayout {
         let (sizes, nat) = kinds.table();
         let info = TRUNK_NODE_DWORDS;
-        let mut at = align_up(info + BLOCK_INFO_DWORDS + 2 * nat, 2);
+        let mut at = align_up(
+            info + BLOCK_INFO_DWORDS + block_info::ENTRY_DWORDS as usize * nat,
+            2,
+        );
         let mut t = TrunkLayout {
             contours: 0,
             attrs: 0,

@@ -6,7 +6,8 @@
 //! words).
 
 use crate::octree::block::{
-    Octree, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NEXT, MAX_BLOCK_DWORDS,
+    block_info, Octree, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NEXT,
+    MAX_BLOCK_DWORDS,
 };
 use crate::octree::{
     attach, descriptor, AttributeKind, MAX_CONTOUR_PTR, MAX_NEAR_PTR, PAGE_DWORDS,
@@ -34,6 +35,39 @@ pub(super) struct Scratch {
     /// Per member: the descriptors whose child group gets a far pointer (the walk's estimate,
     /// [`Group::far`], plus those whose near pointer turned out out of reach).
     far: Vec<u8>,
+}
+
+impl Scratch {
+    /// Bytes of the buffers' capacity.
+    pub fn bytes(&self) -> u64 {
+        (4 * (self.local.capacity() + self.addr.capacity() + self.par.capacity())
+            + self.nv.capacity()
+            + self.far.capacity()) as u64
+    }
+
+    /// Give back what exceeds about `bytes` (a merge of a large block leaves its buffers
+    /// large; the next ones are mostly small).
+    pub fn trim(&mut self, bytes: usize) {
+        super::trim_vec(&mut self.local, bytes);
+        super::trim_vec(&mut self.addr, bytes);
+        super::trim_vec(&mut self.par, bytes);
+        super::trim_vec(&mut self.nv, bytes);
+        super::trim_vec(&mut self.far, bytes);
+    }
+}
+
+impl NewBlock {
+    /// Bytes of its buffers in memory: their capacity, or the words written for a buffer of
+    /// the mapped size (its other pages were never touched).
+    pub fn bytes(&self) -> u64 {
+        let cap = self.words.capacity();
+        let words = if super::arena::is_mapped_size(cap) {
+            self.words.len()
+        } else {
+            cap
+        };
+        (4 * words + 12 * self.roots.capacity()) as u64
+    }
 }
 
 /// The DXT line-table codes of a group of `k` descriptors in consecutive slots: the first
@@ -184,7 +218,10 @@ pub(super) fn write_block(
     let mut table: [(u32, usize); 2] = [(0, 0); 2];
     let mut nat = 0;
     let kinds_n = kinds.contours as usize + (kinds.attributes != AttributeKind::None) as usize;
-    let mut at = align_up(info + BLOCK_INFO_DWORDS + 2 * kinds_n, 2);
+    let mut at = align_up(
+        info + BLOCK_INFO_DWORDS + block_info::ENTRY_DWORDS as usize * kinds_n,
+        2,
+    );
     let (mut cpool, mut apool, mut avalues) = (0usize, 0usize, 0usize);
     if kinds.contours {
         table[nat] = (attach::CONTOUR, at);
@@ -467,8 +504,9 @@ pub(super) fn write_info(
         table.len() as u32,
     ]);
     for (i, &(kind, pool)) in table.iter().enumerate() {
-        words[info + BLOCK_INFO_DWORDS + 2 * i] = kind;
-        words[info + BLOCK_INFO_DWORDS + 2 * i + 1] = (pool - info) as u32;
+        let e = info + BLOCK_INFO_DWORDS + block_info::ENTRY_DWORDS as usize * i;
+        words[e] = kind;
+        words[e + 1] = (pool - info) as u32;
     }
     let mut page = start;
     while page < info {
