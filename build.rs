@@ -6,7 +6,7 @@
 
 //!
 //! The shader's constants, descriptor accessors and uniform block are not written in the shader:
-//! they are generated from `src/interface.rs` and `src/octree/descriptor.rs` (the crate's
+//! they are generated from `src/interface.rs`, `src/octree/descriptor.rs` and `src/dxt/layout.rs` (the crate's
 //! definitions, included here at the crate's module paths) and put ahead of it; the whole
 //! source is kept as `trace.wgsl` in OUT_DIR, where tests/shader_interface.rs reflects it.
 
@@ -20,9 +20,18 @@ mod interface;
 #[path = "src/octree/descriptor.rs"]
 mod descriptor;
 
+#[allow(dead_code)]
+#[path = "src/dxt/layout.rs"]
+mod dxt_layout;
+
 /// `crate::octree::descriptor`, as `src/interface.rs` names it.
 mod octree {
     pub(crate) use super::descriptor;
+}
+
+/// `crate::dxt::layout`, as `src/interface.rs` names it.
+mod dxt {
+    pub(crate) use super::dxt_layout as layout;
 }
 
 /// The shaders: file, and whether it computes in f64 (the ray generation pass, which devices
@@ -32,6 +41,7 @@ const SHADERS: [(&str, bool); 2] = [("shaders/trace.wgsl", false), ("shaders/ray
 fn main() {
     println!("cargo:rerun-if-changed=src/interface.rs");
     println!("cargo:rerun-if-changed=src/octree/descriptor.rs");
+    println!("cargo:rerun-if-changed=src/dxt/layout.rs");
     println!("cargo:rerun-if-changed=build.rs");
     let out_dir = PathBuf::from(std::env::var("OUT_DIR").unwrap());
     for (path, f64) in SHADERS {

@@ -10,7 +10,10 @@ use criterion::{criterion_group, criterion_main, BenchmarkGroup, Criterion, Thro
 use esvo::build::clip::{split8, triangle_overlaps_box, Piece};
 use esvo::contour::Contour;
 use esvo::cpu_trace::{trace, trace_rays_with, PacketBackend, PacketStats, Ray, TraceOptions};
-use esvo::dxt::{encode_block, encode_color, encode_normal, Texel};
+use esvo::dxt::{
+    decode_block_color, decode_block_normal, decode_normal, encode_block, encode_color,
+    encode_normal, DxtBlock, Texel,
+};
 use esvo::octree::{layout, AttributeKind, Octree};
 use esvo::shapes::{generate, ShapeOptions, Sphere};
 use glam::{DVec3, Vec3};
@@ -287,6 +290,29 @@ fn dxt(c: &mut Criterion) {
             texels.iter().fold(0u32, |acc, t| {
                 let [r, gg, bb] = t.color;
                 acc ^ encode_color(black_box([r, gg, bb, 255]))
+            })
+        })
+    });
+    // The decoders the CPU shading and the shader share (dxt::layout's fields).
+    let encoded: Vec<DxtBlock> = random.iter().map(encode_block).collect();
+    g.throughput(Throughput::Elements(16 * encoded.len() as u64));
+    g.bench_function("decode_block", |b| {
+        b.iter(|| {
+            encoded.iter().fold(0u32, |acc, blk| {
+                (0..16).fold(acc, |acc, t| {
+                    let c = decode_block_color(black_box(blk), t);
+                    let n = decode_block_normal(black_box(blk), t);
+                    acc ^ u32::from(c[0]) ^ n.x.to_bits()
+                })
+            })
+        })
+    });
+    let words: Vec<u32> = texels.iter().map(|t| encode_normal(t.normal)).collect();
+    g.throughput(Throughput::Elements(words.len() as u64));
+    g.bench_function("decode_normal", |b| {
+        b.iter(|| {
+            words.iter().fold(0u32, |acc, &w| {
+                acc ^ decode_normal(black_box(w)).y.to_bits()
             })
         })
     });

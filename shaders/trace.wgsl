@@ -61,17 +61,12 @@ fn exp2i(e: i32) -> f32 {
     return bitcast<f32>(u32(e + 127) << 23u);
 }
 
-// Field of `bits` bits at `shift`, sign-extended.
-fn sext(v: u32, shift: u32, bits: u32) -> i32 {
-    return bitcast<i32>(v << (32u - shift - bits)) >> (32u - bits);
-}
-
 // Contour::ray_interval_world with the centre relative to the origin (`w = c - o`).
 fn contour_interval(value: u32, w: vec3<f32>, size: f32, d: vec3<f32>) -> vec2<f32> {
-    let nx = f32(sext(value, CONTOUR_NX_SHIFT, CONTOUR_NORMAL_BITS));
-    let ny = f32(sext(value, CONTOUR_NY_SHIFT, CONTOUR_NORMAL_BITS));
-    let nz = f32(sext(value, CONTOUR_NZ_SHIFT, CONTOUR_NORMAL_BITS));
-    let centre = 0.75 * f32(sext(value, CONTOUR_POSITION_SHIFT, CONTOUR_POSITION_BITS));
+    let nx = f32(signed_field(value, CONTOUR_NX_SHIFT, CONTOUR_NORMAL_BITS));
+    let ny = f32(signed_field(value, CONTOUR_NY_SHIFT, CONTOUR_NORMAL_BITS));
+    let nz = f32(signed_field(value, CONTOUR_NZ_SHIFT, CONTOUR_NORMAL_BITS));
+    let centre = 0.75 * f32(signed_field(value, CONTOUR_POSITION_SHIFT, CONTOUR_POSITION_BITS));
     let half_w = 0.375 * f32(value >> CONTOUR_THICKNESS_SHIFT);
     let num = ((nx * w.x + ny * w.y) + nz * w.z) + centre * size;
     let hw = half_w * size;
@@ -354,10 +349,10 @@ fn srgb_decode(b: u32) -> f32 {
 
 // Normal word -> integer vector in units of 2^-14 (dxt::normal_units).
 fn normal_units(v: u32) -> vec3<i32> {
-    let a = min((v >> 29u) & 3u, 2u);
-    let u = bitcast<i32>(v << 3u) >> 17u;
-    let w = bitcast<i32>(v << 18u) >> 18u;
-    let m = select(16384, -16384, (v >> 31u) != 0u);
+    let a = min(field(v, NORMAL_AXIS_SHIFT, NORMAL_AXIS_BITS), 2u);
+    let u = signed_field(v, NORMAL_U_SHIFT, NORMAL_U_BITS);
+    let w = signed_field(v, NORMAL_V_SHIFT, NORMAL_V_BITS);
+    let m = select(NORMAL_ONE, -NORMAL_ONE, (v >> NORMAL_SIGN_SHIFT) != 0u);
     if a == 0u {
         return vec3<i32>(m, u, 2 * w);
     }
@@ -389,30 +384,33 @@ fn decode_normal(v: u32) -> vec3<f32> {
     return n;
 }
 
-fn sext4(x: u32) -> i32 {
-    return bitcast<i32>(x << 28u) >> 28u;
-}
-
+// One 16-bit axis field -> integer units of 2^-14 (dxt::axis_units).
 fn axis_units(hf: u32) -> vec3<i32> {
-    let s = 2 << (hf & 15u);
-    return vec3<i32>(sext4((hf >> 12u) & 15u) * s, sext4((hf >> 8u) & 15u) * s,
-                     sext4((hf >> 4u) & 15u) * s);
+    let s = 2 << field(hf, 0u, AXIS_EXP_BITS);
+    return vec3<i32>(signed_field(hf, AXIS_QX_SHIFT, AXIS_Q_BITS) * s,
+                     signed_field(hf, AXIS_QY_SHIFT, AXIS_Q_BITS) * s,
+                     signed_field(hf, AXIS_QZ_SHIFT, AXIS_Q_BITS) * s);
 }
 
 fn expand_565(c: u32) -> vec3<u32> {
-    let r = (c >> 11u) & 31u;
-    let g = (c >> 5u) & 63u;
-    let b = c & 31u;
-    return vec3<u32>((r << 3u) | (r >> 2u), (g << 2u) | (g >> 4u), (b << 3u) | (b >> 2u));
+    return vec3<u32>(widen(field(c, R565_SHIFT, R565_BITS), R565_BITS),
+                     widen(field(c, G565_SHIFT, G565_BITS), G565_BITS),
+                     widen(field(c, B565_SHIFT, B565_BITS), B565_BITS));
 }
 
 fn palette(e0: vec3<u32>, e1: vec3<u32>, i: u32) -> vec3<u32> {
-    switch i & 3u {
+    switch i {
         case 0u: { return e0; }
         case 1u: { return e1; }
         case 2u: { return (2u * e0 + e1 + vec3<u32>(1u)) / 3u; }
         default: { return (e0 + 2u * e1 + vec3<u32>(1u)) / 3u; }
     }
+}
+
+// R, G, B of a colour word (dxt::decode_color).
+fn color_rgb(w: u32) -> vec3<u32> {
+    return vec3<u32>(field(w, 0u, CHANNEL_BITS), field(w, CHANNEL_BITS, CHANNEL_BITS),
+                     field(w, 2u * CHANNEL_BITS, CHANNEL_BITS));
 }
 
 struct Attr {
@@ -422,10 +420,10 @@ struct Attr {
 }
 
 fn attachment(info: u32, kind: u32) -> u32 {
-    // The validator bounds the table; 16 entries bound the loop on any words.
-    let n = min(word(info + 3u), 16u);
+    // The validator bounds the table; the same bound holds the loop on any words.
+    let n = min(word(info + INFO_ATTACHMENTS), MAX_ATTACHMENTS);
     for (var j = 0u; j < n; j += 1u) {
-        let e = info + BLOCK_INFO_DWORDS + 2u * j;
+        let e = info + BLOCK_INFO_DWORDS + ATTACH_ENTRY_DWORDS * j;
         if word(e) == kind {
             return info + word(e + 1u);
         }
@@ -440,7 +438,8 @@ fn voxel_attributes(addr: u32, c: u32) -> Attr {
     }
     let page = addr & ~(PAGE_DWORDS - 1u);
     let info = page + word(page);
-    let start = info - word(info + 2u);
+    let node_dwords = word(info + INFO_BACK);
+    let start = info - node_dwords;
     let uniform = params.attributes >= 3u;
     let uc = params.uniform_color;
     if params.attributes == 1u || params.attributes == 3u {
@@ -449,17 +448,18 @@ fn voxel_attributes(addr: u32, c: u32) -> Attr {
             return out;
         }
         // Octree::dxt_texel: the line table's texel position at the start of the descriptor's
-        // line of 16 qword slots, advanced over the descriptors before it in the line.
+        // line of qword slots, advanced over the descriptors before it in the line.
         let rel = addr - start;
         let line = rel / DXT_LINE_DWORDS;
         let slot = (rel % DXT_LINE_DWORDS) / DESCRIPTOR_DWORDS;
-        var t = word(pool + 2u * line);
-        let codes = word(pool + 2u * line + 1u);
+        let entry = pool + DXT_LINE_ENTRY_DWORDS * line;
+        var t = word(entry);
+        let codes = word(entry + 1u);
         let line_addr = addr - DESCRIPTOR_DWORDS * slot;
         for (var s = 0u; s <= slot; s += 1u) {
-            let code = (codes >> (2u * s)) & 3u;
+            let code = field(codes, DXT_SLOT_BITS * s, DXT_SLOT_BITS);
             if code == DXT_SLOT_GROUP {
-                t = (t + 15u) & ~15u;
+                t = (t + BLOCK_TEXELS - 1u) & ~(BLOCK_TEXELS - 1u);
             }
             if s < slot && code != DXT_SLOT_NONE {
                 t = t + countOneBits(valid_mask(word(line_addr + DESCRIPTOR_DWORDS * s)));
@@ -467,27 +467,28 @@ fn voxel_attributes(addr: u32, c: u32) -> Attr {
         }
         let valid = valid_mask(word(addr));
         t = t + countOneBits(valid & ((1u << c) - 1u));
-        let texel = t % 16u;
-        let blocks = pool + 2u * ((word(info + 2u) + DXT_LINE_DWORDS - 1u) / DXT_LINE_DWORDS);
-        // n: the block's normal dwords (2..5 of a whole block, 0..3 of a normal half).
-        var n = blocks + t / 16u * 4u;
+        let texel = t % BLOCK_TEXELS;
+        let lines = (node_dwords + DXT_LINE_DWORDS - 1u) / DXT_LINE_DWORDS;
+        let blocks = pool + DXT_LINE_ENTRY_DWORDS * lines;
+        // n: the block's normal half (the whole block of a normal-only pool).
+        var n = blocks + t / BLOCK_TEXELS * NORMAL_HALF_DWORDS;
         if uniform {
-            out.rgb = vec3<u32>(uc & 0xffu, (uc >> 8u) & 0xffu, (uc >> 16u) & 0xffu);
+            out.rgb = color_rgb(uc);
         } else {
-            let b = blocks + t / 16u * 6u;
-            n = b + 2u;
-            let cw = word(b);
-            let e0 = expand_565(cw & 0xffffu);
-            let e1 = expand_565(cw >> 16u);
-            out.rgb = palette(e0, e1, word(b + 1u) >> (2u * texel));
+            let b = blocks + t / BLOCK_TEXELS * BLOCK_DWORDS;
+            n = b + COLOR_HALF_DWORDS;
+            let ends = word(b + COLOR_ENDS);
+            let e0 = expand_565(field(ends, 0u, HALF_WORD_BITS));
+            let e1 = expand_565(field(ends, HALF_WORD_BITS, HALF_WORD_BITS));
+            out.rgb = palette(e0, e1, field(word(b + COLOR_INDEX), INDEX_BITS * texel, INDEX_BITS));
         }
-        let iu = (word(n + 1u) >> (2u * texel)) & 3u;
-        let iv = (word(n + 3u) >> (2u * texel)) & 3u;
-        let base = word(n);
-        let axes = word(n + 2u);
+        let iu = field(word(n + NORMAL_U_INDEX), INDEX_BITS * texel, INDEX_BITS);
+        let iv = field(word(n + NORMAL_V_INDEX), INDEX_BITS * texel, INDEX_BITS);
+        let base = word(n + NORMAL_BASE);
+        let axes = word(n + NORMAL_AXES);
         let bu = normal_units(base);
-        let u = axis_units(axes & 0xffffu);
-        let v = axis_units(axes >> 16u);
+        let u = axis_units(field(axes, 0u, HALF_WORD_BITS));
+        let v = axis_units(field(axes, HALF_WORD_BITS, HALF_WORD_BITS));
         let ku = 2 * i32(iu) - 3;
         let kv = 2 * i32(iv) - 3;
         let r = 3 * bu + ku * u + kv * v;
@@ -503,17 +504,18 @@ fn voxel_attributes(addr: u32, c: u32) -> Attr {
     if pool == 0xffffffffu {
         return out;
     }
-    let slots = word(info + 2u) / DESCRIPTOR_DWORDS;
+    // The raw pool: one offset per qword slot of the node area, then the values (colour and
+    // normal words per voxel, or the normal word alone when the colour is uniform).
+    let slots = node_dwords / DESCRIPTOR_DWORDS;
     let off = word(pool + (addr - start) / DESCRIPTOR_DWORDS);
     let valid = valid_mask(word(addr));
     let rank = countOneBits(valid & ((1u << c) - 1u));
     if uniform {
-        out.rgb = vec3<u32>(uc & 0xffu, (uc >> 8u) & 0xffu, (uc >> 16u) & 0xffu);
+        out.rgb = color_rgb(uc);
         out.n = decode_normal(word(pool + slots + off + rank));
     } else {
-        let at = pool + slots + 2u * (off + rank);
-        let cv = word(at);
-        out.rgb = vec3<u32>(cv & 0xffu, (cv >> 8u) & 0xffu, (cv >> 16u) & 0xffu);
+        let at = pool + slots + RAW_VALUE_DWORDS * (off + rank);
+        out.rgb = color_rgb(word(at));
         out.n = decode_normal(word(at + 1u));
     }
     out.ok = true;

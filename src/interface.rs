@@ -31,8 +31,28 @@ pub const NO_ROOT: u32 = u32::MAX;
 /// Dwords of BlockInfo: `[slice id, index in slice, offset back to the block start, attachment
 /// count]`; the attachment table (`[type, offset from the BlockInfo]` pairs) follows.
 pub const BLOCK_INFO_DWORDS: usize = 4;
+/// The words of BlockInfo and its attachment table, by name.
+pub mod block_info {
+    /// The block's slice id and its index in the slice.
+    pub const SLICE: u32 = 0;
+    pub const INDEX: u32 = 1;
+    /// Offset back from the BlockInfo to the block start: the dwords of the node area.
+    pub const BACK: u32 = 2;
+    /// Number of attachment-table entries (the validator allows at most [`MAX_ATTACHMENTS`]).
+    pub const ATTACHMENTS: u32 = 3;
+    pub const MAX_ATTACHMENTS: u32 = 8;
+    /// Dwords of an attachment-table entry: `[type, offset of the pool from the BlockInfo]`.
+    pub const ENTRY_DWORDS: u32 = 2;
+}
 /// Node-area dwords per entry of the DXT line table (16 qword slots).
 pub const DXT_LINE_DWORDS: usize = 32;
+/// Dwords of a DXT line-table entry: `[texel position at the line's start, slot codes]`.
+pub const DXT_LINE_ENTRY_DWORDS: usize = 2;
+/// Bits of one qword slot's code in a line-table entry (slot s at bits `DXT_SLOT_BITS * s`).
+pub const DXT_SLOT_BITS: u32 = 2;
+/// Dwords of one voxel's values in a raw pool: the colour word, then the normal word (the
+/// normal word alone when the colour is uniform).
+pub const RAW_VALUE_DWORDS: usize = 2;
 /// DXT line-table code of a qword slot: no descriptor (nothing counted).
 pub const DXT_SLOT_NONE: u32 = 0;
 /// DXT line-table code: a descriptor whose texels follow the previous descriptor's.
@@ -148,7 +168,9 @@ uniform_block! {
 /// The WGSL constants that `shaders/trace.wgsl` uses: name, type and value, in the order
 /// [`wgsl`] declares them.
 pub fn wgsl_constants() -> Vec<(String, &'static str, String)> {
+    use crate::dxt::layout as dl;
     let u = |name: &str, v: u32| (name.to_string(), "u32", format!("{v}u"));
+    let i = |name: &str, v: i32| (name.to_string(), "i32", format!("{v}i"));
     let cb = contour_bits::NORMAL_SHIFTS;
     vec![
         u("S_MAX", ROOT_SCALE),
@@ -185,11 +207,51 @@ pub fn wgsl_constants() -> Vec<(String, &'static str, String)> {
         u("CONTOUR_NY_SHIFT", cb[1]),
         u("CONTOUR_NZ_SHIFT", cb[2]),
         u("CONTOUR_NORMAL_BITS", contour_bits::NORMAL_BITS),
+        u("INFO_BACK", block_info::BACK),
+        u("INFO_ATTACHMENTS", block_info::ATTACHMENTS),
+        u("MAX_ATTACHMENTS", block_info::MAX_ATTACHMENTS),
+        u("ATTACH_ENTRY_DWORDS", block_info::ENTRY_DWORDS),
+        u("DXT_LINE_ENTRY_DWORDS", DXT_LINE_ENTRY_DWORDS as u32),
+        u("DXT_SLOT_BITS", DXT_SLOT_BITS),
+        u("RAW_VALUE_DWORDS", RAW_VALUE_DWORDS as u32),
+        u("CHANNEL_BITS", dl::CHANNEL_BITS),
+        u("NORMAL_SIGN_SHIFT", dl::NORMAL_SIGN_SHIFT),
+        u("NORMAL_AXIS_SHIFT", dl::NORMAL_AXIS_SHIFT),
+        u("NORMAL_AXIS_BITS", dl::NORMAL_AXIS_BITS),
+        u("NORMAL_U_SHIFT", dl::NORMAL_U_SHIFT),
+        u("NORMAL_U_BITS", dl::NORMAL_U_BITS),
+        u("NORMAL_V_SHIFT", dl::NORMAL_V_SHIFT),
+        u("NORMAL_V_BITS", dl::NORMAL_V_BITS),
+        i("NORMAL_ONE", dl::NORMAL_ONE),
+        u("BLOCK_TEXELS", dl::BLOCK_TEXELS),
+        u("BLOCK_DWORDS", dl::BLOCK_DWORDS),
+        u("COLOR_HALF_DWORDS", dl::COLOR_HALF_DWORDS),
+        u("NORMAL_HALF_DWORDS", dl::NORMAL_HALF_DWORDS),
+        u("COLOR_ENDS", dl::COLOR_ENDS),
+        u("COLOR_INDEX", dl::COLOR_INDEX),
+        u("NORMAL_BASE", dl::NORMAL_BASE),
+        u("NORMAL_U_INDEX", dl::NORMAL_U_INDEX),
+        u("NORMAL_AXES", dl::NORMAL_AXES),
+        u("NORMAL_V_INDEX", dl::NORMAL_V_INDEX),
+        u("INDEX_BITS", dl::INDEX_BITS),
+        u("HALF_WORD_BITS", dl::HALF_WORD_BITS),
+        u("R565_SHIFT", dl::RGB565_SHIFT[0]),
+        u("G565_SHIFT", dl::RGB565_SHIFT[1]),
+        u("B565_SHIFT", dl::RGB565_SHIFT[2]),
+        u("R565_BITS", dl::RGB565_BITS[0]),
+        u("G565_BITS", dl::RGB565_BITS[1]),
+        u("B565_BITS", dl::RGB565_BITS[2]),
+        u("AXIS_EXP_BITS", dl::AXIS_EXP_BITS),
+        u("AXIS_QX_SHIFT", dl::AXIS_Q_SHIFT[0]),
+        u("AXIS_QY_SHIFT", dl::AXIS_Q_SHIFT[1]),
+        u("AXIS_QZ_SHIFT", dl::AXIS_Q_SHIFT[2]),
+        u("AXIS_Q_BITS", dl::AXIS_Q_BITS),
     ]
 }
 
 /// The WGSL accessor functions of the child descriptor's fields, the `octree::descriptor`
-/// functions of the same names (masks as `u32`, `is_far` as `bool`).
+/// functions of the same names (masks as `u32`, `is_far` as `bool`), and the bit-field helpers
+/// of `dxt::layout` (`field`, `signed_field`, `widen`).
 const DESCRIPTOR_FUNCTIONS: &str = "\
 fn child_ptr(w0: u32) -> u32 { return w0 >> CHILD_PTR_SHIFT; }
 fn is_far(w0: u32) -> bool { return (w0 & FAR_BIT) != 0u; }
@@ -197,6 +259,13 @@ fn valid_mask(w0: u32) -> u32 { return (w0 >> VALID_SHIFT) & 0xffu; }
 fn nonleaf_mask(w0: u32) -> u32 { return w0 & 0xffu; }
 fn contour_ptr(w1: u32) -> u32 { return w1 >> CONTOUR_PTR_SHIFT; }
 fn contour_mask(w1: u32) -> u32 { return w1 & 0xffu; }
+fn field(w: u32, shift: u32, bits: u32) -> u32 { return (w >> shift) & ((1u << bits) - 1u); }
+fn signed_field(w: u32, shift: u32, bits: u32) -> i32 {
+    return bitcast<i32>(w << (32u - shift - bits)) >> (32u - bits);
+}
+fn widen(x: u32, bits: u32) -> u32 {
+    return (x << (CHANNEL_BITS - bits)) | (x >> (2u * bits - CHANNEL_BITS));
+}
 ";
 
 /// The WGSL declarations of the constants, the descriptor accessors and `Params` that

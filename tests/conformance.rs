@@ -15,10 +15,6 @@ use esvo::compare::{diff_aux, diff_png};
 use esvo::mesh::{self, LoadOptions};
 use esvo::render::{self, output, triangles as tr, Camera, RayGen, RenderOptions, Shade};
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
 /// Issue 5's accuracy targets at the level where a leaf voxel is at most one pixel.
 const TARGETS: Limits = Limits {
     hit_mismatch: 0.005,
@@ -36,7 +32,7 @@ struct Limits {
 /// diff them against the limits and the voxel image against its golden image.
 fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Limits) {
     let (w, h) = (256, 192);
-    let out = root().join("target/conformance");
+    let out = common::root().join("target/conformance");
     std::fs::create_dir_all(&out).unwrap();
     let m = mesh::load(obj, &LoadOptions::default()).unwrap();
     let b = build::build(
@@ -136,7 +132,9 @@ fn conform(name: &str, obj: &Path, levels: u32, camera: Option<Camera>, lim: Lim
         "{report}"
     );
     assert!(png.flip_mean <= lim.flip_mean, "{report}");
-    let golden = root().join("fixtures/golden").join(format!("{name}.png"));
+    let golden = common::root()
+        .join("fixtures/golden")
+        .join(format!("{name}.png"));
     if std::env::var("ESVO_BLESS").as_deref() == Ok("1") {
         std::fs::copy(&vpng, &golden).unwrap();
         return;

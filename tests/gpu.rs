@@ -15,10 +15,6 @@ use esvo::octree::{file, layout, validate::validate, AttributeKind};
 use esvo::render::{self, Camera, Shade};
 use esvo::shapes::{self, ShapeOptions, VoxelSet};
 
-fn root() -> std::path::PathBuf {
-    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
 #[test]
 fn vulkan_matches_cpu_on_generated_octrees() {
     for (name, o) in shape_octrees() {
@@ -113,7 +109,7 @@ fn a_mesh_of_one_colour_renders_that_colour_on_cpu_and_vulkan() {
 
 #[test]
 fn octree_split_over_several_bindings_renders_the_same() {
-    let f = file::read(&root().join("fixtures/sphere-10.esvo")).unwrap();
+    let f = file::read(&common::root().join("fixtures/sphere-10.esvo")).unwrap();
     let o = layout(&f.tree, f.header.transform).unwrap();
     let Some(mut whole) = vulkan(&o) else { return };
     // Chunks of a power of two at most a quarter of the words: at least 4 bindings.
@@ -188,7 +184,7 @@ fn deep_23_level_tree_matches() {
 
 #[test]
 fn invalid_octrees_never_reach_the_device() {
-    let f = file::read(&root().join("fixtures/sphere-10.esvo")).unwrap();
+    let f = file::read(&common::root().join("fixtures/sphere-10.esvo")).unwrap();
     let good = layout(&f.tree, f.header.transform).unwrap();
     let root_addr = good.root.unwrap() as usize;
     let mut cases = Vec::new();
@@ -234,7 +230,7 @@ fn devices_and_render_commands() {
 
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let fixture = root().join("fixtures/sphere-10.esvo");
+    let fixture = common::root().join("fixtures/sphere-10.esvo");
     let fx = fixture.to_str().unwrap();
     let p = |n: &str| d.join(n).to_str().unwrap().to_string();
     let common = ["--res", "200x150", "--json"];

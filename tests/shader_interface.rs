@@ -3,11 +3,13 @@
 //! member offsets, as naga lays them out, are those of the Rust `Params` the crate uploads,
 //! constants whose values are the crate's (the child descriptor's bits from
 //! `octree::descriptor`, the block and DXT line-table geometry, the contour word's fields, the
-//! uniform block's and the hit record's flag bits), and the descriptor accessor functions; the
-//! hand-written shader restates none of the descriptor's bits.
+//! uniform block's and the hit record's flag bits, the colour, normal and DXT block fields of
+//! `dxt::layout`), and the descriptor accessor and bit-field functions; the hand-written shader
+//! restates none of these bits.
 
 use std::mem::{offset_of, size_of};
 
+use esvo::dxt::layout as dl;
 use esvo::interface::{
     attach, contour_bits, flags, hit_flags, Params, BEAM_BLOCK, DIR_EPSILON, HIT_WORDS, NO_ROOT,
     PAGE_DWORDS, ROOT_SCALE,
@@ -130,10 +132,60 @@ fn the_shader_constants_are_the_crates() {
         contour_bits::NORMAL_SHIFTS
     );
     assert_eq!(u("CONTOUR_NORMAL_BITS"), contour_bits::NORMAL_BITS);
+    // BlockInfo, its attachment table, the DXT line table and the raw pool.
+    assert_eq!(u("INFO_BACK"), block::block_info::BACK);
+    assert_eq!(u("INFO_ATTACHMENTS"), block::block_info::ATTACHMENTS);
+    assert_eq!(u("MAX_ATTACHMENTS"), block::block_info::MAX_ATTACHMENTS);
+    assert_eq!(u("ATTACH_ENTRY_DWORDS"), block::block_info::ENTRY_DWORDS);
+    assert_eq!(
+        u("DXT_LINE_ENTRY_DWORDS") as usize,
+        block::DXT_LINE_ENTRY_DWORDS
+    );
+    assert_eq!(u("DXT_SLOT_BITS"), block::DXT_SLOT_BITS);
+    assert_eq!(u("RAW_VALUE_DWORDS") as usize, block::RAW_VALUE_DWORDS);
+    // The attribute words' fields (dxt::layout).
+    assert_eq!(u("CHANNEL_BITS"), dl::CHANNEL_BITS);
+    assert_eq!(u("NORMAL_SIGN_SHIFT"), dl::NORMAL_SIGN_SHIFT);
+    assert_eq!(u("NORMAL_AXIS_SHIFT"), dl::NORMAL_AXIS_SHIFT);
+    assert_eq!(u("NORMAL_AXIS_BITS"), dl::NORMAL_AXIS_BITS);
+    assert_eq!(u("NORMAL_U_SHIFT"), dl::NORMAL_U_SHIFT);
+    assert_eq!(u("NORMAL_U_BITS"), dl::NORMAL_U_BITS);
+    assert_eq!(u("NORMAL_V_SHIFT"), dl::NORMAL_V_SHIFT);
+    assert_eq!(u("NORMAL_V_BITS"), dl::NORMAL_V_BITS);
+    match value("NORMAL_ONE") {
+        naga::Literal::I32(v) => assert_eq!(v, dl::NORMAL_ONE),
+        l => panic!("NORMAL_ONE: {l:?}"),
+    }
+    assert_eq!(u("BLOCK_TEXELS"), dl::BLOCK_TEXELS);
+    assert_eq!(u("BLOCK_DWORDS"), dl::BLOCK_DWORDS);
+    assert_eq!(u("COLOR_HALF_DWORDS"), dl::COLOR_HALF_DWORDS);
+    assert_eq!(u("NORMAL_HALF_DWORDS"), dl::NORMAL_HALF_DWORDS);
+    assert_eq!(u("COLOR_ENDS"), dl::COLOR_ENDS);
+    assert_eq!(u("COLOR_INDEX"), dl::COLOR_INDEX);
+    assert_eq!(u("NORMAL_BASE"), dl::NORMAL_BASE);
+    assert_eq!(u("NORMAL_U_INDEX"), dl::NORMAL_U_INDEX);
+    assert_eq!(u("NORMAL_AXES"), dl::NORMAL_AXES);
+    assert_eq!(u("NORMAL_V_INDEX"), dl::NORMAL_V_INDEX);
+    assert_eq!(u("INDEX_BITS"), dl::INDEX_BITS);
+    assert_eq!(u("HALF_WORD_BITS"), dl::HALF_WORD_BITS);
+    assert_eq!(
+        [u("R565_SHIFT"), u("G565_SHIFT"), u("B565_SHIFT")],
+        dl::RGB565_SHIFT
+    );
+    assert_eq!(
+        [u("R565_BITS"), u("G565_BITS"), u("B565_BITS")],
+        dl::RGB565_BITS
+    );
+    assert_eq!(u("AXIS_EXP_BITS"), dl::AXIS_EXP_BITS);
+    assert_eq!(
+        [u("AXIS_QX_SHIFT"), u("AXIS_QY_SHIFT"), u("AXIS_QZ_SHIFT")],
+        dl::AXIS_Q_SHIFT
+    );
+    assert_eq!(u("AXIS_Q_BITS"), dl::AXIS_Q_BITS);
     // Every generated constant is checked above (S_MAX and DIR_EPSILON included).
-    assert_eq!(esvo::interface::wgsl_constants().len(), 34);
+    assert_eq!(esvo::interface::wgsl_constants().len(), 73);
     let declared = module.constants.iter().filter(|(_, c)| c.name.is_some());
-    assert_eq!(declared.count(), 34, "constants the shader declares");
+    assert_eq!(declared.count(), 73, "constants the shader declares");
     match value("DIR_EPSILON") {
         naga::Literal::F32(v) => assert_eq!(v.to_bits(), DIR_EPSILON.to_bits()),
         l => panic!("DIR_EPSILON: {l:?}"),
@@ -182,16 +234,24 @@ fn the_descriptor_accessors_are_declared() {
         "nonleaf_mask",
         "contour_ptr",
         "contour_mask",
+        "field",
+        "signed_field",
+        "widen",
     ] {
         let (_, f) = module
             .functions
             .iter()
             .find(|(_, f)| f.name.as_deref() == Some(name))
             .unwrap_or_else(|| panic!("the shader declares {name}"));
-        assert_eq!(f.arguments.len(), 1, "{name} takes one descriptor word");
+        let args = if matches!(name, "field" | "signed_field" | "widen") {
+            &f.arguments[..1]
+        } else {
+            assert_eq!(f.arguments.len(), 1, "{name} takes one descriptor word");
+            &f.arguments[..]
+        };
         assert!(
             matches!(
-                module.types[f.arguments[0].ty].inner,
+                module.types[args[0].ty].inner,
                 naga::TypeInner::Scalar(naga::Scalar::U32)
             ),
             "{name}: its argument is a u32"

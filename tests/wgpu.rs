@@ -17,10 +17,6 @@ use esvo::render::{self, Camera, RenderOptions, Shade};
 use esvo::shapes::{self, ShapeOptions, VoxelSet};
 use esvo::wgpu_trace::{WgpuOptions, WgpuTracer};
 
-fn root() -> std::path::PathBuf {
-    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
 #[test]
 fn wgpu_equals_cpu_and_vulkan_bit_for_bit_on_generated_octrees() {
     for (name, o) in shape_octrees() {
@@ -58,7 +54,7 @@ fn wgpu_equals_cpu_and_vulkan_bit_for_bit_on_generated_octrees() {
 
 #[test]
 fn wgpu_with_words_split_over_several_bindings_renders_the_same() {
-    let f = file::read(&root().join("fixtures/sphere-10.esvo")).unwrap();
+    let f = file::read(&common::root().join("fixtures/sphere-10.esvo")).unwrap();
     let o = layout(&f.tree, f.header.transform).unwrap();
     let Some(mut whole) = common::wgpu(&o) else {
         return;
@@ -174,7 +170,7 @@ fn the_translated_wgsl_agrees_with_the_cpu() {
 
 #[test]
 fn invalid_octrees_never_reach_the_adapter() {
-    let f = file::read(&root().join("fixtures/sphere-10.esvo")).unwrap();
+    let f = file::read(&common::root().join("fixtures/sphere-10.esvo")).unwrap();
     let good = layout(&f.tree, f.header.transform).unwrap();
     let root_addr = good.root.unwrap() as usize;
     let mut cases = Vec::new();
@@ -206,7 +202,7 @@ fn render_backend_wgpu_equals_vulkan_and_cpu_images() {
     };
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
-    let fixture = root().join("fixtures/sphere-10.esvo");
+    let fixture = common::root().join("fixtures/sphere-10.esvo");
     let fx = fixture.to_str().unwrap();
     let run = |backend: &str, png: &str, exr: &str| {
         let out = esvo(&[

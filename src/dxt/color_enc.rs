@@ -1,19 +1,11 @@
 //! Colour half of the block encoder (RGB565 endpoints + 2-bit indices).
 
+use super::layout::{field, widen, RGB565_BITS as BITS, RGB565_SHIFT as SHIFT};
 use super::{expand_565, palette_entry};
-
-/// Bits per channel in RGB565 order r, g, b.
-const BITS: [u32; 3] = [5, 6, 5];
-/// Shift of each channel inside an RGB565 value.
-const SHIFT: [u32; 3] = [11, 5, 0];
 
 /// Expands a `bits`-wide channel value by bit replication.
 fn expand(q: u32, bits: u32) -> i32 {
-    (if bits == 5 {
-        (q << 3) | (q >> 2)
-    } else {
-        (q << 2) | (q >> 4)
-    }) as i32
+    widen(q, bits) as i32
 }
 
 /// The quantised value whose expansion is nearest to `x` (0..255; lower
@@ -39,7 +31,7 @@ fn pack(q: [u32; 3]) -> u32 {
 }
 
 fn unpack(c: u32) -> [u32; 3] {
-    [(c >> 11) & 31, (c >> 5) & 63, c & 31]
+    [0, 1, 2].map(|k| field(c, SHIFT[k], BITS[k]))
 }
 
 fn quantize_color(x: [i32; 3]) -> u32 {

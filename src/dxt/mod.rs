@@ -34,8 +34,10 @@
 #![allow(clippy::needless_range_loop)]
 
 use glam::Vec3;
+use layout::*;
 
 mod color_enc;
+pub mod layout;
 mod normal_enc;
 #[cfg(test)]
 mod tests;
@@ -46,20 +48,14 @@ mod tests;
 
 /// 32-bit colour, "ABGR": R bits 0..7, G 8..15, B 16..23, A 24..31.
 pub fn encode_color(rgba: [u8; 4]) -> u32 {
-    u32::from(rgba[0])
-        | (u32::from(rgba[1]) << 8)
-        | (u32::from(rgba[2]) << 16)
-        | (u32::from(rgba[3]) << 24)
+    (0..4).fold(0, |w, k| {
+        w | (u32::from(rgba[k]) << channel_shift(k as u32))
+    })
 }
 
 /// Inverse of [`encode_color`]: returns `[r, g, b, a]`.
 pub fn decode_color(word: u32) -> [u8; 4] {
-    [
-        (word & 0xFF) as u8,
-        ((word >> 8) & 0xFF) as u8,
-        ((word >> 16) & 0xFF) as u8,
-        (word >> 24) as u8,
-    ]
+    [0, 1, 2, 3].map(|k| field(word, channel_shift(k), CHANNEL_BITS) as u8)
 }
 
 // ---------------------------------------------------------------------------
@@ -67,7 +63,7 @@ pub fn decode_color(word: u32) -> [u8; 4] {
 // ---------------------------------------------------------------------------
 
 /// Normal word for +Z (main axis 2, positive, u = v = 0).
-pub const NORMAL_PLUS_Z: u32 = 2 << 29;
+pub const NORMAL_PLUS_Z: u32 = 2 << NORMAL_AXIS_SHIFT;
 
 /// 32-bit normal: bit 31 sign of the main axis, bits 30..29 main axis `a`
 /// (0..2), bits 28..14 `u` (15-bit signed, `n[(a+1)%3] = u * 2^-14`),
@@ -99,28 +95,32 @@ pub(crate) fn encode_normal_f64(c: [f64; 3]) -> u32 {
         return NORMAL_PLUS_Z;
     }
     let inv = 1.0 / m.abs();
-    let u = (c[(a + 1) % 3] * inv * 16384.0)
-        .round()
-        .clamp(-16384.0, 16383.0) as i32;
-    let v = (c[(a + 2) % 3] * inv * 8192.0)
-        .round()
-        .clamp(-8192.0, 8191.0) as i32;
-    (u32::from(m < 0.0) << 31)
-        | ((a as u32) << 29)
-        | (((u as u32) & 0x7FFF) << 14)
-        | ((v as u32) & 0x3FFF)
+    // Scale 2^(bits-1), range [-2^(bits-1), 2^(bits-1) - 1].
+    let quantise = |x: f64, bits: u32| {
+        let one = f64::from(1u32 << (bits - 1));
+        (x * inv * one).round().clamp(-one, one - 1.0) as i32
+    };
+    let u = quantise(c[(a + 1) % 3], NORMAL_U_BITS);
+    let v = quantise(c[(a + 2) % 3], NORMAL_V_BITS);
+    (u32::from(m < 0.0) << NORMAL_SIGN_SHIFT)
+        | ((a as u32) << NORMAL_AXIS_SHIFT)
+        | (((u as u32) & ((1 << NORMAL_U_BITS) - 1)) << NORMAL_U_SHIFT)
+        | (((v as u32) & ((1 << NORMAL_V_BITS) - 1)) << NORMAL_V_SHIFT)
 }
 
 /// Decodes a normal word into an integer vector in units of 2^-14:
 /// `r[a] = ±16384`, `r[(a+1)%3] = u`, `r[(a+2)%3] = 2*v`.
 /// The (never encoded) axis value 3 is treated as 2.
 fn normal_units(word: u32) -> [i32; 3] {
-    let a = ((word >> 29) & 3).min(2) as usize;
-    // Sign-extend bits 28..14 and 13..0.
-    let u = ((word << 3) as i32) >> 17;
-    let v = ((word << 18) as i32) >> 18;
+    let a = field(word, NORMAL_AXIS_SHIFT, NORMAL_AXIS_BITS).min(2) as usize;
+    let u = signed_field(word, NORMAL_U_SHIFT, NORMAL_U_BITS);
+    let v = signed_field(word, NORMAL_V_SHIFT, NORMAL_V_BITS);
     let mut r = [0i32; 3];
-    r[a] = if word >> 31 != 0 { -16384 } else { 16384 };
+    r[a] = if word >> NORMAL_SIGN_SHIFT != 0 {
+        -NORMAL_ONE
+    } else {
+        NORMAL_ONE
+    };
     r[(a + 1) % 3] = u;
     r[(a + 2) % 3] = 2 * v;
     r
@@ -210,21 +210,25 @@ pub fn encode_block(texels: &[Option<Texel>; 16]) -> DxtBlock {
     let normals = texels.map(|t| t.map(|t| t.normal));
     let (ends, cidx) = color_enc::encode_colors(&colors);
     let nf = normal_enc::encode_normals(&normals);
-    DxtBlock([ends, cidx, nf.base, nf.uidx, nf.axes, nf.vidx])
+    let mut w = [0u32; BLOCK_DWORDS as usize];
+    w[COLOR_ENDS as usize] = ends;
+    w[COLOR_INDEX as usize] = cidx;
+    let n = COLOR_HALF_DWORDS;
+    w[(n + NORMAL_BASE) as usize] = nf.base;
+    w[(n + NORMAL_U_INDEX) as usize] = nf.uidx;
+    w[(n + NORMAL_AXES) as usize] = nf.axes;
+    w[(n + NORMAL_V_INDEX) as usize] = nf.vidx;
+    DxtBlock(w)
 }
 
 /// Expands an RGB565 value to 8 bits per channel by bit replication:
 /// `r8 = (r5 << 3) | (r5 >> 2)`, `g8 = (g6 << 2) | (g6 >> 4)`,
 /// `b8 = (b5 << 3) | (b5 >> 2)`.
 fn expand_565(c: u32) -> [u32; 3] {
-    let r = (c >> 11) & 31;
-    let g = (c >> 5) & 63;
-    let b = c & 31;
-    [
-        (r << 3) | (r >> 2),
-        (g << 2) | (g >> 4),
-        (b << 3) | (b >> 2),
-    ]
+    const fn channel(c: u32, k: usize) -> u32 {
+        widen(field(c, RGB565_SHIFT[k], RGB565_BITS[k]), RGB565_BITS[k])
+    }
+    [channel(c, 0), channel(c, 1), channel(c, 2)]
 }
 
 /// Palette entry `idx` (0..3) per channel from expanded endpoints e0, e1:
@@ -243,10 +247,15 @@ fn palette_entry(e0: u32, e1: u32, idx: u32) -> u32 {
 /// Integer only: endpoints expanded by [bit replication](expand_565), blend
 /// `(2*e0 + e1 + 1) / 3` resp. `(e0 + 2*e1 + 1) / 3` per channel.
 pub fn decode_block_color(block: &DxtBlock, texel: usize) -> [u8; 4] {
-    assert!(texel < 16, "texel index out of range");
-    let e0 = expand_565(block.0[0] & 0xFFFF);
-    let e1 = expand_565(block.0[0] >> 16);
-    let idx = (block.0[1] >> (2 * texel)) & 3;
+    assert!(texel < BLOCK_TEXELS as usize, "texel index out of range");
+    let ends = block.0[COLOR_ENDS as usize];
+    let e0 = expand_565(field(ends, 0, HALF_WORD_BITS));
+    let e1 = expand_565(field(ends, HALF_WORD_BITS, HALF_WORD_BITS));
+    let idx = field(
+        block.0[COLOR_INDEX as usize],
+        INDEX_BITS * texel as u32,
+        INDEX_BITS,
+    );
     [
         palette_entry(e0[0], e1[0], idx) as u8,
         palette_entry(e0[1], e1[1], idx) as u8,
@@ -255,20 +264,12 @@ pub fn decode_block_color(block: &DxtBlock, texel: usize) -> [u8; 4] {
     ]
 }
 
-/// Sign-extends a 4-bit field.
-fn sext4(x: u32) -> i32 {
-    ((x << 28) as i32) >> 28
-}
-
 /// Decodes one 16-bit axis field into integer units of 2^-14:
 /// component = q * 2^(exp+1) (= q * 2^(exp-13) in normal units).
 fn axis_units(half: u32) -> [i32; 3] {
-    let scale = 2i32 << (half & 15);
-    [
-        sext4((half >> 12) & 15) * scale,
-        sext4((half >> 8) & 15) * scale,
-        sext4((half >> 4) & 15) * scale,
-    ]
+    let scale = 2i32 << field(half, 0, AXIS_EXP_BITS);
+    let q = |k: usize| signed_field(half, AXIS_Q_SHIFT[k], AXIS_Q_BITS) * scale;
+    [q(0), q(1), q(2)]
 }
 
 /// The unnormalised block normal for index pair (iu, iv), times 3, in
@@ -277,8 +278,8 @@ fn axis_units(half: u32) -> [i32; 3] {
 /// component is < 2^22 and converts to `f32` exactly.
 fn lattice_units(base: u32, axes: u32, iu: u32, iv: u32) -> [i32; 3] {
     let b = normal_units(base);
-    let u = axis_units(axes & 0xFFFF);
-    let v = axis_units(axes >> 16);
+    let u = axis_units(field(axes, 0, HALF_WORD_BITS));
+    let v = axis_units(field(axes, HALF_WORD_BITS, HALF_WORD_BITS));
     let ku = 2 * (iu & 3) as i32 - 3;
     let kv = 2 * (iv & 3) as i32 - 3;
     let mut r = [0i32; 3];
@@ -299,8 +300,8 @@ fn lattice_normal(base: u32, axes: u32, iu: u32, iv: u32) -> Vec3 {
 /// for vectorisation; used by the encoder).
 fn lattice_normals_soa(base: u32, axes: u32) -> [[f32; 16]; 3] {
     let b = normal_units(base);
-    let u = axis_units(axes & 0xFFFF);
-    let v = axis_units(axes >> 16);
+    let u = axis_units(field(axes, 0, HALF_WORD_BITS));
+    let v = axis_units(field(axes, HALF_WORD_BITS, HALF_WORD_BITS));
     let mut out = [[0f32; 16]; 3];
     let mut len2 = [0f32; 16];
     for k in 0..16 {
@@ -343,10 +344,15 @@ fn lattice_normals_soa(base: u32, axes: u32) -> [[f32; 16]; 3] {
 /// `inv = 1 / sqrt(len2)`, `n * inv`. If `n3` is exactly zero (impossible
 /// for encoder output) the decoded base normal is returned instead.
 pub fn decode_block_normal(block: &DxtBlock, texel: usize) -> Vec3 {
-    assert!(texel < 16, "texel index out of range");
-    let iu = (block.0[3] >> (2 * texel)) & 3;
-    let iv = (block.0[5] >> (2 * texel)) & 3;
-    lattice_normal(block.0[2], block.0[4], iu, iv)
+    assert!(texel < BLOCK_TEXELS as usize, "texel index out of range");
+    let n = |k: u32| block.0[(COLOR_HALF_DWORDS + k) as usize];
+    let index = |k: u32| field(n(k), INDEX_BITS * texel as u32, INDEX_BITS);
+    lattice_normal(
+        n(NORMAL_BASE),
+        n(NORMAL_AXES),
+        index(NORMAL_U_INDEX),
+        index(NORMAL_V_INDEX),
+    )
 }
 
 /// Sanitised unit-length target for an input normal: `n / |n|` in `f64`,

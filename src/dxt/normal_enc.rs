@@ -14,6 +14,7 @@
 //! exact decoder; the one with the largest worst-case cosine wins (ties:
 //! larger sum of cosines, then the earlier candidate).
 
+use super::layout::{field, signed_field, AXIS_EXP_BITS, AXIS_Q_BITS, AXIS_Q_SHIFT};
 use super::{encode_normal_f64, lattice_normals_soa, unit_target, NORMAL_PLUS_Z};
 use glam::Vec3;
 
@@ -130,14 +131,14 @@ fn quantize_axis(x: V3) -> u32 {
     let s = scale(e);
     // NaN maps to 0 through the `as` cast.
     let q = x.map(|c| (c * s).round().clamp(-8.0, 7.0) as i32);
-    e | (((q[2] as u32) & 15) << 4) | (((q[1] as u32) & 15) << 8) | (((q[0] as u32) & 15) << 12)
+    let mask = (1 << AXIS_Q_BITS) - 1;
+    (0..3).fold(e, |w, k| w | (((q[k] as u32) & mask) << AXIS_Q_SHIFT[k]))
 }
 
 /// Dequantises a 16-bit axis field (inverse of [`quantize_axis`]).
 fn dequantize_axis(half: u32) -> V3 {
-    let s = f64::from(1u32 << (half & 15)) / f64::from(1u32 << 13);
-    let q = |sh: u32| f64::from((((half >> sh) & 15) << 28) as i32 >> 28);
-    [q(12) * s, q(8) * s, q(4) * s]
+    let s = f64::from(1u32 << field(half, 0, AXIS_EXP_BITS)) / f64::from(1u32 << 13);
+    AXIS_Q_SHIFT.map(|sh| f64::from(signed_field(half, sh, AXIS_Q_BITS)) * s)
 }
 
 /// Lattice directions in structure-of-arrays form (`f32` for a fast,

@@ -536,3 +536,42 @@ fn encoder_lattice_matches_decoder() {
         }
     }
 }
+
+/// The codecs read their fields through `layout`'s names; those names hold the format's bits
+/// (docs/FORMAT.md §5), checked here against the fields spelled out bit by bit.
+#[test]
+fn the_layout_names_hold_the_formats_bits() {
+    for c in 0..1u32 << 16 {
+        let (r, g, b) = ((c >> 11) & 31, (c >> 5) & 63, c & 31);
+        let spelled = [
+            (r << 3) | (r >> 2),
+            (g << 2) | (g >> 4),
+            (b << 3) | (b >> 2),
+        ];
+        assert_eq!(expand_565(c), spelled, "RGB565 {c:#06x}");
+        let sext4 = |x: u32| ((x << 28) as i32) >> 28;
+        let s = 2i32 << (c & 15);
+        let axis = [
+            sext4((c >> 12) & 15) * s,
+            sext4((c >> 8) & 15) * s,
+            sext4((c >> 4) & 15) * s,
+        ];
+        assert_eq!(axis_units(c), axis, "axis field {c:#06x}");
+    }
+    let mut x = 0x9E37_79B9u32;
+    for i in 0..200_000u32 {
+        x ^= x << 13;
+        x ^= x >> 17;
+        x ^= x << 5;
+        let w = if i < 16 { i.rotate_right(i) } else { x };
+        let a = ((w >> 29) & 3).min(2) as usize;
+        let mut r = [0i32; 3];
+        r[a] = if w >> 31 != 0 { -16384 } else { 16384 };
+        r[(a + 1) % 3] = ((w << 3) as i32) >> 17;
+        r[(a + 2) % 3] = 2 * (((w << 18) as i32) >> 18);
+        assert_eq!(normal_units(w), r, "normal word {w:#010x}");
+        let rgba = [w as u8, (w >> 8) as u8, (w >> 16) as u8, (w >> 24) as u8];
+        assert_eq!(decode_color(w), rgba);
+        assert_eq!(encode_color(rgba), w);
+    }
+}

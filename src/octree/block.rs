@@ -20,10 +20,15 @@ pub const NO_SLICE: u32 = u32::MAX;
 /// Largest block, in dwords (16 MiB): keeps contour pointers in 24 bits and a block well inside
 /// one storage-buffer binding of any Vulkan device.
 pub const MAX_BLOCK_DWORDS: usize = 1 << 22;
+use super::descriptor::DESCRIPTOR_DWORDS;
+use crate::dxt::layout::{
+    field, BLOCK_DWORDS, BLOCK_TEXELS, COLOR_HALF_DWORDS, NORMAL_HALF_DWORDS,
+};
 /// Dwords of BlockInfo, and the DXT line table's geometry and slot codes (in
 /// [`crate::interface`], shared with the shader).
 pub use crate::interface::{
-    BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP, DXT_SLOT_NEXT, DXT_SLOT_NONE,
+    block_info, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_LINE_ENTRY_DWORDS, DXT_SLOT_BITS,
+    DXT_SLOT_GROUP, DXT_SLOT_NEXT, DXT_SLOT_NONE, RAW_VALUE_DWORDS,
 };
 
 /// Where one block lies in [`Octree::words`].
@@ -326,7 +331,10 @@ impl Layouter<'_> {
             AttributeKind::Dxt => kinds.push(attach::dxt(uniform)),
             AttributeKind::Raw => kinds.push(attach::raw(uniform)),
         }
-        let mut pos = align_up(info + BLOCK_INFO_DWORDS + 2 * kinds.len(), 2);
+        let mut pos = align_up(
+            info + BLOCK_INFO_DWORDS + block_info::ENTRY_DWORDS as usize * kinds.len(),
+            2,
+        );
         let mut table = Vec::new();
         let mut body: Vec<(usize, Vec<u32>)> = Vec::new();
         for &kind in &kinds {
@@ -398,15 +406,16 @@ impl Layouter<'_> {
             return Err(LayoutError::TooLarge);
         }
         self.ensure(end);
-        self.words[info..info + 4].copy_from_slice(&[
+        self.words[info..info + BLOCK_INFO_DWORDS].copy_from_slice(&[
             NO_SLICE,
             index as u32,
             (info - bw.start) as u32,
             kinds.len() as u32,
         ]);
         for (j, (kind, off)) in table.iter().enumerate() {
-            self.words[info + 4 + 2 * j] = *kind;
-            self.words[info + 5 + 2 * j] = *off;
+            let e = info + BLOCK_INFO_DWORDS + block_info::ENTRY_DWORDS as usize * j;
+            self.words[e] = *kind;
+            self.words[e + 1] = *off;
         }
         for (p, data) in body {
             self.words[p..p + data.len()].copy_from_slice(&data);
@@ -505,7 +514,7 @@ pub fn layout(tree: &VoxelTree, transform: Transform) -> Result<Octree, LayoutEr
 
 /// Node-area dwords of the block whose BlockInfo is at `info`.
 fn start_to_info(o: &Octree, info: u32) -> u32 {
-    o.words[info as usize + 2]
+    o.words[(info + block_info::BACK) as usize]
 }
 
 impl Octree {
@@ -534,9 +543,9 @@ impl Octree {
 
     /// Start of the pool of attachment `kind` for the block whose BlockInfo is at `info`.
     pub fn attachment(&self, info: u32, kind: u32) -> Option<u32> {
-        let n = self.words[info as usize + 3];
+        let n = self.words[(info + block_info::ATTACHMENTS) as usize];
         (0..n).find_map(|j| {
-            let e = (info + 4 + 2 * j) as usize;
+            let e = (info + BLOCK_INFO_DWORDS as u32 + block_info::ENTRY_DWORDS * j) as usize;
             (self.words[e] == kind).then(|| info + self.words[e + 1])
         })
     }
@@ -547,18 +556,19 @@ impl Octree {
     /// before it (a group's first descriptor starts a block). Wrapping arithmetic: the
     /// validator bounds the result for every reachable descriptor.
     pub fn dxt_texel(&self, pool: u32, addr: u32, rel: u32) -> u32 {
+        let dd = DESCRIPTOR_DWORDS;
         let line = rel / DXT_LINE_DWORDS as u32;
-        let slot = (rel % DXT_LINE_DWORDS as u32) / 2;
-        let e = pool.wrapping_add(2 * line) as usize;
+        let slot = (rel % DXT_LINE_DWORDS as u32) / dd;
+        let e = pool.wrapping_add(DXT_LINE_ENTRY_DWORDS as u32 * line) as usize;
         let (mut t, codes) = (self.words[e], self.words[e + 1]);
-        let line_addr = addr - 2 * slot;
+        let line_addr = addr - dd * slot;
         for s in 0..=slot {
-            let code = codes >> (2 * s) & 3;
+            let code = field(codes, DXT_SLOT_BITS * s, DXT_SLOT_BITS);
             if code == DXT_SLOT_GROUP {
-                t = t.wrapping_add(15) & !15;
+                t = t.wrapping_add(BLOCK_TEXELS - 1) & !(BLOCK_TEXELS - 1);
             }
             if s < slot && code != DXT_SLOT_NONE {
-                let valid = ChildDescriptor([self.words[(line_addr + 2 * s) as usize], 0]);
+                let valid = ChildDescriptor([self.words[(line_addr + dd * s) as usize], 0]);
                 t = t.wrapping_add(valid.valid_mask().count_ones());
             }
         }
@@ -567,14 +577,15 @@ impl Octree {
 
     /// Dwords of the DXT line table of the block whose node area spans `node_dwords`.
     pub fn dxt_table_dwords(node_dwords: u32) -> u32 {
-        2 * node_dwords.div_ceil(DXT_LINE_DWORDS as u32)
+        DXT_LINE_ENTRY_DWORDS as u32 * node_dwords.div_ceil(DXT_LINE_DWORDS as u32)
     }
 
     /// Colour (RGBA8) and unit normal of child `c` of the descriptor at `addr`, read through
     /// page header → BlockInfo → attachment table → pool.
     pub fn voxel_attributes(&self, addr: u32, c: u32) -> Option<([u8; 4], glam::Vec3)> {
         let info = self.block_info(addr);
-        let start = info - self.words[info as usize + 2];
+        let node_dwords = self.words[(info + block_info::BACK) as usize];
+        let start = info - node_dwords;
         match (self.attributes, self.uniform_color) {
             (AttributeKind::None, _) => None,
             (AttributeKind::Dxt, uniform) => {
@@ -585,21 +596,25 @@ impl Octree {
                 let t = self
                     .dxt_texel(pool, addr, rel)
                     .wrapping_add(ChildDescriptor::rank(d.valid_mask(), c));
-                let blocks = pool + Self::dxt_table_dwords(self.words[info as usize + 2]);
-                let texel = (t % 16) as usize;
+                let blocks = pool + Self::dxt_table_dwords(node_dwords);
+                let texel = (t % BLOCK_TEXELS) as usize;
+                let first = (t / BLOCK_TEXELS) as usize;
                 Some(match uniform {
                     None => {
-                        let b = (blocks as usize).checked_add(t as usize / 16 * 6)?;
-                        let block = DxtBlock(self.words.get(b..b + 6)?.try_into().ok()?);
+                        let n = BLOCK_DWORDS as usize;
+                        let b = (blocks as usize).checked_add(first * n)?;
+                        let block = DxtBlock(self.words.get(b..b + n)?.try_into().ok()?);
                         (
                             crate::dxt::decode_block_color(&block, texel),
                             crate::dxt::decode_block_normal(&block, texel),
                         )
                     }
                     Some(color) => {
-                        let b = (blocks as usize).checked_add(t as usize / 16 * 4)?;
-                        let n: [u32; 4] = self.words.get(b..b + 4)?.try_into().ok()?;
-                        let block = DxtBlock([0, 0, n[0], n[1], n[2], n[3]]);
+                        let n = NORMAL_HALF_DWORDS as usize;
+                        let b = (blocks as usize).checked_add(first * n)?;
+                        let mut block = DxtBlock::default();
+                        block.0[COLOR_HALF_DWORDS as usize..]
+                            .copy_from_slice(self.words.get(b..b + n)?);
                         (color, crate::dxt::decode_block_normal(&block, texel))
                     }
                 })
@@ -607,13 +622,13 @@ impl Octree {
             (AttributeKind::Raw, uniform) => {
                 let kind = attach::raw(uniform.is_some());
                 let pool = self.attachment(info, kind)?;
-                let slots = (self.words[info as usize + 2]) / 2;
-                let off = self.words[(pool + (addr - start) / 2) as usize];
+                let slots = node_dwords / DESCRIPTOR_DWORDS;
+                let off = self.words[(pool + (addr - start) / DESCRIPTOR_DWORDS) as usize];
                 let d = self.descriptor(addr);
                 let rank = off + ChildDescriptor::rank(d.valid_mask(), c);
                 Some(match uniform {
                     None => {
-                        let v = (pool + slots + 2 * rank) as usize;
+                        let v = (pool + slots + RAW_VALUE_DWORDS as u32 * rank) as usize;
                         (
                             crate::dxt::decode_color(self.words[v]),
                             crate::dxt::decode_normal(self.words[v + 1]),

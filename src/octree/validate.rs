@@ -6,12 +6,13 @@
 //! descriptor is reachable once (so there are no cycles), within the declared depth.
 
 use super::block::{
-    node_align, BlockRange, Octree, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS, DXT_SLOT_GROUP,
-    DXT_SLOT_NONE,
+    block_info, node_align, BlockRange, Octree, BLOCK_INFO_DWORDS, DXT_LINE_DWORDS,
+    DXT_LINE_ENTRY_DWORDS, DXT_SLOT_BITS, DXT_SLOT_GROUP, DXT_SLOT_NONE, RAW_VALUE_DWORDS,
 };
-use super::descriptor::ChildDescriptor;
+use super::descriptor::{ChildDescriptor, DESCRIPTOR_DWORDS};
 use super::tree::AttributeKind;
 use super::{attach, MAX_LEVELS, PAGE_DWORDS};
+use crate::dxt::layout::{field, BLOCK_DWORDS, BLOCK_TEXELS, NORMAL_HALF_DWORDS};
 
 /// What is wrong, and where (dword address).
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
@@ -40,9 +41,9 @@ struct BlockView {
 /// value (colour and normal, or the normal alone).
 fn unit_sizes(o: &Octree) -> (u64, u64) {
     if o.uniform_color.is_some() {
-        (4, 1)
+        (NORMAL_HALF_DWORDS as u64, 1)
     } else {
-        (6, 2)
+        (BLOCK_DWORDS as u64, RAW_VALUE_DWORDS as u64)
     }
 }
 
@@ -102,19 +103,25 @@ fn block_view(o: &Octree, bi: usize) -> Result<BlockView, ValidationError> {
         return err(info, format!("block {bi}: BlockInfo outside the block"));
     }
     let w = |i: u64| o.words[i as usize];
-    if w(info + 2) as u64 != info - start {
+    let (back, attachments) = (
+        info + block_info::BACK as u64,
+        info + block_info::ATTACHMENTS as u64,
+    );
+    if w(back) as u64 != info - start {
         return err(
-            info + 2,
+            back,
             format!(
                 "block {bi}: BlockInfo offset {} does not lead to the block start",
-                w(info + 2)
+                w(back)
             ),
         );
     }
-    let nat = w(info + 3) as u64;
-    if nat > 8 || info + 4 + 2 * nat > end {
+    let nat = w(attachments) as u64;
+    if nat > block_info::MAX_ATTACHMENTS as u64
+        || info + (BLOCK_INFO_DWORDS as u64) + block_info::ENTRY_DWORDS as u64 * nat > end
+    {
         return err(
-            info + 3,
+            attachments,
             format!("block {bi}: {nat} attachments do not fit"),
         );
     }
@@ -157,7 +164,8 @@ fn block_view(o: &Octree, bi: usize) -> Result<BlockView, ValidationError> {
         match kind {
             attach::CONTOUR => view.contours = range,
             k if k == dxt_kind && o.attributes == AttributeKind::Dxt => {
-                let table = 2 * (node_end - start).div_ceil(DXT_LINE_DWORDS as u64);
+                let table = DXT_LINE_ENTRY_DWORDS as u64
+                    * (node_end - start).div_ceil(DXT_LINE_DWORDS as u64);
                 if next - p < table {
                     return err(
                         p,
@@ -264,21 +272,22 @@ fn check_group(
 /// mark the descriptor.
 fn dxt_texel(o: &Octree, v: &BlockView, lo: u32, addr: u32) -> Option<u64> {
     let rel = (addr - v.start) as u64;
+    let dd = DESCRIPTOR_DWORDS as u64;
     let line = rel / DXT_LINE_DWORDS as u64;
-    let slot = (rel % DXT_LINE_DWORDS as u64) / 2;
-    let e = lo as usize + 2 * line as usize;
+    let slot = (rel % DXT_LINE_DWORDS as u64) / dd;
+    let e = lo as usize + DXT_LINE_ENTRY_DWORDS * line as usize;
     let (mut t, codes) = (o.words[e] as u64, o.words[e + 1]);
-    if codes >> (2 * slot) & 3 == DXT_SLOT_NONE {
+    let code = |s: u64| field(codes, DXT_SLOT_BITS * s as u32, DXT_SLOT_BITS);
+    if code(slot) == DXT_SLOT_NONE {
         return None;
     }
     for s in 0..=slot {
-        let code = codes >> (2 * s) & 3;
-        if code == DXT_SLOT_GROUP {
-            t = t.next_multiple_of(16);
+        if code(s) == DXT_SLOT_GROUP {
+            t = t.next_multiple_of(BLOCK_TEXELS as u64);
         }
-        if s < slot && code != DXT_SLOT_NONE {
-            let w = o.words[(addr as u64 - 2 * (slot - s)) as usize];
-            t += (w >> 8 & 0xff).count_ones() as u64;
+        if s < slot && code(s) != DXT_SLOT_NONE {
+            let w = o.words[(addr as u64 - dd * (slot - s)) as usize];
+            t += ChildDescriptor([w, 0]).valid_mask().count_ones() as u64;
         }
     }
     Some(t)
@@ -288,9 +297,9 @@ fn dxt_texel(o: &Octree, v: &BlockView, lo: u32, addr: u32) -> Option<u64> {
 fn dxt_pool_texels(o: &Octree, v: &BlockView) -> u64 {
     let Some((lo, hi)) = v.attrs else { return 0 };
     let (dxt_size, _) = unit_sizes(o);
-    let table = 2 * ((v.node_end - v.start) as u64).div_ceil(DXT_LINE_DWORDS as u64);
+    let table = Octree::dxt_table_dwords(v.node_end - v.start) as u64;
     let blocks = (hi as u64 - lo as u64).saturating_sub(table) / dxt_size;
-    (16 * blocks).min(u32::MAX as u64)
+    (BLOCK_TEXELS as u64 * blocks).min(u32::MAX as u64)
 }
 
 /// `Octree::to_tree` copies the texels of a DXT child group as one run, from its first
