@@ -36,4 +36,5 @@ pub mod srgb;
 pub mod stream;
 #[cfg(test)]
 mod test_rng;
+pub mod view;
 pub mod wgpu_trace;

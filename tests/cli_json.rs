@@ -434,3 +434,33 @@ fn every_json_object_has_the_documented_keys() {
         &set(&["cpu", "cpu-scalar", "triangles"]),
     );
 }
+
+/// `esvo view --json` (in a window under Xvfb: `common::esvo_in_window`).
+#[test]
+fn the_viewers_json_has_the_documented_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = common::stream_sphere_file(dir.path());
+    let shot = dir.path().join("shot.png");
+    let Some(out) = common::esvo_in_window(&[
+        "view",
+        file.to_str().unwrap(),
+        "--res",
+        "64x48",
+        "--frames",
+        "2",
+        "--screenshot",
+        shot.to_str().unwrap(),
+        "--json",
+    ]) else {
+        return;
+    };
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let (all, top, nested) = documented3("`esvo view FILE.esvo");
+    check("view", &v, &all, &top);
+    check("view camera", &v["camera"], &nested, &nested);
+}

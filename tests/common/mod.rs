@@ -6,10 +6,15 @@ use std::path::PathBuf;
 
 use glam::DVec3;
 
+/// The repository's root (fixtures/, target/).
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
 /// `../shared/scenes`, or `None` (with a note) outside CI when it is absent; under CI=true a
 /// missing folder fails the test.
 pub fn scenes() -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/scenes");
+    let p = root().join("../shared/scenes");
     if p.is_dir() {
         return Some(p);
     }
@@ -31,6 +36,34 @@ pub fn esvo(args: &[&str]) -> std::process::Output {
         .args(args)
         .output()
         .unwrap()
+}
+
+/// One Xvfb at a time (`xvfb-run -a` picks a display by racing for it).
+static DISPLAY: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Run `esvo ARGS` under `xvfb-run`, or `None` (with a note) where it is missing outside CI.
+pub fn esvo_in_window(args: &[&str]) -> Option<std::process::Output> {
+    let _one = DISPLAY.lock().unwrap_or_else(|e| e.into_inner());
+    let found = std::process::Command::new("xvfb-run")
+        .arg("--help")
+        .output()
+        .is_ok();
+    if !found {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "xvfb-run is missing under CI=true (.ci/run installs xvfb)"
+        );
+        eprintln!("note: xvfb-run not found; skipping the window test");
+        return None;
+    }
+    Some(
+        std::process::Command::new("xvfb-run")
+            .args(["-a", "-s", "-screen 0 1280x1024x24"])
+            .arg(env!("CARGO_BIN_EXE_esvo"))
+            .args(args)
+            .output()
+            .unwrap(),
+    )
 }
 
 #[path = "../../src/test_rng.rs"]

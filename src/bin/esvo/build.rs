@@ -81,28 +81,7 @@ pub fn run(a: Args) -> Result<(), Failure> {
     if a.levels.is_none() {
         return Err(Failure("--levels N is required".into()));
     }
-    let start = std::time::Instant::now();
-    let pool = crate::pool(a.threads)?;
-    let bar = progress_bar(a.json, "building");
-    let progress = Progress::default();
-    let done = AtomicBool::new(false);
-    let report = std::thread::scope(|s| {
-        s.spawn(|| {
-            while !done.load(Relaxed) {
-                show_progress(&bar, &progress, start.elapsed().as_secs_f64());
-                std::thread::sleep(std::time::Duration::from_millis(100));
-            }
-        });
-        let on = |e: BuildEvent| match e {
-            BuildEvent::Warning(w) => bar.suspend(|| eprintln!("esvo: warning: {w}")),
-            BuildEvent::Writing => bar.set_message("writing the file"),
-        };
-        let r = pool.install(|| build_file(input, output, &opts, a.strict, &progress, &on));
-        done.store(true, Relaxed);
-        r
-    });
-    bar.finish_and_clear();
-    let r = report?;
+    let r = build_with_bar(input, output, &opts, a.strict, a.threads, a.json)?;
     if a.json {
         print_json(&r);
     } else {
@@ -122,6 +101,40 @@ pub fn run(a: Args) -> Result<(), Failure> {
         );
     }
     Ok(())
+}
+
+/// Build `input` into `output` on `threads` threads with the build's progress bar on stderr
+/// (hidden when `quiet`), warnings printed above it.
+pub(crate) fn build_with_bar(
+    input: &std::path::Path,
+    output: &std::path::Path,
+    opts: &BuildOptions,
+    strict: bool,
+    threads: Option<usize>,
+    quiet: bool,
+) -> Result<esvo::build::report::BuildReport, Failure> {
+    let start = std::time::Instant::now();
+    let pool = crate::pool(threads)?;
+    let bar = progress_bar(quiet, "building");
+    let progress = Progress::default();
+    let done = AtomicBool::new(false);
+    let report = std::thread::scope(|s| {
+        s.spawn(|| {
+            while !done.load(Relaxed) {
+                show_progress(&bar, &progress, start.elapsed().as_secs_f64());
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
+        });
+        let on = |e: BuildEvent| match e {
+            BuildEvent::Warning(w) => bar.suspend(|| eprintln!("esvo: warning: {w}")),
+            BuildEvent::Writing => bar.set_message("writing the file"),
+        };
+        let r = pool.install(|| build_file(input, output, opts, strict, &progress, &on));
+        done.store(true, Relaxed);
+        r
+    });
+    bar.finish_and_clear();
+    Ok(report?)
 }
 
 /// The progress bar of `esvo build` on stderr: hidden with `--json` (and, by indicatif, when

@@ -14,6 +14,7 @@ mod diff;
 mod inspect;
 mod render;
 mod shape;
+mod view;
 
 #[derive(Parser)]
 #[command(
@@ -48,6 +49,9 @@ enum Command {
     Inspect(inspect::Args),
     /// Make an octree from an implicit shape (no mesh needed) and write it as .esvo.
     Shape(shape::Args),
+    /// Fly through an .esvo octree in a window, ray cast on the GPU every frame, streamed
+    /// within a memory budget (controls: docs/VIEWER.md).
+    View(view::Args),
 }
 
 /// `--attributes` of `build` and `shape`.
@@ -138,6 +142,7 @@ fn main() -> ExitCode {
         Command::Devices(a) => devices::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Shape(a) => shape::run(a),
+        Command::View(a) => view::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -79,7 +79,7 @@ pub struct Args {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
-enum BackendArg {
+pub(crate) enum BackendArg {
     /// 8-ray SIMD packets (AVX2 when present, else a portable path).
     Cpu,
     /// The scalar reference traversal.
@@ -91,7 +91,7 @@ enum BackendArg {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
-enum ShadeArg {
+pub(crate) enum ShadeArg {
     Color,
     Normal,
     Depth,
@@ -99,25 +99,37 @@ enum ShadeArg {
     Level,
 }
 
+impl From<BackendArg> for Backend {
+    fn from(b: BackendArg) -> Backend {
+        match b {
+            BackendArg::Cpu => Backend::Cpu,
+            BackendArg::CpuScalar => Backend::CpuScalar,
+            BackendArg::Vulkan => Backend::Vulkan,
+            BackendArg::Wgpu => Backend::Wgpu,
+        }
+    }
+}
+
+impl From<ShadeArg> for Shade {
+    fn from(s: ShadeArg) -> Shade {
+        match s {
+            ShadeArg::Color => Shade::Color,
+            ShadeArg::Normal => Shade::Normal,
+            ShadeArg::Depth => Shade::Depth,
+            ShadeArg::Iterations => Shade::Iterations,
+            ShadeArg::Level => Shade::Level,
+        }
+    }
+}
+
 impl Args {
     fn tracer_options(&self) -> TracerOptions {
         TracerOptions {
-            backend: match self.backend {
-                BackendArg::Cpu => Backend::Cpu,
-                BackendArg::CpuScalar => Backend::CpuScalar,
-                BackendArg::Vulkan => Backend::Vulkan,
-                BackendArg::Wgpu => Backend::Wgpu,
-            },
+            backend: self.backend.into(),
             device: self.device.clone(),
             beam: !self.no_beam,
             blur: self.blur,
-            shade: match self.shade {
-                ShadeArg::Color => Shade::Color,
-                ShadeArg::Normal => Shade::Normal,
-                ShadeArg::Depth => Shade::Depth,
-                ShadeArg::Iterations => Shade::Iterations,
-                ShadeArg::Level => Shade::Level,
-            },
+            shade: self.shade.into(),
             lod: self.lod,
             supersample: self.supersample,
             contours: true,
@@ -153,7 +165,7 @@ fn parse_vec3(flag: &str, s: &str) -> Result<[f64; 3], Failure> {
         .map_err(|_| Failure(format!("{flag} {s}: expected three numbers x,y,z")))
 }
 
-fn is_mesh(p: &Path) -> bool {
+pub(crate) fn is_mesh(p: &Path) -> bool {
     matches!(
         p.extension()
             .and_then(|e| e.to_str())

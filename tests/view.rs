@@ -1,0 +1,279 @@
+//! `esvo view` in a window under Xvfb (lavapipe presents to it): the screenshot after N frames
+//! equals `esvo render --backend wgpu` of the same camera, byte for byte, for fixed and random
+//! cameras of a streamed file; a scripted input sequence moves the camera as docs/VIEWER.md
+//! documents (keys fly at the speed for the fixed time steps, drags turn by 0.25 degrees a
+//! pixel), the C and P keys write their files; bad input is an error with exit code 2.
+//! Without `xvfb-run` the tests say so and pass outside CI; under CI=true it is an error.
+
+mod common;
+
+use std::path::Path;
+use std::process::Output;
+
+use esvo::render::Camera;
+use glam::DVec3;
+
+fn ok(o: &Output) -> serde_json::Value {
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let line = String::from_utf8_lossy(&o.stdout);
+    let line = line.lines().last().expect("a report");
+    serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"))
+}
+
+fn write_camera(p: &Path, c: &Camera) {
+    std::fs::write(p, serde_json::to_string(c).unwrap()).unwrap();
+}
+
+#[test]
+fn the_screenshot_is_the_wgpu_render_of_the_same_camera() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = common::stream_sphere_file(dir.path());
+    let f = file.to_str().unwrap();
+    let t = esvo::octree::transform::Transform {
+        min: [-1.0, -1.0, -1.0],
+        size: 2.0,
+    };
+    let mut cams = common::gpu_cameras(&t);
+    let mut rng = common::Rng(0x5EED_0018);
+    let mut r = |lo: f64, hi: f64| f64::from(rng.range(lo as f32, hi as f32));
+    for _ in 0..2 {
+        let eye = DVec3::new(r(-3.0, 3.0), r(-3.0, 3.0), r(1.5, 4.0));
+        let at = DVec3::new(r(-0.3, 0.3), r(-0.3, 0.3), r(-0.3, 0.3));
+        cams.push(Camera {
+            eye: eye.to_array(),
+            look_at: at.to_array(),
+            up: [0.0, 1.0, 0.0],
+            fov: r(30.0, 80.0),
+        });
+    }
+    for (i, c) in cams.iter().enumerate() {
+        let cam = dir.path().join(format!("c{i}.json"));
+        write_camera(&cam, c);
+        let shot = dir.path().join(format!("shot{i}.png"));
+        let refp = dir.path().join(format!("ref{i}.png"));
+        // Updates without a time limit: every needed slice is resident by the last frame.
+        let Some(o) = common::esvo_in_window(&[
+            "view",
+            f,
+            "--camera",
+            cam.to_str().unwrap(),
+            "--res",
+            "200x150",
+            "--frames",
+            "3",
+            "--update-ms",
+            "60000",
+            "--screenshot",
+            shot.to_str().unwrap(),
+            "--json",
+        ]) else {
+            return;
+        };
+        let report = ok(&o);
+        assert_eq!(report["frames"], 3);
+        assert_eq!(report["backend"], "wgpu");
+        assert_eq!(report["width"], 200);
+        let r = common::esvo(&[
+            "render",
+            f,
+            "--camera",
+            cam.to_str().unwrap(),
+            "--res",
+            "200x150",
+            "--backend",
+            "wgpu",
+            "-o",
+            refp.to_str().unwrap(),
+        ]);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        assert_eq!(
+            std::fs::read(&shot).unwrap(),
+            std::fs::read(&refp).unwrap(),
+            "camera {i}: the viewer's frame differs from esvo render --backend wgpu"
+        );
+    }
+}
+
+#[test]
+fn scripted_input_moves_the_camera_as_documented() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = common::stream_sphere_file(dir.path());
+    let start = Camera {
+        eye: [0.0, 0.0, 5.0],
+        look_at: [0.0, 0.0, 0.0],
+        up: [0.0, 1.0, 0.0],
+        fov: 60.0,
+    };
+    let cam = dir.path().join("start.json");
+    write_camera(&cam, &start);
+    // W held for frames 0..30 (30 steps of 1/60 s at 2 units/s: 1 unit towards -z), then a
+    // drag of 360 pixels right (90 degrees: looking towards +x), D held for frames 30..45
+    // (0.5 units along the new right, +z), two wheel notches up (speed x 1.5625) with E held
+    // for frames 45..50 (5 steps at 3.125 units/s: 0.2604 up); C saves the camera at frame
+    // 50 (after that frame's step), P a screenshot.
+    let script = r#"[
+        {"frame": 0, "key": "W"},
+        {"frame": 30, "key": "W", "down": false},
+        {"frame": 30, "drag": [360, 0]},
+        {"frame": 30, "key": "D"},
+        {"frame": 45, "key": "D", "down": false},
+        {"frame": 45, "wheel": 2},
+        {"frame": 45, "key": "E"},
+        {"frame": 50, "key": "E", "down": false},
+        {"frame": 50, "key": "C"},
+        {"frame": 50, "key": "P"},
+        {"frame": 50, "key": "2"}
+    ]"#;
+    let input = dir.path().join("input.json");
+    std::fs::write(&input, script).unwrap();
+    let save = dir.path().join("saved");
+    std::fs::create_dir(&save).unwrap();
+    let Some(o) = common::esvo_in_window(&[
+        "view",
+        file.to_str().unwrap(),
+        "--camera",
+        cam.to_str().unwrap(),
+        "--res",
+        "64x48",
+        "--frames",
+        "52",
+        "--speed",
+        "2",
+        "--input",
+        input.to_str().unwrap(),
+        "--save-dir",
+        save.to_str().unwrap(),
+        "--json",
+    ]) else {
+        return;
+    };
+    let report = ok(&o);
+    let v = |x: &serde_json::Value| -> DVec3 {
+        DVec3::new(
+            x[0].as_f64().unwrap(),
+            x[1].as_f64().unwrap(),
+            x[2].as_f64().unwrap(),
+        )
+    };
+    let eye = v(&report["camera"]["eye"]);
+    let expect = DVec3::new(0.0, 2.0 * 1.5625 * 5.0 / 60.0, 4.0 + 0.5);
+    assert!(
+        (eye - expect).length() < 1e-9,
+        "eye {eye:?}, expected {expect:?}"
+    );
+    let dir_now = (v(&report["camera"]["look_at"]) - eye).normalize();
+    assert!(
+        (dir_now - DVec3::X).length() < 1e-9,
+        "view direction {dir_now:?}"
+    );
+    // The saved camera is the camera then (frame 50's, before the last two steps, which do not
+    // move: no key is held) and `esvo render --camera` takes it.
+    let saved = save.join("camera-000.json");
+    let c = Camera::from_json(&saved).unwrap();
+    assert!((DVec3::from_array(c.eye) - eye).length() < 1e-9);
+    let shot = save.join("screenshot-001.png");
+    let img = image::open(&shot).unwrap();
+    assert_eq!((img.width(), img.height()), (64, 48));
+    let saved_list = report["saved"].as_array().unwrap();
+    assert_eq!(saved_list.len(), 2, "{report}");
+}
+
+#[test]
+fn bad_input_is_an_error_with_exit_code_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad_script = dir.path().join("bad.json");
+    std::fs::write(&bad_script, r#"[{"frame": 0, "key": "F13"}]"#).unwrap();
+    let file = common::stream_sphere_file(dir.path());
+    // These fail before a window opens.
+    for (args, what) in [
+        (
+            vec!["view", "missing.esvo", "--frames", "1"],
+            "missing.esvo",
+        ),
+        (
+            vec![
+                "view",
+                file.to_str().unwrap(),
+                "--input",
+                bad_script.to_str().unwrap(),
+            ],
+            "bad.json",
+        ),
+        (
+            vec!["view", file.to_str().unwrap(), "--memory-budget", "lots"],
+            "--memory-budget",
+        ),
+        (
+            vec!["view", file.to_str().unwrap(), "--frames", "0"],
+            "--frames 0",
+        ),
+    ] {
+        let o = common::esvo(&args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(what), "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn a_mesh_is_built_first_and_viewed() {
+    let dir = tempfile::tempdir().unwrap();
+    let (v, t) = common::icosphere(3, DVec3::ZERO, 1.0);
+    let mut obj = String::new();
+    for p in &v {
+        obj += &format!("v {} {} {}\n", p.x, p.y, p.z);
+    }
+    for f in &t {
+        obj += &format!("f {} {} {}\n", f[0] + 1, f[1] + 1, f[2] + 1);
+    }
+    let mesh = dir.path().join("ball.obj");
+    std::fs::write(&mesh, obj).unwrap();
+    let m = mesh.to_str().unwrap();
+    let shot = dir.path().join("shot.png");
+    let Some(o) = common::esvo_in_window(&[
+        "view",
+        m,
+        "--levels",
+        "7",
+        "--res",
+        "96x72",
+        "--frames",
+        "2",
+        "--update-ms",
+        "60000",
+        "--screenshot",
+        shot.to_str().unwrap(),
+        "--json",
+    ]) else {
+        return;
+    };
+    ok(&o);
+    // The same as building it and rendering the file.
+    let built = dir.path().join("ball.esvo");
+    let b = common::esvo(&["build", m, "-o", built.to_str().unwrap(), "--levels", "7"]);
+    assert!(b.status.success(), "{}", String::from_utf8_lossy(&b.stderr));
+    let refp = dir.path().join("ref.png");
+    let r = common::esvo(&[
+        "render",
+        built.to_str().unwrap(),
+        "--res",
+        "96x72",
+        "--backend",
+        "wgpu",
+        "-o",
+        refp.to_str().unwrap(),
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert_eq!(std::fs::read(&shot).unwrap(), std::fs::read(&refp).unwrap());
+    // A mesh without --levels, and --levels with an .esvo file, are errors.
+    let o = common::esvo(&["view", m, "--frames", "1"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--levels"));
+    let o = common::esvo(&["view", built.to_str().unwrap(), "--levels", "5"]);
+    assert_eq!(o.status.code(), Some(2));
+}
