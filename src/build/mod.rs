@@ -2,10 +2,11 @@
 //!
 //! Top-down: each voxel receives the pieces of the triangles that touch it (clipped
 //! conservatively, [`clip`]), splits them among its 8 children, gives each child a colour and a
-//! normal (area- and alpha-weighted box filter, one mip-mapped sample per piece) and, with
-//! contours, a slab ([`shaper`]). A child is refined further while its geometry (with contours)
-//! or its *encoded* attributes are outside the tolerances, up to `levels`: the attribute test
-//! encodes exactly what is stored (DXT: the children of a group of sibling voxels packed into
+//! normal (area- and alpha-weighted box filter over the pieces, the texture filtered over each
+//! piece's UV polygon) and, with contours, a slab ([`shaper`]). A child is refined further
+//! while its geometry (with contours) or its *encoded* attributes are outside the tolerances
+//! of any input value inside it (every texel of its pieces, by min/max mips; the normals at the
+//! pieces' corners), up to `levels`: the attribute test encodes exactly what is stored (DXT: the children of a group of sibling voxels packed into
 //! blocks of 16 texels, as the tree stores them), so every voxel that stops refining keeps its
 //! tolerances. A mesh with one colour everywhere ([`uniform_color`]) never refines on colour and
 //! stores the colour once.
@@ -27,7 +28,7 @@ pub mod shard;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use glam::{DVec3, Vec2, Vec3, Vec4};
+use glam::{DVec2, DVec3, Vec2, Vec3, Vec4};
 use rayon::prelude::*;
 
 use crate::dxt::{self, Texel};
@@ -167,8 +168,19 @@ struct Child {
     refine: bool,
     /// Whether the geometry asked for refinement (REFINE-GEOMETRY; else attributes did).
     geometry: bool,
-    /// Each piece's sample (linear colour, normal), for the attribute test; emptied by it.
-    samples: Vec<(Vec4, Vec3)>,
+    /// Bounds of the input values inside the voxel, for the attribute test; emptied by it.
+    inputs: Inputs,
+}
+
+/// What the attribute test of a voxel reads of its input: bounds of every value inside it.
+#[derive(Default)]
+struct Inputs {
+    /// Linear RGB minimum and maximum of every colour on the voxel's pieces, conservative;
+    /// `None` where colour cannot vary (one colour everywhere) or is not tested.
+    color: Option<(Vec3, Vec3)>,
+    /// The interpolated normals at the pieces' corners: they bound the normal's variation
+    /// over each piece.
+    normals: Vec<Vec3>,
 }
 
 impl Child {
@@ -202,40 +214,112 @@ impl Ctx<'_> {
         DVec3::new(1.0 - v - w, v, w)
     }
 
-    /// Colour (linear RGBA), normal and filter weight of one piece.
-    fn sample(&self, p: &Piece) -> (Vec4, Vec3, f64) {
-        let tri = self.mesh.triangles[p.tri as usize];
+    /// Colour (linear RGBA), normal and filter weight of one piece, and (with `inputs`) the
+    /// bounds of its input values added to them.
+    ///
+    /// The colour is the box filter of the material over the piece: base colour times the
+    /// texture's area-weighted average over the piece's UV polygon ([`Texture::box_filter`],
+    /// read at the mip level where the polygon spans a few texels), times the vertex colours'
+    /// average (their value at the centroid, as they are linear over the triangle). The normal
+    /// is the interpolated vertex normal's average (at the centroid). The weight is the area
+    /// times the colour's alpha (0 or 1 for alpha masks).
+    ///
+    /// The bounds are conservative: the colour's range is the base colour times the range of
+    /// every texel the piece's UV rectangle covers ([`Texture::texel_range`]) times the range
+    /// of the vertex colours at the piece's corners (they vary linearly, so their extremes lie
+    /// there); the normals are the interpolated normals at the piece's corners.
+    ///
+    /// [`Texture::box_filter`]: crate::mesh::Texture::box_filter
+    /// [`Texture::texel_range`]: crate::mesh::Texture::texel_range
+    fn sample(&self, p: &Piece, inputs: Option<&mut Inputs>) -> (Vec4, Vec3, f64) {
+        let m = self.mesh;
+        let tri = m.triangles[p.tri as usize];
         let (area, centroid) = p.area_centroid();
-        let b = self.bary(p.tri, centroid).as_vec3();
         let [i0, i1, i2] = tri.v.map(|i| i as usize);
-        let m = &self.mesh;
-        let n = m.normals[i0] * b.x + m.normals[i1] * b.y + m.normals[i2] * b.z;
-        let n = if n.length_squared() > 1e-20 {
-            n.normalize()
-        } else {
-            self.normals[p.tri as usize].as_vec3()
-        };
-        let material = &m.materials[tri.material as usize];
-        let textured = material.texture.is_some() || material.alpha_texture.is_some();
-        let mut color = if textured {
-            let uv = m.uvs[i0] * b.x + m.uvs[i1] * b.y + m.uvs[i2] * b.z;
-            let [t0, t1, t2] = self.tris[p.tri as usize];
-            let tri_area = (t1 - t0).cross(t2 - t0).length() * 0.5;
-            let (u0, u1, u2) = (m.uvs[i0], m.uvs[i1], m.uvs[i2]);
-            let uv_area = ((u1 - u0).perp_dot(u2 - u0) * 0.5).abs() as f64;
-            let footprint = if tri_area > 0.0 {
-                (area / tri_area * uv_area).sqrt() as f32
+        let normal_at = |b: DVec3| {
+            let b = b.as_vec3();
+            let n = m.normals[i0] * b.x + m.normals[i1] * b.y + m.normals[i2] * b.z;
+            if n.length_squared() > 1e-20 {
+                n.normalize()
             } else {
-                0.0
-            };
-            m.sample_color(tri.material, uv, footprint)
-        } else {
-            material.base_color
+                self.normals[p.tri as usize].as_vec3()
+            }
         };
-        if let Some(vc) = &m.colors {
+        let n = normal_at(self.bary(p.tri, centroid));
+        let material = &m.materials[tri.material as usize];
+        let texture = material.texture.and_then(|i| m.textures.get(i as usize));
+        let alpha_texture = material
+            .alpha_texture
+            .and_then(|i| m.textures.get(i as usize));
+        let textured = texture.is_some() || alpha_texture.is_some();
+        let verts = p.verts();
+        let mut bary = [DVec3::ZERO; clip::MAX_VERTS];
+        if textured || inputs.is_some() {
+            for (b, v) in bary.iter_mut().zip(verts) {
+                *b = self.bary(p.tri, *v);
+            }
+        }
+        let bary = &bary[..verts.len()];
+        let mut uv = [DVec2::ZERO; clip::MAX_VERTS];
+        if textured {
+            let [u0, u1, u2] = [i0, i1, i2].map(|i| m.uvs[i].as_dvec2());
+            for (t, b) in uv.iter_mut().zip(bary) {
+                *t = u0 * b.x + u1 * b.y + u2 * b.z;
+            }
+        }
+        let uv = &uv[..verts.len()];
+        let mut color = material.base_color;
+        if let Some(t) = texture {
+            color *= t.box_filter(uv);
+        }
+        if let Some(t) = alpha_texture {
+            color.w *= t.box_filter(uv).w;
+        }
+        let vertex_color = |b: &DVec3| {
+            m.colors.as_ref().map(|vc| {
+                let b = b.as_vec3();
+                vc[i0] * b.x + vc[i1] * b.y + vc[i2] * b.z
+            })
+        };
+        if let Some(vc) = vertex_color(&self.bary(p.tri, centroid)) {
             // Vertex colours are linear in the triangle: the value at the piece's centroid is
             // their average over the piece, so they filter like texture colours.
-            color *= vc[i0] * b.x + vc[i1] * b.y + vc[i2] * b.z;
+            color *= vc;
+        }
+        if let Some(inputs) = inputs {
+            for b in bary {
+                let nv = normal_at(*b);
+                if inputs.normals.last() != Some(&nv) {
+                    inputs.normals.push(nv);
+                }
+            }
+            if self.uniform_color.is_none() {
+                let mut lo = material.base_color.truncate().max(Vec3::ZERO);
+                let mut hi = lo;
+                if let Some(t) = texture {
+                    let (a, b) = uv.iter().fold(
+                        (DVec2::splat(f64::INFINITY), DVec2::splat(f64::NEG_INFINITY)),
+                        |(a, b), t| (a.min(*t), b.max(*t)),
+                    );
+                    let (tl, th) = t.texel_range(a, b);
+                    lo *= tl.truncate();
+                    hi *= th.truncate();
+                }
+                if m.colors.is_some() {
+                    let (a, b) = bary
+                        .iter()
+                        .filter_map(vertex_color)
+                        .fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(a, b), c| {
+                            (a.min(c.truncate()), b.max(c.truncate()))
+                        });
+                    lo *= a.max(Vec3::ZERO);
+                    hi *= b.max(Vec3::ZERO);
+                }
+                inputs.color = Some(match inputs.color {
+                    None => (lo, hi),
+                    Some((l, h)) => (l.min(lo), h.max(hi)),
+                });
+            }
         }
         let alpha = match material.alpha_mode {
             AlphaMode::Opaque => 1.0,
@@ -333,7 +417,14 @@ impl Ctx<'_> {
                 }
                 None => (None, true, None),
             };
-            let samples: Vec<(Vec4, Vec3, f64)> = ps.iter().map(|p| self.sample(p)).collect();
+            // Only a child that may refine is attribute-tested.
+            let tested =
+                self.opts.attributes != AttributeKind::None && level + 1 < self.opts.levels;
+            let mut inputs = Inputs::default();
+            let samples: Vec<(Vec4, Vec3, f64)> = ps
+                .iter()
+                .map(|p| self.sample(p, tested.then_some(&mut inputs)))
+                .collect();
             let wsum: f64 = samples.iter().map(|s| s.2).sum();
             let (mut col, mut nrm) = (Vec4::ZERO, Vec3::ZERO);
             for (sc, sn, w) in &samples {
@@ -365,7 +456,7 @@ impl Ctx<'_> {
                 normal,
                 refine: refine_geometry && level + 1 < self.opts.levels,
                 geometry: refine_geometry && level + 1 < self.opts.levels,
-                samples: samples.iter().map(|(sc, sn, _)| (*sc, *sn)).collect(),
+                inputs,
             });
         }
         kids
@@ -373,8 +464,11 @@ impl Ctx<'_> {
 
     /// Attribute refinement of the children of sibling voxels at `level` (`groups[i]` = the
     /// children of the sibling of rank i, in rank order): every child whose *stored* value —
-    /// encoded exactly as the tree stores it — differs from one of its input samples by more
-    /// than the tolerances refines. DXT encodes the siblings' children as one texel stream in
+    /// encoded exactly as the tree stores it — differs from any input value inside it by more
+    /// than the tolerances refines (paper §7.3): a colour channel whose range over every texel
+    /// of the child's pieces ([`Inputs::color`], in sRGB steps as the tolerance is measured)
+    /// reaches beyond the stored value by more than `color_error`, or a normal at a piece's
+    /// corner farther than `normal_error` from the stored normal. DXT encodes the siblings' children as one texel stream in
     /// blocks of 16 ([`group_blocks`]) from the same quantised colours and normals as
     /// [`encode_dxt`], so the blocks tested are the blocks stored. Children of the deepest
     /// level cannot refine.
@@ -383,7 +477,7 @@ impl Ctx<'_> {
         let open = groups.iter().any(|kids| kids.iter().any(|k| !k.refine));
         if self.opts.attributes == AttributeKind::None || last || !open {
             for k in groups.iter_mut().flat_map(|kids| kids.iter_mut()) {
-                k.samples = Vec::new();
+                k.inputs = Inputs::default();
             }
             return;
         }
@@ -415,7 +509,7 @@ impl Ctx<'_> {
             .flat_map(|kids| kids.iter_mut())
             .enumerate()
         {
-            let samples = std::mem::take(&mut k.samples);
+            let inputs = std::mem::take(&mut k.inputs);
             if k.refine {
                 continue;
             }
@@ -426,14 +520,19 @@ impl Ctx<'_> {
                 ),
                 None => quantised(k),
             };
-            k.refine = samples.iter().any(|(sc, sn)| {
-                let color_bad = self.uniform_color.is_none()
-                    && [sc.x, sc.y, sc.z].iter().zip(&dc).any(|(a, b)| {
-                        (crate::srgb::encode(*a) as f32 - *b as f32).abs() / 255.0
-                            > self.opts.color_error
-                    });
-                color_bad || (*sn - dn).length() > self.opts.normal_error
+            let color_bad = inputs.color.is_some_and(|(lo, hi)| {
+                (0..3).any(|i| {
+                    let (lo, hi) = (crate::srgb::encode(lo[i]), crate::srgb::encode(hi[i]));
+                    let d = dc[i] as f32;
+                    (hi as f32 - d) / 255.0 > self.opts.color_error
+                        || (d - lo as f32) / 255.0 > self.opts.color_error
+                })
             });
+            k.refine = color_bad
+                || inputs
+                    .normals
+                    .iter()
+                    .any(|n| (*n - dn).length() > self.opts.normal_error);
         }
     }
 

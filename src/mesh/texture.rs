@@ -13,7 +13,7 @@
 //! makes [`Texture::sample_range`] conservative. Sampling scales UVs by each level's own size, as
 //! GPUs do, which misaligns odd-sized levels by up to half a texel.
 
-use glam::{Vec2, Vec4};
+use glam::{DVec2, Vec2, Vec4};
 use rayon::prelude::*;
 use std::fmt;
 use std::path::Path;
@@ -330,6 +330,112 @@ impl Texture {
         (self.decode(mn), self.decode(mx))
     }
 
+    /// Conservative linear `(min, max)` per channel of the level-0 texels whose cells the UV
+    /// rectangle `uv_min..uv_max` (corners in any order) overlaps, wrap modes applied: the
+    /// texels a box filter over any polygon inside the rectangle reads ([`Texture::box_filter`]
+    /// reads their averages, which lie inside this range), without the bilinear neighbours
+    /// that [`Texture::sample_range`] adds. A cell that the rectangle enters by at most
+    /// [`EDGE_TEXELS`] does not count. Non-finite input gives the range of the whole texture.
+    pub fn texel_range(&self, uv_min: DVec2, uv_max: DVec2) -> (Vec4, Vec4) {
+        if !(uv_min.is_finite() && uv_max.is_finite()) {
+            return self.sample_range(Vec2::NAN, Vec2::NAN);
+        }
+        let lo = uv_min.min(uv_max);
+        let hi = uv_min.max(uv_max);
+        let xs = axis_cells(lo.x, hi.x, self.width, self.wrap_s);
+        let ys = axis_cells(lo.y, hi.y, self.height, self.wrap_t);
+        let mut mn = [255u8; 4];
+        let mut mx = [0u8; 4];
+        for &(xa, xb) in xs.iter().flatten() {
+            for &(ya, yb) in ys.iter().flatten() {
+                let (a, b) = self.block_range(xa, xb, ya, yb);
+                mn = min4(mn, a);
+                mx = max4(mx, b);
+            }
+        }
+        (self.decode(mn), self.decode(mx))
+    }
+
+    /// The box filter of the texture over the convex UV polygon `poly`: the area-weighted
+    /// average in linear RGBA of the texture inside it. Read from the finest mip level on which
+    /// the polygon spans at most [`BOX_CELLS`] texels: each texel of that level (the exact
+    /// average of the level-0 texels it covers) weighs by the part of the polygon inside it,
+    /// so the error is confined to the level's texels that the polygon's edges cross. A polygon
+    /// without area (a point, a line) reads the texel of its mean point; wrap modes apply per
+    /// texel (on non-power-of-two sizes, a wrapped texel of a coarse level is the one holding
+    /// the wrapped centre of the unwrapped one). Non-finite coordinates sample `(0, 0)`.
+    pub fn box_filter(&self, poly: &[DVec2]) -> Vec4 {
+        let size = DVec2::new(self.width as f64, self.height as f64);
+        let mut pts = [DVec2::ZERO; POLY_MAX];
+        let n = poly.len().min(POLY_MAX);
+        for (q, p) in pts.iter_mut().zip(poly) {
+            *q = *p * size;
+        }
+        let pts = &pts[..n];
+        if n == 0 || pts.iter().any(|p| !p.is_finite()) {
+            return self.decode(self.levels[0].avg[0]);
+        }
+        let (lo, hi) = pts.iter().fold(
+            (DVec2::splat(f64::INFINITY), DVec2::splat(f64::NEG_INFINITY)),
+            |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+        );
+        let extent = (hi - lo).max_element();
+        let last = self.levels.len() - 1;
+        let mut level = 0;
+        while level < last && extent > BOX_CELLS * (1u64 << level) as f64 {
+            level += 1;
+        }
+        let scale = 1.0 / (1u64 << level) as f64;
+        if extent * scale > 4.0 * BOX_CELLS {
+            // Many repeats of the whole texture (the last level is one texel): its average.
+            return self.decode(self.levels[last].avg[0]);
+        }
+        let at = |cx: i64, cy: i64| -> Vec4 {
+            let half = (1i64 << level) / 2;
+            let unwrapped = |c: i64| c.wrapping_shl(level as u32).wrapping_add(half);
+            let x = self.wrap_s.apply(unwrapped(cx), self.width as i64) >> level;
+            let y = self.wrap_t.apply(unwrapped(cy), self.height as i64) >> level;
+            let l = &self.levels[level];
+            let i = (y.min(l.h as i64 - 1) * l.w as i64 + x.min(l.w as i64 - 1)) as usize;
+            self.decode(l.avg[i])
+        };
+        let mut cell = [DVec2::ZERO; POLY_MAX];
+        for (c, p) in cell.iter_mut().zip(pts) {
+            *c = *p * scale;
+        }
+        let cell = &cell[..n];
+        let (clo, chi) = (lo * scale, hi * scale);
+        let (x0, x1) = (clo.x.floor() as i64, chi.x.floor() as i64);
+        let (y0, y1) = (clo.y.floor() as i64, chi.y.floor() as i64);
+        if x0 == x1 && y0 == y1 {
+            return at(x0, y0);
+        }
+        let mut sum = Vec4::ZERO;
+        let mut total = 0.0;
+        for cy in y0..=y1 {
+            let row = clip_poly(cell, 1, cy as f64, 1.0);
+            let row = clip_poly(&row.0[..row.1], 1, cy as f64 + 1.0, -1.0);
+            if row.1 < 3 {
+                continue;
+            }
+            for cx in x0..=x1 {
+                let p = clip_poly(&row.0[..row.1], 0, cx as f64, 1.0);
+                let p = clip_poly(&p.0[..p.1], 0, cx as f64 + 1.0, -1.0);
+                let a = poly_area(&p.0[..p.1]);
+                if a > 0.0 {
+                    sum += at(cx, cy) * a as f32;
+                    total += a;
+                }
+            }
+        }
+        if total > 1e-12 * (extent * scale).max(1.0) {
+            sum / total as f32
+        } else {
+            let mean = cell.iter().copied().sum::<DVec2>() / n as f64;
+            at(mean.x.floor() as i64, mean.y.floor() as i64)
+        }
+    }
+
     /// Min/max over level-0 texels `[xa, xb] x [ya, yb]` (inclusive, in range), read from the
     /// coarsest mip where the rectangle spans at most 4x4 texels.
     fn block_range(&self, xa: u32, xb: u32, ya: u32, yb: u32) -> ([u8; 4], [u8; 4]) {
@@ -362,6 +468,22 @@ fn axis_intervals(lo: f32, hi: f32, n: u32, wrap: Wrap) -> [Option<(u32, u32)>; 
     let nf = n as f64;
     let a = (lo as f64 * nf - 0.5).floor();
     let b = (hi as f64 * nf - 0.5).floor() + 1.0;
+    wrap_interval(a, b, n, wrap)
+}
+
+/// The level-0 texel index intervals (at most two) whose cells `[i, i + 1)` the coordinates
+/// `[lo, hi]` (UV units) on an axis of `n` texels overlap by more than [`EDGE_TEXELS`].
+fn axis_cells(lo: f64, hi: f64, n: u32, wrap: Wrap) -> [Option<(u32, u32)>; 2] {
+    let nf = n as f64;
+    let a = (lo * nf + EDGE_TEXELS).floor();
+    let b = ((hi * nf - EDGE_TEXELS).ceil() - 1.0).max(a);
+    wrap_interval(a, b, n, wrap)
+}
+
+/// The texel intervals (at most two, in `0..n`) that the unwrapped texel indices `a..=b`
+/// (integers as `f64`) map to under `wrap`.
+fn wrap_interval(a: f64, b: f64, n: u32, wrap: Wrap) -> [Option<(u32, u32)>; 2] {
+    let nf = n as f64;
     let full = [Some((0, n - 1)), None];
     let n = n as i64;
     let (ai, bi) = (a as i64, b as i64);
@@ -393,6 +515,54 @@ fn axis_intervals(lo: f32, hi: f32, n: u32, wrap: Wrap) -> [Option<(u32, u32)>; 
             }
         }
     }
+}
+
+/// How far (in texels) a footprint may enter a texel's cell without reading it in
+/// [`Texture::texel_range`]: the clipper widens each piece by a relative 1e-9 of its voxel, a
+/// sliver that holds no surface, and a voxel face that falls on a texel edge must not read the
+/// texel beyond.
+pub const EDGE_TEXELS: f64 = 1e-6;
+
+/// [`Texture::box_filter`] reads the finest mip level on which the polygon's UV extent is at
+/// most this many texels.
+pub const BOX_CELLS: f64 = 4.0;
+
+/// Most vertices of a polygon that [`Texture::box_filter`] takes (a triangle clipped to a cube
+/// has at most 9), plus the four a texel's cell may add.
+const POLY_MAX: usize = 16;
+
+/// The part of the convex polygon `p` with `sign * (v[axis] - at) >= 0` (Sutherland-Hodgman).
+fn clip_poly(p: &[DVec2], axis: usize, at: f64, sign: f64) -> ([DVec2; POLY_MAX], usize) {
+    let mut out = [DVec2::ZERO; POLY_MAX];
+    let mut n = 0;
+    let mut push = |v: DVec2| {
+        if n < POLY_MAX {
+            out[n] = v;
+            n += 1;
+        }
+    };
+    for i in 0..p.len() {
+        let (a, b) = (p[i], p[(i + 1) % p.len()]);
+        let (da, db) = (sign * (a[axis] - at), sign * (b[axis] - at));
+        if da >= 0.0 {
+            push(a);
+        }
+        if (da >= 0.0) != (db >= 0.0) {
+            let mut v = a + (b - a) * (da / (da - db));
+            v[axis] = at;
+            push(v);
+        }
+    }
+    (out, n)
+}
+
+/// Area of a polygon (shoelace, absolute).
+fn poly_area(p: &[DVec2]) -> f64 {
+    let mut a = 0.0;
+    for i in 0..p.len() {
+        a += p[i].perp_dot(p[(i + 1) % p.len()]);
+    }
+    (a * 0.5).abs()
 }
 
 type Row = (Vec<[u8; 4]>, Vec<[u8; 4]>, Vec<[u8; 4]>, Vec<Vec4>);

@@ -180,3 +180,144 @@ fn srgb_texels_decode_bit_exactly() {
         assert_eq!(avg.w.to_bits(), (b as f32 / 255.0).to_bits());
     }
 }
+
+/// The level-0 texels whose cells `[x, x + 1) x [y, y + 1)` (texel units) the rectangle
+/// `lo..hi` (UV) enters by more than `EDGE_TEXELS` along both axes, wrapped.
+fn brute_cells(t: &Texture, lo: glam::DVec2, hi: glam::DVec2) -> Vec<(u32, u32)> {
+    let m = crate::mesh::texture::EDGE_TEXELS;
+    let axis = |lo: f64, hi: f64, n: u32, wrap: Wrap| -> Vec<u32> {
+        let (a, b) = (lo * n as f64, hi * n as f64);
+        let cells = (a.floor() as i64..=b.floor() as i64)
+            .filter(|&i| b - m > i as f64 && a + m < (i + 1) as f64)
+            .collect::<Vec<_>>();
+        // A footprint thinner than the margin still reads the texel it lies in.
+        let cells = if cells.is_empty() {
+            vec![(a + m).floor() as i64]
+        } else {
+            cells
+        };
+        cells
+            .into_iter()
+            .map(|i| wrap.apply(i, n as i64) as u32)
+            .collect()
+    };
+    let xs = axis(lo.x, hi.x, t.width, t.wrap_s);
+    let ys = axis(lo.y, hi.y, t.height, t.wrap_t);
+    ys.iter()
+        .flat_map(|&y| xs.iter().map(move |&x| (x, y)))
+        .collect()
+}
+
+#[test]
+fn texel_range_holds_the_covered_texels_and_not_their_neighbours() {
+    use glam::DVec2;
+    let mut rng = Rng(0x51ce_7e11);
+    for (w, h) in [(37u32, 19u32), (16, 16), (1, 7), (64, 3)] {
+        let px: Vec<u8> = (0..w * h * 4).map(|_| rng.next() as u8).collect();
+        for wrap in [Wrap::Repeat, Wrap::MirroredRepeat, Wrap::ClampToEdge] {
+            let t = Texture::from_rgba8(w, h, &px, true, wrap, wrap).unwrap();
+            for _ in 0..300 {
+                let size = if rng.index(3) == 0 { 1.5 } else { 0.1 };
+                let a = DVec2::new(rng.unit() as f64 * 4.0 - 2.0, rng.unit() as f64 * 4.0 - 2.0);
+                let b = a + DVec2::new(rng.unit() as f64, rng.unit() as f64) * size;
+                let (mn, mx) = t.texel_range(a, b);
+                assert_eq!(t.texel_range(b, a), (mn, mx));
+                for (x, y) in brute_cells(&t, a, b) {
+                    let v = t.texel(0, x, y).0;
+                    assert!(
+                        mn.cmple(v).all() && mx.cmpge(v).all(),
+                        "{w}x{h} {wrap:?}: {a}..{b}: texel ({x}, {y}) = {v} outside {mn}..{mx}"
+                    );
+                }
+            }
+        }
+    }
+    // A footprint that ends exactly on a texel edge (or within the margin beyond it) does not
+    // read the next texel; one that enters it does.
+    let px = [[10, 10, 10, 255], [200, 200, 200, 255]];
+    let t = linear_texture(2, 1, &px, Wrap::ClampToEdge);
+    let r = |hi: f64| t.texel_range(DVec2::new(0.1, 0.5), DVec2::new(hi, 0.5)).1.x;
+    assert_eq!(r(0.5), 10.0 / 255.0);
+    assert_eq!(r(0.5 + 1e-7), 10.0 / 255.0);
+    assert_eq!(r(0.5 + 1e-3), 200.0 / 255.0);
+}
+
+/// The box filter against a brute-force area integral over level-0 texels (each texel's cell
+/// cut into a fine grid of sample points inside the polygon).
+#[test]
+fn box_filter_is_the_area_average_over_the_polygon() {
+    use glam::DVec2;
+    let mut rng = Rng(0xb0c5_f117);
+    let (w, h) = (32u32, 32u32);
+    let px: Vec<[u8; 4]> = (0..w * h)
+        .map(|_| {
+            let v = rng.next();
+            [v as u8, (v >> 8) as u8, (v >> 16) as u8, 255]
+        })
+        .collect();
+    let t = linear_texture(w, h, &px, Wrap::Repeat);
+    let inside = |poly: &[DVec2], p: DVec2| {
+        (0..poly.len()).all(|i| (poly[(i + 1) % poly.len()] - poly[i]).perp_dot(p - poly[i]) >= 0.0)
+    };
+    for _ in 0..60 {
+        // A counter-clockwise triangle of up to 3 texels (level 0 is read exactly).
+        let c = DVec2::new(rng.unit() as f64, rng.unit() as f64);
+        let mut poly: Vec<DVec2> = (0..3)
+            .map(|i| {
+                let a = (i as f64 + rng.unit() as f64 * 0.5) * std::f64::consts::TAU / 3.0;
+                c + DVec2::new(a.cos(), a.sin()) * (0.3 + rng.unit() as f64) * 1.2 / w as f64
+            })
+            .collect();
+        if (poly[1] - poly[0]).perp_dot(poly[2] - poly[0]) < 0.0 {
+            poly.swap(1, 2);
+        }
+        let f = t.box_filter(&poly);
+        let (mut sum, mut n) = (Vec4::ZERO, 0.0);
+        let k = 128;
+        for y in -2 * k..2 * k {
+            for x in -2 * k..2 * k {
+                let p = c + DVec2::new(x as f64 + 0.5, y as f64 + 0.5) / (k as f64 * w as f64);
+                if inside(&poly, p) {
+                    let (tx, ty) = (
+                        (p.x * w as f64).floor() as i64,
+                        (p.y * h as f64).floor() as i64,
+                    );
+                    let (tx, ty) = (
+                        tx.rem_euclid(w as i64) as u32,
+                        ty.rem_euclid(h as i64) as u32,
+                    );
+                    sum += t.texel(0, tx, ty).0;
+                    n += 1.0;
+                }
+            }
+        }
+        let brute = sum / n;
+        assert!(
+            (f - brute).abs().max_element() < 0.004,
+            "box filter {f} against brute force {brute}"
+        );
+        // Inside the texels' range.
+        let (lo, hi) = poly
+            .iter()
+            .fold((DVec2::INFINITY, DVec2::NEG_INFINITY), |(a, b), p| {
+                (a.min(*p), b.max(*p))
+            });
+        let (mn, mx) = t.texel_range(lo, hi);
+        assert!((f + 1e-5).cmpge(mn).all() && (f - 1e-5).cmple(mx).all());
+    }
+    // A polygon inside one texel reads it; one spanning the whole texture many times over
+    // reads the texture's average.
+    let one = [
+        DVec2::new(3.2, 5.1) / 32.0,
+        DVec2::new(3.9, 5.2) / 32.0,
+        DVec2::new(3.5, 5.9) / 32.0,
+    ];
+    assert_eq!(t.box_filter(&one), t.texel(0, 3, 5).0);
+    let all = [
+        DVec2::new(0.0, 0.0),
+        DVec2::new(40.0, 0.0),
+        DVec2::new(0.0, 40.0),
+    ];
+    let top = t.level_count() - 1;
+    assert_eq!(t.box_filter(&all), t.texel(top, 0, 0).0);
+}
