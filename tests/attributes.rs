@@ -58,12 +58,12 @@ fn mesh(
     m
 }
 
-/// The unit square in the XY plane (z = 0) as two triangles, UV `(0, 0)..uv_max`.
-fn quad(uv_max: Vec2) -> Vec<[(DVec3, Vec2, Vec4); 3]> {
+/// The unit square in the XY plane (z = 0) as two triangles, UV `uv_min..uv_max`.
+fn quad(uv_min: Vec2, uv_max: Vec2) -> Vec<[(DVec3, Vec2, Vec4); 3]> {
     let p = |x: f64, y: f64| {
         (
             DVec3::new(x, y, 0.0),
-            Vec2::new(x as f32, y as f32) * uv_max,
+            uv_min + Vec2::new(x as f32, y as f32) * (uv_max - uv_min),
             Vec4::ONE,
         )
     };
@@ -149,17 +149,17 @@ fn quad_flip(m: &Mesh, b: &build::Built, w: u32) -> f64 {
 /// - before (one mip sample per piece, at its centroid, as the only input value):
 ///   0.1470 and 0.3014, 136 voxels, leaves `[4, 12, 12, 12, 12, 12, 12, 12, 16]`: a few voxels
 ///   per level along the quad's border, the squares and lines averaged away;
-/// - after (every texel of every piece against the encoded colour, box filter per piece):
-///   0.0338 and 0.0489, 187,664 voxels, leaves `[0, 0, 0, 0, 162, 2714, 8602, 14072, 115200]`.
-///   What is left is the triangles' bilinear magnification against the voxels' box filter at
-///   the lines.
+/// - after (the texture's range over every piece against the encoded colour, box filter of
+///   the texture's bilinear reconstruction per piece): 0.0294 and 0.0446, 271,016 voxels,
+///   leaves `[0, 0, 0, 0, 0, 2048, 10240, 12800, 178176]`. What is left is the colour tolerance
+///   (16 steps) and the deepest leaves, which cannot refine.
 ///
-/// Raw attributes: with DXT the deepest leaves, which straddle texel edges and cannot refine,
-/// keep the block codec's error on top (before 0.1469 and 0.3015, after 0.0624 and 0.0807).
+/// Raw attributes: with DXT those deepest leaves keep the block codec's error on top (before
+/// 0.1469 and 0.3015, after 0.0448 and 0.0603).
 #[test]
 fn a_textured_quad_refines_until_it_reproduces_the_texture() {
     let m = mesh(
-        &quad(Vec2::ONE),
+        &quad(Vec2::ZERO, Vec2::ONE),
         Material::default(),
         Some(lined_checker()),
         false,
@@ -188,12 +188,12 @@ fn a_textured_quad_refines_until_it_reproduces_the_texture() {
         flips.push(flip);
     }
     assert!(
-        flips[0] <= 0.045,
+        flips[0] <= 0.04,
         "FLIP mean {:.4} against the triangles",
         flips[0]
     );
     assert!(
-        flips[1] <= 0.075,
+        flips[1] <= 0.055,
         "DXT: FLIP mean {:.4} against the triangles",
         flips[1]
     );
@@ -201,8 +201,9 @@ fn a_textured_quad_refines_until_it_reproduces_the_texture() {
 
 /// A texture that is constant over the quad (it varies elsewhere, so the mesh has no one
 /// colour) refines nothing: the tree is the one of the same quad in a flat colour, whose
-/// geometry alone decides the levels. The quad's UVs end exactly on the last constant texel's
-/// edge: the texel beyond (which a bilinear footprint would touch) is not inside the quad.
+/// geometry alone decides the levels. The quad's UVs span exactly the centres of the constant
+/// texels: the texels beyond (which a footprint of whole texels would touch; the first one
+/// wraps to the last column) have no weight there.
 #[test]
 fn texels_constant_over_the_surface_do_not_refine() {
     let tex = texture(64, 64, |x, y| {
@@ -217,13 +218,18 @@ fn texels_constant_over_the_surface_do_not_refine() {
         }
     });
     let textured = mesh(
-        &quad(Vec2::new(0.5, 1.0)),
+        &quad(Vec2::new(0.5 / 64.0, 0.0), Vec2::new(31.5 / 64.0, 1.0)),
         Material::default(),
         Some(tex),
         false,
     );
     assert!(build::uniform_color(&textured).is_none());
-    let flat = mesh(&quad(Vec2::new(0.5, 1.0)), Material::default(), None, false);
+    let flat = mesh(
+        &quad(Vec2::new(0.5 / 64.0, 0.0), Vec2::new(31.5 / 64.0, 1.0)),
+        Material::default(),
+        None,
+        false,
+    );
     let opts = BuildOptions {
         levels: 9,
         color_error: 1.0 / 255.0,
@@ -282,99 +288,47 @@ fn bary(t: [DVec3; 3], p: DVec3) -> DVec3 {
     DVec3::new(1.0 - v - w, v, w)
 }
 
-/// Whether the convex polygon `poly` (texel units) reaches more than `margin` into the texel
-/// cell `[x, x + 1] x [y, y + 1]` along both axes (clipped to the cell shrunk by the margin,
-/// something with area is left).
-fn enters_cell(poly: &[DVec2], x: f64, y: f64, margin: f64) -> bool {
-    let mut p: Vec<DVec2> = poly.to_vec();
-    for (axis, at, sign) in [
-        (0, x + margin, 1.0),
-        (0, x + 1.0 - margin, -1.0),
-        (1, y + margin, 1.0),
-        (1, y + 1.0 - margin, -1.0),
-    ] {
-        let mut out = Vec::new();
-        for i in 0..p.len() {
-            let (a, b) = (p[i], p[(i + 1) % p.len()]);
-            let (da, db) = (sign * (a[axis] - at), sign * (b[axis] - at));
-            if da >= 0.0 {
-                out.push(a);
-            }
-            if (da >= 0.0) != (db >= 0.0) {
-                out.push(a + (b - a) * (da / (da - db)));
-            }
-        }
-        p = out;
-    }
-    let area: f64 = (0..p.len())
-        .map(|i| p[i].perp_dot(p[(i + 1) % p.len()]))
-        .sum();
-    area.abs() > 0.0
-}
-
-/// Brute force over the level-0 texels: the linear RGB range of the colour (base colour ×
-/// texel × vertex colour) over `piece` of triangle `tri` of `m` (unit-cube corners `t`), and the
-/// interpolated normals at its corners.
-fn piece_inputs(m: &Mesh, t: [DVec3; 3], piece: &Piece) -> (Option<(Vec3, Vec3)>, Vec<Vec3>) {
+/// The input values on `piece` of triangle `tri` of `m` (unit-cube corners `t`) at points
+/// spread over it (corners, points along the edges, points inside): the colour (base colour ×
+/// the texture as the triangles show it magnified, `sample(uv, 0.0)`, × vertex colour, linear
+/// RGB) and the interpolated unit normal.
+fn piece_inputs(m: &Mesh, t: [DVec3; 3], piece: &Piece) -> Vec<(Vec3, Vec3)> {
     let tri = m.triangles[piece.tri as usize];
     let mat = &m.materials[tri.material as usize];
-    let bs: Vec<DVec3> = piece.verts().iter().map(|v| bary(t, *v)).collect();
-    let at2 = |b: &DVec3| {
-        let [a, c, d] = tri.v.map(|i| m.uvs[i as usize].as_dvec2());
-        a * b.x + c * b.y + d * b.z
-    };
-    let normals = bs
-        .iter()
-        .map(|b| {
-            let b = b.as_vec3();
-            let [a, c, d] = tri.v.map(|i| m.normals[i as usize]);
-            (a * b.x + c * b.y + d * b.z).normalize()
-        })
-        .collect();
-    let base = mat.base_color.truncate();
-    let (mut lo, mut hi) = (base, base);
-    if let Some(tex) = mat.texture.map(|i| &m.textures[i as usize]) {
-        let size = DVec2::new(tex.width as f64, tex.height as f64);
-        let poly: Vec<DVec2> = bs.iter().map(|b| at2(b) * size).collect();
-        let (a, b) = poly
-            .iter()
-            .fold((DVec2::INFINITY, DVec2::NEG_INFINITY), |(a, b), p| {
-                (a.min(*p), b.max(*p))
-            });
-        let (mut tl, mut th) = (Vec3::INFINITY, Vec3::NEG_INFINITY);
-        for y in a.y.floor() as i64..=b.y.floor() as i64 {
-            for x in a.x.floor() as i64..=b.x.floor() as i64 {
-                if enters_cell(&poly, x as f64, y as f64, 1e-6) {
-                    let (tx, ty) = (
-                        x.rem_euclid(tex.width as i64),
-                        y.rem_euclid(tex.height as i64),
-                    );
-                    let c = tex.texel(0, tx as u32, ty as u32).0.truncate();
-                    tl = tl.min(c);
-                    th = th.max(c);
-                }
+    let v = piece.verts();
+    let c = v.iter().copied().sum::<DVec3>() / v.len() as f64;
+    let mut points = Vec::new();
+    for i in 0..v.len() {
+        let (a, b) = (v[i], v[(i + 1) % v.len()]);
+        for k in 0..8 {
+            let e = a + (b - a) * (k as f64 / 8.0);
+            for f in [0.0, 0.3, 0.7] {
+                points.push(e + (c - e) * f);
             }
         }
-        if !tl.x.is_finite() {
-            // A sliver thinner than the margin: it covers no texel.
-            return (None, normals);
-        }
-        lo *= tl;
-        hi *= th;
     }
-    if let Some(vc) = &m.colors {
-        let (a, b) = bs
-            .iter()
-            .fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(a, b), bc| {
-                let bc = bc.as_vec3();
+    points.push(c);
+    points
+        .iter()
+        .map(|p| {
+            let b = bary(t, *p);
+            let uv = {
+                let [a, c, d] = tri.v.map(|i| m.uvs[i as usize].as_dvec2());
+                a * b.x + c * b.y + d * b.z
+            };
+            let b = b.as_vec3();
+            let mut color = mat.base_color.truncate();
+            if let Some(tex) = mat.texture.map(|i| &m.textures[i as usize]) {
+                color *= tex.sample(uv.as_vec2(), 0.0).truncate();
+            }
+            if let Some(vc) = &m.colors {
                 let [p, q, r] = tri.v.map(|i| vc[i as usize]);
-                let c = (p * bc.x + q * bc.y + r * bc.z).truncate();
-                (a.min(c), b.max(c))
-            });
-        lo *= a;
-        hi *= b;
-    }
-    (Some((lo, hi)), normals)
+                color *= (p * b.x + q * b.y + r * b.z).truncate();
+            }
+            let [a, c, d] = tri.v.map(|i| m.normals[i as usize]);
+            (color, (a * b.x + c * b.y + d * b.z).normalize())
+        })
+        .collect()
 }
 
 /// A random textured scene: a few triangles across the unit cube with a random texture of
@@ -426,10 +380,10 @@ fn random_scene(rng: &mut Rng) -> Mesh {
 }
 
 /// Property: every leaf voxel above the deepest level holds, as decoded from the file, a
-/// colour within `--color-error` of every input colour inside it (every texel of every piece,
-/// found by brute force over the texels, times base and vertex colours) and a normal within
-/// `--normal-error` of the normals at its pieces' corners: the builder's ranges are
-/// conservative and its refinement test is the paper's.
+/// colour within `--color-error` of every input colour inside it (the texture as the triangles
+/// show it, times base and vertex colours, at points all over each of its pieces, clipped here
+/// to the leaf's exact cube) and a normal within `--normal-error` of the normals there: the
+/// builder's ranges are conservative and its refinement test is the paper's.
 #[test]
 fn every_leaf_holds_its_inputs_within_the_tolerances() {
     let mut rng = Rng(0x7e57_c0de);
@@ -479,24 +433,19 @@ fn every_leaf_holds_its_inputs_within_the_tolerances() {
                 if piece.area_centroid().0 <= 0.0 {
                     continue;
                 }
-                let (range, normals) = piece_inputs(&m, *t, &piece);
-                for (ch_i, (cl, ch)) in range.iter().flat_map(|r| (0..3).map(move |i| (i, *r))) {
-                    let (a, z) = (
-                        esvo::srgb::encode(cl[ch_i]) as f32,
-                        esvo::srgb::encode(ch[ch_i]) as f32,
-                    );
-                    let d = dc[ch_i] as f32;
+                for (color, n) in piece_inputs(&m, *t, &piece) {
+                    // One step of slack: the builder bounds these values in f64 UVs, the
+                    // samples here round them to f32.
+                    let enc = color.to_array().map(esvo::srgb::encode);
+                    for i in 0..3 {
+                        assert!(
+                            enc[i].abs_diff(dc[i]) as f32 <= opts.color_error * 255.0 + 1.0,
+                            "{opts:?}: leaf L{level} {xyz:?} stores {dc:?}, its surface has {enc:?}"
+                        );
+                    }
                     assert!(
-                        (z - d) / 255.0 <= opts.color_error && (d - a) / 255.0 <= opts.color_error,
-                        "{opts:?}: leaf L{level} {xyz:?} stores {dc:?}, its texels span {:?}..{:?}",
-                        cl.to_array().map(esvo::srgb::encode),
-                        ch.to_array().map(esvo::srgb::encode),
-                    );
-                }
-                for n in normals {
-                    assert!(
-                        (n - dn).length() <= opts.normal_error + 1e-5,
-                        "{opts:?}: leaf L{level} {xyz:?} stores normal {dn}, a corner has {n}"
+                        (n - dn).length() <= opts.normal_error + 1e-4,
+                        "{opts:?}: leaf L{level} {xyz:?} stores normal {dn}, its surface has {n}"
                     );
                 }
                 checked += 1;

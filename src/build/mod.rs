@@ -5,7 +5,7 @@
 //! normal (area- and alpha-weighted box filter over the pieces, the texture filtered over each
 //! piece's UV polygon) and, with contours, a slab ([`shaper`]). A child is refined further
 //! while its geometry (with contours) or its *encoded* attributes are outside the tolerances
-//! of any input value inside it (every texel of its pieces, by min/max mips; the normals at the
+//! of any input value inside it (the texture over every piece, exactly or by min/max mips; the normals at the
 //! pieces' corners), up to `levels`: the attribute test encodes exactly what is stored (DXT: the children of a group of sibling voxels packed into
 //! blocks of 16 texels, as the tree stores them), so every voxel that stops refining keeps its
 //! tolerances. A mesh with one colour everywhere ([`uniform_color`]) never refines on colour and
@@ -218,19 +218,19 @@ impl Ctx<'_> {
     /// bounds of its input values added to them.
     ///
     /// The colour is the box filter of the material over the piece: base colour times the
-    /// texture's area-weighted average over the piece's UV polygon ([`Texture::box_filter`],
-    /// read at the mip level where the polygon spans a few texels), times the vertex colours'
-    /// average (their value at the centroid, as they are linear over the triangle). The normal
+    /// area-weighted average of the texture's bilinear reconstruction (the surface that the
+    /// triangles show) over the piece's UV polygon ([`Texture::box_filter`], on the mip level
+    /// where the polygon spans a few texels), times the vertex colours' average (their value at the centroid, as they are linear over the triangle). The normal
     /// is the interpolated vertex normal's average (at the centroid). The weight is the area
     /// times the colour's alpha (0 or 1 for alpha masks).
     ///
-    /// The bounds are conservative: the colour's range is the base colour times the range of
-    /// every texel the piece's UV rectangle covers ([`Texture::texel_range`]) times the range
+    /// The bounds are conservative: the colour's range is the base colour times the texture's
+    /// range over the piece's UV rectangle ([`Texture::bilinear_range`]) times the range
     /// of the vertex colours at the piece's corners (they vary linearly, so their extremes lie
     /// there); the normals are the interpolated normals at the piece's corners.
     ///
     /// [`Texture::box_filter`]: crate::mesh::Texture::box_filter
-    /// [`Texture::texel_range`]: crate::mesh::Texture::texel_range
+    /// [`Texture::bilinear_range`]: crate::mesh::Texture::bilinear_range
     fn sample(&self, p: &Piece, inputs: Option<&mut Inputs>) -> (Vec4, Vec3, f64) {
         let m = self.mesh;
         let tri = m.triangles[p.tri as usize];
@@ -301,7 +301,7 @@ impl Ctx<'_> {
                         (DVec2::splat(f64::INFINITY), DVec2::splat(f64::NEG_INFINITY)),
                         |(a, b), t| (a.min(*t), b.max(*t)),
                     );
-                    let (tl, th) = t.texel_range(a, b);
+                    let (tl, th) = t.bilinear_range(a, b);
                     lo *= tl.truncate();
                     hi *= th.truncate();
                 }

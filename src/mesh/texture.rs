@@ -330,54 +330,86 @@ impl Texture {
         (self.decode(mn), self.decode(mx))
     }
 
-    /// Conservative linear `(min, max)` per channel of the level-0 texels whose cells the UV
-    /// rectangle `uv_min..uv_max` (corners in any order) overlaps, wrap modes applied: the
-    /// texels a box filter over any polygon inside the rectangle reads ([`Texture::box_filter`]
-    /// reads their averages, which lie inside this range), without the bilinear neighbours
-    /// that [`Texture::sample_range`] adds. A cell that the rectangle enters by at most
-    /// [`EDGE_TEXELS`] does not count. Non-finite input gives the range of the whole texture.
-    pub fn texel_range(&self, uv_min: DVec2, uv_max: DVec2) -> (Vec4, Vec4) {
+    /// Conservative linear `(min, max)` per channel of the texture's values over the UV
+    /// rectangle `uv_min..uv_max` (corners in any order): of `sample(uv, 0.0)`, the bilinear
+    /// reconstruction of the image that a magnified surface shows, for every `uv` inside. A
+    /// rectangle of at most [`RANGE_CELLS`] texels per side is exact: bilinear interpolation is
+    /// linear along each axis, so on the part of the rectangle between four texel centres its
+    /// extremes are at that part's corners. A larger one reads the min/max mips
+    /// ([`Texture::sample_range`]: every texel that bilinear filtering touches), which the
+    /// texture's averages over any part of it ([`Texture::box_filter`]) lie inside too.
+    /// Non-finite input gives the range of the whole texture.
+    pub fn bilinear_range(&self, uv_min: DVec2, uv_max: DVec2) -> (Vec4, Vec4) {
         if !(uv_min.is_finite() && uv_max.is_finite()) {
             return self.sample_range(Vec2::NAN, Vec2::NAN);
         }
-        let lo = uv_min.min(uv_max);
-        let hi = uv_min.max(uv_max);
-        let xs = axis_cells(lo.x, hi.x, self.width, self.wrap_s);
-        let ys = axis_cells(lo.y, hi.y, self.height, self.wrap_t);
-        let mut mn = [255u8; 4];
-        let mut mx = [0u8; 4];
-        for &(xa, xb) in xs.iter().flatten() {
-            for &(ya, yb) in ys.iter().flatten() {
-                let (a, b) = self.block_range(xa, xb, ya, yb);
-                mn = min4(mn, a);
-                mx = max4(mx, b);
+        let size = DVec2::new(self.width as f64, self.height as f64);
+        // Texel centres at integers.
+        let lo = uv_min.min(uv_max) * size - 0.5;
+        let hi = uv_min.max(uv_max) * size - 0.5;
+        if (hi - lo).max_element() > RANGE_CELLS {
+            return self.sample_range(uv_min.min(uv_max).as_vec2(), uv_min.max(uv_max).as_vec2());
+        }
+        let (mut mn, mut mx) = (Vec4::INFINITY, Vec4::NEG_INFINITY);
+        for j in lo.y.floor() as i64..=hi.y.floor() as i64 {
+            for i in lo.x.floor() as i64..=hi.x.floor() as i64 {
+                let [t00, t10, t01, t11] = self.cell_texels(0, i, j);
+                let (x0, x1) = (
+                    lo.x.max(i as f64) - i as f64,
+                    hi.x.min(i as f64 + 1.0) - i as f64,
+                );
+                let (y0, y1) = (
+                    lo.y.max(j as f64) - j as f64,
+                    hi.y.min(j as f64 + 1.0) - j as f64,
+                );
+                for (x, y) in [(x0, y0), (x1, y0), (x0, y1), (x1, y1)] {
+                    let (x, y) = (x as f32, y as f32);
+                    let v = t00.lerp(t10, x).lerp(t01.lerp(t11, x), y);
+                    mn = mn.min(v);
+                    mx = mx.max(v);
+                }
             }
         }
-        (self.decode(mn), self.decode(mx))
+        (mn, mx)
+    }
+
+    /// The four texels of `level` around the cell between texel centres `(i, j)` and
+    /// `(i + 1, j + 1)` (indices of that level, unwrapped): `[(i, j), (i + 1, j), (i, j + 1),
+    /// (i + 1, j + 1)]`, linear. Wrap modes apply to the level-0 texel at each one's centre
+    /// (on non-power-of-two sizes a coarse level's wrapped texel is the one holding it).
+    fn cell_texels(&self, level: usize, i: i64, j: i64) -> [Vec4; 4] {
+        let l = &self.levels[level];
+        let half = (1i64 << level) / 2;
+        let unwrapped = |c: i64| c.wrapping_shl(level as u32).wrapping_add(half);
+        let x = |c: i64| {
+            (self.wrap_s.apply(unwrapped(c), self.width as i64) >> level).min(l.w as i64 - 1)
+        };
+        let y = |c: i64| {
+            (self.wrap_t.apply(unwrapped(c), self.height as i64) >> level).min(l.h as i64 - 1)
+        };
+        let (x0, x1, y0, y1) = (x(i), x(i.wrapping_add(1)), y(j), y(j.wrapping_add(1)));
+        let at = |x: i64, y: i64| self.decode(l.avg[(y * l.w as i64 + x) as usize]);
+        [at(x0, y0), at(x1, y0), at(x0, y1), at(x1, y1)]
     }
 
     /// The box filter of the texture over the convex UV polygon `poly`: the area-weighted
-    /// average in linear RGBA of the texture inside it. Read from the finest mip level on which
-    /// the polygon spans at most [`BOX_CELLS`] texels: each texel of that level (the exact
-    /// average of the level-0 texels it covers) weighs by the part of the polygon inside it,
-    /// so the error is confined to the level's texels that the polygon's edges cross. A polygon
-    /// without area (a point, a line) reads the texel of its mean point; wrap modes apply per
-    /// texel (on non-power-of-two sizes, a wrapped texel of a coarse level is the one holding
-    /// the wrapped centre of the unwrapped one). Non-finite coordinates sample `(0, 0)`.
+    /// average in linear RGBA of the texture's bilinear reconstruction (what `sample(uv, 0.0)`
+    /// gives) over the polygon, on the finest mip level on which the polygon spans at most
+    /// [`BOX_CELLS`] texels (a coarser level's reconstruction is that of the level's averages).
+    /// Exact per cell between four texel centres: the bilinear function's integral over the
+    /// polygon's part in the cell, from the part's area, first moments and `xy` moment. A
+    /// polygon without area (a point, a line) gives the value at its mean point; one that
+    /// repeats the whole texture many times over gives the texture's average. Non-finite
+    /// coordinates read texel `(0, 0)`.
     pub fn box_filter(&self, poly: &[DVec2]) -> Vec4 {
         let size = DVec2::new(self.width as f64, self.height as f64);
-        let mut pts = [DVec2::ZERO; POLY_MAX];
         let n = poly.len().min(POLY_MAX);
-        for (q, p) in pts.iter_mut().zip(poly) {
-            *q = *p * size;
-        }
-        let pts = &pts[..n];
-        if n == 0 || pts.iter().any(|p| !p.is_finite()) {
+        if n == 0 || poly[..n].iter().any(|p| !p.is_finite()) {
             return self.decode(self.levels[0].avg[0]);
         }
-        let (lo, hi) = pts.iter().fold(
+        let (lo, hi) = poly[..n].iter().fold(
             (DVec2::splat(f64::INFINITY), DVec2::splat(f64::NEG_INFINITY)),
-            |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+            |(lo, hi), p| (lo.min(*p * size), hi.max(*p * size)),
         );
         let extent = (hi - lo).max_element();
         let last = self.levels.len() - 1;
@@ -390,49 +422,54 @@ impl Texture {
             // Many repeats of the whole texture (the last level is one texel): its average.
             return self.decode(self.levels[last].avg[0]);
         }
-        let at = |cx: i64, cy: i64| -> Vec4 {
-            let half = (1i64 << level) / 2;
-            let unwrapped = |c: i64| c.wrapping_shl(level as u32).wrapping_add(half);
-            let x = self.wrap_s.apply(unwrapped(cx), self.width as i64) >> level;
-            let y = self.wrap_t.apply(unwrapped(cy), self.height as i64) >> level;
-            let l = &self.levels[level];
-            let i = (y.min(l.h as i64 - 1) * l.w as i64 + x.min(l.w as i64 - 1)) as usize;
-            self.decode(l.avg[i])
-        };
-        let mut cell = [DVec2::ZERO; POLY_MAX];
-        for (c, p) in cell.iter_mut().zip(pts) {
-            *c = *p * scale;
+        // The polygon in the level's texel units, texel centres at integers.
+        let mut pts = [DVec2::ZERO; POLY_MAX];
+        for (q, p) in pts.iter_mut().zip(poly) {
+            *q = *p * size * scale - 0.5;
         }
-        let cell = &cell[..n];
-        let (clo, chi) = (lo * scale, hi * scale);
+        let pts = &pts[..n];
+        let (clo, chi) = (lo * scale - 0.5, hi * scale - 0.5);
         let (x0, x1) = (clo.x.floor() as i64, chi.x.floor() as i64);
         let (y0, y1) = (clo.y.floor() as i64, chi.y.floor() as i64);
-        if x0 == x1 && y0 == y1 {
-            return at(x0, y0);
-        }
         let mut sum = Vec4::ZERO;
         let mut total = 0.0;
-        for cy in y0..=y1 {
-            let row = clip_poly(cell, 1, cy as f64, 1.0);
-            let row = clip_poly(&row.0[..row.1], 1, cy as f64 + 1.0, -1.0);
-            if row.1 < 3 {
-                continue;
+        let mut integrate = |part: &[DVec2], i: i64, j: i64| {
+            let o = DVec2::new(i as f64, j as f64);
+            let m = moments(part, o);
+            if m[0] == 0.0 {
+                return;
             }
-            for cx in x0..=x1 {
-                let p = clip_poly(&row.0[..row.1], 0, cx as f64, 1.0);
-                let p = clip_poly(&p.0[..p.1], 0, cx as f64 + 1.0, -1.0);
-                let a = poly_area(&p.0[..p.1]);
-                if a > 0.0 {
-                    sum += at(cx, cy) * a as f32;
-                    total += a;
+            let [t00, t10, t01, t11] = self.cell_texels(level, i, j);
+            let [a, sx, sy, sxy] = m.map(|v| v as f32);
+            sum += t00 * a + (t10 - t00) * sx + (t01 - t00) * sy + (t00 - t10 - t01 + t11) * sxy;
+            total += m[0];
+        };
+        if x0 == x1 && y0 == y1 {
+            integrate(pts, x0, y0);
+        } else {
+            for j in y0..=y1 {
+                let row = clip_poly(pts, 1, j as f64, 1.0);
+                let row = clip_poly(&row.0[..row.1], 1, j as f64 + 1.0, -1.0);
+                if row.1 < 3 {
+                    continue;
+                }
+                for i in x0..=x1 {
+                    let p = clip_poly(&row.0[..row.1], 0, i as f64, 1.0);
+                    let p = clip_poly(&p.0[..p.1], 0, i as f64 + 1.0, -1.0);
+                    if p.1 >= 3 {
+                        integrate(&p.0[..p.1], i, j);
+                    }
                 }
             }
         }
-        if total > 1e-12 * (extent * scale).max(1.0) {
+        if total.abs() > 1e-12 * (extent * scale).max(1.0) {
             sum / total as f32
         } else {
-            let mean = cell.iter().copied().sum::<DVec2>() / n as f64;
-            at(mean.x.floor() as i64, mean.y.floor() as i64)
+            let mean = pts.iter().copied().sum::<DVec2>() / n as f64;
+            let (i, j) = (mean.x.floor(), mean.y.floor());
+            let [t00, t10, t01, t11] = self.cell_texels(level, i as i64, j as i64);
+            let (fx, fy) = ((mean.x - i) as f32, (mean.y - j) as f32);
+            t00.lerp(t10, fx).lerp(t01.lerp(t11, fx), fy)
         }
     }
 
@@ -468,15 +505,6 @@ fn axis_intervals(lo: f32, hi: f32, n: u32, wrap: Wrap) -> [Option<(u32, u32)>; 
     let nf = n as f64;
     let a = (lo as f64 * nf - 0.5).floor();
     let b = (hi as f64 * nf - 0.5).floor() + 1.0;
-    wrap_interval(a, b, n, wrap)
-}
-
-/// The level-0 texel index intervals (at most two) whose cells `[i, i + 1)` the coordinates
-/// `[lo, hi]` (UV units) on an axis of `n` texels overlap by more than [`EDGE_TEXELS`].
-fn axis_cells(lo: f64, hi: f64, n: u32, wrap: Wrap) -> [Option<(u32, u32)>; 2] {
-    let nf = n as f64;
-    let a = (lo * nf + EDGE_TEXELS).floor();
-    let b = ((hi * nf - EDGE_TEXELS).ceil() - 1.0).max(a);
     wrap_interval(a, b, n, wrap)
 }
 
@@ -517,11 +545,8 @@ fn wrap_interval(a: f64, b: f64, n: u32, wrap: Wrap) -> [Option<(u32, u32)>; 2] 
     }
 }
 
-/// How far (in texels) a footprint may enter a texel's cell without reading it in
-/// [`Texture::texel_range`]: the clipper widens each piece by a relative 1e-9 of its voxel, a
-/// sliver that holds no surface, and a voxel face that falls on a texel edge must not read the
-/// texel beyond.
-pub const EDGE_TEXELS: f64 = 1e-6;
+/// [`Texture::bilinear_range`] is exact for rectangles of at most this many texels per side.
+pub const RANGE_CELLS: f64 = 4.0;
 
 /// [`Texture::box_filter`] reads the finest mip level on which the polygon's UV extent is at
 /// most this many texels.
@@ -556,13 +581,19 @@ fn clip_poly(p: &[DVec2], axis: usize, at: f64, sign: f64) -> ([DVec2; POLY_MAX]
     (out, n)
 }
 
-/// Area of a polygon (shoelace, absolute).
-fn poly_area(p: &[DVec2]) -> f64 {
-    let mut a = 0.0;
+/// Signed area and the moments `∫x`, `∫y`, `∫xy` of the polygon `p`, in coordinates
+/// relative to `o` (Green's theorem over the edges; positive counter-clockwise).
+fn moments(p: &[DVec2], o: DVec2) -> [f64; 4] {
+    let mut m = [0.0; 4];
     for i in 0..p.len() {
-        a += p[i].perp_dot(p[(i + 1) % p.len()]);
+        let (a, b) = (p[i] - o, p[(i + 1) % p.len()] - o);
+        let c = a.perp_dot(b);
+        m[0] += c;
+        m[1] += (a.x + b.x) * c;
+        m[2] += (a.y + b.y) * c;
+        m[3] += (a.x * b.y + 2.0 * a.x * a.y + 2.0 * b.x * b.y + b.x * a.y) * c;
     }
-    (a * 0.5).abs()
+    [m[0] / 2.0, m[1] / 6.0, m[2] / 6.0, m[3] / 24.0]
 }
 
 type Row = (Vec<[u8; 4]>, Vec<[u8; 4]>, Vec<[u8; 4]>, Vec<Vec4>);

@@ -181,35 +181,8 @@ fn srgb_texels_decode_bit_exactly() {
     }
 }
 
-/// The level-0 texels whose cells `[x, x + 1) x [y, y + 1)` (texel units) the rectangle
-/// `lo..hi` (UV) enters by more than `EDGE_TEXELS` along both axes, wrapped.
-fn brute_cells(t: &Texture, lo: glam::DVec2, hi: glam::DVec2) -> Vec<(u32, u32)> {
-    let m = crate::mesh::texture::EDGE_TEXELS;
-    let axis = |lo: f64, hi: f64, n: u32, wrap: Wrap| -> Vec<u32> {
-        let (a, b) = (lo * n as f64, hi * n as f64);
-        let cells = (a.floor() as i64..=b.floor() as i64)
-            .filter(|&i| b - m > i as f64 && a + m < (i + 1) as f64)
-            .collect::<Vec<_>>();
-        // A footprint thinner than the margin still reads the texel it lies in.
-        let cells = if cells.is_empty() {
-            vec![(a + m).floor() as i64]
-        } else {
-            cells
-        };
-        cells
-            .into_iter()
-            .map(|i| wrap.apply(i, n as i64) as u32)
-            .collect()
-    };
-    let xs = axis(lo.x, hi.x, t.width, t.wrap_s);
-    let ys = axis(lo.y, hi.y, t.height, t.wrap_t);
-    ys.iter()
-        .flat_map(|&y| xs.iter().map(move |&x| (x, y)))
-        .collect()
-}
-
 #[test]
-fn texel_range_holds_the_covered_texels_and_not_their_neighbours() {
+fn bilinear_range_holds_every_sample_and_is_tight_on_small_rectangles() {
     use glam::DVec2;
     let mut rng = Rng(0x51ce_7e11);
     for (w, h) in [(37u32, 19u32), (16, 16), (1, 7), (64, 3)] {
@@ -217,33 +190,55 @@ fn texel_range_holds_the_covered_texels_and_not_their_neighbours() {
         for wrap in [Wrap::Repeat, Wrap::MirroredRepeat, Wrap::ClampToEdge] {
             let t = Texture::from_rgba8(w, h, &px, true, wrap, wrap).unwrap();
             for _ in 0..300 {
-                let size = if rng.index(3) == 0 { 1.5 } else { 0.1 };
+                let size = match rng.index(3) {
+                    0 => 1.5,
+                    1 => 0.1,
+                    _ => 0.5 / w.max(h) as f64,
+                };
                 let a = DVec2::new(rng.unit() as f64 * 4.0 - 2.0, rng.unit() as f64 * 4.0 - 2.0);
                 let b = a + DVec2::new(rng.unit() as f64, rng.unit() as f64) * size;
-                let (mn, mx) = t.texel_range(a, b);
-                assert_eq!(t.texel_range(b, a), (mn, mx));
-                for (x, y) in brute_cells(&t, a, b) {
-                    let v = t.texel(0, x, y).0;
+                let (mn, mx) = t.bilinear_range(a, b);
+                assert_eq!(t.bilinear_range(b, a), (mn, mx));
+                let (mut smn, mut smx) = (Vec4::INFINITY, Vec4::NEG_INFINITY);
+                for y in 0..=8 {
+                    for x in 0..=8 {
+                        let uv = a + (b - a) * DVec2::new(x as f64, y as f64) / 8.0;
+                        let v = t.sample(uv.as_vec2(), 0.0);
+                        smn = smn.min(v);
+                        smx = smx.max(v);
+                    }
+                }
+                let eps = Vec4::splat(1e-4);
+                assert!(
+                    (mn - eps).cmple(smn).all() && (mx + eps).cmpge(smx).all(),
+                    "{w}x{h} {wrap:?}: {a}..{b}: samples {smn}..{smx} outside {mn}..{mx}"
+                );
+                // Within a texel the range is the samples' (up to the grid missing the corners
+                // of the parts between texel centres by a fraction of a cell).
+                if ((b - a) * DVec2::new(w as f64, h as f64)).max_element() < 0.5 {
+                    let tight = Vec4::splat(0.06);
                     assert!(
-                        mn.cmple(v).all() && mx.cmpge(v).all(),
-                        "{w}x{h} {wrap:?}: {a}..{b}: texel ({x}, {y}) = {v} outside {mn}..{mx}"
+                        (smn - mn).cmple(tight).all() && (mx - smx).cmple(tight).all(),
+                        "{w}x{h} {wrap:?}: {a}..{b}: {mn}..{mx} against samples {smn}..{smx}"
                     );
                 }
             }
         }
     }
-    // A footprint that ends exactly on a texel edge (or within the margin beyond it) does not
-    // read the next texel; one that enters it does.
-    let px = [[10, 10, 10, 255], [200, 200, 200, 255]];
-    let t = linear_texture(2, 1, &px, Wrap::ClampToEdge);
-    let r = |hi: f64| t.texel_range(DVec2::new(0.1, 0.5), DVec2::new(hi, 0.5)).1.x;
-    assert_eq!(r(0.5), 10.0 / 255.0);
-    assert_eq!(r(0.5 + 1e-7), 10.0 / 255.0);
-    assert_eq!(r(0.5 + 1e-3), 200.0 / 255.0);
+    // A rectangle that ends on a texel centre does not read the texel beyond it.
+    let px = [[10, 10, 10, 255], [10, 10, 10, 255], [200, 200, 200, 255]];
+    let t = linear_texture(3, 1, &px, Wrap::ClampToEdge);
+    let r = |hi: f64| {
+        t.bilinear_range(DVec2::new(0.1, 0.5), DVec2::new(hi, 0.5))
+            .1
+            .x
+    };
+    assert_eq!(r(1.5 / 3.0), 10.0 / 255.0);
+    assert!(r(1.6 / 3.0) > 10.0 / 255.0);
 }
 
-/// The box filter against a brute-force area integral over level-0 texels (each texel's cell
-/// cut into a fine grid of sample points inside the polygon).
+/// The box filter against a brute-force area integral of the bilinear reconstruction (a fine
+/// grid of bilinear samples inside the polygon).
 #[test]
 fn box_filter_is_the_area_average_over_the_polygon() {
     use glam::DVec2;
@@ -278,15 +273,7 @@ fn box_filter_is_the_area_average_over_the_polygon() {
             for x in -2 * k..2 * k {
                 let p = c + DVec2::new(x as f64 + 0.5, y as f64 + 0.5) / (k as f64 * w as f64);
                 if inside(&poly, p) {
-                    let (tx, ty) = (
-                        (p.x * w as f64).floor() as i64,
-                        (p.y * h as f64).floor() as i64,
-                    );
-                    let (tx, ty) = (
-                        tx.rem_euclid(w as i64) as u32,
-                        ty.rem_euclid(h as i64) as u32,
-                    );
-                    sum += t.texel(0, tx, ty).0;
+                    sum += t.sample(p.as_vec2(), 0.0);
                     n += 1.0;
                 }
             }
@@ -302,17 +289,19 @@ fn box_filter_is_the_area_average_over_the_polygon() {
             .fold((DVec2::INFINITY, DVec2::NEG_INFINITY), |(a, b), p| {
                 (a.min(*p), b.max(*p))
             });
-        let (mn, mx) = t.texel_range(lo, hi);
+        let (mn, mx) = t.bilinear_range(lo, hi);
         assert!((f + 1e-5).cmpge(mn).all() && (f - 1e-5).cmple(mx).all());
     }
-    // A polygon inside one texel reads it; one spanning the whole texture many times over
-    // reads the texture's average.
+    // A tiny polygon reads the bilinear sample at its centroid; one spanning the whole
+    // texture many times over reads the texture's average.
     let one = [
-        DVec2::new(3.2, 5.1) / 32.0,
-        DVec2::new(3.9, 5.2) / 32.0,
-        DVec2::new(3.5, 5.9) / 32.0,
+        DVec2::new(3.20, 5.10) / 32.0,
+        DVec2::new(3.23, 5.11) / 32.0,
+        DVec2::new(3.21, 5.13) / 32.0,
     ];
-    assert_eq!(t.box_filter(&one), t.texel(0, 3, 5).0);
+    let centroid = (one[0] + one[1] + one[2]) / 3.0;
+    let d = t.box_filter(&one) - t.sample(centroid.as_vec2(), 0.0);
+    assert!(d.abs().max_element() < 1e-4, "{d}");
     let all = [
         DVec2::new(0.0, 0.0),
         DVec2::new(40.0, 0.0),
