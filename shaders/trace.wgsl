@@ -68,8 +68,10 @@ fn contour_interval(value: u32, w: vec3<f32>, size: f32, d: vec3<f32>) -> vec2<f
     let nz = f32(signed_field(value, CONTOUR_NZ_SHIFT, CONTOUR_NORMAL_BITS));
     let centre = 0.75 * f32(signed_field(value, CONTOUR_POSITION_SHIFT, CONTOUR_POSITION_BITS));
     let half_w = 0.375 * f32(value >> CONTOUR_THICKNESS_SHIFT);
-    let num = ((nx * w.x + ny * w.y) + nz * w.z) + centre * size;
-    let hw = half_w * size;
+    let p = vec3<f32>(nx * w.x, ny * w.y, nz * w.z);
+    let num = ((p.x + p.y) + p.z) + centre * size;
+    let hw = half_w * size
+        + SLAB_ROUND_OFF * (((abs(p.x) + abs(p.y)) + abs(p.z)) + SLAB_ROUND_OFF_SIZES * size);
     let den = (nx * d.x + ny * d.y) + nz * d.z;
     if !(finite(num) && finite(hw) && finite(den)) {
         // Only for coordinates beyond ~1e36 (the CPU then evaluates in f64): no narrowing.

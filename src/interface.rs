@@ -19,6 +19,14 @@ use crate::octree::descriptor;
 pub const ROOT_SCALE: u32 = 23;
 /// Direction components below this magnitude are clamped to it (2^-23, as in the reference).
 pub const DIR_EPSILON: f32 = 1.0 / (1u32 << 23) as f32;
+/// The contour slab test's round-off allowance (a power of two, 2^-21 = 8 ulp of 1): every
+/// caster widens a slab's half-width by `SLAB_ROUND_OFF * (Σ|n_i·w_i| + SLAB_ROUND_OFF_SIZES *
+/// size)` (see `Contour::ray_interval_world`), which bounds the f32 error of the slab's numerator
+/// at any level and ray distance, so that no surface inside a slab is lost to rounding.
+pub const SLAB_ROUND_OFF: f32 = 1.0 / (1u32 << 21) as f32;
+/// Voxel sizes in that allowance: covers `Σ|n_i|·size/2 ≤ 46.5·size` (rounding of the centre's
+/// half) and `|0.75·P·size| ≤ 47.25·size`.
+pub const SLAB_ROUND_OFF_SIZES: f32 = 96.0;
 /// A page header sits at every page boundary of a block.
 pub const PAGE_DWORDS: usize = 2048;
 /// Side of a beam block in pixels.
@@ -175,6 +183,16 @@ pub fn wgsl_constants() -> Vec<(String, &'static str, String)> {
     vec![
         u("S_MAX", ROOT_SCALE),
         ("DIR_EPSILON".into(), "f32", format!("{DIR_EPSILON:e}f")),
+        (
+            "SLAB_ROUND_OFF".into(),
+            "f32",
+            format!("{SLAB_ROUND_OFF:e}f"),
+        ),
+        (
+            "SLAB_ROUND_OFF_SIZES".into(),
+            "f32",
+            format!("{SLAB_ROUND_OFF_SIZES:e}f"),
+        ),
         u("PAGE_DWORDS", PAGE_DWORDS as u32),
         u("HIT_WORDS", HIT_WORDS as u32),
         u("BEAM_BLOCK", BEAM_BLOCK),

@@ -12,7 +12,7 @@ use std::mem::{offset_of, size_of};
 use esvo::dxt::layout as dl;
 use esvo::interface::{
     attach, contour_bits, flags, hit_flags, Params, BEAM_BLOCK, DIR_EPSILON, HIT_WORDS, NO_ROOT,
-    PAGE_DWORDS, ROOT_SCALE,
+    PAGE_DWORDS, ROOT_SCALE, SLAB_ROUND_OFF, SLAB_ROUND_OFF_SIZES,
 };
 use esvo::octree::{block, descriptor};
 
@@ -182,13 +182,19 @@ fn the_shader_constants_are_the_crates() {
         dl::AXIS_Q_SHIFT
     );
     assert_eq!(u("AXIS_Q_BITS"), dl::AXIS_Q_BITS);
-    // Every generated constant is checked above (S_MAX and DIR_EPSILON included).
-    assert_eq!(esvo::interface::wgsl_constants().len(), 73);
+    // Every generated constant is checked above (S_MAX and the f32 ones included).
+    assert_eq!(esvo::interface::wgsl_constants().len(), 75);
     let declared = module.constants.iter().filter(|(_, c)| c.name.is_some());
-    assert_eq!(declared.count(), 73, "constants the shader declares");
-    match value("DIR_EPSILON") {
-        naga::Literal::F32(v) => assert_eq!(v.to_bits(), DIR_EPSILON.to_bits()),
-        l => panic!("DIR_EPSILON: {l:?}"),
+    assert_eq!(declared.count(), 75, "constants the shader declares");
+    for (name, v) in [
+        ("DIR_EPSILON", DIR_EPSILON),
+        ("SLAB_ROUND_OFF", SLAB_ROUND_OFF),
+        ("SLAB_ROUND_OFF_SIZES", SLAB_ROUND_OFF_SIZES),
+    ] {
+        match value(name) {
+            naga::Literal::F32(x) => assert_eq!(x.to_bits(), v.to_bits(), "{name}"),
+            l => panic!("{name}: {l:?}"),
+        }
     }
     // The crate's homes of these values are the interface's.
     assert_eq!(esvo::octree::ROOT_SCALE, ROOT_SCALE);

@@ -168,3 +168,155 @@ fn adversarial_rays_in_a_23_level_octree() {
     }
     assert_eq!(capped, 0, "runaway rays");
 }
+
+/// A closed mesh as OBJ text: `shape` with every vertex rotated by `rot`, and a closed
+/// tetrahedron of side 1e-3 at `(pad, pad, pad)` that widens the octree's cube to about `pad + 1`.
+fn closed_obj(
+    dir: &std::path::Path,
+    name: &str,
+    shape: &common::Shape,
+    rot: glam::DQuat,
+    pad: f64,
+) -> std::path::PathBuf {
+    let (v, f) = shape;
+    let mut s = String::new();
+    for p in v {
+        let p = rot * *p;
+        s += &format!("v {:.17e} {:.17e} {:.17e}\n", p.x, p.y, p.z);
+    }
+    for t in f {
+        s += &format!("f {} {} {}\n", t[0] + 1, t[1] + 1, t[2] + 1);
+    }
+    for c in [
+        [0.0, 0.0, 0.0],
+        [1e-3, 0.0, 0.0],
+        [0.0, 1e-3, 0.0],
+        [0.0, 0.0, 1e-3],
+    ] {
+        s += &format!("v {} {} {}\n", pad + c[0], pad + c[1], pad + c[2]);
+    }
+    let k = v.len();
+    for t in [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]] {
+        s += &format!("f {} {} {}\n", k + t[0] + 1, k + t[1] + 1, k + t[2] + 1);
+    }
+    let p = dir.join(name);
+    std::fs::write(&p, s).unwrap();
+    p
+}
+
+/// A closed cube of side 2 about the origin, two triangles per face, outward winding.
+fn cube() -> common::Shape {
+    let v: Vec<glam::DVec3> = (0..8)
+        .map(|i| {
+            glam::DVec3::new((i & 1) as f64, (i >> 1 & 1) as f64, (i >> 2 & 1) as f64) * 2.0 - 1.0
+        })
+        .collect();
+    let quads = [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ];
+    let f = quads
+        .iter()
+        .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
+        .collect();
+    (v, f)
+}
+
+#[test]
+fn closed_meshes_at_levels_14_to_16_have_no_holes_from_random_cameras() {
+    // Flat-faced closed meshes (a randomly rotated cube and icosahedron) refine only along their
+    // edges; their faces end in coarse voxels whose contour slabs are hit by rays from every
+    // distance, their edges in leaf voxels. A tiny tetrahedron far off widens the octree's cube
+    // 2^(levels - 12) times, so a level-16 tree has leaf voxels of 2^-16 of its cube (the
+    // caster's round-off is that of a level-16 tree) while the mesh spans 2^12 of them and
+    // builds in seconds. Cameras: close to the
+    // surface (a leaf voxel spans pixels), at middle distance and outside, in random directions,
+    // traced to the leaves (LOD 0) by the scalar reference and the packets. No pixel may miss
+    // where the triangles hit it and its 8 neighbours.
+    let dir = tempfile::tempdir().unwrap();
+    let mut rng = common::Rng(0x5eed_0014_0016);
+    let shapes = [
+        ("cube", cube()),
+        ("icosahedron", common::icosphere(0, glam::DVec3::ZERO, 1.0)),
+    ];
+    let (w, h) = (96, 72);
+    let mut report = Vec::new();
+    let mut total_holes = 0;
+    for (name, shape) in &shapes {
+        let axis = rng.direction().as_dvec3();
+        let rot = glam::DQuat::from_axis_angle(axis, rng.range(0.1, 3.0) as f64);
+        for levels in [14, 15, 16] {
+            let pad = 2f64.powi(levels - 11) - 1.0;
+            let obj = closed_obj(dir.path(), &format!("{name}.obj"), shape, rot, pad);
+            let m = mesh::load(&obj, &LoadOptions::default()).unwrap();
+            let scene = tr::TriangleScene::new(&m).unwrap();
+            let started = std::time::Instant::now();
+            let b = build::build(
+                &m,
+                &BuildOptions {
+                    levels: levels as u32,
+                    ..Default::default()
+                },
+                &AtomicU64::new(0),
+            )
+            .unwrap();
+            let o = esvo::octree::layout(&b.tree, b.transform).unwrap();
+            esvo::octree::validate::validate(&o).unwrap();
+            eprintln!("{name} L{levels}: built in {:?}", started.elapsed());
+            for k in 0..8 {
+                // A point on the surface: a random vertex's neighbourhood, pushed out to a distance
+                // from close (1e-3 of the mesh) to outside.
+                let (v, f) = shape;
+                let tri = f[rng.index(f.len())];
+                let (a, bb) = (rng.unit() as f64, rng.unit() as f64);
+                let (a, bb) = if a + bb > 1.0 {
+                    (1.0 - a, 1.0 - bb)
+                } else {
+                    (a, bb)
+                };
+                let p =
+                    rot * (v[tri[0]] + (v[tri[1]] - v[tri[0]]) * a + (v[tri[2]] - v[tri[0]]) * bb);
+                let dist = [2e-3, 2e-2, 0.2, 1.0, 3.0][k % 5] * (0.5 + rng.unit() as f64);
+                let out = (p.normalize() + rng.direction().as_dvec3() * 0.6).normalize();
+                let eye = p + out * dist;
+                let look = p + rng.direction().as_dvec3() * dist * 0.3;
+                let camera = Camera {
+                    eye: eye.to_array(),
+                    look_at: look.to_array(),
+                    up: [0.0, 1.0, 0.0],
+                    fov: rng.range(20.0, 70.0) as f64,
+                };
+                let tf = tr::render_triangles(&scene, &m, &camera, &scene.transform, w, h);
+                let at = |x: i32, y: i32| tf.hits[(y * w as i32 + x) as usize].is_some();
+                for backend in [esvo::render::Backend::CpuScalar, esvo::render::Backend::Cpu] {
+                    let ro = esvo::render::RenderOptions {
+                        backend,
+                        ..common::leaf_options(camera, w, h)
+                    };
+                    let fr = common::trace_frame(&o, &ro);
+                    assert_eq!(fr.capped, 0, "{name} L{levels} camera {k}: runaway rays");
+                    let mut holes = 0;
+                    for y in 1..h as i32 - 1 {
+                        for x in 1..w as i32 - 1 {
+                            let inner = (-1..=1).all(|dy| (-1..=1).all(|dx| at(x + dx, y + dy)));
+                            if inner && fr.hits[(y * w as i32 + x) as usize].is_none() {
+                                holes += 1;
+                            }
+                        }
+                    }
+                    if holes > 0 {
+                        report.push(format!(
+                            "{name} L{levels} camera {k} ({backend:?}, dist {dist:.3}, {camera:?}): {holes} holes"
+                        ));
+                    }
+                    total_holes += holes;
+                }
+            }
+        }
+    }
+    assert_eq!(total_holes, 0, "holes:\n{}", report.join("\n"));
+}

@@ -66,6 +66,8 @@ pub struct Contour(pub u32);
 use crate::interface::contour_bits::{
     NORMAL_BITS, NORMAL_SHIFTS, POSITION_BITS, POSITION_SHIFT, THICKNESS_SHIFT,
 };
+/// The slab test's round-off allowance (in `crate::interface`, shared with the shader).
+pub use crate::interface::{SLAB_ROUND_OFF, SLAB_ROUND_OFF_SIZES};
 
 /// Quantisation step of the slab bounds in `n·x` units: the centre moves by 0.75 (two steps) per
 /// unit of P, the half-width by 0.375 per unit of T.
@@ -270,13 +272,25 @@ impl Contour {
     ///
     /// ```text
     /// w   = c − o                               per component
-    /// num = ((nx*w.x + ny*w.y) + nz*w.z) + (0.75*P)*s
-    /// hw  = (0.375*T)*s
+    /// p   = (nx*w.x, ny*w.y, nz*w.z)
+    /// num = ((p.x + p.y) + p.z) + (0.75*P)*s
+    /// hw  = (0.375*T)*s + R*(((|p.x| + |p.y|) + |p.z|) + S*s)
     /// den = (nx*d.x + ny*d.y) + nz*d.z
     /// den == 0: (−inf, +inf) if |num| <= hw, else (+inf, −inf)
     /// den  > 0: ((num − hw)/den, (num + hw)/den)
     /// den  < 0: ((num + hw)/den, (num − hw)/den)
     /// ```
+    ///
+    /// `R` = [`SLAB_ROUND_OFF`] (2^-21) and `S` = [`SLAB_ROUND_OFF_SIZES`] (96) widen the slab by
+    /// a bound on the f32 error of `num`: `w` is `(lower − o) + s/2` rounded twice, the products
+    /// and sums round once each, so `|num − exact| ≤ 4·2^-24·(Σ|n_i|·(|w_i| + s/2) + |0.75·P·s|)`
+    /// (the largest ratio over 2·10^7 random voxels of levels 1-23 and origins up to 4 away was
+    /// 3.73; `ray_interval_world_holds_every_point_inside_the_slab` in the tests), which grows
+    /// with the distance over the voxel size: at level 14 from 2 away it reaches 0.17 in `n·x`
+    /// units, far above the builder's margin, so without the allowance a ray can pass a surface
+    /// that its slab holds. `R` is twice that bound, for the rounding of `den` and the
+    /// divisions; the allowance is exact to compute (powers of two) and costs a voxel's slab
+    /// nothing until the error itself is near the voxel's size (level 21 and deeper).
     ///
     /// WGSL allows division within 2.5 ULP and may contract `a*b + c` into a fused multiply-add,
     /// so a GPU's t values can differ from these by a few ULP even with the same sequence.
@@ -287,8 +301,13 @@ impl Contour {
     pub fn ray_interval_world(self, center: Vec3, size: f32, o: Vec3, d: Vec3) -> (f32, f32) {
         let n = self.normal();
         let (centre, half) = self.slab();
-        let num = dot32(n, center - o) + centre * size;
-        let hw = half * size;
+        let w = center - o;
+        let nf = n.map(|c| c as f32);
+        let p = [nf[0] * w.x, nf[1] * w.y, nf[2] * w.z];
+        let num = ((p[0] + p[1]) + p[2]) + centre * size;
+        let hw = half * size
+            + SLAB_ROUND_OFF
+                * (((p[0].abs() + p[1].abs()) + p[2].abs()) + SLAB_ROUND_OFF_SIZES * size);
         let den = dot32(n, d);
         if num.is_finite() && hw.is_finite() && den.is_finite() {
             return slab_interval_f32(num, hw, den);

@@ -542,3 +542,67 @@ proptest! {
         }
     }
 }
+
+/// Every ray parameter where the ray crosses a slab's boundary plane lies inside the f32 slab
+/// interval the ray casters compute, for voxels of every level 1-23 anywhere in the octree and
+/// ray origins from a voxel away to 4 away (outside the octree too), the centre relative to the
+/// origin formed as the casters form it (`(lower − o) + size/2`). Without the round-off
+/// allowance ([`SLAB_ROUND_OFF`]) points fall outside at every level, and by more than the
+/// builder's 4e-3 margin (`n·x` units) from level 9 on: the error of the slab's numerator grows
+/// with distance over voxel size (0.13 at level 12, 1.5 at level 16), so a ray could pass a
+/// surface its slab holds.
+#[test]
+fn ray_interval_world_holds_every_point_inside_the_slab() {
+    let mut rng = Rng(0x51ab_0ff5);
+    let mut worst = [0f64; 24];
+    for _ in 0..400_000 {
+        let level = 1 + rng.below(23) as i32;
+        let s = (-level as f32).exp2();
+        let cells = 1u64 << level;
+        let lower: [f32; 3] = std::array::from_fn(|_| 1.0 + rng.below(cells) as f32 * s);
+        let half = 0.5 * s;
+        let n = rng.normal();
+        let thickness = rng.below(128) as u32;
+        let position = rng.below(127) as i32 - 63;
+        let Some(c) = Contour::from_fields(n, position, thickness) else {
+            continue;
+        };
+        let (centre, half_w) = c.slab();
+        let bound = f64::from(centre) + f64::from(half_w) * [-1.0, 1.0][rng.below(2) as usize];
+        // A point on the boundary plane n·x = bound (voxel-local), near the cube.
+        let nd = glam::DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+        let x = rng.cube_point().as_dvec3();
+        let x = x + nd * ((bound - nd.dot(x)) / nd.length_squared());
+        let lo = glam::DVec3::from_array(lower.map(f64::from));
+        let q = lo + glam::DVec3::splat(f64::from(half)) + x * f64::from(s);
+        // An origin at a log-uniform distance, looking at q.
+        let dist =
+            (f64::from(s).ln() + f64::from(rng.unit()) * (4f64.ln() - f64::from(s).ln())).exp();
+        let o = (q + rng.direction().as_dvec3() * dist).as_vec3();
+        let d = (q - o.as_dvec3()).normalize().as_vec3();
+        // Exact crossing of the plane along the f32 ray.
+        let (o64, d64) = (o.as_dvec3(), d.as_dvec3());
+        let den = nd.dot(d64);
+        if den == 0.0 {
+            continue;
+        }
+        let c64 = lo + glam::DVec3::splat(f64::from(half));
+        let t_star = (nd.dot(c64 - o64) + bound * f64::from(s)) / den;
+        let w = Vec3::from_array(std::array::from_fn(|k| (lower[k] - o[k]) + half));
+        let (te, tx) = c.ray_interval_world(w, s, Vec3::ZERO, d);
+        let miss = (f64::from(te) - t_star).max(t_star - f64::from(tx));
+        if miss > 0.0 {
+            // By how much the point falls outside, in n·x units of the voxel.
+            worst[level as usize] = worst[level as usize].max(miss * den.abs() / f64::from(s));
+        }
+    }
+    let lost: Vec<String> = (1..24)
+        .filter(|&l| worst[l] > 0.0)
+        .map(|l| format!("level {l}: {:.4}", worst[l]))
+        .collect();
+    assert!(
+        lost.is_empty(),
+        "boundary points outside the f32 slab interval:\n{}",
+        lost.join("\n")
+    );
+}

@@ -374,12 +374,17 @@ macro_rules! contour_interval {
         let centre = F::splat(0.75).mul(value.shl::<7>().sra::<25>().i32_to_f32());
         let thickness = F::splat(0.375).mul(value.shr::<25>().i32_to_f32());
         let d = axes!(|k| F::from_array(rays.d_clamped[k]));
-        let num = n[0]
-            .mul(w[0])
-            .add(n[1].mul(w[1]))
-            .add(n[2].mul(w[2]))
-            .add(centre.mul(size));
-        let hw = thickness.mul(size);
+        let p = axes!(|k| n[k].mul(w[k]));
+        let num = p[0].add(p[1]).add(p[2]).add(centre.mul(size));
+        let abs = |x: F| x.bits().and_not(U::splat(0x8000_0000)).as_f32();
+        let hw = thickness.mul(size).add(
+            F::splat(SLAB_ROUND_OFF).mul(
+                abs(p[0])
+                    .add(abs(p[1]))
+                    .add(abs(p[2]))
+                    .add(F::splat(SLAB_ROUND_OFF_SIZES).mul(size)),
+            ),
+        );
         let den = n[0].mul(d[0]).add(n[1].mul(d[1])).add(n[2].mul(d[2]));
         let a = num.sub(hw).div(den);
         let b = num.add(hw).div(den);

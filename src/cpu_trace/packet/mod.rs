@@ -56,7 +56,7 @@
 
 use glam::Vec3;
 
-use crate::contour::Contour;
+use crate::contour::{Contour, SLAB_ROUND_OFF, SLAB_ROUND_OFF_SIZES};
 use crate::octree::{descriptor, Octree, ROOT_SCALE};
 
 use super::{Counters, Hit, Ray, TraceOptions, DIR_EPSILON};
