@@ -255,15 +255,18 @@ fn ray_interval_hand_computed() {
 #[test]
 fn ray_interval_world_hand_computed() {
     // n = (0, 0, 31), P = 4, T = 2; voxel centre (1.5, 1.5, 1.5), size 0.25; ray up the z axis.
-    // num = 31 * 1.5 + 3 * 0.25 = 47.25, hw = 0.75 * 0.25 = 0.1875, den = 31.
+    // num = 31 * 1.5 + 3 * 0.25 = 47.25, den = 31, hw = 0.75 * 0.25 = 0.1875 plus the round-off
+    // allowance 2^-21 * (|31 * 1.5| + 96 * 0.25).
     let c = Contour::from_fields([0, 0, 31], 4, 2).unwrap();
     let centre = Vec3::splat(1.5);
+    let hw = 0.1875f32 + SLAB_ROUND_OFF * (46.5 + 24.0);
+    assert_eq!(hw, 0.1875 + 70.5 / 2_097_152.0);
     let (o, d) = (Vec3::new(1.5, 1.5, 0.0), Vec3::Z);
     let (a, b) = c.ray_interval_world(centre, 0.25, o, d);
-    assert_eq!((a, b), (47.0625f32 / 31.0, 47.4375f32 / 31.0));
-    // The same ray backwards from z = 3.
+    assert_eq!((a, b), ((47.25 - hw) / 31.0, (47.25 + hw) / 31.0));
+    // The same ray backwards from z = 3: num = 31 * -1.5 + 0.75 = -45.75.
     let (a, b) = c.ray_interval_world(centre, 0.25, Vec3::new(1.5, 1.5, 3.0), -d);
-    assert_eq!((a, b), (-45.5625f32 / -31.0, -45.9375f32 / -31.0));
+    assert_eq!((a, b), ((-45.75 + hw) / -31.0, (-45.75 - hw) / -31.0));
     // Parallel: inside the slab (z = 1.5 + 3 / 124) or not.
     let p = Vec3::new(1.0, 1.2, 1.5 + 3.0 / 124.0);
     assert_eq!(
