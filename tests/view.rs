@@ -2,8 +2,10 @@
 //! equals `esvo render --backend wgpu` of the same camera, byte for byte, for fixed and random
 //! cameras of a streamed file; a scripted input sequence moves the camera as docs/VIEWER.md
 //! documents (keys fly at the speed for the fixed time steps, drags turn by 0.25 degrees a
-//! pixel), the C and P keys write their files; bad input is an error with exit code 2.
-//! Without `xvfb-run` the tests say so and pass outside CI; under CI=true it is an error.
+//! pixel), the C and P keys write their files; real X events (xdotool: a key held, a mouse drag,
+//! keys pressed) move the camera through the window's own event handling, and Escape quits; bad
+//! input is an error with exit code 2. Without `xvfb-run` or `xdotool` the tests say so and pass
+//! outside CI; under CI=true that is an error.
 
 mod common;
 
@@ -276,4 +278,89 @@ fn a_mesh_is_built_first_and_viewed() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("--levels"));
     let o = common::esvo(&["view", built.to_str().unwrap(), "--levels", "5"]);
     assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
+fn x_events_sent_to_the_window_fly_turn_save_and_quit() {
+    // Real input through the X server (XTEST events from xdotool, not the --input script): W held
+    // for half a second, C (save the camera), a drag of 40 pixels right with the left button
+    // held, C again, Escape. The frames step by their real time, so the distance flown is not
+    // exact; the turn is (0.25 degrees a pixel: 10 degrees).
+    if !common::tool_found("xdotool", "xdotool") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let file = common::root().join("fixtures/sphere-10.esvo");
+    let start = Camera {
+        eye: [0.0, 0.0, 5.0],
+        look_at: [0.0, 0.0, 0.0],
+        up: [0.0, 1.0, 0.0],
+        fov: 60.0,
+    };
+    let cam = dir.path().join("start.json");
+    write_camera(&cam, &start);
+    let script = dir.path().join("events.sh");
+    std::fs::write(
+        &script,
+        r#"#!/bin/bash
+# $1 esvo, $2 the octree, $3 the camera, $4 the save folder; the report goes to stdout.
+"$1" view "$2" --camera "$3" --res 64x48 --speed 2 --save-dir "$4" --json &
+pid=$!
+win=$(timeout 60 xdotool search --sync --pid $pid | head -1)
+[ -n "$win" ] || { echo "no window" >&2; kill $pid; exit 3; }
+xdotool windowfocus --sync "$win"
+xdotool mousemove --window "$win" 32 24
+sleep 0.5
+xdotool keydown w; sleep 0.5; xdotool keyup w
+sleep 0.5
+xdotool key c
+sleep 0.5
+xdotool mousedown 1 mousemove_relative --sync 40 0 mouseup 1
+sleep 0.5
+xdotool key c
+sleep 0.5
+xdotool key Escape
+wait $pid
+"#,
+    )
+    .unwrap();
+    let save = dir.path().join("saved");
+    std::fs::create_dir(&save).unwrap();
+    let Some(o) = common::in_xvfb(&[
+        "bash",
+        script.to_str().unwrap(),
+        env!("CARGO_BIN_EXE_esvo"),
+        file.to_str().unwrap(),
+        cam.to_str().unwrap(),
+        save.to_str().unwrap(),
+    ]) else {
+        return;
+    };
+    let report = ok(&o);
+    let flown = Camera::from_json(&save.join("camera-000.json")).unwrap();
+    let turned = Camera::from_json(&save.join("camera-001.json")).unwrap();
+    let eye = DVec3::from_array(flown.eye);
+    // Forward is -z: only z changed, by about 2 units/s for the half second W was down.
+    assert_eq!((eye.x, eye.y), (0.0, 0.0), "{flown:?}");
+    let moved = 5.0 - eye.z;
+    assert!(moved > 0.05 && moved < 3.0, "flew {moved} units: {flown:?}");
+    let dir_of = |c: &Camera| (DVec3::from_array(c.look_at) - DVec3::from_array(c.eye)).normalize();
+    assert!((dir_of(&flown) - DVec3::NEG_Z).length() < 1e-9, "{flown:?}");
+    // The drag turned the view 10 degrees to the right and did not move the eye.
+    assert_eq!(turned.eye, flown.eye);
+    let a = 10f64.to_radians();
+    let expect = DVec3::new(a.sin(), 0.0, -a.cos());
+    assert!(
+        (dir_of(&turned) - expect).length() < 1e-6,
+        "view direction {:?}, expected {expect:?}",
+        dir_of(&turned)
+    );
+    // Escape ended the run with the report of the camera then.
+    let r = &report["camera"]["eye"];
+    assert_eq!(
+        [r[0].as_f64(), r[1].as_f64(), r[2].as_f64()],
+        turned.eye.map(Some)
+    );
+    assert_eq!(report["saved"].as_array().unwrap().len(), 2, "{report}");
+    assert!(report["frames"].as_u64().unwrap() > 10, "{report}");
 }

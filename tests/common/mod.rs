@@ -43,27 +43,42 @@ static DISPLAY: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Run `esvo ARGS` under `xvfb-run`, or `None` (with a note) where it is missing outside CI.
 pub fn esvo_in_window(args: &[&str]) -> Option<std::process::Output> {
+    let mut all = vec![env!("CARGO_BIN_EXE_esvo")];
+    all.extend_from_slice(args);
+    in_xvfb(&all)
+}
+
+/// Run the program `cmd[0]` with the arguments `cmd[1..]` under `xvfb-run` (one X server at a
+/// time), or `None` (with a note) where `xvfb-run` is missing outside CI.
+pub fn in_xvfb(cmd: &[&str]) -> Option<std::process::Output> {
     let _one = DISPLAY.lock().unwrap_or_else(|e| e.into_inner());
-    let found = std::process::Command::new("xvfb-run")
+    if !tool_found("xvfb-run", "xvfb") {
+        return None;
+    }
+    Some(
+        std::process::Command::new("xvfb-run")
+            .args(["-a", "-s", "-screen 0 1280x1024x24"])
+            .args(cmd)
+            .output()
+            .unwrap(),
+    )
+}
+
+/// Whether the command-line tool `name` runs (`name --help`); missing under CI=true is an
+/// error (`.ci/run` installs the apt package `package`), outside CI a note.
+pub fn tool_found(name: &str, package: &str) -> bool {
+    let found = std::process::Command::new(name)
         .arg("--help")
         .output()
         .is_ok();
     if !found {
         assert!(
             std::env::var("CI").as_deref() != Ok("true"),
-            "xvfb-run is missing under CI=true (.ci/run installs xvfb)"
+            "{name} is missing under CI=true (.ci/run installs {package})"
         );
-        eprintln!("note: xvfb-run not found; skipping the window test");
-        return None;
+        eprintln!("note: {name} not found; skipping the window test");
     }
-    Some(
-        std::process::Command::new("xvfb-run")
-            .args(["-a", "-s", "-screen 0 1280x1024x24"])
-            .arg(env!("CARGO_BIN_EXE_esvo"))
-            .args(args)
-            .output()
-            .unwrap(),
-    )
+    found
 }
 
 #[path = "../../src/test_rng.rs"]
