@@ -12,7 +12,7 @@ use esvo::compare::diff_rgb8;
 use esvo::mesh::{LoadReport, Material, Mesh, Texture, Triangle, Wrap};
 use esvo::octree::{file, AttributeKind, Octree};
 use esvo::render::{self, triangles as tr, Camera, RenderOptions, Shade};
-use glam::{DVec2, DVec3, Vec2, Vec3, Vec4};
+use glam::{DVec3, Vec2, Vec3, Vec4};
 
 /// A mesh of `tris` (corner positions, UVs, optional vertex colours) with one material.
 fn mesh(
@@ -407,7 +407,6 @@ fn every_leaf_holds_its_inputs_within_the_tolerances() {
             } else {
                 AttributeKind::Raw
             },
-            ..Default::default()
         };
         let b = build(&m, opts);
         let o = from_file(&b);
