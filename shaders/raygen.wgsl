@@ -40,9 +40,11 @@ fn raygen(@builtin(global_invocation_id) gid: vec3<u32>) {
         dirs[i + 1u] = d.y;
         dirs[i + 2u] = d.z;
     }
-    // Beam corners (i * BEAM_BLOCK, j * BEAM_BLOCK), as render::beam places them.
+    // Beam corners ((i - BEAM_MARGIN) * BEAM_BLOCK, (j - BEAM_MARGIN) * BEAM_BLOCK), as
+    // render::beam::corner_coordinate places them.
     if gid.x < params.beam_cw && gid.y < params.beam_ch {
-        let d = dir_at(f64(gid.x * BEAM_BLOCK), f64(gid.y * BEAM_BLOCK));
+        let m = i32(BEAM_MARGIN * BEAM_BLOCK);
+        let d = dir_at(f64(i32(gid.x * BEAM_BLOCK) - m), f64(i32(gid.y * BEAM_BLOCK) - m));
         let j = 3u * (gid.y * params.beam_cw + gid.x);
         beam_dirs[j] = d.x;
         beam_dirs[j + 1u] = d.y;

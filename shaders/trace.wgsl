@@ -109,13 +109,15 @@ fn miss(iterations: u32, capped: bool) -> Hit {
                select(0u, HIT_FLAG_CAPPED, capped));
 }
 
-fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t_max: f32,
-            contours: bool) -> Hit {
+// `ray_t_min`: where the segment starts (Ray::t_min: the beam's start distance; the origin is
+// not moved, so every t has the bits of the ray from 0).
+fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t_min: f32,
+            ray_t_max: f32, contours: bool) -> Hit {
     let root = params.root;
     if root == NO_ROOT {
         return miss(0u, false);
     }
-    if !(finite3(o) && finite3(dir)) || ray_t_max != ray_t_max {
+    if !(finite3(o) && finite3(dir)) || ray_t_max != ray_t_max || ray_t_min != ray_t_min {
         return miss(0u, false);
     }
     let d = vec3<f32>(clamp_dir(dir.x), clamp_dir(dir.y), clamp_dir(dir.z));
@@ -144,7 +146,8 @@ fn traverse(o: vec3<f32>, dir: vec3<f32>, origin_size: f32, dir_size: f32, ray_t
     let t_root_min = max(max(t_lo.x, t_lo.y), t_lo.z);
     let t_root_max = min(min(t_hi.x, t_hi.y), t_hi.z);
     var h = t_root_max;
-    var t_min = max(t_root_min, 0.0);
+    // Ray::start: t_min above 0, else +0.0.
+    var t_min = max(t_root_min, select(0.0, ray_t_min, ray_t_min > 0.0));
     var t_max = min(t_root_max, ray_t_max);
     if t_min > t_max {
         return miss(0u, false);
@@ -546,7 +549,8 @@ fn shade(r: Hit, d: vec3<f32>) -> vec4<f32> {
 // Entry points
 // ---------------------------------------------------------------------------------------------
 
-// Beam pass: a conservative start distance per 4x4 block corner (+inf where the corner misses).
+// Beam pass: the hit distance of each beam corner's ray (render::beam): +inf where it misses,
+// 0 where it reached the iteration cap.
 @compute @workgroup_size(8, 8)
 fn beam(@builtin(global_invocation_id) gid: vec3<u32>) {
     if gid.x >= params.beam_cw || gid.y >= params.beam_ch {
@@ -554,12 +558,45 @@ fn beam(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let j = gid.y * params.beam_cw + gid.x;
     let d = vec3<f32>(beam_dirs[3u * j], beam_dirs[3u * j + 1u], beam_dirs[3u * j + 2u]);
-    let r = traverse(params.origin, d, 0.0, params.beam_dir_size, params.inf, false);
+    let r = traverse(params.origin, d, 0.0, params.beam_dir_size, 0.0, params.inf, false);
     var t = params.inf;
     if (r.flags & HIT_FLAG_HIT) != 0u {
-        t = max(r.t - 0.5 * exp2i(-i32(r.level)), 0.0);
+        t = r.t;
+    } else if (r.flags & HIT_FLAG_CAPPED) != 0u {
+        t = 0.0;
     }
     beam_t[j] = t;
+}
+
+// A beam block's start (render::beam::block_starts): the least corner distance over its
+// window, times beam_scale; 0 for a block beyond every window's reach.
+fn block_start(bx: u32, by: u32) -> f32 {
+    let dx = i32(2u * (bx * BEAM_BLOCK) + BEAM_BLOCK) - i32(params.width);
+    let dy = i32(2u * (by * BEAM_BLOCK) + BEAM_BLOCK) - i32(params.height);
+    let d2 = u32(dx * dx) + u32(dy * dy);
+    var n = 0u;
+    for (var k = 1u; k <= BEAM_MARGIN; k++) {
+        if d2 < params.beam_reach[k] {
+            n = k;
+            break;
+        }
+    }
+    if n == 0u {
+        return 0.0;
+    }
+    let cw = params.beam_cw;
+    let i0 = bx + BEAM_MARGIN - n;
+    let j0 = by + BEAM_MARGIN - n;
+    var m = params.inf;
+    for (var j = j0; j < j0 + 2u * n + 2u; j++) {
+        for (var i = i0; i < i0 + 2u * n + 2u; i++) {
+            let v = beam_t[j * cw + i];
+            if v < m {
+                m = v;
+            }
+        }
+    }
+    return m * params.beam_scale;
 }
 
 // The frame: one ray per pixel centre, started at its beam block's distance when the beam ran.
@@ -572,27 +609,12 @@ fn trace(@builtin(global_invocation_id) gid: vec3<u32>) {
     let d = vec3<f32>(dirs[3u * i], dirs[3u * i + 1u], dirs[3u * i + 2u]);
     var t0 = 0.0;
     if (params.flags & FLAG_BEAM) != 0u {
-        let cw = params.beam_cw;
-        let bx = gid.x / BEAM_BLOCK;
-        let by = gid.y / BEAM_BLOCK;
-        t0 = min(min(min(beam_t[by * cw + bx], beam_t[by * cw + bx + 1u]),
-                     beam_t[(by + 1u) * cw + bx]), beam_t[(by + 1u) * cw + bx + 1u]);
+        t0 = block_start(gid.x / BEAM_BLOCK, gid.y / BEAM_BLOCK);
     }
     var r = miss(0u, false);
     if finite(t0) {
-        t0 = max(t0, 0.0);
-        var o = params.origin;
-        var osize = params.origin_size;
-        var tmax = params.t_max;
-        if t0 > 0.0 {
-            o = o + d * t0;
-            osize = osize + t0 * params.dir_size;
-            tmax = tmax - t0;
-        }
-        r = traverse(o, d, osize, params.dir_size, tmax, (params.flags & FLAG_CONTOURS) != 0u);
-        if (r.flags & HIT_FLAG_HIT) != 0u {
-            r.t = r.t + t0;
-        }
+        r = traverse(params.origin, d, params.origin_size, params.dir_size, t0, params.t_max,
+                     (params.flags & FLAG_CONTOURS) != 0u);
     }
     let base = HIT_WORDS * i;
     hits[base] = bitcast<u32>(r.t);

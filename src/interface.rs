@@ -23,6 +23,9 @@ pub const DIR_EPSILON: f32 = 1.0 / (1u32 << 23) as f32;
 pub const PAGE_DWORDS: usize = 2048;
 /// Side of a beam block in pixels.
 pub const BEAM_BLOCK: u32 = 4;
+/// Beam corners beyond the image on each side (`render::beam`): the most a block's window
+/// reaches past its own corners.
+pub const BEAM_MARGIN: u32 = 3;
 /// Dwords per hit record: t, pos.xyz, node, child | level << 8, iterations, flags.
 pub const HIT_WORDS: usize = 8;
 
@@ -159,7 +162,13 @@ uniform_block! {
         pub inf: f32 => "f32",
         /// The octree's one colour word (ABGR) for attributes 3 and 4, else 0.
         pub uniform_color: u32 => "u32",
-        pub pad: [u32; 2] => "vec2<u32>",
+        /// A beam block's start: the least corner distance of its window times this
+        /// (`render::beam::BeamPlan::scale`).
+        pub beam_scale: f32 => "f32",
+        pub pad: u32 => "u32",
+        /// `render::beam::BeamPlan::reach`: the squared half-pixel distances from the image
+        /// centre below which a block's window reaches 1, 2, 3 corners beyond its own.
+        pub beam_reach: [u32; 4] => "vec4<u32>",
         /// sRGB byte -> linear (`crate::srgb::decode`; entry b in srgb[b / 4][b % 4]).
         pub srgb: [[f32; 4]; 64] => "array<vec4<f32>, 64>",
     }
@@ -178,6 +187,7 @@ pub fn wgsl_constants() -> Vec<(String, &'static str, String)> {
         u("PAGE_DWORDS", PAGE_DWORDS as u32),
         u("HIT_WORDS", HIT_WORDS as u32),
         u("BEAM_BLOCK", BEAM_BLOCK),
+        u("BEAM_MARGIN", BEAM_MARGIN),
         u("NO_ROOT", NO_ROOT),
         u("FLAG_CONTOURS", flags::CONTOURS),
         u("FLAG_BEAM", flags::BEAM),

@@ -11,8 +11,8 @@ use std::mem::{offset_of, size_of};
 
 use esvo::dxt::layout as dl;
 use esvo::interface::{
-    attach, contour_bits, flags, hit_flags, Params, BEAM_BLOCK, DIR_EPSILON, HIT_WORDS, NO_ROOT,
-    PAGE_DWORDS, ROOT_SCALE,
+    attach, contour_bits, flags, hit_flags, Params, BEAM_BLOCK, BEAM_MARGIN, DIR_EPSILON,
+    HIT_WORDS, NO_ROOT, PAGE_DWORDS, ROOT_SCALE,
 };
 use esvo::octree::{block, descriptor};
 
@@ -57,7 +57,9 @@ fn the_uniform_block_has_the_rust_layout() {
         ("chunk_shift", offset_of!(Params, chunk_shift)),
         ("inf", offset_of!(Params, inf)),
         ("uniform_color", offset_of!(Params, uniform_color)),
+        ("beam_scale", offset_of!(Params, beam_scale)),
         ("pad", offset_of!(Params, pad)),
+        ("beam_reach", offset_of!(Params, beam_reach)),
         ("srgb", offset_of!(Params, srgb)),
     ];
     let shader: Vec<(&str, usize)> = members
@@ -95,6 +97,7 @@ fn the_shader_constants_are_the_crates() {
     assert_eq!(u("PAGE_DWORDS") as usize, PAGE_DWORDS);
     assert_eq!(u("HIT_WORDS") as usize, HIT_WORDS);
     assert_eq!(u("BEAM_BLOCK"), BEAM_BLOCK);
+    assert_eq!(u("BEAM_MARGIN"), BEAM_MARGIN);
     assert_eq!(u("ATTACH_DXT"), attach::COLOR_NORMAL_DXT);
     assert_eq!(u("ATTACH_RAW"), attach::COLOR_NORMAL_RAW);
     assert_eq!(u("ATTACH_NORMAL_DXT"), attach::NORMAL_DXT);
@@ -183,9 +186,9 @@ fn the_shader_constants_are_the_crates() {
     );
     assert_eq!(u("AXIS_Q_BITS"), dl::AXIS_Q_BITS);
     // Every generated constant is checked above (S_MAX and DIR_EPSILON included).
-    assert_eq!(esvo::interface::wgsl_constants().len(), 73);
+    assert_eq!(esvo::interface::wgsl_constants().len(), 74);
     let declared = module.constants.iter().filter(|(_, c)| c.name.is_some());
-    assert_eq!(declared.count(), 73, "constants the shader declares");
+    assert_eq!(declared.count(), 74, "constants the shader declares");
     match value("DIR_EPSILON") {
         naga::Literal::F32(v) => assert_eq!(v.to_bits(), DIR_EPSILON.to_bits()),
         l => panic!("DIR_EPSILON: {l:?}"),
@@ -197,6 +200,7 @@ fn the_shader_constants_are_the_crates() {
         DIR_EPSILON.to_bits()
     );
     assert_eq!(esvo::render::BEAM_BLOCK, BEAM_BLOCK);
+    assert_eq!(esvo::render::BEAM_MARGIN, BEAM_MARGIN);
 }
 
 /// The crate's contour word, decoded by the shader's field constants, is the crate's decoding.

@@ -13,8 +13,12 @@
 //!
 //! - Everything is in octree space: the root voxel is `[1, 2]^3`, a voxel at level `L` has size
 //!   `2^-L` and the deepest level is 23 (one f32 ulp in `[1, 2)`).
-//! - A [`Ray`] is the segment `origin + t·dir`, `t ∈ [0, t_max]`. The reference kernel fixes
-//!   `t_max = 1` (near plane to far plane); [`Ray::new`] uses `t_max = ∞`.
+//! - A [`Ray`] is the segment `origin + t·dir`, `t ∈ [max(t_min, 0), t_max]`. The reference
+//!   kernel fixes `t_max = 1` (near plane to far plane); [`Ray::new`] uses `t_min = 0`,
+//!   `t_max = ∞`. A ray started at `t_min > 0` (the beam pass's start distance) follows the
+//!   same line with the same origin, so every t value it computes has the bits of the ray
+//!   started at 0: where the hit of the ray from 0 lies at or after `t_min`, the ray from
+//!   `t_min` returns it bit for bit (`t`, `pos` and voxel; only the iterations differ).
 //! - Direction components smaller than [`DIR_EPSILON`] in magnitude are replaced by
 //!   `±DIR_EPSILON`, keeping the sign (so `+0.0` and `-0.0` pick opposite sides of a plane the
 //!   origin lies on); [`clamp_direction`] gives the direction the kernel actually follows.
@@ -53,19 +57,34 @@ pub struct Ray {
     pub origin_size: f32,
     /// Growth of the footprint per unit of `t`.
     pub dir_size: f32,
-    /// End of the segment; the ray covers `t ∈ [0, t_max]`.
+    /// Start of the segment (values below 0, and `-0.0`, count as 0; NaN is a miss). The
+    /// traversal starts at the root with its span cut to `t ≥ t_min`, the origin unmoved.
+    pub t_min: f32,
+    /// End of the segment; the ray covers `t ∈ [max(t_min, 0), t_max]`.
     pub t_max: f32,
 }
 
 impl Ray {
-    /// An unbounded ray (`t_max = ∞`) without level of detail.
+    /// An unbounded ray (`t_min = 0`, `t_max = ∞`) without level of detail.
     pub fn new(origin: Vec3, dir: Vec3) -> Self {
         Ray {
             origin,
             dir,
             origin_size: 0.0,
             dir_size: 0.0,
+            t_min: 0.0,
             t_max: f32::INFINITY,
+        }
+    }
+
+    /// Where the traversal starts: `t_min` if it is above 0, else `+0.0` (so that the root
+    /// span's `max` never sees a `-0.0` or a negative start). The scalar kernel, the packets
+    /// and the shader all start from this value.
+    pub fn start(&self) -> f32 {
+        if self.t_min > 0.0 {
+            self.t_min
+        } else {
+            0.0
         }
     }
 

@@ -66,8 +66,10 @@ fn traverse<const COUNT: bool>(
     let Some(root) = octree.root else {
         return (None, false);
     };
-    // NaN t_max would vanish in f32::min below: reject it here with the non-finite rays.
-    if !(ray.origin.is_finite() && ray.dir.is_finite()) || ray.t_max.is_nan() {
+    // NaN t_max (or t_min) would vanish in f32::min (max) below: reject it here with the
+    // non-finite rays.
+    if !(ray.origin.is_finite() && ray.dir.is_finite()) || ray.t_max.is_nan() || ray.t_min.is_nan()
+    {
         return (None, false);
     }
     let o = ray.origin;
@@ -98,7 +100,9 @@ fn traverse<const COUNT: bool>(
     let t_root_min = (2.0 * coef - bias).max_element();
     let t_root_max = (coef - bias).min_element();
     let mut h = t_root_max;
-    let mut t_min = t_root_min.max(0.0);
+    // The segment's start (0, or the beam's distance): the same line from the same origin,
+    // so every t below has the bits it has for the ray started at 0.
+    let mut t_min = t_root_min.max(ray.start());
     let mut t_max = t_root_max.min(ray.t_max);
     if t_min > t_max {
         return (None, false);

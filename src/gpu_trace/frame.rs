@@ -12,7 +12,8 @@ use crate::interface::{flags, hit_flags, Params, HIT_WORDS, NO_ROOT};
 use crate::octree::transform::Transform;
 use crate::octree::validate::Validator;
 use crate::octree::{AttributeKind, Octree};
-use crate::render::{CounterSums, Frame, RayGen, RenderOptions, Shade, BEAM_BLOCK, BEAM_LOD};
+use crate::render::beam::corner_coordinate;
+use crate::render::{BeamPlan, CounterSums, Frame, RayGen, RenderOptions, Shade};
 
 /// What the shader needs to know of an octree besides its words.
 #[derive(Clone, Copy, Debug)]
@@ -160,16 +161,18 @@ impl FrameSetup {
         self.params.width as u64 * self.params.height as u64 * 12
     }
 
+    /// Whether the frame runs the beam pass (asked for, and able to bound the rays' start).
+    pub fn beam(&self) -> bool {
+        self.params.flags & flags::BEAM != 0
+    }
+
     /// Bytes of the beam corner directions (the second part of `dirs`).
     pub fn corner_dir_bytes(&self) -> u64 {
         self.cw as u64 * self.ch as u64 * 12
     }
 }
 
-/// Beam corners per row and column of a `w`×`h` frame.
-pub fn beam_corners(w: u32, h: u32) -> (u32, u32) {
-    (w.div_ceil(BEAM_BLOCK) + 1, h.div_ceil(BEAM_BLOCK) + 1)
-}
+pub use crate::render::beam::beam_corners;
 
 /// The uniform block and rays of one frame of `opts` (the same [`RayGen`] rays as the CPU
 /// back ends trace; with `host_rays` their directions, else only what the device generates
@@ -205,11 +208,12 @@ pub fn frame_setup(
         });
     for (k, d) in corners.chunks_exact_mut(3).enumerate() {
         let (i, j) = (k as u32 % cw, k as u32 / cw);
-        let r = gen.ray((i * BEAM_BLOCK) as f64, (j * BEAM_BLOCK) as f64, BEAM_LOD);
+        let r = gen.ray(corner_coordinate(i), corner_coordinate(j), 0.0);
         d.copy_from_slice(&r.dir.to_array());
     }
     let center = gen.ray(0.5, 0.5, opts.lod);
-    let beam = gen.ray(0.0, 0.0, BEAM_LOD);
+    // The beam runs where it can bound the rays' start (render::beam); elsewhere they start at 0.
+    let plan = opts.beam.then(|| BeamPlan::new(&gen, opts.lod)).flatten();
     let shaded = matches!(shade, Shade::Color | Shade::Normal);
     let mut srgb = [[0f32; 4]; 64];
     for b in 0..256 {
@@ -221,7 +225,7 @@ pub fn frame_setup(
         width: w,
         height: h,
         flags: if opts.contours { flags::CONTOURS } else { 0 }
-            | if opts.beam { flags::BEAM } else { 0 }
+            | if plan.is_some() { flags::BEAM } else { 0 }
             | if shaded { flags::COLORS } else { 0 }
             | if shade == Shade::Normal {
                 flags::NORMAL_COLORS
@@ -230,7 +234,7 @@ pub fn frame_setup(
             },
         max_iterations: MAX_ITERATIONS,
         dir_size: center.dir_size,
-        beam_dir_size: beam.dir_size,
+        beam_dir_size: plan.map_or(0.0, |p| p.dir_size),
         t_max: center.t_max,
         attributes: facts.attributes,
         root: facts.root,
@@ -239,7 +243,9 @@ pub fn frame_setup(
         chunk_shift,
         inf: f32::INFINITY,
         uniform_color: facts.uniform_color,
-        pad: [0; 2],
+        beam_scale: plan.map_or(0.0, |p| p.scale),
+        pad: 0,
+        beam_reach: plan.map_or([0; 4], |p| p.reach),
         srgb,
     };
     FrameSetup {

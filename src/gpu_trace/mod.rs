@@ -504,7 +504,7 @@ impl VulkanTracer {
             self.pass.pipelines[1],
             self.queries,
         );
-        let do_beam = opts.beam;
+        let do_beam = setup.beam();
         self.gpu.submit(TIMEOUT_S, |dev, cb| {
             // SAFETY: every buffer, pipeline, set and query pool named here is live until the
             // submission finished (submit waits); the copy regions lie inside the buffers,
@@ -642,7 +642,7 @@ impl VulkanTracer {
             c.into_iter().map(|v| [v[0], v[1], v[2]]).collect()
         });
         Ok(GpuFrame {
-            frame: frame::decode_hits(&words, &setup, opts.beam, start.elapsed().as_secs_f64()),
+            frame: frame::decode_hits(&words, &setup, setup.beam(), start.elapsed().as_secs_f64()),
             rgb,
             kernel_seconds,
             device_rays: !host_rays,

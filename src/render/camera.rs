@@ -104,6 +104,16 @@ impl RayGen {
         }
     }
 
+    /// The eye in octree space, every ray's origin.
+    pub fn origin(&self) -> Vec3 {
+        self.origin
+    }
+
+    /// The image's width and height in pixels.
+    pub fn size(&self) -> (u32, u32) {
+        (self.width, self.height)
+    }
+
     /// The ray through image point (x, y) in pixels (pixel centres at +0.5); `lod` is the
     /// footprint in pixels at which voxels stop refining (0: none).
     pub fn ray(&self, x: f64, y: f64, lod: f32) -> Ray {

@@ -17,8 +17,8 @@ use rayon::prelude::*;
 use crate::cpu_trace::{self, Counters, Hit, PacketBackend, PacketStats, Ray, TraceOptions};
 use crate::octree::Octree;
 
-use beam::{beam_pass, moved, trace_from};
-pub use beam::{BEAM_BLOCK, BEAM_LOD};
+use beam::beam_pass;
+pub use beam::{BeamPlan, BEAM_BLOCK, BEAM_MARGIN};
 pub use blur::blur;
 pub use camera::{Camera, RayGen};
 pub use shade::{hit_attributes, shade, to_srgb8, Shade, BACKGROUND};
@@ -138,22 +138,19 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
     let (w, h) = (opts.width, opts.height);
     let gen = RayGen::new(&opts.camera, &o.transform, w, h);
     let mut sums = CounterSums::default();
+    // Each 4x4 block's start distance (row by row), where the beam can bound it.
     let beam = opts
         .beam
-        .then(|| beam_pass(o, &gen, opts.backend, w, h, &mut sums));
+        .then(|| BeamPlan::new(&gen, opts.lod))
+        .flatten()
+        .map(|plan| beam_pass(o, &gen, &plan, opts.backend, w, h, &mut sums));
+    let bw = w.div_ceil(BEAM_BLOCK);
     let topts = TraceOptions {
         contours: opts.contours,
         ..Default::default()
     };
     let corner_t = |x: u32, y: u32| match &beam {
-        Some((t, cw)) => {
-            let (bx, by) = (x / BEAM_BLOCK, y / BEAM_BLOCK);
-            let at = |i: u32, j: u32| t[(j * cw + i) as usize];
-            at(bx, by)
-                .min(at(bx + 1, by))
-                .min(at(bx, by + 1))
-                .min(at(bx + 1, by + 1))
-        }
+        Some(t) => t[((y / BEAM_BLOCK) * bw + x / BEAM_BLOCK) as usize],
         None => 0.0,
     };
     // Trace tile (tx, ty) into `strip`, the frame's rows of tile row ty.
@@ -171,7 +168,10 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                         let t0 = corner_t(x, y);
                         s.rays += 1;
                         let hit = if t0.is_finite() {
-                            let (hit, cap) = trace_from(o, &ray, t0, &topts, &mut c);
+                            // From the block's start, the origin unmoved: the hit of the ray
+                            // from 0, bit for bit.
+                            let ray = Ray { t_min: t0, ..ray };
+                            let (hit, cap) = cpu_trace::trace_counted(o, &ray, &topts, &mut c);
                             capped += cap as u64;
                             hit
                         } else {
@@ -187,8 +187,8 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                 // skipped by the beam idle.
                 const N: usize = (TILE * TILE) as usize;
                 let mut rays = [Ray::idle(); N];
-                // Per ray: its pixel in the tile and the beam distance it starts at.
-                let mut lanes: [Option<(usize, f32)>; N] = [None; N];
+                // Per ray: its pixel in the tile.
+                let mut lanes: [Option<usize>; N] = [None; N];
                 let mut n = 0;
                 let x0 = tx * TILE;
                 let columns: [DVec3; TILE as usize] =
@@ -214,9 +214,11 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                                 s.rays += 1;
                                 // A block the beam found empty stays idle (a miss).
                                 if let Some(dirs) = &dirs {
-                                    let ray = gen.ray_along(dirs[l as usize], opts.lod);
-                                    rays[n] = moved(&ray, t0);
-                                    lanes[n] = Some((at(x, y), t0.max(0.0)));
+                                    rays[n] = Ray {
+                                        t_min: t0,
+                                        ..gen.ray_along(dirs[l as usize], opts.lod)
+                                    };
+                                    lanes[n] = Some(at(x, y));
                                 }
                             }
                             n += 1;
@@ -234,8 +236,8 @@ pub fn render(o: &Octree, opts: &RenderOptions) -> Frame {
                     Some(&mut c),
                 );
                 for (lane, hit) in lanes.into_iter().zip(out) {
-                    if let Some((i, t0)) = lane {
-                        strip[i] = hit.map(|h| Hit { t: h.t + t0, ..h });
+                    if let Some(i) = lane {
+                        strip[i] = hit;
                     }
                 }
             }

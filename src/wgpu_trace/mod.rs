@@ -802,7 +802,7 @@ impl WgpuTracer {
                     pass.dispatch_workgroups(w.max(cw).div_ceil(8), h.max(ch).div_ceil(8), 1);
                 }
                 pass.set_bind_group(0, &f.bind_group, &[]);
-                if opts.beam {
+                if setup.beam() {
                     pass.set_pipeline(&self.beam_pipeline);
                     pass.dispatch_workgroups(cw.div_ceil(8), ch.div_ceil(8), 1);
                 }
@@ -838,7 +838,7 @@ impl WgpuTracer {
             c.into_iter().map(|v| [v[0], v[1], v[2]]).collect()
         });
         Ok(GpuFrame {
-            frame: frame::decode_hits(&words, &setup, opts.beam, start.elapsed().as_secs_f64()),
+            frame: frame::decode_hits(&words, &setup, setup.beam(), start.elapsed().as_secs_f64()),
             rgb,
             kernel_seconds,
             device_rays: !host_rays,

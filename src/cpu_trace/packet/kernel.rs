@@ -257,7 +257,7 @@ macro_rules! packet_new {
         let words: &[u32] = $words;
         let mut o = [[0.0f32; LANES]; 3];
         let mut d = [[0.0f32; LANES]; 3];
-        let mut size = [[0.0f32; LANES]; 3];
+        let mut size = [[0.0f32; LANES]; 4];
         for (l, r) in rays.iter().enumerate() {
             for k in 0..3 {
                 o[k][l] = r.origin[k];
@@ -266,6 +266,12 @@ macro_rules! packet_new {
             size[0][l] = r.origin_size;
             size[1][l] = r.dir_size;
             size[2][l] = r.t_max;
+            // NaN t_min: the scalar kernel's miss, as a NaN t_max.
+            size[3][l] = if r.t_min.is_nan() {
+                f32::NAN
+            } else {
+                r.start()
+            };
         }
         let ov = axes!(|k| F::from_array(o[k]));
         let dv = axes!(|k| F::from_array(d[k]));
@@ -273,8 +279,9 @@ macro_rules! packet_new {
         let exponent = U::splat(0x7f80_0000);
         let sign = U::splat(0x8000_0000);
         let non_finite = |x: F| x.bits().and(exponent).eq(exponent);
-        // Finite origin and direction, t_max not NaN.
-        let mut ok = ray_t_max.eq(ray_t_max);
+        let ray_start = F::from_array(size[3]);
+        // Finite origin and direction, t_max and t_min not NaN.
+        let mut ok = ray_t_max.eq(ray_t_max).and(ray_start.eq(ray_start));
         for k in 0..3 {
             ok = ok.and_not(non_finite(ov[k])).and_not(non_finite(dv[k]));
         }
@@ -309,7 +316,8 @@ macro_rules! packet_new {
         let t1 = axes!(|k| coef[k].sub(bias[k]));
         let t_root_min = t2[0].max(t2[1].max(t2[2]));
         let t_root_max = t1[0].min(t1[1].min(t1[2]));
-        let t_min = t_root_min.max(F::splat(0.0));
+        // The segment's start is +0.0 or positive (`Ray::start`), never NaN in a live lane.
+        let t_min = t_root_min.max(ray_start);
         // Only the sign of a zero may differ from `f32::min` here, and t_max is only
         // ever compared.
         let t_max = t_root_max.min(ray_t_max);
