@@ -362,7 +362,7 @@ fn beam_is_exact_on_the_shared_scenes() {
 #[test]
 fn a_ray_started_before_its_hit_returns_that_hit() {
     use esvo::cpu_trace::{self, PacketBackend, PacketStats, Ray, TraceOptions};
-    let mut rng = Rng(0x7374_6172_74);
+    let mut rng = Rng(0x0073_7461_7274);
     for (name, o) in scenes() {
         for contours in [true, false] {
             let opts = TraceOptions {
