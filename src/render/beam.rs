@@ -38,7 +38,8 @@
 //!
 //! Then the fine ray traces from the block's start with its origin unmoved (`Ray::t_min`):
 //! the same t values bit for bit as from 0, so the same hit record (only the iterations
-//! differ). The slack factors cover the kernel's round-off; `tests/beam.rs` compares beam on
+//! differ; a ray that reaches the iteration cap from 0, and so misses, may not from its start:
+//! the cap counts iterations, 10,000 of them). The slack factors cover the kernel's round-off; `tests/beam.rs` compares beam on
 //! and off bit for bit on random cameras for every back end, LOD and supersampling.
 //!
 //! Where no such bound exists (a very coarse image, a fine footprint of many pixels on a
