@@ -186,16 +186,12 @@ fn millimetre_sphere_far_from_the_origin_builds_and_renders_without_holes() {
         let fr = render(&o, camera, w, h);
         assert_eq!(fr.capped, 0);
         let tf = tr::render_triangles(&scene, &m, &camera, &scene.transform, w, h);
-        let at = |x: i32, y: i32| tf.hits[(y * w as i32 + x) as usize].is_some();
-        let mut holes = 0;
-        for y in 1..h as i32 - 1 {
-            for x in 1..w as i32 - 1 {
-                let inner = (-1..=1).all(|dy| (-1..=1).all(|dx| at(x + dx, y + dy)));
-                if inner && fr.hits[(y * w as i32 + x) as usize].is_none() {
-                    holes += 1;
-                }
-            }
-        }
+        let holes = common::holes(
+            &common::hit_mask(&tf.hits),
+            &common::hit_mask(&fr.hits),
+            w,
+            h,
+        );
         let hits = fr.hits.iter().flatten().count();
         let tri_hits = tf.hits.iter().flatten().count();
         assert!(

@@ -75,16 +75,12 @@ fn tiny_huge_and_offset_scenes_render_without_holes() {
         let scene = tr::TriangleScene::new(&m).unwrap();
         let tf = tr::render_triangles(&scene, &m, &camera, &scene.transform, w, h);
         // No hole: a pixel whose triangle ray and all 8 neighbours' hit must hit as voxels too.
-        let at = |x: i32, y: i32| tf.hits[(y * w as i32 + x) as usize].is_some();
-        let mut holes = 0;
-        for y in 1..h as i32 - 1 {
-            for x in 1..w as i32 - 1 {
-                let inner = (-1..=1).all(|dy| (-1..=1).all(|dx| at(x + dx, y + dy)));
-                if inner && fr.hits[(y * w as i32 + x) as usize].is_none() {
-                    holes += 1;
-                }
-            }
-        }
+        let holes = common::holes(
+            &common::hit_mask(&tf.hits),
+            &common::hit_mask(&fr.hits),
+            w,
+            h,
+        );
         assert_eq!(holes, 0, "scale {scale} offset {offset}: {holes} holes");
         let hits = fr.hits.iter().filter(|h| h.is_some()).count();
         let tri_hits = tf.hits.iter().filter(|h| h.is_some()).count();
@@ -204,28 +200,6 @@ fn closed_obj(
     p
 }
 
-/// A closed cube of side 2 about the origin, two triangles per face, outward winding.
-fn cube() -> common::Shape {
-    let v: Vec<glam::DVec3> = (0..8)
-        .map(|i| {
-            glam::DVec3::new((i & 1) as f64, (i >> 1 & 1) as f64, (i >> 2 & 1) as f64) * 2.0 - 1.0
-        })
-        .collect();
-    let quads = [
-        [0, 2, 3, 1],
-        [4, 5, 7, 6],
-        [0, 1, 5, 4],
-        [2, 6, 7, 3],
-        [0, 4, 6, 2],
-        [1, 3, 7, 5],
-    ];
-    let f = quads
-        .iter()
-        .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
-        .collect();
-    (v, f)
-}
-
 #[test]
 fn closed_meshes_at_levels_14_to_16_have_no_holes_from_random_cameras() {
     // Flat-faced closed meshes (a randomly rotated cube and icosahedron) refine only along their
@@ -240,7 +214,10 @@ fn closed_meshes_at_levels_14_to_16_have_no_holes_from_random_cameras() {
     let dir = tempfile::tempdir().unwrap();
     let mut rng = common::Rng(0x5eed_0014_0016);
     let shapes = [
-        ("cube", cube()),
+        (
+            "cube",
+            common::cuboid(glam::DVec3::splat(-1.0), glam::DVec3::splat(1.0)),
+        ),
         ("icosahedron", common::icosphere(0, glam::DVec3::ZERO, 1.0)),
     ];
     let (w, h) = (96, 72);
@@ -291,7 +268,7 @@ fn closed_meshes_at_levels_14_to_16_have_no_holes_from_random_cameras() {
                     fov: rng.range(20.0, 70.0) as f64,
                 };
                 let tf = tr::render_triangles(&scene, &m, &camera, &scene.transform, w, h);
-                let at = |x: i32, y: i32| tf.hits[(y * w as i32 + x) as usize].is_some();
+                let tri_hits = common::hit_mask(&tf.hits);
                 for backend in [esvo::render::Backend::CpuScalar, esvo::render::Backend::Cpu] {
                     let ro = esvo::render::RenderOptions {
                         backend,
@@ -299,15 +276,7 @@ fn closed_meshes_at_levels_14_to_16_have_no_holes_from_random_cameras() {
                     };
                     let fr = common::trace_frame(&o, &ro);
                     assert_eq!(fr.capped, 0, "{name} L{levels} camera {k}: runaway rays");
-                    let mut holes = 0;
-                    for y in 1..h as i32 - 1 {
-                        for x in 1..w as i32 - 1 {
-                            let inner = (-1..=1).all(|dy| (-1..=1).all(|dx| at(x + dx, y + dy)));
-                            if inner && fr.hits[(y * w as i32 + x) as usize].is_none() {
-                                holes += 1;
-                            }
-                        }
-                    }
+                    let holes = common::holes(&tri_hits, &common::hit_mask(&fr.hits), w, h);
                     if holes > 0 {
                         report.push(format!(
                             "{name} L{levels} camera {k} ({backend:?}, dist {dist:.3}, {camera:?}): {holes} holes"

@@ -16,7 +16,7 @@ use esvo::render::{self, output, Backend, Camera, RayGen, RenderOptions, Shade};
 use glam::DVec3;
 
 mod common;
-use common::{icosphere, Shape};
+use common::{cuboid, icosphere, Shape};
 
 fn write_obj(dir: &Path, name: &str, verts: &[DVec3], faces: &[[usize; 3]]) -> PathBuf {
     let mut s = String::new();
@@ -33,32 +33,6 @@ fn write_obj(dir: &Path, name: &str, verts: &[DVec3], faces: &[[usize; 3]]) -> P
 
 fn load(p: &Path) -> Mesh {
     esvo::mesh::load(p, &Default::default()).unwrap()
-}
-
-/// A closed box, two triangles per face.
-fn cuboid(lo: DVec3, hi: DVec3) -> Shape {
-    let v = (0..8)
-        .map(|i| {
-            DVec3::new(
-                if i & 1 != 0 { hi.x } else { lo.x },
-                if i & 2 != 0 { hi.y } else { lo.y },
-                if i & 4 != 0 { hi.z } else { lo.z },
-            )
-        })
-        .collect();
-    let quads = [
-        [0, 2, 3, 1],
-        [4, 5, 7, 6],
-        [0, 1, 5, 4],
-        [2, 6, 7, 3],
-        [0, 4, 6, 2],
-        [1, 3, 7, 5],
-    ];
-    let f = quads
-        .iter()
-        .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
-        .collect();
-    (v, f)
 }
 
 fn cam(eye: DVec3, look_at: DVec3, fov: f64) -> Camera {

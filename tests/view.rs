@@ -27,6 +27,16 @@ fn ok(o: &Output) -> serde_json::Value {
     serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"))
 }
 
+/// The camera at (0, 0, 5) looking at the origin (down -z), y up, 60 degrees.
+fn camera_at_z5() -> Camera {
+    Camera {
+        eye: [0.0, 0.0, 5.0],
+        look_at: [0.0, 0.0, 0.0],
+        up: [0.0, 1.0, 0.0],
+        fov: 60.0,
+    }
+}
+
 fn write_camera(p: &Path, c: &Camera) {
     std::fs::write(p, serde_json::to_string(c).unwrap()).unwrap();
 }
@@ -105,12 +115,7 @@ fn the_screenshot_is_the_wgpu_render_of_the_same_camera() {
 fn scripted_input_moves_the_camera_as_documented() {
     let dir = tempfile::tempdir().unwrap();
     let file = common::stream_sphere_file(dir.path());
-    let start = Camera {
-        eye: [0.0, 0.0, 5.0],
-        look_at: [0.0, 0.0, 0.0],
-        up: [0.0, 1.0, 0.0],
-        fov: 60.0,
-    };
+    let start = camera_at_z5();
     let cam = dir.path().join("start.json");
     write_camera(&cam, &start);
     // W held for frames 0..30 (30 steps of 1/60 s at 2 units/s: 1 unit towards -z), then a
@@ -291,12 +296,7 @@ fn x_events_sent_to_the_window_fly_turn_save_and_quit() {
     }
     let dir = tempfile::tempdir().unwrap();
     let file = common::root().join("fixtures/sphere-10.esvo");
-    let start = Camera {
-        eye: [0.0, 0.0, 5.0],
-        look_at: [0.0, 0.0, 0.0],
-        up: [0.0, 1.0, 0.0],
-        fov: 60.0,
-    };
+    let start = camera_at_z5();
     let cam = dir.path().join("start.json");
     write_camera(&cam, &start);
     let script = dir.path().join("events.sh");

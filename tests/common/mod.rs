@@ -149,6 +149,55 @@ pub fn icosphere(subdiv: u32, centre: DVec3, radius: f64) -> Shape {
     (v.iter().map(|p| centre + *p * radius).collect(), f)
 }
 
+/// A closed box, two triangles per face.
+pub fn cuboid(lo: DVec3, hi: DVec3) -> Shape {
+    let v = (0..8)
+        .map(|i| {
+            DVec3::new(
+                if i & 1 != 0 { hi.x } else { lo.x },
+                if i & 2 != 0 { hi.y } else { lo.y },
+                if i & 4 != 0 { hi.z } else { lo.z },
+            )
+        })
+        .collect();
+    let quads = [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ];
+    let f = quads
+        .iter()
+        .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
+        .collect();
+    (v, f)
+}
+
+/// Whether each pixel hit.
+pub fn hit_mask<T>(hits: &[Option<T>]) -> Vec<bool> {
+    hits.iter().map(Option::is_some).collect()
+}
+
+/// Holes: pixels where the triangles hit the pixel and its 8 neighbours but the voxels miss (a
+/// pixel at a silhouette is not one). `tri` and `vox` say per pixel, in rows of `w`, whether
+/// each hits.
+pub fn holes(tri: &[bool], vox: &[bool], w: u32, h: u32) -> usize {
+    let (w, h) = (w as i32, h as i32);
+    let at = |x: i32, y: i32| tri[(y * w + x) as usize];
+    let mut n = 0;
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let inner = (-1..=1).all(|dy| (-1..=1).all(|dx| at(x + dx, y + dy)));
+            if inner && !vox[(y * w + x) as usize] {
+                n += 1;
+            }
+        }
+    }
+    n
+}
+
 /// The Vulkan ray caster with `o` uploaded, or `None` (with a note) when this machine has no
 /// Vulkan device; under CI=true that fails the test (CI installs lavapipe).
 pub fn vulkan(o: &esvo::octree::Octree) -> Option<esvo::gpu_trace::VulkanTracer> {
