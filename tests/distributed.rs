@@ -205,7 +205,9 @@ fn the_paper_scene_builds_sharded_to_the_same_bytes() {
     let Some(scenes) = scenes() else { return };
     let mesh = scenes.join("sibenik/sibenik.obj");
     let dir = tempfile::tempdir().unwrap();
-    let levels = 12;
+    // Level 11: since colour refines on every texel inside a voxel, SIBENIK's textured walls
+    // make level 12 about 40 million voxels (a few minutes a build here, five builds).
+    let levels = 11;
     let want = single(&mesh, &dir.path().join("single.esvo"), levels);
     for k in [1, 2, 3, 7] {
         sharded_matches(
