@@ -4,7 +4,6 @@
 
 mod common;
 use common::Rng;
-use std::collections::HashMap;
 use std::sync::atomic::AtomicU64;
 
 use esvo::build::{self, clip::Piece, BuildOptions};
@@ -239,33 +238,9 @@ fn texels_constant_over_the_surface_do_not_refine() {
     assert_eq!(a.tree.level_counts(), b.tree.level_counts());
     // The colour stored everywhere is the constant texel's.
     let o = from_file(&a);
-    for (addr, c) in leaves(&o).values() {
+    for (addr, c) in common::leaf_slots(&o).values() {
         assert_eq!(o.voxel_attributes(*addr, *c).unwrap().0[..3], [120, 80, 60]);
     }
-}
-
-/// Every voxel's (level, xyz) → its parent's descriptor address and its child slot, leaves only.
-fn leaves(o: &Octree) -> HashMap<(u32, [u32; 3]), (u32, u32)> {
-    let mut out = HashMap::new();
-    let mut stack = vec![(o.root.unwrap(), 0u32, [0u32; 3])];
-    while let Some((addr, level, xyz)) = stack.pop() {
-        let d = o.descriptor(addr);
-        let g = o.child_group(addr);
-        let mut rank = 0;
-        for c in 0..8u32 {
-            if d.valid_mask() >> c & 1 == 0 {
-                continue;
-            }
-            let cx = [0, 1, 2].map(|i| 2 * xyz[i] + (c >> i & 1));
-            if d.nonleaf_mask() >> c & 1 != 0 {
-                stack.push((g + 2 * rank, level + 1, cx));
-                rank += 1;
-            } else {
-                out.insert((level + 1, cx), (addr, c));
-            }
-        }
-    }
-    out
 }
 
 /// The part of triangle `t` (unit-cube corners) inside the closed cube `[lo, lo + size]^3`.
@@ -418,7 +393,7 @@ fn every_leaf_holds_its_inputs_within_the_tolerances() {
                 t.v.map(|i| (m.positions[i as usize] - min) / b.transform.size)
             })
             .collect();
-        for ((level, xyz), (addr, c)) in leaves(&o) {
+        for ((level, xyz), (addr, c)) in common::leaf_slots(&o) {
             if level >= levels {
                 continue;
             }

@@ -23,17 +23,7 @@ const SUPERSAMPLES: [u32; 3] = [1, 2, 4];
 
 /// A hit's record without its iteration count: t, position, node, child and level bits.
 fn record(h: &Option<esvo::cpu_trace::Hit>) -> Option<[u32; 7]> {
-    h.map(|h| {
-        [
-            h.t.to_bits(),
-            h.pos.x.to_bits(),
-            h.pos.y.to_bits(),
-            h.pos.z.to_bits(),
-            h.node,
-            h.child,
-            h.level,
-        ]
-    })
+    common::hit_bits(h).map(|b| std::array::from_fn(|i| b[i]))
 }
 
 /// A random camera: inside the octree's cube (the eye anywhere in it, looking anywhere), or

@@ -374,29 +374,6 @@ fn three_colour_sphere(dir: &Path) -> PathBuf {
     path
 }
 
-/// Every voxel's (level, xyz) → its parent's descriptor address and its child slot.
-fn voxel_slots(o: &esvo::octree::Octree) -> std::collections::HashMap<(u32, [u32; 3]), (u32, u32)> {
-    let mut out = std::collections::HashMap::new();
-    let mut stack = vec![(o.root.unwrap(), 0u32, [0u32; 3])];
-    while let Some((addr, level, xyz)) = stack.pop() {
-        let d = o.descriptor(addr);
-        let g = o.child_group(addr);
-        let mut rank = 0;
-        for c in 0..8u32 {
-            if d.valid_mask() >> c & 1 == 0 {
-                continue;
-            }
-            let cx = [0, 1, 2].map(|i| 2 * xyz[i] + (c >> i & 1));
-            out.insert((level + 1, cx), (addr, c));
-            if d.nonleaf_mask() >> c & 1 != 0 {
-                stack.push((g + 2 * rank, level + 1, cx));
-                rank += 1;
-            }
-        }
-    }
-    out
-}
-
 #[test]
 fn stored_attributes_are_within_the_tolerances_that_stopped_refinement() {
     let dir = tempfile::tempdir().unwrap();
@@ -425,9 +402,9 @@ fn stored_attributes_are_within_the_tolerances_that_stopped_refinement() {
             },
         );
         let reference = esvo::octree::layout(&all.tree, all.transform).unwrap();
-        let ref_slots = voxel_slots(&reference);
+        let ref_slots = common::voxel_slots(&reference);
         let (mut checked, mut leaves) = (0, 0);
-        for ((level, xyz), (addr, c)) in voxel_slots(&stored) {
+        for ((level, xyz), (addr, c)) in common::voxel_slots(&stored) {
             let leaf = stored.descriptor(addr).nonleaf_mask() >> c & 1 == 0;
             if !leaf || level >= levels {
                 continue;

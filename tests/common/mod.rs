@@ -198,6 +198,36 @@ pub fn holes(tri: &[bool], vox: &[bool], w: u32, h: u32) -> usize {
     n
 }
 
+/// Every voxel's (level, xyz) → its parent's descriptor address and its child slot.
+pub fn voxel_slots(o: &esvo::octree::Octree) -> HashMap<(u32, [u32; 3]), (u32, u32)> {
+    let mut out = HashMap::new();
+    let mut stack = vec![(o.root.unwrap(), 0u32, [0u32; 3])];
+    while let Some((addr, level, xyz)) = stack.pop() {
+        let d = o.descriptor(addr);
+        let g = o.child_group(addr);
+        let mut rank = 0;
+        for c in 0..8u32 {
+            if d.valid_mask() >> c & 1 == 0 {
+                continue;
+            }
+            let cx = [0, 1, 2].map(|i| 2 * xyz[i] + (c >> i & 1));
+            out.insert((level + 1, cx), (addr, c));
+            if d.nonleaf_mask() >> c & 1 != 0 {
+                stack.push((g + 2 * rank, level + 1, cx));
+                rank += 1;
+            }
+        }
+    }
+    out
+}
+
+/// [`voxel_slots`] of the leaves only.
+pub fn leaf_slots(o: &esvo::octree::Octree) -> HashMap<(u32, [u32; 3]), (u32, u32)> {
+    let mut out = voxel_slots(o);
+    out.retain(|_, &mut (addr, c)| o.descriptor(addr).nonleaf_mask() >> c & 1 == 0);
+    out
+}
+
 /// The Vulkan ray caster with `o` uploaded, or `None` (with a note) when this machine has no
 /// Vulkan device; under CI=true that fails the test (CI installs lavapipe).
 pub fn vulkan(o: &esvo::octree::Octree) -> Option<esvo::gpu_trace::VulkanTracer> {
