@@ -477,6 +477,7 @@ fn build_in_slices(
     let so = build::build_slice::SliceOptions {
         target_bytes,
         dir: Some(dir.to_path_buf()),
+        ..Default::default()
     };
     pool.install(|| build::build_slices(m, &o, &build::Progress::default(), &so))
         .unwrap()

@@ -10,7 +10,7 @@
 //! children together (their DXT blocks), so a group is never split between child slices and a
 //! slice tests the children of each group of its roots together. The parent splits its bottom into
 //! child slices (any number, see [`plan`]) from an estimate of their output, aiming at
-//! [`TARGET_BYTES`] each, and writes their build data to a [`Store`]: an unnamed temporary file
+//! [`TARGET_BYTES`] each and holding at most [`MAX_PIECES`] pieces, and writes their build data to a [`Store`]: an unnamed temporary file
 //! (removed by the system when the build ends, also on error or a crash), so that build data
 //! waiting for a thread does not take memory. A work queue hands ready slices to rayon, the
 //! one earliest in Morton order first. Each finished slice's voxels wait in memory as a fragment;
@@ -44,10 +44,15 @@ mod data;
 mod plan;
 
 pub use data::{Limits, SliceData, Store, VoxelData};
-pub use plan::{estimate, plan, Growth, Part};
+pub use plan::{estimate, plan, Bounds, Growth, Part};
 
 /// Output bytes a build slice aims at (the paper: about 1 MB).
 pub const TARGET_BYTES: usize = 1 << 20;
+/// Pieces (a triangle once per root voxel it reaches) a build slice's roots may hold together,
+/// but for one sibling group: a slice's build memory and the triangles it reads grow with them,
+/// and a dense cluster of small triangles makes many pieces and little output. About 7 MB of
+/// 224-byte pieces at a slice's top.
+pub const MAX_PIECES: usize = 1 << 15;
 /// A group of voxels whose estimate allows fewer levels than this is split into smaller cubes
 /// (until one voxel is left): deep slices store less build data.
 pub const MIN_DEPTH: u32 = 3;
@@ -68,14 +73,27 @@ pub(super) const NONE: u32 = u32::MAX;
 pub struct SliceOptions {
     /// Output bytes each slice aims at.
     pub target_bytes: usize,
+    /// Pieces each slice may hold ([`MAX_PIECES`]).
+    pub max_pieces: usize,
     /// Folder of the temporary build data file (`None`: the system's temporary folder).
     pub dir: Option<PathBuf>,
+}
+
+impl SliceOptions {
+    /// The bounds of every slice but the root.
+    pub fn bounds(&self) -> Bounds {
+        Bounds {
+            target: self.target_bytes.max(1) as f64,
+            pieces: self.max_pieces as u64,
+        }
+    }
 }
 
 impl Default for SliceOptions {
     fn default() -> Self {
         SliceOptions {
             target_bytes: TARGET_BYTES,
+            max_pieces: MAX_PIECES,
             dir: None,
         }
     }
@@ -89,6 +107,8 @@ pub struct SliceReport {
     pub cube: [u32; 3],
     pub depth: u32,
     pub roots: u32,
+    /// Pieces its roots hold (a triangle once per root it reaches).
+    pub pieces: u64,
     /// The parent's estimate of the output bytes.
     pub estimate_bytes: f64,
     /// Voxels made (the roots' descendants over `depth` levels).
@@ -294,7 +314,7 @@ pub(super) struct Shared<'s> {
     pub(super) entries: Mutex<Vec<Entry>>,
     pub(super) error: Mutex<Option<BuildError>>,
     pub(super) limits: Limits,
-    pub(super) target: f64,
+    pub(super) bounds: Bounds,
     /// Whether a built slice's children are built too (else they wait in the table).
     pub(super) recurse: bool,
 }
@@ -532,12 +552,14 @@ impl Ctx<'_> {
         if !frontier.is_empty() {
             let xyz: Vec<[u32; 3]> = frontier.iter().map(|f| f.data.xyz).collect();
             let areas: Vec<f64> = frontier.iter().map(|f| f.area).collect();
+            let pieces: Vec<u32> = frontier.iter().map(|f| f.data.tris.len() as u32).collect();
             plan(
                 &xyz,
                 &areas,
+                &pieces,
                 bottom,
                 sh.limits.levels,
-                sh.target,
+                &sh.bounds,
                 &growth,
                 (data.cube_level, data.cube),
                 &mut parts,
@@ -571,6 +593,7 @@ impl Ctx<'_> {
                     cube: part.cube,
                     depth: part.depth,
                     roots: child.voxels.len() as u32,
+                    pieces: part.pieces,
                     estimate_bytes: part.estimate,
                     data_bytes: at.1,
                     ..Default::default()
@@ -651,7 +674,7 @@ impl Ctx<'_> {
         recurse: bool,
     ) -> Result<Shared<'s>, BuildError> {
         let levels = self.opts.levels;
-        let target = slice_opts.target_bytes.max(1) as f64;
+        let bounds = slice_opts.bounds();
         let tris: Vec<u32> = (0..self.tris.len() as u32).collect();
         let area: f64 = self
             .tris
@@ -662,9 +685,13 @@ impl Ctx<'_> {
         plan(
             &[[0; 3]],
             &[area],
+            &[tris.len() as u32],
             0,
             levels,
-            target / ROOT_SHARE as f64,
+            &Bounds {
+                target: bounds.target / ROOT_SHARE as f64,
+                ..bounds
+            },
             &Growth::unknown(self.opts.attributes),
             (0, [0; 3]),
             &mut root,
@@ -696,6 +723,7 @@ impl Ctx<'_> {
                 report: SliceReport {
                     depth: data.depth,
                     roots: 1,
+                    pieces: data.voxels[0].tris.len() as u64,
                     estimate_bytes: root[0].estimate,
                     data_bytes: at.1,
                     ..Default::default()
@@ -707,7 +735,7 @@ impl Ctx<'_> {
                 levels,
                 triangles: self.tris.len() as u32,
             },
-            target,
+            bounds,
             recurse,
         };
         self.progress.slices.store(1, Ordering::Relaxed);

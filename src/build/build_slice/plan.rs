@@ -1,5 +1,5 @@
 //! Planning child slices: the output estimate of a run of voxels ([`estimate`], calibrated by
-//! the parent's [`Growth`]) and the split rule ([`plan`]).
+//! the parent's [`Growth`]) and the split rule ([`plan`]), within [`Bounds`].
 
 use std::ops::Range;
 
@@ -99,6 +99,16 @@ pub fn estimate(areas: &[f64], level: u32, max_depth: u32, g: &Growth) -> Vec<f6
     out
 }
 
+/// What a child slice should stay within.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Bounds {
+    /// Output bytes a slice aims at.
+    pub target: f64,
+    /// Pieces a slice's roots may hold together (a triangle counts once per root it reaches):
+    /// what building the slice keeps in memory, and the triangles it reads, grow with them.
+    pub pieces: u64,
+}
+
 /// A child slice as its parent plans it: a run of the parent's bottom voxels.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Part {
@@ -108,34 +118,46 @@ pub struct Part {
     pub range: Range<usize>,
     /// Estimated output bytes.
     pub estimate: f64,
+    /// Pieces of its roots.
+    pub pieces: u64,
 }
 
-/// The slice split rule. `xyz` (Morton order) and `areas` are the voxels of `level` waiting to
-/// be refined inside the cube (`cube_level`, `cube`); `growth` calibrates the estimate. The cube
-/// becomes one slice down to `levels` if its estimate is within [`TAIL`] times `target` bytes,
-/// else as deep as the estimate allows within `target` (at least one level, leaving at least
-/// [`MIN_DEPTH`] below), if that is at least [`MIN_DEPTH`] levels, only one voxel is left or the
-/// cube is one voxel of the level above (one sibling group, which is never split: its children
-/// are attribute-tested together, as their DXT blocks pack them); otherwise each of its 8
-/// sub-cubes that holds voxels is planned the same way. So a parent has
-/// any number of child slices, of cubes at any level.
+/// The slice split rule. `xyz` (Morton order), `areas` and `pieces` (how many triangles each
+/// holds a piece of) are the voxels of `level` waiting to be refined inside the cube
+/// (`cube_level`, `cube`); `growth` calibrates the estimate. The cube becomes one slice down to
+/// `levels` if its estimate is within [`TAIL`] times the target bytes, else as deep as the
+/// estimate allows within the target (at least one level, leaving at least [`MIN_DEPTH`]
+/// below), if that is at least [`MIN_DEPTH`] levels and its voxels hold at most
+/// `bounds.pieces` pieces, or if only one voxel is left or the cube is one voxel of the level
+/// above (one sibling group, which is never split: its children are attribute-tested together,
+/// as their DXT blocks pack them); otherwise each of its 8 sub-cubes that holds voxels is
+/// planned the same way. So a parent has any number of child slices, of cubes at any level, and
+/// a dense cluster of small triangles, little output but many pieces, is cut into slices that
+/// hold at most `bounds.pieces` each (but for single sibling groups).
 #[allow(clippy::too_many_arguments)]
 pub fn plan(
     xyz: &[[u32; 3]],
     areas: &[f64],
+    pieces: &[u32],
     level: u32,
     levels: u32,
-    target: f64,
+    bounds: &Bounds,
     growth: &Growth,
     cube: (u32, [u32; 3]),
     out: &mut Vec<Part>,
 ) {
+    let mut before = Vec::with_capacity(pieces.len() + 1);
+    before.push(0u64);
+    for &n in pieces {
+        before.push(before.last().expect("one") + n as u64);
+    }
     let p = Planner {
         xyz,
         areas,
+        before,
         level,
         levels,
-        target,
+        bounds,
         growth,
     };
     p.plan(cube, 0..xyz.len(), out)
@@ -144,15 +166,18 @@ pub fn plan(
 struct Planner<'a> {
     xyz: &'a [[u32; 3]],
     areas: &'a [f64],
+    /// Pieces of the voxels before each index (and of all, last).
+    before: Vec<u64>,
     level: u32,
     levels: u32,
-    target: f64,
+    bounds: &'a Bounds,
     growth: &'a Growth,
 }
 
 impl Planner<'_> {
     fn plan(&self, (cube_level, cube): (u32, [u32; 3]), range: Range<usize>, out: &mut Vec<Part>) {
-        let (xyz, level, target) = (self.xyz, self.level, self.target);
+        let (xyz, level, target) = (self.xyz, self.level, self.bounds.target);
+        let pieces = self.before[range.end] - self.before[range.start];
         let max_depth = self.levels - level;
         let est = estimate(&self.areas[range.clone()], level, max_depth, self.growth);
         // The last levels go to one slice within twice the target; otherwise no slice leaves
@@ -168,13 +193,15 @@ impl Planner<'_> {
         };
         // A cube of the roots' parent level holds one sibling group, which is never split: its
         // children are attribute-tested together (they share DXT blocks).
-        if depth >= MIN_DEPTH.min(max_depth) || range.len() == 1 || cube_level + 1 >= level {
+        let fits = depth >= MIN_DEPTH.min(max_depth) && pieces <= self.bounds.pieces;
+        if fits || range.len() == 1 || cube_level + 1 >= level {
             out.push(Part {
                 cube_level,
                 cube,
                 depth,
                 range: range.clone(),
                 estimate: est[depth as usize - 1],
+                pieces,
             });
             return;
         }

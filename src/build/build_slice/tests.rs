@@ -121,7 +121,22 @@ fn plans_respect_the_target() {
     let target = 64.0 * 1024.0;
     let mut parts = Vec::new();
     let g = Growth::unknown(AttributeKind::Dxt);
-    plan(&xyz, &areas, 8, 16, target, &g, (0, [0; 3]), &mut parts);
+    let bounds = Bounds {
+        target,
+        pieces: u64::MAX,
+    };
+    let pieces = vec![1; xyz.len()];
+    plan(
+        &xyz,
+        &areas,
+        &pieces,
+        8,
+        16,
+        &bounds,
+        &g,
+        (0, [0; 3]),
+        &mut parts,
+    );
     assert!(parts.len() > 8, "{}", parts.len());
     let mut next = 0;
     for p in &parts {

@@ -8,9 +8,13 @@
 //! The work estimate is the builder's progress units ([`Progress::WORK`] for the whole build,
 //! handed down in proportion to the surface area of the voxels' pieces): a slice's work is its
 //! roots' units. The plan keeps building the slices whose work is more than 1/([`SPREAD`]·K) of
-//! all that is left; the slices left, in Morton order, are cut into K runs of about equal work,
-//! so each shard builds one region of space and reads only the triangles there (its triangle
-//! subset, [`subset`]).
+//! all that is left, or that hold more pieces than a slice may (a sibling group of a dense
+//! cluster, which the builder cannot split; its children it can); the slices left, in Morton order, are cut into K runs of about equal work
+//! and triangles (each slice weighs its share of the work plus its share of the triangles), so
+//! each shard builds one region of space and reads only the triangles there (its triangle
+//! subset, [`subset`]), and a dense cluster of triangles with little work (which the builder
+//! cuts into slices of at most [`MAX_PIECES`](super::build_slice::MAX_PIECES) pieces) is
+//! spread over several shards instead of weighing on one.
 //!
 //! Files in the plan folder:
 //! - `manifest.json` ([`Manifest`]): written last by the plan (its presence means the plan is
@@ -52,7 +56,7 @@ pub const MANIFEST: &str = "manifest.json";
 pub const SLICES: &str = "slices.ebd";
 /// The plan's own fragments.
 pub const TOP: &str = "top.part";
-const FORMAT: u32 = 2;
+const FORMAT: u32 = 3;
 const PART_MAGIC: [u8; 8] = *b"ESVOPRT1";
 const END_MAGIC: [u8; 8] = *b"ESVOEND1";
 const HEADER: u64 = 28;
@@ -95,10 +99,12 @@ pub struct PlanOptions {
     pub attributes: String,
     /// Output bytes a build slice aims at.
     pub slice_target_bytes: u64,
+    /// Pieces a build slice may hold.
+    pub slice_max_pieces: u64,
 }
 
 impl PlanOptions {
-    fn new(o: &BuildOptions, target: usize) -> PlanOptions {
+    fn new(o: &BuildOptions, slices: &SliceOptions) -> PlanOptions {
         PlanOptions {
             levels: o.levels,
             contours: o.contours,
@@ -108,7 +114,8 @@ impl PlanOptions {
             normal_error: o.normal_error,
             normal_error_bits: o.normal_error.to_bits(),
             attributes: o.attributes.name().to_string(),
-            slice_target_bytes: target as u64,
+            slice_target_bytes: slices.target_bytes as u64,
+            slice_max_pieces: slices.max_pieces as u64,
         }
     }
 
@@ -147,6 +154,8 @@ pub struct PlannedSlice {
     pub roots: u32,
     /// Estimated work: its roots' progress units.
     pub work: u64,
+    /// Triangles its roots hold pieces of.
+    pub triangles: u32,
     pub offset: u64,
     pub bytes: u32,
     /// CRC-32 of the record.
@@ -406,7 +415,9 @@ pub fn plan(
             if let Some(e) = sh.error.lock().expect("error").take() {
                 return Err(e.into());
             }
-            // The slices still to build, and whether any is too large a share.
+            // The slices still to build, and whether any is too large a share of the work, or
+            // holds more pieces than a slice may (one sibling group, which the builder does not
+            // split: its children it does). Slices that end at the last level stay.
             let e = sh.entries.lock().expect("entries");
             let pending: Vec<(usize, u64)> = e
                 .iter()
@@ -418,7 +429,10 @@ pub fn plan(
             let limit = total / (SPREAD * shards as u64);
             ready = pending
                 .iter()
-                .filter(|&&(i, w)| w > limit && e[i].level + e[i].report.depth < opts.levels)
+                .filter(|&&(i, w)| {
+                    let big = w > limit || e[i].report.pieces > sh.bounds.pieces;
+                    big && e[i].level + e[i].report.depth < opts.levels
+                })
                 .map(|p| p.0)
                 .collect();
         }
@@ -447,34 +461,24 @@ pub fn plan(
         levels: opts.levels,
         triangles: ctx.tris.len() as u32,
     };
-    let mut pending: Vec<(u32, u64)> = Vec::new();
+    // Per pending slice: its index, work and triangles.
+    let mut pending: Vec<(u32, u64, u32)> = Vec::new();
     let mut records: Vec<Vec<u8>> = vec![Vec::new(); entries.len()];
     for (i, e) in entries.iter().enumerate() {
         if e.done.is_none() {
             let b = store.get(e.at).map_err(io_at(dir))?;
             let data = SliceData::decode(&b, &limits)
                 .map_err(|m| BuildError::BuildData(format!("slice {i}: {m}")))?;
-            pending.push((i as u32, data.voxels.iter().map(|v| v.work).sum()));
+            let mut tris: Vec<u32> = data.voxels.iter().flat_map(|v| v.tris.clone()).collect();
+            tris.sort_unstable();
+            tris.dedup();
+            let work = data.voxels.iter().map(|v| v.work).sum();
+            pending.push((i as u32, work, tris.len() as u32));
             records[i] = b;
         }
     }
-    // In Morton order of their first roots (the key is a level-23 code, so slices of all levels
-    // compare), cut into K runs of about equal work: each shard's slices are one region of
-    // space, so its triangle subset is about 1/K of the mesh. A slice goes to the shard whose
-    // share of the work holds the middle of the slice's.
-    let mut by_place = pending.clone();
-    by_place.sort_by_key(|&(i, _)| (entries[i as usize].key, i));
-    let total: u128 = by_place.iter().map(|p| p.1.max(1) as u128).sum();
-    let mut share: Vec<Vec<(u32, u64)>> = vec![Vec::new(); shards as usize];
-    let mut before = 0u128;
-    for (i, w) in by_place {
-        let w1 = w.max(1) as u128;
-        let mid = 2 * before + w1;
-        let s = ((mid * shards as u128) / (2 * total)).min(shards as u128 - 1) as usize;
-        before += w1;
-        share[s].push((i, w));
-    }
-    let options = PlanOptions::new(opts, slice_opts.target_bytes);
+    let share = split_shards(&pending, &entries, shards);
+    let options = PlanOptions::new(opts, slice_opts);
     let options_json = serde_json::to_vec(&options).expect("options serialise");
     let transform_bits = [
         transform.min[0],
@@ -492,7 +496,7 @@ pub fn plan(
     for (s, mut list) in share.into_iter().enumerate() {
         list.sort_unstable();
         let mut decoded = Vec::with_capacity(list.len());
-        for (i, _) in &list {
+        for (i, _, _) in &list {
             decoded.push(
                 SliceData::decode(&records[*i as usize], &limits)
                     .map_err(|m| BuildError::BuildData(format!("slice {i}: {m}")))?,
@@ -526,7 +530,7 @@ pub fn plan(
         let sub_path = dir.join(&sub_name);
         crate::io::write_atomic(&sub_path, &sub).map_err(io_at(&sub_path))?;
         let mut slices = Vec::with_capacity(list.len());
-        for ((i, w), b) in list.iter().zip(&local) {
+        for ((i, w, t), b) in list.iter().zip(&local) {
             let e = &entries[*i as usize];
             slices.push(PlannedSlice {
                 entry: *i,
@@ -535,6 +539,7 @@ pub fn plan(
                 key: format!("{:032x}", e.key),
                 roots: e.report.roots,
                 work: *w,
+                triangles: *t,
                 offset: data.len() as u64,
                 bytes: b.len() as u32,
                 crc: crc32fast::hash(b),
@@ -585,7 +590,7 @@ pub fn plan(
     let (writer, frags) = PartWriter::new(dir, TOP, id, TOP_INDEX, shards)?;
     let mut fixed = Vec::with_capacity(entries.len());
     let planned: std::collections::HashMap<u32, u32> =
-        pending.iter().map(|&(i, _)| (i, i)).collect();
+        pending.iter().map(|&(i, _, _)| (i, i)).collect();
     for (i, mut e) in entries.into_iter().enumerate() {
         if let Some(d) = &mut e.done {
             let b = store.get(d.at).map_err(io_at(dir))?;
@@ -636,6 +641,38 @@ pub fn plan(
         cpu_seconds: cpu,
         peak_rss_bytes: rss,
     })
+}
+
+/// The pending slices `(entry, work, triangles)` cut into `shards` runs in Morton order of their
+/// first roots (the key is a level-23 code, so slices of all levels compare): each shard's
+/// slices are one region of space, so its triangle subset is about its share of the mesh. A
+/// slice weighs its share of all the work plus its share of all the triangles (at least 1 unit:
+/// every slice goes somewhere), and goes to the shard whose share of the weight holds the middle
+/// of its own; so a shard holds about 2/K of the work and 2/K of the triangles at most, plus one
+/// slice, and a dense cluster of triangles with little work spreads over shards.
+fn split_shards(
+    pending: &[(u32, u64, u32)],
+    entries: &[Entry],
+    shards: u32,
+) -> Vec<Vec<(u32, u64, u32)>> {
+    let mut by_place = pending.to_vec();
+    by_place.sort_by_key(|&(i, _, _)| (entries[i as usize].key, i));
+    let work: u128 = by_place.iter().map(|p| p.1 as u128).sum::<u128>().max(1);
+    let tris: u128 = by_place.iter().map(|p| p.2 as u128).sum::<u128>().max(1);
+    // Weights scaled by work × triangles, exact in integers: the plan depends on the mesh only.
+    let weight = |&(_, w, t): &(u32, u64, u32)| (w as u128 * tris + t as u128 * work).max(1);
+    let total: u128 = by_place.iter().map(weight).sum();
+    let mut share = vec![Vec::new(); shards as usize];
+    let mut before = 0u128;
+    for p in by_place {
+        let w = weight(&p);
+        let mid = 2 * before + w;
+        // mid < 2·total ≤ 2^97 and shards ≤ 2^16: no overflow.
+        let s = ((mid * shards as u128) / (2 * total)).min(shards as u128 - 1) as usize;
+        before += w;
+        share[s].push(p);
+    }
+    share
 }
 
 /// A slice's roots' work units, from its build data.
@@ -777,7 +814,12 @@ pub fn build_shard(
         entries: Mutex::new(entries),
         error: Mutex::new(None),
         limits,
-        target: m.options.slice_target_bytes.max(1) as f64,
+        bounds: SliceOptions {
+            target_bytes: m.options.slice_target_bytes as usize,
+            max_pieces: m.options.slice_max_pieces as usize,
+            dir: None,
+        }
+        .bounds(),
         recurse: true,
     };
     progress.slices.store(n as u64, Ordering::Relaxed);

@@ -67,6 +67,7 @@ pub(super) fn encode_table(entries: &[PartEntry]) -> Vec<u8> {
             put_var(&mut t, c as u64);
         }
         put_var(&mut t, r.roots as u64);
+        put_var(&mut t, r.pieces);
         t.extend(r.estimate_bytes.to_bits().to_le_bytes());
         for v in [r.voxels, r.bytes, r.data_bytes as u64, r.children as u64] {
             put_var(&mut t, v);
@@ -108,6 +109,7 @@ pub(super) fn decode_table(b: &[u8], src: u32) -> Result<Vec<PartEntry>, String>
         let (cube_level, depth) = (h[0] as u32, h[1] as u32);
         let cube = [c.var32()?, c.var32()?, c.var32()?];
         let roots = c.var32()?;
+        let pieces = c.var()?;
         let estimate = f64::from_bits(u64::from_le_bytes(c.take(8)?.try_into().expect("8")));
         let (voxels, bytes) = (c.var()?, c.var()?);
         let (data_bytes, children) = (c.var32()?, c.var32()?);
@@ -157,6 +159,7 @@ pub(super) fn decode_table(b: &[u8], src: u32) -> Result<Vec<PartEntry>, String>
                 cube,
                 depth,
                 roots,
+                pieces,
                 estimate_bytes: estimate,
                 voxels,
                 bytes,

@@ -22,6 +22,7 @@ fn tables_round_trip_and_damage_is_an_error() {
                 cube: [1, 2, 3],
                 depth: 5,
                 roots: 2,
+                pieces: 9,
                 estimate_bytes: 1.5e5,
                 voxels: 1000,
                 bytes: 7000,
