@@ -200,6 +200,68 @@ fn sharded_builds_give_the_single_build_bytes_on_a_generated_mesh() {
     }
 }
 
+/// A sphere of 5,120 triangles, a sheet, and a dense cluster: a small sphere of 81,920
+/// triangles (about 20 to a voxel of level 10), much of the mesh in little surface, as the
+/// chairs of CONFERENCE are.
+fn clustered_mesh(dir: &Path) -> (PathBuf, u64) {
+    let mut s = String::new();
+    let mut base = 1;
+    let mut cluster = 0;
+    for (subdiv, centre, radius) in [(4, DVec3::ZERO, 1.0), (6, DVec3::new(0.5, 0.6, 0.55), 0.03)] {
+        let (v, f) = common::icosphere(subdiv, centre, radius);
+        for p in &v {
+            s += &format!("v {} {} {}\n", p.x, p.y, p.z);
+        }
+        for t in &f {
+            s += &format!("f {} {} {}\n", t[0] + base, t[1] + base, t[2] + base);
+        }
+        base += v.len();
+        cluster = f.len() as u64;
+    }
+    s += &format!(
+        "v -1.2 -1.1 -1\nv 1.2 -1.1 -1\nv 1.2 -1.1 1.3\nf {} {} {}\n",
+        base,
+        base + 1,
+        base + 2
+    );
+    let path = dir.join("cluster.obj");
+    std::fs::write(&path, s).unwrap();
+    (path, cluster)
+}
+
+#[test]
+fn a_dense_cluster_of_triangles_is_cut_and_spread_over_shards() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mesh, cluster) = clustered_mesh(dir.path());
+    let levels = 10;
+    let want = single(&mesh, &dir.path().join("single.esvo"), levels);
+    let bound = esvo::build::build_slice::MAX_PIECES as u64;
+    assert!(cluster > 2 * bound);
+    let mut largest = Vec::new();
+    for k in [2, 8] {
+        let d = dir.path().join(format!("plan{k}"));
+        sharded_matches(&mesh, &d, levels, k, &want);
+        // No planned slice holds more than a slice may (the cluster's sibling group, which
+        // holds it all, the plan builds; its children the builder cuts by their pieces).
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(d.join("manifest.json")).unwrap()).unwrap();
+        for sh in m["shards"].as_array().unwrap() {
+            for p in sh["slices"].as_array().unwrap() {
+                assert!(p["triangles"].as_u64().unwrap() <= bound, "K = {k}: {p}");
+            }
+        }
+        // The shards share the cluster's triangles.
+        let p = plan(&mesh, &d, levels, k);
+        let tris = p["shard_triangles"].as_array().unwrap().iter();
+        largest.push(tris.map(|t| t.as_u64().unwrap()).max().unwrap());
+    }
+    assert!(largest[1] < cluster, "K = 8: a shard holds {}", largest[1]);
+    assert!(
+        largest[1] < largest[0],
+        "largest shard's triangles {largest:?}"
+    );
+}
+
 #[test]
 fn the_paper_scene_builds_sharded_to_the_same_bytes() {
     let Some(scenes) = scenes() else { return };

@@ -163,3 +163,62 @@ fn plans_respect_the_target() {
     }
     assert_eq!(next, xyz.len());
 }
+
+#[test]
+fn plans_cut_a_dense_cluster_by_its_pieces() {
+    // A 32x32 sheet of level-8 voxels, little area each; the first 64 (an 8x8 block, one run in
+    // Morton order) hold 1000 triangles each, the others one.
+    let xyz: Vec<[u32; 3]> = (0..1024u32)
+        .map(|i| {
+            let (mut x, mut y) = (0, 0);
+            for b in 0..5 {
+                x |= (i >> (2 * b) & 1) << b;
+                y |= (i >> (2 * b + 1) & 1) << b;
+            }
+            [x, y, 7]
+        })
+        .collect();
+    let areas = vec![4f64.powi(-12); xyz.len()];
+    let pieces: Vec<u32> = (0..xyz.len())
+        .map(|i| if i < 64 { 1000 } else { 1 })
+        .collect();
+    let g = Growth::unknown(AttributeKind::Dxt);
+    let run = |bound: u64| {
+        let bounds = Bounds {
+            target: 1e9,
+            pieces: bound,
+        };
+        let mut parts = Vec::new();
+        plan(
+            &xyz,
+            &areas,
+            &pieces,
+            8,
+            12,
+            &bounds,
+            &g,
+            (0, [0; 3]),
+            &mut parts,
+        );
+        parts
+    };
+    // Within the output target: one slice, unless the pieces bound it.
+    let whole = run(u64::MAX);
+    assert_eq!(whole.len(), 1);
+    assert_eq!(whole[0].pieces, 64_000 + 960);
+    let parts = run(4096);
+    assert!(parts.len() >= 16, "{} slices", parts.len());
+    let mut next = 0;
+    for p in &parts {
+        assert_eq!(p.range.start, next);
+        next = p.range.end;
+        let held: u64 = pieces[p.range.clone()].iter().map(|&n| n as u64).sum();
+        assert_eq!(p.pieces, held);
+        // Only a sibling group (a cube of level 7) may exceed the bound.
+        assert!(p.pieces <= 4096 || p.cube_level == 7, "{p:?}");
+        assert_eq!(p.depth, 4);
+    }
+    assert_eq!(next, xyz.len());
+    // The sparse part is not cut finer than it needs.
+    assert!(parts.len() < 64, "{} slices", parts.len());
+}
