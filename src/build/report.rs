@@ -42,16 +42,20 @@ pub struct BuildReport {
     /// What the mesh reader did (polygons triangulated, degenerate triangles skipped, vertex
     /// colours, texture transforms, the offset removed).
     pub reader: mesh::LoadReport,
+    /// With `--displacement`: what the displacement made (`null` without).
+    pub displacement: Option<mesh::displace::DisplaceReport>,
 }
 
 /// Load the mesh `input` (`strict`: a missing texture or material is an error), build it with
 /// `opts` on the current rayon pool (build data of unbuilt slices in an unnamed file in
-/// `output`'s folder) and write the octree to `output` atomically. Errors name the file.
+/// `output`'s folder) and write the octree to `output` atomically. With `displacement`, the
+/// mesh is displaced for `opts.levels` first ([`mesh::displace`]). Errors name the file.
 pub fn build_file(
     input: &Path,
     output: &Path,
     opts: &BuildOptions,
     strict: bool,
+    displacement: Option<&mesh::displace::Displacement>,
     progress: &Progress,
     on: &dyn Fn(BuildEvent),
 ) -> Result<BuildReport, String> {
@@ -67,6 +71,16 @@ pub fn build_file(
     for w in &warnings {
         on(BuildEvent::Warning(w));
     }
+    let input_triangles = mesh.triangles.len();
+    let (mesh, displaced) = match displacement {
+        None => (mesh, None),
+        Some(d) => {
+            let (m, r) = d
+                .apply(&mesh, opts.levels)
+                .map_err(|e| format!("{}: {e}", input.display()))?;
+            (m, Some(r))
+        }
+    };
     let slice_opts = SliceOptions {
         dir: Some(
             output
@@ -88,7 +102,7 @@ pub fn build_file(
     Ok(BuildReport {
         input: input.to_path_buf(),
         output: output.to_path_buf(),
-        triangles: mesh.triangles.len(),
+        triangles: displaced.map_or(mesh.triangles.len(), |_| input_triangles),
         levels: opts.levels,
         contours: opts.contours,
         attributes: opts.attributes.name(),
@@ -111,6 +125,7 @@ pub fn build_file(
         build_slices: slices.len(),
         build_data_bytes: slices.iter().map(|s| s.data_bytes as u64).sum(),
         reader: mesh.report,
+        displacement: displaced,
     })
 }
 

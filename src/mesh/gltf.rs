@@ -543,6 +543,7 @@ fn load_document(
             texture: None,
             alpha_texture: None,
             alpha_mode,
+            height: None,
         });
     }
 

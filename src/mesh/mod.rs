@@ -75,6 +75,7 @@ use glam::{DVec3, Vec2, Vec3, Vec4};
 use std::fmt;
 use std::path::{Path, PathBuf};
 
+pub mod displace;
 mod gltf;
 mod obj;
 mod ply;
@@ -116,6 +117,23 @@ pub struct Material {
     /// Separate alpha texture (OBJ `map_d`); its alpha channel multiplies the alpha.
     pub alpha_texture: Option<u32>,
     pub alpha_mode: AlphaMode,
+    /// Height map for displacement (OBJ `disp`, or `bump`/`map_bump`; see [`displace`]).
+    pub height: Option<HeightMap>,
+}
+
+/// A material's height map: the height at a surface point is `offset + gain * texel`, the texel
+/// being the map's bilinear luminance (linear, 0..1) at the point's UV; [`displace`] moves the
+/// point along its interpolated normal by height × the displacement scale (world units).
+///
+/// OBJ `disp -mm base gain file` gives offset `base`, gain `gain` (defaults 0 and 1); `bump -bm
+/// mult file` (or `map_bump`), read when there is no `disp`, gives gain `mult` (default 1) and
+/// offset `-mult / 2`, so a bump map's mid-grey stays on the triangles.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct HeightMap {
+    /// An index into [`Mesh::textures`].
+    pub texture: u32,
+    pub offset: f32,
+    pub gain: f32,
 }
 
 impl Default for Material {
@@ -127,6 +145,7 @@ impl Default for Material {
             texture: None,
             alpha_texture: None,
             alpha_mode: AlphaMode::Opaque,
+            height: None,
         }
     }
 }

@@ -19,13 +19,19 @@ use std::path::{Path, PathBuf};
 
 use super::texture::{decode_texture, TexKind, Texture};
 use super::util::{parent_dir, read_file, resolve_reference};
-use super::{AlphaMode, LoadOptions, Material, Mesh, MeshBuilder, MeshError, Triangle, Wrap};
+use super::{
+    AlphaMode, HeightMap, LoadOptions, Material, Mesh, MeshBuilder, MeshError, Triangle, Wrap,
+};
 
 /// A texture reference in an MTL statement.
 #[derive(Clone, Debug)]
 struct MapRef {
     file: String,
     clamp: bool,
+    /// `-bm mult` (bump maps; 1 when absent).
+    bm: f32,
+    /// `-mm base gain` (1 and 0 when absent).
+    mm: (f32, f32),
     line: usize,
 }
 
@@ -37,6 +43,9 @@ struct MtlMaterial {
     tr: Option<f32>,
     map_kd: Option<MapRef>,
     map_d: Option<MapRef>,
+    disp: Option<MapRef>,
+    /// `bump` or `map_bump` (the last one given).
+    bump: Option<MapRef>,
     /// The MTL file (textures are resolved relative to its directory) and the `newmtl` line.
     mtl_file: PathBuf,
     line: usize,
@@ -447,6 +456,8 @@ fn parse_mtl(text: &str, file: &Path, warnings: &mut Vec<String>) -> Vec<MtlMate
                 tr: None,
                 map_kd: None,
                 map_d: None,
+                disp: None,
+                bump: None,
                 mtl_file: file.to_path_buf(),
                 line: line_no,
             });
@@ -482,9 +493,13 @@ fn parse_mtl(text: &str, file: &Path, warnings: &mut Vec<String>) -> Vec<MtlMate
                 Some(v) => cur.tr = Some(v),
                 None => warn(warnings, &format!("cannot parse 'Tr {rest}'; ignored")),
             },
-            "map_kd" | "map_d" => match parse_map(rest, line_no) {
-                Some(m) if key == "map_kd" => cur.map_kd = Some(m),
-                Some(m) => cur.map_d = Some(m),
+            "map_kd" | "map_d" | "disp" | "bump" | "map_bump" => match parse_map(rest, line_no) {
+                Some(m) => match key.as_str() {
+                    "map_kd" => cur.map_kd = Some(m),
+                    "map_d" => cur.map_d = Some(m),
+                    "disp" => cur.disp = Some(m),
+                    _ => cur.bump = Some(m),
+                },
                 None => warn(warnings, &format!("'{key}' without a file name; ignored")),
             },
             _ => {}
@@ -493,11 +508,18 @@ fn parse_mtl(text: &str, file: &Path, warnings: &mut Vec<String>) -> Vec<MtlMate
     out
 }
 
-/// Parses `map_* [options] file name`: `-clamp on` is honoured, other options are skipped.
+/// Parses `map_* [options] file name`: `-clamp on`, `-bm mult` and `-mm base gain` are
+/// honoured, other options are skipped.
 fn parse_map(rest: &str, line: usize) -> Option<MapRef> {
     let toks: Vec<&str> = rest.split_whitespace().collect();
     let mut i = 0;
     let mut clamp = false;
+    let mut bm = 1.0;
+    let mut mm = (0.0, 1.0);
+    let num = |t: Option<&&str>| {
+        t.and_then(|t| t.parse::<f32>().ok())
+            .filter(|v| v.is_finite())
+    };
     while i < toks.len() && toks[i].starts_with('-') && toks[i].len() > 1 {
         let opt = toks[i].to_ascii_lowercase();
         i += 1;
@@ -507,10 +529,18 @@ fn parse_map(rest: &str, line: usize) -> Option<MapRef> {
                 clamp = toks.get(i).is_some_and(|t| t.eq_ignore_ascii_case("on"));
                 i += 1;
             }
-            "-blendu" | "-blendv" | "-bm" | "-boost" | "-cc" | "-imfchan" | "-texres" | "-type" => {
-                i += 1
+            "-bm" => {
+                bm = num(toks.get(i)).unwrap_or(bm);
+                i += 1;
             }
-            "-mm" => i += 2,
+            "-mm" => {
+                mm = (
+                    num(toks.get(i)).unwrap_or(mm.0),
+                    num(toks.get(i + 1)).unwrap_or(mm.1),
+                );
+                i += 2;
+            }
+            "-blendu" | "-blendv" | "-boost" | "-cc" | "-imfchan" | "-texres" | "-type" => i += 1,
             "-o" | "-s" | "-t" => {
                 let mut k = 0;
                 while k < 3 && toks.get(i).is_some_and(is_num) {
@@ -522,7 +552,13 @@ fn parse_map(rest: &str, line: usize) -> Option<MapRef> {
         }
     }
     let file = toks.get(i..).unwrap_or(&[]).join(" ");
-    (!file.is_empty()).then_some(MapRef { file, clamp, line })
+    (!file.is_empty()).then_some(MapRef {
+        file,
+        clamp,
+        bm,
+        mm,
+        line,
+    })
 }
 
 struct TexRequest {
@@ -539,13 +575,19 @@ fn add_materials(
 ) -> Result<(), MeshError> {
     let mut requests: Vec<TexRequest> = Vec::new();
     let mut by_key: HashMap<(PathBuf, TexKind, Wrap), usize> = HashMap::new();
-    // Per material: request index for map_Kd and for map_d.
-    let mut wanted: Vec<[Option<usize>; 2]> = Vec::with_capacity(mats.len());
+    // Per material: request index for map_Kd, map_d and the height map (disp, else bump).
+    let mut wanted: Vec<[Option<usize>; 3]> = Vec::with_capacity(mats.len());
     for m in mats {
-        let mut w = [None, None];
+        let mut w = [None, None, None];
+        let height = if m.disp.is_some() {
+            (&m.disp, "disp")
+        } else {
+            (&m.bump, "bump")
+        };
         for (slot, (map, kind, stmt)) in [
             (&m.map_kd, TexKind::Color, "map_Kd"),
             (&m.map_d, TexKind::Alpha, "map_d"),
+            (height.0, TexKind::Height, height.1),
         ]
         .into_iter()
         .enumerate()
@@ -613,7 +655,7 @@ fn add_materials(
     }
 
     for (m, w) in mats.iter().zip(&wanted) {
-        let mut slots = [None, None];
+        let mut slots = [None, None, None];
         for (slot, req) in w.iter().enumerate() {
             let Some(req) = *req else { continue };
             slots[slot] = tex_index[req];
@@ -649,6 +691,21 @@ fn add_materials(
             texture: slots[0],
             alpha_texture: slots[1],
             alpha_mode,
+            height: slots[2].map(|texture| match (&m.disp, &m.bump) {
+                (Some(d), _) => HeightMap {
+                    texture,
+                    offset: d.mm.0,
+                    gain: d.mm.1,
+                },
+                (None, b) => {
+                    let bm = b.as_ref().map_or(1.0, |b| b.bm);
+                    HeightMap {
+                        texture,
+                        offset: -0.5 * bm,
+                        gain: bm,
+                    }
+                }
+            }),
         });
     }
     Ok(())

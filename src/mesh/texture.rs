@@ -148,6 +148,8 @@ pub(crate) enum TexKind {
     /// Coverage only (OBJ `map_d`): white RGB, alpha = the image's alpha channel when it has a
     /// non-opaque one, otherwise its (unlinearised) luminance.
     Alpha,
+    /// A height map (OBJ `disp`, `bump`): the image's luminance, linear, in RGB; opaque.
+    Height,
 }
 
 impl Texture {
@@ -186,9 +188,19 @@ impl Texture {
 
     /// Loads an image file as an sRGB colour texture with [`Wrap::Repeat`].
     pub fn load(path: &Path) -> Result<Texture, MeshError> {
+        Self::load_kind(path, TexKind::Color)
+    }
+
+    /// Loads an image file as a height map (its luminance, linear 0..1, in every colour
+    /// channel) with [`Wrap::Repeat`].
+    pub fn load_height(path: &Path) -> Result<Texture, MeshError> {
+        Self::load_kind(path, TexKind::Height)
+    }
+
+    fn load_kind(path: &Path, kind: TexKind) -> Result<Texture, MeshError> {
         let bytes = read_file(path)?;
         let name = path.display().to_string();
-        decode_texture(&bytes, &name, TexKind::Color, Wrap::Repeat, Wrap::Repeat).map_err(|m| {
+        decode_texture(&bytes, &name, kind, Wrap::Repeat, Wrap::Repeat).map_err(|m| {
             MeshError::Texture {
                 file: path.to_path_buf(),
                 element: "image".into(),
@@ -743,6 +755,11 @@ pub(crate) fn decode_texture(
                     .collect()
             }
         }
+        TexKind::Height => img
+            .to_luma8()
+            .pixels()
+            .map(|p| [p[0], p[0], p[0], 255])
+            .collect(),
     };
     let srgb = kind == TexKind::Color;
     Ok(Texture::from_texels(

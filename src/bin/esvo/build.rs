@@ -54,8 +54,37 @@ pub struct Args {
     /// A missing texture or material file is an error instead of a warning.
     #[arg(long)]
     strict: bool,
+    #[command(flatten)]
+    displacement: DisplacementArgs,
     #[arg(long)]
     json: bool,
+}
+
+/// The displacement flags of `esvo build` and of the triangle baseline (`esvo render MESH`).
+#[derive(clap::Args)]
+pub struct DisplacementArgs {
+    /// Displace the surfaces of materials with a height map (OBJ disp, bump/map_bump, or
+    /// --height-map), tessellated for --levels (docs/CLI.md).
+    #[arg(long)]
+    displacement: bool,
+    /// World units per unit of height.
+    #[arg(long, requires = "displacement", default_value_t = esvo::mesh::displace::DEFAULT_SCALE, allow_hyphen_values = true)]
+    displacement_scale: f64,
+    /// MATERIAL=FILE: the height map (luminance 0..1) of the materials named MATERIAL
+    /// (repeatable; glTF has no standard displacement map).
+    #[arg(long, requires = "displacement", value_parser = esvo::mesh::displace::parse_height_map)]
+    height_map: Vec<(String, PathBuf)>,
+}
+
+impl DisplacementArgs {
+    /// The library's displacement, or `None` without `--displacement`.
+    pub fn get(&self) -> Option<esvo::mesh::displace::Displacement> {
+        self.displacement
+            .then(|| esvo::mesh::displace::Displacement {
+                scale: self.displacement_scale,
+                height_maps: self.height_map.clone(),
+            })
+    }
 }
 
 /// Steps of the build progress bar (the voxel pass's work fraction).
@@ -71,6 +100,11 @@ pub fn run(a: Args) -> Result<(), Failure> {
         attributes: a.attributes.into(),
     };
     if let Some(dir) = &a.plan {
+        if a.displacement.displacement {
+            return Err(Failure(
+                "--displacement does not go with --plan: build displaced meshes in one run".into(),
+            ));
+        }
         return step(&a, dir, &opts);
     }
     let (Some(input), Some(output)) = (&a.input, &a.output) else {
@@ -81,7 +115,16 @@ pub fn run(a: Args) -> Result<(), Failure> {
     if a.levels.is_none() {
         return Err(Failure("--levels N is required".into()));
     }
-    let r = build_with_bar(input, output, &opts, a.strict, a.threads, a.json)?;
+    let displacement = a.displacement.get();
+    let r = build_with_bar(
+        input,
+        output,
+        &opts,
+        a.strict,
+        displacement.as_ref(),
+        a.threads,
+        a.json,
+    )?;
     if a.json {
         print_json(&r);
     } else {
@@ -89,8 +132,17 @@ pub fn run(a: Args) -> Result<(), Failure> {
             Some([red, g, b, _]) => format!(", one colour #{red:02x}{g:02x}{b:02x}"),
             None => String::new(),
         };
+        let displaced = match &r.displacement {
+            Some(d) => format!(
+                " ({} displaced into {} triangles, {:.1} MB)",
+                d.displaced,
+                d.triangles,
+                d.bytes as f64 / 1e6
+            ),
+            None => String::new(),
+        };
         eprintln!(
-            "wrote {}: {} triangles, {} voxels, {} bytes in memory ({:.2} B/voxel), file {} bytes{color}, {:.2} s",
+            "wrote {}: {} triangles{displaced}, {} voxels, {} bytes in memory ({:.2} B/voxel), file {} bytes{color}, {:.2} s",
             r.output.display(),
             r.triangles,
             r.voxels,
@@ -110,6 +162,7 @@ pub(crate) fn build_with_bar(
     output: &std::path::Path,
     opts: &BuildOptions,
     strict: bool,
+    displacement: Option<&esvo::mesh::displace::Displacement>,
     threads: Option<usize>,
     quiet: bool,
 ) -> Result<esvo::build::report::BuildReport, Failure> {
@@ -129,7 +182,8 @@ pub(crate) fn build_with_bar(
             BuildEvent::Warning(w) => bar.suspend(|| eprintln!("esvo: warning: {w}")),
             BuildEvent::Writing => bar.set_message("writing the file"),
         };
-        let r = pool.install(|| build_file(input, output, opts, strict, &progress, &on));
+        let r =
+            pool.install(|| build_file(input, output, opts, strict, displacement, &progress, &on));
         done.store(true, Relaxed);
         r
     });

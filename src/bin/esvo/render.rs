@@ -74,6 +74,12 @@ pub struct Args {
     /// Streaming: threads reading slices at once.
     #[arg(long, default_value_t = 4)]
     io_threads: usize,
+    /// The triangle baseline of a displaced build: the octree level its tessellation is made
+    /// for (with --displacement).
+    #[arg(long, requires = "displacement")]
+    levels: Option<u32>,
+    #[command(flatten)]
+    displacement: crate::build::DisplacementArgs,
     #[arg(long)]
     json: bool,
 }
@@ -192,6 +198,12 @@ pub fn run(a: Args) -> Result<(), Failure> {
         }
         return triangles(&a, &opts, width, height);
     }
+    if a.displacement.get().is_some() {
+        return Err(Failure(
+            "--displacement renders a mesh's triangles: an octree is displaced when it is built"
+                .into(),
+        ));
+    }
     if streamed {
         return streamed_path(&a, opts, width, height);
     }
@@ -240,6 +252,18 @@ pub fn run(a: Args) -> Result<(), Failure> {
 /// The triangle baseline: the same camera, resolution, shading and outputs as a voxel render.
 fn triangles(a: &Args, opts: &TracerOptions, width: u32, height: u32) -> Result<(), Failure> {
     let mesh = esvo::mesh::load(&a.file, &Default::default()).map_err(fail)?;
+    let (mesh, displaced) = match a.displacement.get() {
+        None => (mesh, None),
+        Some(d) => {
+            let levels = a.levels.ok_or_else(|| {
+                Failure("--displacement needs --levels N: the level the tessellation is for".into())
+            })?;
+            let (m, r) = d
+                .apply(&mesh, levels)
+                .map_err(|e| Failure(format!("{}: {e}", a.file.display())))?;
+            (m, Some(r))
+        }
+    };
     let scene = r::triangles::TriangleScene::new(&mesh)
         .map_err(|e| Failure(format!("{}: {e}", a.file.display())))?;
     let camera = a.camera(&scene.transform)?;
@@ -251,8 +275,18 @@ fn triangles(a: &Args, opts: &TracerOptions, width: u32, height: u32) -> Result<
     pool.install(|| f.write(&mesh, &a.output, a.aux.as_deref()))?;
     let report = f.report(&scene, threads);
     if a.json {
-        print_json(&report);
+        let mut v = serde_json::to_value(&report).expect("reports serialise");
+        v["displacement"] = serde_json::to_value(displaced).expect("reports serialise");
+        print_json(&v);
     } else {
+        if let Some(d) = &displaced {
+            eprintln!(
+                "displaced {} triangles into {} ({:.1} MB)",
+                d.displaced,
+                d.triangles,
+                d.bytes as f64 / 1e6
+            );
+        }
         eprintln!(
             "wrote {}: {width}x{height}, {} hits, {:.3} s, {:.2} Mrays/s on {threads} threads (triangles)",
             a.output.display(),

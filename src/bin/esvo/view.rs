@@ -111,7 +111,7 @@ pub fn run(a: Args) -> Result<(), Failure> {
             levels,
             ..Default::default()
         };
-        crate::build::build_with_bar(&a.file, &out, &opts, false, None, a.json)?;
+        crate::build::build_with_bar(&a.file, &out, &opts, false, None, None, a.json)?;
         out
     } else {
         if a.levels.is_some() {

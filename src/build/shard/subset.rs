@@ -333,6 +333,8 @@ fn decode_subset(body: &[u8], triangles: u32) -> Result<Subset, String> {
             texture,
             alpha_texture,
             alpha_mode,
+            // A shard builds triangles that are already displaced (or not at all).
+            height: None,
         });
     }
     let mut textures = Vec::with_capacity(nt.min(1 << 16) as usize);
