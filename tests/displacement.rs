@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicU64;
 
 use esvo::build::{self, BuildOptions};
-use esvo::mesh::displace::{self, Displacement};
+use esvo::mesh::displace::Displacement;
 use esvo::mesh::Mesh;
 use esvo::octree::layout;
 use esvo::render::triangles::{render_triangles, TriangleScene};
@@ -283,14 +283,15 @@ fn a_displaced_closed_sphere_stays_closed_and_has_no_holes() {
 
 #[test]
 fn shared_edges_displace_to_identical_points_whichever_way_they_are_walked() {
-    // Two triangles sharing the edge (0, 0, 0)-(1, 0, 0) with opposite windings.
+    // Two triangles sharing the edge a-b (not on a grid of round numbers) with opposite
+    // windings.
     let dir = tempfile::tempdir().unwrap();
     write_bumps(&dir.path().join("bumps.png"), 16);
     let v = [
-        DVec3::new(0.0, 0.0, 0.0),
-        DVec3::new(1.0, 0.0, 0.0),
+        DVec3::new(0.1, 0.0, 0.3),
+        DVec3::new(0.97, 0.0, -0.41),
         DVec3::new(0.3, 0.0, 0.9),
-        DVec3::new(0.6, 0.0, -0.7),
+        DVec3::new(0.6, 0.0, -0.9),
     ];
     let uv: Vec<[f64; 2]> = v.iter().map(|p| [p.x, p.z]).collect();
     let mesh = load(&write_obj(
@@ -302,23 +303,30 @@ fn shared_edges_displace_to_identical_points_whichever_way_they_are_walked() {
         "disp bumps.png",
     ));
     let truth = displaced(&mesh, 0.2, 6);
-    let open: Vec<usize> = build::boundary_edges(&truth)
+    let edges = build::boundary_edges(&truth);
+    let open: Vec<usize> = edges
         .iter()
         .enumerate()
         .filter(|(_, m)| **m != 0)
         .map(|(i, _)| i)
         .collect();
-    // Open edges only on the outline, none on the shared edge (z = 0 before displacement,
-    // x strictly inside).
-    let inside = |p: DVec3| p.z.abs() < 1e-9 && p.x > 1e-6 && p.x < 1.0 - 1e-6;
+    // Open edges only on the outline, none on the shared edge (x and z are kept: the normal
+    // is +y).
+    let (a, b) = (v[0], v[1]);
+    let inside = |p: DVec3| {
+        let s = (p - a).dot(b - a) / (b - a).length_squared();
+        let off = (p - a - (b - a) * s).length();
+        off < 1e-9 && s > 1e-6 && s < 1.0 - 1e-6
+    };
+    assert!(open.len() > 20);
     for &t in &open {
-        let m = build::boundary_edges(&truth)[t];
+        let m = edges[t];
         let tri = truth.triangles[t];
         for e in 0..3 {
             if m >> e & 1 == 1 {
                 let (a, b) = (tri.v[e] as usize, tri.v[(e + 1) % 3] as usize);
-                let (pa, pb) = (truth.positions[a], truth.positions[b]);
-                // Undisplaced x, z are kept (the normal is +y).
+                let flat = |p: DVec3| DVec3::new(p.x, 0.0, p.z);
+                let (pa, pb) = (flat(truth.positions[a]), flat(truth.positions[b]));
                 assert!(
                     !(inside(pa) && inside(pb)),
                     "open edge on the shared edge: {pa} {pb}"
@@ -476,7 +484,6 @@ fn bad_height_maps_and_flags_give_clear_errors() {
     let o = esvo(&base);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stderr).contains("nowhere.png"));
-    assert!(displace::DEFAULT_SCALE > 0.0);
 }
 
 #[test]

@@ -17,7 +17,8 @@
 //!   `KHR_mesh_quantization` works
 //!   (integer attributes are read); compressed geometry (Draco, meshopt) is rejected.
 //! * **Wavefront OBJ + MTL** (`.obj`), own parser: `Kd`, `map_Kd`, `d` (or `Tr` as `1 - Tr`
-//!   when `d` is absent) and `map_d`; positions in f64, read straight into the mesh (one f64
+//!   when `d` is absent), `map_d`, and height maps for displacement (`disp`, else `bump` or
+//!   `map_bump`, see [`HeightMap`]); positions in f64, read straight into the mesh (one f64
 //!   copy of the vertex data; `tobj` kept two, and more than that again in face lists); quads
 //!   and n-gons are triangulated exactly (see below). The MTL parser understands `-clamp on` and
 //!   skips the other `-option`s. A
