@@ -101,8 +101,18 @@ fn scene_sibenik() {
     assert_eq!(used.len(), 14, "14 used, as in the README");
     assert_eq!(
         m.textures.len(),
-        3,
-        "3 colour textures (bump maps are not loaded)"
+        5,
+        "3 colour textures and 2 bump maps (height maps for --displacement)"
+    );
+    let bumped: Vec<&str> = m
+        .materials
+        .iter()
+        .filter(|x| x.height.is_some())
+        .map(|x| x.name.as_str())
+        .collect();
+    assert_eq!(
+        bumped,
+        ["kamen_zid", "pod", "pod_rub", "kamen_zid_prozor", "zid_vani"]
     );
     assert!(m.report.warnings.is_empty(), "{:?}", m.report.warnings);
     assert!(m.has_color_variation());
