@@ -83,7 +83,14 @@ fn plane(dir: &Path, n: usize, height: &str) -> PathBuf {
 }
 
 fn load(p: &Path) -> Mesh {
-    esvo::mesh::load(p, &esvo::mesh::LoadOptions { strict: true }).unwrap()
+    esvo::mesh::load(
+        p,
+        &esvo::mesh::LoadOptions {
+            strict: true,
+            height_maps: true,
+        },
+    )
+    .unwrap()
 }
 
 fn displaced(mesh: &Mesh, scale: f64, levels: u32) -> Mesh {
@@ -407,7 +414,11 @@ fn materials_read_disp_before_bump_with_their_options() {
     let h = bump.materials[0].height.unwrap();
     assert_eq!((h.offset, h.gain), (-0.25, 0.5));
     assert_eq!(bump.textures[h.texture as usize].width, 8);
-    let both = load(&plane(dir.path(), 1, "bump b.png\ndisp -mm 0.1 2 d.png"));
+    let obj = plane(dir.path(), 1, "bump b.png\ndisp -mm 0.1 2 d.png");
+    // Height maps are read only when asked.
+    let plain = esvo::mesh::load(&obj, &Default::default()).unwrap();
+    assert!(plain.materials[0].height.is_none() && plain.textures.is_empty());
+    let both = load(&obj);
     let h = both.materials[0].height.unwrap();
     assert_eq!((h.offset, h.gain), (0.1, 2.0));
     assert_eq!(both.textures[h.texture as usize].width, 4);

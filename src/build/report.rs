@@ -60,7 +60,11 @@ pub fn build_file(
     on: &dyn Fn(BuildEvent),
 ) -> Result<BuildReport, String> {
     let start = std::time::Instant::now();
-    let mesh = mesh::load(input, &LoadOptions { strict }).map_err(|e| e.to_string())?;
+    let load = LoadOptions {
+        strict,
+        height_maps: displacement.is_some(),
+    };
+    let mesh = mesh::load(input, &load).map_err(|e| e.to_string())?;
     let mut warnings = mesh.report.warnings.clone();
     if mesh.report.degenerate_skipped > 0 {
         warnings.push(format!(

@@ -183,6 +183,9 @@ pub struct LoadOptions {
     /// A missing or undecodable MTL file or texture is an error instead of a warning with a
     /// fallback to the material colour.
     pub strict: bool,
+    /// Read the materials' height maps (OBJ `disp`, `bump`, `map_bump`) for displacement
+    /// ([`displace`]); without, those statements are skipped.
+    pub height_maps: bool,
 }
 
 /// A loaded, validated triangle mesh.

@@ -561,6 +561,14 @@ fn parse_map(rest: &str, line: usize) -> Option<MapRef> {
     })
 }
 
+/// What a material does without a texture of `kind` that it names.
+fn fallback(kind: TexKind) -> &'static str {
+    match kind {
+        TexKind::Height => "no displacement",
+        _ => "using the material colour",
+    }
+}
+
 struct TexRequest {
     path: PathBuf,
     kind: TexKind,
@@ -579,7 +587,9 @@ fn add_materials(
     let mut wanted: Vec<[Option<usize>; 3]> = Vec::with_capacity(mats.len());
     for m in mats {
         let mut w = [None, None, None];
-        let height = if m.disp.is_some() {
+        let height = if !opts.height_maps {
+            (&None, "")
+        } else if m.disp.is_some() {
             (&m.disp, "disp")
         } else {
             (&m.bump, "bump")
@@ -619,10 +629,11 @@ fn add_materials(
                         });
                     }
                     b.warn(format!(
-                        "{}: {element}: texture '{}' not found (looked for {}); using the material colour",
+                        "{}: {element}: texture '{}' not found (looked for {}); {}",
                         m.mtl_file.display(),
                         map.file,
-                        path.display()
+                        path.display(),
+                        fallback(kind)
                     ));
                 }
             }
@@ -671,8 +682,9 @@ fn add_materials(
                     });
                 }
                 b.warn(format!(
-                    "{}: {element}: cannot decode texture {name} ({err}); using the material colour",
-                    m.mtl_file.display()
+                    "{}: {element}: cannot decode texture {name} ({err}); {}",
+                    m.mtl_file.display(),
+                    fallback(requests[req].kind)
                 ));
             }
         }

@@ -232,8 +232,14 @@ fn show_progress(bar: &indicatif::ProgressBar, p: &Progress, seconds: f64) {
 
 /// Load a mesh, printing its warnings.
 fn load_mesh(path: &Path, strict: bool) -> Result<esvo::mesh::Mesh, Failure> {
-    let mesh = esvo::mesh::load(path, &esvo::mesh::LoadOptions { strict })
-        .map_err(|e| Failure(e.to_string()))?;
+    let mesh = esvo::mesh::load(
+        path,
+        &esvo::mesh::LoadOptions {
+            strict,
+            height_maps: false,
+        },
+    )
+    .map_err(|e| Failure(e.to_string()))?;
     for w in &mesh.report.warnings {
         eprintln!("esvo: warning: {w}");
     }

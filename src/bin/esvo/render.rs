@@ -251,7 +251,11 @@ pub fn run(a: Args) -> Result<(), Failure> {
 
 /// The triangle baseline: the same camera, resolution, shading and outputs as a voxel render.
 fn triangles(a: &Args, opts: &TracerOptions, width: u32, height: u32) -> Result<(), Failure> {
-    let mesh = esvo::mesh::load(&a.file, &Default::default()).map_err(fail)?;
+    let load = esvo::mesh::LoadOptions {
+        strict: false,
+        height_maps: a.displacement.get().is_some(),
+    };
+    let mesh = esvo::mesh::load(&a.file, &load).map_err(fail)?;
     let (mesh, displaced) = match a.displacement.get() {
         None => (mesh, None),
         Some(d) => {

@@ -33,11 +33,17 @@ fn write(dir: &Path, name: &str, content: impl AsRef<[u8]>) -> PathBuf {
 }
 
 fn lenient() -> LoadOptions {
-    LoadOptions { strict: false }
+    LoadOptions {
+        strict: false,
+        height_maps: false,
+    }
 }
 
 fn strict() -> LoadOptions {
-    LoadOptions { strict: true }
+    LoadOptions {
+        strict: true,
+        height_maps: false,
+    }
 }
 
 fn load_err(path: &Path, opts: &LoadOptions) -> String {

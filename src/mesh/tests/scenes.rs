@@ -101,10 +101,16 @@ fn scene_sibenik() {
     assert_eq!(used.len(), 14, "14 used, as in the README");
     assert_eq!(
         m.textures.len(),
-        5,
-        "3 colour textures and 2 bump maps (height maps for --displacement)"
+        3,
+        "3 colour textures (bump maps are read for displacement only)"
     );
-    let bumped: Vec<&str> = m
+    let opts = LoadOptions {
+        height_maps: true,
+        ..strict()
+    };
+    let d = load(&scenes_dir().unwrap().join("sibenik/sibenik.obj"), &opts).unwrap();
+    assert_eq!(d.textures.len(), 5, "and 2 bump maps as height maps");
+    let bumped: Vec<&str> = d
         .materials
         .iter()
         .filter(|x| x.height.is_some())
@@ -112,7 +118,13 @@ fn scene_sibenik() {
         .collect();
     assert_eq!(
         bumped,
-        ["kamen_zid", "pod", "pod_rub", "kamen_zid_prozor", "zid_vani"]
+        [
+            "kamen_zid",
+            "pod",
+            "pod_rub",
+            "kamen_zid_prozor",
+            "zid_vani"
+        ]
     );
     assert!(m.report.warnings.is_empty(), "{:?}", m.report.warnings);
     assert!(m.has_color_variation());
