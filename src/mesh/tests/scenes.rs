@@ -102,7 +102,29 @@ fn scene_sibenik() {
     assert_eq!(
         m.textures.len(),
         3,
-        "3 colour textures (bump maps are not loaded)"
+        "3 colour textures (bump maps are read for displacement only)"
+    );
+    let opts = LoadOptions {
+        height_maps: true,
+        ..strict()
+    };
+    let d = load(&scenes_dir().unwrap().join("sibenik/sibenik.obj"), &opts).unwrap();
+    assert_eq!(d.textures.len(), 5, "and 2 bump maps as height maps");
+    let bumped: Vec<&str> = d
+        .materials
+        .iter()
+        .filter(|x| x.height.is_some())
+        .map(|x| x.name.as_str())
+        .collect();
+    assert_eq!(
+        bumped,
+        [
+            "kamen_zid",
+            "pod",
+            "pod_rub",
+            "kamen_zid_prozor",
+            "zid_vani"
+        ]
     );
     assert!(m.report.warnings.is_empty(), "{:?}", m.report.warnings);
     assert!(m.has_color_variation());
