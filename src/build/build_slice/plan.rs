@@ -131,9 +131,11 @@ pub struct Part {
 /// `bounds.pieces` pieces, or if only one voxel is left or the cube is one voxel of the level
 /// above (one sibling group, which is never split: its children are attribute-tested together,
 /// as their DXT blocks pack them); otherwise each of its 8 sub-cubes that holds voxels is
-/// planned the same way. So a parent has any number of child slices, of cubes at any level, and
-/// a dense cluster of small triangles, little output but many pieces, is cut into slices that
-/// hold at most `bounds.pieces` each (but for single sibling groups).
+/// planned the same way. A voxel or sibling group over `bounds.pieces` stops before the last
+/// level, so that its children are cut. So a
+/// parent has any number of child slices, of cubes at any level, and a dense cluster of small
+/// triangles, little output but many pieces, is cut into slices that hold at most
+/// `bounds.pieces` each (but for single sibling groups, which are shallow).
 #[allow(clippy::too_many_arguments)]
 pub fn plan(
     xyz: &[[u32; 3]],
@@ -193,8 +195,15 @@ impl Planner<'_> {
         };
         // A cube of the roots' parent level holds one sibling group, which is never split: its
         // children are attribute-tested together (they share DXT blocks).
-        let fits = depth >= MIN_DEPTH.min(max_depth) && pieces <= self.bounds.pieces;
-        if fits || range.len() == 1 || cube_level + 1 >= level {
+        let over = pieces > self.bounds.pieces;
+        let whole = range.len() == 1 || cube_level + 1 >= level;
+        if (depth >= MIN_DEPTH.min(max_depth) && !over) || whole {
+            // A voxel or sibling group over the pieces bound cannot be cut: it stops before the
+            // last level, so that its children, which can, are cut.
+            let depth = match over {
+                true => depth.min(max_depth - 1).max(1),
+                false => depth,
+            };
             out.push(Part {
                 cube_level,
                 cube,

@@ -221,4 +221,12 @@ fn plans_cut_a_dense_cluster_by_its_pieces() {
     assert_eq!(next, xyz.len());
     // The sparse part is not cut finer than it needs.
     assert!(parts.len() < 64, "{} slices", parts.len());
+    // A sibling group over the bound cannot be cut: it stops before the last level, so that
+    // its children can be.
+    let parts = run(1000);
+    assert!(parts.iter().any(|p| p.pieces > 1000));
+    for p in &parts {
+        let short = p.cube_level == 7 && p.depth == 3;
+        assert!(p.pieces <= 1000 && p.depth == 4 || short, "{p:?}");
+    }
 }
