@@ -523,3 +523,35 @@ fn the_triangle_baseline_renders_the_displaced_mesh_and_reports_it() {
     assert_eq!(v["triangles"].as_u64(), Some(n), "{v}");
     assert!(n > 8 * 50 && d["bytes"].as_u64().unwrap() > n * 16);
 }
+
+#[test]
+fn esvo_tessellate_writes_the_displaced_triangles_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    write_bumps(&dir.path().join("bumps.png"), 32);
+    let obj = plane(dir.path(), 2, "disp bumps.png");
+    let out = dir.path().join("tess.obj");
+    let o = esvo(&[
+        "tessellate",
+        obj.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--levels",
+        "6",
+        "--displacement-scale",
+        "0.3",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let want = displaced(&load(&obj), 0.3, 6);
+    assert_eq!(v["triangles"].as_u64(), Some(want.triangles.len() as u64));
+    let got = esvo::mesh::load(&out, &Default::default()).unwrap();
+    assert_eq!(got.triangles.len(), want.triangles.len());
+    let corners = |m: &Mesh| -> Vec<[DVec3; 3]> {
+        m.triangles
+            .iter()
+            .map(|t| t.v.map(|i| m.positions[i as usize]))
+            .collect()
+    };
+    assert!(corners(&got) == corners(&want), "positions differ");
+}

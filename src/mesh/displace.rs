@@ -493,3 +493,36 @@ pub fn parse_height_map(s: &str) -> Result<(String, std::path::PathBuf), String>
         _ => Err(format!("--height-map {s}: expected MATERIAL=FILE")),
     }
 }
+
+/// Write `mesh` as a Wavefront OBJ through `w`: positions (f64, shortest round-trip digits),
+/// normals, UVs (`v` from the bottom again) and faces `f a/a/a`, one `usemtl` per run of a
+/// material, no MTL (a renderer that reads OBJ gets the geometry; esvo reading it back gets the
+/// same positions bit for bit).
+pub fn write_obj(mesh: &Mesh, w: &mut dyn std::io::Write) -> std::io::Result<()> {
+    writeln!(
+        w,
+        "# {} triangles written by esvo tessellate",
+        mesh.triangles.len()
+    )?;
+    for p in &mesh.positions {
+        writeln!(w, "v {} {} {}", p.x, p.y, p.z)?;
+    }
+    for n in &mesh.normals {
+        writeln!(w, "vn {} {} {}", n.x, n.y, n.z)?;
+    }
+    for t in &mesh.uvs {
+        writeln!(w, "vt {} {}", t.x, 1.0 - t.y)?;
+    }
+    let mut material = None;
+    for t in &mesh.triangles {
+        if material != Some(t.material) {
+            material = Some(t.material);
+            if let Some(m) = mesh.materials.get(t.material as usize) {
+                writeln!(w, "usemtl {}", m.name)?;
+            }
+        }
+        let [a, b, c] = t.v.map(|i| i + 1);
+        writeln!(w, "f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}")?;
+    }
+    Ok(())
+}

@@ -14,6 +14,7 @@ mod diff;
 mod inspect;
 mod render;
 mod shape;
+mod tessellate;
 mod view;
 
 #[derive(Parser)]
@@ -49,6 +50,8 @@ enum Command {
     Inspect(inspect::Args),
     /// Make an octree from an implicit shape (no mesh needed) and write it as .esvo.
     Shape(shape::Args),
+    /// Write the displaced, tessellated mesh that `build --displacement` voxelises as an OBJ.
+    Tessellate(tessellate::Args),
     /// Fly through an .esvo octree in a window, ray cast on the GPU every frame, streamed
     /// within a memory budget (controls: docs/VIEWER.md).
     View(view::Args),
@@ -131,6 +134,7 @@ fn main() -> ExitCode {
     };
     let result = match cli.command {
         Command::Build(a) => build::run(a),
+        Command::Tessellate(a) => tessellate::run(a),
         Command::Render(a) => render::run(a),
         Command::Diff(a) => match diff::run(a) {
             Ok(true) => return ExitCode::SUCCESS,
