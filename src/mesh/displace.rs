@@ -45,7 +45,7 @@ pub const DEFAULT_SCALE: f64 = 0.1;
 pub const MAX_SEGMENTS: u32 = 4096;
 
 /// Most triangles [`displace`] makes: the builder needs about 700 bytes per triangle at its
-/// first levels (SIBENIK at level 9: 13.5 million triangles, 9.5 GB peak), so this is about
+/// first levels (SIBENIK at level 9: 14.5 million triangles, 10 GB peak), so this is about
 /// 23 GB.
 pub const MAX_TRIANGLES: u64 = 1 << 25;
 
