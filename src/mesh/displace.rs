@@ -45,7 +45,7 @@ pub const DEFAULT_SCALE: f64 = 0.1;
 pub const MAX_SEGMENTS: u32 = 4096;
 
 /// Most triangles [`displace`] makes: the builder needs about 700 bytes per triangle at its
-/// first levels (SIBENIK at level 9: 13.5 million triangles, 9.5 GB peak), so this is about
+/// first levels (SIBENIK at level 9: 14.5 million triangles, 10 GB peak), so this is about
 /// 23 GB.
 pub const MAX_TRIANGLES: u64 = 1 << 25;
 
@@ -492,4 +492,37 @@ pub fn parse_height_map(s: &str) -> Result<(String, std::path::PathBuf), String>
         Some((m, f)) if !m.is_empty() && !f.is_empty() => Ok((m.to_string(), f.into())),
         _ => Err(format!("--height-map {s}: expected MATERIAL=FILE")),
     }
+}
+
+/// Write `mesh` as a Wavefront OBJ through `w`: positions (f64, shortest round-trip digits),
+/// normals, UVs (`v` from the bottom again) and faces `f a/a/a`, one `usemtl` per run of a
+/// material, no MTL (a renderer that reads OBJ gets the geometry; esvo reading it back gets the
+/// same positions bit for bit).
+pub fn write_obj(mesh: &Mesh, w: &mut dyn std::io::Write) -> std::io::Result<()> {
+    writeln!(
+        w,
+        "# {} triangles written by esvo tessellate",
+        mesh.triangles.len()
+    )?;
+    for p in &mesh.positions {
+        writeln!(w, "v {} {} {}", p.x, p.y, p.z)?;
+    }
+    for n in &mesh.normals {
+        writeln!(w, "vn {} {} {}", n.x, n.y, n.z)?;
+    }
+    for t in &mesh.uvs {
+        writeln!(w, "vt {} {}", t.x, 1.0 - t.y)?;
+    }
+    let mut material = None;
+    for t in &mesh.triangles {
+        if material != Some(t.material) {
+            material = Some(t.material);
+            if let Some(m) = mesh.materials.get(t.material as usize) {
+                writeln!(w, "usemtl {}", m.name)?;
+            }
+        }
+        let [a, b, c] = t.v.map(|i| i + 1);
+        writeln!(w, "f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}")?;
+    }
+    Ok(())
 }
