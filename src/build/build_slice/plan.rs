@@ -162,7 +162,7 @@ pub fn plan(
         bounds,
         growth,
     };
-    p.plan(cube, 0..xyz.len(), out)
+    p.plan(cube, 0..xyz.len(), levels - level, out)
 }
 
 struct Planner<'a> {
@@ -177,7 +177,14 @@ struct Planner<'a> {
 }
 
 impl Planner<'_> {
-    fn plan(&self, (cube_level, cube): (u32, [u32; 3]), range: Range<usize>, out: &mut Vec<Part>) {
+    /// Plan the voxels `range` of the cube, at most `cap` levels deep.
+    fn plan(
+        &self,
+        (cube_level, cube): (u32, [u32; 3]),
+        range: Range<usize>,
+        cap: u32,
+        out: &mut Vec<Part>,
+    ) {
         let (xyz, level, target) = (self.xyz, self.level, self.bounds.target);
         let pieces = self.before[range.end] - self.before[range.start];
         let max_depth = self.levels - level;
@@ -192,7 +199,8 @@ impl Planner<'_> {
                 .rev()
                 .find(|&d| est[d as usize - 1] <= target)
                 .unwrap_or(1)
-        };
+        }
+        .min(cap);
         // A cube of the roots' parent level holds one sibling group, which is never split: its
         // children are attribute-tested together (they share DXT blocks).
         let over = pieces > self.bounds.pieces;
@@ -214,6 +222,13 @@ impl Planner<'_> {
             });
             return;
         }
+        // Cut for its pieces, its sub-cubes go no deeper than it would have: smaller cubes
+        // estimate less and would otherwise take the last levels whole, larger than estimated.
+        let cap = if over && depth >= MIN_DEPTH.min(max_depth) {
+            depth
+        } else {
+            cap
+        };
         let shift = level - cube_level - 1;
         let mut start = range.start;
         while start < range.end {
@@ -222,7 +237,7 @@ impl Planner<'_> {
             while end < range.end && xyz[end].map(|x| x >> shift) == sub {
                 end += 1;
             }
-            self.plan((cube_level + 1, sub), start..end, out);
+            self.plan((cube_level + 1, sub), start..end, cap, out);
             start = end;
         }
     }
