@@ -82,9 +82,10 @@ fn main() {
     let mut total = vec![(0.0f64, 0.0f64, 0.0f64); names.len()];
     for (ci, cam) in cams.iter().enumerate() {
         let mut best = vec![(f64::INFINITY, f64::INFINITY); names.len()];
-        // Per variant: every repeat's (wall, CPU) seconds, and the last frame's statistics.
+        // Per variant: every repeat's (wall, CPU) seconds, and the last frame's SIMD efficiency
+        // and hit fraction (its iterations per ray are in `total`).
         let mut samples = vec![Vec::new(); names.len()];
-        let mut last = vec![(0.0f64, None, 0.0f64); names.len()];
+        let mut last = vec![(None, 0.0f64); names.len()];
         for _ in 0..repeat {
             for (k, (_, variant)) in names.iter().enumerate() {
                 let c0 = render::process_cpu_seconds().unwrap_or(0.0);
@@ -116,7 +117,6 @@ fn main() {
                         total[k].2 = frame.counters.iterations as f64 / frame.counters.rays as f64;
                         let hits = frame.hits.iter().filter(|h| h.is_some()).count();
                         last[k] = (
-                            total[k].2,
                             frame.simd_efficiency,
                             hits as f64 / frame.hits.len().max(1) as f64,
                         );
@@ -147,9 +147,9 @@ fn main() {
                     "best_s": best[k].0,
                     "median_cpu_s": median(cpu),
                     "best_cpu_s": best[k].1,
-                    "iterations": last[k].0,
-                    "simd_efficiency": last[k].1,
-                    "hit_fraction": last[k].2,
+                    "iterations": total[k].2,
+                    "simd_efficiency": last[k].0,
+                    "hit_fraction": last[k].1,
                 });
                 println!("{line}");
             }

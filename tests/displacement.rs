@@ -14,7 +14,7 @@ use esvo::render::{Backend, Camera, RenderOptions};
 use glam::DVec3;
 
 mod common;
-use common::{esvo, icosphere, Rng};
+use common::{cam, esvo, icosphere, Rng};
 
 /// A height map of `n`×`n` texels: smooth bumps, 0..1 (two periods across the map).
 fn write_bumps(path: &Path, n: u32) {
@@ -101,15 +101,6 @@ fn displaced(mesh: &Mesh, scale: f64, levels: u32) -> Mesh {
     .apply(mesh, levels)
     .unwrap()
     .0
-}
-
-fn cam(eye: DVec3, look_at: DVec3, fov: f64) -> Camera {
-    Camera {
-        eye: eye.to_array(),
-        look_at: look_at.to_array(),
-        up: [0.0, 1.0, 0.0],
-        fov,
-    }
 }
 
 /// Cameras above the plane looking down at points near its centre, seeded.

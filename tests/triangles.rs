@@ -16,7 +16,7 @@ use esvo::render::{self, output, Backend, Camera, RayGen, RenderOptions, Shade};
 use glam::DVec3;
 
 mod common;
-use common::{cuboid, icosphere, Shape};
+use common::{cam, cuboid, icosphere, Shape};
 
 fn write_obj(dir: &Path, name: &str, verts: &[DVec3], faces: &[[usize; 3]]) -> PathBuf {
     let mut s = String::new();
@@ -33,15 +33,6 @@ fn write_obj(dir: &Path, name: &str, verts: &[DVec3], faces: &[[usize; 3]]) -> P
 
 fn load(p: &Path) -> Mesh {
     esvo::mesh::load(p, &Default::default()).unwrap()
-}
-
-fn cam(eye: DVec3, look_at: DVec3, fov: f64) -> Camera {
-    Camera {
-        eye: eye.to_array(),
-        look_at: look_at.to_array(),
-        up: [0.0, 1.0, 0.0],
-        fov,
-    }
 }
 
 /// Cameras all around `centre` at `dist`, including views straight at vertices and edges.

@@ -86,6 +86,16 @@ mod test_rng;
 #[allow(unused_imports)]
 pub use test_rng::Rng;
 
+/// A camera at `eye` looking at `look_at`, +y up, `fov` degrees vertically.
+pub fn cam(eye: DVec3, look_at: DVec3, fov: f64) -> esvo::render::Camera {
+    esvo::render::Camera {
+        eye: eye.to_array(),
+        look_at: look_at.to_array(),
+        up: [0.0, 1.0, 0.0],
+        fov,
+    }
+}
+
 /// Vertices and triangles.
 pub type Shape = (Vec<DVec3>, Vec<[usize; 3]>);
 
