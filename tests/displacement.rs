@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicU64;
 
 use esvo::build::{self, BuildOptions};
-use esvo::mesh::displace::Displacement;
+use esvo::mesh::displace::{DisplaceOptions, DisplaceReport, Displacement, MAX_TRIANGLES};
 use esvo::mesh::Mesh;
 use esvo::octree::layout;
 use esvo::render::triangles::{render_triangles, TriangleScene};
@@ -118,26 +118,63 @@ fn cameras_above(n: usize, seed: u64) -> Vec<Camera> {
         .collect()
 }
 
-/// World depths of the voxel render of `mesh` built at `levels` and of the triangles of `truth`
-/// (the octree's own transform for both), per pixel.
-fn depths(
-    built_from: &Mesh,
-    truth: &Mesh,
-    levels: u32,
-    camera: &Camera,
-    w: u32,
-    h: u32,
-) -> (Vec<Option<f64>>, Vec<Option<f64>>) {
-    let b = build::build(
-        built_from,
+/// `mesh` built at `levels` without displacement.
+fn plain(mesh: &Mesh, levels: u32) -> build::Built {
+    build::build(
+        mesh,
         &BuildOptions {
             levels,
             ..Default::default()
         },
         &AtomicU64::new(0),
     )
+    .unwrap()
+}
+
+/// `mesh` built displaced by `scale` at `levels` (the builder's displaced build: each cube
+/// tessellates its own part), slices aiming at `target` bytes, and what the displacement made.
+fn lazy_with(
+    mesh: &Mesh,
+    scale: f64,
+    levels: u32,
+    target: usize,
+    max_triangles: u64,
+) -> (build::Built, DisplaceReport) {
+    let (b, _, r) = build::displaced::build_displaced(
+        mesh,
+        &BuildOptions {
+            levels,
+            ..Default::default()
+        },
+        &DisplaceOptions {
+            scale,
+            levels,
+            max_triangles,
+        },
+        &build::Progress::default(),
+        &build::build_slice::SliceOptions {
+            target_bytes: target,
+            ..Default::default()
+        },
+    )
     .unwrap();
-    let o = layout(&b.tree, b.transform).unwrap();
+    (b, r)
+}
+
+fn lazy(mesh: &Mesh, scale: f64, levels: u32) -> build::Built {
+    lazy_with(mesh, scale, levels, 1 << 20, MAX_TRIANGLES).0
+}
+
+/// World depths of the voxel render of `built` and of the triangles of `truth` (each with its
+/// own transform), per pixel.
+fn depths(
+    built: &build::Built,
+    truth: &Mesh,
+    camera: &Camera,
+    w: u32,
+    h: u32,
+) -> (Vec<Option<f64>>, Vec<Option<f64>>) {
+    let o = layout(&built.tree, built.transform).unwrap();
     let opts = RenderOptions {
         width: w,
         height: h,
@@ -201,8 +238,10 @@ fn a_displaced_plane_matches_its_tessellated_truth_and_an_undisplaced_build_does
     );
     let voxel = 2.0 / (1u32 << LEVELS) as f64;
     let (w, h) = (96, 72);
+    let built = lazy(&mesh, SCALE, LEVELS);
+    let flat = plain(&mesh, LEVELS);
     for camera in cameras_above(4, 19) {
-        let (v, t) = depths(&truth, &truth, LEVELS, &camera, w, h);
+        let (v, t) = depths(&built, &truth, &camera, w, h);
         let (far, holes, both) = compare(&v, &t, 2.0 * voxel, w, h);
         eprintln!(
             "displaced: {both} pixels, {:.2} % beyond 2 voxels, {holes} holes",
@@ -216,7 +255,7 @@ fn a_displaced_plane_matches_its_tessellated_truth_and_an_undisplaced_build_does
             far * 100.0,
             camera.eye
         );
-        let (v0, _) = depths(&mesh, &truth, LEVELS, &camera, w, h);
+        let (v0, _) = depths(&flat, &truth, &camera, w, h);
         let (far0, _, _) = compare(&v0, &t, 2.0 * voxel, w, h);
         eprintln!("undisplaced: {:.2} % beyond 2 voxels", far0 * 100.0);
         assert!(
@@ -269,10 +308,11 @@ fn a_displaced_closed_sphere_stays_closed_and_has_no_holes() {
     assert!(lo < 0.9 && hi > 1.1, "radii {lo}..{hi}");
     let mut rng = Rng(0x2545_F491_4F6C_DD1D);
     let (w, h) = (80, 60);
+    let built = lazy(&mesh, 0.3, 6);
     for _ in 0..5 {
         let d = rng.direction();
         let camera = cam(d.as_dvec3() * 3.5, DVec3::ZERO, 45.0);
-        let (vd, td) = depths(&truth, &truth, 6, &camera, w, h);
+        let (vd, td) = depths(&built, &truth, &camera, w, h);
         let (far, holes, _) = compare(&vd, &td, 2.0 * 2.6 / 64.0, w, h);
         assert_eq!(holes, 0, "holes from {:?}", camera.eye);
         assert!(far < 0.02, "{:.2} % beyond 2 voxels", far * 100.0);
@@ -369,6 +409,61 @@ fn the_same_bytes_for_any_thread_count() {
     let b = pool(2).install(|| displaced(&mesh, 0.2, 7));
     assert_eq!(a.positions, b.positions);
     assert_eq!(a.triangles, b.triangles);
+    // The builder's displaced build: the same bytes on 1 and 2 threads, with 1 KiB slices
+    // (many per cube) and with whole cubes.
+    let bytes = |threads, target| {
+        let (b, r) = pool(threads).install(|| lazy_with(&mesh, 0.2, 8, target, MAX_TRIANGLES));
+        (esvo::octree::file::encode(&b.tree, b.transform).unwrap(), r)
+    };
+    let (whole, r) = bytes(2, 1 << 30);
+    assert!(r.cubes > 8 && r.cube_level > 0, "{r:?}");
+    for (threads, target) in [(1, 1024), (2, 1024), (1, 1 << 30)] {
+        assert!(
+            bytes(threads, target).0 == whole,
+            "{threads} threads, slices of {target} bytes"
+        );
+    }
+}
+
+#[test]
+fn a_displaced_build_holds_one_cube_of_micro_triangles_at_a_time() {
+    // At level 9 the displaced plane is more micro-triangles than the cap allows at once:
+    // tessellating it whole fails, the builder's displaced build holds one cube's at a time.
+    let dir = tempfile::tempdir().unwrap();
+    write_bumps(&dir.path().join("bumps.png"), 64);
+    let mesh = load(&plane(dir.path(), 2, "disp bumps.png"));
+    let cap = 20_000;
+    let whole = esvo::mesh::displace::displace(
+        &mesh,
+        &DisplaceOptions {
+            scale: SCALE,
+            levels: 9,
+            max_triangles: cap,
+        },
+    );
+    assert!(
+        whole
+            .as_ref()
+            .err()
+            .is_some_and(|e| e.to_string().contains("more than 20000")),
+        "{:?}",
+        whole.map(|w| w.1)
+    );
+    let (b, r) = lazy_with(&mesh, SCALE, 9, 1 << 20, cap);
+    eprintln!("{r:?}");
+    assert!(r.triangles as u64 > 4 * cap, "{r:?}");
+    assert!(r.largest_step_triangles as u64 <= cap, "{r:?}");
+    assert!(r.cubes > 30 && r.cube_level == 5, "{r:?}");
+    // The surface is all there: no holes against the whole tessellation, depths within 2 voxels.
+    let truth = displaced(&mesh, SCALE, 9);
+    let (w, h) = (96, 72);
+    for camera in cameras_above(2, 5) {
+        let (v, t) = depths(&b, &truth, &camera, w, h);
+        let (far, holes, both) = compare(&v, &t, 2.0 * 2.0 / 512.0, w, h);
+        assert!(both > (w * h / 3) as usize);
+        assert_eq!(holes, 0, "holes from {:?}", camera.eye);
+        assert!(far < 0.01, "{:.2} % beyond 2 voxels", far * 100.0);
+    }
 }
 
 #[test]

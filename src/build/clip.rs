@@ -147,6 +147,18 @@ pub fn child_piece(piece: &Piece, lo: DVec3, size: f64, c: u32) -> Option<Piece>
         .clip(2, mid.z, sign(2), eps)
 }
 
+/// The part of `piece` inside the unit cube, each face widened by `1e-9` as [`split8`] widens
+/// the root's mid-planes (`None` where nothing is left): the root piece of a triangle that
+/// reaches beyond the cube (a displaced build's cubes, `build::displaced`).
+pub fn clip_to_unit_cube(piece: &Piece) -> Option<Piece> {
+    let eps = 1e-9;
+    let mut p = piece.clone();
+    for axis in 0..3 {
+        p = p.clip(axis, 1.0, 1.0, eps)?.clip(axis, 0.0, -1.0, eps)?;
+    }
+    Some(p)
+}
+
 /// Whether the triangle touches the closed box (separating axis test), used to seed the root.
 pub fn triangle_overlaps_box(t: [DVec3; 3], lo: DVec3, hi: DVec3) -> bool {
     let c = (lo + hi) * 0.5;

@@ -22,6 +22,7 @@
 
 pub mod build_slice;
 pub mod clip;
+pub mod displaced;
 pub mod report;
 pub mod shaper;
 pub mod shard;
@@ -89,6 +90,8 @@ pub enum BuildError {
     Store(#[from] std::io::Error),
     #[error("build data: {0}")]
     BuildData(String),
+    #[error("{0}")]
+    Displace(String),
 }
 
 /// Build stages, as reported by [`Progress::stage`].
@@ -138,6 +141,11 @@ impl Progress {
 
 struct Ctx<'a> {
     mesh: &'a Mesh,
+    /// The textures of `mesh`'s materials (a displaced build's cubes keep them elsewhere).
+    textures: &'a [crate::mesh::Texture],
+    /// Whether a root piece is its triangle clipped to the unit cube (a displaced build's
+    /// cubes hold triangles that reach beyond them), else the whole triangle.
+    clip_root: bool,
     opts: BuildOptions,
     tris: Vec<[DVec3; 3]>,
     normals: Vec<DVec3>,
@@ -199,6 +207,16 @@ fn child_lo(lo: DVec3, size: f64, c: u32) -> DVec3 {
 }
 
 impl Ctx<'_> {
+    /// The piece of triangle `t` that the root holds (`None`: none, only with `clip_root`).
+    fn root_piece(&self, t: u32) -> Option<Piece> {
+        let p = Piece::triangle(t, self.tris[t as usize]);
+        if self.clip_root {
+            clip::clip_to_unit_cube(&p)
+        } else {
+            Some(p)
+        }
+    }
+
     /// Barycentric coordinates of `p` in triangle `t` (projected onto its plane).
     fn bary(&self, t: u32, p: DVec3) -> DVec3 {
         let [a, b, c] = self.tris[t as usize];
@@ -247,10 +265,10 @@ impl Ctx<'_> {
         };
         let n = normal_at(self.bary(p.tri, centroid));
         let material = &m.materials[tri.material as usize];
-        let texture = material.texture.and_then(|i| m.textures.get(i as usize));
+        let texture = material.texture.and_then(|i| self.textures.get(i as usize));
         let alpha_texture = material
             .alpha_texture
-            .and_then(|i| m.textures.get(i as usize));
+            .and_then(|i| self.textures.get(i as usize));
         let textured = texture.is_some() || alpha_texture.is_some();
         let verts = p.verts();
         let mut bary = [DVec3::ZERO; clip::MAX_VERTS];
@@ -355,12 +373,12 @@ impl Ctx<'_> {
                 .into_iter()
                 .fold(0.0, f32::max);
         }
-        if let Some(t) = material.texture.and_then(|i| m.textures.get(i as usize)) {
+        if let Some(t) = material.texture.and_then(|i| self.textures.get(i as usize)) {
             max_alpha *= t.sample_range(lo, hi).1.w;
         }
         if let Some(t) = material
             .alpha_texture
-            .and_then(|i| m.textures.get(i as usize))
+            .and_then(|i| self.textures.get(i as usize))
         {
             max_alpha *= t.sample_range(lo, hi).1.w;
         }
@@ -786,6 +804,8 @@ impl<'a> Ctx<'a> {
             .collect();
         Ctx {
             mesh,
+            textures: &mesh.textures,
+            clip_root: false,
             opts: *opts,
             tris,
             normals,

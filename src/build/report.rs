@@ -49,7 +49,7 @@ pub struct BuildReport {
 /// Load the mesh `input` (`strict`: a missing texture or material is an error), build it with
 /// `opts` on the current rayon pool (build data of unbuilt slices in an unnamed file in
 /// `output`'s folder) and write the octree to `output` atomically. With `displacement`, the
-/// mesh is displaced for `opts.levels` first ([`mesh::displace`]). Errors name the file.
+/// mesh is built displaced for `opts.levels` ([`super::displaced`]). Errors name the file.
 pub fn build_file(
     input: &Path,
     output: &Path,
@@ -75,16 +75,6 @@ pub fn build_file(
     for w in &warnings {
         on(BuildEvent::Warning(w));
     }
-    let input_triangles = mesh.triangles.len();
-    let (mesh, displaced) = match displacement {
-        None => (mesh, None),
-        Some(d) => {
-            let (m, r) = d
-                .apply(&mesh, opts.levels)
-                .map_err(|e| format!("{}: {e}", input.display()))?;
-            (m, Some(r))
-        }
-    };
     let slice_opts = SliceOptions {
         dir: Some(
             output
@@ -95,8 +85,27 @@ pub fn build_file(
         ..Default::default()
     };
     let at = |path: &Path, e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
-    let (built, slices) =
-        build_slices(&mesh, opts, progress, &slice_opts).map_err(|e| at(input, &e))?;
+    let (built, slices, displaced) = match displacement {
+        None => {
+            let (b, s) =
+                build_slices(&mesh, opts, progress, &slice_opts).map_err(|e| at(input, &e))?;
+            (b, s, None)
+        }
+        Some(d) => {
+            let with_maps = d
+                .with_maps(&mesh)
+                .map_err(|e| format!("{}: {e}", input.display()))?;
+            let (b, s, r) = super::displaced::build_displaced(
+                &with_maps,
+                opts,
+                &d.options(opts.levels),
+                progress,
+                &slice_opts,
+            )
+            .map_err(|e| at(input, &e))?;
+            (b, s, Some(r))
+        }
+    };
     on(BuildEvent::Writing);
     let file_bytes = crate::octree::file::write(output, &built.tree, built.transform)
         .map_err(|e| at(output, &e))?;
@@ -106,7 +115,7 @@ pub fn build_file(
     Ok(BuildReport {
         input: input.to_path_buf(),
         output: output.to_path_buf(),
-        triangles: displaced.map_or(mesh.triangles.len(), |_| input_triangles),
+        triangles: mesh.triangles.len(),
         levels: opts.levels,
         contours: opts.contours,
         attributes: opts.attributes.name(),

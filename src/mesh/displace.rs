@@ -56,6 +56,9 @@ pub struct DisplaceOptions {
     pub scale: f64,
     /// The octree level the tessellation is made for (1..=23).
     pub levels: u32,
+    /// Most micro-triangles made at once: by [`displace`] in all, by the builder's displaced
+    /// build (`build::displaced`) in one cube ([`MAX_TRIANGLES`] by default).
+    pub max_triangles: u64,
 }
 
 /// Why a mesh cannot be displaced.
@@ -73,6 +76,12 @@ pub enum DisplaceError {
     },
     #[error("displacing at level {levels} makes more than {max} triangles: use fewer --levels")]
     TooMany { levels: u32, max: u64 },
+    #[error("displacing at level {levels} makes more than {max} triangles in one cube of level {cube_level}")]
+    TooManyInCube {
+        levels: u32,
+        max: u64,
+        cube_level: u32,
+    },
 }
 
 /// What [`displace`] made, for reports.
@@ -82,9 +91,19 @@ pub struct DisplaceReport {
     pub displaced: usize,
     /// Triangles of the output mesh.
     pub triangles: usize,
-    /// Memory of the output mesh's vertices and triangles.
+    /// Memory of the output mesh's vertices and triangles (the builder's displaced build: of
+    /// the largest cube's micro-mesh, the most one step holds).
     pub bytes: u64,
     pub scale: f64,
+    /// The builder's displaced build (`build::displaced`): the level of the cubes that
+    /// tessellate their own part of the surface (0 for [`displace`]).
+    pub cube_level: u32,
+    /// The builder's displaced build: cubes built (0 for [`displace`]).
+    pub cubes: usize,
+    /// Most micro-triangles alive at once in one step: the largest cube's micro-mesh (the
+    /// whole output for [`displace`]). `triangles` counts a micro-triangle once per cube it
+    /// reaches.
+    pub largest_step_triangles: usize,
 }
 
 /// The height map of triangle `t`'s material, if it has one.
@@ -94,7 +113,7 @@ fn height_of<'m>(mesh: &'m Mesh, t: &Triangle) -> Option<(HeightMap, &'m Texture
 }
 
 /// Check the height maps of `mesh` and the options.
-fn check(mesh: &Mesh, opts: &DisplaceOptions) -> Result<(), DisplaceError> {
+pub(crate) fn check(mesh: &Mesh, opts: &DisplaceOptions) -> Result<(), DisplaceError> {
     if !opts.scale.is_finite() {
         return Err(DisplaceError::Scale(opts.scale));
     }
@@ -117,11 +136,11 @@ fn check(mesh: &Mesh, opts: &DisplaceOptions) -> Result<(), DisplaceError> {
 
 /// One corner of a triangle: what is interpolated.
 #[derive(Clone, Copy)]
-struct Corner {
-    p: DVec3,
-    n: Vec3,
-    uv: Vec2,
-    c: Vec4,
+pub(crate) struct Corner {
+    pub(crate) p: DVec3,
+    pub(crate) n: Vec3,
+    pub(crate) uv: Vec2,
+    pub(crate) c: Vec4,
 }
 
 impl Corner {
@@ -198,6 +217,7 @@ pub fn displace(
         .count();
     if report.displaced == 0 {
         report.triangles = mesh.triangles.len();
+        report.largest_step_triangles = mesh.triangles.len();
         report.bytes = mesh_bytes(mesh);
         return Ok((mesh.clone(), report));
     }
@@ -240,10 +260,10 @@ pub fn displace(
                 }
             }
         }
-        if out.triangles.len() as u64 > MAX_TRIANGLES {
+        if out.triangles.len() as u64 > opts.max_triangles {
             return Err(DisplaceError::TooMany {
                 levels: opts.levels,
-                max: MAX_TRIANGLES,
+                max: opts.max_triangles,
             });
         }
     }
@@ -257,12 +277,13 @@ pub fn displace(
     }
     out.bounds = (lo, hi);
     report.triangles = out.triangles.len();
+    report.largest_step_triangles = out.triangles.len();
     report.bytes = mesh_bytes(&out);
     Ok((out, report))
 }
 
 /// Bytes of a mesh's vertex and triangle arrays.
-fn mesh_bytes(m: &Mesh) -> u64 {
+pub(crate) fn mesh_bytes(m: &Mesh) -> u64 {
     let per_vertex = 24 + 12 + 8 + if m.colors.is_some() { 16 } else { 0 };
     (m.positions.len() * per_vertex + m.triangles.len() * std::mem::size_of::<Triangle>()) as u64
 }
@@ -323,6 +344,173 @@ fn tessellate(
 
 /// Most bisections from an input triangle to a micro-triangle.
 const MAX_DEPTH: u32 = 64;
+
+/// The micro-triangles of [`displace`] one part of space at a time, for the builder's displaced
+/// build: [`Tessellator::within`] makes exactly the micro-triangles of a triangle that
+/// [`displace`] makes (the same bisection, midpoints and displaced corners, bit for bit, in the
+/// same order) whose displaced corners' bounds reach a box, skipping every part of the
+/// bisection whose conservative bounds (`Walk::bounds`: the part's flat bounds moved along
+/// its normals by the range of heights under it, from the height map's min/max mips) miss it.
+pub(crate) struct Tessellator<'m> {
+    mesh: &'m Mesh,
+    h: f64,
+    scale: f64,
+    /// Per material: the largest |height × scale| of its height map (`None`: no height map).
+    reach: Vec<Option<f64>>,
+}
+
+impl<'m> Tessellator<'m> {
+    /// For `mesh` and `opts` (checked as [`displace`] checks them).
+    pub(crate) fn new(mesh: &'m Mesh, opts: &DisplaceOptions) -> Result<Self, DisplaceError> {
+        check(mesh, opts)?;
+        let reach = mesh
+            .materials
+            .iter()
+            .map(|m| {
+                let h = m.height?;
+                let tex = mesh.textures.get(h.texture as usize)?;
+                let (lo, hi) = tex.sample_range(Vec2::NAN, Vec2::NAN);
+                let a = (h.offset + h.gain * lo.x) as f64;
+                let b = (h.offset + h.gain * hi.x) as f64;
+                // Rounding of the f32 normal's length and of the f64 sums: a relative margin.
+                Some(a.abs().max(b.abs()) * opts.scale.abs() * (1.0 + 1e-5))
+            })
+            .collect();
+        Ok(Tessellator {
+            mesh,
+            h: voxel(mesh, opts.levels),
+            scale: opts.scale,
+            reach,
+        })
+    }
+
+    /// How far the displacement can move a point of triangle `t` (`None`: not displaced).
+    pub(crate) fn reach(&self, t: &Triangle) -> Option<f64> {
+        height_of(self.mesh, t)?;
+        self.reach.get(t.material as usize).copied().flatten()
+    }
+
+    /// Call `out` with each micro-triangle of the displaced triangle `t` whose displaced
+    /// corners' bounds touch the closed box `lo..hi` (world units), in [`displace`]'s order.
+    pub(crate) fn within(
+        &self,
+        t: &Triangle,
+        lo: DVec3,
+        hi: DVec3,
+        out: &mut dyn FnMut(&[Corner; 3]),
+    ) {
+        let Some((hm, tex)) = height_of(self.mesh, t) else {
+            return;
+        };
+        let c = t.v.map(|i| Corner::of(self.mesh, i));
+        let w = Walk {
+            h: self.h,
+            scale: self.scale,
+            hm,
+            tex,
+            grad: uv_gradients(&c),
+            lo,
+            hi,
+        };
+        let level = |a: &Corner, b: &Corner| {
+            let s = segments(a, b, self.h, tex);
+            32 - (s - 1).leading_zeros()
+        };
+        let k = [0, 1, 2].map(|e| level(&c[e], &c[(e + 1) % 3]));
+        w.split(c, k, 0, out);
+    }
+}
+
+/// One triangle's bisection walked without storing it ([`Tessellator::within`]).
+struct Walk<'t> {
+    h: f64,
+    scale: f64,
+    hm: HeightMap,
+    tex: &'t Texture,
+    grad: [DVec3; 2],
+    lo: DVec3,
+    hi: DVec3,
+}
+
+impl Walk<'_> {
+    /// Conservative bounds of the displaced surface of the part `v` of the triangle: each
+    /// point moves by `t·n` with `t` = height × scale within the range of the height map's
+    /// texels under the part's UV rectangle (min/max mips, [`Texture::sample_range`]) and `n`
+    /// its unit normal, which lies within `δ` of corner 0's unit normal `n0` (the normals are
+    /// interpolated from the corners', and the geodesic ball around `n0` that holds the
+    /// corners holds their spherical triangle while its radius is under 90°; else `δ = 2`,
+    /// any unit vector). So the move lies within `n0·t` widened by `|t|·δ`.
+    fn bounds(&self, v: &[Corner; 3]) -> (DVec3, DVec3) {
+        let (mut mn, mut mx) = (v[0].p, v[0].p);
+        let (mut uv_lo, mut uv_hi) = (v[0].uv, v[0].uv);
+        for c in &v[1..] {
+            mn = mn.min(c.p);
+            mx = mx.max(c.p);
+            uv_lo = uv_lo.min(c.uv);
+            uv_hi = uv_hi.max(c.uv);
+        }
+        let (tl, th) = self.tex.sample_range(uv_lo, uv_hi);
+        let h = |x: f32| (self.hm.offset + self.hm.gain * x) as f64 * self.scale;
+        let (a, b) = (h(tl.x), h(th.x));
+        let (a, b) = (a.min(b), a.max(b));
+        let r = a.abs().max(b.abs());
+        let n0 = super::unit_or_z(v[0].n).as_dvec3();
+        let mut delta = v[1..]
+            .iter()
+            .map(|c| (super::unit_or_z(c.n).as_dvec3() - n0).length())
+            .fold(0.0, f64::max);
+        if delta.is_nan() || delta >= 1.0 {
+            delta = 2.0;
+        }
+        // Rounding: of the f32 normals and UVs, of the f64 corners.
+        let pad = r * (delta + 1e-4) + (mx - mn).max_element() * 1e-9 + 1e-300;
+        let (da, db) = (n0 * a, n0 * b);
+        (mn + da.min(db) - pad, mx + da.max(db) + pad)
+    }
+
+    fn level(&self, a: &Corner, b: &Corner) -> u32 {
+        let s = segments(a, b, self.h, self.tex);
+        32 - (s - 1).leading_zeros()
+    }
+
+    /// [`Bisect::split`] on corner values: the same choice of edge, the same midpoint (from
+    /// the edge's smaller corner), the same levels and order.
+    fn split(&self, v: [Corner; 3], k: [u32; 3], depth: u32, out: &mut dyn FnMut(&[Corner; 3])) {
+        let (lo, hi) = self.bounds(&v);
+        if lo.cmpgt(self.hi).any() || hi.cmplt(self.lo).any() {
+            return;
+        }
+        let e = (0..3)
+            .max_by_key(|&e| (k[e], std::cmp::Reverse(e)))
+            .unwrap_or(0);
+        if k[e] == 0 || depth >= MAX_DEPTH {
+            let mut d = v;
+            for c in &mut d {
+                displace_corner(c, self.hm, self.tex, self.scale, self.grad);
+            }
+            let [a, b, c] = d.map(|c| c.p);
+            if (b - a).cross(c - a).length_squared() <= 0.0 {
+                return;
+            }
+            let (mn, mx) = (a.min(b).min(c), a.max(b).max(c));
+            if mn.cmpgt(self.hi).any() || mx.cmplt(self.lo).any() {
+                return;
+            }
+            out(&d);
+            return;
+        }
+        let (a, b, c) = (v[e], v[(e + 1) % 3], v[(e + 2) % 3]);
+        let m = if a.key() <= b.key() {
+            Corner::lerp(&a, &b, 1, 2)
+        } else {
+            Corner::lerp(&b, &a, 1, 2)
+        };
+        let kmc = self.level(&m, &c);
+        let (kbc, kca) = (k[(e + 1) % 3], k[(e + 2) % 3]);
+        self.split([a, m, c], [k[e] - 1, kmc, kca], depth + 1, out);
+        self.split([m, b, c], [k[e] - 1, kbc, kmc], depth + 1, out);
+    }
+}
 
 /// Edge bisection of one triangle: an edge of level `k` is cut at its midpoint into two of
 /// level `k - 1` until every edge has level 0 (the longest-level edge first).
@@ -440,11 +628,26 @@ impl Displacement {
     /// The height maps set on `mesh`'s materials, then [`displace`] for `levels`. Errors name
     /// the flag, the material or the file.
     pub fn apply(&self, mesh: &Mesh, levels: u32) -> Result<(Mesh, DisplaceReport), String> {
-        let mut with_maps;
-        let mesh = if self.height_maps.is_empty() {
-            mesh
+        let mesh = self.with_maps(mesh)?;
+        displace(&mesh, &self.options(levels)).map_err(|e| e.to_string())
+    }
+
+    /// What [`displace`] (or the builder's displaced build) is given for `levels`.
+    pub fn options(&self, levels: u32) -> DisplaceOptions {
+        DisplaceOptions {
+            scale: self.scale,
+            levels,
+            max_triangles: MAX_TRIANGLES,
+        }
+    }
+
+    /// `mesh` with the height maps of `--height-map` set on its materials (borrowed as it is
+    /// without any). Errors name the flag, the material or the file.
+    pub fn with_maps<'m>(&self, mesh: &'m Mesh) -> Result<std::borrow::Cow<'m, Mesh>, String> {
+        if self.height_maps.is_empty() {
+            Ok(std::borrow::Cow::Borrowed(mesh))
         } else {
-            with_maps = mesh.clone();
+            let mut with_maps = mesh.clone();
             for (name, file) in &self.height_maps {
                 let names = || {
                     with_maps
@@ -473,16 +676,8 @@ impl Displacement {
                     });
                 }
             }
-            &with_maps
-        };
-        displace(
-            mesh,
-            &DisplaceOptions {
-                scale: self.scale,
-                levels,
-            },
-        )
-        .map_err(|e| e.to_string())
+            Ok(std::borrow::Cow::Owned(with_maps))
+        }
     }
 }
 
@@ -525,4 +720,123 @@ pub fn write_obj(mesh: &Mesh, w: &mut dyn std::io::Write) -> std::io::Result<()>
         writeln!(w, "f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}")?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::{Material, Triangle};
+
+    /// Two triangles sharing an edge, UVs over a 16×16 map of bumps, one material displaced.
+    fn pair() -> Mesh {
+        let n = 16u32;
+        let texels: Vec<u8> = (0..n * n)
+            .flat_map(|i| {
+                let v = ((i * 37 + (i / n) * 11) % 251) as u8;
+                [v, v, v, 255]
+            })
+            .collect();
+        let wrap = crate::mesh::Wrap::Repeat;
+        let tex = Texture::from_rgba8(n, n, &texels, false, wrap, wrap).unwrap();
+        let positions = vec![
+            DVec3::new(0.1, 0.0, 0.3),
+            DVec3::new(0.97, 0.05, -0.41),
+            DVec3::new(0.3, -0.02, 0.9),
+            DVec3::new(0.6, 0.0, -0.9),
+        ];
+        let uvs = positions
+            .iter()
+            .map(|p| Vec2::new(p.x as f32, p.z as f32))
+            .collect();
+        Mesh {
+            normals: vec![
+                Vec3::Y,
+                Vec3::new(0.1, 1.0, 0.0).normalize(),
+                Vec3::Y,
+                Vec3::Y,
+            ],
+            uvs,
+            colors: None,
+            triangles: vec![
+                Triangle {
+                    v: [0, 2, 1],
+                    material: 0,
+                },
+                Triangle {
+                    v: [0, 1, 3],
+                    material: 0,
+                },
+            ],
+            materials: vec![Material {
+                height: Some(HeightMap {
+                    texture: 0,
+                    offset: -0.5,
+                    gain: 1.0,
+                }),
+                ..Default::default()
+            }],
+            textures: vec![tex],
+            bounds: (DVec3::new(0.1, -0.02, -0.9), DVec3::new(0.97, 0.05, 0.9)),
+            report: Default::default(),
+            positions,
+        }
+    }
+
+    #[test]
+    fn the_micro_triangles_within_a_box_are_displaces_bit_for_bit() {
+        let mesh = pair();
+        let opts = DisplaceOptions {
+            scale: 0.2,
+            levels: 6,
+            max_triangles: MAX_TRIANGLES,
+        };
+        let (whole, _) = displace(&mesh, &opts).unwrap();
+        let key = |c: [DVec3; 3]| c.map(|p| p.to_array().map(f64::to_bits));
+        let all: Vec<_> = whole
+            .triangles
+            .iter()
+            .map(|t| key(t.v.map(|i| whole.positions[i as usize])))
+            .collect();
+        let t = Tessellator::new(&mesh, &opts).unwrap();
+        // Everything: the same triangles, in the same order, normals and UVs too.
+        let mut got = Vec::new();
+        for tri in &mesh.triangles {
+            t.within(tri, DVec3::splat(-9.0), DVec3::splat(9.0), &mut |c| {
+                got.push(*c)
+            });
+        }
+        assert_eq!(got.len(), all.len());
+        for (c, t) in got.iter().zip(&whole.triangles) {
+            assert_eq!(
+                key(c.map(|c| c.p)),
+                key(t.v.map(|i| whole.positions[i as usize]))
+            );
+            for (c, &i) in c.iter().zip(&t.v) {
+                assert_eq!(c.n, whole.normals[i as usize]);
+                assert_eq!(c.uv, whole.uvs[i as usize]);
+            }
+        }
+        // A box: exactly the triangles of the whole whose bounds touch it.
+        let (lo, hi) = (DVec3::new(0.3, -1.0, -0.2), DVec3::new(0.6, 1.0, 0.1));
+        let expect: Vec<_> = all
+            .iter()
+            .filter(|k| {
+                let p = k.map(|a| DVec3::from_array(a.map(f64::from_bits)));
+                let (a, b) = (p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]));
+                !(a.cmpgt(hi).any() || b.cmplt(lo).any())
+            })
+            .cloned()
+            .collect();
+        let mut part = Vec::new();
+        for tri in &mesh.triangles {
+            t.within(tri, lo, hi, &mut |c| part.push(key(c.map(|c| c.p))));
+        }
+        assert!(
+            part.len() > 10 && part.len() * 3 < all.len(),
+            "{} of {}",
+            part.len(),
+            all.len()
+        );
+        assert_eq!(part, expect);
+    }
 }

@@ -429,7 +429,8 @@ fn unit_or_z(v: Vec3) -> Vec3 {
 /// world origin keeps the origin at zero (see [`Mesh::origin`]).
 pub const ORIGIN_NEAR: f64 = 16.0;
 
-fn origin_of((lo, hi): (DVec3, DVec3)) -> DVec3 {
+/// [`Mesh::origin`] of a mesh with bounds `(lo, hi)`.
+pub fn origin_of((lo, hi): (DVec3, DVec3)) -> DVec3 {
     let extent = (hi - lo).max_element();
     let far = lo.abs().max(hi.abs()).max_element();
     if far <= ORIGIN_NEAR * extent {

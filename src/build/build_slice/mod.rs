@@ -363,7 +363,9 @@ impl Ctx<'_> {
                 }
                 let mut p = match k.changes.last() {
                     Some((_, q)) => q.clone(),
-                    None => Piece::triangle(t, self.tris[t as usize]),
+                    None => self
+                        .root_piece(t)
+                        .ok_or_else(|| format!("triangle {t} does not reach the root"))?,
                 };
                 k.depth = from as u32;
                 for j in from..m {
