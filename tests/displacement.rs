@@ -453,7 +453,10 @@ fn a_displaced_build_holds_one_cube_of_micro_triangles_at_a_time() {
     eprintln!("{r:?}");
     assert!(r.triangles as u64 > 4 * cap, "{r:?}");
     assert!(r.largest_step_triangles as u64 <= cap, "{r:?}");
-    assert!(r.cubes > 30 && r.cube_level == 5, "{r:?}");
+    assert!(
+        r.cubes > 30 && r.cube_level == 9 - build::displaced::DEPTH,
+        "{r:?}"
+    );
     // The surface is all there: no holes against the whole tessellation, depths within 2 voxels.
     let truth = displaced(&mesh, SCALE, 9);
     let (w, h) = (96, 72);

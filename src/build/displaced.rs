@@ -55,7 +55,7 @@ use crate::dxt;
 /// Levels each cube builds below itself: the cube level is `levels − DEPTH`. A micro-triangle
 /// is clipped at about `DEPTH` levels (the build's cost per micro-triangle); a cube holds about
 /// `2·4^DEPTH` micro-triangles of a surface crossing it.
-pub const DEPTH: u32 = 4;
+pub const DEPTH: u32 = 3;
 
 /// One cube's result.
 struct Cube {

@@ -1,9 +1,11 @@
 //! Displacement (paper §7.4): the triangles of materials with a height map ([`HeightMap`]),
 //! tessellated finely enough for an octree level and moved along their interpolated normals.
 //!
-//! [`displace`] is the one entry point; the builder (`esvo build --displacement`) voxelises its
-//! output and the triangle baseline (`esvo render MESH --displacement`) ray casts the very same
-//! triangles, so `esvo diff` compares like with like. The micro-triangles are the displacement
+//! [`displace`] makes the whole displaced mesh: the triangle baseline (`esvo render MESH
+//! --displacement`, `esvo tessellate`) ray casts it. The builder (`esvo build --displacement`,
+//! `build::displaced`) voxelises the very same micro-triangles without ever holding them all:
+//! each cube of the octree makes those that reach it (`Tessellator::within`, the same
+//! bisection walked with min/max-mip bounds), so `esvo diff` compares like with like. The micro-triangles are the displacement
 //! primitives: each is smaller than a voxel of the level asked, so the builder's conservative
 //! clipping, contours and attribute filters apply to the displaced surface unchanged (the
 //! min/max mips bound each voxel's colours as for any triangle).
@@ -44,9 +46,10 @@ pub const DEFAULT_SCALE: f64 = 0.1;
 /// Most segments per edge.
 pub const MAX_SEGMENTS: u32 = 4096;
 
-/// Most triangles [`displace`] makes: the builder needs about 700 bytes per triangle at its
-/// first levels (SIBENIK at level 9: 14.5 million triangles, 10 GB peak), so this is about
-/// 23 GB.
+/// Most triangles [`displace`] makes (the whole tessellation, for the triangle baseline), and
+/// most micro-triangles one cube of the builder's displaced build holds: a builder holding a
+/// whole tessellation needs about 700 bytes per triangle at its first levels (SIBENIK at level
+/// 9: 14.5 million triangles, 10 GB peak), so this is about 23 GB.
 pub const MAX_TRIANGLES: u64 = 1 << 25;
 
 /// What [`displace`] does.
@@ -783,7 +786,7 @@ mod tests {
     }
 
     #[test]
-    fn the_micro_triangles_within_a_box_are_displaces_bit_for_bit() {
+    fn the_micro_triangles_within_a_box_are_those_of_displace_bit_for_bit() {
         let mesh = pair();
         let opts = DisplaceOptions {
             scale: 0.2,
