@@ -441,13 +441,13 @@ fn build_cube(
         let a = root.attr as usize + j;
         if let (Some(&c), Some(&n)) = (frag.colors.get(a), frag.normals.get(a)) {
             let c = dxt::decode_color(c);
-            for i in 0..3 {
-                sums.color[i] += crate::srgb::decode(c[i]) as f64;
+            for (s, c) in sums.color.iter_mut().zip(c).take(3) {
+                *s += crate::srgb::decode(c) as f64;
             }
             sums.color[3] += 1.0;
-            let n = dxt::decode_normal(n);
-            for i in 0..3 {
-                sums.normal[i] += n[i] as f64;
+            let n = dxt::decode_normal(n).to_array();
+            for (s, n) in sums.normal.iter_mut().zip(n) {
+                *s += n as f64;
             }
         }
     }
