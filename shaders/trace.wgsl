@@ -18,13 +18,17 @@
 @group(0) @binding(2) var<storage, read> beam_dirs: array<f32>;
 @group(0) @binding(3) var<storage, read_write> beam_t: array<f32>;
 @group(0) @binding(4) var<storage, read_write> hits: array<u32>;
-@group(0) @binding(5) var<storage, read_write> colors: array<vec4<f32>>;
+// Linear RGB, three floats per pixel (what a frame read back without its hits brings home).
+@group(0) @binding(5) var<storage, read_write> colors: array<f32>;
 @group(0) @binding(6) var<storage, read> w0: array<u32>;
 @group(0) @binding(7) var<storage, read> w1: array<u32>;
 @group(0) @binding(8) var<storage, read> w2: array<u32>;
 @group(0) @binding(9) var<storage, read> w3: array<u32>;
 @group(0) @binding(10) var<storage, read> w4: array<u32>;
 @group(0) @binding(11) var<storage, read> w5: array<u32>;
+// The frame's sums (COUNT_*: iterations as two dwords, hits, capped rays, the hit range as
+// order keys), set by the host before the frame and summed by the trace pass's workgroups.
+@group(0) @binding(12) var<storage, read_write> counters: array<atomic<u32>>;
 
 // One octree dword; 0 outside the words (as the CPU kernel's `word`).
 fn word(a: u32) -> u32 {
@@ -527,9 +531,25 @@ fn voxel_attributes(addr: u32, c: u32) -> Attr {
     return out;
 }
 
-fn shade(r: Hit, d: vec3<f32>) -> vec4<f32> {
+// render::shade's heat(v): blue, cyan, green, yellow, red over 0..1.
+fn heat(x: f32) -> vec3<f32> {
+    let v = clamp(x, 0.0, 1.0);
+    return vec3<f32>(clamp(1.5 - abs(4.0 * v - 3.0), 0.0, 1.0),
+                     clamp(1.5 - abs(4.0 * v - 2.0), 0.0, 1.0),
+                     clamp(1.5 - abs(4.0 * v - 1.0), 0.0, 1.0));
+}
+
+// The colour of a pixel whose colours the trace pass makes (all modes but depth, which needs
+// the frame's hit range: the `depth` pass).
+fn shade(r: Hit, d: vec3<f32>) -> vec3<f32> {
     if (r.flags & HIT_FLAG_HIT) == 0u {
-        return vec4<f32>(0.05, 0.06, 0.09, 1.0);
+        return vec3<f32>(0.05, 0.06, 0.09);
+    }
+    if (params.flags & FLAG_ITERATION_COLORS) != 0u {
+        return heat(f32(r.iterations) / 100.0);
+    }
+    if (params.flags & FLAG_LEVEL_COLORS) != 0u {
+        return heat(f32(r.level) / 16.0);
     }
     var a = voxel_attributes(r.node, r.child);
     if !a.ok {
@@ -539,12 +559,34 @@ fn shade(r: Hit, d: vec3<f32>) -> vec4<f32> {
     if (params.flags & FLAG_NORMAL_COLORS) != 0u {
         let c = a.n * 0.5 + vec3<f32>(0.5);
         let b = vec3<u32>(clamp(c * 255.0, vec3<f32>(0.0), vec3<f32>(255.0)));
-        return vec4<f32>(srgb_decode(b.x), srgb_decode(b.y), srgb_decode(b.z), 1.0);
+        return vec3<f32>(srgb_decode(b.x), srgb_decode(b.y), srgb_decode(b.z));
     }
     let nd = -d;
     let l = 0.15 + 0.85 * abs((a.n.x * nd.x + a.n.y * nd.y) + a.n.z * nd.z);
-    return vec4<f32>(srgb_decode(a.rgb.x) * l, srgb_decode(a.rgb.y) * l,
-                     srgb_decode(a.rgb.z) * l, 1.0);
+    return vec3<f32>(srgb_decode(a.rgb.x) * l, srgb_decode(a.rgb.y) * l,
+                     srgb_decode(a.rgb.z) * l);
+}
+
+fn put_color(i: u32, c: vec3<f32>) {
+    colors[3u * i] = c.x;
+    colors[3u * i + 1u] = c.y;
+    colors[3u * i + 2u] = c.z;
+}
+
+// interface::order_key: unsigned order of the keys is the order of the floats.
+fn order_key(x: f32) -> u32 {
+    let b = bitcast<u32>(x);
+    if (b >> 31u) != 0u {
+        return ~b;
+    }
+    return b | 0x80000000u;
+}
+
+fn from_order_key(k: u32) -> f32 {
+    if (k >> 31u) != 0u {
+        return bitcast<f32>(k & 0x7fffffffu);
+    }
+    return bitcast<f32>(~k);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -601,33 +643,95 @@ fn block_start(bx: u32, by: u32) -> f32 {
     return m * params.beam_scale;
 }
 
+// One workgroup's share of the frame's counters, added to `counters` once per workgroup.
+var<workgroup> wg_iterations: atomic<u32>;
+var<workgroup> wg_hits: atomic<u32>;
+var<workgroup> wg_capped: atomic<u32>;
+var<workgroup> wg_t_min: atomic<u32>;
+var<workgroup> wg_t_max: atomic<u32>;
+
 // The frame: one ray per pixel centre, started at its beam block's distance when the beam ran.
+// Every invocation reaches the barriers (those outside the image trace nothing).
 @compute @workgroup_size(8, 8)
-fn trace(@builtin(global_invocation_id) gid: vec3<u32>) {
+fn trace(@builtin(global_invocation_id) gid: vec3<u32>,
+         @builtin(local_invocation_index) lid: u32) {
+    if lid == 0u {
+        atomicStore(&wg_iterations, 0u);
+        atomicStore(&wg_hits, 0u);
+        atomicStore(&wg_capped, 0u);
+        atomicStore(&wg_t_min, 0xffffffffu);
+        atomicStore(&wg_t_max, 0u);
+    }
+    workgroupBarrier();
+    if gid.x < params.width && gid.y < params.height {
+        let i = gid.y * params.width + gid.x;
+        let d = vec3<f32>(dirs[3u * i], dirs[3u * i + 1u], dirs[3u * i + 2u]);
+        var t0 = 0.0;
+        if (params.flags & FLAG_BEAM) != 0u {
+            t0 = block_start(gid.x / BEAM_BLOCK, gid.y / BEAM_BLOCK);
+        }
+        var r = miss(0u, false);
+        if finite(t0) {
+            r = traverse(params.origin, d, params.origin_size, params.dir_size, t0, params.t_max,
+                         (params.flags & FLAG_CONTOURS) != 0u);
+        }
+        let base = HIT_WORDS * i;
+        hits[base] = bitcast<u32>(r.t);
+        hits[base + 1u] = bitcast<u32>(r.pos.x);
+        hits[base + 2u] = bitcast<u32>(r.pos.y);
+        hits[base + 3u] = bitcast<u32>(r.pos.z);
+        hits[base + 4u] = r.node;
+        hits[base + 5u] = r.child | (r.level << 8u);
+        hits[base + 6u] = r.iterations;
+        hits[base + 7u] = r.flags;
+        if (params.flags & (FLAG_COLORS | FLAG_DEPTH_COLORS)) == FLAG_COLORS {
+            put_color(i, shade(r, d));
+        }
+        atomicAdd(&wg_iterations, r.iterations);
+        if (r.flags & HIT_FLAG_CAPPED) != 0u {
+            atomicAdd(&wg_capped, 1u);
+        }
+        if (r.flags & HIT_FLAG_HIT) != 0u {
+            atomicAdd(&wg_hits, 1u);
+            let k = order_key(r.t);
+            atomicMin(&wg_t_min, k);
+            atomicMax(&wg_t_max, k);
+        }
+    }
+    workgroupBarrier();
+    if lid == 0u {
+        // At most 64 x max_iterations per workgroup: no wrap within it.
+        let n = atomicLoad(&wg_iterations);
+        let before = atomicAdd(&counters[COUNT_ITERATIONS_LO], n);
+        if before + n < before {
+            atomicAdd(&counters[COUNT_ITERATIONS_HI], 1u);
+        }
+        atomicAdd(&counters[COUNT_HITS], atomicLoad(&wg_hits));
+        atomicAdd(&counters[COUNT_CAPPED], atomicLoad(&wg_capped));
+        atomicMin(&counters[COUNT_T_MIN], atomicLoad(&wg_t_min));
+        atomicMax(&counters[COUNT_T_MAX], atomicLoad(&wg_t_max));
+    }
+}
+
+// The depth grey (render::shade's depth_gray) of every pixel, after the trace pass: near white,
+// far dark, over the frame's hit range in `counters`.
+@compute @workgroup_size(8, 8)
+fn depth(@builtin(global_invocation_id) gid: vec3<u32>) {
     if gid.x >= params.width || gid.y >= params.height {
         return;
     }
     let i = gid.y * params.width + gid.x;
-    let d = vec3<f32>(dirs[3u * i], dirs[3u * i + 1u], dirs[3u * i + 2u]);
-    var t0 = 0.0;
-    if (params.flags & FLAG_BEAM) != 0u {
-        t0 = block_start(gid.x / BEAM_BLOCK, gid.y / BEAM_BLOCK);
-    }
-    var r = miss(0u, false);
-    if finite(t0) {
-        r = traverse(params.origin, d, params.origin_size, params.dir_size, t0, params.t_max,
-                     (params.flags & FLAG_CONTOURS) != 0u);
-    }
     let base = HIT_WORDS * i;
-    hits[base] = bitcast<u32>(r.t);
-    hits[base + 1u] = bitcast<u32>(r.pos.x);
-    hits[base + 2u] = bitcast<u32>(r.pos.y);
-    hits[base + 3u] = bitcast<u32>(r.pos.z);
-    hits[base + 4u] = r.node;
-    hits[base + 5u] = r.child | (r.level << 8u);
-    hits[base + 6u] = r.iterations;
-    hits[base + 7u] = r.flags;
-    if (params.flags & FLAG_COLORS) != 0u {
-        colors[i] = shade(r, d);
+    if (hits[base + 7u] & HIT_FLAG_HIT) == 0u {
+        put_color(i, vec3<f32>(0.05, 0.06, 0.09));
+        return;
     }
+    let t = bitcast<f32>(hits[base]);
+    let t_min = from_order_key(atomicLoad(&counters[COUNT_T_MIN]));
+    let t_max = from_order_key(atomicLoad(&counters[COUNT_T_MAX]));
+    var v = 1.0;
+    if t_max > t_min {
+        v = 1.0 - (t - t_min) / (t_max - t_min);
+    }
+    put_color(i, vec3<f32>(v * v));
 }

@@ -96,6 +96,49 @@ pub mod flags {
     pub const COLORS: u32 = 4;
     /// The colours are the normal false colour instead of the shaded voxel colours.
     pub const NORMAL_COLORS: u32 = 8;
+    /// The colours are the depth grey over the frame's hit range (`render::shade`'s
+    /// `Shade::Depth`), made by the `depth` pass after the trace pass.
+    pub const DEPTH_COLORS: u32 = 16;
+    /// The colours are the iteration heat map (`Shade::Iterations`).
+    pub const ITERATION_COLORS: u32 = 32;
+    /// The colours are the level heat map (`Shade::Level`).
+    pub const LEVEL_COLORS: u32 = 64;
+}
+
+/// The frame's counters that the trace pass sums on the device (one dword each, in the
+/// counters buffer): what a frame read back without its hit records still reports.
+pub mod counters {
+    /// The low and high dwords of the sum of every pixel's iterations (a 64-bit sum kept as
+    /// two dwords: the high one counts the wraps of the low one).
+    pub const ITERATIONS_LO: u32 = 0;
+    pub const ITERATIONS_HI: u32 = 1;
+    /// Pixels that hit a voxel.
+    pub const HITS: u32 = 2;
+    /// Pixels whose traversal stopped at the iteration cap.
+    pub const CAPPED: u32 = 3;
+    /// The least and the greatest hit distance as order keys (`order_key`: unsigned order is
+    /// float order); no hit leaves the keys of +inf and 0.
+    pub const T_MIN: u32 = 4;
+    pub const T_MAX: u32 = 5;
+    /// Dwords of the counters buffer.
+    pub const WORDS: u32 = 6;
+}
+
+/// The order key of a float: its bits with the sign flipped for positive values and all bits
+/// flipped for negative ones, so that keys compare as unsigned integers as the floats do
+/// (`-0.0` below `+0.0`). The shader's `order_key` is the same function.
+pub const fn order_key(x: f32) -> u32 {
+    let b = x.to_bits();
+    if b >> 31 != 0 {
+        !b
+    } else {
+        b | 0x8000_0000
+    }
+}
+
+/// The float of an [`order_key`].
+pub const fn from_order_key(k: u32) -> f32 {
+    f32::from_bits(if k >> 31 != 0 { k & 0x7fff_ffff } else { !k })
 }
 
 /// Bits of a hit record's flags word (its last dword).
@@ -150,8 +193,9 @@ uniform_block! {
         pub origin_size: f32 => "f32",
         pub width: u32 => "u32",
         pub height: u32 => "u32",
-        /// [`flags`](mod@flags) bits: contours, beam (the trace pass reads beam_t), write colours, the
-        /// colours are the normal false colour instead of shaded voxel colours.
+        /// [`flags`](mod@flags) bits: contours, beam (the trace pass reads beam_t), write colours,
+        /// and which colours (shaded voxel colours, or the normal, depth, iteration or level
+        /// false colours).
         pub flags: u32 => "u32",
         pub max_iterations: u32 => "u32",
         pub dir_size: f32 => "f32",
@@ -211,6 +255,15 @@ pub fn wgsl_constants() -> Vec<(String, &'static str, String)> {
         u("FLAG_BEAM", flags::BEAM),
         u("FLAG_COLORS", flags::COLORS),
         u("FLAG_NORMAL_COLORS", flags::NORMAL_COLORS),
+        u("FLAG_DEPTH_COLORS", flags::DEPTH_COLORS),
+        u("FLAG_ITERATION_COLORS", flags::ITERATION_COLORS),
+        u("FLAG_LEVEL_COLORS", flags::LEVEL_COLORS),
+        u("COUNT_ITERATIONS_LO", counters::ITERATIONS_LO),
+        u("COUNT_ITERATIONS_HI", counters::ITERATIONS_HI),
+        u("COUNT_HITS", counters::HITS),
+        u("COUNT_CAPPED", counters::CAPPED),
+        u("COUNT_T_MIN", counters::T_MIN),
+        u("COUNT_T_MAX", counters::T_MAX),
         u("HIT_FLAG_HIT", hit_flags::HIT),
         u("HIT_FLAG_CAPPED", hit_flags::CAPPED),
         u("ATTACH_DXT", attach::COLOR_NORMAL_DXT),

@@ -43,8 +43,10 @@ fn vulkan_matches_cpu_on_generated_octrees() {
                 "{name} normals: FLIP {}",
                 flip.flip_mean
             );
-            // Modes the device does not shade return no colours (the host shades the hits).
-            assert!(gpu.render(&ro, Shade::Depth).unwrap().rgb.is_none());
+            // Every mode is shaded on the device; the image read back alone is the same.
+            common::assert_image_readback_agrees(name, &o, &ro, |ro, shade, rb| {
+                gpu.render_with(ro, shade, rb).unwrap()
+            });
         }
     }
 }

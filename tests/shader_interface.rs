@@ -107,6 +107,18 @@ fn the_shader_constants_are_the_crates() {
     assert_eq!(u("FLAG_BEAM"), flags::BEAM);
     assert_eq!(u("FLAG_COLORS"), flags::COLORS);
     assert_eq!(u("FLAG_NORMAL_COLORS"), flags::NORMAL_COLORS);
+    assert_eq!(u("FLAG_DEPTH_COLORS"), flags::DEPTH_COLORS);
+    assert_eq!(u("FLAG_ITERATION_COLORS"), flags::ITERATION_COLORS);
+    assert_eq!(u("FLAG_LEVEL_COLORS"), flags::LEVEL_COLORS);
+    {
+        use esvo::interface::counters as c;
+        assert_eq!(u("COUNT_ITERATIONS_LO"), c::ITERATIONS_LO);
+        assert_eq!(u("COUNT_ITERATIONS_HI"), c::ITERATIONS_HI);
+        assert_eq!(u("COUNT_HITS"), c::HITS);
+        assert_eq!(u("COUNT_CAPPED"), c::CAPPED);
+        assert_eq!(u("COUNT_T_MIN"), c::T_MIN);
+        assert_eq!(u("COUNT_T_MAX"), c::T_MAX);
+    }
     assert_eq!(u("HIT_FLAG_HIT"), hit_flags::HIT);
     assert_eq!(u("HIT_FLAG_CAPPED"), hit_flags::CAPPED);
     // The block's and the DXT line table's geometry, at their crate homes.
@@ -186,9 +198,9 @@ fn the_shader_constants_are_the_crates() {
     );
     assert_eq!(u("AXIS_Q_BITS"), dl::AXIS_Q_BITS);
     // Every generated constant is checked above (S_MAX and the f32 ones included).
-    assert_eq!(esvo::interface::wgsl_constants().len(), 76);
+    assert_eq!(esvo::interface::wgsl_constants().len(), 85);
     let declared = module.constants.iter().filter(|(_, c)| c.name.is_some());
-    assert_eq!(declared.count(), 76, "constants the shader declares");
+    assert_eq!(declared.count(), 85, "constants the shader declares");
     for (name, v) in [
         ("DIR_EPSILON", DIR_EPSILON),
         ("SLAB_ROUND_OFF", SLAB_ROUND_OFF),

@@ -47,7 +47,10 @@ fn wgpu_equals_cpu_and_vulkan_bit_for_bit_on_generated_octrees() {
                 "{name} normals: FLIP {}",
                 flip.flip_mean
             );
-            assert!(gpu.render(&ro, Shade::Depth).unwrap().rgb.is_none());
+            // Every mode is shaded on the device; the image read back alone is the same.
+            common::assert_image_readback_agrees(name, &o, &ro, |ro, shade, rb| {
+                gpu.render_with(ro, shade, rb).unwrap()
+            });
         }
     }
 }
@@ -252,6 +255,89 @@ fn render_backend_wgpu_equals_vulkan_and_cpu_images() {
     ]);
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("no-such-adapter"));
+}
+
+/// `esvo render --backend wgpu` and `vulkan` read back only the image without `--aux`: the
+/// PNG has the bytes of the render that read back the hits (and, for the modes the host shaded
+/// before, of the CPU render), the report's hits and iterations are the same, and
+/// `readback_bytes` is 12 bytes a pixel and 24 of counters (plus 32 a pixel with `--aux`).
+#[test]
+fn render_reads_back_only_the_image_without_aux() {
+    let Some(_) = on_device(
+        esvo::wgpu_trace::list_adapters()
+            .into_iter()
+            .find(|a| a.usable)
+            .ok_or("wgpu found no usable adapter"),
+    ) else {
+        return;
+    };
+    let vulkan = !esvo::gpu_trace::list_devices()
+        .unwrap_or_default()
+        .is_empty();
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let fixture = common::root().join("fixtures/sphere-10.esvo");
+    let fx = fixture.to_str().unwrap();
+    let run = |backend: &str, shade: &str, png: &str, exr: Option<&str>| {
+        let mut args = vec![
+            "render",
+            fx,
+            "-o",
+            png,
+            "--res",
+            "200x150",
+            "--backend",
+            backend,
+            "--shade",
+            shade,
+            "--json",
+        ];
+        if let Some(exr) = exr {
+            args.extend(["--aux", exr]);
+        }
+        let out = esvo(&args);
+        assert!(
+            out.status.success(),
+            "{backend} {shade}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let j = serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap();
+        (std::fs::read(png).unwrap(), j)
+    };
+    let px = 200 * 150;
+    for shade in ["color", "normal", "depth", "iterations", "level"] {
+        let (cpu_png, cpu) = run("cpu", shade, &p(&format!("c-{shade}.png")), None);
+        let mut backends = vec!["wgpu"];
+        if vulkan {
+            backends.push("vulkan");
+        }
+        for backend in backends {
+            let (image, ji) = run(backend, shade, &p(&format!("{backend}-{shade}.png")), None);
+            let exr = p(&format!("{backend}-{shade}.exr"));
+            let (full, jf) = run(
+                backend,
+                shade,
+                &p(&format!("{backend}-{shade}-aux.png")),
+                Some(&exr),
+            );
+            assert!(image == full, "{backend} {shade}: the PNGs differ");
+            assert_eq!(ji["readback_bytes"], px * 12 + 24, "{backend}");
+            assert_eq!(jf["readback_bytes"], px * (12 + 32) + 24, "{backend}");
+            for k in ["hits", "iterations", "capped", "beam_rays", "rays"] {
+                assert_eq!(ji[k], jf[k], "{backend} {shade}: {k}");
+            }
+            // (The CPU's iterations count its beam pass's too.)
+            for k in ["hits", "capped", "beam_rays", "rays"] {
+                assert_eq!(ji[k], cpu[k], "{backend} {shade}: {k} against the CPU");
+            }
+            if matches!(shade, "depth" | "iterations" | "level") {
+                assert!(
+                    image == cpu_png,
+                    "{backend} {shade}: the PNG differs from the CPU's"
+                );
+            }
+        }
+    }
 }
 
 /// Rays made on the device (f64, `shaders/raygen.wgsl`) against rays made on the host and

@@ -532,6 +532,7 @@ pub fn raygen_words() -> Vec<u32> {
 
 pub const BEAM_ENTRY: &CStr = c"beam";
 pub const TRACE_ENTRY: &CStr = c"trace";
+pub const DEPTH_ENTRY: &CStr = c"depth";
 pub const RAYGEN_ENTRY: &CStr = c"raygen";
 
 #[cfg(test)]
@@ -559,6 +560,6 @@ mod tests {
             decorated >= fmul,
             "{decorated} NoContraction for {fmul} multiplies"
         );
-        assert_eq!(entries.len(), 2, "beam and trace entry points");
+        assert_eq!(entries.len(), 3, "beam, trace and depth entry points");
     }
 }

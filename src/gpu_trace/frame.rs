@@ -8,12 +8,56 @@ use rayon::prelude::*;
 use super::{GpuError, WORD_BINDINGS};
 
 use crate::cpu_trace::{Hit, MAX_ITERATIONS};
-use crate::interface::{flags, hit_flags, Params, HIT_WORDS, NO_ROOT};
+use crate::interface::{counters, flags, hit_flags, order_key, Params, HIT_WORDS, NO_ROOT};
 use crate::octree::transform::Transform;
 use crate::octree::validate::Validator;
 use crate::octree::{AttributeKind, Octree};
 use crate::render::beam::corner_coordinate;
 use crate::render::{BeamPlan, CounterSums, Frame, RayGen, RenderOptions, Shade};
+
+/// Bytes per pixel of the shaded colours (linear RGB, f32).
+pub const COLOR_BYTES: u64 = 12;
+/// Bytes of the counters buffer.
+pub const COUNTER_BYTES: u64 = 4 * counters::WORDS as u64;
+
+/// What a device frame copies back to the host.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Readback {
+    /// Every hit record, the shaded image and the counters: a [`Frame`] with one hit per
+    /// pixel, as the CPU back ends return it (what the aux EXR, the blur, comparisons with
+    /// the CPU and callers of the hits need).
+    #[default]
+    Hits,
+    /// The shaded image and the counters only: the [`Frame`]'s `hits` is empty, its counters,
+    /// capped rays and [`GpuFrame::hits`](super::GpuFrame::hits) come from the device's sums.
+    Image,
+}
+
+/// The frame's sums the trace pass made on the device (`interface::counters`).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DeviceCounts {
+    pub iterations: u64,
+    pub hits: u64,
+    pub capped: u64,
+    /// The least and greatest hit distance (+inf and 0 without hits).
+    pub t_min: f32,
+    pub t_max: f32,
+}
+
+impl DeviceCounts {
+    /// The counters buffer's dwords as read back.
+    pub fn of(words: &[u32]) -> DeviceCounts {
+        let at = |i: u32| words[i as usize];
+        DeviceCounts {
+            iterations: at(counters::ITERATIONS_LO) as u64
+                | (at(counters::ITERATIONS_HI) as u64) << 32,
+            hits: at(counters::HITS) as u64,
+            capped: at(counters::CAPPED) as u64,
+            t_min: crate::interface::from_order_key(at(counters::T_MIN)),
+            t_max: crate::interface::from_order_key(at(counters::T_MAX)),
+        }
+    }
+}
 
 /// What the shader needs to know of an octree besides its words.
 #[derive(Clone, Copy, Debug)]
@@ -151,8 +195,6 @@ pub struct FrameSetup {
     /// [`RayGen::basis`]: what a device generates the directions from.
     pub basis: [f64; 11],
     pub params: Params,
-    /// Whether the device shades the pixels.
-    pub shaded: bool,
 }
 
 impl FrameSetup {
@@ -164,6 +206,41 @@ impl FrameSetup {
     /// Whether the frame runs the beam pass (asked for, and able to bound the rays' start).
     pub fn beam(&self) -> bool {
         self.params.flags & flags::BEAM != 0
+    }
+
+    /// Whether the depth pass runs after the trace pass (the depth grey needs the frame's hit
+    /// range, which the trace pass sums).
+    pub fn depth(&self) -> bool {
+        self.params.flags & flags::DEPTH_COLORS != 0
+    }
+
+    /// The counters buffer's value before the frame: zero sums, the hit range's keys at +inf
+    /// and 0 (what the host's reduction starts from).
+    pub fn counters_start(&self) -> [u32; counters::WORDS as usize] {
+        let mut c = [0u32; counters::WORDS as usize];
+        c[counters::T_MIN as usize] = order_key(f32::INFINITY);
+        c[counters::T_MAX as usize] = order_key(0.0);
+        c
+    }
+
+    /// Bytes of the pixels' linear RGB (three f32 each).
+    pub fn color_bytes(&self) -> u64 {
+        self.params.width as u64 * self.params.height as u64 * COLOR_BYTES
+    }
+
+    /// Bytes of the hit records.
+    pub fn hit_bytes(&self) -> u64 {
+        self.params.width as u64 * self.params.height as u64 * HIT_WORDS as u64 * 4
+    }
+
+    /// Bytes copied back to the host for this frame with or without the hit records (the
+    /// image, the counters, and the hits when asked; the timestamps are not counted).
+    pub fn readback_bytes(&self, readback: Readback) -> u64 {
+        let hits = match readback {
+            Readback::Hits => self.hit_bytes(),
+            Readback::Image => 0,
+        };
+        self.color_bytes() + COUNTER_BYTES + hits
     }
 
     /// Bytes of the beam corner directions (the second part of `dirs`).
@@ -214,7 +291,6 @@ pub fn frame_setup(
     let center = gen.ray(0.5, 0.5, opts.lod);
     // The beam runs where it can bound the rays' start (render::beam); elsewhere they start at 0.
     let plan = opts.beam.then(|| BeamPlan::new(&gen, opts.lod)).flatten();
-    let shaded = matches!(shade, Shade::Color | Shade::Normal);
     let mut srgb = [[0f32; 4]; 64];
     for b in 0..256 {
         srgb[b / 4][b % 4] = crate::srgb::decode(b as u8);
@@ -226,11 +302,15 @@ pub fn frame_setup(
         height: h,
         flags: if opts.contours { flags::CONTOURS } else { 0 }
             | if plan.is_some() { flags::BEAM } else { 0 }
-            | if shaded { flags::COLORS } else { 0 }
-            | if shade == Shade::Normal {
-                flags::NORMAL_COLORS
-            } else {
-                0
+            // Every mode is shaded on the device (depth in a pass of its own after the trace
+            // pass: FrameSetup::depth).
+            | flags::COLORS
+            | match shade {
+                Shade::Color => 0,
+                Shade::Normal => flags::NORMAL_COLORS,
+                Shade::Depth => flags::DEPTH_COLORS,
+                Shade::Iterations => flags::ITERATION_COLORS,
+                Shade::Level => flags::LEVEL_COLORS,
             },
         max_iterations: MAX_ITERATIONS,
         dir_size: center.dir_size,
@@ -255,7 +335,33 @@ pub fn frame_setup(
         ch,
         dirs,
         params,
-        shaded,
+    }
+}
+
+/// The [`Frame`] of a frame read back without its hit records: no hits, the device's
+/// counters.
+pub fn counted_frame(c: &DeviceCounts, setup: &FrameSetup, beam: bool, seconds: f64) -> Frame {
+    let (w, h) = (setup.params.width, setup.params.height);
+    Frame {
+        width: w,
+        height: h,
+        hits: Vec::new(),
+        counters: CounterSums {
+            rays: w as u64 * h as u64,
+            beam_rays: if beam {
+                setup.cw as u64 * setup.ch as u64
+            } else {
+                0
+            },
+            iterations: c.iterations,
+            ..Default::default()
+        },
+        seconds,
+        cpu_seconds: None,
+        scale: setup.gen.scale,
+        pixel_angle: setup.gen.pixel_angle,
+        capped: c.capped,
+        simd_efficiency: None,
     }
 }
 
@@ -346,6 +452,51 @@ mod tests {
         assert_eq!(r, vec![(0, 2 * page), (2 * page, 3 * page - 5)]);
         // A page past the end is skipped.
         assert!(dirty_runs(&[9], page, page).is_empty());
+    }
+
+    #[test]
+    fn order_keys_sort_as_the_floats() {
+        use crate::interface::from_order_key;
+        let v = [
+            f32::NEG_INFINITY,
+            -3.5,
+            -1e-30,
+            -0.0,
+            0.0,
+            1e-30,
+            1.0,
+            2.5e7,
+            f32::INFINITY,
+        ];
+        for w in v.windows(2) {
+            assert!(order_key(w[0]) < order_key(w[1]), "{} {}", w[0], w[1]);
+        }
+        for x in v {
+            assert_eq!(from_order_key(order_key(x)).to_bits(), x.to_bits());
+        }
+    }
+
+    #[test]
+    fn readback_bytes_follow_the_formula() {
+        let facts = OctreeFacts {
+            root: NO_ROOT,
+            attributes: 0,
+            uniform_color: 0,
+            transform: Transform::default(),
+        };
+        let opts = RenderOptions {
+            width: 1024,
+            height: 768,
+            camera: crate::render::Camera::framing(&facts.transform),
+            backend: crate::render::Backend::Wgpu,
+            beam: true,
+            contours: true,
+            lod: 1.0,
+        };
+        let s = frame_setup(&opts, Shade::Color, &facts, 20, false);
+        let px = 1024 * 768;
+        assert_eq!(s.readback_bytes(Readback::Image), px * 12 + 24);
+        assert_eq!(s.readback_bytes(Readback::Hits), px * (12 + 32) + 24);
     }
 
     #[test]

@@ -28,7 +28,8 @@ use context::{Buffer, Gpu, Instance};
 use crate::interface::{Params, HIT_WORDS};
 use crate::octree::Octree;
 use crate::render::{Frame, RenderOptions, Shade};
-use frame::DeviceCopy;
+use frame::{DeviceCopy, COUNTER_BYTES};
+pub use frame::{DeviceCounts, Readback};
 use pass::ComputePass;
 
 /// A Vulkan failure, with what was being done.
@@ -38,8 +39,9 @@ pub struct GpuError(pub String);
 
 /// Storage-buffer bindings for the octree words.
 pub const WORD_BINDINGS: usize = 6;
-/// Bindings of the frame: params, dirs, beam dirs, beam t, hits, colours.
-const FRAME_BINDINGS: u32 = 6;
+/// Bindings of the frame: params, dirs, beam dirs, beam t, hits, colours, and after the word
+/// bindings the counters.
+const FRAME_BINDINGS: u32 = 7;
 /// Longest wait for one submission.
 const TIMEOUT_S: u64 = 120;
 
@@ -92,6 +94,7 @@ struct FrameBuffers {
     beam_t: Buffer,
     hits: Buffer,
     colors: Buffer,
+    counters: Buffer,
     up: Buffer,
     down: Buffer,
 }
@@ -99,10 +102,16 @@ struct FrameBuffers {
 /// One frame from the device.
 pub struct GpuFrame {
     /// The hit buffer, as the CPU backends return it (`counters` has rays, iterations and
-    /// beam rays; the per-step counts are not collected on the device).
+    /// beam rays; the per-step counts are not collected on the device). Read back with
+    /// [`Readback::Image`], its `hits` is empty and its counters are the device's sums.
     pub frame: Frame,
-    /// Shaded linear RGB for [`Shade::Color`] and [`Shade::Normal`], computed on the device.
+    /// Shaded linear RGB of every pixel, computed on the device (every [`Shade`] mode).
     pub rgb: Option<Vec<[f32; 3]>>,
+    /// The frame's sums made on the device (iterations, hits, capped rays, hit range).
+    pub counts: DeviceCounts,
+    /// Bytes copied from the device to the host for this frame (image, counters, and the hit
+    /// records with [`Readback::Hits`]; timestamps not counted).
+    pub readback_bytes: u64,
     /// Device time of the ray generation, beam and trace dispatches (timestamp queries);
     /// `None` where the queue has no timestamps.
     pub kernel_seconds: Option<f64>,
@@ -123,8 +132,8 @@ pub struct VulkanTracer {
     dummy: Buffer,
     params: Buffer,
     frame: Option<FrameBuffers>,
-    /// The beam and trace pipelines (in that order) and their descriptor set.
-    pass: ComputePass<2>,
+    /// The beam, trace and depth pipelines (in that order) and their descriptor set.
+    pass: ComputePass<3>,
     queries: Option<vk::QueryPool>,
     /// The ray generation pass, where the device has f64 (else the host uploads the rays).
     raygen: Option<RayGenPass>,
@@ -331,7 +340,11 @@ impl VulkanTracer {
             &self.gpu.device,
             FRAME_BINDINGS + WORD_BINDINGS as u32,
             &context::shader_words(),
-            [context::BEAM_ENTRY, context::TRACE_ENTRY],
+            [
+                context::BEAM_ENTRY,
+                context::TRACE_ENTRY,
+                context::DEPTH_ENTRY,
+            ],
             "",
         )?;
         if self.gpu.info.timestamp_period_ns.is_some() {
@@ -393,8 +406,9 @@ impl VulkanTracer {
         let px = w as u64 * h as u64;
         let corners = cw as u64 * ch as u64;
         let hit_bytes = px * HIT_WORDS as u64 * 4;
+        let color_bytes = px * frame::COLOR_BYTES;
         let max = self.gpu.info.max_storage_buffer_range;
-        if hit_bytes > max || px * 16 > max {
+        if hit_bytes > max || color_bytes > max {
             return Err(GpuError(format!(
                 "{w}x{h}: the hit buffer ({} MiB) exceeds the largest storage-buffer binding of {} \
                  ({} MiB); render at a lower --res",
@@ -412,7 +426,12 @@ impl VulkanTracer {
             beam_dirs: g.buffer(corners * 12, U::STORAGE_BUFFER | U::TRANSFER_DST, false)?,
             beam_t: g.buffer(corners * 4, U::STORAGE_BUFFER, false)?,
             hits: g.buffer(hit_bytes, U::STORAGE_BUFFER | U::TRANSFER_SRC, false)?,
-            colors: g.buffer(px * 16, U::STORAGE_BUFFER | U::TRANSFER_SRC, false)?,
+            colors: g.buffer(color_bytes, U::STORAGE_BUFFER | U::TRANSFER_SRC, false)?,
+            counters: g.buffer(
+                COUNTER_BYTES,
+                U::STORAGE_BUFFER | U::TRANSFER_SRC | U::TRANSFER_DST,
+                false,
+            )?,
             // Host rays only where the device does not generate them.
             up: g.buffer(
                 if self.raygen.is_some() {
@@ -423,7 +442,12 @@ impl VulkanTracer {
                 U::TRANSFER_SRC,
                 true,
             )?,
-            down: g.buffer(px * (HIT_WORDS as u64 * 4 + 16), U::TRANSFER_DST, true)?,
+            // The colours, the counters, then the hit records.
+            down: g.buffer(
+                color_bytes + COUNTER_BYTES + hit_bytes,
+                U::TRANSFER_DST,
+                true,
+            )?,
         };
         let mut infos = vec![
             whole(&self.params),
@@ -436,6 +460,7 @@ impl VulkanTracer {
         for i in 0..WORD_BINDINGS {
             infos.push(whole(self.words.get(i).unwrap_or(&self.dummy)));
         }
+        infos.push(whole(&f.counters));
         // SAFETY: the set is not in use (every submission was waited for) and all buffers are
         // live; they stay live until the next update or Drop.
         unsafe { self.pass.write(&self.gpu.device, &infos) };
@@ -461,6 +486,7 @@ impl VulkanTracer {
                 &mut f.beam_t,
                 &mut f.hits,
                 &mut f.colors,
+                &mut f.counters,
                 &mut f.up,
                 &mut f.down,
             ] {
@@ -470,18 +496,30 @@ impl VulkanTracer {
     }
 
     /// Render one frame: the same rays, beam pass and hit records as
-    /// [`render`](crate::render::render); with `shade` [`Shade::Color`] or [`Shade::Normal`]
-    /// the device also shades the pixels.
+    /// [`render`](crate::render::render), the pixels shaded on the device in mode `shade`,
+    /// everything read back ([`Readback::Hits`]).
     pub fn render(&mut self, opts: &RenderOptions, shade: Shade) -> Result<GpuFrame, GpuError> {
+        self.render_with(opts, shade, Readback::Hits)
+    }
+
+    /// [`VulkanTracer::render`], reading back what `readback` says: with [`Readback::Image`]
+    /// only the shaded image and the frame's counters leave the device.
+    pub fn render_with(
+        &mut self,
+        opts: &RenderOptions,
+        shade: Shade,
+        readback: Readback,
+    ) -> Result<GpuFrame, GpuError> {
         let start = Instant::now();
         let (w, h) = (opts.width, opts.height);
         let host_rays = self.raygen.is_none();
         let setup = frame::frame_setup(opts, shade, &self.copy.facts, self.chunk_shift, host_rays);
-        let (cw, ch, shaded) = (setup.cw, setup.ch, setup.shaded);
+        let (cw, ch) = (setup.cw, setup.ch);
         self.frame_buffers(w, h, cw, ch)?;
         let f = self.frame.as_ref().expect("frame buffers");
         self.gpu
             .write(&self.params, 0, bytemuck::bytes_of(&setup.params));
+        let counters_start = setup.counters_start();
         let raygen = match &self.raygen {
             Some(rg) => {
                 self.gpu
@@ -495,16 +533,19 @@ impl VulkanTracer {
         };
         let pix_bytes = setup.pixel_dir_bytes();
         let corner_bytes = setup.corner_dir_bytes();
-        let hit_bytes = w as u64 * h as u64 * HIT_WORDS as u64 * 4;
-        let color_bytes = w as u64 * h as u64 * 16;
-        let (set, layout, beam_p, trace_p, queries) = (
+        let hit_bytes = setup.hit_bytes();
+        let color_bytes = setup.color_bytes();
+        let (set, layout, beam_p, trace_p, depth_p, queries) = (
             self.pass.set,
             self.pass.layout,
             self.pass.pipelines[0],
             self.pass.pipelines[1],
+            self.pass.pipelines[2],
             self.queries,
         );
         let do_beam = setup.beam();
+        let do_depth = setup.depth();
+        let with_hits = readback == Readback::Hits;
         self.gpu.submit(TIMEOUT_S, |dev, cb| {
             // SAFETY: every buffer, pipeline, set and query pool named here is live until the
             // submission finished (submit waits); the copy regions lie inside the buffers,
@@ -526,6 +567,12 @@ impl VulkanTracer {
                             .size(corner_bytes)],
                     );
                 }
+                dev.cmd_update_buffer(
+                    cb,
+                    f.counters.buffer,
+                    0,
+                    bytemuck::cast_slice(&counters_start),
+                );
                 let barrier = |dev: &ash::Device,
                                src: vk::PipelineStageFlags,
                                src_a: vk::AccessFlags,
@@ -584,7 +631,13 @@ impl VulkanTracer {
                 if do_beam {
                     dispatch_then_barrier(beam_p, cw, ch);
                 }
-                dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, trace_p);
+                if do_depth {
+                    // The depth grey needs the whole frame's hit range.
+                    dispatch_then_barrier(trace_p, w, h);
+                    dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, depth_p);
+                } else {
+                    dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, trace_p);
+                }
                 dev.cmd_dispatch(cb, w.div_ceil(8), h.div_ceil(8), 1);
                 if let Some(q) = queries {
                     dev.cmd_write_timestamp(cb, S::ALL_COMMANDS, q, 1);
@@ -598,18 +651,26 @@ impl VulkanTracer {
                 );
                 dev.cmd_copy_buffer(
                     cb,
-                    f.hits.buffer,
+                    f.colors.buffer,
                     f.down.buffer,
-                    &[vk::BufferCopy::default().size(hit_bytes)],
+                    &[vk::BufferCopy::default().size(color_bytes)],
                 );
-                if shaded {
+                dev.cmd_copy_buffer(
+                    cb,
+                    f.counters.buffer,
+                    f.down.buffer,
+                    &[vk::BufferCopy::default()
+                        .dst_offset(color_bytes)
+                        .size(COUNTER_BYTES)],
+                );
+                if with_hits {
                     dev.cmd_copy_buffer(
                         cb,
-                        f.colors.buffer,
+                        f.hits.buffer,
                         f.down.buffer,
                         &[vk::BufferCopy::default()
-                            .dst_offset(hit_bytes)
-                            .size(color_bytes)],
+                            .dst_offset(color_bytes + COUNTER_BYTES)
+                            .size(hit_bytes)],
                     );
                 }
                 barrier(dev, S::TRANSFER, A::TRANSFER_WRITE, S::HOST, A::HOST_READ);
@@ -632,18 +693,29 @@ impl VulkanTracer {
             }
             _ => None,
         };
-        let mut words = vec![0u32; w as usize * h as usize * HIT_WORDS];
+        let mut rgb = vec![[0f32; 3]; w as usize * h as usize];
         self.gpu
-            .read(&f.down, 0, bytemuck::cast_slice_mut(&mut words));
-        let rgb = shaded.then(|| {
-            let mut c = vec![[0f32; 4]; w as usize * h as usize];
-            self.gpu
-                .read(&f.down, hit_bytes, bytemuck::cast_slice_mut(&mut c));
-            c.into_iter().map(|v| [v[0], v[1], v[2]]).collect()
-        });
+            .read(&f.down, 0, bytemuck::cast_slice_mut(&mut rgb));
+        let mut c = [0u32; crate::interface::counters::WORDS as usize];
+        self.gpu
+            .read(&f.down, color_bytes, bytemuck::cast_slice_mut(&mut c));
+        let counts = DeviceCounts::of(&c);
+        let frame = if with_hits {
+            let mut words = vec![0u32; w as usize * h as usize * HIT_WORDS];
+            self.gpu.read(
+                &f.down,
+                color_bytes + COUNTER_BYTES,
+                bytemuck::cast_slice_mut(&mut words),
+            );
+            frame::decode_hits(&words, &setup, setup.beam(), start.elapsed().as_secs_f64())
+        } else {
+            frame::counted_frame(&counts, &setup, setup.beam(), start.elapsed().as_secs_f64())
+        };
         Ok(GpuFrame {
-            frame: frame::decode_hits(&words, &setup, setup.beam(), start.elapsed().as_secs_f64()),
-            rgb,
+            frame,
+            rgb: Some(rgb),
+            counts,
+            readback_bytes: setup.readback_bytes(readback),
             kernel_seconds,
             device_rays: !host_rays,
         })

@@ -23,7 +23,7 @@ use std::path::Path;
 
 use super::triangles::{self as tr, TriangleFrame, TriangleScene};
 use super::{Backend, Camera, Frame, RayGen, RenderOptions, Shade};
-use crate::gpu_trace::{DeviceInfo, GpuError, VulkanTracer};
+use crate::gpu_trace::{DeviceInfo, GpuError, Readback, VulkanTracer};
 use crate::mesh::Mesh;
 use crate::octree::Octree;
 use crate::wgpu_trace::WgpuTracer;
@@ -61,6 +61,11 @@ pub struct TracerOptions {
     pub supersample: u32,
     /// Intersect the voxels' contours.
     pub contours: bool,
+    /// Bring every hit record back to the host ([`Rendered::frame`]`.hits`, what the aux EXR
+    /// and comparisons with other ray casters need). `false`: a device back end reads back
+    /// only the shaded image and the frame's counters (the frame's `hits` is then empty),
+    /// unless `blur` needs the hits. The CPU back ends always have the hits.
+    pub read_hits: bool,
 }
 
 impl Default for TracerOptions {
@@ -74,6 +79,7 @@ impl Default for TracerOptions {
             lod: 1.0,
             supersample: 1,
             contours: true,
+            read_hits: true,
         }
     }
 }
@@ -198,6 +204,16 @@ impl Tracer {
         Ok(())
     }
 
+    /// What a device frame reads back: the hits where [`TracerOptions::read_hits`] or the blur
+    /// needs them, else the image and the counters.
+    pub fn readback(&self) -> Readback {
+        if self.opts.read_hits || self.opts.blur {
+            Readback::Hits
+        } else {
+            Readback::Image
+        }
+    }
+
     /// Trace one frame of `camera` at output size `width`×`height`, unshaded but for what the
     /// device shades ([`Traced::device_rgb`]). Runs on the current rayon pool.
     pub fn trace(
@@ -208,25 +224,31 @@ impl Tracer {
         height: u32,
     ) -> Result<Traced, TraceError> {
         let options = self.opts.frame(camera, width, height)?;
+        let readback = self.readback();
         let gf = match &mut self.engine {
             Engine::Cpu => {
+                let frame = super::render(octree, &options);
                 return Ok(Traced {
-                    frame: super::render(octree, &options),
+                    hit_count: frame.hits.iter().filter(|h| h.is_some()).count(),
+                    frame,
                     options,
                     kernel_seconds: None,
                     device_rgb: None,
                     device_rays: false,
-                })
+                    readback_bytes: None,
+                });
             }
-            Engine::Vulkan(g) => g.render(&options, self.opts.shade)?,
-            Engine::Wgpu(g) => g.render(&options, self.opts.shade)?,
+            Engine::Vulkan(g) => g.render_with(&options, self.opts.shade, readback)?,
+            Engine::Wgpu(g) => g.render_with(&options, self.opts.shade, readback)?,
         };
         Ok(Traced {
             frame: gf.frame,
+            hit_count: gf.counts.hits as usize,
             options,
             kernel_seconds: gf.kernel_seconds,
             device_rgb: gf.rgb,
             device_rays: gf.device_rays,
+            readback_bytes: Some(gf.readback_bytes),
         })
     }
 
@@ -252,28 +274,34 @@ impl Tracer {
         };
         Ok(Rendered {
             frame: t.frame,
+            hit_count: t.hit_count,
             options: t.options,
             rgb,
             kernel_seconds: t.kernel_seconds,
             supersample: self.opts.supersample,
             device_rays: t.device_rays,
+            readback_bytes: t.readback_bytes,
         })
     }
 }
 
 /// A traced frame before shading ([`Tracer::trace`]).
 pub struct Traced {
-    /// One hit per traced sample.
+    /// One hit per traced sample (none where a device read back only the image:
+    /// [`TracerOptions::read_hits`]).
     pub frame: Frame,
+    /// Samples that hit a voxel.
+    pub hit_count: usize,
     /// The options it was traced with (the traced size).
     pub options: RenderOptions,
     /// Device time of the beam and trace dispatches (Vulkan with timestamps).
     pub kernel_seconds: Option<f64>,
-    /// Linear RGB per sample where the device shaded them ([`Shade::Color`],
-    /// [`Shade::Normal`]).
+    /// Linear RGB per sample where the device shaded them (every [`Shade`] mode).
     pub device_rgb: Option<Vec<[f32; 3]>>,
     /// Whether the device generated the primary rays (else the host made them).
     pub device_rays: bool,
+    /// Bytes the device copied back for this frame (`None` on the CPU).
+    pub readback_bytes: Option<u64>,
 }
 
 impl Traced {
@@ -288,8 +316,11 @@ impl Traced {
 /// One rendered frame: the traced samples, their shaded (and blurred) linear RGB, and the
 /// device's kernel time.
 pub struct Rendered {
-    /// One hit per traced sample.
+    /// One hit per traced sample (none where a device read back only the image:
+    /// [`TracerOptions::read_hits`]).
     pub frame: Frame,
+    /// Samples that hit a voxel.
+    pub hit_count: usize,
     /// The options it was traced with (the traced size).
     pub options: RenderOptions,
     /// Linear RGB per traced sample.
@@ -300,6 +331,8 @@ pub struct Rendered {
     pub supersample: u32,
     /// Whether the device generated the primary rays (else the host made them).
     pub device_rays: bool,
+    /// Bytes the device copied back for this frame (`None` on the CPU).
+    pub readback_bytes: Option<u64>,
 }
 
 impl Rendered {
@@ -323,12 +356,19 @@ impl Rendered {
 
     /// Pixels (samples) that hit a voxel.
     pub fn hits(&self) -> usize {
-        self.frame.hits.iter().filter(|h| h.is_some()).count()
+        self.hit_count
     }
 
     /// Write the output image as an sRGB PNG and, when asked, the aux EXR of the hit data (one
-    /// pixel per traced sample). Errors name the file.
+    /// pixel per traced sample; the frame must have its hits: [`TracerOptions::read_hits`]).
+    /// Errors name the file.
     pub fn write(&self, octree: &Octree, png: &Path, aux: Option<&Path>) -> Result<(), String> {
+        if let Some(aux) = aux.filter(|_| self.frame.hits.len() != self.rgb.len()) {
+            return Err(format!(
+                "{}: the frame was read back without its hits (read_hits: false)",
+                aux.display()
+            ));
+        }
         write_resolved(
             png,
             &self.rgb,
@@ -372,6 +412,7 @@ impl Rendered {
                     kernel_seconds: self.kernel_seconds,
                     wall_mrays_per_s: wall_mrays,
                     device_rays: self.device_rays,
+                    readback_bytes: self.readback_bytes.unwrap_or(0),
                 }),
                 width,
                 height,
@@ -474,6 +515,10 @@ pub struct DeviceFields {
     /// Whether the device generated the primary rays (f64 on the device), else the host
     /// uploaded them.
     pub device_rays: bool,
+    /// Bytes copied from the device to the host for the frame: the linear RGB image (12 per
+    /// traced sample), the 24 bytes of counters, and the hit records (32 per sample) when
+    /// they were read back (`--aux`, `--blur`).
+    pub readback_bytes: u64,
 }
 
 /// [`RenderReport`] fields of the triangle baseline.

@@ -18,14 +18,15 @@ use std::borrow::Cow;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use crate::gpu_trace::frame::{self, DeviceCopy};
-use crate::gpu_trace::{DeviceInfo, GpuError, GpuFrame, WORD_BINDINGS};
+use crate::gpu_trace::frame::{self, DeviceCopy, COUNTER_BYTES};
+use crate::gpu_trace::{DeviceCounts, DeviceInfo, GpuError, GpuFrame, Readback, WORD_BINDINGS};
 use crate::interface::{Params, HIT_WORDS};
 use crate::octree::Octree;
 use crate::render::{RenderOptions, Shade};
 
-/// Bindings of the frame: params, dirs, beam dirs, beam t, hits, colours.
-const FRAME_BINDINGS: u32 = 6;
+/// Bindings of the frame: params, dirs, beam dirs, beam t, hits, colours, and after the word
+/// bindings the counters.
+const FRAME_BINDINGS: u32 = 7;
 /// Storage buffers the shader binds.
 const STORAGE_BINDINGS: u32 = FRAME_BINDINGS - 1 + WORD_BINDINGS as u32;
 /// Longest wait for one submission.
@@ -215,6 +216,7 @@ struct FrameBuffers {
     beam_dirs: wgpu::Buffer,
     hits: wgpu::Buffer,
     colors: wgpu::Buffer,
+    counters: wgpu::Buffer,
     down: wgpu::Buffer,
     bind_group: wgpu::BindGroup,
     raygen_group: Option<wgpu::BindGroup>,
@@ -242,6 +244,7 @@ pub struct WgpuTracer {
     layout: wgpu::BindGroupLayout,
     beam_pipeline: wgpu::ComputePipeline,
     trace_pipeline: wgpu::ComputePipeline,
+    depth_pipeline: wgpu::ComputePipeline,
     frame: Option<FrameBuffers>,
     timestamps: Option<Timestamps>,
     raygen: Option<RayGenPass>,
@@ -496,7 +499,7 @@ impl WgpuTracer {
             compute: true,
             rank: info.rank.0,
         };
-        let (layout, beam_pipeline, trace_pipeline) =
+        let (layout, beam_pipeline, trace_pipeline, depth_pipeline) =
             scoped(&device, "creating the pipelines", || {
                 Ok(Self::pipelines(&device, passthrough))
             })?;
@@ -567,6 +570,7 @@ impl WgpuTracer {
             layout,
             beam_pipeline,
             trace_pipeline,
+            depth_pipeline,
             frame: None,
             timestamps,
             raygen,
@@ -585,17 +589,19 @@ impl WgpuTracer {
         wgpu::BindGroupLayout,
         wgpu::ComputePipeline,
         wgpu::ComputePipeline,
+        wgpu::ComputePipeline,
     ) {
-        // dirs, beam dirs and the words are read only.
+        // dirs, beam dirs and the words are read only; beam t, hits, colours and the counters
+        // (binding 12, after the words) are written.
         let (layout, pipeline_layout) = layouts(
             device,
             "esvo trace",
             FRAME_BINDINGS + WORD_BINDINGS as u32,
-            |b| !(3..=5).contains(&b),
+            |b| !(3..=5).contains(&b) && b != 12,
         );
         // SAFETY: the SPIR-V is what naga produced from shaders/trace.wgsl and validated at
         // build time (build.rs), with NoContraction decorations added; it is the module the ash
-        // back end runs. Its bindings are set 0, bindings 0..12, matching `layout` above binding
+        // back end runs. Its bindings are set 0, bindings 0..13, matching `layout` above binding
         // for binding (uniform params, then storage buffers of the declared access), and every
         // storage read in it is bounded by `arrayLength` or clamped by naga's `Restrict`
         // bounds-check policy.
@@ -605,12 +611,13 @@ impl WgpuTracer {
                 passthrough.then(crate::gpu_trace::shader_words),
                 "trace",
                 WGSL,
-                &["beam", "trace"],
+                &["beam", "trace", "depth"],
             )
         };
         let beam = pipeline(device, &pipeline_layout, &module, "beam");
         let trace = pipeline(device, &pipeline_layout, &module, "trace");
-        (layout, beam, trace)
+        let depth = pipeline(device, &pipeline_layout, &module, "depth");
+        (layout, beam, trace, depth)
     }
 
     fn raygen_pass(device: &wgpu::Device, passthrough: bool) -> RayGenPass {
@@ -704,8 +711,9 @@ impl WgpuTracer {
         let px = w as u64 * h as u64;
         let corners = cw as u64 * ch as u64;
         let hit_bytes = px * HIT_WORDS as u64 * 4;
+        let color_bytes = px * frame::COLOR_BYTES;
         let max = self.max_binding;
-        if hit_bytes > max || px * 16 > max {
+        if hit_bytes > max || color_bytes > max {
             return Err(GpuError(format!(
                 "{w}x{h}: the hit buffer ({} MiB) exceeds the largest storage-buffer binding of {} \
                  ({} MiB); render at a lower --res",
@@ -729,12 +737,23 @@ impl WgpuTracer {
             let beam_dirs = buffer("beam dirs", corners * 12, U::STORAGE | U::COPY_DST);
             let beam_t = buffer("beam t", corners * 4, U::STORAGE);
             let hits = buffer("hits", hit_bytes, U::STORAGE | U::COPY_SRC);
-            let colors = buffer("colours", px * 16, U::STORAGE | U::COPY_SRC);
-            let down = buffer("read back", hit_bytes + px * 16, U::MAP_READ | U::COPY_DST);
+            let colors = buffer("colours", color_bytes, U::STORAGE | U::COPY_SRC);
+            let counters = buffer(
+                "counters",
+                COUNTER_BYTES,
+                U::STORAGE | U::COPY_SRC | U::COPY_DST,
+            );
+            // The colours, the counters, then the hit records.
+            let down = buffer(
+                "read back",
+                color_bytes + COUNTER_BYTES + hit_bytes,
+                U::MAP_READ | U::COPY_DST,
+            );
             let mut buffers = vec![&self.params, &dirs, &beam_dirs, &beam_t, &hits, &colors];
             for i in 0..WORD_BINDINGS {
                 buffers.push(self.words.get(i).unwrap_or(&self.dummy));
             }
+            buffers.push(&counters);
             let frame_group = bind_group(device, "esvo frame", &self.layout, &buffers);
             let raygen_group = self.raygen.as_ref().map(|rg| {
                 let buffers = [&self.params, &rg.basis, &dirs, &beam_dirs];
@@ -747,6 +766,7 @@ impl WgpuTracer {
                 beam_dirs,
                 hits,
                 colors,
+                counters,
                 down,
                 bind_group: frame_group,
                 raygen_group,
@@ -758,22 +778,39 @@ impl WgpuTracer {
     }
 
     /// Render one frame: the same rays, beam pass and hit records as
-    /// [`render`](crate::render::render); with `shade` [`Shade::Color`] or [`Shade::Normal`]
-    /// the device also shades the pixels.
+    /// [`render`](crate::render::render), the pixels shaded on the device in mode `shade`,
+    /// everything read back ([`Readback::Hits`]).
     pub fn render(&mut self, opts: &RenderOptions, shade: Shade) -> Result<GpuFrame, GpuError> {
+        self.render_with(opts, shade, Readback::Hits)
+    }
+
+    /// [`WgpuTracer::render`], reading back what `readback` says: with [`Readback::Image`]
+    /// only the shaded image and the frame's counters leave the device.
+    pub fn render_with(
+        &mut self,
+        opts: &RenderOptions,
+        shade: Shade,
+        readback: Readback,
+    ) -> Result<GpuFrame, GpuError> {
         let start = Instant::now();
         let (w, h) = (opts.width, opts.height);
         let host_rays = self.raygen.is_none();
         let setup = frame::frame_setup(opts, shade, &self.copy.facts, self.chunk_shift, host_rays);
-        let (cw, ch, shaded) = (setup.cw, setup.ch, setup.shaded);
+        let (cw, ch) = (setup.cw, setup.ch);
         self.frame_buffers(w, h, cw, ch)?;
         let f = self.frame.as_ref().expect("frame buffers");
         let pix_bytes = setup.pixel_dir_bytes() as usize;
-        let hit_bytes = w as u64 * h as u64 * HIT_WORDS as u64 * 4;
-        let color_bytes = w as u64 * h as u64 * 16;
+        let hit_bytes = setup.hit_bytes();
+        let color_bytes = setup.color_bytes();
+        let with_hits = readback == Readback::Hits;
         let (device, queue) = (&self.device, &self.queue);
         scoped(device, "tracing a frame", || {
             queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&setup.params));
+            queue.write_buffer(
+                &f.counters,
+                0,
+                bytemuck::cast_slice(&setup.counters_start()),
+            );
             match &self.raygen {
                 Some(rg) => queue.write_buffer(&rg.basis, 0, bytemuck::cast_slice(&setup.basis)),
                 None => {
@@ -808,10 +845,22 @@ impl WgpuTracer {
                 }
                 pass.set_pipeline(&self.trace_pipeline);
                 pass.dispatch_workgroups(w.div_ceil(8), h.div_ceil(8), 1);
+                if setup.depth() {
+                    // After the whole frame's hit range is summed.
+                    pass.set_pipeline(&self.depth_pipeline);
+                    pass.dispatch_workgroups(w.div_ceil(8), h.div_ceil(8), 1);
+                }
             }
-            enc.copy_buffer_to_buffer(&f.hits, 0, &f.down, 0, hit_bytes);
-            if shaded {
-                enc.copy_buffer_to_buffer(&f.colors, 0, &f.down, hit_bytes, color_bytes);
+            enc.copy_buffer_to_buffer(&f.colors, 0, &f.down, 0, color_bytes);
+            enc.copy_buffer_to_buffer(&f.counters, 0, &f.down, color_bytes, COUNTER_BYTES);
+            if with_hits {
+                enc.copy_buffer_to_buffer(
+                    &f.hits,
+                    0,
+                    &f.down,
+                    color_bytes + COUNTER_BYTES,
+                    hit_bytes,
+                );
             }
             if let Some(t) = &self.timestamps {
                 enc.resolve_query_set(&t.set, 0..2, &t.resolve, 0);
@@ -820,7 +869,7 @@ impl WgpuTracer {
             queue.submit([enc.finish()]);
             Ok(())
         })?;
-        let down_len = hit_bytes + if shaded { color_bytes } else { 0 };
+        let down_len = setup.readback_bytes(readback);
         let mut bytes = vec![0u8; down_len as usize];
         read_back(device, &f.down, down_len, &mut bytes)?;
         let kernel_seconds = match &self.timestamps {
@@ -831,15 +880,22 @@ impl WgpuTracer {
             }
             None => None,
         };
-        let (hit_part, color_part) = bytes.split_at(hit_bytes as usize);
-        let words: Vec<u32> = bytemuck::pod_collect_to_vec(hit_part);
-        let rgb = shaded.then(|| {
-            let c: Vec<[f32; 4]> = bytemuck::pod_collect_to_vec(color_part);
-            c.into_iter().map(|v| [v[0], v[1], v[2]]).collect()
-        });
+        let (color_part, rest) = bytes.split_at(color_bytes as usize);
+        let (counter_part, hit_part) = rest.split_at(COUNTER_BYTES as usize);
+        let rgb: Vec<[f32; 3]> = bytemuck::pod_collect_to_vec(color_part);
+        let counts = DeviceCounts::of(&bytemuck::pod_collect_to_vec::<u8, u32>(counter_part));
+        let seconds = start.elapsed().as_secs_f64();
+        let frame = if with_hits {
+            let words: Vec<u32> = bytemuck::pod_collect_to_vec(hit_part);
+            frame::decode_hits(&words, &setup, setup.beam(), seconds)
+        } else {
+            frame::counted_frame(&counts, &setup, setup.beam(), seconds)
+        };
         Ok(GpuFrame {
-            frame: frame::decode_hits(&words, &setup, setup.beam(), start.elapsed().as_secs_f64()),
-            rgb,
+            frame,
+            rgb: Some(rgb),
+            counts,
+            readback_bytes: down_len,
             kernel_seconds,
             device_rays: !host_rays,
         })

@@ -586,3 +586,83 @@ pub fn gpu_octrees() -> Vec<(&'static str, esvo::octree::Octree)> {
         ("box-raw", layout(&solid, t).unwrap()),
     ]
 }
+
+/// Every shading mode of `ro` on a device through `render` (a tracer's `render_with`): the
+/// image read back alone has the bits of the image read back with the hits; the device's
+/// counters are the counters decoded from its hits; the colours are the host's shading of the
+/// device's hits, bit for bit; and the bytes read back are the formula's (12 per pixel, 24 of
+/// counters, 32 per pixel of hits).
+pub fn assert_image_readback_agrees(
+    name: &str,
+    o: &esvo::octree::Octree,
+    ro: &esvo::render::RenderOptions,
+    mut render: impl FnMut(
+        &esvo::render::RenderOptions,
+        esvo::render::Shade,
+        esvo::gpu_trace::Readback,
+    ) -> esvo::gpu_trace::GpuFrame,
+) {
+    use esvo::gpu_trace::Readback;
+    use esvo::render::{self, Shade};
+    let px = ro.width as u64 * ro.height as u64;
+    for shade in [
+        Shade::Color,
+        Shade::Normal,
+        Shade::Depth,
+        Shade::Iterations,
+        Shade::Level,
+    ] {
+        let full = render(ro, shade, Readback::Hits);
+        let image = render(ro, shade, Readback::Image);
+        let bits = |g: &esvo::gpu_trace::GpuFrame| -> Vec<[u32; 3]> {
+            let rgb = g.rgb.as_ref().expect("device colours");
+            assert_eq!(
+                rgb.len() as u64,
+                px,
+                "{name} {shade:?}: one colour per pixel"
+            );
+            rgb.iter().map(|c| c.map(f32::to_bits)).collect()
+        };
+        assert!(
+            bits(&full) == bits(&image),
+            "{name} {shade:?}: the image read back alone differs from the full read-back's"
+        );
+        assert!(image.frame.hits.is_empty(), "{name}: hits read back");
+        assert_eq!(full.frame.hits.len() as u64, px);
+        let hits = full.frame.hits.iter().filter(|h| h.is_some()).count() as u64;
+        for g in [&full, &image] {
+            assert_eq!(g.counts.hits, hits, "{name} {shade:?}: device hit count");
+            assert_eq!(
+                g.counts.iterations, full.frame.counters.iterations,
+                "{name} {shade:?}: device iteration sum"
+            );
+            assert_eq!(g.counts.capped, full.frame.capped, "{name}: capped");
+            assert_eq!(g.frame.capped, full.frame.capped, "{name}: frame capped");
+            let (a, b) = (g.frame.counters, full.frame.counters);
+            assert_eq!(
+                (a.rays, a.iterations, a.beam_rays),
+                (b.rays, b.iterations, b.beam_rays),
+                "{name} {shade:?}: frame counters"
+            );
+        }
+        assert_eq!(image.readback_bytes, px * 12 + 24, "{name}: image bytes");
+        assert_eq!(
+            full.readback_bytes,
+            px * (12 + 32) + 24,
+            "{name}: full bytes"
+        );
+        let host = render::shade(o, &full.frame, ro, shade);
+        let host_bits: Vec<[u32; 3]> = host.iter().map(|c| c.map(f32::to_bits)).collect();
+        if matches!(shade, Shade::Depth | Shade::Iterations | Shade::Level) {
+            let n = bits(&image)
+                .iter()
+                .zip(&host_bits)
+                .filter(|(a, b)| a != b)
+                .count();
+            assert!(
+                n == 0,
+                "{name} {shade:?}: {n} device colours differ from the host's shading"
+            );
+        }
+    }
+}

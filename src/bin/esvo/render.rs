@@ -139,6 +139,8 @@ impl Args {
             lod: self.lod,
             supersample: self.supersample,
             contours: true,
+            // A device reads back the hit records only for the aux EXR (and the blur).
+            read_hits: self.aux.is_some(),
         }
     }
 

@@ -88,6 +88,8 @@ pub fn run(a: Args) -> Result<(), Failure> {
         lod: a.lod,
         supersample: 1,
         contours: true,
+        // The screenshots need the image alone.
+        read_hits: false,
     };
     let camera = a.camera.as_deref().map(Camera::from_json).transpose()?;
     let script = match &a.input {
