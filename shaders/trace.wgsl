@@ -643,74 +643,78 @@ fn block_start(bx: u32, by: u32) -> f32 {
     return m * params.beam_scale;
 }
 
-// One workgroup's share of the frame's counters, added to `counters` once per workgroup.
-var<workgroup> wg_iterations: atomic<u32>;
-var<workgroup> wg_hits: atomic<u32>;
-var<workgroup> wg_capped: atomic<u32>;
-var<workgroup> wg_t_min: atomic<u32>;
-var<workgroup> wg_t_max: atomic<u32>;
-
 // The frame: one ray per pixel centre, started at its beam block's distance when the beam ran.
-// Every invocation reaches the barriers (those outside the image trace nothing).
 @compute @workgroup_size(8, 8)
-fn trace(@builtin(global_invocation_id) gid: vec3<u32>,
+fn trace(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if gid.x >= params.width || gid.y >= params.height {
+        return;
+    }
+    let i = gid.y * params.width + gid.x;
+    let d = vec3<f32>(dirs[3u * i], dirs[3u * i + 1u], dirs[3u * i + 2u]);
+    var t0 = 0.0;
+    if (params.flags & FLAG_BEAM) != 0u {
+        t0 = block_start(gid.x / BEAM_BLOCK, gid.y / BEAM_BLOCK);
+    }
+    var r = miss(0u, false);
+    if finite(t0) {
+        r = traverse(params.origin, d, params.origin_size, params.dir_size, t0, params.t_max,
+                     (params.flags & FLAG_CONTOURS) != 0u);
+    }
+    let base = HIT_WORDS * i;
+    hits[base] = bitcast<u32>(r.t);
+    hits[base + 1u] = bitcast<u32>(r.pos.x);
+    hits[base + 2u] = bitcast<u32>(r.pos.y);
+    hits[base + 3u] = bitcast<u32>(r.pos.z);
+    hits[base + 4u] = r.node;
+    hits[base + 5u] = r.child | (r.level << 8u);
+    hits[base + 6u] = r.iterations;
+    hits[base + 7u] = r.flags;
+    if (params.flags & (FLAG_COLORS | FLAG_DEPTH_COLORS)) == FLAG_COLORS {
+        put_color(i, shade(r, d));
+    }
+}
+
+// The frame's counters, after the trace pass: each invocation sums the hit records of
+// COUNT_CHUNK consecutive pixels (at most COUNT_CHUNK x max_iterations: no wrap) and adds its
+// sums to `counters` once. Integer sums, so the order the invocations run in does not matter.
+// (Summing in the trace pass would need workgroup barriers there, which cost lavapipe a fifth
+// of its trace time.)
+@compute @workgroup_size(8, 8)
+fn count(@builtin(workgroup_id) wid: vec3<u32>,
          @builtin(local_invocation_index) lid: u32) {
-    if lid == 0u {
-        atomicStore(&wg_iterations, 0u);
-        atomicStore(&wg_hits, 0u);
-        atomicStore(&wg_capped, 0u);
-        atomicStore(&wg_t_min, 0xffffffffu);
-        atomicStore(&wg_t_max, 0u);
+    let n = params.width * params.height;
+    let first = (wid.x * 64u + lid) * COUNT_CHUNK;
+    if first >= n {
+        return;
     }
-    workgroupBarrier();
-    if gid.x < params.width && gid.y < params.height {
-        let i = gid.y * params.width + gid.x;
-        let d = vec3<f32>(dirs[3u * i], dirs[3u * i + 1u], dirs[3u * i + 2u]);
-        var t0 = 0.0;
-        if (params.flags & FLAG_BEAM) != 0u {
-            t0 = block_start(gid.x / BEAM_BLOCK, gid.y / BEAM_BLOCK);
-        }
-        var r = miss(0u, false);
-        if finite(t0) {
-            r = traverse(params.origin, d, params.origin_size, params.dir_size, t0, params.t_max,
-                         (params.flags & FLAG_CONTOURS) != 0u);
-        }
+    let end = min(first + COUNT_CHUNK, n);
+    var iterations = 0u;
+    var hit_count = 0u;
+    var capped = 0u;
+    var t_min = 0xffffffffu;
+    var t_max = 0u;
+    for (var i = first; i < end; i++) {
         let base = HIT_WORDS * i;
-        hits[base] = bitcast<u32>(r.t);
-        hits[base + 1u] = bitcast<u32>(r.pos.x);
-        hits[base + 2u] = bitcast<u32>(r.pos.y);
-        hits[base + 3u] = bitcast<u32>(r.pos.z);
-        hits[base + 4u] = r.node;
-        hits[base + 5u] = r.child | (r.level << 8u);
-        hits[base + 6u] = r.iterations;
-        hits[base + 7u] = r.flags;
-        if (params.flags & (FLAG_COLORS | FLAG_DEPTH_COLORS)) == FLAG_COLORS {
-            put_color(i, shade(r, d));
+        let flags = hits[base + 7u];
+        iterations += hits[base + 6u];
+        if (flags & HIT_FLAG_CAPPED) != 0u {
+            capped += 1u;
         }
-        atomicAdd(&wg_iterations, r.iterations);
-        if (r.flags & HIT_FLAG_CAPPED) != 0u {
-            atomicAdd(&wg_capped, 1u);
-        }
-        if (r.flags & HIT_FLAG_HIT) != 0u {
-            atomicAdd(&wg_hits, 1u);
-            let k = order_key(r.t);
-            atomicMin(&wg_t_min, k);
-            atomicMax(&wg_t_max, k);
+        if (flags & HIT_FLAG_HIT) != 0u {
+            hit_count += 1u;
+            let k = order_key(bitcast<f32>(hits[base]));
+            t_min = min(t_min, k);
+            t_max = max(t_max, k);
         }
     }
-    workgroupBarrier();
-    if lid == 0u {
-        // At most 64 x max_iterations per workgroup: no wrap within it.
-        let n = atomicLoad(&wg_iterations);
-        let before = atomicAdd(&counters[COUNT_ITERATIONS_LO], n);
-        if before + n < before {
-            atomicAdd(&counters[COUNT_ITERATIONS_HI], 1u);
-        }
-        atomicAdd(&counters[COUNT_HITS], atomicLoad(&wg_hits));
-        atomicAdd(&counters[COUNT_CAPPED], atomicLoad(&wg_capped));
-        atomicMin(&counters[COUNT_T_MIN], atomicLoad(&wg_t_min));
-        atomicMax(&counters[COUNT_T_MAX], atomicLoad(&wg_t_max));
+    let before = atomicAdd(&counters[COUNT_ITERATIONS_LO], iterations);
+    if before + iterations < before {
+        atomicAdd(&counters[COUNT_ITERATIONS_HI], 1u);
     }
+    atomicAdd(&counters[COUNT_HITS], hit_count);
+    atomicAdd(&counters[COUNT_CAPPED], capped);
+    atomicMin(&counters[COUNT_T_MIN], t_min);
+    atomicMax(&counters[COUNT_T_MAX], t_max);
 }
 
 // The depth grey (render::shade's depth_gray) of every pixel, after the trace pass: near white,

@@ -122,6 +122,8 @@ pub mod counters {
     pub const T_MAX: u32 = 5;
     /// Dwords of the counters buffer.
     pub const WORDS: u32 = 6;
+    /// Pixels each invocation of the `count` pass sums.
+    pub const CHUNK: u32 = 256;
 }
 
 /// The order key of a float: its bits with the sign flipped for positive values and all bits
@@ -264,6 +266,7 @@ pub fn wgsl_constants() -> Vec<(String, &'static str, String)> {
         u("COUNT_CAPPED", counters::CAPPED),
         u("COUNT_T_MIN", counters::T_MIN),
         u("COUNT_T_MAX", counters::T_MAX),
+        u("COUNT_CHUNK", counters::CHUNK),
         u("HIT_FLAG_HIT", hit_flags::HIT),
         u("HIT_FLAG_CAPPED", hit_flags::CAPPED),
         u("ATTACH_DXT", attach::COLOR_NORMAL_DXT),

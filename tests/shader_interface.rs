@@ -118,6 +118,7 @@ fn the_shader_constants_are_the_crates() {
         assert_eq!(u("COUNT_CAPPED"), c::CAPPED);
         assert_eq!(u("COUNT_T_MIN"), c::T_MIN);
         assert_eq!(u("COUNT_T_MAX"), c::T_MAX);
+        assert_eq!(u("COUNT_CHUNK"), c::CHUNK);
     }
     assert_eq!(u("HIT_FLAG_HIT"), hit_flags::HIT);
     assert_eq!(u("HIT_FLAG_CAPPED"), hit_flags::CAPPED);
@@ -198,9 +199,9 @@ fn the_shader_constants_are_the_crates() {
     );
     assert_eq!(u("AXIS_Q_BITS"), dl::AXIS_Q_BITS);
     // Every generated constant is checked above (S_MAX and the f32 ones included).
-    assert_eq!(esvo::interface::wgsl_constants().len(), 85);
+    assert_eq!(esvo::interface::wgsl_constants().len(), 86);
     let declared = module.constants.iter().filter(|(_, c)| c.name.is_some());
-    assert_eq!(declared.count(), 85, "constants the shader declares");
+    assert_eq!(declared.count(), 86, "constants the shader declares");
     for (name, v) in [
         ("DIR_EPSILON", DIR_EPSILON),
         ("SLAB_ROUND_OFF", SLAB_ROUND_OFF),

@@ -90,6 +90,17 @@ fn the_screenshot_is_the_wgpu_render_of_the_same_camera() {
         assert_eq!(report["frames"], 3);
         assert_eq!(report["backend"], "wgpu");
         assert_eq!(report["width"], 200);
+        // One device for tracer and window; the image came to the host for the screenshot
+        // alone (the other frames brought back their 24 bytes of counters).
+        assert_eq!(report["shared_device"], true, "{report}");
+        assert_eq!(report["wgpu_devices"], 1, "{report}");
+        assert_eq!(report["image_readbacks"], 1, "{report}");
+        assert_eq!(report["host_uploads"], 0, "{report}");
+        assert_eq!(
+            report["readback_bytes"],
+            3 * 24 + 200 * 150 * 12,
+            "{report}"
+        );
         let r = common::esvo(&[
             "render",
             f,
@@ -108,6 +119,63 @@ fn the_screenshot_is_the_wgpu_render_of_the_same_camera() {
             std::fs::read(&refp).unwrap(),
             "camera {i}: the viewer's frame differs from esvo render --backend wgpu"
         );
+    }
+}
+
+/// With `--backend wgpu` the tracer traces on the window's device and the window draws the
+/// image from the tracer's buffer: no frame's image reaches the host but a screenshot's (the P
+/// key's here), and only one wgpu device is opened. With `--backend vulkan` the frames go
+/// through the host as before (uploaded to the window's own device).
+#[test]
+fn the_wgpu_viewer_keeps_its_frames_on_one_device() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = common::stream_sphere_file(dir.path());
+    let f = file.to_str().unwrap();
+    let script = dir.path().join("p.json");
+    std::fs::write(&script, r#"[{"frame": 2, "key": "P"}]"#).unwrap();
+    let run = |backend: &str, extra: &[&str]| {
+        let mut args = vec![
+            "view",
+            f,
+            "--res",
+            "160x120",
+            "--frames",
+            "5",
+            "--backend",
+            backend,
+            "--save-dir",
+        ];
+        args.push(dir.path().to_str().unwrap());
+        args.extend_from_slice(extra);
+        args.push("--json");
+        common::esvo_in_window(&args).map(|o| ok(&o))
+    };
+    let Some(plain) = run("wgpu", &[]) else {
+        return;
+    };
+    assert_eq!(plain["shared_device"], true, "{plain}");
+    assert_eq!(plain["wgpu_devices"], 1, "{plain}");
+    assert_eq!(plain["image_readbacks"], 0, "{plain}");
+    assert_eq!(plain["host_uploads"], 0, "{plain}");
+    assert_eq!(plain["readback_bytes"], 5 * 24, "{plain}");
+    let shot = run("wgpu", &["--input", script.to_str().unwrap()]).unwrap();
+    assert_eq!(shot["image_readbacks"], 1, "{shot}");
+    assert_eq!(shot["host_uploads"], 0, "{shot}");
+    assert_eq!(shot["readback_bytes"], 5 * 24 + 160 * 120 * 12, "{shot}");
+    assert_eq!(shot["saved"].as_array().map(Vec::len), Some(1), "{shot}");
+    // The blur needs the hits on the host: those frames are uploaded.
+    let blur = run("wgpu", &["--blur"]).unwrap();
+    assert_eq!(blur["host_uploads"], 5, "{blur}");
+    assert_eq!(blur["image_readbacks"], 5, "{blur}");
+    if !esvo::gpu_trace::list_devices()
+        .unwrap_or_default()
+        .is_empty()
+    {
+        let vk = run("vulkan", &[]).unwrap();
+        assert_eq!(vk["shared_device"], false, "{vk}");
+        assert_eq!(vk["wgpu_devices"], 1, "{vk}");
+        assert_eq!(vk["host_uploads"], 5, "{vk}");
+        assert_eq!(vk["image_readbacks"], 5, "{vk}");
     }
 }
 
@@ -308,6 +376,12 @@ fn x_events_sent_to_the_window_fly_turn_save_and_quit() {
 pid=$!
 win=$(timeout 60 xdotool search --sync --pid $pid | head -1)
 [ -n "$win" ] || { echo "no window" >&2; kill $pid; exit 3; }
+# The first frame has been drawn when the title shows its time (a wgpu tracer is made on the
+# window's device once the window exists, so the window comes up before the first frame).
+for i in $(seq 600); do
+    case "$(xdotool getwindowname "$win")" in "esvo view: "*) break;; esac
+    sleep 0.1
+done
 xdotool windowfocus --sync "$win"
 xdotool mousemove --window "$win" 32 24
 sleep 0.5

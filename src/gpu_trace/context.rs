@@ -533,6 +533,7 @@ pub fn raygen_words() -> Vec<u32> {
 pub const BEAM_ENTRY: &CStr = c"beam";
 pub const TRACE_ENTRY: &CStr = c"trace";
 pub const DEPTH_ENTRY: &CStr = c"depth";
+pub const COUNT_ENTRY: &CStr = c"count";
 pub const RAYGEN_ENTRY: &CStr = c"raygen";
 
 #[cfg(test)]
@@ -560,6 +561,10 @@ mod tests {
             decorated >= fmul,
             "{decorated} NoContraction for {fmul} multiplies"
         );
-        assert_eq!(entries.len(), 3, "beam, trace and depth entry points");
+        assert_eq!(
+            entries.len(),
+            4,
+            "beam, trace, count and depth entry points"
+        );
     }
 }

@@ -28,9 +28,20 @@ pub enum Readback {
     /// the CPU and callers of the hits need).
     #[default]
     Hits,
-    /// The shaded image and the counters only: the [`Frame`]'s `hits` is empty, its counters,
-    /// capped rays and [`GpuFrame::hits`](super::GpuFrame::hits) come from the device's sums.
+    /// The shaded image and the counters only: the [`Frame`]'s `hits` is empty, its counters
+    /// and capped rays come from the device's sums
+    /// ([`GpuFrame::counts`](super::GpuFrame::counts)).
     Image,
+    /// The counters only: the image stays on the device, in the tracer's colour buffer, for
+    /// whatever draws it there (the viewer's window, [`crate::wgpu_trace::WgpuTracer::image`]).
+    Counters,
+}
+
+impl Readback {
+    /// Whether the image comes back to the host.
+    pub fn image(self) -> bool {
+        self != Readback::Counters
+    }
 }
 
 /// The frame's sums the trace pass made on the device (`interface::counters`).
@@ -214,6 +225,13 @@ impl FrameSetup {
         self.params.flags & flags::DEPTH_COLORS != 0
     }
 
+    /// Workgroups (of 64 invocations, each summing [`counters::CHUNK`] pixels) of the `count`
+    /// pass, which sums the frame's counters after the trace pass.
+    pub fn count_groups(&self) -> u32 {
+        let n = self.params.width * self.params.height;
+        n.div_ceil(counters::CHUNK).div_ceil(64)
+    }
+
     /// The counters buffer's value before the frame: zero sums, the hit range's keys at +inf
     /// and 0 (what the host's reduction starts from).
     pub fn counters_start(&self) -> [u32; counters::WORDS as usize] {
@@ -236,11 +254,11 @@ impl FrameSetup {
     /// Bytes copied back to the host for this frame with or without the hit records (the
     /// image, the counters, and the hits when asked; the timestamps are not counted).
     pub fn readback_bytes(&self, readback: Readback) -> u64 {
-        let hits = match readback {
-            Readback::Hits => self.hit_bytes(),
-            Readback::Image => 0,
-        };
-        self.color_bytes() + COUNTER_BYTES + hits
+        match readback {
+            Readback::Hits => self.color_bytes() + COUNTER_BYTES + self.hit_bytes(),
+            Readback::Image => self.color_bytes() + COUNTER_BYTES,
+            Readback::Counters => COUNTER_BYTES,
+        }
     }
 
     /// Bytes of the beam corner directions (the second part of `dirs`).
@@ -497,6 +515,7 @@ mod tests {
         let px = 1024 * 768;
         assert_eq!(s.readback_bytes(Readback::Image), px * 12 + 24);
         assert_eq!(s.readback_bytes(Readback::Hits), px * (12 + 32) + 24);
+        assert_eq!(s.readback_bytes(Readback::Counters), 24);
     }
 
     #[test]

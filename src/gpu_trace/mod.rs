@@ -105,7 +105,8 @@ pub struct GpuFrame {
     /// beam rays; the per-step counts are not collected on the device). Read back with
     /// [`Readback::Image`], its `hits` is empty and its counters are the device's sums.
     pub frame: Frame,
-    /// Shaded linear RGB of every pixel, computed on the device (every [`Shade`] mode).
+    /// Shaded linear RGB of every pixel, computed on the device (every [`Shade`] mode);
+    /// `None` where it stayed there ([`Readback::Counters`]).
     pub rgb: Option<Vec<[f32; 3]>>,
     /// The frame's sums made on the device (iterations, hits, capped rays, hit range).
     pub counts: DeviceCounts,
@@ -132,8 +133,8 @@ pub struct VulkanTracer {
     dummy: Buffer,
     params: Buffer,
     frame: Option<FrameBuffers>,
-    /// The beam, trace and depth pipelines (in that order) and their descriptor set.
-    pass: ComputePass<3>,
+    /// The beam, trace, depth and count pipelines (in that order) and their descriptor set.
+    pass: ComputePass<4>,
     queries: Option<vk::QueryPool>,
     /// The ray generation pass, where the device has f64 (else the host uploads the rays).
     raygen: Option<RayGenPass>,
@@ -344,6 +345,7 @@ impl VulkanTracer {
                 context::BEAM_ENTRY,
                 context::TRACE_ENTRY,
                 context::DEPTH_ENTRY,
+                context::COUNT_ENTRY,
             ],
             "",
         )?;
@@ -535,17 +537,20 @@ impl VulkanTracer {
         let corner_bytes = setup.corner_dir_bytes();
         let hit_bytes = setup.hit_bytes();
         let color_bytes = setup.color_bytes();
-        let (set, layout, beam_p, trace_p, depth_p, queries) = (
+        let (set, layout, beam_p, trace_p, depth_p, count_p, queries) = (
             self.pass.set,
             self.pass.layout,
             self.pass.pipelines[0],
             self.pass.pipelines[1],
             self.pass.pipelines[2],
+            self.pass.pipelines[3],
             self.queries,
         );
+        let count_groups = setup.count_groups();
         let do_beam = setup.beam();
         let do_depth = setup.depth();
         let with_hits = readback == Readback::Hits;
+        let with_image = readback.image();
         self.gpu.submit(TIMEOUT_S, |dev, cb| {
             // SAFETY: every buffer, pipeline, set and query pool named here is live until the
             // submission finished (submit waits); the copy regions lie inside the buffers,
@@ -631,14 +636,22 @@ impl VulkanTracer {
                 if do_beam {
                     dispatch_then_barrier(beam_p, cw, ch);
                 }
+                dispatch_then_barrier(trace_p, w, h);
+                // The counters from the hit records, then (needing the frame's hit range) the
+                // depth grey.
+                dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, count_p);
+                dev.cmd_dispatch(cb, count_groups, 1, 1);
                 if do_depth {
-                    // The depth grey needs the whole frame's hit range.
-                    dispatch_then_barrier(trace_p, w, h);
+                    barrier(
+                        dev,
+                        S::COMPUTE_SHADER,
+                        A::SHADER_WRITE,
+                        S::COMPUTE_SHADER,
+                        A::SHADER_READ,
+                    );
                     dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, depth_p);
-                } else {
-                    dev.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, trace_p);
+                    dev.cmd_dispatch(cb, w.div_ceil(8), h.div_ceil(8), 1);
                 }
-                dev.cmd_dispatch(cb, w.div_ceil(8), h.div_ceil(8), 1);
                 if let Some(q) = queries {
                     dev.cmd_write_timestamp(cb, S::ALL_COMMANDS, q, 1);
                 }
@@ -649,12 +662,14 @@ impl VulkanTracer {
                     S::TRANSFER,
                     A::TRANSFER_READ,
                 );
-                dev.cmd_copy_buffer(
-                    cb,
-                    f.colors.buffer,
-                    f.down.buffer,
-                    &[vk::BufferCopy::default().size(color_bytes)],
-                );
+                if with_image {
+                    dev.cmd_copy_buffer(
+                        cb,
+                        f.colors.buffer,
+                        f.down.buffer,
+                        &[vk::BufferCopy::default().size(color_bytes)],
+                    );
+                }
                 dev.cmd_copy_buffer(
                     cb,
                     f.counters.buffer,
@@ -693,9 +708,12 @@ impl VulkanTracer {
             }
             _ => None,
         };
-        let mut rgb = vec![[0f32; 3]; w as usize * h as usize];
-        self.gpu
-            .read(&f.down, 0, bytemuck::cast_slice_mut(&mut rgb));
+        let rgb = with_image.then(|| {
+            let mut rgb = vec![[0f32; 3]; w as usize * h as usize];
+            self.gpu
+                .read(&f.down, 0, bytemuck::cast_slice_mut(&mut rgb));
+            rgb
+        });
         let mut c = [0u32; crate::interface::counters::WORDS as usize];
         self.gpu
             .read(&f.down, color_bytes, bytemuck::cast_slice_mut(&mut c));
@@ -713,7 +731,7 @@ impl VulkanTracer {
         };
         Ok(GpuFrame {
             frame,
-            rgb: Some(rgb),
+            rgb,
             counts,
             readback_bytes: setup.readback_bytes(readback),
             kernel_seconds,

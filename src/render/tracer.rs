@@ -26,7 +26,7 @@ use super::{Backend, Camera, Frame, RayGen, RenderOptions, Shade};
 use crate::gpu_trace::{DeviceInfo, GpuError, Readback, VulkanTracer};
 use crate::mesh::Mesh;
 use crate::octree::Octree;
-use crate::wgpu_trace::WgpuTracer;
+use crate::wgpu_trace::{WgpuDevice, WgpuTracer};
 
 /// Largest traced image side (output side × supersampling).
 pub const MAX_SIDE: u32 = 16384;
@@ -66,6 +66,10 @@ pub struct TracerOptions {
     /// only the shaded image and the frame's counters (the frame's `hits` is then empty),
     /// unless `blur` needs the hits. The CPU back ends always have the hits.
     pub read_hits: bool,
+    /// The wgpu device to trace on with [`Backend::Wgpu`] (one shared with a window, whose
+    /// presenter then draws the image where the tracer left it); `None`: the tracer opens a
+    /// device of its own on the adapter [`TracerOptions::device`] names.
+    pub wgpu_device: Option<WgpuDevice>,
 }
 
 impl Default for TracerOptions {
@@ -80,6 +84,7 @@ impl Default for TracerOptions {
             supersample: 1,
             contours: true,
             read_hits: true,
+            wgpu_device: None,
         }
     }
 }
@@ -147,6 +152,8 @@ enum Engine {
 pub struct Tracer {
     opts: TracerOptions,
     engine: Engine,
+    /// Leave the image on the device (wgpu): [`Tracer::set_image_on_device`].
+    image_on_device: bool,
 }
 
 impl Tracer {
@@ -159,11 +166,16 @@ impl Tracer {
             Backend::Vulkan => {
                 Engine::Vulkan(Box::new(VulkanTracer::new(octree, opts.device.as_deref())?))
             }
-            Backend::Wgpu => {
-                Engine::Wgpu(Box::new(WgpuTracer::new(octree, opts.device.as_deref())?))
-            }
+            Backend::Wgpu => Engine::Wgpu(Box::new(match &opts.wgpu_device {
+                Some(d) => WgpuTracer::on_device(octree, d, Default::default())?,
+                None => WgpuTracer::new(octree, opts.device.as_deref())?,
+            })),
         };
-        Ok(Tracer { opts, engine })
+        Ok(Tracer {
+            opts,
+            engine,
+            image_on_device: false,
+        })
     }
 
     pub fn options(&self) -> &TracerOptions {
@@ -209,8 +221,28 @@ impl Tracer {
     pub fn readback(&self) -> Readback {
         if self.opts.read_hits || self.opts.blur {
             Readback::Hits
+        } else if self.image_on_device && matches!(self.engine, Engine::Wgpu(_)) {
+            Readback::Counters
         } else {
             Readback::Image
+        }
+    }
+
+    /// With `true`, the frames of a wgpu tracer leave their image on the device (only the
+    /// counters come back; [`Rendered::rgb`] is empty) for [`Tracer::device_image`]'s reader,
+    /// unless the hits are read back ([`TracerOptions::read_hits`], the blur). Other back ends
+    /// ignore it.
+    pub fn set_image_on_device(&mut self, on: bool) {
+        self.image_on_device = on;
+    }
+
+    /// The last frame's image on the device (wgpu): the colour buffer (linear RGB, three f32
+    /// a traced sample, row by row) and the traced size. `None` on other back ends and before
+    /// the first frame.
+    pub fn device_image(&self) -> Option<(&wgpu::Buffer, u32, u32)> {
+        match &self.engine {
+            Engine::Wgpu(g) => g.image(),
+            _ => None,
         }
     }
 
@@ -265,6 +297,8 @@ impl Tracer {
         let t = self.trace(octree, camera, width, height)?;
         let rgb = match t.device_rgb {
             Some(rgb) => rgb,
+            // The image stayed on the device.
+            None if t.readback_bytes.is_some() => Vec::new(),
             None => super::shade(octree, &t.frame, &t.options, self.opts.shade),
         };
         let rgb = if self.opts.blur {
@@ -323,7 +357,8 @@ pub struct Rendered {
     pub hit_count: usize,
     /// The options it was traced with (the traced size).
     pub options: RenderOptions,
-    /// Linear RGB per traced sample.
+    /// Linear RGB per traced sample (empty where the image stayed on the device:
+    /// [`Tracer::set_image_on_device`]).
     pub rgb: Vec<[f32; 3]>,
     /// Device time of the ray generation, beam and trace dispatches (a device with
     /// timestamps).

@@ -151,6 +151,25 @@ impl StreamedRenderer {
         self.tracer.update(o, &dirty).map_err(|e| e.to_string())
     }
 
+    /// Trace with a new tracer made from `opts` (another back end or device, such as a wgpu
+    /// device shared with a window: [`TracerOptions::wgpu_device`]); its device copy starts
+    /// from the resident octree.
+    pub fn replace_tracer(&mut self, opts: TracerOptions) -> Result<(), String> {
+        opts.traced_size(self.width, self.height)
+            .map_err(|e| e.to_string())?;
+        self.streamer.take_dirty_pages();
+        self.tracer =
+            Tracer::new(self.streamer.octree(), opts.clone()).map_err(|e| e.to_string())?;
+        self.tracer_opts = opts;
+        self.stale = true;
+        Ok(())
+    }
+
+    /// Leave the frames' image on the device (a wgpu tracer: [`Tracer::set_image_on_device`]).
+    pub fn set_image_on_device(&mut self, on: bool) {
+        self.tracer.set_image_on_device(on);
+    }
+
     /// Change the output size of the next frames.
     pub fn set_size(&mut self, width: u32, height: u32) -> Result<(), String> {
         self.tracer_opts

@@ -19,7 +19,7 @@ use winit::event_loop::{ActiveEventLoop, ControlFlow, EventLoop};
 use winit::keyboard::{KeyCode, PhysicalKey};
 use winit::window::{Window, WindowId};
 
-use crate::render::{Camera, Rendered};
+use crate::render::{Backend, Camera, Rendered};
 use crate::stream::path::{PathOptions, StreamedRenderer};
 use controls::{Action, FlyCamera, Key, ScriptEvent};
 
@@ -71,12 +71,32 @@ pub struct ViewReport {
     pub screenshot: Option<PathBuf>,
     /// Files the C and P keys wrote.
     pub saved: Vec<PathBuf>,
+    /// Whether the tracer traced on the presenter's wgpu device (`--backend wgpu`): its image
+    /// went to the window without leaving the device.
+    pub shared_device: bool,
+    /// wgpu devices opened in this run (tracer and window): 1 when they share one.
+    pub wgpu_devices: u64,
+    /// Frames whose image was copied from the tracer's device to the host (a screenshot's, or
+    /// every frame where tracer and window do not share a device, or the blur runs).
+    pub image_readbacks: u32,
+    /// Frames whose image the window took from the host (uploaded to a texture).
+    pub host_uploads: u32,
+    /// Bytes copied from the tracer's device to the host over all frames.
+    pub readback_bytes: u64,
 }
 
 /// Open the window and run until it closes (Escape, the window's close button) or the frame
 /// count is reached.
 pub fn run(opts: ViewOptions) -> Result<ViewReport, String> {
-    let renderer = StreamedRenderer::open(&opts.file, opts.stream.clone())?;
+    let devices_before = crate::wgpu_trace::devices_opened();
+    // A wgpu tracer is made on the window's device once there is a window (App::resumed);
+    // until then the renderer holds a CPU tracer, which opens nothing.
+    let share = opts.stream.tracer.backend == Backend::Wgpu;
+    let mut first = opts.stream.clone();
+    if share {
+        first.tracer.backend = Backend::Cpu;
+    }
+    let renderer = StreamedRenderer::open(&opts.file, first)?;
     let t = renderer.transform();
     let start = opts.camera.unwrap_or_else(|| Camera::framing(&t));
     start.check().map_err(|e| format!("camera: {e}"))?;
@@ -110,6 +130,10 @@ pub fn run(opts: ViewOptions) -> Result<ViewReport, String> {
         saved: Vec::new(),
         shot: None,
         shot_pending: false,
+        share,
+        image_readbacks: 0,
+        host_uploads: 0,
+        readback_bytes: 0,
     };
     event_loop
         .run_app(&mut app)
@@ -142,6 +166,14 @@ pub fn run(opts: ViewOptions) -> Result<ViewReport, String> {
         slices_loaded: app.slices_loaded,
         camera: app.fly.camera(),
         screenshot: app.shot.take(),
+        shared_device: app
+            .presenter
+            .as_ref()
+            .is_some_and(|p| p.tracer_device().is_some()),
+        wgpu_devices: crate::wgpu_trace::devices_opened() - devices_before,
+        image_readbacks: app.image_readbacks,
+        host_uploads: app.host_uploads,
+        readback_bytes: app.readback_bytes,
         saved: app.saved,
     })
 }
@@ -171,6 +203,11 @@ struct App {
     shot: Option<PathBuf>,
     /// The P key was pressed: save the next frame.
     shot_pending: bool,
+    /// Trace on the window's wgpu device (`--backend wgpu`).
+    share: bool,
+    image_readbacks: u32,
+    host_uploads: u32,
+    readback_bytes: u64,
 }
 
 /// The viewer's key for a physical key.
@@ -258,6 +295,16 @@ impl App {
         };
         self.last = Some(now);
         self.fly.advance(dt);
+        // Where the tracer shares the window's device, the image stays there, but for a
+        // screenshot's frame (read back for the PNG) and the blur's (made on the host).
+        let on_device = self
+            .presenter
+            .as_ref()
+            .is_some_and(|p| p.tracer_device().is_some())
+            && !self.tracer.blur;
+        let last = self.opts.frames.is_some_and(|n| self.frame + 1 >= n);
+        let shot = self.shot_pending || (last && self.opts.screenshot.is_some());
+        self.renderer.set_image_on_device(on_device && !shot);
         let (rendered, st) = match self.renderer.frame(&self.fly.camera(), None) {
             Ok(r) => r,
             Err(e) => return self.fail(el, e),
@@ -269,8 +316,19 @@ impl App {
         self.rays += rendered.frame.width as u64 * rendered.frame.height as u64;
         self.trace_seconds += rendered.kernel_seconds.unwrap_or(rendered.frame.seconds);
         let (w, h) = rendered.size();
+        if let Some(b) = rendered.readback_bytes {
+            self.readback_bytes += b;
+            self.image_readbacks += !rendered.rgb.is_empty() as u32;
+        }
         if let Some(p) = self.presenter.as_mut() {
-            if let Err(e) = p.present(&rendered.image(), w, h) {
+            let r = match self.renderer.tracer().device_image() {
+                Some((buffer, bw, bh)) if on_device => p.present_device(buffer, bw, bh),
+                _ => {
+                    self.host_uploads += 1;
+                    p.present(&rendered.image(), w, h)
+                }
+            };
+            if let Err(e) = r {
                 return self.fail(el, e);
             }
         }
@@ -320,9 +378,17 @@ impl ApplicationHandler for App {
             Ok(w) => Arc::new(w),
             Err(e) => return self.fail(el, format!("window: {e}")),
         };
-        match present::Presenter::new(window.clone(), el.owned_display_handle()) {
+        let tracing = self.share.then_some(self.tracer.device.as_deref());
+        match present::Presenter::new(window.clone(), el.owned_display_handle(), tracing) {
             Ok(p) => self.presenter = Some(p),
             Err(e) => return self.fail(el, e),
+        }
+        // The wgpu tracer on the window's device.
+        if let Some(d) = self.presenter.as_ref().and_then(|p| p.tracer_device()) {
+            self.tracer.wgpu_device = Some(d.clone());
+            if let Err(e) = self.renderer.replace_tracer(self.tracer.clone()) {
+                return self.fail(el, e);
+            }
         }
         window.request_redraw();
         self.window = Some(window);

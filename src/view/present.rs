@@ -1,11 +1,17 @@
-//! Puts a rendered frame on the window: the sRGB bytes of the image into a texture, drawn over
-//! the window's surface by one full-window triangle (wgpu, on whatever adapter presents to the
-//! window).
+//! Puts a rendered frame on the window, drawn over the window's surface by one full-window
+//! triangle (wgpu, on whatever adapter presents to the window):
+//! - from the host ([`Presenter::present`]): the sRGB bytes of the image into a texture;
+//! - from the device ([`Presenter::present_device`]): where the presenter's device is the
+//!   tracer's too ([`Presenter::tracer_device`]), straight from the tracer's colour buffer,
+//!   encoded to sRGB bytes in the fragment shader as the host encodes them
+//!   ([`crate::srgb::encode_steps`]): no host round trip.
 
 use std::borrow::Cow;
 use std::sync::Arc;
 
 use winit::window::Window;
+
+use crate::wgpu_trace::{choose_adapter, request_device, WgpuDevice};
 
 /// Draws the texture over the whole target, texel for pixel when the sizes agree.
 const BLIT: &str = "
@@ -33,6 +39,76 @@ fn fs(o: Out) -> @location(0) vec4<f32> {
 }
 ";
 
+/// Draws the tracer's colour buffer (linear RGB, three f32 a pixel) over the whole target,
+/// pixel for pixel when the sizes agree, with the host's sRGB bytes (`srgb::encode`, by its
+/// steps: a byte is the number of steps at or below the value).
+const BLIT_DEVICE: &str = "
+struct Frame {
+    width: u32,
+    height: u32,
+    // The target encodes (an sRGB surface): write linear values.
+    srgb_target: u32,
+    pad: u32,
+}
+
+@group(0) @binding(0) var<storage, read> rgb: array<f32>;
+@group(0) @binding(1) var<uniform> frame: Frame;
+@group(0) @binding(2) var<storage, read> steps: array<f32>;
+
+struct Out {
+    @builtin(position) pos: vec4<f32>,
+    @location(0) uv: vec2<f32>,
+}
+
+@vertex
+fn vs(@builtin(vertex_index) i: u32) -> Out {
+    let uv = vec2<f32>(f32((i << 1u) & 2u), f32(i & 2u));
+    var o: Out;
+    o.pos = vec4<f32>(uv.x * 2.0 - 1.0, 1.0 - uv.y * 2.0, 0.0, 1.0);
+    o.uv = uv;
+    return o;
+}
+
+// srgb::encode_by_steps: how many of the 255 steps are at or below c, over 255.
+fn encode(c: f32) -> f32 {
+    var lo = 0u;
+    var hi = 255u;
+    loop {
+        if lo >= hi {
+            break;
+        }
+        let mid = (lo + hi + 1u) / 2u;
+        if steps[mid - 1u] <= c {
+            lo = mid;
+        } else {
+            hi = mid - 1u;
+        }
+    }
+    return f32(lo) / 255.0;
+}
+
+@fragment
+fn fs(o: Out) -> @location(0) vec4<f32> {
+    let size = vec2<u32>(frame.width, frame.height);
+    let p = min(vec2<u32>(o.uv * vec2<f32>(size)), size - vec2<u32>(1u));
+    let i = 3u * (p.y * frame.width + p.x);
+    let c = vec3<f32>(rgb[i], rgb[i + 1u], rgb[i + 2u]);
+    if frame.srgb_target != 0u {
+        return vec4<f32>(clamp(c, vec3<f32>(0.0), vec3<f32>(1.0)), 1.0);
+    }
+    return vec4<f32>(encode(c.x), encode(c.y), encode(c.z), 1.0);
+}
+";
+
+/// What draws the tracer's colour buffer (where the presenter's device is the tracer's).
+struct DeviceBlit {
+    layout: wgpu::BindGroupLayout,
+    pipeline: wgpu::RenderPipeline,
+    /// The frame's size (`Frame` in [`BLIT_DEVICE`]).
+    frame: wgpu::Buffer,
+    steps: wgpu::Buffer,
+}
+
 /// The window's surface and what draws the image on it.
 pub struct Presenter {
     surface: wgpu::Surface<'static>,
@@ -45,6 +121,10 @@ pub struct Presenter {
     layout: wgpu::BindGroupLayout,
     pipeline: wgpu::RenderPipeline,
     image: Option<(wgpu::Texture, wgpu::BindGroup, u32, u32)>,
+    /// Drawing from the tracer's buffer, where the device is shared with the tracer.
+    device_blit: Option<DeviceBlit>,
+    /// The device opened for tracing too (`None`: the presenter's own).
+    shared: Option<WgpuDevice>,
     /// The adapter that presents.
     pub adapter_name: String,
 }
@@ -54,10 +134,14 @@ fn err(what: &str, e: impl std::fmt::Display) -> String {
 }
 
 impl Presenter {
-    /// A surface for `window` on the first adapter that can present to it.
+    /// A surface for `window` on the first adapter that can present to it; with `tracing`
+    /// (the tracer's `--device` choice, `Some(None)` for the best kind), on the adapter a wgpu
+    /// tracer would choose among those that present to it, opened for tracing too
+    /// ([`Presenter::tracer_device`]).
     pub fn new(
         window: Arc<Window>,
         display: winit::event_loop::OwnedDisplayHandle,
+        tracing: Option<Option<&str>>,
     ) -> Result<Presenter, String> {
         let instance = wgpu::Instance::new(
             wgpu::InstanceDescriptor::new_with_display_handle_from_env(Box::new(display)),
@@ -66,22 +150,42 @@ impl Presenter {
         let surface = instance
             .create_surface(window)
             .map_err(|e| err("creating the surface", e))?;
-        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
-            power_preference: wgpu::PowerPreference::HighPerformance,
-            force_fallback_adapter: false,
-            compatible_surface: Some(&surface),
-            apply_limit_buckets: false,
-        }))
-        .map_err(|e| err("no adapter presents to this window", e))?;
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("esvo view"),
-            required_features: wgpu::Features::empty(),
-            required_limits: wgpu::Limits::downlevel_defaults().using_resolution(adapter.limits()),
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        }))
-        .map_err(|e| err("opening the presenting device", e))?;
+        let (adapter, device, queue, shared) = match tracing {
+            Some(want) => {
+                let (adapter, info) =
+                    choose_adapter(&instance, want, |a| a.is_surface_supported(&surface)).map_err(
+                        |e| err("no adapter both traces and presents to this window", e),
+                    )?;
+                let d = WgpuDevice::open(adapter, info, &Default::default())
+                    .map_err(|e| err("opening the device", e))?;
+                (
+                    d.adapter.clone(),
+                    d.device.clone(),
+                    d.queue.clone(),
+                    Some(d),
+                )
+            }
+            None => {
+                let adapter =
+                    pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+                        power_preference: wgpu::PowerPreference::HighPerformance,
+                        force_fallback_adapter: false,
+                        compatible_surface: Some(&surface),
+                        apply_limit_buckets: false,
+                    }))
+                    .map_err(|e| err("no adapter presents to this window", e))?;
+                let name = adapter.get_info().name;
+                let (device, queue) = request_device(
+                    &adapter,
+                    &name,
+                    "esvo view",
+                    wgpu::Features::empty(),
+                    wgpu::Limits::downlevel_defaults().using_resolution(adapter.limits()),
+                )
+                .map_err(|e| err("opening the presenting device", e))?;
+                (adapter, device, queue, None)
+            }
+        };
         let config = surface
             .get_default_config(&adapter, size.width.max(1), size.height.max(1))
             .ok_or_else(|| err("surface", "not supported by the adapter"))?;
@@ -118,40 +222,10 @@ impl Presenter {
                 count: None,
             }],
         });
-        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("blit"),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some("blit.wgsl"),
-            source: wgpu::ShaderSource::Wgsl(Cow::Borrowed(BLIT)),
-        });
-        let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-            label: Some("blit"),
-            layout: Some(&pipeline_layout),
-            vertex: wgpu::VertexState {
-                module: &module,
-                entry_point: Some("vs"),
-                compilation_options: Default::default(),
-                buffers: &[],
-            },
-            primitive: wgpu::PrimitiveState::default(),
-            depth_stencil: None,
-            multisample: wgpu::MultisampleState::default(),
-            fragment: Some(wgpu::FragmentState {
-                module: &module,
-                entry_point: Some("fs"),
-                compilation_options: Default::default(),
-                targets: &[Some(wgpu::ColorTargetState {
-                    format,
-                    blend: None,
-                    write_mask: wgpu::ColorWrites::ALL,
-                })],
-            }),
-            multiview_mask: None,
-            cache: None,
-        });
+        let pipeline = blit_pipeline(&device, &layout, BLIT, "blit", format);
+        let device_blit = shared
+            .is_some()
+            .then(|| Self::device_blit(&device, &queue, format));
         Ok(Presenter {
             surface,
             device,
@@ -161,8 +235,116 @@ impl Presenter {
             layout,
             pipeline,
             image: None,
+            device_blit,
+            shared,
             adapter_name: adapter.get_info().name,
         })
+    }
+
+    /// The device the presenter opened for the tracer too (`None`: a device of its own).
+    pub fn tracer_device(&self) -> Option<&WgpuDevice> {
+        self.shared.as_ref()
+    }
+
+    fn device_blit(
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
+        format: wgpu::TextureFormat,
+    ) -> DeviceBlit {
+        let storage = |binding| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::FRAGMENT,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Storage { read_only: true },
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        };
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("device image"),
+            entries: &[
+                storage(0),
+                wgpu::BindGroupLayoutEntry {
+                    binding: 1,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                    count: None,
+                },
+                storage(2),
+            ],
+        });
+        let pipeline = blit_pipeline(device, &layout, BLIT_DEVICE, "device blit", format);
+        let frame = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("device image size"),
+            size: 16,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let steps = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("sRGB steps"),
+            size: 255 * 4,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        queue.write_buffer(
+            &steps,
+            0,
+            bytemuck::cast_slice(&crate::srgb::encode_steps()[..]),
+        );
+        DeviceBlit {
+            layout,
+            pipeline,
+            frame,
+            steps,
+        }
+    }
+
+    /// Draw the tracer's colour buffer `rgb` (`width`×`height` linear pixels, three f32 each,
+    /// on this presenter's device: [`Presenter::tracer_device`]) over the window and present
+    /// it; nothing passes through the host.
+    pub fn present_device(
+        &mut self,
+        rgb: &wgpu::Buffer,
+        width: u32,
+        height: u32,
+    ) -> Result<(), String> {
+        let Some(blit) = &self.device_blit else {
+            return Err(err(
+                "drawing from the device",
+                "the presenter does not share the tracer's device",
+            ));
+        };
+        let srgb_target = self.config.format.is_srgb() as u32;
+        self.queue.write_buffer(
+            &blit.frame,
+            0,
+            bytemuck::cast_slice(&[width, height, srgb_target, 0]),
+        );
+        let group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("device image"),
+            layout: &blit.layout,
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: rgb.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: blit.frame.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 2,
+                    resource: blit.steps.as_entire_binding(),
+                },
+            ],
+        });
+        let pipeline = blit.pipeline.clone();
+        self.draw(&pipeline, &group)
     }
 
     /// The window changed size.
@@ -234,6 +416,17 @@ impl Presenter {
                 depth_or_array_layers: 1,
             },
         );
+        let (pipeline, group) = (self.pipeline.clone(), group.clone());
+        self.draw(&pipeline, &group)
+    }
+
+    /// Draw one full-window triangle with `pipeline` and `group` on the surface's next
+    /// texture and present it (a lost or occluded surface skips the frame).
+    fn draw(
+        &mut self,
+        pipeline: &wgpu::RenderPipeline,
+        group: &wgpu::BindGroup,
+    ) -> Result<(), String> {
         let frame = match self.surface.get_current_texture() {
             wgpu::CurrentSurfaceTexture::Success(t)
             | wgpu::CurrentSurfaceTexture::Suboptimal(t) => t,
@@ -269,7 +462,7 @@ impl Presenter {
                 occlusion_query_set: None,
                 multiview_mask: None,
             });
-            pass.set_pipeline(&self.pipeline);
+            pass.set_pipeline(pipeline);
             pass.set_bind_group(0, group, &[]);
             pass.draw(0..3, 0..1);
         }
@@ -277,4 +470,48 @@ impl Presenter {
         self.queue.present(frame);
         Ok(())
     }
+}
+
+/// The render pipeline drawing `source`'s `vs` and `fs` into `format` with `layout`.
+fn blit_pipeline(
+    device: &wgpu::Device,
+    layout: &wgpu::BindGroupLayout,
+    source: &'static str,
+    label: &str,
+    format: wgpu::TextureFormat,
+) -> wgpu::RenderPipeline {
+    let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+        label: Some(label),
+        bind_group_layouts: &[Some(layout)],
+        immediate_size: 0,
+    });
+    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some(label),
+        source: wgpu::ShaderSource::Wgsl(Cow::Borrowed(source)),
+    });
+    device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+        label: Some(label),
+        layout: Some(&pipeline_layout),
+        vertex: wgpu::VertexState {
+            module: &module,
+            entry_point: Some("vs"),
+            compilation_options: Default::default(),
+            buffers: &[],
+        },
+        primitive: wgpu::PrimitiveState::default(),
+        depth_stencil: None,
+        multisample: wgpu::MultisampleState::default(),
+        fragment: Some(wgpu::FragmentState {
+            module: &module,
+            entry_point: Some("fs"),
+            compilation_options: Default::default(),
+            targets: &[Some(wgpu::ColorTargetState {
+                format,
+                blend: None,
+                write_mask: wgpu::ColorWrites::ALL,
+            })],
+        }),
+        multiview_mask: None,
+        cache: None,
+    })
 }

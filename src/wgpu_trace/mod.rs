@@ -15,6 +15,7 @@
 //!   has a timeout.
 
 use std::borrow::Cow;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -187,6 +188,107 @@ fn choose(
     }
 }
 
+/// wgpu devices esvo opened in this process (tracers' and windows').
+static DEVICES_OPENED: AtomicU64 = AtomicU64::new(0);
+
+/// How many wgpu devices esvo opened in this process so far, for tracers and windows alike
+/// (the viewer reports it: one when the tracer shares the window's device).
+pub fn devices_opened() -> u64 {
+    DEVICES_OPENED.load(Ordering::Relaxed)
+}
+
+/// Open a device on `adapter` (counted by [`devices_opened`]); errors name the adapter.
+pub(crate) fn request_device(
+    adapter: &wgpu::Adapter,
+    name: &str,
+    label: &str,
+    features: wgpu::Features,
+    limits: wgpu::Limits,
+) -> Result<(wgpu::Device, wgpu::Queue), GpuError> {
+    let r = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some(label),
+        required_features: features,
+        required_limits: limits,
+        experimental_features: wgpu::ExperimentalFeatures::disabled(),
+        memory_hints: wgpu::MemoryHints::Performance,
+        trace: wgpu::Trace::Off,
+    }))
+    .map_err(|e| err(&format!("opening {name}"), e))?;
+    DEVICES_OPENED.fetch_add(1, Ordering::Relaxed);
+    Ok(r)
+}
+
+/// A wgpu device opened for tracing: its adapter, the adapter's description, the device and
+/// its queue (handles: clones share the one device). [`WgpuTracer::on_device`] traces on it,
+/// and anything else may use it too (the viewer draws the tracer's image on its window with
+/// it, without the image leaving the device).
+#[derive(Clone, Debug)]
+pub struct WgpuDevice {
+    pub adapter: wgpu::Adapter,
+    pub info: AdapterInfo,
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+}
+
+impl WgpuDevice {
+    /// Open a device on `adapter` (described by `info`, one of [`list_adapters`]'s or
+    /// [`choose_adapter`]'s) with the adapter's limits and what tracing uses of its features:
+    /// timestamps, the build's SPIR-V as it is on Vulkan (unless `options` asks for wgpu's
+    /// translation) and f64 for the device's ray generation (unless `options` asks for the
+    /// host's rays).
+    pub fn open(
+        adapter: wgpu::Adapter,
+        info: AdapterInfo,
+        options: &WgpuOptions,
+    ) -> Result<WgpuDevice, GpuError> {
+        if !info.usable {
+            return Err(GpuError(format!(
+                "wgpu: {} has no compute shaders or fewer than {STORAGE_BINDINGS} storage \
+                 buffers per stage",
+                info.name
+            )));
+        }
+        let mut features = wgpu::Features::empty();
+        if info.timestamps {
+            features |= wgpu::Features::TIMESTAMP_QUERY;
+        }
+        if info.api == "vulkan"
+            && !options.translated_shader
+            && adapter
+                .features()
+                .contains(wgpu::Features::PASSTHROUGH_SHADERS)
+        {
+            features |= wgpu::Features::PASSTHROUGH_SHADERS;
+        }
+        if info.float64 && !options.host_rays {
+            features |= wgpu::Features::SHADER_F64;
+        }
+        let (device, queue) =
+            request_device(&adapter, &info.name, "esvo", features, adapter.limits())?;
+        Ok(WgpuDevice {
+            adapter,
+            info,
+            device,
+            queue,
+        })
+    }
+}
+
+/// The adapter of `instance` to trace on, as [`WgpuTracer::new`] chooses it (`device`: an
+/// index or part of a name; `None`: the best kind), among the adapters `accept` allows (a
+/// window: those that present to its surface).
+pub fn choose_adapter(
+    instance: &wgpu::Instance,
+    device: Option<&str>,
+    accept: impl Fn(&wgpu::Adapter) -> bool,
+) -> Result<(wgpu::Adapter, AdapterInfo), GpuError> {
+    let list = adapters(instance)
+        .into_iter()
+        .filter(|(a, _)| accept(a))
+        .collect();
+    choose(list, device)
+}
+
 /// How a [`WgpuTracer`] is made beyond the adapter: what tests use to reach the code paths of
 /// other adapters on the one they have.
 #[derive(Clone, Copy, Debug, Default)]
@@ -245,6 +347,7 @@ pub struct WgpuTracer {
     beam_pipeline: wgpu::ComputePipeline,
     trace_pipeline: wgpu::ComputePipeline,
     depth_pipeline: wgpu::ComputePipeline,
+    count_pipeline: wgpu::ComputePipeline,
     frame: Option<FrameBuffers>,
     timestamps: Option<Timestamps>,
     raygen: Option<RayGenPass>,
@@ -444,35 +547,31 @@ impl WgpuTracer {
         device: Option<&str>,
         options: WgpuOptions,
     ) -> Result<WgpuTracer, GpuError> {
-        let copy = DeviceCopy::new(octree)?;
+        // Validation first: a broken octree never meets an adapter.
+        DeviceCopy::new(octree)?;
         let instance = instance();
         let (adapter, info) = choose(adapters(&instance), device)?;
-        let limits = adapter.limits();
+        let dev = WgpuDevice::open(adapter, info, &options)?;
+        Self::on_device(octree, &dev, options)
+    }
+
+    /// Validate `octree` and upload it to `dev`, a device opened by [`WgpuDevice::open`]
+    /// (shared with whatever else uses it, such as the viewer's window).
+    pub fn on_device(
+        octree: &Octree,
+        dev: &WgpuDevice,
+        options: WgpuOptions,
+    ) -> Result<WgpuTracer, GpuError> {
+        let copy = DeviceCopy::new(octree)?;
+        let info = dev.info.clone();
+        let (device, queue) = (dev.device.clone(), dev.queue.clone());
+        let limits = device.limits();
+        let features = device.features();
         let passthrough = info.api == "vulkan"
             && !options.translated_shader
-            && adapter
-                .features()
-                .contains(wgpu::Features::PASSTHROUGH_SHADERS);
-        let mut features = wgpu::Features::empty();
-        if info.timestamps {
-            features |= wgpu::Features::TIMESTAMP_QUERY;
-        }
-        if passthrough {
-            features |= wgpu::Features::PASSTHROUGH_SHADERS;
-        }
-        let device_rays = info.float64 && !options.host_rays;
-        if device_rays {
-            features |= wgpu::Features::SHADER_F64;
-        }
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("esvo"),
-            required_features: features,
-            required_limits: limits.clone(),
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        }))
-        .map_err(|e| err(&format!("opening {}", info.name), e))?;
+            && features.contains(wgpu::Features::PASSTHROUGH_SHADERS);
+        let device_rays = features.contains(wgpu::Features::SHADER_F64) && !options.host_rays;
+        let timestamps = features.contains(wgpu::Features::TIMESTAMP_QUERY);
         let max_binding = limits
             .max_storage_buffer_binding_size
             .min(limits.max_buffer_size);
@@ -495,11 +594,11 @@ impl WgpuTracer {
             max_compute_workgroup_count: [limits.max_compute_workgroups_per_dimension; 3],
             max_compute_invocations: limits.max_compute_invocations_per_workgroup,
             device_local_bytes: 0,
-            timestamp_period_ns: info.timestamps.then(|| queue.get_timestamp_period()),
+            timestamp_period_ns: timestamps.then(|| queue.get_timestamp_period()),
             compute: true,
             rank: info.rank.0,
         };
-        let (layout, beam_pipeline, trace_pipeline, depth_pipeline) =
+        let (layout, beam_pipeline, trace_pipeline, depth_pipeline, count_pipeline) =
             scoped(&device, "creating the pipelines", || {
                 Ok(Self::pipelines(&device, passthrough))
             })?;
@@ -535,7 +634,7 @@ impl WgpuTracer {
                 usage: U::UNIFORM | U::COPY_DST,
                 mapped_at_creation: false,
             });
-            let timestamps = info.timestamps.then(|| Timestamps {
+            let timestamps = timestamps.then(|| Timestamps {
                 set: device.create_query_set(&wgpu::QuerySetDescriptor {
                     label: Some("kernel time"),
                     ty: wgpu::QueryType::Timestamp,
@@ -571,6 +670,7 @@ impl WgpuTracer {
             beam_pipeline,
             trace_pipeline,
             depth_pipeline,
+            count_pipeline,
             frame: None,
             timestamps,
             raygen,
@@ -587,6 +687,7 @@ impl WgpuTracer {
         passthrough: bool,
     ) -> (
         wgpu::BindGroupLayout,
+        wgpu::ComputePipeline,
         wgpu::ComputePipeline,
         wgpu::ComputePipeline,
         wgpu::ComputePipeline,
@@ -611,13 +712,14 @@ impl WgpuTracer {
                 passthrough.then(crate::gpu_trace::shader_words),
                 "trace",
                 WGSL,
-                &["beam", "trace", "depth"],
+                &["beam", "trace", "depth", "count"],
             )
         };
         let beam = pipeline(device, &pipeline_layout, &module, "beam");
         let trace = pipeline(device, &pipeline_layout, &module, "trace");
         let depth = pipeline(device, &pipeline_layout, &module, "depth");
-        (layout, beam, trace, depth)
+        let count = pipeline(device, &pipeline_layout, &module, "count");
+        (layout, beam, trace, depth, count)
     }
 
     fn raygen_pass(device: &wgpu::Device, passthrough: bool) -> RayGenPass {
@@ -665,6 +767,12 @@ impl WgpuTracer {
     /// The adapter as [`DeviceInfo`] (what the reports name).
     pub fn device(&self) -> &DeviceInfo {
         &self.device_info
+    }
+
+    /// The last frame's image: the colour buffer (linear RGB, three f32 a pixel, row by row)
+    /// and the frame's size; `None` before the first frame.
+    pub fn image(&self) -> Option<(&wgpu::Buffer, u32, u32)> {
+        self.frame.as_ref().map(|f| (&f.colors, f.width, f.height))
     }
 
     /// Whether the shader is the build's SPIR-V handed to a Vulkan driver as it is (`false`:
@@ -743,7 +851,7 @@ impl WgpuTracer {
                 COUNTER_BYTES,
                 U::STORAGE | U::COPY_SRC | U::COPY_DST,
             );
-            // The colours, the counters, then the hit records.
+            // The counters, the colours, then the hit records.
             let down = buffer(
                 "read back",
                 color_bytes + COUNTER_BYTES + hit_bytes,
@@ -845,20 +953,26 @@ impl WgpuTracer {
                 }
                 pass.set_pipeline(&self.trace_pipeline);
                 pass.dispatch_workgroups(w.div_ceil(8), h.div_ceil(8), 1);
+                // The counters from the hit records.
+                pass.set_pipeline(&self.count_pipeline);
+                pass.dispatch_workgroups(setup.count_groups(), 1, 1);
                 if setup.depth() {
                     // After the whole frame's hit range is summed.
                     pass.set_pipeline(&self.depth_pipeline);
                     pass.dispatch_workgroups(w.div_ceil(8), h.div_ceil(8), 1);
                 }
             }
-            enc.copy_buffer_to_buffer(&f.colors, 0, &f.down, 0, color_bytes);
-            enc.copy_buffer_to_buffer(&f.counters, 0, &f.down, color_bytes, COUNTER_BYTES);
+            // The counters first: without the image they are all that comes back.
+            enc.copy_buffer_to_buffer(&f.counters, 0, &f.down, 0, COUNTER_BYTES);
+            if readback.image() {
+                enc.copy_buffer_to_buffer(&f.colors, 0, &f.down, COUNTER_BYTES, color_bytes);
+            }
             if with_hits {
                 enc.copy_buffer_to_buffer(
                     &f.hits,
                     0,
                     &f.down,
-                    color_bytes + COUNTER_BYTES,
+                    COUNTER_BYTES + color_bytes,
                     hit_bytes,
                 );
             }
@@ -880,9 +994,10 @@ impl WgpuTracer {
             }
             None => None,
         };
-        let (color_part, rest) = bytes.split_at(color_bytes as usize);
-        let (counter_part, hit_part) = rest.split_at(COUNTER_BYTES as usize);
-        let rgb: Vec<[f32; 3]> = bytemuck::pod_collect_to_vec(color_part);
+        let (counter_part, rest) = bytes.split_at(COUNTER_BYTES as usize);
+        let image = readback.image();
+        let (color_part, hit_part) = rest.split_at(if image { color_bytes as usize } else { 0 });
+        let rgb: Option<Vec<[f32; 3]>> = image.then(|| bytemuck::pod_collect_to_vec(color_part));
         let counts = DeviceCounts::of(&bytemuck::pod_collect_to_vec::<u8, u32>(counter_part));
         let seconds = start.elapsed().as_secs_f64();
         let frame = if with_hits {
@@ -893,7 +1008,7 @@ impl WgpuTracer {
         };
         Ok(GpuFrame {
             frame,
-            rgb: Some(rgb),
+            rgb,
             counts,
             readback_bytes: down_len,
             kernel_seconds,

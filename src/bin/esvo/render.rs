@@ -141,6 +141,7 @@ impl Args {
             contours: true,
             // A device reads back the hit records only for the aux EXR (and the blur).
             read_hits: self.aux.is_some(),
+            wgpu_device: None,
         }
     }
 

@@ -90,6 +90,7 @@ pub fn run(a: Args) -> Result<(), Failure> {
         contours: true,
         // The screenshots need the image alone.
         read_hits: false,
+        wgpu_device: None,
     };
     let camera = a.camera.as_deref().map(Camera::from_json).transpose()?;
     let script = match &a.input {
