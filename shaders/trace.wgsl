@@ -674,26 +674,27 @@ fn trace(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
 }
 
-// The frame's counters, after the trace pass: each invocation sums the hit records of
-// COUNT_CHUNK consecutive pixels (at most COUNT_CHUNK x max_iterations: no wrap) and adds its
-// sums to `counters` once. Integer sums, so the order the invocations run in does not matter.
-// (Summing in the trace pass would need workgroup barriers there, which cost lavapipe a fifth
-// of its trace time.)
+// The frame's counters, after the trace pass: each workgroup takes 64 x COUNT_CHUNK
+// consecutive pixels, each invocation every 64th of them from its own (neighbours read
+// neighbours), sums their hit records (at most COUNT_CHUNK x max_iterations: no wrap) and adds
+// its sums to `counters` once. Integer sums, so the order the invocations run in does not
+// matter. (Summing in the trace pass would need workgroup barriers there, which cost lavapipe
+// a fifth of its trace time.)
 @compute @workgroup_size(8, 8)
 fn count(@builtin(workgroup_id) wid: vec3<u32>,
          @builtin(local_invocation_index) lid: u32) {
     let n = params.width * params.height;
-    let first = (wid.x * 64u + lid) * COUNT_CHUNK;
+    let first = wid.x * 64u * COUNT_CHUNK + lid;
     if first >= n {
         return;
     }
-    let end = min(first + COUNT_CHUNK, n);
+    let end = min(wid.x * 64u * COUNT_CHUNK + 64u * COUNT_CHUNK, n);
     var iterations = 0u;
     var hit_count = 0u;
     var capped = 0u;
     var t_min = 0xffffffffu;
     var t_max = 0u;
-    for (var i = first; i < end; i++) {
+    for (var i = first; i < end; i += 64u) {
         let base = HIT_WORDS * i;
         let flags = hits[base + 7u];
         iterations += hits[base + 6u];

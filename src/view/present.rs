@@ -41,7 +41,7 @@ fn fs(o: Out) -> @location(0) vec4<f32> {
 
 /// Draws the tracer's colour buffer (linear RGB, three f32 a pixel) over the whole target,
 /// pixel for pixel when the sizes agree, with the host's sRGB bytes (`srgb::encode`, by its
-/// steps: a byte is the number of steps at or below the value).
+/// steps: a byte is the number of steps at or below the value, found from a guess).
 const BLIT_DEVICE: &str = "
 struct Frame {
     width: u32,
@@ -69,22 +69,34 @@ fn vs(@builtin(vertex_index) i: u32) -> Out {
     return o;
 }
 
-// srgb::encode_by_steps: how many of the 255 steps are at or below c, over 255.
+// srgb::encode_by_steps: how many of the 255 steps are at or below c, over 255. The transfer
+// function (this device's pow, which may differ from the host's) only guesses the count; the
+// steps around the guess make it exact, whatever the guess.
 fn encode(c: f32) -> f32 {
-    var lo = 0u;
-    var hi = 255u;
+    if !(c > 0.0) {
+        return 0.0;
+    }
+    if c >= 1.0 {
+        return 1.0;
+    }
+    var s = c * 12.92;
+    if c > 0.0031308 {
+        s = 1.055 * pow(c, 1.0 / 2.4) - 0.055;
+    }
+    var b = u32(clamp(s * 255.0 + 0.5, 0.0, 255.0));
     loop {
-        if lo >= hi {
+        if b >= 255u || steps[b] > c {
             break;
         }
-        let mid = (lo + hi + 1u) / 2u;
-        if steps[mid - 1u] <= c {
-            lo = mid;
-        } else {
-            hi = mid - 1u;
-        }
+        b += 1u;
     }
-    return f32(lo) / 255.0;
+    loop {
+        if b == 0u || steps[b - 1u] <= c {
+            break;
+        }
+        b -= 1u;
+    }
+    return f32(b) / 255.0;
 }
 
 @fragment
