@@ -15,17 +15,19 @@
 //!   has a timeout.
 
 use std::borrow::Cow;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use crate::gpu_trace::frame::{self, DeviceCopy};
-use crate::gpu_trace::{DeviceInfo, GpuError, GpuFrame, WORD_BINDINGS};
+use crate::gpu_trace::frame::{self, DeviceCopy, COUNTER_BYTES};
+use crate::gpu_trace::{DeviceCounts, DeviceInfo, GpuError, GpuFrame, Readback, WORD_BINDINGS};
 use crate::interface::{Params, HIT_WORDS};
 use crate::octree::Octree;
 use crate::render::{RenderOptions, Shade};
 
-/// Bindings of the frame: params, dirs, beam dirs, beam t, hits, colours.
-const FRAME_BINDINGS: u32 = 6;
+/// Bindings of the frame: params, dirs, beam dirs, beam t, hits, colours, and after the word
+/// bindings the counters.
+const FRAME_BINDINGS: u32 = 7;
 /// Storage buffers the shader binds.
 const STORAGE_BINDINGS: u32 = FRAME_BINDINGS - 1 + WORD_BINDINGS as u32;
 /// Longest wait for one submission.
@@ -186,6 +188,107 @@ fn choose(
     }
 }
 
+/// wgpu devices esvo opened in this process (tracers' and windows').
+static DEVICES_OPENED: AtomicU64 = AtomicU64::new(0);
+
+/// How many wgpu devices esvo opened in this process so far, for tracers and windows alike
+/// (the viewer reports it: one when the tracer shares the window's device).
+pub fn devices_opened() -> u64 {
+    DEVICES_OPENED.load(Ordering::Relaxed)
+}
+
+/// Open a device on `adapter` (counted by [`devices_opened`]); errors name the adapter.
+pub(crate) fn request_device(
+    adapter: &wgpu::Adapter,
+    name: &str,
+    label: &str,
+    features: wgpu::Features,
+    limits: wgpu::Limits,
+) -> Result<(wgpu::Device, wgpu::Queue), GpuError> {
+    let r = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some(label),
+        required_features: features,
+        required_limits: limits,
+        experimental_features: wgpu::ExperimentalFeatures::disabled(),
+        memory_hints: wgpu::MemoryHints::Performance,
+        trace: wgpu::Trace::Off,
+    }))
+    .map_err(|e| err(&format!("opening {name}"), e))?;
+    DEVICES_OPENED.fetch_add(1, Ordering::Relaxed);
+    Ok(r)
+}
+
+/// A wgpu device opened for tracing: its adapter, the adapter's description, the device and
+/// its queue (handles: clones share the one device). [`WgpuTracer::on_device`] traces on it,
+/// and anything else may use it too (the viewer draws the tracer's image on its window with
+/// it, without the image leaving the device).
+#[derive(Clone, Debug)]
+pub struct WgpuDevice {
+    pub adapter: wgpu::Adapter,
+    pub info: AdapterInfo,
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+}
+
+impl WgpuDevice {
+    /// Open a device on `adapter` (described by `info`, one of [`list_adapters`]'s or
+    /// [`choose_adapter`]'s) with the adapter's limits and what tracing uses of its features:
+    /// timestamps, the build's SPIR-V as it is on Vulkan (unless `options` asks for wgpu's
+    /// translation) and f64 for the device's ray generation (unless `options` asks for the
+    /// host's rays).
+    pub fn open(
+        adapter: wgpu::Adapter,
+        info: AdapterInfo,
+        options: &WgpuOptions,
+    ) -> Result<WgpuDevice, GpuError> {
+        if !info.usable {
+            return Err(GpuError(format!(
+                "wgpu: {} has no compute shaders or fewer than {STORAGE_BINDINGS} storage \
+                 buffers per stage",
+                info.name
+            )));
+        }
+        let mut features = wgpu::Features::empty();
+        if info.timestamps {
+            features |= wgpu::Features::TIMESTAMP_QUERY;
+        }
+        if info.api == "vulkan"
+            && !options.translated_shader
+            && adapter
+                .features()
+                .contains(wgpu::Features::PASSTHROUGH_SHADERS)
+        {
+            features |= wgpu::Features::PASSTHROUGH_SHADERS;
+        }
+        if info.float64 && !options.host_rays {
+            features |= wgpu::Features::SHADER_F64;
+        }
+        let (device, queue) =
+            request_device(&adapter, &info.name, "esvo", features, adapter.limits())?;
+        Ok(WgpuDevice {
+            adapter,
+            info,
+            device,
+            queue,
+        })
+    }
+}
+
+/// The adapter of `instance` to trace on, as [`WgpuTracer::new`] chooses it (`device`: an
+/// index or part of a name; `None`: the best kind), among the adapters `accept` allows (a
+/// window: those that present to its surface).
+pub fn choose_adapter(
+    instance: &wgpu::Instance,
+    device: Option<&str>,
+    accept: impl Fn(&wgpu::Adapter) -> bool,
+) -> Result<(wgpu::Adapter, AdapterInfo), GpuError> {
+    let list = adapters(instance)
+        .into_iter()
+        .filter(|(a, _)| accept(a))
+        .collect();
+    choose(list, device)
+}
+
 /// How a [`WgpuTracer`] is made beyond the adapter: what tests use to reach the code paths of
 /// other adapters on the one they have.
 #[derive(Clone, Copy, Debug, Default)]
@@ -215,6 +318,7 @@ struct FrameBuffers {
     beam_dirs: wgpu::Buffer,
     hits: wgpu::Buffer,
     colors: wgpu::Buffer,
+    counters: wgpu::Buffer,
     down: wgpu::Buffer,
     bind_group: wgpu::BindGroup,
     raygen_group: Option<wgpu::BindGroup>,
@@ -242,6 +346,8 @@ pub struct WgpuTracer {
     layout: wgpu::BindGroupLayout,
     beam_pipeline: wgpu::ComputePipeline,
     trace_pipeline: wgpu::ComputePipeline,
+    depth_pipeline: wgpu::ComputePipeline,
+    count_pipeline: wgpu::ComputePipeline,
     frame: Option<FrameBuffers>,
     timestamps: Option<Timestamps>,
     raygen: Option<RayGenPass>,
@@ -441,35 +547,31 @@ impl WgpuTracer {
         device: Option<&str>,
         options: WgpuOptions,
     ) -> Result<WgpuTracer, GpuError> {
-        let copy = DeviceCopy::new(octree)?;
+        // Validation first: a broken octree never meets an adapter.
+        DeviceCopy::new(octree)?;
         let instance = instance();
         let (adapter, info) = choose(adapters(&instance), device)?;
-        let limits = adapter.limits();
+        let dev = WgpuDevice::open(adapter, info, &options)?;
+        Self::on_device(octree, &dev, options)
+    }
+
+    /// Validate `octree` and upload it to `dev`, a device opened by [`WgpuDevice::open`]
+    /// (shared with whatever else uses it, such as the viewer's window).
+    pub fn on_device(
+        octree: &Octree,
+        dev: &WgpuDevice,
+        options: WgpuOptions,
+    ) -> Result<WgpuTracer, GpuError> {
+        let copy = DeviceCopy::new(octree)?;
+        let info = dev.info.clone();
+        let (device, queue) = (dev.device.clone(), dev.queue.clone());
+        let limits = device.limits();
+        let features = device.features();
         let passthrough = info.api == "vulkan"
             && !options.translated_shader
-            && adapter
-                .features()
-                .contains(wgpu::Features::PASSTHROUGH_SHADERS);
-        let mut features = wgpu::Features::empty();
-        if info.timestamps {
-            features |= wgpu::Features::TIMESTAMP_QUERY;
-        }
-        if passthrough {
-            features |= wgpu::Features::PASSTHROUGH_SHADERS;
-        }
-        let device_rays = info.float64 && !options.host_rays;
-        if device_rays {
-            features |= wgpu::Features::SHADER_F64;
-        }
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("esvo"),
-            required_features: features,
-            required_limits: limits.clone(),
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        }))
-        .map_err(|e| err(&format!("opening {}", info.name), e))?;
+            && features.contains(wgpu::Features::PASSTHROUGH_SHADERS);
+        let device_rays = features.contains(wgpu::Features::SHADER_F64) && !options.host_rays;
+        let timestamps = features.contains(wgpu::Features::TIMESTAMP_QUERY);
         let max_binding = limits
             .max_storage_buffer_binding_size
             .min(limits.max_buffer_size);
@@ -492,11 +594,11 @@ impl WgpuTracer {
             max_compute_workgroup_count: [limits.max_compute_workgroups_per_dimension; 3],
             max_compute_invocations: limits.max_compute_invocations_per_workgroup,
             device_local_bytes: 0,
-            timestamp_period_ns: info.timestamps.then(|| queue.get_timestamp_period()),
+            timestamp_period_ns: timestamps.then(|| queue.get_timestamp_period()),
             compute: true,
             rank: info.rank.0,
         };
-        let (layout, beam_pipeline, trace_pipeline) =
+        let (layout, beam_pipeline, trace_pipeline, depth_pipeline, count_pipeline) =
             scoped(&device, "creating the pipelines", || {
                 Ok(Self::pipelines(&device, passthrough))
             })?;
@@ -532,7 +634,7 @@ impl WgpuTracer {
                 usage: U::UNIFORM | U::COPY_DST,
                 mapped_at_creation: false,
             });
-            let timestamps = info.timestamps.then(|| Timestamps {
+            let timestamps = timestamps.then(|| Timestamps {
                 set: device.create_query_set(&wgpu::QuerySetDescriptor {
                     label: Some("kernel time"),
                     ty: wgpu::QueryType::Timestamp,
@@ -567,6 +669,8 @@ impl WgpuTracer {
             layout,
             beam_pipeline,
             trace_pipeline,
+            depth_pipeline,
+            count_pipeline,
             frame: None,
             timestamps,
             raygen,
@@ -585,17 +689,20 @@ impl WgpuTracer {
         wgpu::BindGroupLayout,
         wgpu::ComputePipeline,
         wgpu::ComputePipeline,
+        wgpu::ComputePipeline,
+        wgpu::ComputePipeline,
     ) {
-        // dirs, beam dirs and the words are read only.
+        // dirs, beam dirs and the words are read only; beam t, hits, colours and the counters
+        // (binding 12, after the words) are written.
         let (layout, pipeline_layout) = layouts(
             device,
             "esvo trace",
             FRAME_BINDINGS + WORD_BINDINGS as u32,
-            |b| !(3..=5).contains(&b),
+            |b| !(3..=5).contains(&b) && b != 12,
         );
         // SAFETY: the SPIR-V is what naga produced from shaders/trace.wgsl and validated at
         // build time (build.rs), with NoContraction decorations added; it is the module the ash
-        // back end runs. Its bindings are set 0, bindings 0..12, matching `layout` above binding
+        // back end runs. Its bindings are set 0, bindings 0..13, matching `layout` above binding
         // for binding (uniform params, then storage buffers of the declared access), and every
         // storage read in it is bounded by `arrayLength` or clamped by naga's `Restrict`
         // bounds-check policy.
@@ -605,12 +712,14 @@ impl WgpuTracer {
                 passthrough.then(crate::gpu_trace::shader_words),
                 "trace",
                 WGSL,
-                &["beam", "trace"],
+                &["beam", "trace", "depth", "count"],
             )
         };
         let beam = pipeline(device, &pipeline_layout, &module, "beam");
         let trace = pipeline(device, &pipeline_layout, &module, "trace");
-        (layout, beam, trace)
+        let depth = pipeline(device, &pipeline_layout, &module, "depth");
+        let count = pipeline(device, &pipeline_layout, &module, "count");
+        (layout, beam, trace, depth, count)
     }
 
     fn raygen_pass(device: &wgpu::Device, passthrough: bool) -> RayGenPass {
@@ -660,6 +769,12 @@ impl WgpuTracer {
         &self.device_info
     }
 
+    /// The last frame's image: the colour buffer (linear RGB, three f32 a pixel, row by row)
+    /// and the frame's size; `None` before the first frame.
+    pub fn image(&self) -> Option<(&wgpu::Buffer, u32, u32)> {
+        self.frame.as_ref().map(|f| (&f.colors, f.width, f.height))
+    }
+
     /// Whether the shader is the build's SPIR-V handed to a Vulkan driver as it is (`false`:
     /// wgpu translated the WGSL).
     pub fn passthrough(&self) -> bool {
@@ -704,8 +819,9 @@ impl WgpuTracer {
         let px = w as u64 * h as u64;
         let corners = cw as u64 * ch as u64;
         let hit_bytes = px * HIT_WORDS as u64 * 4;
+        let color_bytes = px * frame::COLOR_BYTES;
         let max = self.max_binding;
-        if hit_bytes > max || px * 16 > max {
+        if hit_bytes > max || color_bytes > max {
             return Err(GpuError(format!(
                 "{w}x{h}: the hit buffer ({} MiB) exceeds the largest storage-buffer binding of {} \
                  ({} MiB); render at a lower --res",
@@ -729,12 +845,23 @@ impl WgpuTracer {
             let beam_dirs = buffer("beam dirs", corners * 12, U::STORAGE | U::COPY_DST);
             let beam_t = buffer("beam t", corners * 4, U::STORAGE);
             let hits = buffer("hits", hit_bytes, U::STORAGE | U::COPY_SRC);
-            let colors = buffer("colours", px * 16, U::STORAGE | U::COPY_SRC);
-            let down = buffer("read back", hit_bytes + px * 16, U::MAP_READ | U::COPY_DST);
+            let colors = buffer("colours", color_bytes, U::STORAGE | U::COPY_SRC);
+            let counters = buffer(
+                "counters",
+                COUNTER_BYTES,
+                U::STORAGE | U::COPY_SRC | U::COPY_DST,
+            );
+            // The counters, the colours, then the hit records.
+            let down = buffer(
+                "read back",
+                color_bytes + COUNTER_BYTES + hit_bytes,
+                U::MAP_READ | U::COPY_DST,
+            );
             let mut buffers = vec![&self.params, &dirs, &beam_dirs, &beam_t, &hits, &colors];
             for i in 0..WORD_BINDINGS {
                 buffers.push(self.words.get(i).unwrap_or(&self.dummy));
             }
+            buffers.push(&counters);
             let frame_group = bind_group(device, "esvo frame", &self.layout, &buffers);
             let raygen_group = self.raygen.as_ref().map(|rg| {
                 let buffers = [&self.params, &rg.basis, &dirs, &beam_dirs];
@@ -747,6 +874,7 @@ impl WgpuTracer {
                 beam_dirs,
                 hits,
                 colors,
+                counters,
                 down,
                 bind_group: frame_group,
                 raygen_group,
@@ -758,22 +886,39 @@ impl WgpuTracer {
     }
 
     /// Render one frame: the same rays, beam pass and hit records as
-    /// [`render`](crate::render::render); with `shade` [`Shade::Color`] or [`Shade::Normal`]
-    /// the device also shades the pixels.
+    /// [`render`](crate::render::render), the pixels shaded on the device in mode `shade`,
+    /// everything read back ([`Readback::Hits`]).
     pub fn render(&mut self, opts: &RenderOptions, shade: Shade) -> Result<GpuFrame, GpuError> {
+        self.render_with(opts, shade, Readback::Hits)
+    }
+
+    /// [`WgpuTracer::render`], reading back what `readback` says: with [`Readback::Image`]
+    /// only the shaded image and the frame's counters leave the device.
+    pub fn render_with(
+        &mut self,
+        opts: &RenderOptions,
+        shade: Shade,
+        readback: Readback,
+    ) -> Result<GpuFrame, GpuError> {
         let start = Instant::now();
         let (w, h) = (opts.width, opts.height);
         let host_rays = self.raygen.is_none();
         let setup = frame::frame_setup(opts, shade, &self.copy.facts, self.chunk_shift, host_rays);
-        let (cw, ch, shaded) = (setup.cw, setup.ch, setup.shaded);
+        let (cw, ch) = (setup.cw, setup.ch);
         self.frame_buffers(w, h, cw, ch)?;
         let f = self.frame.as_ref().expect("frame buffers");
         let pix_bytes = setup.pixel_dir_bytes() as usize;
-        let hit_bytes = w as u64 * h as u64 * HIT_WORDS as u64 * 4;
-        let color_bytes = w as u64 * h as u64 * 16;
+        let hit_bytes = setup.hit_bytes();
+        let color_bytes = setup.color_bytes();
+        let with_hits = readback == Readback::Hits;
         let (device, queue) = (&self.device, &self.queue);
         scoped(device, "tracing a frame", || {
             queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&setup.params));
+            queue.write_buffer(
+                &f.counters,
+                0,
+                bytemuck::cast_slice(&setup.counters_start()),
+            );
             match &self.raygen {
                 Some(rg) => queue.write_buffer(&rg.basis, 0, bytemuck::cast_slice(&setup.basis)),
                 None => {
@@ -808,10 +953,28 @@ impl WgpuTracer {
                 }
                 pass.set_pipeline(&self.trace_pipeline);
                 pass.dispatch_workgroups(w.div_ceil(8), h.div_ceil(8), 1);
+                // The counters from the hit records.
+                pass.set_pipeline(&self.count_pipeline);
+                pass.dispatch_workgroups(setup.count_groups(), 1, 1);
+                if setup.depth() {
+                    // After the whole frame's hit range is summed.
+                    pass.set_pipeline(&self.depth_pipeline);
+                    pass.dispatch_workgroups(w.div_ceil(8), h.div_ceil(8), 1);
+                }
             }
-            enc.copy_buffer_to_buffer(&f.hits, 0, &f.down, 0, hit_bytes);
-            if shaded {
-                enc.copy_buffer_to_buffer(&f.colors, 0, &f.down, hit_bytes, color_bytes);
+            // The counters first: without the image they are all that comes back.
+            enc.copy_buffer_to_buffer(&f.counters, 0, &f.down, 0, COUNTER_BYTES);
+            if readback.image() {
+                enc.copy_buffer_to_buffer(&f.colors, 0, &f.down, COUNTER_BYTES, color_bytes);
+            }
+            if with_hits {
+                enc.copy_buffer_to_buffer(
+                    &f.hits,
+                    0,
+                    &f.down,
+                    COUNTER_BYTES + color_bytes,
+                    hit_bytes,
+                );
             }
             if let Some(t) = &self.timestamps {
                 enc.resolve_query_set(&t.set, 0..2, &t.resolve, 0);
@@ -820,7 +983,7 @@ impl WgpuTracer {
             queue.submit([enc.finish()]);
             Ok(())
         })?;
-        let down_len = hit_bytes + if shaded { color_bytes } else { 0 };
+        let down_len = setup.readback_bytes(readback);
         let mut bytes = vec![0u8; down_len as usize];
         read_back(device, &f.down, down_len, &mut bytes)?;
         let kernel_seconds = match &self.timestamps {
@@ -831,15 +994,23 @@ impl WgpuTracer {
             }
             None => None,
         };
-        let (hit_part, color_part) = bytes.split_at(hit_bytes as usize);
-        let words: Vec<u32> = bytemuck::pod_collect_to_vec(hit_part);
-        let rgb = shaded.then(|| {
-            let c: Vec<[f32; 4]> = bytemuck::pod_collect_to_vec(color_part);
-            c.into_iter().map(|v| [v[0], v[1], v[2]]).collect()
-        });
+        let (counter_part, rest) = bytes.split_at(COUNTER_BYTES as usize);
+        let image = readback.image();
+        let (color_part, hit_part) = rest.split_at(if image { color_bytes as usize } else { 0 });
+        let rgb: Option<Vec<[f32; 3]>> = image.then(|| bytemuck::pod_collect_to_vec(color_part));
+        let counts = DeviceCounts::of(&bytemuck::pod_collect_to_vec::<u8, u32>(counter_part));
+        let seconds = start.elapsed().as_secs_f64();
+        let frame = if with_hits {
+            let words: Vec<u32> = bytemuck::pod_collect_to_vec(hit_part);
+            frame::decode_hits(&words, &setup, setup.beam(), seconds)
+        } else {
+            frame::counted_frame(&counts, &setup, setup.beam(), seconds)
+        };
         Ok(GpuFrame {
-            frame: frame::decode_hits(&words, &setup, setup.beam(), start.elapsed().as_secs_f64()),
+            frame,
             rgb,
+            counts,
+            readback_bytes: down_len,
             kernel_seconds,
             device_rays: !host_rays,
         })
