@@ -13,10 +13,8 @@ use winit::window::Window;
 
 use crate::wgpu_trace::{choose_adapter, request_device, WgpuDevice};
 
-/// Draws the texture over the whole target, texel for pixel when the sizes agree.
-const BLIT: &str = "
-@group(0) @binding(0) var image: texture_2d<f32>;
-
+/// The vertex stage of both blits: one triangle over the whole target, `uv` 0..1 across it.
+const FULL_SCREEN_VS: &str = "
 struct Out {
     @builtin(position) pos: vec4<f32>,
     @location(0) uv: vec2<f32>,
@@ -30,6 +28,12 @@ fn vs(@builtin(vertex_index) i: u32) -> Out {
     o.uv = uv;
     return o;
 }
+";
+
+/// Draws the texture over the whole target, texel for pixel when the sizes agree (after
+/// [`FULL_SCREEN_VS`]).
+const BLIT: &str = "
+@group(0) @binding(0) var image: texture_2d<f32>;
 
 @fragment
 fn fs(o: Out) -> @location(0) vec4<f32> {
@@ -54,20 +58,6 @@ struct Frame {
 @group(0) @binding(0) var<storage, read> rgb: array<f32>;
 @group(0) @binding(1) var<uniform> frame: Frame;
 @group(0) @binding(2) var<storage, read> steps: array<f32>;
-
-struct Out {
-    @builtin(position) pos: vec4<f32>,
-    @location(0) uv: vec2<f32>,
-}
-
-@vertex
-fn vs(@builtin(vertex_index) i: u32) -> Out {
-    let uv = vec2<f32>(f32((i << 1u) & 2u), f32(i & 2u));
-    var o: Out;
-    o.pos = vec4<f32>(uv.x * 2.0 - 1.0, 1.0 - uv.y * 2.0, 0.0, 1.0);
-    o.uv = uv;
-    return o;
-}
 
 // srgb::encode_by_steps: how many of the 255 steps are at or below c, over 255. The transfer
 // function (this device's pow, which may differ from the host's) only guesses the count; the
@@ -484,11 +474,12 @@ impl Presenter {
     }
 }
 
-/// The render pipeline drawing `source`'s `vs` and `fs` into `format` with `layout`.
+/// The render pipeline drawing [`FULL_SCREEN_VS`]'s `vs` and `fragment`'s `fs` into `format`
+/// with `layout`.
 fn blit_pipeline(
     device: &wgpu::Device,
     layout: &wgpu::BindGroupLayout,
-    source: &'static str,
+    fragment: &str,
     label: &str,
     format: wgpu::TextureFormat,
 ) -> wgpu::RenderPipeline {
@@ -499,7 +490,7 @@ fn blit_pipeline(
     });
     let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
         label: Some(label),
-        source: wgpu::ShaderSource::Wgsl(Cow::Borrowed(source)),
+        source: wgpu::ShaderSource::Wgsl(Cow::Owned(format!("{FULL_SCREEN_VS}{fragment}"))),
     });
     device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
         label: Some(label),
