@@ -193,16 +193,23 @@ fn invalid_octrees_never_reach_the_adapter() {
     }
 }
 
-#[test]
-fn render_backend_wgpu_equals_vulkan_and_cpu_images() {
-    let Some(_) = on_device(
+/// Whether wgpu has a usable adapter (none: a note, or a failure under CI=true, as
+/// [`on_device`]).
+fn wgpu_adapter() -> bool {
+    on_device(
         esvo::wgpu_trace::list_adapters()
             .into_iter()
             .find(|a| a.usable)
             .ok_or("wgpu found no usable adapter"),
-    ) else {
+    )
+    .is_some()
+}
+
+#[test]
+fn render_backend_wgpu_equals_vulkan_and_cpu_images() {
+    if !wgpu_adapter() {
         return;
-    };
+    }
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
     let fixture = common::root().join("fixtures/sphere-10.esvo");
@@ -263,17 +270,16 @@ fn render_backend_wgpu_equals_vulkan_and_cpu_images() {
 /// `readback_bytes` is 12 bytes a pixel and 24 of counters (plus 32 a pixel with `--aux`).
 #[test]
 fn render_reads_back_only_the_image_without_aux() {
-    let Some(_) = on_device(
-        esvo::wgpu_trace::list_adapters()
-            .into_iter()
-            .find(|a| a.usable)
-            .ok_or("wgpu found no usable adapter"),
-    ) else {
+    if !wgpu_adapter() {
         return;
-    };
-    let vulkan = !esvo::gpu_trace::list_devices()
-        .unwrap_or_default()
-        .is_empty();
+    }
+    // A missing Vulkan device skips the vulkan half only outside CI (on_device).
+    let vulkan = on_device(esvo::gpu_trace::list_devices().and_then(|d| {
+        d.into_iter()
+            .next()
+            .ok_or_else(|| esvo::gpu_trace::GpuError("no Vulkan device".into()))
+    }))
+    .is_some();
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
     let fixture = common::root().join("fixtures/sphere-10.esvo");
